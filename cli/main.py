@@ -1,0 +1,54 @@
+"""``qoq``: the command line. This package is the composition root: the only code that wires
+indexer, server, client and eval together (each subcommand imports its part lazily, so
+``qoq stream`` on a teleop station never imports torch)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable
+
+Command = Callable[[argparse.Namespace], int]
+
+
+def _offline(sub: argparse._SubParsersAction) -> None:
+    from . import offline
+
+    offline.register(sub)
+
+
+def _optional(sub: argparse._SubParsersAction, module: str) -> None:
+    import importlib
+
+    try:
+        importlib.import_module(f"qoq.cli.{module}").register(sub)
+    except ModuleNotFoundError as e:
+        if not e.name or not e.name.startswith("qoq.cli"):
+            raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="qoq", description="QoQ: rank robot demonstrations by gradient influence "
+                                "on a small validation set (Quality over Quantity).")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _offline(sub)
+    for module in ("serving", "harness"):
+        _optional(sub, module)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from qoq.indexer.errors import QoQError
+
+    try:
+        return int(args.func(args) or 0)
+    except QoQError as e:
+        print(f"qoq {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

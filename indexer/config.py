@@ -1,0 +1,68 @@
+"""Frozen configuration and the config hash every artefact records.
+
+Two artefacts can be mixed (a validation index and the store of scored pairs, say) only when their
+hashes agree: the hash covers the policy checkpoint's digest, the selected layers, the projector
+(k, seed) and the loss kind, i.e. everything that decides what a gradient vector means.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+DEFAULT_PROJ_DIM = 8192
+
+
+@dataclass(frozen=True)
+class ProjectorConfig:
+    """OPORP settings. ``proj_dim=None`` means exact: no projection, full normalised gradients."""
+
+    proj_dim: int | None = DEFAULT_PROJ_DIM
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.proj_dim is not None and self.proj_dim < 1:
+            raise ValueError(f"proj_dim must be >= 1 or None, got {self.proj_dim}")
+
+
+@dataclass(frozen=True)
+class FeaturizerConfig:
+    """What a gradient vector is: which policy/checkpoint, which layers, which projection."""
+
+    policy: str
+    checkpoint_digest: str
+    layers: tuple[str, ...]
+    projector: ProjectorConfig = field(default_factory=ProjectorConfig)
+    loss_kind: str = "gaussian_nll"
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["layers"] = list(self.layers)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FeaturizerConfig":
+        return cls(
+            policy=d["policy"],
+            checkpoint_digest=d["checkpoint_digest"],
+            layers=tuple(d["layers"]),
+            projector=ProjectorConfig(**d["projector"]),
+            loss_kind=d["loss_kind"],
+        )
+
+    def config_hash(self) -> str:
+        """Hash of everything that fixes the meaning of a vector (the policy *name* is excluded:
+        the checkpoint digest already pins the weights)."""
+        d = self.to_dict()
+        d.pop("policy")
+        blob = json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def file_digest(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

@@ -1,0 +1,122 @@
+"""The engine: a policy, its featurizer and a validation index, loaded together and kept
+consistent by the config hash. The CLI, the gRPC server, the batch re-ranker and the evaluation
+harness all score through this class."""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .config import FeaturizerConfig, ProjectorConfig, file_digest
+from .errors import ConfigMismatch, InvalidInput
+from .featurize import Featurizer
+from .history import windows
+from .index import ValidationIndex
+from .policies.registry import load_policy
+from .scoring import Aggregate, TrajectoryScore, default_budget, pair_scores, rank_trajectories, trajectory_means
+from .trajectory import Trajectory, validate_all
+
+
+@dataclass
+class Featurized:
+    """Unit gradient vectors of a list of trajectories, concatenated in order."""
+
+    ids: list[str]
+    lengths: list[int]
+    vectors: np.ndarray
+
+    def split(self) -> list[np.ndarray]:
+        return np.split(self.vectors, np.cumsum(self.lengths)[:-1])
+
+
+class Engine:
+    def __init__(self, featurizer: Featurizer, index: ValidationIndex, policy_spec: str, checkpoint: str) -> None:
+        if index.config_hash != featurizer.config_hash:
+            raise ConfigMismatch(f"index config hash {index.config_hash} != featurizer {featurizer.config_hash}")
+        self.featurizer = featurizer
+        self.index = index
+        self.policy_spec = policy_spec
+        self.checkpoint = checkpoint
+
+    @classmethod
+    def create(cls, policy_spec: str, checkpoint: str | os.PathLike, layers: Sequence[str] | None = None,
+               projector: ProjectorConfig = ProjectorConfig(), batch_size: int = 64, device: str | None = None) -> "Engine":
+        checkpoint = str(Path(checkpoint).resolve())
+        policy = load_policy(policy_spec, checkpoint)
+        feat = Featurizer(policy, layers, projector, checkpoint_digest=file_digest(checkpoint), policy_name=policy_spec,
+                          batch_size=batch_size, device=device)
+        meta = {"policy": policy_spec, "checkpoint": checkpoint, "featurizer": feat.config.to_dict(),
+                "obs_dim": getattr(policy, "obs_dim", None), "action_dim": getattr(policy, "action_dim", None),
+                "history": feat.history, "n_params": feat.n_params}
+        return cls(feat, ValidationIndex(feat.dim, feat.config_hash, meta), policy_spec, checkpoint)
+
+    @classmethod
+    def load(cls, index_dir: str | os.PathLike, batch_size: int = 64, device: str | None = None,
+             checkpoint: str | None = None) -> "Engine":
+        """Reopen a saved index with its policy. The checkpoint must still hash to the recorded digest."""
+        index = ValidationIndex.load(index_dir)
+        meta = index.meta
+        cfg = FeaturizerConfig.from_dict(meta["featurizer"])
+        ckpt = checkpoint or meta["checkpoint"]
+        if not Path(ckpt).exists():
+            raise InvalidInput(f"{index_dir}: its policy checkpoint {ckpt} is missing (pass --checkpoint)")
+        if file_digest(ckpt) != cfg.checkpoint_digest:
+            raise ConfigMismatch(f"checkpoint {ckpt} does not match the index {index_dir} (digest differs: "
+                                 "the index was built with another checkpoint)")
+        policy = load_policy(meta["policy"], ckpt)
+        feat = Featurizer(policy, cfg.layers, cfg.projector, cfg.checkpoint_digest, meta["policy"], batch_size, device)
+        return cls(feat, index, meta["policy"], str(ckpt))
+
+    # ---- shapes --------------------------------------------------------------------------
+    @property
+    def obs_dim(self) -> int | None:
+        return self.index.meta.get("obs_dim")
+
+    @property
+    def action_dim(self) -> int | None:
+        return self.index.meta.get("action_dim")
+
+    @property
+    def history(self) -> int:
+        return self.featurizer.history
+
+    @property
+    def config_hash(self) -> str:
+        return self.featurizer.config_hash
+
+    # ---- featurizing and scoring -----------------------------------------------------------
+    def featurize(self, trajectories: Sequence[Trajectory], progress: bool = False, desc: str = "gradients") -> Featurized:
+        trajectories = list(trajectories)
+        validate_all(trajectories, self.obs_dim, self.action_dim)
+        obs = np.concatenate([windows(t.obs, self.history) for t in trajectories])
+        act = np.concatenate([t.action for t in trajectories])
+        vecs = self.featurizer.featurize(obs, act, progress=progress, desc=desc)
+        return Featurized([t.trajectory_id for t in trajectories], [len(t) for t in trajectories], vecs)
+
+    def featurize_windows(self, obs_windows: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        return self.featurizer.featurize(obs_windows, actions)
+
+    def add_validation(self, trajectories: Sequence[Trajectory], which: str = "positive", progress: bool = False) -> int:
+        f = self.featurize(trajectories, progress, desc=f"{which} validation")
+        for tid, vecs in zip(f.ids, f.split()):
+            self.index.add(vecs, tid, which=which)
+        return len(f.vectors)
+
+    def score_vectors(self, vectors: np.ndarray, aggregate: Aggregate = "max") -> np.ndarray:
+        return pair_scores(self.index, vectors, aggregate)
+
+    def rank(self, trajectories: Sequence[Trajectory], budget: int | None = None, aggregate: Aggregate = "max",
+             progress: bool = False) -> tuple[list[TrajectoryScore], Featurized, np.ndarray]:
+        """Score and rank an archive. Returns the ranking, the features and the pair scores."""
+        trajectories = list(trajectories)
+        f = self.featurize(trajectories, progress)
+        scores = self.score_vectors(f.vectors, aggregate)
+        if budget is None:
+            budget = default_budget(len(trajectories), [t.success for t in trajectories])
+        return rank_trajectories(trajectory_means(f.ids, f.lengths, scores), budget), f, scores
+
+    def save(self, index_dir: str | os.PathLike) -> Path:
+        return self.index.save(index_dir)

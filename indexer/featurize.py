@@ -1,0 +1,155 @@
+"""Per-pair gradient features: g = grad / |grad| of ``per_sample_loss`` w.r.t. selected
+parameters, OPORP-projected to k bins and normalised again (or left exact when k is None).
+
+The gradient is that of the *loss* (negative log-likelihood / flow-matching loss), i.e. minus the
+gradient of the log-likelihood in the paper's eq. 6. Both the training and the validation side
+carry the same sign, so every inner product -- and so every QoQ score -- is unchanged.
+
+Batched with ``torch.func.vmap(grad(...))``; a per-pair autograd loop is the fallback for
+modules vmap cannot trace (detected once, with a warning).
+"""
+from __future__ import annotations
+
+import fnmatch
+import logging
+from typing import Iterator, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from torch.func import functional_call, grad, vmap
+
+from .config import FeaturizerConfig, ProjectorConfig
+from .errors import InvalidInput
+from .oporp import OPORP
+from .policies.registry import history_of, loss_kind_of
+
+log = logging.getLogger(__name__)
+
+
+def select_parameters(module: nn.Module, patterns: Sequence[str]) -> list[str]:
+    """Names of parameters matching any glob in ``patterns`` (``'*'`` = all), in module order."""
+    names = [n for n, _ in module.named_parameters()]
+    chosen = [n for n in names if any(fnmatch.fnmatchcase(n, pat) for pat in patterns)]
+    if not chosen:
+        raise InvalidInput(f"layer patterns {list(patterns)} match no parameter; parameters are e.g. {names[:8]}")
+    return chosen
+
+
+def default_layers(policy: nn.Module) -> list[str]:
+    fn = getattr(policy, "default_layers", None)
+    if callable(fn):
+        return list(fn())
+    return [n for n, _ in policy.named_parameters() if not n.startswith(("encoder.", "obs_encoder.", "vision"))]
+
+
+class Featurizer:
+    """Turns (observation window, action) pairs into unit-norm gradient vectors."""
+
+    def __init__(self, policy: nn.Module, layers: Sequence[str] | None = None, projector: ProjectorConfig = ProjectorConfig(),
+                 checkpoint_digest: str = "", policy_name: str = "custom", batch_size: int = 64,
+                 device: str | torch.device | None = None) -> None:
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.policy = policy.to(self.device).eval()
+        for p in self.policy.parameters():
+            p.requires_grad_(False)
+        patterns = tuple(layers) if layers else tuple(default_layers(policy))
+        self.param_names = select_parameters(self.policy, patterns)
+        self.history = history_of(policy)
+        self.batch_size = batch_size
+        params = dict(self.policy.named_parameters())
+        self._selected = {n: params[n].detach() for n in self.param_names}
+        self._frozen = {n: p.detach() for n, p in params.items() if n not in self._selected}
+        self._frozen.update(dict(self.policy.named_buffers()))
+        self.n_params = sum(p.numel() for p in self._selected.values())
+        self.config = FeaturizerConfig(policy=policy_name, checkpoint_digest=checkpoint_digest,
+                                       layers=patterns, projector=projector, loss_kind=loss_kind_of(policy))
+        k = projector.proj_dim
+        self.projector = None if k is None else OPORP([(n, p.numel()) for n, p in self._selected.items()], k, projector.seed, self.device)
+        self.dim = self.n_params if k is None else k
+        self._loss_module = _LossModule(self.policy)
+        self._use_vmap = True
+        self._vmapped = vmap(grad(self._single_loss), in_dims=(None, 0, 0))
+
+    @property
+    def config_hash(self) -> str:
+        return self.config.config_hash()
+
+    def _single_loss(self, selected: dict[str, torch.Tensor], obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        params = {**self._frozen, **selected}
+        return functional_call(self._loss_module, {f"policy.{n}": t for n, t in params.items()}, (obs[None], action[None]))[0]
+
+    def raw_gradients(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-pair gradients ``{name: Tensor[B, *shape]}`` (unnormalised)."""
+        if self._use_vmap:
+            try:
+                return self._vmapped(self._selected, obs, action)
+            except Exception as e:  # vmap cannot trace some modules (data-dependent control flow, ...)
+                log.warning("vmap of the per-sample gradient failed (%s: %s); falling back to a per-pair loop",
+                            type(e).__name__, e)
+                self._use_vmap = False
+        return loop_gradients(self.policy, self.param_names, obs, action)
+
+    def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        grads = self.raw_gradients(obs, action)
+        flat = {n: g.reshape(g.shape[0], -1) for n, g in grads.items()}
+        sq = sum((g * g).sum(1) for g in flat.values())
+        if self.projector is None:
+            z = torch.cat([flat[n] for n in self.param_names], dim=1)
+        else:
+            z = self.projector.project(flat)
+        z = z / sq.sqrt().clamp_min(1e-30)[:, None]  # g / |g| (OPORP is linear, so normalising after is the same)
+        return z / z.norm(dim=1, keepdim=True).clamp_min(1e-30)
+
+    def featurize(self, obs_windows: np.ndarray, actions: np.ndarray, progress: bool = False, desc: str = "featurize") -> np.ndarray:
+        """``obs_windows[N, H, D]``, ``actions[N, A]`` -> float32 ``[N, dim]`` unit vectors."""
+        obs_windows = np.asarray(obs_windows, dtype=np.float32)
+        actions = np.asarray(actions, dtype=np.float32)
+        if obs_windows.ndim != 3 or obs_windows.shape[1] != self.history:
+            raise InvalidInput(f"observation windows must be [N, {self.history}, D], got {obs_windows.shape}")
+        n = obs_windows.shape[0]
+        out = np.empty((n, self.dim), dtype=np.float32)
+        for lo, hi in _batches(n, self.batch_size, progress, desc):
+            o = torch.from_numpy(obs_windows[lo:hi]).to(self.device)
+            a = torch.from_numpy(actions[lo:hi]).to(self.device)
+            out[lo:hi] = self._vectors(o, a).cpu().numpy()
+        return out
+
+
+class _LossModule(nn.Module):
+    """Exposes ``policy.per_sample_loss`` as ``forward`` so ``functional_call`` can swap parameters."""
+
+    def __init__(self, policy: nn.Module) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.policy.per_sample_loss(obs, action)
+
+
+def loop_gradients(policy: nn.Module, names: Sequence[str], obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The obvious reference: one ``autograd.grad`` per pair. Also the fallback path."""
+    params = dict(policy.named_parameters())
+    sel = [params[n] for n in names]
+    flags = [p.requires_grad for p in sel]
+    for p in sel:
+        p.requires_grad_(True)
+    try:
+        rows = []
+        for i in range(obs.shape[0]):
+            loss = policy.per_sample_loss(obs[i : i + 1], action[i : i + 1])[0]
+            rows.append(torch.autograd.grad(loss, sel))
+    finally:
+        for p, f in zip(sel, flags):
+            p.requires_grad_(f)
+    return {n: torch.stack([r[j] for r in rows]) for j, n in enumerate(names)}
+
+
+def _batches(n: int, size: int, progress: bool, desc: str) -> Iterator[tuple[int, int]]:
+    starts = range(0, n, size)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc=desc, unit="batch", total=-(-n // size), leave=False)
+    for lo in starts:
+        yield lo, min(n, lo + size)

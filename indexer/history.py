@@ -1,0 +1,31 @@
+"""Observation histories: a policy with history H sees the last H observations of the same
+trajectory, the first observation repeated before step 0. Training, offline scoring and
+streaming all build windows here so they agree exactly."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def windows(obs: np.ndarray, history: int) -> np.ndarray:
+    """``obs[T, D]`` -> ``[T, H, D]`` where row t holds obs[t-H+1 .. t] (clamped at 0)."""
+    if history < 1:
+        raise ValueError("history must be >= 1")
+    t = np.arange(obs.shape[0])[:, None] + np.arange(-history + 1, 1)[None, :]
+    return obs[np.clip(t, 0, None)]
+
+
+class StreamWindow:
+    """The rolling window of one trajectory that is being recorded pair by pair."""
+
+    def __init__(self, history: int) -> None:
+        self.history = history
+        self._buf: np.ndarray | None = None
+
+    def push(self, obs: np.ndarray) -> np.ndarray:
+        """Append one observation and return the current ``[H, D]`` window (a copy)."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if self._buf is None:
+            self._buf = np.repeat(obs[None], self.history, axis=0)
+        else:
+            self._buf = np.concatenate([self._buf[1:], obs[None]], axis=0)
+        return self._buf.copy()

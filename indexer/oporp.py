@@ -1,0 +1,71 @@
+"""OPORP: one permutation + one random projection (Li & Li, 2023), streamed layer by layer.
+
+For a gradient of total length d split over layers, a seeded permutation ``pos`` places
+coordinate i at position ``pos[i]`` of the permuted vector, a seeded Rademacher vector ``s``
+flips its sign, and the permuted signed vector is cut into k bins of fixed length
+``L = ceil(d / k)`` (equivalently: zero-padded to ``k * L``; when k does not divide d the last
+bins are shorter or empty). Bin j is the sum of its coordinates:
+
+    z_j = sum_{i : pos[i] // L == j} s_i * x_i
+
+so ``<z(x), z(y)>`` is an unbiased estimate of ``<x, y>`` with (OPORP paper, Theorem 1)
+
+    Var = (D - k) / (D - 1) / k * (|x|^2 |y|^2 + <x,y>^2 - 2 sum_i x_i^2 y_i^2),  D = k * L.
+
+With k >= d every bin holds at most one coordinate: a signed permutation, inner products exact.
+
+Implementation: every coordinate's (bin, sign) is precomputed per layer; the sign is folded into
+the bin index (bins [0, k) for +1, [k, 2k) for -1) so each layer is one ``index_add_`` of its
+gradient block into a [B, 2k] accumulator -- no multiply temp, no dense d x k matrix, no
+concatenated permuted copy. The result is ``acc[:, :k] - acc[:, k:]``.
+"""
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import torch
+
+
+class OPORP:
+    """Projects per-layer gradient blocks ``{name: Tensor[B, n_name]}`` to ``Tensor[B, k]``."""
+
+    def __init__(self, layer_sizes: Sequence[tuple[str, int]], k: int, seed: int = 0, device: str | torch.device = "cpu") -> None:
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        self.layer_sizes = [(n, int(s)) for n, s in layer_sizes]
+        self.d = sum(s for _, s in self.layer_sizes)
+        if self.d == 0:
+            raise ValueError("no coordinates to project")
+        self.k = k
+        self.seed = seed
+        self.bin_len = -(-self.d // k)
+        g = torch.Generator().manual_seed(seed)
+        pos = torch.randperm(self.d, generator=g)
+        neg = torch.randint(0, 2, (self.d,), generator=g).bool()
+        folded = pos // self.bin_len + k * neg.long()
+        self._index: dict[str, torch.Tensor] = {}
+        off = 0
+        for name, size in self.layer_sizes:
+            self._index[name] = folded[off : off + size].to(device)
+            off += size
+
+    def signs_and_bins(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The full (sign, bin) vectors in layer order -- for tests and references only."""
+        folded = torch.cat([self._index[n].cpu() for n, _ in self.layer_sizes])
+        return 1.0 - 2.0 * (folded >= self.k).float(), folded % self.k
+
+    def project(self, blocks: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        first = next(iter(blocks.values()))
+        acc = torch.zeros(first.shape[0], 2 * self.k, dtype=first.dtype, device=first.device)
+        for name, _ in self.layer_sizes:
+            block = blocks[name]
+            acc.index_add_(1, self._index[name], block.reshape(block.shape[0], -1))
+        return acc[:, : self.k] - acc[:, self.k :]
+
+    @staticmethod
+    def predicted_variance(x: torch.Tensor, y: torch.Tensor, k: int) -> float:
+        """OPORP's variance of the inner-product estimate for vectors x, y (see module doc)."""
+        d = x.numel()
+        big_d = k * -(-d // k)
+        a = float(x @ y)
+        return (big_d - k) / (big_d - 1) / k * (float(x @ x) * float(y @ y) + a * a - 2 * float((x * x) @ (y * y)))

@@ -1,0 +1,81 @@
+"""Built-in policy names, checkpoints, and loading a user's policy from ``package.module:factory``."""
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from ..errors import InvalidInput
+from .base import QoQPolicy
+from .flow import FlowMatchingPolicy
+from .mlp import GaussianMLP
+from .transformer import GaussianTransformer
+
+BUILTINS: dict[str, type[QoQPolicy]] = {
+    "mlp": GaussianMLP,
+    "transformer": GaussianTransformer,
+    "flow": FlowMatchingPolicy,
+}
+CHECKPOINT_FORMAT = "qoq.checkpoint/1"
+
+
+def build(name: str, **kwargs) -> QoQPolicy:
+    if name not in BUILTINS:
+        raise InvalidInput(f"unknown built-in policy {name!r}; choose one of {sorted(BUILTINS)}")
+    return BUILTINS[name](**kwargs)
+
+
+def save_checkpoint(policy: QoQPolicy, path: str | Path, extra: dict | None = None) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save({"format": CHECKPOINT_FORMAT, "policy": policy.name, "kwargs": policy.init_kwargs(),
+                "state_dict": policy.state_dict(), "extra": extra or {}}, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path: str | Path, expect: str | None = None) -> QoQPolicy:
+    """Rebuild a built-in policy from its checkpoint (``weights_only`` loading: no pickle code runs)."""
+    path = Path(path)
+    if not path.exists():
+        raise InvalidInput(f"{path}: no such checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise InvalidInput(f"{path}: not a readable QoQ checkpoint ({e})") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise InvalidInput(f"{path}: not a QoQ checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else None!r})")
+    if expect is not None and ckpt["policy"] != expect:
+        raise InvalidInput(f"{path}: checkpoint holds a {ckpt['policy']!r} policy, not {expect!r}")
+    policy = build(ckpt["policy"], **ckpt["kwargs"])
+    policy.load_state_dict(ckpt["state_dict"])
+    return policy.eval()
+
+
+def load_policy(spec: str, checkpoint: str | Path) -> nn.Module:
+    """``spec`` is a built-in name (``mlp``, ``transformer``, ``flow``) or ``package.module:factory``
+    where ``factory(checkpoint_path) -> nn.Module`` honours the contract in ``base.py``."""
+    if spec in BUILTINS:
+        return load_checkpoint(checkpoint, expect=spec)
+    if ":" not in spec:
+        raise InvalidInput(f"policy spec {spec!r} is neither a built-in {sorted(BUILTINS)} nor 'package.module:factory'")
+    mod_name, _, attr = spec.partition(":")
+    try:
+        factory = getattr(importlib.import_module(mod_name), attr)
+    except (ImportError, AttributeError) as e:
+        raise InvalidInput(f"cannot load policy factory {spec!r}: {e}") from e
+    policy = factory(str(checkpoint))
+    if not isinstance(policy, nn.Module) or not callable(getattr(policy, "per_sample_loss", None)):
+        raise InvalidInput(f"{spec} returned {type(policy).__name__}, not an nn.Module with per_sample_loss(obs, action)")
+    return policy.eval()
+
+
+def history_of(policy: nn.Module) -> int:
+    return int(getattr(policy, "history", 1))
+
+
+def loss_kind_of(policy: nn.Module) -> str:
+    return str(getattr(policy, "loss_kind", "custom"))

@@ -1,0 +1,85 @@
+"""QoQ scores: pair scores (paper eq. 7), trajectory means, and top-N selection.
+
+Pair score, positive set only:      score(s,a) = max_{v in V+} <v, g(s,a)>
+With a negative set (failed rollouts, paper Section V-C):
+
+    score(s,a) = w+ * max_{v in V+} <v, g>  -  w- * max_{u in V-} <u, g>,
+    w+ = n+ / (n+ + n-),   w- = n- / (n+ + n-)
+
+where n+ and n- are the numbers of *trajectories* in each validation set: each side is weighted
+by the size of the set it comes from (a larger set gives a better-supported max).
+``aggregate="mean"`` replaces each max by the mean over the set (the CUPID/DataMIL-style
+average influence, for ablations).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import numpy as np
+
+from .errors import EmptyIndex, InvalidInput
+from .index import ValidationIndex
+
+Aggregate = Literal["max", "mean"]
+
+
+def set_weights(index: ValidationIndex) -> tuple[float, float]:
+    n_pos, n_neg = index.n_trajectories("positive"), index.n_trajectories("negative")
+    if n_pos == 0:
+        raise EmptyIndex("the positive validation set is empty: add validation demonstrations first")
+    if n_neg == 0:
+        return 1.0, 0.0
+    return n_pos / (n_pos + n_neg), n_neg / (n_pos + n_neg)
+
+
+def pair_scores(index: ValidationIndex, vectors: np.ndarray, aggregate: Aggregate = "max") -> np.ndarray:
+    """Scores of ``vectors[N, dim]`` (unit gradient features) against the validation index."""
+    if aggregate not in ("max", "mean"):
+        raise InvalidInput(f"aggregate must be 'max' or 'mean', got {aggregate!r}")
+    agg = index.max_ip if aggregate == "max" else index.mean_ip
+    w_pos, w_neg = set_weights(index)
+    score = agg(vectors, "positive")
+    if w_neg:
+        score = w_pos * score - w_neg * agg(vectors, "negative")
+    return score
+
+
+@dataclass(frozen=True)
+class TrajectoryScore:
+    trajectory_id: str
+    score: float
+    n_pairs: int
+    rank: int = 0
+    selected: bool = False
+
+
+def trajectory_means(ids: Sequence[str], lengths: Sequence[int], scores: np.ndarray) -> list[tuple[str, float, int]]:
+    """Mean pair score of each trajectory; ``scores`` are its pairs concatenated in order."""
+    ends = np.cumsum(lengths)
+    if len(scores) != (ends[-1] if len(ends) else 0):
+        raise InvalidInput(f"{len(scores)} pair scores for {ends[-1] if len(ends) else 0} pairs")
+    sums = np.add.reduceat(scores, np.r_[0, ends[:-1]]) if len(ends) else np.zeros(0)
+    return [(t, float(s / n), int(n)) for t, s, n in zip(ids, sums, lengths)]
+
+
+def default_budget(n_trajectories: int, successes: Sequence[bool | None] = ()) -> int:
+    """The paper's default N: the number of known successes when labels exist, else half."""
+    labels = [s for s in successes if s is not None]
+    if labels and len(labels) == n_trajectories:
+        return int(sum(labels))
+    return n_trajectories // 2
+
+
+def rank_trajectories(means: Sequence[tuple[str, float, int]], budget: int) -> list[TrajectoryScore]:
+    """Rank by score (rank 1 = best; ties broken by id for determinism) and mark the top ``budget``."""
+    if budget < 0:
+        raise InvalidInput(f"budget must be >= 0, got {budget}")
+    order = sorted(means, key=lambda m: (-m[1], m[0]))
+    return [TrajectoryScore(t, s, n, r + 1, r < budget) for r, (t, s, n) in enumerate(order)]
+
+
+def select_pairs(scores: np.ndarray, n_pairs: int) -> np.ndarray:
+    """Pair-wise selection (the ablation): indices of the ``n_pairs`` highest-scoring pairs."""
+    n_pairs = max(0, min(n_pairs, len(scores)))
+    return np.sort(np.argsort(-scores, kind="stable")[:n_pairs])

@@ -1,0 +1,190 @@
+"""Demo archives on disk: QoQ's zarr store (diffusion_policy ReplayBuffer layout) and robomimic hdf5.
+
+Zarr layout::
+
+    data/obs            float32 [N, D]   all episodes concatenated
+    data/action         float32 [N, A]
+    meta/episode_ends   int64   [E]      exclusive end index of each episode
+    meta/trajectory_id  str     [E]
+    meta/success        bool    [E]      optional (int8 -1 = unknown)
+
+Writes go to a temporary sibling directory that is renamed into place, so a failed write never
+leaves a half-written store behind.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .errors import CorruptArtefact, InvalidInput
+from .trajectory import Trajectory, validate_all
+
+
+def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attrs: dict | None = None) -> Path:
+    """Write ``trajectories`` as a ReplayBuffer-layout zarr store at ``path`` (replacing it)."""
+    import zarr
+
+    trajectories = list(trajectories)
+    validate_all(trajectories)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+        obs = np.concatenate([t.obs for t in trajectories])
+        act = np.concatenate([t.action for t in trajectories])
+        ends = np.cumsum([len(t) for t in trajectories]).astype(np.int64)
+        data = root.create_group("data")
+        meta = root.create_group("meta")
+        chunk = max(1, min(len(obs), 65536))
+        data.create_array("obs", data=obs, chunks=(chunk, obs.shape[1]))
+        data.create_array("action", data=act, chunks=(chunk, act.shape[1]))
+        meta.create_array("episode_ends", data=ends)
+        ids = meta.create_array("trajectory_id", shape=(len(trajectories),), dtype=str)
+        ids[:] = np.array([t.trajectory_id for t in trajectories], dtype=object)
+        if any(t.success is not None for t in trajectories):
+            succ = np.array([-1 if t.success is None else int(t.success) for t in trajectories], dtype=np.int8)
+            meta.create_array("success", data=succ)
+        root.attrs.update({"format": "qoq.replay_buffer", "version": 1, **(attrs or {})})
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def _require(group, key: str, path: Path):
+    try:
+        return group[key]
+    except KeyError:
+        raise InvalidInput(f"{path}: missing '{key}' (expected the ReplayBuffer layout data/obs, data/action, meta/episode_ends)") from None
+
+
+def read_zarr(path: str | os.PathLike) -> list[Trajectory]:
+    """Read a ReplayBuffer-layout zarr store (zarr v2 or v3). Ids default to ``episode_<i>``."""
+    import zarr
+
+    path = Path(path)
+    if not path.exists():
+        raise InvalidInput(f"{path}: no such store")
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as e:  # zarr raises several types for a non-store
+        raise CorruptArtefact(f"{path}: not a readable zarr store ({e})") from e
+    obs = np.asarray(_require(root, "data/obs", path)[...], dtype=np.float32)
+    act_key = "data/action" if "action" in root["data"] else "data/actions"
+    act = np.asarray(_require(root, act_key, path)[...], dtype=np.float32)
+    ends = np.asarray(_require(root, "meta/episode_ends", path)[...], dtype=np.int64)
+    if obs.ndim == 1:
+        obs = obs[:, None]
+    if act.ndim == 1:
+        act = act[:, None]
+    if len(obs) != len(act):
+        raise InvalidInput(f"{path}: data/obs has {len(obs)} rows but data/action has {len(act)}")
+    if len(ends) and (np.any(np.diff(ends) < 0) or ends[-1] != len(obs) or ends[0] < 0):
+        raise InvalidInput(f"{path}: meta/episode_ends is not a non-decreasing index ending at {len(obs)}")
+    meta = root["meta"]
+    ids = (
+        [str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()]
+        if "trajectory_id" in meta
+        else [f"episode_{i}" for i in range(len(ends))]
+    )
+    if len(ids) != len(ends):
+        raise InvalidInput(f"{path}: {len(ids)} trajectory ids for {len(ends)} episodes")
+    succ = np.asarray(meta["success"][...]).astype(np.int64) if "success" in meta else None
+    out = []
+    start = 0
+    for i, end in enumerate(ends.tolist()):
+        s = None if succ is None or succ[i] < 0 else bool(succ[i])
+        out.append(Trajectory(ids[i], obs[start:end], act[start:end], s))
+        start = end
+    return out
+
+
+def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_key: str | None = None) -> list[Trajectory]:
+    """Read a robomimic hdf5 file: ``data/demo_N/obs/<key>`` concatenated in ``obs_keys`` order.
+
+    Without ``obs_keys`` every low-dim (1-D per step) key is used in sorted order. ``filter_key``
+    restricts to the demos listed under ``mask/<filter_key>``. Labels come from a demo attribute
+    ``success`` when present.
+    """
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        raise InvalidInput(f"{path}: no such file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise CorruptArtefact(f"{path}: not a readable hdf5 file ({e})") from e
+    with f:
+        if "data" not in f:
+            raise InvalidInput(f"{path}: missing group 'data' (robomimic layout data/demo_N/...)")
+        demos = sorted(f["data"].keys(), key=lambda k: (len(k), k))
+        if filter_key is not None:
+            if f"mask/{filter_key}" not in f:
+                raise InvalidInput(f"{path}: no filter key mask/{filter_key}")
+            keep = {x.decode() if isinstance(x, bytes) else str(x) for x in f[f"mask/{filter_key}"][...]}
+            demos = [d for d in demos if d in keep]
+        out = []
+        for d in demos:
+            g = f["data"][d]
+            if "obs" not in g or "actions" not in g:
+                raise InvalidInput(f"{path}: data/{d} lacks 'obs' or 'actions'")
+            keys = list(obs_keys) if obs_keys else sorted(k for k in g["obs"].keys() if g["obs"][k].ndim <= 2)
+            missing = [k for k in keys if k not in g["obs"]]
+            if missing:
+                raise InvalidInput(f"{path}: data/{d}/obs lacks keys {missing}; has {sorted(g['obs'].keys())}")
+            parts = [np.asarray(g["obs"][k][...], dtype=np.float32).reshape(len(g["actions"]), -1) for k in keys]
+            succ = g.attrs.get("success")
+            out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(g["actions"][...]),
+                                  None if succ is None else bool(succ)))
+    return out
+
+
+def write_hdf5(path: str | os.PathLike, trajectories: Iterable[Trajectory], obs_key: str = "state") -> Path:
+    """Write a robomimic-layout hdf5 file (one obs key). Used by tests and the import command."""
+    import h5py
+
+    path = Path(path)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        for t in trajectories:
+            g = data.create_group(t.trajectory_id)
+            g.create_dataset(f"obs/{obs_key}", data=t.obs)
+            g.create_dataset("actions", data=t.action)
+            g.attrs["num_samples"] = len(t)
+            if t.success is not None:
+                g.attrs["success"] = bool(t.success)
+    return path
+
+
+def read_archive(path: str | os.PathLike, obs_keys: Sequence[str] | None = None) -> list[Trajectory]:
+    """Read any supported archive, recognising the format from the path."""
+    path = Path(path)
+    if path.suffix in (".hdf5", ".h5"):
+        trajs = read_hdf5(path, obs_keys)
+    elif path.is_dir():
+        if obs_keys:
+            raise InvalidInput("--obs-keys applies to robomimic hdf5 archives only")
+        trajs = read_zarr(path)
+    elif not path.exists():
+        raise InvalidInput(f"{path}: no such archive")
+    else:
+        raise InvalidInput(f"{path}: unknown archive format (expected a zarr store directory or a .hdf5 file)")
+    validate_all(trajs)
+    return trajs
+
+
+def write_json_atomic(path: Path, obj: object) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
+    os.replace(tmp, path)

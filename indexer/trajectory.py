@@ -1,0 +1,73 @@
+"""The unit of data QoQ works on: one demonstration as arrays of observations and actions."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InvalidInput
+
+
+@dataclass
+class Trajectory:
+    """One demonstration: ``obs[T, D]`` and ``action[T, A]`` (float32), plus its source id.
+
+    ``success`` is the label when one is known (simulator or annotator), else ``None``.
+    """
+
+    trajectory_id: str
+    obs: np.ndarray
+    action: np.ndarray
+    success: bool | None = None
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.obs = np.ascontiguousarray(self.obs, dtype=np.float32)
+        self.action = np.ascontiguousarray(self.action, dtype=np.float32)
+
+    def __len__(self) -> int:
+        return int(self.obs.shape[0])
+
+    def validate(self, obs_dim: int | None = None, action_dim: int | None = None) -> None:
+        """Raise :class:`InvalidInput` naming the problem; return quietly if the data is usable."""
+        tid = self.trajectory_id
+        if not isinstance(tid, str) or not tid:
+            raise InvalidInput(f"trajectory id must be a non-empty string, got {tid!r}")
+        if self.obs.ndim != 2 or self.action.ndim != 2:
+            raise InvalidInput(
+                f"trajectory {tid}: obs and action must be 2-D [T, dim], "
+                f"got obs {self.obs.shape} and action {self.action.shape}"
+            )
+        if len(self) == 0:
+            raise InvalidInput(f"trajectory {tid} is empty (0 steps)")
+        if self.obs.shape[0] != self.action.shape[0]:
+            raise InvalidInput(
+                f"trajectory {tid}: {self.obs.shape[0]} observations but {self.action.shape[0]} actions"
+            )
+        if obs_dim is not None and self.obs.shape[1] != obs_dim:
+            raise InvalidInput(f"trajectory {tid}: obs dim {self.obs.shape[1]}, expected {obs_dim}")
+        if action_dim is not None and self.action.shape[1] != action_dim:
+            raise InvalidInput(
+                f"trajectory {tid}: action dim {self.action.shape[1]}, expected {action_dim}"
+            )
+        for name, arr in (("obs", self.obs), ("action", self.action)):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                step = int(np.argwhere(bad)[0][0])
+                raise InvalidInput(f"trajectory {tid}: {name} has NaN/Inf at step {step}")
+
+
+def validate_all(
+    trajectories: list[Trajectory], obs_dim: int | None = None, action_dim: int | None = None
+) -> None:
+    if not trajectories:
+        raise InvalidInput("no trajectories")
+    seen: set[str] = set()
+    for t in trajectories:
+        t.validate(obs_dim, action_dim)
+        if t.trajectory_id in seen:
+            raise InvalidInput(f"duplicate trajectory id {t.trajectory_id!r}")
+        seen.add(t.trajectory_id)
+    dims = {(t.obs.shape[1], t.action.shape[1]) for t in trajectories}
+    if len(dims) > 1:
+        raise InvalidInput(f"trajectories disagree on (obs dim, action dim): {sorted(dims)}")
