@@ -5,8 +5,10 @@ The gradient is that of the *loss* (negative log-likelihood / flow-matching loss
 gradient of the log-likelihood in the paper's eq. 6. Both the training and the validation side
 carry the same sign, so every inner product -- and so every QoQ score -- is unchanged.
 
-Batched with ``torch.func.vmap(grad(...))``; a per-pair autograd loop is the fallback for
-modules vmap cannot trace (detected once, with a warning).
+Three paths, fastest first: a grad-sampler that gets every pair's Linear/LayerNorm gradient from
+one batched backward (``grad_sample.py``, checked against vmap on the first batch);
+``torch.func.vmap(grad(...))`` for any other parameters; and a per-pair autograd loop for modules
+vmap cannot trace (detected once, with a warning).
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ from torch.func import functional_call, grad, vmap
 
 from .config import FeaturizerConfig, ProjectorConfig
 from .errors import InvalidInput
+from .grad_sample import GradSampler, supported_modules
 from .oporp import OPORP
 from .policies.registry import history_of, loss_kind_of
 
@@ -69,6 +72,9 @@ class Featurizer:
         self.dim = self.n_params if k is None else k
         self._loss_module = _LossModule(self.policy)
         self._use_vmap = True
+        owners = supported_modules(self.policy, self.param_names)
+        self._sampler = GradSampler(self.policy, self.param_names, owners) if owners else None
+        self._sampler_checked = False
         self._vmapped = vmap(grad(self._single_loss), in_dims=(None, 0, 0))
 
     @property
@@ -80,7 +86,24 @@ class Featurizer:
         return functional_call(self._loss_module, {f"policy.{n}": t for n, t in params.items()}, (obs[None], action[None]))[0]
 
     def raw_gradients(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Per-pair gradients ``{name: Tensor[B, *shape]}`` (unnormalised)."""
+        """Per-pair gradients ``{name: Tensor[B, *shape]}`` (unnormalised).
+
+        Fast path: the one-backward grad-sampler (Linear/LayerNorm parameters), verified against
+        vmap on the first batch; then vmap of grad; then a per-pair autograd loop."""
+        if self._sampler is not None:
+            fast = self._sampler(obs, action)
+            if self._sampler_checked:
+                return fast
+            ref = self._vmap_or_loop(obs[:2], action[:2])
+            self._sampler_checked = True
+            if all(torch.allclose(fast[n][:2], ref[n], rtol=1e-3, atol=1e-6 * float(ref[n].abs().max()) + 1e-12) for n in ref):
+                return fast
+            log.warning("per-pair gradients from one batched backward disagree with vmap (the loss mixes batch "
+                        "rows?); using vmap")
+            self._sampler = None
+        return self._vmap_or_loop(obs, action)
+
+    def _vmap_or_loop(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
         if self._use_vmap:
             try:
                 return self._vmapped(self._selected, obs, action)
@@ -93,7 +116,7 @@ class Featurizer:
     def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         grads = self.raw_gradients(obs, action)
         flat = {n: g.reshape(g.shape[0], -1) for n, g in grads.items()}
-        sq = sum((g * g).sum(1) for g in flat.values())
+        sq = sum(torch.linalg.vector_norm(g, dim=1) ** 2 for g in flat.values())
         if self.projector is None:
             z = torch.cat([flat[n] for n in self.param_names], dim=1)
         else:

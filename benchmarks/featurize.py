@@ -1,0 +1,110 @@
+"""Featurizer throughput: QoQ (vmap grad + streamed OPORP) vs the naive per-pair path, and
+OPORP bandwidth vs a plain numpy copy of the same gradient bytes, side by side in one run.
+
+    python benchmarks/featurize.py --out benchmarks/results/featurize.json [--pairs 512]
+
+The naive path is the obvious implementation: per pair, ``loss.backward()``, flatten the selected
+gradients, normalise, multiply by the OPORP signs and ``index_add_`` into k bins.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from qoq.indexer.config import ProjectorConfig
+from qoq.indexer.featurize import Featurizer
+from qoq.indexer.policies import build
+
+
+def _best(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def naive_featurize(policy, names, sign, bins, k, obs, act) -> np.ndarray:
+    params = dict(policy.named_parameters())
+    sel = [params[n] for n in names]
+    for p in sel:
+        p.requires_grad_(True)
+    out = np.empty((len(obs), k), np.float32)
+    for i in range(len(obs)):
+        policy.zero_grad(set_to_none=True)
+        policy.per_sample_loss(obs[i : i + 1], act[i : i + 1])[0].backward()
+        g = torch.cat([p.grad.reshape(-1) for p in sel])
+        g = g / g.norm()
+        z = torch.zeros(k).index_add_(0, bins, g * sign)
+        out[i] = (z / z.norm()).numpy()
+    for p in sel:
+        p.requires_grad_(False)
+    return out
+
+
+def bench_policy(name: str, kwargs: dict, pairs: int, naive_pairs: int, k: int, batch: int, repeats: int) -> dict:
+    torch.manual_seed(0)
+    policy = build(name, obs_dim=23, action_dim=7, **kwargs).eval()
+    feat = Featurizer(policy, projector=ProjectorConfig(k), batch_size=batch)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(pairs, policy.history, 23)).astype(np.float32)
+    act = rng.normal(size=(pairs, 7)).astype(np.float32)
+
+    t_qoq = _best(lambda: feat.featurize(obs, act), repeats)
+    sign, bins = feat.projector.signs_and_bins()
+    o_t, a_t = torch.from_numpy(obs[:naive_pairs]), torch.from_numpy(act[:naive_pairs])
+    t_naive = _best(lambda: naive_featurize(policy, feat.param_names, sign, bins, k, o_t, a_t), max(1, repeats - 1))
+    # agreement of the two paths (same math, different kernels)
+    ref = naive_featurize(policy, feat.param_names, sign, bins, k, o_t[:8], a_t[:8])
+    max_err = float(np.abs(ref - feat.featurize(obs[:8], act[:8])).max())
+
+    # OPORP alone on one batch of real gradient blocks, vs numpy copy of the same bytes
+    grads = feat.raw_gradients(torch.from_numpy(obs[:batch]), torch.from_numpy(act[:batch]))
+    blocks = {n: g.reshape(batch, -1).contiguous() for n, g in grads.items()}
+    nbytes = sum(b.numel() * 4 for b in blocks.values())
+    arrays = [b.numpy() for b in blocks.values()]
+    t_oporp = _best(lambda: feat.projector.project(blocks), repeats + 2)
+    t_copy = _best(lambda: [a.copy() for a in arrays], repeats + 2)
+    return {
+        "policy": name, "selected_params": feat.n_params, "k": k, "batch_size": batch, "pairs": pairs,
+        "qoq_pairs_per_s": pairs / t_qoq, "naive_pairs_per_s": naive_pairs / t_naive,
+        "speedup": (pairs / t_qoq) / (naive_pairs / t_naive),
+        "oporp_gbps": nbytes / t_oporp / 1e9, "copy_gbps": nbytes / t_copy / 1e9,
+        "oporp_over_copy": t_copy / t_oporp, "max_abs_diff_vs_naive": max_err,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="benchmarks/results/featurize.json")
+    ap.add_argument("--pairs", type=int, default=512)
+    ap.add_argument("--naive-pairs", type=int, default=128)
+    ap.add_argument("--k", type=int, default=8192)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args()
+    tr = bench_policy("transformer", {}, a.pairs, a.naive_pairs, a.k, a.batch, a.repeats)
+    mlp = bench_policy("mlp", {}, a.pairs * 4, a.naive_pairs * 2, a.k, a.batch * 4, a.repeats)
+    res = {**tr, "mlp": mlp, "machine": {"cpu_threads": torch.get_num_threads(), "torch": torch.__version__,
+                                          "platform": platform.platform(), "cuda": torch.cuda.is_available()},
+           "command": "python benchmarks/featurize.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items())}
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=2))
+    for r in (tr, mlp):
+        print(f"{r['policy']:12s} {r['selected_params']:>9,d} params  qoq {r['qoq_pairs_per_s']:8.1f} pairs/s  "
+              f"naive {r['naive_pairs_per_s']:8.1f}  speedup {r['speedup']:.2f}x  "
+              f"OPORP {r['oporp_gbps']:.2f} GB/s vs copy {r['copy_gbps']:.2f} GB/s")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

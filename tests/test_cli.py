@@ -1,0 +1,90 @@
+import csv
+import sys
+import textwrap
+
+import pytest
+
+from conftest import synthetic_trajectories
+from qoq.cli.main import main
+from qoq.indexer.storage import write_zarr
+
+
+@pytest.fixture
+def archives(tmp_path):
+    write_zarr(tmp_path / "train.zarr", synthetic_trajectories(8, seed=1))
+    write_zarr(tmp_path / "val.zarr", synthetic_trajectories(2, good=True, seed=2, prefix="val"))
+    write_zarr(tmp_path / "neg.zarr", synthetic_trajectories(2, good=False, seed=3, prefix="fail"))
+    return tmp_path
+
+
+def test_train_index_rank(archives, capsys):
+    d = archives
+    assert main(["train", "--archive", str(d / "train.zarr"), "--policy", "mlp", "--out", str(d / "p.pt"),
+                 "--steps", "40", "--width", "32"]) == 0
+    assert "loss" in capsys.readouterr().out
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(d / "p.pt"), "--validation",
+                 str(d / "val.zarr"), "--negative", str(d / "neg.zarr"), "--out", str(d / "ix"),
+                 "--proj-dim", "512", "--layers", "trunk.*", "head.*"]) == 0
+    assert "48 positive / 48 negative" in capsys.readouterr().out
+    assert main(["rank", "--index", str(d / "ix"), "--archive", str(d / "train.zarr"), "--out", str(d / "r.csv"),
+                 "--budget", "3"]) == 0
+    rows = list(csv.DictReader(open(d / "r.csv")))
+    assert list(rows[0]) == ["trajectory_id", "score", "rank", "n_pairs", "selected"]
+    assert sorted(r["trajectory_id"] for r in rows) == sorted(f"demo_{i}" for i in range(8))
+    assert [int(r["rank"]) for r in rows] == list(range(1, 9))
+    assert [r["selected"] for r in rows] == ["1"] * 3 + ["0"] * 5
+    scores = [float(r["score"]) for r in rows]
+    assert scores == sorted(scores, reverse=True)
+
+    # a different checkpoint at the recorded path no longer matches the index
+    assert main(["train", "--archive", str(d / "train.zarr"), "--policy", "mlp", "--out", str(d / "p.pt"),
+                 "--steps", "5", "--width", "32", "--seed", "9"]) == 0
+    capsys.readouterr()
+    assert main(["rank", "--index", str(d / "ix"), "--archive", str(d / "train.zarr"), "--out", str(d / "r2.csv")]) == 2
+    assert "does not match the index" in capsys.readouterr().err
+    assert not (d / "r2.csv").exists()
+
+
+def test_user_policy_factory(archives, tmp_path, monkeypatch, capsys):
+    mod = tmp_path / "my_policies.py"
+    mod.write_text(textwrap.dedent("""
+        import torch
+        from torch import nn
+
+        class Linear(nn.Module):
+            history = 1
+            loss_kind = "mse"
+            def __init__(self):
+                super().__init__()
+                self.net = nn.Linear(5, 2)
+            def per_sample_loss(self, obs, action):
+                return ((self.net(obs[:, -1]) - action) ** 2).sum(-1)
+
+        def make(checkpoint_path):
+            torch.manual_seed(0)
+            return Linear()
+    """))
+    (tmp_path / "ck.bin").write_bytes(b"weights")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert main(["index", "build", "--policy", "my_policies:make", "--checkpoint", str(tmp_path / "ck.bin"),
+                 "--validation", str(archives / "val.zarr"), "--out", str(tmp_path / "ix"), "--proj-dim", "none"]) == 0
+    assert "dim 12" in capsys.readouterr().out
+    assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(archives / "train.zarr"),
+                 "--out", str(tmp_path / "r.csv")]) == 0
+    assert main(["index", "build", "--policy", "my_policies:missing", "--checkpoint", str(tmp_path / "ck.bin"),
+                 "--validation", str(archives / "val.zarr"), "--out", str(tmp_path / "ix2")]) == 2
+    assert "cannot load policy factory" in capsys.readouterr().err
+
+
+def test_bad_inputs_give_one_clear_error(archives, capsys):
+    d = archives
+    assert main(["train", "--archive", str(d / "nope.zarr"), "--policy", "mlp", "--out", str(d / "p.pt")]) == 2
+    assert "no such" in capsys.readouterr().err
+    (d / "bad.pt").write_bytes(b"garbage")
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(d / "bad.pt"), "--validation",
+                 str(d / "val.zarr"), "--out", str(d / "ix")]) == 2
+    assert "not a readable QoQ checkpoint" in capsys.readouterr().err
+    assert not (d / "ix").exists()
+    with pytest.raises(SystemExit):
+        main(["index", "build", "--policy", "mlp", "--checkpoint", "x", "--validation", "y", "--out", "z",
+              "--proj-dim", "zero"])

@@ -1,0 +1,165 @@
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from qoq.indexer.config import ProjectorConfig
+from qoq.indexer.errors import InvalidInput
+from qoq.indexer.featurize import Featurizer, loop_gradients, select_parameters
+from qoq.indexer.policies import build
+
+# vmap and the per-pair loop run the same float32 kernels in different batch shapes;
+# they agree to float32 round-off. Relative tolerance stated here:
+RTOL = 1e-4
+
+
+def _inputs(policy, n=6, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(n, policy.history, policy.obs_dim, generator=g), torch.randn(n, policy.action_dim, generator=g)
+
+
+@pytest.mark.parametrize("path", ["grad_sampler", "vmap"])
+@pytest.mark.parametrize("name,kw,layers", [
+    ("mlp", {}, ["*"]),
+    ("transformer", {"d_model": 32, "ff": 64, "history": 4}, ["*"]),  # pos embedding: vmap path
+    ("transformer", {"d_model": 32, "ff": 64, "history": 4}, None),  # default layers: grad-sampler path
+    ("flow", {}, ["*"]),
+])
+def test_fast_gradients_match_per_pair_backward(name, kw, layers, path):
+    torch.manual_seed(0)
+    policy = build(name, obs_dim=5, action_dim=3, **kw)
+    f = Featurizer(policy, layers=layers, projector=ProjectorConfig(None))
+    if path == "vmap":
+        f._sampler = None
+    elif f._sampler is None:
+        pytest.skip("parameters outside Linear/LayerNorm: no grad-sampler path")
+    obs, act = _inputs(policy)
+    fast = f.raw_gradients(obs, act)
+    # the obviously-correct reference: loss.backward() per pair
+    for i in range(obs.shape[0]):
+        policy.zero_grad()
+        for p in policy.parameters():
+            p.requires_grad_(True)
+        policy.per_sample_loss(obs[i : i + 1], act[i : i + 1])[0].backward()
+        for n, p in policy.named_parameters():
+            if n not in fast:
+                continue
+            ref = p.grad
+            scale = ref.abs().max().clamp_min(1e-8)
+            assert torch.allclose(fast[n][i], ref, atol=RTOL * scale, rtol=RTOL), (name, n, i)
+
+
+def test_exact_features_are_normalised_concatenated_gradients():
+    torch.manual_seed(1)
+    policy = build("mlp", obs_dim=4, action_dim=2, hidden=16)
+    f = Featurizer(policy, layers=["trunk.*", "head.*"], projector=ProjectorConfig(None))
+    obs, act = _inputs(policy, 5)
+    v = f.featurize(obs.numpy(), act.numpy())
+    ref = loop_gradients(policy, f.param_names, obs, act)
+    flat = torch.cat([ref[n].reshape(5, -1) for n in f.param_names], 1)
+    flat = flat / flat.norm(dim=1, keepdim=True)
+    np.testing.assert_allclose(v, flat.numpy(), atol=1e-5)
+    assert v.shape == (5, f.n_params)
+
+
+def test_projected_features_equal_oporp_of_reference_and_are_unit():
+    torch.manual_seed(2)
+    policy = build("mlp", obs_dim=4, action_dim=2, hidden=16)
+    f = Featurizer(policy, projector=ProjectorConfig(64, seed=3))
+    obs, act = _inputs(policy, 7)
+    v = f.featurize(obs.numpy(), act.numpy())
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
+    ref = loop_gradients(policy, f.param_names, obs, act)
+    z = f.projector.project({n: ref[n].reshape(7, -1) for n in f.param_names})
+    z = z / z.norm(dim=1, keepdim=True)
+    np.testing.assert_allclose(v, z.numpy(), atol=1e-5)
+
+
+class Branchy(nn.Module):
+    """A policy vmap cannot trace: data-dependent Python control flow."""
+
+    history = 1
+
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(3, 2)
+
+    def per_sample_loss(self, obs, action):
+        out = self.lin(obs[:, 0])
+        if float(out.sum()) > 0:  # .item()-style control flow breaks vmap
+            out = out * 2
+        return ((out - action) ** 2).sum(-1)
+
+
+def test_fallback_for_modules_vmap_cannot_handle(caplog):
+    torch.manual_seed(3)
+    m = Branchy()
+    f = Featurizer(m, layers=["*"], projector=ProjectorConfig(None))
+    obs, act = torch.randn(4, 1, 3), torch.randn(4, 2)
+    with caplog.at_level("WARNING"):
+        g = f.raw_gradients(obs, act)
+    assert not f._use_vmap and "falling back" in caplog.text
+    ref = loop_gradients(m, ["lin.weight", "lin.bias"], obs, act)
+    for n in ref:
+        torch.testing.assert_close(g[n], ref[n])
+
+
+def test_deterministic_per_seed_and_batch_independent():
+    torch.manual_seed(4)
+    policy = build("transformer", obs_dim=5, action_dim=3, d_model=32, ff=64, history=3)
+    obs, act = _inputs(policy, 9)
+    a = Featurizer(policy, projector=ProjectorConfig(128, seed=7), batch_size=4).featurize(obs.numpy(), act.numpy())
+    b = Featurizer(policy, projector=ProjectorConfig(128, seed=7), batch_size=4).featurize(obs.numpy(), act.numpy())
+    c = Featurizer(policy, projector=ProjectorConfig(128, seed=8), batch_size=4).featurize(obs.numpy(), act.numpy())
+    d = Featurizer(policy, projector=ProjectorConfig(128, seed=7), batch_size=9).featurize(obs.numpy(), act.numpy())
+    assert np.array_equal(a, b)  # bit-identical
+    assert not np.allclose(a, c)
+    np.testing.assert_allclose(a, d, atol=1e-5)
+
+
+def test_layer_globs_and_config_hash():
+    policy = build("transformer", obs_dim=5, action_dim=3, d_model=32, ff=64, history=2)
+    assert all(n.startswith("blocks.0.") for n in select_parameters(policy, ["blocks.0.*"]))
+    assert "encoder.weight" not in Featurizer(policy).param_names  # default excludes the input encoder
+    assert len(select_parameters(policy, ["*"])) == len(list(policy.parameters()))
+    with pytest.raises(InvalidInput, match="match no parameter"):
+        select_parameters(policy, ["nonexistent.*"])
+    base = Featurizer(policy, checkpoint_digest="abc").config_hash
+    assert base == Featurizer(policy, checkpoint_digest="abc").config_hash
+    assert base != Featurizer(policy, checkpoint_digest="abd").config_hash
+    assert base != Featurizer(policy, layers=["head.*"], checkpoint_digest="abc").config_hash
+    assert base != Featurizer(policy, projector=ProjectorConfig(4096), checkpoint_digest="abc").config_hash
+    assert base != Featurizer(policy, projector=ProjectorConfig(8192, seed=1), checkpoint_digest="abc").config_hash
+
+
+def test_wrong_window_shape_is_a_clear_error():
+    policy = build("transformer", obs_dim=5, action_dim=3, d_model=32, ff=64, history=4)
+    with pytest.raises(InvalidInput, match=r"\[N, 4, D\]"):
+        Featurizer(policy).featurize(np.zeros((3, 2, 5)), np.zeros((3, 3)))
+
+
+class BatchMixer(nn.Module):
+    """Breaks the per-row assumption: each pair's loss sees the batch mean."""
+
+    history = 1
+
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(3, 2)
+
+    def per_sample_loss(self, obs, action):
+        x = obs[:, 0]
+        return ((self.lin(x - x.mean(0)) - action) ** 2).sum(-1)
+
+
+def test_grad_sampler_falls_back_when_the_loss_mixes_batch_rows(caplog):
+    torch.manual_seed(5)
+    m = BatchMixer()
+    f = Featurizer(m, layers=["*"], projector=ProjectorConfig(None))
+    obs, act = torch.randn(4, 1, 3), torch.randn(4, 2)
+    with caplog.at_level("WARNING"):
+        g = f.raw_gradients(obs, act)
+    assert f._sampler is None and "using vmap" in caplog.text
+    ref = f._vmap_or_loop(obs, act)
+    for n in ref:
+        torch.testing.assert_close(g[n], ref[n])

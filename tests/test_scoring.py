@@ -1,0 +1,137 @@
+import numpy as np
+import pytest
+import torch
+
+from conftest import synthetic_trajectories
+from qoq.indexer.config import ProjectorConfig
+from qoq.indexer.engine import Engine
+from qoq.indexer.errors import EmptyIndex
+from qoq.indexer.history import StreamWindow, windows
+from qoq.indexer.index import ValidationIndex
+from qoq.indexer.policies import build, save_checkpoint
+from qoq.indexer.scoring import default_budget, pair_scores, rank_trajectories, select_pairs, trajectory_means
+from qoq.indexer.train import TrainConfig, train_policy
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("engine")
+    train = synthetic_trajectories(10, seed=1)
+    val = synthetic_trajectories(3, good=True, seed=2, prefix="val")
+    neg = synthetic_trajectories(2, good=False, seed=3, prefix="fail")
+    policy = build("transformer", obs_dim=5, action_dim=2, d_model=16, ff=32, history=3)
+    train_policy(policy, train, TrainConfig(steps=60, batch_size=64), progress=False)
+    ckpt = save_checkpoint(policy, d / "p.pt")
+    return d, ckpt, train, val, neg
+
+
+def _brute_force_gradients(policy, trajs, names):
+    """Per-pair loss.backward(), flattened over the selected parameters, L2-normalised (numpy)."""
+    params = dict(policy.named_parameters())
+    rows = []
+    for t in trajs:
+        w = torch.from_numpy(windows(t.obs, policy.history))
+        a = torch.from_numpy(t.action)
+        for i in range(len(t)):
+            policy.zero_grad()
+            for p in policy.parameters():
+                p.requires_grad_(True)
+            policy.per_sample_loss(w[i : i + 1], a[i : i + 1])[0].backward()
+            g = np.concatenate([params[n].grad.numpy().ravel() for n in names]).astype(np.float64)
+            rows.append(g / np.linalg.norm(g))
+    return np.stack(rows)
+
+
+def test_exact_scores_equal_brute_force_eq7_and_trajectory_means(setup):
+    d, ckpt, train, val, neg = setup
+    eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(None))
+    eng.add_validation(val)
+    ranking, feats, scores = eng.rank(train, budget=5)
+    policy = eng.featurizer.policy
+    g_tr = _brute_force_gradients(policy, train, eng.featurizer.param_names)
+    g_val = _brute_force_gradients(policy, val, eng.featurizer.param_names)
+    ref = (g_tr @ g_val.T).max(1)  # eq. 7
+    np.testing.assert_allclose(scores, ref, atol=2e-5)
+    lengths = [len(t) for t in train]
+    ref_means = {t.trajectory_id: m.mean() for t, m in zip(train, np.split(ref, np.cumsum(lengths)[:-1]))}
+    for r in ranking:
+        assert r.score == pytest.approx(ref_means[r.trajectory_id], abs=2e-5)
+    order = sorted(ref_means, key=lambda k: -ref_means[k])
+    assert [r.trajectory_id for r in ranking][:5] == order[:5]
+    assert [r.rank for r in ranking] == list(range(1, 11)) and sum(r.selected for r in ranking) == 5
+
+    # mean variant (CUPID/DataMIL-style), and the size-weighted negative set
+    np.testing.assert_allclose(eng.score_vectors(feats.vectors, "mean"), (g_tr @ g_val.T).mean(1), atol=2e-5)
+    eng.add_validation(neg, "negative")
+    g_neg = _brute_force_gradients(policy, neg, eng.featurizer.param_names)
+    w_pos, w_neg = 3 / 5, 2 / 5
+    np.testing.assert_allclose(eng.score_vectors(feats.vectors), w_pos * ref - w_neg * (g_tr @ g_neg.T).max(1), atol=2e-5)
+
+
+def test_projected_scores_track_exact_scores(setup):
+    d, ckpt, train, val, _ = setup
+    exact = Engine.create("transformer", ckpt, projector=ProjectorConfig(None))
+    proj = Engine.create("transformer", ckpt, projector=ProjectorConfig(2048))
+    for e in (exact, proj):
+        e.add_validation(val)
+    r_exact = {r.trajectory_id: r.score for r in exact.rank(train)[0]}
+    r_proj = {r.trajectory_id: r.score for r in proj.rank(train)[0]}
+    ids = sorted(r_exact)
+    assert np.corrcoef([r_exact[i] for i in ids], [r_proj[i] for i in ids])[0, 1] > 0.95
+
+
+def test_good_demos_rank_above_bad_ones(setup):
+    d, ckpt, train, val, _ = setup
+    eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(4096))
+    eng.add_validation(val)
+    ranking, _, _ = eng.rank(train)
+    labels = {t.trajectory_id: t.success for t in train}
+    assert sum(labels[r.trajectory_id] for r in ranking if r.selected) >= 4  # of 5 kept
+
+
+def test_empty_index_and_save_load_roundtrip(setup, tmp_path):
+    d, ckpt, train, val, _ = setup
+    eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(256))
+    with pytest.raises(EmptyIndex):
+        eng.rank(train)
+    eng.add_validation(val)
+    eng.save(tmp_path / "ix")
+    again = Engine.load(tmp_path / "ix")
+    assert again.config_hash == eng.config_hash
+    a, _, _ = eng.rank(train)
+    b, _, _ = again.rank(train)
+    assert [(r.trajectory_id, r.score) for r in a] == [(r.trajectory_id, r.score) for r in b]
+
+
+def test_small_helpers():
+    assert default_budget(4, [True, False, True, True]) == 3
+    assert default_budget(5, [True, None, False, True, True]) == 2  # labels incomplete -> half
+    assert default_budget(6) == 3
+    r = rank_trajectories([("b", 0.5, 3), ("a", 0.5, 2), ("c", 0.9, 1)], 2)
+    assert [(x.trajectory_id, x.rank, x.selected) for x in r] == [("c", 1, True), ("a", 2, True), ("b", 3, False)]
+    means = trajectory_means(["x", "y"], [2, 3], np.array([1.0, 3.0, 0.0, 0.0, 3.0]))
+    assert means == [("x", 2.0, 2), ("y", 1.0, 3)]
+    assert select_pairs(np.array([0.1, 0.9, 0.5, 0.7]), 2).tolist() == [1, 3]
+
+
+def test_history_windows_and_stream_agree():
+    obs = np.arange(12, dtype=np.float32).reshape(6, 2)
+    w = windows(obs, 3)
+    assert w.shape == (6, 3, 2)
+    np.testing.assert_array_equal(w[0], obs[[0, 0, 0]])
+    np.testing.assert_array_equal(w[4], obs[[2, 3, 4]])
+    sw = StreamWindow(3)
+    np.testing.assert_array_equal(np.stack([sw.push(o) for o in obs]), w)
+
+
+def test_validation_index_remove_and_weights():
+    ix = ValidationIndex(3, "h")
+    v = np.eye(3, dtype=np.float32)
+    ix.add(v[:2], "a")
+    ix.add(v[2:], "b")
+    q = np.array([[0, 0, 1]], np.float32)
+    assert pair_scores(ix, q)[0] == pytest.approx(1.0)
+    ix.remove("b")
+    assert pair_scores(ix, q)[0] == pytest.approx(0.0)
+    ix.add(v[2:], "neg", which="negative")
+    assert pair_scores(ix, q)[0] == pytest.approx(0.5 * 0.0 - 0.5 * 1.0)

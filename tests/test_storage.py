@@ -1,0 +1,83 @@
+import h5py
+import numpy as np
+import pytest
+
+from conftest import synthetic_trajectories
+from qoq.indexer.errors import CorruptArtefact, InvalidInput
+from qoq.indexer.storage import read_archive, read_hdf5, read_zarr, write_hdf5, write_zarr
+from qoq.indexer.trajectory import Trajectory
+
+
+def test_zarr_roundtrip(tmp_path):
+    trajs = synthetic_trajectories(5)
+    trajs[3].success = None
+    write_zarr(tmp_path / "s.zarr", trajs)
+    back = read_archive(tmp_path / "s.zarr")
+    assert [t.trajectory_id for t in back] == [t.trajectory_id for t in trajs]
+    assert [t.success for t in back] == [t.success for t in trajs]
+    for a, b in zip(trajs, back):
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.action, b.action)
+
+
+def test_reads_a_plain_replay_buffer_without_qoq_meta(tmp_path):
+    import zarr
+
+    root = zarr.open_group(str(tmp_path / "rb.zarr"), mode="w", zarr_format=2)
+    root.create_array("data/obs", data=np.ones((7, 3), np.float32))
+    root.create_array("data/action", data=np.zeros((7, 2), np.float32))
+    root.create_array("meta/episode_ends", data=np.array([3, 7]))
+    back = read_zarr(tmp_path / "rb.zarr")
+    assert [(t.trajectory_id, len(t), t.success) for t in back] == [("episode_0", 3, None), ("episode_1", 4, None)]
+
+
+def test_robomimic_hdf5_with_obs_keys_and_mask(tmp_path):
+    p = tmp_path / "demo.hdf5"
+    with h5py.File(p, "w") as f:
+        for i, n in enumerate([4, 6]):
+            g = f.create_group(f"data/demo_{i}")
+            g["obs/object"] = np.full((n, 3), i, np.float32)
+            g["obs/robot0_eef_pos"] = np.full((n, 2), 10 + i, np.float32)
+            g["obs/agentview_image"] = np.zeros((n, 4, 4, 3), np.uint8)
+            g["actions"] = np.zeros((n, 7), np.float32)
+        f["mask/valid"] = np.array([b"demo_1"])
+    trajs = read_hdf5(p, ["robot0_eef_pos", "object"])
+    assert [t.trajectory_id for t in trajs] == ["demo_0", "demo_1"]
+    assert trajs[1].obs.shape == (6, 5) and trajs[1].obs[0, 0] == 11 and trajs[1].obs[0, 2] == 1
+    assert [t.trajectory_id for t in read_hdf5(p, ["object"], filter_key="valid")] == ["demo_1"]
+    with pytest.raises(InvalidInput, match="lacks keys"):
+        read_hdf5(p, ["nope"])
+    out = write_hdf5(tmp_path / "w.hdf5", synthetic_trajectories(2))
+    assert [len(t) for t in read_archive(out)] == [24, 24]
+
+
+@pytest.mark.parametrize("bad,msg", [
+    (Trajectory("x", np.zeros((0, 3)), np.zeros((0, 2))), "empty"),
+    (Trajectory("x", np.full((3, 3), np.nan), np.zeros((3, 2))), "NaN/Inf at step 0"),
+    (Trajectory("x", np.zeros((3, 3)), np.zeros((4, 2))), "3 observations but 4 actions"),
+    (Trajectory("", np.zeros((3, 3)), np.zeros((3, 2))), "non-empty string"),
+])
+def test_bad_trajectories_are_refused_and_nothing_is_written(tmp_path, bad, msg):
+    with pytest.raises(InvalidInput, match=msg):
+        write_zarr(tmp_path / "s.zarr", synthetic_trajectories(2, obs_dim=3) + [bad])
+    assert list(tmp_path.iterdir()) == []  # no half-written store, no temp dir left
+
+
+def test_mixed_dims_duplicates_and_unknown_formats(tmp_path):
+    a = synthetic_trajectories(1, obs_dim=3)
+    b = synthetic_trajectories(1, obs_dim=4, prefix="other")
+    with pytest.raises(InvalidInput, match="disagree"):
+        write_zarr(tmp_path / "s.zarr", a + b)
+    with pytest.raises(InvalidInput, match="duplicate"):
+        write_zarr(tmp_path / "s.zarr", a + a)
+    (tmp_path / "x.txt").write_text("hi")
+    with pytest.raises(InvalidInput, match="unknown archive format"):
+        read_archive(tmp_path / "x.txt")
+    with pytest.raises(InvalidInput, match="no such"):
+        read_archive(tmp_path / "missing.zarr")
+    (tmp_path / "broken.hdf5").write_bytes(b"not hdf5")
+    with pytest.raises(CorruptArtefact):
+        read_archive(tmp_path / "broken.hdf5")
+    (tmp_path / "empty.zarr").mkdir()
+    with pytest.raises((InvalidInput, CorruptArtefact)):
+        read_archive(tmp_path / "empty.zarr")
