@@ -117,7 +117,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
     eng = Engine.load(a.index, a.batch_size, checkpoint=a.checkpoint)
     trajs = read_archive(a.archive, a.obs_keys)
-    ranking, _, _ = eng.rank(trajs, a.budget, a.aggregate, progress=True)
+    ranking, _ = eng.rank(trajs, a.budget, a.aggregate, progress=True)
     write_ranking_csv(a.out, ranking)
     kept = [r for r in ranking if r.selected]
     labels = {t.trajectory_id: t.success for t in trajs}

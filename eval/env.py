@@ -112,7 +112,10 @@ class CanEnv:
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
         """Apply one 7-D action (clipped to [-1, 1]); ``done`` is True at the horizon."""
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
+        a = np.asarray(action, dtype=np.float64).reshape(ACTION_DIM)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action has NaN/Inf at step {self.t}: {a}")
+        a = np.clip(a, -1.0, 1.0)
         raw, _, _, _ = self._env.step(a)
         self.t += 1
         return self._obs(raw), self.t >= self.horizon

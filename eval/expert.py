@@ -125,17 +125,29 @@ def _good(ep: _Episode, bin_id: int = CAN_ID) -> None:
 
 
 def _toss(ep: _Episode) -> None:
-    """Swing fast outwards (away from the robot/side of the table), release mid-swing."""
+    """Swing fast and upwards towards the nearer outer edge of the start bin (away from the robot
+    and the goal bin) and open the gripper mid-swing, once past the edge: the can is thrown out."""
     env, rng = ep.env, ep.rng
-    angle = rng.uniform(-np.pi / 2 - 0.5, -np.pi / 2 + 0.6)  # around -y: away from the goal bin
-    direction = np.array([np.cos(angle), np.sin(angle), rng.uniform(0.3, 0.6)])
-    direction /= np.linalg.norm(direction)
-    start = env.eef_pos().copy()
-    release_after = int(rng.integers(12, 18))
-    for i in range(release_after + 6):
-        arm = np.concatenate([direction, ep.arm_action(env.eef_pos())[3:]])
-        ep.act(arm, GRIP_CLOSE if i < release_after else GRIP_OPEN)
-    del start
+    raw = env.raw
+    lo = raw.bin1_pos[:2] - raw.bin_size[:2] / 2
+    hi = raw.bin1_pos[:2] + raw.bin_size[:2] / 2
+    p = env.eef_pos()
+    # outward edges: +x (far side of the table) and -y (side away from the goal bin)
+    heading = 0.0 if hi[0] - p[0] < p[1] - lo[1] else -np.pi / 2
+    if rng.random() < 0.25:  # sometimes the other edge
+        heading = -np.pi / 2 - heading
+    angle = heading + rng.uniform(-0.35, 0.35)
+    direction = np.array([np.cos(angle), np.sin(angle), rng.uniform(0.2, 0.5)])
+    margin = rng.uniform(0.0, 0.06)
+    released = 0
+    for _ in range(60):
+        p = env.eef_pos()
+        past = np.any(p[:2] < lo - margin) or np.any(p[:2] > hi + margin)
+        released += int(past or released > 0)
+        arm = np.concatenate([direction, ep.arm_action(p)[3:]])
+        ep.act(arm, GRIP_OPEN if released else GRIP_CLOSE)
+        if released >= 6 or ep.done:
+            break
     ep.hold(env.eef_pos(), GRIP_OPEN, SETTLE_STEPS + 8)
 
 

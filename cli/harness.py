@@ -1,0 +1,99 @@
+"""Evaluation subcommands: ``qoq eval make-paired``, ``qoq eval paper`` (and ``qoq demo``)."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+SIM_MISSING = ("the MuJoCo harness needs the 'sim' extra: pip install torch==2.13.0 && pip install -e '.[sim]' "
+               "(mujoco 3.3.x, robosuite 1.5.1)")
+
+
+def _require_sim() -> bool:
+    try:
+        import mujoco  # noqa: F401
+        import robosuite  # noqa: F401
+    except ImportError as e:
+        print(f"qoq: {SIM_MISSING} ({e})", file=sys.stderr)
+        return False
+    return True
+
+
+def _k(s: str) -> int | None:
+    return None if s.lower() in ("none", "exact") else int(s)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    ev = sub.add_parser("eval", help="MuJoCo/robosuite evaluation harness").add_subparsers(dest="eval_cmd", required=True)
+    mp = ev.add_parser("make-paired", help="record a Can-paired dataset (good + bad demo per initialisation)")
+    mp.add_argument("--task", choices=["can"], default="can")
+    mp.add_argument("--pairs", type=int, default=100)
+    mp.add_argument("--validation", type=int, default=10, help="held-out good demos for the validation set")
+    mp.add_argument("--seed", type=int, default=0)
+    mp.add_argument("--out", required=True, help="training store NAME.zarr; validation goes to "
+                    "NAME_validation.zarr and NAME_validation_grasp_move.zarr, stats to NAME_stats.json")
+    mp.set_defaults(func=cmd_make_paired)
+
+    pp = ev.add_parser("paper", help="the paper's simulation experiment: curation accuracy, success rates, ablations")
+    pp.add_argument("--task", choices=["can"], default="can")
+    pp.add_argument("--seeds", type=int, default=3)
+    pp.add_argument("--out", required=True, help="results directory")
+    pp.add_argument("--pairs", type=int, default=100)
+    pp.add_argument("--validation", type=int, default=10)
+    pp.add_argument("--rollouts", type=int, default=50, help="rollouts per trained policy")
+    pp.add_argument("--rollout-horizon", type=int, default=250)
+    pp.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer")
+    pp.add_argument("--width", type=int, default=128)
+    pp.add_argument("--history", type=int, default=4)
+    pp.add_argument("--train-steps", type=int, default=1500)
+    pp.add_argument("--proj-dim", type=_k, default=8192)
+    pp.add_argument("--br-steps", type=int, default=3000, help="Behavior Retrieval VAE training steps")
+    pp.add_argument("--ks", type=lambda s: tuple(_k(x) for x in s.split(",")), default=(1024, 4096, 8192, 32768, None),
+                    help="OPORP k ablation, comma-separated ('none' = exact)")
+    pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
+    pp.set_defaults(func=cmd_paper)
+
+
+def cmd_make_paired(a: argparse.Namespace) -> int:
+    if not _require_sim():
+        return 3
+    from qoq.eval.paired import grasp_and_move_only, make_paired
+    from qoq.indexer.storage import write_json_atomic, write_zarr
+
+    out = Path(a.out)
+    stem = out.with_suffix("") if out.suffix == ".zarr" else out
+    train, val, stats = make_paired(a.pairs, a.validation, a.seed, progress=True, return_stats=True)
+    attrs = {"task": a.task, "seed": a.seed}
+    write_zarr(out, train, {**attrs, "split": "train"})
+    write_zarr(f"{stem}_validation.zarr", val, {**attrs, "split": "validation"})
+    write_zarr(f"{stem}_validation_grasp_move.zarr", [grasp_and_move_only(t) for t in val],
+               {**attrs, "split": "validation_grasp_move"})
+    write_json_atomic(Path(f"{stem}_stats.json"), stats)
+    print(f"wrote {out} ({len(train)} demos: {sum(bool(t.success) for t in train)} successful), "
+          f"{stem}_validation.zarr ({len(val)}), {stem}_validation_grasp_move.zarr; scripted good demos "
+          f"succeed {100 * stats['scripted_success_rate']:.1f} % on the first try, bad demos fail "
+          f"{100 * stats['bad_failure_rate']:.1f} %")
+    return 0
+
+
+def cmd_paper(a: argparse.Namespace) -> int:
+    if not _require_sim():
+        return 3
+    from qoq.eval.experiment import PaperConfig, Runner
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    cfg = PaperConfig(task=a.task, pairs=a.pairs, n_validation=a.validation, seeds=a.seeds, rollouts=a.rollouts,
+                      rollout_horizon=a.rollout_horizon, policy=a.policy, width=a.width, history=a.history,
+                      train_steps=a.train_steps, proj_dim=a.proj_dim, br_steps=a.br_steps, ablation_ks=a.ks,
+                      ablation_success=not a.no_ablation_training)
+    t0 = time.perf_counter()
+    res = Runner(cfg, Path(a.out)).run()
+    for m, r in res["methods"].items():
+        print(f"{m:20s} curation accuracy {100 * r['curation_accuracy']['mean']:5.1f} ± {100 * r['curation_accuracy']['std']:4.1f}"
+              f"   success {100 * r['success_rate']['mean']:5.1f} ± {100 * r['success_rate']['std']:4.1f}")
+    print(f"kendall W: {json.dumps({k: round(v, 3) for k, v in res['kendall_w'].items()})}")
+    print(f"wrote {a.out}/results.json, results.md, plots/ in {time.perf_counter() - t0:.0f} s")
+    return 0

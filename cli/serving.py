@@ -1,0 +1,169 @@
+"""Serving subcommands: ``qoq serve`` (the gRPC server), ``qoq stream`` (replay demos as teleop
+stations would) and ``qoq top`` (the live ranking). ``stream`` and ``top`` import no torch."""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+import time
+
+
+def _client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--server", required=True, help="HOST:PORT")
+    p.add_argument("--token", default=os.environ.get("QOQ_TOKEN"), help="bearer token (default $QOQ_TOKEN)")
+    p.add_argument("--tls-root", help="CA/server certificate to verify the server (enables TLS)")
+    p.add_argument("--tls-cert", help="client certificate (mutual TLS)")
+    p.add_argument("--tls-key", help="client key (mutual TLS)")
+    p.add_argument("--server-name", help="TLS name to expect (overrides the host in --server)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("serve", help="serve live scoring over gRPC")
+    s.add_argument("--index", required=True, help="validation index directory (qoq index build)")
+    s.add_argument("--store", required=True, help="pair store directory (created when missing)")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=50051, help="0 picks a free port")
+    s.add_argument("--checkpoint", help="policy checkpoint, if it moved since the index was built")
+    s.add_argument("--tls-cert")
+    s.add_argument("--tls-key")
+    s.add_argument("--tls-client-ca", help="require client certificates signed by this CA (mutual TLS)")
+    s.add_argument("--tokens", help="file of 'station_name token' lines; calls need 'Bearer <token>'")
+    s.add_argument("--insecure", action="store_true", help="allow plaintext (no TLS); auth only if --tokens")
+    s.add_argument("--budget", type=int, help="top-N budget for in_budget (default: half the stored trajectories)")
+    s.add_argument("--max-queue", type=int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED")
+    s.add_argument("--max-batch", type=int, default=256, help="pairs per featurizer call at most")
+    s.add_argument("--max-message-mb", type=int, default=16)
+    s.add_argument("--workers", type=int, default=64, help="concurrent RPCs (each open stream holds one)")
+    s.set_defaults(func=cmd_serve)
+
+    st = sub.add_parser("stream", help="replay an archive's demos to a server as teleop stations would")
+    _client_args(st)
+    st.add_argument("--archive", required=True, help="zarr store or robomimic .hdf5")
+    st.add_argument("--obs-keys", type=lambda s: [k for k in s.split(",") if k])
+    st.add_argument("--hz", type=float, default=20.0, help="sensor rate per station (0 = flat out)")
+    st.add_argument("--stations", type=int, default=8)
+    st.add_argument("--prefix", default="", help="prepended to trajectory ids (to replay an archive twice)")
+    st.add_argument("--limit", type=int, help="replay only the first N demos")
+    st.add_argument("--quiet", action="store_true", help="only the final summary")
+    st.set_defaults(func=cmd_stream)
+
+    t = sub.add_parser("top", help="show the server's current ranking")
+    _client_args(t)
+    t.add_argument("-n", "--top", type=int, default=20)
+    t.add_argument("--watch", type=float, help="refresh every SECONDS")
+    t.add_argument("--finished-only", action="store_true")
+    t.set_defaults(func=cmd_top)
+
+
+def cmd_serve(a: argparse.Namespace) -> int:
+    from qoq.server.app import ServerConfig, check_security, open_scorer, start
+
+    sys.setswitchinterval(0.0005)  # many stream threads: hand the GIL over quickly (latency)
+
+    cfg = ServerConfig(a.host, a.port, a.tls_cert, a.tls_key, a.tls_client_ca, a.tokens, a.insecure,
+                       a.max_message_mb * 1024 * 1024, a.workers, a.max_queue, a.max_batch, a.budget)
+    check_security(cfg)
+    scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
+    running = start(scorer, cfg)
+    print(f"listening on {a.host}:{running.port}", flush=True)
+    info = scorer.info()
+    print(f"config {info['config_hash']} policy {info['policy']} dim {info['dim']}: {info['n_stored_pairs']} stored pairs, "
+          f"{info['n_trajectories']} trajectories, {info['n_positive_trajectories']}+/{info['n_negative_trajectories']}- "
+          "validation trajectories", file=sys.stderr, flush=True)
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    done.wait()
+    running.stop(grace=2.0)
+    return 0
+
+
+def _connect(a: argparse.Namespace):
+    from qoq.client import connect
+
+    return connect(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name)
+
+
+def cmd_stream(a: argparse.Namespace) -> int:
+    import queue
+
+    import numpy as np
+
+    from qoq.client.archive import read_demos
+
+    demos = read_demos(a.archive, a.obs_keys)[: a.limit]
+    client = _connect(a)
+    todo: queue.Queue = queue.Queue()
+    for d in demos:
+        todo.put(d)
+    lat: list[float] = []
+    lock = threading.Lock()
+    errors: list[str] = []
+    period = 1.0 / a.hz if a.hz > 0 else 0.0
+
+    def station(k: int) -> None:
+        while True:
+            try:
+                tid, obs, act = todo.get_nowait()
+            except queue.Empty:
+                return
+            tid = a.prefix + tid
+            try:
+                stream, t0, mine = client.open(tid), time.perf_counter(), []
+                for i in range(len(obs)):
+                    if period:
+                        time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
+                    s = time.perf_counter()
+                    r = stream.send(obs[i], act[i])
+                    mine.append(time.perf_counter() - s)
+                    if not a.quiet and (i % max(1, int(a.hz or 20)) == 0):
+                        print(f"station {k:2d} {tid} step {r.step:4d} score {r.score:+.4f} mean {r.running_mean:+.4f}",
+                              flush=True)
+                f = stream.finish()
+                with lock:
+                    lat.extend(mine)
+                if not a.quiet:
+                    tr = f.trajectory
+                    print(f"station {k:2d} {tid} finished: score {tr.score:+.4f} rank {tr.rank}/{f.n_trajectories} "
+                          f"{'IN' if tr.in_budget else 'out of'} budget {f.budget}", flush=True)
+            except Exception as e:  # noqa: BLE001 -- report and go on with the next demo
+                with lock:
+                    errors.append(f"{tid}: {e}")
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=station, args=(k,), daemon=True) for k in range(a.stations)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    wall = time.perf_counter() - t0
+    if lat:
+        ms = np.asarray(lat) * 1e3
+        print(f"{len(ms)} pairs from {len(demos)} demos in {wall:.1f}s ({len(ms) / wall:.0f} pairs/s); latency p50 "
+              f"{np.percentile(ms, 50):.1f} ms p99 {np.percentile(ms, 99):.1f} ms")
+    for e in errors:
+        print(f"error: {e}", file=sys.stderr)
+    client.close()
+    return 1 if errors else 0
+
+
+def cmd_top(a: argparse.Namespace) -> int:
+    client = _connect(a)
+    try:
+        while True:
+            r = client.list_trajectories(top_n=a.top, finished_only=a.finished_only)
+            if a.watch:
+                print("\033[2J\033[H", end="")
+            print(f"{r.total} trajectories, budget {r.budget}")
+            print(f"{'rank':>5} {'score':>10} {'pairs':>6}  {'':2} trajectory")
+            for t in r.trajectories:
+                mark = "*" if t.in_budget else " "
+                print(f"{t.rank:5d} {t.score:+10.5f} {t.n_pairs:6d}  {mark}{'F' if t.finished else ' '} {t.trajectory_id}")
+            sys.stdout.flush()
+            if not a.watch:
+                return 0
+            time.sleep(a.watch)
+    finally:
+        client.close()

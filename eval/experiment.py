@@ -1,0 +1,262 @@
+"""``qoq eval paper``: the paper's simulation experiment (Sections V-A/B, ablations of V-C/D) on
+the Can-paired replica -- curation accuracy and downstream success of QoQ vs baselines, over
+seeds, with ablations -- written to ``results.json``, ``results.md`` and PNG plots."""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from qoq.indexer.config import ProjectorConfig
+from qoq.indexer.engine import Engine
+from qoq.indexer.policies import build, save_checkpoint
+from qoq.indexer.scoring import default_budget
+from qoq.indexer.storage import read_zarr, write_json_atomic
+from qoq.indexer.train import TrainConfig, train_policy
+from qoq.indexer.trajectory import Trajectory
+
+from .behavior_retrieval import behavior_retrieval_scores
+from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
+from .metrics import kendalls_w, mean_std
+
+log = logging.getLogger(__name__)
+ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
+METHODS = ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data")
+
+
+@dataclass(frozen=True)
+class PaperConfig:
+    task: str = "can"
+    pairs: int = 100
+    n_validation: int = 10
+    seeds: int = 3
+    rollouts: int = 50
+    rollout_horizon: int = 250  # steps; scripted successes take 106-166
+    data_seed: int = 0
+    policy: str = "transformer"
+    width: int = 128
+    history: int = 4
+    train_steps: int = 1500
+    batch_size: int = 256
+    lr: float = 1e-3
+    proj_dim: int | None = 8192
+    br_steps: int = 3000
+    budget: int | None = None  # default: number of successful training trajectories
+    ablation_ks: tuple = (1024, 4096, 8192, 32768, None)
+    ablation_layers: tuple = (("blocks.0", ("blocks.0.*",)), ("blocks.1", ("blocks.1.*",)), ("head", ("ln_f.*", "head.*")),
+                              ("default (blocks+head)", ()), ("all", ("*",)))
+    budget_fractions: tuple = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
+    ablation_success: bool = True  # train + roll out the pair-wise and rollout-as-validation policies
+
+    def policy_kwargs(self) -> dict:
+        kw: dict = {"obs_dim": 23, "action_dim": 7, "history": self.history}
+        kw["d_model" if self.policy == "transformer" else "hidden"] = self.width
+        if self.policy == "transformer":
+            kw["ff"] = 4 * self.width
+        return kw
+
+
+@dataclass
+class Runner:
+    cfg: PaperConfig
+    out: Path
+    progress: bool = True
+    timings: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.out = Path(self.out)
+        for sub in ("data", "checkpoints", "plots"):
+            (self.out / sub).mkdir(parents=True, exist_ok=True)
+        self._env = None
+
+    # ---- pieces ----------------------------------------------------------------------------
+    @property
+    def env(self):
+        if self._env is None:
+            from .env import make_env
+
+            self._env = make_env(self.cfg.task)
+        return self._env
+
+    def data(self) -> tuple[list[Trajectory], list[Trajectory], list[Trajectory], dict]:
+        from .paired import write_paired
+
+        d = self.out / "data"
+        stats_path = d / "stats.json"
+        fresh = True
+        if stats_path.exists():
+            stats = json.loads(stats_path.read_text())
+            fresh = not (stats.get("n_pairs") == self.cfg.pairs and stats.get("n_validation") == self.cfg.n_validation
+                         and stats.get("seed") == self.cfg.data_seed)
+        if fresh:
+            stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env)
+        return read_zarr(d / "train.zarr"), read_zarr(d / "validation.zarr"), read_zarr(d / "validation_grasp_move.zarr"), stats
+
+    def train(self, trajs: Sequence[Trajectory], tag: str, seed: int, masks: Sequence[np.ndarray] | None = None) -> Path:
+        policy = build(self.cfg.policy, **self.cfg.policy_kwargs())
+        tc = TrainConfig(steps=self.cfg.train_steps, batch_size=self.cfg.batch_size, lr=self.cfg.lr, seed=seed)
+        res = train_policy(policy, trajs, tc, progress=self.progress, pair_masks=masks)
+        path = self.out / "checkpoints" / f"{tag}_seed{seed}.pt"
+        save_checkpoint(policy, path, {"tag": tag, "seed": seed, "first_loss": res.first, "last_loss": res.last})
+        return path
+
+    def rollout_seeds(self, seed: int) -> list[int]:
+        from .paired import SEED_STRIDE
+
+        base = self.cfg.data_seed * SEED_STRIDE + ROLLOUT_SEED_OFFSET + seed * 100_000
+        return [base + i for i in range(self.cfg.rollouts)]
+
+    def success(self, ckpt: Path, seed: int, record: bool = False):
+        from qoq.indexer.policies import load_checkpoint
+
+        from .rollout import rollout
+
+        return rollout(load_checkpoint(ckpt), self.env, self.rollout_seeds(seed), progress=self.progress, record=record,
+                       horizon=self.cfg.rollout_horizon)
+
+    def engine(self, ckpt: Path, validation: Sequence[Trajectory], layers: Sequence[str] | None = None,
+               proj_dim: int | None | str = "default", negative: Sequence[Trajectory] = ()) -> Engine:
+        k = self.cfg.proj_dim if proj_dim == "default" else proj_dim
+        eng = Engine.create(self.cfg.policy, ckpt, list(layers) or None if layers else None, ProjectorConfig(k))
+        eng.add_validation(validation)
+        if negative:
+            eng.add_validation(negative, "negative")
+        return eng
+
+    def _tick(self, name: str, t0: float) -> None:
+        self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+
+    # ---- the experiment -------------------------------------------------------------------------
+    def run(self) -> dict:
+        t_start = time.perf_counter()
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        train, val_full, val_gm, data_stats = self.data()
+        self._tick("data", t0)
+        labels = {t.trajectory_id: bool(t.success) for t in train}
+        budget = cfg.budget or default_budget(len(train), [t.success for t in train])
+        n_pair_budget = pair_budget(train, budget)
+        acc: dict[str, list[float]] = {m: [] for m in METHODS}
+        succ: dict[str, list[float]] = {m: [] for m in METHODS}
+        rankings: dict[str, list[list[str]]] = {"qoq": [], "mean_influence": [], "behavior_retrieval": []}
+        ablations: dict = {"pairwise": {"curation_accuracy": [], "success_rate": []}}
+        per_seed: list[dict] = []
+        score_dump: dict = {}
+        for seed in range(cfg.seeds):
+            log.info("seed %d: training on all data", seed)
+            t0 = time.perf_counter()
+            ckpt = self.train(train, "all_data", seed)
+            self._tick("train", t0)
+            t0 = time.perf_counter()
+            eng = self.engine(ckpt, val_gm)
+            scores = eng.score(train, ("max", "mean"), progress=self.progress)
+            self._tick("score", t0)
+            t0 = time.perf_counter()
+            br = behavior_retrieval_scores(train, val_full, seed=seed, steps=cfg.br_steps)
+            self._tick("behavior_retrieval", t0)
+            curated: dict[str, Curated] = {}
+            curated["qoq"], rankings_q = by_trajectory("qoq", train, scores["max"], budget)
+            curated["mean_influence"], rankings_m = by_trajectory("mean_influence", train, scores["mean"], budget)
+            curated["behavior_retrieval"] = by_pair("behavior_retrieval", train, br, n_pair_budget)
+            curated["random"] = random_trajectories(train, budget, seed)
+            curated["all_data"] = Curated("all_data", list(train))
+            rankings["qoq"].append(rankings_q)
+            rankings["mean_influence"].append(rankings_m)
+            rankings["behavior_retrieval"].append([r.trajectory_id for r in Engine.ranking(train, br, budget)])
+            for m, c in curated.items():
+                acc[m].append(c.accuracy(labels))
+            if seed == 0:
+                score_dump = {"pair_scores": scores["max"], "br": br}
+            record = {"seed": seed, "curation_accuracy": {m: acc[m][-1] for m in METHODS}, "success_rate": {}}
+            for m in METHODS:
+                t0 = time.perf_counter()
+                c_ckpt = ckpt if m == "all_data" else self.train(c.trajectories if (c := curated[m]) else [], m, seed, c.pair_masks)
+                self._tick("train", t0)
+                t0 = time.perf_counter()
+                res = self.success(c_ckpt, seed, record=(m == "all_data" and seed == 0))
+                self._tick("rollouts", t0)
+                succ[m].append(res.success_rate)
+                record["success_rate"][m] = res.success_rate
+                if m == "all_data" and seed == 0:
+                    all_data_rollouts = res
+            per_seed.append(record)
+            log.info("seed %d: %s", seed, json.dumps(record))
+            if seed == 0:
+                t0 = time.perf_counter()
+                ablations.update(self.ablations(train, val_gm, labels, budget, n_pair_budget, ckpt, scores, br,
+                                                all_data_rollouts, seed))
+                self._tick("ablations", t0)
+        results = {
+            "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+            "seeds": list(range(cfg.seeds)),
+            "budget": budget, "pair_budget": n_pair_budget,
+            "data": {k: v for k, v in data_stats.items() if k != "trajectory_meta"},
+            "n_train_trajectories": len(train), "n_train_pairs": sum(len(t) for t in train),
+            "n_successful_train_trajectories": int(sum(labels.values())),
+            "methods": {m: {"curation_accuracy": mean_std(acc[m]), "success_rate": mean_std(succ[m])} for m in METHODS},
+            "kendall_w": {m: kendalls_w(r) for m, r in rankings.items()},
+            "ablations": ablations,
+            "per_seed": per_seed,
+            "timings_s": {**self.timings, "total": time.perf_counter() - t_start},
+        }
+        write_json_atomic(self.out / "results.json", results)
+        from .report import write_report
+
+        write_report(self.out, results, train, score_dump)
+        return results
+
+    def ablations(self, train, val_gm, labels, budget, n_pair_budget, ckpt, scores, br, all_rollouts, seed) -> dict:
+        cfg = self.cfg
+        out: dict = {}
+        # max vs mean influence is the qoq / mean_influence pair of methods; trajectory- vs pair-wise:
+        pw = by_pair("qoq_pairwise", train, scores["max"], n_pair_budget)
+        out["pairwise"] = {"curation_accuracy": [pw.accuracy(labels)], "success_rate": [], "seed": seed}
+        if cfg.ablation_success:
+            out["pairwise"]["success_rate"].append(self.success(self.train(pw.trajectories, "qoq_pairwise", seed, pw.pair_masks), seed).success_rate)
+        # curation budget sweep (curation accuracy; QoQ vs Behavior Retrieval vs random)
+        sweep = {}
+        for frac in cfg.budget_fractions:
+            n = max(1, min(len(train), int(round(frac * budget))))
+            sweep[n] = {"qoq": by_trajectory("qoq", train, scores["max"], n)[0].accuracy(labels),
+                        "mean_influence": by_trajectory("mi", train, scores["mean"], n)[0].accuracy(labels),
+                        "behavior_retrieval": by_pair("br", train, br, pair_budget(train, n)).accuracy(labels),
+                        "random": random_trajectories(train, n, seed).accuracy(labels)}
+        out["budget_sweep"] = sweep
+        # gradient layers
+        layers = {}
+        for name, pats in cfg.ablation_layers:
+            e = self.engine(ckpt, val_gm, pats or None)
+            s = e.score(train)["max"]
+            layers[name] = {"curation_accuracy": by_trajectory("qoq", train, s, budget)[0].accuracy(labels),
+                            "n_params": e.featurizer.n_params, "patterns": list(pats) or list(e.featurizer.config.layers)}
+        out["layers"] = layers
+        # OPORP k
+        ks = {}
+        for k in cfg.ablation_ks:
+            t0 = time.perf_counter()
+            e = self.engine(ckpt, val_gm, proj_dim=k)
+            s = e.score(train)["max"]
+            ks["exact" if k is None else str(k)] = {"curation_accuracy": by_trajectory("qoq", train, s, budget)[0].accuracy(labels),
+                                                    "dim": e.featurizer.dim, "seconds": time.perf_counter() - t0}
+        out["proj_dim"] = ks
+        # rollouts as validation: successes positive, failures negative (size-weighted)
+        ok = [t for t in all_rollouts.trajectories if t.success]
+        bad = [t for t in all_rollouts.trajectories if not t.success]
+        rv: dict = {"n_success_rollouts": len(ok), "n_failed_rollouts": len(bad),
+                    "all_data_success_rate": all_rollouts.success_rate}
+        if ok:
+            e = self.engine(ckpt, ok, negative=bad)
+            s = e.score(train)["max"]
+            c, _ = by_trajectory("qoq_rollout_val", train, s, budget)
+            rv["curation_accuracy"] = c.accuracy(labels)
+            if cfg.ablation_success:
+                rv["success_rate"] = self.success(self.train(c.trajectories, "qoq_rollout_val", seed), seed).success_rate
+        else:
+            rv["note"] = "no successful rollout to use as positive validation"
+        out["rollout_validation"] = rv
+        return out

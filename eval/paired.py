@@ -1,0 +1,216 @@
+"""A synthetic "Can-paired" dataset: one good and one bad scripted demo per task initialisation.
+
+Mirrors robomimic's Can-paired (Mandlekar et al. 2022) as used in QoQ Sec. V-A: the training set
+holds ``n_pairs`` successes and ``n_pairs`` failures sharing their initialisations; the validation set
+holds ``n_validation`` successes from held-out initialisations, also cut to their grasp-and-move part
+(the paper's footnote: the reaching prefix is shared by good and bad demos, so it is dropped).
+
+Ids are ``demo_<k>`` in a seeded shuffle (they carry no label) and ``val_<j>``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from qoq.indexer.storage import write_zarr
+from qoq.indexer.trajectory import Trajectory
+
+from .env import CanEnv, make_env
+from .expert import NOISE_STD, record_demo
+
+log = logging.getLogger(__name__)
+
+BAD_MODE_MIX = (("toss", 0.6), ("drop", 0.2), ("wrong_bin", 0.2))
+MAX_TRIES = 4  # recordings per demo before keeping one whose simulator label disagrees with its role
+VAL_SEED_OFFSET = 1_000_000  # validation initialisations: a range disjoint from the training pairs
+SEED_STRIDE = 10_000_000  # each dataset seed gets its own range of initialisations
+
+
+def train_init_seeds(n_pairs: int, seed: int = 0) -> list[int]:
+    return [seed * SEED_STRIDE + i for i in range(n_pairs)]
+
+
+def validation_init_seeds(n_validation: int, seed: int = 0) -> list[int]:
+    return [seed * SEED_STRIDE + VAL_SEED_OFFSET + j for j in range(n_validation)]
+
+
+def bad_modes(n_pairs: int, seed: int = 0) -> list[str]:
+    """The failure mode of each pair: the 60/20/20 toss/drop/wrong_bin mix, shuffled by ``seed``."""
+    counts = [int(round(frac * n_pairs)) for _, frac in BAD_MODE_MIX[1:]]
+    modes = ["toss"] * (n_pairs - sum(counts))
+    for (mode, _), c in zip(BAD_MODE_MIX[1:], counts):
+        modes += [mode] * c
+    np.random.default_rng([seed, 1]).shuffle(modes)
+    return modes
+
+
+def _record(env: CanEnv, init_seed: int, mode: str, want_success: bool, noise_rng: np.random.Generator,
+            noise_std: float, stats: Counter) -> Trajectory:
+    """Record until the simulator's label matches ``want_success`` (at most MAX_TRIES times)."""
+    for attempt in range(MAX_TRIES):
+        traj = record_demo(env, init_seed, mode, int(noise_rng.integers(2**31)), noise_std)
+        traj.meta["attempt"] = attempt
+        stats[f"{mode}_attempts"] += 1
+        if attempt == 0:
+            stats[f"{mode}_first_try_{'success' if traj.success else 'failure'}"] += 1
+        if traj.success == want_success:
+            return traj
+    stats[f"{mode}_kept_mislabelled"] += 1
+    log.warning("init %d mode %s: simulator label %s after %d tries; kept", init_seed, mode,
+                traj.success, MAX_TRIES)
+    return traj
+
+
+def make_paired(
+    n_pairs: int,
+    n_validation: int = 10,
+    seed: int = 0,
+    progress: bool = True,
+    env: CanEnv | None = None,
+    noise_std: float = NOISE_STD,
+    return_stats: bool = False,
+):
+    """Record the paired training set and the validation set.
+
+    Returns ``(train, validation)``; with ``return_stats=True``, ``(train, validation, stats)`` where
+    ``stats`` holds the scripted first-try success rate of good demos, the failure rate of bad ones,
+    counts per mode, re-recordings and wall time. Every trajectory's ``meta`` has ``mode``,
+    ``init_seed``, ``noise_seed``, ``grasp_step``, ``release_step``, ``can_location`` and (training)
+    ``pair``.
+    """
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    env = env or make_env("can")
+    noise_rng = np.random.default_rng([seed, 2])
+    counts: Counter = Counter()
+    modes = bad_modes(n_pairs, seed)
+    train: list[Trajectory] = []
+    for pair, (init, bad) in enumerate(
+        tqdm(list(zip(train_init_seeds(n_pairs, seed), modes)), desc="paired demos", disable=not progress)
+    ):
+        for traj in (_record(env, init, "good", True, noise_rng, noise_std, counts),
+                     _record(env, init, bad, False, noise_rng, noise_std, counts)):
+            traj.meta["pair"] = pair
+            train.append(traj)
+    order = np.random.default_rng([seed, 3]).permutation(len(train))
+    train = [train[k] for k in order]
+    for k, traj in enumerate(train):
+        traj.trajectory_id = f"demo_{k}"
+
+    validation: list[Trajectory] = []
+    for j, init in enumerate(tqdm(validation_init_seeds(n_validation, seed), desc="validation demos",
+                                  disable=not progress)):
+        traj = _record(env, init, "good", True, noise_rng, noise_std, counts)
+        traj.trajectory_id = f"val_{j}"
+        validation.append(traj)
+
+    stats = _summarise(train, validation, counts, time.perf_counter() - t0, seed, noise_std)
+    log.info("scripted good first-try success %.3f over %d; bad failure rate %.3f",
+             stats["scripted_success_rate"], stats["good_first_tries"], stats["bad_failure_rate"])
+    return (train, validation, stats) if return_stats else (train, validation)
+
+
+def _summarise(train: list[Trajectory], validation: list[Trajectory], counts: Counter, wall: float,
+               seed: int, noise_std: float) -> dict:
+    good_first = counts["good_first_try_success"] + counts["good_first_try_failure"]
+    bad = [t for t in train if t.meta["mode"] != "good"]
+    recorded = sum(v for k, v in counts.items() if k.endswith("_attempts"))
+    by_mode: dict[str, dict] = {}
+    for t in train + validation:
+        m = by_mode.setdefault(t.meta["mode"], {"count": 0, "successes": 0, "steps": [], "can_location": Counter()})
+        m["count"] += 1
+        m["successes"] += int(bool(t.success))
+        m["steps"].append(len(t))
+        m["can_location"][t.meta["can_location"]] += 1
+    for m in by_mode.values():
+        steps = m.pop("steps")
+        m.update(mean_steps=float(np.mean(steps)), min_steps=int(min(steps)), max_steps=int(max(steps)),
+                 can_location=dict(m["can_location"]))
+    return {
+        "seed": seed,
+        "noise_std": noise_std,
+        "n_train": len(train),
+        "n_validation": len(validation),
+        "scripted_success_rate": counts["good_first_try_success"] / max(1, good_first),
+        "good_first_tries": good_first,
+        "bad_failure_rate": sum(not t.success for t in bad) / max(1, len(bad)),
+        "bad_first_try_failure_rate": sum(counts[f"{m}_first_try_failure"] for m, _ in BAD_MODE_MIX)
+        / max(1, sum(counts[f"{m}_first_try_failure"] + counts[f"{m}_first_try_success"] for m, _ in BAD_MODE_MIX)),
+        "train_labels": {"success": sum(bool(t.success) for t in train), "failure": sum(not t.success for t in train)},
+        "modes": by_mode,
+        "attempts": {k: v for k, v in sorted(counts.items())},
+        "demos_recorded": recorded,
+        "wall_time_s": wall,
+        "seconds_per_demo": wall / max(1, recorded),
+    }
+
+
+def grasp_and_move_only(traj: Trajectory) -> Trajectory:
+    """Keep only the grasp-and-move part of a demo: from the gripper-closing step to the end.
+
+    Uses ``meta['grasp_step']`` when present, else the first action whose gripper command closes
+    (``action[:, 6] > 0``), so it also works on demos read back from a store.
+    """
+    start = traj.meta.get("grasp_step")
+    if start is None:
+        closing = np.flatnonzero(traj.action[:, 6] > 0)
+        if not len(closing):
+            raise ValueError(f"trajectory {traj.trajectory_id}: the gripper never closes")
+        start = int(closing[0])
+    meta = {**traj.meta, "grasp_step": 0, "cropped_from_step": int(start)}
+    if meta.get("release_step") is not None:
+        meta["release_step"] = int(meta["release_step"]) - int(start)
+    return Trajectory(traj.trajectory_id, traj.obs[start:], traj.action[start:], traj.success, meta)
+
+
+def _meta_table(trajs: list[Trajectory]) -> dict:
+    return {t.trajectory_id: {k: v for k, v in t.meta.items()} for t in trajs}
+
+
+def write_paired(out_dir: str | os.PathLike, n_pairs: int, n_validation: int = 10, seed: int = 0,
+                 progress: bool = True, env: CanEnv | None = None, noise_std: float = NOISE_STD) -> dict:
+    """Record with :func:`make_paired` and write ``train.zarr``, ``validation.zarr``,
+    ``validation_grasp_move.zarr`` and ``stats.json`` (which also holds every demo's meta) under
+    ``out_dir``. Returns the stats."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    train, validation, stats = make_paired(n_pairs, n_validation, seed, progress, env, noise_std, return_stats=True)
+    cropped = [grasp_and_move_only(t) for t in validation]
+    attrs = {"task": "can", "source": "qoq.eval.paired", "seed": seed, "obs_dim": 23, "action_dim": 7}
+    write_zarr(out / "train.zarr", train, {**attrs, "split": "train", "trajectory_meta": _meta_table(train)})
+    write_zarr(out / "validation.zarr", validation,
+               {**attrs, "split": "validation", "trajectory_meta": _meta_table(validation)})
+    write_zarr(out / "validation_grasp_move.zarr", cropped,
+               {**attrs, "split": "validation_grasp_move", "trajectory_meta": _meta_table(cropped)})
+    stats["trajectory_meta"] = {"train": _meta_table(train), "validation": _meta_table(validation)}
+    tmp = out / ".stats.json.tmp"
+    tmp.write_text(json.dumps(stats, indent=2, sort_keys=True))
+    os.replace(tmp, out / "stats.json")
+    return stats
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m qoq.eval.paired OUT_DIR --pairs 100 --validation 10 --seed 0``"""
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("out_dir")
+    p.add_argument("--pairs", type=int, default=100)
+    p.add_argument("--validation", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise-std", type=float, default=NOISE_STD)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    stats = write_paired(args.out_dir, args.pairs, args.validation, args.seed, noise_std=args.noise_std)
+    print(json.dumps({k: v for k, v in stats.items() if k != "trajectory_meta"}, indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""``results.md`` (the tables, beside the paper's numbers) and PNG plots for ``qoq eval paper``."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from qoq.indexer.engine import Engine
+from qoq.indexer.trajectory import Trajectory
+
+# The paper's Robomimic Can-paired numbers (Table I, Fig. 3 text, appendix Table).
+PAPER = {
+    "curation_accuracy": {"qoq": (99.4, 0.3), "behavior_retrieval": (67.8, 0.7), "flow_retrieval": (56.9, 0.2),
+                          "all_data": (55.4, None)},
+    "success_rate": {"qoq": (99.2, None), "flow_retrieval": (76.0, None)},
+    "kendall_w": {"qoq": 0.7713, "behavior_retrieval": 0.3287, "flow_retrieval": 0.7026},
+}
+LABEL = {"qoq": "QoQ", "mean_influence": "Mean influence", "behavior_retrieval": "Behavior Retrieval",
+         "random": "Random", "all_data": "All data", "flow_retrieval": "Flow Retrieval"}
+
+
+def _pct(ms: dict) -> str:
+    if ms["n"] == 0:
+        return "—"
+    return f"{100 * ms['mean']:.1f} ± {100 * ms['std']:.1f}"
+
+
+def _paper(kind: str, m: str) -> str:
+    v = PAPER[kind].get(m)
+    if v is None:
+        return "—"
+    return f"{v[0]:.1f}" + (f" ± {v[1]:.1f}" if v[1] is not None else "")
+
+
+def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: dict) -> None:
+    out = Path(out)
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    _plots(plots, results, train, dump)
+    cfg = results["config"]
+    lines = [
+        "# QoQ on the Can-paired replica",
+        "",
+        f"{results['n_train_trajectories']} training trajectories ({results['n_successful_train_trajectories']} "
+        f"successful, {results['n_train_pairs']} pairs), {cfg['n_validation']} validation demos, "
+        f"{len(results['seeds'])} seeds, {cfg['rollouts']} rollouts per policy, budget N = {results['budget']} "
+        f"trajectories ({results['pair_budget']} pairs for pair-wise methods). Policy: {cfg['policy']} "
+        f"(width {cfg['width']}, history {cfg['history']}, {cfg['train_steps']} steps), OPORP k = {cfg['proj_dim']}.",
+        f"Scripted expert: good demos succeed {100 * results['data'].get('scripted_success_rate', float('nan')):.1f} % "
+        f"on the first try; bad demos fail {100 * results['data'].get('bad_failure_rate', float('nan')):.1f} %.",
+        "",
+        "## Curation accuracy and success rate (%, mean ± std over seeds)",
+        "",
+        "| Method | Curation accuracy | Paper | Success rate | Paper |",
+        "|---|---|---|---|---|",
+    ]
+    for m, r in results["methods"].items():
+        lines.append(f"| {LABEL[m]} | {_pct(r['curation_accuracy'])} | {_paper('curation_accuracy', m)} | "
+                     f"{_pct(r['success_rate'])} | {_paper('success_rate', m)} |")
+    lines += ["| Flow Retrieval | not run (needs images) | 56.9 ± 0.2 | — | 76.0 |", "",
+              "## Kendall's W of trajectory rankings across seeds", "", "| Method | W | Paper |", "|---|---|---|"]
+    for m, w in results["kendall_w"].items():
+        p = PAPER["kendall_w"].get(m)
+        lines.append(f"| {LABEL[m]} | {w:.3f} | {p if p is not None else '—'} |")
+    ab = results.get("ablations", {})
+    if ab:
+        lines += ["", "## Ablations (seed 0)", "", "| Variant | Curation accuracy | Success rate |", "|---|---|---|"]
+        q = results["methods"]["qoq"]
+        lines.append(f"| QoQ: max influence, trajectory-wise | {100 * q['curation_accuracy']['values'][0]:.1f} | "
+                     f"{100 * q['success_rate']['values'][0]:.1f} |" if q["success_rate"]["values"] else "")
+        mi = results["methods"]["mean_influence"]
+        if mi["success_rate"]["values"]:
+            lines.append(f"| mean influence | {100 * mi['curation_accuracy']['values'][0]:.1f} | "
+                         f"{100 * mi['success_rate']['values'][0]:.1f} |")
+        pw = ab.get("pairwise", {})
+        if pw.get("curation_accuracy"):
+            sr = f"{100 * pw['success_rate'][0]:.1f}" if pw.get("success_rate") else "—"
+            lines.append(f"| pair-wise selection | {100 * pw['curation_accuracy'][0]:.1f} | {sr} |")
+        rv = ab.get("rollout_validation", {})
+        if "curation_accuracy" in rv:
+            sr = f"{100 * rv['success_rate']:.1f}" if "success_rate" in rv else "—"
+            lines.append(f"| rollouts as validation ({rv['n_success_rollouts']} succ. +, {rv['n_failed_rollouts']} "
+                         f"failed −; all data: {100 * rv['all_data_success_rate']:.1f}) | "
+                         f"{100 * rv['curation_accuracy']:.1f} | {sr} |")
+        if "layers" in ab:
+            lines += ["", "| Gradient layers | parameters | Curation accuracy |", "|---|---|---|"]
+            lines += [f"| {k} | {v['n_params']:,} | {100 * v['curation_accuracy']:.1f} |" for k, v in ab["layers"].items()]
+        if "proj_dim" in ab:
+            lines += ["", "| OPORP k | dim | Curation accuracy | seconds |", "|---|---|---|---|"]
+            lines += [f"| {k} | {v['dim']:,} | {100 * v['curation_accuracy']:.1f} | {v['seconds']:.0f} |"
+                      for k, v in ab["proj_dim"].items()]
+        if "budget_sweep" in ab:
+            meths = list(next(iter(ab["budget_sweep"].values())))
+            lines += ["", "| Budget N | " + " | ".join(LABEL.get(m, m) for m in meths) + " |",
+                      "|---" * (len(meths) + 1) + "|"]
+            lines += [f"| {n} | " + " | ".join(f"{100 * v[m]:.1f}" for m in meths) + " |"
+                      for n, v in ab["budget_sweep"].items()]
+    t = results["timings_s"]
+    lines += ["", "## Wall time", "", ", ".join(f"{k} {v:.0f} s" for k, v in t.items()), "",
+              "Plots: " + ", ".join(f"[{p.name}](plots/{p.name})" for p in sorted(plots.glob("*.png")))]
+    (out / "results.md").write_text("\n".join(x for x in lines if x is not None) + "\n")
+
+
+def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ms = list(results["methods"])
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for a, key, title in ((ax[0], "success_rate", "Policy success rate"), (ax[1], "curation_accuracy", "Curation accuracy")):
+        means = [100 * results["methods"][m][key]["mean"] for m in ms]
+        stds = [100 * results["methods"][m][key]["std"] for m in ms]
+        a.bar([LABEL[m] for m in ms], means, yerr=stds, capsize=4, color=["C0", "C1", "C2", "C7", "C3"][: len(ms)])
+        a.set_ylim(0, 105)
+        a.set_ylabel("%")
+        a.set_title(f"{title} (mean ± std, {len(results['seeds'])} seeds)")
+        a.tick_params(axis="x", rotation=20)
+    fig.tight_layout()
+    fig.savefig(plots / "success_and_accuracy.png", dpi=110)
+    plt.close(fig)
+
+    sweep = results.get("ablations", {}).get("budget_sweep")
+    if sweep:
+        fig, a = plt.subplots(figsize=(6, 4))
+        ns = [int(n) for n in sweep]
+        for m in next(iter(sweep.values())):
+            a.plot(ns, [100 * sweep[n][m] for n in sweep], marker="o", label=LABEL.get(m, m))
+        a.axvline(results["budget"], color="k", ls=":", label="# successes")
+        a.set_xlabel("curation budget N (trajectories)")
+        a.set_ylabel("curation accuracy (%)")
+        a.legend()
+        fig.tight_layout()
+        fig.savefig(plots / "accuracy_vs_budget.png", dpi=110)
+        plt.close(fig)
+
+    if dump:
+        score_plots(plots, train, dump["pair_scores"])
+
+
+def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarray, n_curves: int = 4) -> None:
+    """Histogram of trajectory scores (good vs bad) and per-step score curves of a few of each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ranking = Engine.ranking(train, pair_scores)
+    labels = {t.trajectory_id: t.success for t in train}
+    good = [r.score for r in ranking if labels[r.trajectory_id]]
+    bad = [r.score for r in ranking if not labels[r.trajectory_id]]
+    fig, a = plt.subplots(figsize=(6, 4))
+    bins = np.linspace(min(good + bad), max(good + bad), 30)
+    a.hist(good, bins, alpha=0.6, label=f"successful ({len(good)})", color="C2")
+    a.hist(bad, bins, alpha=0.6, label=f"failed ({len(bad)})", color="C3")
+    cut = [r.score for r in ranking if r.selected]
+    if cut:
+        a.axvline(min(cut), color="k", ls=":", label="top-N cut")
+    a.set_xlabel("trajectory QoQ score (mean of pair scores)")
+    a.set_ylabel("trajectories")
+    a.legend()
+    fig.tight_layout()
+    fig.savefig(plots / "score_distribution.png", dpi=110)
+    plt.close(fig)
+
+    per = dict(zip([t.trajectory_id for t in train], np.split(pair_scores, np.cumsum([len(t) for t in train])[:-1])))
+    fig, a = plt.subplots(figsize=(7, 4))
+    for ok, color in ((True, "C2"), (False, "C3")):
+        ids = [t.trajectory_id for t in train if bool(t.success) == ok][:n_curves]
+        for i, tid in enumerate(ids):
+            s = per[tid]
+            a.plot(np.cumsum(s) / np.arange(1, len(s) + 1), color=color, alpha=0.8,
+                   label=("successful" if ok else "failed") if i == 0 else None)
+            a.plot(s, color=color, alpha=0.15)
+    a.set_xlabel("step")
+    a.set_ylabel("pair score (faint) / running mean")
+    a.set_title("Per-step QoQ scores of a few trajectories")
+    a.legend()
+    fig.tight_layout()
+    fig.savefig(plots / "score_curves.png", dpi=110)
+    plt.close(fig)
