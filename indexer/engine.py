@@ -108,15 +108,55 @@ class Engine:
     def score_vectors(self, vectors: np.ndarray, aggregate: Aggregate = "max") -> np.ndarray:
         return pair_scores(self.index, vectors, aggregate)
 
-    def rank(self, trajectories: Sequence[Trajectory], budget: int | None = None, aggregate: Aggregate = "max",
-             progress: bool = False) -> tuple[list[TrajectoryScore], Featurized, np.ndarray]:
-        """Score and rank an archive. Returns the ranking, the features and the pair scores."""
+    def score(self, trajectories: Sequence[Trajectory], aggregates: Sequence[Aggregate] = ("max",),
+              progress: bool = False, chunk_pairs: int | None = None) -> dict[str, np.ndarray]:
+        """Pair scores of every pair of ``trajectories`` (concatenated), for each aggregate.
+
+        Features are computed chunk by chunk (about ``chunk_pairs`` pairs at a time; by default as
+        many as fit in ~512 MB of vectors), so memory stays bounded whatever the archive size or
+        projection dimension -- exact (unprojected) scoring included."""
         trajectories = list(trajectories)
-        f = self.featurize(trajectories, progress)
-        scores = self.score_vectors(f.vectors, aggregate)
+        if chunk_pairs is None:
+            chunk_pairs = max(256, (512 << 20) // (4 * self.featurizer.dim))
+        validate_all(trajectories, self.obs_dim, self.action_dim)
+        out: dict[str, list[np.ndarray]] = {a: [] for a in aggregates}
+        chunks, cur, n = [], [], 0
+        for t in trajectories:
+            cur.append(t)
+            n += len(t)
+            if n >= chunk_pairs:
+                chunks.append(cur)
+                cur, n = [], 0
+        if cur:
+            chunks.append(cur)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=sum(len(t) for t in trajectories), desc="scoring", unit="pair")
+        for chunk in chunks:
+            vecs = self.featurize(chunk).vectors
+            for a in aggregates:
+                out[a].append(self.score_vectors(vecs, a))
+            if bar is not None:
+                bar.update(len(vecs))
+        if bar is not None:
+            bar.close()
+        return {a: np.concatenate(v) for a, v in out.items()}
+
+    def rank(self, trajectories: Sequence[Trajectory], budget: int | None = None, aggregate: Aggregate = "max",
+             progress: bool = False) -> tuple[list[TrajectoryScore], np.ndarray]:
+        """Score and rank an archive. Returns the ranking and the pair scores (concatenated)."""
+        trajectories = list(trajectories)
+        scores = self.score(trajectories, (aggregate,), progress)[aggregate]
+        return self.ranking(trajectories, scores, budget), scores
+
+    @staticmethod
+    def ranking(trajectories: Sequence[Trajectory], scores: np.ndarray, budget: int | None = None) -> list[TrajectoryScore]:
         if budget is None:
             budget = default_budget(len(trajectories), [t.success for t in trajectories])
-        return rank_trajectories(trajectory_means(f.ids, f.lengths, scores), budget), f, scores
+        means = trajectory_means([t.trajectory_id for t in trajectories], [len(t) for t in trajectories], scores)
+        return rank_trajectories(means, budget)
 
     def save(self, index_dir: str | os.PathLike) -> Path:
         return self.index.save(index_dir)

@@ -36,15 +36,26 @@ class TrainResult:
 
 
 def train_policy(policy: QoQPolicy, trajectories: Sequence[Trajectory], cfg: TrainConfig = TrainConfig(),
-                 progress: bool = True, device: str | None = None) -> TrainResult:
-    """Fit the normalisers on the data, then minimise the mean BC loss with AdamW + cosine decay."""
+                 progress: bool = True, device: str | None = None,
+                 pair_masks: Sequence[np.ndarray] | None = None) -> TrainResult:
+    """Fit the normalisers on the data, then minimise the mean BC loss with AdamW + cosine decay.
+
+    ``pair_masks`` (one boolean array per trajectory) trains on a subset of pairs -- pair-wise
+    curation -- while observation windows still come from the whole trajectory."""
     trajectories = list(trajectories)
     validate_all(trajectories, policy.obs_dim, policy.action_dim)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     obs = np.concatenate([windows(t.obs, policy.history) for t in trajectories])
     act = np.concatenate([t.action for t in trajectories])
-    policy.fit_normalizers(np.concatenate([t.obs for t in trajectories]), act)
+    if pair_masks is not None:
+        keep = np.concatenate([np.asarray(m, dtype=bool) for m in pair_masks])
+        if len(keep) != len(act):
+            raise ValueError(f"pair masks cover {len(keep)} pairs, trajectories hold {len(act)}")
+        obs, act = obs[keep], act[keep]
+    if len(act) == 0:
+        raise ValueError("no training pairs")
+    policy.fit_normalizers(obs[:, -1], act)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     policy.to(dev).train()
     obs_t, act_t = torch.from_numpy(obs).to(dev), torch.from_numpy(act).to(dev)

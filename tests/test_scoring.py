@@ -46,7 +46,10 @@ def test_exact_scores_equal_brute_force_eq7_and_trajectory_means(setup):
     d, ckpt, train, val, neg = setup
     eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(None))
     eng.add_validation(val)
-    ranking, feats, scores = eng.rank(train, budget=5)
+    ranking, scores = eng.rank(train, budget=5)
+    feats = eng.featurize(train)
+    chunked = eng.score(train, ("max", "mean"), chunk_pairs=30)  # several chunks
+    np.testing.assert_array_equal(chunked["max"], scores)
     policy = eng.featurizer.policy
     g_tr = _brute_force_gradients(policy, train, eng.featurizer.param_names)
     g_val = _brute_force_gradients(policy, val, eng.featurizer.param_names)
@@ -84,7 +87,7 @@ def test_good_demos_rank_above_bad_ones(setup):
     d, ckpt, train, val, _ = setup
     eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(4096))
     eng.add_validation(val)
-    ranking, _, _ = eng.rank(train)
+    ranking, _ = eng.rank(train)
     labels = {t.trajectory_id: t.success for t in train}
     assert sum(labels[r.trajectory_id] for r in ranking if r.selected) >= 4  # of 5 kept
 
@@ -98,8 +101,8 @@ def test_empty_index_and_save_load_roundtrip(setup, tmp_path):
     eng.save(tmp_path / "ix")
     again = Engine.load(tmp_path / "ix")
     assert again.config_hash == eng.config_hash
-    a, _, _ = eng.rank(train)
-    b, _, _ = again.rank(train)
+    a, _ = eng.rank(train)
+    b, _ = again.rank(train)
     assert [(r.trajectory_id, r.score) for r in a] == [(r.trajectory_id, r.score) for r in b]
 
 

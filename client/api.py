@@ -1,0 +1,191 @@
+"""A thin Python client for ``qoq.v1.Scoring``: grpcio, protobuf and numpy only (no torch), so it
+runs on a teleop station."""
+from __future__ import annotations
+
+import queue
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import grpc
+import numpy as np
+
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+SETS = {"positive": pb.POSITIVE, "negative": pb.NEGATIVE}
+
+
+def _floats(x) -> list[float]:
+    return np.asarray(x, dtype=np.float32).reshape(-1).tolist()
+
+
+class TrajectoryStream:
+    """One trajectory being recorded: ``send(obs, action)`` returns its running :class:`PairScore`.
+
+    Pairs go over one ``ScoreStream`` call. ``send_async``/``receive`` pipeline several pairs."""
+
+    def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0) -> None:
+        self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
+        self._q: queue.Queue = queue.Queue()
+        self._outstanding = 0
+        self._call = client.stub.ScoreStream(self._requests(), metadata=client.metadata)
+        self.last: pb.PairScore | None = None
+
+    def _requests(self) -> Iterator[pb.Pair]:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            yield item
+
+    def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
+        step = self.step if step is None else step
+        self._q.put(pb.Pair(trajectory_id=self.trajectory_id, step=step, obs=_floats(obs), action=_floats(action)))
+        self.step = max(self.step, step + 1)
+        self._outstanding += 1
+        return step
+
+    def receive(self) -> pb.PairScore:
+        self.last = next(self._call)
+        self._outstanding -= 1
+        return self.last
+
+    def send(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> pb.PairScore:
+        self.send_async(obs, action, step)
+        while self._outstanding > 1:
+            self.receive()
+        return self.receive()
+
+    def close(self) -> list[pb.PairScore]:
+        """End the stream; returns the scores still in flight."""
+        self._q.put(None)
+        rest = []
+        while self._outstanding > 0:
+            rest.append(self.receive())
+        for _ in self._call:  # drain to the status
+            pass
+        return rest
+
+    def finish(self) -> pb.FinishTrajectoryResponse:
+        """Close the stream, then ask for the final score, rank and budget membership."""
+        self.close()
+        return self.client.finish(self.trajectory_id)
+
+    def __enter__(self) -> "TrajectoryStream":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is not None:
+            self._call.cancel()
+
+
+class QoQClient:
+    def __init__(self, channel: grpc.Channel, token: str | None = None, timeout: float | None = 30.0) -> None:
+        self.channel = channel
+        self.stub = pb_grpc.ScoringStub(channel)
+        self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self.timeout = timeout
+
+    def _kw(self, timeout: float | None = None) -> dict:
+        return {"metadata": self.metadata, "timeout": timeout or self.timeout}
+
+    # ---- streaming -----------------------------------------------------------------------
+    def open(self, trajectory_id: str, start_step: int = 0) -> TrajectoryStream:
+        return TrajectoryStream(self, trajectory_id, start_step)
+
+    # ---- unary ---------------------------------------------------------------------------
+    def score_pairs(self, pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]],
+                    timeout: float | None = None) -> list[pb.PairScore]:
+        req = pb.ScorePairsRequest(pairs=[pb.Pair(trajectory_id=t, step=s, obs=_floats(o), action=_floats(a))
+                                          for t, s, o, a in pairs])
+        return list(self.stub.ScorePairs(req, **self._kw(timeout)).scores)
+
+    def finish(self, trajectory_id: str) -> pb.FinishTrajectoryResponse:
+        return self.stub.FinishTrajectory(pb.FinishTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
+
+    def get_trajectory(self, trajectory_id: str, include_pairs: bool = False) -> pb.GetTrajectoryResponse:
+        return self.stub.GetTrajectory(pb.GetTrajectoryRequest(trajectory_id=trajectory_id, include_pairs=include_pairs),
+                                       **self._kw())
+
+    def list_trajectories(self, top_n: int = 0, page_size: int = 0, page_token: str = "",
+                          finished_only: bool = False) -> pb.ListTrajectoriesResponse:
+        return self.stub.ListTrajectories(pb.ListTrajectoriesRequest(top_n=top_n, page_size=page_size, page_token=page_token,
+                                                                     finished_only=finished_only), **self._kw())
+
+    def ranking(self, top_n: int = 0, page_size: int = 500, finished_only: bool = False) -> list[pb.TrajectoryScore]:
+        """The whole (or top-N) ranking, fetched page by page."""
+        out, token = [], ""
+        while True:
+            r = self.list_trajectories(top_n, page_size, token, finished_only)
+            out.extend(r.trajectories)
+            token = r.next_page_token
+            if not token:
+                return out
+
+    def add_validation(self, trajectory_id: str, obs: np.ndarray | None = None, action: np.ndarray | None = None,
+                       which: str = "positive", stored: bool = False, validation_id: str = "") -> pb.ValidationResponse:
+        """Add a trajectory to a validation set: its data (``obs[T, D]``, ``action[T, A]``) or, with
+        ``stored=True``, a trajectory already in the server's pair store."""
+        req = pb.AddValidationRequest(set=SETS[which], validation_id=validation_id)
+        if stored:
+            req.stored_trajectory_id = trajectory_id
+        else:
+            o, a = np.asarray(obs, np.float32), np.asarray(action, np.float32)
+            req.trajectory.CopyFrom(pb.TrajectoryData(trajectory_id=trajectory_id, n_steps=len(o), obs_dim=o.shape[1],
+                                                      obs=o.reshape(-1).tolist(), action_dim=a.shape[1],
+                                                      action=a.reshape(-1).tolist()))
+        return self.stub.AddValidation(req, **self._kw())
+
+    def remove_validation(self, validation_id: str, which: str = "positive") -> pb.ValidationResponse:
+        return self.stub.RemoveValidation(pb.RemoveValidationRequest(set=SETS[which], validation_id=validation_id),
+                                          **self._kw())
+
+    def rerank(self, path: str, budget: int = 0, top_n: int = 0, obs_keys: Sequence[str] = (),
+               on_progress: Callable[[pb.RerankProgress], None] | None = None,
+               timeout: float | None = 3600.0) -> pb.RerankResult:
+        req = pb.RerankArchiveRequest(path=str(path), budget=budget, top_n=top_n, obs_keys=list(obs_keys))
+        for u in self.stub.RerankArchive(req, metadata=self.metadata, timeout=timeout):
+            if u.HasField("result"):
+                return u.result
+            if on_progress:
+                on_progress(u.progress)
+        raise RuntimeError("RerankArchive ended without a result")
+
+    def info(self) -> pb.GetInfoResponse:
+        return self.stub.GetInfo(pb.GetInfoRequest(), **self._kw())
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self) -> "QoQClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes | None = None,
+            client_cert: str | Path | None = None, client_key: str | Path | None = None,
+            server_name: str | None = None, timeout: float | None = 30.0,
+            max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0) -> QoQClient:
+    """Connect to a QoQ server. TLS when ``root_cert`` is given (add ``client_cert``/``client_key``
+    for mutual TLS); ``token`` is sent as ``authorization: Bearer <token>`` on every call."""
+    options = [("grpc.max_receive_message_length", max_message_bytes),
+               ("grpc.max_send_message_length", max_message_bytes)]
+    if server_name:
+        options.append(("grpc.ssl_target_name_override", server_name))
+    if root_cert is not None:
+        read = lambda p: p if isinstance(p, bytes) else Path(p).read_bytes()  # noqa: E731
+        creds = grpc.ssl_channel_credentials(read(root_cert), read(client_key) if client_key else None,
+                                             read(client_cert) if client_cert else None)
+        channel = grpc.secure_channel(addr, creds, options=options)
+    else:
+        channel = grpc.insecure_channel(addr, options=options)
+    if wait_ready:
+        try:
+            grpc.channel_ready_future(channel).result(timeout=wait_ready)
+        except grpc.FutureTimeoutError:
+            channel.close()
+            raise ConnectionError(f"no QoQ server answering at {addr} within {wait_ready}s") from None
+    return QoQClient(channel, token, timeout)

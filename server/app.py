@@ -1,0 +1,96 @@
+"""Assemble the gRPC server: servicer, auth, TLS, health checking, reflection, message limits."""
+from __future__ import annotations
+
+from concurrent import futures
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from qoq.indexer.engine import Engine
+from qoq.indexer.errors import InvalidInput
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+
+from .auth import TokenAuth, load_tokens, server_credentials
+from .core import LiveScorer
+from .service import ScoringServicer
+
+SERVICE = pb.DESCRIPTOR.services_by_name["Scoring"].full_name
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+
+
+@dataclass
+class ServerConfig:
+    host: str = "127.0.0.1"
+    port: int = 0
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    tls_client_ca: str | None = None
+    tokens: str | None = None
+    insecure: bool = False
+    max_message_bytes: int = MAX_MESSAGE_BYTES
+    max_workers: int = 64
+    max_queue: int = 4096
+    max_batch: int = 256
+    budget: int | None = None
+
+
+@dataclass
+class Running:
+    server: grpc.Server
+    scorer: LiveScorer
+    port: int
+    health: health.HealthServicer
+
+    def stop(self, grace: float | None = 1.0) -> None:
+        self.health.enter_graceful_shutdown()
+        self.server.stop(grace).wait()
+        self.scorer.close()
+
+
+def check_security(cfg: ServerConfig) -> None:
+    tls = cfg.tls_cert or cfg.tls_key
+    if tls and not (cfg.tls_cert and cfg.tls_key):
+        raise InvalidInput("--tls-cert and --tls-key go together")
+    if not cfg.insecure:
+        if not tls:
+            raise InvalidInput("serving needs TLS (--tls-cert/--tls-key) and --tokens or --tls-client-ca; "
+                               "pass --insecure for plaintext without auth (localhost development only)")
+        if not (cfg.tokens or cfg.tls_client_ca):
+            raise InvalidInput("TLS without client authentication: pass --tokens FILE and/or --tls-client-ca")
+    if cfg.tls_client_ca and not tls:
+        raise InvalidInput("--tls-client-ca needs --tls-cert/--tls-key")
+
+
+def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
+    """Start serving ``scorer``; returns once the server accepts calls (port resolved)."""
+    check_security(cfg)
+    interceptors = [TokenAuth(load_tokens(cfg.tokens))] if cfg.tokens else []
+    options = [("grpc.max_receive_message_length", cfg.max_message_bytes),
+               ("grpc.max_send_message_length", cfg.max_message_bytes), ("grpc.so_reuseport", 0)]
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers, thread_name_prefix="qoq-rpc"),
+                         interceptors=interceptors, options=options, maximum_concurrent_rpcs=cfg.max_workers)
+    pb_grpc.add_ScoringServicer_to_server(ScoringServicer(scorer), server)
+    hs = health.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(hs, server)
+    reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    addr = f"{cfg.host}:{cfg.port}"
+    if cfg.tls_cert:
+        port = server.add_secure_port(addr, server_credentials(cfg.tls_cert, cfg.tls_key, cfg.tls_client_ca))
+    else:
+        port = server.add_insecure_port(addr)
+    if port == 0:
+        raise InvalidInput(f"cannot bind {addr}")
+    server.start()
+    for name in ("", SERVICE):
+        hs.set(name, health_pb2.HealthCheckResponse.SERVING)
+    return Running(server, scorer, port, hs)
+
+
+def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig, checkpoint: str | None = None,
+                batch_size: int = 256) -> LiveScorer:
+    engine = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint)
+    return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget)

@@ -1,0 +1,87 @@
+"""Per-station bearer tokens (a server interceptor) and TLS server credentials."""
+from __future__ import annotations
+
+import hmac
+import logging
+from pathlib import Path
+
+import grpc
+
+from qoq.indexer.errors import InvalidInput
+
+log = logging.getLogger(__name__)
+EXEMPT = ("/grpc.health.v1.Health/",)
+
+
+def load_tokens(path: str | Path) -> dict[str, str]:
+    """``station_name token`` per line (blank lines and ``#`` comments skipped) -> {token: station}."""
+    path = Path(path)
+    if not path.exists():
+        raise InvalidInput(f"{path}: no such tokens file")
+    out: dict[str, str] = {}
+    for no, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise InvalidInput(f"{path}:{no}: expected 'station_name token'")
+        station, token = parts
+        if token in out:
+            raise InvalidInput(f"{path}:{no}: token of {station!r} is also used by {out[token]!r}")
+        out[token] = station
+    if not out:
+        raise InvalidInput(f"{path}: no tokens")
+    return out
+
+
+def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
+    def abort(_request, context: grpc.ServicerContext):
+        context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+
+    if handler.request_streaming and handler.response_streaming:
+        return grpc.stream_stream_rpc_method_handler(abort)
+    if handler.request_streaming:
+        return grpc.stream_unary_rpc_method_handler(abort)
+    if handler.response_streaming:
+        return grpc.unary_stream_rpc_method_handler(abort)
+    return grpc.unary_unary_rpc_method_handler(abort)
+
+
+class TokenAuth(grpc.ServerInterceptor):
+    """Every call but health checks needs ``authorization: Bearer <token>`` of a known station."""
+
+    def __init__(self, tokens: dict[str, str]) -> None:
+        self.tokens = dict(tokens)
+
+    def station(self, token: str) -> str | None:
+        found = None
+        for t, station in self.tokens.items():  # compare against all: constant time in the token
+            if hmac.compare_digest(t.encode(), token.encode()):
+                found = station
+        return found
+
+    def intercept_service(self, continuation, handler_call_details):
+        if handler_call_details.method.startswith(EXEMPT):
+            return continuation(handler_call_details)
+        md = dict(handler_call_details.invocation_metadata or ())
+        auth = md.get("authorization", "")
+        handler = continuation(handler_call_details)
+        if handler is None:
+            return None
+        if not auth.lower().startswith("bearer "):
+            return _deny(handler, "missing bearer token (metadata 'authorization: Bearer <token>')")
+        if self.station(auth[7:].strip()) is None:
+            log.warning("rejected a call to %s with an unknown token", handler_call_details.method)
+            return _deny(handler, "invalid token")
+        return handler
+
+
+def server_credentials(cert: str | Path, key: str | Path, client_ca: str | Path | None = None) -> grpc.ServerCredentials:
+    """TLS with the server's cert/key; with ``client_ca`` clients must present a cert it signed (mTLS)."""
+    try:
+        pair = (Path(key).read_bytes(), Path(cert).read_bytes())
+        ca = Path(client_ca).read_bytes() if client_ca else None
+    except OSError as e:
+        raise InvalidInput(f"cannot read TLS files: {e}") from e
+    return grpc.ssl_server_credentials([pair], root_certificates=ca, require_client_auth=ca is not None)

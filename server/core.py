@@ -1,0 +1,455 @@
+"""The live scoring core (no gRPC): an Engine, the durable pair store, open-trajectory state and a
+micro-batcher that featurizes pairs of all open streams in one call.
+
+Threads: callers ``submit`` pairs (cheap checks, under ``_qlock``); one worker thread drains the
+bounded queue in micro-batches, featurizes outside any lock, then scores + stores + updates state
+under ``_lock``. Validation updates take ``_lock`` too, so a batch is scored against one index.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from qoq.indexer import live
+from qoq.indexer.engine import Engine
+from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound, QoQError
+from qoq.indexer.history import StreamWindow
+from qoq.indexer.index import SETS, ValidationIndex
+from qoq.indexer.scoring import TrajectoryScore, default_budget, rank_trajectories, trajectory_means
+from qoq.indexer.storage import read_archive
+from qoq.indexer.trajectory import Trajectory
+
+from .store import PairStore
+
+log = logging.getLogger(__name__)
+
+
+class QueueFull(Exception):
+    """Back-pressure: the micro-batch queue is full (RESOURCE_EXHAUSTED)."""
+
+
+class Aborted(QoQError):
+    """A queued pair was dropped because an earlier step of its trajectory failed."""
+
+
+@dataclass(frozen=True)
+class PairResult:
+    trajectory_id: str
+    step: int
+    score: float
+    running_mean: float
+    n_pairs: int
+    duplicate: bool = False
+    pos_max: float = 0.0
+    neg_max: float = 0.0
+
+
+@dataclass
+class _Traj:
+    id: str
+    history: int
+    code: int | None = None          # position in the store's trajectory list (set at first commit)
+    next_step: int = 0               # next step accepted into the queue
+    rows: list[int] = field(default_factory=list)  # committed store rows, in step order
+    total: float = 0.0
+    finished: bool = False
+    window: StreamWindow | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.rows)
+
+
+@dataclass
+class _Item:
+    traj: _Traj
+    step: int
+    obs: np.ndarray | None
+    action: np.ndarray | None
+    future: Future
+    duplicate: bool = False
+
+
+class _Grow:
+    """A numpy array with amortised appends along axis 0."""
+
+    def __init__(self, data: np.ndarray) -> None:
+        self.n = len(data)
+        self.buf = np.array(data)
+
+    def extend(self, rows: np.ndarray) -> None:
+        if self.n + len(rows) > len(self.buf):
+            new = np.empty((max(2 * len(self.buf), self.n + len(rows), 1024), *self.buf.shape[1:]), self.buf.dtype)
+            new[: self.n] = self.buf[: self.n]
+            self.buf = new
+        self.buf[self.n : self.n + len(rows)] = rows
+        self.n += len(rows)
+
+    @property
+    def data(self) -> np.ndarray:
+        return self.buf[: self.n]
+
+
+class LiveScorer:
+    def __init__(self, engine: Engine, store_dir: str, max_queue: int = 4096, max_batch: int = 256,
+                 budget: int | None = None) -> None:
+        self.engine = engine
+        self.max_queue, self.max_batch, self.budget = max_queue, max_batch, budget
+        self.store = PairStore(store_dir, engine.config_hash, engine.featurizer.dim)
+        self.obs_dim = engine.obs_dim or self.store.state.obs_dim
+        self.action_dim = engine.action_dim or self.store.state.action_dim
+        if self.store.index_dir.exists():
+            engine.index = ValidationIndex.load(self.store.index_dir, expect_hash=engine.config_hash)
+        self._lock = threading.RLock()        # store, in-memory arrays, index mutations
+        self._qlock = threading.Condition()    # queue and acceptance state
+        self._feat_lock = threading.Lock()     # one featurizer call at a time
+        self._queue: deque[_Item] = deque()
+        self._trajs: dict[str, _Traj] = {}
+        self._load()
+        self._stop = False
+        self._worker = threading.Thread(target=self._run, name="qoq-batcher", daemon=True)
+        self._worker.start()
+
+    # ---- startup -------------------------------------------------------------------------
+    def _load(self) -> None:
+        st = self.store.state
+        rows = self.store.read_all()
+        dim = self.engine.featurizer.dim
+        self._vec = _Grow(rows.get("vector", np.zeros((0, dim), np.float32)))
+        ids = rows.get("ids", np.zeros((0, 2), np.int64))
+        self._codes, self._steps = _Grow(ids[:, 0]), _Grow(ids[:, 1])
+        mx = rows.get("maxes", np.zeros((0, 2)))
+        index = self.engine.index
+        if index.meta.get("store_version", 0) == st.maxes_version and len(mx) == st.n_pairs:
+            pos, neg = mx[:, 0], mx[:, 1]
+        else:  # crash between an index snapshot and the max rewrite: recompute from the vectors
+            pos, neg = live.recompute(self._vec.data, index)
+        self._pos, self._neg = _Grow(pos), _Grow(neg)
+        self._score = _Grow(np.zeros(0))
+        finished = set(st.finished)
+        for code, tid in enumerate(st.trajectories):
+            self._trajs[tid] = _Traj(tid, self.engine.history, code, finished=tid in finished)
+        by_code = list(self._trajs.values())
+        for r, (c, s) in enumerate(ids.tolist()):
+            by_code[c].rows.append(r)
+        for t in by_code:
+            t.next_step = t.n
+        self._score.extend(np.zeros(st.n_pairs))
+        if st.n_pairs:
+            self._rescore()
+        if not self.store.index_dir.exists():
+            self._snapshot()
+
+    def _rescore(self) -> None:
+        """Scores, trajectory sums from the maxes (after a load or a validation change)."""
+        n = self._vec.n
+        if n == 0:
+            return
+        if self.engine.index.size("positive") == 0:
+            self._score.buf[:n] = np.nan
+        else:
+            self._score.buf[:n] = live.combine(self.engine.index, self._pos.data, self._neg.data)
+        trajs = list(self._trajs_by_code())
+        sums, _ = live.trajectory_sums(self._codes.data, self._score.data, len(trajs))
+        for t, s in zip(trajs, sums.tolist()):
+            t.total = s
+
+    def _trajs_by_code(self) -> Iterator[_Traj]:
+        for tid in self.store.state.trajectories:
+            yield self._trajs[tid]
+
+    def _snapshot(self) -> None:
+        """Persist the index, then the maxes, with a version both carry (see ``_load``)."""
+        st = self.store.state
+        version = st.maxes_version + 1
+        self.engine.index.meta["store_version"] = version
+        self.engine.index.save(self.store.index_dir)
+        self.store.rewrite_maxes(self._pos.data, self._neg.data)
+        st.maxes_version = version
+        self.store.commit()
+
+    # ---- pairs ---------------------------------------------------------------------------
+    def _check_pair(self, tid: str, step: int, obs: np.ndarray, action: np.ndarray) -> None:
+        if not tid:
+            raise InvalidInput("trajectory_id must be non-empty")
+        if step < 0:
+            raise InvalidInput(f"trajectory {tid}: step must be >= 0, got {step}")
+        if self.obs_dim is not None and obs.shape != (self.obs_dim,):
+            raise InvalidInput(f"trajectory {tid} step {step}: obs has {obs.size} values, expected {self.obs_dim}")
+        if self.action_dim is not None and action.shape != (self.action_dim,):
+            raise InvalidInput(f"trajectory {tid} step {step}: action has {action.size} values, expected {self.action_dim}")
+        if not (np.isfinite(obs).all() and np.isfinite(action).all()):
+            raise InvalidInput(f"trajectory {tid} step {step}: obs/action contain NaN/Inf")
+
+    def submit(self, pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]]) -> list[Future]:
+        """Queue pairs ``(trajectory_id, step, obs, action)``; each future gives a :class:`PairResult`.
+        All-or-nothing: a bad pair or a full queue rejects the whole call before anything is queued."""
+        if self.engine.index.size("positive") == 0:
+            raise EmptyIndex("the positive validation set is empty: AddValidation first")
+        checked = []
+        for tid, step, obs, action in pairs:
+            o, a = np.asarray(obs, np.float32).reshape(-1), np.asarray(action, np.float32).reshape(-1)
+            self._check_pair(tid, int(step), o, a)
+            checked.append((tid, int(step), o, a))
+        with self._qlock:
+            if len(self._queue) + len(checked) > self.max_queue:
+                raise QueueFull(f"scoring queue full ({len(self._queue)}/{self.max_queue} pairs): slow down")
+            nexts: dict[str, int] = {}
+            for tid, step, _, _ in checked:  # validate order against queue state first (all-or-nothing)
+                t = self._trajs.get(tid)
+                nxt = nexts.get(tid, t.next_step if t else 0)
+                if step > nxt:
+                    raise InvalidInput(f"trajectory {tid}: step {step} out of order (expected {nxt})")
+                if step == nxt:
+                    if t is not None and t.finished:
+                        raise InvalidInput(f"trajectory {tid} is finished; it takes no new steps")
+                    nexts[tid] = nxt + 1
+            futures = []
+            for tid, step, o, a in checked:
+                t = self._trajs.get(tid)
+                if t is None:
+                    t = self._trajs[tid] = _Traj(tid, self.engine.history)
+                dup = step < t.next_step
+                if not dup:
+                    t.next_step += 1
+                if self.obs_dim is None:
+                    self.obs_dim, self.action_dim = o.size, a.size
+                fut: Future = Future()
+                self._queue.append(_Item(t, step, None if dup else o, None if dup else a, fut, dup))
+                futures.append(fut)
+            self._qlock.notify_all()
+        return futures
+
+    def _run(self) -> None:
+        while True:
+            with self._qlock:
+                while not self._queue and not self._stop:
+                    self._qlock.wait()
+                if self._stop and not self._queue:
+                    return
+                items = [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
+            try:
+                self._process(items)
+            except BaseException as e:  # never let the worker die; fail the batch
+                log.exception("micro-batch of %d pairs failed", len(items))
+                self._fail(items, e)
+            with self._qlock:
+                self._qlock.notify_all()
+
+    def _window(self, t: _Traj) -> StreamWindow:
+        if t.window is None:
+            t.window = StreamWindow(t.history)
+            if t.n:
+                rows = t.rows[-t.history:] if t.n >= t.history else t.rows
+                for o in np.asarray(self.store.arrays["obs"].get_orthogonal_selection((rows, slice(None)))):
+                    t.window.push(o)
+        return t.window
+
+    def _process(self, items: list[_Item]) -> None:
+        new, wins, acts, expect = [], [], [], {}
+        for it in items:
+            if it.duplicate:
+                continue
+            t = it.traj
+            nxt = expect.get(t.id, t.n)
+            if it.step != nxt:
+                it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} dropped (an earlier step failed)"))
+                continue
+            expect[t.id] = nxt + 1
+            wins.append(self._window(t).push(it.obs))
+            acts.append(it.action)
+            new.append(it)
+        if new:
+            try:
+                with self._feat_lock:
+                    vecs = self.engine.featurize_windows(np.stack(wins), np.stack(acts))
+                self._commit(new, vecs)
+            except BaseException as e:
+                self._fail(new, e)
+        for it in items:
+            if it.duplicate:
+                self._resolve_duplicate(it)
+
+    def _commit(self, items: list[_Item], vecs: np.ndarray) -> None:
+        with self._lock:
+            index = self.engine.index
+            pos, neg = live.maxes(index, vecs)
+            scores = live.combine(index, pos, neg)
+            st = self.store.state
+            new_ids = []
+            for it in items:
+                if it.traj.code is None:
+                    it.traj.code = len(st.trajectories) + len(new_ids)
+                    new_ids.append(it.traj.id)
+            codes = np.array([it.traj.code for it in items], np.int64)
+            steps = np.array([it.step for it in items], np.int64)
+            self.store.append({"ids": np.stack([codes, steps], 1), "maxes": np.stack([pos, neg], 1),
+                               "obs": np.stack([it.obs for it in items]), "action": np.stack([it.action for it in items]),
+                               "vector": vecs}, new_ids)
+            base = self._vec.n
+            for g, arr in ((self._vec, vecs), (self._codes, codes), (self._steps, steps), (self._pos, pos),
+                           (self._neg, neg), (self._score, scores)):
+                g.extend(arr)
+            results = []
+            for j, it in enumerate(items):
+                t = it.traj
+                t.rows.append(base + j)
+                t.total += float(scores[j])
+                results.append(PairResult(t.id, it.step, float(scores[j]), t.total / t.n, t.n, False,
+                                          float(pos[j]), float(neg[j])))
+        for it, r in zip(items, results):
+            it.future.set_result(r)
+
+    def _fail(self, items: list[_Item], e: BaseException) -> None:
+        with self._qlock:
+            for it in items:
+                if not it.duplicate:
+                    it.traj.window = None  # rebuilt from committed obs
+                    it.traj.next_step = it.traj.n
+                if not it.future.done():
+                    it.future.set_exception(e if isinstance(e, Exception) else RuntimeError(str(e)))
+
+    def _resolve_duplicate(self, it: _Item) -> None:
+        t = it.traj
+        with self._lock:
+            if it.step >= t.n:
+                it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} was not stored"))
+                return
+            r = t.rows[it.step]
+            it.future.set_result(PairResult(t.id, it.step, float(self._score.buf[r]), t.total / t.n, t.n, True,
+                                            float(self._pos.buf[r]), float(self._neg.buf[r])))
+
+    # ---- trajectories --------------------------------------------------------------------
+    def _get(self, tid: str) -> _Traj:
+        t = self._trajs.get(tid)
+        if t is None or (t.n == 0 and t.next_step == 0):
+            raise NotFound(f"unknown trajectory {tid!r}")
+        return t
+
+    def finish(self, tid: str, timeout: float | None = None) -> tuple[TrajectoryScore, int, int]:
+        """Close a trajectory (waits for its queued pairs); returns its score, #trajectories, budget."""
+        with self._qlock:
+            t = self._get(tid)
+            t.finished = True
+            if not self._qlock.wait_for(lambda: t.n >= t.next_step, timeout):
+                raise TimeoutError(f"trajectory {tid}: queued pairs not stored in time")
+        if t.n == 0:
+            raise NotFound(f"trajectory {tid!r} has no stored pairs")
+        with self._lock:
+            self.store.mark_finished(tid)
+        ranking, budget = self.ranking()
+        return next(r for r in ranking if r.trajectory_id == tid), len(ranking), budget
+
+    def ranking(self, finished_only: bool = False) -> tuple[list[TrajectoryScore], int]:
+        with self._lock:
+            means = [(t.id, t.total / t.n, t.n) for t in self._trajs.values()
+                     if t.n and (t.finished or not finished_only)]
+        budget = self.budget if self.budget is not None else default_budget(len(means))
+        return rank_trajectories(means, min(budget, len(means))), budget
+
+    def trajectory(self, tid: str) -> tuple[TrajectoryScore, list[tuple[int, float, float, float]]]:
+        t = self._get(tid)
+        ranking, _ = self.ranking()
+        ts = next((r for r in ranking if r.trajectory_id == tid), TrajectoryScore(tid, math.nan, 0))
+        with self._lock:
+            rows = np.asarray(t.rows, np.int64)
+            pairs = list(zip(self._steps.buf[rows].tolist(), self._score.buf[rows].tolist(),
+                             self._pos.buf[rows].tolist(), self._neg.buf[rows].tolist()))
+        return ts, pairs
+
+    def is_finished(self, tid: str) -> bool:
+        return self._trajs[tid].finished
+
+    # ---- validation updates --------------------------------------------------------------
+    def add_validation(self, which: str, trajectory: Trajectory | None = None, stored_id: str | None = None,
+                       validation_id: str | None = None) -> tuple[str, int, int]:
+        """Add a validation trajectory; stored scores are updated with one ``stored @ new.T``."""
+        if which not in SETS:
+            raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
+        if trajectory is not None:
+            with self._feat_lock:
+                vecs = self.engine.featurize([trajectory]).vectors
+            vid = validation_id or trajectory.trajectory_id
+        elif stored_id:
+            t = self._get(stored_id)
+            with self._lock:
+                vecs = self._vec.buf[np.asarray(t.rows, np.int64)].copy()
+            vid = validation_id or stored_id
+        else:
+            raise InvalidInput("AddValidation needs a trajectory or a stored trajectory id")
+        with self._lock:
+            self.engine.index.add(vecs, vid, which=which)
+            pos, neg = live.update_after_add(self._pos.data, self._neg.data, self._vec.data, vecs, which)
+            self._pos.buf[: len(pos)], self._neg.buf[: len(neg)] = pos, neg
+            self._rescore()
+            self._snapshot()
+            return vid, len(vecs), self._vec.n
+
+    def remove_validation(self, which: str, validation_id: str) -> tuple[str, int, int]:
+        """Remove a validation trajectory; that set's maxes are recomputed from the stored vectors."""
+        if which not in SETS:
+            raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
+        with self._lock:
+            index = self.engine.index
+            if validation_id not in index.trajectories(which):
+                raise NotFound(f"trajectory {validation_id!r} is not in the {which} validation set")
+            if which == "positive" and index.n_trajectories("positive") == 1:
+                raise EmptyIndex("refusing to remove the last positive validation trajectory (scores need one)")
+            n_removed = index.remove(validation_id, which)
+            pos, neg = live.recompute(self._vec.data, index, which, self._pos.data, self._neg.data)
+            self._pos.buf[: len(pos)], self._neg.buf[: len(neg)] = pos, neg
+            self._rescore()
+            self._snapshot()
+            return validation_id, n_removed, self._vec.n
+
+    # ---- batch re-ranking ----------------------------------------------------------------
+    def rerank(self, path: str, obs_keys: Sequence[str] | None = None, budget: int | None = None,
+               chunk: int = 16) -> Iterator[tuple[str, object]]:
+        """Yield ``("progress", (done_pairs, total_pairs, done_trajs, total_trajs))`` then
+        ``("result", (ranking, budget, n_pairs))`` -- the same ranking as ``Engine.rank``."""
+        trajs = read_archive(path, obs_keys or None)
+        total = sum(len(t) for t in trajs)
+        scores, done = [], 0
+        yield "progress", (0, total, 0, len(trajs))
+        for lo in range(0, len(trajs), max(1, chunk)):
+            part = trajs[lo : lo + max(1, chunk)]
+            with self._feat_lock:
+                f = self.engine.featurize(part)
+            with self._lock:
+                scores.append(self.engine.score_vectors(f.vectors))
+            done += len(f.vectors)
+            yield "progress", (done, total, lo + len(part), len(trajs))
+        if budget is None:
+            budget = default_budget(len(trajs), [t.success for t in trajs])
+        means = trajectory_means([t.trajectory_id for t in trajs], [len(t) for t in trajs], np.concatenate(scores))
+        yield "result", (rank_trajectories(means, budget), budget, total)
+
+    # ---- info / lifecycle ----------------------------------------------------------------
+    def info(self) -> dict:
+        eng, index = self.engine, self.engine.index
+        with self._lock:
+            n_traj = sum(1 for t in self._trajs.values() if t.n)
+            n_open = sum(1 for t in self._trajs.values() if t.n and not t.finished)
+            n_pairs = self._vec.n
+        cfg = eng.featurizer.config
+        return {"config_hash": eng.config_hash, "policy": eng.policy_spec, "layers": list(cfg.layers),
+                "proj_dim": cfg.projector.proj_dim or 0, "dim": eng.featurizer.dim, "obs_dim": self.obs_dim or 0,
+                "action_dim": self.action_dim or 0, "history": eng.history, "checkpoint": eng.checkpoint,
+                "n_positive_vectors": index.size("positive"), "n_negative_vectors": index.size("negative"),
+                "n_positive_trajectories": index.n_trajectories("positive"),
+                "n_negative_trajectories": index.n_trajectories("negative"),
+                "n_stored_pairs": n_pairs, "n_trajectories": n_traj, "n_open_trajectories": n_open,
+                "budget": self.budget if self.budget is not None else default_budget(n_traj)}
+
+    def close(self) -> None:
+        with self._qlock:
+            self._stop = True
+            self._qlock.notify_all()
+        self._worker.join(timeout=10)

@@ -1,0 +1,67 @@
+"""The one place where domain errors become gRPC status codes."""
+from __future__ import annotations
+
+import concurrent.futures
+import functools
+import inspect
+import logging
+from typing import Callable
+
+import grpc
+
+from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, EmptyIndex, InvalidInput, NotFound
+
+from .core import Aborted, QueueFull
+
+log = logging.getLogger(__name__)
+
+STATUS: list[tuple[type[BaseException], grpc.StatusCode]] = [
+    (InvalidInput, grpc.StatusCode.INVALID_ARGUMENT),
+    (EmptyIndex, grpc.StatusCode.FAILED_PRECONDITION),
+    (ConfigMismatch, grpc.StatusCode.FAILED_PRECONDITION),
+    (NotFound, grpc.StatusCode.NOT_FOUND),
+    (CorruptArtefact, grpc.StatusCode.DATA_LOSS),
+    (QueueFull, grpc.StatusCode.RESOURCE_EXHAUSTED),
+    (Aborted, grpc.StatusCode.ABORTED),
+    (concurrent.futures.TimeoutError, grpc.StatusCode.DEADLINE_EXCEEDED),
+    (TimeoutError, grpc.StatusCode.DEADLINE_EXCEEDED),
+]
+
+
+def status_of(e: BaseException) -> grpc.StatusCode:
+    for cls, code in STATUS:
+        if isinstance(e, cls):
+            return code
+    return grpc.StatusCode.INTERNAL
+
+
+def _abort(context: grpc.ServicerContext, e: Exception) -> None:
+    code = status_of(e)
+    if code is grpc.StatusCode.INTERNAL:
+        log.exception("internal error in an RPC")
+        context.abort(code, f"internal error: {type(e).__name__}: {e}")
+    context.abort(code, str(e))
+
+
+def rpc(fn: Callable) -> Callable:
+    """Decorate a servicer method (unary or response-streaming): domain errors -> status codes."""
+    if inspect.isgeneratorfunction(fn):
+        @functools.wraps(fn)
+        def gen(self, request, context):
+            try:
+                yield from fn(self, request, context)
+            except Exception as e:
+                if isinstance(e, grpc.RpcError) or context.code() is not None:
+                    raise
+                _abort(context, e)
+        return gen
+
+    @functools.wraps(fn)
+    def unary(self, request, context):
+        try:
+            return fn(self, request, context)
+        except Exception as e:
+            if isinstance(e, grpc.RpcError) or context.code() is not None:
+                raise
+            _abort(context, e)
+    return unary

@@ -1,0 +1,192 @@
+"""The gRPC servicer: decode, one call into :class:`~qoq.server.core.LiveScorer`, encode."""
+from __future__ import annotations
+
+import queue
+import threading
+from concurrent.futures import Future
+from typing import Iterator
+
+import grpc
+import numpy as np
+from google.protobuf import unknown_fields
+from google.protobuf.message import Message
+
+from qoq.indexer.errors import InvalidInput
+from qoq.indexer.scoring import TrajectoryScore
+from qoq.indexer.trajectory import Trajectory
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+
+from .core import LiveScorer, PairResult
+from .errors import rpc
+
+SETS = {pb.VALIDATION_SET_UNSPECIFIED: "positive", pb.POSITIVE: "positive", pb.NEGATIVE: "negative"}
+
+
+def check_unknown(msg: Message) -> None:
+    """Reject fields this server does not know (a client built from another proto version)."""
+    if len(unknown_fields.UnknownFieldSet(msg)):
+        raise InvalidInput(f"{msg.DESCRIPTOR.full_name} has unknown fields (client/server proto versions differ)")
+    for fd, value in msg.ListFields():
+        if fd.message_type is not None and not fd.message_type.GetOptions().map_entry:
+            for sub in (value if fd.is_repeated else [value]):
+                check_unknown(sub)
+
+
+def _timeout(context: grpc.ServicerContext) -> float | None:
+    t = context.time_remaining()
+    return None if t is None or t > 1e6 else max(0.0, t)  # no deadline: grpc reports a huge value
+
+
+def decode_pair(p: pb.Pair) -> tuple[str, int, np.ndarray, np.ndarray]:
+    return p.trajectory_id, p.step, np.array(p.obs, np.float32), np.array(p.action, np.float32)
+
+
+def encode_score(r: PairResult) -> pb.PairScore:
+    return pb.PairScore(trajectory_id=r.trajectory_id, step=r.step, score=r.score, running_mean=r.running_mean,
+                        n_pairs=r.n_pairs, duplicate=r.duplicate, pos_max=r.pos_max, neg_max=r.neg_max)
+
+
+def encode_traj(t: TrajectoryScore, finished: bool = False) -> pb.TrajectoryScore:
+    return pb.TrajectoryScore(trajectory_id=t.trajectory_id, score=t.score, n_pairs=t.n_pairs, rank=t.rank,
+                              in_budget=t.selected, finished=finished)
+
+
+def decode_trajectory(m: pb.TrajectoryData) -> Trajectory:
+    n, d, a = m.n_steps, m.obs_dim, m.action_dim
+    if n < 1 or d < 1 or a < 1 or len(m.obs) != n * d or len(m.action) != n * a:
+        raise InvalidInput(f"trajectory {m.trajectory_id!r}: {len(m.obs)} obs / {len(m.action)} action values "
+                           f"do not match n_steps={n}, obs_dim={d}, action_dim={a}")
+    return Trajectory(m.trajectory_id, np.array(m.obs, np.float32).reshape(n, d),
+                      np.array(m.action, np.float32).reshape(n, a))
+
+
+class ScoringServicer(pb_grpc.ScoringServicer):
+    def __init__(self, scorer: LiveScorer) -> None:
+        self.scorer = scorer
+
+    @rpc
+    def ScoreStream(self, request_iterator: Iterator[pb.Pair], context: grpc.ServicerContext) -> Iterator[pb.PairScore]:
+        # A reader thread queues pairs as they arrive (clients may pipeline); results go back in order.
+        pending: queue.Queue = queue.Queue()
+
+        def read() -> None:
+            try:
+                for p in request_iterator:
+                    check_unknown(p)
+                    pending.put(self.scorer.submit([decode_pair(p)])[0])
+            except Exception as e:  # noqa: BLE001 -- handed to the response side
+                pending.put(e)
+            finally:
+                pending.put(None)
+
+        threading.Thread(target=read, name="qoq-stream-reader", daemon=True).start()
+        while True:
+            try:
+                item = pending.get(timeout=0.25)
+            except queue.Empty:
+                if not context.is_active():
+                    return
+                t = _timeout(context)
+                if t is not None and t <= 0:
+                    raise TimeoutError("deadline exceeded")
+                continue
+            if item is None:
+                return
+            if isinstance(item, grpc.RpcError):
+                return  # the client went away
+            if isinstance(item, Exception):
+                raise item
+            yield encode_score(item.result(timeout=_timeout(context)))
+
+    @rpc
+    def ScorePairs(self, request: pb.ScorePairsRequest, context: grpc.ServicerContext) -> pb.ScorePairsResponse:
+        check_unknown(request)
+        futures: list[Future] = self.scorer.submit([decode_pair(p) for p in request.pairs])
+        t = _timeout(context)
+        return pb.ScorePairsResponse(scores=[encode_score(f.result(timeout=t)) for f in futures])
+
+    @rpc
+    def FinishTrajectory(self, request: pb.FinishTrajectoryRequest, context: grpc.ServicerContext) -> pb.FinishTrajectoryResponse:
+        check_unknown(request)
+        ts, n, budget = self.scorer.finish(request.trajectory_id, timeout=_timeout(context))
+        return pb.FinishTrajectoryResponse(trajectory=encode_traj(ts, True), n_trajectories=n, budget=budget)
+
+    @rpc
+    def GetTrajectory(self, request: pb.GetTrajectoryRequest, context: grpc.ServicerContext) -> pb.GetTrajectoryResponse:
+        check_unknown(request)
+        ts, pairs = self.scorer.trajectory(request.trajectory_id)
+        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, self.scorer.is_finished(request.trajectory_id)))
+        if request.include_pairs:
+            out.pairs.extend(pb.StoredPair(step=s, score=sc, pos_max=p, neg_max=n) for s, sc, p, n in pairs)
+        return out
+
+    @rpc
+    def ListTrajectories(self, request: pb.ListTrajectoriesRequest, context: grpc.ServicerContext) -> pb.ListTrajectoriesResponse:
+        check_unknown(request)
+        if request.top_n < 0 or request.page_size < 0:
+            raise InvalidInput("top_n and page_size must be >= 0")
+        try:
+            start = int(request.page_token or 0)
+        except ValueError:
+            raise InvalidInput(f"bad page_token {request.page_token!r}") from None
+        ranking, budget = self.scorer.ranking(request.finished_only)
+        total = len(ranking)
+        if request.top_n:
+            ranking = ranking[: request.top_n]
+        end = len(ranking) if not request.page_size else min(len(ranking), start + request.page_size)
+        page = ranking[start:end]
+        return pb.ListTrajectoriesResponse(
+            trajectories=[encode_traj(t, self.scorer.is_finished(t.trajectory_id)) for t in page],
+            next_page_token=str(end) if end < len(ranking) else "", total=total, budget=budget)
+
+    @rpc
+    def AddValidation(self, request: pb.AddValidationRequest, context: grpc.ServicerContext) -> pb.ValidationResponse:
+        check_unknown(request)
+        which = SETS.get(request.set)
+        if which is None:
+            raise InvalidInput(f"unknown validation set {request.set}")
+        src = request.WhichOneof("source")
+        traj = decode_trajectory(request.trajectory) if src == "trajectory" else None
+        vid, n, rescored = self.scorer.add_validation(which, traj, request.stored_trajectory_id or None,
+                                                      request.validation_id or None)
+        return self._validation_response(vid, n, rescored)
+
+    @rpc
+    def RemoveValidation(self, request: pb.RemoveValidationRequest, context: grpc.ServicerContext) -> pb.ValidationResponse:
+        check_unknown(request)
+        which = SETS.get(request.set)
+        if which is None:
+            raise InvalidInput(f"unknown validation set {request.set}")
+        return self._validation_response(*self.scorer.remove_validation(which, request.validation_id))
+
+    def _validation_response(self, vid: str, n: int, rescored: int) -> pb.ValidationResponse:
+        index = self.scorer.engine.index
+        return pb.ValidationResponse(validation_id=vid, n_vectors=n, n_pairs_rescored=rescored,
+                                     n_positive_trajectories=index.n_trajectories("positive"),
+                                     n_negative_trajectories=index.n_trajectories("negative"))
+
+    @rpc
+    def RerankArchive(self, request: pb.RerankArchiveRequest, context: grpc.ServicerContext) -> Iterator[pb.RerankUpdate]:
+        check_unknown(request)
+        if request.budget < 0 or request.top_n < 0:
+            raise InvalidInput("budget and top_n must be >= 0")
+        for kind, value in self.scorer.rerank(request.path, list(request.obs_keys), request.budget or None,
+                                              request.chunk_trajectories or 16):
+            if not context.is_active():
+                return
+            if kind == "progress":
+                dp, tp, dt, tt = value
+                yield pb.RerankUpdate(progress=pb.RerankProgress(done_pairs=dp, total_pairs=tp, done_trajectories=dt,
+                                                                 total_trajectories=tt))
+            else:
+                ranking, budget, n_pairs = value
+                top = ranking[: request.top_n] if request.top_n else ranking
+                yield pb.RerankUpdate(result=pb.RerankResult(ranking=[encode_traj(t) for t in top], budget=budget,
+                                                             n_trajectories=len(ranking), n_pairs=n_pairs))
+
+    @rpc
+    def GetInfo(self, request: pb.GetInfoRequest, context: grpc.ServicerContext) -> pb.GetInfoResponse:
+        check_unknown(request)
+        return pb.GetInfoResponse(**self.scorer.info())
+

@@ -1,0 +1,110 @@
+"""Fixtures of the serving tests: a tiny archive, a 50-step mlp policy, a k=256 index, and servers
+(in-process for speed, or a ``python -m qoq.cli serve`` subprocess)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qoq.indexer.trajectory import Trajectory
+
+OBS_DIM, ACT_DIM = 5, 2
+
+
+def synth(n: int, good: bool | None = None, t: int = 16, seed: int = 0, prefix: str = "demo") -> list[Trajectory]:
+    rng = np.random.default_rng(seed)
+    w = np.linspace(-1, 1, OBS_DIM * ACT_DIM).reshape(OBS_DIM, ACT_DIM)
+    out = []
+    for i in range(n):
+        g = (i % 2 == 0) if good is None else good
+        o = rng.normal(size=(t + i % 3, OBS_DIM))
+        a = (o @ w) * (1 if g else -1) + 0.05 * rng.normal(size=(len(o), ACT_DIM))
+        out.append(Trajectory(f"{prefix}_{i}", o, a, g))
+    return out
+
+
+@dataclass
+class Artefacts:
+    root: Path
+    archive: Path
+    checkpoint: Path
+    index: Path
+    trajectories: list[Trajectory]
+    validation: list[Trajectory]
+    negative: list[Trajectory]
+
+
+def build_artefacts(root: Path, history: int = 1) -> Artefacts:
+    from qoq.indexer.config import ProjectorConfig
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.policies import build, save_checkpoint
+    from qoq.indexer.storage import write_zarr
+    from qoq.indexer.train import TrainConfig, train_policy
+
+    root.mkdir(parents=True, exist_ok=True)
+    trajs = synth(8)
+    val, neg = synth(3, True, seed=1, prefix="val"), synth(2, False, seed=2, prefix="neg")
+    policy = build("mlp", obs_dim=OBS_DIM, action_dim=ACT_DIM, history=history, hidden=32)
+    train_policy(policy, trajs, TrainConfig(steps=50, batch_size=64), progress=False)
+    ckpt = save_checkpoint(policy, root / "policy.pt")
+    eng = Engine.create("mlp", ckpt, projector=ProjectorConfig(proj_dim=256))
+    eng.add_validation(val[:2], "positive")
+    eng.save(root / "index")
+    write_zarr(root / "archive.zarr", trajs)
+    return Artefacts(root, root / "archive.zarr", ckpt, root / "index", trajs, val, neg)
+
+
+@pytest.fixture(scope="session")
+def artefacts(tmp_path_factory) -> Artefacts:
+    return build_artefacts(tmp_path_factory.mktemp("qoq_serve"))
+
+
+@pytest.fixture(scope="session")
+def artefacts_h3(tmp_path_factory) -> Artefacts:
+    return build_artefacts(tmp_path_factory.mktemp("qoq_serve_h3"), history=3)
+
+
+class InProcess:
+    """A server in this process on an ephemeral port, and a client to it."""
+
+    def __init__(self, index: Path, store: Path, **cfg) -> None:
+        from qoq.client import connect
+        from qoq.indexer.engine import Engine
+        from qoq.server.app import ServerConfig, start
+        from qoq.server.core import LiveScorer
+
+        token = cfg.pop("client_token", None)
+        client_kw = cfg.pop("client_kw", {})
+        self.cfg = ServerConfig(insecure=cfg.pop("insecure", True), **cfg)
+        self.scorer = LiveScorer(Engine.load(index), str(store), self.cfg.max_queue, self.cfg.max_batch, self.cfg.budget)
+        self.running = start(self.scorer, self.cfg)
+        self.addr = f"127.0.0.1:{self.running.port}"
+        self.client = connect(self.addr, token, **client_kw)
+
+    def close(self) -> None:
+        self.client.close()
+        self.running.stop(grace=0.5)
+
+
+@pytest.fixture
+def server(artefacts, tmp_path):
+    s = InProcess(artefacts.index, tmp_path / "store")
+    yield s
+    s.close()
+
+
+def start_subprocess(index: Path, store: Path, *extra: str) -> tuple[subprocess.Popen, str]:
+    """``python -m qoq.cli serve ... --port 0``; returns the process and the address it printed."""
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store", str(store),
+                          "--port", "0", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    line = p.stdout.readline()
+    if not line.startswith("listening on "):
+        p.kill()
+        raise RuntimeError(f"server did not start: {line!r} {p.stderr.read()}")
+    return p, line.split()[-1]

@@ -1,0 +1,39 @@
+"""The client runs without torch; the CLI replays an archive; reflection and health answer."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import grpc
+
+from server_fixtures import artefacts, server  # noqa: F401
+
+
+def test_client_and_station_commands_import_no_torch():
+    code = ("import sys; from qoq.cli.main import build_parser; build_parser(); import qoq.client, qoq.client.archive; "
+            "import qoq.cli.serving; assert 'torch' not in sys.modules, 'torch imported'; "
+            "assert not any(m.startswith(('qoq.indexer', 'qoq.server')) for m in sys.modules)")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_qoq_stream_and_top(server, artefacts):
+    r = subprocess.run([sys.executable, "-m", "qoq.cli", "stream", "--server", server.addr, "--archive",
+                        str(artefacts.archive), "--hz", "0", "--stations", "3"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "finished: score" in r.stdout and f"{sum(len(t) for t in artefacts.trajectories)} pairs" in r.stdout
+    top = subprocess.run([sys.executable, "-m", "qoq.cli", "top", "--server", server.addr, "-n", "3"],
+                         capture_output=True, text=True, timeout=60)
+    assert top.returncode == 0 and "8 trajectories" in top.stdout
+    assert len([ln for ln in top.stdout.splitlines() if ln.strip().startswith(("1 ", "2 ", "3 "))]) == 3
+
+
+def test_reflection_and_health(server):
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+    h = health_pb2_grpc.HealthStub(server.client.channel).Check(health_pb2.HealthCheckRequest(service=""))
+    assert h.status == health_pb2.HealthCheckResponse.SERVING
+    stub = reflection_pb2_grpc.ServerReflectionStub(server.client.channel)
+    resp = next(stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")])))
+    names = {s.name for s in resp.list_services_response.service}
+    assert "qoq.v1.Scoring" in names and "grpc.health.v1.Health" in names

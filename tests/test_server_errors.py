@@ -1,0 +1,161 @@
+"""Each bad input gets its status code, the server stays up; auth and TLS."""
+from __future__ import annotations
+
+import datetime
+import math
+
+import grpc
+import numpy as np
+import pytest
+
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+from server_fixtures import InProcess, artefacts, server  # noqa: F401
+
+
+def _code(fn, *a, **kw) -> grpc.StatusCode:
+    with pytest.raises(grpc.RpcError) as e:
+        r = fn(*a, **kw)
+        if hasattr(r, "__iter__") and not isinstance(r, (list, tuple)):
+            list(r)
+    return e.value.code()
+
+
+def test_bad_inputs_get_status_codes(server, artefacts):
+    c = server.client
+    ok = ([0.0] * 5, [0.0] * 2)
+    S = grpc.StatusCode
+    assert _code(c.score_pairs, [("t", 0, [0.0] * 4, ok[1])]) == S.INVALID_ARGUMENT  # wrong obs dim
+    assert _code(c.score_pairs, [("t", 0, ok[0], [0.0] * 3)]) == S.INVALID_ARGUMENT  # wrong action dim
+    assert _code(c.score_pairs, [("t", 0, [math.nan] + [0.0] * 4, ok[1])]) == S.INVALID_ARGUMENT
+    assert _code(c.score_pairs, [("t", 0, ok[0], [math.inf, 0.0])]) == S.INVALID_ARGUMENT
+    assert _code(c.score_pairs, [("", 0, *ok)]) == S.INVALID_ARGUMENT
+    assert _code(c.score_pairs, [("t", 1, *ok)]) == S.INVALID_ARGUMENT  # out of order (step 0 first)
+    c.score_pairs([("t", 0, *ok)])
+    assert _code(c.score_pairs, [("t", 2, *ok)]) == S.INVALID_ARGUMENT
+    # the same errors end a stream with the status; the trajectory goes on from a new stream
+    s = c.open("t", start_step=5)
+    with pytest.raises(grpc.RpcError) as e:
+        s.send(*ok)
+    assert e.value.code() == S.INVALID_ARGUMENT
+    assert c.open("t", start_step=1).send(*ok).n_pairs == 2
+    assert _code(c.get_trajectory, "nope") == S.NOT_FOUND
+    assert _code(c.finish, "nope") == S.NOT_FOUND
+    assert _code(c.remove_validation, "nope") == S.NOT_FOUND
+    assert _code(c.list_trajectories, page_token="x") == S.INVALID_ARGUMENT
+    assert _code(c.rerank, "/no/such/archive.zarr") == S.INVALID_ARGUMENT
+    assert _code(c.add_validation, "v", np.zeros((3, 4)), np.zeros((3, 2))) == S.INVALID_ARGUMENT
+    # finished trajectories take no new steps
+    c.finish("t")
+    assert _code(c.score_pairs, [("t", 2, *ok)]) == S.INVALID_ARGUMENT
+    assert c.score_pairs([("t", 1, *ok)])[0].duplicate
+    # unknown fields (a newer client) are refused
+    raw = pb.GetTrajectoryRequest(trajectory_id="t").SerializeToString() + b"\xa8\x06\x01"  # field 101 varint
+    call = c.channel.unary_unary("/qoq.v1.Scoring/GetTrajectory", request_serializer=None,
+                                 response_deserializer=pb.GetTrajectoryResponse.FromString)
+    assert _code(call, raw) == S.INVALID_ARGUMENT
+    # the server is still up
+    assert c.info().n_trajectories == 1
+
+
+def test_empty_index_last_positive_and_deadline(server):
+    c = server.client
+    c.remove_validation("val_0")
+    assert _code(c.remove_validation, "val_1") == grpc.StatusCode.FAILED_PRECONDITION  # last positive
+    assert _code(c.score_pairs, [("t", 0, [0.0] * 5, [0.0] * 2)], timeout=1e-6) == grpc.StatusCode.DEADLINE_EXCEEDED
+    assert c.score_pairs([("t", 0, [0.0] * 5, [0.0] * 2)])[0].n_pairs == 1
+
+
+def test_empty_positive_set_is_failed_precondition(artefacts, tmp_path):
+    from qoq.indexer.engine import Engine
+
+    eng = Engine.load(artefacts.index)
+    eng.index.remove("val_0")
+    eng.index.remove("val_1")
+    eng.save(tmp_path / "empty_index")
+    s = InProcess(tmp_path / "empty_index", tmp_path / "store")
+    try:
+        assert _code(s.client.score_pairs, [("t", 0, [0.0] * 5, [0.0] * 2)]) == grpc.StatusCode.FAILED_PRECONDITION
+        v = artefacts.validation[0]
+        s.client.add_validation(v.trajectory_id, v.obs, v.action)
+        assert s.client.score_pairs([("t", 0, [0.0] * 5, [0.0] * 2)])[0].n_pairs == 1
+    finally:
+        s.close()
+
+
+def test_back_pressure(artefacts, tmp_path):
+    s = InProcess(artefacts.index, tmp_path / "store", max_queue=4)
+    try:
+        pairs = [("t", i, [0.0] * 5, [0.0] * 2) for i in range(5)]
+        assert _code(s.client.score_pairs, pairs) == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert len(s.client.score_pairs(pairs[:4])) == 4
+    finally:
+        s.close()
+
+
+def test_message_size_limit(artefacts, tmp_path):
+    s = InProcess(artefacts.index, tmp_path / "store", max_message_bytes=1024)
+    try:
+        pairs = [("t", i, [0.0] * 5, [0.0] * 2) for i in range(100)]
+        assert _code(s.client.score_pairs, pairs) == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert s.client.info().n_stored_pairs == 0
+    finally:
+        s.close()
+
+
+def _self_signed(tmp_path):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(days=1))
+            .not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost")]), critical=False)
+            .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+            .sign(key, hashes.SHA256()))
+    (tmp_path / "cert.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    (tmp_path / "key.pem").write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                                         serialization.NoEncryption()))
+    return tmp_path / "cert.pem", tmp_path / "key.pem"
+
+
+def test_tls_and_tokens(artefacts, tmp_path):
+    pytest.importorskip("cryptography")
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from qoq.client import connect
+
+    cert, key = _self_signed(tmp_path)
+    (tmp_path / "tokens").write_text("# station token\nstation_a s3cret-a\nstation_b s3cret-b\n")
+    tls = {"root_cert": cert, "server_name": "localhost"}
+    s = InProcess(artefacts.index, tmp_path / "store", insecure=False, tls_cert=str(cert), tls_key=str(key),
+                  tokens=str(tmp_path / "tokens"), client_token="s3cret-b", client_kw=tls)
+    try:
+        assert s.client.info().obs_dim == 5
+        assert s.client.open("x").send([0.0] * 5, [0.0] * 2).n_pairs == 1
+        for token in (None, "wrong"):
+            c = connect(s.addr, token, **tls)
+            assert _code(c.info) == grpc.StatusCode.UNAUTHENTICATED
+            assert _code(lambda: c.open("y").send([0.0] * 5, [0.0] * 2)) == grpc.StatusCode.UNAUTHENTICATED
+            h = health_pb2_grpc.HealthStub(c.channel).Check(health_pb2.HealthCheckRequest(service="qoq.v1.Scoring"))
+            assert h.status == health_pb2.HealthCheckResponse.SERVING
+            c.close()
+        with pytest.raises(ConnectionError):  # plaintext to a TLS port never becomes ready
+            connect(s.addr, "s3cret-a", wait_ready=1.0)
+    finally:
+        s.close()
+
+
+def test_security_flags_are_checked():
+    from qoq.indexer.errors import InvalidInput
+    from qoq.server.app import ServerConfig, check_security
+
+    with pytest.raises(InvalidInput):
+        check_security(ServerConfig())  # no TLS, no --insecure
+    with pytest.raises(InvalidInput):
+        check_security(ServerConfig(tls_cert="c", tls_key="k"))  # TLS but no client auth
+    check_security(ServerConfig(insecure=True))

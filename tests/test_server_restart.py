@@ -1,0 +1,92 @@
+"""kill -9 and restart on the same store loses nothing acknowledged; the store refuses another config."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+
+import grpc
+import numpy as np
+import pytest
+
+from qoq.client import connect
+from server_fixtures import artefacts, artefacts_h3, build_artefacts, start_subprocess  # noqa: F401
+
+
+def test_sigkill_restart_keeps_acknowledged_pairs(artefacts, tmp_path):
+    store = tmp_path / "store"
+    proc, addr = start_subprocess(artefacts.index, store, "--insecure")
+    try:
+        c = connect(addr)
+        acked = {}
+        for t in artefacts.trajectories[:3]:
+            s = c.open(t.trajectory_id)
+            acked[t.trajectory_id] = [s.send(o, a) for o, a in zip(t.obs, t.action)]
+            s.finish()
+        half = artefacts.trajectories[3]
+        s = c.open(half.trajectory_id)
+        acked[half.trajectory_id] = [s.send(half.obs[i], half.action[i]) for i in range(5)]
+        v = artefacts.validation[2]
+        c.add_validation(v.trajectory_id, v.obs, v.action)
+        before = {r.trajectory_id: r for r in c.ranking()}
+        c.close()
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    proc, addr = start_subprocess(artefacts.index, store, "--insecure")
+    try:
+        c = connect(addr)
+        info = c.info()
+        assert info.n_positive_trajectories == 3 and info.n_stored_pairs == sum(len(v) for v in acked.values())
+        after = {r.trajectory_id: r for r in c.ranking()}
+        assert after.keys() == before.keys()
+        for tid, r in before.items():
+            assert after[tid].score == pytest.approx(r.score, abs=1e-9) and after[tid].n_pairs == r.n_pairs
+        assert c.get_trajectory(artefacts.trajectories[0].trajectory_id).trajectory.finished
+        # the open trajectory continues where it stopped, with the same window as an unbroken stream
+        s = c.open(half.trajectory_id, start_step=5)
+        rest = [s.send(half.obs[i], half.action[i]) for i in range(5, len(half))]
+        assert rest[-1].n_pairs == len(half)
+        assert s.send(half.obs[0], half.action[0], step=0).duplicate
+        s.finish()
+        c.close()
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+
+
+def test_store_refuses_another_config(artefacts, tmp_path):
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.errors import ConfigMismatch
+    from qoq.server.core import LiveScorer
+
+    other = build_artefacts(tmp_path / "other", history=2)
+    store = tmp_path / "store"
+    LiveScorer(Engine.load(artefacts.index), str(store)).close()
+    with pytest.raises(ConfigMismatch):
+        LiveScorer(Engine.load(other.index), str(store))
+    r = subprocess.run([sys.executable, "-m", "qoq.cli", "serve", "--index", str(other.index), "--store", str(store),
+                        "--port", "0", "--insecure"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "config hash" in r.stderr and "listening" not in r.stdout
+
+
+def test_reopened_history_window_continues_exactly(artefacts_h3, tmp_path):
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.history import windows
+    from qoq.server.core import LiveScorer
+
+    t = artefacts_h3.trajectories[1]
+    pairs = [(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(len(t))]
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(tmp_path / "store"))
+    first = [f.result(10) for f in sc.submit(pairs[:2])]
+    sc.close()  # reopened with 2 < H=3 stored steps, then again with more than H
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(tmp_path / "store"))
+    mid = [f.result(10) for f in sc.submit(pairs[2:7])]
+    sc.close()
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(tmp_path / "store"))
+    rest = [f.result(10) for f in sc.submit(pairs[7:])]
+    sc.close()
+    eng = Engine.load(artefacts_h3.index)
+    want = eng.score_vectors(eng.featurize_windows(windows(t.obs, 3), t.action))
+    np.testing.assert_allclose([r.score for r in first + mid + rest], want, atol=1e-6)
+    assert rest[-1].running_mean == pytest.approx(want.mean(), abs=1e-9)

@@ -1,0 +1,154 @@
+"""Congruence with the in-process Engine, several stations, histories, validation updates."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from qoq.indexer.engine import Engine
+from qoq.indexer.history import windows
+from server_fixtures import InProcess, artefacts, artefacts_h3, server, synth  # noqa: F401
+
+
+def _stream_all(client, trajs, prefix=""):
+    out = {}
+    for t in trajs:
+        s = client.open(prefix + t.trajectory_id)
+        out[t.trajectory_id] = [s.send(o, a) for o, a in zip(t.obs, t.action)]
+        s.finish()
+    return out
+
+
+def _offline(index_dir, trajs):
+    eng = Engine.load(index_dir)
+    ranking, scores = eng.rank(trajs, budget=len(trajs) // 2)
+    return eng, ranking, np.split(scores, np.cumsum([len(t) for t in trajs])[:-1])
+
+
+def test_stream_matches_engine_rank(server, artefacts):
+    trajs = artefacts.trajectories
+    got = _stream_all(server.client, trajs)
+    _, ranking, scores = _offline(artefacts.index, trajs)
+    for t, s in zip(trajs, scores):
+        np.testing.assert_allclose([r.score for r in got[t.trajectory_id]], s, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(got[t.trajectory_id][-1].running_mean, s.mean(), atol=1e-6)
+        assert got[t.trajectory_id][-1].n_pairs == len(t)
+    listed = server.client.ranking()
+    assert [r.trajectory_id for r in listed] == [r.trajectory_id for r in ranking]
+    np.testing.assert_allclose([r.score for r in listed], [r.score for r in ranking], atol=1e-6)
+    assert [r.in_budget for r in listed] == [r.selected for r in ranking]
+    f = server.client.finish(trajs[0].trajectory_id)
+    want = next(r for r in ranking if r.trajectory_id == trajs[0].trajectory_id)
+    assert (f.trajectory.rank, f.trajectory.in_budget, f.n_trajectories) == (want.rank, want.selected, len(trajs))
+
+
+def test_concurrent_stations_and_batch(server, artefacts):
+    trajs = artefacts.trajectories
+    results: dict = {}
+
+    def station(ts):
+        results.update(_stream_all(server.client, ts))
+
+    threads = [threading.Thread(target=station, args=(trajs[k::4],)) for k in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    _, _, scores = _offline(artefacts.index, trajs)
+    for t, s in zip(trajs, scores):
+        np.testing.assert_allclose([r.score for r in results[t.trajectory_id]], s, atol=1e-6)
+    # ScorePairs (unary batch) agrees too, and mixes trajectories in one call
+    pairs = [(f"b_{t.trajectory_id}", i, t.obs[i], t.action[i]) for i in range(3) for t in trajs[:3]]
+    got = server.client.score_pairs(pairs)
+    for r, (tid, i, _, _) in zip(got, pairs):
+        k = [t.trajectory_id for t in trajs].index(tid[2:])
+        assert r.step == i and abs(r.score - scores[k][i]) < 1e-6
+
+
+def test_history_window_matches_offline(artefacts_h3, tmp_path):
+    s = InProcess(artefacts_h3.index, tmp_path / "store")
+    try:
+        trajs = artefacts_h3.trajectories[:3]
+        got = _stream_all(s.client, trajs)
+        eng = Engine.load(artefacts_h3.index)
+        assert eng.history == 3
+        for t in trajs:
+            want = eng.score_vectors(eng.featurize_windows(windows(t.obs, 3), t.action))
+            np.testing.assert_allclose([r.score for r in got[t.trajectory_id]], want, atol=1e-6)
+    finally:
+        s.close()
+
+
+def test_duplicates_are_idempotent(server, artefacts):
+    t = artefacts.trajectories[0]
+    c = server.client
+    first = c.score_pairs([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(4)])
+    again = c.score_pairs([(t.trajectory_id, 2, t.obs[2], t.action[2]), (t.trajectory_id, 4, t.obs[4], t.action[4])])
+    assert again[0].duplicate and again[0].score == first[2].score and again[0].n_pairs in (4, 5)
+    assert not again[1].duplicate and again[1].n_pairs == 5
+    assert c.get_trajectory(t.trajectory_id).trajectory.n_pairs == 5
+
+
+def _rescore_from_scratch(index_dir, trajs, add_pos=(), add_neg=(), drop_pos=()):
+    eng = Engine.load(index_dir)
+    for tid in drop_pos:
+        eng.index.remove(tid, "positive")
+    if add_pos:
+        eng.add_validation(add_pos, "positive")
+    if add_neg:
+        eng.add_validation(add_neg, "negative")
+    ranking, _ = eng.rank(trajs, budget=len(trajs) // 2)
+    return ranking
+
+
+def _assert_ranking(client, ranking):
+    listed = client.ranking()
+    assert [r.trajectory_id for r in listed] == [r.trajectory_id for r in ranking]
+    np.testing.assert_allclose([r.score for r in listed], [r.score for r in ranking], atol=1e-6)
+
+
+def test_validation_add_remove_rescores_exactly(server, artefacts):
+    trajs, val, neg = artefacts.trajectories, artefacts.validation, artefacts.negative
+    c = server.client
+    _stream_all(c, trajs)
+    r = c.add_validation(val[2].trajectory_id, val[2].obs, val[2].action, "positive")
+    assert r.n_vectors == len(val[2]) and r.n_positive_trajectories == 3
+    _assert_ranking(c, _rescore_from_scratch(artefacts.index, trajs, add_pos=[val[2]]))
+    for n in neg:
+        c.add_validation(n.trajectory_id, n.obs, n.action, "negative")
+    _assert_ranking(c, _rescore_from_scratch(artefacts.index, trajs, add_pos=[val[2]], add_neg=neg))
+    c.remove_validation("val_0", "positive")
+    _assert_ranking(c, _rescore_from_scratch(artefacts.index, trajs, add_pos=[val[2]], add_neg=neg, drop_pos=["val_0"]))
+    c.remove_validation(neg[0].trajectory_id, "negative")
+    c.remove_validation(neg[1].trajectory_id, "negative")
+    _assert_ranking(c, _rescore_from_scratch(artefacts.index, trajs, add_pos=[val[2]], drop_pos=["val_0"]))
+    # a stored trajectory as validation uses its stored vectors
+    c.add_validation(trajs[0].trajectory_id, stored=True, validation_id="from_store")
+    info = c.info()
+    assert info.n_positive_trajectories == 3 and info.n_stored_pairs == sum(len(t) for t in trajs)
+    pairs = c.get_trajectory(trajs[0].trajectory_id, include_pairs=True).pairs
+    np.testing.assert_allclose([p.pos_max for p in pairs], 1.0, atol=1e-5)  # each vector is in the set now
+
+
+def test_rerank_archive(server, artefacts):
+    progress = []
+    res = server.client.rerank(str(artefacts.archive), on_progress=progress.append)
+    eng = Engine.load(artefacts.index)
+    ranking, _ = eng.rank(artefacts.trajectories)
+    assert [r.trajectory_id for r in res.ranking] == [r.trajectory_id for r in ranking]
+    np.testing.assert_allclose([r.score for r in res.ranking], [r.score for r in ranking], atol=1e-6)
+    assert progress[-1].done_pairs == progress[-1].total_pairs == res.n_pairs
+
+
+def test_info_and_paging(server, artefacts):
+    c = server.client
+    _stream_all(c, artefacts.trajectories[:5])
+    info = c.info()
+    assert info.k if hasattr(info, "k") else info.proj_dim == 256
+    assert (info.obs_dim, info.action_dim, info.history, info.n_trajectories) == (5, 2, 1, 5)
+    assert info.config_hash == Engine.load(artefacts.index).config_hash
+    p1 = c.list_trajectories(page_size=2)
+    p2 = c.list_trajectories(page_size=2, page_token=p1.next_page_token)
+    assert p1.total == 5 and len(p1.trajectories) == 2 and p2.trajectories[0].rank == 3
+    assert len(c.list_trajectories(top_n=3).trajectories) == 3
