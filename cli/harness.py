@@ -55,6 +55,36 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="OPORP k ablation, comma-separated ('none' = exact)")
     pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
     pp.set_defaults(func=cmd_paper)
+    register_demo(sub)
+
+
+def register_demo(sub: argparse._SubParsersAction) -> None:
+    d = sub.add_parser("demo", help="end-to-end demo: generate demos, train, index, serve, stream, rank, report")
+    d.add_argument("--out", default="qoq_demo", help="output folder (default ./qoq_demo)")
+    d.add_argument("--pairs", type=int, default=12, help="good/bad demo pairs to record")
+    d.add_argument("--validation", type=int, default=4, help="held-out good demos (validation set)")
+    d.add_argument("--train-steps", type=int, default=800)
+    d.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer")
+    d.add_argument("--width", type=int, default=64)
+    d.add_argument("--proj-dim", type=int, default=4096)
+    d.add_argument("--stations", type=int, default=8)
+    d.add_argument("--hz", type=float, default=20.0, help="sensor rate per station (0 = as fast as possible)")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=cmd_demo)
+
+
+def cmd_demo(a: argparse.Namespace) -> int:
+    if not _require_sim():
+        return 3
+    from qoq.eval.demo import DemoConfig, StageError, run_demo
+
+    cfg = DemoConfig(pairs=a.pairs, n_validation=a.validation, seed=a.seed, policy=a.policy, width=a.width,
+                     train_steps=a.train_steps, proj_dim=a.proj_dim, stations=a.stations, hz=a.hz)
+    try:
+        return run_demo(cfg, Path(a.out))
+    except StageError as e:
+        print(f"qoq demo: {e}", file=sys.stderr)
+        return 1
 
 
 def cmd_make_paired(a: argparse.Namespace) -> int:

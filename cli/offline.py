@@ -1,4 +1,4 @@
-"""Offline subcommands: ``qoq train``, ``qoq index build``, ``qoq rank``."""
+"""Offline subcommands: ``qoq train``, ``qoq index build``, ``qoq rank``, ``qoq import``."""
 from __future__ import annotations
 
 import argparse
@@ -23,12 +23,18 @@ def _proj(s: str) -> int | None:
     return k
 
 
+OBS_KEYS_HELP = ("observation keys, comma-separated, concatenated in order: robomimic obs/<key>, ReplayBuffer "
+                 "data/<key>, LeRobot columns (default: all low-dim / data/obs / observation.state)")
+FILTER_HELP = "robomimic mask/<key> or LeRobot info.json split to read (e.g. train, valid)"
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("train", help="train a built-in BC policy on a demo archive")
     t.add_argument("--archive", required=True, help="zarr store or robomimic .hdf5")
     t.add_argument("--policy", choices=["mlp", "transformer", "flow"], default="transformer")
     t.add_argument("--out", required=True, help="checkpoint file to write")
-    t.add_argument("--obs-keys", type=_keys, help="robomimic low-dim obs keys, in order (hdf5 only)")
+    t.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
+    t.add_argument("--filter-key", help=FILTER_HELP)
     t.add_argument("--steps", type=int, default=2000)
     t.add_argument("--batch-size", type=int, default=256)
     t.add_argument("--lr", type=float, default=1e-3)
@@ -48,20 +54,44 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--layers", nargs="+", help="glob patterns over named_parameters() (default: all but the input encoder)")
     b.add_argument("--proj-dim", type=_proj, default=8192, help="OPORP bins k, or 'none' for exact gradients (default 8192)")
     b.add_argument("--seed", type=int, default=0, help="OPORP seed")
-    b.add_argument("--obs-keys", type=_keys)
+    b.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
+    b.add_argument("--filter-key", help="split of --validation to use (" + FILTER_HELP + ")")
+    b.add_argument("--negative-filter-key", help="split of --negative to use")
     b.add_argument("--batch-size", type=int, default=64)
+    b.add_argument("--index-type", choices=["flat", "ivf", "hnsw"], default="flat",
+                   help="validation search: exact flat (default), IVF or HNSW (approximate, for large sets)")
+    b.add_argument("--nlist", type=int, default=1024, help="IVF lists (capped at #vectors/39)")
+    b.add_argument("--nprobe", type=int, default=32, help="IVF lists searched per query")
+    b.add_argument("--hnsw-m", type=int, default=32, help="HNSW graph degree M")
+    b.add_argument("--ef-search", type=int, default=128, help="HNSW search breadth")
     b.set_defaults(func=cmd_index_build)
 
     r = sub.add_parser("rank", help="score and rank every trajectory of an archive")
     r.add_argument("--index", required=True)
     r.add_argument("--archive", required=True)
-    r.add_argument("--out", required=True, help="CSV: trajectory_id,score,rank,n_pairs,selected")
+    r.add_argument("--out", help="CSV: trajectory_id,score,rank,n_pairs,selected")
+    r.add_argument("--write-back", action="store_true", help="also write scores next to the source archive "
+                   "(LeRobot: meta/qoq_scores.parquet; others: <name>.qoq_scores.csv beside it)")
+    r.add_argument("--scores-out", help="write the source-keyed scores here instead (.csv or .parquet)")
+    r.add_argument("--filter-key", help=FILTER_HELP)
     r.add_argument("--budget", type=int, help="trajectories to keep (default: #successes if labelled, else half)")
     r.add_argument("--aggregate", choices=["max", "mean"], default="max", help="max (QoQ) or mean influence")
-    r.add_argument("--obs-keys", type=_keys)
+    r.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
     r.add_argument("--checkpoint", help="policy checkpoint, if it moved since the index was built")
     r.add_argument("--batch-size", type=int, default=64)
+    r.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="local: this process; ray: Ray Data actors (pip install 'qoq[ray]')")
+    r.add_argument("--num-workers", type=int, default=2, help="Ray featurizer actors (--engine ray)")
+    r.add_argument("--block-size", type=int, default=16, help="trajectories per Ray block (--engine ray)")
     r.set_defaults(func=cmd_rank)
+
+    im = sub.add_parser("import", help="convert a robomimic / ReplayBuffer / LeRobot archive into QoQ's zarr store")
+    im.add_argument("src", help="robomimic .hdf5, ReplayBuffer zarr, or LeRobot folder (meta/info.json)")
+    im.add_argument("dst", help="zarr store to write (replaced if it exists)")
+    im.add_argument("--format", default="auto", choices=["auto", "robomimic", "replay_buffer", "lerobot"])
+    im.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
+    im.add_argument("--filter-key", help=FILTER_HELP)
+    im.set_defaults(func=cmd_import)
 
 
 def cmd_train(a: argparse.Namespace) -> int:
@@ -69,7 +99,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     from qoq.indexer.storage import read_archive
     from qoq.indexer.train import TrainConfig, train_policy
 
-    trajs = read_archive(a.archive, a.obs_keys)
+    trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.only_successes:
         trajs = [t for t in trajs if t.success]
     kw: dict = {"obs_dim": trajs[0].obs.shape[1], "action_dim": trajs[0].action.shape[1]}
@@ -90,11 +120,17 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     from qoq.indexer.engine import Engine
     from qoq.indexer.storage import read_archive
 
+    from qoq.indexer.index import IndexConfig
+
+    cfg = IndexConfig(a.index_type, a.nlist, a.nprobe, a.hnsw_m, a.ef_search)
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(a.proj_dim, a.seed), a.batch_size)
-    n_pos = eng.add_validation(read_archive(a.validation, a.obs_keys), "positive", progress=True)
-    n_neg = eng.add_validation(read_archive(a.negative, a.obs_keys), "negative", progress=True) if a.negative else 0
+    eng.index.set_index_config(cfg)
+    n_pos = eng.add_validation(read_archive(a.validation, a.obs_keys, a.filter_key), "positive", progress=True)
+    n_neg = (eng.add_validation(read_archive(a.negative, a.obs_keys, a.negative_filter_key), "negative", progress=True)
+             if a.negative else 0)
+    eng.index.rebuild()
     eng.save(a.out)
-    print(f"index {a.out}: {n_pos} positive / {n_neg} negative pairs, dim {eng.featurizer.dim}, "
+    print(f"index {a.out} ({cfg.kind}): {n_pos} positive / {n_neg} negative pairs, dim {eng.featurizer.dim}, "
           f"{eng.featurizer.n_params} gradient parameters, config {eng.config_hash}")
     return 0
 
@@ -112,17 +148,47 @@ def write_ranking_csv(path: str | Path, ranking) -> None:
 
 
 def cmd_rank(a: argparse.Namespace) -> int:
-    from qoq.indexer.engine import Engine
+    from qoq.indexer.errors import InvalidInput
+    from qoq.indexer.formats import write_back
     from qoq.indexer.storage import read_archive
 
-    eng = Engine.load(a.index, a.batch_size, checkpoint=a.checkpoint)
-    trajs = read_archive(a.archive, a.obs_keys)
-    ranking, _ = eng.rank(trajs, a.budget, a.aggregate, progress=True)
-    write_ranking_csv(a.out, ranking)
+    if not (a.out or a.write_back or a.scores_out):
+        raise InvalidInput("nothing to write: give --out, --write-back or --scores-out")
+    trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
+    if a.engine == "ray":
+        from qoq.indexer.ray_rank import rank_ray
+
+        ranking, _ = rank_ray(a.index, trajs, a.budget, a.aggregate, num_workers=a.num_workers,
+                              batch_size=a.batch_size, checkpoint=a.checkpoint, trajectories_per_block=a.block_size)
+    else:
+        from qoq.indexer.engine import Engine
+
+        eng = Engine.load(a.index, a.batch_size, checkpoint=a.checkpoint)
+        ranking, _ = eng.rank(trajs, a.budget, a.aggregate, progress=True)
+    written = []
+    if a.out:
+        write_ranking_csv(a.out, ranking)
+        written.append(str(a.out))
+    if a.write_back or a.scores_out:
+        written.append(str(write_back(a.archive, ranking, a.scores_out)))
     kept = [r for r in ranking if r.selected]
     labels = {t.trajectory_id: t.success for t in trajs}
-    msg = f"ranked {len(ranking)} trajectories, kept {len(kept)}; wrote {a.out}"
+    msg = f"ranked {len(ranking)} trajectories, kept {len(kept)}; wrote {', '.join(written)}"
     if kept and all(labels[r.trajectory_id] is not None for r in kept):
         msg += f"; {sum(bool(labels[r.trajectory_id]) for r in kept)}/{len(kept)} kept are labelled successes"
     print(msg, file=sys.stdout)
+    return 0
+
+
+def cmd_import(a: argparse.Namespace) -> int:
+    from qoq.indexer.formats import detect, read
+    from qoq.indexer.storage import write_zarr
+
+    fmt = detect(a.src) if a.format == "auto" else a.format
+    trajs = read(a.src, a.obs_keys, a.filter_key, fmt)
+    attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt, "obs_keys": a.obs_keys,
+             "filter_key": a.filter_key}
+    write_zarr(a.dst, trajs, attrs)
+    print(f"imported {len(trajs)} trajectories ({sum(len(t) for t in trajs)} pairs, obs dim {trajs[0].obs.shape[1]}, "
+          f"action dim {trajs[0].action.shape[1]}) from {fmt} {a.src} into {a.dst}")
     return 0

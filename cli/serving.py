@@ -36,6 +36,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--max-batch", type=int, default=256, help="pairs per featurizer call at most")
     s.add_argument("--max-message-mb", type=int, default=16)
     s.add_argument("--workers", type=int, default=64, help="concurrent RPCs (each open stream holds one)")
+    s.add_argument("--archive-root", action="append", default=[], metavar="DIR",
+                   help="RerankArchive may read archives under DIR only (repeatable; none: RerankArchive is refused "
+                        "with PERMISSION_DENIED; '..' paths are INVALID_ARGUMENT, symlinks out PERMISSION_DENIED)")
+    s.add_argument("--rate-limit", type=float, default=0.0, help="pairs/s per station (0 = unlimited); "
+                   "over it: RESOURCE_EXHAUSTED")
+    s.add_argument("--rate-burst", type=float, default=0.0, help="token-bucket size (default max(64, rate))")
+    s.add_argument("--max-pairs-per-call", type=int, default=0, help="pairs per ScorePairs call (0 = unlimited)")
     s.set_defaults(func=cmd_serve)
 
     st = sub.add_parser("stream", help="replay an archive's demos to a server as teleop stations would")
@@ -63,7 +70,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
     sys.setswitchinterval(0.0005)  # many stream threads: hand the GIL over quickly (latency)
 
     cfg = ServerConfig(a.host, a.port, a.tls_cert, a.tls_key, a.tls_client_ca, a.tokens, a.insecure,
-                       a.max_message_mb * 1024 * 1024, a.workers, a.max_queue, a.max_batch, a.budget)
+                       a.max_message_mb * 1024 * 1024, a.workers, a.max_queue, a.max_batch, a.budget,
+                       tuple(a.archive_root), a.max_pairs_per_call, a.rate_limit, a.rate_burst)
     check_security(cfg)
     scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     running = start(scorer, cfg)
@@ -75,6 +83,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
+    if hasattr(signal, "SIGHUP"):  # revoke/add tokens without a restart (the file's mtime is watched too)
+        signal.signal(signal.SIGHUP, lambda *_: threading.Thread(target=running.reload_tokens, daemon=True).start())
     done.wait()
     running.stop(grace=2.0)
     return 0

@@ -170,6 +170,7 @@ class Runner:
             rankings["behavior_retrieval"].append([r.trajectory_id for r in Engine.ranking(train, br, budget)])
             for m, c in curated.items():
                 acc[m].append(c.accuracy(labels))
+            log.info("seed %d curation accuracy: %s", seed, {m: round(acc[m][-1], 4) for m in METHODS})
             if seed == 0:
                 score_dump = {"pair_scores": scores["max"], "br": br}
             record = {"seed": seed, "curation_accuracy": {m: acc[m][-1] for m in METHODS}, "success_rate": {}}

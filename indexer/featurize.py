@@ -96,7 +96,7 @@ class Featurizer:
                 return fast
             ref = self._vmap_or_loop(obs[:2], action[:2])
             self._sampler_checked = True
-            if all(torch.allclose(fast[n][:2], ref[n], rtol=1e-3, atol=1e-6 * float(ref[n].abs().max()) + 1e-12) for n in ref):
+            if _rel_err({n: fast[n][:2] for n in ref}, ref) < 1e-3:
                 return fast
             log.warning("per-pair gradients from one batched backward disagree with vmap (the loss mixes batch "
                         "rows?); using vmap")
@@ -137,6 +137,14 @@ class Featurizer:
             a = torch.from_numpy(actions[lo:hi]).to(self.device)
             out[lo:hi] = self._vectors(o, a).cpu().numpy()
         return out
+
+
+def _rel_err(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    """Worst pair's ||a - b|| / ||b|| over all parameters (float32 round-off of two summation
+    orders is ~1e-6; a loss that mixes batch rows gives O(1))."""
+    diff = sum(((a[n] - b[n]).double().reshape(b[n].shape[0], -1) ** 2).sum(1) for n in b)
+    ref = sum((b[n].double().reshape(b[n].shape[0], -1) ** 2).sum(1) for n in b)
+    return float((diff.sqrt() / ref.sqrt().clamp_min(1e-30)).max())
 
 
 class _LossModule(nn.Module):

@@ -3,6 +3,21 @@
 
 Each vector's FAISS id maps back to (set, trajectory id, step). Searches may run concurrently;
 mutations (add/remove) are exclusive. ``save`` writes a snapshot atomically (temp dir + rename).
+
+Index types (:class:`IndexConfig`, recorded in the manifest): every set always keeps an exact
+flat store (``IndexIDMap2(IndexFlatIP)``: the vectors, ``vectors()``, ``mean_ip``, removal).
+``kind="flat"`` searches it directly (exact). ``"ivf"`` and ``"hnsw"`` add an approximate
+accelerator for ``max_ip``, built lazily from the stored vectors at the first search:
+
+* IVF (``IndexIVFFlat``, inner product): k-means trained on the whole set with
+  ``min(nlist, n // 39)`` lists (exact search while that is < 2), searched with ``nprobe`` lists;
+  adds and removals update it in place; it is retrained when the set has grown 4x since training.
+* HNSW (``IndexHNSWFlat``, M = ``hnsw_m``, ``ef_search``): adds go in place; FAISS HNSW cannot
+  remove ids, so a removal drops the graph and it is rebuilt from the stored vectors at the next
+  search.
+
+Queries an accelerator returns no neighbour for (empty IVF lists) fall back to the exact store.
+The accelerator costs about one more copy of the vectors in memory and on disk.
 """
 from __future__ import annotations
 
@@ -12,9 +27,9 @@ import shutil
 import tempfile
 import threading
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Literal
 
 import faiss
 import numpy as np
@@ -61,20 +76,80 @@ class RWLock:
                 self._cond.notify_all()
 
 
+IndexKind = Literal["flat", "ivf", "hnsw"]
+KINDS = ("flat", "ivf", "hnsw")
+IVF_MIN_POINTS_PER_LIST = 39  # FAISS's k-means warns below this
+IVF_RETRAIN_GROWTH = 4
+
+
+@dataclass(frozen=True)
+class IndexConfig:
+    """How ``max_ip`` searches a set: exact ``flat``, or approximate ``ivf`` / ``hnsw``."""
+
+    kind: IndexKind = "flat"
+    nlist: int = 1024
+    nprobe: int = 32
+    hnsw_m: int = 32
+    ef_search: int = 128
+    ef_construction: int = 80
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise InvalidInput(f"index kind must be one of {KINDS}, got {self.kind!r}")
+        for name in ("nlist", "nprobe", "hnsw_m", "ef_search", "ef_construction"):
+            if int(getattr(self, name)) < 1:
+                raise InvalidInput(f"IndexConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "IndexConfig":
+        d = dict(d or {})
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise CorruptArtefact(f"unknown index config fields {sorted(unknown)}")
+        return cls(**d)
+
+
 @dataclass
 class _Set:
     index: faiss.IndexIDMap2
     rows: dict[int, tuple[str, int]]  # faiss id -> (trajectory id, step)
+    ann: faiss.Index | None = None  # approximate accelerator (ivf/hnsw), None = not built
+    trained_on: int = 0
+    info: dict = field(default_factory=dict)
 
 
 class ValidationIndex:
-    def __init__(self, dim: int, config_hash: str, meta: dict | None = None) -> None:
+    def __init__(self, dim: int, config_hash: str, meta: dict | None = None,
+                 index_config: IndexConfig | None = None) -> None:
         self.dim = dim
         self.config_hash = config_hash
         self.meta = dict(meta or {})
         self._sets = {s: _Set(faiss.IndexIDMap2(faiss.IndexFlatIP(dim)), {}) for s in SETS}
         self._next_id = 0
         self.lock = RWLock()
+        self._ann_lock = threading.Lock()
+        self.index_config = index_config or IndexConfig()
+
+    def set_index_config(self, config: IndexConfig) -> None:
+        """Switch the search structure (the stored vectors are kept; accelerators are rebuilt lazily)."""
+        with self.lock.write():
+            self.index_config = config
+            for s in self._sets.values():
+                s.ann, s.trained_on, s.info = None, 0, {}
+
+    def rebuild(self, which: str | None = None) -> None:
+        """Build (or retrain) the accelerator now instead of at the next search."""
+        with self.lock.read(), self._ann_lock:
+            for name in [which] if which else SETS:
+                self._sets[name].ann = None
+                self._ensure_ann(self._sets[name])
+
+    def ann_info(self, which: str = "positive") -> dict:
+        """What the last accelerator build did (kind, effective nlist, size it was trained on)."""
+        return dict(self._sets[which].info)
 
     # ---- queries -------------------------------------------------------------------------
     def size(self, which: str = "positive") -> int:
@@ -90,7 +165,15 @@ class ValidationIndex:
             s = self._sets[which]
             if s.index.ntotal == 0:
                 raise EmptyIndex(f"the {which} validation set is empty")
-            d, _ = s.index.search(q, 1)
+            with self._ann_lock:
+                ann = self._ensure_ann(s)
+            if ann is None:
+                d, _ = s.index.search(q, 1)
+            else:
+                d, lab = ann.search(q, 1)
+                miss = lab[:, 0] < 0
+                if miss.any():  # e.g. every probed IVF list empty: answer exactly
+                    d[miss] = s.index.search(q[miss], 1)[0]
         return d[:, 0].astype(np.float64)
 
     def mean_ip(self, queries: np.ndarray, which: str = "positive") -> np.ndarray:
@@ -103,11 +186,68 @@ class ValidationIndex:
         return q.astype(np.float64) @ v.astype(np.float64).mean(0)
 
     def vectors(self, which: str = "positive") -> np.ndarray:
-        s = self._sets[which]
+        return self._vectors_ids(self._sets[which])[0]
+
+    def _vectors_ids(self, s: _Set) -> tuple[np.ndarray, np.ndarray]:
+        """All stored vectors and their ids, in insertion order (the order of ``rows``)."""
         ids = np.fromiter(s.rows.keys(), dtype=np.int64, count=len(s.rows))
         if len(ids) == 0:
-            return np.zeros((0, self.dim), np.float32)
-        return np.stack([s.index.reconstruct(int(i)) for i in ids])
+            return np.zeros((0, self.dim), np.float32), ids
+        internal = faiss.vector_to_array(s.index.id_map)
+        allv = s.index.index.reconstruct_n(0, s.index.ntotal)
+        pos = np.empty(int(internal.max()) + 1, np.int64)
+        pos[internal] = np.arange(len(internal))
+        return allv[pos[ids]], ids
+
+    # ---- approximate search structures ----------------------------------------------------------
+    def _ensure_ann(self, s: _Set) -> faiss.Index | None:
+        """The accelerator for ``s`` (building or retraining it if needed), or None for exact search."""
+        cfg = self.index_config
+        n = s.index.ntotal
+        if cfg.kind == "flat" or n == 0:
+            return None
+        if cfg.kind == "ivf":
+            nlist = min(cfg.nlist, n // IVF_MIN_POINTS_PER_LIST)
+            if nlist < 2:
+                s.ann, s.info = None, {"kind": "ivf", "exact_fallback": True, "ntotal": n}
+                return None
+            if s.ann is not None and n <= IVF_RETRAIN_GROWTH * max(1, s.trained_on):
+                if s.ann.nprobe != min(cfg.nprobe, s.ann.nlist):  # e.g. after loading
+                    s.ann.nprobe = min(cfg.nprobe, s.ann.nlist)
+                return s.ann
+            v, ids = self._vectors_ids(s)
+            ann = faiss.IndexIVFFlat(faiss.IndexFlatIP(self.dim), self.dim, nlist, faiss.METRIC_INNER_PRODUCT)
+            ann.cp.seed = 1234
+            ann.train(v)
+            ann.add_with_ids(v, ids)
+            ann.nprobe = min(cfg.nprobe, nlist)
+            s.ann, s.trained_on, s.info = ann, n, {"kind": "ivf", "nlist": nlist, "trained_on": n}
+            return ann
+        if s.ann is None:
+            v, _ = self._vectors_ids(s)
+            ann = faiss.IndexHNSWFlat(self.dim, cfg.hnsw_m, faiss.METRIC_INNER_PRODUCT)
+            ann.hnsw.efConstruction = cfg.ef_construction
+            ann.add(v)
+            s.ann, s.trained_on, s.info = ann, n, {"kind": "hnsw", "M": cfg.hnsw_m, "built_on": n}
+        if s.ann.hnsw.efSearch != cfg.ef_search:
+            s.ann.hnsw.efSearch = cfg.ef_search
+        return s.ann
+
+    def _ann_add(self, s: _Set, v: np.ndarray, ids: np.ndarray) -> None:
+        if s.ann is None:
+            return
+        if isinstance(s.ann, faiss.IndexIVF):
+            s.ann.add_with_ids(v, ids)
+        else:  # HNSW holds vectors in insertion order, like ``rows``
+            s.ann.add(v)
+
+    def _ann_remove(self, s: _Set, ids: list[int]) -> None:
+        if s.ann is None:
+            return
+        if isinstance(s.ann, faiss.IndexIVF):
+            s.ann.remove_ids(np.asarray(ids, dtype=np.int64))
+        else:  # FAISS HNSW cannot remove: rebuilt from the stored vectors at the next search
+            s.ann, s.info = None, {**s.info, "stale": True}
 
     def n_trajectories(self, which: str = "positive") -> int:
         return len(self.trajectories(which))
@@ -125,6 +265,7 @@ class ValidationIndex:
             ids = np.arange(self._next_id, self._next_id + len(v), dtype=np.int64)
             self._next_id += len(v)
             s.index.add_with_ids(v, ids)
+            self._ann_add(s, v, ids)
             s.rows.update({int(i): (trajectory_id, int(st)) for i, st in zip(ids, steps)})
         return ids
 
@@ -135,6 +276,7 @@ class ValidationIndex:
             if not ids:
                 raise NotFound(f"trajectory {trajectory_id!r} is not in the {which} validation set")
             s.index.remove_ids(np.asarray(ids, dtype=np.int64))
+            self._ann_remove(s, ids)
             for i in ids:
                 del s.rows[i]
         return len(ids)
@@ -155,11 +297,16 @@ class ValidationIndex:
         try:
             with self.lock.read():
                 manifest = {"format": FORMAT, "dim": self.dim, "config_hash": self.config_hash,
-                            "next_id": self._next_id, "meta": self.meta, "sets": {}}
+                            "next_id": self._next_id, "meta": self.meta, "sets": {},
+                            "index_config": self.index_config.to_dict()}
                 for name, s in self._sets.items():
                     faiss.write_index(s.index, str(tmp / f"{name}.faiss"))
                     manifest["sets"][name] = {"ntotal": s.index.ntotal,
                                               "rows": [[i, t, st] for i, (t, st) in s.rows.items()]}
+                    if s.ann is not None:
+                        faiss.write_index(s.ann, str(tmp / f"{name}.{self.index_config.kind}.faiss"))
+                        manifest["sets"][name]["ann"] = {"ntotal": s.ann.ntotal, "trained_on": s.trained_on,
+                                                         "info": s.info}
             (tmp / MANIFEST).write_text(json.dumps(manifest))
             if directory.exists():
                 old = directory.with_name(f".{directory.name}.old")
@@ -188,7 +335,11 @@ class ValidationIndex:
             raise CorruptArtefact(f"{mpath}: unknown index format {manifest.get('format')!r}")
         if expect_hash is not None and manifest["config_hash"] != expect_hash:
             raise ConfigMismatch(f"{directory}: index config hash {manifest['config_hash']} != {expect_hash}")
-        out = cls(manifest["dim"], manifest["config_hash"], manifest.get("meta"))
+        try:
+            icfg = IndexConfig.from_dict(manifest.get("index_config"))
+        except (InvalidInput, TypeError) as e:
+            raise CorruptArtefact(f"{mpath}: bad index_config ({e})") from e
+        out = cls(manifest["dim"], manifest["config_hash"], manifest.get("meta"), icfg)
         out._next_id = manifest["next_id"]
         for name in SETS:
             fpath = directory / f"{name}.faiss"
@@ -201,4 +352,14 @@ class ValidationIndex:
                 raise CorruptArtefact(f"{fpath}: holds {idx.ntotal} vectors of dim {idx.d}, manifest says {info['ntotal']} of dim {out.dim}")
             out._sets[name] = _Set(faiss.downcast_index(idx) if not isinstance(idx, faiss.IndexIDMap2) else idx,
                                    {int(i): (t, int(st)) for i, t, st in info["rows"]})
+            ann_info, apath = info.get("ann"), directory / f"{name}.{out.index_config.kind}.faiss"
+            if ann_info and apath.exists():  # else rebuilt from the vectors at the first search
+                try:
+                    ann = faiss.read_index(str(apath))  # already the concrete class
+                except Exception as e:
+                    raise CorruptArtefact(f"{apath}: unreadable FAISS index ({e})") from e
+                if ann.ntotal != idx.ntotal or ann.d != out.dim:
+                    raise CorruptArtefact(f"{apath}: holds {ann.ntotal} vectors, the set has {idx.ntotal}")
+                s = out._sets[name]
+                s.ann, s.trained_on, s.info = ann, int(ann_info.get("trained_on", ann.ntotal)), ann_info.get("info", {})
         return out

@@ -1,4 +1,5 @@
-"""Demo archives on disk: QoQ's zarr store (diffusion_policy ReplayBuffer layout) and robomimic hdf5.
+"""Demo archives on disk: QoQ's zarr store (diffusion_policy ReplayBuffer layout) and robomimic hdf5
+(LeRobot and generic ReplayBuffer importers live in :mod:`qoq.indexer.formats`).
 
 Zarr layout::
 
@@ -167,21 +168,16 @@ def write_hdf5(path: str | os.PathLike, trajectories: Iterable[Trajectory], obs_
     return path
 
 
-def read_archive(path: str | os.PathLike, obs_keys: Sequence[str] | None = None) -> list[Trajectory]:
-    """Read any supported archive, recognising the format from the path."""
-    path = Path(path)
-    if path.suffix in (".hdf5", ".h5"):
-        trajs = read_hdf5(path, obs_keys)
-    elif path.is_dir():
-        if obs_keys:
-            raise InvalidInput("--obs-keys applies to robomimic hdf5 archives only")
-        trajs = read_zarr(path)
-    elif not path.exists():
-        raise InvalidInput(f"{path}: no such archive")
-    else:
-        raise InvalidInput(f"{path}: unknown archive format (expected a zarr store directory or a .hdf5 file)")
-    validate_all(trajs)
-    return trajs
+def read_archive(path: str | os.PathLike, obs_keys: Sequence[str] | None = None,
+                 filter_key: str | None = None) -> list[Trajectory]:
+    """Read any supported archive, recognising the format from the path: a robomimic ``.hdf5``
+    file, a ReplayBuffer zarr store (v2/v3, ``data/*`` + ``meta/episode_ends``) or a LeRobot
+    v2.x/v3.0 folder (``meta/info.json``). ``obs_keys`` names the observation arrays / columns,
+    concatenated in order; ``filter_key`` selects a robomimic ``mask/<key>`` or LeRobot split.
+    See :mod:`qoq.indexer.formats`."""
+    from .formats import read
+
+    return read(path, obs_keys, filter_key)
 
 
 def write_json_atomic(path: Path, obj: object) -> None:

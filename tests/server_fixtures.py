@@ -81,7 +81,8 @@ class InProcess:
         token = cfg.pop("client_token", None)
         client_kw = cfg.pop("client_kw", {})
         self.cfg = ServerConfig(insecure=cfg.pop("insecure", True), **cfg)
-        self.scorer = LiveScorer(Engine.load(index), str(store), self.cfg.max_queue, self.cfg.max_batch, self.cfg.budget)
+        self.scorer = LiveScorer(Engine.load(index), str(store), self.cfg.max_queue, self.cfg.max_batch, self.cfg.budget,
+                                 self.cfg.archive_roots)
         self.running = start(self.scorer, self.cfg)
         self.addr = f"127.0.0.1:{self.running.port}"
         self.client = connect(self.addr, token, **client_kw)
@@ -93,7 +94,7 @@ class InProcess:
 
 @pytest.fixture
 def server(artefacts, tmp_path):
-    s = InProcess(artefacts.index, tmp_path / "store")
+    s = InProcess(artefacts.index, tmp_path / "store", archive_roots=(str(artefacts.root),))
     yield s
     s.close()
 

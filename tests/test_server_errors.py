@@ -42,7 +42,8 @@ def test_bad_inputs_get_status_codes(server, artefacts):
     assert _code(c.finish, "nope") == S.NOT_FOUND
     assert _code(c.remove_validation, "nope") == S.NOT_FOUND
     assert _code(c.list_trajectories, page_token="x") == S.INVALID_ARGUMENT
-    assert _code(c.rerank, "/no/such/archive.zarr") == S.INVALID_ARGUMENT
+    assert _code(c.rerank, "no_such_archive.zarr") == S.INVALID_ARGUMENT  # under --archive-root, missing
+    assert _code(c.rerank, "/no/such/archive.zarr") == S.PERMISSION_DENIED  # outside the roots
     assert _code(c.add_validation, "v", np.zeros((3, 4)), np.zeros((3, 2))) == S.INVALID_ARGUMENT
     # finished trajectories take no new steps
     c.finish("t")

@@ -1,0 +1,299 @@
+"""``qoq demo``: the whole product on an embedded default, end to end, through the real code paths.
+
+Stages: record a small Can-paired set in MuJoCo -> train the built-in policy (``qoq train``'s code)
+-> build the validation index (``qoq index build``'s code) -> start ``qoq serve`` as a background
+process on a free localhost port -> stream the training demos through it from several simulated
+teleop stations at 20 Hz with a live table -> final ranking, curation accuracy against the
+simulator's labels, and a report folder (PNG plots + ``report.md``). The server is always stopped.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from qoq.indexer.config import ProjectorConfig
+from qoq.indexer.engine import Engine
+from qoq.indexer.policies import build, save_checkpoint
+from qoq.indexer.storage import write_json_atomic, write_zarr
+from qoq.indexer.train import TrainConfig, train_policy
+from qoq.indexer.trajectory import Trajectory
+
+from .metrics import curation_accuracy
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    pairs: int = 12
+    n_validation: int = 4
+    seed: int = 0
+    policy: str = "transformer"
+    width: int = 64
+    history: int = 4
+    train_steps: int = 800
+    proj_dim: int = 4096
+    stations: int = 8
+    hz: float = 20.0
+
+
+class StageError(RuntimeError):
+    pass
+
+
+class Stages:
+    """Prints one line per stage with its wall time; remembers the timings for the report."""
+
+    def __init__(self) -> None:
+        self.times: dict[str, float] = {}
+
+    def run(self, name: str, fn, *args, **kw):
+        print(f"==> {name}", flush=True)
+        t0 = time.perf_counter()
+        try:
+            out = fn(*args, **kw)
+        except Exception as e:
+            raise StageError(f"stage '{name}' failed: {type(e).__name__}: {e}") from e
+        self.times[name] = time.perf_counter() - t0
+        print(f"    done in {self.times[name]:.1f} s", flush=True)
+        return out
+
+
+def start_server(index_dir: Path, store_dir: Path, log_path: Path, timeout: float = 120.0) -> tuple[subprocess.Popen, str]:
+    """``qoq serve --port 0 --insecure`` in the background; returns the process and HOST:PORT."""
+    cmd = [sys.executable, "-m", "qoq.cli", "serve", "--index", str(index_dir), "--store", str(store_dir),
+           "--port", "0", "--insecure"]
+    log = open(log_path, "w")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True)
+    deadline = time.time() + timeout
+    line = ""
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        if line.startswith("listening on "):
+            return proc, line.split("listening on ", 1)[1].strip()
+        if proc.poll() is not None:
+            break
+    stop_server(proc)
+    raise StageError(f"server did not start (first line {line!r}); see {log_path}")
+
+
+def stop_server(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(5)
+
+
+class LiveTable:
+    """Per-trajectory running state, redrawn in place on a terminal (a line summary otherwise)."""
+
+    def __init__(self, ids: Sequence[str], budget: int, tty: bool) -> None:
+        self.rows = {t: {"steps": 0, "mean": float("nan"), "done": False} for t in ids}
+        self.budget, self.tty = budget, tty
+        self.lock = threading.Lock()
+        self._lines = 0
+
+    def update(self, tid: str, steps: int, mean: float, done: bool = False) -> None:
+        with self.lock:
+            self.rows[tid].update(steps=steps, mean=mean, done=done or self.rows[tid]["done"])
+
+    def render(self, final: bool = False) -> str:
+        with self.lock:
+            seen = [(t, r) for t, r in self.rows.items() if r["steps"]]
+        order = sorted(seen, key=lambda x: -x[1]["mean"])
+        n_done = sum(r["done"] for _, r in seen)
+        out = [f"{'rank':>4}  {'trajectory':<12} {'steps':>5} {'running mean':>12}  decision",
+               f"{'-' * 4}  {'-' * 12} {'-' * 5} {'-' * 12}  {'-' * 8}"]
+        for k, (t, r) in enumerate(order):
+            keep = "keep" if k < self.budget else "drop"
+            state = "" if r["done"] else " (recording)"
+            out.append(f"{k + 1:4d}  {t:<12} {r['steps']:5d} {r['mean']:+12.4f}  {keep}{state}")
+        out.append(f"{n_done}/{len(self.rows)} demonstrations finished; budget keeps the top {self.budget}")
+        return "\n".join(out)
+
+    def draw(self) -> None:
+        text = self.render()
+        if self.tty:
+            sys.stdout.write((f"\033[{self._lines}F\033[J" if self._lines else "") + text + "\n")
+            self._lines = text.count("\n") + 1
+        else:  # a log, not a terminal: one line whenever another demonstration finishes
+            last = text.splitlines()[-1]
+            if last == getattr(self, "_last", None):
+                return
+            self._last = last
+            sys.stdout.write(last + "\n")
+        sys.stdout.flush()
+
+
+def stream_demos(addr: str, demos: Sequence[Trajectory], stations: int, hz: float, table: LiveTable) -> dict[str, list[float]]:
+    """Each station thread takes the next demo and streams it pair by pair at ``hz``."""
+    from qoq.client import connect
+
+    client = connect(addr)
+    todo = list(demos)
+    lock = threading.Lock()
+    scores: dict[str, list[float]] = {}
+    errors: list[str] = []
+
+    def station() -> None:
+        while True:
+            with lock:
+                if not todo:
+                    return
+                d = todo.pop(0)
+            try:
+                mine = []
+                with client.open(d.trajectory_id) as s:
+                    t0 = time.perf_counter()
+                    for i in range(len(d)):
+                        time.sleep(max(0.0, t0 + i / hz - time.perf_counter()) if hz > 0 else 0.0)
+                        r = s.send(d.obs[i], d.action[i])
+                        mine.append(r.score)
+                        table.update(d.trajectory_id, int(r.n_pairs), r.running_mean)
+                    f = s.finish()
+                table.update(d.trajectory_id, int(f.trajectory.n_pairs), f.trajectory.score, done=True)
+                with lock:
+                    scores[d.trajectory_id] = mine
+            except Exception as e:  # noqa: BLE001 -- collected and reported as a failed stage
+                with lock:
+                    errors.append(f"{d.trajectory_id}: {e}")
+
+    threads = [threading.Thread(target=station, daemon=True) for _ in range(stations)]
+    for th in threads:
+        th.start()
+    while any(th.is_alive() for th in threads):
+        table.draw()
+        time.sleep(0.5)
+    table.draw()
+    client.close()
+    if errors:
+        raise RuntimeError(f"{len(errors)} streams failed, e.g. {errors[0]}")
+    return scores
+
+
+def run_demo(cfg: DemoConfig, out: Path) -> int:
+    from .paired import grasp_and_move_only, make_paired
+    from .report import score_plots
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    st = Stages()
+    train, val, stats = st.run(f"record {cfg.pairs} good/bad demo pairs + {cfg.n_validation} validation demos in MuJoCo",
+                               make_paired, cfg.pairs, cfg.n_validation, cfg.seed, True, return_stats=True)
+    val_gm = [grasp_and_move_only(t) for t in val]
+    data = out / "data"
+    write_zarr(data / "train.zarr", train)
+    write_zarr(data / "validation_grasp_move.zarr", val_gm)
+
+    def _train() -> Path:
+        kw = {"obs_dim": 23, "action_dim": 7, "history": cfg.history, ("d_model" if cfg.policy == "transformer" else "hidden"): cfg.width}
+        policy = build(cfg.policy, **kw)
+        res = train_policy(policy, train, TrainConfig(steps=cfg.train_steps, seed=cfg.seed))
+        print(f"    BC loss {res.first:.3f} -> {res.last:.3f}")
+        return save_checkpoint(policy, out / "policy.pt")
+
+    ckpt = st.run(f"train the {cfg.policy} policy on all {len(train)} demos", _train)
+
+    def _index() -> Engine:
+        eng = Engine.create(cfg.policy, ckpt, projector=ProjectorConfig(cfg.proj_dim, cfg.seed))
+        eng.add_validation(val_gm, progress=True)
+        eng.save(out / "index")
+        return eng
+
+    eng = st.run("build the validation index (grasp-and-move part of the validation demos)", _index)
+    store = out / "store"
+    if store.exists():
+        import shutil
+
+        shutil.rmtree(store)
+    proc, addr = st.run("start the gRPC server in the background", start_server, out / "index", store, out / "server.log")
+    try:
+        print(f"    listening on {addr}")
+        table = LiveTable([t.trajectory_id for t in train], len(train) // 2, sys.stdout.isatty())
+        streamed = st.run(f"stream {len(train)} demos from {cfg.stations} teleop stations at {cfg.hz:g} Hz",
+                          stream_demos, addr, train, cfg.stations, cfg.hz, table)
+        from qoq.client import connect
+
+        with connect(addr) as client:
+            ranking = client.ranking()
+            info = client.info()
+    finally:
+        stop_server(proc)
+    print(f"    server stopped (exit code {proc.returncode})")
+
+    labels = {t.trajectory_id: bool(t.success) for t in train}
+    kept = [r for r in ranking if r.in_budget]
+    lengths = {t.trajectory_id: len(t) for t in train}
+    acc = curation_accuracy({r.trajectory_id: lengths[r.trajectory_id] for r in kept}, labels)
+    all_acc = curation_accuracy(lengths, labels)
+    # the offline engine must agree with what the server computed while streaming
+    offline = {r.trajectory_id: r.score for r in eng.rank(train, len(kept))[0]}
+    max_diff = max(abs(offline[r.trajectory_id] - r.score) for r in ranking)
+
+    report = out / "report"
+    (report).mkdir(exist_ok=True)
+    pair_scores = np.concatenate([np.asarray(streamed[t.trajectory_id]) for t in train])
+    score_plots(report, train, pair_scores)
+    _ranking_plot(report / "ranking.png", ranking, labels)
+    summary = {"config": asdict(cfg), "server": addr, "config_hash": info.config_hash,
+               "curation_accuracy": acc, "all_data_accuracy": all_acc, "kept": [r.trajectory_id for r in kept],
+               "ranking": [{"trajectory_id": r.trajectory_id, "score": r.score, "rank": r.rank, "n_pairs": r.n_pairs,
+                            "keep": r.in_budget, "success": labels[r.trajectory_id]} for r in ranking],
+               "scripted_success_rate": stats["scripted_success_rate"], "offline_vs_streamed_max_abs_diff": max_diff,
+               "stage_seconds": st.times}
+    write_json_atomic(report / "summary.json", summary)
+    _report_md(report / "report.md", summary, ranking, labels)
+    print("\nFinal ranking (streamed scores; label from the simulator):")
+    for r in ranking:
+        print(f"  {r.rank:3d}  {r.trajectory_id:<10} {r.score:+.4f}  {'KEEP' if r.in_budget else 'drop'}  "
+              f"{'success' if labels[r.trajectory_id] else 'FAILED'}")
+    print(f"\nCuration accuracy: {100 * acc:.1f} % of kept pairs come from successful demos "
+          f"(all data: {100 * all_acc:.1f} %). Kept: {', '.join(summary['kept'])}")
+    print(f"Offline re-ranking agrees with the streamed scores to {max_diff:.2e}.")
+    print(f"Report: {report / 'report.md'} (plots: score_distribution.png, score_curves.png, ranking.png)")
+    return 0
+
+
+def _ranking_plot(path: Path, ranking, labels: dict[str, bool]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, a = plt.subplots(figsize=(max(6, 0.35 * len(ranking)), 4))
+    a.bar(range(len(ranking)), [r.score for r in ranking],
+          color=["C2" if labels[r.trajectory_id] else "C3" for r in ranking])
+    cut = sum(r.in_budget for r in ranking)
+    a.axvline(cut - 0.5, color="k", ls=":")
+    a.set_xticks(range(len(ranking)), [r.trajectory_id for r in ranking], rotation=70, fontsize=8)
+    a.set_ylabel("trajectory score")
+    a.set_title("Ranking (green: successful, red: failed; dotted: keep / drop)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _report_md(path: Path, s: dict, ranking, labels: dict[str, bool]) -> None:
+    lines = ["# QoQ demo report", "",
+             f"Server {s['server']} (config {s['config_hash']}); {len(ranking)} demonstrations streamed.", "",
+             f"**Curation accuracy {100 * s['curation_accuracy']:.1f} %** of the kept pairs come from successful "
+             f"demos (all data: {100 * s['all_data_accuracy']:.1f} %). Offline `qoq rank` agrees with the streamed "
+             f"scores to {s['offline_vs_streamed_max_abs_diff']:.1e}.", "",
+             "| rank | trajectory | score | pairs | decision | simulator |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r.rank} | {r.trajectory_id} | {r.score:+.4f} | {r.n_pairs} | {'keep' if r.in_budget else 'drop'} | "
+              f"{'success' if labels[r.trajectory_id] else 'failed'} |" for r in ranking]
+    lines += ["", "![score distribution](score_distribution.png)", "", "![per-step scores](score_curves.png)", "",
+              "![ranking](ranking.png)", "", "Stage wall times: " +
+              ", ".join(f"{k.split(' ')[0]} {v:.0f} s" for k, v in s["stage_seconds"].items())]
+    path.write_text("\n".join(lines) + "\n")

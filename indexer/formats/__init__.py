@@ -1,0 +1,82 @@
+"""Importers for the demonstration archives QoQ reads directly.
+
+=================  ============================================  ===========================
+format             recognised by                                 trajectory ids
+=================  ============================================  ===========================
+``robomimic``      a ``.hdf5`` / ``.h5`` file                    the demo keys (``demo_0``)
+``replay_buffer``  a zarr directory / ``.zarr.zip`` (v2 or v3)   ``meta/trajectory_id`` or ``episode_<i>``
+``lerobot``        a folder with ``meta/info.json`` (v2.x, v3)   ``episode_index`` as a string
+=================  ============================================  ===========================
+
+Each maps to :class:`~qoq.indexer.trajectory.Trajectory` (id, obs[T, D], action[T, A]) with the
+source's ids kept so scores can be written back (:func:`write_back`).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+from ..errors import InvalidInput
+from ..trajectory import Trajectory, validate_all
+from .lerobot import is_lerobot, read_lerobot
+from .replay_buffer import is_replay_buffer, read_replay_buffer
+from .scores import default_scores_path, write_lerobot_scores, write_scores_table
+
+FORMATS = ("robomimic", "replay_buffer", "lerobot")
+
+
+def detect(path: str | os.PathLike) -> str:
+    """The format of ``path`` (one of :data:`FORMATS`), or :class:`InvalidInput` saying why not."""
+    path = Path(path)
+    if not path.exists():
+        raise InvalidInput(f"{path}: no such archive")
+    if path.is_file() and path.suffix in (".hdf5", ".h5"):
+        return "robomimic"
+    if is_lerobot(path):
+        return "lerobot"
+    if is_replay_buffer(path) or (path.is_dir() and path.name.endswith(".zarr")):
+        return "replay_buffer"
+    if path.is_dir():
+        # an unmarked directory: let the zarr reader explain what is missing
+        return "replay_buffer"
+    raise InvalidInput(f"{path}: unknown archive format (expected a robomimic .hdf5 file, a ReplayBuffer zarr "
+                       "store, or a LeRobot dataset folder with meta/info.json)")
+
+
+def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_key: str | None = None,
+         fmt: str = "auto") -> list[Trajectory]:
+    """Read any supported archive (``fmt="auto"`` recognises it) and validate it."""
+    fmt = detect(path) if fmt == "auto" else fmt
+    if fmt == "robomimic":
+        from ..storage import read_hdf5
+
+        trajs = read_hdf5(path, obs_keys, filter_key)
+    elif fmt == "lerobot":
+        trajs = read_lerobot(path, obs_keys, filter_key)
+    elif fmt == "replay_buffer":
+        if filter_key is not None:
+            raise InvalidInput(f"{path}: --filter-key applies to robomimic hdf5 (mask/<key>) and LeRobot "
+                               "(info.json splits) archives, not ReplayBuffer zarr stores")
+        trajs = read_replay_buffer(path, obs_keys)
+    else:
+        raise InvalidInput(f"unknown archive format {fmt!r} (one of {', '.join(FORMATS)} or auto)")
+    validate_all(trajs)
+    return trajs
+
+
+def write_back(source: str | os.PathLike, ranking, out: str | os.PathLike | None = None,
+               fmt: str = "auto") -> Path:
+    """Write ``ranking`` (TrajectoryScore list) next to ``source`` or to ``out``.
+
+    LeRobot sources get a per-episode parquet (``meta/qoq_scores.parquet`` by default; ``out``
+    ending in ``.csv`` gives the generic table instead); every other source a CSV/parquet table."""
+    fmt = detect(source) if fmt == "auto" else fmt
+    path = Path(out) if out is not None else default_scores_path(source, fmt)
+    if fmt == "lerobot" and path.suffix == ".parquet":
+        return write_lerobot_scores(path, ranking)
+    return write_scores_table(path, ranking)
+
+
+__all__ = ["FORMATS", "detect", "read", "write_back", "read_lerobot", "read_replay_buffer",
+           "write_scores_table", "write_lerobot_scores", "default_scores_path"]

@@ -1,0 +1,153 @@
+"""LeRobotDataset v2.x / v3.0 folders, read with pyarrow (no ``lerobot`` dependency).
+
+Layouts (``meta/info.json`` gives ``codebase_version``)::
+
+    v2.0/v2.1: data/chunk-000/episode_000000.parquet   one episode per file
+    v3.0:      data/chunk-000/file-000.parquet         many episodes per file
+
+Every data row is one frame and carries ``episode_index`` and ``frame_index``; the observation is
+``observation.state`` (or the ``obs_keys`` columns concatenated in order), the action ``action``.
+Trajectory ids are the ``episode_index`` as a decimal string. ``filter_key`` names a split of
+``info.json``'s ``splits`` (e.g. ``"train": "0:50"``). An optional per-frame ``next.success``
+column labels an episode successful when any of its frames is.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import CorruptArtefact, InvalidInput
+from ..trajectory import Trajectory
+
+SUPPORTED = ("v2.0", "v2.1", "v3.0")
+DEFAULT_OBS = ("observation.state",)
+SCORES_FILE = "meta/qoq_scores.parquet"
+
+
+def _pyarrow():
+    try:
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        import pyarrow.parquet as pq
+    except ModuleNotFoundError:
+        raise InvalidInput("LeRobot datasets and .parquet score files need pyarrow: "
+                           "pip install 'qoq[lerobot]' (or pip install pyarrow)") from None
+    return pa, pc, pq
+
+
+def is_lerobot(path: Path) -> bool:
+    return path.is_dir() and (path / "meta" / "info.json").is_file()
+
+
+def load_info(root: str | os.PathLike) -> dict:
+    p = Path(root) / "meta" / "info.json"
+    if not p.is_file():
+        raise InvalidInput(f"{root}: not a LeRobot dataset (no meta/info.json)")
+    try:
+        info = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CorruptArtefact(f"{p}: corrupt info.json ({e})") from e
+    version = info.get("codebase_version")
+    if version not in SUPPORTED:
+        raise InvalidInput(f"{p}: codebase_version {version!r} is not supported (supported: {', '.join(SUPPORTED)})")
+    return info
+
+
+def _split(info: dict, filter_key: str, root: Path) -> set[int]:
+    splits = info.get("splits") or {}
+    if filter_key not in splits:
+        raise InvalidInput(f"{root}: no split {filter_key!r} in meta/info.json (has {sorted(splits)})")
+    spec = splits[filter_key]
+    if isinstance(spec, list):
+        return {int(x) for x in spec}
+    try:
+        lo, hi = (int(x) for x in str(spec).split(":"))
+    except ValueError:
+        raise InvalidInput(f"{root}: split {filter_key!r} = {spec!r} is not 'start:end'") from None
+    return set(range(lo, hi))
+
+
+def _to_2d(col, name: str, root: Path) -> np.ndarray:
+    pa, pc, _ = _pyarrow()
+    arr = col.combine_chunks() if hasattr(col, "combine_chunks") else col
+    if arr.null_count:
+        raise InvalidInput(f"{root}: column {name!r} has {arr.null_count} null values")
+    n = len(arr)
+    while pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type) or pa.types.is_fixed_size_list(arr.type):
+        lengths = pc.list_value_length(arr).to_numpy(zero_copy_only=False)
+        if len(lengths) and (lengths.min() != lengths.max()):
+            raise InvalidInput(f"{root}: column {name!r} has rows of different lengths ({lengths.min()}..{lengths.max()})")
+        arr = arr.flatten()
+        if arr.null_count:
+            raise InvalidInput(f"{root}: column {name!r} has null values")
+    try:
+        vals = arr.to_numpy(zero_copy_only=False).astype(np.float32)
+    except (TypeError, ValueError, pa.ArrowException) as e:
+        raise InvalidInput(f"{root}: column {name!r} is not numeric ({arr.type})") from e
+    return vals.reshape(n, -1) if n else vals.reshape(0, 1)
+
+
+def data_files(root: Path) -> list[Path]:
+    files = sorted((root / "data").glob("*/*.parquet"))
+    if not files:
+        raise InvalidInput(f"{root}: no parquet files under data/chunk-*/")
+    return files
+
+
+def read_lerobot(root: str | os.PathLike, obs_keys: Sequence[str] | None = None,
+                 filter_key: str | None = None) -> list[Trajectory]:
+    pa, _, pq = _pyarrow()
+    root = Path(root)
+    info = load_info(root)
+    keys = list(obs_keys or DEFAULT_OBS)
+    feats = info.get("features") or {}
+    if feats:
+        missing = [k for k in keys + ["action"] if k not in feats]
+        if missing:
+            raise InvalidInput(f"{root}: meta/info.json features lack {missing}; has {sorted(feats)}")
+    want = keys + ["action", "episode_index", "frame_index"]
+    tables = []
+    for f in data_files(root):
+        try:
+            schema = pq.read_schema(f)
+            cols = want + (["next.success"] if "next.success" in schema.names else [])
+            absent = [c for c in want if c not in schema.names]
+            if absent:
+                raise InvalidInput(f"{f}: missing columns {absent}; has {schema.names}")
+            tables.append(pq.read_table(f, columns=cols))
+        except pa.ArrowException as e:
+            raise CorruptArtefact(f"{f}: unreadable parquet file ({e})") from e
+    has_succ = all("next.success" in t.column_names for t in tables)
+    tables = [t.select(want + (["next.success"] if has_succ else [])) for t in tables]
+    try:
+        table = pa.concat_tables(tables, promote_options="permissive")
+    except pa.ArrowException as e:
+        raise InvalidInput(f"{root}: data files disagree on their schema ({e})") from e
+    ep = table["episode_index"].to_numpy().astype(np.int64)
+    fr = table["frame_index"].to_numpy().astype(np.int64)
+    obs = np.concatenate([_to_2d(table[k], k, root) for k in keys], axis=1)
+    act = _to_2d(table["action"], "action", root)
+    succ = table["next.success"].to_numpy(zero_copy_only=False).astype(bool) if has_succ else None
+    keep = _split(info, filter_key, root) if filter_key is not None else None
+    order = np.lexsort((fr, ep))
+    ep, fr, obs, act = ep[order], fr[order], obs[order], act[order]
+    succ = succ[order] if succ is not None else None
+    uniq, starts = np.unique(ep, return_index=True)
+    ends = np.r_[starts[1:], len(ep)]
+    out = []
+    for e, s, t in zip(uniq.tolist(), starts.tolist(), ends.tolist()):
+        if keep is not None and e not in keep:
+            continue
+        if not np.array_equal(fr[s:t], np.arange(t - s)):
+            dup = len(np.unique(fr[s:t])) != t - s
+            raise InvalidInput(f"{root}: episode {e} has {'duplicate' if dup else 'missing'} frames "
+                               f"(frame_index is not 0..{t - s - 1})")
+        label = None if succ is None else bool(succ[s:t].any())
+        out.append(Trajectory(str(e), obs[s:t], act[s:t], label, {"episode_index": e}))
+    if not out:
+        raise InvalidInput(f"{root}: no episodes" + (f" in split {filter_key!r}" if filter_key else ""))
+    return out

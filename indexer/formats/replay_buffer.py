@@ -1,0 +1,107 @@
+"""diffusion_policy ``ReplayBuffer`` zarr stores (zarr v2 or v3, directory or ``.zarr.zip``).
+
+Layout::
+
+    data/<key>          [N, ...]   every episode concatenated (e.g. state, agent_pos, keypoint, action, img)
+    meta/episode_ends   int64 [E]  exclusive end of each episode
+    meta/trajectory_id  str   [E]  optional (QoQ's own stores), else ids are ``episode_<i>``
+    meta/success        int8  [E]  optional (-1 = unknown)
+
+The observation vector of a step is ``data/<k>`` for each ``k`` of ``obs_keys`` (flattened per step,
+concatenated in order); without ``obs_keys`` it is ``data/obs``. The action is ``data/action``
+(or ``data/actions``).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import CorruptArtefact, InvalidInput
+from ..trajectory import Trajectory
+
+
+def _open(path: Path):
+    import zarr
+
+    if not path.exists():
+        raise InvalidInput(f"{path}: no such store")
+    try:
+        if path.is_file() and path.name.endswith(".zip"):
+            from zarr.storage import ZipStore
+
+            return zarr.open_group(store=ZipStore(str(path), mode="r"), mode="r")
+        return zarr.open_group(str(path), mode="r")
+    except Exception as e:  # zarr raises several types for a non-store
+        raise CorruptArtefact(f"{path}: not a readable zarr store ({e})") from e
+
+
+def is_replay_buffer(path: Path) -> bool:
+    """A zarr directory (v2 ``.zgroup`` or v3 ``zarr.json``) or a ``.zarr.zip`` file."""
+    if path.is_file():
+        return path.name.endswith(".zarr.zip")
+    return path.is_dir() and ((path / "zarr.json").exists() or (path / ".zgroup").exists())
+
+
+def data_keys(path: str | os.PathLike) -> list[str]:
+    """The array names under ``data/`` (to tell a user which ``--obs-keys`` exist)."""
+    root = _open(Path(path))
+    return sorted(root["data"].array_keys()) if "data" in root else []
+
+
+def read_replay_buffer(path: str | os.PathLike, obs_keys: Sequence[str] | None = None) -> list[Trajectory]:
+    path = Path(path)
+    root = _open(path)
+    for g in ("data", "meta"):
+        if g not in root:
+            raise InvalidInput(f"{path}: missing group '{g}' (expected the ReplayBuffer layout data/*, meta/episode_ends)")
+    data, meta = root["data"], root["meta"]
+    names = sorted(data.array_keys())
+    act_key = "action" if "action" in names else "actions" if "actions" in names else None
+    if act_key is None:
+        raise InvalidInput(f"{path}: no data/action array; data/ has {names}")
+    if obs_keys:
+        keys = list(obs_keys)
+    elif "obs" in names:
+        keys = ["obs"]
+    else:
+        cand = [n for n in names if n != act_key]
+        raise InvalidInput(f"{path}: no data/obs array; name the observation arrays with --obs-keys "
+                           f"(comma-separated, concatenated in order), from {cand}")
+    missing = [k for k in keys if k not in names]
+    if missing:
+        raise InvalidInput(f"{path}: data/ lacks {missing}; has {names}")
+    if act_key in keys:
+        raise InvalidInput(f"{path}: '{act_key}' cannot be an observation key")
+    if "episode_ends" not in meta:
+        raise InvalidInput(f"{path}: missing 'meta/episode_ends'")
+    ends = np.asarray(meta["episode_ends"][...], dtype=np.int64).reshape(-1)
+    n = int(ends[-1]) if len(ends) else 0
+    if len(ends) and (ends[0] < 0 or np.any(np.diff(ends) < 0)):
+        raise InvalidInput(f"{path}: meta/episode_ends is not a non-decreasing index")
+    arrays = {}
+    for k in keys + [act_key]:
+        arr = data[k]
+        if arr.shape[0] != n:
+            raise InvalidInput(f"{path}: data/{k} has {arr.shape[0]} rows but meta/episode_ends ends at {n}")
+        try:
+            arrays[k] = np.asarray(arr[...], dtype=np.float32).reshape(n, -1)
+        except (TypeError, ValueError) as e:
+            raise InvalidInput(f"{path}: data/{k} is not numeric ({arr.dtype}: {e})") from e
+    obs = np.concatenate([arrays[k] for k in keys], axis=1)
+    act = arrays[act_key]
+    ids = ([str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta
+           else [f"episode_{i}" for i in range(len(ends))])
+    if len(ids) != len(ends):
+        raise InvalidInput(f"{path}: {len(ids)} trajectory ids for {len(ends)} episodes")
+    succ = np.asarray(meta["success"][...]).astype(np.int64).reshape(-1) if "success" in meta else None
+    if succ is not None and len(succ) != len(ends):
+        raise InvalidInput(f"{path}: {len(succ)} success labels for {len(ends)} episodes")
+    out, start = [], 0
+    for i, end in enumerate(ends.tolist()):
+        s = None if succ is None or succ[i] < 0 else bool(succ[i])
+        out.append(Trajectory(ids[i], obs[start:end], act[start:end], s, {"episode_index": i}))
+        start = end
+    return out

@@ -1,0 +1,96 @@
+"""Writing trajectory scores back next to the source archive, keyed by the source's own ids.
+
+* any archive: a CSV (``.csv``) or parquet (``.parquet``) table
+  ``trajectory_id, score, rank, n_pairs, selected``;
+* LeRobot: a per-episode column file (default ``<root>/meta/qoq_scores.parquet``) with
+  ``episode_index, qoq_score, qoq_rank, qoq_selected, qoq_n_pairs``, joinable on ``episode_index``.
+
+Every write goes to a temporary sibling that is renamed into place.
+"""
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+from typing import Protocol, Sequence
+
+from ..errors import InvalidInput
+from .lerobot import SCORES_FILE
+
+
+class Scored(Protocol):  # qoq.indexer.scoring.TrajectoryScore
+    trajectory_id: str
+    score: float
+    n_pairs: int
+    rank: int
+    selected: bool
+
+
+def _tmp(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.with_name(f".{path.name}.tmp")
+
+
+def write_scores_table(path: str | os.PathLike, ranking: Sequence[Scored]) -> Path:
+    path = Path(path)
+    tmp = _tmp(path)
+    if path.suffix == ".parquet":
+        from .lerobot import _pyarrow
+
+        pa, _, pq = _pyarrow()
+        table = pa.table({
+            "trajectory_id": pa.array([r.trajectory_id for r in ranking], pa.string()),
+            "score": pa.array([float(r.score) for r in ranking], pa.float64()),
+            "rank": pa.array([int(r.rank) for r in ranking], pa.int64()),
+            "n_pairs": pa.array([int(r.n_pairs) for r in ranking], pa.int64()),
+            "selected": pa.array([bool(r.selected) for r in ranking], pa.bool_()),
+        })
+        pq.write_table(table, tmp)
+    elif path.suffix == ".csv":
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["trajectory_id", "score", "rank", "n_pairs", "selected"])
+            for r in ranking:
+                w.writerow([r.trajectory_id, f"{r.score:.8f}", r.rank, r.n_pairs, int(r.selected)])
+    else:
+        raise InvalidInput(f"{path}: scores file must end in .csv or .parquet")
+    os.replace(tmp, path)
+    return path
+
+
+def write_lerobot_scores(path: str | os.PathLike, ranking: Sequence[Scored]) -> Path:
+    from .lerobot import _pyarrow
+
+    pa, _, pq = _pyarrow()
+    path = Path(path)
+    try:
+        eps = [int(r.trajectory_id) for r in ranking]
+    except ValueError:
+        raise InvalidInput("LeRobot score files are keyed by episode_index: trajectory ids must be integers") from None
+    order = sorted(range(len(eps)), key=eps.__getitem__)
+    table = pa.table({
+        "episode_index": pa.array([eps[i] for i in order], pa.int64()),
+        "qoq_score": pa.array([float(ranking[i].score) for i in order], pa.float64()),
+        "qoq_rank": pa.array([int(ranking[i].rank) for i in order], pa.int64()),
+        "qoq_selected": pa.array([bool(ranking[i].selected) for i in order], pa.bool_()),
+        "qoq_n_pairs": pa.array([int(ranking[i].n_pairs) for i in order], pa.int64()),
+    })
+    tmp = _tmp(path)
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def default_scores_path(source: str | os.PathLike, fmt: str) -> Path:
+    """Where ``--write-back`` puts scores: inside a LeRobot folder's meta/, else a sibling CSV
+    (``demo.hdf5`` -> ``demo.qoq_scores.csv``; a zarr store is never written into)."""
+    source = Path(source)
+    if fmt == "lerobot":
+        return source / SCORES_FILE
+    name = source.name
+    for suf in (".zarr.zip", ".zarr", ".hdf5", ".h5"):
+        if name.endswith(suf):
+            name = name[: -len(suf)]
+            break
+    return source.with_name(f"{name}.qoq_scores.csv")
+

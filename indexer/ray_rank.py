@@ -1,0 +1,121 @@
+"""Batch re-ranking on Ray Data (``qoq rank --engine ray``; ``pip install 'qoq[ray]'``).
+
+The archive is cut into blocks of whole trajectories; ``map_batches`` sends each block to a pool of
+stateful :class:`_FeaturizeActor` s, each of which loads the policy, projector and validation index
+once (``Engine.load(index_dir)``: the index directory is the broadcast, read by every actor) and
+returns, per trajectory, its pair scores (``Engine.featurize`` + ``Engine.score_vectors``). The
+driver groups them back by trajectory in archive order and ranks with ``Engine.ranking``: the math
+is the engine's, so the numbers are those of single-process ``qoq rank`` (up to float32 batching
+noise in the gradients, ~1e-7).
+
+Limitation: the driver reads the archive (every importer in :mod:`qoq.indexer.formats`) and puts the
+blocks in Ray's object store; on a multi-node cluster the index directory and checkpoint must be on
+a path every node can read.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+from typing import Sequence
+
+import numpy as np
+
+from .errors import InvalidInput
+from .scoring import Aggregate, TrajectoryScore
+from .trajectory import Trajectory, validate_all
+
+
+def _ray():
+    try:
+        import ray
+        import ray.data  # noqa: F401
+    except ModuleNotFoundError:
+        raise InvalidInput("--engine ray needs Ray Data: pip install 'qoq[ray]' (ray[data], pyarrow)") from None
+    return ray
+
+
+class _FeaturizeActor:
+    """One per Ray worker: the engine is loaded once, then scores block after block."""
+
+    def __init__(self, index_dir: str, batch_size: int, checkpoint: str | None, aggregate: str, threads: int) -> None:
+        import torch
+
+        from .engine import Engine
+
+        torch.set_num_threads(max(1, threads))
+        self.engine = Engine.load(index_dir, batch_size, checkpoint=checkpoint)
+        self.aggregate = aggregate
+
+    def __call__(self, batch: dict) -> dict:
+        order, tids, blobs = [], [], []
+        for payload in batch["payload"]:
+            block = pickle.loads(payload)
+            trajs = [Trajectory(t, o, a) for t, o, a in zip(block["ids"], block["obs"], block["action"])]
+            f = self.engine.featurize(trajs)
+            scores = self.engine.score_vectors(f.vectors, self.aggregate)
+            for i, (tid, part) in enumerate(zip(f.ids, np.split(scores, np.cumsum(f.lengths)[:-1]))):
+                order.append(block["start"] + i)
+                tids.append(tid)
+                blobs.append(np.asarray(part, np.float64).tobytes())
+        return {"order": np.asarray(order, np.int64), "trajectory_id": np.asarray(tids, dtype=object),
+                "pair_scores": np.asarray(blobs, dtype=object)}
+
+
+def _blocks(trajectories: Sequence[Trajectory], per_block: int) -> list[dict]:
+    out = []
+    for start in range(0, len(trajectories), per_block):
+        chunk = trajectories[start:start + per_block]
+        out.append({"payload": pickle.dumps({"start": start, "ids": [t.trajectory_id for t in chunk],
+                                             "obs": [t.obs for t in chunk], "action": [t.action for t in chunk]},
+                                            protocol=pickle.HIGHEST_PROTOCOL)})
+    return out
+
+
+def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], aggregate: Aggregate = "max",
+              num_workers: int = 2, batch_size: int = 64, checkpoint: str | None = None,
+              trajectories_per_block: int = 16, threads_per_worker: int = 1,
+              num_gpus: float | None = None) -> np.ndarray:
+    """Pair scores of every pair of ``trajectories`` (concatenated in order), computed on Ray."""
+    ray = _ray()
+    trajectories = list(trajectories)
+    validate_all(trajectories)
+    if num_workers < 1 or trajectories_per_block < 1:
+        raise InvalidInput("num_workers and trajectories_per_block must be >= 1")
+    if aggregate not in ("max", "mean"):
+        raise InvalidInput(f"aggregate must be 'max' or 'mean', got {aggregate!r}")
+    if not ray.is_initialized():
+        ray.init(num_cpus=max(num_workers, os.cpu_count() or 1), include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
+    if num_gpus is None:
+        num_gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
+    ds = ray.data.from_items(_blocks(trajectories, trajectories_per_block))
+    ds = ds.map_batches(
+        _FeaturizeActor, batch_size=1, batch_format="numpy",
+        fn_constructor_kwargs={"index_dir": str(index_dir), "batch_size": batch_size, "checkpoint": checkpoint,
+                               "aggregate": aggregate, "threads": threads_per_worker},
+        compute=ray.data.ActorPoolStrategy(size=num_workers), num_cpus=1, num_gpus=num_gpus,
+    )
+    rows = ds.take_all()
+    by_order = {int(r["order"]): r for r in rows}
+    if sorted(by_order) != list(range(len(trajectories))):
+        raise InvalidInput(f"Ray returned {len(by_order)} trajectories for {len(trajectories)}")  # never silent loss
+    parts = []
+    for i, t in enumerate(trajectories):
+        r = by_order[i]
+        if r["trajectory_id"] != t.trajectory_id:
+            raise InvalidInput(f"Ray result {i} is {r['trajectory_id']!r}, expected {t.trajectory_id!r}")
+        part = np.frombuffer(r["pair_scores"], np.float64)
+        if len(part) != len(t):
+            raise InvalidInput(f"trajectory {t.trajectory_id}: {len(part)} pair scores for {len(t)} pairs")
+        parts.append(part)
+    return np.concatenate(parts)
+
+
+def rank_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], budget: int | None = None,
+             aggregate: Aggregate = "max", **kw) -> tuple[list[TrajectoryScore], np.ndarray]:
+    """``Engine.rank`` on Ray: the ranking and the pair scores (concatenated in archive order)."""
+    from .engine import Engine
+
+    trajectories = list(trajectories)
+    scores = score_ray(index_dir, trajectories, aggregate, **kw)
+    return Engine.ranking(trajectories, scores, budget), scores

@@ -1,0 +1,85 @@
+"""End-to-end harness runs at their smallest size (real MuJoCo, real gRPC server)."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("robosuite")
+
+pytestmark = [pytest.mark.sim, pytest.mark.slow]
+
+
+def test_training_lowers_the_loss():
+    from conftest import synthetic_trajectories
+    from qoq.indexer.policies import build
+    from qoq.indexer.train import TrainConfig, train_policy
+
+    for name in ("transformer", "mlp", "flow"):
+        p = build(name, obs_dim=5, action_dim=2, **({"d_model": 32, "ff": 64} if name == "transformer" else {}))
+        res = train_policy(p, synthetic_trajectories(6), TrainConfig(steps=150, batch_size=64), progress=False)
+        assert res.last < res.first - 0.1, (name, res.first, res.last)
+
+
+def test_tiny_eval_paper_writes_every_output(tmp_path):
+    out = tmp_path / "results"
+    r = subprocess.run([sys.executable, "-m", "qoq.cli", "eval", "paper", "--task", "can", "--seeds", "1",
+                        "--out", str(out), "--pairs", "3", "--validation", "2", "--rollouts", "2",
+                        "--rollout-horizon", "30", "--train-steps", "20", "--br-steps", "20", "--ks", "256,none",
+                        "--width", "32"], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    for m in ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data"):
+        for key in ("curation_accuracy", "success_rate"):
+            assert set(res["methods"][m][key]) >= {"mean", "std"}
+            assert 0.0 <= res["methods"][m][key]["mean"] <= 1.0
+    assert set(res["kendall_w"]) == {"qoq", "mean_influence", "behavior_retrieval"}
+    assert res["n_train_trajectories"] == 6 and res["n_successful_train_trajectories"] == 3
+    assert res["methods"]["all_data"]["curation_accuracy"]["mean"] == pytest.approx(
+        res["methods"]["all_data"]["curation_accuracy"]["mean"])
+    ab = res["ablations"]
+    assert {"pairwise", "budget_sweep", "layers", "proj_dim", "rollout_validation"} <= set(ab)
+    assert set(ab["proj_dim"]) == {"256", "exact"}
+    md = (out / "results.md").read_text()
+    assert "| QoQ |" in md and "99.4" in md  # the paper's number beside ours
+    for png in ("success_and_accuracy.png", "accuracy_vs_budget.png", "score_distribution.png", "score_curves.png"):
+        assert (out / "plots" / png).stat().st_size > 1000
+    for split in ("train", "validation", "validation_grasp_move"):
+        assert (out / "data" / f"{split}.zarr").is_dir()
+
+
+def test_tiny_demo_runs_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "qoq.cli", "demo", "--out", str(out), "--pairs", "2", "--validation", "1",
+                        "--train-steps", "20", "--stations", "2", "--hz", "0", "--width", "32", "--proj-dim", "512"],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "Curation accuracy" in r.stdout and "server stopped (exit code 0)" in r.stdout
+    summary = json.loads((out / "report" / "summary.json").read_text())
+    assert len(summary["ranking"]) == 4 and len(summary["kept"]) == 2
+    assert summary["offline_vs_streamed_max_abs_diff"] < 1e-4
+    for f in ("report.md", "score_distribution.png", "score_curves.png", "ranking.png"):
+        assert (out / "report" / f).stat().st_size > 500
+    assert (out / "policy.pt").exists() and (out / "index" / "index.json").exists()
+    assert (out / "store").is_dir()
+    # no server left behind
+    ps = subprocess.run(["pgrep", "-f", f"--store {out / 'store'}"], capture_output=True, text=True)
+    assert ps.stdout.strip() == ""
+
+
+def test_demo_without_sim_extra_says_so(monkeypatch, capsys):
+    import builtins
+
+    from qoq.cli.main import main
+
+    real = builtins.__import__
+
+    def fake(name, *a, **kw):
+        if name in ("robosuite", "mujoco"):
+            raise ImportError(f"No module named {name!r}")
+        return real(name, *a, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", fake)
+    assert main(["demo", "--out", "/tmp/never"]) == 3
+    assert "needs the 'sim' extra" in capsys.readouterr().err

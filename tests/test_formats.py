@@ -1,0 +1,217 @@
+"""Importers: each source written by the test itself in that exact on-disk layout."""
+import csv
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import synthetic_trajectories
+from qoq.cli.main import main
+from qoq.indexer.errors import InvalidInput
+from qoq.indexer.formats import detect, read
+from qoq.indexer.storage import read_archive, read_zarr, write_zarr
+
+try:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+except ModuleNotFoundError:  # the lerobot extra
+    pa = pq = None
+needs_pyarrow = pytest.mark.skipif(pa is None, reason="pyarrow not installed (pip install 'qoq[lerobot]')")
+
+
+# ---- writers of the foreign layouts ------------------------------------------------------------
+def write_robomimic(path, trajs, masks):
+    with h5py.File(path, "w") as f:
+        for t in trajs:
+            g = f.create_group(f"data/{t.trajectory_id}")
+            g["obs/robot0_eef_pos"] = t.obs[:, :3]
+            g["obs/object"] = t.obs[:, 3:]
+            g["obs/agentview_image"] = np.zeros((len(t), 2, 2, 3), np.uint8)
+            g["actions"] = t.action
+            g.attrs["num_samples"] = len(t)
+        for k, ids in masks.items():
+            f[f"mask/{k}"] = np.array([i.encode() for i in ids])
+        f["data"].attrs["env_args"] = json.dumps({"env_name": "Lift"})
+    return path
+
+
+def write_diffusion_policy_zarr(path, trajs, zarr_format=2):
+    import zarr
+
+    root = zarr.open_group(str(path), mode="w", zarr_format=zarr_format)
+    obs = np.concatenate([t.obs for t in trajs])
+    n = len(obs)
+    root.create_array("data/agent_pos", data=obs[:, :2])
+    root.create_array("data/state", data=obs[:, 2:])
+    root.create_array("data/keypoint", data=np.arange(n * 18, dtype=np.float32).reshape(n, 9, 2))
+    root.create_array("data/img", data=np.zeros((n, 4, 4, 3), np.float32))
+    root.create_array("data/action", data=np.concatenate([t.action for t in trajs]))
+    root.create_array("meta/episode_ends", data=np.cumsum([len(t) for t in trajs]).astype(np.int64))
+    return path
+
+
+def _info(version, trajs, splits=None, obs_dim=5, act_dim=2):
+    data_path = ("data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet" if version.startswith("v2")
+                 else "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
+    return {"codebase_version": version, "robot_type": "so100", "fps": 10, "chunks_size": 1000,
+            "total_episodes": len(trajs), "total_frames": sum(len(t) for t in trajs), "data_path": data_path,
+            "splits": splits or {"train": f"0:{len(trajs)}"},
+            "features": {"observation.state": {"dtype": "float32", "shape": [obs_dim]},
+                         "action": {"dtype": "float32", "shape": [act_dim]},
+                         "episode_index": {"dtype": "int64", "shape": [1]},
+                         "frame_index": {"dtype": "int64", "shape": [1]},
+                         "timestamp": {"dtype": "float32", "shape": [1]},
+                         "index": {"dtype": "int64", "shape": [1]}}}
+
+
+def _frames(trajs, first_index=0):
+    rows = {"observation.state": [], "action": [], "timestamp": [], "frame_index": [], "episode_index": [], "index": []}
+    k = first_index
+    for e, t in trajs:
+        for i in range(len(t)):
+            rows["observation.state"].append(t.obs[i].tolist())
+            rows["action"].append(t.action[i].tolist())
+            rows["timestamp"].append(i / 10)
+            rows["frame_index"].append(i)
+            rows["episode_index"].append(e)
+            rows["index"].append(k)
+            k += 1
+    d = len(rows["observation.state"][0])
+    return pa.table({"observation.state": pa.array(rows["observation.state"], pa.list_(pa.float32(), d)),
+                     "action": pa.array(rows["action"], pa.list_(pa.float32())),
+                     "timestamp": pa.array(rows["timestamp"], pa.float32()),
+                     "frame_index": pa.array(rows["frame_index"], pa.int64()),
+                     "episode_index": pa.array(rows["episode_index"], pa.int64()),
+                     "index": pa.array(rows["index"], pa.int64())})
+
+
+def write_lerobot_v21(root, trajs, splits=None):
+    (root / "meta").mkdir(parents=True)
+    (root / "meta/info.json").write_text(json.dumps(_info("v2.1", trajs, splits)))
+    (root / "meta/episodes.jsonl").write_text("".join(
+        json.dumps({"episode_index": e, "tasks": ["pick"], "length": len(t)}) + "\n" for e, t in enumerate(trajs)))
+    (root / "data/chunk-000").mkdir(parents=True)
+    for e, t in enumerate(trajs):
+        pq.write_table(_frames([(e, t)]), root / f"data/chunk-000/episode_{e:06d}.parquet")
+    return root
+
+
+def write_lerobot_v30(root, trajs, per_file=3, splits=None):
+    (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    (root / "meta/info.json").write_text(json.dumps(_info("v3.0", trajs, splits)))
+    (root / "data/chunk-000").mkdir(parents=True)
+    items = list(enumerate(trajs))
+    for fi in range(0, len(items), per_file):
+        table = _frames(items[fi:fi + per_file])
+        perm = np.random.default_rng(fi).permutation(len(table))  # rows need not be sorted
+        pq.write_table(table.take(perm), root / f"data/chunk-000/file-{fi // per_file:03d}.parquet")
+    pq.write_table(pa.table({"episode_index": pa.array(range(len(trajs)), pa.int64()),
+                             "length": pa.array([len(t) for t in trajs], pa.int64())}),
+                   root / "meta/episodes/chunk-000/file-000.parquet")
+    return root
+
+
+def _same(a, b, ids=None):
+    assert [t.trajectory_id for t in b] == (ids or [t.trajectory_id for t in a])
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x.obs, y.obs, rtol=0, atol=0)
+        np.testing.assert_allclose(x.action, y.action, rtol=0, atol=0)
+
+
+# ---- tests ----------------------------------------------------------------------------------------
+def test_robomimic_filter_keys_and_import(tmp_path):
+    trajs = synthetic_trajectories(4)
+    p = write_robomimic(tmp_path / "lift.hdf5", trajs, {"train": ["demo_0", "demo_1", "demo_2"], "valid": ["demo_3"]})
+    assert detect(p) == "robomimic"
+    val = read_archive(p, ["robot0_eef_pos", "object"], filter_key="valid")
+    _same(trajs[3:], val)
+    assert [t.trajectory_id for t in read_archive(p, filter_key="train")] == ["demo_0", "demo_1", "demo_2"]
+    with pytest.raises(InvalidInput, match="mask/test"):
+        read_archive(p, filter_key="test")
+    assert main(["import", str(p), str(tmp_path / "train.zarr"), "--obs-keys", "robot0_eef_pos,object",
+                 "--filter-key", "train"]) == 0
+    _same(trajs[:3], read_zarr(tmp_path / "train.zarr"))
+
+
+@pytest.mark.parametrize("zarr_format", [2, 3])
+def test_diffusion_policy_replay_buffer_obs_keys(tmp_path, zarr_format):
+    trajs = synthetic_trajectories(3, t=7)
+    p = write_diffusion_policy_zarr(tmp_path / "pusht.zarr", trajs, zarr_format)
+    assert detect(p) == "replay_buffer"
+    with pytest.raises(InvalidInput, match="--obs-keys"):
+        read_archive(p)
+    back = read_archive(p, ["agent_pos", "state"])
+    _same(trajs, back, ["episode_0", "episode_1", "episode_2"])
+    kp = read_archive(p, ["agent_pos", "keypoint"])
+    assert kp[1].obs.shape == (7, 2 + 18) and kp[1].obs[0, 2] == 7 * 18  # keypoint [9, 2] flattened per step
+    with pytest.raises(InvalidInput, match="lacks"):
+        read_archive(p, ["agent_pos", "nope"])
+    with pytest.raises(InvalidInput, match="--filter-key"):
+        read_archive(p, ["state"], filter_key="train")
+    assert main(["import", str(p), str(tmp_path / "q.zarr"), "--obs-keys", "agent_pos,state"]) == 0
+    _same(trajs, read_zarr(tmp_path / "q.zarr"), ["episode_0", "episode_1", "episode_2"])
+
+
+@needs_pyarrow
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_lerobot_layouts(tmp_path, version):
+    trajs = [synthetic_trajectories(1, t=5 + i, seed=i)[0] for i in range(5)]
+    splits = {"train": "0:4", "valid": "4:5"}
+    root = (write_lerobot_v21 if version == "v2.1" else write_lerobot_v30)(tmp_path / "ds", trajs, splits=splits)
+    assert detect(root) == "lerobot"
+    back = read_archive(root)
+    _same(trajs, back, ["0", "1", "2", "3", "4"])
+    assert [t.trajectory_id for t in read(root, filter_key="valid")] == ["4"]
+    with pytest.raises(InvalidInput, match="no split"):
+        read(root, filter_key="test")
+    with pytest.raises(InvalidInput, match="features lack"):
+        read(root, ["observation.environment_state"])
+    assert main(["import", str(root), str(tmp_path / "q.zarr")]) == 0
+    _same(trajs, read_zarr(tmp_path / "q.zarr"), ["0", "1", "2", "3", "4"])
+
+
+@needs_pyarrow
+def test_lerobot_refuses_bad_data(tmp_path):
+    trajs = synthetic_trajectories(2, t=4)
+    root = write_lerobot_v21(tmp_path / "ds", trajs)
+    f = root / "data/chunk-000/episode_000001.parquet"
+    t = pq.read_table(f)
+    pq.write_table(pa.concat_tables([t.slice(0, 1), t.slice(2)]), f)
+    with pytest.raises(InvalidInput, match="episode 1 has missing frames"):
+        read(root)
+    info = json.loads((root / "meta/info.json").read_text())
+    (root / "meta/info.json").write_text(json.dumps({**info, "codebase_version": "v1.6"}))
+    with pytest.raises(InvalidInput, match="not supported"):
+        read(root)
+    (root / "meta/info.json").write_text("{broken")
+    with pytest.raises(Exception, match="corrupt info.json"):
+        read(root)
+
+
+@needs_pyarrow
+def test_rank_lerobot_directly_and_write_back(tmp_path, capsys):
+    train = synthetic_trajectories(6, seed=1, t=12)
+    root = write_lerobot_v30(tmp_path / "ds", train)
+    write_zarr(tmp_path / "val.zarr", synthetic_trajectories(2, good=True, seed=2, prefix="val", t=12))
+    assert main(["import", str(root), str(tmp_path / "train.zarr")]) == 0
+    assert main(["train", "--archive", str(tmp_path / "train.zarr"), "--policy", "mlp", "--out", str(tmp_path / "p.pt"),
+                 "--steps", "20", "--width", "16"]) == 0
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(tmp_path / "p.pt"), "--validation",
+                 str(tmp_path / "val.zarr"), "--out", str(tmp_path / "ix"), "--proj-dim", "64"]) == 0
+    assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(root), "--budget", "2",
+                 "--write-back", "--out", str(tmp_path / "r.csv")]) == 0
+    assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(tmp_path / "train.zarr"), "--budget", "2",
+                 "--scores-out", str(tmp_path / "z.parquet")]) == 0
+    capsys.readouterr()
+    col = pq.read_table(root / "meta/qoq_scores.parquet").to_pydict()
+    assert list(col) == ["episode_index", "qoq_score", "qoq_rank", "qoq_selected", "qoq_n_pairs"]
+    assert col["episode_index"] == list(range(6)) and sum(col["qoq_selected"]) == 2
+    rows = {r["trajectory_id"]: r for r in csv.DictReader(open(tmp_path / "r.csv"))}
+    z = pq.read_table(tmp_path / "z.parquet").to_pydict()
+    for tid, s in zip(z["trajectory_id"], z["score"]):  # same numbers from the source and from the import
+        assert abs(float(rows[tid]["score"]) - s) < 1e-6
+    for e, s, r in zip(col["episode_index"], col["qoq_score"], col["qoq_rank"]):
+        assert abs(float(rows[str(e)]["score"]) - s) < 1e-6 and int(rows[str(e)]["rank"]) == r
+    assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(root)]) == 2
+    assert "nothing to write" in capsys.readouterr().err

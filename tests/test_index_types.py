@@ -1,0 +1,110 @@
+"""Flat / IVF / HNSW validation indexes: same API, exact where promised, removal everywhere."""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import synthetic_trajectories
+from qoq.cli.main import main
+from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound
+from qoq.indexer.index import IndexConfig, ValidationIndex
+from qoq.indexer.storage import write_zarr
+
+DIM = 32
+
+
+def _unit(n, seed):
+    v = np.random.default_rng(seed).normal(size=(n, DIM)).astype(np.float32)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _build(cfg, n_traj=20, per=150):
+    ix = ValidationIndex(DIM, "h", {}, cfg)
+    for i in range(n_traj):
+        ix.add(_unit(per, i), f"t{i}")
+    return ix
+
+
+@pytest.fixture(scope="module")
+def queries():
+    return _unit(200, 999)
+
+
+@pytest.fixture(scope="module")
+def flat():
+    return _build(IndexConfig("flat"))
+
+
+def test_ivf_with_all_lists_probed_is_exact(flat, queries):
+    ix = _build(IndexConfig("ivf", nlist=16, nprobe=16))
+    np.testing.assert_allclose(ix.max_ip(queries), flat.max_ip(queries), atol=1e-6)
+    assert ix.ann_info()["kind"] == "ivf" and ix.ann_info()["nlist"] == 16
+
+
+@pytest.mark.parametrize("cfg,min_recall", [(IndexConfig("ivf", nlist=32, nprobe=8), 0.6),
+                                            (IndexConfig("hnsw", hnsw_m=16, ef_search=64), 0.95)])
+def test_approximate_recall_and_never_above_truth(flat, queries, cfg, min_recall):
+    ix = _build(cfg)
+    got, truth = ix.max_ip(queries), flat.max_ip(queries)
+    assert np.all(got <= truth + 1e-5)  # an approximate max is a lower bound
+    assert np.mean(np.abs(got - truth) < 1e-6) >= min_recall
+    np.testing.assert_allclose(ix.mean_ip(queries), flat.mean_ip(queries), atol=1e-9)  # mean stays exact
+
+
+@pytest.mark.parametrize("kind", ["flat", "ivf", "hnsw"])
+def test_removal_add_and_save_load_on_every_type(tmp_path, queries, kind):
+    cfg = IndexConfig(kind, nlist=8, nprobe=8, hnsw_m=16, ef_search=256)
+    ix = _build(cfg, n_traj=6, per=100)
+    ix.max_ip(queries)  # builds the accelerator
+    assert ix.remove("t2") == 100 and ix.remove("t4") == 100
+    ix.add(_unit(50, 77), "late")
+    ref = ValidationIndex(DIM, "h")
+    for i in (0, 1, 3, 5):
+        ref.add(_unit(100, i), f"t{i}")
+    ref.add(_unit(50, 77), "late")
+    np.testing.assert_allclose(ix.max_ip(queries), ref.max_ip(queries), atol=1e-5)
+    np.testing.assert_allclose(ix.vectors(), ref.vectors())
+    with pytest.raises(NotFound):
+        ix.remove("t2")
+    ix.save(tmp_path / "ix")
+    manifest = json.loads((tmp_path / "ix/index.json").read_text())
+    assert manifest["index_config"]["kind"] == kind
+    back = ValidationIndex.load(tmp_path / "ix")
+    assert back.index_config == cfg and back.trajectories() == ix.trajectories()
+    np.testing.assert_allclose(back.max_ip(queries), ref.max_ip(queries), atol=1e-5)
+    back.remove("late")
+    assert back.size() == 400 and "late" not in back.trajectories()
+
+
+def test_small_ivf_set_searches_exactly_and_old_manifests_load_as_flat(tmp_path, queries):
+    ix = ValidationIndex(DIM, "h", {}, IndexConfig("ivf", nlist=1024))
+    with pytest.raises(EmptyIndex):
+        ix.max_ip(queries)
+    ix.add(_unit(40, 1), "a")  # 40 < 2 * 39 vectors: too few to train lists
+    ref = ValidationIndex(DIM, "h")
+    ref.add(_unit(40, 1), "a")
+    np.testing.assert_array_equal(ix.max_ip(queries), ref.max_ip(queries))
+    assert ix.ann_info()["exact_fallback"]
+    ref.save(tmp_path / "old")
+    m = json.loads((tmp_path / "old/index.json").read_text())
+    del m["index_config"]
+    (tmp_path / "old/index.json").write_text(json.dumps(m))
+    assert ValidationIndex.load(tmp_path / "old").index_config.kind == "flat"
+    with pytest.raises(InvalidInput, match="kind"):
+        IndexConfig("lsh")
+    with pytest.raises(InvalidInput, match="nprobe"):
+        IndexConfig("ivf", nprobe=0)
+
+
+def test_cli_index_build_type(tmp_path, capsys):
+    write_zarr(tmp_path / "train.zarr", synthetic_trajectories(4, seed=1, t=12))
+    write_zarr(tmp_path / "val.zarr", synthetic_trajectories(8, good=True, seed=2, prefix="val", t=12))
+    assert main(["train", "--archive", str(tmp_path / "train.zarr"), "--policy", "mlp", "--out", str(tmp_path / "p.pt"),
+                 "--steps", "10", "--width", "16"]) == 0
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(tmp_path / "p.pt"), "--validation",
+                 str(tmp_path / "val.zarr"), "--out", str(tmp_path / "ix"), "--proj-dim", "32",
+                 "--index-type", "hnsw", "--hnsw-m", "8"]) == 0
+    assert "(hnsw)" in capsys.readouterr().out
+    assert (tmp_path / "ix/positive.hnsw.faiss").exists()
+    assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(tmp_path / "train.zarr"),
+                 "--out", str(tmp_path / "r.csv")]) == 0

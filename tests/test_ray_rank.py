@@ -1,0 +1,46 @@
+"""``qoq rank --engine ray`` gives the numbers of single-process ``qoq rank`` (local 2-worker cluster)."""
+import csv
+
+import numpy as np
+import pytest
+
+from conftest import synthetic_trajectories
+from qoq.cli.main import main
+from qoq.indexer.storage import write_zarr
+
+ray = pytest.importorskip("ray")
+pytest.importorskip("ray.data")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+def test_ray_rank_matches_single_process(tmp_path, cluster, capsys):
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.ray_rank import rank_ray
+    from qoq.indexer.storage import read_archive
+
+    write_zarr(tmp_path / "train.zarr", synthetic_trajectories(9, seed=1, t=10))
+    write_zarr(tmp_path / "val.zarr", synthetic_trajectories(2, good=True, seed=2, prefix="val", t=10))
+    write_zarr(tmp_path / "neg.zarr", synthetic_trajectories(2, good=False, seed=3, prefix="fail", t=10))
+    assert main(["train", "--archive", str(tmp_path / "train.zarr"), "--policy", "mlp", "--out", str(tmp_path / "p.pt"),
+                 "--steps", "20", "--width", "16"]) == 0
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(tmp_path / "p.pt"), "--validation",
+                 str(tmp_path / "val.zarr"), "--negative", str(tmp_path / "neg.zarr"), "--out", str(tmp_path / "ix"),
+                 "--proj-dim", "64"]) == 0
+    trajs = read_archive(tmp_path / "train.zarr")
+    ref_rank, ref_scores = Engine.load(tmp_path / "ix").rank(trajs, 4)
+    rank, scores = rank_ray(tmp_path / "ix", trajs, 4, num_workers=2, trajectories_per_block=2)
+    np.testing.assert_allclose(scores, ref_scores, rtol=0, atol=1e-6)
+    assert [r.trajectory_id for r in rank] == [r.trajectory_id for r in ref_rank]
+    assert [r.selected for r in rank] == [r.selected for r in ref_rank]
+    np.testing.assert_allclose([r.score for r in rank], [r.score for r in ref_rank], atol=1e-7)
+
+    assert main(["rank", "--engine", "ray", "--num-workers", "2", "--block-size", "3", "--index", str(tmp_path / "ix"),
+                 "--archive", str(tmp_path / "train.zarr"), "--budget", "4", "--out", str(tmp_path / "r.csv")]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "r.csv")))
+    assert [x["trajectory_id"] for x in rows] == [r.trajectory_id for r in ref_rank]

@@ -1,0 +1,164 @@
+"""TLS, mutual TLS, token auth (missing, wrong, revoked by reload), per-station limits, archive roots."""
+from __future__ import annotations
+
+import datetime
+import os
+import time
+
+import grpc
+import pytest
+
+from server_fixtures import InProcess, artefacts  # noqa: F401
+
+S = grpc.StatusCode
+OK = ([0.0] * 5, [0.0] * 2)
+
+
+def _code(fn, *a, **kw) -> grpc.StatusCode:
+    with pytest.raises(grpc.RpcError) as e:
+        r = fn(*a, **kw)
+        if hasattr(r, "__iter__") and not isinstance(r, (list, tuple)):
+            list(r)
+    return e.value.code()
+
+
+def _pki(tmp_path):
+    """A CA, a server cert (localhost) and a client cert signed by it, plus a rogue self-signed client."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+
+    def make(cn, issuer=None, issuer_key=None, ca=False, san=None):
+        key = ec.generate_private_key(ec.SECP256R1())
+        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+        b = (x509.CertificateBuilder().subject_name(name).issuer_name(issuer or name).public_key(key.public_key())
+             .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(days=1))
+             .not_valid_after(now + datetime.timedelta(days=1))
+             .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+        if san:
+            b = b.add_extension(x509.SubjectAlternativeName([x509.DNSName(san)]), critical=False)
+        cert = b.sign(issuer_key or key, hashes.SHA256())
+        cp, kp = tmp_path / f"{cn}.pem", tmp_path / f"{cn}.key"
+        cp.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        kp.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                         serialization.NoEncryption()))
+        return cert, key, cp, kp
+
+    ca, ca_key, ca_pem, _ = make("qoq-ca", ca=True)
+    _, _, srv_pem, srv_key = make("server", ca.subject, ca_key, san="localhost")
+    _, _, cli_pem, cli_key = make("station-7", ca.subject, ca_key)
+    _, _, rogue_pem, rogue_key = make("rogue")
+    return {"ca": ca_pem, "server": (srv_pem, srv_key), "client": (cli_pem, cli_key), "rogue": (rogue_pem, rogue_key)}
+
+
+def test_tls_tokens_revocation_and_plaintext(artefacts, tmp_path):
+    from qoq.client import connect
+
+    pki = _pki(tmp_path)
+    tokens = tmp_path / "tokens"
+    tokens.write_text("station_a tok-a\nstation_b tok-b\n")
+    tls = {"root_cert": pki["ca"], "server_name": "localhost"}
+    s = InProcess(artefacts.index, tmp_path / "store", insecure=False, tls_cert=str(pki["server"][0]),
+                  tls_key=str(pki["server"][1]), tokens=str(tokens), tokens_check_every=0.0,
+                  client_token="tok-a", client_kw=tls)
+    try:
+        b = connect(s.addr, "tok-b", **tls)
+        assert s.client.score_pairs([("a", 0, *OK)])[0].n_pairs == 1 and b.info().n_stored_pairs == 1
+        for token in (None, "wrong", "tok-a "[:-1] + "x"):
+            c = connect(s.addr, token, **tls)
+            assert _code(c.info) == S.UNAUTHENTICATED
+            assert _code(lambda: c.open("y").send(*OK)) == S.UNAUTHENTICATED
+            c.close()
+        # revoke tok-b by rewriting the file (mtime change), then by SIGHUP-style reload()
+        tokens.write_text("station_a tok-a\n")
+        os.utime(tokens, ns=(time.time_ns(), time.time_ns() + 10**9))
+        assert _code(b.info) == S.UNAUTHENTICATED
+        assert s.client.info().n_stored_pairs == 1
+        tokens.write_text("station_a tok-a\nstation_c tok-c\n")
+        assert s.running.reload_tokens()
+        assert connect(s.addr, "tok-c", **tls).info().n_stored_pairs == 1
+        tokens.write_text("this line is broken\n")  # an unparsable file keeps the previous table
+        assert not s.running.reload_tokens() and s.client.info().n_stored_pairs == 1
+        b.close()
+        with pytest.raises(ConnectionError):  # plaintext client against the TLS port never becomes ready
+            connect(s.addr, "tok-a", wait_ready=1.0)
+        with pytest.raises(ConnectionError):  # a client that does not trust the server's CA
+            connect(s.addr, "tok-a", root_cert=pki["rogue"][0], server_name="localhost", wait_ready=1.0)
+    finally:
+        s.close()
+
+
+def test_mutual_tls(artefacts, tmp_path):
+    from qoq.client import connect
+
+    pki = _pki(tmp_path)
+    s = InProcess(artefacts.index, tmp_path / "store", insecure=False, tls_cert=str(pki["server"][0]),
+                  tls_key=str(pki["server"][1]), tls_client_ca=str(pki["ca"]),
+                  client_kw={"root_cert": pki["ca"], "server_name": "localhost", "client_cert": pki["client"][0],
+                             "client_key": pki["client"][1]})
+    try:
+        assert s.client.score_pairs([("m", 0, *OK)])[0].n_pairs == 1
+        for kw in ({}, {"client_cert": pki["rogue"][0], "client_key": pki["rogue"][1]}):
+            with pytest.raises((ConnectionError, grpc.RpcError)):  # no cert / a cert the CA did not sign
+                c = connect(s.addr, root_cert=pki["ca"], server_name="localhost", wait_ready=2.0, **kw)
+                c.info()
+    finally:
+        s.close()
+
+
+def test_rate_and_size_limits_per_station(artefacts, tmp_path):
+    from qoq.client import connect
+
+    tokens = tmp_path / "tokens"
+    tokens.write_text("fast tok-f\nslow tok-s\n")
+    s = InProcess(artefacts.index, tmp_path / "store", tokens=str(tokens), rate_limit=5.0, rate_burst=10.0,
+                  max_pairs_per_call=8, client_token="tok-f")
+    try:
+        c = s.client
+        assert _code(c.score_pairs, [("big", i, *OK) for i in range(9)]) == S.RESOURCE_EXHAUSTED
+        assert len(c.score_pairs([("f", i, *OK) for i in range(8)])) == 8
+        assert _code(c.score_pairs, [("f", i, *OK) for i in range(8, 11)]) == S.RESOURCE_EXHAUSTED  # burst used up
+        with pytest.raises(grpc.RpcError) as e:  # a stream is limited too
+            st = c.open("f2")
+            for _ in range(5):
+                st.send(*OK)
+        assert e.value.code() == S.RESOURCE_EXHAUSTED
+        other = connect(s.addr, "tok-s")  # another station has its own bucket
+        assert len(other.score_pairs([("s", i, *OK) for i in range(8)])) == 8
+        other.close()
+        time.sleep(0.5)  # the bucket refills at 5 pairs/s
+        assert len(c.score_pairs([("f", 8, *OK), ("f", 9, *OK)])) == 2
+    finally:
+        s.close()
+
+
+def test_rerank_paths_confined_to_archive_roots(artefacts, tmp_path):
+    root = tmp_path / "archives"
+    root.mkdir()
+    (root / "ok.zarr").symlink_to(artefacts.archive, target_is_directory=True)  # link out of the root
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    import shutil
+
+    shutil.copytree(artefacts.archive, root / "real.zarr")
+    (root / "real2.zarr").mkdir()
+    s = InProcess(artefacts.index, tmp_path / "store", archive_roots=(str(root),))
+    none = InProcess(artefacts.index, tmp_path / "store2")
+    try:
+        c = s.client
+        assert c.rerank(str(root / "real.zarr")).n_trajectories == len(artefacts.trajectories)
+        assert c.rerank("real.zarr").n_trajectories == len(artefacts.trajectories)  # relative to the root
+        assert _code(c.rerank, str(root / ".." / "outside")) == S.INVALID_ARGUMENT
+        assert _code(c.rerank, "../outside") == S.INVALID_ARGUMENT
+        assert _code(c.rerank, str(artefacts.archive)) == S.PERMISSION_DENIED
+        assert _code(c.rerank, str(root / "ok.zarr")) == S.PERMISSION_DENIED  # symlink escape
+        (root / "real2.zarr" / "data").symlink_to(artefacts.archive / "data", target_is_directory=True)
+        assert _code(c.rerank, str(root / "real2.zarr")) == S.PERMISSION_DENIED  # a link inside the archive
+        assert _code(c.rerank, "/etc/passwd") == S.PERMISSION_DENIED
+        assert _code(none.client.rerank, str(root / "real.zarr")) == S.PERMISSION_DENIED  # no roots: refused
+    finally:
+        s.close()
+        none.close()

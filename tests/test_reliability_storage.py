@@ -1,0 +1,80 @@
+"""A truncated or corrupted store / index file is detected at start, with an error naming the file;
+the server refuses to start rather than serve wrong data."""
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from qoq.indexer.engine import Engine
+from qoq.indexer.errors import CorruptArtefact
+from qoq.server.core import LiveScorer
+from server_fixtures import artefacts  # noqa: F401
+
+
+@pytest.fixture(scope="module")
+def good_store(artefacts, tmp_path_factory):
+    store = tmp_path_factory.mktemp("rel_store") / "store"
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    for t in artefacts.trajectories[:3]:
+        [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(len(t))])]
+    sc.finish(artefacts.trajectories[0].trajectory_id)
+    sc.close()
+    return store
+
+
+def _flip(p, at=-8):
+    b = bytearray(p.read_bytes())
+    b[at] ^= 0x40
+    p.write_bytes(bytes(b))
+
+
+def _truncate(p, keep=0.5):
+    b = p.read_bytes()
+    p.write_bytes(b[: int(len(b) * keep)])
+
+
+def _chunk(store, name):
+    return store / "pairs.zarr" / name / "c" / "0" / "0"
+
+
+def _faiss(store):
+    return sorted((store / "index").glob("*.faiss"))[0]
+
+
+CASES = {
+    "vector_bit_flip": (lambda s: _flip(_chunk(s, "vector"), 100), "pairs.zarr/vector"),
+    "obs_truncated": (lambda s: _truncate(_chunk(s, "obs")), "pairs.zarr/obs"),
+    "ids_chunk_missing": (lambda s: _chunk(s, "ids").unlink(), "pairs.zarr/ids/c/0/0"),
+    "maxes_bit_flip": (lambda s: _flip(_chunk(s, "maxes"), 20), "pairs.zarr/maxes"),
+    "state_truncated": (lambda s: _truncate(s / "state.json"), "state.json"),
+    "array_meta_corrupt": (lambda s: (s / "pairs.zarr" / "action" / "zarr.json").write_text("{not json"), "action"),
+    "index_faiss_truncated": (lambda s: _truncate(_faiss(s)), ".faiss"),
+    "index_manifest_corrupt": (lambda s: _truncate(s / "index" / "index.json"), "index.json"),
+    "index_vector_bit_flip": (lambda s: _flip(_faiss(s), -16), ".faiss"),
+    "index_snapshot_missing": (lambda s: shutil.rmtree(s / "index"), "index"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_corruption_is_detected_naming_the_file(case, artefacts, good_store, tmp_path):
+    store = tmp_path / "store"
+    shutil.copytree(good_store, store)
+    LiveScorer(Engine.load(artefacts.index), str(store)).close()  # the copy itself is fine
+    damage, name = CASES[case]
+    damage(store)
+    with pytest.raises(CorruptArtefact) as e:
+        LiveScorer(Engine.load(artefacts.index), str(store)).close()
+    assert name in str(e.value) and str(store) in str(e.value), str(e.value)
+
+
+def test_qoq_serve_refuses_a_corrupt_store(artefacts, good_store, tmp_path):
+    store = tmp_path / "store"
+    shutil.copytree(good_store, store)
+    _flip(_chunk(store, "vector"), 100)
+    r = subprocess.run([sys.executable, "-m", "qoq.cli", "serve", "--index", str(artefacts.index), "--store", str(store),
+                        "--port", "0", "--insecure"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "listening" not in r.stdout
+    assert "pairs.zarr/vector" in r.stderr and "corrupt" in r.stderr
