@@ -1,6 +1,9 @@
 """Serving benchmark: 1, 4, 16 concurrent ScoreStream stations at sensor rate (20 Hz) and flat out,
 pairs/s and p50/p99 latency, next to the in-process featurizer (featurize_windows + score_vectors)
-measured in the same run.
+measured in the same run, and next to the server's own pipeline without gRPC (``LiveScorer.submit``
+of 16-pair micro-batches of 16 open trajectories: featurize + score + durable store), which is the
+like-for-like reference for 16 stations flat out (each station has one pair in flight, so the server
+forms micro-batches of at most 16).
 
     python benchmarks/serve.py --out serve.json [--quick] [--index DIR]
 
@@ -59,6 +62,31 @@ def in_process(index: Path, seconds: float, batch: int) -> dict:
     return {"batch": batch, "pairs_per_s": n / (time.perf_counter() - t0)}
 
 
+def in_process_live(index: Path, seconds: float, batch: int, store: Path) -> dict:
+    """The server's pipeline without gRPC: LiveScorer.submit of ``batch`` pairs of ``batch`` open
+    trajectories at a time (featurize + score + durable store), i.e. the micro-batches the server forms
+    when ``batch`` stations stream flat out."""
+    from qoq.indexer.engine import Engine
+    from qoq.server.core import LiveScorer
+
+    eng = Engine.load(index, batch_size=max(batch, 64))
+    sc = LiveScorer(eng, str(store), max_batch=256)
+    rng = np.random.default_rng(1)
+    o = rng.normal(size=(batch, eng.obs_dim)).astype(np.float32)
+    a = rng.normal(size=(batch, eng.action_dim)).astype(np.float32)
+    step, n = 0, 0
+    try:
+        [f.result() for f in sc.submit([(f"w{k}", 0, o[k], a[k]) for k in range(batch)])]  # warm-up
+        step, t0 = 1, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            [f.result() for f in sc.submit([(f"w{k}", step, o[k], a[k]) for k in range(batch)])]
+            step += 1
+            n += batch
+        return {"batch": batch, "pairs_per_s": n / (time.perf_counter() - t0)}
+    finally:
+        sc.close()
+
+
 def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str) -> dict:
     from qoq.client import connect
 
@@ -114,6 +142,7 @@ def main() -> int:
     meta = ValidationIndex.load(index).meta
     obs_dim, act_dim = meta["obs_dim"], meta["action_dim"]
     base = {f"batch_{b}": in_process(index, secs, b) for b in (1, 16, 64)}
+    live = {f"batch_{b}": in_process_live(index, secs, b, tmp / f"live_store_{b}") for b in (1, 16)}
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store",
                              str(tmp / "store"), "--port", "0", "--insecure"], stdout=subprocess.PIPE, text=True, env=env)
@@ -142,12 +171,13 @@ def main() -> int:
     out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
            "model": {"policy": meta["policy"], "hidden": a.hidden if not a.index else None,
                      "proj_dim": meta["featurizer"]["projector"]["proj_dim"]},
-           "seconds_per_config": secs, "in_process": base, "server": rows,
+           "seconds_per_config": secs, "in_process": base, "in_process_live_scorer": live, "server": rows,
            "summary": {"flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
+                       "flat_out_16_vs_in_process_live_scorer_batch16": flat16["pairs_per_s"] / live["batch_16"]["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch64": flat16["pairs_per_s"] / base["batch_64"]["pairs_per_s"],
                        "p99_ms_16_stations_20hz": rate16["p99_ms"]}}
     Path(a.out).write_text(json.dumps(out, indent=2))
-    print(json.dumps(out["in_process"]), json.dumps(out["summary"]), sep="\n")
+    print(json.dumps(out["in_process"]), json.dumps(live), json.dumps(out["summary"]), sep="\n")
     return 0
 
 

@@ -1,4 +1,5 @@
 """``qoq.client``: talk to a QoQ scoring server from a teleop station (grpcio, protobuf, numpy; no torch)."""
 from .api import QoQClient, TrajectoryStream, connect
+from .resilient import Backoff, ResilientStation, retry_call
 
-__all__ = ["QoQClient", "TrajectoryStream", "connect"]
+__all__ = ["Backoff", "QoQClient", "ResilientStation", "TrajectoryStream", "connect", "retry_call"]

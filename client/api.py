@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import queue
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Callable, Iterator, Sequence
 
 import grpc
 import numpy as np
@@ -12,7 +12,13 @@ import numpy as np
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
+if TYPE_CHECKING:
+    from .resilient import ResilientStation
+
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+STREAM_TIMEOUT = 4 * 3600.0   # deadline of one ScoreStream (one trajectory's recording)
+RECONNECT_OPTIONS = [("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reconnect_backoff_ms", 100),
+                     ("grpc.max_reconnect_backoff_ms", 2000)]
 SETS = {"positive": pb.POSITIVE, "negative": pb.NEGATIVE}
 
 
@@ -25,11 +31,13 @@ class TrajectoryStream:
 
     Pairs go over one ``ScoreStream`` call. ``send_async``/``receive`` pipeline several pairs."""
 
-    def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0) -> None:
+    def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0,
+                 timeout: float | None = None) -> None:
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
         self._q: queue.Queue = queue.Queue()
         self._outstanding = 0
-        self._call = client.stub.ScoreStream(self._requests(), metadata=client.metadata)
+        self._call = client.stub.ScoreStream(self._requests(), metadata=client.metadata,
+                                             timeout=timeout or client.stream_timeout)
         self.last: pb.PairScore | None = None
 
     def _requests(self) -> Iterator[pb.Pair]:
@@ -81,18 +89,30 @@ class TrajectoryStream:
 
 
 class QoQClient:
-    def __init__(self, channel: grpc.Channel, token: str | None = None, timeout: float | None = 30.0) -> None:
+    """Every call carries a deadline: ``timeout`` for unary calls, ``stream_timeout`` for a whole
+    ``ScoreStream`` (a trajectory's recording), 3600 s for ``rerank`` unless given."""
+
+    def __init__(self, channel: grpc.Channel, token: str | None = None, timeout: float | None = 30.0,
+                 stream_timeout: float | None = STREAM_TIMEOUT) -> None:
         self.channel = channel
         self.stub = pb_grpc.ScoringStub(channel)
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self.timeout = timeout
+        self.stream_timeout = stream_timeout
 
     def _kw(self, timeout: float | None = None) -> dict:
         return {"metadata": self.metadata, "timeout": timeout or self.timeout}
 
     # ---- streaming -----------------------------------------------------------------------
-    def open(self, trajectory_id: str, start_step: int = 0) -> TrajectoryStream:
-        return TrajectoryStream(self, trajectory_id, start_step)
+    def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None) -> TrajectoryStream:
+        return TrajectoryStream(self, trajectory_id, start_step, timeout)
+
+    def station(self, trajectory_id: str, start_step: int = 0, **kw) -> "ResilientStation":
+        """A :class:`~qoq.client.resilient.ResilientStation`: reconnects with backoff and resends
+        unacknowledged pairs (idempotent on the server: trajectory id + step)."""
+        from .resilient import ResilientStation
+
+        return ResilientStation(self, trajectory_id, start_step, **kw)
 
     # ---- unary ---------------------------------------------------------------------------
     def score_pairs(self, pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]],
@@ -172,7 +192,7 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
     """Connect to a QoQ server. TLS when ``root_cert`` is given (add ``client_cert``/``client_key``
     for mutual TLS); ``token`` is sent as ``authorization: Bearer <token>`` on every call."""
     options = [("grpc.max_receive_message_length", max_message_bytes),
-               ("grpc.max_send_message_length", max_message_bytes)]
+               ("grpc.max_send_message_length", max_message_bytes), *RECONNECT_OPTIONS]
     if server_name:
         options.append(("grpc.ssl_target_name_override", server_name))
     if root_cert is not None:

@@ -14,8 +14,9 @@ from qoq.indexer.errors import InvalidInput
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
-from .auth import TokenAuth, load_tokens, server_credentials
+from .auth import TokenAuth, server_credentials
 from .core import LiveScorer
+from .limits import Limits, StationLimiter
 from .service import ScoringServicer
 
 SERVICE = pb.DESCRIPTOR.services_by_name["Scoring"].full_name
@@ -36,6 +37,11 @@ class ServerConfig:
     max_queue: int = 4096
     max_batch: int = 256
     budget: int | None = None
+    archive_roots: tuple[str, ...] = ()   # RerankArchive reads only under these (none: refused)
+    max_pairs_per_call: int = 0           # per ScorePairs call (0 = unlimited)
+    rate_limit: float = 0.0               # pairs/s per station (0 = unlimited)
+    rate_burst: float = 0.0
+    tokens_check_every: float = 1.0       # seconds between tokens-file mtime checks
 
 
 @dataclass
@@ -44,6 +50,11 @@ class Running:
     scorer: LiveScorer
     port: int
     health: health.HealthServicer
+    auth: TokenAuth | None = None
+
+    def reload_tokens(self) -> bool:
+        """Re-read the tokens file (``qoq serve`` does it on SIGHUP)."""
+        return self.auth.reload() if self.auth else False
 
     def stop(self, grace: float | None = 1.0) -> None:
         self.health.enter_graceful_shutdown()
@@ -68,12 +79,14 @@ def check_security(cfg: ServerConfig) -> None:
 def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     """Start serving ``scorer``; returns once the server accepts calls (port resolved)."""
     check_security(cfg)
-    interceptors = [TokenAuth(load_tokens(cfg.tokens))] if cfg.tokens else []
+    auth = TokenAuth.from_file(cfg.tokens, cfg.tokens_check_every) if cfg.tokens else None
+    interceptors = [auth] if auth else []
     options = [("grpc.max_receive_message_length", cfg.max_message_bytes),
                ("grpc.max_send_message_length", cfg.max_message_bytes), ("grpc.so_reuseport", 0)]
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers, thread_name_prefix="qoq-rpc"),
                          interceptors=interceptors, options=options, maximum_concurrent_rpcs=cfg.max_workers)
-    pb_grpc.add_ScoringServicer_to_server(ScoringServicer(scorer), server)
+    limiter = StationLimiter(Limits(cfg.max_pairs_per_call, cfg.rate_limit, cfg.rate_burst), auth)
+    pb_grpc.add_ScoringServicer_to_server(ScoringServicer(scorer, limiter), server)
     hs = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
     reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
@@ -87,10 +100,10 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     server.start()
     for name in ("", SERVICE):
         hs.set(name, health_pb2.HealthCheckResponse.SERVING)
-    return Running(server, scorer, port, hs)
+    return Running(server, scorer, port, hs, auth)
 
 
 def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig, checkpoint: str | None = None,
                 batch_size: int = 256) -> LiveScorer:
     engine = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint)
-    return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget)
+    return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget, cfg.archive_roots)

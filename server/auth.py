@@ -1,8 +1,16 @@
-"""Per-station bearer tokens (a server interceptor) and TLS server credentials."""
+"""Per-station bearer tokens (a server interceptor, reloadable) and TLS server credentials.
+
+The tokens file is re-read when its mtime changes (checked at most every ``check_every`` seconds
+on calls) and on :meth:`TokenAuth.reload` (``qoq serve`` calls it on SIGHUP), so a revoked token
+stops working without a restart. A file that no longer parses keeps the previous table (logged);
+a file that is missing or holds no tokens denies every call (fail closed)."""
 from __future__ import annotations
 
 import hmac
 import logging
+import os
+import threading
+import time
 from pathlib import Path
 
 import grpc
@@ -13,7 +21,7 @@ log = logging.getLogger(__name__)
 EXEMPT = ("/grpc.health.v1.Health/",)
 
 
-def load_tokens(path: str | Path) -> dict[str, str]:
+def load_tokens(path: str | Path, allow_empty: bool = False) -> dict[str, str]:
     """``station_name token`` per line (blank lines and ``#`` comments skipped) -> {token: station}."""
     path = Path(path)
     if not path.exists():
@@ -30,7 +38,7 @@ def load_tokens(path: str | Path) -> dict[str, str]:
         if token in out:
             raise InvalidInput(f"{path}:{no}: token of {station!r} is also used by {out[token]!r}")
         out[token] = station
-    if not out:
+    if not out and not allow_empty:
         raise InvalidInput(f"{path}: no tokens")
     return out
 
@@ -48,11 +56,51 @@ def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler
     return grpc.unary_unary_rpc_method_handler(abort)
 
 
+def _mtime(path: Path) -> float | None:
+    try:
+        st = os.stat(path)
+        return st.st_mtime_ns + st.st_size * 1e-3  # a same-second rewrite of another size counts too
+    except OSError:
+        return None
+
+
 class TokenAuth(grpc.ServerInterceptor):
     """Every call but health checks needs ``authorization: Bearer <token>`` of a known station."""
 
-    def __init__(self, tokens: dict[str, str]) -> None:
+    def __init__(self, tokens: dict[str, str], path: str | Path | None = None, check_every: float = 1.0) -> None:
         self.tokens = dict(tokens)
+        self.path = Path(path) if path else None
+        self.check_every = check_every
+        self._seen = _mtime(self.path) if self.path else None
+        self._checked = time.monotonic()
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_file(cls, path: str | Path, check_every: float = 1.0) -> "TokenAuth":
+        return cls(load_tokens(path), path, check_every)
+
+    def reload(self) -> bool:
+        """Re-read the tokens file; returns whether the table changed hands."""
+        if self.path is None:
+            return False
+        with self._lock:
+            self._seen = _mtime(self.path)
+            self._checked = time.monotonic()
+            try:
+                tokens = load_tokens(self.path, allow_empty=True) if self._seen is not None else {}
+            except InvalidInput as e:
+                log.error("tokens file not reloaded, keeping the previous %d tokens: %s", len(self.tokens), e)
+                return False
+            self.tokens = tokens
+            log.warning("reloaded %d tokens from %s", len(tokens), self.path)
+            return True
+
+    def _maybe_reload(self) -> None:
+        if self.path is None or time.monotonic() - self._checked < self.check_every:
+            return
+        self._checked = time.monotonic()
+        if _mtime(self.path) != self._seen:
+            self.reload()
 
     def station(self, token: str) -> str | None:
         found = None
@@ -64,6 +112,7 @@ class TokenAuth(grpc.ServerInterceptor):
     def intercept_service(self, continuation, handler_call_details):
         if handler_call_details.method.startswith(EXEMPT):
             return continuation(handler_call_details)
+        self._maybe_reload()
         md = dict(handler_call_details.invocation_metadata or ())
         auth = md.get("authorization", "")
         handler = continuation(handler_call_details)
@@ -72,7 +121,7 @@ class TokenAuth(grpc.ServerInterceptor):
         if not auth.lower().startswith("bearer "):
             return _deny(handler, "missing bearer token (metadata 'authorization: Bearer <token>')")
         if self.station(auth[7:].strip()) is None:
-            log.warning("rejected a call to %s with an unknown token", handler_call_details.method)
+            log.warning("rejected a call to %s with an unknown or revoked token", handler_call_details.method)
             return _deny(handler, "invalid token")
         return handler
 

@@ -12,101 +12,44 @@ import math
 import threading
 from collections import deque
 from concurrent.futures import Future
-from dataclasses import dataclass, field
 from typing import Iterator, Sequence
 
 import numpy as np
 
 from qoq.indexer import live
 from qoq.indexer.engine import Engine
-from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound, QoQError
+from qoq.indexer.errors import CorruptArtefact, EmptyIndex, InvalidInput, NotFound
 from qoq.indexer.history import StreamWindow
 from qoq.indexer.index import SETS, ValidationIndex
-from qoq.indexer.scoring import TrajectoryScore, default_budget, rank_trajectories, trajectory_means
-from qoq.indexer.storage import read_archive
+from qoq.indexer.scoring import TrajectoryScore, default_budget, rank_trajectories
 from qoq.indexer.trajectory import Trajectory
 
+from . import admin
+from .exceptions import Aborted, QueueFull
+from .state import PairResult, _Grow, _Item, _Traj
 from .store import PairStore
+
+__all__ = ["Aborted", "LiveScorer", "PairResult", "QueueFull"]
 
 log = logging.getLogger(__name__)
 
 
-class QueueFull(Exception):
-    """Back-pressure: the micro-batch queue is full (RESOURCE_EXHAUSTED)."""
-
-
-class Aborted(QoQError):
-    """A queued pair was dropped because an earlier step of its trajectory failed."""
-
-
-@dataclass(frozen=True)
-class PairResult:
-    trajectory_id: str
-    step: int
-    score: float
-    running_mean: float
-    n_pairs: int
-    duplicate: bool = False
-    pos_max: float = 0.0
-    neg_max: float = 0.0
-
-
-@dataclass
-class _Traj:
-    id: str
-    history: int
-    code: int | None = None          # position in the store's trajectory list (set at first commit)
-    next_step: int = 0               # next step accepted into the queue
-    rows: list[int] = field(default_factory=list)  # committed store rows, in step order
-    total: float = 0.0
-    finished: bool = False
-    window: StreamWindow | None = None
-
-    @property
-    def n(self) -> int:
-        return len(self.rows)
-
-
-@dataclass
-class _Item:
-    traj: _Traj
-    step: int
-    obs: np.ndarray | None
-    action: np.ndarray | None
-    future: Future
-    duplicate: bool = False
-
-
-class _Grow:
-    """A numpy array with amortised appends along axis 0."""
-
-    def __init__(self, data: np.ndarray) -> None:
-        self.n = len(data)
-        self.buf = np.array(data)
-
-    def extend(self, rows: np.ndarray) -> None:
-        if self.n + len(rows) > len(self.buf):
-            new = np.empty((max(2 * len(self.buf), self.n + len(rows), 1024), *self.buf.shape[1:]), self.buf.dtype)
-            new[: self.n] = self.buf[: self.n]
-            self.buf = new
-        self.buf[self.n : self.n + len(rows)] = rows
-        self.n += len(rows)
-
-    @property
-    def data(self) -> np.ndarray:
-        return self.buf[: self.n]
-
-
 class LiveScorer:
     def __init__(self, engine: Engine, store_dir: str, max_queue: int = 4096, max_batch: int = 256,
-                 budget: int | None = None) -> None:
+                 budget: int | None = None, archive_roots: Sequence[str] = ()) -> None:
         self.engine = engine
         self.max_queue, self.max_batch, self.budget = max_queue, max_batch, budget
+        self.archive_roots = list(archive_roots)   # RerankArchive may read only under these
         self.store = PairStore(store_dir, engine.config_hash, engine.featurizer.dim)
         self.obs_dim = engine.obs_dim or self.store.state.obs_dim
         self.action_dim = engine.action_dim or self.store.state.action_dim
         if self.store.index_dir.exists():
+            self.store.check_index()
             engine.index = ValidationIndex.load(self.store.index_dir, expect_hash=engine.config_hash)
+        elif self.store.state.n_pairs or self.store.state.maxes_version:
+            # the store's validation snapshot is gone: serving the original index would be a guess
+            raise CorruptArtefact(f"{self.store.index_dir}: the store's validation index snapshot is missing "
+                                  f"({self.store.state.n_pairs} stored pairs depend on it)")
         self._lock = threading.RLock()        # store, in-memory arrays, index mutations
         self._qlock = threading.Condition()    # queue and acceptance state
         self._feat_lock = threading.Lock()     # one featurizer call at a time
@@ -138,6 +81,9 @@ class LiveScorer:
             self._trajs[tid] = _Traj(tid, self.engine.history, code, finished=tid in finished)
         by_code = list(self._trajs.values())
         for r, (c, s) in enumerate(ids.tolist()):
+            if not (0 <= c < len(by_code)) or s != by_code[c].n:  # rows are appended in step order
+                raise CorruptArtefact(f"{self.store.dir / 'pairs.zarr' / 'ids'}: row {r} (trajectory code {c}, "
+                                      f"step {s}) does not continue its trajectory: the store is corrupt")
             by_code[c].rows.append(r)
         for t in by_code:
             t.next_step = t.n
@@ -173,6 +119,7 @@ class LiveScorer:
         self.engine.index.save(self.store.index_dir)
         self.store.rewrite_maxes(self._pos.data, self._neg.data)
         st.maxes_version = version
+        st.index_digest = self.store.index_digest()
         self.store.commit()
 
     # ---- pairs ---------------------------------------------------------------------------
@@ -409,44 +356,14 @@ class LiveScorer:
             self._snapshot()
             return validation_id, n_removed, self._vec.n
 
-    # ---- batch re-ranking ----------------------------------------------------------------
+    # ---- batch re-ranking, info (server/admin.py) ------------------------------------------
     def rerank(self, path: str, obs_keys: Sequence[str] | None = None, budget: int | None = None,
                chunk: int = 16) -> Iterator[tuple[str, object]]:
-        """Yield ``("progress", (done_pairs, total_pairs, done_trajs, total_trajs))`` then
-        ``("result", (ranking, budget, n_pairs))`` -- the same ranking as ``Engine.rank``."""
-        trajs = read_archive(path, obs_keys or None)
-        total = sum(len(t) for t in trajs)
-        scores, done = [], 0
-        yield "progress", (0, total, 0, len(trajs))
-        for lo in range(0, len(trajs), max(1, chunk)):
-            part = trajs[lo : lo + max(1, chunk)]
-            with self._feat_lock:
-                f = self.engine.featurize(part)
-            with self._lock:
-                scores.append(self.engine.score_vectors(f.vectors))
-            done += len(f.vectors)
-            yield "progress", (done, total, lo + len(part), len(trajs))
-        if budget is None:
-            budget = default_budget(len(trajs), [t.success for t in trajs])
-        means = trajectory_means([t.trajectory_id for t in trajs], [len(t) for t in trajs], np.concatenate(scores))
-        yield "result", (rank_trajectories(means, budget), budget, total)
+        """See :func:`qoq.server.admin.rerank` (the same ranking as ``Engine.rank``)."""
+        return admin.rerank(self, path, obs_keys, budget, chunk)
 
-    # ---- info / lifecycle ----------------------------------------------------------------
     def info(self) -> dict:
-        eng, index = self.engine, self.engine.index
-        with self._lock:
-            n_traj = sum(1 for t in self._trajs.values() if t.n)
-            n_open = sum(1 for t in self._trajs.values() if t.n and not t.finished)
-            n_pairs = self._vec.n
-        cfg = eng.featurizer.config
-        return {"config_hash": eng.config_hash, "policy": eng.policy_spec, "layers": list(cfg.layers),
-                "proj_dim": cfg.projector.proj_dim or 0, "dim": eng.featurizer.dim, "obs_dim": self.obs_dim or 0,
-                "action_dim": self.action_dim or 0, "history": eng.history, "checkpoint": eng.checkpoint,
-                "n_positive_vectors": index.size("positive"), "n_negative_vectors": index.size("negative"),
-                "n_positive_trajectories": index.n_trajectories("positive"),
-                "n_negative_trajectories": index.n_trajectories("negative"),
-                "n_stored_pairs": n_pairs, "n_trajectories": n_traj, "n_open_trajectories": n_open,
-                "budget": self.budget if self.budget is not None else default_budget(n_traj)}
+        return admin.info(self)
 
     def close(self) -> None:
         with self._qlock:

@@ -11,17 +11,18 @@ import grpc
 
 from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, EmptyIndex, InvalidInput, NotFound
 
-from .core import Aborted, QueueFull
+from .exceptions import Aborted, PermissionDenied, QueueFull
 
 log = logging.getLogger(__name__)
 
 STATUS: list[tuple[type[BaseException], grpc.StatusCode]] = [
     (InvalidInput, grpc.StatusCode.INVALID_ARGUMENT),
+    (PermissionDenied, grpc.StatusCode.PERMISSION_DENIED),
     (EmptyIndex, grpc.StatusCode.FAILED_PRECONDITION),
     (ConfigMismatch, grpc.StatusCode.FAILED_PRECONDITION),
     (NotFound, grpc.StatusCode.NOT_FOUND),
     (CorruptArtefact, grpc.StatusCode.DATA_LOSS),
-    (QueueFull, grpc.StatusCode.RESOURCE_EXHAUSTED),
+    (QueueFull, grpc.StatusCode.RESOURCE_EXHAUSTED),       # RateLimited too
     (Aborted, grpc.StatusCode.ABORTED),
     (concurrent.futures.TimeoutError, grpc.StatusCode.DEADLINE_EXCEEDED),
     (TimeoutError, grpc.StatusCode.DEADLINE_EXCEEDED),

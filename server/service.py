@@ -19,6 +19,7 @@ from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
 from .core import LiveScorer, PairResult
 from .errors import rpc
+from .limits import Limits, StationLimiter
 
 SETS = {pb.VALIDATION_SET_UNSPECIFIED: "positive", pb.POSITIVE: "positive", pb.NEGATIVE: "negative"}
 
@@ -62,18 +63,23 @@ def decode_trajectory(m: pb.TrajectoryData) -> Trajectory:
 
 
 class ScoringServicer(pb_grpc.ScoringServicer):
-    def __init__(self, scorer: LiveScorer) -> None:
+    def __init__(self, scorer: LiveScorer, limiter: StationLimiter | None = None) -> None:
         self.scorer = scorer
+        self.limiter = limiter or StationLimiter(Limits())
 
     @rpc
     def ScoreStream(self, request_iterator: Iterator[pb.Pair], context: grpc.ServicerContext) -> Iterator[pb.PairScore]:
         # A reader thread queues pairs as they arrive (clients may pipeline); results go back in order.
         pending: queue.Queue = queue.Queue()
+        limiter = self.limiter if self.limiter.active else None
+        station = limiter.station(context) if limiter else ""
 
         def read() -> None:
             try:
                 for p in request_iterator:
                     check_unknown(p)
+                    if limiter:
+                        limiter.charge(station, 1)
                     pending.put(self.scorer.submit([decode_pair(p)])[0])
             except Exception as e:  # noqa: BLE001 -- handed to the response side
                 pending.put(e)
@@ -102,6 +108,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     @rpc
     def ScorePairs(self, request: pb.ScorePairsRequest, context: grpc.ServicerContext) -> pb.ScorePairsResponse:
         check_unknown(request)
+        if self.limiter.active:
+            self.limiter.charge(self.limiter.station(context), len(request.pairs))
         futures: list[Future] = self.scorer.submit([decode_pair(p) for p in request.pairs])
         t = _timeout(context)
         return pb.ScorePairsResponse(scores=[encode_score(f.result(timeout=t)) for f in futures])

@@ -26,7 +26,14 @@ if _version_not_supported:
 
 
 class ScoringStub:
-    """Missing associated documentation comment in .proto file."""
+    """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
+    unknown fields), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (message over the size limit, queue full, a
+    station over --rate-limit or --max-pairs-per-call), UNAUTHENTICATED (missing/wrong/revoked token),
+    PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
+    the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
+    is not an error: it is ignored and answered with duplicate = true (resending is safe).
+    """
 
     def __init__(self, channel):
         """Constructor.
@@ -82,7 +89,14 @@ class ScoringStub:
 
 
 class ScoringServicer:
-    """Missing associated documentation comment in .proto file."""
+    """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
+    unknown fields), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (message over the size limit, queue full, a
+    station over --rate-limit or --max-pairs-per-call), UNAUTHENTICATED (missing/wrong/revoked token),
+    PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
+    the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
+    is not an error: it is ignored and answered with duplicate = true (resending is safe).
+    """
 
     def ScoreStream(self, request_iterator, context):
         """Missing associated documentation comment in .proto file."""
@@ -195,7 +209,14 @@ def add_ScoringServicer_to_server(servicer, server):
 
  # This class is part of an EXPERIMENTAL API.
 class Scoring:
-    """Missing associated documentation comment in .proto file."""
+    """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
+    unknown fields), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (message over the size limit, queue full, a
+    station over --rate-limit or --max-pairs-per-call), UNAUTHENTICATED (missing/wrong/revoked token),
+    PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
+    the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
+    is not an error: it is ignored and answered with duplicate = true (resending is safe).
+    """
 
     @staticmethod
     def ScoreStream(request_iterator,

@@ -1,0 +1,199 @@
+"""A station that survives server restarts: reconnect with backoff, resend what was not acknowledged.
+
+Pair identity is (trajectory id, step): the server ignores a step it already stored (it answers
+``duplicate=True`` with the stored score), so resending every unacknowledged pair after a reconnect
+stores each pair exactly once. Every wait has a deadline: ``ack_timeout`` per acknowledgement, the
+client's timeouts per call; after ``Backoff.give_up_after`` seconds without progress the last error
+is raised."""
+from __future__ import annotations
+
+import queue
+import random
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Callable, Iterator, Sequence, TypeVar
+
+import grpc
+
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+
+if TYPE_CHECKING:
+    from .api import QoQClient
+
+T = TypeVar("T")
+S = grpc.StatusCode
+# worth another try after a pause: server down/restarting, overloaded, timed out, batch dropped
+RETRYABLE = frozenset({S.UNAVAILABLE, S.DEADLINE_EXCEEDED, S.RESOURCE_EXHAUSTED, S.ABORTED, S.CANCELLED,
+                       S.UNKNOWN})
+
+
+@dataclass
+class Backoff:
+    initial: float = 0.05
+    maximum: float = 2.0
+    multiplier: float = 2.0
+    jitter: float = 0.25          # +- fraction of each delay
+    give_up_after: float = 60.0   # seconds without progress
+
+    def delays(self) -> Iterator[float]:
+        d = self.initial
+        while True:
+            yield d * (1 + self.jitter * (2 * random.random() - 1))
+            d = min(self.maximum, d * self.multiplier)
+
+
+class _AckTimeout(grpc.RpcError):
+    def code(self) -> grpc.StatusCode:
+        return S.DEADLINE_EXCEEDED
+
+    def details(self) -> str:
+        return "no acknowledgement within ack_timeout"
+
+
+def retry_call(fn: Callable[[], T], backoff: Backoff = Backoff(), retryable: frozenset = RETRYABLE) -> T:
+    """``fn()``, retried with backoff on retryable status codes (for idempotent calls)."""
+    start, delays = time.monotonic(), backoff.delays()
+    while True:
+        try:
+            return fn()
+        except grpc.RpcError as e:
+            if e.code() not in retryable or time.monotonic() - start > backoff.give_up_after:
+                raise
+            time.sleep(next(delays))
+
+
+class _Call:
+    """One ScoreStream call: a request queue and a reader thread that queues the responses."""
+
+    def __init__(self, client: "QoQClient", timeout: float | None) -> None:
+        self.requests: queue.Queue = queue.Queue()
+        self.responses: queue.Queue = queue.Queue()
+        self.call = client.stub.ScoreStream(self._gen(), metadata=client.metadata, wait_for_ready=True,
+                                            timeout=timeout or client.stream_timeout)
+        threading.Thread(target=self._read, name="qoq-station-reader", daemon=True).start()
+
+    def _gen(self) -> Iterator[pb.Pair]:
+        while True:
+            item = self.requests.get()
+            if item is None:
+                return
+            yield item
+
+    def _read(self) -> None:
+        try:
+            for r in self.call:
+                self.responses.put(r)
+            self.responses.put(None)
+        except grpc.RpcError as e:
+            self.responses.put(e)
+
+    def end(self, cancel: bool = False) -> None:
+        self.requests.put(None)
+        if cancel:
+            self.call.cancel()
+
+
+class ResilientStation:
+    """Like :class:`~qoq.client.api.TrajectoryStream` (``send``/``send_async``/``receive``/``finish``/
+    ``close``), plus reconnect-and-resend. ``window`` bounds the unacknowledged pairs kept."""
+
+    def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0, ack_timeout: float = 10.0,
+                 backoff: Backoff | None = None, window: int = 64, stream_timeout: float | None = None,
+                 on_ack: Callable[[pb.PairScore], None] | None = None) -> None:
+        self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
+        self.on_ack = on_ack
+        self.ack_timeout, self.backoff, self.window = ack_timeout, backoff or Backoff(), window
+        self.stream_timeout = stream_timeout
+        self._pending: OrderedDict[int, pb.Pair] = OrderedDict()   # sent, not acknowledged (step order)
+        self._call: _Call | None = None
+        self.last: pb.PairScore | None = None
+        self.n_acked = self.n_duplicates = self.reconnects = self.resent = 0
+
+    # ---- sending -------------------------------------------------------------------------
+    def _ensure_call(self) -> _Call:
+        if self._call is None:
+            self._call = _Call(self.client, self.stream_timeout)
+            for p in self._pending.values():  # resend everything not acknowledged, in step order
+                self._call.requests.put(p)
+        return self._call
+
+    def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
+        from .api import _floats
+
+        step = self.step if step is None else step
+        while len(self._pending) >= self.window:
+            self.receive()
+        p = pb.Pair(trajectory_id=self.trajectory_id, step=step, obs=_floats(obs), action=_floats(action))
+        self._pending[step] = p
+        self.step = max(self.step, step + 1)
+        self._ensure_call().requests.put(p)
+        return step
+
+    def receive(self) -> pb.PairScore:
+        """The next acknowledgement (oldest unacknowledged pair), reconnecting as needed."""
+        if not self._pending:
+            raise RuntimeError("nothing in flight")
+        start, delays = time.monotonic(), self.backoff.delays()
+        while True:
+            call = self._ensure_call()
+            try:
+                r = call.responses.get(timeout=self.ack_timeout)
+            except queue.Empty:
+                r = _AckTimeout()
+            if isinstance(r, pb.PairScore):
+                if r.step in self._pending:
+                    del self._pending[r.step]
+                    self.n_acked += 1
+                    self.n_duplicates += r.duplicate
+                    self.last = r
+                    if self.on_ack:
+                        self.on_ack(r)
+                    return r
+                continue  # an answer to a pair acknowledged before a reconnect
+            # the call ended (None), failed or timed out: back off, reopen, resend
+            if isinstance(r, grpc.RpcError) and r.code() not in RETRYABLE:
+                self._drop_call(cancel=True)
+                raise r
+            if time.monotonic() - start > self.backoff.give_up_after:
+                self._drop_call(cancel=True)
+                raise r if isinstance(r, grpc.RpcError) else ConnectionError("ScoreStream ended early")
+            self._drop_call(cancel=True)
+            time.sleep(next(delays))
+            self.reconnects += 1
+            self.resent += len(self._pending)
+
+    def _drop_call(self, cancel: bool = False) -> None:
+        if self._call is not None:
+            self._call.end(cancel)
+            self._call = None
+
+    def send(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> pb.PairScore:
+        step = self.send_async(obs, action, step)
+        while True:
+            r = self.receive()
+            if r.step == step:
+                return r
+
+    def flush(self) -> list[pb.PairScore]:
+        """Wait until every pair sent is acknowledged."""
+        out = []
+        while self._pending:
+            out.append(self.receive())
+        return out
+
+    def close(self) -> list[pb.PairScore]:
+        rest = self.flush()
+        self._drop_call()
+        return rest
+
+    def finish(self) -> pb.FinishTrajectoryResponse:
+        self.close()
+        return retry_call(lambda: self.client.finish(self.trajectory_id), self.backoff)
+
+    def __enter__(self) -> "ResilientStation":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._drop_call(cancel=exc[0] is not None)

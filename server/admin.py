@@ -1,0 +1,56 @@
+"""Batch re-ranking of a server-side archive and the server description (GetInfo): read-only
+work on a :class:`~qoq.server.core.LiveScorer` that is not part of the live pair path."""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Iterator, Sequence
+
+import numpy as np
+
+from qoq.indexer.scoring import default_budget, rank_trajectories, trajectory_means
+from qoq.indexer.storage import read_archive
+
+from .paths import confine
+
+if TYPE_CHECKING:
+    from .core import LiveScorer
+
+
+def rerank(scorer: "LiveScorer", path: str, obs_keys: Sequence[str] | None = None, budget: int | None = None,
+           chunk: int = 16) -> Iterator[tuple[str, object]]:
+    """Yield ``("progress", (done_pairs, total_pairs, done_trajs, total_trajs))`` then
+    ``("result", (ranking, budget, n_pairs))`` -- the same ranking as ``Engine.rank``.
+    ``path`` must lie under the scorer's ``archive_roots`` (:func:`qoq.server.paths.confine`)."""
+    real = confine(path, scorer.archive_roots)
+    trajs = read_archive(real, obs_keys or None)
+    total = sum(len(t) for t in trajs)
+    scores, done = [], 0
+    yield "progress", (0, total, 0, len(trajs))
+    for lo in range(0, len(trajs), max(1, chunk)):
+        part = trajs[lo : lo + max(1, chunk)]
+        with scorer._feat_lock:
+            f = scorer.engine.featurize(part)
+        with scorer._lock:
+            scores.append(scorer.engine.score_vectors(f.vectors))
+        done += len(f.vectors)
+        yield "progress", (done, total, lo + len(part), len(trajs))
+    if budget is None:
+        budget = default_budget(len(trajs), [t.success for t in trajs])
+    means = trajectory_means([t.trajectory_id for t in trajs], [len(t) for t in trajs], np.concatenate(scores))
+    yield "result", (rank_trajectories(means, budget), budget, total)
+
+
+def info(scorer: "LiveScorer") -> dict:
+    eng, index = scorer.engine, scorer.engine.index
+    with scorer._lock:
+        n_traj = sum(1 for t in scorer._trajs.values() if t.n)
+        n_open = sum(1 for t in scorer._trajs.values() if t.n and not t.finished)
+        n_pairs = scorer._vec.n
+    cfg = eng.featurizer.config
+    return {"config_hash": eng.config_hash, "policy": eng.policy_spec, "layers": list(cfg.layers),
+            "proj_dim": cfg.projector.proj_dim or 0, "dim": eng.featurizer.dim, "obs_dim": scorer.obs_dim or 0,
+            "action_dim": scorer.action_dim or 0, "history": eng.history, "checkpoint": eng.checkpoint,
+            "n_positive_vectors": index.size("positive"), "n_negative_vectors": index.size("negative"),
+            "n_positive_trajectories": index.n_trajectories("positive"),
+            "n_negative_trajectories": index.n_trajectories("negative"),
+            "n_stored_pairs": n_pairs, "n_trajectories": n_traj, "n_open_trajectories": n_open,
+            "budget": scorer.budget if scorer.budget is not None else default_budget(n_traj)}

@@ -1,0 +1,77 @@
+"""Per-station limits: pairs per call and a token-bucket rate of pairs per second.
+
+A station is who the call authenticates as: the token's station name (``--tokens``), else the
+client certificate's subject (mutual TLS), else the peer address. Over a limit: RESOURCE_EXHAUSTED
+(:class:`~qoq.server.exceptions.RateLimited`); nothing of the call is queued."""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import grpc
+
+from .exceptions import RateLimited
+
+
+@dataclass
+class Limits:
+    max_pairs_per_call: int = 0      # 0 = unlimited (a whole request is refused above it)
+    rate: float = 0.0                # pairs/s per station (0 = unlimited)
+    burst: float = 0.0               # bucket size (default: one second of rate, at least 64)
+
+
+class _Bucket:
+    __slots__ = ("tokens", "t")
+
+    def __init__(self, tokens: float) -> None:
+        self.tokens, self.t = tokens, time.monotonic()
+
+
+def station_of(context: grpc.ServicerContext, tokens: "object | None" = None) -> str:
+    """The caller's station name (see the module doc)."""
+    if tokens is not None:
+        for k, v in context.invocation_metadata() or ():
+            if k == "authorization" and v.lower().startswith("bearer "):
+                name = tokens.station(v[7:].strip())
+                if name:
+                    return f"token:{name}"
+    auth = context.auth_context() or {}
+    for key in ("x509_common_name", "x509_subject"):
+        if auth.get(key):
+            return f"cert:{auth[key][0].decode(errors='replace')}"
+    return f"peer:{context.peer().rsplit(':', 1)[0]}"
+
+
+class StationLimiter:
+    def __init__(self, limits: Limits, tokens: "object | None" = None) -> None:
+        self.limits, self.tokens = limits, tokens
+        self._burst = limits.burst or max(64.0, limits.rate)
+        self._buckets: dict[str, _Bucket] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def active(self) -> bool:
+        return bool(self.limits.max_pairs_per_call or self.limits.rate)
+
+    def station(self, context: grpc.ServicerContext) -> str:
+        return station_of(context, self.tokens) if self.limits.rate else ""
+
+    def charge(self, key: str, n_pairs: int) -> None:
+        """Account ``n_pairs`` to station ``key`` (:meth:`station`); raises :class:`RateLimited` over a limit."""
+        lim = self.limits
+        if lim.max_pairs_per_call and n_pairs > lim.max_pairs_per_call:
+            raise RateLimited(f"{n_pairs} pairs in one call; this server takes at most {lim.max_pairs_per_call}")
+        if not lim.rate:
+            return
+        with self._lock:
+            b = self._buckets.get(key)
+            if b is None:
+                b = self._buckets[key] = _Bucket(self._burst)
+            now = time.monotonic()
+            b.tokens = min(self._burst, b.tokens + (now - b.t) * lim.rate)
+            b.t = now
+            if b.tokens < n_pairs:
+                raise RateLimited(f"station {key.split(':', 1)[1]!r} is over its rate limit ({lim.rate:g} pairs/s, "
+                                  f"burst {self._burst:g}): slow down")
+            b.tokens -= n_pairs
