@@ -45,10 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.add_argument("--validation", type=int, default=10)
     pp.add_argument("--rollouts", type=int, default=50, help="rollouts per trained policy")
     pp.add_argument("--rollout-horizon", type=int, default=250)
+    pp.add_argument("--rollout-workers", type=int, default=2, help="simulator processes for rollouts")
     pp.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer")
     pp.add_argument("--width", type=int, default=128)
     pp.add_argument("--history", type=int, default=4)
-    pp.add_argument("--train-steps", type=int, default=1500)
+    pp.add_argument("--train-steps", type=int, default=2000)
     pp.add_argument("--proj-dim", type=_k, default=8192)
     pp.add_argument("--br-steps", type=int, default=3000, help="Behavior Retrieval VAE training steps")
     pp.add_argument("--ks", type=lambda s: tuple(_k(x) for x in s.split(",")), default=(1024, 4096, 8192, 32768, None),
@@ -116,7 +117,7 @@ def cmd_paper(a: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = PaperConfig(task=a.task, pairs=a.pairs, n_validation=a.validation, seeds=a.seeds, rollouts=a.rollouts,
-                      rollout_horizon=a.rollout_horizon, policy=a.policy, width=a.width, history=a.history,
+                      rollout_horizon=a.rollout_horizon, rollout_workers=a.rollout_workers, policy=a.policy, width=a.width, history=a.history,
                       train_steps=a.train_steps, proj_dim=a.proj_dim, br_steps=a.br_steps, ablation_ks=a.ks,
                       ablation_success=not a.no_ablation_training)
     t0 = time.perf_counter()

@@ -37,11 +37,12 @@ class PaperConfig:
     seeds: int = 3
     rollouts: int = 50
     rollout_horizon: int = 250  # steps; scripted successes take 106-166
+    rollout_workers: int = 2  # processes, each with its own simulator
     data_seed: int = 0
     policy: str = "transformer"
     width: int = 128
     history: int = 4
-    train_steps: int = 1500
+    train_steps: int = 2000
     batch_size: int = 256
     lr: float = 1e-3
     proj_dim: int | None = 8192
@@ -73,6 +74,7 @@ class Runner:
         for sub in ("data", "checkpoints", "plots"):
             (self.out / sub).mkdir(parents=True, exist_ok=True)
         self._env = None
+        self._pool = None
 
     # ---- pieces ----------------------------------------------------------------------------
     @property
@@ -112,6 +114,12 @@ class Runner:
         return [base + i for i in range(self.cfg.rollouts)]
 
     def success(self, ckpt: Path, seed: int, record: bool = False):
+        if self.cfg.rollout_workers > 1:
+            if self._pool is None:
+                from .rollout import RolloutPool
+
+                self._pool = RolloutPool(self.cfg.rollout_workers, self.cfg.task)
+            return self._pool.run(str(ckpt), self.rollout_seeds(seed), self.cfg.rollout_horizon, record, self.progress)
         from qoq.indexer.policies import load_checkpoint
 
         from .rollout import rollout
@@ -133,6 +141,13 @@ class Runner:
 
     # ---- the experiment -------------------------------------------------------------------------
     def run(self) -> dict:
+        try:
+            return self._run()
+        finally:
+            if self._pool is not None:
+                self._pool.close()
+
+    def _run(self) -> dict:
         t_start = time.perf_counter()
         cfg = self.cfg
         t0 = time.perf_counter()

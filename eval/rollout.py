@@ -89,3 +89,61 @@ def rollout(
             ))
     result.wall_time_s = time.perf_counter() - t0
     return result
+
+
+# ---- parallel rollouts: one persistent env per worker process ---------------------------------
+_WORKER_ENV = None
+
+
+def _worker_init(task: str) -> None:
+    global _WORKER_ENV
+    import torch
+
+    torch.set_num_threads(1)
+    from .env import make_env
+
+    _WORKER_ENV = make_env(task)
+
+
+def _worker_run(checkpoint: str, init_seeds: list[int], horizon: int | None, record: bool) -> RolloutResult:
+    from qoq.indexer.policies import load_checkpoint
+
+    return rollout(load_checkpoint(checkpoint), _WORKER_ENV, init_seeds, progress=False, record=record, horizon=horizon)
+
+
+class RolloutPool:
+    """Rollouts of a checkpointed policy spread over worker processes (each keeps one env).
+
+    Results are merged in the order of ``init_seeds``, identical to a sequential :func:`rollout`."""
+
+    def __init__(self, workers: int = 2, task: str = "can") -> None:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.workers = workers
+        self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                                         initargs=(task,))
+
+    def run(self, checkpoint: str, init_seeds: list[int], horizon: int | None = None, record: bool = False,
+            progress: bool = True) -> RolloutResult:
+        import time
+
+        from tqdm.auto import tqdm
+
+        t0 = time.perf_counter()
+        chunks = [list(init_seeds[i:: self.workers * 4]) for i in range(self.workers * 4)]
+        chunks = [c for c in chunks if c]
+        futures = [self._pool.submit(_worker_run, str(checkpoint), c, horizon, record) for c in chunks]
+        parts = {}
+        for f in tqdm(futures, desc="rollouts", disable=not progress, unit="chunk"):
+            r = f.result()
+            for k, s in enumerate(r.init_seeds):
+                parts[s] = (r.success[k], r.steps[k], r.trajectories[k] if record else None)
+        seeds = list(map(int, init_seeds))
+        out = RolloutResult(seeds, [parts[s][0] for s in seeds], [parts[s][1] for s in seeds],
+                            [parts[s][2] for s in seeds] if record else [])
+        out.wall_time_s = time.perf_counter() - t0
+        return out
+
+    def close(self) -> None:
+        self._pool.shutdown(cancel_futures=True)

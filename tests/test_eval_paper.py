@@ -83,3 +83,24 @@ def test_demo_without_sim_extra_says_so(monkeypatch, capsys):
     monkeypatch.setattr(builtins, "__import__", fake)
     assert main(["demo", "--out", "/tmp/never"]) == 3
     assert "needs the 'sim' extra" in capsys.readouterr().err
+
+
+def test_rollout_pool_matches_sequential_rollouts(tmp_path):
+    import torch
+
+    from qoq.eval.env import make_env
+    from qoq.eval.rollout import RolloutPool, rollout
+    from qoq.indexer.policies import build, load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(build("mlp", obs_dim=23, action_dim=7, hidden=16), tmp_path / "p.pt")
+    seeds = [11, 12, 13]
+    seq = rollout(load_checkpoint(ckpt), make_env("can"), seeds, progress=False, record=True, horizon=15)
+    pool = RolloutPool(workers=2)
+    try:
+        par = pool.run(str(ckpt), seeds, horizon=15, record=True, progress=False)
+    finally:
+        pool.close()
+    assert par.init_seeds == seeds and par.success == seq.success and par.steps == seq.steps
+    for a, b in zip(seq.trajectories, par.trajectories):
+        np.testing.assert_allclose(a.obs, b.obs, atol=1e-5)
