@@ -89,19 +89,23 @@ class Featurizer:
         """Per-pair gradients ``{name: Tensor[B, *shape]}`` (unnormalised).
 
         Fast path: the one-backward grad-sampler (Linear/LayerNorm parameters), verified against
-        vmap on the first batch; then vmap of grad; then a per-pair autograd loop."""
-        if self._sampler is not None:
-            fast = self._sampler(obs, action)
-            if self._sampler_checked:
-                return fast
-            ref = self._vmap_or_loop(obs[:2], action[:2])
-            self._sampler_checked = True
-            if _rel_err({n: fast[n][:2] for n in ref}, ref) < 1e-3:
-                return fast
-            log.warning("per-pair gradients from one batched backward disagree with vmap (the loss mixes batch "
-                        "rows?); using vmap")
-            self._sampler = None
+        vmap once; then vmap of grad; then a per-pair autograd loop."""
+        if self._sampler_ok(obs, action):
+            return self._sampler(obs, action)
         return self._vmap_or_loop(obs, action)
+
+    def _sampler_ok(self, obs: torch.Tensor, action: torch.Tensor) -> bool:
+        """Whether the grad-sampler applies; on first use, check it against vmap on two pairs."""
+        if self._sampler is None:
+            return False
+        if not self._sampler_checked:
+            self._sampler_checked = True
+            fast = self._sampler(obs[:2], action[:2])
+            if _rel_err(fast, self._vmap_or_loop(obs[:2], action[:2])) >= 1e-3:
+                log.warning("per-pair gradients from one batched backward disagree with vmap (the loss mixes batch "
+                            "rows?); using vmap")
+                self._sampler = None
+        return self._sampler is not None
 
     def _vmap_or_loop(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
         if self._use_vmap:
@@ -114,6 +118,10 @@ class Featurizer:
         return loop_gradients(self.policy, self.param_names, obs, action)
 
     def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        if self.projector is not None and self._sampler_ok(obs, action):
+            z, sq = self._sampler.project(obs, action, self.projector)  # fused: gradients never leave cache
+            z = z / sq.sqrt().clamp_min(1e-30).to(z.dtype)[:, None]
+            return z / z.norm(dim=1, keepdim=True).clamp_min(1e-30)
         grads = self.raw_gradients(obs, action)
         flat = {n: g.reshape(g.shape[0], -1) for n, g in grads.items()}
         sq = sum(torch.linalg.vector_norm(g, dim=1) ** 2 for g in flat.values())

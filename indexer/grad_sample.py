@@ -42,24 +42,22 @@ class GradSampler:
         self.owners = owners
         self.modules = list({id(m): m for m, _ in owners.values()}.values())
 
-    def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    def capture(self, obs: torch.Tensor, action: torch.Tensor) -> dict[int, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """One batched forward/backward; returns each module's (input, output-gradient) per call."""
         records: dict[int, list[tuple[torch.Tensor, torch.Tensor]]] = {id(m): [] for m in self.modules}
-        pending: dict[int, list[torch.Tensor]] = {id(m): [] for m in self.modules}
         handles = []
 
         def fwd_hook(mod, inputs, output):
             x = inputs[0].detach()
-            key = id(mod)
-            pending[key].append(x)
 
-            def grad_hook(g, key=key, x=x):
+            def grad_hook(g, key=id(mod), x=x):
                 records[key].append((x, g.detach()))
 
             output.register_hook(grad_hook)
 
         for m in self.modules:
             handles.append(m.register_forward_hook(fwd_hook))
-        params = [self.owners[n][0].weight if self.owners[n][1] == "weight" else self.owners[n][0].bias for n in self.names]
+        params = [getattr(*self.owners[n]) for n in self.names]
         flags = [p.requires_grad for p in params]
         try:
             for p in params:
@@ -72,24 +70,46 @@ class GradSampler:
                 h.remove()
             for p, f in zip(params, flags):
                 p.requires_grad_(f)
-        out: dict[str, torch.Tensor] = {}
+        return records
+
+    def block(self, records: dict, name: str, b: int, lo: int, hi: int) -> torch.Tensor:
+        """Per-pair gradients of parameter ``name`` for batch rows ``lo:hi``: ``[hi - lo, *shape]``."""
+        mod, attr = self.owners[name]
+        total = None
+        for x, g in records[id(mod)]:
+            x3 = x.reshape(b, -1, x.shape[-1])[lo:hi]
+            g3 = g.reshape(b, -1, g.shape[-1])[lo:hi]
+            if isinstance(mod, nn.Linear):
+                part = torch.bmm(g3.transpose(1, 2), x3) if attr == "weight" else g3.sum(1)
+            elif attr == "weight":  # LayerNorm
+                part = (g3 * nn.functional.layer_norm(x3, mod.normalized_shape, eps=mod.eps)).sum(1)
+            else:
+                part = g3.sum(1)
+            total = part if total is None else total + part
+        p = getattr(mod, attr)
+        if total is None:  # parameter unused by the loss
+            return torch.zeros((hi - lo, *p.shape), dtype=p.dtype, device=p.device)
+        return total.reshape(hi - lo, *p.shape)
+
+    def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        records = self.capture(obs, action)
         b = obs.shape[0]
+        return {n: self.block(records, n, b, 0, b) for n in self.names}
+
+    def project(self, obs: torch.Tensor, action: torch.Tensor, projector, cache_bytes: int = 4 << 20) -> tuple[torch.Tensor, torch.Tensor]:
+        """OPORP sketch ``[B, k]`` and squared gradient norms ``[B]`` without materialising the batch's
+        gradients: each parameter's gradient is formed a few pairs at a time (about ``cache_bytes``),
+        projected and its norm taken while it is still in cache."""
+        records = self.capture(obs, action)
+        b = obs.shape[0]
+        acc = projector.accumulator(b, obs.dtype, obs.device)
+        sq = torch.zeros(b, dtype=torch.float64, device=obs.device)
         for n in self.names:
-            mod, attr = self.owners[n]
-            total = None
-            for x, g in records[id(mod)]:
-                x3, g3 = x.reshape(b, -1, x.shape[-1]), g.reshape(b, -1, g.shape[-1])
-                if isinstance(mod, nn.Linear):
-                    part = torch.bmm(g3.transpose(1, 2), x3) if attr == "weight" else g3.sum(1)
-                else:  # LayerNorm
-                    if attr == "weight":
-                        xh = nn.functional.layer_norm(x3, mod.normalized_shape, eps=mod.eps)
-                        part = (g3 * xh).sum(1)
-                    else:
-                        part = g3.sum(1)
-                total = part if total is None else total + part
-            if total is None:  # parameter unused by the loss
-                p = getattr(mod, attr)
-                total = torch.zeros((b, *p.shape), dtype=p.dtype, device=p.device)
-            out[n] = total.reshape(b, *getattr(mod, attr).shape)
-        return out
+            numel = getattr(*self.owners[n]).numel()
+            step = max(1, cache_bytes // (4 * numel))
+            for lo in range(0, b, step):
+                hi = min(b, lo + step)
+                g = self.block(records, n, b, lo, hi).reshape(hi - lo, -1)
+                sq[lo:hi] += torch.linalg.vector_norm(g, dim=1).double() ** 2
+                projector.add(acc[lo:hi], n, g)
+        return projector.finish(acc), sq

@@ -56,10 +56,19 @@ class OPORP:
 
     def project(self, blocks: Mapping[str, torch.Tensor]) -> torch.Tensor:
         first = next(iter(blocks.values()))
-        acc = torch.zeros(first.shape[0], 2 * self.k, dtype=first.dtype, device=first.device)
+        acc = self.accumulator(first.shape[0], first.dtype, first.device)
         for name, _ in self.layer_sizes:
-            block = blocks[name]
-            acc.index_add_(1, self._index[name], block.reshape(block.shape[0], -1))
+            self.add(acc, name, blocks[name])
+        return self.finish(acc)
+
+    # The streaming interface: accumulate blocks of any rows/layers in any order, then finish.
+    def accumulator(self, rows: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> torch.Tensor:
+        return torch.zeros(rows, 2 * self.k, dtype=dtype, device=device)
+
+    def add(self, acc: torch.Tensor, name: str, block: torch.Tensor) -> None:
+        acc.index_add_(1, self._index[name], block.reshape(block.shape[0], -1))
+
+    def finish(self, acc: torch.Tensor) -> torch.Tensor:
         return acc[:, : self.k] - acc[:, self.k :]
 
     @staticmethod

@@ -62,10 +62,15 @@ def test_exact_features_are_normalised_concatenated_gradients():
     assert v.shape == (5, f.n_params)
 
 
-def test_projected_features_equal_oporp_of_reference_and_are_unit():
+@pytest.mark.parametrize("name,kw", [("mlp", {"hidden": 16}), ("transformer", {"d_model": 32, "ff": 64, "history": 3}),
+                                     ("flow", {"hidden": 16})])
+def test_projected_features_equal_oporp_of_reference_and_are_unit(name, kw):
+    """The fused path (gradients formed a few pairs at a time and projected in cache) against
+    OPORP of per-pair loss.backward() gradients."""
     torch.manual_seed(2)
-    policy = build("mlp", obs_dim=4, action_dim=2, hidden=16)
+    policy = build(name, obs_dim=4, action_dim=2, **kw)
     f = Featurizer(policy, projector=ProjectorConfig(64, seed=3))
+    assert f._sampler is not None
     obs, act = _inputs(policy, 7)
     v = f.featurize(obs.numpy(), act.numpy())
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-5)
