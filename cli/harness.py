@@ -56,6 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="OPORP k ablation, comma-separated ('none' = exact)")
     pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
     pp.set_defaults(func=cmd_paper)
+    dg = ev.add_parser("diagnose", help="break a paper run's curation down by failure mode, under scoring variants")
+    dg.add_argument("--results", required=True, help="results folder of 'qoq eval paper'")
+    dg.add_argument("--seed", type=int, default=0, help="which seed's all-data checkpoint to score with")
+    dg.set_defaults(func=cmd_diagnose)
     register_demo(sub)
 
 
@@ -86,6 +90,16 @@ def cmd_demo(a: argparse.Namespace) -> int:
     except StageError as e:
         print(f"qoq demo: {e}", file=sys.stderr)
         return 1
+
+
+def cmd_diagnose(a: argparse.Namespace) -> int:
+    from qoq.eval.diagnose import diagnose, format_diagnosis
+
+    text = format_diagnosis(diagnose(a.results, a.seed))
+    Path(a.results, "diagnosis.md").write_text("# Curation by failure mode\n\n" + text + "\n")
+    print(text)
+    print(f"wrote {a.results}/diagnosis.json and diagnosis.md")
+    return 0
 
 
 def cmd_make_paired(a: argparse.Namespace) -> int:

@@ -104,3 +104,19 @@ def test_rollout_pool_matches_sequential_rollouts(tmp_path):
     assert par.init_seeds == seeds and par.success == seq.success and par.steps == seq.steps
     for a, b in zip(seq.trajectories, par.trajectories):
         np.testing.assert_allclose(a.obs, b.obs, atol=1e-5)
+
+
+def test_diagnose_on_a_tiny_paper_run(tmp_path):
+    from qoq.cli.main import main
+
+    out = tmp_path / "r"
+    assert main(["eval", "paper", "--seeds", "1", "--out", str(out), "--pairs", "3", "--validation", "2",
+                 "--rollouts", "1", "--rollout-horizon", "10", "--train-steps", "10", "--br-steps", "10",
+                 "--ks", "256", "--width", "32", "--no-ablation-training", "--rollout-workers", "1"]) == 0
+    assert main(["eval", "diagnose", "--results", str(out)]) == 0
+    d = json.loads((out / "diagnosis.json").read_text())
+    assert sum(d["modes"].values()) == 6 and d["modes"]["good"] == 3
+    for v in d["variants"].values():
+        assert "skipped" not in v
+        assert sum(v["kept_by_mode"].values()) == d["budget"] == 3
+    assert (out / "diagnosis.md").read_text().startswith("# Curation by failure mode")
