@@ -233,6 +233,7 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
     print(f"    server stopped (exit code {proc.returncode})")
 
     labels = {t.trajectory_id: bool(t.success) for t in train}
+    modes = {t.trajectory_id: t.meta.get("mode", "?") for t in train}  # how the script meant it (labels: simulator)
     kept = [r for r in ranking if r.in_budget]
     lengths = {t.trajectory_id: len(t) for t in train}
     acc = curation_accuracy({r.trajectory_id: lengths[r.trajectory_id] for r in kept}, labels)
@@ -249,7 +250,8 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
     summary = {"config": asdict(cfg), "server": addr, "config_hash": info.config_hash,
                "curation_accuracy": acc, "all_data_accuracy": all_acc, "kept": [r.trajectory_id for r in kept],
                "ranking": [{"trajectory_id": r.trajectory_id, "score": r.score, "rank": r.rank, "n_pairs": r.n_pairs,
-                            "keep": r.in_budget, "success": labels[r.trajectory_id]} for r in ranking],
+                            "keep": r.in_budget, "success": labels[r.trajectory_id], "mode": modes[r.trajectory_id]}
+                           for r in ranking],
                "scripted_success_rate": stats["scripted_success_rate"], "offline_vs_streamed_max_abs_diff": max_diff,
                "stage_seconds": st.times}
     write_json_atomic(report / "summary.json", summary)
@@ -257,7 +259,7 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
     print("\nFinal ranking (streamed scores; label from the simulator):")
     for r in ranking:
         print(f"  {r.rank:3d}  {r.trajectory_id:<10} {r.score:+.4f}  {'KEEP' if r.in_budget else 'drop'}  "
-              f"{'success' if labels[r.trajectory_id] else 'FAILED'}")
+              f"{'success' if labels[r.trajectory_id] else 'FAILED'}  ({modes[r.trajectory_id]})")
     print(f"\nCuration accuracy: {100 * acc:.1f} % of kept pairs come from successful demos "
           f"(all data: {100 * all_acc:.1f} %). Kept: {', '.join(summary['kept'])}")
     print(f"Offline re-ranking agrees with the streamed scores to {max_diff:.2e}.")
