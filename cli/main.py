@@ -42,9 +42,15 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except QoQError as e:
+    except (QoQError, FileNotFoundError, PermissionError, IsADirectoryError, ConnectionError) as e:
         print(f"qoq {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:
+        grpc = sys.modules.get("grpc")
+        if grpc is not None and isinstance(e, grpc.RpcError):  # a server said no, or is not there
+            print(f"qoq {args.command}: error: server answered {e.code().name}: {e.details()}", file=sys.stderr)
+            return 2
+        raise
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

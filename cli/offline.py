@@ -102,6 +102,10 @@ def cmd_train(a: argparse.Namespace) -> int:
     trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.only_successes:
         trajs = [t for t in trajs if t.success]
+        if not trajs:
+            from qoq.indexer.errors import InvalidInput
+
+            raise InvalidInput(f"{a.archive}: no trajectory is labelled successful (--only-successes)")
     kw: dict = {"obs_dim": trajs[0].obs.shape[1], "action_dim": trajs[0].action.shape[1]}
     if a.history:
         kw["history"] = a.history

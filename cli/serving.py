@@ -3,6 +3,7 @@ stations would) and ``qoq top`` (the live ranking). ``stream`` and ``top`` impor
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
@@ -43,6 +44,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "over it: RESOURCE_EXHAUSTED")
     s.add_argument("--rate-burst", type=float, default=0.0, help="token-bucket size (default max(64, rate))")
     s.add_argument("--max-pairs-per-call", type=int, default=0, help="pairs per ScorePairs call (0 = unlimited)")
+    s.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
+                   help="featurize stream pairs in a child process, off the server's GIL (auto: with 2+ CPUs)")
+    s.add_argument("--featurizer-threads", type=int, default=1, help="torch threads of that child")
     s.set_defaults(func=cmd_serve)
 
     st = sub.add_parser("stream", help="replay an archive's demos to a server as teleop stations would")
@@ -71,7 +75,10 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
     cfg = ServerConfig(a.host, a.port, a.tls_cert, a.tls_key, a.tls_client_ca, a.tokens, a.insecure,
                        a.max_message_mb * 1024 * 1024, a.workers, a.max_queue, a.max_batch, a.budget,
-                       tuple(a.archive_root), a.max_pairs_per_call, a.rate_limit, a.rate_burst)
+                       tuple(a.archive_root), a.max_pairs_per_call, a.rate_limit, a.rate_burst,
+                       featurizer_process=a.featurizer_process == "on" or (a.featurizer_process == "auto"
+                                                                           and (os.cpu_count() or 1) >= 2),
+                       featurizer_threads=a.featurizer_threads)
     check_security(cfg)
     scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     running = start(scorer, cfg)
@@ -83,10 +90,25 @@ def cmd_serve(a: argparse.Namespace) -> int:
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
+    if hasattr(signal, "SIGUSR1"):  # micro-batch statistics since the last report, on stderr
+        last = {"n": 0, "pairs": 0, "sizes": {}}
+
+        def report(*_):
+            sizes = {b: n - last["sizes"].get(b, 0) for b, n in list(scorer.batch_sizes.items())}
+            sizes = {b: n for b, n in sizes.items() if n}
+            nb, npairs = scorer.n_batches - last["n"], scorer.n_batched_pairs - last["pairs"]
+            last.update(n=scorer.n_batches, pairs=scorer.n_batched_pairs, sizes=dict(scorer.batch_sizes))
+            print("batch-stats " + json.dumps({"batches": nb, "pairs": npairs, "sizes": sizes}), file=sys.stderr,
+                  flush=True)
+        signal.signal(signal.SIGUSR1, report)
     if hasattr(signal, "SIGHUP"):  # revoke/add tokens without a restart (the file's mtime is watched too)
         signal.signal(signal.SIGHUP, lambda *_: threading.Thread(target=running.reload_tokens, daemon=True).start())
     done.wait()
     running.stop(grace=2.0)
+    if scorer.n_batches:
+        sizes = " ".join(f"{b}:{n}" for b, n in sorted(scorer.batch_sizes.items()))
+        print(f"micro-batches: {scorer.n_batches}, {scorer.n_batched_pairs} pairs (mean "
+              f"{scorer.n_batched_pairs / scorer.n_batches:.2f}); sizes {sizes}", file=sys.stderr, flush=True)
     return 0
 
 

@@ -35,6 +35,8 @@ class FeaturizerConfig:
     layers: tuple[str, ...]
     projector: ProjectorConfig = field(default_factory=ProjectorConfig)
     loss_kind: str = "gaussian_nll"
+    history: int = 1
+    params_digest: str = ""  # hash of the selected parameters' names and shapes
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -49,13 +51,14 @@ class FeaturizerConfig:
             layers=tuple(d["layers"]),
             projector=ProjectorConfig(**d["projector"]),
             loss_kind=d["loss_kind"],
+            history=d.get("history", 1),
+            params_digest=d.get("params_digest", ""),
         )
 
     def config_hash(self) -> str:
-        """Hash of everything that fixes the meaning of a vector (the policy *name* is excluded:
-        the checkpoint digest already pins the weights)."""
+        """Hash of everything that fixes the meaning of a vector: policy spec, checkpoint digest,
+        layer patterns and the parameters they selected, projector, loss kind, history."""
         d = self.to_dict()
-        d.pop("policy")
         blob = json.dumps(d, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 

@@ -68,6 +68,9 @@ class Engine:
                                  "the index was built with another checkpoint)")
         policy = load_policy(meta["policy"], ckpt)
         feat = Featurizer(policy, cfg.layers, cfg.projector, cfg.checkpoint_digest, meta["policy"], batch_size, device)
+        if feat.config_hash != index.config_hash:
+            raise ConfigMismatch(f"{index_dir}: the policy loaded from {meta['policy']} with {ckpt} does not give the "
+                                 f"index's configuration (hash {feat.config_hash} != {index.config_hash})")
         return cls(feat, index, meta["policy"], str(ckpt))
 
     # ---- shapes --------------------------------------------------------------------------

@@ -13,6 +13,8 @@ vmap cannot trace (detected once, with a warning).
 from __future__ import annotations
 
 import fnmatch
+import hashlib
+import json
 import logging
 from typing import Iterator, Sequence
 
@@ -65,8 +67,10 @@ class Featurizer:
         self._frozen = {n: p.detach() for n, p in params.items() if n not in self._selected}
         self._frozen.update(dict(self.policy.named_buffers()))
         self.n_params = sum(p.numel() for p in self._selected.values())
+        shapes = json.dumps([[n, list(p.shape)] for n, p in self._selected.items()]).encode()
         self.config = FeaturizerConfig(policy=policy_name, checkpoint_digest=checkpoint_digest,
-                                       layers=patterns, projector=projector, loss_kind=loss_kind_of(policy))
+                                       layers=patterns, projector=projector, loss_kind=loss_kind_of(policy),
+                                       history=self.history, params_digest=hashlib.sha256(shapes).hexdigest()[:16])
         k = projector.proj_dim
         self.projector = None if k is None else OPORP([(n, p.numel()) for n, p in self._selected.items()], k, projector.seed, self.device)
         self.dim = self.n_params if k is None else k

@@ -41,6 +41,18 @@ MANIFEST = "index.json"
 FORMAT = "qoq.index/1"
 
 
+def _fsync_dir(directory: Path) -> None:
+    """Flush every file of ``directory`` and the directory itself to disk before it is renamed into place."""
+    for f in directory.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 class RWLock:
     """Many readers or one writer."""
 
@@ -308,6 +320,7 @@ class ValidationIndex:
                         manifest["sets"][name]["ann"] = {"ntotal": s.ann.ntotal, "trained_on": s.trained_on,
                                                          "info": s.info}
             (tmp / MANIFEST).write_text(json.dumps(manifest))
+            _fsync_dir(tmp)
             if directory.exists():
                 old = directory.with_name(f".{directory.name}.old")
                 shutil.rmtree(old, ignore_errors=True)
@@ -324,6 +337,9 @@ class ValidationIndex:
     @classmethod
     def load(cls, directory: str | os.PathLike, expect_hash: str | None = None) -> "ValidationIndex":
         directory = Path(directory)
+        old = directory.with_name(f".{directory.name}.old")
+        if not directory.exists() and (old / MANIFEST).exists():
+            os.replace(old, directory)  # a crash between save()'s two renames: the previous snapshot is whole
         mpath = directory / MANIFEST
         if not mpath.exists():
             raise InvalidInput(f"{directory}: not a QoQ index (no {MANIFEST})")

@@ -14,8 +14,8 @@ a path every node can read.
 """
 from __future__ import annotations
 
+import json
 import os
-import pickle
 from typing import Sequence
 
 import numpy as np
@@ -48,13 +48,12 @@ class _FeaturizeActor:
 
     def __call__(self, batch: dict) -> dict:
         order, tids, blobs = [], [], []
-        for payload in batch["payload"]:
-            block = pickle.loads(payload)
-            trajs = [Trajectory(t, o, a) for t, o, a in zip(block["ids"], block["obs"], block["action"])]
+        for k in range(len(batch["start"])):
+            trajs = _decode(batch, k)
             f = self.engine.featurize(trajs)
             scores = self.engine.score_vectors(f.vectors, self.aggregate)
             for i, (tid, part) in enumerate(zip(f.ids, np.split(scores, np.cumsum(f.lengths)[:-1]))):
-                order.append(block["start"] + i)
+                order.append(int(batch["start"][k]) + i)
                 tids.append(tid)
                 blobs.append(np.asarray(part, np.float64).tobytes())
         return {"order": np.asarray(order, np.int64), "trajectory_id": np.asarray(tids, dtype=object),
@@ -62,13 +61,26 @@ class _FeaturizeActor:
 
 
 def _blocks(trajectories: Sequence[Trajectory], per_block: int) -> list[dict]:
+    """Blocks of whole trajectories as plain typed columns (ids as JSON, arrays as raw float32 bytes):
+    nothing is pickled."""
     out = []
     for start in range(0, len(trajectories), per_block):
         chunk = trajectories[start:start + per_block]
-        out.append({"payload": pickle.dumps({"start": start, "ids": [t.trajectory_id for t in chunk],
-                                             "obs": [t.obs for t in chunk], "action": [t.action for t in chunk]},
-                                            protocol=pickle.HIGHEST_PROTOCOL)})
+        out.append({"start": start, "ids": json.dumps([t.trajectory_id for t in chunk]),
+                    "lengths": np.asarray([len(t) for t in chunk], np.int64).tobytes(),
+                    "obs_dim": int(chunk[0].obs.shape[1]), "action_dim": int(chunk[0].action.shape[1]),
+                    "obs": np.concatenate([t.obs for t in chunk]).astype(np.float32).tobytes(),
+                    "action": np.concatenate([t.action for t in chunk]).astype(np.float32).tobytes()})
     return out
+
+
+def _decode(batch: dict, k: int) -> list[Trajectory]:
+    ids = json.loads(batch["ids"][k])
+    lengths = np.frombuffer(batch["lengths"][k], np.int64)
+    obs = np.frombuffer(batch["obs"][k], np.float32).reshape(-1, int(batch["obs_dim"][k]))
+    act = np.frombuffer(batch["action"][k], np.float32).reshape(-1, int(batch["action_dim"][k]))
+    cuts = np.cumsum(lengths)[:-1]
+    return [Trajectory(t, o, a) for t, o, a in zip(ids, np.split(obs, cuts), np.split(act, cuts))]
 
 
 def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], aggregate: Aggregate = "max",

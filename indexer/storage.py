@@ -181,6 +181,11 @@ def read_archive(path: str | os.PathLike, obs_keys: Sequence[str] | None = None,
 
 
 def write_json_atomic(path: Path, obj: object) -> None:
+    """Write JSON via a flushed temp file renamed into place: readers see the old or the new file, whole."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
+    with open(tmp, "w") as f:
+        f.write(json.dumps(obj, indent=2, sort_keys=True))
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)

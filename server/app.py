@@ -42,6 +42,8 @@ class ServerConfig:
     rate_limit: float = 0.0               # pairs/s per station (0 = unlimited)
     rate_burst: float = 0.0
     tokens_check_every: float = 1.0       # seconds between tokens-file mtime checks
+    featurizer_process: bool = False      # featurize stream pairs in a child process (server/featproc.py)
+    featurizer_threads: int = 1           # torch intra-op threads of that child
 
 
 @dataclass
@@ -106,4 +108,15 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
 def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig, checkpoint: str | None = None,
                 batch_size: int = 256) -> LiveScorer:
     engine = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint)
-    return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget, cfg.archive_roots)
+    feat = None
+    if cfg.featurizer_process:
+        from .featproc import FeaturizerProcess
+
+        feat = FeaturizerProcess(index_dir, engine.config_hash, engine.featurizer.dim, checkpoint,
+                                 cfg.featurizer_threads, batch_size)
+    try:
+        return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget, cfg.archive_roots, feat)
+    except BaseException:
+        if feat is not None:
+            feat.close()
+        raise

@@ -36,8 +36,12 @@ log = logging.getLogger(__name__)
 
 class LiveScorer:
     def __init__(self, engine: Engine, store_dir: str, max_queue: int = 4096, max_batch: int = 256,
-                 budget: int | None = None, archive_roots: Sequence[str] = ()) -> None:
+                 budget: int | None = None, archive_roots: Sequence[str] = (), featurizer=None) -> None:
         self.engine = engine
+        # optional out-of-process featurizer (server/featproc.py): featurize_windows -> vectors or None
+        self.featurizer = featurizer
+        self.n_batches = self.n_batched_pairs = 0   # micro-batch statistics (qoq serve prints them)
+        self.batch_sizes: dict[int, int] = {}
         self.max_queue, self.max_batch, self.budget = max_queue, max_batch, budget
         self.archive_roots = list(archive_roots)   # RerankArchive may read only under these
         self.store = PairStore(store_dir, engine.config_hash, engine.featurizer.dim)
@@ -195,7 +199,7 @@ class LiveScorer:
             t.window = StreamWindow(t.history)
             if t.n:
                 rows = t.rows[-t.history:] if t.n >= t.history else t.rows
-                for o in np.asarray(self.store.arrays["obs"].get_orthogonal_selection((rows, slice(None)))):
+                for o in self.store.read_rows("obs", rows):
                     t.window.push(o)
         return t.window
 
@@ -215,8 +219,14 @@ class LiveScorer:
             new.append(it)
         if new:
             try:
+                w, a = np.stack(wins), np.stack(acts)
                 with self._feat_lock:
-                    vecs = self.engine.featurize_windows(np.stack(wins), np.stack(acts))
+                    vecs = self.featurizer.featurize_windows(w, a) if self.featurizer is not None else None
+                    if vecs is None:
+                        vecs = self.engine.featurize_windows(w, a)
+                self.n_batches += 1
+                self.n_batched_pairs += len(new)
+                self.batch_sizes[len(new)] = self.batch_sizes.get(len(new), 0) + 1
                 self._commit(new, vecs)
             except BaseException as e:
                 self._fail(new, e)
@@ -370,3 +380,6 @@ class LiveScorer:
             self._stop = True
             self._qlock.notify_all()
         self._worker.join(timeout=10)
+        if self.featurizer is not None:
+            self.featurizer.close()
+        self.store.close()

@@ -8,16 +8,27 @@ Layout of ``STORE/``::
     state.json   format, config hash, dims, n_pairs (the commit mark), trajectory ids, finished ids
     (format /2: every chunk ends in a crc32c checksum; a bad chunk fails the open with the array named)
     index/       snapshot of the live validation index (ValidationIndex.save: temp dir + rename)
+    wal.<seq>.log  write-ahead log: one checksummed binary record per micro-batch not yet folded
 
-Arrays are preallocated in whole chunks; a micro-batch writes rows ``[n, n+b)`` and then commits by
-replacing ``state.json`` atomically (temp file + rename). Rows past the commit mark are ignored on
-open, so a crash (kill -9) mid-batch loses only pairs that were never acknowledged.
+A micro-batch is made durable by *one* buffered write of a compact record to the write-ahead log
+(:func:`encode_record`: header, new trajectory ids, the five columns' raw bytes, crc32) -- the
+caller acknowledges its pairs only after :meth:`PairStore.append` returns, so an acknowledged pair
+survives kill -9 (the kernel holds the written bytes; like the zarr path, no fsync). A background
+thread *folds* the log into the zarr arrays every ``fold_interval`` seconds (rows ``[n, n+b)``,
+then ``state.json`` replaced atomically: temp file + rename, then the folded log segments are
+deleted); explicit commits (finish, validation snapshots, close) fold first. Opening a store
+replays and folds whatever log survived a crash: records already folded (crash between the commit
+and the segment deletion) are skipped, a torn last record (never acknowledged) is dropped, a bad
+checksum anywhere else is :class:`CorruptArtefact`. Rows past the commit mark are ignored on open.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import struct
+import threading
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,8 +41,13 @@ FORMAT = "qoq.pair_store/2"      # /2: every chunk carries a crc32c checksum
 FORMATS = ("qoq.pair_store/1", FORMAT)
 STATE = "state.json"
 CHUNK = 256          # growth quantum is CHUNK * 16 rows
-CHUNK_BYTES = 1 << 16  # a micro-batch rewrites at most a chunk or two of each array
+CHUNK_BYTES = 1 << 20  # new stores: folds write whole chunks (existing stores keep theirs)
 COLUMNS = ("ids", "maxes", "obs", "action", "vector")
+WAL_MAGIC = b"QWAL"
+# magic, crc32 (of everything after it), payload bytes, first row, rows, obs dim, action dim,
+# trajectory code of the first new id, number of new ids
+_HDR = struct.Struct("<4sIIQIIIII")
+FOLD_INTERVAL = 0.5   # seconds between background folds of the log into zarr
 
 
 @dataclass
@@ -48,11 +64,13 @@ class StoreState:
 
 
 class PairStore:
-    """Append-only (plus in-place max rewrites) zarr store with an atomic commit mark.
+    """Append-only (plus in-place max rewrites) zarr store with an atomic commit mark, fronted by a
+    write-ahead log. ``state`` is the logical state (every appended row); ``state.json`` holds the
+    folded part. Writers (append, rewrite_maxes, mark_finished, commit) must be serialised by the
+    caller (the server core's lock); the background folder synchronises with them internally."""
 
-    Not thread-safe by itself: the server core serialises writes under its lock."""
-
-    def __init__(self, directory: str | os.PathLike, config_hash: str, dim: int) -> None:
+    def __init__(self, directory: str | os.PathLike, config_hash: str, dim: int,
+                 fold_interval: float | None = FOLD_INTERVAL) -> None:
         import zarr
 
         self.dir = Path(directory)
@@ -97,8 +115,23 @@ class PairStore:
             if any(a.shape[0] < self.state.n_pairs for a in self.arrays.values()):
                 raise CorruptArtefact(f"{self.dir}: arrays hold fewer rows ({cap}) than committed ({self.state.n_pairs})")
             self._check_chunks()
+        self._fold_lock = threading.RLock()   # zarr writes + state.json
+        self._wal_lock = threading.Lock()     # the open log segment, the pending records
+        self._pending: list[tuple[int, dict[str, np.ndarray], int, list[str]]] = []  # (lo, rows, code0, new ids)
+        self._folded_n = self.state.n_pairs           # rows in zarr under the commit mark
+        self._folded_traj = len(self.state.trajectories)
+        self._meta = self._meta_of(self.state)        # committed finished / index version (see _commit)
+        self._wal_fd, self._wal_path, self._sealed = None, None, []
+        self._seq = self._last_seq() + 1
+        self._replay()
         if not spath.exists():
             self._commit()
+        self._closed = threading.Event()
+        self._folder = None
+        if fold_interval:
+            self._folder = threading.Thread(target=self._fold_loop, args=(fold_interval,), name="qoq-store-fold",
+                                            daemon=True)
+            self._folder.start()
 
     # ---- layout --------------------------------------------------------------------------
     @property
@@ -113,7 +146,7 @@ class PairStore:
         cols = {"ids": (2, np.int64), "maxes": (2, np.float64), "obs": (obs_dim, np.float32),
                 "action": (action_dim, np.float32), "vector": (self.state.dim, np.float32)}
         for k, (d, dt) in cols.items():
-            rows = max(8, CHUNK_BYTES // (np.dtype(dt).itemsize * d))
+            rows = min(CHUNK * 16, max(8, CHUNK_BYTES // (np.dtype(dt).itemsize * d)))
             self.arrays[k] = self.root.create_array(k, shape=(0, d), chunks=(rows, d), dtype=dt,
                                                     compressors=[Crc32cCodec()], fill_value=0, overwrite=True)
         self.state.obs_dim, self.state.action_dim = obs_dim, action_dim
@@ -175,40 +208,233 @@ class PairStore:
                 raise CorruptArtefact(f"{self.dir / 'pairs.zarr' / k}: corrupt chunk data ({type(e).__name__}: {e})") from e
         return out
 
+    # ---- write-ahead log ---------------------------------------------------------------
+    def _segments(self) -> list[tuple[int, Path]]:
+        out = []
+        for p in self.dir.glob("wal.*.log"):
+            try:
+                out.append((int(p.name.split(".")[1]), p))
+            except ValueError:
+                continue
+        return sorted(out)
+
+    def _last_seq(self) -> int:
+        segs = self._segments()
+        return segs[-1][0] if segs else 0
+
+    def _replay(self) -> None:
+        """Fold the log segments a crash left behind (see the module docstring), then delete them."""
+        segs = self._segments()
+        if not segs:
+            return
+        st = self.state
+        for i, (_, path) in enumerate(segs):
+            data = path.read_bytes()
+            for lo, rows, code0, ids in decode_records(data, path, self.state.dim, last=i == len(segs) - 1):
+                b = len(rows["ids"])
+                if lo + b <= st.n_pairs:  # folded before the crash
+                    continue
+                if lo != st.n_pairs:
+                    raise CorruptArtefact(f"{path}: log record for rows {lo}..{lo + b} does not continue the "
+                                          f"store ({st.n_pairs} rows): the store is corrupt")
+                if code0 + len(ids) <= len(st.trajectories):
+                    if st.trajectories[code0:code0 + len(ids)] != ids:
+                        raise CorruptArtefact(f"{path}: log record names trajectories that differ from {STATE}")
+                    ids = []
+                elif code0 != len(st.trajectories):
+                    raise CorruptArtefact(f"{path}: log record's trajectory codes do not continue {STATE}")
+                if not self.arrays:
+                    self._create(rows["obs"].shape[1], rows["action"].shape[1])
+                elif rows["obs"].shape[1] != st.obs_dim or rows["action"].shape[1] != st.action_dim:
+                    raise CorruptArtefact(f"{path}: log record dims differ from the store's")
+                self._pending.append((lo, rows, code0, ids))
+                st.n_pairs = lo + b
+                st.trajectories.extend(ids)
+        self._fold()
+        for _, path in segs:
+            path.unlink(missing_ok=True)
+
+    def _open_segment(self) -> None:
+        self._wal_path = self.dir / f"wal.{self._seq:08d}.log"
+        self._seq += 1
+        self._wal_fd = os.open(self._wal_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+
     # ---- writes --------------------------------------------------------------------------
     def append(self, rows: dict[str, np.ndarray], new_trajectories: list[str] = ()) -> None:
-        """Write one micro-batch and commit it (the caller acks only after this returns)."""
+        """Make one micro-batch durable: one write of a log record (the caller acks only after this
+        returns). The rows join the zarr arrays at the next fold."""
         b = len(rows["ids"])
+        if not b:
+            return
+        st = self.state
         if not self.arrays:
-            self._create(rows["obs"].shape[1], rows["action"].shape[1])
-        lo = self.state.n_pairs
-        self._reserve(lo + b)
-        _write_rows(self.arrays, lo, rows)
-        self.state.n_pairs = lo + b
-        self.state.trajectories.extend(new_trajectories)
-        self._commit()
+            with self._fold_lock:
+                self._create(rows["obs"].shape[1], rows["action"].shape[1])
+                self._commit()
+        rows = {k: np.ascontiguousarray(rows[k], dtype=self.arrays[k].dtype) for k in COLUMNS}
+        ids = list(new_trajectories)
+        lo, code0 = st.n_pairs, len(st.trajectories)
+        rec = encode_record(lo, rows, code0, ids)
+        with self._wal_lock:
+            if self._wal_fd is None:
+                self._open_segment()
+            _write_all(self._wal_fd, rec)
+            self._pending.append((lo, rows, code0, ids))
+            st.n_pairs = lo + b
+            st.trajectories.extend(ids)
+
+    def flush(self) -> None:
+        """Fold the log into the zarr arrays and commit (durable either way; this bounds the log)."""
+        with self._fold_lock:
+            self._fold()
+
+    def _fold(self) -> None:
+        """Write pending records to zarr, replace state.json, delete the folded log segments.
+        Holds ``_fold_lock``; appends go on meanwhile (into a fresh segment)."""
+        with self._wal_lock:
+            pending, self._pending = self._pending, []
+            if self._wal_fd is not None:  # seal the segment: new appends go to a fresh one
+                os.close(self._wal_fd)
+                self._sealed.append(self._wal_path)
+                self._wal_fd, self._wal_path = None, None
+            sealed = list(self._sealed)
+        if not pending:
+            return
+        try:
+            lo = pending[0][0]
+            cat = {k: np.concatenate([r[k] for _, r, _, _ in pending]) if len(pending) > 1 else pending[0][1][k]
+                   for k in COLUMNS}
+            n = lo + len(cat["ids"])
+            self._reserve(n)
+            _write_rows(self.arrays, lo, cat)
+            _, _, code0, ids = pending[-1]
+            self._folded_n, self._folded_traj = n, max(self._folded_traj, code0 + len(ids))
+            self._commit()
+        except BaseException:
+            with self._wal_lock:  # still in the log (and in memory): the next fold retries
+                self._pending[:0] = pending
+            raise
+        for path in sealed:
+            path.unlink(missing_ok=True)
+        with self._wal_lock:
+            self._sealed = [p for p in self._sealed if p not in sealed]
+
+    def _fold_loop(self, interval: float) -> None:
+        while not self._closed.wait(interval):
+            if self._pending:
+                try:
+                    self.flush()
+                except Exception:  # noqa: BLE001 -- the log keeps the rows; retried next time / at close
+                    import logging
+
+                    logging.getLogger(__name__).exception("folding the write-ahead log failed")
+
+    def read_rows(self, column: str, rows) -> np.ndarray:
+        """Stored rows of one column (by row number), folding the log first when they are in it."""
+        rows = np.asarray(rows, np.int64)
+        if len(rows) and int(rows.max()) >= self._folded_n:
+            self.flush()
+        return np.asarray(self.arrays[column].get_orthogonal_selection((rows, slice(None))))
 
     def rewrite_maxes(self, pos_max: np.ndarray, neg_max: np.ndarray) -> None:
         n = self.state.n_pairs
         if len(pos_max) != n or len(neg_max) != n:
             raise InvalidInput(f"{len(pos_max)} maxes for {n} stored pairs")
-        if n:
-            self.arrays["maxes"][:n] = np.stack([pos_max, neg_max], axis=1)
+        with self._fold_lock:
+            self._fold()
+            if n:
+                self.arrays["maxes"][:n] = np.stack([pos_max, neg_max], axis=1)
 
     def mark_finished(self, trajectory_id: str) -> None:
         if trajectory_id not in self.state.finished:
             self.state.finished.append(trajectory_id)
-            self._commit()
+            self.commit()
 
     def commit(self) -> None:
-        self._commit()
+        """Fold the log, then commit the logical state (finished ids, index version) to state.json."""
+        with self._fold_lock:
+            self._fold()
+            self._meta = self._meta_of(self.state)
+            self._commit()
+
+    def close(self) -> None:
+        """Stop the background folder and fold what is left."""
+        self._closed.set()
+        if self._folder is not None:
+            self._folder.join(timeout=30)
+        self.flush()
+
+    @staticmethod
+    def _meta_of(st: StoreState) -> dict:
+        return {"finished": list(st.finished), "maxes_version": st.maxes_version,
+                "index_digest": dict(st.index_digest)}
 
     def _commit(self) -> None:
+        """state.json := the folded rows + the last explicitly committed metadata (so a background
+        fold never publishes a half-done validation snapshot)."""
         path = self.dir / STATE
         tmp = path.with_name(f".{STATE}.tmp")
-        d = {"format": self.format, **self.state.__dict__}
+        d = {"format": self.format, **self.state.__dict__, **self._meta, "n_pairs": self._folded_n,
+             "trajectories": self.state.trajectories[: self._folded_traj]}
         tmp.write_text(json.dumps(d))
         os.replace(tmp, path)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def encode_record(lo: int, rows: dict[str, np.ndarray], code0: int, new_ids: list[str]) -> bytes:
+    """One log record: header, new trajectory ids (u32 length + utf-8 each), the columns' bytes."""
+    b, d, a = len(rows["ids"]), rows["obs"].shape[1], rows["action"].shape[1]
+    parts = [struct.pack("<I", len(x)) + x for x in (i.encode() for i in new_ids)]
+    parts += [rows[k].tobytes() for k in COLUMNS]
+    payload = b"".join(parts)
+    tail = _HDR.pack(WAL_MAGIC, 0, len(payload), lo, b, d, a, code0, len(new_ids))[8:]
+    crc = zlib.crc32(payload, zlib.crc32(tail))
+    return b"".join((WAL_MAGIC, struct.pack("<I", crc), tail, payload))
+
+
+def decode_records(data: bytes, path: Path, dim: int, last: bool = True):
+    """Yield ``(lo, rows, code0, new_ids)`` per record of a log segment. A torn final record (of the
+    newest segment) is dropped -- it was never acknowledged; any other damage is CorruptArtefact."""
+    pos, n = 0, len(data)
+    while pos < n:
+        if n - pos < _HDR.size:
+            if last:
+                return
+            raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
+        magic, crc, size, lo, b, d, a, code0, nids = _HDR.unpack_from(data, pos)
+        if magic != WAL_MAGIC:
+            raise CorruptArtefact(f"{path}: bad write-ahead log record at byte {pos}")
+        end = pos + _HDR.size + size
+        if end > n:
+            if last:
+                return
+            raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
+        payload = data[pos + _HDR.size:end]
+        if zlib.crc32(payload, zlib.crc32(data[pos + 8:pos + _HDR.size])) != crc:
+            raise CorruptArtefact(f"{path}: write-ahead log record at byte {pos} fails its checksum")
+        q, ids = 0, []
+        try:
+            for _ in range(nids):
+                (ln,) = struct.unpack_from("<I", payload, q)
+                ids.append(payload[q + 4:q + 4 + ln].decode())
+                q += 4 + ln
+            rows = {}
+            for k, (w, dt) in (("ids", (2, np.int64)), ("maxes", (2, np.float64)), ("obs", (d, np.float32)),
+                               ("action", (a, np.float32)), ("vector", (dim, np.float32))):
+                nb = b * w * np.dtype(dt).itemsize
+                rows[k] = np.frombuffer(payload, dt, b * w, q).reshape(b, w).copy()
+                q += nb
+        except (struct.error, ValueError, UnicodeDecodeError) as e:
+            raise CorruptArtefact(f"{path}: malformed write-ahead log record at byte {pos} ({e})") from e
+        if q != size:
+            raise CorruptArtefact(f"{path}: malformed write-ahead log record at byte {pos}")
+        yield lo, rows, code0, ids
+        pos = end
 
 
 def _write_rows(arrays: dict, lo: int, rows: dict[str, np.ndarray]) -> None:

@@ -36,8 +36,11 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
             assert 0.0 <= res["methods"][m][key]["mean"] <= 1.0
     assert set(res["kendall_w"]) == {"qoq", "mean_influence", "behavior_retrieval"}
     assert res["n_train_trajectories"] == 6 and res["n_successful_train_trajectories"] == 3
-    assert res["methods"]["all_data"]["curation_accuracy"]["mean"] == pytest.approx(
-        res["methods"]["all_data"]["curation_accuracy"]["mean"])
+    from qoq.indexer.storage import read_zarr
+
+    train = read_zarr(out / "data" / "train.zarr")
+    good = sum(len(t) for t in train if t.success) / sum(len(t) for t in train)
+    assert res["methods"]["all_data"]["curation_accuracy"]["mean"] == pytest.approx(good)
     ab = res["ablations"]
     assert {"pairwise", "budget_sweep", "layers", "proj_dim", "rollout_validation"} <= set(ab)
     assert set(ab["proj_dim"]) == {"256", "exact"}

@@ -135,6 +135,9 @@ def test_layer_globs_and_config_hash():
     assert base != Featurizer(policy, layers=["head.*"], checkpoint_digest="abc").config_hash
     assert base != Featurizer(policy, projector=ProjectorConfig(4096), checkpoint_digest="abc").config_hash
     assert base != Featurizer(policy, projector=ProjectorConfig(8192, seed=1), checkpoint_digest="abc").config_hash
+    assert base != Featurizer(policy, checkpoint_digest="abc", policy_name="pkg.mod:other").config_hash
+    other = build("transformer", obs_dim=5, action_dim=3, d_model=32, ff=64, history=3)  # same patterns, other history
+    assert base != Featurizer(other, checkpoint_digest="abc").config_hash
 
 
 def test_wrong_window_shape_is_a_clear_error():

@@ -138,3 +138,12 @@ def test_validation_index_remove_and_weights():
     assert pair_scores(ix, q)[0] == pytest.approx(0.0)
     ix.add(v[2:], "neg", which="negative")
     assert pair_scores(ix, q)[0] == pytest.approx(0.5 * 0.0 - 0.5 * 1.0)
+
+
+def test_index_load_recovers_from_a_crash_between_renames(tmp_path):
+    ix = ValidationIndex(3, "h")
+    ix.add(np.eye(3, dtype=np.float32), "a")
+    ix.save(tmp_path / "ix")
+    (tmp_path / "ix").rename(tmp_path / ".ix.old")  # what a crash after the first os.replace leaves
+    back = ValidationIndex.load(tmp_path / "ix")
+    assert back.size() == 3 and (tmp_path / "ix").exists()

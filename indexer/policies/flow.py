@@ -56,12 +56,12 @@ class FlowMatchingPolicy(QoQPolicy):
 
     def training_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         h, a = self._cond(obs), self.act_norm(action)
-        return self._fm_loss(h, a, torch.rand(a.shape[0]), torch.randn_like(a))
+        return self._fm_loss(h, a, torch.rand(a.shape[0], device=a.device), torch.randn_like(a))
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         h = self._cond(obs)
-        x = torch.zeros(h.shape[0], self.action_dim)
+        x = torch.zeros(h.shape[0], self.action_dim, device=h.device)
         for i in range(self.ode_steps):
-            t = torch.full((h.shape[0],), i / self.ode_steps)
+            t = torch.full((h.shape[0],), i / self.ode_steps, device=h.device)
             x = x + self._velocity(h, x, t) / self.ode_steps
         return self.act_norm.inverse(x)
