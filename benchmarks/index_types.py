@@ -9,6 +9,8 @@ fraction of queries whose approximate max equals it (|diff| < 1e-5), "max err" t
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 import time
 
 import faiss
@@ -61,15 +63,20 @@ def main() -> None:
     p.add_argument("--clusters", type=int, default=200)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--noise", type=float, default=1.5, help="per-dim noise around unit-variance centres")
+    p.add_argument("--out", default="benchmarks/results/index_types.json")
     a = p.parse_args()
     faiss.omp_set_num_threads(a.threads)
     print(f"dim {a.dim}, {a.queries} queries, {a.clusters} clusters, noise {a.noise}, {a.threads} FAISS thread(s)")
+    rows = []
     for n in a.sizes:
         nlist = max(16, int(4 * np.sqrt(n)))
         configs = [IndexConfig("flat"), IndexConfig("ivf", nlist=nlist, nprobe=8),
                    IndexConfig("ivf", nlist=nlist, nprobe=32), IndexConfig("hnsw", hnsw_m=32, ef_search=64),
                    IndexConfig("hnsw", hnsw_m=32, ef_search=256)]
-        run(n, a.dim, a.queries, a.clusters, configs, a.noise)
+        rows += run(n, a.dim, a.queries, a.clusters, configs, a.noise)
+        out = Path(a.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"args": vars(a), "rows": rows}, indent=2, default=str))
     print("When to switch: flat is exact and needs no build; it stays fast enough (>1k q/s per thread) up to\n"
           "~10^5 validation pairs at dim 256. Above that, IVF (nlist ~ 4 sqrt(n), nprobe 32) is the default\n"
           "choice: cheap to build, in-place adds/removals. HNSW gives the best speed/recall at 10^5-10^6 but\n"
