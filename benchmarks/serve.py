@@ -5,11 +5,17 @@ of 16-pair micro-batches of 16 open trajectories: featurize + score + durable st
 like-for-like reference for 16 stations flat out (each station has one pair in flight, so the server
 forms micro-batches of at most 16).
 
-    python benchmarks/serve.py --out serve.json [--quick] [--index DIR]
+    python benchmarks/serve.py --out serve.json [--quick] [--index DIR] [--server-arg=--aio]
+        [--featurizer-process auto|on|off] [--server-pythonpath OLD_TREE]
 
 Without ``--index`` it builds a synthetic archive, trains a small mlp and builds an index first.
 The server runs as a subprocess (``python -m qoq.cli serve --insecure --port 0``); the stations are
-threads of this process.
+threads of this process. Per scenario it also reports the server's CPU time per pair (server +
+featurizer child, from /proc), the stations' CPU time per pair, and the micro-batch sizes the
+server formed (``qoq serve`` prints them on SIGUSR1). ``in_process_flat16_batch_mix`` replays the
+batch sizes of the 16-station flat-out run through featurize_windows + score_vectors in this
+process: the like-for-like reference for that run (``in_process.batch_16`` is the best case, every
+batch full). ``--server-pythonpath`` runs a server from another qoq tree (a baseline).
 """
 from __future__ import annotations
 
@@ -25,7 +31,13 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
+# Intra-op threads of this process and of the server (inherited): one by default, like the featurize
+# benchmark -- on a busy 2-core box OpenMP (torch, faiss, BLAS) with two threads can be many times
+# slower than one, which would make every number here (the references included) meaningless. Set
+# OMP_NUM_THREADS yourself to measure another setting; it is recorded in the output. (Before numpy.)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 
 def build_index(root: Path, hidden: int, proj_dim: int, obs_dim: int = 23, act_dim: int = 7) -> Path:
@@ -47,6 +59,31 @@ def build_index(root: Path, hidden: int, proj_dim: int, obs_dim: int = 23, act_d
     return eng.save(root / "index")
 
 
+def best_threads(index: Path) -> int:
+    """The torch intra-op thread count that featurizes fastest here (1 or the default): the
+    in-process references use it, so the server is compared with in-process at its best (on a busy
+    2-core box two OpenMP threads can be many times slower than one)."""
+    import torch
+
+    from qoq.indexer.engine import Engine
+
+    default = torch.get_num_threads()
+    eng = Engine.load(index, batch_size=64)
+    rng = np.random.default_rng(1)
+    o = rng.normal(size=(16, eng.history, eng.obs_dim)).astype(np.float32)
+    a = rng.normal(size=(16, eng.action_dim)).astype(np.float32)
+    best = (float("inf"), default)
+    for t in sorted({1, default}):
+        torch.set_num_threads(t)
+        eng.featurize_windows(o, a)
+        t0 = time.perf_counter()
+        for _ in range(5):
+            eng.featurize_windows(o, a)
+        best = min(best, (time.perf_counter() - t0, t))
+    torch.set_num_threads(best[1])
+    return best[1]
+
+
 def in_process(index: Path, seconds: float, batch: int) -> dict:
     from qoq.indexer.engine import Engine
 
@@ -60,6 +97,51 @@ def in_process(index: Path, seconds: float, batch: int) -> dict:
         eng.score_vectors(eng.featurize_windows(o, a))
         n += batch
     return {"batch": batch, "pairs_per_s": n / (time.perf_counter() - t0)}
+
+
+def in_process_mix(index: Path, seconds: float, sizes: dict) -> dict:
+    """featurize_windows + score_vectors replaying the micro-batch sizes a server run formed (in
+    their proportions): the like-for-like reference for that run's throughput."""
+    from qoq.indexer.engine import Engine
+
+    sizes = {int(b): int(n) for b, n in sizes.items() if int(n) > 0}
+    if not sizes:
+        return {}
+    eng = Engine.load(index, batch_size=max(max(sizes), 64))
+    rng = np.random.default_rng(1)
+    big = max(sizes)
+    o = rng.normal(size=(big, eng.history, eng.obs_dim)).astype(np.float32)
+    a = rng.normal(size=(big, eng.action_dim)).astype(np.float32)
+    scale = max(1, min(sizes.values()))
+    order = [b for b, n in sorted(sizes.items()) for _ in range(max(1, round(n / scale)))]
+    order = [order[(i * 7919) % len(order)] for i in range(len(order))] if len(order) > 1 else order
+    eng.score_vectors(eng.featurize_windows(o, a))  # warm-up
+    n, i, t0 = 0, 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        b = order[i % len(order)]
+        eng.score_vectors(eng.featurize_windows(o[:b], a[:b]))
+        n += b
+        i += 1
+    return {"mean_batch": n / max(1, i), "pairs_per_s": n / (time.perf_counter() - t0)}
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process and its children (the featurizer child), from /proc (0 elsewhere)."""
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    total = 0.0
+    pids = [pid]
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            pids += [int(c) for c in (task / "children").read_text().split()]
+    except OSError:
+        pass
+    for q in pids:
+        try:
+            f = Path(f"/proc/{q}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(f[11]) + int(f[12])) / tick
+        except (OSError, IndexError, ValueError):
+            pass
+    return total
 
 
 def in_process_live(index: Path, seconds: float, batch: int, store: Path) -> dict:
@@ -133,6 +215,12 @@ def main() -> int:
     p.add_argument("--hidden", type=int, default=256)
     p.add_argument("--proj-dim", type=int, default=2048)
     p.add_argument("--seconds", type=float, help="per configuration (default 4, quick 2.5)")
+    p.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
+                   help="passed to qoq serve")
+    p.add_argument("--server-arg", action="append", default=[], help="extra qoq serve argument (repeatable), "
+                   "e.g. --server-arg=--aio")
+    p.add_argument("--server-pythonpath", help="run a baseline server from this PYTHONPATH (an older qoq tree: "
+                   "no --featurizer-process flag, no batch statistics)")
     a = p.parse_args()
     secs = a.seconds or (2.5 if a.quick else 4.0)
     tmp = Path(tempfile.mkdtemp(prefix="qoq_bench_"))
@@ -141,22 +229,61 @@ def main() -> int:
 
     meta = ValidationIndex.load(index).meta
     obs_dim, act_dim = meta["obs_dim"], meta["action_dim"]
+    import torch
+
+    default_threads = torch.get_num_threads()
+    threads = best_threads(index)
     base = {f"batch_{b}": in_process(index, secs, b) for b in (1, 16, 64)}
     live = {f"batch_{b}": in_process_live(index, secs, b, tmp / f"live_store_{b}") for b in (1, 16)}
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    extra = ["--featurizer-process", a.featurizer_process, *a.server_arg]
+    if a.server_pythonpath:
+        env["PYTHONPATH"], extra = a.server_pythonpath, list(a.server_arg)
     proc = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store",
-                             str(tmp / "store"), "--port", "0", "--insecure"], stdout=subprocess.PIPE, text=True, env=env)
+                             str(tmp / "store"), "--port", "0", "--insecure", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     line = proc.stdout.readline()
     if not line.startswith("listening on "):
         proc.kill()
-        raise SystemExit(f"server did not start: {line!r}")
+        raise SystemExit(f"server did not start: {line!r} {proc.stderr.read()}")
     addr = line.split()[-1]
+    stats: list[dict] = []
+    got_stats = threading.Condition()
+
+    def read_stderr() -> None:  # the server's batch statistics (SIGUSR1) and anything it logs
+        for ln in proc.stderr:
+            if ln.startswith("batch-stats "):
+                with got_stats:
+                    stats.append(json.loads(ln.split(" ", 1)[1]))
+                    got_stats.notify_all()
+            else:
+                sys.stderr.write(f"[server] {ln}")
+
+    threading.Thread(target=read_stderr, daemon=True).start()
+
+    def batch_stats() -> dict:
+        if a.server_pythonpath:
+            return {}
+        with got_stats:
+            k = len(stats)
+            proc.send_signal(signal.SIGUSR1)
+            got_stats.wait_for(lambda: len(stats) > k, timeout=5)
+            return stats[-1] if len(stats) > k else {}
+
     rows = []
     try:
+        time.sleep(3.0)  # let the featurizer child come up (the server featurizes in process until then)
         run_streams(addr, 2, 0, 1.0, obs_dim, act_dim, "warmup")
+        batch_stats()
         for hz in (20.0, 0.0):
             for n in (1, 4, 16):
+                c0, s0 = time.process_time(), cpu_seconds(proc.pid)
                 r = run_streams(addr, n, hz, secs, obs_dim, act_dim, f"h{hz}_n{n}")
+                srv_cpu, cli_cpu = cpu_seconds(proc.pid) - s0, time.process_time() - c0
+                b = batch_stats()
+                r.update(server_cpu_us_per_pair=1e6 * srv_cpu / max(1, r["pairs"]),
+                         client_cpu_us_per_pair=1e6 * cli_cpu / max(1, r["pairs"]),
+                         mean_batch=b.get("pairs", 0) / max(1, b.get("batches", 0)), batch_sizes=b.get("sizes", {}))
                 rows.append(r)
                 print(json.dumps(r), flush=True)
     finally:
@@ -168,16 +295,28 @@ def main() -> int:
     flat16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == "max")
     rate16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == 20.0)
     ref = base["batch_16"]["pairs_per_s"]
-    out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+    same = in_process_mix(index, secs, flat16["batch_sizes"])
+
+    out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+                       "torch_threads_in_process": threads, "torch_threads_default": default_threads,
+                       "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+                       "featurizer_process": a.featurizer_process, "server_args": a.server_arg,
+                       "server_pythonpath": a.server_pythonpath},
            "model": {"policy": meta["policy"], "hidden": a.hidden if not a.index else None,
                      "proj_dim": meta["featurizer"]["projector"]["proj_dim"]},
-           "seconds_per_config": secs, "in_process": base, "in_process_live_scorer": live, "server": rows,
-           "summary": {"flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
+           "seconds_per_config": secs, "in_process": base, "in_process_live_scorer": live,
+           "in_process_flat16_batch_mix": same, "server": rows,
+           "summary": {"flat_out_16_pairs_per_s": flat16["pairs_per_s"],
+                       "flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
+                       "flat_out_16_vs_in_process_same_batch_mix": flat16["pairs_per_s"] / same["pairs_per_s"]
+                       if same else None,
+                       "flat_out_16_mean_batch": flat16["mean_batch"],
                        "flat_out_16_vs_in_process_live_scorer_batch16": flat16["pairs_per_s"] / live["batch_16"]["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch64": flat16["pairs_per_s"] / base["batch_64"]["pairs_per_s"],
+                       "p50_ms_16_stations_20hz": rate16["p50_ms"],
                        "p99_ms_16_stations_20hz": rate16["p99_ms"]}}
     Path(a.out).write_text(json.dumps(out, indent=2))
-    print(json.dumps(out["in_process"]), json.dumps(live), json.dumps(out["summary"]), sep="\n")
+    print(json.dumps(out["in_process"]), json.dumps(live), json.dumps(same), json.dumps(out["summary"]), sep="\n")
     return 0
 
 

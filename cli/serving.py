@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="featurize stream pairs in a child process, off the server's GIL (auto: with 2+ CPUs)")
     s.add_argument("--featurizer-threads", type=int, default=1, help="torch threads of that child")
+    s.add_argument("--aio", action=argparse.BooleanOptionalAction, default=None,
+                   help="grpc.aio server: one event-loop thread for every stream (default: $QOQ_SERVE_AIO=1)")
     s.set_defaults(func=cmd_serve)
 
     st = sub.add_parser("stream", help="replay an archive's demos to a server as teleop stations would")
@@ -79,6 +81,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
                        featurizer_process=a.featurizer_process == "on" or (a.featurizer_process == "auto"
                                                                            and (os.cpu_count() or 1) >= 2),
                        featurizer_threads=a.featurizer_threads)
+    if a.aio is not None:
+        cfg.aio = a.aio
     check_security(cfg)
     scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     running = start(scorer, cfg)

@@ -1,8 +1,9 @@
 """Assemble the gRPC server: servicer, auth, TLS, health checking, reflection, message limits."""
 from __future__ import annotations
 
+import os
 from concurrent import futures
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import grpc
@@ -44,6 +45,7 @@ class ServerConfig:
     tokens_check_every: float = 1.0       # seconds between tokens-file mtime checks
     featurizer_process: bool = False      # featurize stream pairs in a child process (server/featproc.py)
     featurizer_threads: int = 1           # torch intra-op threads of that child
+    aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "") == "1")  # grpc.aio server
 
 
 @dataclass
@@ -82,6 +84,12 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     """Start serving ``scorer``; returns once the server accepts calls (port resolved)."""
     check_security(cfg)
     auth = TokenAuth.from_file(cfg.tokens, cfg.tokens_check_every) if cfg.tokens else None
+    if cfg.aio:
+        from .aio import AioRunning
+
+        creds = server_credentials(cfg.tls_cert, cfg.tls_key, cfg.tls_client_ca) if cfg.tls_cert else None
+        limiter = StationLimiter(Limits(cfg.max_pairs_per_call, cfg.rate_limit, cfg.rate_burst), auth)
+        return AioRunning(scorer, cfg, creds, limiter, auth, SERVICE)
     interceptors = [auth] if auth else []
     options = [("grpc.max_receive_message_length", cfg.max_message_bytes),
                ("grpc.max_send_message_length", cfg.max_message_bytes), ("grpc.so_reuseport", 0)]

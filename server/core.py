@@ -2,13 +2,17 @@
 micro-batcher that featurizes pairs of all open streams in one call.
 
 Threads: callers ``submit`` pairs (cheap checks, under ``_qlock``); one worker thread drains the
-bounded queue in micro-batches, featurizes outside any lock, then scores + stores + updates state
-under ``_lock``. Validation updates take ``_lock`` too, so a batch is scored against one index.
+bounded queue in micro-batches, featurizes outside any lock (in a child process when a
+:class:`~qoq.server.featproc.FeaturizerProcess` is given, else in process), then scores + stores
+(one write-ahead-log record: see server/store.py) + updates state under ``_lock``, and only then
+resolves the pairs' futures. Validation updates take ``_lock`` too, so a batch is scored against
+one index.
 """
 from __future__ import annotations
 
 import logging
 import math
+import queue
 import threading
 from collections import deque
 from concurrent.futures import Future
@@ -45,6 +49,19 @@ class LiveScorer:
         self.max_queue, self.max_batch, self.budget = max_queue, max_batch, budget
         self.archive_roots = list(archive_roots)   # RerankArchive may read only under these
         self.store = PairStore(store_dir, engine.config_hash, engine.featurizer.dim)
+        try:
+            self._open(engine)
+        except BaseException:
+            self.store.close()  # stop its background folder (nothing was appended)
+            raise
+        self._stop = False
+        self._handoff: queue.Queue = queue.Queue(maxsize=2)  # featurized micro-batches -> committer
+        self._worker = threading.Thread(target=self._run, name="qoq-batcher", daemon=True)
+        self._committer = threading.Thread(target=self._run_commit, name="qoq-committer", daemon=True)
+        self._worker.start()
+        self._committer.start()
+
+    def _open(self, engine: Engine) -> None:
         self.obs_dim = engine.obs_dim or self.store.state.obs_dim
         self.action_dim = engine.action_dim or self.store.state.action_dim
         if self.store.index_dir.exists():
@@ -60,9 +77,6 @@ class LiveScorer:
         self._queue: deque[_Item] = deque()
         self._trajs: dict[str, _Traj] = {}
         self._load()
-        self._stop = False
-        self._worker = threading.Thread(target=self._run, name="qoq-batcher", daemon=True)
-        self._worker.start()
 
     # ---- startup -------------------------------------------------------------------------
     def _load(self) -> None:
@@ -90,7 +104,7 @@ class LiveScorer:
                                       f"step {s}) does not continue its trajectory: the store is corrupt")
             by_code[c].rows.append(r)
         for t in by_code:
-            t.next_step = t.n
+            t.next_step = t.staged = t.n
         self._score.extend(np.zeros(st.n_pairs))
         if st.n_pairs:
             self._rescore()
@@ -179,20 +193,77 @@ class LiveScorer:
         return futures
 
     def _run(self) -> None:
+        """Stage 1 of the batcher: take a micro-batch, featurize it, hand it to the committer -- which
+        scores/stores/acknowledges it while this thread featurizes the next one."""
         while True:
             with self._qlock:
                 while not self._queue and not self._stop:
                     self._qlock.wait()
                 if self._stop and not self._queue:
+                    self._handoff.put(None)
                     return
                 items = [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
             try:
-                self._process(items)
-            except BaseException as e:  # never let the worker die; fail the batch
+                job = (items, *self._stage(items))
+            except BaseException as e:  # never let the worker die; fail the batch (in order, by the committer)
                 log.exception("micro-batch of %d pairs failed", len(items))
+                job = (items, items, None, e)
+            self._handoff.put(job)
+
+    def _run_commit(self) -> None:
+        """Stage 2: commit micro-batches in the order they were featurized, then resolve duplicates."""
+        while True:
+            job = self._handoff.get()
+            if job is None:
+                return
+            items, new, vecs, err = job
+            try:
+                if err is not None:
+                    self._fail(new, err)
+                elif new:
+                    self._commit(new, vecs)
+            except BaseException as e:
+                log.exception("micro-batch of %d pairs failed", len(new))
+                self._fail(new, e)
+            try:
+                for it in items:
+                    if it.duplicate and not it.future.done():
+                        self._resolve_duplicate(it)
+            except BaseException as e:
+                log.exception("resolving duplicates failed")
                 self._fail(items, e)
             with self._qlock:
                 self._qlock.notify_all()
+
+    def _stage(self, items: list[_Item]) -> tuple[list[_Item], np.ndarray | None, BaseException | None]:
+        """Windows + featurize the new pairs of a micro-batch: ``(new items, vectors, error)``."""
+        new, wins, acts = [], [], []
+        with self._qlock:  # staged counters and windows change under _qlock (see _fail)
+            for it in items:
+                if it.duplicate:
+                    continue
+                t = it.traj
+                if it.step != t.staged:
+                    it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} dropped (an earlier step failed)"))
+                    continue
+                t.staged += 1
+                wins.append(self._window(t).push(it.obs))
+                acts.append(it.action)
+                new.append(it)
+        if not new:
+            return new, None, None
+        try:
+            w, a = np.stack(wins), np.stack(acts)
+            with self._feat_lock:
+                vecs = self.featurizer.featurize_windows(w, a) if self.featurizer is not None else None
+                if vecs is None:
+                    vecs = self.engine.featurize_windows(w, a)
+        except BaseException as e:
+            return new, None, e
+        self.n_batches += 1
+        self.n_batched_pairs += len(new)
+        self.batch_sizes[len(new)] = self.batch_sizes.get(len(new), 0) + 1
+        return new, vecs, None
 
     def _window(self, t: _Traj) -> StreamWindow:
         if t.window is None:
@@ -203,39 +274,23 @@ class LiveScorer:
                     t.window.push(o)
         return t.window
 
-    def _process(self, items: list[_Item]) -> None:
-        new, wins, acts, expect = [], [], [], {}
-        for it in items:
-            if it.duplicate:
-                continue
-            t = it.traj
-            nxt = expect.get(t.id, t.n)
-            if it.step != nxt:
-                it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} dropped (an earlier step failed)"))
-                continue
-            expect[t.id] = nxt + 1
-            wins.append(self._window(t).push(it.obs))
-            acts.append(it.action)
-            new.append(it)
-        if new:
-            try:
-                w, a = np.stack(wins), np.stack(acts)
-                with self._feat_lock:
-                    vecs = self.featurizer.featurize_windows(w, a) if self.featurizer is not None else None
-                    if vecs is None:
-                        vecs = self.engine.featurize_windows(w, a)
-                self.n_batches += 1
-                self.n_batched_pairs += len(new)
-                self.batch_sizes[len(new)] = self.batch_sizes.get(len(new), 0) + 1
-                self._commit(new, vecs)
-            except BaseException as e:
-                self._fail(new, e)
-        for it in items:
-            if it.duplicate:
-                self._resolve_duplicate(it)
-
     def _commit(self, items: list[_Item], vecs: np.ndarray) -> None:
         with self._lock:
+            # a pair staged after an earlier step of its trajectory failed (not stored) is dropped
+            expect: dict[str, int] = {}
+            keep = []
+            for j, it in enumerate(items):
+                t = it.traj
+                nxt = expect.get(t.id, t.n)
+                if it.step != nxt:
+                    it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} dropped (an earlier step failed)"))
+                    continue
+                expect[t.id] = nxt + 1
+                keep.append(j)
+            if len(keep) != len(items):
+                items, vecs = [items[j] for j in keep], vecs[keep]
+            if not items:
+                return
             index = self.engine.index
             pos, neg = live.maxes(index, vecs)
             scores = live.combine(index, pos, neg)
@@ -269,7 +324,7 @@ class LiveScorer:
             for it in items:
                 if not it.duplicate:
                     it.traj.window = None  # rebuilt from committed obs
-                    it.traj.next_step = it.traj.n
+                    it.traj.next_step = it.traj.staged = it.traj.n
                 if not it.future.done():
                     it.future.set_exception(e if isinstance(e, Exception) else RuntimeError(str(e)))
 
@@ -380,6 +435,7 @@ class LiveScorer:
             self._stop = True
             self._qlock.notify_all()
         self._worker.join(timeout=10)
-        if self.featurizer is not None:
+        self._committer.join(timeout=10)
+        if hasattr(self.featurizer, "close"):
             self.featurizer.close()
         self.store.close()

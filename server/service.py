@@ -1,8 +1,8 @@
 """The gRPC servicer: decode, one call into :class:`~qoq.server.core.LiveScorer`, encode."""
 from __future__ import annotations
 
-import queue
 import threading
+from collections import deque
 from concurrent.futures import Future
 from typing import Iterator
 
@@ -24,10 +24,19 @@ from .limits import Limits, StationLimiter
 SETS = {pb.VALIDATION_SET_UNSPECIFIED: "positive", pb.POSITIVE: "positive", pb.NEGATIVE: "negative"}
 
 
+_FLAT: dict = {}  # descriptor -> has no message-typed fields (nothing to recurse into)
+
+
 def check_unknown(msg: Message) -> None:
     """Reject fields this server does not know (a client built from another proto version)."""
     if len(unknown_fields.UnknownFieldSet(msg)):
         raise InvalidInput(f"{msg.DESCRIPTOR.full_name} has unknown fields (client/server proto versions differ)")
+    desc = msg.DESCRIPTOR
+    flat = _FLAT.get(desc)
+    if flat is None:
+        flat = _FLAT[desc] = all(f.message_type is None for f in desc.fields)
+    if flat:
+        return
     for fd, value in msg.ListFields():
         if fd.message_type is not None and not fd.message_type.GetOptions().map_entry:
             for sub in (value if fd.is_repeated else [value]):
@@ -40,7 +49,8 @@ def _timeout(context: grpc.ServicerContext) -> float | None:
 
 
 def decode_pair(p: pb.Pair) -> tuple[str, int, np.ndarray, np.ndarray]:
-    return p.trajectory_id, p.step, np.array(p.obs, np.float32), np.array(p.action, np.float32)
+    obs, action = p.obs, p.action
+    return p.trajectory_id, p.step, np.fromiter(obs, np.float32, len(obs)), np.fromiter(action, np.float32, len(action))
 
 
 def encode_score(r: PairResult) -> pb.PairScore:
@@ -70,40 +80,54 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     @rpc
     def ScoreStream(self, request_iterator: Iterator[pb.Pair], context: grpc.ServicerContext) -> Iterator[pb.PairScore]:
         # A reader thread queues pairs as they arrive (clients may pipeline); results go back in order.
-        pending: queue.Queue = queue.Queue()
+        # ``pending`` holds, in arrival order, the pairs' futures, then the reader's error or its end
+        # (None). Each future wakes this thread once, when it is resolved (not when it is queued).
+        pending: deque = deque()
+        cond = threading.Condition()
         limiter = self.limiter if self.limiter.active else None
         station = limiter.station(context) if limiter else ""
+        submit = self.scorer.submit
+
+        def wake(_f: Future | None = None) -> None:
+            with cond:
+                cond.notify()
 
         def read() -> None:
+            last = None
             try:
                 for p in request_iterator:
                     check_unknown(p)
                     if limiter:
                         limiter.charge(station, 1)
-                    pending.put(self.scorer.submit([decode_pair(p)])[0])
+                    fut = submit([decode_pair(p)])[0]
+                    with cond:
+                        pending.append(fut)
+                    fut.add_done_callback(wake)
             except Exception as e:  # noqa: BLE001 -- handed to the response side
-                pending.put(e)
+                last = e
             finally:
-                pending.put(None)
+                with cond:
+                    pending.append(last)
+                    cond.notify()
 
         threading.Thread(target=read, name="qoq-stream-reader", daemon=True).start()
         while True:
-            try:
-                item = pending.get(timeout=0.25)
-            except queue.Empty:
-                if not context.is_active():
-                    return
-                t = _timeout(context)
-                if t is not None and t <= 0:
-                    raise TimeoutError("deadline exceeded")
-                continue
+            with cond:
+                while not pending or (isinstance(pending[0], Future) and not pending[0].done()):
+                    if not cond.wait(0.25):
+                        if not context.is_active():
+                            return
+                        t = _timeout(context)
+                        if t is not None and t <= 0:
+                            raise TimeoutError("deadline exceeded")
+                item = pending.popleft()
             if item is None:
                 return
             if isinstance(item, grpc.RpcError):
                 return  # the client went away
             if isinstance(item, Exception):
                 raise item
-            yield encode_score(item.result(timeout=_timeout(context)))
+            yield encode_score(item.result())
 
     @rpc
     def ScorePairs(self, request: pb.ScorePairsRequest, context: grpc.ServicerContext) -> pb.ScorePairsResponse:

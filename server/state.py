@@ -27,6 +27,7 @@ class _Traj:
     history: int
     code: int | None = None          # position in the store's trajectory list (set at first commit)
     next_step: int = 0               # next step accepted into the queue
+    staged: int = 0                  # next step the batcher featurizes (>= n: staged, not yet committed)
     rows: list[int] = field(default_factory=list)  # committed store rows, in step order
     total: float = 0.0
     finished: bool = False

@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from qoq.indexer.engine import Engine
@@ -78,3 +79,58 @@ def test_qoq_serve_refuses_a_corrupt_store(artefacts, good_store, tmp_path):
                         "--port", "0", "--insecure"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "listening" not in r.stdout
     assert "pairs.zarr/vector" in r.stderr and "corrupt" in r.stderr
+
+
+# ---- the write-ahead log (server/store.py) ---------------------------------------------------------
+def _crashed_store(artefacts, store, batches=3):
+    """A scorer whose acknowledged pairs are only in the write-ahead log (no fold), then abandoned
+    as a kill -9 would leave it; returns the acknowledged results."""
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    sc.store._closed.set()  # stop the background folder: nothing reaches zarr
+    sc.store._folder.join()
+    t = artefacts.trajectories[1]
+    acked, per = [], len(t) // batches
+    for k in range(batches):
+        lo, hi = k * per, (k + 1) * per if k < batches - 1 else len(t)
+        acked += [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(lo, hi)])]
+    return t, acked
+
+
+def test_wal_is_replayed_after_a_crash(artefacts, tmp_path):
+    import json
+
+    store = tmp_path / "store"
+    t, acked = _crashed_store(artefacts, store)
+    assert json.loads((store / "state.json").read_text())["n_pairs"] == 0 and list(store.glob("wal.*.log"))
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        assert not list(store.glob("wal.*.log")) and json.loads((store / "state.json").read_text())["n_pairs"] == len(t)
+        ts, pairs = sc.trajectory(t.trajectory_id)
+        assert [p[0] for p in pairs] == list(range(len(t)))
+        np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
+        assert sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].result(30).duplicate
+    finally:
+        sc.close()
+
+
+def test_wal_torn_tail_is_dropped_and_bad_checksum_detected(artefacts, tmp_path):
+    store = tmp_path / "store"
+    t, acked = _crashed_store(artefacts, store)
+    (seg,) = store.glob("wal.*.log")
+    data = seg.read_bytes()
+    torn, flipped = tmp_path / "torn", tmp_path / "flipped"
+    shutil.copytree(store, torn)
+    (torn / seg.name).write_bytes(data[:-10])  # a kill -9 in the middle of the last (unacknowledged) write
+    sc = LiveScorer(Engine.load(artefacts.index), str(torn))
+    try:
+        n = sc.info()["n_stored_pairs"]
+        assert 0 < n < len(t) and n == 2 * (len(t) // 3)
+        # the stream continues from the last complete record
+        assert not sc.submit([(t.trajectory_id, n, t.obs[n], t.action[n])])[0].result(30).duplicate
+    finally:
+        sc.close()
+    shutil.copytree(store, flipped)
+    _flip(flipped / seg.name, 200)
+    with pytest.raises(CorruptArtefact) as e:
+        LiveScorer(Engine.load(artefacts.index), str(flipped)).close()
+    assert seg.name in str(e.value) and "checksum" in str(e.value)

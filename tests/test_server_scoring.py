@@ -152,3 +152,55 @@ def test_info_and_paging(server, artefacts):
     p2 = c.list_trajectories(page_size=2, page_token=p1.next_page_token)
     assert p1.total == 5 and len(p1.trajectories) == 2 and p2.trajectories[0].rank == 3
     assert len(c.list_trajectories(top_n=3).trajectories) == 3
+
+
+def test_pipelined_batcher_survives_featurizer_failures(artefacts_h3, tmp_path):
+    """Featurize (stage 1) and commit (stage 2) overlap; a failing micro-batch drops the later
+    staged steps of its trajectories, which are resent: each pair is stored once, windows stay exact."""
+    from qoq.server.core import LiveScorer
+
+    class Flaky:
+        def __init__(self, eng):
+            self.eng, self.calls, self.lock = eng, 0, threading.Lock()
+
+        def featurize_windows(self, w, a):
+            with self.lock:
+                self.calls += 1
+                if self.calls % 4 == 0:
+                    raise RuntimeError("injected featurizer failure")
+            return self.eng.featurize_windows(w, a)
+
+    eng = Engine.load(artefacts_h3.index)
+    sc = LiveScorer(eng, str(tmp_path / "store"), featurizer=Flaky(Engine.load(artefacts_h3.index)))
+    trajs = artefacts_h3.trajectories[:4]
+    errors = []
+
+    def station(t):
+        step = 0
+        try:
+            while step < len(t):
+                hi = min(len(t), step + 3)  # three pairs in flight
+                futs = sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(step, hi)])
+                for f in futs:
+                    try:
+                        f.result(30)
+                    except Exception:  # noqa: BLE001 -- resend from the first pair not stored
+                        break
+                    step += 1
+        except Exception as e:  # noqa: BLE001
+            errors.append(repr(e))
+
+    threads = [threading.Thread(target=station, args=(t,)) for t in trajs]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    try:
+        assert not errors, errors
+        for t in trajs:
+            _, pairs = sc.trajectory(t.trajectory_id)
+            assert [p[0] for p in pairs] == list(range(len(t)))
+            want = eng.score_vectors(eng.featurize_windows(windows(t.obs, 3), t.action))
+            np.testing.assert_allclose([p[1] for p in pairs], want, atol=1e-6)
+    finally:
+        sc.close()

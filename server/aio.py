@@ -1,0 +1,252 @@
+"""The gRPC server on ``grpc.aio``: one event-loop thread carries every stream's messages.
+
+The sync server (server/app.py) holds a pool thread per open stream plus a reader thread, and each
+pair crosses several of them (GIL hand-offs). Here ``ScoreStream`` is a coroutine: pairs are
+decoded and queued (:meth:`LiveScorer.submit` never blocks) on the loop, and each result comes
+back with one ``call_soon_threadsafe`` from the micro-batcher. Every other RPC is the sync
+servicer's method run in a thread pool (they block: featurizing, waiting for a trajectory's
+queued pairs, re-ranking an archive), behind an adapter context that turns its ``abort`` into the
+aio abort. Auth is the same token table (:class:`~qoq.server.auth.TokenAuth`) behind an aio
+interceptor; health and reflection are their aio servicers.
+
+:func:`start` returns an object with the interface of :class:`qoq.server.app.Running`.
+"""
+from __future__ import annotations
+
+import asyncio
+import functools
+import threading
+from concurrent import futures
+from typing import AsyncIterator
+
+import grpc
+from grpc_health.v1 import _async as aio_health
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+
+from .auth import EXEMPT, TokenAuth
+from .errors import _abort
+from .service import ScoringServicer, check_unknown, decode_pair, encode_score
+
+_UNARY = ("ScorePairs", "FinishTrajectory", "GetTrajectory", "ListTrajectories", "AddValidation",
+          "RemoveValidation", "GetInfo")
+
+
+class _Aborted(Exception):
+    def __init__(self, code: grpc.StatusCode, details: str) -> None:
+        super().__init__(details)
+        self.code, self.details = code, details
+
+
+class _SyncContext:
+    """What the sync servicer methods use of a ``grpc.ServicerContext``, over an aio context."""
+
+    def __init__(self, context: grpc.aio.ServicerContext) -> None:
+        self._c = context
+
+    def abort(self, code: grpc.StatusCode, details: str):
+        raise _Aborted(code, details)
+
+    def code(self):
+        return None
+
+    def time_remaining(self):
+        return self._c.time_remaining()
+
+    def is_active(self) -> bool:
+        return not self._c.done()
+
+    def invocation_metadata(self):
+        return self._c.invocation_metadata()
+
+    def peer(self) -> str:
+        return self._c.peer()
+
+    def auth_context(self):
+        return self._c.auth_context()
+
+
+def _relay(loop: asyncio.AbstractEventLoop, target: asyncio.Future, done: futures.Future) -> None:
+    """Done-callback of a scorer future (micro-batcher thread): resolve ``target`` on the loop."""
+    def settle() -> None:
+        if target.cancelled():
+            return
+        e = done.exception()
+        if e is not None:
+            target.set_exception(e)
+        else:
+            target.set_result(done.result())
+    try:
+        loop.call_soon_threadsafe(settle)
+    except RuntimeError:  # the loop is closed (shutdown)
+        pass
+
+
+class AioScoringServicer(pb_grpc.ScoringServicer):
+    def __init__(self, sync: ScoringServicer, pool: futures.ThreadPoolExecutor) -> None:
+        self.sync, self.pool = sync, pool
+        for name in _UNARY:
+            setattr(self, name, functools.partial(self._unary, getattr(sync, name)))
+
+    async def _unary(self, method, request, context):
+        loop = asyncio.get_running_loop()
+        try:
+            return await loop.run_in_executor(self.pool, method, request, _SyncContext(context))
+        except _Aborted as a:
+            await context.abort(a.code, a.details)
+
+    async def RerankArchive(self, request, context):
+        loop = asyncio.get_running_loop()
+        gen = self.sync.RerankArchive(request, _SyncContext(context))
+        end = object()
+        try:
+            while True:
+                item = await loop.run_in_executor(self.pool, next, gen, end)
+                if item is end:
+                    return
+                yield item
+        except _Aborted as a:
+            await context.abort(a.code, a.details)
+        finally:
+            await loop.run_in_executor(self.pool, gen.close)
+
+    async def ScoreStream(self, request_iterator: AsyncIterator[pb.Pair], context) -> AsyncIterator[pb.PairScore]:
+        loop = asyncio.get_running_loop()
+        sync = self.sync
+        limiter = sync.limiter if sync.limiter.active else None
+        submit = sync.scorer.submit
+        pending: asyncio.Queue = asyncio.Queue()   # in arrival order: result futures, then error / end
+
+        async def read() -> None:
+            try:
+                station = limiter.station(context) if limiter else ""
+                async for p in request_iterator:
+                    check_unknown(p)
+                    if limiter:
+                        limiter.charge(station, 1)
+                    f = submit([decode_pair(p)])[0]
+                    target = loop.create_future()
+                    f.add_done_callback(functools.partial(_relay, loop, target))
+                    pending.put_nowait(target)
+                pending.put_nowait(None)
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:  # noqa: BLE001 -- handed to the response side, in order
+                pending.put_nowait(e)
+
+        reader = asyncio.ensure_future(read())
+        try:
+            while True:
+                item = await pending.get()
+                if item is None:
+                    return
+                if isinstance(item, Exception):
+                    raise item
+                yield encode_score(await item)
+        except Exception as e:  # noqa: BLE001 -- domain errors -> status codes
+            if isinstance(e, (grpc.RpcError, asyncio.CancelledError)) or isinstance(e, grpc.aio.AbortError):
+                raise
+            try:
+                _abort(_SyncContext(context), e)
+            except _Aborted as a:
+                await context.abort(a.code, a.details)
+        finally:
+            reader.cancel()
+
+
+class AioTokenAuth(grpc.aio.ServerInterceptor):
+    """:class:`~qoq.server.auth.TokenAuth` (same table, reload, rules) for the aio server."""
+
+    def __init__(self, auth: TokenAuth) -> None:
+        self.auth = auth
+
+    async def intercept_service(self, continuation, handler_call_details):
+        if handler_call_details.method.startswith(EXEMPT):
+            return await continuation(handler_call_details)
+        self.auth._maybe_reload()
+        md = dict(handler_call_details.invocation_metadata or ())
+        token = md.get("authorization", "")
+        handler = await continuation(handler_call_details)
+        if handler is None:
+            return None
+        if not token.lower().startswith("bearer "):
+            return _deny(handler, "missing bearer token (metadata 'authorization: Bearer <token>')")
+        if self.auth.station(token[7:].strip()) is None:
+            import logging
+
+            logging.getLogger("qoq.server.auth").warning("rejected a call to %s with an unknown or revoked token",
+                                                         handler_call_details.method)
+            return _deny(handler, "invalid token")
+        return handler
+
+
+def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
+    async def abort(_request, context):
+        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+
+    if handler.request_streaming and handler.response_streaming:
+        return grpc.stream_stream_rpc_method_handler(abort)
+    if handler.request_streaming:
+        return grpc.stream_unary_rpc_method_handler(abort)
+    if handler.response_streaming:
+        return grpc.unary_stream_rpc_method_handler(abort)
+    return grpc.unary_unary_rpc_method_handler(abort)
+
+
+class AioRunning:
+    """The aio server on its own event-loop thread; the interface of :class:`qoq.server.app.Running`."""
+
+    def __init__(self, scorer, cfg, creds, limiter, auth: TokenAuth | None, service: str) -> None:
+        self.scorer, self.auth = scorer, auth
+        self.loop = asyncio.new_event_loop()
+        self.pool = futures.ThreadPoolExecutor(max_workers=cfg.max_workers, thread_name_prefix="qoq-rpc")
+        self._thread = threading.Thread(target=self.loop.run_forever, name="qoq-aio", daemon=True)
+        self._thread.start()
+        self.server, self.port, self.health = self._call(self._start(cfg, creds, limiter, service))
+
+    def _call(self, coro, timeout: float | None = 60.0):
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+
+    async def _start(self, cfg, creds, limiter, service):
+        options = [("grpc.max_receive_message_length", cfg.max_message_bytes),
+                   ("grpc.max_send_message_length", cfg.max_message_bytes), ("grpc.so_reuseport", 0)]
+        interceptors = [AioTokenAuth(self.auth)] if self.auth else []
+        server = grpc.aio.server(interceptors=interceptors, options=options,
+                                 maximum_concurrent_rpcs=cfg.max_workers)
+        pb_grpc.add_ScoringServicer_to_server(AioScoringServicer(ScoringServicer(self.scorer, limiter), self.pool),
+                                              server)
+        hs = aio_health.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(hs, server)
+        reflection.enable_server_reflection((service, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+        addr = f"{cfg.host}:{cfg.port}"
+        port = server.add_secure_port(addr, creds) if creds is not None else server.add_insecure_port(addr)
+        if port == 0:
+            from qoq.indexer.errors import InvalidInput
+
+            raise InvalidInput(f"cannot bind {addr}")
+        await server.start()
+        for name in ("", service):
+            await hs.set(name, health_pb2.HealthCheckResponse.SERVING)
+        return server, port, hs
+
+    def reload_tokens(self) -> bool:
+        return self.auth.reload() if self.auth else False
+
+    async def _stop(self, grace: float | None) -> None:
+        await self.health.enter_graceful_shutdown()
+        await self.server.stop(grace)
+
+    def stop(self, grace: float | None = 1.0) -> None:
+        try:
+            self._call(self._stop(grace), timeout=(grace or 0) + 30)
+        finally:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join(timeout=10)
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.scorer.close()
+
+
+__all__ = ["AioRunning"]
