@@ -46,6 +46,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"qoq {args.command}: error: {e}", file=sys.stderr)
         return 2
     except Exception as e:
+        archive = sys.modules.get("qoq.client.archive")
+        if archive is not None and isinstance(e, archive.ArchiveError):
+            print(f"qoq {args.command}: error: {e}", file=sys.stderr)
+            return 2
         grpc = sys.modules.get("grpc")
         if grpc is not None and isinstance(e, grpc.RpcError):  # a server said no, or is not there
             print(f"qoq {args.command}: error: server answered {e.code().name}: {e.details()}", file=sys.stderr)

@@ -10,6 +10,10 @@ import numpy as np
 Demo = tuple[str, np.ndarray, np.ndarray]
 
 
+class ArchiveError(ValueError):
+    """The archive exists but is not a consistent demo store."""
+
+
 def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
     path = Path(path)
     if path.suffix in (".hdf5", ".h5"):
@@ -30,6 +34,9 @@ def _zarr(path: Path) -> list[Demo]:
     meta = root["meta"]
     ids = ([str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta
            else [f"episode_{i}" for i in range(len(ends))])
+    if len(ids) != len(ends) or (len(ends) and ends[-1] != len(obs)) or len(obs) != len(act):
+        raise ArchiveError(f"{path}: inconsistent store ({len(ids)} ids, {len(ends)} episodes, "
+                         f"{len(obs)} observations, {len(act)} actions)")
     starts = np.r_[0, ends[:-1]]
     return [(i, obs[s:e], act[s:e]) for i, s, e in zip(ids, starts.tolist(), ends.tolist())]
 

@@ -49,7 +49,7 @@ def combine(index: ValidationIndex, pos_max: np.ndarray, neg_max: np.ndarray) ->
 
 
 def update_after_add(pos_max: np.ndarray, neg_max: np.ndarray, stored_vectors: np.ndarray,
-                     new_vectors: np.ndarray, which: str) -> tuple[np.ndarray, np.ndarray]:
+                     new_vectors: np.ndarray, which: str, rows_per_product: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """New ``(pos_max, neg_max)`` after ``new_vectors`` joined set ``which``: one product
     ``stored @ new.T`` and an elementwise max. Inputs are not modified."""
     if which not in SETS:
@@ -63,9 +63,11 @@ def update_after_add(pos_max: np.ndarray, neg_max: np.ndarray, stored_vectors: n
     pos, neg = np.array(pos_max, dtype=np.float64), np.array(neg_max, dtype=np.float64)
     if len(stored) == 0 or len(new) == 0:
         return pos, neg
-    m = (stored @ new.T).max(axis=1).astype(np.float64)
     target = pos if which == "positive" else neg
-    np.maximum(target, m, out=target)
+    step = rows_per_product or max(1, (256 << 20) // (4 * max(1, len(new))))  # ~256 MB of inner products at a time
+    for lo in range(0, len(stored), step):
+        m = (stored[lo : lo + step] @ new.T).max(axis=1).astype(np.float64)
+        np.maximum(target[lo : lo + step], m, out=target[lo : lo + step])
     return pos, neg
 
 

@@ -6,7 +6,8 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 
 import numpy as np
 
-from qoq.indexer.scoring import default_budget, rank_trajectories, trajectory_means
+from qoq.indexer.engine import Engine
+from qoq.indexer.scoring import default_budget
 from qoq.indexer.storage import read_archive
 
 from .paths import confine
@@ -35,8 +36,7 @@ def rerank(scorer: "LiveScorer", path: str, obs_keys: Sequence[str] | None = Non
         yield "progress", (done, total, lo + len(part), len(trajs))
     if budget is None:
         budget = default_budget(len(trajs), [t.success for t in trajs])
-    means = trajectory_means([t.trajectory_id for t in trajs], [len(t) for t in trajs], np.concatenate(scores))
-    yield "result", (rank_trajectories(means, budget), budget, total)
+    yield "result", (Engine.ranking(trajs, np.concatenate(scores), budget), budget, total)
 
 
 def info(scorer: "LiveScorer") -> dict:

@@ -56,10 +56,12 @@ def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler
     return grpc.unary_unary_rpc_method_handler(abort)
 
 
-def _mtime(path: Path) -> float | None:
+def _mtime(path: Path) -> tuple[int, int, int] | None:
+    """What identifies a version of the tokens file: a rewrite in the same clock tick still changes
+    its size or inode (an atomic replace), so a revocation is never missed."""
     try:
         st = os.stat(path)
-        return st.st_mtime_ns + st.st_size * 1e-3  # a same-second rewrite of another size counts too
+        return st.st_mtime_ns, st.st_size, st.st_ino
     except OSError:
         return None
 

@@ -147,3 +147,16 @@ def test_index_load_recovers_from_a_crash_between_renames(tmp_path):
     (tmp_path / "ix").rename(tmp_path / ".ix.old")  # what a crash after the first os.replace leaves
     back = ValidationIndex.load(tmp_path / "ix")
     assert back.size() == 3 and (tmp_path / "ix").exists()
+
+
+def test_live_update_after_add_is_chunk_independent():
+    from qoq.indexer.live import update_after_add
+
+    rng = np.random.default_rng(0)
+    stored, new = rng.normal(size=(50, 8)).astype(np.float32), rng.normal(size=(7, 8)).astype(np.float32)
+    pos0, neg0 = np.full(50, -1.0), np.full(50, -1.0)
+    whole = update_after_add(pos0, neg0, stored, new, "positive")
+    chunked = update_after_add(pos0, neg0, stored, new, "positive", rows_per_product=3)
+    np.testing.assert_array_equal(whole[0], chunked[0])
+    np.testing.assert_allclose(whole[0], np.maximum(-1.0, (stored @ new.T).max(1)), rtol=1e-6)
+    assert (whole[1] == -1.0).all()
