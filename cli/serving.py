@@ -3,6 +3,7 @@ stations would) and ``qoq top`` (the live ranking). ``stream`` and ``top`` impor
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -82,7 +83,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
                                                                            and (os.cpu_count() or 1) >= 2),
                        featurizer_threads=a.featurizer_threads)
     if a.aio is not None:
-        cfg.aio = a.aio
+        cfg = dataclasses.replace(cfg, aio=a.aio)
     check_security(cfg)
     scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     running = start(scorer, cfg)

@@ -29,7 +29,7 @@ RETRYABLE = frozenset({S.UNAVAILABLE, S.DEADLINE_EXCEEDED, S.RESOURCE_EXHAUSTED,
                        S.UNKNOWN})
 
 
-@dataclass
+@dataclass(frozen=True)
 class Backoff:
     initial: float = 0.05
     maximum: float = 2.0

@@ -24,7 +24,7 @@ SERVICE = pb.DESCRIPTOR.services_by_name["Scoring"].full_name
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 
 
-@dataclass
+@dataclass(frozen=True)
 class ServerConfig:
     host: str = "127.0.0.1"
     port: int = 0

@@ -14,7 +14,7 @@ import grpc
 from .exceptions import RateLimited
 
 
-@dataclass
+@dataclass(frozen=True)
 class Limits:
     max_pairs_per_call: int = 0      # 0 = unlimited (a whole request is refused above it)
     rate: float = 0.0                # pairs/s per station (0 = unlimited)
