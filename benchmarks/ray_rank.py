@@ -9,6 +9,7 @@ every path gives the same scores.
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import tempfile
@@ -28,6 +29,7 @@ def main() -> None:
     p.add_argument("--width", type=int, default=64)
     p.add_argument("--proj-dim", type=int, default=512)
     p.add_argument("--block-size", type=int, default=8)
+    p.add_argument("--out", default="benchmarks/results/ray_rank.json")
     a = p.parse_args()
 
     import ray
@@ -55,6 +57,7 @@ def main() -> None:
     _, ref = Engine.load(d / "ix").rank(trajs)
     single = time.perf_counter() - t0
     print(f"{'single process':<18} {single:7.2f}s  {pairs / single:9.0f} pairs/s")
+    rows = {"pairs": pairs, "args": vars(a), "single_process_pairs_per_s": pairs / single}
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     for workers in (1, 2):
         t0 = time.perf_counter()
@@ -62,7 +65,14 @@ def main() -> None:
         dt = time.perf_counter() - t0
         print(f"{f'ray, {workers} worker(s)':<18} {dt:7.2f}s  {pairs / dt:9.0f} pairs/s  "
               f"max |diff| vs single {np.max(np.abs(got - ref)):.1e}")
+        rows[f"ray_{workers}_workers_pairs_per_s"] = pairs / dt
+        rows[f"ray_{workers}_workers_max_abs_diff"] = float(np.max(np.abs(got - ref)))
     ray.shutdown()
+    rows["scaling_efficiency_2_vs_1"] = rows["ray_2_workers_pairs_per_s"] / (2 * rows["ray_1_workers_pairs_per_s"])
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=2))
+    print(f"wrote {out}")
     shutil.rmtree(d, ignore_errors=True)
 
 
