@@ -349,11 +349,13 @@ class LiveScorer:
         """Close a trajectory (waits for its queued pairs); returns its score, #trajectories, budget."""
         with self._qlock:
             t = self._get(tid)
-            t.finished = True
+            was_finished, t.finished = t.finished, True  # no new pairs while its queue drains
             if not self._qlock.wait_for(lambda: t.n >= t.next_step, timeout):
+                t.finished = was_finished
                 raise TimeoutError(f"trajectory {tid}: queued pairs not stored in time")
-        if t.n == 0:
-            raise NotFound(f"trajectory {tid!r} has no stored pairs")
+            if t.n == 0:
+                t.finished = was_finished
+                raise NotFound(f"trajectory {tid!r} has no stored pairs")
         with self._lock:
             self.store.mark_finished(tid)
         ranking, budget = self.ranking()
