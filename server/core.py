@@ -295,16 +295,21 @@ class LiveScorer:
             pos, neg = live.maxes(index, vecs)
             scores = live.combine(index, pos, neg)
             st = self.store.state
-            new_ids = []
+            new_ids: list[str] = []
+            new_codes: dict[str, int] = {}  # given to the trajectories only once the batch is durable
             for it in items:
-                if it.traj.code is None:
-                    it.traj.code = len(st.trajectories) + len(new_ids)
+                if it.traj.code is None and it.traj.id not in new_codes:
+                    new_codes[it.traj.id] = len(st.trajectories) + len(new_ids)
                     new_ids.append(it.traj.id)
-            codes = np.array([it.traj.code for it in items], np.int64)
+            codes = np.array([it.traj.code if it.traj.code is not None else new_codes[it.traj.id] for it in items],
+                             np.int64)
             steps = np.array([it.step for it in items], np.int64)
             self.store.append({"ids": np.stack([codes, steps], 1), "maxes": np.stack([pos, neg], 1),
                                "obs": np.stack([it.obs for it in items]), "action": np.stack([it.action for it in items]),
                                "vector": vecs}, new_ids)
+            for it in items:
+                if it.traj.code is None:
+                    it.traj.code = new_codes[it.traj.id]
             base = self._vec.n
             for g, arr in ((self._vec, vecs), (self._codes, codes), (self._steps, steps), (self._pos, pos),
                            (self._neg, neg), (self._score, scores)):

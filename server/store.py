@@ -278,7 +278,13 @@ class PairStore:
         with self._wal_lock:
             if self._wal_fd is None:
                 self._open_segment()
-            _write_all(self._wal_fd, rec)
+            at = os.lseek(self._wal_fd, 0, os.SEEK_CUR)
+            try:
+                _write_all(self._wal_fd, rec)
+            except BaseException:  # e.g. disk full: cut the torn record so the log stays replayable
+                os.ftruncate(self._wal_fd, at)
+                os.lseek(self._wal_fd, at, os.SEEK_SET)
+                raise
             self._pending.append((lo, rows, code0, ids))
             st.n_pairs = lo + b
             st.trajectories.extend(ids)

@@ -134,3 +134,39 @@ def test_wal_torn_tail_is_dropped_and_bad_checksum_detected(artefacts, tmp_path)
     with pytest.raises(CorruptArtefact) as e:
         LiveScorer(Engine.load(artefacts.index), str(flipped)).close()
     assert seg.name in str(e.value) and "checksum" in str(e.value)
+
+
+def test_a_failed_log_write_loses_nothing_acknowledged_and_mixes_no_trajectories(artefacts, tmp_path, monkeypatch):
+    """Disk full during a micro-batch: its pairs fail (never acknowledged), the log is cut back, codes are not
+    handed out, and the next trajectories store and restart cleanly."""
+    import qoq.server.store as store_mod
+
+    store = tmp_path / "store"
+    a, b = artefacts.trajectories[0], artefacts.trajectories[1]
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    real = store_mod._write_all
+    calls = {"n": 0}
+
+    def flaky(fd, data):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            real(fd, data[: len(data) // 2])  # a torn, partial record
+            raise OSError(28, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(store_mod, "_write_all", flaky)
+    try:
+        with pytest.raises(Exception):
+            sc.submit([(a.trajectory_id, 0, a.obs[0], a.action[0])])[0].result(30)
+        got_b = [f.result(30) for f in sc.submit([(b.trajectory_id, i, b.obs[i], b.action[i]) for i in range(len(b))])]
+        got_a = [f.result(30) for f in sc.submit([(a.trajectory_id, i, a.obs[i], a.action[i]) for i in range(len(a))])]
+    finally:
+        sc.close()
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))  # reopen: replay must find a clean log
+    try:
+        for t, got in ((a, got_a), (b, got_b)):
+            _, pairs = sc.trajectory(t.trajectory_id)
+            assert [p[0] for p in pairs] == list(range(len(t)))
+            np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in got], atol=1e-9)
+    finally:
+        sc.close()
