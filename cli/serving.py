@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--tls-client-ca", help="require client certificates signed by this CA (mutual TLS)")
     s.add_argument("--tokens", help="file of 'station_name token' lines; calls need 'Bearer <token>'")
     s.add_argument("--insecure", action="store_true", help="allow plaintext (no TLS); auth only if --tokens")
+    s.add_argument("--fsync", action="store_true", help="fsync every micro-batch before acknowledging it "
+                   "(durable against power loss; default: against process crashes)")
     s.add_argument("--budget", type=int, help="top-N budget for in_budget (default: half the stored trajectories)")
     s.add_argument("--max-queue", type=int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED")
     s.add_argument("--max-batch", type=int, default=256, help="pairs per featurizer call at most")
@@ -81,7 +83,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
                        tuple(a.archive_root), a.max_pairs_per_call, a.rate_limit, a.rate_burst,
                        featurizer_process=a.featurizer_process == "on" or (a.featurizer_process == "auto"
                                                                            and (os.cpu_count() or 1) >= 2),
-                       featurizer_threads=a.featurizer_threads)
+                       featurizer_threads=a.featurizer_threads, fsync=a.fsync)
     if a.aio is not None:
         cfg = dataclasses.replace(cfg, aio=a.aio)
     check_security(cfg)

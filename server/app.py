@@ -45,6 +45,7 @@ class ServerConfig:
     tokens_check_every: float = 1.0       # seconds between tokens-file mtime checks
     featurizer_process: bool = False      # featurize stream pairs in a child process (server/featproc.py)
     featurizer_threads: int = 1           # torch intra-op threads of that child
+    fsync: bool = False                   # fsync each log record before acknowledging (power-loss durable)
     aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "") == "1")  # grpc.aio server
 
 
@@ -123,7 +124,8 @@ def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig,
         feat = FeaturizerProcess(index_dir, engine.config_hash, engine.featurizer.dim, checkpoint,
                                  cfg.featurizer_threads, batch_size)
     try:
-        return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget, cfg.archive_roots, feat)
+        return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget, cfg.archive_roots, feat,
+                          fsync=cfg.fsync)
     except BaseException:
         if feat is not None:
             feat.close()

@@ -40,7 +40,8 @@ log = logging.getLogger(__name__)
 
 class LiveScorer:
     def __init__(self, engine: Engine, store_dir: str, max_queue: int = 4096, max_batch: int = 256,
-                 budget: int | None = None, archive_roots: Sequence[str] = (), featurizer=None) -> None:
+                 budget: int | None = None, archive_roots: Sequence[str] = (), featurizer=None,
+                 fsync: bool = False) -> None:
         self.engine = engine
         # optional out-of-process featurizer (server/featproc.py): featurize_windows -> vectors or None
         self.featurizer = featurizer
@@ -48,7 +49,7 @@ class LiveScorer:
         self.batch_sizes: dict[int, int] = {}
         self.max_queue, self.max_batch, self.budget = max_queue, max_batch, budget
         self.archive_roots = list(archive_roots)   # RerankArchive may read only under these
-        self.store = PairStore(store_dir, engine.config_hash, engine.featurizer.dim)
+        self.store = PairStore(store_dir, engine.config_hash, engine.featurizer.dim, fsync=fsync)
         try:
             self._open(engine)
         except BaseException:

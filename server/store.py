@@ -70,8 +70,12 @@ class PairStore:
     caller (the server core's lock); the background folder synchronises with them internally."""
 
     def __init__(self, directory: str | os.PathLike, config_hash: str, dim: int,
-                 fold_interval: float | None = FOLD_INTERVAL) -> None:
+                 fold_interval: float | None = FOLD_INTERVAL, fsync: bool = False) -> None:
+        """``fsync=True`` flushes every log record to disk before it is acknowledged: durable against
+        power loss too, at the cost of one fsync per micro-batch (default: safe against process crashes)."""
         import zarr
+
+        self.fsync = fsync
 
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -251,6 +255,8 @@ class PairStore:
                 st.n_pairs = lo + b
                 st.trajectories.extend(ids)
         self._fold()
+        if self.fsync:
+            os.sync()
         for _, path in segs:
             path.unlink(missing_ok=True)
 
@@ -281,6 +287,8 @@ class PairStore:
             at = os.lseek(self._wal_fd, 0, os.SEEK_CUR)
             try:
                 _write_all(self._wal_fd, rec)
+                if self.fsync:
+                    os.fsync(self._wal_fd)
             except BaseException:  # e.g. disk full: cut the torn record so the log stays replayable
                 os.ftruncate(self._wal_fd, at)
                 os.lseek(self._wal_fd, at, os.SEEK_SET)
@@ -320,6 +328,8 @@ class PairStore:
             with self._wal_lock:  # still in the log (and in memory): the next fold retries
                 self._pending[:0] = pending
             raise
+        if self.fsync:
+            os.sync()  # the folded zarr chunks and state.json reach the disk before their log goes
         for path in sealed:
             path.unlink(missing_ok=True)
         with self._wal_lock:

@@ -170,3 +170,21 @@ def test_a_failed_log_write_loses_nothing_acknowledged_and_mixes_no_trajectories
             np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in got], atol=1e-9)
     finally:
         sc.close()
+
+
+def test_fsync_mode_flushes_every_acknowledged_batch(artefacts, tmp_path, monkeypatch):
+    import os as _os
+
+    import qoq.server.store as store_mod
+
+    calls = []
+    real = _os.fsync
+    monkeypatch.setattr(store_mod.os, "fsync", lambda fd: (calls.append(fd), real(fd))[1])
+    t = artefacts.trajectories[0]
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"), fsync=True)
+    try:
+        before = len(calls)
+        sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].result(30)
+        assert len(calls) > before  # the acknowledged batch was flushed to disk first
+    finally:
+        sc.close()
