@@ -27,8 +27,9 @@ from grpc_reflection.v1alpha import reflection
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
-from .auth import EXEMPT, TokenAuth
-from .errors import _abort
+from .auth import EXEMPT, TokenAuth, handler_like
+from .errors import _abort, status_of
+from .exceptions import Unauthenticated
 from .service import ScoringServicer, check_unknown, decode_pair, encode_score
 
 _UNARY = ("ScorePairs", "FinishTrajectory", "GetTrajectory", "ListTrajectories", "AddValidation",
@@ -184,16 +185,12 @@ class AioTokenAuth(grpc.aio.ServerInterceptor):
 
 
 def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
-    async def abort(_request, context):
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+    code = status_of(Unauthenticated(message))
 
-    if handler.request_streaming and handler.response_streaming:
-        return grpc.stream_stream_rpc_method_handler(abort)
-    if handler.request_streaming:
-        return grpc.stream_unary_rpc_method_handler(abort)
-    if handler.response_streaming:
-        return grpc.unary_stream_rpc_method_handler(abort)
-    return grpc.unary_unary_rpc_method_handler(abort)
+    async def abort(_request, context):
+        await context.abort(code, message)
+
+    return handler_like(handler, abort)
 
 
 class AioRunning:

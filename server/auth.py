@@ -17,6 +17,9 @@ import grpc
 
 from qoq.indexer.errors import InvalidInput
 
+from .errors import status_of
+from .exceptions import Unauthenticated
+
 log = logging.getLogger(__name__)
 EXEMPT = ("/grpc.health.v1.Health/",)
 
@@ -43,17 +46,24 @@ def load_tokens(path: str | Path, allow_empty: bool = False) -> dict[str, str]:
     return out
 
 
-def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
-    def abort(_request, context: grpc.ServicerContext):
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
-
+def handler_like(handler: grpc.RpcMethodHandler, behaviour) -> grpc.RpcMethodHandler:
+    """A method handler of the same streaming kind as ``handler`` that runs ``behaviour(request, context)``."""
     if handler.request_streaming and handler.response_streaming:
-        return grpc.stream_stream_rpc_method_handler(abort)
+        return grpc.stream_stream_rpc_method_handler(behaviour)
     if handler.request_streaming:
-        return grpc.stream_unary_rpc_method_handler(abort)
+        return grpc.stream_unary_rpc_method_handler(behaviour)
     if handler.response_streaming:
-        return grpc.unary_stream_rpc_method_handler(abort)
-    return grpc.unary_unary_rpc_method_handler(abort)
+        return grpc.unary_stream_rpc_method_handler(behaviour)
+    return grpc.unary_unary_rpc_method_handler(behaviour)
+
+
+def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
+    code = status_of(Unauthenticated(message))
+
+    def abort(_request, context: grpc.ServicerContext):
+        context.abort(code, message)
+
+    return handler_like(handler, abort)
 
 
 def _mtime(path: Path) -> tuple[int, int, int] | None:

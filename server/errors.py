@@ -11,11 +11,12 @@ import grpc
 
 from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, EmptyIndex, InvalidInput, NotFound
 
-from .exceptions import Aborted, PermissionDenied, QueueFull
+from .exceptions import Aborted, PermissionDenied, QueueFull, Unauthenticated
 
 log = logging.getLogger(__name__)
 
 STATUS: list[tuple[type[BaseException], grpc.StatusCode]] = [
+    (Unauthenticated, grpc.StatusCode.UNAUTHENTICATED),
     (InvalidInput, grpc.StatusCode.INVALID_ARGUMENT),
     (PermissionDenied, grpc.StatusCode.PERMISSION_DENIED),
     (EmptyIndex, grpc.StatusCode.FAILED_PRECONDITION),

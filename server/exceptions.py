@@ -18,3 +18,7 @@ class Aborted(QoQError):
 
 class PermissionDenied(QoQError):
     """A request names a server path outside the configured roots (PERMISSION_DENIED)."""
+
+
+class Unauthenticated(Exception):
+    """A call without a valid station token (UNAUTHENTICATED)."""
