@@ -145,7 +145,7 @@ def test_info_and_paging(server, artefacts):
     c = server.client
     _stream_all(c, artefacts.trajectories[:5])
     info = c.info()
-    assert info.k if hasattr(info, "k") else info.proj_dim == 256
+    assert info.proj_dim == 256
     assert (info.obs_dim, info.action_dim, info.history, info.n_trajectories) == (5, 2, 1, 5)
     assert info.config_hash == Engine.load(artefacts.index).config_hash
     p1 = c.list_trajectories(page_size=2)
