@@ -53,6 +53,29 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+FLAT_BLOCK_FLOATS = 1 << 24  # inner products computed per BLAS call in _flat_max_ip (64 MB of float32)
+FLAT_BLAS_BELOW = 64         # query batches this large and larger go to FAISS (its BLAS path is as fast)
+
+
+def _flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
+    """Exact ``max_v <v, q>`` over an ``IndexIDMap2(IndexFlatIP)`` by BLAS on a zero-copy view of its
+    vectors (call under the read lock: the view is valid only while nothing is added or removed).
+    FAISS's own flat search handles small query batches one query at a time, streaming the whole
+    set from memory per query (a batch of 8 costs 8 passes); one matrix product streams it once
+    (benchmarks/flat_search.py). From ``FLAT_BLAS_BELOW`` queries on FAISS is as fast: it is used.
+    The same numbers as ``index.search(q, 1)`` up to float rounding (tests/test_index_types.py)."""
+    if len(q) >= FLAT_BLAS_BELOW:
+        return index.search(q, 1)[0][:, 0].astype(np.float64)
+    flat = faiss.downcast_index(index.index)
+    n, d = flat.ntotal, flat.d
+    xb = faiss.rev_swig_ptr(flat.get_xb(), n * d).reshape(n, d)
+    best = np.full(len(q), -np.inf, np.float32)
+    step = max(1, FLAT_BLOCK_FLOATS // max(1, len(q)))
+    for lo in range(0, n, step):
+        np.maximum(best, (xb[lo : lo + step] @ q.T).max(axis=0), out=best)
+    return best.astype(np.float64)
+
+
 class RWLock:
     """Many readers or one writer."""
 
@@ -180,13 +203,13 @@ class ValidationIndex:
             with self._ann_lock:
                 ann = self._ensure_ann(s)
             if ann is None:
-                d, _ = s.index.search(q, 1)
-            else:
-                d, lab = ann.search(q, 1)
-                miss = lab[:, 0] < 0
-                if miss.any():  # e.g. every probed IVF list empty: answer exactly
-                    d[miss] = s.index.search(q[miss], 1)[0]
-        return d[:, 0].astype(np.float64)
+                return _flat_max_ip(s.index, q)
+            d, lab = ann.search(q, 1)
+            out = d[:, 0].astype(np.float64)
+            miss = lab[:, 0] < 0
+            if miss.any():  # e.g. every probed IVF list empty: answer exactly
+                out[miss] = _flat_max_ip(s.index, q[miss])
+        return out
 
     def mean_ip(self, queries: np.ndarray, which: str = "positive") -> np.ndarray:
         """Mean inner product over the set (the CUPID/DataMIL-style average), = q . mean(v)."""

@@ -108,3 +108,25 @@ def test_cli_index_build_type(tmp_path, capsys):
     assert (tmp_path / "ix/positive.hnsw.faiss").exists()
     assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(tmp_path / "train.zarr"),
                  "--out", str(tmp_path / "r.csv")]) == 0
+
+
+@pytest.mark.parametrize("n_queries", [1, 3, 8, 17, 63, 200])
+def test_flat_max_ip_matches_faiss_search_and_float64_brute_force(monkeypatch, n_queries):
+    """The BLAS fast path of flat max_ip against FAISS's own search and a float64 brute force,
+    after removals (ids no longer contiguous) and with the set split over several BLAS blocks."""
+    import faiss
+
+    import qoq.indexer.index as index_mod
+
+    ix = _build(IndexConfig("flat"), n_traj=6, per=50)
+    ix.remove("t2")
+    q = _unit(n_queries, 7)
+    truth = (q.astype(np.float64) @ ix.vectors().astype(np.float64).T).max(1)
+    fast = ix.max_ip(q)
+    ref = ix._sets["positive"].index.search(q, 1)[0][:, 0]
+    np.testing.assert_allclose(fast, truth, atol=1e-6)
+    np.testing.assert_allclose(fast, ref, atol=1e-6)
+    monkeypatch.setattr(index_mod, "FLAT_BLOCK_FLOATS", 7 * n_queries)  # 7 rows per block
+    monkeypatch.setattr(index_mod, "FLAT_BLAS_BELOW", 10_000)  # the BLAS path for every batch size
+    np.testing.assert_allclose(ix.max_ip(q), truth, atol=1e-6)
+    assert isinstance(faiss.downcast_index(ix._sets["positive"].index.index), faiss.IndexFlatIP)

@@ -1,0 +1,73 @@
+"""Exact flat ``max_ip`` for the server's micro-batches: ValidationIndex's BLAS path (one matrix
+product over a zero-copy view of the stored vectors) vs FAISS's own ``IndexFlatIP.search(q, 1)``,
+side by side in one run, with the largest score difference between them.
+
+    python benchmarks/flat_search.py --out benchmarks/results/flat_search.json
+
+Shapes: the paper run's validation set (1087 grasp-and-move pairs, k = 8192) and a larger one
+(20000 x 2048). FAISS answers small query batches one query at a time, streaming the whole set
+from memory for each; the BLAS path streams it once per batch.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # like the server's default (before numpy/faiss)
+
+import numpy as np  # noqa: E402
+
+from qoq.indexer.index import ValidationIndex  # noqa: E402
+
+
+def best_ms(f, reps: int, rounds: int = 5) -> float:
+    f()
+    best = float("inf")
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            f()
+        best = min(best, (time.perf_counter() - t0) / reps)
+    return best * 1e3
+
+
+def run(n: int, dim: int, batches: list[int], reps: int) -> dict:
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(n, dim)).astype(np.float32)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    ix = ValidationIndex(dim, "bench")
+    for i in range(0, n, 100):
+        ix.add(v[i:i + 100], f"t{i // 100}")
+    faiss_index = ix._sets["positive"].index  # the IndexIDMap2(IndexFlatIP) max_ip used to search
+    rows = []
+    for b in batches:
+        q = rng.normal(size=(b, dim)).astype(np.float32)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        fa = best_ms(lambda: faiss_index.search(q, 1), reps)
+        bl = best_ms(lambda: ix.max_ip(q), reps)
+        diff = float(np.abs(ix.max_ip(q) - faiss_index.search(q, 1)[0][:, 0]).max())
+        rows.append({"batch": b, "faiss_ms": fa, "blas_ms": bl, "speedup": fa / bl, "max_abs_diff": diff})
+        print(json.dumps({"n": n, "dim": dim, **rows[-1]}), flush=True)
+    return {"n": n, "dim": dim, "rows": rows}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="benchmarks/results/flat_search.json")
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64, 256])
+    p.add_argument("--reps", type=int, default=10)
+    a = p.parse_args()
+    shapes = [(1087, 8192), (20000, 2048)]
+    out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                       "omp_num_threads": os.environ.get("OMP_NUM_THREADS")},
+           "results": [run(n, d, a.batches, a.reps) for n, d in shapes]}
+    Path(a.out).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
