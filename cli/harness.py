@@ -59,6 +59,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     dg = ev.add_parser("diagnose", help="break a paper run's curation down by failure mode, under scoring variants")
     dg.add_argument("--results", required=True, help="results folder of 'qoq eval paper'")
     dg.add_argument("--seed", type=int, default=0, help="which seed's all-data checkpoint to score with")
+    dg.add_argument("--retrain", nargs="+", default=[], metavar="VARIANT",
+                    help="also re-train the all-data policy as: transformer_x4 (4x the training steps), mlp; "
+                    "kept in diagnosis.json across calls")
+    dg.add_argument("--rollouts", type=int, default=0,
+                    help="with --retrain: train the QoQ / Behavior Retrieval curated sets the same way and roll "
+                    "out this many episodes each (needs the sim extra)")
     dg.set_defaults(func=cmd_diagnose)
     register_demo(sub)
 
@@ -95,7 +101,9 @@ def cmd_demo(a: argparse.Namespace) -> int:
 def cmd_diagnose(a: argparse.Namespace) -> int:
     from qoq.eval.diagnose import diagnose, format_diagnosis
 
-    text = format_diagnosis(diagnose(a.results, a.seed))
+    if a.rollouts and not _require_sim():
+        return 3
+    text = format_diagnosis(diagnose(a.results, a.seed, tuple(a.retrain), a.rollouts))
     Path(a.results, "diagnosis.md").write_text("# Curation by failure mode\n\n" + text + "\n")
     print(text)
     print(f"wrote {a.results}/diagnosis.json and diagnosis.md")

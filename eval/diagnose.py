@@ -1,6 +1,9 @@
 """``qoq eval diagnose``: why does QoQ keep the trajectories it keeps? On a results folder of
 ``qoq eval paper`` (its data and all-data checkpoint), break the curation down by failure mode and
-re-score under variants of the validation set, layers, projection and aggregation."""
+re-score under variants of the validation set, layers, projection and aggregation; optionally
+(``retrain``) re-train the all-data policy differently (policy class, training length), re-score
+with it and, with ``rollouts``, train the QoQ- and Behavior-Retrieval-curated sets the same way
+and roll all three out."""
 from __future__ import annotations
 
 import json
@@ -26,7 +29,61 @@ VARIANTS = {
 }
 
 
-def diagnose(results_dir: str | Path, seed: int = 0) -> dict:
+RETRAIN = {
+    # key: (description, policy class, training-steps multiplier) -- the rest as in the paper run
+    "transformer_x4": ("transformer trained 4x longer", "transformer", 4),
+    "mlp": ("Gaussian MLP instead of the transformer", "mlp", 1),
+}
+
+
+def _breakdown(train, scores, budget, labels, meta, modes) -> dict:
+    cur, ranking = by_trajectory("qoq", train, scores, budget)
+    kept = {t.trajectory_id for t in cur.trajectories}
+    return {"curation_accuracy": cur.accuracy(labels), "curated": cur,
+            "kept_by_mode": dict(Counter(meta[t]["mode"] for t in kept)),
+            "mean_rank_by_mode": {m: sum(ranking.index(t) + 1 for t in ranking if meta[t]["mode"] == m) / n
+                                  for m, n in modes.items()}}
+
+
+def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels, meta, modes,
+              progress: bool = True) -> dict:
+    """Variant ``key`` of RETRAIN: train the all-data policy that way, score, break down; with
+    ``rollouts`` > 0 also train the QoQ and Behavior Retrieval curated sets that way and roll out."""
+    from dataclasses import replace
+
+    from .behavior_retrieval import behavior_retrieval_scores
+    from .curation import by_pair, pair_budget
+    from .experiment import PaperConfig, Runner
+
+    desc, policy, mult = RETRAIN[key]
+    known = PaperConfig.__dataclass_fields__
+    base = {k: (tuple(map(tuple, v)) if k == "ablation_layers" else tuple(v) if isinstance(v, list) else v)
+            for k, v in json.loads((d / "results.json").read_text())["config"].items() if k in known}
+    cfg = replace(PaperConfig(**base), policy=policy, train_steps=int(base.get("train_steps", 2000) * mult),
+                  rollouts=rollouts or base.get("rollouts", 50))
+    runner = Runner(cfg, d / "diagnose" / key, progress=progress)
+    try:
+        ckpt = runner.train(train, "all_data", seed)
+        scores = runner.engine(ckpt, read_zarr(d / "data" / "validation_grasp_move.zarr")).score(train)["max"]
+        out = _breakdown(train, scores, budget, labels, meta, modes)
+        cur = out.pop("curated")
+        out.update(description=desc, policy=policy, train_steps=cfg.train_steps)
+        if rollouts:
+            br = behavior_retrieval_scores(train, read_zarr(d / "data" / "validation.zarr"), seed=seed, steps=cfg.br_steps)
+            brc = by_pair("behavior_retrieval", train, br, pair_budget(train, budget))
+            out["success_rate"] = {
+                "all_data": runner.success(ckpt, seed).success_rate,
+                "qoq": runner.success(runner.train(cur.trajectories, "qoq", seed), seed).success_rate,
+                "behavior_retrieval": runner.success(runner.train(brc.trajectories, "behavior_retrieval", seed,
+                                                                  brc.pair_masks), seed).success_rate,
+                "rollouts": cfg.rollouts, "seed": seed}
+        return out
+    finally:
+        if runner._pool is not None:
+            runner._pool.close()
+
+
+def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = (), rollouts: int = 0) -> dict:
     d = Path(results_dir)
     res = d / "results.json"
     policy = json.loads(res.read_text())["config"]["policy"] if res.exists() else "transformer"
@@ -45,14 +102,14 @@ def diagnose(results_dir: str | Path, seed: int = 0) -> dict:
             continue
         eng.add_validation(read_zarr(d / "data" / f"{val}.zarr"))
         scores = eng.score(train, (agg,))[agg]
-        cur, ranking = by_trajectory(name, train, scores, budget)
-        kept = {t.trajectory_id for t in cur.trajectories}
-        out["variants"][name] = {
-            "curation_accuracy": cur.accuracy(labels),
-            "kept_by_mode": dict(Counter(meta[t]["mode"] for t in kept)),
-            "mean_rank_by_mode": {m: sum(ranking.index(t) + 1 for t in ranking if meta[t]["mode"] == m) / n
-                                  for m, n in modes.items()},
-        }
+        out["variants"][name] = _breakdown(train, scores, budget, labels, meta, modes)
+        out["variants"][name].pop("curated")
+    previous = json.loads((d / "diagnosis.json").read_text()).get("retrained", {}) if (d / "diagnosis.json").exists() else {}
+    out["retrained"] = previous  # earlier retrained variants are kept (they are expensive)
+    for key in retrain:
+        if key not in RETRAIN:
+            raise InvalidInput(f"unknown retrain variant {key!r}: choose from {sorted(RETRAIN)}")
+        out["retrained"][key] = retrained(d, key, seed, rollouts, train, budget, labels, meta, modes)
     write_json_atomic(d / "diagnosis.json", out)
     return out
 
@@ -68,4 +125,16 @@ def format_diagnosis(out: dict) -> str:
         bad = {m: c for m, c in v["kept_by_mode"].items() if m != "good"}
         ranks = ", ".join(f"{m} {v['mean_rank_by_mode'][m]:.0f}" for m in modes)
         lines.append(f"| {name} | {100 * v['curation_accuracy']:.1f} | {bad or 'none'} | {ranks} |")
+    if out.get("retrained"):
+        lines += ["", "Re-trained all-data policy (grasp-and-move validation, default layers, k as in the run):", "",
+                  "| variant | training steps | curation accuracy | kept bad demos by mode | mean rank by mode "
+                  "| success: all data / QoQ / Behavior Retrieval |", "|---|---|---|---|---|---|"]
+        for v in out["retrained"].values():
+            bad = {m: c for m, c in v["kept_by_mode"].items() if m != "good"}
+            ranks = ", ".join(f"{m} {v['mean_rank_by_mode'][m]:.0f}" for m in modes)
+            sr = v.get("success_rate")
+            succ = (f"{100 * sr['all_data']:.0f} / {100 * sr['qoq']:.0f} / {100 * sr['behavior_retrieval']:.0f} % "
+                    f"({sr['rollouts']} rollouts, seed {sr['seed']})") if sr else "not rolled out"
+            lines.append(f"| {v['description']} | {v['train_steps']} | {100 * v['curation_accuracy']:.1f} | "
+                         f"{bad or 'none'} | {ranks} | {succ} |")
     return "\n".join(lines)

@@ -123,3 +123,15 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path):
         assert "skipped" not in v
         assert sum(v["kept_by_mode"].values()) == d["budget"] == 3
     assert (out / "diagnosis.md").read_text().startswith("# Curation by failure mode")
+    # a re-trained policy variant, rolled out; a second call keeps it and adds another
+    assert main(["eval", "diagnose", "--results", str(out), "--retrain", "mlp", "--rollouts", "1"]) == 0
+    assert main(["eval", "diagnose", "--results", str(out), "--retrain", "transformer_x4"]) == 0
+    d = json.loads((out / "diagnosis.json").read_text())
+    assert set(d["retrained"]) == {"mlp", "transformer_x4"}
+    mlp, x4 = d["retrained"]["mlp"], d["retrained"]["transformer_x4"]
+    assert mlp["policy"] == "mlp" and mlp["train_steps"] == 10 and x4["train_steps"] == 40
+    assert sum(mlp["kept_by_mode"].values()) == 3 and 0 <= mlp["curation_accuracy"] <= 1
+    assert set(mlp["success_rate"]) >= {"all_data", "qoq", "behavior_retrieval"} and "success_rate" not in x4
+    assert (out / "diagnose" / "mlp" / "checkpoints" / "qoq_seed0.pt").exists()
+    assert "Re-trained all-data policy" in (out / "diagnosis.md").read_text()
+    assert main(["eval", "diagnose", "--results", str(out), "--retrain", "nope"]) == 2
