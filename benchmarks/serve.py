@@ -8,7 +8,10 @@ forms micro-batches of at most 16).
     python benchmarks/serve.py --out serve.json [--quick] [--index DIR] [--server-arg=--aio]
         [--featurizer-process auto|on|off] [--server-pythonpath OLD_TREE]
 
-Without ``--index`` it builds a synthetic archive, trains a small mlp and builds an index first.
+Without ``--index`` it builds a synthetic archive, trains a small policy (``--policy mlp``, the
+default, where the gRPC path dominates, or ``transformer``, the paper's policy, where gradients do) and
+builds an index first. ``echo_transport_ceiling`` runs the same stations against a server that answers
+each pair without scoring (benchmarks/echo_server.py): the most any server here could reach.
 The server runs as a subprocess (``python -m qoq.cli serve --insecure --port 0``); the stations are
 threads of this process. Per scenario it also reports the server's CPU time per pair (server +
 featurizer child, from /proc), the stations' CPU time per pair, and the micro-batch sizes the
@@ -40,7 +43,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 
-def build_index(root: Path, hidden: int, proj_dim: int, obs_dim: int = 23, act_dim: int = 7) -> Path:
+def build_index(root: Path, hidden: int, proj_dim: int, obs_dim: int = 23, act_dim: int = 7,
+                policy_name: str = "mlp", n_validation: int = 4, steps: int = 60) -> Path:
     from qoq.indexer.config import ProjectorConfig
     from qoq.indexer.engine import Engine
     from qoq.indexer.policies import build, save_checkpoint
@@ -49,13 +53,17 @@ def build_index(root: Path, hidden: int, proj_dim: int, obs_dim: int = 23, act_d
 
     rng = np.random.default_rng(0)
     w = rng.normal(size=(obs_dim, act_dim))
-    trajs = [Trajectory(f"d{i}", o, o @ w + 0.1 * rng.normal(size=(60, act_dim)))
-             for i, o in enumerate(rng.normal(size=(8, 60, obs_dim)))]
-    policy = build("mlp", obs_dim=obs_dim, action_dim=act_dim, hidden=hidden)
+    n = max(8, 2 * n_validation)
+    trajs = [Trajectory(f"d{i}", o, o @ w + 0.1 * rng.normal(size=(steps, act_dim)))
+             for i, o in enumerate(rng.normal(size=(n, steps, obs_dim)))]
+    if policy_name == "transformer":  # the paper's policy as `qoq eval paper` trains it (width, history 4)
+        policy = build("transformer", obs_dim=obs_dim, action_dim=act_dim, d_model=hidden, ff=4 * hidden, history=4)
+    else:
+        policy = build("mlp", obs_dim=obs_dim, action_dim=act_dim, hidden=hidden)
     train_policy(policy, trajs, TrainConfig(steps=50), progress=False)
     ckpt = save_checkpoint(policy, root / "policy.pt")
-    eng = Engine.create("mlp", ckpt, projector=ProjectorConfig(proj_dim=proj_dim))
-    eng.add_validation(trajs[:4])
+    eng = Engine.create(policy_name, ckpt, projector=ProjectorConfig(proj_dim=proj_dim))
+    eng.add_validation(trajs[:n_validation])
     return eng.save(root / "index")
 
 
@@ -207,13 +215,30 @@ def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: in
             "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
 
 
+def echo_ceiling(seconds: float, obs_dim: int, act_dim: int) -> dict:
+    """16 stations flat out against benchmarks/echo_server.py: what the transport alone allows here."""
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("echo_server.py"))], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        port = int(proc.stdout.readline())
+        run_streams(f"127.0.0.1:{port}", 2, 0, 0.5, obs_dim, act_dim, "echo_warmup")
+        return {f"stations_{n}": run_streams(f"127.0.0.1:{port}", n, 0, seconds, obs_dim, act_dim, f"echo{n}")
+                for n in (1, 16)}
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true", help="short runs (about a minute in all)")
     p.add_argument("--index", help="existing index directory (default: build a small one)")
-    p.add_argument("--hidden", type=int, default=256)
-    p.add_argument("--proj-dim", type=int, default=2048)
+    p.add_argument("--policy", choices=("mlp", "transformer"), default="mlp",
+                   help="synthetic index: mlp (hidden 256, k 2048: the gRPC path dominates) or the paper's "
+                   "transformer (width 128, history 4, k 8192, 10 validation demos of 110 steps: the gradients dominate)")
+    p.add_argument("--hidden", type=int, help="mlp hidden / transformer width (default 256 / 128)")
+    p.add_argument("--proj-dim", type=int, help="OPORP k (default 2048 / 8192)")
     p.add_argument("--seconds", type=float, help="per configuration (default 4, quick 2.5)")
     p.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="passed to qoq serve")
@@ -224,10 +249,15 @@ def main() -> int:
     a = p.parse_args()
     secs = a.seconds or (2.5 if a.quick else 4.0)
     tmp = Path(tempfile.mkdtemp(prefix="qoq_bench_"))
-    index = Path(a.index) if a.index else build_index(tmp, a.hidden, a.proj_dim)
+    tf = a.policy == "transformer"
+    a.hidden = a.hidden or (128 if tf else 256)
+    a.proj_dim = a.proj_dim or (8192 if tf else 2048)
+    index = Path(a.index) if a.index else build_index(tmp, a.hidden, a.proj_dim, policy_name=a.policy,
+                                                      n_validation=10 if tf else 4, steps=110 if tf else 60)
     from qoq.indexer.index import ValidationIndex
 
-    meta = ValidationIndex.load(index).meta
+    vindex = ValidationIndex.load(index)
+    meta = vindex.meta
     obs_dim, act_dim = meta["obs_dim"], meta["action_dim"]
     import torch
 
@@ -292,6 +322,7 @@ def main() -> int:
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
+    echo = echo_ceiling(secs, obs_dim, act_dim)
     flat16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == "max")
     rate16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == 20.0)
     ref = base["batch_16"]["pairs_per_s"]
@@ -303,14 +334,17 @@ def main() -> int:
                        "featurizer_process": a.featurizer_process, "server_args": a.server_arg,
                        "server_pythonpath": a.server_pythonpath},
            "model": {"policy": meta["policy"], "hidden": a.hidden if not a.index else None,
-                     "proj_dim": meta["featurizer"]["projector"]["proj_dim"]},
+                     "proj_dim": meta["featurizer"]["projector"]["proj_dim"],
+                     "validation_pairs": vindex.size("positive")},
            "seconds_per_config": secs, "in_process": base, "in_process_live_scorer": live,
-           "in_process_flat16_batch_mix": same, "server": rows,
+           "in_process_flat16_batch_mix": same, "server": rows, "echo_transport_ceiling": echo,
            "summary": {"flat_out_16_pairs_per_s": flat16["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
                        "flat_out_16_vs_in_process_same_batch_mix": flat16["pairs_per_s"] / same["pairs_per_s"]
                        if same else None,
                        "flat_out_16_mean_batch": flat16["mean_batch"],
+                       "echo_16_pairs_per_s": echo["stations_16"]["pairs_per_s"],
+                       "echo_16_vs_in_process_batch16": echo["stations_16"]["pairs_per_s"] / ref,
                        "flat_out_16_vs_in_process_live_scorer_batch16": flat16["pairs_per_s"] / live["batch_16"]["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch64": flat16["pairs_per_s"] / base["batch_64"]["pairs_per_s"],
                        "p50_ms_16_stations_20hz": rate16["p50_ms"],

@@ -1,0 +1,35 @@
+"""A ``qoq.v1.Scoring`` server whose ScoreStream answers every Pair at once, without scoring: the
+transport ceiling of the serving benchmark (the same proto, grpc sync server and station client, no
+featurizer, index or store). ``python benchmarks/echo_server.py`` prints its port, then serves."""
+from __future__ import annotations
+
+import sys
+from concurrent import futures
+
+import grpc
+
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+
+
+class Echo(pb_grpc.ScoringServicer):
+    def ScoreStream(self, request_iterator, context):
+        n = 0
+        for p in request_iterator:
+            n += 1
+            yield pb.PairScore(trajectory_id=p.trajectory_id, step=p.step, score=0.0, running_mean=0.0, n_pairs=n)
+
+
+def main() -> int:
+    sys.setswitchinterval(0.0005)  # as qoq serve
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=64))
+    pb_grpc.add_ScoringServicer_to_server(Echo(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    print(port, flush=True)
+    server.wait_for_termination()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
