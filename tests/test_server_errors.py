@@ -160,3 +160,49 @@ def test_security_flags_are_checked():
     with pytest.raises(InvalidInput):
         check_security(ServerConfig(tls_cert="c", tls_key="k"))  # TLS but no client auth
     check_security(ServerConfig(insecure=True))
+
+
+def test_the_server_itself_gives_up_at_the_deadline(artefacts, tmp_path, monkeypatch):
+    """With a featurizer slower than the caller's deadline, the server's handlers return at the
+    deadline (they do not sit on the call until the batch is done) and the server keeps serving."""
+    import threading
+    import time
+
+    from qoq.server import service
+
+    ends: dict[str, float] = {}
+
+    def timed(name):
+        inner = getattr(service.ScoringServicer, name)
+
+        def wrapper(self, request, context):
+            try:
+                r = inner(self, request, context)
+                if hasattr(r, "__next__"):
+                    r = list(r)
+                return r
+            finally:
+                ends[name] = time.monotonic()
+        return wrapper
+
+    monkeypatch.setattr(service.ScoringServicer, "ScorePairs", timed("ScorePairs"))
+    monkeypatch.setattr(service.ScoringServicer, "FinishTrajectory", timed("FinishTrajectory"))
+    s = InProcess(artefacts.index, tmp_path / "store")
+    release = threading.Event()
+    fast = s.scorer.engine.featurize_windows
+    s.scorer.engine.featurize_windows = lambda w, a: (release.wait(10), fast(w, a))[1]
+    try:
+        t0 = time.monotonic()
+        assert _code(s.client.score_pairs, [("slow", 0, [0.0] * 5, [0.0] * 2)], timeout=0.4) == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert 0.3 < ends["ScorePairs"] - t0 < 2.0  # the handler returned at the deadline, the batch still blocked
+        t0 = time.monotonic()
+        assert _code(s.client.stub.FinishTrajectory, pb.FinishTrajectoryRequest(trajectory_id="slow"),
+                     timeout=0.4) == grpc.StatusCode.DEADLINE_EXCEEDED  # waits for its queued pair
+        assert 0.3 < ends["FinishTrajectory"] - t0 < 2.0
+        release.set()
+        r = s.client.score_pairs([("slow", 0, [0.0] * 5, [0.0] * 2)])[0]  # the timed-out pair was stored
+        assert r.n_pairs == 1 and r.duplicate
+        assert s.client.finish("slow").trajectory.n_pairs == 1
+    finally:
+        release.set()
+        s.close()
