@@ -32,6 +32,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 # Intra-op threads of this process and of the server (inherited): one by default, like the featurize
@@ -177,7 +178,11 @@ def in_process_live(index: Path, seconds: float, batch: int, store: Path) -> dic
         sc.close()
 
 
-def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str) -> dict:
+def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str,
+                window: int = 1) -> dict:
+    """``stations`` threads, each streaming one trajectory at ``hz`` (0: flat out) with up to
+    ``window`` pairs in flight (1: each send waits for its score, as a teleop station does);
+    latency is send to score."""
     from qoq.client import connect
 
     client = connect(addr)
@@ -190,16 +195,22 @@ def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: in
 
     def station(k: int) -> None:
         s = client.open(f"{tag}_s{k}")
+        sent: deque[float] = deque()
         t0, i = time.perf_counter() + k * period / max(1, stations), 0
         while True:
             if period:
                 time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
             if time.perf_counter() > stop:
                 break
-            t = time.perf_counter()
-            s.send(obs[i % 512], act[i % 512])
-            lat[k].append(time.perf_counter() - t)
+            sent.append(time.perf_counter())
+            s.send_async(obs[i % 512], act[i % 512])
+            while len(sent) >= window:
+                s.receive()
+                lat[k].append(time.perf_counter() - sent.popleft())
             i += 1
+        while sent:
+            s.receive()
+            lat[k].append(time.perf_counter() - sent.popleft())
         s.close()
 
     t0 = time.perf_counter()
@@ -211,7 +222,7 @@ def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: in
     wall = time.perf_counter() - t0
     client.close()
     ms = np.concatenate([np.asarray(x) for x in lat]) * 1e3
-    return {"stations": stations, "hz": hz or "max", "pairs": int(len(ms)), "pairs_per_s": len(ms) / wall,
+    return {"stations": stations, "hz": hz or "max", "window": window, "pairs": int(len(ms)), "pairs_per_s": len(ms) / wall,
             "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
 
 
@@ -240,6 +251,8 @@ def main() -> int:
     p.add_argument("--hidden", type=int, help="mlp hidden / transformer width (default 256 / 128)")
     p.add_argument("--proj-dim", type=int, help="OPORP k (default 2048 / 8192)")
     p.add_argument("--seconds", type=float, help="per configuration (default 4, quick 2.5)")
+    p.add_argument("--window", type=int, default=4, help="also run 16 stations flat out with this many pairs in "
+                   "flight each (send_async/receive, as a replaying client may; 1 = skip)")
     p.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="passed to qoq serve")
     p.add_argument("--server-arg", action="append", default=[], help="extra qoq serve argument (repeatable), "
@@ -305,17 +318,17 @@ def main() -> int:
         time.sleep(3.0)  # let the featurizer child come up (the server featurizes in process until then)
         run_streams(addr, 2, 0, 1.0, obs_dim, act_dim, "warmup")
         batch_stats()
-        for hz in (20.0, 0.0):
-            for n in (1, 4, 16):
-                c0, s0 = time.process_time(), cpu_seconds(proc.pid)
-                r = run_streams(addr, n, hz, secs, obs_dim, act_dim, f"h{hz}_n{n}")
-                srv_cpu, cli_cpu = cpu_seconds(proc.pid) - s0, time.process_time() - c0
-                b = batch_stats()
-                r.update(server_cpu_us_per_pair=1e6 * srv_cpu / max(1, r["pairs"]),
-                         client_cpu_us_per_pair=1e6 * cli_cpu / max(1, r["pairs"]),
-                         mean_batch=b.get("pairs", 0) / max(1, b.get("batches", 0)), batch_sizes=b.get("sizes", {}))
-                rows.append(r)
-                print(json.dumps(r), flush=True)
+        scenarios = [(hz, n, 1) for hz in (20.0, 0.0) for n in (1, 4, 16)] + [(0.0, 16, a.window)] * (a.window > 1)
+        for hz, n, win in scenarios:
+            c0, s0 = time.process_time(), cpu_seconds(proc.pid)
+            r = run_streams(addr, n, hz, secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win)
+            srv_cpu, cli_cpu = cpu_seconds(proc.pid) - s0, time.process_time() - c0
+            b = batch_stats()
+            r.update(server_cpu_us_per_pair=1e6 * srv_cpu / max(1, r["pairs"]),
+                     client_cpu_us_per_pair=1e6 * cli_cpu / max(1, r["pairs"]),
+                     mean_batch=b.get("pairs", 0) / max(1, b.get("batches", 0)), batch_sizes=b.get("sizes", {}))
+            rows.append(r)
+            print(json.dumps(r), flush=True)
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -323,7 +336,8 @@ def main() -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
     echo = echo_ceiling(secs, obs_dim, act_dim)
-    flat16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == "max")
+    flat16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == "max" and r["window"] == 1)
+    piped16 = next((r for r in rows if r["stations"] == 16 and r["hz"] == "max" and r["window"] > 1), None)
     rate16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == 20.0)
     ref = base["batch_16"]["pairs_per_s"]
     same = in_process_mix(index, secs, flat16["batch_sizes"])
@@ -343,6 +357,9 @@ def main() -> int:
                        "flat_out_16_vs_in_process_same_batch_mix": flat16["pairs_per_s"] / same["pairs_per_s"]
                        if same else None,
                        "flat_out_16_mean_batch": flat16["mean_batch"],
+                       **({f"flat_out_16_window_{a.window}_pairs_per_s": piped16["pairs_per_s"],
+                           f"flat_out_16_window_{a.window}_vs_in_process_batch16": piped16["pairs_per_s"] / ref,
+                           f"flat_out_16_window_{a.window}_mean_batch": piped16["mean_batch"]} if piped16 else {}),
                        "echo_16_pairs_per_s": echo["stations_16"]["pairs_per_s"],
                        "echo_16_vs_in_process_batch16": echo["stations_16"]["pairs_per_s"] / ref,
                        "flat_out_16_vs_in_process_live_scorer_batch16": flat16["pairs_per_s"] / live["batch_16"]["pairs_per_s"],

@@ -60,6 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--obs-keys", type=lambda s: [k for k in s.split(",") if k])
     st.add_argument("--hz", type=float, default=20.0, help="sensor rate per station (0 = flat out)")
     st.add_argument("--stations", type=int, default=8)
+    st.add_argument("--window", type=_positive_int, default=1, help="pairs in flight per station (1: each send waits for "
+                    "its score, as at a teleop station; more: a replay pipelines, the server forms bigger batches)")
     st.add_argument("--prefix", default="", help="prepended to trajectory ids (to replay an archive twice)")
     st.add_argument("--limit", type=int, help="replay only the first N demos")
     st.add_argument("--quiet", action="store_true", help="only the final summary")
@@ -125,8 +127,16 @@ def _connect(a: argparse.Namespace):
     return connect(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name)
 
 
+def _positive_int(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
 def cmd_stream(a: argparse.Namespace) -> int:
     import queue
+    from collections import deque
 
     import numpy as np
 
@@ -141,6 +151,7 @@ def cmd_stream(a: argparse.Namespace) -> int:
     lock = threading.Lock()
     errors: list[str] = []
     period = 1.0 / a.hz if a.hz > 0 else 0.0
+    window = a.window
 
     def station(k: int) -> None:
         while True:
@@ -150,16 +161,18 @@ def cmd_stream(a: argparse.Namespace) -> int:
                 return
             tid = a.prefix + tid
             try:
-                stream, t0, mine = client.open(tid), time.perf_counter(), []
+                stream, t0, mine, sent = client.open(tid), time.perf_counter(), [], deque()
                 for i in range(len(obs)):
                     if period:
                         time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
-                    s = time.perf_counter()
-                    r = stream.send(obs[i], act[i])
-                    mine.append(time.perf_counter() - s)
-                    if not a.quiet and (i % max(1, int(a.hz or 20)) == 0):
-                        print(f"station {k:2d} {tid} step {r.step:4d} score {r.score:+.4f} mean {r.running_mean:+.4f}",
-                              flush=True)
+                    sent.append(time.perf_counter())
+                    stream.send_async(obs[i], act[i])
+                    while len(sent) >= window or (i == len(obs) - 1 and sent):
+                        r = stream.receive()
+                        mine.append(time.perf_counter() - sent.popleft())
+                        if not a.quiet and (r.step % max(1, int(a.hz or 20)) == 0):
+                            print(f"station {k:2d} {tid} step {r.step:4d} score {r.score:+.4f} "
+                                  f"mean {r.running_mean:+.4f}", flush=True)
                 f = stream.finish()
                 with lock:
                     lat.extend(mine)

@@ -27,6 +27,29 @@ def test_qoq_stream_and_top(server, artefacts):
     assert len([ln for ln in top.stdout.splitlines() if ln.strip().startswith(("1 ", "2 ", "3 "))]) == 3
 
 
+def test_qoq_stream_pipelined_window_stores_every_pair_in_order(server, artefacts):
+    r = subprocess.run([sys.executable, "-m", "qoq.cli", "stream", "--server", server.addr, "--archive",
+                        str(artefacts.archive), "--hz", "0", "--stations", "2", "--window", "5", "--prefix", "w_"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    n = sum(len(t) for t in artefacts.trajectories)
+    assert f"{n} pairs" in r.stdout
+    import numpy as np
+
+    from qoq.indexer.engine import Engine
+
+    expect = Engine.load(artefacts.index).score(artefacts.trajectories)["max"]
+    got_scores = []
+    for t in artefacts.trajectories:
+        got = server.client.get_trajectory("w_" + t.trajectory_id, include_pairs=True)
+        assert [p.step for p in got.pairs] == list(range(len(t))) and got.trajectory.finished
+        got_scores += [p.score for p in got.pairs]
+    np.testing.assert_allclose(got_scores, expect, atol=1e-5)  # the same scores as in process
+    bad = subprocess.run([sys.executable, "-m", "qoq.cli", "stream", "--server", server.addr, "--archive",
+                          str(artefacts.archive), "--window", "0"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--window" in bad.stderr
+
+
 def test_reflection_and_health(server):
     from grpc_health.v1 import health_pb2, health_pb2_grpc
     from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
