@@ -62,6 +62,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     dg.add_argument("--retrain", nargs="+", default=[], metavar="VARIANT",
                     help="also re-train the all-data policy as: transformer_x4 (4x the training steps), mlp; "
                     "kept in diagnosis.json across calls")
+    dg.add_argument("--retrain-seeds", type=int, nargs="+", default=[], metavar="SEED",
+                    help="seeds to re-train with (default: --seed); results are kept per variant and seed")
     dg.add_argument("--rollouts", type=int, default=0,
                     help="with --retrain: train the QoQ / Behavior Retrieval curated sets the same way and roll "
                     "out this many episodes each (needs the sim extra)")
@@ -103,7 +105,7 @@ def cmd_diagnose(a: argparse.Namespace) -> int:
 
     if a.rollouts and not _require_sim():
         return 3
-    text = format_diagnosis(diagnose(a.results, a.seed, tuple(a.retrain), a.rollouts))
+    text = format_diagnosis(diagnose(a.results, a.seed, tuple(a.retrain), a.rollouts, tuple(a.retrain_seeds)))
     Path(a.results, "diagnosis.md").write_text("# Curation by failure mode\n\n" + text + "\n")
     print(text)
     print(f"wrote {a.results}/diagnosis.json and diagnosis.md")

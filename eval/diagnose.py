@@ -40,7 +40,7 @@ def _breakdown(train, scores, budget, labels, meta, modes) -> dict:
     cur, ranking = by_trajectory("qoq", train, scores, budget)
     kept = {t.trajectory_id for t in cur.trajectories}
     return {"curation_accuracy": cur.accuracy(labels), "curated": cur,
-            "kept_by_mode": dict(Counter(meta[t]["mode"] for t in kept)),
+            "kept_by_mode": dict(sorted(Counter(meta[t]["mode"] for t in kept).items())),
             "mean_rank_by_mode": {m: sum(ranking.index(t) + 1 for t in ranking if meta[t]["mode"] == m) / n
                                   for m, n in modes.items()}}
 
@@ -67,7 +67,7 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
         scores = runner.engine(ckpt, read_zarr(d / "data" / "validation_grasp_move.zarr")).score(train)["max"]
         out = _breakdown(train, scores, budget, labels, meta, modes)
         cur = out.pop("curated")
-        out.update(description=desc, policy=policy, train_steps=cfg.train_steps)
+        out.update(description=desc, policy=policy, train_steps=cfg.train_steps, seed=seed)
         if rollouts:
             br = behavior_retrieval_scores(train, read_zarr(d / "data" / "validation.zarr"), seed=seed, steps=cfg.br_steps)
             brc = by_pair("behavior_retrieval", train, br, pair_budget(train, budget))
@@ -83,7 +83,10 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
             runner._pool.close()
 
 
-def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = (), rollouts: int = 0) -> dict:
+def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = (), rollouts: int = 0,
+             retrain_seeds: tuple[int, ...] = ()) -> dict:
+    """``seed`` picks the paper run's all-data checkpoint for the scoring variants; re-trained
+    variants run once per seed of ``retrain_seeds`` (default: ``seed``), kept as ``KEY/seedN``."""
     d = Path(results_dir)
     res = d / "results.json"
     policy = json.loads(res.read_text())["config"]["policy"] if res.exists() else "transformer"
@@ -109,7 +112,10 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
     for key in retrain:
         if key not in RETRAIN:
             raise InvalidInput(f"unknown retrain variant {key!r}: choose from {sorted(RETRAIN)}")
-        out["retrained"][key] = retrained(d, key, seed, rollouts, train, budget, labels, meta, modes)
+    for key in retrain:
+        for s in retrain_seeds or (seed,):
+            out["retrained"][f"{key}/seed{s}"] = retrained(d, key, s, rollouts, train, budget, labels, meta, modes)
+            write_json_atomic(d / "diagnosis.json", out)  # an hour of work each: keep what is done
     write_json_atomic(d / "diagnosis.json", out)
     return out
 
@@ -135,6 +141,30 @@ def format_diagnosis(out: dict) -> str:
             sr = v.get("success_rate")
             succ = (f"{100 * sr['all_data']:.0f} / {100 * sr['qoq']:.0f} / {100 * sr['behavior_retrieval']:.0f} % "
                     f"({sr['rollouts']} rollouts, seed {sr['seed']})") if sr else "not rolled out"
-            lines.append(f"| {v['description']} | {v['train_steps']} | {100 * v['curation_accuracy']:.1f} | "
-                         f"{bad or 'none'} | {ranks} | {succ} |")
+            lines.append(f"| {v['description']} (seed {v.get('seed', 0)}) | {v['train_steps']} | "
+                         f"{100 * v['curation_accuracy']:.1f} | {bad or 'none'} | {ranks} | {succ} |")
+        lines += _across_seeds(out["retrained"])
     return "\n".join(lines)
+
+
+def _across_seeds(retrained: dict) -> list[str]:
+    """Mean +- std over the seeds of each re-trained variant run with rollouts on more than one seed."""
+    from .metrics import mean_std
+
+    groups: dict[str, list[dict]] = {}
+    for key, v in retrained.items():
+        if v.get("success_rate"):
+            groups.setdefault(key.split("/")[0], []).append(v)
+    rows = []
+    for vs in groups.values():
+        if len(vs) < 2:
+            continue
+        cells = [mean_std([v["curation_accuracy"] for v in vs])] + [
+            mean_std([v["success_rate"][m] for v in vs]) for m in ("all_data", "qoq", "behavior_retrieval")]
+        rows.append(f"| {vs[0]['description']} | seeds {', '.join(str(v.get('seed', 0)) for v in vs)} | "
+                    + " | ".join(f"{100 * c['mean']:.1f} ± {100 * c['std']:.1f}" for c in cells) + " |")
+    if not rows:
+        return []
+    return ["", "Across seeds (mean ± std):", "",
+            "| variant | seeds | curation accuracy % | success all data % | success QoQ % | success Behavior Retrieval % |",
+            "|---|---|---|---|---|---|", *rows]

@@ -126,9 +126,13 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path):
     # a re-trained policy variant, rolled out; a second call keeps it and adds another
     assert main(["eval", "diagnose", "--results", str(out), "--retrain", "mlp", "--rollouts", "1"]) == 0
     assert main(["eval", "diagnose", "--results", str(out), "--retrain", "transformer_x4"]) == 0
+    assert main(["eval", "diagnose", "--results", str(out), "--retrain", "mlp", "--retrain-seeds", "1",
+                 "--rollouts", "1"]) == 0
     d = json.loads((out / "diagnosis.json").read_text())
-    assert set(d["retrained"]) == {"mlp", "transformer_x4"}
-    mlp, x4 = d["retrained"]["mlp"], d["retrained"]["transformer_x4"]
+    assert set(d["retrained"]) == {"mlp/seed0", "mlp/seed1", "transformer_x4/seed0"}
+    mlp, x4 = d["retrained"]["mlp/seed0"], d["retrained"]["transformer_x4/seed0"]
+    assert d["retrained"]["mlp/seed1"]["seed"] == 1 and d["retrained"]["mlp/seed1"]["success_rate"]["seed"] == 1
+    assert "Across seeds" in (out / "diagnosis.md").read_text()
     assert mlp["policy"] == "mlp" and mlp["train_steps"] == 10 and x4["train_steps"] == 40
     assert sum(mlp["kept_by_mode"].values()) == 3 and 0 <= mlp["curation_accuracy"] <= 1
     assert set(mlp["success_rate"]) >= {"all_data", "qoq", "behavior_retrieval"} and "success_rate" not in x4
