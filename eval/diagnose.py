@@ -79,8 +79,7 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
                 "rollouts": cfg.rollouts, "seed": seed}
         return out
     finally:
-        if runner._pool is not None:
-            runner._pool.close()
+        runner.close()
 
 
 def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = (), rollouts: int = 0,

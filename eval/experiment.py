@@ -140,12 +140,17 @@ class Runner:
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
 
     # ---- the experiment -------------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the rollout worker processes, if any were started."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
     def run(self) -> dict:
         try:
             return self._run()
         finally:
-            if self._pool is not None:
-                self._pool.close()
+            self.close()
 
     def _run(self) -> dict:
         t_start = time.perf_counter()
