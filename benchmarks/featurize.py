@@ -73,8 +73,11 @@ def bench_policy(name: str, kwargs: dict, pairs: int, naive_pairs: int, k: int, 
     arrays = [b.numpy() for b in blocks.values()]
     t_oporp = _best(lambda: feat.projector.project(blocks), repeats + 2)
     t_copy = _best(lambda: [a.copy() for a in arrays], repeats + 2)
+    # one call on a small batch, as the server's micro-batches are (per-call overhead dominates there)
+    small = {str(b): 1e3 * _best(lambda b=b: feat.featurize(obs[:b], act[:b]), repeats + 2) for b in (1, 4, 16)}
     return {
         "policy": name, "selected_params": feat.n_params, "k": k, "batch_size": batch, "pairs": pairs,
+        "small_batch_call_ms": small,
         "qoq_pairs_per_s": pairs / t_qoq, "naive_pairs_per_s": naive_pairs / t_naive,
         "speedup": (pairs / t_qoq) / (naive_pairs / t_naive),
         "oporp_gbps": nbytes / t_oporp / 1e9, "copy_gbps": nbytes / t_copy / 1e9,
@@ -102,7 +105,8 @@ def main() -> None:
     for r in (tr, mlp):
         print(f"{r['policy']:12s} {r['selected_params']:>9,d} params  qoq {r['qoq_pairs_per_s']:8.1f} pairs/s  "
               f"naive {r['naive_pairs_per_s']:8.1f}  speedup {r['speedup']:.2f}x  "
-              f"OPORP {r['oporp_gbps']:.2f} GB/s vs copy {r['copy_gbps']:.2f} GB/s")
+              f"OPORP {r['oporp_gbps']:.2f} GB/s vs copy {r['copy_gbps']:.2f} GB/s  one call at batch 1/4/16: "
+              + "/".join(f"{v:.2f}" for v in r["small_batch_call_ms"].values()) + " ms")
     print(f"wrote {out}")
 
 

@@ -43,20 +43,19 @@ class GradSampler:
         self.modules = list({id(m): m for m, _ in owners.values()}.values())
 
     def capture(self, obs: torch.Tensor, action: torch.Tensor) -> dict[int, list[tuple[torch.Tensor, torch.Tensor]]]:
-        """One batched forward/backward; returns each module's (input, output-gradient) per call."""
+        """One batched forward/backward; returns each module's (input, output-gradient) per call.
+
+        The backward asks for the gradients of the modules' outputs only (``autograd.grad`` with the
+        outputs as inputs), so the batch-summed parameter gradients, which nothing uses, are never
+        computed."""
         records: dict[int, list[tuple[torch.Tensor, torch.Tensor]]] = {id(m): [] for m in self.modules}
-        handles = []
+        calls: list[tuple[int, torch.Tensor, torch.Tensor]] = []  # (module id, input, output) in call order
 
         def fwd_hook(mod, inputs, output):
-            x = inputs[0].detach()
+            if output.requires_grad:  # an output outside the loss's graph has no gradient to record
+                calls.append((id(mod), inputs[0].detach(), output))
 
-            def grad_hook(g, key=id(mod), x=x):
-                records[key].append((x, g.detach()))
-
-            output.register_hook(grad_hook)
-
-        for m in self.modules:
-            handles.append(m.register_forward_hook(fwd_hook))
+        handles = [m.register_forward_hook(fwd_hook) for m in self.modules]
         params = [getattr(*self.owners[n]) for n in self.names]
         flags = [p.requires_grad for p in params]
         try:
@@ -64,12 +63,15 @@ class GradSampler:
                 p.requires_grad_(True)
             with torch.enable_grad():
                 loss = self.policy.per_sample_loss(obs, action).sum()
-                torch.autograd.grad(loss, params, allow_unused=True)
+                grads = torch.autograd.grad(loss, [o for _, _, o in calls], allow_unused=True) if calls else ()
         finally:
             for h in handles:
                 h.remove()
             for p, f in zip(params, flags):
                 p.requires_grad_(f)
+        for (key, x, _), g in zip(calls, grads):
+            if g is not None:
+                records[key].append((x, g.detach()))
         return records
 
     def block(self, records: dict, name: str, b: int, lo: int, hi: int) -> torch.Tensor:
