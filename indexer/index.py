@@ -35,6 +35,7 @@ import faiss
 import numpy as np
 
 from .errors import ConfigMismatch, CorruptArtefact, EmptyIndex, InvalidInput, NotFound
+from .storage import read_json
 
 SETS = ("positive", "negative")
 MANIFEST = "index.json"
@@ -366,10 +367,7 @@ class ValidationIndex:
         mpath = directory / MANIFEST
         if not mpath.exists():
             raise InvalidInput(f"{directory}: not a QoQ index (no {MANIFEST})")
-        try:
-            manifest = json.loads(mpath.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise CorruptArtefact(f"{mpath}: corrupt manifest ({e})") from e
+        manifest = read_json(mpath, "manifest")
         if manifest.get("format") != FORMAT:
             raise CorruptArtefact(f"{mpath}: unknown index format {manifest.get('format')!r}")
         if expect_hash is not None and manifest["config_hash"] != expect_hash:

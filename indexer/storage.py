@@ -180,12 +180,22 @@ def read_archive(path: str | os.PathLike, obs_keys: Sequence[str] | None = None,
     return read(path, obs_keys, filter_key)
 
 
-def write_json_atomic(path: Path, obj: object) -> None:
-    """Write JSON via a flushed temp file renamed into place: readers see the old or the new file, whole."""
+def write_json_atomic(path: Path, obj: object, fsync: bool = True, indent: int | None = 2) -> None:
+    """Write JSON via a temp file renamed into place: readers see the old or the new file, whole.
+    ``fsync`` flushes it to disk first (power-loss safe; without it, kill -9 safe)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "w") as f:
-        f.write(json.dumps(obj, indent=2, sort_keys=True))
-        f.flush()
-        os.fsync(f.fileno())
+        f.write(json.dumps(obj, indent=indent, sort_keys=True))
+        if fsync:
+            f.flush()
+            os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def read_json(path: Path, what: str) -> object:
+    """Parse a JSON artefact; unreadable or malformed content is a :class:`CorruptArtefact` naming ``what``."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CorruptArtefact(f"{path}: corrupt {what} ({e})") from e

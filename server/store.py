@@ -36,6 +36,7 @@ import numpy as np
 from zarr.codecs import Crc32cCodec
 
 from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, InvalidInput
+from qoq.indexer.storage import read_json, write_json_atomic
 
 FORMAT = "qoq.pair_store/2"      # /2: every chunk carries a crc32c checksum
 FORMATS = ("qoq.pair_store/1", FORMAT)
@@ -81,10 +82,7 @@ class PairStore:
         self.dir.mkdir(parents=True, exist_ok=True)
         spath = self.dir / STATE
         if spath.exists():
-            try:
-                raw = json.loads(spath.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError) as e:
-                raise CorruptArtefact(f"{spath}: corrupt store state ({e})") from e
+            raw = read_json(spath, "store state")
             self.format = raw.pop("format", None)
             if self.format not in FORMATS:
                 raise CorruptArtefact(f"{spath}: not a QoQ pair store")
@@ -388,12 +386,9 @@ class PairStore:
     def _commit(self) -> None:
         """state.json := the folded rows + the last explicitly committed metadata (so a background
         fold never publishes a half-done validation snapshot)."""
-        path = self.dir / STATE
-        tmp = path.with_name(f".{STATE}.tmp")
         d = {"format": self.format, **self.state.__dict__, **self._meta, "n_pairs": self._folded_n,
              "trajectories": self.state.trajectories[: self._folded_traj]}
-        tmp.write_text(json.dumps(d))
-        os.replace(tmp, path)
+        write_json_atomic(self.dir / STATE, d, fsync=False, indent=None)  # --fsync: os.sync() after the fold
 
 
 def _write_all(fd: int, data: bytes) -> None:

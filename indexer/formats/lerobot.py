@@ -13,7 +13,6 @@ column labels an episode successful when any of its frames is.
 """
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Sequence
@@ -21,6 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import CorruptArtefact, InvalidInput
+from ..storage import read_json
 from ..trajectory import Trajectory
 
 SUPPORTED = ("v2.0", "v2.1", "v3.0")
@@ -47,10 +47,7 @@ def load_info(root: str | os.PathLike) -> dict:
     p = Path(root) / "meta" / "info.json"
     if not p.is_file():
         raise InvalidInput(f"{root}: not a LeRobot dataset (no meta/info.json)")
-    try:
-        info = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CorruptArtefact(f"{p}: corrupt info.json ({e})") from e
+    info = read_json(p, "info.json")
     version = info.get("codebase_version")
     if version not in SUPPORTED:
         raise InvalidInput(f"{p}: codebase_version {version!r} is not supported (supported: {', '.join(SUPPORTED)})")
