@@ -8,7 +8,6 @@ simulator's labels, and a report folder (PNG plots + ``report.md``). The server 
 """
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess

@@ -8,12 +8,22 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import grpc
 import numpy as np
 import pytest
 
 from qoq.indexer.trajectory import Trajectory
 
 OBS_DIM, ACT_DIM = 5, 2
+
+
+def rpc_code(fn, *a, **kw) -> grpc.StatusCode:
+    """The status code of the RpcError that calling ``fn`` (and draining a returned stream) raises."""
+    with pytest.raises(grpc.RpcError) as e:
+        r = fn(*a, **kw)
+        if hasattr(r, "__iter__") and not isinstance(r, (list, tuple)):
+            list(r)
+    return e.value.code()
 
 
 def synth(n: int, good: bool | None = None, t: int = 16, seed: int = 0, prefix: str = "demo") -> list[Trajectory]:

@@ -4,7 +4,6 @@ from __future__ import annotations
 import subprocess
 import sys
 
-import grpc
 
 from server_fixtures import artefacts, server  # noqa: F401
 

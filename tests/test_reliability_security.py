@@ -8,18 +8,10 @@ import time
 import grpc
 import pytest
 
-from server_fixtures import InProcess, artefacts  # noqa: F401
+from server_fixtures import InProcess, rpc_code as _code, artefacts  # noqa: F401
 
 S = grpc.StatusCode
 OK = ([0.0] * 5, [0.0] * 2)
-
-
-def _code(fn, *a, **kw) -> grpc.StatusCode:
-    with pytest.raises(grpc.RpcError) as e:
-        r = fn(*a, **kw)
-        if hasattr(r, "__iter__") and not isinstance(r, (list, tuple)):
-            list(r)
-    return e.value.code()
 
 
 def _pki(tmp_path):

@@ -9,15 +9,7 @@ import numpy as np
 import pytest
 
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
-from server_fixtures import InProcess, artefacts, server  # noqa: F401
-
-
-def _code(fn, *a, **kw) -> grpc.StatusCode:
-    with pytest.raises(grpc.RpcError) as e:
-        r = fn(*a, **kw)
-        if hasattr(r, "__iter__") and not isinstance(r, (list, tuple)):
-            list(r)
-    return e.value.code()
+from server_fixtures import InProcess, rpc_code as _code, artefacts, server  # noqa: F401
 
 
 def test_bad_inputs_get_status_codes(server, artefacts):

@@ -5,7 +5,6 @@ import signal
 import subprocess
 import sys
 
-import grpc
 import numpy as np
 import pytest
 
