@@ -163,6 +163,12 @@ def test_the_server_itself_gives_up_at_the_deadline(artefacts, tmp_path, monkeyp
     from qoq.server import service
 
     ends: dict[str, float] = {}
+    ended = {name: threading.Event() for name in ("ScorePairs", "FinishTrajectory")}
+
+    def handler_end(name: str) -> float:
+        # the client's own deadline can fire a moment before the handler's: wait for the handler
+        assert ended[name].wait(5.0), f"{name} handler still running 5 s after the client's deadline"
+        return ends[name]
 
     def timed(name):
         inner = getattr(service.ScoringServicer, name)
@@ -175,6 +181,7 @@ def test_the_server_itself_gives_up_at_the_deadline(artefacts, tmp_path, monkeyp
                 return r
             finally:
                 ends[name] = time.monotonic()
+                ended[name].set()
         return wrapper
 
     monkeypatch.setattr(service.ScoringServicer, "ScorePairs", timed("ScorePairs"))
@@ -186,11 +193,11 @@ def test_the_server_itself_gives_up_at_the_deadline(artefacts, tmp_path, monkeyp
     try:
         t0 = time.monotonic()
         assert _code(s.client.score_pairs, [("slow", 0, [0.0] * 5, [0.0] * 2)], timeout=0.4) == grpc.StatusCode.DEADLINE_EXCEEDED
-        assert 0.3 < ends["ScorePairs"] - t0 < 2.0  # the handler returned at the deadline, the batch still blocked
+        assert 0.3 < handler_end("ScorePairs") - t0 < 2.0  # the handler returned at the deadline, the batch still blocked
         t0 = time.monotonic()
         assert _code(s.client.stub.FinishTrajectory, pb.FinishTrajectoryRequest(trajectory_id="slow"),
                      timeout=0.4) == grpc.StatusCode.DEADLINE_EXCEEDED  # waits for its queued pair
-        assert 0.3 < ends["FinishTrajectory"] - t0 < 2.0
+        assert 0.3 < handler_end("FinishTrajectory") - t0 < 2.0
         release.set()
         r = s.client.score_pairs([("slow", 0, [0.0] * 5, [0.0] * 2)])[0]  # the timed-out pair was stored
         assert r.n_pairs == 1 and r.duplicate
