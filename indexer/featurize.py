@@ -123,9 +123,7 @@ class Featurizer:
 
     def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         if self.projector is not None and self._sampler_ok(obs, action):
-            z, sq = self._sampler.project(obs, action, self.projector)  # fused: gradients never leave cache
-            z = z / sq.sqrt().clamp_min(1e-30).to(z.dtype)[:, None]
-            return z / z.norm(dim=1, keepdim=True).clamp_min(1e-30)
+            return _unit(self._sampler.project(obs, action, self.projector))  # fused: gradients never leave cache
         grads = self.raw_gradients(obs, action)
         flat = {n: g.reshape(g.shape[0], -1) for n, g in grads.items()}
         sq = sum(torch.linalg.vector_norm(g, dim=1) ** 2 for g in flat.values())
@@ -149,6 +147,12 @@ class Featurizer:
             a = torch.from_numpy(actions[lo:hi]).to(self.device)
             out[lo:hi] = self._vectors(o, a).cpu().numpy()
         return out
+
+
+def _unit(z: torch.Tensor) -> torch.Tensor:
+    """Rows scaled to unit norm (by their largest entry first, so tiny gradients do not underflow)."""
+    z = z / z.abs().amax(dim=1, keepdim=True).clamp_min(1e-38)
+    return z / z.norm(dim=1, keepdim=True).clamp_min(1e-30)
 
 
 def _rel_err(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:

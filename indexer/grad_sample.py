@@ -41,6 +41,7 @@ class GradSampler:
         self.names = list(names)
         self.owners = owners
         self.modules = list({id(m): m for m, _ in owners.values()}.values())
+        self._indexed: tuple[int, list] | None = None  # (id of projector, [(module, names, folded index)])
 
     def capture(self, obs: torch.Tensor, action: torch.Tensor) -> dict[int, list[tuple[torch.Tensor, torch.Tensor]]]:
         """One batched forward/backward; returns each module's (input, output-gradient) per call.
@@ -98,20 +99,63 @@ class GradSampler:
         b = obs.shape[0]
         return {n: self.block(records, n, b, 0, b) for n in self.names}
 
-    def project(self, obs: torch.Tensor, action: torch.Tensor, projector, cache_bytes: int = 4 << 20) -> tuple[torch.Tensor, torch.Tensor]:
-        """OPORP sketch ``[B, k]`` and squared gradient norms ``[B]`` without materialising the batch's
-        gradients: each parameter's gradient is formed a few pairs at a time (about ``cache_bytes``),
-        projected and its norm taken while it is still in cache."""
+    def groups(self) -> list[tuple[nn.Module, list[str]]]:
+        """The selected parameters grouped by owning module, in first-selected order: a Linear's
+        weight and bias (or a LayerNorm's) form one block of gradient coordinates, so each module
+        costs one product and one scatter instead of two of each."""
+        out: dict[int, tuple[nn.Module, list[str]]] = {}
+        for n in self.names:
+            mod, _ = self.owners[n]
+            out.setdefault(id(mod), (mod, []))[1].append(n)
+        return list(out.values())
+
+    def group_block(self, records: dict, mod: nn.Module, names: Sequence[str], b: int, lo: int, hi: int) -> torch.Tensor:
+        """Per-pair gradients of one module's selected parameters, rows ``lo:hi``: ``[hi - lo, n]``
+        with coordinates laid out as :meth:`group_index` says (a Linear's weight + bias: ``[o, i + 1]``
+        row-major, bias last in each row; a LayerNorm's: weight then bias)."""
+        attrs = [self.owners[n][1] for n in names]
+        if len(attrs) == 1:
+            return self.block(records, names[0], b, lo, hi).reshape(hi - lo, -1)
+        total = None
+        for x, g in records[id(mod)]:
+            x3 = x.reshape(b, -1, x.shape[-1])[lo:hi]
+            g3 = g.reshape(b, -1, g.shape[-1])[lo:hi]
+            if isinstance(mod, nn.Linear):  # [g^T x, g^T 1] in one product
+                x3 = torch.cat([x3, x3.new_ones(x3.shape[:-1] + (1,))], dim=-1)
+                part = torch.bmm(g3.transpose(1, 2), x3)
+            else:  # LayerNorm
+                xh = nn.functional.layer_norm(x3, mod.normalized_shape, eps=mod.eps)
+                part = torch.stack([(g3 * xh).sum(1), g3.sum(1)], dim=1)
+            total = part if total is None else total + part
+        if total is None:  # module unused by the loss
+            w = mod.weight
+            return torch.zeros((hi - lo, sum(getattr(mod, a).numel() for a in attrs)), dtype=w.dtype, device=w.device)
+        return total.reshape(hi - lo, -1)
+
+    def group_index(self, projector, mod: nn.Module, names: Sequence[str]) -> torch.Tensor:
+        """The OPORP (bin, sign) index of :meth:`group_block`'s coordinates."""
+        if len(names) == 1:
+            return projector.folded_index(names[0])
+        by_attr = {self.owners[n][1]: projector.folded_index(n) for n in names}
+        if isinstance(mod, nn.Linear):
+            return torch.cat([by_attr["weight"].reshape(mod.out_features, mod.in_features),
+                              by_attr["bias"].reshape(-1, 1)], dim=1).reshape(-1)
+        return torch.cat([by_attr["weight"].reshape(-1), by_attr["bias"].reshape(-1)])
+
+    def project(self, obs: torch.Tensor, action: torch.Tensor, projector, cache_bytes: int = 4 << 20) -> torch.Tensor:
+        """OPORP sketch ``[B, k]`` of each pair's (unnormalised) gradient without materialising the
+        batch's gradients: each module's block is formed a few pairs at a time (about ``cache_bytes``)
+        and scattered into the sketch while it is still in cache. No gradient norm is taken: OPORP is
+        linear, so normalising the sketch alone gives the paper's ``P(g/|g|) / |P(g/|g|)|``."""
+        key = id(projector)
+        if self._indexed is None or self._indexed[0] != key:
+            self._indexed = (key, [(m, ns, self.group_index(projector, m, ns)) for m, ns in self.groups()])
         records = self.capture(obs, action)
         b = obs.shape[0]
         acc = projector.accumulator(b, obs.dtype, obs.device)
-        sq = torch.zeros(b, dtype=torch.float64, device=obs.device)
-        for n in self.names:
-            numel = getattr(*self.owners[n]).numel()
-            step = max(1, cache_bytes // (4 * numel))
+        for mod, names, index in self._indexed[1]:
+            step = max(1, cache_bytes // (4 * index.numel()))
             for lo in range(0, b, step):
                 hi = min(b, lo + step)
-                g = self.block(records, n, b, lo, hi).reshape(hi - lo, -1)
-                sq[lo:hi] += torch.linalg.vector_norm(g, dim=1).double() ** 2
-                projector.add(acc[lo:hi], n, g)
-        return projector.finish(acc), sq
+                projector.add_folded(acc[lo:hi], index, self.group_block(records, mod, names, b, lo, hi))
+        return projector.finish(acc)

@@ -65,8 +65,17 @@ class OPORP:
     def accumulator(self, rows: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> torch.Tensor:
         return torch.zeros(rows, 2 * self.k, dtype=dtype, device=device)
 
+    def folded_index(self, name: str) -> torch.Tensor:
+        """Layer ``name``'s coordinates' bins with the sign folded in (``[0, k)``: +1, ``[k, 2k)``: -1)."""
+        return self._index[name]
+
     def add(self, acc: torch.Tensor, name: str, block: torch.Tensor) -> None:
-        acc.index_add_(1, self._index[name], block.reshape(block.shape[0], -1))
+        self.add_folded(acc, self._index[name], block)
+
+    @staticmethod
+    def add_folded(acc: torch.Tensor, folded: torch.Tensor, block: torch.Tensor) -> None:
+        """Scatter ``block[B, n]`` whose coordinates have folded indices ``folded[n]`` into ``acc``."""
+        acc.index_add_(1, folded, block.reshape(block.shape[0], -1))
 
     def finish(self, acc: torch.Tensor) -> torch.Tensor:
         return acc[:, : self.k] - acc[:, self.k :]

@@ -171,3 +171,34 @@ def test_grad_sampler_falls_back_when_the_loss_mixes_batch_rows(caplog):
     ref = f._vmap_or_loop(obs, act)
     for n in ref:
         torch.testing.assert_close(g[n], ref[n])
+
+
+@pytest.mark.parametrize("layers", [None, ["*.weight"], ["blocks.0.ln1.bias", "blocks.1.ff1.*", "head.out.weight"]])
+@pytest.mark.parametrize("cache_bytes", [4 << 20, 1])
+def test_fused_projection_per_module_equals_oporp_of_per_pair_backward(layers, cache_bytes):
+    """The grad-sampler projects a module's weight and bias as one block (a Linear's bias as an extra
+    input column, a LayerNorm's two vectors side by side); a module with only one of them selected is
+    a block of its own. Against OPORP of per-pair loss.backward() gradients, before any
+    normalisation, with blocks formed all pairs at once and one pair at a time (``cache_bytes=1``)."""
+    torch.manual_seed(4)
+    policy = build("transformer", obs_dim=5, action_dim=3, d_model=16, ff=32, history=3)
+    f = Featurizer(policy, layers=layers, projector=ProjectorConfig(96, seed=5))
+    assert f._sampler is not None
+    groups = {id(m): names for m, names in f._sampler.groups()}
+    assert max(len(n) for n in groups.values()) == (1 if layers and layers[0] == "*.weight" else 2)
+    obs, act = _inputs(policy, 5)
+    z = f._sampler.project(obs, act, f.projector, cache_bytes=cache_bytes)
+    ref = loop_gradients(policy, f.param_names, obs, act)
+    z_ref = f.projector.project({n: ref[n].reshape(5, -1) for n in f.param_names})
+    scale = z_ref.abs().max()
+    torch.testing.assert_close(z, z_ref, atol=1e-5 * scale, rtol=1e-4)
+
+
+def test_sketches_of_tiny_gradients_normalise_without_underflow():
+    """The fused path normalises the sketch alone (OPORP is linear, so no gradient norm is needed);
+    a sketch of ~1e-30 entries, whose squared norm underflows float32, must still become a unit vector."""
+    from qoq.indexer.featurize import _unit
+
+    z = torch.tensor([[3e-30, -4e-30, 0.0], [3.0, 0.0, 4.0], [0.0, 0.0, 0.0]])
+    assert float(z[:1].norm()) == 0.0  # the naive z / |z| would fail here
+    torch.testing.assert_close(_unit(z), torch.tensor([[0.6, -0.8, 0.0], [0.6, 0.0, 0.8], [0.0, 0.0, 0.0]]))
