@@ -4,6 +4,9 @@ side by side in one run, with the largest score difference between them.
 
     python benchmarks/flat_search.py --out benchmarks/results/flat_search.json
 
+``numpy_ms`` is the same product through numpy's BLAS (the previous implementation); the index
+uses torch's, which is faster for a few queries here.
+
 Shapes: the paper run's validation set (1087 grasp-and-move pairs, k = 8192) and a larger one
 (20000 x 2048). FAISS answers small query batches one query at a time, streaming the whole set
 from memory for each; the BLAS path streams it once per batch.
@@ -35,6 +38,15 @@ def best_ms(f, reps: int, rounds: int = 5) -> float:
     return best * 1e3
 
 
+def _numpy_max_ip(index, q: np.ndarray) -> np.ndarray:
+    """The previous BLAS path: the same product through numpy's BLAS instead of torch's."""
+    import faiss
+
+    flat = faiss.downcast_index(index.index)
+    xb = faiss.rev_swig_ptr(flat.get_xb(), flat.ntotal * flat.d).reshape(flat.ntotal, flat.d)
+    return (xb @ q.T).max(axis=0)
+
+
 def run(n: int, dim: int, batches: list[int], reps: int) -> dict:
     rng = np.random.default_rng(0)
     v = rng.normal(size=(n, dim)).astype(np.float32)
@@ -48,9 +60,11 @@ def run(n: int, dim: int, batches: list[int], reps: int) -> dict:
         q = rng.normal(size=(b, dim)).astype(np.float32)
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         fa = best_ms(lambda: faiss_index.search(q, 1), reps)
+        nu = best_ms(lambda: _numpy_max_ip(faiss_index, q), reps)
         bl = best_ms(lambda: ix.max_ip(q), reps)
         diff = float(np.abs(ix.max_ip(q) - faiss_index.search(q, 1)[0][:, 0]).max())
-        rows.append({"batch": b, "faiss_ms": fa, "blas_ms": bl, "speedup": fa / bl, "max_abs_diff": diff})
+        rows.append({"batch": b, "faiss_ms": fa, "numpy_ms": nu, "blas_ms": bl, "speedup": fa / bl,
+                     "speedup_vs_numpy": nu / bl, "max_abs_diff": diff})
         print(json.dumps({"n": n, "dim": dim, **rows[-1]}), flush=True)
     return {"n": n, "dim": dim, "rows": rows}
 

@@ -33,6 +33,7 @@ from typing import Iterator, Literal
 
 import faiss
 import numpy as np
+import torch
 
 from .errors import ConfigMismatch, CorruptArtefact, EmptyIndex, InvalidInput, NotFound
 from .storage import read_json
@@ -69,12 +70,14 @@ def _flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
         return index.search(q, 1)[0][:, 0].astype(np.float64)
     flat = faiss.downcast_index(index.index)
     n, d = flat.ntotal, flat.d
-    xb = faiss.rev_swig_ptr(flat.get_xb(), n * d).reshape(n, d)
-    best = np.full(len(q), -np.inf, np.float32)
+    xb = torch.from_numpy(faiss.rev_swig_ptr(flat.get_xb(), n * d).reshape(n, d))
+    qt = torch.from_numpy(q)
+    best = torch.full((len(q),), -torch.inf)
     step = max(1, FLAT_BLOCK_FLOATS // max(1, len(q)))
-    for lo in range(0, n, step):
-        np.maximum(best, (xb[lo : lo + step] @ q.T).max(axis=0), out=best)
-    return best.astype(np.float64)
+    for lo in range(0, n, step):  # torch's sgemm; for 1-2 queries q @ x.T takes its gemv-like path (as fast as 1)
+        x = xb[lo : lo + step]
+        torch.maximum(best, (qt @ x.T).amax(dim=1) if len(q) <= 2 else (x @ qt.T).amax(dim=0), out=best)
+    return best.numpy().astype(np.float64)
 
 
 class RWLock:
@@ -155,6 +158,12 @@ class _Set:
     ann: faiss.Index | None = None  # approximate accelerator (ivf/hnsw), None = not built
     trained_on: int = 0
     info: dict = field(default_factory=dict)
+    n_rows: dict[str, int] = field(init=False)  # trajectory id -> its number of rows (kept with ``rows``)
+
+    def __post_init__(self) -> None:
+        self.n_rows = {}
+        for t, _ in self.rows.values():
+            self.n_rows[t] = self.n_rows.get(t, 0) + 1
 
 
 class ValidationIndex:
@@ -192,7 +201,7 @@ class ValidationIndex:
         return self._sets[which].index.ntotal
 
     def trajectories(self, which: str = "positive") -> list[str]:
-        return sorted({t for t, _ in self._sets[which].rows.values()})
+        return sorted(self._sets[which].n_rows)
 
     def max_ip(self, queries: np.ndarray, which: str = "positive") -> np.ndarray:
         """Max inner product of each query with the set (eq. 7)."""
@@ -286,7 +295,7 @@ class ValidationIndex:
             s.ann, s.info = None, {**s.info, "stale": True}
 
     def n_trajectories(self, which: str = "positive") -> int:
-        return len(self.trajectories(which))
+        return len(self._sets[which].n_rows)
 
     # ---- mutation ------------------------------------------------------------------------
     def add(self, vectors: np.ndarray, trajectory_id: str, steps: np.ndarray | None = None, which: str = "positive") -> np.ndarray:
@@ -296,13 +305,14 @@ class ValidationIndex:
         steps = np.arange(len(v)) if steps is None else np.asarray(steps)
         with self.lock.write():
             s = self._sets[which]
-            if trajectory_id in {t for t, _ in s.rows.values()}:
+            if trajectory_id in s.n_rows:
                 raise InvalidInput(f"trajectory {trajectory_id!r} is already in the {which} validation set")
             ids = np.arange(self._next_id, self._next_id + len(v), dtype=np.int64)
             self._next_id += len(v)
             s.index.add_with_ids(v, ids)
             self._ann_add(s, v, ids)
             s.rows.update({int(i): (trajectory_id, int(st)) for i, st in zip(ids, steps)})
+            s.n_rows[trajectory_id] = len(ids)
         return ids
 
     def remove(self, trajectory_id: str, which: str = "positive") -> int:
@@ -315,6 +325,7 @@ class ValidationIndex:
             self._ann_remove(s, ids)
             for i in ids:
                 del s.rows[i]
+            del s.n_rows[trajectory_id]
         return len(ids)
 
     def _check(self, v: np.ndarray) -> np.ndarray:

@@ -49,7 +49,9 @@ def test_exact_scores_equal_brute_force_eq7_and_trajectory_means(setup):
     ranking, scores = eng.rank(train, budget=5)
     feats = eng.featurize(train)
     chunked = eng.score(train, ("max", "mean"), chunk_pairs=30)  # several chunks
-    np.testing.assert_array_equal(chunked["max"], scores)
+    # 30-pair chunks take the small-batch matrix-product path, 240 pairs at once FAISS's search: the same
+    # inner products summed in another order, so equal to float32 round-off, not bit for bit
+    np.testing.assert_allclose(chunked["max"], scores, rtol=0, atol=1e-6)
     policy = eng.featurizer.policy
     g_tr = _brute_force_gradients(policy, train, eng.featurizer.param_names)
     g_val = _brute_force_gradients(policy, val, eng.featurizer.param_names)
