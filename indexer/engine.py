@@ -102,6 +102,17 @@ class Engine:
     def featurize_windows(self, obs_windows: np.ndarray, actions: np.ndarray) -> np.ndarray:
         return self.featurizer.featurize(obs_windows, actions)
 
+    def warm_up(self) -> bool:
+        """Featurize two made-up pairs so that the first real call does not pay the one-off costs
+        (the grad-sampler's check against vmap, which imports torch's tracing machinery: about a
+        second). False when the index does not record the pair shapes."""
+        if not (self.obs_dim and self.action_dim):
+            return False
+        rng = np.random.default_rng(0)
+        self.featurize_windows(rng.standard_normal((2, self.history, self.obs_dim), dtype=np.float32),
+                               rng.standard_normal((2, self.action_dim), dtype=np.float32))
+        return True
+
     def add_validation(self, trajectories: Sequence[Trajectory], which: str = "positive", progress: bool = False) -> int:
         f = self.featurize(trajectories, progress, desc=f"{which} validation")
         for tid, vecs in zip(f.ids, f.split()):

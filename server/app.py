@@ -124,6 +124,7 @@ def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig,
         feat = FeaturizerProcess(index_dir, engine.config_hash, engine.featurizer.dim, checkpoint,
                                  cfg.featurizer_threads, batch_size)
     try:
+        engine.warm_up()  # the in-process featurizer answers until the child is ready (and if it fails)
         return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget, cfg.archive_roots, feat,
                           fsync=cfg.fsync)
     except BaseException:

@@ -78,7 +78,8 @@ class FeaturizerProcess:
                 raise RuntimeError(f"featurizer process reports {info or 'nothing'}")
             self._ready.set()
         except Exception as e:  # noqa: BLE001 -- fall back to featurizing in process
-            log.warning("featurizer process unavailable (%s): featurizing in process", e)
+            if not self._failed:  # (closed before it was ready: nothing to report)
+                log.warning("featurizer process unavailable (%s): featurizing in process", e)
             self._fail()
 
     def _fail(self) -> None:
@@ -139,6 +140,7 @@ def main(argv: list[str]) -> int:
     r, w = sys.stdin.fileno(), sys.stdout.fileno()
     sys.stdout = sys.stderr  # nothing else may write to the frame pipe
     eng = Engine.load(index, batch_size=batch, checkpoint=checkpoint)
+    eng.warm_up()  # before announcing itself: until then the server featurizes in process
     _send(w, json.dumps({"config_hash": eng.config_hash, "dim": eng.featurizer.dim}).encode())
     while True:
         msg = _recv(r)
