@@ -49,19 +49,49 @@ class _Item:
 
 
 class _Grow:
-    """A numpy array with amortised appends along axis 0."""
+    """A numpy array with amortised appends along axis 0 and no long pause when it grows.
+
+    Growing doubles the buffer, but the rows already stored move to the new buffer a few at a time:
+    each later ``extend`` copies at least twice as many old rows as it appends (and at least
+    ``MIGRATE_ROWS``), so the move is done before the next doubling and no single append copies the
+    whole array (at 8,192 float32 per row, 100k stored pairs would be a 3 GB copy under the server's
+    lock). Reading ``buf``/``data`` finishes any move first: reads see one contiguous array."""
+
+    MIGRATE_ROWS = 64
 
     def __init__(self, data: np.ndarray) -> None:
         self.n = len(data)
-        self.buf = np.array(data)
+        self._buf = np.array(data)
+        self._old: np.ndarray | None = None  # previous buffer while its rows [moved, len(old)) move over
+        self._moved = 0
 
     def extend(self, rows: np.ndarray) -> None:
-        if self.n + len(rows) > len(self.buf):
-            new = np.empty((max(2 * len(self.buf), self.n + len(rows), 1024), *self.buf.shape[1:]), self.buf.dtype)
-            new[: self.n] = self.buf[: self.n]
-            self.buf = new
-        self.buf[self.n : self.n + len(rows)] = rows
+        if self.n + len(rows) > len(self._buf):
+            self._finish()  # (only if appends outran the move: a batch larger than the array)
+            new = np.empty((max(2 * len(self._buf), self.n + len(rows), 1024), *self._buf.shape[1:]), self._buf.dtype)
+            self._old, self._moved = self._buf[: self.n], 0
+            self._buf = new
+        self._buf[self.n : self.n + len(rows)] = rows
         self.n += len(rows)
+        if self._old is not None:
+            self._move(max(2 * len(rows), self.MIGRATE_ROWS))
+
+    def _move(self, count: int) -> None:
+        old = self._old
+        hi = min(len(old), self._moved + count)
+        self._buf[self._moved : hi] = old[self._moved : hi]
+        self._moved = hi
+        if hi == len(old):
+            self._old = None
+
+    def _finish(self) -> None:
+        if self._old is not None:
+            self._move(len(self._old))
+
+    @property
+    def buf(self) -> np.ndarray:
+        self._finish()
+        return self._buf
 
     @property
     def data(self) -> np.ndarray:

@@ -1,0 +1,40 @@
+import numpy as np
+
+from qoq.server.state import _Grow
+
+
+class _Counting(_Grow):
+    copies: list[int]
+
+    def _move(self, count: int) -> None:
+        before = self._moved
+        super()._move(count)
+        self.copies.append(self._moved - before)
+
+
+def test_growable_array_equals_concatenation_and_never_copies_everything_at_once():
+    rng = np.random.default_rng(0)
+    g = _Counting(np.zeros((0, 3), np.float32))
+    g.copies = []
+    ref = []
+    for i in range(600):
+        rows = rng.normal(size=(int(rng.integers(1, 40)), 3)).astype(np.float32)
+        g.extend(rows)
+        ref.append(rows)
+        largest = max(g.copies, default=0)
+        assert largest <= max(2 * 40, _Grow.MIGRATE_ROWS)  # each append moves a few old rows, not all
+        g.copies.clear()
+        if i % 97 == 0:  # a read in the middle of a move sees every row, in order
+            np.testing.assert_array_equal(g.data, np.concatenate(ref))
+            g.copies.clear()  # (reading finishes the move: that copy is the read's, not an append's)
+    np.testing.assert_array_equal(g.data, np.concatenate(ref))
+    assert len(g.buf) >= g.n > 10_000  # it did grow several times
+    g.buf[: g.n] = 7  # writes through buf land in the array reads see
+    assert (g.data == 7).all()
+
+
+def test_growable_array_takes_a_batch_larger_than_itself():
+    g = _Grow(np.arange(5.0))
+    g.extend(np.arange(5000.0))
+    g.extend(np.arange(3.0))
+    np.testing.assert_array_equal(g.data, np.concatenate([np.arange(5.0), np.arange(5000.0), np.arange(3.0)]))
