@@ -17,6 +17,7 @@ from qoq.indexer.scoring import default_budget
 from qoq.indexer.storage import read_zarr, write_json_atomic
 
 from .curation import by_trajectory
+from .phases import by_phase, phase_plot, phase_table
 
 VARIANTS = {
     # name: (validation store, layer patterns or None for the policy default, k, aggregate)
@@ -106,6 +107,10 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
         scores = eng.score(train, (agg,))[agg]
         out["variants"][name] = _breakdown(train, scores, budget, labels, meta, modes)
         out["variants"][name].pop("curated")
+        if "phases" not in out:  # the default variant (the first): where along the demos the scores part
+            out["phases"] = by_phase(train, scores, meta)
+            (d / "plots").mkdir(exist_ok=True)
+            phase_plot(d / "plots" / "score_by_phase.png", train, scores, meta)
     previous = json.loads((d / "diagnosis.json").read_text()).get("retrained", {}) if (d / "diagnosis.json").exists() else {}
     out["retrained"] = previous  # earlier retrained variants are kept (they are expensive)
     for key in retrain:
@@ -130,6 +135,9 @@ def format_diagnosis(out: dict) -> str:
         bad = {m: c for m, c in v["kept_by_mode"].items() if m != "good"}
         ranks = ", ".join(f"{m} {v['mean_rank_by_mode'][m]:.0f}" for m in modes)
         lines.append(f"| {name} | {100 * v['curation_accuracy']:.1f} | {bad or 'none'} | {ranks} |")
+    if out.get("phases"):
+        lines += ["", "Pair scores by phase of the demo (default variant; reach: before the grasp, carry: grasp to "
+                  "release; plot: plots/score_by_phase.png):", "", *phase_table(out["phases"])]
     if out.get("retrained"):
         lines += ["", "Re-trained all-data policy (grasp-and-move validation, default layers, k as in the run):", "",
                   "| variant | training steps | curation accuracy | kept bad demos by mode | mean rank by mode "

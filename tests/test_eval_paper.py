@@ -123,6 +123,8 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path):
         assert "skipped" not in v
         assert sum(v["kept_by_mode"].values()) == d["budget"] == 3
     assert (out / "diagnosis.md").read_text().startswith("# Curation by failure mode")
+    assert set(d["phases"]) == set(d["modes"]) and (out / "plots" / "score_by_phase.png").stat().st_size > 0
+    assert "Pair scores by phase" in (out / "diagnosis.md").read_text()
     # a re-trained policy variant, rolled out; a second call keeps it and adds another
     assert main(["eval", "diagnose", "--results", str(out), "--retrain", "mlp", "--rollouts", "1"]) == 0
     assert main(["eval", "diagnose", "--results", str(out), "--retrain", "transformer_x4"]) == 0
@@ -139,3 +141,37 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path):
     assert (out / "diagnose" / "mlp" / "checkpoints" / "qoq_seed0.pt").exists()
     assert "Re-trained all-data policy" in (out / "diagnosis.md").read_text()
     assert main(["eval", "diagnose", "--results", str(out), "--retrain", "nope"]) == 2
+
+
+def test_scores_by_phase_of_the_demo(tmp_path):
+    """by_phase against a hand count: phases cut at the grasp and release steps, a demo without a
+    release has no after-release part, and each mode's phase means weighted by pairs give its pair mean."""
+    from qoq.eval.phases import by_phase, phase_plot, phase_table
+    from qoq.indexer.trajectory import Trajectory
+
+    def traj(tid, n):
+        return Trajectory(tid, np.zeros((n, 2), np.float32), np.zeros((n, 1), np.float32))
+
+    train = [traj("g", 6), traj("b", 5), traj("b2", 4)]
+    scores = np.array([1, 1, 2, 2, 2, 4,   0, 0, 3, 3, 3,   5, 5, 7, 7], float)
+    meta = {"g": {"mode": "good", "grasp_step": 2, "release_step": 5},
+            "b": {"mode": "toss", "grasp_step": 2, "release_step": None},
+            "b2": {"mode": "toss", "grasp_step": 1, "release_step": 3}}
+    ph = by_phase(train, scores, meta)
+    assert ph["good"]["reach"] == {"mean_score": 1.0, "pairs": 2, "share": 2 / 6}
+    assert ph["good"]["carry"]["mean_score"] == 2.0 and ph["good"]["after release"]["mean_score"] == 4.0
+    assert ph["toss"]["reach"]["pairs"] == 3 and ph["toss"]["reach"]["mean_score"] == 5 / 3  # 0, 0, 5
+    assert ph["toss"]["carry"]["pairs"] == 5 and ph["toss"]["carry"]["mean_score"] == (9 + 12) / 5
+    assert ph["toss"]["after release"] == {"mean_score": 7.0, "pairs": 1, "share": 1 / 9}  # b never released
+    for mode, ids in (("good", ["g"]), ("toss", ["b", "b2"])):
+        pairs = sum(ph[mode][p]["pairs"] * ph[mode][p]["mean_score"] for p in ("reach", "carry", "after release"))
+        n = sum(ph[mode][p]["pairs"] for p in ("reach", "carry", "after release"))
+        assert n == sum(len(t) for t in train if t.trajectory_id in ids)
+        assert pairs / n == pytest.approx(scores[[i for i, t in enumerate(np.repeat([t.trajectory_id for t in train],
+                                                                                   [len(t) for t in train])) if t in ids]].mean())
+    assert ph["toss"]["trajectory_mean"] == pytest.approx((9 / 5 + 24 / 4) / 2)
+    assert len(phase_table(ph)) == 4
+    phase_plot(tmp_path / "p.png", train, scores, meta, window=3)
+    assert (tmp_path / "p.png").stat().st_size > 0
+    with pytest.raises(ValueError):
+        by_phase(train, scores[:-1], meta)
