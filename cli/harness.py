@@ -56,7 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="OPORP k ablation, comma-separated ('none' = exact)")
     pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
     pp.set_defaults(func=cmd_paper)
-    dg = ev.add_parser("diagnose", help="break a paper run's curation down by failure mode, under scoring variants")
+    dg = ev.add_parser("diagnose", help="break a paper run's curation down by failure mode under scoring variants, and its "
+                       "pair scores by phase of the demo (reach / carry / after release)")
     dg.add_argument("--results", required=True, help="results folder of 'qoq eval paper'")
     dg.add_argument("--seed", type=int, default=0, help="which seed's all-data checkpoint to score with")
     dg.add_argument("--retrain", nargs="+", default=[], metavar="VARIANT",

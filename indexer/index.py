@@ -71,7 +71,7 @@ def _flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
     flat = faiss.downcast_index(index.index)
     n, d = flat.ntotal, flat.d
     xb = torch.from_numpy(faiss.rev_swig_ptr(flat.get_xb(), n * d).reshape(n, d))
-    qt = torch.from_numpy(q)
+    qt = torch.from_numpy(q if q.flags.writeable else q.copy())  # (torch warns on read-only arrays)
     best = torch.full((len(q),), -torch.inf)
     step = max(1, FLAT_BLOCK_FLOATS // max(1, len(q)))
     for lo in range(0, n, step):  # torch's sgemm; for 1-2 queries q @ x.T takes its gemv-like path (as fast as 1)

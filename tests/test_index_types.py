@@ -1,3 +1,4 @@
+import warnings
 """Flat / IVF / HNSW validation indexes: same API, exact where promised, removal everywhere."""
 import json
 
@@ -129,4 +130,9 @@ def test_flat_max_ip_matches_faiss_search_and_float64_brute_force(monkeypatch, n
     monkeypatch.setattr(index_mod, "FLAT_BLOCK_FLOATS", 7 * n_queries)  # 7 rows per block
     monkeypatch.setattr(index_mod, "FLAT_BLAS_BELOW", 10_000)  # the BLAS path for every batch size
     np.testing.assert_allclose(ix.max_ip(q), truth, atol=1e-6)
+    ro = q.copy()
+    ro.setflags(write=False)  # e.g. decoded from bytes
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_allclose(ix.max_ip(ro), truth, atol=1e-6)
     assert isinstance(faiss.downcast_index(ix._sets["positive"].index.index), faiss.IndexFlatIP)
