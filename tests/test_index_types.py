@@ -1,6 +1,6 @@
-import warnings
 """Flat / IVF / HNSW validation indexes: same API, exact where promised, removal everywhere."""
 import json
+import warnings
 
 import numpy as np
 import pytest
