@@ -106,7 +106,7 @@ def test_rate_and_size_limits_per_station(artefacts, tmp_path):
 
     tokens = tmp_path / "tokens"
     tokens.write_text("fast tok-f\nslow tok-s\n")
-    s = InProcess(artefacts.index, tmp_path / "store", tokens=str(tokens), rate_limit=5.0, rate_burst=10.0,
+    s = InProcess(artefacts.index, tmp_path / "store", tokens=str(tokens), rate_limit=1.0, rate_burst=10.0,
                   max_pairs_per_call=8, client_token="tok-f")
     try:
         c = s.client
@@ -121,7 +121,7 @@ def test_rate_and_size_limits_per_station(artefacts, tmp_path):
         other = connect(s.addr, "tok-s")  # another station has its own bucket
         assert len(other.score_pairs([("s", i, *OK) for i in range(8)])) == 8
         other.close()
-        time.sleep(0.5)  # the bucket refills at 5 pairs/s
+        time.sleep(2.1)  # the bucket refills at 1 pair/s (slow, so a busy machine's pauses cannot refill it early)
         assert len(c.score_pairs([("f", 8, *OK), ("f", 9, *OK)])) == 2
     finally:
         s.close()
