@@ -78,21 +78,7 @@ class GradSampler:
     def block(self, records: dict, name: str, b: int, lo: int, hi: int) -> torch.Tensor:
         """Per-pair gradients of parameter ``name`` for batch rows ``lo:hi``: ``[hi - lo, *shape]``."""
         mod, attr = self.owners[name]
-        total = None
-        for x, g in records[id(mod)]:
-            x3 = x.reshape(b, -1, x.shape[-1])[lo:hi]
-            g3 = g.reshape(b, -1, g.shape[-1])[lo:hi]
-            if isinstance(mod, nn.Linear):
-                part = torch.bmm(g3.transpose(1, 2), x3) if attr == "weight" else g3.sum(1)
-            elif attr == "weight":  # LayerNorm
-                part = (g3 * nn.functional.layer_norm(x3, mod.normalized_shape, eps=mod.eps)).sum(1)
-            else:
-                part = g3.sum(1)
-            total = part if total is None else total + part
-        p = getattr(mod, attr)
-        if total is None:  # parameter unused by the loss
-            return torch.zeros((hi - lo, *p.shape), dtype=p.dtype, device=p.device)
-        return total.reshape(hi - lo, *p.shape)
+        return self.group_block(records, mod, [name], b, lo, hi).reshape(hi - lo, *getattr(mod, attr).shape)
 
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
         records = self.capture(obs, action)
@@ -111,21 +97,24 @@ class GradSampler:
 
     def group_block(self, records: dict, mod: nn.Module, names: Sequence[str], b: int, lo: int, hi: int) -> torch.Tensor:
         """Per-pair gradients of one module's selected parameters, rows ``lo:hi``: ``[hi - lo, n]``
-        with coordinates laid out as :meth:`group_index` says (a Linear's weight + bias: ``[o, i + 1]``
-        row-major, bias last in each row; a LayerNorm's: weight then bias)."""
+        with coordinates laid out as :meth:`group_index` says (one parameter: its own row-major order;
+        a Linear's weight + bias: ``[o, i + 1]`` row-major, bias last in each row; a LayerNorm's two
+        vectors one after the other, in ``names`` order)."""
         attrs = [self.owners[n][1] for n in names]
-        if len(attrs) == 1:
-            return self.block(records, names[0], b, lo, hi).reshape(hi - lo, -1)
         total = None
         for x, g in records[id(mod)]:
             x3 = x.reshape(b, -1, x.shape[-1])[lo:hi]
             g3 = g.reshape(b, -1, g.shape[-1])[lo:hi]
-            if isinstance(mod, nn.Linear):  # [g^T x, g^T 1] in one product
-                x3 = torch.cat([x3, x3.new_ones(x3.shape[:-1] + (1,))], dim=-1)
-                part = torch.bmm(g3.transpose(1, 2), x3)
-            else:  # LayerNorm
-                xh = nn.functional.layer_norm(x3, mod.normalized_shape, eps=mod.eps)
-                part = torch.stack([(g3 * xh).sum(1), g3.sum(1)], dim=1)
+            if isinstance(mod, nn.Linear):  # weight: g^T x; bias: g^T 1; both: [g^T x, g^T 1] in one product
+                if "weight" not in attrs:
+                    part = g3.sum(1)
+                else:
+                    if "bias" in attrs:
+                        x3 = torch.cat([x3, x3.new_ones(x3.shape[:-1] + (1,))], dim=-1)
+                    part = torch.bmm(g3.transpose(1, 2), x3)
+            else:  # LayerNorm: weight sum(g * x_hat), bias sum(g)
+                xh = nn.functional.layer_norm(x3, mod.normalized_shape, eps=mod.eps) if "weight" in attrs else None
+                part = torch.stack([(g3 * xh).sum(1) if a == "weight" else g3.sum(1) for a in attrs], dim=1)
             total = part if total is None else total + part
         if total is None:  # module unused by the loss
             w = mod.weight
@@ -136,11 +125,11 @@ class GradSampler:
         """The OPORP (bin, sign) index of :meth:`group_block`'s coordinates."""
         if len(names) == 1:
             return projector.folded_index(names[0])
-        by_attr = {self.owners[n][1]: projector.folded_index(n) for n in names}
         if isinstance(mod, nn.Linear):
+            by_attr = {self.owners[n][1]: projector.folded_index(n) for n in names}
             return torch.cat([by_attr["weight"].reshape(mod.out_features, mod.in_features),
                               by_attr["bias"].reshape(-1, 1)], dim=1).reshape(-1)
-        return torch.cat([by_attr["weight"].reshape(-1), by_attr["bias"].reshape(-1)])
+        return torch.cat([projector.folded_index(n).reshape(-1) for n in names])
 
     def project(self, obs: torch.Tensor, action: torch.Tensor, projector, cache_bytes: int = 4 << 20) -> torch.Tensor:
         """OPORP sketch ``[B, k]`` of each pair's (unnormalised) gradient without materialising the
