@@ -27,7 +27,7 @@ from grpc_reflection.v1alpha import reflection
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
-from .auth import EXEMPT, TokenAuth, handler_like
+from .auth import TokenAuth, handler_like
 from .errors import _abort, status_of
 from .exceptions import Unauthenticated
 from .service import ScoringServicer, check_unknown, decode_pair, encode_score
@@ -165,23 +165,9 @@ class AioTokenAuth(grpc.aio.ServerInterceptor):
         self.auth = auth
 
     async def intercept_service(self, continuation, handler_call_details):
-        if handler_call_details.method.startswith(EXEMPT):
-            return await continuation(handler_call_details)
-        self.auth._maybe_reload()
-        md = dict(handler_call_details.invocation_metadata or ())
-        token = md.get("authorization", "")
+        why = self.auth.denial(handler_call_details)
         handler = await continuation(handler_call_details)
-        if handler is None:
-            return None
-        if not token.lower().startswith("bearer "):
-            return _deny(handler, "missing bearer token (metadata 'authorization: Bearer <token>')")
-        if self.auth.station(token[7:].strip()) is None:
-            import logging
-
-            logging.getLogger("qoq.server.auth").warning("rejected a call to %s with an unknown or revoked token",
-                                                         handler_call_details.method)
-            return _deny(handler, "invalid token")
-        return handler
+        return handler if handler is None or why is None else _deny(handler, why)
 
 
 def _deny(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:

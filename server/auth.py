@@ -121,21 +121,23 @@ class TokenAuth(grpc.ServerInterceptor):
                 found = station
         return found
 
-    def intercept_service(self, continuation, handler_call_details):
+    def denial(self, handler_call_details) -> str | None:
+        """Why a call is refused (None: let it through) -- the one decision both servers' interceptors use."""
         if handler_call_details.method.startswith(EXEMPT):
-            return continuation(handler_call_details)
-        self._maybe_reload()
-        md = dict(handler_call_details.invocation_metadata or ())
-        auth = md.get("authorization", "")
-        handler = continuation(handler_call_details)
-        if handler is None:
             return None
+        self._maybe_reload()
+        auth = dict(handler_call_details.invocation_metadata or ()).get("authorization", "")
         if not auth.lower().startswith("bearer "):
-            return _deny(handler, "missing bearer token (metadata 'authorization: Bearer <token>')")
+            return "missing bearer token (metadata 'authorization: Bearer <token>')"
         if self.station(auth[7:].strip()) is None:
             log.warning("rejected a call to %s with an unknown or revoked token", handler_call_details.method)
-            return _deny(handler, "invalid token")
-        return handler
+            return "invalid token"
+        return None
+
+    def intercept_service(self, continuation, handler_call_details):
+        why = self.denial(handler_call_details)
+        handler = continuation(handler_call_details)
+        return handler if handler is None or why is None else _deny(handler, why)
 
 
 def server_credentials(cert: str | Path, key: str | Path, client_ca: str | Path | None = None) -> grpc.ServerCredentials:

@@ -102,9 +102,10 @@ class InProcess:
         self.running.stop(grace=0.5)
 
 
-@pytest.fixture
-def server(artefacts, tmp_path):
-    s = InProcess(artefacts.index, tmp_path / "store", archive_roots=(str(artefacts.root),))
+@pytest.fixture(params=[False, True], ids=["sync", "aio"])
+def server(request, artefacts, tmp_path):
+    """Every test on this fixture runs against both servers (grpc's thread pool and ``--aio``)."""
+    s = InProcess(artefacts.index, tmp_path / "store", archive_roots=(str(artefacts.root),), aio=request.param)
     yield s
     s.close()
 

@@ -116,7 +116,8 @@ def _self_signed(tmp_path):
     return tmp_path / "cert.pem", tmp_path / "key.pem"
 
 
-def test_tls_and_tokens(artefacts, tmp_path):
+@pytest.mark.parametrize("aio", [False, True], ids=["sync", "aio"])
+def test_tls_and_tokens(artefacts, tmp_path, aio):
     pytest.importorskip("cryptography")
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -126,7 +127,7 @@ def test_tls_and_tokens(artefacts, tmp_path):
     (tmp_path / "tokens").write_text("# station token\nstation_a s3cret-a\nstation_b s3cret-b\n")
     tls = {"root_cert": cert, "server_name": "localhost"}
     s = InProcess(artefacts.index, tmp_path / "store", insecure=False, tls_cert=str(cert), tls_key=str(key),
-                  tokens=str(tmp_path / "tokens"), client_token="s3cret-b", client_kw=tls)
+                  tokens=str(tmp_path / "tokens"), client_token="s3cret-b", client_kw=tls, aio=aio)
     try:
         assert s.client.info().obs_dim == 5
         assert s.client.open("x").send([0.0] * 5, [0.0] * 2).n_pairs == 1
