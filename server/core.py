@@ -245,7 +245,7 @@ class LiveScorer:
                     continue
                 t = it.traj
                 if it.step != t.staged:
-                    it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} dropped (an earlier step failed)"))
+                    _drop(it)
                     continue
                 t.staged += 1
                 wins.append(self._window(t).push(it.obs))
@@ -284,7 +284,7 @@ class LiveScorer:
                 t = it.traj
                 nxt = expect.get(t.id, t.n)
                 if it.step != nxt:
-                    it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} dropped (an earlier step failed)"))
+                    _drop(it)
                     continue
                 expect[t.id] = nxt + 1
                 keep.append(j)
@@ -447,3 +447,8 @@ class LiveScorer:
         if hasattr(self.featurizer, "close"):
             self.featurizer.close()
         self.store.close()
+
+
+def _drop(it: _Item) -> None:
+    """Fail a pair staged after an earlier step of its trajectory failed (the client resends from there)."""
+    it.future.set_exception(Aborted(f"trajectory {it.traj.id}: step {it.step} dropped (an earlier step failed)"))
