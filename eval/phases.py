@@ -100,10 +100,10 @@ def phase_plot(path: Path, train: Sequence[Trajectory], scores: np.ndarray, meta
                 continue
             with warnings.catch_warnings():  # columns no demo reaches are all-NaN (not plotted)
                 warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmean(grid, 0)
+                mean = np.nanmean(grid, 0)
                 lo, hi = np.nanpercentile(grid, 25, 0), np.nanpercentile(grid, 75, 0)
             c = colors.get(mode, f"C{i + 5}")
-            ax.plot(offsets[seen], med[seen], color=c, label=f"{mode} ({len(rows)})")
+            ax.plot(offsets[seen], mean[seen], color=c, label=f"{mode} ({len(rows)})")
             ax.fill_between(offsets[seen], lo[seen], hi[seen], color=c, alpha=0.15)
         ax.axvline(0, color="k", ls=":")
         ax.set_xlabel(f"steps from the {label}")

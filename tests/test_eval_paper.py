@@ -163,12 +163,12 @@ def test_scores_by_phase_of_the_demo(tmp_path):
     assert ph["toss"]["reach"]["pairs"] == 3 and ph["toss"]["reach"]["mean_score"] == 5 / 3  # 0, 0, 5
     assert ph["toss"]["carry"]["pairs"] == 5 and ph["toss"]["carry"]["mean_score"] == (9 + 12) / 5
     assert ph["toss"]["after release"] == {"mean_score": 7.0, "pairs": 1, "share": 1 / 9}  # b never released
+    per = dict(zip([t.trajectory_id for t in train], np.split(scores, np.cumsum([len(t) for t in train])[:-1])))
     for mode, ids in (("good", ["g"]), ("toss", ["b", "b2"])):
-        pairs = sum(ph[mode][p]["pairs"] * ph[mode][p]["mean_score"] for p in ("reach", "carry", "after release"))
-        n = sum(ph[mode][p]["pairs"] for p in ("reach", "carry", "after release"))
-        assert n == sum(len(t) for t in train if t.trajectory_id in ids)
-        assert pairs / n == pytest.approx(scores[[i for i, t in enumerate(np.repeat([t.trajectory_id for t in train],
-                                                                                   [len(t) for t in train])) if t in ids]].mean())
+        phases = [ph[mode][p] for p in ("reach", "carry", "after release")]
+        mode_scores = np.concatenate([per[i] for i in ids])
+        assert sum(p["pairs"] for p in phases) == len(mode_scores)
+        assert sum(p["pairs"] * p["mean_score"] for p in phases) / len(mode_scores) == pytest.approx(mode_scores.mean())
     assert ph["toss"]["trajectory_mean"] == pytest.approx((9 / 5 + 24 / 4) / 2)
     assert len(phase_table(ph)) == 4
     phase_plot(tmp_path / "p.png", train, scores, meta, window=3)
