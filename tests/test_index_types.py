@@ -75,6 +75,10 @@ def test_removal_add_and_save_load_on_every_type(tmp_path, queries, kind):
     np.testing.assert_allclose(back.max_ip(queries), ref.max_ip(queries), atol=1e-5)
     back.remove("late")
     assert back.size() == 400 and "late" not in back.trajectories()
+    for v in (ix, back):  # the kept per-trajectory counts agree with the rows they summarise
+        rows = v._sets["positive"].rows.values()
+        assert v.trajectories() == sorted({t for t, _ in rows}) and v.n_trajectories() == len(v.trajectories())
+    assert ix.trajectories() == ["late", "t0", "t1", "t3", "t5"] and back.n_trajectories() == 4
 
 
 def test_small_ivf_set_searches_exactly_and_old_manifests_load_as_flat(tmp_path, queries):
