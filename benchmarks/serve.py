@@ -19,6 +19,9 @@ server formed (``qoq serve`` prints them on SIGUSR1). ``in_process_flat16_batch_
 batch sizes of the 16-station flat-out run through featurize_windows + score_vectors in this
 process: the like-for-like reference for that run (``in_process.batch_16`` is the best case, every
 batch full). ``--server-pythonpath`` runs a server from another qoq tree (a baseline).
+Sensor-rate (20 Hz) scenarios run longer (``--rate-seconds``) beside benchmarks/stall_probe.py, a real-time
+probe per CPU that records when this machine itself ran nothing of ours for over 10 ms (a VM losing its
+vCPU): each such run reports those stalls and, next to ``p99_ms``, the p99 of the pairs no stall overlapped.
 """
 from __future__ import annotations
 
@@ -42,6 +45,9 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from stall_probe import StallProbe, overlaps  # noqa: E402
 
 
 def build_index(root: Path, hidden: int, proj_dim: int, obs_dim: int = 23, act_dim: int = 7,
@@ -179,14 +185,15 @@ def in_process_live(index: Path, seconds: float, batch: int, store: Path) -> dic
 
 
 def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str,
-                window: int = 1) -> dict:
+                window: int = 1, keep: dict | None = None) -> dict:
     """``stations`` threads, each streaming one trajectory at ``hz`` (0: flat out) with up to
     ``window`` pairs in flight (1: each send waits for its score, as a teleop station does);
-    latency is send to score."""
+    latency is send to score. ``keep`` receives each pair's send time and latency (for stall_report)."""
     from qoq.client import connect
 
     client = connect(addr)
     lat: list[list[float]] = [[] for _ in range(stations)]
+    sends: list[list[float]] = [[] for _ in range(stations)]
     period = 1.0 / hz if hz else 0.0
     stop = time.perf_counter() + seconds
     rng = np.random.default_rng(2)
@@ -206,10 +213,12 @@ def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: in
             s.send_async(obs[i % 512], act[i % 512])
             while len(sent) >= window:
                 s.receive()
+                sends[k].append(sent[0])
                 lat[k].append(time.perf_counter() - sent.popleft())
             i += 1
         while sent:
             s.receive()
+            sends[k].append(sent[0])
             lat[k].append(time.perf_counter() - sent.popleft())
         s.close()
 
@@ -222,19 +231,39 @@ def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: in
     wall = time.perf_counter() - t0
     client.close()
     ms = np.concatenate([np.asarray(x) for x in lat]) * 1e3
-    return {"stations": stations, "hz": hz or "max", "window": window, "pairs": int(len(ms)), "pairs_per_s": len(ms) / wall,
-            "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
+    r = {"stations": stations, "hz": hz or "max", "window": window, "pairs": int(len(ms)), "pairs_per_s": len(ms) / wall,
+         "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}
+    if keep is not None:
+        keep.update(sends=np.concatenate([np.asarray(x) for x in sends]), ms=ms, t0=t0, t1=t0 + wall)
+    return r
 
 
-def echo_ceiling(seconds: float, obs_dim: int, act_dim: int) -> dict:
-    """16 stations flat out against benchmarks/echo_server.py: what the transport alone allows here."""
+def stall_report(probe: StallProbe, sends: np.ndarray, ms: np.ndarray, t0: float, t1: float) -> dict:
+    """The machine's stalls (over THRESHOLD_MS on any CPU, seen by the real-time probe) during a run, and
+    the latency of the pairs in flight during none of them: what the server and transport cost apart from
+    the time this VM spent not running anything of ours. A diagnostic beside ``p99_ms``, not instead of it."""
+    hit = overlaps(sends, sends + ms / 1e3, probe.stalls(t0, t1))
+    clear = ms[~hit]
+    return {"machine_stalls": probe.summary(t0, t1), "pairs_in_flight_during_a_stall": int(hit.sum()),
+            "p99_ms_clear_of_stalls": float(np.percentile(clear, 99)) if len(clear) else None}
+
+
+def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float) -> dict:
+    """1 and 16 stations flat out, and 16 at 20 Hz, against benchmarks/echo_server.py: what the transport
+    (and this machine) alone allow here."""
     proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("echo_server.py"))], stdout=subprocess.PIPE,
                             text=True)
     try:
         port = int(proc.stdout.readline())
         run_streams(f"127.0.0.1:{port}", 2, 0, 0.5, obs_dim, act_dim, "echo_warmup")
-        return {f"stations_{n}": run_streams(f"127.0.0.1:{port}", n, 0, seconds, obs_dim, act_dim, f"echo{n}")
-                for n in (1, 16)}
+        out = {f"stations_{n}": run_streams(f"127.0.0.1:{port}", n, 0, seconds, obs_dim, act_dim, f"echo{n}")
+               for n in (1, 16)}
+        raw: dict = {}
+        with StallProbe() as probe:
+            out["stations_16_20hz"] = run_streams(f"127.0.0.1:{port}", 16, 20.0, rate_seconds, obs_dim, act_dim,
+                                                  "echo16r", keep=raw)
+        out["stations_16_20hz"].update(stall_report(probe, **raw))
+        return out
     finally:
         proc.kill()
         proc.wait()
@@ -250,7 +279,9 @@ def main() -> int:
                    "transformer (width 128, history 4, k 8192, 10 validation demos of 110 steps: the gradients dominate)")
     p.add_argument("--hidden", type=int, help="mlp hidden / transformer width (default 256 / 128)")
     p.add_argument("--proj-dim", type=int, help="OPORP k (default 2048 / 8192)")
-    p.add_argument("--seconds", type=float, help="per configuration (default 4, quick 2.5)")
+    p.add_argument("--seconds", type=float, help="per flat-out configuration (default 4, quick 2.5)")
+    p.add_argument("--rate-seconds", type=float, help="per sensor-rate (20 Hz) configuration, where p99 is the point: "
+                   "16 stations x 20 Hz x 30 s = 9,600 pairs (default 30, quick 6)")
     p.add_argument("--window", type=int, default=4, help="also run 16 stations flat out with this many pairs in "
                    "flight each (send_async/receive, as a replaying client may; 1 = skip)")
     p.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
@@ -261,6 +292,7 @@ def main() -> int:
                    "no --featurizer-process flag, no batch statistics)")
     a = p.parse_args()
     secs = a.seconds or (2.5 if a.quick else 4.0)
+    rate_secs = a.rate_seconds or (6.0 if a.quick else 30.0)
     tmp = Path(tempfile.mkdtemp(prefix="qoq_bench_"))
     tf = a.policy == "transformer"
     a.hidden = a.hidden or (128 if tf else 256)
@@ -321,7 +353,13 @@ def main() -> int:
         scenarios = [(hz, n, 1) for hz in (20.0, 0.0) for n in (1, 4, 16)] + [(0.0, 16, a.window)] * (a.window > 1)
         for hz, n, win in scenarios:
             c0, s0 = time.process_time(), cpu_seconds(proc.pid)
-            r = run_streams(addr, n, hz, secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win)
+            if hz:  # sensor rate: long enough for a p99, with the machine's own stalls on record
+                raw: dict = {}
+                with StallProbe() as probe:
+                    r = run_streams(addr, n, hz, rate_secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win, raw)
+                r.update(stall_report(probe, **raw))
+            else:
+                r = run_streams(addr, n, hz, secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win)
             srv_cpu, cli_cpu = cpu_seconds(proc.pid) - s0, time.process_time() - c0
             b = batch_stats()
             r.update(server_cpu_us_per_pair=1e6 * srv_cpu / max(1, r["pairs"]),
@@ -335,7 +373,10 @@ def main() -> int:
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
-    echo = echo_ceiling(secs, obs_dim, act_dim)
+    echo = echo_ceiling(secs, obs_dim, act_dim, rate_secs)
+    with StallProbe() as probe:  # the machine at rest, for comparison with the stalls during the runs
+        time.sleep(min(10.0, rate_secs))
+    idle = probe.summary()
     flat16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == "max" and r["window"] == 1)
     piped16 = next((r for r in rows if r["stations"] == 16 and r["hz"] == "max" and r["window"] > 1), None)
     rate16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == 20.0)
@@ -350,7 +391,8 @@ def main() -> int:
            "model": {"policy": meta["policy"], "hidden": a.hidden if not a.index else None,
                      "proj_dim": meta["featurizer"]["projector"]["proj_dim"],
                      "validation_pairs": vindex.size("positive")},
-           "seconds_per_config": secs, "in_process": base, "in_process_live_scorer": live,
+           "seconds_per_config": secs, "seconds_per_sensor_rate_config": rate_secs,
+           "machine_stalls_at_rest": idle, "in_process": base, "in_process_live_scorer": live,
            "in_process_flat16_batch_mix": same, "server": rows, "echo_transport_ceiling": echo,
            "summary": {"flat_out_16_pairs_per_s": flat16["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
@@ -365,7 +407,13 @@ def main() -> int:
                        "flat_out_16_vs_in_process_live_scorer_batch16": flat16["pairs_per_s"] / live["batch_16"]["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch64": flat16["pairs_per_s"] / base["batch_64"]["pairs_per_s"],
                        "p50_ms_16_stations_20hz": rate16["p50_ms"],
-                       "p99_ms_16_stations_20hz": rate16["p99_ms"]}}
+                       "p99_ms_16_stations_20hz": rate16["p99_ms"],
+                       "p99_ms_16_stations_20hz_clear_of_machine_stalls": rate16["p99_ms_clear_of_stalls"],
+                       "machine_stalls_16_stations_20hz": rate16["machine_stalls"],
+                       "echo_p99_ms_16_stations_20hz": echo["stations_16_20hz"]["p99_ms"],
+                       "echo_p99_ms_16_stations_20hz_clear_of_machine_stalls":
+                           echo["stations_16_20hz"]["p99_ms_clear_of_stalls"],
+                       "machine_stalls_at_rest": idle}}
     Path(a.out).write_text(json.dumps(out, indent=2))
     print(json.dumps(out["in_process"]), json.dumps(live), json.dumps(same), json.dumps(out["summary"]), sep="\n")
     return 0

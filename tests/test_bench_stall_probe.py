@@ -1,0 +1,42 @@
+"""The serving benchmark's machine-stall probe (benchmarks/stall_probe.py): its interval overlap test
+against a brute-force check, and a real probe run."""
+from __future__ import annotations
+
+import importlib.util
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def probe_module():
+    spec = importlib.util.spec_from_file_location("qoq_bench_stall_probe", ROOT / "benchmarks" / "stall_probe.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_overlaps_matches_brute_force():
+    overlaps = probe_module().overlaps
+    rng = np.random.default_rng(0)
+    for n_stalls in (0, 1, 5, 40):
+        s0 = rng.uniform(0, 10, n_stalls)
+        stalls = np.c_[s0, s0 + rng.uniform(0, 0.5, n_stalls)]  # unsorted, some nested/overlapping
+        a = rng.uniform(0, 10, 500)
+        b = a + rng.uniform(0, 0.3, 500)
+        want = np.array([((stalls[:, 0] < y) & (stalls[:, 1] > x)).any() for x, y in zip(a, b)], bool)
+        assert (overlaps(a, b, stalls) == want).all()
+
+
+def test_probe_records_every_cpu_and_summarises():
+    m = probe_module()
+    with m.StallProbe() as p:
+        time.sleep(0.5)
+    t = p.samples[:, 0]
+    assert len(p.samples) >= 100 * len(p.cpus)  # ~1 ms apart on each CPU, even on a busy machine
+    assert (p.samples[:, 1] > -1e-4).all()  # oversleeps, never early
+    s = p.summary(threshold_ms=0.0)  # every sample counts as a stall at 0 ms
+    assert s["stalls"] == len(p.samples) and s["cpus"] == len(p.cpus) and 0.3 < s["seconds"] < 5
+    assert len(p.stalls(t.min(), t.min() + 0.1, threshold_ms=0.0)) < len(p.samples)
