@@ -26,6 +26,19 @@ def _k(s: str) -> int | None:
     return None if s.lower() in ("none", "exact") else int(s)
 
 
+_MIX_HELP = ("share of each failure mode among the bad demos (default toss=0.6,drop=0.2,wrong_bin=0.2; "
+             "'toss' alone = the real Can-paired dataset's failure)")
+
+
+def _mix(s: str) -> tuple:
+    from qoq.eval.paired import parse_failure_mix
+
+    try:
+        return parse_failure_mix(s)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     ev = sub.add_parser("eval", help="MuJoCo/robosuite evaluation harness").add_subparsers(dest="eval_cmd", required=True)
     mp = ev.add_parser("make-paired", help="record a Can-paired dataset (good + bad demo per initialisation)")
@@ -33,6 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     mp.add_argument("--pairs", type=int, default=100)
     mp.add_argument("--validation", type=int, default=10, help="held-out good demos for the validation set")
     mp.add_argument("--seed", type=int, default=0)
+    mp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...",
+                    help=_MIX_HELP)
     mp.add_argument("--out", required=True, help="training store NAME.zarr; validation goes to "
                     "NAME_validation.zarr and NAME_validation_grasp_move.zarr, stats to NAME_stats.json")
     mp.set_defaults(func=cmd_make_paired)
@@ -55,6 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.add_argument("--ks", type=lambda s: tuple(_k(x) for x in s.split(",")), default=(1024, 4096, 8192, 32768, None),
                     help="OPORP k ablation, comma-separated ('none' = exact)")
     pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
+    pp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...", help=_MIX_HELP)
     pp.set_defaults(func=cmd_paper)
     dg = ev.add_parser("diagnose", help="break a paper run's curation down by failure mode under scoring variants, and its "
                        "pair scores by phase of the demo (reach / carry / after release)")
@@ -121,7 +137,10 @@ def cmd_make_paired(a: argparse.Namespace) -> int:
 
     out = Path(a.out)
     stem = out.with_suffix("") if out.suffix == ".zarr" else out
-    train, val, stats = make_paired(a.pairs, a.validation, a.seed, progress=True, return_stats=True)
+    from qoq.eval.paired import BAD_MODE_MIX
+
+    train, val, stats = make_paired(a.pairs, a.validation, a.seed, progress=True, return_stats=True,
+                                    failure_mix=a.failure_mix or BAD_MODE_MIX)
     attrs = {"task": a.task, "seed": a.seed}
     write_zarr(out, train, {**attrs, "split": "train"})
     write_zarr(f"{stem}_validation.zarr", val, {**attrs, "split": "validation"})
@@ -144,7 +163,8 @@ def cmd_paper(a: argparse.Namespace) -> int:
     cfg = PaperConfig(task=a.task, pairs=a.pairs, n_validation=a.validation, seeds=a.seeds, rollouts=a.rollouts,
                       rollout_horizon=a.rollout_horizon, rollout_workers=a.rollout_workers, policy=a.policy, width=a.width, history=a.history,
                       train_steps=a.train_steps, proj_dim=a.proj_dim, br_steps=a.br_steps, ablation_ks=a.ks,
-                      ablation_success=not a.no_ablation_training)
+                      ablation_success=not a.no_ablation_training,
+                      **({"failure_mix": a.failure_mix} if a.failure_mix else {}))
     t0 = time.perf_counter()
     res = Runner(cfg, Path(a.out)).run()
     for m, r in res["methods"].items():

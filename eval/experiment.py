@@ -23,6 +23,7 @@ from qoq.indexer.trajectory import Trajectory
 from .behavior_retrieval import behavior_retrieval_scores
 from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
 from .metrics import kendalls_w, mean_std
+from .paired import BAD_MODE_MIX, format_failure_mix
 
 log = logging.getLogger(__name__)
 ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
@@ -53,6 +54,7 @@ class PaperConfig:
                               ("default (blocks+head)", ()), ("all", ("*",)))
     budget_fractions: tuple = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
     ablation_success: bool = True  # train + roll out the pair-wise and rollout-as-validation policies
+    failure_mix: tuple = BAD_MODE_MIX  # share of each failure mode among the bad demos
 
     def policy_kwargs(self) -> dict:
         kw: dict = {"obs_dim": 23, "action_dim": 7, "history": self.history}
@@ -60,6 +62,14 @@ class PaperConfig:
         if self.policy == "transformer":
             kw["ff"] = 4 * self.width
         return kw
+
+
+def stats_differ(stats: dict, cfg: PaperConfig) -> bool:
+    """Whether a recorded dataset's stats.json differs from what ``cfg`` asks for (then it is re-recorded).
+    Stats written before n_pairs / failure_mix were recorded count as n_train / 2 and the default mix."""
+    return not (stats.get("n_pairs", stats.get("n_train", -2) // 2) == cfg.pairs
+                and stats.get("n_validation") == cfg.n_validation and stats.get("seed") == cfg.data_seed
+                and stats.get("failure_mix", format_failure_mix(BAD_MODE_MIX)) == format_failure_mix(cfg.failure_mix))
 
 
 @dataclass
@@ -93,10 +103,10 @@ class Runner:
         fresh = True
         if stats_path.exists():
             stats = json.loads(stats_path.read_text())
-            fresh = not (stats.get("n_pairs") == self.cfg.pairs and stats.get("n_validation") == self.cfg.n_validation
-                         and stats.get("seed") == self.cfg.data_seed)
+            fresh = stats_differ(stats, self.cfg)
         if fresh:
-            stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env)
+            stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env,
+                                 failure_mix=self.cfg.failure_mix)
         return read_zarr(d / "train.zarr"), read_zarr(d / "validation.zarr"), read_zarr(d / "validation_grasp_move.zarr"), stats
 
     def train(self, trajs: Sequence[Trajectory], tag: str, seed: int, masks: Sequence[np.ndarray] | None = None) -> Path:

@@ -22,11 +22,12 @@ from qoq.indexer.storage import write_zarr
 from qoq.indexer.trajectory import Trajectory
 
 from .env import CanEnv, make_env
-from .expert import NOISE_STD, record_demo
+from .expert import MODES, NOISE_STD, record_demo
 
 log = logging.getLogger(__name__)
 
-BAD_MODE_MIX = (("toss", 0.6), ("drop", 0.2), ("wrong_bin", 0.2))
+BAD_MODE_MIX = (("toss", 0.6), ("drop", 0.2), ("wrong_bin", 0.2))  # the default share of each failure mode
+FAILURE_MODES = tuple(m for m in MODES if m != "good")
 MAX_TRIES = 4  # recordings per demo before keeping one whose simulator label disagrees with its role
 VAL_SEED_OFFSET = 1_000_000  # validation initialisations: a range disjoint from the training pairs
 SEED_STRIDE = 10_000_000  # each dataset seed gets its own range of initialisations
@@ -40,11 +41,44 @@ def validation_init_seeds(n_validation: int, seed: int = 0) -> list[int]:
     return [seed * SEED_STRIDE + VAL_SEED_OFFSET + j for j in range(n_validation)]
 
 
-def bad_modes(n_pairs: int, seed: int = 0) -> list[str]:
-    """The failure mode of each pair: the 60/20/20 toss/drop/wrong_bin mix, shuffled by ``seed``."""
-    counts = [int(round(frac * n_pairs)) for _, frac in BAD_MODE_MIX[1:]]
-    modes = ["toss"] * (n_pairs - sum(counts))
-    for (mode, _), c in zip(BAD_MODE_MIX[1:], counts):
+def parse_failure_mix(text: str) -> tuple[tuple[str, float], ...]:
+    """``"toss=0.6,drop=0.2,wrong_bin=0.2"`` -> the mix (shares must sum to 1; modes once each).
+    ``"toss"`` alone means ``toss=1``."""
+    mix: dict[str, float] = {}
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        mode, _, share = part.partition("=")
+        mode = mode.strip()
+        if mode not in FAILURE_MODES:
+            raise ValueError(f"unknown failure mode {mode!r} (known: {', '.join(FAILURE_MODES)})")
+        if mode in mix:
+            raise ValueError(f"failure mode {mode!r} given twice")
+        try:
+            frac = float(share) if share else 1.0
+        except ValueError:
+            raise ValueError(f"failure mode {mode}: share {share!r} is not a number") from None
+        if not 0.0 <= frac <= 1.0:
+            raise ValueError(f"failure mode {mode}: share {frac} is outside [0, 1]")
+        mix[mode] = frac
+    if not mix or abs(sum(mix.values()) - 1.0) > 1e-6:
+        raise ValueError(f"failure mix {text!r}: the shares must sum to 1 (they sum to {sum(mix.values()):g})")
+    return tuple(mix.items())
+
+
+def format_failure_mix(mix) -> str:
+    return ",".join(f"{m}={f:g}" for m, f in mix)
+
+
+def bad_modes(n_pairs: int, seed: int = 0, mix=BAD_MODE_MIX) -> list[str]:
+    """The failure mode of each pair: ``mix`` (default 60/20/20 toss/drop/wrong_bin), shuffled by
+    ``seed``; every mode after the first gets ``round(share * n_pairs)`` pairs, the first the rest."""
+    mix = tuple((m, float(f)) for m, f in mix)
+    counts = [int(round(frac * n_pairs)) for _, frac in mix[1:]]
+    if sum(counts) > n_pairs:
+        raise ValueError(f"failure mix {format_failure_mix(mix)} does not fit {n_pairs} pairs")
+    modes = [mix[0][0]] * (n_pairs - sum(counts))
+    for (mode, _), c in zip(mix[1:], counts):
         modes += [mode] * c
     np.random.default_rng([seed, 1]).shuffle(modes)
     return modes
@@ -75,12 +109,13 @@ def make_paired(
     env: CanEnv | None = None,
     noise_std: float = NOISE_STD,
     return_stats: bool = False,
+    failure_mix=BAD_MODE_MIX,
 ):
     """Record the paired training set and the validation set.
 
     Returns ``(train, validation)``; with ``return_stats=True``, ``(train, validation, stats)`` where
     ``stats`` holds the scripted first-try success rate of good demos, the failure rate of bad ones,
-    counts per mode, re-recordings and wall time. Every trajectory's ``meta`` has ``mode``,
+    counts per mode, re-recordings, the failure mix and wall time. Every trajectory's ``meta`` has ``mode``,
     ``init_seed``, ``noise_seed``, ``grasp_step``, ``release_step``, ``can_location`` and (training)
     ``pair``.
     """
@@ -90,7 +125,7 @@ def make_paired(
     env = env or make_env("can")
     noise_rng = np.random.default_rng([seed, 2])
     counts: Counter = Counter()
-    modes = bad_modes(n_pairs, seed)
+    modes = bad_modes(n_pairs, seed, failure_mix)
     train: list[Trajectory] = []
     for pair, (init, bad) in enumerate(
         tqdm(list(zip(train_init_seeds(n_pairs, seed), modes)), desc="paired demos", disable=not progress)
@@ -112,6 +147,7 @@ def make_paired(
         validation.append(traj)
 
     stats = _summarise(train, validation, counts, time.perf_counter() - t0, seed, noise_std)
+    stats["failure_mix"] = format_failure_mix(failure_mix)
     log.info("scripted good first-try success %.3f over %d; bad failure rate %.3f",
              stats["scripted_success_rate"], stats["good_first_tries"], stats["bad_failure_rate"])
     return (train, validation, stats) if return_stats else (train, validation)
@@ -135,14 +171,15 @@ def _summarise(train: list[Trajectory], validation: list[Trajectory], counts: Co
                  can_location=dict(m["can_location"]))
     return {
         "seed": seed,
+        "n_pairs": len(train) // 2,
         "noise_std": noise_std,
         "n_train": len(train),
         "n_validation": len(validation),
         "scripted_success_rate": counts["good_first_try_success"] / max(1, good_first),
         "good_first_tries": good_first,
         "bad_failure_rate": sum(not t.success for t in bad) / max(1, len(bad)),
-        "bad_first_try_failure_rate": sum(counts[f"{m}_first_try_failure"] for m, _ in BAD_MODE_MIX)
-        / max(1, sum(counts[f"{m}_first_try_failure"] + counts[f"{m}_first_try_success"] for m, _ in BAD_MODE_MIX)),
+        "bad_first_try_failure_rate": sum(counts[f"{m}_first_try_failure"] for m in FAILURE_MODES)
+        / max(1, sum(counts[f"{m}_first_try_failure"] + counts[f"{m}_first_try_success"] for m in FAILURE_MODES)),
         "train_labels": {"success": sum(bool(t.success) for t in train), "failure": sum(not t.success for t in train)},
         "modes": by_mode,
         "attempts": {k: v for k, v in sorted(counts.items())},
@@ -175,13 +212,15 @@ def _meta_table(trajs: list[Trajectory]) -> dict:
 
 
 def write_paired(out_dir: str | os.PathLike, n_pairs: int, n_validation: int = 10, seed: int = 0,
-                 progress: bool = True, env: CanEnv | None = None, noise_std: float = NOISE_STD) -> dict:
+                 progress: bool = True, env: CanEnv | None = None, noise_std: float = NOISE_STD,
+                 failure_mix=BAD_MODE_MIX) -> dict:
     """Record with :func:`make_paired` and write ``train.zarr``, ``validation.zarr``,
     ``validation_grasp_move.zarr`` and ``stats.json`` (which also holds every demo's meta) under
     ``out_dir``. Returns the stats."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    train, validation, stats = make_paired(n_pairs, n_validation, seed, progress, env, noise_std, return_stats=True)
+    train, validation, stats = make_paired(n_pairs, n_validation, seed, progress, env, noise_std, return_stats=True,
+                                           failure_mix=failure_mix)
     cropped = [grasp_and_move_only(t) for t in validation]
     attrs = {"task": "can", "source": "qoq.eval.paired", "seed": seed, "obs_dim": 23, "action_dim": 7}
     write_zarr(out / "train.zarr", train, {**attrs, "split": "train", "trajectory_meta": _meta_table(train)})
@@ -206,9 +245,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--validation", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise-std", type=float, default=NOISE_STD)
+    p.add_argument("--failure-mix", type=parse_failure_mix, default=BAD_MODE_MIX)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    stats = write_paired(args.out_dir, args.pairs, args.validation, args.seed, noise_std=args.noise_std)
+    stats = write_paired(args.out_dir, args.pairs, args.validation, args.seed, noise_std=args.noise_std,
+                         failure_mix=args.failure_mix)
     print(json.dumps({k: v for k, v in stats.items() if k != "trajectory_meta"}, indent=2, sort_keys=True))
 
 

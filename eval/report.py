@@ -48,7 +48,8 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
         f"trajectories ({results['pair_budget']} pairs for pair-wise methods). Policy: {cfg['policy']} "
         f"(width {cfg['width']}, history {cfg['history']}, {cfg['train_steps']} steps), OPORP k = {cfg['proj_dim']}.",
         f"Scripted expert: good demos succeed {100 * results['data'].get('scripted_success_rate', float('nan')):.1f} % "
-        f"on the first try; bad demos fail {100 * results['data'].get('bad_failure_rate', float('nan')):.1f} %.",
+        f"on the first try; bad demos fail {100 * results['data'].get('bad_failure_rate', float('nan')):.1f} % "
+        f"(failure modes: {_mix_text(cfg.get('failure_mix'))}).",
         "",
         "## Curation accuracy and success rate (%, mean ± std over seeds)",
         "",
@@ -181,3 +182,11 @@ def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarra
     fig.tight_layout()
     fig.savefig(plots / "score_curves.png", dpi=110)
     plt.close(fig)
+
+
+def _mix_text(mix) -> str:
+    """``[["toss", 0.6], ...]`` (as results.json holds it; absent in runs before it was recorded: the default)."""
+    from .paired import BAD_MODE_MIX
+
+    mix = mix or BAD_MODE_MIX
+    return ", ".join(f"{m} {100 * float(f):.0f} %" for m, f in mix)

@@ -104,7 +104,8 @@ def test_grasp_and_move_only(good_demo):
 
 
 def test_write_paired_store(env, tmp_path):
-    stats = write_paired(tmp_path, n_pairs=2, n_validation=1, seed=0, progress=False, env=env)
+    stats = write_paired(tmp_path, n_pairs=2, n_validation=1, seed=0, progress=False, env=env,
+                         failure_mix=(("drop", 0.5), ("wrong_bin", 0.5)))
     train = read_zarr(tmp_path / "train.zarr")
     val = read_zarr(tmp_path / "validation.zarr")
     cut = read_zarr(tmp_path / "validation_grasp_move.zarr")
@@ -125,6 +126,8 @@ def test_write_paired_store(env, tmp_path):
     np.testing.assert_array_equal(cut[0].obs, val[0].obs[len(val[0]) - len(cut[0]):])
     assert stats["n_train"] == 4 and 0.0 <= stats["scripted_success_rate"] <= 1.0
     assert stats["bad_failure_rate"] == 1.0
+    assert sorted(m["mode"] for m in meta["train"].values() if m["mode"] != "good") == ["drop", "wrong_bin"]
+    assert stats["failure_mix"] == "drop=0.5,wrong_bin=0.5" and stats["n_pairs"] == 2
 
 
 def test_rollout_replayed_expert_and_zero_policy(env, good_demo):
