@@ -2,20 +2,14 @@
 against a brute-force check, and a real probe run."""
 from __future__ import annotations
 
-import importlib.util
 import time
-from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
+from repo_scripts import load_script
 
 
 def probe_module():
-    spec = importlib.util.spec_from_file_location("qoq_bench_stall_probe", ROOT / "benchmarks" / "stall_probe.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/stall_probe.py")
 
 
 def test_overlaps_matches_brute_force():

@@ -1,17 +1,11 @@
 """The committed stubs are what ``python proto/generate.py`` makes from the .proto."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
+from repo_scripts import ROOT, load_script
 
 
 def _generator():
-    spec = importlib.util.spec_from_file_location("qoq_proto_generate", ROOT / "proto" / "generate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("proto/generate.py")
 
 
 def test_committed_stubs_are_fresh(tmp_path):

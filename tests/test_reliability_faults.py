@@ -2,19 +2,12 @@
 resend; every acknowledged pair is stored exactly once and scores equal a from-scratch rescoring."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
+from repo_scripts import load_script
 from server_fixtures import artefacts  # noqa: F401
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def reliability():
-    spec = importlib.util.spec_from_file_location("qoq_bench_reliability", ROOT / "benchmarks" / "reliability.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/reliability.py")
 
 
 def test_kill_restart_cycles_lose_nothing_acknowledged(artefacts, tmp_path):
