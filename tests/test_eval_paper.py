@@ -27,9 +27,13 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     r = subprocess.run([sys.executable, "-m", "qoq.cli", "eval", "paper", "--task", "can", "--seeds", "1",
                         "--out", str(out), "--pairs", "3", "--validation", "2", "--rollouts", "2",
                         "--rollout-horizon", "30", "--train-steps", "20", "--br-steps", "20", "--ks", "256,none",
-                        "--width", "32"], capture_output=True, text=True, timeout=900)
+                        "--width", "32", "--failure-mix", "drop=0.5,wrong_bin=0.5"],
+                       capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.loads((out / "results.json").read_text())
+    assert res["config"]["failure_mix"] == [["drop", 0.5], ["wrong_bin", 0.5]]
+    stats = json.loads((out / "data" / "stats.json").read_text())
+    assert {m["mode"] for m in stats["trajectory_meta"]["train"].values()} == {"good", "drop", "wrong_bin"}
     for m in ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data"):
         for key in ("curation_accuracy", "success_rate"):
             assert set(res["methods"][m][key]) >= {"mean", "std"}
@@ -46,6 +50,7 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     assert set(ab["proj_dim"]) == {"256", "exact"}
     md = (out / "results.md").read_text()
     assert "| QoQ |" in md and "99.4" in md  # the paper's number beside ours
+    assert "failure modes: drop 50 %, wrong_bin 50 %" in md
     for png in ("success_and_accuracy.png", "accuracy_vs_budget.png", "score_distribution.png", "score_curves.png"):
         assert (out / "plots" / png).stat().st_size > 1000
     for split in ("train", "validation", "validation_grasp_move"):
