@@ -44,100 +44,17 @@ from pathlib import Path
 # OMP_NUM_THREADS yourself to measure another setting; it is recorded in the output. (Before numpy.)
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from stall_probe import StallProbe, overlaps  # noqa: E402
-
-
-def build_index(root: Path, hidden: int, proj_dim: int, obs_dim: int = 23, act_dim: int = 7,
-                policy_name: str = "mlp", n_validation: int = 4, steps: int = 60) -> Path:
-    from qoq.indexer.config import ProjectorConfig
-    from qoq.indexer.engine import Engine
-    from qoq.indexer.policies import build, save_checkpoint
-    from qoq.indexer.train import TrainConfig, train_policy
-    from qoq.indexer.trajectory import Trajectory
-
-    rng = np.random.default_rng(0)
-    w = rng.normal(size=(obs_dim, act_dim))
-    n = max(8, 2 * n_validation)
-    trajs = [Trajectory(f"d{i}", o, o @ w + 0.1 * rng.normal(size=(steps, act_dim)))
-             for i, o in enumerate(rng.normal(size=(n, steps, obs_dim)))]
-    if policy_name == "transformer":  # the paper's policy as `qoq eval paper` trains it (width, history 4)
-        policy = build("transformer", obs_dim=obs_dim, action_dim=act_dim, d_model=hidden, ff=4 * hidden, history=4)
-    else:
-        policy = build("mlp", obs_dim=obs_dim, action_dim=act_dim, hidden=hidden)
-    train_policy(policy, trajs, TrainConfig(steps=50), progress=False)
-    ckpt = save_checkpoint(policy, root / "policy.pt")
-    eng = Engine.create(policy_name, ckpt, projector=ProjectorConfig(proj_dim=proj_dim))
-    eng.add_validation(trajs[:n_validation])
-    return eng.save(root / "index")
-
-
-def best_threads(index: Path) -> int:
-    """The torch intra-op thread count that featurizes fastest here (1 or the default): the
-    in-process references use it, so the server is compared with in-process at its best (on a busy
-    2-core box two OpenMP threads can be many times slower than one)."""
-    import torch
-
-    from qoq.indexer.engine import Engine
-
-    default = torch.get_num_threads()
-    eng = Engine.load(index, batch_size=64)
-    rng = np.random.default_rng(1)
-    o = rng.normal(size=(16, eng.history, eng.obs_dim)).astype(np.float32)
-    a = rng.normal(size=(16, eng.action_dim)).astype(np.float32)
-    best = (float("inf"), default)
-    for t in sorted({1, default}):
-        torch.set_num_threads(t)
-        eng.featurize_windows(o, a)
-        t0 = time.perf_counter()
-        for _ in range(5):
-            eng.featurize_windows(o, a)
-        best = min(best, (time.perf_counter() - t0, t))
-    torch.set_num_threads(best[1])
-    return best[1]
-
-
-def in_process(index: Path, seconds: float, batch: int) -> dict:
-    from qoq.indexer.engine import Engine
-
-    eng = Engine.load(index, batch_size=max(batch, 64))
-    rng = np.random.default_rng(1)
-    o = rng.normal(size=(batch, eng.history, eng.obs_dim)).astype(np.float32)
-    a = rng.normal(size=(batch, eng.action_dim)).astype(np.float32)
-    eng.score_vectors(eng.featurize_windows(o, a))  # warm-up
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        eng.score_vectors(eng.featurize_windows(o, a))
-        n += batch
-    return {"batch": batch, "pairs_per_s": n / (time.perf_counter() - t0)}
-
-
-def in_process_mix(index: Path, seconds: float, sizes: dict) -> dict:
-    """featurize_windows + score_vectors replaying the micro-batch sizes a server run formed (in
-    their proportions): the like-for-like reference for that run's throughput."""
-    from qoq.indexer.engine import Engine
-
-    sizes = {int(b): int(n) for b, n in sizes.items() if int(n) > 0}
-    if not sizes:
-        return {}
-    eng = Engine.load(index, batch_size=max(max(sizes), 64))
-    rng = np.random.default_rng(1)
-    big = max(sizes)
-    o = rng.normal(size=(big, eng.history, eng.obs_dim)).astype(np.float32)
-    a = rng.normal(size=(big, eng.action_dim)).astype(np.float32)
-    scale = max(1, min(sizes.values()))
-    order = [b for b, n in sorted(sizes.items()) for _ in range(max(1, round(n / scale)))]
-    order = [order[(i * 7919) % len(order)] for i in range(len(order))] if len(order) > 1 else order
-    eng.score_vectors(eng.featurize_windows(o, a))  # warm-up
-    n, i, t0 = 0, 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        b = order[i % len(order)]
-        eng.score_vectors(eng.featurize_windows(o[:b], a[:b]))
-        n += b
-        i += 1
-    return {"mean_batch": n / max(1, i), "pairs_per_s": n / (time.perf_counter() - t0)}
+from serve_reference import (
+    best_threads,
+    build_index,
+    in_process,
+    in_process_live,
+    in_process_mix,
+)
+from stall_probe import StallProbe, overlaps
 
 
 def cpu_seconds(pid: int) -> float:
@@ -157,31 +74,6 @@ def cpu_seconds(pid: int) -> float:
         except (OSError, IndexError, ValueError):
             pass
     return total
-
-
-def in_process_live(index: Path, seconds: float, batch: int, store: Path) -> dict:
-    """The server's pipeline without gRPC: LiveScorer.submit of ``batch`` pairs of ``batch`` open
-    trajectories at a time (featurize + score + durable store), i.e. the micro-batches the server forms
-    when ``batch`` stations stream flat out."""
-    from qoq.indexer.engine import Engine
-    from qoq.server.core import LiveScorer
-
-    eng = Engine.load(index, batch_size=max(batch, 64))
-    sc = LiveScorer(eng, str(store), max_batch=256)
-    rng = np.random.default_rng(1)
-    o = rng.normal(size=(batch, eng.obs_dim)).astype(np.float32)
-    a = rng.normal(size=(batch, eng.action_dim)).astype(np.float32)
-    step, n = 0, 0
-    try:
-        [f.result() for f in sc.submit([(f"w{k}", 0, o[k], a[k]) for k in range(batch)])]  # warm-up
-        step, t0 = 1, time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            [f.result() for f in sc.submit([(f"w{k}", step, o[k], a[k]) for k in range(batch)])]
-            step += 1
-            n += batch
-        return {"batch": batch, "pairs_per_s": n / (time.perf_counter() - t0)}
-    finally:
-        sc.close()
 
 
 def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str,
