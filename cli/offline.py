@@ -111,7 +111,7 @@ def cmd_train(a: argparse.Namespace) -> int:
         kw["history"] = a.history
     if a.width:
         kw["d_model" if a.policy == "transformer" else "hidden"] = a.width
-    policy = build(a.policy, **kw)
+    policy = build(a.policy, seed=a.seed, **kw)
     res = train_policy(policy, trajs, TrainConfig(steps=a.steps, batch_size=a.batch_size, lr=a.lr, seed=a.seed))
     save_checkpoint(policy, a.out, {"archive": str(a.archive), "steps": a.steps, "first_loss": res.first, "last_loss": res.last})
     print(f"trained {a.policy} on {len(trajs)} trajectories ({sum(len(t) for t in trajs)} pairs): "

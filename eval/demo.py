@@ -197,7 +197,7 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
 
     def _train() -> Path:
         kw = {"obs_dim": 23, "action_dim": 7, "history": cfg.history, ("d_model" if cfg.policy == "transformer" else "hidden"): cfg.width}
-        policy = build(cfg.policy, **kw)
+        policy = build(cfg.policy, seed=cfg.seed, **kw)
         res = train_policy(policy, train, TrainConfig(steps=cfg.train_steps, seed=cfg.seed))
         print(f"    BC loss {res.first:.3f} -> {res.last:.3f}")
         return save_checkpoint(policy, out / "policy.pt")

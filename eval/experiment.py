@@ -110,7 +110,7 @@ class Runner:
         return read_zarr(d / "train.zarr"), read_zarr(d / "validation.zarr"), read_zarr(d / "validation_grasp_move.zarr"), stats
 
     def train(self, trajs: Sequence[Trajectory], tag: str, seed: int, masks: Sequence[np.ndarray] | None = None) -> Path:
-        policy = build(self.cfg.policy, **self.cfg.policy_kwargs())
+        policy = build(self.cfg.policy, seed=seed, **self.cfg.policy_kwargs())
         tc = TrainConfig(steps=self.cfg.train_steps, batch_size=self.cfg.batch_size, lr=self.cfg.lr, seed=seed)
         res = train_policy(policy, trajs, tc, progress=self.progress, pair_masks=masks)
         path = self.out / "checkpoints" / f"{tag}_seed{seed}.pt"

@@ -21,10 +21,16 @@ BUILTINS: dict[str, type[QoQPolicy]] = {
 CHECKPOINT_FORMAT = "qoq.checkpoint/1"
 
 
-def build(name: str, **kwargs) -> QoQPolicy:
+def build(name: str, seed: int | None = None, **kwargs) -> QoQPolicy:
+    """A built-in policy. With ``seed`` its initial weights depend on the seed alone (not on whatever
+    used torch's global generator before), and that generator is left as it was."""
     if name not in BUILTINS:
         raise InvalidInput(f"unknown built-in policy {name!r}; choose one of {sorted(BUILTINS)}")
-    return BUILTINS[name](**kwargs)
+    if seed is None:
+        return BUILTINS[name](**kwargs)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return BUILTINS[name](**kwargs)
 
 
 def save_checkpoint(policy: QoQPolicy, path: str | Path, extra: dict | None = None) -> Path:

@@ -1,0 +1,23 @@
+"""Built-in policies: a seeded build gives the same initial weights whatever ran before it."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from qoq.indexer.policies import build
+
+KW = {"transformer": {"d_model": 32, "ff": 64}, "mlp": {}, "flow": {}}
+
+
+@pytest.mark.parametrize("name", sorted(KW))
+def test_a_seeded_build_depends_on_the_seed_alone(name):
+    def weights(seed):
+        torch.rand(int(torch.randint(1, 50, ()).item()))  # consume the global generator by some amount
+        p = build(name, seed=seed, obs_dim=5, action_dim=2, **KW[name])
+        return torch.cat([v.flatten() for v in p.state_dict().values()])
+
+    a, b, c = weights(0), weights(0), weights(1)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    state = torch.random.get_rng_state()
+    build(name, seed=3, obs_dim=5, action_dim=2, **KW[name])
+    assert torch.equal(torch.random.get_rng_state(), state)  # the caller's generator is left as it was
