@@ -38,12 +38,15 @@ def _child(cpu: int, out: str) -> None:
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     ts, over = [], []
     clock, sleep = time.perf_counter, time.sleep
+    parent = os.getppid()
     print(policy, flush=True)
     while not stop:
         t = clock()
         sleep(0.001)
         ts.append(t)
         over.append(clock() - t - 0.001)
+        if len(ts) % 1000 == 0 and os.getppid() != parent:  # orphaned (the benchmark died): no real-time leftovers
+            return
     np.save(out, np.c_[ts, over])
 
 

@@ -34,3 +34,31 @@ def test_probe_records_every_cpu_and_summarises():
     s = p.summary(threshold_ms=0.0)  # every sample counts as a stall at 0 ms
     assert s["stalls"] == len(p.samples) and s["cpus"] == len(p.cpus) and 0.3 < s["seconds"] < 5
     assert len(p.stalls(t.min(), t.min() + 0.1, threshold_ms=0.0)) < len(p.samples)
+
+
+def test_an_orphaned_probe_stops(tmp_path):
+    """A probe whose benchmark died must not keep a real-time process waking every millisecond."""
+    import os
+    import subprocess
+    import sys
+
+    from repo_scripts import ROOT
+
+    # a middle process starts the probe child and exits at once, orphaning it
+    code = (f"import subprocess, sys; p = subprocess.Popen([sys.executable, {str(ROOT / 'benchmarks' / 'stall_probe.py')!r}, "
+            f"'--child', '0', {str(tmp_path / 'x.npy')!r}], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, "
+            "text=True); "
+            "p.stdout.readline(); print(p.pid)")
+    pid = int(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60).stdout)
+    deadline = time.time() + 20
+    while time.time() < deadline:
+        try:
+            state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            break  # gone
+        if state == "Z":
+            break  # exited; waiting for whichever process adopted it to reap it
+        time.sleep(0.2)
+    else:
+        os.kill(pid, 9)
+        raise AssertionError("the orphaned probe kept running")
