@@ -77,7 +77,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     dg.add_argument("--results", required=True, help="results folder of 'qoq eval paper'")
     dg.add_argument("--seed", type=int, default=0, help="which seed's all-data checkpoint to score with")
     dg.add_argument("--retrain", nargs="+", default=[], metavar="VARIANT",
-                    help="also re-train the all-data policy as: transformer_x4 (4x the training steps), mlp; "
+                    help="also re-train the all-data policy as: transformer_x4 (4x the training steps), mlp, flow "
+                    "(flow-matching policy and loss); "
                     "kept in diagnosis.json across calls")
     dg.add_argument("--retrain-seeds", type=int, nargs="+", default=[], metavar="SEED",
                     help="seeds to re-train with (default: --seed); results are kept per variant and seed")

@@ -34,6 +34,7 @@ RETRAIN = {
     # key: (description, policy class, training-steps multiplier) -- the rest as in the paper run
     "transformer_x4": ("transformer trained 4x longer", "transformer", 4),
     "mlp": ("Gaussian MLP instead of the transformer", "mlp", 1),
+    "flow": ("flow-matching policy (gradients of the flow-matching loss, not a Gaussian NLL)", "flow", 1),
 }
 
 

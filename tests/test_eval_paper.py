@@ -132,11 +132,12 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path):
     assert "Pair scores by phase" in (out / "diagnosis.md").read_text()
     # a re-trained policy variant, rolled out; a second call keeps it and adds another
     assert main(["eval", "diagnose", "--results", str(out), "--retrain", "mlp", "--rollouts", "1"]) == 0
-    assert main(["eval", "diagnose", "--results", str(out), "--retrain", "transformer_x4"]) == 0
+    assert main(["eval", "diagnose", "--results", str(out), "--retrain", "transformer_x4", "flow"]) == 0
     assert main(["eval", "diagnose", "--results", str(out), "--retrain", "mlp", "--retrain-seeds", "1",
                  "--rollouts", "1"]) == 0
     d = json.loads((out / "diagnosis.json").read_text())
-    assert set(d["retrained"]) == {"mlp/seed0", "mlp/seed1", "transformer_x4/seed0"}
+    assert set(d["retrained"]) == {"mlp/seed0", "mlp/seed1", "transformer_x4/seed0", "flow/seed0"}
+    assert d["retrained"]["flow/seed0"]["policy"] == "flow"
     mlp, x4 = d["retrained"]["mlp/seed0"], d["retrained"]["transformer_x4/seed0"]
     assert d["retrained"]["mlp/seed1"]["seed"] == 1 and d["retrained"]["mlp/seed1"]["success_rate"]["seed"] == 1
     assert "Across seeds" in (out / "diagnosis.md").read_text()
