@@ -59,7 +59,8 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
 
     desc, policy, mult = RETRAIN[key]
     known = PaperConfig.__dataclass_fields__
-    base = {k: (tuple(map(tuple, v)) if k == "ablation_layers" else tuple(v) if isinstance(v, list) else v)
+    base = {k: (tuple((n, tuple(p)) for n, p in v) if k == "ablation_layers" and v is not None
+                else tuple(v) if isinstance(v, list) else v)
             for k, v in json.loads((d / "results.json").read_text())["config"].items() if k in known}
     cfg = replace(PaperConfig(**base), policy=policy, train_steps=int(base.get("train_steps", 2000) * mult),
                   rollouts=rollouts or base.get("rollouts", 50))

@@ -30,6 +30,16 @@ ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from traini
 METHODS = ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data")
 
 
+# The gradient-layer ablation per built-in policy: (name, parameter patterns; () = the policy's default layers).
+ABLATION_LAYERS = {
+    "transformer": (("blocks.0", ("blocks.0.*",)), ("blocks.1", ("blocks.1.*",)), ("head", ("ln_f.*", "head.*")),
+                    ("default (blocks+head)", ()), ("all", ("*",))),
+    "mlp": (("encoder", ("encoder.*",)), ("trunk", ("trunk.*",)), ("head", ("head.*",)), ("default", ()), ("all", ("*",))),
+    "flow": (("observation encoder", ("encoder.*",)), ("action head", ("action_head.*",)), ("default", ()),
+             ("all", ("*",))),
+}
+
+
 @dataclass(frozen=True)
 class PaperConfig:
     task: str = "can"
@@ -50,8 +60,7 @@ class PaperConfig:
     br_steps: int = 3000
     budget: int | None = None  # default: number of successful training trajectories
     ablation_ks: tuple = (1024, 4096, 8192, 32768, None)
-    ablation_layers: tuple = (("blocks.0", ("blocks.0.*",)), ("blocks.1", ("blocks.1.*",)), ("head", ("ln_f.*", "head.*")),
-                              ("default (blocks+head)", ()), ("all", ("*",)))
+    ablation_layers: tuple | None = None  # (name, patterns) pairs; None: ABLATION_LAYERS of the policy
     budget_fractions: tuple = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5)
     ablation_success: bool = True  # train + roll out the pair-wise and rollout-as-validation policies
     failure_mix: tuple = BAD_MODE_MIX  # share of each failure mode among the bad demos
@@ -260,7 +269,7 @@ class Runner:
         out["budget_sweep"] = sweep
         # gradient layers
         layers = {}
-        for name, pats in cfg.ablation_layers:
+        for name, pats in (cfg.ablation_layers if cfg.ablation_layers is not None else ABLATION_LAYERS[cfg.policy]):
             e = self.engine(ckpt, val_gm, pats or None)
             s = e.score(train)["max"]
             layers[name] = {"curation_accuracy": by_trajectory("qoq", train, s, budget)[0].accuracy(labels),

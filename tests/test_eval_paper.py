@@ -57,6 +57,23 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
         assert (out / "data" / f"{split}.zarr").is_dir()
 
 
+def test_tiny_eval_paper_with_the_flow_policy(tmp_path):
+    """--policy flow runs every stage, its layer ablation over the flow policy's own modules (it used to
+    ask for the transformer's and stop there)."""
+    from qoq.cli.main import main
+
+    out = tmp_path / "flow"
+    assert main(["eval", "paper", "--seeds", "1", "--out", str(out), "--pairs", "3", "--validation", "2",
+                 "--rollouts", "1", "--rollout-horizon", "10", "--train-steps", "10", "--br-steps", "10",
+                 "--ks", "256", "--width", "32", "--policy", "flow", "--no-ablation-training",
+                 "--rollout-workers", "1"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    layers = res["ablations"]["layers"]
+    assert set(layers) == {"observation encoder", "action head", "default", "all"}
+    assert layers["all"]["n_params"] == layers["observation encoder"]["n_params"] + layers["action head"]["n_params"]
+    assert "| QoQ |" in (out / "results.md").read_text()
+
+
 def test_tiny_demo_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
     r = subprocess.run([sys.executable, "-m", "qoq.cli", "demo", "--out", str(out), "--pairs", "2", "--validation", "1",
