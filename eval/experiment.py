@@ -16,14 +16,14 @@ from qoq.indexer.config import ProjectorConfig
 from qoq.indexer.engine import Engine
 from qoq.indexer.policies import build, save_checkpoint
 from qoq.indexer.scoring import default_budget
-from qoq.indexer.storage import read_zarr, write_json_atomic
+from qoq.indexer.storage import read_json, read_zarr, write_json_atomic
 from qoq.indexer.train import TrainConfig, train_policy
 from qoq.indexer.trajectory import Trajectory
 
 from .behavior_retrieval import behavior_retrieval_scores
 from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
 from .metrics import kendalls_w, mean_std
-from .paired import BAD_MODE_MIX, format_failure_mix
+from .paired import BAD_MODE_MIX, format_failure_mix, write_paired
 
 log = logging.getLogger(__name__)
 ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
@@ -105,13 +105,11 @@ class Runner:
         return self._env
 
     def data(self) -> tuple[list[Trajectory], list[Trajectory], list[Trajectory], dict]:
-        from .paired import write_paired
-
         d = self.out / "data"
         stats_path = d / "stats.json"
         fresh = True
         if stats_path.exists():
-            stats = json.loads(stats_path.read_text())
+            stats = read_json(stats_path, "dataset stats")
             fresh = stats_differ(stats, self.cfg)
         if fresh:
             stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env,

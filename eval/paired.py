@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qoq.indexer.storage import write_zarr
+from qoq.indexer.storage import write_json_atomic, write_zarr
 from qoq.indexer.trajectory import Trajectory
 
 from .env import CanEnv, make_env
@@ -229,9 +229,7 @@ def write_paired(out_dir: str | os.PathLike, n_pairs: int, n_validation: int = 1
     write_zarr(out / "validation_grasp_move.zarr", cropped,
                {**attrs, "split": "validation_grasp_move", "trajectory_meta": _meta_table(cropped)})
     stats["trajectory_meta"] = {"train": _meta_table(train), "validation": _meta_table(validation)}
-    tmp = out / ".stats.json.tmp"
-    tmp.write_text(json.dumps(stats, indent=2, sort_keys=True))
-    os.replace(tmp, out / "stats.json")
+    write_json_atomic(out / "stats.json", stats, fsync=False)
     return stats
 
 
