@@ -10,6 +10,7 @@ import grpc
 
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+from qoq.server.pages import keep_freed_memory
 
 
 class Echo(pb_grpc.ScoringServicer):
@@ -22,6 +23,7 @@ class Echo(pb_grpc.ScoringServicer):
 
 def main() -> int:
     sys.setswitchinterval(0.0005)  # as qoq serve
+    keep_freed_memory()
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=64))
     pb_grpc.add_ScoringServicer_to_server(Echo(), server)
     port = server.add_insecure_port("127.0.0.1:0")

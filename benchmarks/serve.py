@@ -22,6 +22,7 @@ batch full). ``--server-pythonpath`` runs a server from another qoq tree (a base
 Sensor-rate (20 Hz) scenarios run longer (``--rate-seconds``) beside benchmarks/stall_probe.py, a real-time
 probe per CPU that records when this machine itself ran nothing of ours for over 10 ms (a VM losing its
 vCPU): each such run reports those stalls and, next to ``p99_ms``, the p99 of the pairs no stall overlapped.
+Server, echo server and this process (the stations) keep freed memory for reuse (server/pages.py).
 """
 from __future__ import annotations
 
@@ -183,6 +184,11 @@ def main() -> int:
     p.add_argument("--server-pythonpath", help="run a baseline server from this PYTHONPATH (an older qoq tree: "
                    "no --featurizer-process flag, no batch statistics)")
     a = p.parse_args()
+    from qoq.server.pages import keep_freed_memory
+
+    # The stations are this process's threads: give it the memory policy qoq serve and the echo server
+    # use (server/pages.py), or its own page faults -- slow on this VM -- land in every pair's latency.
+    keep_freed_memory()
     secs = a.seconds or (2.5 if a.quick else 4.0)
     rate_secs = a.rate_seconds or (6.0 if a.quick else 30.0)
     tmp = Path(tempfile.mkdtemp(prefix="qoq_bench_"))

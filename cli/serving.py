@@ -78,7 +78,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_serve(a: argparse.Namespace) -> int:
     from qoq.server.app import ServerConfig, check_security, open_scorer, start
 
+    from qoq.server.pages import keep_freed_memory
+
     sys.setswitchinterval(0.0005)  # many stream threads: hand the GIL over quickly (latency)
+    keep_freed_memory()  # per-batch buffers reuse the process's pages (see server/pages.py)
 
     cfg = ServerConfig(a.host, a.port, a.tls_cert, a.tls_key, a.tls_client_ca, a.tokens, a.insecure,
                        a.max_message_mb * 1024 * 1024, a.workers, a.max_queue, a.max_batch, a.budget,

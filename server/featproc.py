@@ -135,6 +135,9 @@ def main(argv: list[str]) -> int:
 
     from qoq.indexer.engine import Engine
 
+    from .pages import keep_freed_memory
+
+    keep_freed_memory()  # as the server does: each call's tensors reuse this process's pages
     torch.set_num_threads(max(1, int(os.environ.get("QOQ_FEATPROC_THREADS", "1"))))
     index, checkpoint, batch = argv[0], argv[1] or None, int(argv[2]) if len(argv) > 2 else 256
     r, w = sys.stdin.fileno(), sys.stdout.fileno()

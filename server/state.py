@@ -8,6 +8,8 @@ import numpy as np
 
 from qoq.indexer.history import StreamWindow
 
+from .pages import populate_in_background
+
 
 @dataclass(frozen=True)
 class PairResult:
@@ -55,7 +57,10 @@ class _Grow:
     each later ``extend`` copies at least twice as many old rows as it appends (and at least
     ``MIGRATE_ROWS``), so the move is done before the next doubling and no single append copies the
     whole array (at 8,192 float32 per row, 100k stored pairs would be a 3 GB copy under the server's
-    lock). Reading ``buf``/``data`` finishes any move first: reads see one contiguous array."""
+    lock). The next buffer is allocated once the current one is half full (and no move is under way)
+    and its pages are faulted in by a background thread (server/pages.py), so neither the appends
+    nor the move into it take first-touch page faults on the caller's thread. Reading ``buf``/``data``
+    finishes any move first: reads see one contiguous array."""
 
     MIGRATE_ROWS = 64
 
@@ -64,17 +69,29 @@ class _Grow:
         self._buf = np.array(data)
         self._old: np.ndarray | None = None  # previous buffer while its rows [moved, len(old)) move over
         self._moved = 0
+        self._next: np.ndarray | None = None  # the buffer to grow into, being faulted in
+        self._prepare()
+
+    def _empty(self, need: int) -> np.ndarray:
+        return np.empty((max(2 * len(self._buf), need, 1024), *self._buf.shape[1:]), self._buf.dtype)
+
+    def _prepare(self) -> None:
+        if self._next is None and self._old is None and 2 * self.n >= len(self._buf):
+            self._next = self._empty(self.n + 1)
+            populate_in_background(self._next)
 
     def extend(self, rows: np.ndarray) -> None:
-        if self.n + len(rows) > len(self._buf):
+        need = self.n + len(rows)
+        if need > len(self._buf):
             self._finish()  # (only if appends outran the move: a batch larger than the array)
-            new = np.empty((max(2 * len(self._buf), self.n + len(rows), 1024), *self._buf.shape[1:]), self._buf.dtype)
-            self._old, self._moved = self._buf[: self.n], 0
+            new = self._next if self._next is not None and len(self._next) >= need else self._empty(need)
+            self._old, self._moved, self._next = self._buf[: self.n], 0, None
             self._buf = new
-        self._buf[self.n : self.n + len(rows)] = rows
-        self.n += len(rows)
+        self._buf[self.n : need] = rows
+        self.n = need
         if self._old is not None:
             self._move(max(2 * len(rows), self.MIGRATE_ROWS))
+        self._prepare()
 
     def _move(self, count: int) -> None:
         old = self._old

@@ -38,3 +38,14 @@ def test_growable_array_takes_a_batch_larger_than_itself():
     g.extend(np.arange(5000.0))
     g.extend(np.arange(3.0))
     np.testing.assert_array_equal(g.data, np.concatenate([np.arange(5.0), np.arange(5000.0), np.arange(3.0)]))
+
+
+def test_growable_array_grows_into_a_buffer_prepared_ahead():
+    g = _Grow(np.zeros((0, 4), np.float32))
+    g.extend(np.ones((600, 4), np.float32))  # first buffer: 1024 rows; over half full -> next one prepared
+    prepared = g._next
+    assert prepared is not None and len(prepared) == 2048
+    g.extend(np.full((500, 4), 2, np.float32))  # 1,100 rows: the switch takes the prepared buffer
+    assert g._buf is prepared
+    assert g._next is not None and len(g._next) == 4096  # the move is done and 1,100 > 1,024: the next one
+    np.testing.assert_array_equal(g.data, np.concatenate([np.ones((600, 4)), np.full((500, 4), 2)]))
