@@ -65,11 +65,12 @@ def test_score_pairs_status_codes(fuzz_server, pairs, uid):
         tid = f"{name}-{uid.hex[:6]}" if name else ""
         step = model.get(tid, 0) + off if -2 < off < 3 else off
         step = max(-(2**63), min(2**63 - 1, step))
+        stored = model.get(tid, 0)  # steps [0, stored) are stored: resending one is a duplicate
         want = _expect(model, tid, step, obs, act)
         got, r = _call(c.score_pairs, [(tid, step, obs, act)])
         assert got == want, (tid, step, len(obs), len(act))
         if got == S.OK:
-            assert r[0].duplicate == (step < model[tid] - 1) and r[0].n_pairs == model[tid]
+            assert r[0].duplicate == (step < stored) and r[0].n_pairs == model[tid]
 
 
 @SETTINGS
