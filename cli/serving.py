@@ -77,7 +77,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_serve(a: argparse.Namespace) -> int:
     from qoq.server.app import ServerConfig, check_security, open_scorer, start
-
     from qoq.server.pages import keep_freed_memory
 
     sys.setswitchinterval(0.0005)  # many stream threads: hand the GIL over quickly (latency)

@@ -57,12 +57,15 @@ class _Grow:
     each later ``extend`` copies at least twice as many old rows as it appends (and at least
     ``MIGRATE_ROWS``), so the move is done before the next doubling and no single append copies the
     whole array (at 8,192 float32 per row, 100k stored pairs would be a 3 GB copy under the server's
-    lock). The next buffer is allocated once the current one is half full (and no move is under way)
-    and its pages are faulted in by a background thread (server/pages.py), so neither the appends
-    nor the move into it take first-touch page faults on the caller's thread. Reading ``buf``/``data``
-    finishes any move first: reads see one contiguous array."""
+    lock). Pages are faulted in by background threads (server/pages.py) before the appends and the
+    move reach them, so neither takes first-touch page faults on the caller's thread: the current
+    buffer ~``AHEAD_BYTES`` past the last row, and the next buffer -- allocated once the current one
+    is half full and no move is under way -- over the rows the move will fill plus ``AHEAD_BYTES``
+    (resident memory stays near what the rows need, not the buffers' capacity). Reading
+    ``buf``/``data`` finishes any move first: reads see one contiguous array."""
 
     MIGRATE_ROWS = 64
+    AHEAD_BYTES = 64 << 20
 
     def __init__(self, data: np.ndarray) -> None:
         self.n = len(data)
@@ -70,6 +73,10 @@ class _Grow:
         self._old: np.ndarray | None = None  # previous buffer while its rows [moved, len(old)) move over
         self._moved = 0
         self._next: np.ndarray | None = None  # the buffer to grow into, being faulted in
+        row = max(1, self._buf[:1].nbytes)
+        self._ahead = max(1, self.AHEAD_BYTES // row)  # rows kept faulted in past the last one
+        self._faulted = self.n      # rows [0, _faulted) of _buf are faulted in (or being)
+        self._next_faulted = 0
         self._prepare()
 
     def _empty(self, need: int) -> np.ndarray:
@@ -78,13 +85,19 @@ class _Grow:
     def _prepare(self) -> None:
         if self._next is None and self._old is None and 2 * self.n >= len(self._buf):
             self._next = self._empty(self.n + 1)
-            populate_in_background(self._next)
+            self._next_faulted = min(len(self._next), len(self._buf) + self._ahead)
+            populate_in_background(self._next[: self._next_faulted])
+        if self._faulted < min(len(self._buf), self.n + self._ahead // 2):
+            hi = min(len(self._buf), self._faulted + self._ahead)
+            populate_in_background(self._buf[self._faulted : hi])
+            self._faulted = hi
 
     def extend(self, rows: np.ndarray) -> None:
         need = self.n + len(rows)
         if need > len(self._buf):
             self._finish()  # (only if appends outran the move: a batch larger than the array)
             new = self._next if self._next is not None and len(self._next) >= need else self._empty(need)
+            self._faulted = self._next_faulted if new is self._next else 0
             self._old, self._moved, self._next = self._buf[: self.n], 0, None
             self._buf = new
         self._buf[self.n : need] = rows

@@ -49,3 +49,28 @@ def test_growable_array_grows_into_a_buffer_prepared_ahead():
     assert g._buf is prepared
     assert g._next is not None and len(g._next) == 4096  # the move is done and 1,100 > 1,024: the next one
     np.testing.assert_array_equal(g.data, np.concatenate([np.ones((600, 4)), np.full((500, 4), 2)]))
+
+
+def test_growable_array_faults_in_what_the_rows_need_not_the_capacity():
+    import threading
+
+    class Small(_Grow):
+        AHEAD_BYTES = 1 << 20
+
+    def rss_mb() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * 4096 / 2**20
+
+    data = np.ones((8192, 2048), np.float32)  # 64 MB of rows: the next buffer holds 128 MB
+    before = rss_mb()
+    g = Small(data)
+    for t in threading.enumerate():
+        if t.name == "qoq-populate":
+            t.join()
+    grown = rss_mb() - before
+    assert g._next is not None and len(g._next) == 16384
+    assert g._next_faulted == 8192 + 128  # the rows the move fills + 1 MB of appends
+    assert 64 + 32 < grown < 64 + 64 + 32  # the copy + the move's rows, not the whole next buffer
+    nxt = g._next
+    g.extend(data[:1])  # the switch: into the prepared buffer, whose faulted rows cover the new one
+    assert g._buf is nxt and g._faulted == 8192 + 128 > g.n
