@@ -141,6 +141,20 @@ def stall_report(probe: StallProbe, sends: np.ndarray, ms: np.ndarray, t0: float
             "p99_ms_clear_of_stalls": float(np.percentile(clear, 99)) if len(clear) else None}
 
 
+def cpu_bound(echo16: dict, in_process_pairs_per_s: float) -> dict:
+    """A ceiling from CPU time alone, for 16 stations flat out on this machine: each pair costs the
+    transport's CPU (echo server + stations, measured) plus the in-process featurize + score (one thread
+    at batch 16, measured), and all of it shares ``os.cpu_count()`` cores -- so the served rate cannot
+    exceed cores / (transport + compute) whatever the server does. A model from two measurements, reported
+    beside the measured rates to say what the machine allows, not instead of them."""
+    transport = echo16["server_cpu_us_per_pair"] + echo16["client_cpu_us_per_pair"]
+    compute = 1e6 / in_process_pairs_per_s
+    ceiling = (os.cpu_count() or 1) * 1e6 / (transport + compute)
+    return {"echo_16_transport_cpu_us_per_pair": transport, "in_process_batch16_cpu_us_per_pair": compute,
+            "cpu_bound_ceiling_16_pairs_per_s": ceiling, "cpu_bound_ceiling_16_vs_in_process_batch16":
+            ceiling / in_process_pairs_per_s}
+
+
 def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float) -> dict:
     """1 and 16 stations flat out, and 16 at 20 Hz, against benchmarks/echo_server.py: what the transport
     (and this machine) alone allow here."""
@@ -149,8 +163,12 @@ def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float
     try:
         port = int(proc.stdout.readline())
         run_streams(f"127.0.0.1:{port}", 2, 0, 0.5, obs_dim, act_dim, "echo_warmup")
-        out = {f"stations_{n}": run_streams(f"127.0.0.1:{port}", n, 0, seconds, obs_dim, act_dim, f"echo{n}")
-               for n in (1, 16)}
+        out = {}
+        for n in (1, 16):
+            c0, s0 = time.process_time(), cpu_seconds(proc.pid)
+            r = out[f"stations_{n}"] = run_streams(f"127.0.0.1:{port}", n, 0, seconds, obs_dim, act_dim, f"echo{n}")
+            r.update(server_cpu_us_per_pair=1e6 * (cpu_seconds(proc.pid) - s0) / max(1, r["pairs"]),
+                     client_cpu_us_per_pair=1e6 * (time.process_time() - c0) / max(1, r["pairs"]))
         raw: dict = {}
         with StallProbe() as probe:
             out["stations_16_20hz"] = run_streams(f"127.0.0.1:{port}", 16, 20.0, rate_seconds, obs_dim, act_dim,
@@ -302,6 +320,7 @@ def main() -> int:
                            f"flat_out_16_window_{a.window}_mean_batch": piped16["mean_batch"]} if piped16 else {}),
                        "echo_16_pairs_per_s": echo["stations_16"]["pairs_per_s"],
                        "echo_16_vs_in_process_batch16": echo["stations_16"]["pairs_per_s"] / ref,
+                       **cpu_bound(echo["stations_16"], ref),
                        "flat_out_16_vs_in_process_live_scorer_batch16": flat16["pairs_per_s"] / live["batch_16"]["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch64": flat16["pairs_per_s"] / base["batch_64"]["pairs_per_s"],
                        "p50_ms_16_stations_20hz": rate16["p50_ms"],
