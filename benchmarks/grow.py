@@ -5,9 +5,12 @@ what the server's two counter-measures buy, each measured side by side with the 
 
 * ``first_touch``: writing one byte per 4 KB page of a fresh 128 MB allocation, then again (pages mapped).
 * ``grow``: the live scorer's growable array (server/state.py ``_Grow``) taking one 8,192-float row per
-  append at a paced rate, as the committer does at 16 stations x 20 Hz (and faster), with its buffers
-  prepared ahead and faulted in by a background thread vs. a plain ``_Grow`` that allocates at the switch
-  and faults pages in on first write: the worst and p99 append times. Rounds alternate.
+  append at a paced rate, as the committer does at 16 stations x 20 Hz (and faster): as the server uses it
+  (``reserved``: one buffer of reserved address space, faulted in ahead by a background thread), where no
+  reservation is possible (``doubling``: buffers prepared and faulted in ahead), and a plain doubling array
+  that allocates at the switch and faults pages in on first write: the worst and p99 append times, and the
+  CPU seconds of the whole process per 1,000 appends (page faults included, the background threads' too).
+  Rounds alternate.
 * ``transient``: a 4 MB buffer allocated, filled and freed per "micro-batch" (as featurizer and fold
   do), in a fresh process with and without ``keep_freed_memory()``: p50 / p99 / max per batch.
 """
@@ -19,6 +22,7 @@ import os
 import platform
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -27,8 +31,14 @@ import numpy as np
 from qoq.server.state import _Grow
 
 
-class _PlainGrow(_Grow):
-    """``_Grow`` without preparing the next buffer: it is allocated at the switch, pages fault on use."""
+class _DoublingGrow(_Grow):
+    """``_Grow`` where no reserved buffer is to be had: it doubles into buffers prepared ahead."""
+
+    RESERVE_MIN_ROW_BYTES = 1 << 62
+
+
+class _PlainGrow(_DoublingGrow):
+    """Doubling without preparing the next buffer: it is allocated at the switch, pages fault on use."""
 
     def _prepare(self) -> None:
         pass
@@ -49,15 +59,20 @@ def grow_round(cls: type, appends: int, rate: float, dim: int) -> dict:
     g = cls(np.zeros((0, dim), np.float32))
     row = np.ones((1, dim), np.float32)
     times = np.empty(appends)
+    c0 = time.process_time()
     period, t0 = 1.0 / rate, time.perf_counter()
     for i in range(appends):
         time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
         t = time.perf_counter()
         g.extend(row)
         times[i] = time.perf_counter() - t
+    for t in threading.enumerate():  # background fault-in counts too
+        if t.name == "qoq-populate":
+            t.join()
+    cpu = time.process_time() - c0
     ms = times * 1e3
     return {"p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
-            "appends_over_10_ms": int((ms > 10).sum()), "rows": g.n}
+            "appends_over_10_ms": int((ms > 10).sum()), "rows": g.n, "cpu_s_per_1000_appends": 1e3 * cpu / appends}
 
 
 _TRANSIENT = """
@@ -91,13 +106,13 @@ def main() -> int:
     p.add_argument("--rounds", type=int, help="alternating rounds per comparison (default 3, quick 1)")
     a = p.parse_args()
     rounds = a.rounds or (1 if a.quick else 3)
-    appends, batches = (3000, 100) if a.quick else (12000, 300)
+    appends, batches = (3000, 100) if a.quick else (8000, 300)
     out: dict = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
                  "first_touch": first_touch(), "grow": {}, "transient": {}}
     for rate in (320.0, 1280.0):
-        rows: dict[str, list] = {"prepared": [], "plain": []}
+        rows: dict[str, list] = {"reserved": [], "doubling": [], "plain": []}
         for _ in range(rounds):
-            for name, cls in (("prepared", _Grow), ("plain", _PlainGrow)):
+            for name, cls in (("reserved", _Grow), ("doubling", _DoublingGrow), ("plain", _PlainGrow)):
                 rows[name].append(grow_round(cls, appends, rate, 8192))
         out["grow"][f"{rate:.0f}_appends_per_s"] = rows
     tr: dict[str, list] = {"keep_freed_memory": [], "default": []}
@@ -110,7 +125,8 @@ def main() -> int:
     for rate, rows in out["grow"].items():
         for name, rs in rows.items():
             print(f"grow {rate} {name}: max " + " / ".join(f"{r['max_ms']:.1f}" for r in rs) + " ms, p99 "
-                  + " / ".join(f"{r['p99_ms']:.2f}" for r in rs) + " ms")
+                  + " / ".join(f"{r['p99_ms']:.2f}" for r in rs) + " ms, CPU per 1000 appends "
+                  + " / ".join(f"{r['cpu_s_per_1000_appends']:.2f}" for r in rs) + " s")
     for name, rs in tr.items():
         print(f"transient 4 MB {name}: p99 " + " / ".join(f"{r['p99_ms']:.2f}" for r in rs) + " ms, max "
               + " / ".join(f"{r['max_ms']:.1f}" for r in rs) + " ms")

@@ -13,6 +13,8 @@ the transient buffers of each micro-batch (featurizer, fold) reuse pages the pro
 from __future__ import annotations
 
 import ctypes
+import math
+import mmap
 import sys
 import threading
 
@@ -24,6 +26,7 @@ CHUNK = 256 << 10        # populate this much per call: it holds the process's m
 MIN_BYTES = 1 << 20      # smaller arrays are not worth a thread
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3   # glibc mallopt parameters
 MMAP_THRESHOLD_MAX = 32 << 20                 # glibc's largest accepted mmap threshold (64-bit)
+MAP_NORESERVE = 0x4000                        # Linux: address space only, no commit charge
 
 _libc = _mallopt = None
 if sys.platform.startswith("linux"):
@@ -73,3 +76,20 @@ def populate_in_background(a: np.ndarray) -> threading.Thread | None:
     t = threading.Thread(target=populate, args=(a,), name="qoq-populate", daemon=True)
     t.start()
     return t
+
+
+def reserve(rows: int, row_shape: tuple[int, ...], dtype: np.dtype) -> np.ndarray | None:
+    """A writable ``[rows, *row_shape]`` array over anonymous memory that is reserved, not committed
+    (``MAP_NORESERVE``): a page exists once written, so the array can be sized for the largest store
+    up front and never has to move (a doubling array faults in ~3x what its rows need, and frees the
+    old copy). None where that is not possible (not Linux, strict overcommit, an address-space limit):
+    then the caller grows by doubling."""
+    if not sys.platform.startswith("linux"):
+        return None
+    n = rows * math.prod(row_shape)
+    try:
+        mm = mmap.mmap(-1, n * np.dtype(dtype).itemsize, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS | MAP_NORESERVE,
+                       prot=mmap.PROT_READ | mmap.PROT_WRITE)
+    except (OSError, ValueError, OverflowError):
+        return None
+    return np.frombuffer(mm, dtype, count=n).reshape(rows, *row_shape)

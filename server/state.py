@@ -1,6 +1,7 @@
 """In-memory state of the live scorer: per-pair results, open trajectories, queued items, growable arrays."""
 from __future__ import annotations
 
+import math
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
@@ -8,7 +9,7 @@ import numpy as np
 
 from qoq.indexer.history import StreamWindow
 
-from .pages import populate_in_background
+from .pages import populate_in_background, reserve
 
 
 @dataclass(frozen=True)
@@ -62,19 +63,29 @@ class _Grow:
     buffer ~``AHEAD_BYTES`` past the last row, and the next buffer -- allocated once the current one
     is half full and no move is under way -- over the rows the move will fill plus ``AHEAD_BYTES``
     (resident memory stays near what the rows need, not the buffers' capacity). Reading
-    ``buf``/``data`` finishes any move first: reads see one contiguous array."""
+    ``buf``/``data`` finishes any move first: reads see one contiguous array. Arrays of large rows
+    (the stored vectors) start in one buffer of reserved address space sized for the largest store
+    (server/pages.py ``reserve``), so they never double or move at all; only where that is refused
+    do they grow as above."""
 
     MIGRATE_ROWS = 64
     AHEAD_BYTES = 64 << 20
+    RESERVE_BYTES = 1 << 38        # address space reserved for arrays of large rows (see pages.reserve)
+    RESERVE_MIN_ROW_BYTES = 1024   # rows smaller than this grow by doubling (a few bytes per pair)
 
     def __init__(self, data: np.ndarray) -> None:
         self.n = len(data)
         self._buf = np.array(data)
+        row = self._buf.itemsize * math.prod(self._buf.shape[1:])
+        if row >= self.RESERVE_MIN_ROW_BYTES:  # one reserved buffer: appends never move rows
+            big = reserve(max(2 * self.n, self.RESERVE_BYTES // row), self._buf.shape[1:], self._buf.dtype)
+            if big is not None:
+                big[: self.n] = self._buf
+                self._buf = big
         self._old: np.ndarray | None = None  # previous buffer while its rows [moved, len(old)) move over
         self._moved = 0
         self._next: np.ndarray | None = None  # the buffer to grow into, being faulted in
-        row = max(1, self._buf[:1].nbytes)
-        self._ahead = max(1, self.AHEAD_BYTES // row)  # rows kept faulted in past the last one
+        self._ahead = max(1, self.AHEAD_BYTES // max(1, row))  # rows kept faulted in past the last one
         self._faulted = self.n      # rows [0, _faulted) of _buf are faulted in (or being)
         self._next_faulted = 0
         self._prepare()

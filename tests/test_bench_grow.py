@@ -8,9 +8,9 @@ from repo_scripts import load_script
 
 def test_grow_benchmark_rounds_and_first_touch():
     grow = load_script("benchmarks/grow.py")
-    for cls in (grow._Grow, grow._PlainGrow):
+    for cls in (grow._Grow, grow._DoublingGrow, grow._PlainGrow):
         r = grow.grow_round(cls, appends=1500, rate=1e6, dim=8)
-        assert r["rows"] == 1500 and r["max_ms"] >= r["p99_ms"] >= 0
+        assert r["rows"] == 1500 and r["max_ms"] >= r["p99_ms"] >= 0 and r["cpu_s_per_1000_appends"] >= 0
     plain = grow._PlainGrow(np.zeros((0, 2), np.float32))
     plain.extend(np.ones((900, 2), np.float32))
     assert plain._next is None  # the plain array prepares nothing ahead (the comparison's point)

@@ -54,8 +54,9 @@ def test_growable_array_grows_into_a_buffer_prepared_ahead():
 def test_growable_array_faults_in_what_the_rows_need_not_the_capacity():
     import threading
 
-    class Small(_Grow):
+    class Small(_Grow):  # the doubling path (no reserved buffer)
         AHEAD_BYTES = 1 << 20
+        RESERVE_MIN_ROW_BYTES = 1 << 40
 
     def rss_mb() -> float:
         with open("/proc/self/statm") as f:
@@ -74,3 +75,20 @@ def test_growable_array_faults_in_what_the_rows_need_not_the_capacity():
     nxt = g._next
     g.extend(data[:1])  # the switch: into the prepared buffer, whose faulted rows cover the new one
     assert g._buf is nxt and g._faulted == 8192 + 128 > g.n
+
+
+def test_growable_array_of_large_rows_never_moves():
+    rng = np.random.default_rng(1)
+    g = _Grow(np.zeros((0, 512), np.float32))  # 2 KB rows: one reserved buffer
+    buf = g._buf
+    assert len(buf) == _Grow.RESERVE_BYTES // 2048
+    ref = []
+    for _ in range(300):
+        rows = rng.normal(size=(int(rng.integers(1, 30)), 512)).astype(np.float32)
+        g.extend(rows)
+        ref.append(rows)
+    assert g._buf is buf and g._old is None and g._next is None  # no doubling, nothing moved
+    np.testing.assert_array_equal(g.data, np.concatenate(ref))
+    loaded = _Grow(g.data)  # a store loaded at start: its rows go into a reserved buffer too
+    assert len(loaded._buf) == len(buf)
+    np.testing.assert_array_equal(loaded.data, g.data)
