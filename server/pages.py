@@ -7,8 +7,10 @@ clouds) it is the host's fault too: this project's CI machine writes fresh memor
 whichever thread first touches it -- the committer, under the server's lock, with every station
 waiting. :func:`populate` asks the kernel to fault the pages in now (``MADV_POPULATE_WRITE``, Linux
 5.14+), which leaves the contents as they are, so it may run in a background thread while the array
-is in use. :func:`keep_freed_memory` stops malloc from handing freed memory back to the kernel, so
-the transient buffers of each micro-batch (featurizer, fold) reuse pages the process already has.
+is in use. :func:`reserve` gives an array address space for the largest store up front, so it never
+moves (a moved array is faulted in again). :func:`keep_freed_memory` stops malloc from handing freed
+memory back to the kernel, so the transient buffers of each micro-batch (featurizer, fold) reuse
+pages the process already has.
 """
 from __future__ import annotations
 

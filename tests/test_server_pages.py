@@ -60,3 +60,19 @@ def test_keep_freed_memory_keeps_a_freed_block_in_the_process():
     assert free_bytes("") < 16 << 20  # by default the 16 MB block goes back to the kernel
     kept = free_bytes("from qoq.server.pages import keep_freed_memory\nassert keep_freed_memory()")
     assert kept >= 16 << 20           # kept in malloc's heap for the next allocation
+
+
+def test_reserve_gives_a_zeroed_array_that_commits_only_what_is_written():
+    from qoq.server.pages import reserve
+
+    a = reserve(1 << 20, (1024,), np.float32)  # 4 GB of address space
+    if a is None:
+        assert not sys.platform.startswith("linux") or open("/proc/sys/vm/overcommit_memory").read().strip() == "2"
+        return
+    assert a.shape == (1 << 20, 1024) and a.dtype == np.float32 and a.flags.writeable
+    assert a[0].sum() == 0 and a[-1].sum() == 0
+    a[12345] = 3.0
+    assert a[12345].sum() == 3.0 * 1024 and a[12344].sum() == 0
+    with open("/proc/self/statm") as f:
+        rss_mb = int(f.read().split()[1]) * 4096 / 2**20
+    assert rss_mb < 2048  # the 4 GB were reserved, not committed
