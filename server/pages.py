@@ -2,8 +2,8 @@
 
 The first write to each page of a new allocation is a page fault. On bare metal that is ~0.1 ms per
 2 MB, but on VMs whose host backs guest memory lazily (Firecracker, ballooned or overcommitted
-clouds) it is the host's fault too: this project's CI machine writes fresh memory at ~73 MB/s
-(``python benchmarks/grow.py`` measures it), so a server array that grows 2 MB costs ~27 ms on
+clouds) it is the host's fault too: this project's CI machine writes fresh memory at 75-145 MB/s
+(``python benchmarks/grow.py`` measures it), so a server array that grows 2 MB costs 15-27 ms on
 whichever thread first touches it -- the committer, under the server's lock, with every station
 waiting. :func:`populate` asks the kernel to fault the pages in now (``MADV_POPULATE_WRITE``, Linux
 5.14+), which leaves the contents as they are, so it may run in a background thread while the array

@@ -74,14 +74,17 @@ class _Grow:
     RESERVE_MIN_ROW_BYTES = 1024   # rows smaller than this grow by doubling (a few bytes per pair)
 
     def __init__(self, data: np.ndarray) -> None:
+        data = np.asarray(data)
         self.n = len(data)
-        self._buf = np.array(data)
-        row = self._buf.itemsize * math.prod(self._buf.shape[1:])
+        row = data.itemsize * math.prod(data.shape[1:])
+        big = None
         if row >= self.RESERVE_MIN_ROW_BYTES:  # one reserved buffer: appends never move rows
-            big = reserve(max(2 * self.n, self.RESERVE_BYTES // row), self._buf.shape[1:], self._buf.dtype)
-            if big is not None:
-                big[: self.n] = self._buf
-                self._buf = big
+            big = reserve(max(2 * self.n, self.RESERVE_BYTES // row), data.shape[1:], data.dtype)
+        if big is not None:
+            big[: self.n] = data  # (the loaded rows are copied once, straight into it)
+            self._buf = big
+        else:
+            self._buf = np.array(data)
         self._old: np.ndarray | None = None  # previous buffer while its rows [moved, len(old)) move over
         self._moved = 0
         self._next: np.ndarray | None = None  # the buffer to grow into, being faulted in
