@@ -4,8 +4,11 @@ side by side in one run, with the largest score difference between them.
 
     python benchmarks/flat_search.py --out benchmarks/results/flat_search.json
 
-``numpy_ms`` is the same product through numpy's BLAS (the previous implementation); the index
-uses torch's, which is faster for a few queries here.
+``numpy_ms`` is the same product through numpy's BLAS (the first implementation); the index
+uses torch's, which is faster for a few queries here. ``one_product_ms`` is the index's previous
+path: one ``x @ q.T`` from 3 queries up, where torch's sgemm packs the whole set (about 3x one
+pass); batches under ``FLAT_GEMV_BELOW`` now go through ``q @ x.T`` in groups of 3 query rows,
+which streams the set once per group (``blas_ms``).
 
 Shapes: the paper run's validation set (1087 grasp-and-move pairs, k = 8192) and a larger one
 (20000 x 2048). FAISS answers small query batches one query at a time, streaming the whole set
@@ -24,6 +27,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # like the server's default (befo
 
 import numpy as np  # noqa: E402
 
+import qoq.indexer.index as index_mod  # noqa: E402
 from qoq.indexer.index import ValidationIndex  # noqa: E402
 
 
@@ -62,8 +66,14 @@ def run(n: int, dim: int, batches: list[int], reps: int) -> dict:
         fa = best_ms(lambda: faiss_index.search(q, 1), reps)
         nu = best_ms(lambda: _numpy_max_ip(faiss_index, q), reps)
         bl = best_ms(lambda: ix.max_ip(q), reps)
+        grouped_below, index_mod.FLAT_GEMV_BELOW = index_mod.FLAT_GEMV_BELOW, 3
+        try:
+            one = best_ms(lambda: ix.max_ip(q), reps)
+        finally:
+            index_mod.FLAT_GEMV_BELOW = grouped_below
         diff = float(np.abs(ix.max_ip(q) - faiss_index.search(q, 1)[0][:, 0]).max())
-        rows.append({"batch": b, "faiss_ms": fa, "numpy_ms": nu, "blas_ms": bl, "speedup": fa / bl,
+        rows.append({"batch": b, "faiss_ms": fa, "numpy_ms": nu, "blas_ms": bl, "one_product_ms": one,
+                     "speedup": fa / bl, "speedup_vs_one_product": one / bl,
                      "speedup_vs_numpy": nu / bl, "max_abs_diff": diff})
         print(json.dumps({"n": n, "dim": dim, **rows[-1]}), flush=True)
     return {"n": n, "dim": dim, "rows": rows}
@@ -72,7 +82,7 @@ def run(n: int, dim: int, batches: list[int], reps: int) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="benchmarks/results/flat_search.json")
-    p.add_argument("--batches", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32, 64, 256])
+    p.add_argument("--batches", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 8, 16, 32, 64, 256])
     p.add_argument("--reps", type=int, default=10)
     a = p.parse_args()
     shapes = [(1087, 8192), (20000, 2048)]

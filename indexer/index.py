@@ -57,6 +57,11 @@ def _fsync_dir(directory: Path) -> None:
 
 FLAT_BLOCK_FLOATS = 1 << 24  # inner products computed per BLAS call in _flat_max_ip (64 MB of float32)
 FLAT_BLAS_BELOW = 64         # query batches this large and larger go to FAISS (its BLAS path is as fast)
+FLAT_GEMV_ROWS = 3           # torch's q @ x.T with up to this many query rows costs what one query does
+FLAT_GEMV_BELOW = 7          # batches smaller than this go through q @ x.T in groups of FLAT_GEMV_ROWS:
+                             # 1.6-2.9x faster at 3-6 queries on 1087 x 8192; 1.8x at 3 and within noise at 4-6
+                             # on 20000 x 2048
+                             # (benchmarks/flat_search.py, one_product_ms)
 
 
 def _flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
@@ -74,9 +79,14 @@ def _flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
     qt = torch.from_numpy(q if q.flags.writeable else q.copy())  # (torch warns on read-only arrays)
     best = torch.full((len(q),), -torch.inf)
     step = max(1, FLAT_BLOCK_FLOATS // max(1, len(q)))
-    for lo in range(0, n, step):  # torch's sgemm; for 1-2 queries q @ x.T takes its gemv-like path (as fast as 1)
+    g = FLAT_GEMV_ROWS
+    for lo in range(0, n, step):
         x = xb[lo : lo + step]
-        torch.maximum(best, (qt @ x.T).amax(dim=1) if len(q) <= 2 else (x @ qt.T).amax(dim=0), out=best)
+        if len(q) < FLAT_GEMV_BELOW:  # 1-3 query rows: torch's q @ x.T costs what one query does
+            blk = torch.cat([(qt[i : i + g] @ x.T).amax(dim=1) for i in range(0, len(q), g)])
+        else:                         # sgemm: from 3 rows up ~3x one pass, but flat to ~10 rows
+            blk = (x @ qt.T).amax(dim=0)
+        torch.maximum(best, blk, out=best)
     return best.numpy().astype(np.float64)
 
 

@@ -115,7 +115,7 @@ def test_cli_index_build_type(tmp_path, capsys):
                  "--out", str(tmp_path / "r.csv")]) == 0
 
 
-@pytest.mark.parametrize("n_queries", [1, 2, 3, 8, 17, 63, 200])
+@pytest.mark.parametrize("n_queries", [1, 2, 3, 4, 6, 7, 8, 17, 63, 200])
 def test_flat_max_ip_matches_faiss_search_and_float64_brute_force(monkeypatch, n_queries):
     """The BLAS fast path of flat max_ip against FAISS's own search and a float64 brute force,
     after removals (ids no longer contiguous) and with the set split over several BLAS blocks."""

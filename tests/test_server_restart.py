@@ -88,4 +88,6 @@ def test_reopened_history_window_continues_exactly(artefacts_h3, tmp_path):
     eng = Engine.load(artefacts_h3.index)
     want = eng.score_vectors(eng.featurize_windows(windows(t.obs, 3), t.action))
     np.testing.assert_allclose([r.score for r in first + mid + rest], want, atol=1e-6)
-    assert rest[-1].running_mean == pytest.approx(want.mean(), abs=1e-9)
+    got = np.array([r.score for r in first + mid + rest])
+    assert rest[-1].running_mean == pytest.approx(got.mean(), abs=1e-12)  # the sums carry over restarts
+    assert rest[-1].running_mean == pytest.approx(want.mean(), abs=1e-6)  # (micro-batch sizes pick BLAS kernels)
