@@ -1,8 +1,12 @@
 """A ``qoq.v1.Scoring`` server whose ScoreStream answers every Pair at once, without scoring: the
-transport ceiling of the serving benchmark (the same proto, grpc sync server and station client, no
-featurizer, index or store). ``python benchmarks/echo_server.py`` prints its port, then serves."""
+transport ceiling of the serving benchmark (the same proto and station client, no featurizer, index
+or store). ``python benchmarks/echo_server.py [--aio]`` prints its port, then serves: on grpc's
+thread pool or, with ``--aio``, on grpc.aio (one event loop, as ``qoq serve`` by default). The serving
+benchmark uses the thread pool: with 16 stations here it echoed as fast as aio or faster (2,325 /
+2,652 vs 2,124 / 1,954 pairs/s in two alternating pairs of 5-s runs) for about the same server CPU."""
 from __future__ import annotations
 
+import asyncio
 import sys
 from concurrent import futures
 
@@ -21,9 +25,29 @@ class Echo(pb_grpc.ScoringServicer):
             yield pb.PairScore(trajectory_id=p.trajectory_id, step=p.step, score=0.0, running_mean=0.0, n_pairs=n)
 
 
+class AioEcho(pb_grpc.ScoringServicer):
+    async def ScoreStream(self, request_iterator, context):
+        n = 0
+        async for p in request_iterator:
+            n += 1
+            yield pb.PairScore(trajectory_id=p.trajectory_id, step=p.step, score=0.0, running_mean=0.0, n_pairs=n)
+
+
+async def serve_aio() -> None:
+    server = grpc.aio.server()
+    pb_grpc.add_ScoringServicer_to_server(AioEcho(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    await server.start()
+    print(port, flush=True)
+    await server.wait_for_termination()
+
+
 def main() -> int:
     sys.setswitchinterval(0.0005)  # as qoq serve
     keep_freed_memory()
+    if "--aio" in sys.argv[1:]:
+        asyncio.run(serve_aio())
+        return 0
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=64))
     pb_grpc.add_ScoringServicer_to_server(Echo(), server)
     port = server.add_insecure_port("127.0.0.1:0")

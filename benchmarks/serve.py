@@ -5,8 +5,8 @@ of 16-pair micro-batches of 16 open trajectories: featurize + score + durable st
 like-for-like reference for 16 stations flat out (each station has one pair in flight, so the server
 forms micro-batches of at most 16).
 
-    python benchmarks/serve.py --out serve.json [--quick] [--index DIR] [--server-arg=--aio]
-        [--featurizer-process auto|on|off] [--server-pythonpath OLD_TREE]
+    python benchmarks/serve.py --out serve.json [--quick] [--index DIR] [--server-arg=--no-aio]
+        [--featurizer-process auto|on|off] [--no-compare-sync] [--server-pythonpath OLD_TREE]
 
 Without ``--index`` it builds a synthetic archive, trains a small policy (``--policy mlp``, the
 default, where the gRPC path dominates, or ``transformer``, the paper's policy, where gradients do) and
@@ -18,7 +18,8 @@ featurizer child, from /proc), the stations' CPU time per pair, and the micro-ba
 server formed (``qoq serve`` prints them on SIGUSR1). ``in_process_flat16_batch_mix`` replays the
 batch sizes of the 16-station flat-out run through featurize_windows + score_vectors in this
 process: the like-for-like reference for that run (``in_process.batch_16`` is the best case, every
-batch full). ``--server-pythonpath`` runs a server from another qoq tree (a baseline).
+batch full). ``thread_pool_server`` repeats the 16-station scenarios on ``qoq serve --no-aio``
+(grpc's thread pool) right after the default grpc.aio server, for the ``aio_vs_thread_pool_*`` ratios. ``--server-pythonpath`` runs a server from another qoq tree (a baseline).
 Sensor-rate (20 Hz) scenarios run longer (``--rate-seconds``) beside benchmarks/stall_probe.py, a real-time
 probe per CPU that records when this machine itself ran nothing of ours for over 10 ms (a VM losing its
 vCPU): each such run reports those stalls and, next to ``p99_ms``, the p99 of the pairs no stall overlapped.
@@ -180,6 +181,89 @@ def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float
         proc.wait()
 
 
+def aio_vs_thread_pool(rows: list[dict], sync_rows: list[dict]) -> dict:
+    """The default (aio) server's 16-station rows next to the thread-pool server's, ratio by ratio."""
+    out = {}
+    for r in sync_rows:
+        mine = next((m for m in rows if (m["stations"], m["hz"], m["window"]) == (r["stations"], r["hz"], r["window"])),
+                    None)
+        if mine is None:
+            continue
+        key = f"16_stations_{'20hz' if r['hz'] == 20.0 else 'flat_out'}_window_{r['window']}"
+        if r["hz"] == "max":
+            out[f"thread_pool_{key}_pairs_per_s"] = r["pairs_per_s"]
+            out[f"aio_vs_thread_pool_{key}_pairs_per_s"] = mine["pairs_per_s"] / r["pairs_per_s"]
+        else:
+            out[f"thread_pool_{key}_p99_ms"] = r["p99_ms"]
+            out[f"aio_vs_thread_pool_{key}_p99"] = mine["p99_ms"] / r["p99_ms"]
+    return out
+
+
+def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: list[tuple[float, int, int]],
+           secs: float, rate_secs: float, obs_dim: int, act_dim: int, stats_flag: bool = True) -> list[dict]:
+    """Start ``qoq serve`` (with ``extra`` arguments) on a fresh store and run ``(hz, stations, window)``
+    scenarios against it: one row each, with the server's CPU per pair and its micro-batch sizes."""
+    proc = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store",
+                             str(store), "--port", "0", "--insecure", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    line = proc.stdout.readline()
+    if not line.startswith("listening on "):
+        proc.kill()
+        raise SystemExit(f"server did not start: {line!r} {proc.stderr.read()}")
+    addr = line.split()[-1]
+    stats: list[dict] = []
+    got_stats = threading.Condition()
+
+    def read_stderr() -> None:  # the server's batch statistics (SIGUSR1) and anything it logs
+        for ln in proc.stderr:
+            if ln.startswith("batch-stats "):
+                with got_stats:
+                    stats.append(json.loads(ln.split(" ", 1)[1]))
+                    got_stats.notify_all()
+            else:
+                sys.stderr.write(f"[server] {ln}")
+
+    threading.Thread(target=read_stderr, daemon=True).start()
+
+    def batch_stats() -> dict:
+        if not stats_flag:
+            return {}
+        with got_stats:
+            k = len(stats)
+            proc.send_signal(signal.SIGUSR1)
+            got_stats.wait_for(lambda: len(stats) > k, timeout=5)
+            return stats[-1] if len(stats) > k else {}
+
+    rows = []
+    try:
+        time.sleep(3.0)  # let the featurizer child come up (the server featurizes in process until then)
+        run_streams(addr, 2, 0, 1.0, obs_dim, act_dim, "warmup")
+        batch_stats()
+        for hz, n, win in scenarios:
+            c0, s0 = time.process_time(), cpu_seconds(proc.pid)
+            if hz:  # sensor rate: long enough for a p99, with the machine's own stalls on record
+                raw: dict = {}
+                with StallProbe() as probe:
+                    r = run_streams(addr, n, hz, rate_secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win, raw)
+                r.update(stall_report(probe, **raw))
+            else:
+                r = run_streams(addr, n, hz, secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win)
+            srv_cpu, cli_cpu = cpu_seconds(proc.pid) - s0, time.process_time() - c0
+            b = batch_stats()
+            r.update(server_cpu_us_per_pair=1e6 * srv_cpu / max(1, r["pairs"]),
+                     client_cpu_us_per_pair=1e6 * cli_cpu / max(1, r["pairs"]),
+                     mean_batch=b.get("pairs", 0) / max(1, b.get("batches", 0)), batch_sizes=b.get("sizes", {}))
+            rows.append(r)
+            print(json.dumps({"server_args": extra, **r}), flush=True)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return rows
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
@@ -199,6 +283,9 @@ def main() -> int:
                    help="passed to qoq serve")
     p.add_argument("--server-arg", action="append", default=[], help="extra qoq serve argument (repeatable), "
                    "e.g. --server-arg=--aio")
+    p.add_argument("--compare-sync", action=argparse.BooleanOptionalAction, default=True,
+                   help="also run the 16-station scenarios on the thread-pool server (qoq serve --no-aio), "
+                   "side by side (default: on)")
     p.add_argument("--server-pythonpath", help="run a baseline server from this PYTHONPATH (an older qoq tree: "
                    "no --featurizer-process flag, no batch statistics)")
     a = p.parse_args()
@@ -230,65 +317,15 @@ def main() -> int:
     extra = ["--featurizer-process", a.featurizer_process, *a.server_arg]
     if a.server_pythonpath:
         env["PYTHONPATH"], extra = a.server_pythonpath, list(a.server_arg)
-    proc = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store",
-                             str(tmp / "store"), "--port", "0", "--insecure", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    line = proc.stdout.readline()
-    if not line.startswith("listening on "):
-        proc.kill()
-        raise SystemExit(f"server did not start: {line!r} {proc.stderr.read()}")
-    addr = line.split()[-1]
-    stats: list[dict] = []
-    got_stats = threading.Condition()
-
-    def read_stderr() -> None:  # the server's batch statistics (SIGUSR1) and anything it logs
-        for ln in proc.stderr:
-            if ln.startswith("batch-stats "):
-                with got_stats:
-                    stats.append(json.loads(ln.split(" ", 1)[1]))
-                    got_stats.notify_all()
-            else:
-                sys.stderr.write(f"[server] {ln}")
-
-    threading.Thread(target=read_stderr, daemon=True).start()
-
-    def batch_stats() -> dict:
-        if a.server_pythonpath:
-            return {}
-        with got_stats:
-            k = len(stats)
-            proc.send_signal(signal.SIGUSR1)
-            got_stats.wait_for(lambda: len(stats) > k, timeout=5)
-            return stats[-1] if len(stats) > k else {}
-
-    rows = []
-    try:
-        time.sleep(3.0)  # let the featurizer child come up (the server featurizes in process until then)
-        run_streams(addr, 2, 0, 1.0, obs_dim, act_dim, "warmup")
-        batch_stats()
-        scenarios = [(hz, n, 1) for hz in (20.0, 0.0) for n in (1, 4, 16)] + [(0.0, 16, a.window)] * (a.window > 1)
-        for hz, n, win in scenarios:
-            c0, s0 = time.process_time(), cpu_seconds(proc.pid)
-            if hz:  # sensor rate: long enough for a p99, with the machine's own stalls on record
-                raw: dict = {}
-                with StallProbe() as probe:
-                    r = run_streams(addr, n, hz, rate_secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win, raw)
-                r.update(stall_report(probe, **raw))
-            else:
-                r = run_streams(addr, n, hz, secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win)
-            srv_cpu, cli_cpu = cpu_seconds(proc.pid) - s0, time.process_time() - c0
-            b = batch_stats()
-            r.update(server_cpu_us_per_pair=1e6 * srv_cpu / max(1, r["pairs"]),
-                     client_cpu_us_per_pair=1e6 * cli_cpu / max(1, r["pairs"]),
-                     mean_batch=b.get("pairs", 0) / max(1, b.get("batches", 0)), batch_sizes=b.get("sizes", {}))
-            rows.append(r)
-            print(json.dumps(r), flush=True)
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    scenarios = [(hz, n, 1) for hz in (20.0, 0.0) for n in (1, 4, 16)] + [(0.0, 16, a.window)] * (a.window > 1)
+    rows = served(index, tmp / "store", extra, env, scenarios, secs, rate_secs, obs_dim, act_dim,
+                  not a.server_pythonpath)
+    sync_rows = []
+    if a.compare_sync and not a.server_pythonpath and "--no-aio" not in extra:
+        # the same 16-station scenarios on grpc's thread-pool server, side by side with the default aio one
+        sync_rows = served(index, tmp / "store_sync", [*extra, "--no-aio"], env,
+                           [(20.0, 16, 1), (0.0, 16, 1)] + [(0.0, 16, a.window)] * (a.window > 1),
+                           secs, rate_secs, obs_dim, act_dim)
     echo = echo_ceiling(secs, obs_dim, act_dim, rate_secs)
     with StallProbe() as probe:  # the machine at rest, for comparison with the stalls during the runs
         time.sleep(min(10.0, rate_secs))
@@ -309,7 +346,8 @@ def main() -> int:
                      "validation_pairs": vindex.size("positive")},
            "seconds_per_config": secs, "seconds_per_sensor_rate_config": rate_secs,
            "machine_stalls_at_rest": idle, "in_process": base, "in_process_live_scorer": live,
-           "in_process_flat16_batch_mix": same, "server": rows, "echo_transport_ceiling": echo,
+           "in_process_flat16_batch_mix": same, "server": rows, "thread_pool_server": sync_rows,
+           "echo_transport_ceiling": echo,
            "summary": {"flat_out_16_pairs_per_s": flat16["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
                        "flat_out_16_vs_in_process_same_batch_mix": flat16["pairs_per_s"] / same["pairs_per_s"]
@@ -330,7 +368,8 @@ def main() -> int:
                        "echo_p99_ms_16_stations_20hz": echo["stations_16_20hz"]["p99_ms"],
                        "echo_p99_ms_16_stations_20hz_clear_of_machine_stalls":
                            echo["stations_16_20hz"]["p99_ms_clear_of_stalls"],
-                       "machine_stalls_at_rest": idle}}
+                       "machine_stalls_at_rest": idle,
+                       **aio_vs_thread_pool(rows, sync_rows)}}
     Path(a.out).write_text(json.dumps(out, indent=2))
     print(json.dumps(out["in_process"]), json.dumps(live), json.dumps(same), json.dumps(out["summary"]), sep="\n")
     return 0

@@ -51,7 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="featurize stream pairs in a child process, off the server's GIL (auto: with 2+ CPUs)")
     s.add_argument("--featurizer-threads", type=int, default=1, help="torch threads of that child")
     s.add_argument("--aio", action=argparse.BooleanOptionalAction, default=None,
-                   help="grpc.aio server: one event-loop thread for every stream (default: $QOQ_SERVE_AIO=1)")
+                   help="grpc.aio server, one event-loop thread for every stream (the default); --no-aio: grpc's "
+                   "thread pool, a pool thread and a reader thread per stream (also the default when "
+                   "$QOQ_SERVE_AIO=0)")
     s.set_defaults(func=cmd_serve)
 
     st = sub.add_parser("stream", help="replay an archive's demos to a server as teleop stations would")

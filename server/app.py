@@ -46,7 +46,9 @@ class ServerConfig:
     featurizer_process: bool = False      # featurize stream pairs in a child process (server/featproc.py)
     featurizer_threads: int = 1           # torch intra-op threads of that child
     fsync: bool = False                   # fsync each log record before acknowledging (power-loss durable)
-    aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "") == "1")  # grpc.aio server
+    # grpc.aio (one event-loop thread for every stream) or grpc's thread pool (a pool thread plus a
+    # reader thread per stream): aio served 15-25 % more pairs/s with 16 stations here (README)
+    aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "1") != "0")
 
 
 @dataclass
