@@ -2,8 +2,8 @@
 
 The sync server (server/app.py) holds a pool thread per open stream plus a reader thread, and each
 pair crosses several of them (GIL hand-offs). Here ``ScoreStream`` is a coroutine: pairs are
-decoded and queued (:meth:`LiveScorer.submit` never blocks) on the loop, and each result comes
-back with one ``call_soon_threadsafe`` from the micro-batcher. Every other RPC is the sync
+decoded and queued (:meth:`LiveScorer.submit` never blocks) on the loop, and the results come
+back with one ``call_soon_threadsafe`` per burst (a micro-batch) from the micro-batcher. Every other RPC is the sync
 servicer's method run in a thread pool (they block: featurizing, waiting for a trajectory's
 queued pairs, re-ranking an archive), behind an adapter context that turns its ``abort`` into the
 aio abort. Auth is the same token table (:class:`~qoq.server.auth.TokenAuth`) behind an aio
@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import threading
+from collections import deque
 from concurrent import futures
 from typing import AsyncIterator
 
@@ -70,27 +71,57 @@ class _SyncContext:
         return self._c.auth_context()
 
 
-def _relay(loop: asyncio.AbstractEventLoop, target: asyncio.Future, done: futures.Future) -> None:
-    """Done-callback of a scorer future (micro-batcher thread): resolve ``target`` on the loop."""
-    def settle() -> None:
-        if target.cancelled():
-            return
-        e = done.exception()
-        if e is not None:
-            target.set_exception(e)
-        else:
-            target.set_result(done.result())
-    try:
-        loop.call_soon_threadsafe(settle)
-    except RuntimeError:  # the loop is closed (shutdown)
-        pass
+def _settle(target: asyncio.Future, done: futures.Future) -> None:
+    if target.cancelled():
+        return
+    e = done.exception()
+    if e is not None:
+        target.set_exception(e)
+    else:
+        target.set_result(done.result())
+
+
+class _Relay:
+    """Scorer futures, resolved on the micro-batcher's thread, onto loop futures: one
+    ``call_soon_threadsafe`` (one loop wake-up) per burst of results, e.g. a micro-batch, not per pair."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self._lock = threading.Lock()
+        self._ready: deque[tuple[asyncio.Future, futures.Future]] = deque()
+        self._scheduled = False
+
+    def watch(self, done: futures.Future, target: asyncio.Future) -> None:
+        done.add_done_callback(functools.partial(self._add, target))
+
+    def _add(self, target: asyncio.Future, done: futures.Future) -> None:  # any thread
+        with self._lock:
+            self._ready.append((target, done))
+            if self._scheduled:
+                return
+            self._scheduled = True
+        try:
+            self.loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:  # the loop is closed (shutdown)
+            pass
+
+    def _drain(self) -> None:  # the loop
+        with self._lock:
+            ready, self._ready, self._scheduled = self._ready, deque(), False
+        for target, done in ready:
+            _settle(target, done)
 
 
 class AioScoringServicer(pb_grpc.ScoringServicer):
     def __init__(self, sync: ScoringServicer, pool: futures.ThreadPoolExecutor) -> None:
         self.sync, self.pool = sync, pool
+        self._relay: _Relay | None = None
         for name in _UNARY:
             setattr(self, name, functools.partial(self._unary, getattr(sync, name)))
+
+    def _new_relay(self, loop: asyncio.AbstractEventLoop) -> _Relay:
+        self._relay = _Relay(loop)  # on the loop thread: no race
+        return self._relay
 
     async def _unary(self, method, request, context):
         loop = asyncio.get_running_loop()
@@ -119,6 +150,7 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
         sync = self.sync
         limiter = sync.limiter if sync.limiter.active else None
         submit = sync.scorer.submit
+        relay = self._relay or self._new_relay(loop)
         pending: asyncio.Queue = asyncio.Queue()   # in arrival order: result futures, then error / end
 
         async def read() -> None:
@@ -130,7 +162,7 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
                         limiter.charge(station, 1)
                     f = submit([decode_pair(p)])[0]
                     target = loop.create_future()
-                    f.add_done_callback(functools.partial(_relay, loop, target))
+                    relay.watch(f, target)
                     pending.put_nowait(target)
                 pending.put_nowait(None)
             except asyncio.CancelledError:
