@@ -47,7 +47,8 @@ class ServerConfig:
     featurizer_threads: int = 1           # torch intra-op threads of that child
     fsync: bool = False                   # fsync each log record before acknowledging (power-loss durable)
     # grpc.aio (one event-loop thread for every stream) or grpc's thread pool (a pool thread plus a
-    # reader thread per stream): aio served 15-25 % more pairs/s with 16 stations here (README)
+    # reader thread per stream): with 16 stations aio served 10-23 % more pairs/s with one pair in
+    # flight each, about as many with four, and spent 6-26 % less server CPU per pair here (README)
     aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "1") != "0")
 
 
