@@ -282,7 +282,7 @@ def main() -> int:
     p.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="passed to qoq serve")
     p.add_argument("--server-arg", action="append", default=[], help="extra qoq serve argument (repeatable), "
-                   "e.g. --server-arg=--aio")
+                   "e.g. --server-arg=--no-aio")
     p.add_argument("--compare-sync", action=argparse.BooleanOptionalAction, default=True,
                    help="also run the 16-station scenarios on the thread-pool server (qoq serve --no-aio), "
                    "side by side (default: on)")
@@ -314,7 +314,9 @@ def main() -> int:
     base = {f"batch_{b}": in_process(index, secs, b) for b in (1, 16, 64)}
     live = {f"batch_{b}": in_process_live(index, secs, b, tmp / f"live_store_{b}") for b in (1, 16)}
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    extra = ["--featurizer-process", a.featurizer_process, *a.server_arg]
+    # the server kind is pinned (not left to $QOQ_SERVE_AIO): aio unless --server-arg=--no-aio
+    extra = ["--featurizer-process", a.featurizer_process,
+             *([] if "--no-aio" in a.server_arg else ["--aio"]), *a.server_arg]
     if a.server_pythonpath:
         env["PYTHONPATH"], extra = a.server_pythonpath, list(a.server_arg)
     scenarios = [(hz, n, 1) for hz in (20.0, 0.0) for n in (1, 4, 16)] + [(0.0, 16, a.window)] * (a.window > 1)
@@ -339,7 +341,7 @@ def main() -> int:
     out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "torch_threads_in_process": threads, "torch_threads_default": default_threads,
                        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-                       "featurizer_process": a.featurizer_process, "server_args": a.server_arg,
+                       "featurizer_process": a.featurizer_process, "server_args": extra,
                        "server_pythonpath": a.server_pythonpath},
            "model": {"policy": meta["policy"], "hidden": a.hidden if not a.index else None,
                      "proj_dim": meta["featurizer"]["projector"]["proj_dim"],

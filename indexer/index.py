@@ -59,18 +59,21 @@ FLAT_BLOCK_FLOATS = 1 << 24  # inner products computed per BLAS call in _flat_ma
 FLAT_BLAS_BELOW = 64         # query batches this large and larger go to FAISS (its BLAS path is as fast)
 FLAT_GEMV_ROWS = 3           # torch's q @ x.T with up to this many query rows costs what one query does
 FLAT_GEMV_BELOW = 7          # batches smaller than this go through q @ x.T in groups of FLAT_GEMV_ROWS:
-                             # 1.6-2.9x faster at 3-6 queries on 1087 x 8192; 1.8x at 3 and within noise at 4-6
-                             # on 20000 x 2048
-                             # (benchmarks/flat_search.py, one_product_ms)
+                             # 1.6-2.9x faster at 3-6 queries on 1087 x 8192; on 20000 x 2048 1.8x at 3 but
+                             # 0.84-1.0x at 4-6 (benchmarks/flat_search.py, one_product_ms)
 
 
 def _flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
     """Exact ``max_v <v, q>`` over an ``IndexIDMap2(IndexFlatIP)`` by BLAS on a zero-copy view of its
     vectors (call under the read lock: the view is valid only while nothing is added or removed).
     FAISS's own flat search handles small query batches one query at a time, streaming the whole
-    set from memory per query (a batch of 8 costs 8 passes); one matrix product streams it once
-    (benchmarks/flat_search.py). From ``FLAT_BLAS_BELOW`` queries on FAISS is as fast: it is used.
+    set from memory per query (a batch of 8 costs 8 passes); here up to 3 queries share one pass
+    (``q @ x.T``), and from ``FLAT_GEMV_BELOW`` on one sgemm (about 3 passes, flat in the batch
+    size) answers the batch (benchmarks/flat_search.py). From ``FLAT_BLAS_BELOW`` queries on FAISS
+    is as fast: it is used.
     The same numbers as ``index.search(q, 1)`` up to float rounding (tests/test_index_types.py)."""
+    if len(q) == 0:
+        return np.zeros(0, np.float64)
     if len(q) >= FLAT_BLAS_BELOW:
         return index.search(q, 1)[0][:, 0].astype(np.float64)
     flat = faiss.downcast_index(index.index)
@@ -82,7 +85,7 @@ def _flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
     g = FLAT_GEMV_ROWS
     for lo in range(0, n, step):
         x = xb[lo : lo + step]
-        if len(q) < FLAT_GEMV_BELOW:  # 1-3 query rows: torch's q @ x.T costs what one query does
+        if len(q) < FLAT_GEMV_BELOW:  # groups of <= 3 query rows: each q @ x.T costs what one query does
             blk = torch.cat([(qt[i : i + g] @ x.T).amax(dim=1) for i in range(0, len(q), g)])
         else:                         # sgemm: from 3 rows up ~3x one pass, but flat to ~10 rows
             blk = (x @ qt.T).amax(dim=0)

@@ -74,6 +74,9 @@ class _SyncContext:
 def _settle(target: asyncio.Future, done: futures.Future) -> None:
     if target.cancelled():
         return
+    if done.cancelled():
+        target.cancel()
+        return
     e = done.exception()
     if e is not None:
         target.set_exception(e)
@@ -109,7 +112,11 @@ class _Relay:
         with self._lock:
             ready, self._ready, self._scheduled = self._ready, deque(), False
         for target, done in ready:
-            _settle(target, done)
+            try:
+                _settle(target, done)
+            except Exception as e:  # noqa: BLE001 -- one bad result must not strand the rest of the burst
+                if not target.done():
+                    target.set_exception(e)
 
 
 class AioScoringServicer(pb_grpc.ScoringServicer):
@@ -188,6 +195,10 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
                 await context.abort(a.code, a.details)
         finally:
             reader.cancel()
+            while not pending.empty():  # results nobody will read (the stream ended early): not logged as lost
+                item = pending.get_nowait()
+                if isinstance(item, asyncio.Future):
+                    item.cancel()
 
 
 class AioTokenAuth(grpc.aio.ServerInterceptor):

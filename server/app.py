@@ -47,9 +47,11 @@ class ServerConfig:
     featurizer_threads: int = 1           # torch intra-op threads of that child
     fsync: bool = False                   # fsync each log record before acknowledging (power-loss durable)
     # grpc.aio (one event-loop thread for every stream) or grpc's thread pool (a pool thread plus a
-    # reader thread per stream): with 16 stations aio served 10-23 % more pairs/s with one pair in
-    # flight each, about as many with four, and spent 6-26 % less server CPU per pair here (README)
-    aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "1") != "0")
+    # reader thread per stream). 16 stations flat out here: aio served 22-23 % more pairs/s with one
+    # pair in flight each, 0.96-1.10x with four, for 6-26 % less server CPU per pair; at 20 Hz the
+    # two are within this machine's noise (README, benchmarks/results/serve*.json)
+    aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "1").strip().lower()
+                      not in ("0", "false", "no", "off"))
 
 
 @dataclass

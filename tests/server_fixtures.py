@@ -104,7 +104,8 @@ class InProcess:
 
 @pytest.fixture(params=[False, True], ids=["sync", "aio"])
 def server(request, artefacts, tmp_path):
-    """Every test on this fixture runs against both servers (grpc's thread pool and ``--aio``)."""
+    """Every test on this fixture runs against both servers (grpc's thread pool, ``--no-aio``, and
+    grpc.aio, the default)."""
     s = InProcess(artefacts.index, tmp_path / "store", archive_roots=(str(artefacts.root),), aio=request.param)
     yield s
     s.close()

@@ -140,3 +140,9 @@ def test_flat_max_ip_matches_faiss_search_and_float64_brute_force(monkeypatch, n
         warnings.simplefilter("error")
         np.testing.assert_allclose(ix.max_ip(ro), truth, atol=1e-6)
     assert isinstance(faiss.downcast_index(ix._sets["positive"].index.index), faiss.IndexFlatIP)
+
+
+def test_flat_max_ip_of_no_queries_is_empty():
+    ix = _build(IndexConfig("flat"), n_traj=2, per=10)
+    out = ix.max_ip(np.zeros((0, ix.dim), np.float32))
+    assert out.shape == (0,) and out.dtype == np.float64

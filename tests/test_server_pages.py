@@ -65,6 +65,11 @@ def test_keep_freed_memory_keeps_a_freed_block_in_the_process():
 def test_reserve_gives_a_zeroed_array_that_commits_only_what_is_written():
     from qoq.server.pages import reserve
 
+    def rss_mb() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * 4096 / 2**20
+
+    before = rss_mb()  # (this process holds what earlier tests left: compare with it, not with a constant)
     a = reserve(1 << 20, (1024,), np.float32)  # 4 GB of address space
     if a is None:
         assert not sys.platform.startswith("linux") or open("/proc/sys/vm/overcommit_memory").read().strip() == "2"
@@ -73,6 +78,4 @@ def test_reserve_gives_a_zeroed_array_that_commits_only_what_is_written():
     assert a[0].sum() == 0 and a[-1].sum() == 0
     a[12345] = 3.0
     assert a[12345].sum() == 3.0 * 1024 and a[12344].sum() == 0
-    with open("/proc/self/statm") as f:
-        rss_mb = int(f.read().split()[1]) * 4096 / 2**20
-    assert rss_mb < 2048  # the 4 GB were reserved, not committed
+    assert rss_mb() - before < 256  # the 4 GB were reserved, not committed (the rows read and written: 12 KB)
