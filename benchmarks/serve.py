@@ -19,7 +19,8 @@ server formed (``qoq serve`` prints them on SIGUSR1). ``in_process_flat16_batch_
 batch sizes of the 16-station flat-out run through featurize_windows + score_vectors in this
 process: the like-for-like reference for that run (``in_process.batch_16`` is the best case, every
 batch full). ``thread_pool_server`` repeats the 16-station scenarios on ``qoq serve --no-aio``
-(grpc's thread pool) right after the default grpc.aio server, for the ``aio_vs_thread_pool_*`` ratios. ``--server-pythonpath`` runs a server from another qoq tree (a baseline).
+(grpc's thread pool) right after the default grpc.aio server, for the ``aio_vs_thread_pool_*``
+ratios. ``--server-pythonpath`` runs a server from another qoq tree (a baseline).
 Sensor-rate (20 Hz) scenarios run longer (``--rate-seconds``) beside benchmarks/stall_probe.py, a real-time
 probe per CPU that records when this machine itself ran nothing of ours for over 10 ms (a VM losing its
 vCPU): each such run reports those stalls and, next to ``p99_ms``, the p99 of the pairs no stall overlapped.

@@ -3,9 +3,9 @@
 The sync server (server/app.py) holds a pool thread per open stream plus a reader thread, and each
 pair crosses several of them (GIL hand-offs). Here ``ScoreStream`` is a coroutine: pairs are
 decoded and queued (:meth:`LiveScorer.submit` never blocks) on the loop, and the results come
-back with one ``call_soon_threadsafe`` per burst (a micro-batch) from the micro-batcher. Every other RPC is the sync
-servicer's method run in a thread pool (they block: featurizing, waiting for a trajectory's
-queued pairs, re-ranking an archive), behind an adapter context that turns its ``abort`` into the
+back with one ``call_soon_threadsafe`` per burst (a micro-batch) from the micro-batcher. Every
+other RPC is the sync servicer's method run in a thread pool (they block: featurizing, waiting
+for a trajectory's queued pairs, re-ranking an archive), behind an adapter context that turns its ``abort`` into the
 aio abort. Auth is the same token table (:class:`~qoq.server.auth.TokenAuth`) behind an aio
 interceptor; health and reflection are their aio servicers.
 
@@ -121,14 +121,11 @@ class _Relay:
 
 class AioScoringServicer(pb_grpc.ScoringServicer):
     def __init__(self, sync: ScoringServicer, pool: futures.ThreadPoolExecutor) -> None:
+        """Construct on the server's event loop (AioRunning._start): results are relayed onto it."""
         self.sync, self.pool = sync, pool
-        self._relay: _Relay | None = None
+        self._relay = _Relay(asyncio.get_running_loop())
         for name in _UNARY:
             setattr(self, name, functools.partial(self._unary, getattr(sync, name)))
-
-    def _new_relay(self, loop: asyncio.AbstractEventLoop) -> _Relay:
-        self._relay = _Relay(loop)  # on the loop thread: no race
-        return self._relay
 
     async def _unary(self, method, request, context):
         loop = asyncio.get_running_loop()
@@ -157,7 +154,7 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
         sync = self.sync
         limiter = sync.limiter if sync.limiter.active else None
         submit = sync.scorer.submit
-        relay = self._relay or self._new_relay(loop)
+        relay = self._relay
         pending: asyncio.Queue = asyncio.Queue()   # in arrival order: result futures, then error / end
 
         async def read() -> None:

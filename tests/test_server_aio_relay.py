@@ -40,7 +40,7 @@ def test_relay_resolves_a_burst_in_order_and_isolates_failures():
     assert results[0] == "a" and results[3] == "d" and results[4] == "e"
     assert isinstance(results[1], asyncio.CancelledError)
     assert isinstance(results[2], ValueError)
-    assert 1 <= wakeups < 5  # coalesced (a burst set while the loop is busy needs one wake-up)
+    assert wakeups == 1  # the burst was resolved while the loop was busy: one wake-up for all five
 
 
 def test_relay_skips_targets_the_stream_cancelled():
