@@ -19,6 +19,7 @@ from qoq.server.pages import keep_freed_memory
 
 class Echo(pb_grpc.ScoringServicer):
     def ScoreStream(self, request_iterator, context):
+        context.send_initial_metadata(())  # as qoq serve: the stream is accepted
         n = 0
         for p in request_iterator:
             n += 1
@@ -27,6 +28,7 @@ class Echo(pb_grpc.ScoringServicer):
 
 class AioEcho(pb_grpc.ScoringServicer):
     async def ScoreStream(self, request_iterator, context):
+        await context.send_initial_metadata(())
         n = 0
         async for p in request_iterator:
             n += 1

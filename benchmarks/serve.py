@@ -6,14 +6,19 @@ like-for-like reference for 16 stations flat out (each station has one pair in f
 forms micro-batches of at most 16).
 
     python benchmarks/serve.py --out serve.json [--quick] [--index DIR] [--server-arg=--no-aio]
-        [--featurizer-process auto|on|off] [--no-compare-sync] [--server-pythonpath OLD_TREE]
+        [--client aio|sync] [--no-compare-client] [--featurizer-process auto|on|off] [--no-compare-sync]
+        [--server-pythonpath OLD_TREE]
 
 Without ``--index`` it builds a synthetic archive, trains a small policy (``--policy mlp``, the
 default, where the gRPC path dominates, or ``transformer``, the paper's policy, where gradients do) and
 builds an index first. ``echo_transport_ceiling`` runs the same stations against a server that answers
 each pair without scoring (benchmarks/echo_server.py): the most any server here could reach.
-The server runs as a subprocess (``python -m qoq.cli serve --insecure --port 0``); the stations are
-threads of this process. Per scenario it also reports the server's CPU time per pair (server +
+The server runs as a subprocess (``python -m qoq.cli serve --insecure --port 0``); the stations run in
+this process, as coroutines of one event loop on the asyncio client (``--client aio``, the default) or as
+threads on the thread-based client (``--client sync``); ``other_client`` repeats the 16-station scenarios
+with the other one (``sync_client_*`` / ``aio_client_vs_sync_client_*`` in the summary). On this 2-core
+machine the stations' CPU is taken from the server's, which real stations (other machines) would not do.
+Per scenario it also reports the server's CPU time per pair (server +
 featurizer child, from /proc), the stations' CPU time per pair, and the micro-batch sizes the
 server formed (``qoq serve`` prints them on SIGUSR1). ``in_process_flat16_batch_mix`` replays the
 batch sizes of the 16-station flat-out run through featurize_windows + score_vectors in this
@@ -79,21 +84,77 @@ def cpu_seconds(pid: int) -> float:
     return total
 
 
-def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str,
-                window: int = 1, keep: dict | None = None) -> dict:
-    """``stations`` threads, each streaming one trajectory at ``hz`` (0: flat out) with up to
-    ``window`` pairs in flight (1: each send waits for its score, as a teleop station does);
-    latency is send to score. ``keep`` receives each pair's send time and latency (for stall_report)."""
-    from qoq.client import connect
+CLIENTS = ("aio", "sync")
 
-    client = connect(addr)
+
+def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str,
+                window: int = 1, keep: dict | None = None, client: str = "aio") -> dict:
+    """``stations`` stations, each streaming one trajectory at ``hz`` (0: flat out) with up to
+    ``window`` pairs in flight (1: each send waits for its score, as a teleop station does);
+    latency is send to score. ``keep`` receives each pair's send time and latency (for stall_report).
+    ``client``: ``aio`` -- every station a coroutine of one event loop (qoq.client.aio) -- or ``sync``,
+    every station a thread with the thread-based client (qoq.client)."""
     lat: list[list[float]] = [[] for _ in range(stations)]
     sends: list[list[float]] = [[] for _ in range(stations)]
     period = 1.0 / hz if hz else 0.0
-    stop = time.perf_counter() + seconds
     rng = np.random.default_rng(2)
     obs = rng.normal(size=(512, obs_dim)).astype(np.float32).tolist()
     act = rng.normal(size=(512, act_dim)).astype(np.float32).tolist()
+    run = _stations_aio if client == "aio" else _stations_threads
+    t0 = time.perf_counter()
+    run(addr, stations, period, seconds, tag, window, obs, act, lat, sends)
+    wall = time.perf_counter() - t0
+    ms = np.concatenate([np.asarray(x) for x in lat]) * 1e3
+    r = {"stations": stations, "hz": hz or "max", "window": window, "client": client, "pairs": int(len(ms)),
+         "pairs_per_s": len(ms) / wall, "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+         "max_ms": float(ms.max())}
+    if keep is not None:
+        keep.update(sends=np.concatenate([np.asarray(x) for x in sends]), ms=ms, t0=t0, t1=t0 + wall)
+    return r
+
+
+def _stations_aio(addr: str, stations: int, period: float, seconds: float, tag: str, window: int, obs: list,
+                  act: list, lat: list[list[float]], sends: list[list[float]]) -> None:
+    import asyncio
+
+    from qoq.client import aio
+
+    async def station(client: "aio.AsyncQoQClient", k: int, stop: float) -> None:
+        s = client.open(f"{tag}_s{k}")
+        sent: deque[float] = deque()
+        t0, i = time.perf_counter() + k * period / max(1, stations), 0
+        while True:
+            if period:
+                await asyncio.sleep(max(0.0, t0 + i * period - time.perf_counter()))
+            if time.perf_counter() > stop:
+                break
+            sent.append(time.perf_counter())
+            await s.send_async(obs[i % 512], act[i % 512])
+            while len(sent) >= window:
+                await s.receive()
+                sends[k].append(sent[0])
+                lat[k].append(time.perf_counter() - sent.popleft())
+            i += 1
+        while sent:
+            await s.receive()
+            sends[k].append(sent[0])
+            lat[k].append(time.perf_counter() - sent.popleft())
+        await s.close()
+
+    async def main() -> None:
+        async with await aio.connect(addr) as client:
+            stop = time.perf_counter() + seconds
+            await asyncio.gather(*(station(client, k, stop) for k in range(stations)))
+
+    asyncio.run(main())
+
+
+def _stations_threads(addr: str, stations: int, period: float, seconds: float, tag: str, window: int, obs: list,
+                      act: list, lat: list[list[float]], sends: list[list[float]]) -> None:
+    from qoq.client import connect
+
+    client = connect(addr)
+    stop = time.perf_counter() + seconds
 
     def station(k: int) -> None:
         s = client.open(f"{tag}_s{k}")
@@ -117,20 +178,12 @@ def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: in
             lat[k].append(time.perf_counter() - sent.popleft())
         s.close()
 
-    t0 = time.perf_counter()
     threads = [threading.Thread(target=station, args=(k,)) for k in range(stations)]
     for th in threads:
         th.start()
     for th in threads:
         th.join()
-    wall = time.perf_counter() - t0
     client.close()
-    ms = np.concatenate([np.asarray(x) for x in lat]) * 1e3
-    r = {"stations": stations, "hz": hz or "max", "window": window, "pairs": int(len(ms)), "pairs_per_s": len(ms) / wall,
-         "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max())}
-    if keep is not None:
-        keep.update(sends=np.concatenate([np.asarray(x) for x in sends]), ms=ms, t0=t0, t1=t0 + wall)
-    return r
 
 
 def stall_report(probe: StallProbe, sends: np.ndarray, ms: np.ndarray, t0: float, t1: float) -> dict:
@@ -157,24 +210,27 @@ def cpu_bound(echo16: dict, in_process_pairs_per_s: float) -> dict:
             ceiling / in_process_pairs_per_s}
 
 
-def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float) -> dict:
-    """1 and 16 stations flat out, and 16 at 20 Hz, against benchmarks/echo_server.py: what the transport
-    (and this machine) alone allow here."""
-    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("echo_server.py"))], stdout=subprocess.PIPE,
-                            text=True)
+def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float, client: str = "aio",
+                 aio_server: bool = True) -> dict:
+    """1 and 16 stations flat out, and 16 at 20 Hz, against benchmarks/echo_server.py (on grpc.aio when
+    ``aio_server``, as the server measured; the stations on ``client``): what the transport (and this
+    machine) alone allow here."""
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("echo_server.py")),
+                             *(["--aio"] if aio_server else [])], stdout=subprocess.PIPE, text=True)
     try:
         port = int(proc.stdout.readline())
-        run_streams(f"127.0.0.1:{port}", 2, 0, 0.5, obs_dim, act_dim, "echo_warmup")
-        out = {}
+        run_streams(f"127.0.0.1:{port}", 2, 0, 0.5, obs_dim, act_dim, "echo_warmup", client=client)
+        out = {"server": "aio" if aio_server else "thread_pool", "client": client}
         for n in (1, 16):
             c0, s0 = time.process_time(), cpu_seconds(proc.pid)
-            r = out[f"stations_{n}"] = run_streams(f"127.0.0.1:{port}", n, 0, seconds, obs_dim, act_dim, f"echo{n}")
+            r = out[f"stations_{n}"] = run_streams(f"127.0.0.1:{port}", n, 0, seconds, obs_dim, act_dim, f"echo{n}",
+                                                   client=client)
             r.update(server_cpu_us_per_pair=1e6 * (cpu_seconds(proc.pid) - s0) / max(1, r["pairs"]),
                      client_cpu_us_per_pair=1e6 * (time.process_time() - c0) / max(1, r["pairs"]))
         raw: dict = {}
         with StallProbe() as probe:
             out["stations_16_20hz"] = run_streams(f"127.0.0.1:{port}", 16, 20.0, rate_seconds, obs_dim, act_dim,
-                                                  "echo16r", keep=raw)
+                                                  "echo16r", keep=raw, client=client)
         out["stations_16_20hz"].update(stall_report(probe, **raw))
         return out
     finally:
@@ -182,28 +238,30 @@ def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float
         proc.wait()
 
 
-def aio_vs_thread_pool(rows: list[dict], sync_rows: list[dict]) -> dict:
-    """The default (aio) server's 16-station rows next to the thread-pool server's, ratio by ratio."""
+def side_by_side(rows: list[dict], others: list[dict], other: str, ratio: str) -> dict:
+    """The main run's 16-station rows next to another run's (another server or client kind) with the same
+    stations, rate and window: ``{other}_{key}_pairs_per_s`` (flat out) or ``_p99_ms`` (20 Hz), and the
+    main run's value over it, ``{ratio}_{key}_...``."""
     out = {}
-    for r in sync_rows:
+    for r in others:
         mine = next((m for m in rows if (m["stations"], m["hz"], m["window"]) == (r["stations"], r["hz"], r["window"])),
                     None)
         if mine is None:
             continue
         key = f"16_stations_{'20hz' if r['hz'] == 20.0 else 'flat_out'}_window_{r['window']}"
         if r["hz"] == "max":
-            out[f"thread_pool_{key}_pairs_per_s"] = r["pairs_per_s"]
-            out[f"aio_vs_thread_pool_{key}_pairs_per_s"] = mine["pairs_per_s"] / r["pairs_per_s"]
+            out[f"{other}_{key}_pairs_per_s"] = r["pairs_per_s"]
+            out[f"{ratio}_{key}_pairs_per_s"] = mine["pairs_per_s"] / r["pairs_per_s"]
         else:
-            out[f"thread_pool_{key}_p99_ms"] = r["p99_ms"]
-            out[f"aio_vs_thread_pool_{key}_p99"] = mine["p99_ms"] / r["p99_ms"]
+            out[f"{other}_{key}_p99_ms"] = r["p99_ms"]
+            out[f"{ratio}_{key}_p99"] = mine["p99_ms"] / r["p99_ms"]
     return out
 
 
-def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: list[tuple[float, int, int]],
+def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: list[tuple[float, int, int, str]],
            secs: float, rate_secs: float, obs_dim: int, act_dim: int, stats_flag: bool = True) -> list[dict]:
-    """Start ``qoq serve`` (with ``extra`` arguments) on a fresh store and run ``(hz, stations, window)``
-    scenarios against it: one row each, with the server's CPU per pair and its micro-batch sizes."""
+    """Start ``qoq serve`` (with ``extra`` arguments) on a fresh store and run ``(hz, stations, window,
+    client)`` scenarios against it: one row each, with the server's CPU per pair and its micro-batch sizes."""
     proc = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store",
                              str(store), "--port", "0", "--insecure", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -238,17 +296,19 @@ def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: lis
     rows = []
     try:
         time.sleep(3.0)  # let the featurizer child come up (the server featurizes in process until then)
-        run_streams(addr, 2, 0, 1.0, obs_dim, act_dim, "warmup")
+        for client in sorted({c for *_, c in scenarios}):
+            run_streams(addr, 2, 0, 1.0, obs_dim, act_dim, f"warmup_{client}", client=client)
         batch_stats()
-        for hz, n, win in scenarios:
+        for hz, n, win, client in scenarios:
             c0, s0 = time.process_time(), cpu_seconds(proc.pid)
+            tag = f"h{hz}_n{n}_w{win}_{client}"
             if hz:  # sensor rate: long enough for a p99, with the machine's own stalls on record
                 raw: dict = {}
                 with StallProbe() as probe:
-                    r = run_streams(addr, n, hz, rate_secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win, raw)
+                    r = run_streams(addr, n, hz, rate_secs, obs_dim, act_dim, tag, win, raw, client)
                 r.update(stall_report(probe, **raw))
             else:
-                r = run_streams(addr, n, hz, secs, obs_dim, act_dim, f"h{hz}_n{n}_w{win}", win)
+                r = run_streams(addr, n, hz, secs, obs_dim, act_dim, tag, win, client=client)
             srv_cpu, cli_cpu = cpu_seconds(proc.pid) - s0, time.process_time() - c0
             b = batch_stats()
             r.update(server_cpu_us_per_pair=1e6 * srv_cpu / max(1, r["pairs"]),
@@ -287,12 +347,18 @@ def main() -> int:
     p.add_argument("--compare-sync", action=argparse.BooleanOptionalAction, default=True,
                    help="also run the 16-station scenarios on the thread-pool server (qoq serve --no-aio), "
                    "side by side (default: on)")
+    p.add_argument("--client", choices=CLIENTS, default="aio",
+                   help="the stations: coroutines of one event loop on qoq.client.aio (default; ~100 us of CPU per "
+                   "pair here) or threads on the thread-based qoq.client (~250 us); both share this machine's "
+                   "cores with the server, where real stations would not")
+    p.add_argument("--compare-client", action=argparse.BooleanOptionalAction, default=True,
+                   help="also run the 16-station scenarios with the other client, side by side (default: on)")
     p.add_argument("--server-pythonpath", help="run a baseline server from this PYTHONPATH (an older qoq tree: "
                    "no --featurizer-process flag, no batch statistics)")
     a = p.parse_args()
     from qoq.server.pages import keep_freed_memory
 
-    # The stations are this process's threads: give it the memory policy qoq serve and the echo server
+    # The stations run in this process: give it the memory policy qoq serve and the echo server
     # use (server/pages.py), or its own page faults -- slow on this VM -- land in every pair's latency.
     keep_freed_memory()
     secs = a.seconds or (2.5 if a.quick else 4.0)
@@ -320,16 +386,22 @@ def main() -> int:
              *([] if "--no-aio" in a.server_arg else ["--aio"]), *a.server_arg]
     if a.server_pythonpath:
         env["PYTHONPATH"], extra = a.server_pythonpath, list(a.server_arg)
-    scenarios = [(hz, n, 1) for hz in (20.0, 0.0) for n in (1, 4, 16)] + [(0.0, 16, a.window)] * (a.window > 1)
+    sixteen = [(20.0, 16, 1), (0.0, 16, 1)] + [(0.0, 16, a.window)] * (a.window > 1)
+    other_client = next(c for c in CLIENTS if c != a.client)
+    scenarios = [(hz, n, 1, a.client) for hz in (20.0, 0.0) for n in (1, 4, 16)]
+    scenarios += [(0.0, 16, a.window, a.client)] * (a.window > 1)
+    scenarios += [(*sc, other_client) for sc in sixteen] * a.compare_client
     rows = served(index, tmp / "store", extra, env, scenarios, secs, rate_secs, obs_dim, act_dim,
                   not a.server_pythonpath)
+    client_rows = [r for r in rows if r["client"] != a.client]
+    rows = [r for r in rows if r["client"] == a.client]
     sync_rows = []
-    if a.compare_sync and not a.server_pythonpath and "--no-aio" not in extra:
+    aio_server = "--no-aio" not in extra and not a.server_pythonpath
+    if a.compare_sync and aio_server:
         # the same 16-station scenarios on grpc's thread-pool server, side by side with the default aio one
-        sync_rows = served(index, tmp / "store_sync", [*extra, "--no-aio"], env,
-                           [(20.0, 16, 1), (0.0, 16, 1)] + [(0.0, 16, a.window)] * (a.window > 1),
+        sync_rows = served(index, tmp / "store_sync", [*extra, "--no-aio"], env, [(*sc, a.client) for sc in sixteen],
                            secs, rate_secs, obs_dim, act_dim)
-    echo = echo_ceiling(secs, obs_dim, act_dim, rate_secs)
+    echo = echo_ceiling(secs, obs_dim, act_dim, rate_secs, a.client, aio_server)
     with StallProbe() as probe:  # the machine at rest, for comparison with the stalls during the runs
         time.sleep(min(10.0, rate_secs))
     idle = probe.summary()
@@ -342,7 +414,7 @@ def main() -> int:
     out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "torch_threads_in_process": threads, "torch_threads_default": default_threads,
                        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
-                       "featurizer_process": a.featurizer_process, "server_args": extra,
+                       "featurizer_process": a.featurizer_process, "server_args": extra, "client": a.client,
                        "server_pythonpath": a.server_pythonpath},
            "model": {"policy": meta["policy"], "hidden": a.hidden if not a.index else None,
                      "proj_dim": meta["featurizer"]["projector"]["proj_dim"],
@@ -350,6 +422,7 @@ def main() -> int:
            "seconds_per_config": secs, "seconds_per_sensor_rate_config": rate_secs,
            "machine_stalls_at_rest": idle, "in_process": base, "in_process_live_scorer": live,
            "in_process_flat16_batch_mix": same, "server": rows, "thread_pool_server": sync_rows,
+           "other_client": client_rows,
            "echo_transport_ceiling": echo,
            "summary": {"flat_out_16_pairs_per_s": flat16["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
@@ -372,7 +445,9 @@ def main() -> int:
                        "echo_p99_ms_16_stations_20hz_clear_of_machine_stalls":
                            echo["stations_16_20hz"]["p99_ms_clear_of_stalls"],
                        "machine_stalls_at_rest": idle,
-                       **aio_vs_thread_pool(rows, sync_rows)}}
+                       **side_by_side(rows, sync_rows, "thread_pool", "aio_vs_thread_pool"),
+                       **side_by_side(rows, client_rows, f"{other_client}_client",
+                                      f"{a.client}_client_vs_{other_client}_client")}}
     Path(a.out).write_text(json.dumps(out, indent=2))
     print(json.dumps(out["in_process"]), json.dumps(live), json.dumps(same), json.dumps(out["summary"]), sep="\n")
     return 0

@@ -26,6 +26,43 @@ def _floats(x) -> list[float]:
     return np.asarray(x, dtype=np.float32).reshape(-1).tolist()
 
 
+# ---- messages and channel settings shared by this client and the asyncio one (client/aio.py) ----------
+def pair_message(trajectory_id: str, step: int, obs: Sequence[float], action: Sequence[float]) -> pb.Pair:
+    return pb.Pair(trajectory_id=trajectory_id, step=step, obs=_floats(obs), action=_floats(action))
+
+
+def score_pairs_request(pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]]) -> pb.ScorePairsRequest:
+    return pb.ScorePairsRequest(pairs=[pair_message(t, s, o, a) for t, s, o, a in pairs])
+
+
+def add_validation_request(trajectory_id: str, obs: np.ndarray | None, action: np.ndarray | None, which: str,
+                           stored: bool, validation_id: str) -> pb.AddValidationRequest:
+    req = pb.AddValidationRequest(set=SETS[which], validation_id=validation_id)
+    if stored:
+        req.stored_trajectory_id = trajectory_id
+    else:
+        o, a = np.asarray(obs, np.float32), np.asarray(action, np.float32)
+        req.trajectory.CopyFrom(pb.TrajectoryData(trajectory_id=trajectory_id, n_steps=len(o), obs_dim=o.shape[1],
+                                                  obs=o.reshape(-1).tolist(), action_dim=a.shape[1],
+                                                  action=a.reshape(-1).tolist()))
+    return req
+
+
+def channel_settings(root_cert: str | Path | bytes | None, client_cert: str | Path | None,
+                     client_key: str | Path | None, server_name: str | None,
+                     max_message_bytes: int) -> tuple[list[tuple[str, object]], grpc.ChannelCredentials | None]:
+    """Channel options and TLS credentials (None: plaintext) of :func:`connect` and the aio ``connect``."""
+    options: list[tuple[str, object]] = [("grpc.max_receive_message_length", max_message_bytes),
+                                         ("grpc.max_send_message_length", max_message_bytes), *RECONNECT_OPTIONS]
+    if server_name:
+        options.append(("grpc.ssl_target_name_override", server_name))
+    if root_cert is None:
+        return options, None
+    read = lambda p: p if isinstance(p, bytes) else Path(p).read_bytes()  # noqa: E731
+    return options, grpc.ssl_channel_credentials(read(root_cert), read(client_key) if client_key else None,
+                                                 read(client_cert) if client_cert else None)
+
+
 class TrajectoryStream:
     """One trajectory being recorded: ``send(obs, action)`` returns its running :class:`PairScore`.
 
@@ -49,7 +86,7 @@ class TrajectoryStream:
 
     def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
         step = self.step if step is None else step
-        self._q.put(pb.Pair(trajectory_id=self.trajectory_id, step=step, obs=_floats(obs), action=_floats(action)))
+        self._q.put(pair_message(self.trajectory_id, step, obs, action))
         self.step = max(self.step, step + 1)
         self._outstanding += 1
         return step
@@ -117,9 +154,7 @@ class QoQClient:
     # ---- unary ---------------------------------------------------------------------------
     def score_pairs(self, pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]],
                     timeout: float | None = None) -> list[pb.PairScore]:
-        req = pb.ScorePairsRequest(pairs=[pb.Pair(trajectory_id=t, step=s, obs=_floats(o), action=_floats(a))
-                                          for t, s, o, a in pairs])
-        return list(self.stub.ScorePairs(req, **self._kw(timeout)).scores)
+        return list(self.stub.ScorePairs(score_pairs_request(pairs), **self._kw(timeout)).scores)
 
     def finish(self, trajectory_id: str) -> pb.FinishTrajectoryResponse:
         return self.stub.FinishTrajectory(pb.FinishTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
@@ -147,14 +182,7 @@ class QoQClient:
                        which: str = "positive", stored: bool = False, validation_id: str = "") -> pb.ValidationResponse:
         """Add a trajectory to a validation set: its data (``obs[T, D]``, ``action[T, A]``) or, with
         ``stored=True``, a trajectory already in the server's pair store."""
-        req = pb.AddValidationRequest(set=SETS[which], validation_id=validation_id)
-        if stored:
-            req.stored_trajectory_id = trajectory_id
-        else:
-            o, a = np.asarray(obs, np.float32), np.asarray(action, np.float32)
-            req.trajectory.CopyFrom(pb.TrajectoryData(trajectory_id=trajectory_id, n_steps=len(o), obs_dim=o.shape[1],
-                                                      obs=o.reshape(-1).tolist(), action_dim=a.shape[1],
-                                                      action=a.reshape(-1).tolist()))
+        req = add_validation_request(trajectory_id, obs, action, which, stored, validation_id)
         return self.stub.AddValidation(req, **self._kw())
 
     def remove_validation(self, validation_id: str, which: str = "positive") -> pb.ValidationResponse:
@@ -191,17 +219,8 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
             max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0) -> QoQClient:
     """Connect to a QoQ server. TLS when ``root_cert`` is given (add ``client_cert``/``client_key``
     for mutual TLS); ``token`` is sent as ``authorization: Bearer <token>`` on every call."""
-    options = [("grpc.max_receive_message_length", max_message_bytes),
-               ("grpc.max_send_message_length", max_message_bytes), *RECONNECT_OPTIONS]
-    if server_name:
-        options.append(("grpc.ssl_target_name_override", server_name))
-    if root_cert is not None:
-        read = lambda p: p if isinstance(p, bytes) else Path(p).read_bytes()  # noqa: E731
-        creds = grpc.ssl_channel_credentials(read(root_cert), read(client_key) if client_key else None,
-                                             read(client_cert) if client_cert else None)
-        channel = grpc.secure_channel(addr, creds, options=options)
-    else:
-        channel = grpc.insecure_channel(addr, options=options)
+    options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes)
+    channel = grpc.secure_channel(addr, creds, options=options) if creds else grpc.insecure_channel(addr, options=options)
     if wait_ready:
         try:
             grpc.channel_ready_future(channel).result(timeout=wait_ready)

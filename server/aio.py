@@ -156,6 +156,7 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
         submit = sync.scorer.submit
         relay = self._relay
         pending: asyncio.Queue = asyncio.Queue()   # in arrival order: result futures, then error / end
+        await context.send_initial_metadata(())  # the stream is accepted (see qoq.client.aio: it waits for this)
 
         async def read() -> None:
             try:

@@ -87,6 +87,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         limiter = self.limiter if self.limiter.active else None
         station = limiter.station(context) if limiter else ""
         submit = self.scorer.submit
+        context.send_initial_metadata(())  # the stream is accepted (see qoq.client.aio: it waits for this)
 
         def wake(_f: Future | None = None) -> None:
             with cond:

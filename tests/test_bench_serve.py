@@ -17,7 +17,7 @@ def test_cpu_bound_ceiling():
     assert abs(r["cpu_bound_ceiling_16_vs_in_process_batch16"] - cores * 1e6 / 650.0 / 4000.0) < 1e-9
 
 
-def test_aio_vs_thread_pool_ratios():
+def test_side_by_side_ratios():
     serve = load_script("benchmarks/serve.py")
     rows = [{"stations": 16, "hz": "max", "window": 1, "pairs_per_s": 300.0, "p99_ms": 9.0},
             {"stations": 16, "hz": 20.0, "window": 1, "pairs_per_s": 320.0, "p99_ms": 20.0},
@@ -25,7 +25,7 @@ def test_aio_vs_thread_pool_ratios():
     sync = [{"stations": 16, "hz": "max", "window": 1, "pairs_per_s": 200.0, "p99_ms": 12.0},
             {"stations": 16, "hz": 20.0, "window": 1, "pairs_per_s": 320.0, "p99_ms": 40.0},
             {"stations": 16, "hz": "max", "window": 4, "pairs_per_s": 250.0, "p99_ms": 30.0}]  # no aio row: skipped
-    r = serve.aio_vs_thread_pool(rows, sync)
+    r = serve.side_by_side(rows, sync, "thread_pool", "aio_vs_thread_pool")
     assert r == {"thread_pool_16_stations_flat_out_window_1_pairs_per_s": 200.0,
                  "aio_vs_thread_pool_16_stations_flat_out_window_1_pairs_per_s": 1.5,
                  "thread_pool_16_stations_20hz_window_1_p99_ms": 40.0,

@@ -9,7 +9,7 @@ from server_fixtures import artefacts, server  # noqa: F401
 
 
 def test_client_and_station_commands_import_no_torch():
-    code = ("import sys; from qoq.cli.main import build_parser; build_parser(); import qoq.client, qoq.client.archive; "
+    code = ("import sys; from qoq.cli.main import build_parser; build_parser(); import qoq.client, qoq.client.archive, qoq.client.aio; "
             "import qoq.cli.serving; assert 'torch' not in sys.modules, 'torch imported'; "
             "assert not any(m.startswith(('qoq.indexer', 'qoq.server')) for m in sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

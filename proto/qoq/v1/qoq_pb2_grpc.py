@@ -99,7 +99,10 @@ class ScoringServicer:
     """
 
     def ScoreStream(self, request_iterator, context):
-        """Missing associated documentation comment in .proto file."""
+        """One trajectory being recorded: a PairScore for each Pair, in order. The server sends its initial
+        metadata as soon as it accepts the stream (before any pair), so a client may wait for it to learn
+        of a rejection (UNAUTHENTICATED, ...) before writing.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')

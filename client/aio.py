@@ -1,0 +1,215 @@
+"""An asyncio client for ``qoq.v1.Scoring`` (grpc.aio): the calls of :mod:`qoq.client.api` as coroutines.
+
+One event loop drives any number of trajectory streams without a thread per stream, so a replay tool
+or an asyncio-based station spends much less CPU per pair than with the thread-based client (measured
+in benchmarks/serve.py, ``client`` rows). grpcio, protobuf and numpy only (no torch)::
+
+    async with await connect("host:50051", token="...") as client:
+        async with client.open("demo_17") as stream:
+            for obs, action in recording:
+                score = await stream.send(obs, action)   # a PairScore: score, running_mean, n_pairs
+        final = await client.finish("demo_17")
+
+Errors are ``grpc.aio.AioRpcError`` (a ``grpc.RpcError``) with the server's status code, as in the
+thread-based client. Create and use a client on one event loop.
+"""
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Callable, Sequence
+
+import grpc
+import grpc.aio
+import numpy as np
+
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+
+from .api import (MAX_MESSAGE_BYTES, SETS, STREAM_TIMEOUT, add_validation_request, channel_settings, pair_message,
+                  score_pairs_request)
+
+
+ACCEPT_WAIT = 5.0  # seconds a new stream waits for the server's acceptance before its first pair (see _accepted)
+
+
+class StreamEnded(ConnectionError):
+    """The server closed a ScoreStream (status OK) while scores were still expected."""
+
+
+class AsyncTrajectoryStream:
+    """One trajectory being recorded over one ``ScoreStream`` call: ``await send(obs, action)`` returns
+    its running :class:`PairScore`; ``send_async``/``receive`` pipeline several pairs."""
+
+    def __init__(self, client: "AsyncQoQClient", trajectory_id: str, start_step: int = 0,
+                 timeout: float | None = None) -> None:
+        self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
+        self._outstanding, self._started = 0, False
+        self._call = client.stub.ScoreStream(metadata=client.metadata, timeout=timeout or client.stream_timeout)
+        self.last: pb.PairScore | None = None
+
+    @property
+    def outstanding(self) -> int:
+        """Pairs sent whose scores have not been received yet."""
+        return self._outstanding
+
+    async def _accepted(self) -> None:
+        """Before the first pair: wait for the server to accept the stream (its initial metadata, which
+        the proto promises) or reject it (auth, limits). Writing into a stream the server has just
+        closed can replace the server's status with INTERNAL (grpc issue #36066); waiting first reports
+        the real one. A server that sends no metadata before its first score gets the pair after
+        ``ACCEPT_WAIT`` seconds."""
+        self._started = True
+        try:
+            await asyncio.wait_for(asyncio.shield(self._call.initial_metadata()), ACCEPT_WAIT)
+        except asyncio.TimeoutError:
+            return
+        if self._call.done():
+            await self._call.read()  # raises the rejection's status
+            raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream before its first pair")
+
+    async def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
+        step = self.step if step is None else step
+        if not self._started:
+            await self._accepted()
+        await self._call.write(pair_message(self.trajectory_id, step, obs, action))
+        self.step = max(self.step, step + 1)
+        self._outstanding += 1
+        return step
+
+    async def receive(self) -> pb.PairScore:
+        r = await self._call.read()
+        if r is grpc.aio.EOF:
+            raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream with "
+                              f"{self._outstanding} scores outstanding")
+        self.last = r
+        self._outstanding -= 1
+        return r
+
+    async def send(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> pb.PairScore:
+        await self.send_async(obs, action, step)
+        while self._outstanding > 1:
+            await self.receive()
+        return await self.receive()
+
+    async def close(self) -> list[pb.PairScore]:
+        """End the stream; returns the scores still in flight (raises the call's error, if any)."""
+        await self._call.done_writing()
+        rest = []
+        while self._outstanding > 0:
+            rest.append(await self.receive())
+        while await self._call.read() is not grpc.aio.EOF:  # drain to the status
+            pass
+        return rest
+
+    async def finish(self) -> pb.FinishTrajectoryResponse:
+        """Close the stream, then ask for the final score, rank and budget membership."""
+        await self.close()
+        return await self.client.finish(self.trajectory_id)
+
+    def cancel(self) -> None:
+        self._call.cancel()
+
+    async def __aenter__(self) -> "AsyncTrajectoryStream":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        if exc[0] is not None:
+            self.cancel()
+        elif not self._call.done():
+            await self.close()
+
+
+class AsyncQoQClient:
+    """The asyncio twin of :class:`qoq.client.api.QoQClient` (same methods and deadlines, awaited)."""
+
+    def __init__(self, channel: grpc.aio.Channel, token: str | None = None, timeout: float | None = 30.0,
+                 stream_timeout: float | None = STREAM_TIMEOUT) -> None:
+        self.channel = channel
+        self.stub = pb_grpc.ScoringStub(channel)
+        self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self.timeout = timeout
+        self.stream_timeout = stream_timeout
+
+    def _kw(self, timeout: float | None = None) -> dict:
+        return {"metadata": self.metadata, "timeout": timeout or self.timeout}
+
+    def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None) -> AsyncTrajectoryStream:
+        return AsyncTrajectoryStream(self, trajectory_id, start_step, timeout)
+
+    async def score_pairs(self, pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]],
+                          timeout: float | None = None) -> list[pb.PairScore]:
+        return list((await self.stub.ScorePairs(score_pairs_request(pairs), **self._kw(timeout))).scores)
+
+    async def finish(self, trajectory_id: str) -> pb.FinishTrajectoryResponse:
+        return await self.stub.FinishTrajectory(pb.FinishTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
+
+    async def get_trajectory(self, trajectory_id: str, include_pairs: bool = False) -> pb.GetTrajectoryResponse:
+        req = pb.GetTrajectoryRequest(trajectory_id=trajectory_id, include_pairs=include_pairs)
+        return await self.stub.GetTrajectory(req, **self._kw())
+
+    async def list_trajectories(self, top_n: int = 0, page_size: int = 0, page_token: str = "",
+                                finished_only: bool = False) -> pb.ListTrajectoriesResponse:
+        req = pb.ListTrajectoriesRequest(top_n=top_n, page_size=page_size, page_token=page_token,
+                                         finished_only=finished_only)
+        return await self.stub.ListTrajectories(req, **self._kw())
+
+    async def ranking(self, top_n: int = 0, page_size: int = 500, finished_only: bool = False) -> list[pb.TrajectoryScore]:
+        """The whole (or top-N) ranking, fetched page by page."""
+        out, token = [], ""
+        while True:
+            r = await self.list_trajectories(top_n, page_size, token, finished_only)
+            out.extend(r.trajectories)
+            token = r.next_page_token
+            if not token:
+                return out
+
+    async def add_validation(self, trajectory_id: str, obs: np.ndarray | None = None, action: np.ndarray | None = None,
+                             which: str = "positive", stored: bool = False,
+                             validation_id: str = "") -> pb.ValidationResponse:
+        req = add_validation_request(trajectory_id, obs, action, which, stored, validation_id)
+        return await self.stub.AddValidation(req, **self._kw())
+
+    async def remove_validation(self, validation_id: str, which: str = "positive") -> pb.ValidationResponse:
+        req = pb.RemoveValidationRequest(set=SETS[which], validation_id=validation_id)
+        return await self.stub.RemoveValidation(req, **self._kw())
+
+    async def rerank(self, path: str, budget: int = 0, top_n: int = 0, obs_keys: Sequence[str] = (),
+                     on_progress: Callable[[pb.RerankProgress], None] | None = None,
+                     timeout: float | None = 3600.0) -> pb.RerankResult:
+        req = pb.RerankArchiveRequest(path=str(path), budget=budget, top_n=top_n, obs_keys=list(obs_keys))
+        async for u in self.stub.RerankArchive(req, metadata=self.metadata, timeout=timeout):
+            if u.HasField("result"):
+                return u.result
+            if on_progress:
+                on_progress(u.progress)
+        raise RuntimeError("RerankArchive ended without a result")
+
+    async def info(self) -> pb.GetInfoResponse:
+        return await self.stub.GetInfo(pb.GetInfoRequest(), **self._kw())
+
+    async def close(self) -> None:
+        await self.channel.close()
+
+    async def __aenter__(self) -> "AsyncQoQClient":
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+
+async def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes | None = None,
+                  client_cert: str | Path | None = None, client_key: str | Path | None = None,
+                  server_name: str | None = None, timeout: float | None = 30.0,
+                  max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0) -> AsyncQoQClient:
+    """Connect to a QoQ server from a running event loop; the arguments of :func:`qoq.client.connect`."""
+    options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes)
+    channel = (grpc.aio.secure_channel(addr, creds, options=options) if creds
+               else grpc.aio.insecure_channel(addr, options=options))
+    if wait_ready:
+        try:
+            await asyncio.wait_for(channel.channel_ready(), wait_ready)
+        except asyncio.TimeoutError:
+            await channel.close()
+            raise ConnectionError(f"no QoQ server answering at {addr} within {wait_ready}s") from None
+    return AsyncQoQClient(channel, token, timeout)

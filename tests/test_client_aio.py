@@ -1,0 +1,186 @@
+"""The asyncio client (qoq.client.aio) against real servers: the same scores, ranks and errors as the
+thread-based client and the in-process Engine; many streams on one event loop; TLS + tokens."""
+from __future__ import annotations
+
+import asyncio
+
+import grpc
+import numpy as np
+import pytest
+
+from qoq.client import aio
+from qoq.indexer.engine import Engine
+from server_fixtures import InProcess, artefacts, server  # noqa: F401
+from test_reliability_security import _pki
+
+S = grpc.StatusCode
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 120))
+
+
+async def _stream(client: aio.AsyncQoQClient, t, prefix: str = "", window: int = 1) -> list:
+    """One trajectory, ``window`` pairs in flight; the scores in step order."""
+    got = []
+    async with client.open(prefix + t.trajectory_id) as s:
+        for o, a in zip(t.obs, t.action):
+            await s.send_async(o, a)
+            while s.outstanding >= window:
+                got.append(await s.receive())
+        got += await s.close()
+    return got
+
+
+def test_streams_on_one_loop_match_engine_and_sync_client(server, artefacts):
+    trajs = artefacts.trajectories
+    eng = Engine.load(artefacts.index)
+    ranking, scores = eng.rank(trajs, budget=len(trajs) // 2)
+    scores = np.split(scores, np.cumsum([len(t) for t in trajs])[:-1])
+
+    async def go():
+        async with await aio.connect(server.addr) as c:
+            # every trajectory its own stream, all at once on this loop (half of them pipelined)
+            got = await asyncio.gather(*(_stream(c, t, window=1 + 3 * (i % 2)) for i, t in enumerate(trajs)))
+            fin = await c.finish(trajs[0].trajectory_id)
+            return got, fin, await c.ranking(), await c.info(), await c.get_trajectory(trajs[1].trajectory_id, True)
+
+    got, fin, listed, info, one = run(go())
+    for t, s, g in zip(trajs, scores, got):
+        assert [r.step for r in g] == list(range(len(t)))
+        np.testing.assert_allclose([r.score for r in g], s, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(g[-1].running_mean, s.mean(), atol=1e-6)
+        assert g[-1].n_pairs == len(t)
+    assert [r.trajectory_id for r in listed] == [r.trajectory_id for r in ranking]
+    np.testing.assert_allclose([r.score for r in listed], [r.score for r in ranking], atol=1e-6)
+    want = next(r for r in ranking if r.trajectory_id == trajs[0].trajectory_id)
+    assert (fin.trajectory.rank, fin.trajectory.in_budget, fin.n_trajectories) == (want.rank, want.selected, len(trajs))
+    assert info.n_stored_pairs == sum(len(t) for t in trajs) and info.config_hash == eng.config_hash
+    # the thread-based client reads back exactly what the asyncio one was told
+    assert one == server.client.get_trajectory(trajs[1].trajectory_id, include_pairs=True)
+    assert [(r.trajectory_id, r.score) for r in server.client.ranking()] == [(r.trajectory_id, r.score) for r in listed]
+
+
+def test_unary_calls_and_validation_updates_match_sync_client(server, artefacts):
+    t, val = artefacts.trajectories[0], artefacts.validation[2]
+    pairs = [(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(5)]
+
+    async def go():
+        c = await aio.connect(server.addr)
+        try:
+            scored = await c.score_pairs(pairs)
+            added = await c.add_validation(val.trajectory_id, val.obs, val.action, "positive")
+            after_add = await c.get_trajectory(t.trajectory_id, include_pairs=True)
+            removed = await c.remove_validation(val.trajectory_id, "positive")
+            page = await c.list_trajectories(page_size=1)
+            progress = []
+            rr = await c.rerank(str(artefacts.archive), on_progress=progress.append)
+            return scored, added, after_add, removed, page, rr, progress
+        finally:
+            await c.close()
+
+    scored, added, after_add, removed, page, rr, progress = run(go())
+    ref = Engine.load(artefacts.index).score([t])["max"][:5]
+    np.testing.assert_allclose([r.score for r in scored], ref, atol=1e-6)
+    assert added.n_vectors == len(val) and added.n_positive_trajectories == 3
+    assert removed.n_positive_trajectories == 2
+    eng = Engine.load(artefacts.index)
+    eng.add_validation([val], "positive")
+    np.testing.assert_allclose([p.score for p in after_add.pairs], eng.score([t])["max"][:5], atol=1e-6)
+    assert server.client.get_trajectory(t.trajectory_id, include_pairs=True).pairs[0].score == pytest.approx(ref[0], abs=1e-6)
+    assert page.total == 1 and len(page.trajectories) == 1
+    assert rr == server.client.rerank(str(artefacts.archive))
+    assert progress and progress[-1].done_pairs == rr.n_pairs
+
+
+def test_errors_carry_the_servers_status_codes(server, artefacts):
+    async def code(coro) -> grpc.StatusCode:
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            await coro
+        return e.value.code()
+
+    async def go():
+        async with await aio.connect(server.addr) as c:
+            s = c.open("bad_dims")
+            wrong_dims = await code(s.send([0.0] * 3, [0.0] * 2))
+            s2 = c.open("nan")
+            nan = await code(s2.send([float("nan")] * 5, [0.0] * 2))
+            unknown = await code(c.finish("no_such_trajectory"))
+            # the server is still up, and the client goes on after the errors
+            ok = await c.open("fine").send([0.0] * 5, [0.0] * 2)
+            return wrong_dims, nan, unknown, ok
+
+    wrong_dims, nan, unknown, ok = run(go())
+    assert (wrong_dims, nan, unknown) == (S.INVALID_ARGUMENT, S.INVALID_ARGUMENT, S.NOT_FOUND)
+    assert ok.n_pairs == 1 and ok.trajectory_id == "fine"
+
+
+def test_no_server_is_a_connection_error():
+    with pytest.raises(ConnectionError, match="no QoQ server"):
+        run(aio.connect("127.0.0.1:1", wait_ready=0.5))
+
+
+@pytest.mark.parametrize("aio_server", [False, True], ids=["sync", "aio"])
+def test_tls_and_tokens(artefacts, tmp_path, aio_server):
+    pki = _pki(tmp_path)
+    tokens = tmp_path / "tokens"
+    tokens.write_text("station_a tok-a\n")
+    tls = {"root_cert": pki["ca"], "server_name": "localhost"}
+    s = InProcess(artefacts.index, tmp_path / "store", insecure=False, tls_cert=str(pki["server"][0]),
+                  tls_key=str(pki["server"][1]), tokens=str(tokens), client_token="tok-a", client_kw=tls, aio=aio_server)
+
+    async def go():
+        out = {}
+        for token in (None, "wrong"):
+            async with await aio.connect(s.addr, token, **tls) as c:
+                with pytest.raises(grpc.aio.AioRpcError) as e:
+                    await c.info()
+                codes = set()
+                for _ in range(10):  # a rejected stream reports its status, not INTERNAL (see _accepted)
+                    with pytest.raises(grpc.aio.AioRpcError) as e2:
+                        await c.open("y").send([0.0] * 5, [0.0] * 2)
+                    codes.add(e2.value.code())
+                out[token] = (e.value.code(), *codes)
+        async with await aio.connect(s.addr, "tok-a", **tls) as c:
+            out["ok"] = (await c.open("x").send([0.0] * 5, [0.0] * 2)).n_pairs
+        with pytest.raises(ConnectionError):  # plaintext against the TLS port
+            await aio.connect(s.addr, "tok-a", wait_ready=1.0)
+        return out
+
+    try:
+        out = run(go())
+    finally:
+        s.close()
+    assert out[None] == out["wrong"] == (S.UNAUTHENTICATED, S.UNAUTHENTICATED)
+    assert out["ok"] == 1
+
+
+def test_a_server_that_sends_no_early_metadata_still_gets_pairs(monkeypatch):
+    """The proto promises initial metadata on acceptance; a server without it is waited for only
+    ACCEPT_WAIT seconds before the first pair goes out anyway."""
+    from concurrent import futures
+
+    from qoq.proto.qoq.v1 import qoq_pb2 as pb
+    from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+
+    class Bare(pb_grpc.ScoringServicer):
+        def ScoreStream(self, request_iterator, context):
+            for n, p in enumerate(request_iterator, 1):
+                yield pb.PairScore(trajectory_id=p.trajectory_id, step=p.step, score=0.5, running_mean=0.5, n_pairs=n)
+
+    srv = grpc.server(futures.ThreadPoolExecutor(4))
+    pb_grpc.add_ScoringServicer_to_server(Bare(), srv)
+    port = srv.add_insecure_port("127.0.0.1:0")
+    srv.start()
+    monkeypatch.setattr(aio, "ACCEPT_WAIT", 0.2)
+
+    async def go():
+        async with await aio.connect(f"127.0.0.1:{port}") as c:
+            async with c.open("t") as s:
+                return [await s.send([0.0], [0.0]) for _ in range(3)]
+
+    try:
+        got = run(go())
+    finally:
+        srv.stop(0)
+    assert [(r.step, r.n_pairs) for r in got] == [(0, 1), (1, 2), (2, 3)]
