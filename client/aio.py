@@ -24,9 +24,8 @@ import grpc.aio
 import numpy as np
 
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
-from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
-from .api import (MAX_MESSAGE_BYTES, SETS, STREAM_TIMEOUT, add_validation_request, channel_settings, pair_message,
+from .api import (MAX_MESSAGE_BYTES, SETS, ClientBase, add_validation_request, channel_settings, pair_message,
                   score_pairs_request)
 
 
@@ -120,19 +119,9 @@ class AsyncTrajectoryStream:
             await self.close()
 
 
-class AsyncQoQClient:
-    """The asyncio twin of :class:`qoq.client.api.QoQClient` (same methods and deadlines, awaited)."""
-
-    def __init__(self, channel: grpc.aio.Channel, token: str | None = None, timeout: float | None = 30.0,
-                 stream_timeout: float | None = STREAM_TIMEOUT) -> None:
-        self.channel = channel
-        self.stub = pb_grpc.ScoringStub(channel)
-        self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        self.timeout = timeout
-        self.stream_timeout = stream_timeout
-
-    def _kw(self, timeout: float | None = None) -> dict:
-        return {"metadata": self.metadata, "timeout": timeout or self.timeout}
+class AsyncQoQClient(ClientBase):
+    """The asyncio twin of :class:`qoq.client.api.QoQClient` (same methods and deadlines, awaited;
+    ``channel`` is a ``grpc.aio.Channel``)."""
 
     def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None) -> AsyncTrajectoryStream:
         return AsyncTrajectoryStream(self, trajectory_id, start_step, timeout)

@@ -125,9 +125,8 @@ class TrajectoryStream:
             self._call.cancel()
 
 
-class QoQClient:
-    """Every call carries a deadline: ``timeout`` for unary calls, ``stream_timeout`` for a whole
-    ``ScoreStream`` (a trajectory's recording), 3600 s for ``rerank`` unless given."""
+class ClientBase:
+    """Channel, stub, bearer-token metadata and deadlines of this client and the asyncio one."""
 
     def __init__(self, channel: grpc.Channel, token: str | None = None, timeout: float | None = 30.0,
                  stream_timeout: float | None = STREAM_TIMEOUT) -> None:
@@ -139,6 +138,11 @@ class QoQClient:
 
     def _kw(self, timeout: float | None = None) -> dict:
         return {"metadata": self.metadata, "timeout": timeout or self.timeout}
+
+
+class QoQClient(ClientBase):
+    """Every call carries a deadline: ``timeout`` for unary calls, ``stream_timeout`` for a whole
+    ``ScoreStream`` (a trajectory's recording), 3600 s for ``rerank`` unless given."""
 
     # ---- streaming -----------------------------------------------------------------------
     def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None) -> TrajectoryStream:
