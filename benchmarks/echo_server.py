@@ -12,6 +12,7 @@ from concurrent import futures
 
 import grpc
 
+from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 from qoq.server.pages import keep_freed_memory
@@ -19,7 +20,7 @@ from qoq.server.pages import keep_freed_memory
 
 class Echo(pb_grpc.ScoringServicer):
     def ScoreStream(self, request_iterator, context):
-        context.send_initial_metadata(())  # as qoq serve: the stream is accepted
+        context.send_initial_metadata((ACCEPTED,))  # as qoq serve: the stream is accepted
         n = 0
         for p in request_iterator:
             n += 1
@@ -28,7 +29,7 @@ class Echo(pb_grpc.ScoringServicer):
 
 class AioEcho(pb_grpc.ScoringServicer):
     async def ScoreStream(self, request_iterator, context):
-        await context.send_initial_metadata(())
+        await context.send_initial_metadata((ACCEPTED,))
         n = 0
         async for p in request_iterator:
             n += 1

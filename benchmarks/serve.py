@@ -16,7 +16,8 @@ each pair without scoring (benchmarks/echo_server.py): the most any server here 
 The server runs as a subprocess (``python -m qoq.cli serve --insecure --port 0``); the stations run in
 this process, as coroutines of one event loop on the asyncio client (``--client aio``, the default) or as
 threads on the thread-based client (``--client sync``); ``other_client`` repeats the 16-station scenarios
-with the other one (``sync_client_*`` / ``aio_client_vs_sync_client_*`` in the summary). On this 2-core
+with the other one, after the main client's rows on the same server (``sync_client_*`` /
+``aio_client_vs_sync_client_*`` in the summary). On this 2-core
 machine the stations' CPU is taken from the server's, which real stations (other machines) would not do.
 Per scenario it also reports the server's CPU time per pair (server +
 featurizer child, from /proc), the stations' CPU time per pair, and the micro-batch sizes the
@@ -85,6 +86,9 @@ def cpu_seconds(pid: int) -> float:
 
 
 CLIENTS = ("aio", "sync")
+# how long an aio station waits for a stream's acceptance marker (qoq.client.aio): 0 for --server-pythonpath
+# baselines, whose servers may not send one (they would cost every stream that wait)
+ACCEPT_WAIT = 0.5
 
 
 def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str,
@@ -142,7 +146,7 @@ def _stations_aio(addr: str, stations: int, period: float, seconds: float, tag: 
         await s.close()
 
     async def main() -> None:
-        async with await aio.connect(addr) as client:
+        async with await aio.connect(addr, accept_wait=ACCEPT_WAIT) as client:
             stop = time.perf_counter() + seconds
             await asyncio.gather(*(station(client, k, stop) for k in range(stations)))
 
@@ -385,7 +389,8 @@ def main() -> int:
     extra = ["--featurizer-process", a.featurizer_process,
              *([] if "--no-aio" in a.server_arg else ["--aio"]), *a.server_arg]
     if a.server_pythonpath:
-        env["PYTHONPATH"], extra = a.server_pythonpath, list(a.server_arg)
+        global ACCEPT_WAIT
+        env["PYTHONPATH"], extra, ACCEPT_WAIT = a.server_pythonpath, list(a.server_arg), 0.0
     sixteen = [(20.0, 16, 1), (0.0, 16, 1)] + [(0.0, 16, a.window)] * (a.window > 1)
     other_client = next(c for c in CLIENTS if c != a.client)
     scenarios = [(hz, n, 1, a.client) for hz in (20.0, 0.0) for n in (1, 4, 16)]

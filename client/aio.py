@@ -23,17 +23,16 @@ import grpc
 import grpc.aio
 import numpy as np
 
+from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
-from .api import (MAX_MESSAGE_BYTES, SETS, ClientBase, add_validation_request, channel_settings, pair_message,
-                  score_pairs_request)
+from .api import (MAX_MESSAGE_BYTES, SETS, ClientBase, StreamEnded, add_validation_request,
+                  channel_settings, pair_message, score_pairs_request)
+
+__all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StreamEnded", "connect"]
 
 
-ACCEPT_WAIT = 5.0  # seconds a new stream waits for the server's acceptance before its first pair (see _accepted)
-
-
-class StreamEnded(ConnectionError):
-    """The server closed a ScoreStream (status OK) while scores were still expected."""
+ACCEPT_WAIT = 0.5  # default seconds a new stream waits for the server's acceptance before its first pair
 
 
 class AsyncTrajectoryStream:
@@ -53,19 +52,28 @@ class AsyncTrajectoryStream:
         return self._outstanding
 
     async def _accepted(self) -> None:
-        """Before the first pair: wait for the server to accept the stream (its initial metadata, which
-        the proto promises) or reject it (auth, limits). Writing into a stream the server has just
-        closed can replace the server's status with INTERNAL (grpc issue #36066); waiting first reports
-        the real one. A server that sends no metadata before its first score gets the pair after
-        ``ACCEPT_WAIT`` seconds."""
+        """Before the first pair: wait for the server to accept the stream (initial metadata with
+        ``qoq-accepted``, as the proto promises) or to reject it (auth: a trailers-only status).
+        Writing into a stream the server has just closed can replace the server's status with INTERNAL
+        (grpc issue #36066); waiting first reports the real one. Errors after acceptance (limits, bad
+        pairs) can still meet that race when pairs are pipelined. A server that does not send the marker
+        gets the first pair after ``accept_wait`` seconds (``connect(..., accept_wait=0)``: never wait)."""
         self._started = True
+        wait = self.client.accept_wait
+        if wait <= 0:
+            return
         try:
-            await asyncio.wait_for(asyncio.shield(self._call.initial_metadata()), ACCEPT_WAIT)
+            md = await asyncio.wait_for(asyncio.shield(self._call.initial_metadata()), wait)
         except asyncio.TimeoutError:
             return
-        if self._call.done():
-            await self._call.read()  # raises the rejection's status
-            raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream before its first pair")
+        if ACCEPTED in tuple(md or ()):
+            return
+        try:  # no marker: a rejection (its status follows) or a server that does not send one
+            await asyncio.wait_for(self._call.code(), wait)
+        except asyncio.TimeoutError:
+            return
+        await self._call.read()  # raises the rejection's status
+        raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream before its first pair")
 
     async def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
         step = self.step if step is None else step
@@ -121,7 +129,14 @@ class AsyncTrajectoryStream:
 
 class AsyncQoQClient(ClientBase):
     """The asyncio twin of :class:`qoq.client.api.QoQClient` (same methods and deadlines, awaited;
-    ``channel`` is a ``grpc.aio.Channel``)."""
+    ``channel`` is a ``grpc.aio.Channel``). Unlike the thread-based stream, an ``async with`` stream is
+    closed when its block ends; ``send_async`` may raise (a rejected stream); there is no reconnecting
+    station (``QoQClient.station``) yet."""
+
+    def __init__(self, channel: grpc.aio.Channel, token: str | None = None, timeout: float | None = 30.0,
+                 accept_wait: float = ACCEPT_WAIT, **kw) -> None:
+        super().__init__(channel, token, timeout, **kw)
+        self.accept_wait = accept_wait
 
     def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None) -> AsyncTrajectoryStream:
         return AsyncTrajectoryStream(self, trajectory_id, start_step, timeout)
@@ -190,8 +205,10 @@ class AsyncQoQClient(ClientBase):
 async def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes | None = None,
                   client_cert: str | Path | None = None, client_key: str | Path | None = None,
                   server_name: str | None = None, timeout: float | None = 30.0,
-                  max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0) -> AsyncQoQClient:
-    """Connect to a QoQ server from a running event loop; the arguments of :func:`qoq.client.connect`."""
+                  max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0,
+                  accept_wait: float = ACCEPT_WAIT) -> AsyncQoQClient:
+    """Connect to a QoQ server from a running event loop; the arguments of :func:`qoq.client.connect`,
+    plus ``accept_wait`` (see :meth:`AsyncTrajectoryStream._accepted`)."""
     options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes)
     channel = (grpc.aio.secure_channel(addr, creds, options=options) if creds
                else grpc.aio.insecure_channel(addr, options=options))
@@ -201,4 +218,4 @@ async def connect(addr: str, token: str | None = None, root_cert: str | Path | b
         except asyncio.TimeoutError:
             await channel.close()
             raise ConnectionError(f"no QoQ server answering at {addr} within {wait_ready}s") from None
-    return AsyncQoQClient(channel, token, timeout)
+    return AsyncQoQClient(channel, token, timeout, accept_wait)

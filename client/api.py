@@ -22,6 +22,10 @@ RECONNECT_OPTIONS = [("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reco
 SETS = {"positive": pb.POSITIVE, "negative": pb.NEGATIVE}
 
 
+class StreamEnded(ConnectionError):
+    """The server closed a ScoreStream (status OK) while scores were still expected."""
+
+
 def _floats(x) -> list[float]:
     return np.asarray(x, dtype=np.float32).reshape(-1).tolist()
 
@@ -92,7 +96,11 @@ class TrajectoryStream:
         return step
 
     def receive(self) -> pb.PairScore:
-        self.last = next(self._call)
+        try:
+            self.last = next(self._call)
+        except StopIteration:
+            raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream with "
+                              f"{self._outstanding} scores outstanding") from None
         self._outstanding -= 1
         return self.last
 

@@ -25,6 +25,7 @@ from grpc_health.v1 import _async as aio_health
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
@@ -156,7 +157,7 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
         submit = sync.scorer.submit
         relay = self._relay
         pending: asyncio.Queue = asyncio.Queue()   # in arrival order: result futures, then error / end
-        await context.send_initial_metadata(())  # the stream is accepted (see qoq.client.aio: it waits for this)
+        await context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
 
         async def read() -> None:
             try:

@@ -14,6 +14,7 @@ from google.protobuf.message import Message
 from qoq.indexer.errors import InvalidInput
 from qoq.indexer.scoring import TrajectoryScore
 from qoq.indexer.trajectory import Trajectory
+from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
@@ -87,7 +88,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         limiter = self.limiter if self.limiter.active else None
         station = limiter.station(context) if limiter else ""
         submit = self.scorer.submit
-        context.send_initial_metadata(())  # the stream is accepted (see qoq.client.aio: it waits for this)
+        context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
 
         def wake(_f: Future | None = None) -> None:
             with cond:

@@ -155,9 +155,9 @@ def test_tls_and_tokens(artefacts, tmp_path, aio_server):
     assert out["ok"] == 1
 
 
-def test_a_server_that_sends_no_early_metadata_still_gets_pairs(monkeypatch):
+def test_a_server_that_sends_no_early_metadata_still_gets_pairs():
     """The proto promises initial metadata on acceptance; a server without it is waited for only
-    ACCEPT_WAIT seconds before the first pair goes out anyway."""
+    ``accept_wait`` seconds before the first pair goes out anyway."""
     from concurrent import futures
 
     from qoq.proto.qoq.v1 import qoq_pb2 as pb
@@ -172,10 +172,8 @@ def test_a_server_that_sends_no_early_metadata_still_gets_pairs(monkeypatch):
     pb_grpc.add_ScoringServicer_to_server(Bare(), srv)
     port = srv.add_insecure_port("127.0.0.1:0")
     srv.start()
-    monkeypatch.setattr(aio, "ACCEPT_WAIT", 0.2)
-
     async def go():
-        async with await aio.connect(f"127.0.0.1:{port}") as c:
+        async with await aio.connect(f"127.0.0.1:{port}", accept_wait=0.2) as c:
             async with c.open("t") as s:
                 return [await s.send([0.0], [0.0]) for _ in range(3)]
 

@@ -99,9 +99,9 @@ class ScoringServicer:
     """
 
     def ScoreStream(self, request_iterator, context):
-        """One trajectory being recorded: a PairScore for each Pair, in order. The server sends its initial
-        metadata as soon as it accepts the stream (before any pair), so a client may wait for it to learn
-        of a rejection (UNAUTHENTICATED, ...) before writing.
+        """One trajectory being recorded: a PairScore for each Pair, in order. The server sends initial
+        metadata "qoq-accepted: 1" as soon as it accepts the stream (before any pair), so a client may
+        wait for it to learn of a rejection (UNAUTHENTICATED: a trailers-only status) before writing.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
