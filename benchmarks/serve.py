@@ -86,27 +86,27 @@ def cpu_seconds(pid: int) -> float:
 
 
 CLIENTS = ("aio", "sync")
-# how long an aio station waits for a stream's acceptance marker (qoq.client.aio): 0 for --server-pythonpath
-# baselines, whose servers may not send one (they would cost every stream that wait)
-ACCEPT_WAIT = 0.5
 
 
 def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str,
-                window: int = 1, keep: dict | None = None, client: str = "aio") -> dict:
+                window: int = 1, keep: dict | None = None, client: str = "aio", accept_wait: float | None = None) -> dict:
     """``stations`` stations, each streaming one trajectory at ``hz`` (0: flat out) with up to
     ``window`` pairs in flight (1: each send waits for its score, as a teleop station does);
     latency is send to score. ``keep`` receives each pair's send time and latency (for stall_report).
     ``client``: ``aio`` -- every station a coroutine of one event loop (qoq.client.aio) -- or ``sync``,
-    every station a thread with the thread-based client (qoq.client)."""
+    every station a thread with the thread-based client (qoq.client). ``accept_wait``: the aio client's
+    wait for a stream's acceptance marker (None: its default; 0 for servers that send none)."""
     lat: list[list[float]] = [[] for _ in range(stations)]
     sends: list[list[float]] = [[] for _ in range(stations)]
     period = 1.0 / hz if hz else 0.0
     rng = np.random.default_rng(2)
     obs = rng.normal(size=(512, obs_dim)).astype(np.float32).tolist()
     act = rng.normal(size=(512, act_dim)).astype(np.float32).tolist()
-    run = _stations_aio if client == "aio" else _stations_threads
     t0 = time.perf_counter()
-    run(addr, stations, period, seconds, tag, window, obs, act, lat, sends)
+    if client == "aio":
+        _stations_aio(addr, stations, period, seconds, tag, window, obs, act, lat, sends, accept_wait)
+    else:
+        _stations_threads(addr, stations, period, seconds, tag, window, obs, act, lat, sends)
     wall = time.perf_counter() - t0
     ms = np.concatenate([np.asarray(x) for x in lat]) * 1e3
     r = {"stations": stations, "hz": hz or "max", "window": window, "client": client, "pairs": int(len(ms)),
@@ -118,7 +118,7 @@ def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: in
 
 
 def _stations_aio(addr: str, stations: int, period: float, seconds: float, tag: str, window: int, obs: list,
-                  act: list, lat: list[list[float]], sends: list[list[float]]) -> None:
+                  act: list, lat: list[list[float]], sends: list[list[float]], accept_wait: float | None) -> None:
     import asyncio
 
     from qoq.client import aio
@@ -146,7 +146,8 @@ def _stations_aio(addr: str, stations: int, period: float, seconds: float, tag: 
         await s.close()
 
     async def main() -> None:
-        async with await aio.connect(addr, accept_wait=ACCEPT_WAIT) as client:
+        kw = {} if accept_wait is None else {"accept_wait": accept_wait}
+        async with await aio.connect(addr, **kw) as client:
             stop = time.perf_counter() + seconds
             await asyncio.gather(*(station(client, k, stop) for k in range(stations)))
 
@@ -263,9 +264,10 @@ def side_by_side(rows: list[dict], others: list[dict], other: str, ratio: str) -
 
 
 def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: list[tuple[float, int, int, str]],
-           secs: float, rate_secs: float, obs_dim: int, act_dim: int, stats_flag: bool = True) -> list[dict]:
+           secs: float, rate_secs: float, obs_dim: int, act_dim: int, this_tree: bool = True) -> list[dict]:
     """Start ``qoq serve`` (with ``extra`` arguments) on a fresh store and run ``(hz, stations, window,
-    client)`` scenarios against it: one row each, with the server's CPU per pair and its micro-batch sizes."""
+    client)`` scenarios against it: one row each, with the server's CPU per pair and its micro-batch sizes.
+    ``this_tree=False``: a baseline server from another tree (no batch statistics, no acceptance marker)."""
     proc = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store",
                              str(store), "--port", "0", "--insecure", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -289,7 +291,7 @@ def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: lis
     threading.Thread(target=read_stderr, daemon=True).start()
 
     def batch_stats() -> dict:
-        if not stats_flag:
+        if not this_tree:
             return {}
         with got_stats:
             k = len(stats)
@@ -297,11 +299,12 @@ def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: lis
             got_stats.wait_for(lambda: len(stats) > k, timeout=5)
             return stats[-1] if len(stats) > k else {}
 
+    wait = None if this_tree else 0.0  # (the aio client's acceptance wait)
     rows = []
     try:
         time.sleep(3.0)  # let the featurizer child come up (the server featurizes in process until then)
         for client in sorted({c for *_, c in scenarios}):
-            run_streams(addr, 2, 0, 1.0, obs_dim, act_dim, f"warmup_{client}", client=client)
+            run_streams(addr, 2, 0, 1.0, obs_dim, act_dim, f"warmup_{client}", client=client, accept_wait=wait)
         batch_stats()
         for hz, n, win, client in scenarios:
             c0, s0 = time.process_time(), cpu_seconds(proc.pid)
@@ -309,10 +312,10 @@ def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: lis
             if hz:  # sensor rate: long enough for a p99, with the machine's own stalls on record
                 raw: dict = {}
                 with StallProbe() as probe:
-                    r = run_streams(addr, n, hz, rate_secs, obs_dim, act_dim, tag, win, raw, client)
+                    r = run_streams(addr, n, hz, rate_secs, obs_dim, act_dim, tag, win, raw, client, wait)
                 r.update(stall_report(probe, **raw))
             else:
-                r = run_streams(addr, n, hz, secs, obs_dim, act_dim, tag, win, client=client)
+                r = run_streams(addr, n, hz, secs, obs_dim, act_dim, tag, win, client=client, accept_wait=wait)
             srv_cpu, cli_cpu = cpu_seconds(proc.pid) - s0, time.process_time() - c0
             b = batch_stats()
             r.update(server_cpu_us_per_pair=1e6 * srv_cpu / max(1, r["pairs"]),
@@ -389,8 +392,7 @@ def main() -> int:
     extra = ["--featurizer-process", a.featurizer_process,
              *([] if "--no-aio" in a.server_arg else ["--aio"]), *a.server_arg]
     if a.server_pythonpath:
-        global ACCEPT_WAIT
-        env["PYTHONPATH"], extra, ACCEPT_WAIT = a.server_pythonpath, list(a.server_arg), 0.0
+        env["PYTHONPATH"], extra = a.server_pythonpath, list(a.server_arg)
     sixteen = [(20.0, 16, 1), (0.0, 16, 1)] + [(0.0, 16, a.window)] * (a.window > 1)
     other_client = next(c for c in CLIENTS if c != a.client)
     scenarios = [(hz, n, 1, a.client) for hz in (20.0, 0.0) for n in (1, 4, 16)]

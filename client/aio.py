@@ -2,7 +2,7 @@
 
 One event loop drives any number of trajectory streams without a thread per stream, so a replay tool
 or an asyncio-based station spends much less CPU per pair than with the thread-based client (measured
-in benchmarks/serve.py, ``client`` rows). grpcio, protobuf and numpy only (no torch)::
+in benchmarks/serve.py: its ``other_client`` rows). grpcio, protobuf and numpy only (no torch)::
 
     async with await connect("host:50051", token="...") as client:
         async with client.open("demo_17") as stream:
@@ -26,7 +26,7 @@ import numpy as np
 from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
-from .api import (MAX_MESSAGE_BYTES, SETS, ClientBase, StreamEnded, add_validation_request,
+from .api import (MAX_MESSAGE_BYTES, SETS, STREAM_TIMEOUT, ClientBase, StreamEnded, add_validation_request,
                   channel_settings, pair_message, score_pairs_request)
 
 __all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StreamEnded", "connect"]
@@ -134,8 +134,8 @@ class AsyncQoQClient(ClientBase):
     station (``QoQClient.station``) yet."""
 
     def __init__(self, channel: grpc.aio.Channel, token: str | None = None, timeout: float | None = 30.0,
-                 accept_wait: float = ACCEPT_WAIT, **kw) -> None:
-        super().__init__(channel, token, timeout, **kw)
+                 accept_wait: float = ACCEPT_WAIT, stream_timeout: float | None = STREAM_TIMEOUT) -> None:
+        super().__init__(channel, token, timeout, stream_timeout)
         self.accept_wait = accept_wait
 
     def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None) -> AsyncTrajectoryStream:

@@ -79,6 +79,40 @@ def artefacts_h3(tmp_path_factory) -> Artefacts:
     return build_artefacts(tmp_path_factory.mktemp("qoq_serve_h3"), history=3)
 
 
+def pki(tmp_path: Path) -> dict:
+    """A CA, a server cert (localhost) and a client cert signed by it, plus a rogue self-signed client."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+
+    def make(cn, issuer=None, issuer_key=None, ca=False, san=None):
+        key = ec.generate_private_key(ec.SECP256R1())
+        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+        b = (x509.CertificateBuilder().subject_name(name).issuer_name(issuer or name).public_key(key.public_key())
+             .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(days=1))
+             .not_valid_after(now + datetime.timedelta(days=1))
+             .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+        if san:
+            b = b.add_extension(x509.SubjectAlternativeName([x509.DNSName(san)]), critical=False)
+        cert = b.sign(issuer_key or key, hashes.SHA256())
+        cp, kp = tmp_path / f"{cn}.pem", tmp_path / f"{cn}.key"
+        cp.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        kp.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                         serialization.NoEncryption()))
+        return cert, key, cp, kp
+
+    ca, ca_key, ca_pem, _ = make("qoq-ca", ca=True)
+    _, _, srv_pem, srv_key = make("server", ca.subject, ca_key, san="localhost")
+    _, _, cli_pem, cli_key = make("station-7", ca.subject, ca_key)
+    _, _, rogue_pem, rogue_key = make("rogue")
+    return {"ca": ca_pem, "server": (srv_pem, srv_key), "client": (cli_pem, cli_key), "rogue": (rogue_pem, rogue_key)}
+
+
 class InProcess:
     """A server in this process on an ephemeral port, and a client to it."""
 

@@ -10,8 +10,7 @@ import pytest
 
 from qoq.client import aio
 from qoq.indexer.engine import Engine
-from server_fixtures import InProcess, artefacts, server  # noqa: F401
-from test_reliability_security import _pki
+from server_fixtures import InProcess, artefacts, pki as make_pki, server  # noqa: F401
 
 S = grpc.StatusCode
 
@@ -122,7 +121,7 @@ def test_no_server_is_a_connection_error():
 
 @pytest.mark.parametrize("aio_server", [False, True], ids=["sync", "aio"])
 def test_tls_and_tokens(artefacts, tmp_path, aio_server):
-    pki = _pki(tmp_path)
+    pki = make_pki(tmp_path)
     tokens = tmp_path / "tokens"
     tokens.write_text("station_a tok-a\n")
     tls = {"root_cert": pki["ca"], "server_name": "localhost"}

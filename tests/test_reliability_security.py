@@ -1,55 +1,22 @@
 """TLS, mutual TLS, token auth (missing, wrong, revoked by reload), per-station limits, archive roots."""
 from __future__ import annotations
 
-import datetime
 import os
 import time
 
 import grpc
 import pytest
 
-from server_fixtures import InProcess, rpc_code as _code, artefacts  # noqa: F401
+from server_fixtures import InProcess, pki as make_pki, rpc_code as _code, artefacts  # noqa: F401
 
 S = grpc.StatusCode
 OK = ([0.0] * 5, [0.0] * 2)
 
 
-def _pki(tmp_path):
-    """A CA, a server cert (localhost) and a client cert signed by it, plus a rogue self-signed client."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-
-    now = datetime.datetime.now(datetime.timezone.utc)
-
-    def make(cn, issuer=None, issuer_key=None, ca=False, san=None):
-        key = ec.generate_private_key(ec.SECP256R1())
-        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-        b = (x509.CertificateBuilder().subject_name(name).issuer_name(issuer or name).public_key(key.public_key())
-             .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(days=1))
-             .not_valid_after(now + datetime.timedelta(days=1))
-             .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
-        if san:
-            b = b.add_extension(x509.SubjectAlternativeName([x509.DNSName(san)]), critical=False)
-        cert = b.sign(issuer_key or key, hashes.SHA256())
-        cp, kp = tmp_path / f"{cn}.pem", tmp_path / f"{cn}.key"
-        cp.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-        kp.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                         serialization.NoEncryption()))
-        return cert, key, cp, kp
-
-    ca, ca_key, ca_pem, _ = make("qoq-ca", ca=True)
-    _, _, srv_pem, srv_key = make("server", ca.subject, ca_key, san="localhost")
-    _, _, cli_pem, cli_key = make("station-7", ca.subject, ca_key)
-    _, _, rogue_pem, rogue_key = make("rogue")
-    return {"ca": ca_pem, "server": (srv_pem, srv_key), "client": (cli_pem, cli_key), "rogue": (rogue_pem, rogue_key)}
-
-
 def test_tls_tokens_revocation_and_plaintext(artefacts, tmp_path):
     from qoq.client import connect
 
-    pki = _pki(tmp_path)
+    pki = make_pki(tmp_path)
     tokens = tmp_path / "tokens"
     tokens.write_text("station_a tok-a\nstation_b tok-b\n")
     tls = {"root_cert": pki["ca"], "server_name": "localhost"}
@@ -86,7 +53,7 @@ def test_tls_tokens_revocation_and_plaintext(artefacts, tmp_path):
 def test_mutual_tls(artefacts, tmp_path):
     from qoq.client import connect
 
-    pki = _pki(tmp_path)
+    pki = make_pki(tmp_path)
     s = InProcess(artefacts.index, tmp_path / "store", insecure=False, tls_cert=str(pki["server"][0]),
                   tls_key=str(pki["server"][1]), tls_client_ca=str(pki["ca"]),
                   client_kw={"root_cert": pki["ca"], "server_name": "localhost", "client_cert": pki["client"][0],
