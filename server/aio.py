@@ -3,7 +3,8 @@
 The sync server (server/app.py) holds a pool thread per open stream plus a reader thread, and each
 pair crosses several of them (GIL hand-offs). Here ``ScoreStream`` is a coroutine: pairs are
 decoded and queued (:meth:`LiveScorer.submit` never blocks) on the loop, and the results come
-back with one ``call_soon_threadsafe`` per burst (a micro-batch) from the micro-batcher. Every
+back with one ``call_soon_threadsafe`` per burst (a micro-batch) from the micro-batcher, which
+wakes each stream with results in it once (no loop future or queue hop per pair). Every
 other RPC is the sync servicer's method run in a thread pool (they block: featurizing, waiting
 for a trajectory's queued pairs, re-ranking an archive), behind an adapter context that turns its ``abort`` into the
 aio abort. Auth is the same token table (:class:`~qoq.server.auth.TokenAuth`) behind an aio
@@ -72,35 +73,20 @@ class _SyncContext:
         return self._c.auth_context()
 
 
-def _settle(target: asyncio.Future, done: futures.Future) -> None:
-    if target.cancelled():
-        return
-    if done.cancelled():
-        target.cancel()
-        return
-    e = done.exception()
-    if e is not None:
-        target.set_exception(e)
-    else:
-        target.set_result(done.result())
-
-
 class _Relay:
-    """Scorer futures, resolved on the micro-batcher's thread, onto loop futures: one
-    ``call_soon_threadsafe`` (one loop wake-up) per burst of results, e.g. a micro-batch, not per pair."""
+    """Wakes streams on the loop when their scorer futures resolve on the micro-batcher's thread:
+    one ``call_soon_threadsafe`` (one loop wake-up) per burst of results, e.g. a micro-batch, not per
+    pair, and at most one wake-up per stream in it."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self.loop = loop
         self._lock = threading.Lock()
-        self._ready: deque[tuple[asyncio.Future, futures.Future]] = deque()
+        self._ready: list[_Outbox] = []
         self._scheduled = False
 
-    def watch(self, done: futures.Future, target: asyncio.Future) -> None:
-        done.add_done_callback(functools.partial(self._add, target))
-
-    def _add(self, target: asyncio.Future, done: futures.Future) -> None:  # any thread
+    def notify(self, out: "_Outbox") -> None:  # any thread
         with self._lock:
-            self._ready.append((target, done))
+            self._ready.append(out)
             if self._scheduled:
                 return
             self._scheduled = True
@@ -111,13 +97,48 @@ class _Relay:
 
     def _drain(self) -> None:  # the loop
         with self._lock:
-            ready, self._ready, self._scheduled = self._ready, deque(), False
-        for target, done in ready:
-            try:
-                _settle(target, done)
-            except Exception as e:  # noqa: BLE001 -- one bad result must not strand the rest of the burst
-                if not target.done():
-                    target.set_exception(e)
+            ready, self._ready, self._scheduled = self._ready, [], False
+        for out in ready:
+            out.wake()
+
+
+_EOF = object()
+
+
+class _Outbox:
+    """One stream's scorer futures in arrival order, how its request side ended (``end``: None while
+    open, ``_EOF``, or the error to report once the results before it are sent), and the response side
+    waiting for the oldest to resolve."""
+
+    __slots__ = ("pending", "end", "_relay", "_waiter")
+
+    def __init__(self, relay: _Relay) -> None:
+        self.pending: deque[futures.Future] = deque()
+        self.end: object = None
+        self._relay, self._waiter = relay, None
+
+    def add(self, done: futures.Future) -> None:
+        self.pending.append(done)
+        done.add_done_callback(self._resolved)
+
+    def _resolved(self, _done: futures.Future) -> None:  # the committer's thread
+        self._relay.notify(self)
+
+    def finish(self, end: object) -> None:  # the loop
+        self.end = end
+        self.wake()
+
+    def wake(self) -> None:  # the loop
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
+    async def wait(self) -> None:
+        self._waiter = self._relay.loop.create_future()
+        try:
+            await self._waiter
+        finally:
+            self._waiter = None
 
 
 class AioScoringServicer(pb_grpc.ScoringServicer):
@@ -151,12 +172,10 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
             await loop.run_in_executor(self.pool, gen.close)
 
     async def ScoreStream(self, request_iterator: AsyncIterator[pb.Pair], context) -> AsyncIterator[pb.PairScore]:
-        loop = asyncio.get_running_loop()
         sync = self.sync
         limiter = sync.limiter if sync.limiter.active else None
         submit = sync.scorer.submit
-        relay = self._relay
-        pending: asyncio.Queue = asyncio.Queue()   # in arrival order: result futures, then error / end
+        out = _Outbox(self._relay)
         await context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
 
         async def read() -> None:
@@ -166,25 +185,24 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
                     check_unknown(p)
                     if limiter:
                         limiter.charge(station, 1)
-                    f = submit([decode_pair(p)])[0]
-                    target = loop.create_future()
-                    relay.watch(f, target)
-                    pending.put_nowait(target)
-                pending.put_nowait(None)
+                    out.add(submit([decode_pair(p)])[0])
+                out.finish(_EOF)
             except asyncio.CancelledError:
                 raise
-            except Exception as e:  # noqa: BLE001 -- handed to the response side, in order
-                pending.put_nowait(e)
+            except Exception as e:  # noqa: BLE001 -- handed to the response side, after the results before it
+                out.finish(e)
 
         reader = asyncio.ensure_future(read())
+        pending = out.pending
         try:
             while True:
-                item = await pending.get()
-                if item is None:
-                    return
-                if isinstance(item, Exception):
-                    raise item
-                yield encode_score(await item)
+                while pending and pending[0].done():
+                    yield encode_score(pending.popleft().result())
+                if not pending and out.end is not None:
+                    if out.end is _EOF:
+                        return
+                    raise out.end
+                await out.wait()
         except Exception as e:  # noqa: BLE001 -- domain errors -> status codes
             if isinstance(e, (grpc.RpcError, asyncio.CancelledError)) or isinstance(e, grpc.aio.AbortError):
                 raise
@@ -193,11 +211,7 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
             except _Aborted as a:
                 await context.abort(a.code, a.details)
         finally:
-            reader.cancel()
-            while not pending.empty():  # results nobody will read (the stream ended early): not logged as lost
-                item = pending.get_nowait()
-                if isinstance(item, asyncio.Future):
-                    item.cancel()
+            reader.cancel()  # results still pending are dropped with the outbox (the stream ended early)
 
 
 class AioTokenAuth(grpc.aio.ServerInterceptor):

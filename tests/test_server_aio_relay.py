@@ -1,60 +1,77 @@
-"""The aio server's relay: scorer futures resolved on another thread reach the loop's futures,
-a burst in one wake-up, and one bad result does not strand the others."""
+"""The aio server's relay: scorer futures resolved on another thread wake their streams on the
+loop, a burst of results in one loop wake-up, and a waiting stream is never left asleep."""
 from __future__ import annotations
 
 import asyncio
 import threading
 from concurrent.futures import Future
 
-import pytest
-
-from qoq.server.aio import _Relay
+from qoq.server.aio import _EOF, _Outbox, _Relay
 
 
-def test_relay_resolves_a_burst_in_order_and_isolates_failures():
+def _count_wakeups(loop: asyncio.AbstractEventLoop) -> list:
+    wakeups = []
+    real = loop.call_soon_threadsafe
+    loop.call_soon_threadsafe = lambda *a: (wakeups.append(1), real(*a))
+    return wakeups
+
+
+def test_a_burst_of_results_on_another_thread_is_one_loop_wakeup_for_all_streams():
     async def run():
         loop = asyncio.get_running_loop()
         relay = _Relay(loop)
-        done = [Future() for _ in range(5)]
-        targets = [loop.create_future() for _ in done]
-        for d, t in zip(done, targets):
-            relay.watch(d, t)
-        wakeups = []
-        real = loop.call_soon_threadsafe
-        loop.call_soon_threadsafe = lambda *a: (wakeups.append(1), real(*a))  # count loop wake-ups
+        boxes = [_Outbox(relay) for _ in range(3)]
+        done = [Future() for _ in range(6)]
+        for i, d in enumerate(done):
+            boxes[i % 3].add(d)
+        wakeups = _count_wakeups(loop)
+        waits = [asyncio.ensure_future(b.wait()) for b in boxes]
+        await asyncio.sleep(0)  # every stream is waiting for its oldest result
 
         def resolve():  # as the committer does: one micro-batch, on another thread
-            done[0].set_result("a")
-            done[1].cancel()
-            done[2].set_exception(ValueError("bad pair"))
-            done[3].set_result("d")
-            done[4].set_result("e")
+            for i, d in enumerate(done):
+                d.set_result(i) if i != 4 else d.set_exception(ValueError("bad pair"))
 
         th = threading.Thread(target=resolve)
         th.start()
         th.join()
-        results = await asyncio.wait_for(asyncio.gather(*targets, return_exceptions=True), 5)  # (not hang)
-        return results, len(wakeups)
+        await asyncio.wait_for(asyncio.gather(*waits), 5)  # all woken (not hang)
+        return boxes, len(wakeups)
 
-    results, wakeups = asyncio.run(run())
-    assert results[0] == "a" and results[3] == "d" and results[4] == "e"
-    assert isinstance(results[1], asyncio.CancelledError)
-    assert isinstance(results[2], ValueError)
-    assert wakeups == 1  # the burst was resolved while the loop was busy: one wake-up for all five
+    boxes, wakeups = asyncio.run(run())
+    assert wakeups == 1  # six results, three streams, the loop busy meanwhile: one wake-up
+    assert [[f.result() if i != 1 else None for f in b.pending] for i, b in enumerate(boxes)] == \
+        [[0, 3], [None, None], [2, 5]]
+    assert isinstance(boxes[1].pending[1].exception(), ValueError)  # in its stream's order, for the writer
 
 
-def test_relay_skips_targets_the_stream_cancelled():
+def test_a_result_resolving_while_the_stream_waits_wakes_it_and_finish_wakes_it():
     async def run():
-        loop = asyncio.get_running_loop()
-        relay = _Relay(loop)
-        d, t = Future(), loop.create_future()
-        relay.watch(d, t)
-        t.cancel()  # the stream ended early
-        d.set_result("late")
-        await asyncio.sleep(0.05)
-        return t
+        relay = _Relay(asyncio.get_running_loop())
+        box = _Outbox(relay)
+        d = Future()
+        box.add(d)
+        threading.Timer(0.05, d.set_result, ("late",)).start()
+        await asyncio.wait_for(box.wait(), 5)
+        first = box.pending.popleft().result()
+        waiting = asyncio.ensure_future(box.wait())
+        await asyncio.sleep(0)
+        box.finish(_EOF)  # the request side ended: the response side is woken to return
+        await asyncio.wait_for(waiting, 5)
+        return first, box.end
 
-    t = asyncio.run(run())
-    assert t.cancelled()
-    with pytest.raises(asyncio.CancelledError):
-        t.result()
+    first, end = asyncio.run(run())
+    assert first == "late" and end is _EOF
+
+
+def test_results_for_a_stream_that_ended_are_dropped_quietly():
+    async def run():
+        relay = _Relay(asyncio.get_running_loop())
+        box = _Outbox(relay)
+        d = Future()
+        box.add(d)  # nobody waits any more (the stream ended early)
+        d.set_result("late")
+        await asyncio.sleep(0.05)  # the drain runs: nothing to wake, nothing raised
+        return box
+
+    assert asyncio.run(run()).pending[0].result() == "late"
