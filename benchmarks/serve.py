@@ -7,7 +7,7 @@ forms micro-batches of at most 16).
 
     python benchmarks/serve.py --out serve.json [--quick] [--index DIR] [--server-arg=--no-aio]
         [--client aio|sync] [--no-compare-client] [--featurizer-process auto|on|off] [--no-compare-sync]
-        [--server-pythonpath OLD_TREE]
+        [--server-pythonpath OLD_TREE] [--rounds N] [--round-windows 1,4,8,16]
 
 Without ``--index`` it builds a synthetic archive, trains a small policy (``--policy mlp``, the
 default, where the gRPC path dominates, or ``transformer``, the paper's policy, where gradients do) and
@@ -31,6 +31,12 @@ Sensor-rate (20 Hz) scenarios run longer (``--rate-seconds``) beside benchmarks/
 probe per CPU that records when this machine itself ran nothing of ours for over 10 ms (a VM losing its
 vCPU): each such run reports those stalls and, next to ``p99_ms``, the p99 of the pairs no stall overlapped.
 Server, echo server and this process (the stations) keep freed memory for reuse (server/pages.py).
+``interleaved_rounds`` (``--rounds``, ``--round-windows``) then measure, on the same warm server, 16 stations flat
+out with 1, 4, 8 and 16 pairs in flight each, with the in-process featurizer (batch 16) measured before the
+first round and after each one: a round's ratio is over the mean of the references either side of it, and
+the medians over the rounds (``interleaved_median_*`` in the summary) are the numbers to quote -- this VM's
+speed drifts by more than 15 % between consecutive runs, so a reference measured minutes earlier can
+move a ratio by more than any change to the server.
 """
 from __future__ import annotations
 
@@ -44,8 +50,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections import deque
 from pathlib import Path
+from typing import Callable
 
 # Intra-op threads of this process and of the server (inherited): one by default, like the featurize
 # benchmark -- on a busy 2-core box OpenMP (torch, faiss, BLAS) with two threads can be many times
@@ -62,8 +68,10 @@ from serve_reference import (
     in_process,
     in_process_live,
     in_process_mix,
+    interleaved,
 )
 from stall_probe import StallProbe, overlaps
+from stations import CLIENTS, run_streams
 
 
 def cpu_seconds(pid: int) -> float:
@@ -83,112 +91,6 @@ def cpu_seconds(pid: int) -> float:
         except (OSError, IndexError, ValueError):
             pass
     return total
-
-
-CLIENTS = ("aio", "sync")
-
-
-def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: int, act_dim: int, tag: str,
-                window: int = 1, keep: dict | None = None, client: str = "aio", accept_wait: float | None = None) -> dict:
-    """``stations`` stations, each streaming one trajectory at ``hz`` (0: flat out) with up to
-    ``window`` pairs in flight (1: each send waits for its score, as a teleop station does);
-    latency is send to score. ``keep`` receives each pair's send time and latency (for stall_report).
-    ``client``: ``aio`` -- every station a coroutine of one event loop (qoq.client.aio) -- or ``sync``,
-    every station a thread with the thread-based client (qoq.client). ``accept_wait``: the aio client's
-    wait for a stream's acceptance marker (None: its default; 0 for servers that send none)."""
-    lat: list[list[float]] = [[] for _ in range(stations)]
-    sends: list[list[float]] = [[] for _ in range(stations)]
-    period = 1.0 / hz if hz else 0.0
-    rng = np.random.default_rng(2)
-    obs = rng.normal(size=(512, obs_dim)).astype(np.float32).tolist()
-    act = rng.normal(size=(512, act_dim)).astype(np.float32).tolist()
-    t0 = time.perf_counter()
-    if client == "aio":
-        _stations_aio(addr, stations, period, seconds, tag, window, obs, act, lat, sends, accept_wait)
-    else:
-        _stations_threads(addr, stations, period, seconds, tag, window, obs, act, lat, sends)
-    wall = time.perf_counter() - t0
-    ms = np.concatenate([np.asarray(x) for x in lat]) * 1e3
-    r = {"stations": stations, "hz": hz or "max", "window": window, "client": client, "pairs": int(len(ms)),
-         "pairs_per_s": len(ms) / wall, "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-         "max_ms": float(ms.max())}
-    if keep is not None:
-        keep.update(sends=np.concatenate([np.asarray(x) for x in sends]), ms=ms, t0=t0, t1=t0 + wall)
-    return r
-
-
-def _stations_aio(addr: str, stations: int, period: float, seconds: float, tag: str, window: int, obs: list,
-                  act: list, lat: list[list[float]], sends: list[list[float]], accept_wait: float | None) -> None:
-    import asyncio
-
-    from qoq.client import aio
-
-    async def station(client: "aio.AsyncQoQClient", k: int, stop: float) -> None:
-        s = client.open(f"{tag}_s{k}")
-        sent: deque[float] = deque()
-        t0, i = time.perf_counter() + k * period / max(1, stations), 0
-        while True:
-            if period:
-                await asyncio.sleep(max(0.0, t0 + i * period - time.perf_counter()))
-            if time.perf_counter() > stop:
-                break
-            sent.append(time.perf_counter())
-            await s.send_async(obs[i % 512], act[i % 512])
-            while len(sent) >= window:
-                await s.receive()
-                sends[k].append(sent[0])
-                lat[k].append(time.perf_counter() - sent.popleft())
-            i += 1
-        while sent:
-            await s.receive()
-            sends[k].append(sent[0])
-            lat[k].append(time.perf_counter() - sent.popleft())
-        await s.close()
-
-    async def main() -> None:
-        kw = {} if accept_wait is None else {"accept_wait": accept_wait}
-        async with await aio.connect(addr, **kw) as client:
-            stop = time.perf_counter() + seconds
-            await asyncio.gather(*(station(client, k, stop) for k in range(stations)))
-
-    asyncio.run(main())
-
-
-def _stations_threads(addr: str, stations: int, period: float, seconds: float, tag: str, window: int, obs: list,
-                      act: list, lat: list[list[float]], sends: list[list[float]]) -> None:
-    from qoq.client import connect
-
-    client = connect(addr)
-    stop = time.perf_counter() + seconds
-
-    def station(k: int) -> None:
-        s = client.open(f"{tag}_s{k}")
-        sent: deque[float] = deque()
-        t0, i = time.perf_counter() + k * period / max(1, stations), 0
-        while True:
-            if period:
-                time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
-            if time.perf_counter() > stop:
-                break
-            sent.append(time.perf_counter())
-            s.send_async(obs[i % 512], act[i % 512])
-            while len(sent) >= window:
-                s.receive()
-                sends[k].append(sent[0])
-                lat[k].append(time.perf_counter() - sent.popleft())
-            i += 1
-        while sent:
-            s.receive()
-            sends[k].append(sent[0])
-            lat[k].append(time.perf_counter() - sent.popleft())
-        s.close()
-
-    threads = [threading.Thread(target=station, args=(k,)) for k in range(stations)]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
-    client.close()
 
 
 def stall_report(probe: StallProbe, sends: np.ndarray, ms: np.ndarray, t0: float, t1: float) -> dict:
@@ -264,9 +166,11 @@ def side_by_side(rows: list[dict], others: list[dict], other: str, ratio: str) -
 
 
 def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: list[tuple[float, int, int, str]],
-           secs: float, rate_secs: float, obs_dim: int, act_dim: int, this_tree: bool = True) -> list[dict]:
+           secs: float, rate_secs: float, obs_dim: int, act_dim: int, this_tree: bool = True,
+           then: Callable[[str, float | None], dict] | None = None) -> tuple[list[dict], dict | None]:
     """Start ``qoq serve`` (with ``extra`` arguments) on a fresh store and run ``(hz, stations, window,
-    client)`` scenarios against it: one row each, with the server's CPU per pair and its micro-batch sizes.
+    client)`` scenarios against it: one row each, with the server's CPU per pair and its micro-batch sizes;
+    then ``then(address, acceptance wait)`` on the same server, if given (its result is returned beside the rows).
     ``this_tree=False``: a baseline server from another tree (no batch statistics, no acceptance marker)."""
     proc = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store",
                              str(store), "--port", "0", "--insecure", *extra],
@@ -323,13 +227,14 @@ def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: lis
                      mean_batch=b.get("pairs", 0) / max(1, b.get("batches", 0)), batch_sizes=b.get("sizes", {}))
             rows.append(r)
             print(json.dumps({"server_args": extra, **r}), flush=True)
+        after = then(addr, wait) if then is not None else None
     finally:
         proc.send_signal(signal.SIGINT)
         try:
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
-    return rows
+    return rows, after
 
 
 def main() -> int:
@@ -347,6 +252,10 @@ def main() -> int:
                    "16 stations x 20 Hz x 30 s = 9,600 pairs (default 30, quick 6)")
     p.add_argument("--window", type=int, default=4, help="also run 16 stations flat out with this many pairs in "
                    "flight each (send_async/receive, as a replaying client may; 1 = skip)")
+    p.add_argument("--rounds", type=int, help="interleaved rounds on the same server (default 5, quick 1; 0 = skip): "
+                   "16 stations flat out at each --round-windows, with the in-process featurizer (batch 16) measured "
+                   "between rounds; the medians of the ratios are the numbers to quote on a drifting machine")
+    p.add_argument("--round-windows", default="1,4,8,16", help="pairs in flight per station in each round (default 1,4,8,16)")
     p.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="passed to qoq serve")
     p.add_argument("--server-arg", action="append", default=[], help="extra qoq serve argument (repeatable), "
@@ -398,15 +307,19 @@ def main() -> int:
     scenarios = [(hz, n, 1, a.client) for hz in (20.0, 0.0) for n in (1, 4, 16)]
     scenarios += [(0.0, 16, a.window, a.client)] * (a.window > 1)
     scenarios += [(*sc, other_client) for sc in sixteen] * a.compare_client
-    rows = served(index, tmp / "store", extra, env, scenarios, secs, rate_secs, obs_dim, act_dim,
-                  not a.server_pythonpath)
+    n_rounds = a.rounds if a.rounds is not None else (1 if a.quick else 5)
+    windows = tuple(int(w) for w in a.round_windows.split(","))
+    then = None if n_rounds <= 0 else (lambda addr, wait: interleaved(addr, index, n_rounds, secs, windows, obs_dim,
+                                                                      act_dim, a.client, wait))
+    rows, rounds = served(index, tmp / "store", extra, env, scenarios, secs, rate_secs, obs_dim, act_dim,
+                          not a.server_pythonpath, then)
     client_rows = [r for r in rows if r["client"] != a.client]
     rows = [r for r in rows if r["client"] == a.client]
     sync_rows = []
     aio_server = "--no-aio" not in extra and not a.server_pythonpath
     if a.compare_sync and aio_server:
         # the same 16-station scenarios on grpc's thread-pool server, side by side with the default aio one
-        sync_rows = served(index, tmp / "store_sync", [*extra, "--no-aio"], env, [(*sc, a.client) for sc in sixteen],
+        sync_rows, _ = served(index, tmp / "store_sync", [*extra, "--no-aio"], env, [(*sc, a.client) for sc in sixteen],
                            secs, rate_secs, obs_dim, act_dim)
     echo = echo_ceiling(secs, obs_dim, act_dim, rate_secs, a.client, aio_server)
     with StallProbe() as probe:  # the machine at rest, for comparison with the stalls during the runs
@@ -430,8 +343,11 @@ def main() -> int:
            "machine_stalls_at_rest": idle, "in_process": base, "in_process_live_scorer": live,
            "in_process_flat16_batch_mix": same, "server": rows, "thread_pool_server": sync_rows,
            "other_client": client_rows,
-           "echo_transport_ceiling": echo,
-           "summary": {"flat_out_16_pairs_per_s": flat16["pairs_per_s"],
+           "echo_transport_ceiling": echo, "interleaved_rounds": rounds,
+           "summary": {**({f"interleaved_median_flat_out_16_{k}_vs_in_process_batch16": v
+                           for k, v in rounds["median_vs_in_process"].items()} if rounds else {}),
+                       **({f"interleaved_median_flat_out_16_{k}_pairs_per_s": v
+                           for k, v in rounds["median_pairs_per_s"].items()} if rounds else {}),"flat_out_16_pairs_per_s": flat16["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
                        "flat_out_16_vs_in_process_same_batch_mix": flat16["pairs_per_s"] / same["pairs_per_s"]
                        if same else None,

@@ -30,3 +30,15 @@ def test_side_by_side_ratios():
                  "aio_vs_thread_pool_16_stations_flat_out_window_1_pairs_per_s": 1.5,
                  "thread_pool_16_stations_20hz_window_1_p99_ms": 40.0,
                  "aio_vs_thread_pool_16_stations_20hz_window_1_p99": 0.5}
+
+
+def test_interleaved_round_ratios_are_over_the_references_either_side():
+    ref = load_script("benchmarks/serve_reference.py")
+    rounds = [{"in_process_before": 4000.0, "in_process_after": 2000.0, "pairs_per_s": {"window_1": 1500.0, "window_8": 2400.0}},
+              {"in_process_before": 2000.0, "in_process_after": 4000.0, "pairs_per_s": {"window_1": 2400.0, "window_8": 3300.0}},
+              {"in_process_before": 4000.0, "in_process_after": 4000.0, "pairs_per_s": {"window_1": 2000.0, "window_8": 3000.0}}]
+    s = ref.round_summary(rounds)
+    assert [r["vs_in_process"]["window_1"] for r in s["rounds"]] == [0.5, 0.8, 0.5]
+    assert s["median_vs_in_process"] == {"window_1": 0.5, "window_8": 0.8}
+    assert s["min_vs_in_process"]["window_8"] == 0.75 and s["max_vs_in_process"]["window_8"] == 1.1
+    assert s["median_pairs_per_s"] == {"window_1": 2000.0, "window_8": 3000.0}
