@@ -47,9 +47,9 @@ class ServerConfig:
     featurizer_threads: int = 1           # torch intra-op threads of that child
     fsync: bool = False                   # fsync each log record before acknowledging (power-loss durable)
     # grpc.aio (one event-loop thread for every stream) or grpc's thread pool (a pool thread plus a
-    # reader thread per stream). 16 asyncio stations flat out here: aio served 1.21-1.40x the pairs/s of
-    # the thread pool with one pair in flight each, 1.07-1.59x with four; at 20 Hz p99 0.87-0.98x
-    # (README, benchmarks/results/serve*.json)
+    # reader thread per stream). 16 asyncio stations flat out here: aio served 1.32-1.40x the pairs/s of
+    # the thread pool with one pair in flight each, 1.28-1.72x with four; at 20 Hz p99 0.83-0.89x
+    # (README, benchmarks/results/serve*.json; earlier runs 1.21-1.40x, 1.07-1.59x, 0.87-0.98x)
     aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "1").strip().lower()
                       not in ("0", "false", "no", "off"))
 
