@@ -86,6 +86,9 @@ class _Relay:
 
     def notify(self, out: "_Outbox") -> None:  # any thread
         with self._lock:
+            if out.queued:
+                return
+            out.queued = True
             self._ready.append(out)
             if self._scheduled:
                 return
@@ -98,6 +101,8 @@ class _Relay:
     def _drain(self) -> None:  # the loop
         with self._lock:
             ready, self._ready, self._scheduled = self._ready, [], False
+            for out in ready:
+                out.queued = False
         for out in ready:
             out.wake()
 
@@ -108,21 +113,27 @@ _EOF = object()
 class _Outbox:
     """One stream's scorer futures in arrival order, how its request side ended (``end``: None while
     open, ``_EOF``, or the error to report once the results before it are sent), and the response side
-    waiting for the oldest to resolve."""
+    waiting for the oldest to resolve. ``queued``: in the relay's next drain (under the relay's lock)."""
 
-    __slots__ = ("pending", "end", "_relay", "_waiter")
+    __slots__ = ("pending", "end", "queued", "closed", "_relay", "_waiter")
 
     def __init__(self, relay: _Relay) -> None:
         self.pending: deque[futures.Future] = deque()
         self.end: object = None
+        self.queued = self.closed = False
         self._relay, self._waiter = relay, None
 
     def add(self, done: futures.Future) -> None:
         self.pending.append(done)
         done.add_done_callback(self._resolved)
 
-    def _resolved(self, _done: futures.Future) -> None:  # the committer's thread
-        self._relay.notify(self)
+    def _resolved(self, _done: futures.Future) -> None:  # any thread (committer, batcher, the loop)
+        if not self.closed:
+            self._relay.notify(self)
+
+    def close(self) -> None:  # the loop: the stream ended; results still pending are dropped
+        self.closed = True
+        self.pending.clear()
 
     def finish(self, end: object) -> None:  # the loop
         self.end = end
@@ -187,10 +198,11 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
                         limiter.charge(station, 1)
                     out.add(submit([decode_pair(p)])[0])
                 out.finish(_EOF)
-            except asyncio.CancelledError:
-                raise
             except Exception as e:  # noqa: BLE001 -- handed to the response side, after the results before it
                 out.finish(e)
+            finally:
+                if out.end is None:  # cancelled, or a BaseException: never leave the response side waiting
+                    out.finish(RuntimeError("the request side of the stream ended unexpectedly"))
 
         reader = asyncio.ensure_future(read())
         pending = out.pending
@@ -204,14 +216,15 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
                     raise out.end
                 await out.wait()
         except Exception as e:  # noqa: BLE001 -- domain errors -> status codes
-            if isinstance(e, (grpc.RpcError, asyncio.CancelledError)) or isinstance(e, grpc.aio.AbortError):
+            if isinstance(e, (grpc.RpcError, grpc.aio.AbortError)):
                 raise
             try:
                 _abort(_SyncContext(context), e)
             except _Aborted as a:
                 await context.abort(a.code, a.details)
         finally:
-            reader.cancel()  # results still pending are dropped with the outbox (the stream ended early)
+            reader.cancel()
+            out.close()  # results still pending (the stream ended early) are dropped
 
 
 class AioTokenAuth(grpc.aio.ServerInterceptor):

@@ -114,6 +114,29 @@ def test_errors_carry_the_servers_status_codes(server, artefacts):
     assert ok.n_pairs == 1 and ok.trajectory_id == "fine"
 
 
+def test_a_pipelined_stream_gets_its_scores_before_an_error_and_a_cancelled_one_leaves_the_server_serving(server):
+    async def go():
+        async with await aio.connect(server.addr) as c:
+            s = c.open("piped")
+            for step in (0, 1, 2, 9):  # three pairs in flight, then one out of order
+                await s.send_async([0.1 * step] * 5, [0.0] * 2, step=step)
+            got = [await s.receive() for _ in range(3)]
+            with pytest.raises(grpc.aio.AioRpcError) as e:
+                await s.receive()
+            gone = c.open("cancelled")
+            for step in range(8):
+                await gone.send_async([0.2] * 5, [0.1] * 2)
+            gone.cancel()  # with its pairs still being scored
+            after = await c.open("after").send([0.3] * 5, [0.0] * 2)
+            return got, e.value.code(), after, await c.get_trajectory("piped", include_pairs=True)
+
+    got, code, after, piped = run(go())
+    assert [r.step for r in got] == [0, 1, 2] and got[-1].n_pairs == 3
+    assert code == S.INVALID_ARGUMENT
+    assert after.n_pairs == 1 and after.trajectory_id == "after"
+    assert [p.step for p in piped.pairs] == [0, 1, 2]  # the out-of-order pair was not stored
+
+
 def test_no_server_is_a_connection_error():
     with pytest.raises(ConnectionError, match="no QoQ server"):
         run(aio.connect("127.0.0.1:1", wait_ready=0.5))

@@ -64,14 +64,27 @@ def test_a_result_resolving_while_the_stream_waits_wakes_it_and_finish_wakes_it(
     assert first == "late" and end is _EOF
 
 
-def test_results_for_a_stream_that_ended_are_dropped_quietly():
+def test_results_for_a_stream_that_ended_are_dropped_without_waking_the_loop():
     async def run():
-        relay = _Relay(asyncio.get_running_loop())
-        box = _Outbox(relay)
-        d = Future()
-        box.add(d)  # nobody waits any more (the stream ended early)
-        d.set_result("late")
-        await asyncio.sleep(0.05)  # the drain runs: nothing to wake, nothing raised
-        return box
+        loop = asyncio.get_running_loop()
+        errors = []
+        loop.set_exception_handler(lambda _loop, ctx: errors.append(ctx))
+        relay = _Relay(loop)
+        box, open_box = _Outbox(relay), _Outbox(relay)
+        late, other = Future(), Future()
+        box.add(late)
+        open_box.add(other)
+        box.close()  # the stream ended early: its pending results are dropped
+        wakeups = _count_wakeups(loop)
+        threading.Thread(target=late.set_result, args=("late",)).start()
+        await asyncio.sleep(0.05)
+        closed_wakeups = len(wakeups)
+        waiting = asyncio.ensure_future(open_box.wait())
+        await asyncio.sleep(0)
+        threading.Thread(target=other.set_result, args=("on time",)).start()
+        await asyncio.wait_for(waiting, 5)
+        return box, closed_wakeups, len(wakeups), errors
 
-    assert asyncio.run(run()).pending[0].result() == "late"
+    box, closed_wakeups, wakeups, errors = asyncio.run(run())
+    assert len(box.pending) == 0 and closed_wakeups == 0  # nothing kept, no loop wake-up for a closed stream
+    assert wakeups == 1 and not errors
