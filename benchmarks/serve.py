@@ -8,6 +8,7 @@ forms micro-batches of at most 16).
     python benchmarks/serve.py --out serve.json [--quick] [--index DIR] [--server-arg=--no-aio]
         [--client aio|sync] [--no-compare-client] [--featurizer-process auto|on|off] [--no-compare-sync]
         [--server-pythonpath OLD_TREE] [--rounds N] [--round-windows 1,4,8,16]
+        [--server-cpus 0,1 --station-cpus 2-15]
 
 Without ``--index`` it builds a synthetic archive, trains a small policy (``--policy mlp``, the
 default, where the gRPC path dominates, or ``transformer``, the paper's policy, where gradients do) and
@@ -41,6 +42,7 @@ move a ratio by more than any change to the server.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -70,6 +72,7 @@ from serve_reference import (
     in_process_mix,
     interleaved,
 )
+from cpus import parse_cpus, pin_child, pinned
 from stall_probe import StallProbe, overlaps
 from stations import CLIENTS, run_streams
 
@@ -118,12 +121,13 @@ def cpu_bound(echo16: dict, in_process_pairs_per_s: float) -> dict:
 
 
 def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float, client: str = "aio",
-                 aio_server: bool = True) -> dict:
+                 aio_server: bool = True, cpus: frozenset[int] | None = None) -> dict:
     """1 and 16 stations flat out, and 16 at 20 Hz, against benchmarks/echo_server.py (on grpc.aio when
     ``aio_server``, as the server measured; the stations on ``client``): what the transport (and this
     machine) alone allow here."""
     proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("echo_server.py")),
-                             *(["--aio"] if aio_server else [])], stdout=subprocess.PIPE, text=True)
+                             *(["--aio"] if aio_server else [])], stdout=subprocess.PIPE, text=True,
+                            preexec_fn=pin_child(cpus))
     try:
         port = int(proc.stdout.readline())
         run_streams(f"127.0.0.1:{port}", 2, 0, 0.5, obs_dim, act_dim, "echo_warmup", client=client)
@@ -167,14 +171,17 @@ def side_by_side(rows: list[dict], others: list[dict], other: str, ratio: str) -
 
 def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: list[tuple[float, int, int, str]],
            secs: float, rate_secs: float, obs_dim: int, act_dim: int, this_tree: bool = True,
-           then: Callable[[str, float | None], dict] | None = None) -> tuple[list[dict], dict | None]:
+           then: Callable[[str, float | None], dict] | None = None,
+           cpus: frozenset[int] | None = None) -> tuple[list[dict], dict | None]:
     """Start ``qoq serve`` (with ``extra`` arguments) on a fresh store and run ``(hz, stations, window,
     client)`` scenarios against it: one row each, with the server's CPU per pair and its micro-batch sizes;
     then ``then(address, acceptance wait)`` on the same server, if given (its result is returned beside the rows).
+    ``cpus``: the server (and its featurizer child) run on these CPUs only.
     ``this_tree=False``: a baseline server from another tree (no batch statistics, no acceptance marker)."""
     proc = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(index), "--store",
                              str(store), "--port", "0", "--insecure", *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=pin_child(cpus))
     line = proc.stdout.readline()
     if not line.startswith("listening on "):
         proc.kill()
@@ -256,6 +263,10 @@ def main() -> int:
                    "16 stations flat out at each --round-windows, with the in-process featurizer (batch 16) measured "
                    "between rounds; the medians of the ratios are the numbers to quote on a drifting machine")
     p.add_argument("--round-windows", default="1,4,8,16", help="pairs in flight per station in each round (default 1,4,8,16)")
+    p.add_argument("--server-cpus", help="run the server (and the echo server) on these CPUs only, e.g. 0,1; the "
+                   "in-process references run there too (default: anywhere)")
+    p.add_argument("--station-cpus", help="run the stations (this process) on these CPUs only, e.g. 2-15: with "
+                   "--server-cpus, stations that do not take the server's CPU, as real ones (other machines)")
     p.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="passed to qoq serve")
     p.add_argument("--server-arg", action="append", default=[], help="extra qoq serve argument (repeatable), "
@@ -272,6 +283,10 @@ def main() -> int:
     p.add_argument("--server-pythonpath", help="run a baseline server from this PYTHONPATH (an older qoq tree: "
                    "no --featurizer-process flag, no batch statistics)")
     a = p.parse_args()
+    try:
+        server_cpus, station_cpus = parse_cpus(a.server_cpus), parse_cpus(a.station_cpus)
+    except ValueError as e:
+        p.error(str(e))
     from qoq.server.pages import keep_freed_memory
 
     # The stations run in this process: give it the memory policy qoq serve and the echo server
@@ -293,9 +308,12 @@ def main() -> int:
     import torch
 
     default_threads = torch.get_num_threads()
-    threads = best_threads(index)
-    base = {f"batch_{b}": in_process(index, secs, b) for b in (1, 16, 64)}
-    live = {f"batch_{b}": in_process_live(index, secs, b, tmp / f"live_store_{b}") for b in (1, 16)}
+    stack = contextlib.ExitStack()
+    stack.enter_context(pinned(station_cpus))  # this process runs the stations; references go to the server's CPUs
+    with pinned(server_cpus):
+        threads = best_threads(index)
+        base = {f"batch_{b}": in_process(index, secs, b) for b in (1, 16, 64)}
+        live = {f"batch_{b}": in_process_live(index, secs, b, tmp / f"live_store_{b}") for b in (1, 16)}
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     # the server kind is pinned (not left to $QOQ_SERVE_AIO): aio unless --server-arg=--no-aio
     extra = ["--featurizer-process", a.featurizer_process,
@@ -310,9 +328,9 @@ def main() -> int:
     n_rounds = a.rounds if a.rounds is not None else (1 if a.quick else 5)
     windows = tuple(int(w) for w in a.round_windows.split(","))
     then = None if n_rounds <= 0 else (lambda addr, wait: interleaved(addr, index, n_rounds, secs, windows, obs_dim,
-                                                                      act_dim, a.client, wait))
+                                                                      act_dim, a.client, wait, ref_cpus=server_cpus))
     rows, rounds = served(index, tmp / "store", extra, env, scenarios, secs, rate_secs, obs_dim, act_dim,
-                          not a.server_pythonpath, then)
+                          not a.server_pythonpath, then, server_cpus)
     client_rows = [r for r in rows if r["client"] != a.client]
     rows = [r for r in rows if r["client"] == a.client]
     sync_rows = []
@@ -320,8 +338,8 @@ def main() -> int:
     if a.compare_sync and aio_server:
         # the same 16-station scenarios on grpc's thread-pool server, side by side with the default aio one
         sync_rows, _ = served(index, tmp / "store_sync", [*extra, "--no-aio"], env, [(*sc, a.client) for sc in sixteen],
-                           secs, rate_secs, obs_dim, act_dim)
-    echo = echo_ceiling(secs, obs_dim, act_dim, rate_secs, a.client, aio_server)
+                           secs, rate_secs, obs_dim, act_dim, cpus=server_cpus)
+    echo = echo_ceiling(secs, obs_dim, act_dim, rate_secs, a.client, aio_server, server_cpus)
     with StallProbe() as probe:  # the machine at rest, for comparison with the stalls during the runs
         time.sleep(min(10.0, rate_secs))
     idle = probe.summary()
@@ -329,13 +347,17 @@ def main() -> int:
     piped16 = next((r for r in rows if r["stations"] == 16 and r["hz"] == "max" and r["window"] > 1), None)
     rate16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == 20.0)
     ref = base["batch_16"]["pairs_per_s"]
-    same = in_process_mix(index, secs, flat16["batch_sizes"])
+    with pinned(server_cpus):
+        same = in_process_mix(index, secs, flat16["batch_sizes"])
+    stack.close()
 
     out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                        "torch_threads_in_process": threads, "torch_threads_default": default_threads,
                        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
                        "featurizer_process": a.featurizer_process, "server_args": extra, "client": a.client,
-                       "server_pythonpath": a.server_pythonpath},
+                       "server_pythonpath": a.server_pythonpath,
+                       "server_cpus": sorted(server_cpus) if server_cpus else None,
+                       "station_cpus": sorted(station_cpus) if station_cpus else None},
            "model": {"policy": meta["policy"], "hidden": a.hidden if not a.index else None,
                      "proj_dim": meta["featurizer"]["projector"]["proj_dim"],
                      "validation_pairs": vindex.size("positive")},
@@ -347,7 +369,8 @@ def main() -> int:
            "summary": {**({f"interleaved_median_flat_out_16_{k}_vs_in_process_batch16": v
                            for k, v in rounds["median_vs_in_process"].items()} if rounds else {}),
                        **({f"interleaved_median_flat_out_16_{k}_pairs_per_s": v
-                           for k, v in rounds["median_pairs_per_s"].items()} if rounds else {}),"flat_out_16_pairs_per_s": flat16["pairs_per_s"],
+                           for k, v in rounds["median_pairs_per_s"].items()} if rounds else {}),
+                       "flat_out_16_pairs_per_s": flat16["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch16": flat16["pairs_per_s"] / ref,
                        "flat_out_16_vs_in_process_same_batch_mix": flat16["pairs_per_s"] / same["pairs_per_s"]
                        if same else None,

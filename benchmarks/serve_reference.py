@@ -125,28 +125,34 @@ def in_process_live(index: Path, seconds: float, batch: int, store: Path) -> dic
 
 def interleaved(addr: str, index: Path, rounds: int, seconds: float, windows: tuple[int, ...], obs_dim: int,
                 act_dim: int, client: str = "aio", accept_wait: float | None = None, stations: int = 16,
-                batch: int = 16) -> dict:
+                batch: int = 16, ref_cpus: frozenset[int] | None = None) -> dict:
     """``rounds`` rounds of ``stations`` stations flat out at each window (pairs in flight per station)
     against the server at ``addr``, with the in-process featurizer + scorer (``batch``) measured in this
     process, while the server idles, before the first round and after each: a round's ratios are over the
     mean of the references on either side of it. On a machine whose speed drifts by more than the
-    effects measured, the medians over rounds (:func:`round_summary`) are the numbers to quote."""
+    effects measured, the medians over rounds (:func:`round_summary`) are the numbers to quote. ``ref_cpus``:
+    the references run on these CPUs (the server's, when it is pinned)."""
+    from cpus import pinned
     from stations import run_streams
 
-    refs = [in_process(index, seconds, batch)["pairs_per_s"]]
+    def reference() -> float:
+        with pinned(ref_cpus):
+            return in_process(index, seconds, batch)["pairs_per_s"]
+
+    refs = [reference()]
     out = []
     for i in range(rounds):
         rates = {w: run_streams(addr, stations, 0.0, seconds, obs_dim, act_dim, f"round{i}_w{w}", w, client=client,
                                 accept_wait=accept_wait)["pairs_per_s"] for w in windows}
-        refs.append(in_process(index, seconds, batch)["pairs_per_s"])
+        refs.append(reference())
         out.append({"in_process_before": refs[-2], "in_process_after": refs[-1],
                     "pairs_per_s": {f"window_{w}": v for w, v in rates.items()}})
     return {"stations": stations, "in_process_batch": batch, "client": client, **round_summary(out)}
 
 
 def round_summary(rounds: list[dict]) -> dict:
-    """Each round's served rate over the mean of its two in-process references, per window, and the
-    median / min / max of those ratios over the rounds."""
+    """Each round's served rate over the mean of its two in-process references, per window (added to
+    each round's dict as ``vs_in_process``), and the median / min / max of those ratios over the rounds."""
     import statistics
 
     for r in rounds:

@@ -49,7 +49,8 @@ class ServerConfig:
     # grpc.aio (one event-loop thread for every stream) or grpc's thread pool (a pool thread plus a
     # reader thread per stream). 16 asyncio stations flat out here: aio served 1.32-1.40x the pairs/s of
     # the thread pool with one pair in flight each, 1.28-1.72x with four; at 20 Hz p99 0.83-0.89x
-    # (README, benchmarks/results/serve*.json; earlier runs 1.21-1.40x, 1.07-1.59x, 0.87-0.98x)
+    # (README; benchmarks/results/serve.json and serve_transformer.json; earlier runs 1.21-1.40x,
+    # 1.07-1.59x, 0.87-0.98x; the transformer's slower serve_transformer_first_run.json 1.05x, 0.85x, 1.01x)
     aio: bool = field(default_factory=lambda: os.environ.get("QOQ_SERVE_AIO", "1").strip().lower()
                       not in ("0", "false", "no", "off"))
 

@@ -42,3 +42,30 @@ def test_interleaved_round_ratios_are_over_the_references_either_side():
     assert s["median_vs_in_process"] == {"window_1": 0.5, "window_8": 0.8}
     assert s["min_vs_in_process"]["window_8"] == 0.75 and s["max_vs_in_process"]["window_8"] == 1.1
     assert s["median_pairs_per_s"] == {"window_1": 2000.0, "window_8": 3000.0}
+
+
+def test_cpu_lists_and_pinning():
+    import threading
+
+    import pytest
+
+    cpus = load_script("benchmarks/cpus.py")
+    have = sorted(os.sched_getaffinity(0))
+    assert cpus.parse_cpus(None) is None and cpus.parse_cpus("") is None
+    assert cpus.parse_cpus(f"{have[0]}") == {have[0]}
+    if len(have) > 1 and have[1] == have[0] + 1:
+        assert cpus.parse_cpus(f"{have[0]}-{have[1]}") == {have[0], have[1]}
+    for bad in ("a", "3-1", "1,,2", "0-x"):
+        with pytest.raises(ValueError, match="bad CPU list"):
+            cpus.parse_cpus(bad)
+    with pytest.raises(ValueError, match="not available"):
+        cpus.parse_cpus(str(max(have) + 1000))
+    one = frozenset({have[-1]})
+    seen = {}
+    with cpus.pinned(one):
+        seen["here"] = os.sched_getaffinity(0)
+        th = threading.Thread(target=lambda: seen.setdefault("started_inside", os.sched_getaffinity(0)))
+        th.start()
+        th.join()
+    assert seen == {"here": one, "started_inside": one}
+    assert sorted(os.sched_getaffinity(0)) == have  # restored
