@@ -2,8 +2,7 @@
 transport ceiling of the serving benchmark (the same proto and station client, no featurizer, index
 or store). ``python benchmarks/echo_server.py [--aio]`` prints its port, then serves: on grpc's
 thread pool or, with ``--aio``, on grpc.aio (one event loop, as ``qoq serve`` by default). The serving
-benchmark uses the thread pool: with 16 stations here it echoed as fast as aio or faster (2,325 /
-2,652 vs 2,124 / 1,954 pairs/s in two alternating pairs of 5-s runs) for about the same server CPU."""
+benchmark runs it on the same kind as the server it measures (``--aio`` unless ``--server-arg=--no-aio``)."""
 from __future__ import annotations
 
 import asyncio

@@ -244,6 +244,16 @@ def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: lis
     return rows, after
 
 
+def _windows(spec: str) -> tuple[int, ...]:
+    try:
+        windows = tuple(int(w) for w in spec.split(","))
+    except ValueError:
+        windows = ()
+    if not windows or min(windows) < 1:
+        raise argparse.ArgumentTypeError(f"want pairs in flight as positive integers, e.g. 1,4,8,16; got {spec!r}")
+    return windows
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
@@ -262,7 +272,7 @@ def main() -> int:
     p.add_argument("--rounds", type=int, help="interleaved rounds on the same server (default 5, quick 1; 0 = skip): "
                    "16 stations flat out at each --round-windows, with the in-process featurizer (batch 16) measured "
                    "between rounds; the medians of the ratios are the numbers to quote on a drifting machine")
-    p.add_argument("--round-windows", default="1,4,8,16", help="pairs in flight per station in each round (default 1,4,8,16)")
+    p.add_argument("--round-windows", type=_windows, default="1,4,8,16", help="pairs in flight per station in each round (default 1,4,8,16)")
     p.add_argument("--server-cpus", help="run the server (and the echo server) on these CPUs only, e.g. 0,1; the "
                    "in-process references run there too (default: anywhere)")
     p.add_argument("--station-cpus", help="run the stations (this process) on these CPUs only, e.g. 2-15: with "
@@ -326,9 +336,9 @@ def main() -> int:
     scenarios += [(0.0, 16, a.window, a.client)] * (a.window > 1)
     scenarios += [(*sc, other_client) for sc in sixteen] * a.compare_client
     n_rounds = a.rounds if a.rounds is not None else (1 if a.quick else 5)
-    windows = tuple(int(w) for w in a.round_windows.split(","))
-    then = None if n_rounds <= 0 else (lambda addr, wait: interleaved(addr, index, n_rounds, secs, windows, obs_dim,
-                                                                      act_dim, a.client, wait, ref_cpus=server_cpus))
+    then = None if n_rounds <= 0 else (lambda addr, wait: interleaved(addr, index, n_rounds, secs, a.round_windows,
+                                                                      obs_dim, act_dim, a.client, wait,
+                                                                      ref_cpus=server_cpus))
     rows, rounds = served(index, tmp / "store", extra, env, scenarios, secs, rate_secs, obs_dim, act_dim,
                           not a.server_pythonpath, then, server_cpus)
     client_rows = [r for r in rows if r["client"] != a.client]

@@ -81,8 +81,7 @@ class _Relay:
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self.loop = loop
         self._lock = threading.Lock()
-        self._ready: list[_Outbox] = []
-        self._scheduled = False
+        self._ready: list[_Outbox] = []   # non-empty: a drain is scheduled
 
     def notify(self, out: "_Outbox") -> None:  # any thread
         with self._lock:
@@ -90,9 +89,8 @@ class _Relay:
                 return
             out.queued = True
             self._ready.append(out)
-            if self._scheduled:
+            if len(self._ready) > 1:
                 return
-            self._scheduled = True
         try:
             self.loop.call_soon_threadsafe(self._drain)
         except RuntimeError:  # the loop is closed (shutdown)
@@ -100,7 +98,7 @@ class _Relay:
 
     def _drain(self) -> None:  # the loop
         with self._lock:
-            ready, self._ready, self._scheduled = self._ready, [], False
+            ready, self._ready = self._ready, []
             for out in ready:
                 out.queued = False
         for out in ready:
