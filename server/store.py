@@ -49,6 +49,10 @@ WAL_MAGIC = b"QWAL"
 # trajectory code of the first new id, number of new ids
 _HDR = struct.Struct("<4sIIQIIIII")
 FOLD_INTERVAL = 0.5   # seconds between background folds of the log into zarr
+# Every chunk is written, also one that equals the fill value (zarr skips those by default): the open
+# check requires each chunk under the commit mark to exist (e.g. 4,096 zero actions of a station
+# holding still), and skipping costs a compare against a fill-value chunk on every write.
+_ARRAY_CONFIG = {"write_empty_chunks": True}
 
 
 @dataclass
@@ -108,7 +112,7 @@ class PairStore:
         if self.state.obs_dim is not None:
             for k in COLUMNS:
                 try:
-                    self.arrays[k] = self.root[k]
+                    self.arrays[k] = self.root[k].with_config(_ARRAY_CONFIG)
                 except KeyError:
                     raise CorruptArtefact(f"{self.dir / 'pairs.zarr' / k}: pair array is missing") from None
                 except Exception as e:  # noqa: BLE001 -- corrupt zarr.json
@@ -150,7 +154,8 @@ class PairStore:
         for k, (d, dt) in cols.items():
             rows = min(CHUNK * 16, max(8, CHUNK_BYTES // (np.dtype(dt).itemsize * d)))
             self.arrays[k] = self.root.create_array(k, shape=(0, d), chunks=(rows, d), dtype=dt,
-                                                    compressors=[Crc32cCodec()], fill_value=0, overwrite=True)
+                                                    compressors=[Crc32cCodec()], fill_value=0, overwrite=True,
+                                                    config=_ARRAY_CONFIG)
         self.state.obs_dim, self.state.action_dim = obs_dim, action_dim
 
     def _reserve(self, n: int) -> None:

@@ -188,3 +188,26 @@ def test_fsync_mode_flushes_every_acknowledged_batch(artefacts, tmp_path, monkey
         assert len(calls) > before  # the acknowledged batch was flushed to disk first
     finally:
         sc.close()
+
+
+def test_a_station_holding_still_zero_actions_reopens(artefacts, tmp_path):
+    """A chunk that is all fill value (zero actions while the operator holds still) is still written:
+    the open check requires every chunk under the commit mark, so skipping it (zarr's default) made
+    the store refuse to open as 'corrupt' after a restart."""
+    store = tmp_path / "store"
+    t = artefacts.trajectories[0]
+    zero = np.zeros_like(t.action[0])
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        acked = [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], zero) for i in range(len(t))])]
+        sc.finish(t.trajectory_id)  # folds the log into zarr
+    finally:
+        sc.close()
+    assert (store / "pairs.zarr" / "action" / "c" / "0" / "0").is_file()
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        _, pairs = sc.trajectory(t.trajectory_id)
+        np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
+        assert (sc.store.read_rows("action", range(len(t))) == 0).all()
+    finally:
+        sc.close()
