@@ -136,15 +136,29 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
             keep = {x.decode() if isinstance(x, bytes) else str(x) for x in f[f"mask/{filter_key}"][...]}
             demos = [d for d in demos if d in keep]
         out = []
+        keys = list(obs_keys) if obs_keys else None
         for d in demos:
             g = f["data"][d]
             if "obs" not in g or "actions" not in g:
                 raise InvalidInput(f"{path}: data/{d} lacks 'obs' or 'actions'")
-            keys = list(obs_keys) if obs_keys else sorted(k for k in g["obs"].keys() if g["obs"][k].ndim <= 2)
+            if not obs_keys:  # every low-dimensional key, the same set in every demo (else columns misalign)
+                low = sorted(k for k in g["obs"].keys() if g["obs"][k].ndim <= 2)
+                if not low:
+                    raise InvalidInput(f"{path}: data/{d}/obs has no low-dimensional keys (only "
+                                       f"{sorted(g['obs'].keys())}); name the keys to use with --obs-keys")
+                if keys is None:
+                    keys, first = low, d
+                elif low != keys:
+                    raise InvalidInput(f"{path}: data/{d}/obs has low-dimensional keys {low} but data/{first}/obs "
+                                       f"has {keys}; name the keys to use with --obs-keys")
             missing = [k for k in keys if k not in g["obs"]]
             if missing:
                 raise InvalidInput(f"{path}: data/{d}/obs lacks keys {missing}; has {sorted(g['obs'].keys())}")
-            parts = [np.asarray(g["obs"][k][...], dtype=np.float32).reshape(len(g["actions"]), -1) for k in keys]
+            n = len(g["actions"])
+            short = [f"{k} ({g['obs'][k].shape[0]})" for k in keys if g["obs"][k].shape[0] != n]
+            if short:
+                raise InvalidInput(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
+            parts = [np.asarray(g["obs"][k][...], dtype=np.float32).reshape(n, -1) for k in keys]
             succ = g.attrs.get("success")
             out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(g["actions"][...]),
                                   None if succ is None else bool(succ)))

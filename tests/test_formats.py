@@ -215,3 +215,44 @@ def test_rank_lerobot_directly_and_write_back(tmp_path, capsys):
         assert abs(float(rows[str(e)]["score"]) - s) < 1e-6 and int(rows[str(e)]["rank"]) == r
     assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(root)]) == 2
     assert "nothing to write" in capsys.readouterr().err
+
+
+def _hdf5_demos(path, demos):
+    """``demos``: {name: ({obs key: array}, actions)} in robomimic layout."""
+    with h5py.File(path, "w") as f:
+        for name, (obs, act) in demos.items():
+            g = f.create_group(f"data/{name}")
+            for k, v in obs.items():
+                g.create_dataset(f"obs/{k}", data=v)
+            g.create_dataset("actions", data=act)
+    return path
+
+
+def test_robomimic_refuses_misaligned_demos(tmp_path):
+    """Silent misreads turned into clear errors: obs rows that differ from the actions' (were
+    reshaped into other rows), demos with different low-dimensional keys (columns concatenated
+    misaligned), and image-only demos (a bare numpy error)."""
+    act = np.zeros((6, 2), np.float32)
+    p = _hdf5_demos(tmp_path / "rows.hdf5", {"demo_0": ({"state": np.ones((4, 3))}, act)})
+    with pytest.raises(InvalidInput, match=r"demo_0/obs rows differ from its 6 actions: state \(4\)"):
+        read_archive(p)
+    p = _hdf5_demos(tmp_path / "keys.hdf5", {"demo_0": ({"eef": np.ones((6, 3)), "gripper": np.ones((6, 2))}, act),
+                                             "demo_1": ({"eef": np.ones((6, 3)), "object": np.ones((6, 2))}, act)})
+    with pytest.raises(InvalidInput, match=r"demo_1/obs has low-dimensional keys \['eef', 'object'\] but "
+                                           r"data/demo_0/obs has \['eef', 'gripper'\]; name the keys"):
+        read_archive(p)
+    assert [t.obs.shape for t in read_archive(p, ["eef"])] == [(6, 3), (6, 3)]  # naming the keys reads it
+    p = _hdf5_demos(tmp_path / "img.hdf5", {"demo_0": ({"agentview_image": np.zeros((6, 8, 8, 3))}, act)})
+    with pytest.raises(InvalidInput, match="no low-dimensional keys"):
+        read_archive(p)
+
+
+def test_replay_buffer_without_episodes_says_so(tmp_path):
+    import zarr
+
+    root = zarr.open_group(str(tmp_path / "empty.zarr"), mode="w")
+    root.create_array("data/obs", data=np.zeros((0, 3), np.float32))
+    root.create_array("data/action", data=np.zeros((0, 2), np.float32))
+    root.create_array("meta/episode_ends", data=np.zeros(0, np.int64))
+    with pytest.raises(InvalidInput, match="holds no episodes"):
+        read(tmp_path / "empty.zarr")

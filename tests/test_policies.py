@@ -21,3 +21,19 @@ def test_a_seeded_build_depends_on_the_seed_alone(name):
     state = torch.random.get_rng_state()
     build(name, seed=3, obs_dim=5, action_dim=2, **KW[name])
     assert torch.equal(torch.random.get_rng_state(), state)  # the caller's generator is left as it was
+
+
+@pytest.mark.parametrize("name", sorted(KW))
+def test_training_on_a_single_pair_gives_a_finite_policy(name):
+    """One pair's unbiased std is NaN: the normaliser must not carry it into every later loss."""
+    import numpy as np
+
+    from qoq.indexer.train import TrainConfig, train_policy
+    from qoq.indexer.trajectory import Trajectory
+
+    rng = np.random.default_rng(0)
+    t = Trajectory("one_step", rng.normal(size=(1, 5)), rng.normal(size=(1, 2)))
+    p = build(name, seed=0, obs_dim=5, action_dim=2, **KW[name])
+    r = train_policy(p, [t], TrainConfig(steps=3, batch_size=4), progress=False)
+    assert np.isfinite(r.losses).all()
+    assert all(torch.isfinite(v).all() for v in p.state_dict().values())

@@ -78,7 +78,9 @@ def read_replay_buffer(path: str | os.PathLike, obs_keys: Sequence[str] | None =
     if "episode_ends" not in meta:
         raise InvalidInput(f"{path}: missing 'meta/episode_ends'")
     ends = np.asarray(meta["episode_ends"][...], dtype=np.int64).reshape(-1)
-    n = int(ends[-1]) if len(ends) else 0
+    if not len(ends):
+        raise InvalidInput(f"{path}: meta/episode_ends is empty: the archive holds no episodes")
+    n = int(ends[-1])
     if len(ends) and (ends[0] < 0 or np.any(np.diff(ends) < 0)):
         raise InvalidInput(f"{path}: meta/episode_ends is not a non-decreasing index")
     arrays = {}

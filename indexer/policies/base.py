@@ -33,7 +33,7 @@ class Normalizer(nn.Module):
     def fit(self, x: np.ndarray) -> None:
         x = torch.as_tensor(np.asarray(x, dtype=np.float32))
         self.mean.copy_(x.mean(0))
-        self.std.copy_(x.std(0).clamp_min(1e-3))
+        self.std.copy_((x.std(0) if len(x) > 1 else torch.zeros_like(x[0])).clamp_min(1e-3))  # (one row: NaN)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std
