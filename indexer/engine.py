@@ -14,7 +14,7 @@ from .config import FeaturizerConfig, ProjectorConfig, file_digest
 from .errors import ConfigMismatch, InvalidInput
 from .featurize import Featurizer
 from .history import windows
-from .index import ValidationIndex
+from .index import SETS, ValidationIndex
 from .policies.registry import load_policy
 from .scoring import Aggregate, TrajectoryScore, default_budget, pair_scores, rank_trajectories, trajectory_means
 from .trajectory import Trajectory, validate_all
@@ -114,6 +114,15 @@ class Engine:
         return True
 
     def add_validation(self, trajectories: Sequence[Trajectory], which: str = "positive", progress: bool = False) -> int:
+        """All or nothing: an id already in the set (or twice in ``trajectories``) adds none of them."""
+        if which not in SETS:
+            raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
+        present, seen = set(self.index.trajectories(which)), set()
+        for t in trajectories:
+            if t.trajectory_id in present or t.trajectory_id in seen:
+                raise InvalidInput(f"trajectory {t.trajectory_id!r} is already in the {which} validation set"
+                                   + ("" if t.trajectory_id in present else " (given twice)") + ": nothing was added")
+            seen.add(t.trajectory_id)
         f = self.featurize(trajectories, progress, desc=f"{which} validation")
         for tid, vecs in zip(f.ids, f.split()):
             self.index.add(vecs, tid, which=which)

@@ -103,11 +103,16 @@ class Featurizer:
         if self._sampler is None:
             return False
         if not self._sampler_checked:
+            if obs.shape[0] < 2:  # one row cannot show rows mixed or mis-split: vmap until a batch of two
+                return False
             self._sampler_checked = True
-            fast = self._sampler(obs[:2], action[:2])
-            if _rel_err(fast, self._vmap_or_loop(obs[:2], action[:2])) >= 1e-3:
-                log.warning("per-pair gradients from one batched backward disagree with vmap (the loss mixes batch "
-                            "rows?); using vmap")
+            try:
+                err = _rel_err(self._sampler(obs[:2], action[:2]), self._vmap_or_loop(obs[:2], action[:2]))
+                why = "disagree with vmap (the loss mixes batch rows, or a layer's input is not batch-first?)"
+            except Exception as e:  # noqa: BLE001 -- e.g. a selected layer applied to a batch-independent input
+                err, why = float("inf"), f"failed ({type(e).__name__}: {e})"
+            if not err < 1e-3:
+                log.warning("per-pair gradients from one batched backward %s; using vmap", why)
                 self._sampler = None
         return self._sampler is not None
 
@@ -126,13 +131,13 @@ class Featurizer:
             return _unit(self._sampler.project(obs, action, self.projector))  # fused: gradients never leave cache
         grads = self.raw_gradients(obs, action)
         flat = {n: g.reshape(g.shape[0], -1) for n, g in grads.items()}
-        sq = sum(torch.linalg.vector_norm(g, dim=1) ** 2 for g in flat.values())
         if self.projector is None:
             z = torch.cat([flat[n] for n in self.param_names], dim=1)
         else:
             z = self.projector.project(flat)
-        z = z / sq.sqrt().clamp_min(1e-30)[:, None]  # g / |g| (OPORP is linear, so normalising after is the same)
-        return z / z.norm(dim=1, keepdim=True).clamp_min(1e-30)
+        # g / |g| then P, then / |P(g/|g|)|: OPORP is linear, so normalising the sketch alone is the same.
+        # _unit scales by the largest entry first: |g|^2 of a large gradient (1e20) overflows float32.
+        return _unit(z)
 
     def featurize(self, obs_windows: np.ndarray, actions: np.ndarray, progress: bool = False, desc: str = "featurize") -> np.ndarray:
         """``obs_windows[N, H, D]``, ``actions[N, A]`` -> float32 ``[N, dim]`` unit vectors."""

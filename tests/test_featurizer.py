@@ -202,3 +202,78 @@ def test_sketches_of_tiny_gradients_normalise_without_underflow():
     z = torch.tensor([[3e-30, -4e-30, 0.0], [3.0, 0.0, 4.0], [0.0, 0.0, 0.0]])
     assert float(z[:1].norm()) == 0.0  # the naive z / |z| would fail here
     torch.testing.assert_close(_unit(z), torch.tensor([[0.6, -0.8, 0.0], [0.6, 0.0, 0.8], [0.0, 0.0, 0.0]]))
+
+
+class SeqFirst(nn.Module):
+    """Row-independent, but its layers see ``[H, B, D]`` (sequence first, as nn.MultiheadAttention's
+    default): the grad-sampler's batch-first split is wrong for it."""
+
+    history = 2
+
+    def __init__(self):
+        super().__init__()
+        self.enc, self.out = nn.Linear(3, 8), nn.Linear(8, 2)
+
+    def per_sample_loss(self, obs, action):
+        h = torch.tanh(self.enc(obs.transpose(0, 1)))
+        return ((self.out(h.mean(0)) - action) ** 2).sum(-1)
+
+
+class QueryToken(nn.Module):
+    """A selected Linear applied to a batch-independent input (a learned query token)."""
+
+    history = 1
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("token", torch.ones(1, 8))
+        self.query, self.enc, self.out = nn.Linear(8, 8), nn.Linear(3, 8), nn.Linear(8, 2)
+
+    def per_sample_loss(self, obs, action):
+        h = torch.tanh(self.enc(obs[:, -1]) + self.query(self.token))
+        return ((self.out(h) - action) ** 2).sum(-1)
+
+
+def _unit_reference(policy, obs, act):
+    names = [n for n, _ in policy.named_parameters()]
+    g = loop_gradients(policy, names, torch.from_numpy(obs), torch.from_numpy(act))
+    z = torch.cat([g[n].reshape(len(obs), -1) for n in names], 1).double()
+    return (z / z.norm(dim=1, keepdim=True)).numpy()
+
+
+@pytest.mark.parametrize("cls, first", [(SeqFirst, 1), (SeqFirst, 6), (QueryToken, 4)])
+def test_grad_sampler_check_needs_two_rows_and_survives_policies_it_cannot_split(cls, first, caplog):
+    """The check against vmap waits for a batch of two or more (one row cannot show a wrong split;
+    it used to pass vacuously and the sampler was trusted for good), and a sampler that raises falls
+    back to vmap instead of failing the call. Against the per-pair autograd loop."""
+    torch.manual_seed(0)
+    m = cls()
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(6, m.history, 3)).astype(np.float32)
+    act = rng.normal(size=(6, 2)).astype(np.float32)
+    f = Featurizer(m, layers=["*"], projector=ProjectorConfig(None))
+    with caplog.at_level("WARNING"):
+        head = f.featurize(obs[:first], act[:first])
+        v = f.featurize(obs, act)
+    assert f._sampler is None and "using vmap" in caplog.text
+    np.testing.assert_allclose(v, _unit_reference(m, obs, act), atol=1e-5)
+    np.testing.assert_allclose(head, v[:first], atol=1e-5)
+
+
+@pytest.mark.parametrize("k", [None, 64])
+@pytest.mark.parametrize("sampler", [True, False])
+def test_large_gradients_stay_unit_vectors(k, sampler):
+    """Finite observations of 1e12 give gradients whose squared norm overflows float32: the
+    exact and vmap paths returned zero vectors (score 0, accepted into a validation set)."""
+    torch.manual_seed(0)
+    m = build("mlp", obs_dim=3, action_dim=2, hidden=16)
+    f = Featurizer(m, layers=["*"], projector=ProjectorConfig(k))
+    if not sampler:
+        f._sampler = None
+    rng = np.random.default_rng(0)
+    obs = (rng.normal(size=(4, 1, 3)) * 1e12).astype(np.float32)
+    act = rng.normal(size=(4, 2)).astype(np.float32)
+    v = f.featurize(obs, act)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, rtol=1e-5)
+    if k is None:
+        np.testing.assert_allclose(v, _unit_reference(m, obs, act), atol=1e-5)

@@ -5,7 +5,7 @@ import torch
 from conftest import synthetic_trajectories
 from qoq.indexer.config import ProjectorConfig
 from qoq.indexer.engine import Engine
-from qoq.indexer.errors import EmptyIndex
+from qoq.indexer.errors import EmptyIndex, InvalidInput
 from qoq.indexer.history import StreamWindow, windows
 from qoq.indexer.index import ValidationIndex
 from qoq.indexer.policies import build, save_checkpoint
@@ -106,6 +106,20 @@ def test_empty_index_and_save_load_roundtrip(setup, tmp_path):
     a, _ = eng.rank(train)
     b, _ = again.rank(train)
     assert [(r.trajectory_id, r.score) for r in a] == [(r.trajectory_id, r.score) for r in b]
+
+
+def test_add_validation_is_all_or_nothing(setup):
+    d, ckpt, train, val, _ = setup
+    eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(256))
+    eng.add_validation([val[1]])
+    before = (eng.index.trajectories(), eng.index.size())
+    with pytest.raises(InvalidInput, match="'val_1' is already in the positive validation set: nothing was added"):
+        eng.add_validation([val[0], val[1]])
+    with pytest.raises(InvalidInput, match="given twice"):
+        eng.add_validation([val[2], val[2]])
+    assert (eng.index.trajectories(), eng.index.size()) == before
+    eng.add_validation([val[0], val[2]], which="negative")  # another set is another namespace
+    assert eng.index.trajectories("negative") == [val[0].trajectory_id, val[2].trajectory_id]
 
 
 def test_small_helpers():
