@@ -315,6 +315,8 @@ class ValidationIndex:
         v = self._check(vectors)
         if which not in SETS:
             raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
+        if not len(v):  # (it would count in the set's weight with no vector to match)
+            raise InvalidInput(f"validation trajectory {trajectory_id!r} has no vectors")
         steps = np.arange(len(v)) if steps is None else np.asarray(steps)
         with self.lock.write():
             s = self._sets[which]
@@ -382,12 +384,21 @@ class ValidationIndex:
             raise
         return directory
 
-    @classmethod
-    def load(cls, directory: str | os.PathLike, expect_hash: str | None = None) -> "ValidationIndex":
+    @staticmethod
+    def recover(directory: str | os.PathLike) -> bool:
+        """After a crash between :meth:`save`'s two renames the snapshot is missing and the previous
+        one is whole beside it: move it back (True). Call before deciding the snapshot is missing."""
         directory = Path(directory)
         old = directory.with_name(f".{directory.name}.old")
         if not directory.exists() and (old / MANIFEST).exists():
-            os.replace(old, directory)  # a crash between save()'s two renames: the previous snapshot is whole
+            os.replace(old, directory)
+            return True
+        return False
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike, expect_hash: str | None = None) -> "ValidationIndex":
+        directory = Path(directory)
+        cls.recover(directory)
         mpath = directory / MANIFEST
         if not mpath.exists():
             raise InvalidInput(f"{directory}: not a QoQ index (no {MANIFEST})")

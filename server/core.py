@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import shutil
 import threading
 from collections import deque
 from concurrent.futures import Future
@@ -65,6 +66,9 @@ class LiveScorer:
     def _open(self, engine: Engine) -> None:
         self.obs_dim = engine.obs_dim or self.store.state.obs_dim
         self.action_dim = engine.action_dim or self.store.state.action_dim
+        ValidationIndex.recover(self.store.index_dir)  # a crash between a snapshot's two renames
+        for tmp in self.store.dir.glob(f".{self.store.index_dir.name}.*"):  # a crash inside one: its temp dir
+            shutil.rmtree(tmp, ignore_errors=True)  # (the store is this process's alone: PairStore locks it)
         if self.store.index_dir.exists():
             self.store.check_index()
             engine.index = ValidationIndex.load(self.store.index_dir, expect_hash=engine.config_hash)
@@ -276,6 +280,13 @@ class LiveScorer:
         return t.window
 
     def _commit(self, items: list[_Item], vecs: np.ndarray) -> None:
+        bad = ~np.isfinite(vecs).all(axis=1)
+        if bad.any():  # fail those pairs alone (their later steps are dropped below), not the whole batch
+            for j in np.flatnonzero(bad).tolist():
+                it = items[j]
+                self._fail([it], InvalidInput(f"trajectory {it.traj.id} step {it.step}: its gradient is not finite "
+                                              f"(obs/action values too large for float32?)"))
+            items, vecs = [it for it, b in zip(items, bad.tolist()) if not b], vecs[~bad]
         with self._lock:
             # a pair staged after an earlier step of its trajectory failed (not stored) is dropped
             expect: dict[str, int] = {}
@@ -400,6 +411,8 @@ class LiveScorer:
         elif stored_id:
             t = self._get(stored_id)
             with self._lock:
+                if not t.n:  # its pairs are queued, none stored yet
+                    raise NotFound(f"trajectory {stored_id!r} has no stored pairs yet")
                 vecs = self._vec.buf[np.asarray(t.rows, np.int64)].copy()
             vid = validation_id or stored_id
         else:

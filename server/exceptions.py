@@ -22,3 +22,7 @@ class PermissionDenied(QoQError):
 
 class Unauthenticated(Exception):
     """A call without a valid station token (UNAUTHENTICATED)."""
+
+
+class StoreInUse(QoQError):
+    """The pair store is open in another process (one server per store; raised at start-up)."""

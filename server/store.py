@@ -6,7 +6,8 @@ Layout of ``STORE/``::
                  obs f32 [cap, D]   action f32 [cap, A]   vector f32 [cap, dim]
                  maxes f64 [cap, 2]    (pos max, neg max; -inf without a negative set)
     state.json   format, config hash, dims, n_pairs (the commit mark), trajectory ids, finished ids
-    (format /2: every chunk ends in a crc32c checksum; a bad chunk fails the open with the array named)
+    (format /2: every chunk ends in a crc32c checksum; a bad chunk fails the open with the array named;
+    /3: every chunk under the commit mark exists, also one of zeros -- a missing one fails the open)
     index/       snapshot of the live validation index (ValidationIndex.save: temp dir + rename)
     wal.<seq>.log  write-ahead log: one checksummed binary record per micro-batch not yet folded
 
@@ -38,8 +39,13 @@ from zarr.codecs import Crc32cCodec
 from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, InvalidInput
 from qoq.indexer.storage import read_json, write_json_atomic
 
-FORMAT = "qoq.pair_store/2"      # /2: every chunk carries a crc32c checksum
-FORMATS = ("qoq.pair_store/1", FORMAT)
+from .exceptions import StoreInUse
+
+FORMAT = "qoq.pair_store/3"      # /2: every chunk carries a crc32c checksum; /3: every chunk is written
+FORMATS = ("qoq.pair_store/1", "qoq.pair_store/2", FORMAT)
+# Before /3, zarr skipped chunks equal to the fill value: an obs or action chunk of zeros may be absent
+# (the other columns are never all zero: unit vectors, increasing steps, maxes).
+_MAY_BE_SKIPPED = ("obs", "action")
 STATE = "state.json"
 CHUNK = 256          # growth quantum is CHUNK * 16 rows
 CHUNK_BYTES = 1 << 20  # new stores: folds write whole chunks (existing stores keep theirs)
@@ -78,12 +84,20 @@ class PairStore:
                  fold_interval: float | None = FOLD_INTERVAL, fsync: bool = False) -> None:
         """``fsync=True`` flushes every log record to disk before it is acknowledged: durable against
         power loss too, at the cost of one fsync per micro-batch (default: safe against process crashes)."""
-        import zarr
-
         self.fsync = fsync
 
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._lock_fd = _lock(self.dir)  # before anything is read: another server may be replaying the log
+        try:
+            self._open(config_hash, dim, fold_interval)
+        except BaseException:
+            os.close(self._lock_fd)
+            raise
+
+    def _open(self, config_hash: str, dim: int, fold_interval: float | None) -> None:
+        import zarr
+
         spath = self.dir / STATE
         if spath.exists():
             raw = read_json(spath, "store state")
@@ -174,7 +188,7 @@ class PairStore:
             rows = a.chunks[0]
             for i in range(-(-n // rows)):
                 p = self.dir / "pairs.zarr" / k / "c" / str(i) / "0"
-                if not p.is_file():
+                if not p.is_file() and not (self.format != FORMAT and k in _MAY_BE_SKIPPED):
                     raise CorruptArtefact(f"{p}: chunk {i} of {k} (committed rows {i * rows}..) is missing")
 
     def index_digest(self) -> dict[str, str]:
@@ -377,11 +391,16 @@ class PairStore:
             self._commit()
 
     def close(self) -> None:
-        """Stop the background folder and fold what is left."""
+        """Stop the background folder, fold what is left, release the store's lock."""
         self._closed.set()
         if self._folder is not None:
             self._folder.join(timeout=30)
-        self.flush()
+        try:
+            self.flush()
+        finally:
+            if self._lock_fd is not None:
+                os.close(self._lock_fd)  # (the lock goes with the descriptor)
+                self._lock_fd = None
 
     @staticmethod
     def _meta_of(st: StoreState) -> dict:
@@ -394,6 +413,24 @@ class PairStore:
         d = {"format": self.format, **self.state.__dict__, **self._meta, "n_pairs": self._folded_n,
              "trajectories": self.state.trajectories[: self._folded_traj]}
         write_json_atomic(self.dir / STATE, d, fsync=False, indent=None)  # --fsync: os.sync() after the fold
+
+
+def _lock(directory: Path) -> int:
+    """An exclusive lock on ``directory/lock`` (released when its descriptor closes, also by kill -9):
+    a second server on the same store would replay and delete the first one's live log segment."""
+    import fcntl
+
+    fd = os.open(directory / "lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        pid = os.read(fd, 32).decode(errors="replace").strip()
+        os.close(fd)
+        raise StoreInUse(f"{directory}: the pair store is open in another process"
+                         f"{f' (pid {pid})' if pid else ''}; one server per store") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, str(os.getpid()).encode())
+    return fd
 
 
 def _write_all(fd: int, data: bytes) -> None:

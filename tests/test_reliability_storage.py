@@ -2,6 +2,7 @@
 the server refuses to start rather than serve wrong data."""
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -49,6 +50,7 @@ CASES = {
     "vector_bit_flip": (lambda s: _flip(_chunk(s, "vector"), 100), "pairs.zarr/vector"),
     "obs_truncated": (lambda s: _truncate(_chunk(s, "obs")), "pairs.zarr/obs"),
     "ids_chunk_missing": (lambda s: _chunk(s, "ids").unlink(), "pairs.zarr/ids/c/0/0"),
+    "action_chunk_missing": (lambda s: _chunk(s, "action").unlink(), "pairs.zarr/action/c/0/0"),
     "maxes_bit_flip": (lambda s: _flip(_chunk(s, "maxes"), 20), "pairs.zarr/maxes"),
     "state_truncated": (lambda s: _truncate(s / "state.json"), "state.json"),
     "array_meta_corrupt": (lambda s: (s / "pairs.zarr" / "action" / "zarr.json").write_text("{not json"), "action"),
@@ -93,6 +95,7 @@ def _crashed_store(artefacts, store, batches=3):
     for k in range(batches):
         lo, hi = k * per, (k + 1) * per if k < batches - 1 else len(t)
         acked += [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(lo, hi)])]
+    os.close(sc.store._lock_fd)  # as the process's death would release the store's lock
     return t, acked
 
 
@@ -209,5 +212,84 @@ def test_a_station_holding_still_zero_actions_reopens(artefacts, tmp_path):
         _, pairs = sc.trajectory(t.trajectory_id)
         np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
         assert (sc.store.read_rows("action", range(len(t))) == 0).all()
+    finally:
+        sc.close()
+
+
+def test_a_store_written_before_every_chunk_was_written_opens_with_its_zero_chunks(artefacts, good_store, tmp_path):
+    """Stores of format /1 and /2 may lack an obs / action chunk that was all zeros (zarr skipped it):
+    those open, reading zeros; a missing chunk of any other column is still corruption."""
+    import json
+
+    store = tmp_path / "store"
+    shutil.copytree(good_store, store)
+    state = json.loads((store / "state.json").read_text())
+    assert state["format"] == "qoq.pair_store/3"
+    (store / "state.json").write_text(json.dumps({**state, "format": "qoq.pair_store/2"}))
+    _chunk(store, "action").unlink()
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        assert (sc.store.read_rows("action", range(sc.store.state.n_pairs)) == 0).all()
+    finally:
+        sc.close()
+    _chunk(store, "maxes").unlink()
+    with pytest.raises(CorruptArtefact, match="pairs.zarr/maxes/c/0/0"):
+        LiveScorer(Engine.load(artefacts.index), str(store)).close()
+
+
+def test_a_crash_between_the_index_snapshots_renames_recovers(artefacts, good_store, tmp_path):
+    """kill -9 inside ValidationIndex.save: after its first rename the snapshot is missing and the
+    previous one is whole in .index.old (the store refused to open); a crash before it leaves a temp dir."""
+    store = tmp_path / "store"
+    shutil.copytree(good_store, store)
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    before = sc.ranking()[0]
+    sc.close()
+    (store / "index").rename(store / ".index.old")
+    (store / ".index.x1y2z3").mkdir()
+    (store / ".index.x1y2z3" / "positive.faiss").write_bytes(b"half a snapshot")
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        assert [(r.trajectory_id, r.score) for r in sc.ranking()[0]] == [(r.trajectory_id, r.score) for r in before]
+    finally:
+        sc.close()
+    assert (store / "index").is_dir() and not list(store.glob(".index.*"))
+
+
+def test_one_server_per_store(artefacts, tmp_path):
+    """A second scorer or `qoq serve` on a store in use is refused before it reads anything (it would
+    replay and delete the first one's live log segment); the lock goes with its holder, kill -9 included."""
+    from qoq.server.exceptions import StoreInUse
+
+    store = tmp_path / "store"
+    t = artefacts.trajectories[0]
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        sc.store._closed.set()  # no folds: the acknowledged pairs stay in the live log segment
+        sc.store._folder.join()
+        acked = [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(4)])]
+        with pytest.raises(StoreInUse, match=f"open in another process \\(pid {os.getpid()}\\)"):
+            LiveScorer(Engine.load(artefacts.index), str(store))
+        r = subprocess.run([sys.executable, "-m", "qoq.cli", "serve", "--index", str(artefacts.index), "--store",
+                            str(store), "--port", "0", "--insecure"], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and "listening" not in r.stdout and "open in another process" in r.stderr, r.stderr
+        assert list(store.glob("wal.*.log"))  # still there for the first scorer
+        acked += [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(4, 6)])]
+    finally:
+        sc.close()
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from qoq.server.store import PairStore; "
+                               f"PairStore({str(store)!r}, {sc.engine.config_hash!r}, {sc.engine.featurizer.dim}); "
+                               "print('open', flush=True); time.sleep(60)"], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        with pytest.raises(StoreInUse):
+            LiveScorer(Engine.load(artefacts.index), str(store))
+    finally:
+        holder.kill()
+        holder.wait()
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        _, pairs = sc.trajectory(t.trajectory_id)
+        np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
     finally:
         sc.close()

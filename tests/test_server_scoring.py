@@ -203,3 +203,65 @@ def test_pipelined_batcher_survives_featurizer_failures(artefacts_h3, tmp_path):
             np.testing.assert_allclose([p[1] for p in pairs], want, atol=1e-6)
     finally:
         sc.close()
+
+
+def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
+    """Finite obs of 1e20 overflow the gradient: that pair gets INVALID_ARGUMENT (and its trajectory's
+    later steps in the batch are dropped), while another station's pairs in the same micro-batch are
+    scored -- they used to fail with the rogue pair's error."""
+    import time
+
+    import pytest
+
+    from qoq.indexer.errors import InvalidInput
+    from qoq.server.core import Aborted, LiveScorer
+
+    eng = Engine.load(artefacts.index)
+    sc = LiveScorer(eng, str(tmp_path / "store"))
+    t = artefacts.trajectories[0]
+    big = np.full_like(t.obs[0], 1e20)
+    try:
+        sc._feat_lock.acquire()  # hold the batcher on a first micro-batch so the next one holds all of these
+        first = sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])
+        time.sleep(0.3)
+        good = sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(1, 4)])
+        rogue = sc.submit([("rogue", 0, big, t.action[0]), ("rogue", 1, t.obs[1], t.action[1])])
+        sc._feat_lock.release()
+        [f.result(30) for f in first + good]
+        with pytest.raises(InvalidInput, match="rogue step 0: its gradient is not finite"):
+            rogue[0].result(30)
+        with pytest.raises(Aborted):
+            rogue[1].result(30)
+        _, pairs = sc.trajectory(t.trajectory_id)
+        want = eng.score_vectors(eng.featurize_windows(windows(t.obs[:4], 1), t.action[:4]))
+        np.testing.assert_allclose([p[1] for p in pairs], want, atol=1e-6)
+        assert sc.submit([("rogue", 0, t.obs[0], t.action[0])])[0].result(30).n_pairs == 1  # it may start over
+    finally:
+        sc.close()
+
+
+def test_add_validation_from_a_trajectory_with_nothing_stored_yet_is_refused(artefacts, tmp_path):
+    """Its pairs queued, none stored: it joined the set with no vectors (counted in the set weights:
+    every score became inf / NaN, and it could not be removed)."""
+    import pytest
+
+    from qoq.indexer.errors import InvalidInput, NotFound
+    from qoq.server.core import LiveScorer
+
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"))
+    t = artefacts.trajectories[0]
+    try:
+        sc._feat_lock.acquire()
+        futs = sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(3)])
+        with pytest.raises(NotFound, match="no stored pairs yet"):
+            sc.add_validation("negative", stored_id=t.trajectory_id)
+        sc._feat_lock.release()
+        [f.result(30) for f in futs]
+        assert sc.engine.index.n_trajectories("negative") == 0
+        assert sc.add_validation("negative", stored_id=t.trajectory_id)[1] == 3
+        with pytest.raises(InvalidInput, match="has no vectors"):
+            sc.engine.index.add(np.zeros((0, sc.engine.featurizer.dim), np.float32), "empty")
+    finally:
+        if sc._feat_lock.locked():
+            sc._feat_lock.release()
+        sc.close()
