@@ -2,7 +2,7 @@
 
 Two artefacts can be mixed (a validation index and the store of scored pairs, say) only when their
 hashes agree: the hash covers the policy checkpoint's digest, the selected layers, the projector
-(k, seed) and the loss kind, i.e. everything that decides what a gradient vector means.
+(k, seed, binning) and the loss kind, i.e. everything that decides what a gradient vector means.
 """
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 DEFAULT_PROJ_DIM = 8192
+BINNINGS = ("balanced", "unpadded")
 
 
 @dataclass(frozen=True)
@@ -20,10 +21,16 @@ class ProjectorConfig:
 
     proj_dim: int | None = DEFAULT_PROJ_DIM
     seed: int = 0
+    # "balanced": bins of floor(d / k) or ceil(d / k) permuted coordinates (OPORP's bins when k divides
+    # d); "unpadded": artefacts written before it (bins of ceil(d / k): when k does not divide d up to
+    # half of them stay empty). Artefacts without the field are "unpadded" and keep their config hash.
+    binning: str = "balanced"
 
     def __post_init__(self) -> None:
         if self.proj_dim is not None and self.proj_dim < 1:
             raise ValueError(f"proj_dim must be >= 1 or None, got {self.proj_dim}")
+        if self.binning not in BINNINGS:
+            raise ValueError(f"binning must be one of {BINNINGS}, got {self.binning!r}")
 
 
 @dataclass(frozen=True)
@@ -41,6 +48,8 @@ class FeaturizerConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["layers"] = list(self.layers)
+        if d["projector"]["binning"] == "unpadded":  # as written before the field existed (same hash)
+            del d["projector"]["binning"]
         return d
 
     @classmethod
@@ -49,7 +58,7 @@ class FeaturizerConfig:
             policy=d["policy"],
             checkpoint_digest=d["checkpoint_digest"],
             layers=tuple(d["layers"]),
-            projector=ProjectorConfig(**d["projector"]),
+            projector=ProjectorConfig(**{"binning": "unpadded", **d["projector"]}),
             loss_kind=d["loss_kind"],
             history=d.get("history", 1),
             params_digest=d.get("params_digest", ""),

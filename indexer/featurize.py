@@ -72,7 +72,8 @@ class Featurizer:
                                        layers=patterns, projector=projector, loss_kind=loss_kind_of(policy),
                                        history=self.history, params_digest=hashlib.sha256(shapes).hexdigest()[:16])
         k = projector.proj_dim
-        self.projector = None if k is None else OPORP([(n, p.numel()) for n, p in self._selected.items()], k, projector.seed, self.device)
+        sizes = [(n, p.numel()) for n, p in self._selected.items()]
+        self.projector = None if k is None else OPORP(sizes, k, projector.seed, self.device, projector.binning)
         self.dim = self.n_params if k is None else k
         self._loss_module = _LossModule(self.policy)
         self._use_vmap = True

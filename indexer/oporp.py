@@ -2,17 +2,23 @@
 
 For a gradient of total length d split over layers, a seeded permutation ``pos`` places
 coordinate i at position ``pos[i]`` of the permuted vector, a seeded Rademacher vector ``s``
-flips its sign, and the permuted signed vector is cut into k bins of fixed length
-``L = ceil(d / k)`` (equivalently: zero-padded to ``k * L``; when k does not divide d the last
-bins are shorter or empty). Bin j is the sum of its coordinates:
+flips its sign, and the permuted signed vector is cut into k contiguous bins of ``floor(d / k)``
+or ``ceil(d / k)`` coordinates: ``bin(i) = pos[i] * k // d``. Bin j is the sum of its coordinates:
 
-    z_j = sum_{i : pos[i] // L == j} s_i * x_i
+    z_j = sum_{i : bin(i) == j} s_i * x_i
 
-so ``<z(x), z(y)>`` is an unbiased estimate of ``<x, y>`` with (OPORP paper, Theorem 1)
+so ``<z(x), z(y)>`` is an unbiased estimate of ``<x, y>`` (the signs are independent) with
 
-    Var = (D - k) / (D - 1) / k * (|x|^2 |y|^2 + <x,y>^2 - 2 sum_i x_i^2 y_i^2),  D = k * L.
+    Var = p * (|x|^2 |y|^2 + <x,y>^2 - 2 sum_i x_i^2 y_i^2),  p = sum_j n_j (n_j - 1) / (d (d - 1)),
 
-With k >= d every bin holds at most one coordinate: a signed permutation, inner products exact.
+p being the chance that two coordinates share a bin (n_j: bin sizes). When k divides d this is the
+OPORP paper's Theorem 1, ``p = (d - k) / (d - 1) / k``; otherwise the balanced sizes give the
+smallest p of any k bins (zero-padding to ``k * ceil(d / k)``, the paper's remedy, leaves bins
+empty at random and costs up to twice the variance when d is just above k). With k >= d every bin
+holds at most one coordinate: a signed permutation, inner products exact.
+
+``binning="unpadded"`` (artefacts written before): bins of fixed length ``L = ceil(d / k)``,
+``bin(i) = pos[i] // L``, so when k does not divide d only ``ceil(d / L)`` bins can fill.
 
 Implementation: every coordinate's (bin, sign) is precomputed per layer; the sign is folded into
 the bin index (bins [0, k) for +1, [k, 2k) for -1) so each layer is one ``index_add_`` of its
@@ -29,7 +35,8 @@ import torch
 class OPORP:
     """Projects per-layer gradient blocks ``{name: Tensor[B, n_name]}`` to ``Tensor[B, k]``."""
 
-    def __init__(self, layer_sizes: Sequence[tuple[str, int]], k: int, seed: int = 0, device: str | torch.device = "cpu") -> None:
+    def __init__(self, layer_sizes: Sequence[tuple[str, int]], k: int, seed: int = 0, device: str | torch.device = "cpu",
+                 binning: str = "balanced") -> None:
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
         self.layer_sizes = [(n, int(s)) for n, s in layer_sizes]
@@ -42,7 +49,14 @@ class OPORP:
         g = torch.Generator().manual_seed(seed)
         pos = torch.randperm(self.d, generator=g)
         neg = torch.randint(0, 2, (self.d,), generator=g).bool()
-        folded = pos // self.bin_len + k * neg.long()
+        if binning == "balanced":
+            bins = pos * k // self.d
+        elif binning == "unpadded":
+            bins = pos // self.bin_len
+        else:
+            raise ValueError(f"unknown binning {binning!r}")
+        self.binning = binning
+        folded = bins + k * neg.long()
         self._index: dict[str, torch.Tensor] = {}
         off = 0
         for name, size in self.layer_sizes:
@@ -82,8 +96,12 @@ class OPORP:
 
     @staticmethod
     def predicted_variance(x: torch.Tensor, y: torch.Tensor, k: int) -> float:
-        """OPORP's variance of the inner-product estimate for vectors x, y (see module doc)."""
+        """The variance of the inner-product estimate for vectors x, y with balanced bins (see module doc)."""
         d = x.numel()
-        big_d = k * -(-d // k)
+        if d < 2:
+            return 0.0
+        edges = -(-torch.arange(k + 1, dtype=torch.float64) * d // k)  # ceil(j d / k): bin j is [edges[j], edges[j+1])
+        n = edges[1:] - edges[:-1]
+        p = float((n * (n - 1)).sum()) / (d * (d - 1))
         a = float(x @ y)
-        return (big_d - k) / (big_d - 1) / k * (float(x @ x) * float(y @ y) + a * a - 2 * float((x * x) @ (y * y)))
+        return p * (float(x @ x) * float(y @ y) + a * a - 2 * float((x * x) @ (y * y)))

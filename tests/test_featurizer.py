@@ -277,3 +277,25 @@ def test_large_gradients_stay_unit_vectors(k, sampler):
     np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, rtol=1e-5)
     if k is None:
         np.testing.assert_allclose(v, _unit_reference(m, obs, act), atol=1e-5)
+
+
+def test_indexes_written_before_balanced_bins_keep_their_binning_and_hash():
+    """A config without ``binning`` (written before it existed) reads as the old fixed-length bins
+    and hashes as it did; the balanced default hashes differently, so the two never mix."""
+    import hashlib
+    import json
+
+    from qoq.indexer.config import FeaturizerConfig
+
+    new = FeaturizerConfig("mlp", "abc", ("*",), ProjectorConfig(64))
+    old = new.to_dict()
+    assert old["projector"].pop("binning") == "balanced"
+    legacy = FeaturizerConfig.from_dict(old)
+    assert legacy.projector.binning == "unpadded"
+    blob = json.dumps(old, sort_keys=True, separators=(",", ":")).encode()
+    assert legacy.config_hash() == hashlib.sha256(blob).hexdigest()[:16] != new.config_hash()
+    assert FeaturizerConfig.from_dict(new.to_dict()) == new
+    torch.manual_seed(0)
+    m = build("mlp", obs_dim=3, action_dim=2, hidden=16)
+    f = Featurizer(m, projector=legacy.projector)
+    assert f.projector.binning == "unpadded" and f.config.projector == legacy.projector

@@ -29,15 +29,27 @@ def test_k_equal_d_is_a_signed_permutation():
     assert sorted(bins.tolist()) == list(range(d))  # each coordinate its own bin
 
 
-def test_streamed_layers_equal_dense_reference_and_d_not_divisible():
-    sizes = [("w", 123), ("b", 11), ("v", 116)]  # d = 250, k = 32 -> L = 8, last bins short
-    proj = OPORP(sizes, k=32, seed=5)
+@pytest.mark.parametrize("binning", ["balanced", "unpadded"])
+def test_streamed_layers_equal_dense_reference_and_d_not_divisible(binning):
+    sizes = [("w", 123), ("b", 11), ("v", 116)]  # d = 250, k = 32: bins of 7 or 8
+    proj = OPORP(sizes, k=32, seed=5, binning=binning)
     x = torch.randn(4, 250, dtype=torch.float64)
     z = proj.project(_blocks(x, sizes))
     torch.testing.assert_close(z, _dense_reference(x, proj))
     _, bins = proj.signs_and_bins()
     counts = np.bincount(bins.numpy(), minlength=32)
     assert counts.sum() == 250 and counts.max() <= proj.bin_len == 8
+
+
+@pytest.mark.parametrize("d,k", [(250, 249), (8193, 8192), (10000, 8192), (250, 32), (135182, 2048)])
+def test_balanced_bins_fill_every_bin_where_fixed_length_bins_left_up_to_half_empty(d, k):
+    """Bins of ceil(d / k) coordinates (the old "unpadded" binning) can fill only ceil(d / L) of
+    them: 125 of 249 for d = 250. Balanced bins hold floor(d / k) or ceil(d / k) each."""
+    _, bins = OPORP([("g", d)], k, seed=2).signs_and_bins()
+    counts = np.bincount(bins.numpy(), minlength=k)
+    assert len(counts) == k and counts.min() == d // k and counts.max() == -(-d // k)
+    _, old = OPORP([("g", d)], k, seed=2, binning="unpadded").signs_and_bins()
+    assert len(np.unique(old.numpy())) == -(-d // -(-d // k))
 
 
 def test_deterministic_per_seed():
@@ -48,7 +60,7 @@ def test_deterministic_per_seed():
     assert not torch.equal(a.project({"a": x}), c.project({"a": x}))
 
 
-@pytest.mark.parametrize("d,k", [(256, 32), (250, 32)])
+@pytest.mark.parametrize("d,k", [(256, 32), (250, 32), (250, 249), (250, 125)])
 def test_unbiased_with_predicted_variance(d, k):
     """Over many seeds, <z(x), z(y)> averages to <x, y> with the OPORP paper's variance."""
     rng = np.random.default_rng(0)
@@ -63,10 +75,9 @@ def test_unbiased_with_predicted_variance(d, k):
         est[s] = float(z[0] @ z[1])
     se = est.std(ddof=1) / np.sqrt(n)
     assert abs(est.mean() - true) < 4 * se, (est.mean(), true, se)
-    if d % k == 0:
-        pred = OPORP.predicted_variance(x, y, k)
-        # sample variance of n draws has relative s.e. ~ sqrt(2/n) ~ 2.6 %; allow 5 s.e.
-        assert abs(est.var(ddof=1) / pred - 1) < 5 * np.sqrt(2 / n), (est.var(ddof=1), pred)
-    else:
-        # bins are not all of length L: the variance is still of the same order
-        assert 0.5 < est.var(ddof=1) / OPORP.predicted_variance(x, y, k) < 1.5
+    pred = OPORP.predicted_variance(x, y, k)
+    if d % k == 0:  # the OPORP paper's Theorem 1
+        assert pred == pytest.approx((d - k) / (d - 1) / k * (float(x @ x) * float(y @ y) + true ** 2
+                                                               - 2 * float((x * x) @ (y * y))))
+    # sample variance of n draws has relative s.e. ~ sqrt(2/n) ~ 2.6 % (more for heavy tails); allow 6 s.e.
+    assert abs(est.var(ddof=1) / pred - 1) < 6 * np.sqrt(2 / n), (est.var(ddof=1), pred)
