@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from .argtypes import nonneg_float, positive_int
+
 SIM_MISSING = ("the MuJoCo harness needs the 'sim' extra: pip install torch==2.13.0 && pip install -e '.[sim]' "
                "(mujoco 3.3.x, robosuite 1.5.1)")
 
@@ -92,14 +94,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def register_demo(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("demo", help="end-to-end demo: generate demos, train, index, serve, stream, rank, report")
     d.add_argument("--out", default="qoq_demo", help="output folder (default ./qoq_demo)")
-    d.add_argument("--pairs", type=int, default=12, help="good/bad demo pairs to record")
-    d.add_argument("--validation", type=int, default=4, help="held-out good demos (validation set)")
-    d.add_argument("--train-steps", type=int, default=800)
+    d.add_argument("--pairs", type=positive_int, default=12, help="good/bad demo pairs to record")
+    d.add_argument("--validation", type=positive_int, default=4, help="held-out good demos (validation set)")
+    d.add_argument("--train-steps", type=positive_int, default=800)
     d.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer")
-    d.add_argument("--width", type=int, default=64)
-    d.add_argument("--proj-dim", type=int, default=4096)
-    d.add_argument("--stations", type=int, default=8)
-    d.add_argument("--hz", type=float, default=20.0, help="sensor rate per station (0 = as fast as possible)")
+    d.add_argument("--width", type=positive_int, default=64)
+    d.add_argument("--proj-dim", type=positive_int, default=4096)
+    d.add_argument("--stations", type=positive_int, default=8)
+    d.add_argument("--hz", type=nonneg_float, default=20.0, help="sensor rate per station (0 = as fast as possible)")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=cmd_demo)
 

@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (QoQError, FileNotFoundError, PermissionError, IsADirectoryError, ConnectionError) as e:
+    except (QoQError, OSError) as e:  # OSError: missing/unwritable paths, a file where a folder goes, ...
         print(f"qoq {args.command}: error: {e}", file=sys.stderr)
         return 2
     except Exception as e:

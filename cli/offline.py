@@ -6,6 +6,8 @@ import csv
 import sys
 from pathlib import Path
 
+from .argtypes import nonneg_int, positive_float, positive_int
+
 
 def _keys(s: str | None) -> list[str] | None:
     return [k for k in s.split(",") if k] if s else None
@@ -35,11 +37,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--out", required=True, help="checkpoint file to write")
     t.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
     t.add_argument("--filter-key", help=FILTER_HELP)
-    t.add_argument("--steps", type=int, default=2000)
-    t.add_argument("--batch-size", type=int, default=256)
-    t.add_argument("--lr", type=float, default=1e-3)
-    t.add_argument("--history", type=int, help="observation window (default: 8 for transformer, 1 otherwise)")
-    t.add_argument("--width", type=int, help="hidden width / d_model (default 256)")
+    t.add_argument("--steps", type=positive_int, default=2000)
+    t.add_argument("--batch-size", type=positive_int, default=256)
+    t.add_argument("--lr", type=positive_float, default=1e-3)
+    t.add_argument("--history", type=positive_int, help="observation window (default: 8 for transformer, 1 otherwise)")
+    t.add_argument("--width", type=positive_int, help="hidden width / d_model (default 256)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--only-successes", action="store_true", help="train on trajectories labelled successful only")
     t.set_defaults(func=cmd_train)
@@ -57,13 +59,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
     b.add_argument("--filter-key", help="split of --validation to use (" + FILTER_HELP + ")")
     b.add_argument("--negative-filter-key", help="split of --negative to use")
-    b.add_argument("--batch-size", type=int, default=64)
+    b.add_argument("--batch-size", type=positive_int, default=64)
     b.add_argument("--index-type", choices=["flat", "ivf", "hnsw"], default="flat",
                    help="validation search: exact flat (default), IVF or HNSW (approximate, for large sets)")
-    b.add_argument("--nlist", type=int, default=1024, help="IVF lists (capped at #vectors/39)")
-    b.add_argument("--nprobe", type=int, default=32, help="IVF lists searched per query")
-    b.add_argument("--hnsw-m", type=int, default=32, help="HNSW graph degree M")
-    b.add_argument("--ef-search", type=int, default=128, help="HNSW search breadth")
+    b.add_argument("--nlist", type=positive_int, default=1024, help="IVF lists (capped at #vectors/39)")
+    b.add_argument("--nprobe", type=positive_int, default=32, help="IVF lists searched per query")
+    b.add_argument("--hnsw-m", type=positive_int, default=32, help="HNSW graph degree M")
+    b.add_argument("--ef-search", type=positive_int, default=128, help="HNSW search breadth")
     b.set_defaults(func=cmd_index_build)
 
     r = sub.add_parser("rank", help="score and rank every trajectory of an archive")
@@ -74,15 +76,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(LeRobot: meta/qoq_scores.parquet; others: <name>.qoq_scores.csv beside it)")
     r.add_argument("--scores-out", help="write the source-keyed scores here instead (.csv or .parquet)")
     r.add_argument("--filter-key", help=FILTER_HELP)
-    r.add_argument("--budget", type=int, help="trajectories to keep (default: #successes if labelled, else half)")
+    r.add_argument("--budget", type=nonneg_int, help="trajectories to keep (default: #successes if labelled, else half)")
     r.add_argument("--aggregate", choices=["max", "mean"], default="max", help="max (QoQ) or mean influence")
     r.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
     r.add_argument("--checkpoint", help="policy checkpoint, if it moved since the index was built")
-    r.add_argument("--batch-size", type=int, default=64)
+    r.add_argument("--batch-size", type=positive_int, default=64)
     r.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="local: this process; ray: Ray Data actors (pip install 'qoq[ray]')")
-    r.add_argument("--num-workers", type=int, default=2, help="Ray featurizer actors (--engine ray)")
-    r.add_argument("--block-size", type=int, default=16, help="trajectories per Ray block (--engine ray)")
+    r.add_argument("--num-workers", type=positive_int, default=2, help="Ray featurizer actors (--engine ray)")
+    r.add_argument("--block-size", type=positive_int, default=16, help="trajectories per Ray block (--engine ray)")
     r.set_defaults(func=cmd_rank)
 
     im = sub.add_parser("import", help="convert a robomimic / ReplayBuffer / LeRobot archive into QoQ's zarr store")
@@ -185,9 +187,13 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
 
 def cmd_import(a: argparse.Namespace) -> int:
+    from qoq.indexer.errors import InvalidInput
     from qoq.indexer.formats import detect, read
     from qoq.indexer.storage import write_zarr
 
+    src, dst = Path(a.src).resolve(), Path(a.dst).resolve()
+    if src != dst and src.is_relative_to(dst):
+        raise InvalidInput(f"{a.src} is inside {a.dst}, which the import would replace: choose another destination")
     fmt = detect(a.src) if a.format == "auto" else a.format
     trajs = read(a.src, a.obs_keys, a.filter_key, fmt)
     attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt, "obs_keys": a.obs_keys,

@@ -11,11 +11,14 @@ import sys
 import threading
 import time
 
+from .argtypes import nonneg_float, nonneg_int, port, positive_float, positive_int
+
 
 def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--server", required=True, help="HOST:PORT")
     p.add_argument("--token", default=os.environ.get("QOQ_TOKEN"), help="bearer token (default $QOQ_TOKEN)")
-    p.add_argument("--tls-root", help="CA/server certificate to verify the server (enables TLS)")
+    p.add_argument("--tls-root", help="CA/server certificate to verify the server (enables TLS; with only "
+                   "--tls-cert/--tls-key the system CAs verify it)")
     p.add_argument("--tls-cert", help="client certificate (mutual TLS)")
     p.add_argument("--tls-key", help="client key (mutual TLS)")
     p.add_argument("--server-name", help="TLS name to expect (overrides the host in --server)")
@@ -26,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--index", required=True, help="validation index directory (qoq index build)")
     s.add_argument("--store", required=True, help="pair store directory (created when missing)")
     s.add_argument("--host", default="127.0.0.1")
-    s.add_argument("--port", type=int, default=50051, help="0 picks a free port")
+    s.add_argument("--port", type=port, default=50051, help="0 picks a free port")
     s.add_argument("--checkpoint", help="policy checkpoint, if it moved since the index was built")
     s.add_argument("--tls-cert")
     s.add_argument("--tls-key")
@@ -35,21 +38,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--insecure", action="store_true", help="allow plaintext (no TLS); auth only if --tokens")
     s.add_argument("--fsync", action="store_true", help="fsync every micro-batch before acknowledging it "
                    "(durable against power loss; default: against process crashes)")
-    s.add_argument("--budget", type=int, help="top-N budget for in_budget (default: half the stored trajectories)")
-    s.add_argument("--max-queue", type=int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED")
-    s.add_argument("--max-batch", type=int, default=256, help="pairs per featurizer call at most")
-    s.add_argument("--max-message-mb", type=int, default=16)
-    s.add_argument("--workers", type=int, default=64, help="concurrent RPCs (each open stream holds one)")
+    s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories)")
+    s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED")
+    s.add_argument("--max-batch", type=positive_int, default=256, help="pairs per featurizer call at most")
+    s.add_argument("--max-message-mb", type=positive_int, default=16)
+    s.add_argument("--workers", type=positive_int, default=64, help="concurrent RPCs (each open stream holds one)")
     s.add_argument("--archive-root", action="append", default=[], metavar="DIR",
                    help="RerankArchive may read archives under DIR only (repeatable; none: RerankArchive is refused "
                         "with PERMISSION_DENIED; '..' paths are INVALID_ARGUMENT, symlinks out PERMISSION_DENIED)")
-    s.add_argument("--rate-limit", type=float, default=0.0, help="pairs/s per station (0 = unlimited); "
+    s.add_argument("--rate-limit", type=nonneg_float, default=0.0, help="pairs/s per station (0 = unlimited); "
                    "over it: RESOURCE_EXHAUSTED")
-    s.add_argument("--rate-burst", type=float, default=0.0, help="token-bucket size (default max(64, rate))")
-    s.add_argument("--max-pairs-per-call", type=int, default=0, help="pairs per ScorePairs call (0 = unlimited)")
+    s.add_argument("--rate-burst", type=nonneg_float, default=0.0, help="token-bucket size (default max(64, rate))")
+    s.add_argument("--max-pairs-per-call", type=nonneg_int, default=0, help="pairs per ScorePairs call (0 = unlimited)")
     s.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="featurize stream pairs in a child process, off the server's GIL (auto: with 2+ CPUs)")
-    s.add_argument("--featurizer-threads", type=int, default=1, help="torch threads of that child")
+    s.add_argument("--featurizer-threads", type=positive_int, default=1, help="torch threads of that child")
     s.add_argument("--aio", action=argparse.BooleanOptionalAction, default=None,
                    help="grpc.aio server, one event-loop thread for every stream (the default); --no-aio: grpc's "
                    "thread pool, a pool thread and a reader thread per stream (also the default when "
@@ -60,19 +63,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     _client_args(st)
     st.add_argument("--archive", required=True, help="zarr store or robomimic .hdf5")
     st.add_argument("--obs-keys", type=lambda s: [k for k in s.split(",") if k])
-    st.add_argument("--hz", type=float, default=20.0, help="sensor rate per station (0 = flat out)")
-    st.add_argument("--stations", type=int, default=8)
-    st.add_argument("--window", type=_positive_int, default=1, help="pairs in flight per station (1: each send waits for "
+    st.add_argument("--hz", type=nonneg_float, default=20.0, help="sensor rate per station (0 = flat out)")
+    st.add_argument("--stations", type=positive_int, default=8)
+    st.add_argument("--window", type=positive_int, default=1, help="pairs in flight per station (1: each send waits for "
                     "its score, as at a teleop station; more: a replay pipelines, the server forms bigger batches)")
     st.add_argument("--prefix", default="", help="prepended to trajectory ids (to replay an archive twice)")
-    st.add_argument("--limit", type=int, help="replay only the first N demos")
+    st.add_argument("--limit", type=positive_int, help="replay only the first N demos")
     st.add_argument("--quiet", action="store_true", help="only the final summary")
     st.set_defaults(func=cmd_stream)
 
     t = sub.add_parser("top", help="show the server's current ranking")
     _client_args(t)
     t.add_argument("-n", "--top", type=int, default=20)
-    t.add_argument("--watch", type=float, help="refresh every SECONDS")
+    t.add_argument("--watch", type=positive_float, help="refresh every SECONDS")
     t.add_argument("--finished-only", action="store_true")
     t.set_defaults(func=cmd_top)
 
@@ -94,7 +97,11 @@ def cmd_serve(a: argparse.Namespace) -> int:
         cfg = dataclasses.replace(cfg, aio=a.aio)
     check_security(cfg)
     scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
-    running = start(scorer, cfg)
+    try:
+        running = start(scorer, cfg)
+    except BaseException:
+        scorer.close()  # (its featurizer child too: no stray traceback from it after the error)
+        raise
     print(f"listening on {a.host}:{running.port}", flush=True)
     info = scorer.info()
     print(f"config {info['config_hash']} policy {info['policy']} dim {info['dim']}: {info['n_stored_pairs']} stored pairs, "
@@ -127,15 +134,23 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
 def _connect(a: argparse.Namespace):
     from qoq.client import connect
+    from qoq.indexer.errors import InvalidInput
 
+    if bool(a.tls_cert) != bool(a.tls_key):
+        raise InvalidInput("--tls-cert and --tls-key go together (mutual TLS)")
     return connect(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name)
 
 
-def _positive_int(text: str) -> int:
-    n = int(text)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
+FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "FAILED_PRECONDITION")  # no demo can pass
+
+
+def _describe(e: Exception) -> tuple[str, bool]:
+    """A one-line message for a demo's failure, and whether it dooms every other demo too."""
+    code = getattr(e, "code", None)
+    if callable(code) and callable(getattr(e, "details", None)):  # a grpc.RpcError
+        name = e.code().name
+        return f"server answered {name}: {e.details()}", name in FATAL
+    return f"{type(e).__name__}: {e}", False
 
 
 def cmd_stream(a: argparse.Namespace) -> int:
@@ -145,27 +160,37 @@ def cmd_stream(a: argparse.Namespace) -> int:
     import numpy as np
 
     from qoq.client.archive import read_demos
+    from qoq.indexer.errors import InvalidInput
 
     demos = read_demos(a.archive, a.obs_keys)[: a.limit]
     client = _connect(a)
+    info = client.info()
+    dims = {d[1].shape[1] for d in demos}, {d[2].shape[1] for d in demos}
+    for what, want, got in (("obs", info.obs_dim, dims[0]), ("action", info.action_dim, dims[1])):
+        if want and got != {want}:
+            client.close()
+            raise InvalidInput(f"{a.archive}: {what} dim {sorted(got)} but the server's index takes {want}")
     todo: queue.Queue = queue.Queue()
     for d in demos:
         todo.put(d)
     lat: list[float] = []
     lock = threading.Lock()
     errors: list[str] = []
+    counts = {"finished": 0, "duplicates": 0}
+    stop = threading.Event()  # a failure no other demo can get past (auth, server gone)
     period = 1.0 / a.hz if a.hz > 0 else 0.0
     window = a.window
 
     def station(k: int) -> None:
-        while True:
+        while not stop.is_set():
             try:
                 tid, obs, act = todo.get_nowait()
             except queue.Empty:
                 return
             tid = a.prefix + tid
+            mine, dup = [], 0
             try:
-                stream, t0, mine, sent = client.open(tid), time.perf_counter(), [], deque()
+                stream, t0, sent = client.open(tid), time.perf_counter(), deque()
                 for i in range(len(obs)):
                     if period:
                         time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
@@ -174,19 +199,27 @@ def cmd_stream(a: argparse.Namespace) -> int:
                     while len(sent) >= window or (i == len(obs) - 1 and sent):
                         r = stream.receive()
                         mine.append(time.perf_counter() - sent.popleft())
+                        dup += r.duplicate
                         if not a.quiet and (r.step % max(1, int(a.hz or 20)) == 0):
                             print(f"station {k:2d} {tid} step {r.step:4d} score {r.score:+.4f} "
                                   f"mean {r.running_mean:+.4f}", flush=True)
                 f = stream.finish()
                 with lock:
-                    lat.extend(mine)
+                    counts["finished"] += 1
                 if not a.quiet:
                     tr = f.trajectory
                     print(f"station {k:2d} {tid} finished: score {tr.score:+.4f} rank {tr.rank}/{f.n_trajectories} "
                           f"{'IN' if tr.in_budget else 'out of'} budget {f.budget}", flush=True)
-            except Exception as e:  # noqa: BLE001 -- report and go on with the next demo
+            except Exception as e:  # noqa: BLE001 -- report it; go on with the next demo unless none can pass
+                msg, fatal = _describe(e)
                 with lock:
-                    errors.append(f"{tid}: {e}")
+                    errors.append(f"{tid}: {msg}")
+                if fatal:
+                    stop.set()
+            finally:
+                with lock:
+                    lat.extend(mine)
+                    counts["duplicates"] += dup
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=station, args=(k,), daemon=True) for k in range(a.stations)]
@@ -197,12 +230,17 @@ def cmd_stream(a: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     if lat:
         ms = np.asarray(lat) * 1e3
-        print(f"{len(ms)} pairs from {len(demos)} demos in {wall:.1f}s ({len(ms) / wall:.0f} pairs/s); latency p50 "
-              f"{np.percentile(ms, 50):.1f} ms p99 {np.percentile(ms, 99):.1f} ms")
+        print(f"{len(ms)} pairs from {counts['finished']} of {len(demos)} demos in {wall:.1f}s ({len(ms) / wall:.0f} "
+              f"pairs/s); latency p50 {np.percentile(ms, 50):.1f} ms p99 {np.percentile(ms, 99):.1f} ms")
+    if counts["duplicates"]:
+        print(f"{counts['duplicates']} of those pairs were already stored (a replay of stored demos: scores as "
+              "stored, nothing new; --prefix replays them as new trajectories)")
     for e in errors:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"qoq stream: error: {e}", file=sys.stderr)
+    if stop.is_set() and not todo.empty():
+        print(f"qoq stream: {todo.qsize()} demos not streamed", file=sys.stderr)
     client.close()
-    return 1 if errors else 0
+    return 2 if errors else 0
 
 
 def cmd_top(a: argparse.Namespace) -> int:
@@ -210,7 +248,7 @@ def cmd_top(a: argparse.Namespace) -> int:
     try:
         while True:
             r = client.list_trajectories(top_n=a.top, finished_only=a.finished_only)
-            if a.watch:
+            if a.watch and sys.stdout.isatty():  # (a log file gets the tables one after another)
                 print("\033[2J\033[H", end="")
             print(f"{r.total} trajectories, budget {r.budget}")
             print(f"{'rank':>5} {'score':>10} {'pairs':>6}  {'':2} trajectory")

@@ -60,10 +60,13 @@ def channel_settings(root_cert: str | Path | bytes | None, client_cert: str | Pa
                                          ("grpc.max_send_message_length", max_message_bytes), *RECONNECT_OPTIONS]
     if server_name:
         options.append(("grpc.ssl_target_name_override", server_name))
-    if root_cert is None:
+    if bool(client_cert) != bool(client_key):  # (grpc aborts the process on a certificate without its key)
+        raise ValueError("a client certificate and its key go together (--tls-cert and --tls-key)")
+    if root_cert is None and client_cert is None:
         return options, None
     read = lambda p: p if isinstance(p, bytes) else Path(p).read_bytes()  # noqa: E731
-    return options, grpc.ssl_channel_credentials(read(root_cert), read(client_key) if client_key else None,
+    return options, grpc.ssl_channel_credentials(read(root_cert) if root_cert is not None else None,  # None: system CAs
+                                                 read(client_key) if client_key else None,
                                                  read(client_cert) if client_cert else None)
 
 
@@ -229,8 +232,9 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
             client_cert: str | Path | None = None, client_key: str | Path | None = None,
             server_name: str | None = None, timeout: float | None = 30.0,
             max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0) -> QoQClient:
-    """Connect to a QoQ server. TLS when ``root_cert`` is given (add ``client_cert``/``client_key``
-    for mutual TLS); ``token`` is sent as ``authorization: Bearer <token>`` on every call."""
+    """Connect to a QoQ server. TLS when ``root_cert`` (the CA to verify the server with) or a client
+    certificate is given (``client_cert`` + ``client_key``: mutual TLS; without ``root_cert`` the
+    system's CAs verify the server); ``token`` is sent as ``authorization: Bearer <token>`` on every call."""
     options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes)
     channel = grpc.secure_channel(addr, creds, options=options) if creds else grpc.insecure_channel(addr, options=options)
     if wait_ready:

@@ -1,5 +1,9 @@
 """Read demo archives on a station without torch or qoq.indexer: the ReplayBuffer-layout zarr store
-(data/obs, data/action, meta/episode_ends, meta/trajectory_id) and robomimic hdf5."""
+(data/obs, data/action, meta/episode_ends, meta/trajectory_id) and robomimic hdf5.
+
+The checks are those of ``qoq rank``'s readers (qoq.indexer.storage), in numpy alone: an archive
+that would be misread (misaligned keys, rows that do not match, empty or repeated episodes) is an
+:class:`ArchiveError` naming what is wrong, before anything is streamed."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -17,26 +21,61 @@ class ArchiveError(ValueError):
 def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
     path = Path(path)
     if path.suffix in (".hdf5", ".h5"):
-        return _hdf5(path, obs_keys)
-    if path.is_dir():
-        return _zarr(path)
-    raise FileNotFoundError(f"{path}: not a zarr store directory or .hdf5 file")
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such file")
+        demos = _hdf5(path, obs_keys)
+    elif path.is_dir():
+        demos = _zarr(path)
+    else:
+        raise FileNotFoundError(f"{path}: not a zarr store directory or .hdf5 file")
+    return _checked(path, demos)
+
+
+def _checked(path: Path, demos: list[Demo]) -> list[Demo]:
+    if not demos:
+        raise ArchiveError(f"{path}: the archive holds no demos")
+    seen: set[str] = set()
+    for tid, obs, act in demos:
+        if tid in seen:
+            raise ArchiveError(f"{path}: trajectory id {tid!r} appears twice (its pairs would be taken as repeats)")
+        seen.add(tid)
+        if not len(obs):
+            raise ArchiveError(f"{path}: demo {tid!r} is empty (0 steps)")
+        if not (np.isfinite(obs).all() and np.isfinite(act).all()):
+            raise ArchiveError(f"{path}: demo {tid!r} has NaN/Inf observations or actions")
+    return demos
 
 
 def _zarr(path: Path) -> list[Demo]:
     import zarr
 
-    root = zarr.open_group(str(path), mode="r")
-    obs = np.asarray(root["data/obs"][...], np.float32)
-    act = np.asarray(root["data/action" if "action" in root["data"] else "data/actions"][...], np.float32)
-    obs, act = obs.reshape(len(obs), -1), act.reshape(len(act), -1)
-    ends = np.asarray(root["meta/episode_ends"][...], np.int64)
-    meta = root["meta"]
+    try:
+        root = zarr.open_group(str(path), mode="r")
+    except Exception as e:  # noqa: BLE001 -- any unreadable metadata
+        raise ArchiveError(f"{path}: not a readable zarr store ({e})") from None
+    if "data" not in root or "meta" not in root:
+        raise ArchiveError(f"{path}: not a ReplayBuffer-layout store (needs data/obs, data/action, meta/episode_ends)")
+    data, meta = root["data"], root["meta"]
+    akey = "action" if "action" in data else "actions"
+    if "obs" not in data or akey not in data or "episode_ends" not in meta:
+        raise ArchiveError(f"{path}: needs data/obs, data/action and meta/episode_ends; has data/{sorted(data.keys())} "
+                           f"meta/{sorted(meta.keys())}")
+    try:
+        obs = np.asarray(data["obs"][...], np.float32)
+        act = np.asarray(data[akey][...], np.float32)
+        ends = np.asarray(meta["episode_ends"][...], np.int64).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise ArchiveError(f"{path}: data/obs, data/{akey} and meta/episode_ends must be numeric ({e})") from None
+    if not len(ends):
+        raise ArchiveError(f"{path}: meta/episode_ends is empty: the archive holds no episodes")
+    if ends[0] < 0 or np.any(np.diff(ends) < 0):
+        raise ArchiveError(f"{path}: meta/episode_ends is not a non-decreasing index")
     ids = ([str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta
            else [f"episode_{i}" for i in range(len(ends))])
-    if len(ids) != len(ends) or (len(ends) and ends[-1] != len(obs)) or len(obs) != len(act):
-        raise ArchiveError(f"{path}: inconsistent store ({len(ids)} ids, {len(ends)} episodes, "
-                         f"{len(obs)} observations, {len(act)} actions)")
+    if len(ids) != len(ends) or ends[-1] != len(obs) or len(obs) != len(act):
+        raise ArchiveError(f"{path}: inconsistent store ({len(ids)} ids, {len(ends)} episodes ending at {ends[-1]}, "
+                           f"{len(obs)} observations, {len(act)} actions)")
+    obs, act = obs.reshape(len(obs), -1), act.reshape(len(act), -1)
     starts = np.r_[0, ends[:-1]]
     return [(i, obs[s:e], act[s:e]) for i, s, e in zip(ids, starts.tolist(), ends.tolist())]
 
@@ -44,12 +83,35 @@ def _zarr(path: Path) -> list[Demo]:
 def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
     import h5py
 
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ArchiveError(f"{path}: not a readable hdf5 file ({e})") from None
     out = []
-    with h5py.File(path, "r") as f:
+    keys = list(obs_keys) if obs_keys else None
+    with f:
+        if "data" not in f:
+            raise ArchiveError(f"{path}: missing group 'data' (robomimic layout data/demo_N/...)")
         for d in sorted(f["data"].keys(), key=lambda k: (len(k), k)):
             g = f["data"][d]
-            keys = list(obs_keys) if obs_keys else sorted(k for k in g["obs"].keys() if g["obs"][k].ndim <= 2)
+            if "obs" not in g or "actions" not in g:
+                raise ArchiveError(f"{path}: data/{d} lacks 'obs' or 'actions'")
+            if not obs_keys:  # every low-dimensional key, the same set in every demo
+                low = sorted(k for k in g["obs"].keys() if g["obs"][k].ndim <= 2)
+                if not low:
+                    raise ArchiveError(f"{path}: data/{d}/obs has no low-dimensional keys; name keys with --obs-keys")
+                if keys is None:
+                    keys, first = low, d
+                elif low != keys:
+                    raise ArchiveError(f"{path}: data/{d}/obs has low-dimensional keys {low} but data/{first}/obs "
+                                       f"has {keys}; name the keys to use with --obs-keys")
+            missing = [k for k in keys if k not in g["obs"]]
+            if missing:
+                raise ArchiveError(f"{path}: data/{d}/obs lacks keys {missing}; has {sorted(g['obs'].keys())}")
             n = len(g["actions"])
+            short = [f"{k} ({g['obs'][k].shape[0]})" for k in keys if g["obs"][k].shape[0] != n]
+            if short:
+                raise ArchiveError(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
             o = np.concatenate([np.asarray(g["obs"][k][...], np.float32).reshape(n, -1) for k in keys], axis=1)
-            out.append((d, o, np.asarray(g["actions"][...], np.float32)))
+            out.append((d, o, np.asarray(g["actions"][...], np.float32).reshape(n, -1)))
     return out

@@ -43,6 +43,18 @@ MANIFEST = "index.json"
 FORMAT = "qoq.index/1"
 
 
+def _replaceable(path: Path, marker: str, what: str) -> None:
+    """An existing ``path`` may be replaced only when it is a ``what`` (holds ``marker``) or an empty
+    directory: anything else is a user's file or folder given by mistake."""
+    if not path.exists() and not path.is_symlink():
+        return
+    if not path.is_dir():
+        raise InvalidInput(f"{path} is a file, not a {what} directory: refusing to replace it")
+    if not (path / marker).exists() and any(path.iterdir()):
+        raise InvalidInput(f"{path} exists and is not a {what} (no {marker}): refusing to replace it; "
+                           "choose another path or remove it")
+
+
 def _fsync_dir(directory: Path) -> None:
     """Flush every file of ``directory`` and the directory itself to disk before it is renamed into place."""
     for f in directory.iterdir():
@@ -353,7 +365,9 @@ class ValidationIndex:
 
     # ---- persistence ---------------------------------------------------------------------
     def save(self, directory: str | os.PathLike) -> Path:
+        """Write the snapshot to ``directory`` atomically, replacing a QoQ index there (never anything else)."""
         directory = Path(directory)
+        _replaceable(directory, MANIFEST, "QoQ index")
         directory.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
         try:

@@ -34,6 +34,10 @@ def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attr
     trajectories = list(trajectories)
     validate_all(trajectories)
     path = Path(path)
+    if path.is_dir() and not any((path / m).exists() for m in ("zarr.json", ".zgroup")) and any(path.iterdir()):
+        raise InvalidInput(f"{path} exists and is not a zarr store: refusing to replace it; choose another path")
+    if path.exists() and not path.is_dir():
+        raise InvalidInput(f"{path} is a file, not a zarr store directory: refusing to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:

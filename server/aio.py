@@ -255,7 +255,13 @@ class AioRunning:
         self.pool = futures.ThreadPoolExecutor(max_workers=cfg.max_workers, thread_name_prefix="qoq-rpc")
         self._thread = threading.Thread(target=self.loop.run_forever, name="qoq-aio", daemon=True)
         self._thread.start()
-        self.server, self.port, self.health = self._call(self._start(cfg, creds, limiter, service))
+        try:
+            self.server, self.port, self.health = self._call(self._start(cfg, creds, limiter, service))
+        except BaseException:  # e.g. cannot bind: end the loop thread and pool (the caller closes the scorer)
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join(timeout=10)
+            self.pool.shutdown(wait=False)
+            raise
 
     def _call(self, coro, timeout: float | None = 60.0):
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
@@ -272,11 +278,14 @@ class AioRunning:
         health_pb2_grpc.add_HealthServicer_to_server(hs, server)
         reflection.enable_server_reflection((service, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
         addr = f"{cfg.host}:{cfg.port}"
-        port = server.add_secure_port(addr, creds) if creds is not None else server.add_insecure_port(addr)
-        if port == 0:
-            from qoq.indexer.errors import InvalidInput
+        from .app import bind_error
 
-            raise InvalidInput(f"cannot bind {addr}")
+        try:
+            port = server.add_secure_port(addr, creds) if creds is not None else server.add_insecure_port(addr)
+        except RuntimeError as e:
+            raise bind_error(addr, e) from None
+        if port == 0:
+            raise bind_error(addr, RuntimeError("port 0"))
         await server.start()
         for name in ("", service):
             await hs.set(name, health_pb2.HealthCheckResponse.SERVING)

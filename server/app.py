@@ -15,7 +15,7 @@ from qoq.indexer.errors import InvalidInput
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
-from .auth import TokenAuth, server_credentials
+from .auth import TokenAuth, load_tokens, server_credentials
 from .core import LiveScorer
 from .limits import Limits, StationLimiter
 from .service import ScoringServicer
@@ -85,6 +85,16 @@ def check_security(cfg: ServerConfig) -> None:
             raise InvalidInput("TLS without client authentication: pass --tokens FILE and/or --tls-client-ca")
     if cfg.tls_client_ca and not tls:
         raise InvalidInput("--tls-client-ca needs --tls-cert/--tls-key")
+    for path in (cfg.tls_cert, cfg.tls_key, cfg.tls_client_ca):
+        if path and not Path(path).is_file():
+            raise InvalidInput(f"{path}: no such TLS file")
+    if cfg.tokens:
+        load_tokens(cfg.tokens)  # a bad file fails here, before the store is opened and the featurizer started
+
+
+def bind_error(addr: str, e: Exception) -> InvalidInput:
+    return InvalidInput(f"cannot bind {addr}: the port is in use, the host is not a local address, or the TLS "
+                        f"certificate/key is unusable ({e})")
 
 
 def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
@@ -108,12 +118,15 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
     reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
     addr = f"{cfg.host}:{cfg.port}"
-    if cfg.tls_cert:
-        port = server.add_secure_port(addr, server_credentials(cfg.tls_cert, cfg.tls_key, cfg.tls_client_ca))
-    else:
-        port = server.add_insecure_port(addr)
+    try:
+        if cfg.tls_cert:
+            port = server.add_secure_port(addr, server_credentials(cfg.tls_cert, cfg.tls_key, cfg.tls_client_ca))
+        else:
+            port = server.add_insecure_port(addr)
+    except RuntimeError as e:  # grpcio raises where older versions returned port 0
+        raise bind_error(addr, e) from None
     if port == 0:
-        raise InvalidInput(f"cannot bind {addr}")
+        raise bind_error(addr, RuntimeError("port 0"))
     server.start()
     for name in ("", SERVICE):
         hs.set(name, health_pb2.HealthCheckResponse.SERVING)

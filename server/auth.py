@@ -27,10 +27,14 @@ EXEMPT = ("/grpc.health.v1.Health/",)
 def load_tokens(path: str | Path, allow_empty: bool = False) -> dict[str, str]:
     """``station_name token`` per line (blank lines and ``#`` comments skipped) -> {token: station}."""
     path = Path(path)
-    if not path.exists():
-        raise InvalidInput(f"{path}: no such tokens file")
+    if not path.is_file():
+        raise InvalidInput(f"{path}: no such tokens file" if not path.exists() else f"{path}: not a tokens file")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise InvalidInput(f"{path}: not a text file of 'station_name token' lines") from None
     out: dict[str, str] = {}
-    for no, line in enumerate(path.read_text().splitlines(), 1):
+    for no, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue

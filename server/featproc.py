@@ -144,11 +144,19 @@ def main(argv: list[str]) -> int:
     sys.stdout = sys.stderr  # nothing else may write to the frame pipe
     eng = Engine.load(index, batch_size=batch, checkpoint=checkpoint)
     eng.warm_up()  # before announcing itself: until then the server featurizes in process
+    try:
+        _serve(eng, r, w)
+    except BrokenPipeError:  # the server closed the pipes first (it exited, or failed to start)
+        pass
+    return 0
+
+
+def _serve(eng, r: int, w: int) -> None:
     _send(w, json.dumps({"config_hash": eng.config_hash, "dim": eng.featurizer.dim}).encode())
     while True:
         msg = _recv(r)
         if msg is None:
-            return 0
+            return
         try:
             b, h, d, a = _REQ.unpack_from(msg)
             wins = np.frombuffer(msg, np.float32, b * h * d, _REQ.size).reshape(b, h, d).copy()

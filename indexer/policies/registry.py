@@ -73,6 +73,9 @@ def load_policy(spec: str, checkpoint: str | Path) -> nn.Module:
         factory = getattr(importlib.import_module(mod_name), attr)
     except (ImportError, AttributeError) as e:
         raise InvalidInput(f"cannot load policy factory {spec!r}: {e}") from e
+    if not callable(factory):
+        raise InvalidInput(f"policy factory {spec!r} is a {type(factory).__name__}, not a callable "
+                           "factory(checkpoint_path) -> nn.Module")
     policy = factory(str(checkpoint))
     if not isinstance(policy, nn.Module) or not callable(getattr(policy, "per_sample_loss", None)):
         raise InvalidInput(f"{spec} returned {type(policy).__name__}, not an nn.Module with per_sample_loss(obs, action)")

@@ -1,0 +1,41 @@
+"""argparse value types shared by the subcommands: a bad value is a one-line usage error (exit 2),
+never a traceback later or a value that silently does something else (``--port -5`` binding 65531,
+``--limit -2`` dropping the last two demos, ``--max-batch 0`` spinning a core)."""
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Callable
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want an integer, got {text!r}") from None
+
+
+def _float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want a number, got {text!r}") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"want a finite number, got {text!r}")
+    return x
+
+
+def _checked(parse: Callable[[str], float], ok: Callable[[float], bool], want: str) -> Callable[[str], float]:
+    def check(text: str):
+        x = parse(text)
+        if not ok(x):
+            raise argparse.ArgumentTypeError(f"{want}, got {text}")
+        return x
+    return check
+
+
+positive_int = _checked(_int, lambda n: n >= 1, "must be >= 1")
+nonneg_int = _checked(_int, lambda n: n >= 0, "must be >= 0")
+port = _checked(_int, lambda n: 0 <= n <= 65535, "a port is 0..65535 (0 picks a free one)")
+nonneg_float = _checked(_float, lambda x: x >= 0, "must be >= 0")
+positive_float = _checked(_float, lambda x: x > 0, "must be > 0")

@@ -1,0 +1,162 @@
+"""Bad flags, paths and archives give one clear error (exit 2), never a traceback, a silently different
+action or a deleted folder."""
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from qoq.cli.main import main
+from server_fixtures import InProcess, artefacts  # noqa: F401
+
+BAD_FLAGS = [
+    (["serve", "--index", "i", "--store", "s", "--insecure", "--port", "-5"], "a port is 0..65535"),
+    (["serve", "--index", "i", "--store", "s", "--insecure", "--port", "99999"], "a port is 0..65535"),
+    (["serve", "--index", "i", "--store", "s", "--insecure", "--max-batch", "0"], "must be >= 1"),
+    (["serve", "--index", "i", "--store", "s", "--insecure", "--workers", "0"], "must be >= 1"),
+    (["serve", "--index", "i", "--store", "s", "--insecure", "--budget", "-1"], "must be >= 0"),
+    (["stream", "--server", "x:1", "--archive", "a", "--stations", "0"], "must be >= 1"),
+    (["stream", "--server", "x:1", "--archive", "a", "--limit", "-2"], "must be >= 1"),
+    (["stream", "--server", "x:1", "--archive", "a", "--hz", "nan"], "want a finite number"),
+    (["stream", "--server", "x:1", "--archive", "a", "--hz", "-5"], "must be >= 0"),
+    (["top", "--server", "x:1", "--watch", "-1"], "must be > 0"),
+    (["train", "--archive", "a", "--out", "p.pt", "--steps", "0"], "must be >= 1"),
+    (["train", "--archive", "a", "--out", "p.pt", "--lr", "nan"], "want a finite number"),
+    (["train", "--archive", "a", "--out", "p.pt", "--history", "abc"], "want an integer"),
+    (["rank", "--index", "i", "--archive", "a", "--out", "r.csv", "--batch-size", "0"], "must be >= 1"),
+    (["demo", "--stations", "0"], "must be >= 1"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_FLAGS, ids=[" ".join(a[:1] + a[-2:]) for a, _ in BAD_FLAGS])
+def test_bad_flag_values_are_usage_errors(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, capsys):
+    """`index build --out` and `import DST` replaced any existing path (a project folder, the
+    checkpoint file, the folder holding the source archive)."""
+    victim = tmp_path / "project"
+    (victim / "src").mkdir(parents=True)
+    (victim / "src" / "notes.txt").write_text("important")
+    build = ["index", "build", "--policy", "mlp", "--checkpoint", str(artefacts.checkpoint), "--validation",
+             str(artefacts.archive), "--proj-dim", "64", "--out"]
+    assert main(build + [str(victim)]) == 2
+    assert "is not a QoQ index" in capsys.readouterr().err and (victim / "src" / "notes.txt").read_text() == "important"
+    ckpt = tmp_path / "policy.pt"
+    ckpt.write_bytes(artefacts.checkpoint.read_bytes())
+    assert main(build + [str(ckpt)]) == 2 and "is a file" in capsys.readouterr().err and ckpt.is_file()
+    assert main(build + [str(tmp_path / "ix")]) == 0 and main(build + [str(tmp_path / "ix")]) == 0  # an index: replaced
+    capsys.readouterr()
+
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    src = proj / "demos.hdf5"
+    with h5py.File(src, "w") as f:
+        f.create_dataset("data/demo_0/obs/state", data=np.ones((4, 3)))
+        f.create_dataset("data/demo_0/actions", data=np.ones((4, 2)))
+    assert main(["import", str(src), str(proj)]) == 2
+    assert "is inside" in capsys.readouterr().err and src.is_file()
+    assert main(["import", str(src), str(victim)]) == 2
+    assert "not a zarr store" in capsys.readouterr().err and (victim / "src" / "notes.txt").exists()
+    assert main(["import", str(src), str(tmp_path / "out.zarr")]) == 0 and main(["import", str(src), str(tmp_path / "out.zarr")]) == 0
+
+
+def test_serve_start_up_errors_are_one_line(artefacts, tmp_path):
+    """A port in use and an unreadable tokens file: `qoq serve: error: ...`, exit 2, no traceback
+    (neither the server's nor its featurizer child's)."""
+    def serve(*extra, store="store"):
+        return subprocess.run([sys.executable, "-m", "qoq.cli", "serve", "--index", str(artefacts.index), "--store",
+                               str(tmp_path / store), *extra], capture_output=True, text=True, timeout=120)
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        r = serve("--port", str(busy.getsockname()[1]), "--insecure", "--featurizer-process", "on")
+    assert r.returncode == 2 and "cannot bind 127.0.0.1:" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    tokens = tmp_path / "tokens"
+    tokens.write_bytes(b"\xff\xfe station tok\n")
+    r = serve("--port", "0", "--insecure", "--tokens", str(tokens), store="store2")
+    assert r.returncode == 2 and "not a text file" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "store2").exists()  # refused before the store was opened
+
+
+def _hdf5(path, demos):
+    with h5py.File(path, "w") as f:
+        for name, obs, act in demos:
+            for k, v in obs.items():
+                f.create_dataset(f"data/{name}/obs/{k}", data=v)
+            f.create_dataset(f"data/{name}/actions", data=act)
+    return path
+
+
+def test_stream_refuses_archives_it_would_misread_and_stops_when_no_demo_can_pass(artefacts, tmp_path, capsys):
+    import zarr
+
+    from qoq.client.archive import ArchiveError, read_demos
+
+    act = np.zeros((5, 2), np.float32)
+    keys = _hdf5(tmp_path / "keys.hdf5", [("demo_0", {"a": np.ones((5, 3)), "g": np.ones((5, 2))}, act),
+                                          ("demo_1", {"a": np.ones((5, 3)), "o": np.ones((5, 2))}, act)])
+    with pytest.raises(ArchiveError, match="low-dimensional keys"):
+        read_demos(keys)
+    assert [d[1].shape for d in read_demos(keys, ["a"])] == [(5, 3), (5, 3)]
+    with pytest.raises(ArchiveError, match="rows differ"):
+        read_demos(_hdf5(tmp_path / "rows.hdf5", [("demo_0", {"s": np.ones((3, 3))}, act)]))
+    (tmp_path / "text.hdf5").write_text("not hdf5")
+    with pytest.raises(ArchiveError, match="not a readable hdf5"):
+        read_demos(tmp_path / "text.hdf5")
+    root = zarr.open_group(str(tmp_path / "dup.zarr"), mode="w")
+    root.create_array("data/obs", data=np.ones((6, 3), np.float32))
+    root.create_array("data/action", data=np.ones((6, 2), np.float32))
+    root.create_array("meta/episode_ends", data=np.array([3, 6]))
+    ids = root.create_array("meta/trajectory_id", shape=(2,), dtype=str)
+    ids[:] = np.array(["x", "x"], dtype=object)
+    with pytest.raises(ArchiveError, match="appears twice"):
+        read_demos(tmp_path / "dup.zarr")
+    zarr.open_group(str(tmp_path / "nometa.zarr"), mode="w").create_array("data/obs", data=np.ones((2, 2)))
+    assert main(["stream", "--server", "127.0.0.1:1", "--archive", str(tmp_path / "nometa.zarr")]) == 2
+    assert "not a ReplayBuffer-layout store" in capsys.readouterr().err
+
+    tokens = tmp_path / "tokens"
+    tokens.write_text("station tok\n")
+    s = InProcess(artefacts.index, tmp_path / "store", tokens=str(tokens), client_token="tok")
+    try:
+        wrong = _hdf5(tmp_path / "wrongdim.hdf5", [("demo_0", {"s": np.ones((5, 9))}, act)])
+        assert main(["stream", "--server", s.addr, "--token", "tok", "--archive", str(wrong)]) == 2
+        assert "obs dim [9] but the server's index takes 5" in capsys.readouterr().err
+        assert main(["stream", "--server", s.addr, "--archive", str(artefacts.archive), "--hz", "0"]) == 2
+        err = capsys.readouterr().err
+        assert "server answered UNAUTHENTICATED" in err and "Traceback" not in err
+        assert main(["stream", "--server", s.addr, "--token", "tok", "--archive", str(artefacts.archive),
+                     "--hz", "0", "--quiet"]) == 0
+        assert main(["stream", "--server", s.addr, "--token", "tok", "--archive", str(artefacts.archive),
+                     "--hz", "0", "--quiet", "--limit", "2"]) == 0  # a replay of stored demos says so
+        out = capsys.readouterr().out
+        n = sum(len(t) for t in artefacts.trajectories[:2])
+        assert f"{n} pairs from 2 of 2 demos" in out and f"{n} of those pairs were already stored" in out
+    finally:
+        s.close()
+
+
+def test_client_tls_flags_that_do_not_go_together(artefacts, tmp_path, capsys):
+    """A client certificate without its key aborted the process inside grpc (SIGABRT)."""
+    from qoq.client import connect
+
+    (tmp_path / "c.pem").write_text("x")
+    with pytest.raises(ValueError, match="go together"):
+        connect("127.0.0.1:1", client_cert=tmp_path / "c.pem", wait_ready=None)
+    assert main(["top", "--server", "127.0.0.1:1", "--tls-cert", str(tmp_path / "c.pem")]) == 2
+    assert "--tls-cert and --tls-key go together" in capsys.readouterr().err
+
+
+def test_a_policy_factory_that_is_not_callable(artefacts, capsys):
+    assert main(["index", "build", "--policy", "os:path", "--checkpoint", str(artefacts.checkpoint), "--validation",
+                 str(artefacts.archive), "--out", "unused"]) == 2
+    assert "not a callable factory" in capsys.readouterr().err
