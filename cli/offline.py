@@ -121,13 +121,24 @@ def cmd_train(a: argparse.Namespace) -> int:
     return 0
 
 
+def _check_output(out: str, check_replaceable, *inputs: str | None) -> None:
+    """Before any work: ``out`` may be replaced (``check_replaceable``) and holds none of the inputs."""
+    from qoq.indexer.errors import InvalidInput
+
+    check_replaceable(out)
+    dst = Path(out).resolve()
+    for p in inputs:
+        if p and Path(p).resolve() != dst and Path(p).resolve().is_relative_to(dst):
+            raise InvalidInput(f"{p} is inside {out}, which would be replaced: choose another output path")
+
+
 def cmd_index_build(a: argparse.Namespace) -> int:
     from qoq.indexer.config import ProjectorConfig
     from qoq.indexer.engine import Engine
+    from qoq.indexer.index import IndexConfig, check_replaceable
     from qoq.indexer.storage import read_archive
 
-    from qoq.indexer.index import IndexConfig
-
+    _check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
     cfg = IndexConfig(a.index_type, a.nlist, a.nprobe, a.hnsw_m, a.ef_search)
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(a.proj_dim, a.seed), a.batch_size)
     eng.index.set_index_config(cfg)
@@ -187,13 +198,10 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
 
 def cmd_import(a: argparse.Namespace) -> int:
-    from qoq.indexer.errors import InvalidInput
     from qoq.indexer.formats import detect, read
-    from qoq.indexer.storage import write_zarr
+    from qoq.indexer.storage import check_replaceable, write_zarr
 
-    src, dst = Path(a.src).resolve(), Path(a.dst).resolve()
-    if src != dst and src.is_relative_to(dst):
-        raise InvalidInput(f"{a.src} is inside {a.dst}, which the import would replace: choose another destination")
+    _check_output(a.dst, check_replaceable, a.src)
     fmt = detect(a.src) if a.format == "auto" else a.format
     trajs = read(a.src, a.obs_keys, a.filter_key, fmt)
     attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt, "obs_keys": a.obs_keys,

@@ -124,7 +124,12 @@ class Engine:
                                    + ("" if t.trajectory_id in present else " (given twice)") + ": nothing was added")
             seen.add(t.trajectory_id)
         f = self.featurize(trajectories, progress, desc=f"{which} validation")
-        for tid, vecs in zip(f.ids, f.split()):
+        parts = f.split()
+        bad = [tid for tid, v in zip(f.ids, parts) if not np.isfinite(v).all()]
+        if bad:
+            raise InvalidInput(f"gradients of {bad} are not finite (obs/action values too large for float32?): "
+                               "nothing was added")
+        for tid, vecs in zip(f.ids, parts):
             self.index.add(vecs, tid, which=which)
         return len(f.vectors)
 

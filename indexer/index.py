@@ -43,16 +43,23 @@ MANIFEST = "index.json"
 FORMAT = "qoq.index/1"
 
 
-def _replaceable(path: Path, marker: str, what: str) -> None:
-    """An existing ``path`` may be replaced only when it is a ``what`` (holds ``marker``) or an empty
-    directory: anything else is a user's file or folder given by mistake."""
+def check_replaceable(path: str | os.PathLike) -> None:
+    """An existing ``path`` may be replaced by an index snapshot only when it is a QoQ index (its
+    manifest says so) or an empty directory: anything else is a user's file or folder given by mistake."""
+    path = Path(path)
     if not path.exists() and not path.is_symlink():
         return
     if not path.is_dir():
-        raise InvalidInput(f"{path} is a file, not a {what} directory: refusing to replace it")
-    if not (path / marker).exists() and any(path.iterdir()):
-        raise InvalidInput(f"{path} exists and is not a {what} (no {marker}): refusing to replace it; "
-                           "choose another path or remove it")
+        raise InvalidInput(f"{path} is a file, not a QoQ index directory: refusing to replace it")
+    if not any(path.iterdir()):
+        return
+    try:
+        ours = json.loads((path / MANIFEST).read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        ours = False
+    if not ours:
+        raise InvalidInput(f"{path} exists and is not a QoQ index: refusing to replace it; choose another path "
+                           "or remove it")
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -367,7 +374,7 @@ class ValidationIndex:
     def save(self, directory: str | os.PathLike) -> Path:
         """Write the snapshot to ``directory`` atomically, replacing a QoQ index there (never anything else)."""
         directory = Path(directory)
-        _replaceable(directory, MANIFEST, "QoQ index")
+        check_replaceable(directory)
         directory.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
         try:

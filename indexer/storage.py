@@ -27,6 +27,27 @@ from .errors import CorruptArtefact, InvalidInput
 from .trajectory import Trajectory, validate_all
 
 
+def check_replaceable(path: str | os.PathLike) -> None:
+    """``write_zarr`` replaces an existing ``path`` only when QoQ wrote it (attribute format
+    ``qoq.replay_buffer``) or it is an empty directory: not a user's folder or dataset."""
+    import zarr
+
+    path = Path(path)
+    if not path.exists() and not path.is_symlink():
+        return
+    if not path.is_dir():
+        raise InvalidInput(f"{path} is a file, not a zarr store directory: refusing to replace it")
+    if not any(path.iterdir()):
+        return
+    try:
+        ours = zarr.open_group(str(path), mode="r").attrs.get("format") == "qoq.replay_buffer"
+    except Exception:  # noqa: BLE001 -- not a zarr store at all
+        ours = False
+    if not ours:
+        raise InvalidInput(f"{path} exists and is not a zarr store written by QoQ: refusing to replace it; "
+                           "choose another path or remove it")
+
+
 def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attrs: dict | None = None) -> Path:
     """Write ``trajectories`` as a ReplayBuffer-layout zarr store at ``path`` (replacing it)."""
     import zarr
@@ -34,10 +55,7 @@ def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attr
     trajectories = list(trajectories)
     validate_all(trajectories)
     path = Path(path)
-    if path.is_dir() and not any((path / m).exists() for m in ("zarr.json", ".zgroup")) and any(path.iterdir()):
-        raise InvalidInput(f"{path} exists and is not a zarr store: refusing to replace it; choose another path")
-    if path.exists() and not path.is_dir():
-        raise InvalidInput(f"{path} is a file, not a zarr store directory: refusing to replace it")
+    check_replaceable(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:

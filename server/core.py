@@ -281,12 +281,18 @@ class LiveScorer:
 
     def _commit(self, items: list[_Item], vecs: np.ndarray) -> None:
         bad = ~np.isfinite(vecs).all(axis=1)
-        if bad.any():  # fail those pairs alone (their later steps are dropped below), not the whole batch
-            for j in np.flatnonzero(bad).tolist():
-                it = items[j]
-                self._fail([it], InvalidInput(f"trajectory {it.traj.id} step {it.step}: its gradient is not finite "
-                                              f"(obs/action values too large for float32?)"))
-            items, vecs = [it for it, b in zip(items, bad.tolist()) if not b], vecs[~bad]
+        if bad.any():  # those pairs fail alone, after the rest is stored (their later steps are dropped below)
+            failed = [it for it, b in zip(items, bad.tolist()) if b]
+            try:
+                self._store_batch([it for it, b in zip(items, bad.tolist()) if not b], vecs[~bad])
+            finally:  # (after: _fail rewinds the trajectory to what is stored, earlier steps of this batch included)
+                for it in failed:
+                    self._fail([it], InvalidInput(f"trajectory {it.traj.id} step {it.step}: its gradient is not "
+                                                  "finite (obs/action values too large for float32?)"))
+            return
+        self._store_batch(items, vecs)
+
+    def _store_batch(self, items: list[_Item], vecs: np.ndarray) -> None:
         with self._lock:
             # a pair staged after an earlier step of its trajectory failed (not stored) is dropped
             expect: dict[str, int] = {}

@@ -135,6 +135,7 @@ class PairStore:
             if any(a.shape[0] < self.state.n_pairs for a in self.arrays.values()):
                 raise CorruptArtefact(f"{self.dir}: arrays hold fewer rows ({cap}) than committed ({self.state.n_pairs})")
             self._check_chunks()
+        upgraded, self.format = self.format != FORMAT, FORMAT  # an older store's skipped chunks are written now
         self._fold_lock = threading.RLock()   # zarr writes + state.json
         self._wal_lock = threading.Lock()     # the open log segment, the pending records
         self._pending: list[tuple[int, dict[str, np.ndarray], int, list[str]]] = []  # (lo, rows, code0, new ids)
@@ -144,7 +145,7 @@ class PairStore:
         self._wal_fd, self._wal_path, self._sealed = None, None, []
         self._seq = self._last_seq() + 1
         self._replay()
-        if not spath.exists():
+        if upgraded or not spath.exists():
             self._commit()
         self._closed = threading.Event()
         self._folder = None
@@ -188,8 +189,11 @@ class PairStore:
             rows = a.chunks[0]
             for i in range(-(-n // rows)):
                 p = self.dir / "pairs.zarr" / k / "c" / str(i) / "0"
-                if not p.is_file() and not (self.format != FORMAT and k in _MAY_BE_SKIPPED):
+                if p.is_file():
+                    continue
+                if self.format == FORMAT or k not in _MAY_BE_SKIPPED:
                     raise CorruptArtefact(f"{p}: chunk {i} of {k} (committed rows {i * rows}..) is missing")
+                a[i * rows:(i + 1) * rows] = 0  # what zarr skipped, written: from here on every chunk is checked
 
     def index_digest(self) -> dict[str, str]:
         return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()

@@ -127,7 +127,11 @@ class InProcess:
         self.cfg = ServerConfig(insecure=cfg.pop("insecure", True), **cfg)
         self.scorer = LiveScorer(Engine.load(index), str(store), self.cfg.max_queue, self.cfg.max_batch, self.cfg.budget,
                                  self.cfg.archive_roots)
-        self.running = start(self.scorer, self.cfg)
+        try:
+            self.running = start(self.scorer, self.cfg)
+        except BaseException:
+            self.scorer.close()  # (the store stays locked otherwise)
+            raise
         self.addr = f"127.0.0.1:{self.running.port}"
         self.client = connect(self.addr, token, **client_kw)
 

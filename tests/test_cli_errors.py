@@ -9,8 +9,10 @@ import sys
 import h5py
 import numpy as np
 import pytest
+import zarr
 
 from qoq.cli.main import main
+from qoq.indexer.storage import write_zarr
 from server_fixtures import InProcess, artefacts  # noqa: F401
 
 BAD_FLAGS = [
@@ -40,7 +42,7 @@ def test_bad_flag_values_are_usage_errors(argv, message, capsys):
 
 
 def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, capsys):
-    """`index build --out` and `import DST` replaced any existing path (a project folder, the
+    """Checked before any work. `index build --out` and `import DST` replaced any existing path (a project folder, the
     checkpoint file, the folder holding the source archive)."""
     victim = tmp_path / "project"
     (victim / "src").mkdir(parents=True)
@@ -55,8 +57,11 @@ def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, 
     assert main(build + [str(tmp_path / "ix")]) == 0 and main(build + [str(tmp_path / "ix")]) == 0  # an index: replaced
     capsys.readouterr()
 
-    proj = tmp_path / "proj"
-    proj.mkdir()
+    (victim / "index.json").write_text('{"name": "a web project"}')  # a manifest that is not QoQ's
+    assert main(build + [str(victim)]) == 2 and "is not a QoQ index" in capsys.readouterr().err
+
+    proj = tmp_path / "proj"  # a QoQ store, with the source archive put inside it
+    write_zarr(proj, artefacts.trajectories[:1])
     src = proj / "demos.hdf5"
     with h5py.File(src, "w") as f:
         f.create_dataset("data/demo_0/obs/state", data=np.ones((4, 3)))
@@ -65,6 +70,9 @@ def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, 
     assert "is inside" in capsys.readouterr().err and src.is_file()
     assert main(["import", str(src), str(victim)]) == 2
     assert "not a zarr store" in capsys.readouterr().err and (victim / "src" / "notes.txt").exists()
+    theirs = tmp_path / "theirs.zarr"  # a user's own dataset (not written by QoQ)
+    zarr.open_group(str(theirs), mode="w").create_array("data/obs", data=np.ones((2, 3)))
+    assert main(["import", str(src), str(theirs)]) == 2 and "not a zarr store written by QoQ" in capsys.readouterr().err
     assert main(["import", str(src), str(tmp_path / "out.zarr")]) == 0 and main(["import", str(src), str(tmp_path / "out.zarr")]) == 0
 
 
@@ -97,8 +105,6 @@ def _hdf5(path, demos):
 
 
 def test_stream_refuses_archives_it_would_misread_and_stops_when_no_demo_can_pass(artefacts, tmp_path, capsys):
-    import zarr
-
     from qoq.client.archive import ArchiveError, read_demos
 
     act = np.zeros((5, 2), np.float32)
@@ -143,6 +149,24 @@ def test_stream_refuses_archives_it_would_misread_and_stops_when_no_demo_can_pas
         assert f"{n} pairs from 2 of 2 demos" in out and f"{n} of those pairs were already stored" in out
     finally:
         s.close()
+
+
+def test_stream_stops_when_no_demo_can_pass(artefacts, tmp_path, capsys):
+    """A server whose positive set is empty refuses every pair (FAILED_PRECONDITION): one error, the
+    other demos are not sent (each used to print its own five-line gRPC dump)."""
+    from qoq.indexer.config import ProjectorConfig
+    from qoq.indexer.engine import Engine
+
+    Engine.create("mlp", artefacts.checkpoint, projector=ProjectorConfig(256)).save(tmp_path / "empty_ix")
+    s = InProcess(tmp_path / "empty_ix", tmp_path / "store")
+    try:
+        assert main(["stream", "--server", s.addr, "--archive", str(artefacts.archive), "--stations", "1",
+                     "--hz", "0", "--quiet"]) == 2
+    finally:
+        s.close()
+    err = capsys.readouterr().err
+    assert err.count("server answered FAILED_PRECONDITION") == 1, err
+    assert f"{len(artefacts.trajectories) - 1} demos not streamed" in err
 
 
 def test_client_tls_flags_that_do_not_go_together(artefacts, tmp_path, capsys):

@@ -293,7 +293,8 @@ def test_indexes_written_before_balanced_bins_keep_their_binning_and_hash():
     legacy = FeaturizerConfig.from_dict(old)
     assert legacy.projector.binning == "unpadded"
     blob = json.dumps(old, sort_keys=True, separators=(",", ":")).encode()
-    assert legacy.config_hash() == hashlib.sha256(blob).hexdigest()[:16] != new.config_hash()
+    # e512450f...: this config's hash as the code before binning existed computed it (commit 809e075)
+    assert legacy.config_hash() == hashlib.sha256(blob).hexdigest()[:16] == "e512450fd3e6e31f" != new.config_hash()
     assert FeaturizerConfig.from_dict(new.to_dict()) == new
     torch.manual_seed(0)
     m = build("mlp", obs_dim=3, action_dim=2, hidden=16)

@@ -96,6 +96,7 @@ def _crashed_store(artefacts, store, batches=3):
         lo, hi = k * per, (k + 1) * per if k < batches - 1 else len(t)
         acked += [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(lo, hi)])]
     os.close(sc.store._lock_fd)  # as the process's death would release the store's lock
+    sc.store._lock_fd = None
     return t, acked
 
 
@@ -232,6 +233,9 @@ def test_a_store_written_before_every_chunk_was_written_opens_with_its_zero_chun
         assert (sc.store.read_rows("action", range(sc.store.state.n_pairs)) == 0).all()
     finally:
         sc.close()
+    # the skipped chunk was written and the store moved to /3: from now on a lost chunk is corruption
+    assert json.loads((store / "state.json").read_text())["format"] == "qoq.pair_store/3"
+    assert _chunk(store, "action").is_file()
     _chunk(store, "maxes").unlink()
     with pytest.raises(CorruptArtefact, match="pairs.zarr/maxes/c/0/0"):
         LiveScorer(Engine.load(artefacts.index), str(store)).close()

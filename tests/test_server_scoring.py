@@ -236,7 +236,26 @@ def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
         want = eng.score_vectors(eng.featurize_windows(windows(t.obs[:4], 1), t.action[:4]))
         np.testing.assert_allclose([p[1] for p in pairs], want, atol=1e-6)
         assert sc.submit([("rogue", 0, t.obs[0], t.action[0])])[0].result(30).n_pairs == 1  # it may start over
+
+        # behind good steps of its own trajectory: those are stored, and the trajectory resumes at the bad step
+        u = artefacts.trajectories[1]
+        sc._feat_lock.acquire()
+        first = sc.submit([("other", 0, t.obs[0], t.action[0])])
+        time.sleep(0.3)
+        futs = sc.submit([(u.trajectory_id, 0, u.obs[0], u.action[0]), (u.trajectory_id, 1, u.obs[1], u.action[1]),
+                          (u.trajectory_id, 2, big, u.action[2]), (u.trajectory_id, 3, u.obs[3], u.action[3])])
+        sc._feat_lock.release()
+        first[0].result(30)
+        assert [f.result(30).n_pairs for f in futs[:2]] == [1, 2]
+        with pytest.raises(InvalidInput):
+            futs[2].result(30)
+        with pytest.raises(Aborted):
+            futs[3].result(30)
+        assert sc.submit([(u.trajectory_id, 1, u.obs[1], u.action[1])])[0].result(30).duplicate
+        assert sc.submit([(u.trajectory_id, 2, u.obs[2], u.action[2])])[0].result(30).n_pairs == 3
     finally:
+        if sc._feat_lock.locked():
+            sc._feat_lock.release()
         sc.close()
 
 
