@@ -79,10 +79,23 @@ class AsyncTrajectoryStream:
         step = self.step if step is None else step
         if not self._started:
             await self._accepted()
-        await self._call.write(pair_message(self.trajectory_id, step, obs, action))
+        if self._call.done():
+            await self._raise_status()
+        try:
+            await self._call.write(pair_message(self.trajectory_id, step, obs, action))
+        except asyncio.InvalidStateError:  # the call ended (e.g. the server refused an earlier pipelined pair)
+            await self._raise_status()
         self.step = max(self.step, step + 1)
         self._outstanding += 1
         return step
+
+    async def _raise_status(self) -> None:
+        """The ended call's status as the AioRpcError a read would raise (a write only says 'finished')."""
+        code = await self._call.code()
+        if code == grpc.StatusCode.OK:
+            raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream")
+        raise grpc.aio.AioRpcError(code, await self._call.initial_metadata(), await self._call.trailing_metadata(),
+                                   await self._call.details())
 
     async def receive(self) -> pb.PairScore:
         r = await self._call.read()

@@ -102,8 +102,12 @@ class TrajectoryStream:
         try:
             self.last = next(self._call)
         except StopIteration:
+            self._q.put(None)
             raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream with "
                               f"{self._outstanding} scores outstanding") from None
+        except grpc.RpcError:
+            self._q.put(None)  # the call is over: let grpc's request thread (blocked on the queue) end
+            raise
         self._outstanding -= 1
         return self.last
 
@@ -131,9 +135,13 @@ class TrajectoryStream:
     def __enter__(self) -> "TrajectoryStream":
         return self
 
+    def cancel(self) -> None:
+        self._q.put(None)
+        self._call.cancel()
+
     def __exit__(self, *exc) -> None:
         if exc[0] is not None:
-            self._call.cancel()
+            self.cancel()
 
 
 class ClientBase:

@@ -64,8 +64,9 @@ def _zarr(path: Path) -> list[Demo]:
         obs = np.asarray(data["obs"][...], np.float32)
         act = np.asarray(data[akey][...], np.float32)
         ends = np.asarray(meta["episode_ends"][...], np.int64).reshape(-1)
-    except (TypeError, ValueError) as e:
-        raise ArchiveError(f"{path}: data/obs, data/{akey} and meta/episode_ends must be numeric ({e})") from None
+    except Exception as e:  # noqa: BLE001 -- not numeric, or a chunk that does not decode
+        raise ArchiveError(f"{path}: cannot read data/obs, data/{akey} and meta/episode_ends as numbers "
+                           f"({type(e).__name__}: {e})") from None
     if not len(ends):
         raise ArchiveError(f"{path}: meta/episode_ends is empty: the archive holds no episodes")
     if ends[0] < 0 or np.any(np.diff(ends) < 0):

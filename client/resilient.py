@@ -88,6 +88,8 @@ class _Call:
             self.responses.put(None)
         except grpc.RpcError as e:
             self.responses.put(e)
+        finally:
+            self.requests.put(None)  # the call is over: end grpc's request thread (blocked on the queue)
 
     def end(self, cancel: bool = False) -> None:
         self.requests.put(None)
@@ -126,9 +128,12 @@ class ResilientStation:
         while len(self._pending) >= self.window:
             self.receive()
         p = pb.Pair(trajectory_id=self.trajectory_id, step=step, obs=_floats(obs), action=_floats(action))
+        fresh = self._call is None
         self._pending[step] = p
         self.step = max(self.step, step + 1)
-        self._ensure_call().requests.put(p)
+        call = self._ensure_call()  # a new call sends every pending pair, this one included
+        if not fresh:
+            call.requests.put(p)
         return step
 
     def receive(self) -> pb.PairScore:

@@ -33,6 +33,7 @@ from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 from .auth import TokenAuth, handler_like
 from .errors import _abort, status_of
 from .exceptions import Unauthenticated
+from .handlers import add_scoring_service
 from .service import ScoringServicer, check_unknown, decode_pair, encode_score
 
 _UNARY = ("ScorePairs", "FinishTrajectory", "GetTrajectory", "ListTrajectories", "AddValidation",
@@ -272,7 +273,7 @@ class AioRunning:
         interceptors = [AioTokenAuth(self.auth)] if self.auth else []
         server = grpc.aio.server(interceptors=interceptors, options=options,
                                  maximum_concurrent_rpcs=cfg.max_workers)
-        pb_grpc.add_ScoringServicer_to_server(AioScoringServicer(ScoringServicer(self.scorer, limiter), self.pool),
+        add_scoring_service(AioScoringServicer(ScoringServicer(self.scorer, limiter), self.pool),
                                               server)
         hs = aio_health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(hs, server)

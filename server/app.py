@@ -13,10 +13,10 @@ from grpc_reflection.v1alpha import reflection
 from qoq.indexer.engine import Engine
 from qoq.indexer.errors import InvalidInput
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
-from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
 from .auth import TokenAuth, load_tokens, server_credentials
 from .core import LiveScorer
+from .handlers import add_scoring_service
 from .limits import Limits, StationLimiter
 from .service import ScoringServicer
 
@@ -113,7 +113,7 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers, thread_name_prefix="qoq-rpc"),
                          interceptors=interceptors, options=options, maximum_concurrent_rpcs=cfg.max_workers)
     limiter = StationLimiter(Limits(cfg.max_pairs_per_call, cfg.rate_limit, cfg.rate_burst), auth)
-    pb_grpc.add_ScoringServicer_to_server(ScoringServicer(scorer, limiter), server)
+    add_scoring_service(ScoringServicer(scorer, limiter), server)
     hs = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
     reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server)

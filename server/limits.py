@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import grpc
 
+from qoq.indexer.errors import InvalidInput
+
 from .exceptions import RateLimited
 
 
@@ -47,6 +49,9 @@ class StationLimiter:
     def __init__(self, limits: Limits, tokens: "object | None" = None) -> None:
         self.limits, self.tokens = limits, tokens
         self._burst = limits.burst or max(64.0, limits.rate)
+        if limits.rate and limits.max_pairs_per_call > self._burst:
+            raise InvalidInput(f"--max-pairs-per-call {limits.max_pairs_per_call} exceeds the rate limit's burst "
+                               f"{self._burst:g}: larger calls could never pass; raise --rate-burst")
         self._buckets: dict[str, _Bucket] = {}
         self._lock = threading.Lock()
 
@@ -64,6 +69,9 @@ class StationLimiter:
             raise RateLimited(f"{n_pairs} pairs in one call; this server takes at most {lim.max_pairs_per_call}")
         if not lim.rate:
             return
+        if n_pairs > self._burst:  # (the bucket never holds more: retrying could not help)
+            raise RateLimited(f"{n_pairs} pairs in one call; under its rate limit this server takes at most "
+                              f"{self._burst:g} (the burst): split the call")
         with self._lock:
             b = self._buckets.get(key)
             if b is None:

@@ -20,6 +20,7 @@ from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
 from .core import LiveScorer, PairResult
 from .errors import rpc
+from .handlers import Undecodable
 from .limits import Limits, StationLimiter
 
 SETS = {pb.VALIDATION_SET_UNSPECIFIED: "positive", pb.POSITIVE: "positive", pb.NEGATIVE: "negative"}
@@ -29,7 +30,10 @@ _FLAT: dict = {}  # descriptor -> has no message-typed fields (nothing to recurs
 
 
 def check_unknown(msg: Message) -> None:
-    """Reject fields this server does not know (a client built from another proto version)."""
+    """Reject a request that does not parse, and fields this server does not know (a client built
+    from another proto version)."""
+    if isinstance(msg, Undecodable):
+        raise InvalidInput(msg.reason)
     if len(unknown_fields.UnknownFieldSet(msg)):
         raise InvalidInput(f"{msg.DESCRIPTOR.full_name} has unknown fields (client/server proto versions differ)")
     desc = msg.DESCRIPTOR
@@ -160,10 +164,10 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         check_unknown(request)
         if request.top_n < 0 or request.page_size < 0:
             raise InvalidInput("top_n and page_size must be >= 0")
-        try:
-            start = int(request.page_token or 0)
-        except ValueError:
-            raise InvalidInput(f"bad page_token {request.page_token!r}") from None
+        token = request.page_token or "0"
+        if not (token.isascii() and token.isdecimal()):  # (int() takes '-1', ' 1 ', '1_0')
+            raise InvalidInput(f"bad page_token {request.page_token!r}")
+        start = int(token)
         ranking, budget = self.scorer.ranking(request.finished_only)
         total = len(ranking)
         if request.top_n:

@@ -204,3 +204,20 @@ def test_a_server_that_sends_no_early_metadata_still_gets_pairs():
     finally:
         srv.stop(0)
     assert [(r.step, r.n_pairs) for r in got] == [(0, 1), (1, 2), (2, 3)]
+
+
+def test_a_send_after_the_stream_failed_raises_the_servers_status(server):
+    """A pipelined bad pair ends the call; the next write used to raise asyncio.InvalidStateError
+    ('RPC already finished'), losing the server's INVALID_ARGUMENT."""
+    async def go():
+        async with await aio.connect(server.addr) as c:
+            st = c.open("after_error")
+            await st.send_async([0.0] * 4, [0.0] * 2)  # wrong obs dim
+            await asyncio.sleep(0.5)
+            with pytest.raises(grpc.aio.AioRpcError) as e:
+                await st.send_async([0.0] * 5, [0.0] * 2)
+                await st.receive()
+            return e.value
+
+    err = asyncio.run(go())
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and "obs has 4 values" in err.details()

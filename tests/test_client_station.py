@@ -59,3 +59,53 @@ def test_reflection_and_health(server):
     resp = next(stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")])))
     names = {s.name for s in resp.list_services_response.service}
     assert "qoq.v1.Scoring" in names and "grpc.health.v1.Health" in names
+
+
+def test_ended_streams_leave_no_request_thread_behind(server):
+    """grpc's request thread of a TrajectoryStream waits on its queue until the stream is closed;
+    a stream that ended by an error or a cancel left it waiting for ever (one thread per failed demo)."""
+    import time
+    import traceback
+
+    import grpc
+    import pytest
+
+    def waiting() -> int:
+        return sum(any(f.name == "_requests" and f.filename.endswith("client/api.py") for f in traceback.extract_stack(fr))
+                   for fr in sys._current_frames().values())
+
+    before = waiting()
+    for i in range(5):
+        st = server.client.open(f"bad{i}")
+        with pytest.raises(grpc.RpcError):
+            st.send([0.0] * 3, [0.0] * 2)  # wrong obs dim
+    for i in range(3):
+        with pytest.raises(RuntimeError):
+            with server.client.open(f"cancelled{i}") as st:
+                st.send([0.0] * 5, [0.0] * 2)
+                raise RuntimeError("the station gives up")  # __exit__ cancels the stream
+    deadline = time.time() + 10
+    while waiting() > before and time.time() < deadline:
+        time.sleep(0.05)
+    assert waiting() == before
+
+
+def test_a_reconnecting_station_sends_each_pair_once(server):
+    """A new call resends the pending pairs, the one being sent included: it was then put again
+    (every new call sent its first pair twice)."""
+    got = []
+    submit = server.scorer.submit
+
+    def counting(pairs):
+        got.extend(p[1] for p in pairs)
+        return submit(pairs)
+
+    server.scorer.submit = counting
+    try:
+        st = server.client.station("once")
+        for _ in range(4):
+            st.send([0.0] * 5, [0.0] * 2)
+        st.close()
+    finally:
+        server.scorer.submit = submit
+    assert got == [0, 1, 2, 3]

@@ -94,6 +94,23 @@ def test_rate_and_size_limits_per_station(artefacts, tmp_path):
         s.close()
 
 
+def test_a_call_larger_than_the_burst_says_split_it(artefacts, tmp_path):
+    """The bucket never holds more than the burst: such a call was refused for ever as 'slow down'."""
+    from qoq.indexer.errors import InvalidInput
+    from qoq.server.limits import Limits, StationLimiter
+
+    s = InProcess(artefacts.index, tmp_path / "store", rate_limit=20.0)
+    try:
+        with pytest.raises(grpc.RpcError) as e:
+            s.client.score_pairs([("big", i, *OK) for i in range(65)])
+        assert e.value.code() == S.RESOURCE_EXHAUSTED and "at most 64 (the burst): split the call" in e.value.details()
+        assert len(s.client.score_pairs([("big", i, *OK) for i in range(64)])) == 64
+    finally:
+        s.close()
+    with pytest.raises(InvalidInput, match="exceeds the rate limit's burst 64"):
+        StationLimiter(Limits(max_pairs_per_call=100, rate=20.0))
+
+
 def test_rerank_paths_confined_to_archive_roots(artefacts, tmp_path):
     root = tmp_path / "archives"
     root.mkdir()

@@ -206,3 +206,44 @@ def test_the_server_itself_gives_up_at_the_deadline(artefacts, tmp_path, monkeyp
     finally:
         release.set()
         s.close()
+
+
+def test_requests_that_do_not_parse_and_bad_page_tokens_are_invalid_argument(server, artefacts):
+    """Raw bytes that are not a message: the thread-pool server answered INTERNAL, the aio server
+    UNKNOWN (which clients retry); a negative page token returned the ranking's tail."""
+    ch = server.client.channel
+    raw = dict(request_serializer=lambda b: b, response_deserializer=lambda b: b)
+    for bad in (b"\xff\xff\xff", pb.ScorePairsRequest(pairs=[pb.Pair(trajectory_id="x")]).SerializeToString()
+                .replace(b"x", b"\xff")):  # a corrupt wire format; a string field of bad UTF-8
+        with pytest.raises(grpc.RpcError) as e:
+            ch.unary_unary("/qoq.v1.Scoring/ScorePairs", **raw)(bad, timeout=30)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "does not parse" in e.value.details()
+    with pytest.raises(grpc.RpcError) as e:
+        list(ch.stream_stream("/qoq.v1.Scoring/ScoreStream", **raw)(iter([b"\xff\xff\xff"]), timeout=30))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "qoq.v1.Pair request does not parse" in e.value.details()
+    t = artefacts.trajectories[0]
+    server.client.score_pairs([(t.trajectory_id, 0, t.obs[0], t.action[0])])
+    for token in ("-1", " 1", "1_0"):
+        assert _code(server.client.stub.ListTrajectories, pb.ListTrajectoriesRequest(page_token=token)) == \
+            grpc.StatusCode.INVALID_ARGUMENT
+    assert server.client.info().n_stored_pairs == 1  # still serving
+
+
+def test_rerank_of_an_archive_with_a_damaged_chunk_is_data_loss(server, artefacts, tmp_path):
+    """A chunk that does not decode escaped as INTERNAL (a zstd RuntimeError)."""
+    import shutil
+
+    from qoq.client.archive import ArchiveError, read_demos
+
+    bad = artefacts.root / "damaged.zarr"
+    shutil.rmtree(bad, ignore_errors=True)
+    shutil.copytree(artefacts.archive, bad)
+    try:
+        chunk = next(p for p in sorted((bad / "data" / "obs").rglob("*")) if p.is_file() and p.name != "zarr.json")
+        chunk.write_bytes(b"garbage")
+        assert _code(lambda: server.client.rerank("damaged.zarr")) == grpc.StatusCode.DATA_LOSS
+        assert server.client.info().n_stored_pairs == 0  # still serving
+        with pytest.raises(ArchiveError, match="cannot read data/obs"):
+            read_demos(bad)
+    finally:
+        shutil.rmtree(bad, ignore_errors=True)

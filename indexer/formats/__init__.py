@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-from ..errors import InvalidInput
+from ..errors import CorruptArtefact, InvalidInput, QoQError
 from ..trajectory import Trajectory, validate_all
 from .lerobot import is_lerobot, read_lerobot
 from .replay_buffer import is_replay_buffer, read_replay_buffer
@@ -46,8 +46,21 @@ def detect(path: str | os.PathLike) -> str:
 
 def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_key: str | None = None,
          fmt: str = "auto") -> list[Trajectory]:
-    """Read any supported archive (``fmt="auto"`` recognises it) and validate it."""
+    """Read any supported archive (``fmt="auto"`` recognises it) and validate it. An archive whose
+    data cannot be decoded (a corrupt chunk, a truncated file) is :class:`CorruptArtefact`."""
     fmt = detect(path) if fmt == "auto" else fmt
+    try:
+        trajs = _read(path, obs_keys, filter_key, fmt)
+    except (QoQError, FileNotFoundError, PermissionError):
+        raise
+    except Exception as e:  # noqa: BLE001 -- zarr / h5py / pyarrow decode errors come in many types
+        raise CorruptArtefact(f"{path}: unreadable {fmt} archive ({type(e).__name__}: {e})") from e
+    validate_all(trajs)
+    return trajs
+
+
+def _read(path: str | os.PathLike, obs_keys: Sequence[str] | None, filter_key: str | None,
+          fmt: str) -> list[Trajectory]:
     if fmt == "robomimic":
         from ..storage import read_hdf5
 
@@ -61,7 +74,6 @@ def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_
         trajs = read_replay_buffer(path, obs_keys)
     else:
         raise InvalidInput(f"unknown archive format {fmt!r} (one of {', '.join(FORMATS)} or auto)")
-    validate_all(trajs)
     return trajs
 
 
