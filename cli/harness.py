@@ -4,11 +4,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
 
-from .argtypes import nonneg_float, positive_int
+from .argtypes import nonneg_float, nonneg_int, positive_int
 
 SIM_MISSING = ("the MuJoCo harness needs the 'sim' extra: pip install torch==2.13.0 && pip install -e '.[sim]' "
                "(mujoco 3.3.x, robosuite 1.5.1)")
@@ -45,8 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ev = sub.add_parser("eval", help="MuJoCo/robosuite evaluation harness").add_subparsers(dest="eval_cmd", required=True)
     mp = ev.add_parser("make-paired", help="record a Can-paired dataset (good + bad demo per initialisation)")
     mp.add_argument("--task", choices=["can"], default="can")
-    mp.add_argument("--pairs", type=int, default=100)
-    mp.add_argument("--validation", type=int, default=10, help="held-out good demos for the validation set")
+    mp.add_argument("--pairs", type=positive_int, default=100)
+    mp.add_argument("--validation", type=positive_int, default=10, help="held-out good demos for the validation set")
     mp.add_argument("--seed", type=int, default=0)
     mp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...",
                     help=_MIX_HELP)
@@ -56,19 +57,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     pp = ev.add_parser("paper", help="the paper's simulation experiment: curation accuracy, success rates, ablations")
     pp.add_argument("--task", choices=["can"], default="can")
-    pp.add_argument("--seeds", type=int, default=3)
+    pp.add_argument("--seeds", type=positive_int, default=3)
     pp.add_argument("--out", required=True, help="results directory")
-    pp.add_argument("--pairs", type=int, default=100)
-    pp.add_argument("--validation", type=int, default=10)
-    pp.add_argument("--rollouts", type=int, default=50, help="rollouts per trained policy")
-    pp.add_argument("--rollout-horizon", type=int, default=250)
-    pp.add_argument("--rollout-workers", type=int, default=2, help="simulator processes for rollouts")
+    pp.add_argument("--pairs", type=positive_int, default=100)
+    pp.add_argument("--validation", type=positive_int, default=10)
+    pp.add_argument("--rollouts", type=positive_int, default=50, help="rollouts per trained policy")
+    pp.add_argument("--rollout-horizon", type=positive_int, default=250)
+    pp.add_argument("--rollout-workers", type=positive_int, default=2, help="simulator processes for rollouts")
     pp.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer")
-    pp.add_argument("--width", type=int, default=128)
-    pp.add_argument("--history", type=int, default=4)
-    pp.add_argument("--train-steps", type=int, default=2000)
+    pp.add_argument("--width", type=positive_int, default=128)
+    pp.add_argument("--history", type=positive_int, default=4)
+    pp.add_argument("--train-steps", type=positive_int, default=2000)
     pp.add_argument("--proj-dim", type=_k, default=8192)
-    pp.add_argument("--br-steps", type=int, default=3000, help="Behavior Retrieval VAE training steps")
+    pp.add_argument("--br-steps", type=positive_int, default=3000, help="Behavior Retrieval VAE training steps")
     pp.add_argument("--ks", type=lambda s: tuple(_k(x) for x in s.split(",")), default=(1024, 4096, 8192, 32768, None),
                     help="OPORP k ablation, comma-separated ('none' = exact)")
     pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
@@ -84,7 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "kept in diagnosis.json across calls")
     dg.add_argument("--retrain-seeds", type=int, nargs="+", default=[], metavar="SEED",
                     help="seeds to re-train with (default: --seed); results are kept per variant and seed")
-    dg.add_argument("--rollouts", type=int, default=0,
+    dg.add_argument("--rollouts", type=nonneg_int, default=0,
                     help="with --retrain: train the QoQ / Behavior Retrieval curated sets the same way and roll "
                     "out this many episodes each (needs the sim extra)")
     dg.set_defaults(func=cmd_diagnose)
@@ -113,11 +114,19 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
     cfg = DemoConfig(pairs=a.pairs, n_validation=a.validation, seed=a.seed, policy=a.policy, width=a.width,
                      train_steps=a.train_steps, proj_dim=a.proj_dim, stations=a.stations, hz=a.hz)
+
+    def interrupt(*_):  # SIGTERM / SIGHUP (timeout, a CI cancel, a closed terminal) end the demo as Ctrl-C does:
+        raise KeyboardInterrupt  # its finally stops the server it started (in its own session: no signal reaches it)
+
+    before = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
         return run_demo(cfg, Path(a.out))
     except StageError as e:
         print(f"qoq demo: {e}", file=sys.stderr)
         return 1
+    finally:
+        for sig, h in before.items():
+            signal.signal(sig, h)
 
 
 def cmd_diagnose(a: argparse.Namespace) -> int:

@@ -93,12 +93,18 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
     res = d / "results.json"
     policy = json.loads(res.read_text())["config"]["policy"] if res.exists() else "transformer"
     train = read_zarr(d / "data" / "train.zarr")
-    meta = json.loads((d / "data" / "stats.json").read_text())["trajectory_meta"]["train"]
+    stats = json.loads((d / "data" / "stats.json").read_text())
+    meta = stats["trajectory_meta"]["train"]
     ckpt = d / "checkpoints" / f"all_data_seed{seed}.pt"
+    if not ckpt.is_file():  # before anything is written: a typo must not replace an earlier diagnosis
+        have = sorted(p.stem.removeprefix("all_data_seed") for p in (d / "checkpoints").glob("all_data_seed*.pt"))
+        raise InvalidInput(f"{ckpt}: no such checkpoint (the paper run has seeds {', '.join(have) or 'none'})")
+    # which recording the diagnosis is of: re-trained variants of another recording are dropped, not shown
+    data = {k: stats.get(k) for k in ("n_pairs", "n_train", "n_validation", "seed", "failure_mix")}
     labels = {t.trajectory_id: bool(t.success) for t in train}
     budget = default_budget(len(train), [t.success for t in train])
     modes = Counter(meta[t.trajectory_id]["mode"] for t in train)
-    out: dict = {"checkpoint": str(ckpt), "budget": budget, "modes": dict(modes), "variants": {}}
+    out: dict = {"checkpoint": str(ckpt), "data": data, "budget": budget, "modes": dict(modes), "variants": {}}
     for name, (val, layers, k, agg) in VARIANTS.items():
         try:
             eng = Engine.create(policy, ckpt, layers, ProjectorConfig(k))
@@ -113,8 +119,10 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
             out["phases"] = by_phase(train, scores, meta)
             (d / "plots").mkdir(exist_ok=True)
             phase_plot(d / "plots" / "score_by_phase.png", train, scores, meta)
-    previous = json.loads((d / "diagnosis.json").read_text()).get("retrained", {}) if (d / "diagnosis.json").exists() else {}
-    out["retrained"] = previous  # earlier retrained variants are kept (they are expensive)
+    before = json.loads((d / "diagnosis.json").read_text()) if (d / "diagnosis.json").exists() else {}
+    # earlier retrained variants are kept (they are expensive) -- if they were trained on this recording
+    same = before.get("data") in (None, data)  # (None: written before the recording was noted; cannot tell)
+    out["retrained"] = before.get("retrained", {}) if same else {}
     for key in retrain:
         if key not in RETRAIN:
             raise InvalidInput(f"unknown retrain variant {key!r}: choose from {sorted(RETRAIN)}")

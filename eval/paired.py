@@ -72,13 +72,19 @@ def format_failure_mix(mix) -> str:
 
 def bad_modes(n_pairs: int, seed: int = 0, mix=BAD_MODE_MIX) -> list[str]:
     """The failure mode of each pair: ``mix`` (default 60/20/20 toss/drop/wrong_bin), shuffled by
-    ``seed``; every mode after the first gets ``round(share * n_pairs)`` pairs, the first the rest."""
-    mix = tuple((m, float(f)) for m, f in mix)
-    counts = [int(round(frac * n_pairs)) for _, frac in mix[1:]]
-    if sum(counts) > n_pairs:
-        raise ValueError(f"failure mix {format_failure_mix(mix)} does not fit {n_pairs} pairs")
-    modes = [mix[0][0]] * (n_pairs - sum(counts))
-    for (mode, _), c in zip(mix[1:], counts):
+    ``seed``. Modes of share 0 get none; of the others every one after the first gets
+    ``round(share * n_pairs)`` pairs and the first the rest (largest remainders where those rounded
+    counts would not fit)."""
+    live = [(m, float(f)) for m, f in mix if float(f) > 0]
+    counts = [int(round(frac * n_pairs)) for _, frac in live[1:]]
+    if sum(counts) > n_pairs:  # e.g. 0.5 / 0.5 of 3 pairs
+        want = [frac * n_pairs for _, frac in live]
+        got = [int(w) for w in want]
+        for j in sorted(range(len(live)), key=lambda j: (got[j] - want[j], j))[: n_pairs - sum(got)]:
+            got[j] += 1
+        counts = got[1:]
+    modes = [live[0][0]] * (n_pairs - sum(counts))
+    for (mode, _), c in zip(live[1:], counts):
         modes += [mode] * c
     np.random.default_rng([seed, 1]).shuffle(modes)
     return modes
@@ -219,6 +225,7 @@ def write_paired(out_dir: str | os.PathLike, n_pairs: int, n_validation: int = 1
     ``out_dir``. Returns the stats."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "stats.json").unlink(missing_ok=True)  # it vouches for the stores: gone until they are all rewritten
     train, validation, stats = make_paired(n_pairs, n_validation, seed, progress, env, noise_std, return_stats=True,
                                            failure_mix=failure_mix)
     cropped = [grasp_and_move_only(t) for t in validation]

@@ -35,7 +35,7 @@ class RolloutResult:
 
     @property
     def success_rate(self) -> float:
-        return float(np.mean(self.success)) if self.success else 0.0
+        return float(np.mean(self.success)) if self.success else float("nan")  # no episodes: undefined, not 0
 
 
 def rollout(
@@ -59,6 +59,7 @@ def rollout(
     from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
+    env_done = not horizon  # an explicit horizon may be longer than the env's own (its 'done' is then ignored)
     horizon = int(horizon or env.horizon)
     hist = max(1, int(getattr(policy, "history", 1)))
     result = RolloutResult(list(map(int, init_seeds)), [], [])
@@ -78,7 +79,7 @@ def rollout(
             obs, done = env.step(action)
             window = np.concatenate([window[1:], obs[None]]) if hist > 1 else obs[None]
             success = env.is_success()
-            if (success and stop_on_success) or done:
+            if (success and stop_on_success) or (done and env_done):
                 break
         result.success.append(bool(success))
         result.steps.append(len(act_log) if record else env.t)

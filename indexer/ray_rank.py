@@ -90,7 +90,12 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
     """Pair scores of every pair of ``trajectories`` (concatenated in order), computed on Ray."""
     ray = _ray()
     trajectories = list(trajectories)
-    validate_all(trajectories)
+    # on the driver first: a mismatched checkpoint or wrong dims are one clear error, not an actor's traceback
+    from .engine import Engine
+
+    eng = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint)
+    validate_all(trajectories, eng.obs_dim, eng.action_dim)
+    del eng
     if num_workers < 1 or trajectories_per_block < 1:
         raise InvalidInput("num_workers and trajectories_per_block must be >= 1")
     if aggregate not in ("max", "mean"):

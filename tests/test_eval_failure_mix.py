@@ -32,6 +32,12 @@ def test_bad_modes_follow_the_mix():
     assert Counter(bad_modes(10, 0, (("drop", 0.5), ("wrong_bin", 0.5)))) == {"drop": 5, "wrong_bin": 5}
     assert Counter(bad_modes(7, 0, (("toss", 0.0), ("drop", 1.0)))) == {"drop": 7}
     assert bad_modes(50, 1) != bad_modes(50, 2)  # shuffled by the seed
+    zero_first = (("toss", 0.0), ("drop", 0.5), ("wrong_bin", 0.5))  # a share of 0 gets none (got the rest)
+    assert Counter(bad_modes(5, 0, zero_first)) == {"drop": 3, "wrong_bin": 2}
+    assert Counter(bad_modes(3, 0, zero_first)) == {"drop": 1, "wrong_bin": 2}  # (raised: did not fit)
+    for n in range(1, 30):  # rounded counts that would not fit fall back to largest remainders
+        c = Counter(bad_modes(n, 0, (("toss", 0.2), ("drop", 0.4), ("wrong_bin", 0.4))))
+        assert sum(c.values()) == n and all(abs(c[m] - f * n) < 1.5 for m, f in (("drop", 0.4), ("wrong_bin", 0.4)))
 
 
 def test_the_default_mix_reproduces_the_committed_dataset():

@@ -89,8 +89,34 @@ def test_tiny_demo_runs_end_to_end(tmp_path):
     assert (out / "policy.pt").exists() and (out / "index" / "index.json").exists()
     assert (out / "store").is_dir()
     # no server left behind
-    ps = subprocess.run(["pgrep", "-f", f"--store {out / 'store'}"], capture_output=True, text=True)
+    ps = subprocess.run(["pgrep", "-f", "--", f"--store {out / 'store'}"], capture_output=True, text=True)
     assert ps.stdout.strip() == ""
+
+
+def test_a_terminated_demo_stops_its_server(tmp_path):
+    """SIGTERM (timeout, a CI cancel) left the demo's server and its featurizer child running for ever:
+    the server runs in its own session, and only Ctrl-C ran the demo's clean-up."""
+    import signal
+    import time
+
+    out = tmp_path / "demo"
+    p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "demo", "--out", str(out), "--pairs", "2", "--validation",
+                          "1", "--train-steps", "20", "--stations", "1", "--hz", "2", "--width", "32", "--proj-dim",
+                          "512"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in p.stdout:
+            if "stream" in line.lower() and "station" in line.lower():  # the streaming stage has begun
+                break
+        time.sleep(1.0)
+        assert subprocess.run(["pgrep", "-f", "--", f"--store {out / 'store'}"], capture_output=True).stdout.strip()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(60) == 130
+    finally:
+        p.kill()
+    deadline = time.time() + 15
+    while time.time() < deadline and subprocess.run(["pgrep", "-f", "--", str(out / "index")], capture_output=True).stdout.strip():
+        time.sleep(0.2)
+    assert not subprocess.run(["pgrep", "-f", "--", str(out / "index")], capture_output=True).stdout.strip()
 
 
 def test_demo_without_sim_extra_says_so(monkeypatch, capsys):
@@ -164,6 +190,13 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path):
     assert (out / "diagnose" / "mlp" / "checkpoints" / "qoq_seed0.pt").exists()
     assert "Re-trained all-data policy" in (out / "diagnosis.md").read_text()
     assert main(["eval", "diagnose", "--results", str(out), "--retrain", "nope"]) == 2
+    kept = (out / "diagnosis.json").read_text()
+    assert main(["eval", "diagnose", "--results", str(out), "--seed", "5"]) == 2  # no such seed: nothing rewritten
+    assert (out / "diagnosis.json").read_text() == kept
+    # re-trained variants of another recording (the folder was re-recorded since) are dropped, not shown
+    (out / "diagnosis.json").write_text(json.dumps({**json.loads(kept), "data": {**d["data"], "n_pairs": 99}}))
+    assert main(["eval", "diagnose", "--results", str(out)]) == 0
+    assert json.loads((out / "diagnosis.json").read_text())["retrained"] == {}
 
 
 def test_scores_by_phase_of_the_demo(tmp_path):

@@ -44,3 +44,10 @@ def test_ray_rank_matches_single_process(tmp_path, cluster, capsys):
                  "--archive", str(tmp_path / "train.zarr"), "--budget", "4", "--out", str(tmp_path / "r.csv")]) == 0
     rows = list(csv.DictReader(open(tmp_path / "r.csv")))
     assert [x["trajectory_id"] for x in rows] == [r.trajectory_id for r in ref_rank]
+    capsys.readouterr()
+    # wrong dims: one line and exit 2, as without Ray (was an actor's RayTaskError traceback, exit 1)
+    write_zarr(tmp_path / "wide.zarr", [type(t)(t.trajectory_id, np.hstack([t.obs, t.obs]), t.action)
+                                        for t in synthetic_trajectories(2, seed=4, t=10)])
+    assert main(["rank", "--engine", "ray", "--index", str(tmp_path / "ix"), "--archive", str(tmp_path / "wide.zarr"),
+                 "--out", str(tmp_path / "r2.csv")]) == 2
+    assert "expected 5" in capsys.readouterr().err

@@ -129,6 +129,20 @@ def test_write_paired_store(env, tmp_path):
     assert sorted(m["mode"] for m in meta["train"].values() if m["mode"] != "good") == ["drop", "wrong_bin"]
     assert stats["failure_mix"] == "drop=0.5,wrong_bin=0.5" and stats["n_pairs"] == 2
 
+    # a re-recording that fails part-way leaves no stats.json vouching for stores it did not finish
+    import qoq.eval.paired as paired
+
+    def broken(*a, **kw):
+        raise RuntimeError("the simulator died")
+
+    real, paired.make_paired = paired.make_paired, broken
+    try:
+        with pytest.raises(RuntimeError):
+            write_paired(tmp_path, n_pairs=3, n_validation=1, seed=0, progress=False, env=env)
+    finally:
+        paired.make_paired = real
+    assert not (tmp_path / "stats.json").exists()
+
 
 def test_rollout_replayed_expert_and_zero_policy(env, good_demo):
     policy = ReplayPolicy(good_demo.action)
@@ -145,3 +159,10 @@ def test_rollout_replayed_expert_and_zero_policy(env, good_demo):
     res = rollout(ZeroPolicy(), env, [0, 1, 2], progress=False, horizon=15)
     assert res.success == [False, False, False] and res.steps == [15, 15, 15]
     assert res.trajectories == [] and res.success_rate == 0.0
+    own, env.horizon = env.horizon, 10  # an explicit horizon past the env's own runs to the end (was cut there)
+    try:
+        assert rollout(ZeroPolicy(), env, [0], progress=False, horizon=15).steps == [15]
+        assert rollout(ZeroPolicy(), env, [0], progress=False).steps == [10]
+    finally:
+        env.horizon = own
+    assert np.isnan(rollout(ZeroPolicy(), env, [], progress=False).success_rate)  # no episodes: undefined, not 0
