@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import signal
 import sys
 import time
 from pathlib import Path
+from typing import Iterator
 
 from .argtypes import nonneg_float, nonneg_int, positive_int
 
@@ -115,15 +117,30 @@ def cmd_demo(a: argparse.Namespace) -> int:
     cfg = DemoConfig(pairs=a.pairs, n_validation=a.validation, seed=a.seed, policy=a.policy, width=a.width,
                      train_steps=a.train_steps, proj_dim=a.proj_dim, stations=a.stations, hz=a.hz)
 
-    def interrupt(*_):  # SIGTERM / SIGHUP (timeout, a CI cancel, a closed terminal) end the demo as Ctrl-C does:
-        raise KeyboardInterrupt  # its finally stops the server it started (in its own session: no signal reaches it)
+    with terminate_as_interrupt():
+        try:
+            return run_demo(cfg, Path(a.out))
+        except StageError as e:
+            print(f"qoq demo: {e}", file=sys.stderr)
+            return 1
 
-    before = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
+
+@contextlib.contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM / SIGHUP (timeout, a CI cancel, a closed terminal) end the block as Ctrl-C does, so its
+    ``finally`` runs -- the demo's stops the server it started, which runs in its own session where no
+    signal reaches it. A signal already handled or ignored (nohup) stays so; repeats are ignored while
+    the clean-up runs."""
+    sigs = [sig for sig in (signal.SIGTERM, signal.SIGHUP) if signal.getsignal(sig) is signal.SIG_DFL]
+
+    def interrupt(*_):
+        for sig in sigs:
+            signal.signal(sig, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    before = {sig: signal.signal(sig, interrupt) for sig in sigs}
     try:
-        return run_demo(cfg, Path(a.out))
-    except StageError as e:
-        print(f"qoq demo: {e}", file=sys.stderr)
-        return 1
+        yield
     finally:
         for sig, h in before.items():
             signal.signal(sig, h)
@@ -144,13 +161,14 @@ def cmd_diagnose(a: argparse.Namespace) -> int:
 def cmd_make_paired(a: argparse.Namespace) -> int:
     if not _require_sim():
         return 3
-    from qoq.eval.paired import grasp_and_move_only, make_paired
-    from qoq.indexer.storage import write_json_atomic, write_zarr
+    from qoq.eval.paired import BAD_MODE_MIX, grasp_and_move_only, make_paired
+    from qoq.indexer.storage import check_replaceable, write_json_atomic, write_zarr
 
     out = Path(a.out)
     stem = out.with_suffix("") if out.suffix == ".zarr" else out
-    from qoq.eval.paired import BAD_MODE_MIX
-
+    for path in (out, f"{stem}_validation.zarr", f"{stem}_validation_grasp_move.zarr"):
+        check_replaceable(path)  # before minutes of recording
+    Path(f"{stem}_stats.json").unlink(missing_ok=True)  # it describes the stores: gone until they are rewritten
     train, val, stats = make_paired(a.pairs, a.validation, a.seed, progress=True, return_stats=True,
                                     failure_mix=a.failure_mix or BAD_MODE_MIX)
     attrs = {"task": a.task, "seed": a.seed}

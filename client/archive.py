@@ -64,15 +64,15 @@ def _zarr(path: Path) -> list[Demo]:
         obs = np.asarray(data["obs"][...], np.float32)
         act = np.asarray(data[akey][...], np.float32)
         ends = np.asarray(meta["episode_ends"][...], np.int64).reshape(-1)
+        ids = [str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta else None
     except Exception as e:  # noqa: BLE001 -- not numeric, or a chunk that does not decode
-        raise ArchiveError(f"{path}: cannot read data/obs, data/{akey} and meta/episode_ends as numbers "
+        raise ArchiveError(f"{path}: cannot read data/obs, data/{akey}, meta/episode_ends and meta/trajectory_id "
                            f"({type(e).__name__}: {e})") from None
     if not len(ends):
         raise ArchiveError(f"{path}: meta/episode_ends is empty: the archive holds no episodes")
     if ends[0] < 0 or np.any(np.diff(ends) < 0):
         raise ArchiveError(f"{path}: meta/episode_ends is not a non-decreasing index")
-    ids = ([str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta
-           else [f"episode_{i}" for i in range(len(ends))])
+    ids = ids if ids is not None else [f"episode_{i}" for i in range(len(ends))]
     if len(ids) != len(ends) or ends[-1] != len(obs) or len(obs) != len(act):
         raise ArchiveError(f"{path}: inconsistent store ({len(ids)} ids, {len(ends)} episodes ending at {ends[-1]}, "
                            f"{len(obs)} observations, {len(act)} actions)")

@@ -74,24 +74,32 @@ def start_server(index_dir: Path, store_dir: Path, log_path: Path, timeout: floa
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True)
     deadline = time.time() + timeout
     line = ""
-    while time.time() < deadline:
-        line = proc.stdout.readline()
-        if line.startswith("listening on "):
-            return proc, line.split("listening on ", 1)[1].strip()
-        if proc.poll() is not None:
-            break
+    try:
+        while time.time() < deadline:
+            line = proc.stdout.readline()
+            if line.startswith("listening on "):
+                return proc, line.split("listening on ", 1)[1].strip()
+            if proc.poll() is not None:
+                break
+    except BaseException:  # interrupted while it starts: it runs in its own session, so stop it here
+        stop_server(proc)
+        raise
     stop_server(proc)
     raise StageError(f"server did not start (first line {line!r}); see {log_path}")
 
 
 def stop_server(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL to its process group after 10 s -- also when the wait is interrupted."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(10)
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(5)
+            pass
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
 
 
 class LiveTable:

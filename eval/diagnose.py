@@ -7,6 +7,7 @@ and roll all three out."""
 from __future__ import annotations
 
 import json
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -123,6 +124,9 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
     # earlier retrained variants are kept (they are expensive) -- if they were trained on this recording
     same = before.get("data") in (None, data)  # (None: written before the recording was noted; cannot tell)
     out["retrained"] = before.get("retrained", {}) if same else {}
+    if not same and before.get("retrained"):
+        print(f"dropped re-trained variants {sorted(before['retrained'])}: they were trained on another recording "
+              f"({before.get('data')}, now {data})", file=sys.stderr)
     for key in retrain:
         if key not in RETRAIN:
             raise InvalidInput(f"unknown retrain variant {key!r}: choose from {sorted(RETRAIN)}")

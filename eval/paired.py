@@ -252,6 +252,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--noise-std", type=float, default=NOISE_STD)
     p.add_argument("--failure-mix", type=parse_failure_mix, default=BAD_MODE_MIX)
     args = p.parse_args(argv)
+    if args.pairs < 1 or args.validation < 1:
+        p.error("--pairs and --validation must be >= 1")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     stats = write_paired(args.out_dir, args.pairs, args.validation, args.seed, noise_std=args.noise_std,
                          failure_mix=args.failure_mix)

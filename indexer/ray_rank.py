@@ -93,7 +93,7 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
     # on the driver first: a mismatched checkpoint or wrong dims are one clear error, not an actor's traceback
     from .engine import Engine
 
-    eng = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint)
+    eng = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint, device="cpu")  # (no GPU context here)
     validate_all(trajectories, eng.obs_dim, eng.action_dim)
     del eng
     if num_workers < 1 or trajectories_per_block < 1:

@@ -49,6 +49,8 @@ class StationLimiter:
     def __init__(self, limits: Limits, tokens: "object | None" = None) -> None:
         self.limits, self.tokens = limits, tokens
         self._burst = limits.burst or max(64.0, limits.rate)
+        if limits.rate and self._burst < 1:
+            raise InvalidInput(f"--rate-burst {limits.burst:g} is below one pair: no call could ever pass")
         if limits.rate and limits.max_pairs_per_call > self._burst:
             raise InvalidInput(f"--max-pairs-per-call {limits.max_pairs_per_call} exceeds the rate limit's burst "
                                f"{self._burst:g}: larger calls could never pass; raise --rate-burst")

@@ -165,7 +165,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         if request.top_n < 0 or request.page_size < 0:
             raise InvalidInput("top_n and page_size must be >= 0")
         token = request.page_token or "0"
-        if not (token.isascii() and token.isdecimal()):  # (int() takes '-1', ' 1 ', '1_0')
+        if not (token.isascii() and token.isdecimal() and len(token) <= 18):  # (int() takes '-1', ' 1 ', '1_0')
             raise InvalidInput(f"bad page_token {request.page_token!r}")
         start = int(token)
         ranking, budget = self.scorer.ranking(request.finished_only)

@@ -184,3 +184,64 @@ def test_a_policy_factory_that_is_not_callable(artefacts, capsys):
     assert main(["index", "build", "--policy", "os:path", "--checkpoint", str(artefacts.checkpoint), "--validation",
                  str(artefacts.archive), "--out", "unused"]) == 2
     assert "not a callable factory" in capsys.readouterr().err
+
+
+def test_terminate_as_interrupt_keeps_nohup_and_ignores_repeats():
+    import os
+    import signal
+
+    from qoq.cli.harness import terminate_as_interrupt
+
+    old_hup = signal.signal(signal.SIGHUP, signal.SIG_IGN)  # as under nohup
+    old_term = signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with terminate_as_interrupt():
+                assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN  # nohup's choice stays
+                try:
+                    os.kill(os.getpid(), signal.SIGTERM)
+                    for _ in range(100):
+                        pass
+                finally:  # the clean-up: a second SIGTERM is ignored, not a second interrupt
+                    assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
+                    os.kill(os.getpid(), signal.SIGTERM)
+        assert signal.getsignal(signal.SIGTERM) is old_term and signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, old_hup)
+
+
+def test_stop_server_kills_a_server_that_ignores_sigterm_even_when_interrupted(tmp_path):
+    import subprocess as sp
+
+    from qoq.eval.demo import stop_server
+
+    p = sp.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                  "print('up', flush=True); time.sleep(60)"], stdout=sp.PIPE, text=True, start_new_session=True)
+    assert p.stdout.readline().strip() == "up"
+    real = p.wait
+
+    def interrupted(timeout=None):  # a second Ctrl-C during the clean-up's wait
+        p.wait = real
+        raise KeyboardInterrupt
+
+    p.wait = interrupted
+    with pytest.raises(KeyboardInterrupt):
+        stop_server(p)
+    assert p.poll() is not None  # killed all the same
+
+
+def test_only_decode_errors_of_an_archive_read_as_corrupt(artefacts, monkeypatch):
+    """A chunk that does not decode is DATA_LOSS; a bug or the machine's trouble is not dressed up as it."""
+    import qoq.indexer.formats as formats
+    from qoq.indexer.errors import CorruptArtefact
+
+    for raised, expect in ((RuntimeError("zstd: invalid input"), CorruptArtefact), (AttributeError("a bug"), AttributeError),
+                           (MemoryError(), MemoryError), (RecursionError(), RecursionError),
+                           (OSError(24, "Too many open files"), OSError)):
+        def reader(*a, **kw):
+            raise raised
+
+        monkeypatch.setattr(formats, "read_replay_buffer", reader)
+        with pytest.raises(expect) as e:
+            formats.read(artefacts.archive)
+        assert (expect is CorruptArtefact) == isinstance(e.value, CorruptArtefact)

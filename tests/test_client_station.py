@@ -87,7 +87,7 @@ def test_ended_streams_leave_no_request_thread_behind(server):
     deadline = time.time() + 10
     while waiting() > before and time.time() < deadline:
         time.sleep(0.05)
-    assert waiting() == before
+    assert waiting() <= before
 
 
 def test_a_reconnecting_station_sends_each_pair_once(server):

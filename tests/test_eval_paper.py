@@ -102,7 +102,7 @@ def test_a_terminated_demo_stops_its_server(tmp_path):
     out = tmp_path / "demo"
     p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "demo", "--out", str(out), "--pairs", "2", "--validation",
                           "1", "--train-steps", "20", "--stations", "1", "--hz", "2", "--width", "32", "--proj-dim",
-                          "512"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          "512"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         for line in p.stdout:
             if "stream" in line.lower() and "station" in line.lower():  # the streaming stage has begun
@@ -117,6 +117,36 @@ def test_a_terminated_demo_stops_its_server(tmp_path):
     while time.time() < deadline and subprocess.run(["pgrep", "-f", "--", str(out / "index")], capture_output=True).stdout.strip():
         time.sleep(0.2)
     assert not subprocess.run(["pgrep", "-f", "--", str(out / "index")], capture_output=True).stdout.strip()
+
+
+def test_a_demo_server_interrupted_while_it_starts_is_stopped(tmp_path):
+    """An interrupt while start_server waits for 'listening on' (the engine and featurizer child
+    loading) left the server running: it was never returned to the code that stops it."""
+    import signal
+    import time
+
+    from server_fixtures import build_artefacts
+
+    art = build_artefacts(tmp_path / "art")
+    store = tmp_path / "store"
+    code = ("import sys; from pathlib import Path; from qoq.cli.harness import terminate_as_interrupt; "
+            "from qoq.eval.demo import start_server; print('ready', flush=True)\n"
+            "with terminate_as_interrupt():\n"
+            f"    start_server(Path({str(art.index)!r}), Path({str(store)!r}), Path({str(tmp_path / 'log')!r}))")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+        deadline = time.time() + 30
+        while time.time() < deadline and not subprocess.run(["pgrep", "-f", "--", f"--store {store}"],
+                                                            capture_output=True).stdout.strip():
+            time.sleep(0.05)
+        p.send_signal(signal.SIGTERM)  # while the server starts
+        p.wait(30)
+    finally:
+        p.kill()
+    time.sleep(1.0)
+    assert not subprocess.run(["pgrep", "-f", "--", f"--store {store}"], capture_output=True).stdout.strip()
+    assert not subprocess.run(["pgrep", "-f", "--", str(art.index)], capture_output=True).stdout.strip()
 
 
 def test_demo_without_sim_extra_says_so(monkeypatch, capsys):

@@ -109,6 +109,8 @@ def test_a_call_larger_than_the_burst_says_split_it(artefacts, tmp_path):
         s.close()
     with pytest.raises(InvalidInput, match="exceeds the rate limit's burst 64"):
         StationLimiter(Limits(max_pairs_per_call=100, rate=20.0))
+    with pytest.raises(InvalidInput, match="below one pair"):
+        StationLimiter(Limits(rate=20.0, burst=0.5))
 
 
 def test_rerank_paths_confined_to_archive_roots(artefacts, tmp_path):

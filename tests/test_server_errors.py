@@ -223,7 +223,7 @@ def test_requests_that_do_not_parse_and_bad_page_tokens_are_invalid_argument(ser
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "qoq.v1.Pair request does not parse" in e.value.details()
     t = artefacts.trajectories[0]
     server.client.score_pairs([(t.trajectory_id, 0, t.obs[0], t.action[0])])
-    for token in ("-1", " 1", "1_0"):
+    for token in ("-1", " 1", "1_0", "9" * 5000):  # (int() of over 4,300 digits raises: was INTERNAL)
         assert _code(server.client.stub.ListTrajectories, pb.ListTrajectoriesRequest(page_token=token)) == \
             grpc.StatusCode.INVALID_ARGUMENT
     assert server.client.info().n_stored_pairs == 1  # still serving
@@ -244,6 +244,12 @@ def test_rerank_of_an_archive_with_a_damaged_chunk_is_data_loss(server, artefact
         assert _code(lambda: server.client.rerank("damaged.zarr")) == grpc.StatusCode.DATA_LOSS
         assert server.client.info().n_stored_pairs == 0  # still serving
         with pytest.raises(ArchiveError, match="cannot read data/obs"):
+            read_demos(bad)
+        shutil.rmtree(bad)
+        shutil.copytree(artefacts.archive, bad)
+        ids = next(p for p in sorted((bad / "meta" / "trajectory_id").rglob("*")) if p.is_file() and p.name != "zarr.json")
+        ids.write_bytes(b"garbage")  # the ids' chunk too (was a zstd traceback in qoq stream)
+        with pytest.raises(ArchiveError, match="cannot read"):
             read_demos(bad)
     finally:
         shutil.rmtree(bad, ignore_errors=True)

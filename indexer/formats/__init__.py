@@ -13,11 +13,14 @@ source's ids kept so scores can be written back (:func:`write_back`).
 """
 from __future__ import annotations
 
+import errno
 import os
 from pathlib import Path
 from typing import Sequence
 
 from ..errors import CorruptArtefact, InvalidInput, QoQError
+
+_NOT_DATA = {errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOSPC}  # the machine's trouble, not the archive's
 from ..trajectory import Trajectory, validate_all
 from .lerobot import is_lerobot, read_lerobot
 from .replay_buffer import is_replay_buffer, read_replay_buffer
@@ -51,9 +54,11 @@ def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_
     fmt = detect(path) if fmt == "auto" else fmt
     try:
         trajs = _read(path, obs_keys, filter_key, fmt)
-    except (QoQError, FileNotFoundError, PermissionError):
+    except (QoQError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError, MemoryError):
         raise
-    except Exception as e:  # noqa: BLE001 -- zarr / h5py / pyarrow decode errors come in many types
+    except (RuntimeError, OSError, ValueError, KeyError, EOFError) as e:  # zarr / h5py / pyarrow decode errors
+        if isinstance(e, (RecursionError, NotImplementedError)) or (isinstance(e, OSError) and e.errno in _NOT_DATA):
+            raise
         raise CorruptArtefact(f"{path}: unreadable {fmt} archive ({type(e).__name__}: {e})") from e
     validate_all(trajs)
     return trajs
