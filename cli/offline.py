@@ -166,11 +166,13 @@ def write_ranking_csv(path: str | Path, ranking) -> None:
 
 def cmd_rank(a: argparse.Namespace) -> int:
     from qoq.indexer.errors import InvalidInput
-    from qoq.indexer.formats import write_back
+    from qoq.indexer.formats import check_scores_path, write_back
     from qoq.indexer.storage import read_archive
 
     if not (a.out or a.write_back or a.scores_out):
         raise InvalidInput("nothing to write: give --out, --write-back or --scores-out")
+    if a.scores_out:
+        check_scores_path(a.scores_out)  # before the archive is scored and --out written
     trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.engine == "ray":
         from qoq.indexer.ray_rank import rank_ray

@@ -116,7 +116,7 @@ def read_zarr(path: str | os.PathLike) -> list[Trajectory]:
         raise InvalidInput(f"{path}: meta/episode_ends is not a non-decreasing index ending at {len(obs)}")
     meta = root["meta"]
     ids = (
-        [str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()]
+        [x.decode() if isinstance(x, bytes) else str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()]
         if "trajectory_id" in meta
         else [f"episode_{i}" for i in range(len(ends))]
     )
@@ -149,14 +149,17 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
     except OSError as e:
         raise CorruptArtefact(f"{path}: not a readable hdf5 file ({e})") from e
     with f:
-        if "data" not in f:
+        if not isinstance(f.get("data"), h5py.Group):
             raise InvalidInput(f"{path}: missing group 'data' (robomimic layout data/demo_N/...)")
         demos = sorted(f["data"].keys(), key=lambda k: (len(k), k))
         if filter_key is not None:
-            if f"mask/{filter_key}" not in f:
+            if not isinstance(f.get(f"mask/{filter_key}"), h5py.Dataset):
                 raise InvalidInput(f"{path}: no filter key mask/{filter_key}")
             keep = {x.decode() if isinstance(x, bytes) else str(x) for x in f[f"mask/{filter_key}"][...]}
-            demos = [d for d in demos if d in keep]
+            names, demos = demos, [d for d in demos if d in keep]
+            if not demos:
+                raise InvalidInput(f"{path}: mask/{filter_key} names no demo of data/ (it names {sorted(keep)[:5]}; "
+                                   f"data/ has {names[:5]})")
         out = []
         keys = list(obs_keys) if obs_keys else None
         for d in demos:

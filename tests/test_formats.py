@@ -256,3 +256,75 @@ def test_replay_buffer_without_episodes_says_so(tmp_path):
     root.create_array("meta/episode_ends", data=np.zeros(0, np.int64))
     with pytest.raises(InvalidInput, match="holds no episodes"):
         read(tmp_path / "empty.zarr")
+
+
+def test_bytes_ids_and_write_back_from_inside_a_store(tmp_path, monkeypatch):
+    """A zarr v2 store's ``|S`` trajectory ids were read as "b'demo_0'"; ``--write-back`` with the
+    archive given as '.' crashed (a path without a name) and with '..' wrote into the store."""
+    import zarr
+
+    from qoq.indexer.formats import default_scores_path
+
+    trajs = synthetic_trajectories(2, t=4)
+    root = zarr.open_group(str(tmp_path / "s.zarr"), mode="w", zarr_format=2)
+    root.create_array("data/obs", data=np.concatenate([t.obs for t in trajs]))
+    root.create_array("data/action", data=np.concatenate([t.action for t in trajs]))
+    root.create_array("meta/episode_ends", data=np.array([4, 8]))
+    root.create_array("meta/trajectory_id", data=np.array([b"demo_0", b"demo_1"]))
+    assert [t.trajectory_id for t in read(tmp_path / "s.zarr")] == ["demo_0", "demo_1"]
+    assert [t.trajectory_id for t in read_zarr(tmp_path / "s.zarr")] == ["demo_0", "demo_1"]
+    monkeypatch.chdir(tmp_path / "s.zarr" / "data")
+    assert default_scores_path("..", "replay_buffer") == tmp_path / "s.qoq_scores.csv"
+    monkeypatch.chdir(tmp_path / "s.zarr")
+    assert default_scores_path(".", "replay_buffer") == tmp_path / "s.qoq_scores.csv"
+
+
+def test_rank_checks_its_scores_path_before_writing_anything(tmp_path, capsys):
+    write_zarr(tmp_path / "a.zarr", synthetic_trajectories(2, t=4))
+    assert main(["rank", "--index", str(tmp_path / "nope"), "--archive", str(tmp_path / "a.zarr"), "--out",
+                 str(tmp_path / "r.csv"), "--scores-out", str(tmp_path / "s.txt")]) == 2
+    assert "must end in .csv or .parquet" in capsys.readouterr().err and not (tmp_path / "r.csv").exists()
+
+
+def test_malformed_layouts_are_one_line_errors(tmp_path):
+    import zarr
+
+    from qoq.indexer.errors import CorruptArtefact
+
+    with h5py.File(tmp_path / "d.hdf5", "w") as f:
+        f["data"] = np.zeros(3)  # a dataset where the group goes
+    with pytest.raises(InvalidInput, match="missing group 'data'"):
+        read(tmp_path / "d.hdf5")
+    with h5py.File(tmp_path / "m.hdf5", "w") as f:
+        f["data/demo_0/obs/s"], f["data/demo_0/actions"] = np.zeros((3, 2)), np.zeros((3, 2))
+        f["mask/valid"] = np.array([b"demo_7"])
+    with pytest.raises(InvalidInput, match="mask/valid names no demo"):
+        read(tmp_path / "m.hdf5", filter_key="valid")
+    root = zarr.open_group(str(tmp_path / "z.zarr"), mode="w")
+    root.create_array("data", data=np.zeros(3))
+    root.create_group("meta")
+    with pytest.raises(InvalidInput, match="must be groups"):
+        read(tmp_path / "z.zarr")
+    (tmp_path / "lr" / "meta").mkdir(parents=True)
+    (tmp_path / "lr" / "meta" / "info.json").write_text("[]")
+    with pytest.raises(CorruptArtefact, match="not a LeRobot info.json"):
+        read(tmp_path / "lr", fmt="lerobot")
+
+
+@needs_pyarrow
+def test_lerobot_unknown_labels_null_indices_and_reserved_obs_keys(tmp_path):
+    trajs = synthetic_trajectories(3, t=4)
+    root = write_lerobot_v21(tmp_path / "ds", trajs)
+    for e, v in {0: [False, False, False, True], 1: [False] * 4, 2: [None] * 4}.items():
+        f = root / f"data/chunk-000/episode_{e:06d}.parquet"
+        pq.write_table(pq.read_table(f).append_column("next.success", pa.array(v, pa.bool_())), f)
+    assert [t.success for t in read(root)] == [True, False, None]  # all null: unknown (was read as failed)
+    with pytest.raises(InvalidInput, match=r"\['action'\] cannot be observation keys"):
+        read(root, ["observation.state", "action"])
+    f = root / "data/chunk-000/episode_000001.parquet"
+    t = pq.read_table(f)
+    ep = t["episode_index"].to_pylist()
+    ep[2] = None
+    pq.write_table(t.set_column(t.schema.get_field_index("episode_index"), "episode_index", pa.array(ep, pa.int64())), f)
+    with pytest.raises(InvalidInput, match="'episode_index' has 1 null values"):
+        read(root)

@@ -24,7 +24,7 @@ _NOT_DATA = {errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOSPC}  # the mach
 from ..trajectory import Trajectory, validate_all
 from .lerobot import is_lerobot, read_lerobot
 from .replay_buffer import is_replay_buffer, read_replay_buffer
-from .scores import default_scores_path, write_lerobot_scores, write_scores_table
+from .scores import check_scores_path, default_scores_path, write_lerobot_scores, write_scores_table
 
 FORMATS = ("robomimic", "replay_buffer", "lerobot")
 
@@ -96,4 +96,4 @@ def write_back(source: str | os.PathLike, ranking, out: str | os.PathLike | None
 
 
 __all__ = ["FORMATS", "detect", "read", "write_back", "read_lerobot", "read_replay_buffer",
-           "write_scores_table", "write_lerobot_scores", "default_scores_path"]
+           "write_scores_table", "write_lerobot_scores", "default_scores_path", "check_scores_path"]

@@ -48,6 +48,9 @@ def load_info(root: str | os.PathLike) -> dict:
     if not p.is_file():
         raise InvalidInput(f"{root}: not a LeRobot dataset (no meta/info.json)")
     info = read_json(p, "info.json")
+    if not isinstance(info, dict) or not isinstance(info.get("splits") or {}, dict) \
+            or not isinstance(info.get("features") or {}, dict):
+        raise CorruptArtefact(f"{p}: not a LeRobot info.json (an object with 'features' and 'splits' objects)")
     version = info.get("codebase_version")
     if version not in SUPPORTED:
         raise InvalidInput(f"{p}: codebase_version {version!r} is not supported (supported: {', '.join(SUPPORTED)})")
@@ -101,6 +104,10 @@ def read_lerobot(root: str | os.PathLike, obs_keys: Sequence[str] | None = None,
     root = Path(root)
     info = load_info(root)
     keys = list(obs_keys or DEFAULT_OBS)
+    reserved = [k for k in keys if k in ("action", "episode_index", "frame_index", "next.success")]
+    if reserved or len(set(keys)) != len(keys):
+        raise InvalidInput(f"{root}: --obs-keys {keys}: " + (f"{reserved} cannot be observation keys" if reserved
+                                                              else "a key is named twice"))
     feats = info.get("features") or {}
     if feats:
         missing = [k for k in keys + ["action"] if k not in feats]
@@ -124,11 +131,17 @@ def read_lerobot(root: str | os.PathLike, obs_keys: Sequence[str] | None = None,
         table = pa.concat_tables(tables, promote_options="permissive")
     except pa.ArrowException as e:
         raise InvalidInput(f"{root}: data files disagree on their schema ({e})") from e
+    for col in ("episode_index", "frame_index"):
+        if table[col].null_count:
+            raise InvalidInput(f"{root}: column '{col}' has {table[col].null_count} null values")
     ep = table["episode_index"].to_numpy().astype(np.int64)
     fr = table["frame_index"].to_numpy().astype(np.int64)
     obs = np.concatenate([_to_2d(table[k], k, root) for k in keys], axis=1)
     act = _to_2d(table["action"], "action", root)
-    succ = table["next.success"].to_numpy(zero_copy_only=False).astype(bool) if has_succ else None
+    if has_succ:  # per frame: 1 success, 0 not, NaN unknown (null)
+        succ = np.array([np.nan if v is None else float(bool(v)) for v in table["next.success"].to_pylist()])
+    else:
+        succ = None
     keep = _split(info, filter_key, root) if filter_key is not None else None
     order = np.lexsort((fr, ep))
     ep, fr, obs, act = ep[order], fr[order], obs[order], act[order]
@@ -143,7 +156,8 @@ def read_lerobot(root: str | os.PathLike, obs_keys: Sequence[str] | None = None,
             dup = len(np.unique(fr[s:t])) != t - s
             raise InvalidInput(f"{root}: episode {e} has {'duplicate' if dup else 'missing'} frames "
                                f"(frame_index is not 0..{t - s - 1})")
-        label = None if succ is None else bool(succ[s:t].any())
+        known = None if succ is None else succ[s:t][~np.isnan(succ[s:t])]
+        label = None if known is None or not len(known) else bool(known.any())  # all null: unknown, not failed
         out.append(Trajectory(str(e), obs[s:t], act[s:t], label, {"episode_index": e}))
     if not out:
         raise InvalidInput(f"{root}: no episodes" + (f" in split {filter_key!r}" if filter_key else ""))

@@ -58,6 +58,8 @@ def read_replay_buffer(path: str | os.PathLike, obs_keys: Sequence[str] | None =
         if g not in root:
             raise InvalidInput(f"{path}: missing group '{g}' (expected the ReplayBuffer layout data/*, meta/episode_ends)")
     data, meta = root["data"], root["meta"]
+    if not (hasattr(data, "array_keys") and hasattr(meta, "array_keys")):
+        raise InvalidInput(f"{path}: data and meta must be groups (the ReplayBuffer layout data/*, meta/episode_ends)")
     names = sorted(data.array_keys())
     act_key = "action" if "action" in names else "actions" if "actions" in names else None
     if act_key is None:
@@ -94,7 +96,7 @@ def read_replay_buffer(path: str | os.PathLike, obs_keys: Sequence[str] | None =
             raise InvalidInput(f"{path}: data/{k} is not numeric ({arr.dtype}: {e})") from e
     obs = np.concatenate([arrays[k] for k in keys], axis=1)
     act = arrays[act_key]
-    ids = ([str(x) for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta
+    ids = (_ids(meta["trajectory_id"][...]) if "trajectory_id" in meta
            else [f"episode_{i}" for i in range(len(ends))])
     if len(ids) != len(ends):
         raise InvalidInput(f"{path}: {len(ids)} trajectory ids for {len(ends)} episodes")
@@ -107,3 +109,9 @@ def read_replay_buffer(path: str | os.PathLike, obs_keys: Sequence[str] | None =
         out.append(Trajectory(ids[i], obs[start:end], act[start:end], s, {"episode_index": i}))
         start = end
     return out
+
+
+def _ids(values) -> list[str]:
+    """Trajectory ids as text: a zarr v2 store may hold them as bytes (``|S``), which ``str`` would
+    turn into ``"b'demo_0'"``."""
+    return [x.decode(errors="replace") if isinstance(x, bytes) else str(x) for x in np.asarray(values).tolist()]

@@ -31,6 +31,11 @@ def _tmp(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp")
 
 
+def check_scores_path(path: str | os.PathLike) -> None:
+    if Path(path).suffix not in (".csv", ".parquet"):
+        raise InvalidInput(f"{path}: scores file must end in .csv or .parquet")
+
+
 def write_scores_table(path: str | os.PathLike, ranking: Sequence[Scored]) -> Path:
     path = Path(path)
     tmp = _tmp(path)
@@ -84,7 +89,7 @@ def write_lerobot_scores(path: str | os.PathLike, ranking: Sequence[Scored]) -> 
 def default_scores_path(source: str | os.PathLike, fmt: str) -> Path:
     """Where ``--write-back`` puts scores: inside a LeRobot folder's meta/, else a sibling CSV
     (``demo.hdf5`` -> ``demo.qoq_scores.csv``; a zarr store is never written into)."""
-    source = Path(source)
+    source = Path(source).resolve()  # ('.' or '..' has no name of its own)
     if fmt == "lerobot":
         return source / SCORES_FILE
     name = source.name
