@@ -40,19 +40,20 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from qoq.indexer.errors import QoQError
 
+    name = " ".join(x for x in (args.command, getattr(args, "index_cmd", None), getattr(args, "eval_cmd", None)) if x)
     try:
         return int(args.func(args) or 0)
     except (QoQError, OSError) as e:  # OSError: missing/unwritable paths, a file where a folder goes, ...
-        print(f"qoq {args.command}: error: {e}", file=sys.stderr)
+        print(f"qoq {name}: error: {e}", file=sys.stderr)
         return 2
     except Exception as e:
         archive = sys.modules.get("qoq.client.archive")
         if archive is not None and isinstance(e, archive.ArchiveError):
-            print(f"qoq {args.command}: error: {e}", file=sys.stderr)
+            print(f"qoq {name}: error: {e}", file=sys.stderr)
             return 2
         grpc = sys.modules.get("grpc")
         if grpc is not None and isinstance(e, grpc.RpcError):  # a server said no, or is not there
-            print(f"qoq {args.command}: error: server answered {e.code().name}: {e.details()}", file=sys.stderr)
+            print(f"qoq {name}: error: server answered {e.code().name}: {e.details()}", file=sys.stderr)
             return 2
         raise
     except KeyboardInterrupt:

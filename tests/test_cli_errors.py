@@ -50,7 +50,9 @@ def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, 
     build = ["index", "build", "--policy", "mlp", "--checkpoint", str(artefacts.checkpoint), "--validation",
              str(artefacts.archive), "--proj-dim", "64", "--out"]
     assert main(build + [str(victim)]) == 2
-    assert "is not a QoQ index" in capsys.readouterr().err and (victim / "src" / "notes.txt").read_text() == "important"
+    err = capsys.readouterr().err
+    assert err.startswith("qoq index build: error:")  # (a two-word command is named whole)
+    assert "is not a QoQ index" in err and (victim / "src" / "notes.txt").read_text() == "important"
     ckpt = tmp_path / "policy.pt"
     ckpt.write_bytes(artefacts.checkpoint.read_bytes())
     assert main(build + [str(ckpt)]) == 2 and "is a file" in capsys.readouterr().err and ckpt.is_file()
