@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from .errors import ConfigMismatch, CorruptArtefact, EmptyIndex, InvalidInput, NotFound
-from .storage import read_json
+from .storage import read_json, refuse_to_replace
 
 SETS = ("positive", "negative")
 MANIFEST = "index.json"
@@ -45,21 +45,15 @@ FORMAT = "qoq.index/1"
 
 def check_replaceable(path: str | os.PathLike) -> None:
     """An existing ``path`` may be replaced by an index snapshot only when it is a QoQ index (its
-    manifest says so) or an empty directory: anything else is a user's file or folder given by mistake."""
-    path = Path(path)
-    if not path.exists() and not path.is_symlink():
-        return
-    if not path.is_dir():
-        raise InvalidInput(f"{path} is a file, not a QoQ index directory: refusing to replace it")
-    if not any(path.iterdir()):
-        return
+    manifest says so) or an empty directory."""
+    refuse_to_replace(path, "QoQ index", _qoq_index)
+
+
+def _qoq_index(path: Path) -> bool:
     try:
-        ours = json.loads((path / MANIFEST).read_text()).get("format") == FORMAT
+        return json.loads((path / MANIFEST).read_text()).get("format") == FORMAT
     except (OSError, ValueError, AttributeError):
-        ours = False
-    if not ours:
-        raise InvalidInput(f"{path} exists and is not a QoQ index: refusing to replace it; choose another path "
-                           "or remove it")
+        return False
 
 
 def _fsync_dir(directory: Path) -> None:

@@ -27,25 +27,32 @@ from .errors import CorruptArtefact, InvalidInput
 from .trajectory import Trajectory, validate_all
 
 
-def check_replaceable(path: str | os.PathLike) -> None:
-    """``write_zarr`` replaces an existing ``path`` only when QoQ wrote it (attribute format
-    ``qoq.replay_buffer``) or it is an empty directory: not a user's folder or dataset."""
-    import zarr
-
+def refuse_to_replace(path: str | os.PathLike, what: str, is_ours) -> None:
+    """An existing ``path`` may be replaced only when ``is_ours(path)`` (a ``what`` QoQ wrote) or it
+    is an empty directory: anything else is a user's file or folder given by mistake."""
     path = Path(path)
     if not path.exists() and not path.is_symlink():
         return
     if not path.is_dir():
-        raise InvalidInput(f"{path} is a file, not a zarr store directory: refusing to replace it")
-    if not any(path.iterdir()):
-        return
+        raise InvalidInput(f"{path} is a file, not a {what} (a directory): refusing to replace it")
+    if any(path.iterdir()) and not is_ours(path):
+        raise InvalidInput(f"{path} exists and is not a {what}: refusing to replace it; choose another path "
+                           "or remove it")
+
+
+def _qoq_zarr(path: Path) -> bool:
+    import zarr
+
     try:
-        ours = zarr.open_group(str(path), mode="r").attrs.get("format") == "qoq.replay_buffer"
+        return zarr.open_group(str(path), mode="r").attrs.get("format") == "qoq.replay_buffer"
     except Exception:  # noqa: BLE001 -- not a zarr store at all
-        ours = False
-    if not ours:
-        raise InvalidInput(f"{path} exists and is not a zarr store written by QoQ: refusing to replace it; "
-                           "choose another path or remove it")
+        return False
+
+
+def check_replaceable(path: str | os.PathLike) -> None:
+    """``write_zarr`` replaces an existing ``path`` only when QoQ wrote it (attribute format
+    ``qoq.replay_buffer``) or it is an empty directory: not a user's folder or dataset."""
+    refuse_to_replace(path, "zarr store written by QoQ", _qoq_zarr)
 
 
 def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attrs: dict | None = None) -> Path:
