@@ -27,7 +27,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # like the server's default (befo
 
 import numpy as np  # noqa: E402
 
-import qoq.indexer.index as index_mod  # noqa: E402
+import qoq.indexer.flat as flat_mod  # noqa: E402
 from qoq.indexer.index import ValidationIndex  # noqa: E402
 
 
@@ -66,11 +66,11 @@ def run(n: int, dim: int, batches: list[int], reps: int) -> dict:
         fa = best_ms(lambda: faiss_index.search(q, 1), reps)
         nu = best_ms(lambda: _numpy_max_ip(faiss_index, q), reps)
         bl = best_ms(lambda: ix.max_ip(q), reps)
-        grouped_below, index_mod.FLAT_GEMV_BELOW = index_mod.FLAT_GEMV_BELOW, 3
+        grouped_below, flat_mod.FLAT_GEMV_BELOW = flat_mod.FLAT_GEMV_BELOW, 3
         try:
             one = best_ms(lambda: ix.max_ip(q), reps)
         finally:
-            index_mod.FLAT_GEMV_BELOW = grouped_below
+            flat_mod.FLAT_GEMV_BELOW = grouped_below
         diff = float(np.abs(ix.max_ip(q) - faiss_index.search(q, 1)[0][:, 0]).max())
         rows.append({"batch": b, "faiss_ms": fa, "numpy_ms": nu, "blas_ms": bl, "one_product_ms": one,
                      "speedup": fa / bl, "speedup_vs_one_product": one / bl,

@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import math
 import queue
-import shutil
 import threading
 from collections import deque
 from concurrent.futures import Future
@@ -23,13 +22,13 @@ import numpy as np
 
 from qoq.indexer import live
 from qoq.indexer.engine import Engine
-from qoq.indexer.errors import CorruptArtefact, EmptyIndex, InvalidInput, NotFound
+from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound
 from qoq.indexer.history import StreamWindow
-from qoq.indexer.index import SETS, ValidationIndex
+from qoq.indexer.index import SETS
 from qoq.indexer.scoring import TrajectoryScore, default_budget, rank_trajectories
 from qoq.indexer.trajectory import Trajectory
 
-from . import admin
+from . import admin, recovery
 from .exceptions import Aborted, QueueFull
 from .state import PairResult, _Grow, _Item, _Traj
 from .store import PairStore
@@ -66,52 +65,21 @@ class LiveScorer:
     def _open(self, engine: Engine) -> None:
         self.obs_dim = engine.obs_dim or self.store.state.obs_dim
         self.action_dim = engine.action_dim or self.store.state.action_dim
-        ValidationIndex.recover(self.store.index_dir)  # a crash between a snapshot's two renames
-        for tmp in self.store.dir.glob(f".{self.store.index_dir.name}.*"):  # a crash inside one: its temp dir
-            shutil.rmtree(tmp, ignore_errors=True)  # (the store is this process's alone: PairStore locks it)
-        if self.store.index_dir.exists():
-            self.store.check_index()
-            engine.index = ValidationIndex.load(self.store.index_dir, expect_hash=engine.config_hash)
-        elif self.store.state.n_pairs or self.store.state.maxes_version:
-            # the store's validation snapshot is gone: serving the original index would be a guess
-            raise CorruptArtefact(f"{self.store.index_dir}: the store's validation index snapshot is missing "
-                                  f"({self.store.state.n_pairs} stored pairs depend on it)")
+        recovery.open_index(self.store, engine)
         self._lock = threading.RLock()        # store, in-memory arrays, index mutations
         self._qlock = threading.Condition()    # queue and acceptance state
         self._feat_lock = threading.Lock()     # one featurizer call at a time
         self._queue: deque[_Item] = deque()
-        self._trajs: dict[str, _Traj] = {}
         self._load()
 
     # ---- startup -------------------------------------------------------------------------
     def _load(self) -> None:
-        st = self.store.state
-        rows = self.store.read_all()
-        dim = self.engine.featurizer.dim
-        self._vec = _Grow(rows.get("vector", np.zeros((0, dim), np.float32)))
-        ids = rows.get("ids", np.zeros((0, 2), np.int64))
-        self._codes, self._steps = _Grow(ids[:, 0]), _Grow(ids[:, 1])
-        mx = rows.get("maxes", np.zeros((0, 2)))
-        index = self.engine.index
-        if index.meta.get("store_version", 0) == st.maxes_version and len(mx) == st.n_pairs:
-            pos, neg = mx[:, 0], mx[:, 1]
-        else:  # crash between an index snapshot and the max rewrite: recompute from the vectors
-            pos, neg = live.recompute(self._vec.data, index)
-        self._pos, self._neg = _Grow(pos), _Grow(neg)
-        self._score = _Grow(np.zeros(0))
-        finished = set(st.finished)
-        for code, tid in enumerate(st.trajectories):
-            self._trajs[tid] = _Traj(tid, self.engine.history, code, finished=tid in finished)
-        by_code = list(self._trajs.values())
-        for r, (c, s) in enumerate(ids.tolist()):
-            if not (0 <= c < len(by_code)) or s != by_code[c].n:  # rows are appended in step order
-                raise CorruptArtefact(f"{self.store.dir / 'pairs.zarr' / 'ids'}: row {r} (trajectory code {c}, "
-                                      f"step {s}) does not continue its trajectory: the store is corrupt")
-            by_code[c].rows.append(r)
-        for t in by_code:
-            t.next_step = t.staged = t.n
-        self._score.extend(np.zeros(st.n_pairs))
-        if st.n_pairs:
+        s = recovery.load(self.store, self.engine)
+        self._vec, self._codes, self._steps, self._pos, self._neg = s.vec, s.codes, s.steps, s.pos, s.neg
+        self._trajs: dict[str, _Traj] = s.trajs
+        n = self.store.state.n_pairs
+        self._score = _Grow(np.zeros(n))
+        if n:
             self._rescore()
         if not self.store.index_dir.exists():
             self._snapshot()

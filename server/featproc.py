@@ -22,37 +22,22 @@ from pathlib import Path
 
 import numpy as np
 
+from .fdio import read_exact, write_all
+
 log = logging.getLogger(__name__)
 _REQ = struct.Struct("<IIII")     # batch, history, obs dim, action dim
 _LEN = struct.Struct("<Q")
 
 
-def _read_exact(fd: int, n: int) -> bytes | None:
-    chunks, got = [], 0
-    while got < n:
-        b = os.read(fd, min(n - got, 1 << 22))
-        if not b:
-            return None
-        chunks.append(b)
-        got += len(b)
-    return b"".join(chunks) if len(chunks) != 1 else chunks[0]
-
-
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        view = view[os.write(fd, view):]
-
-
 def _send(fd: int, payload: bytes) -> None:
-    _write_all(fd, _LEN.pack(len(payload)) + payload)
+    write_all(fd, _LEN.pack(len(payload)) + payload)
 
 
 def _recv(fd: int) -> bytes | None:
-    head = _read_exact(fd, _LEN.size)
+    head = read_exact(fd, _LEN.size)
     if head is None:
         return None
-    return _read_exact(fd, _LEN.unpack(head)[0])
+    return read_exact(fd, _LEN.unpack(head)[0])
 
 
 class FeaturizerProcess:

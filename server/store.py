@@ -12,7 +12,7 @@ Layout of ``STORE/``::
     wal.<seq>.log  write-ahead log: one checksummed binary record per micro-batch not yet folded
 
 A micro-batch is made durable by *one* buffered write of a compact record to the write-ahead log
-(:func:`encode_record`: header, new trajectory ids, the five columns' raw bytes, crc32) -- the
+(server/wal.py :func:`~qoq.server.wal.encode_record`: header, new trajectory ids, the five columns' raw bytes, crc32) -- the
 caller acknowledges its pairs only after :meth:`PairStore.append` returns, so an acknowledged pair
 survives kill -9 (the kernel holds the written bytes; like the zarr path, no fsync). A background
 thread *folds* the log into the zarr arrays every ``fold_interval`` seconds (rows ``[n, n+b)``,
@@ -27,9 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import struct
 import threading
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,6 +38,8 @@ from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, InvalidInput
 from qoq.indexer.storage import read_json, write_json_atomic
 
 from .exceptions import StoreInUse
+from .fdio import HeldLock, lock_exclusive, write_all
+from .wal import COLUMNS, decode_records, encode_record, segments
 
 FORMAT = "qoq.pair_store/3"      # /2: every chunk carries a crc32c checksum; /3: every chunk is written
 FORMATS = ("qoq.pair_store/1", "qoq.pair_store/2", FORMAT)
@@ -49,11 +49,6 @@ _MAY_BE_SKIPPED = ("obs", "action")
 STATE = "state.json"
 CHUNK = 256          # growth quantum is CHUNK * 16 rows
 CHUNK_BYTES = 1 << 20  # new stores: folds write whole chunks (existing stores keep theirs)
-COLUMNS = ("ids", "maxes", "obs", "action", "vector")
-WAL_MAGIC = b"QWAL"
-# magic, crc32 (of everything after it), payload bytes, first row, rows, obs dim, action dim,
-# trajectory code of the first new id, number of new ids
-_HDR = struct.Struct("<4sIIQIIIII")
 FOLD_INTERVAL = 0.5   # seconds between background folds of the log into zarr
 # Every chunk is written, also one that equals the fill value (zarr skips those by default): the open
 # check requires each chunk under the commit mark to exist (e.g. 4,096 zero actions of a station
@@ -234,22 +229,13 @@ class PairStore:
         return out
 
     # ---- write-ahead log ---------------------------------------------------------------
-    def _segments(self) -> list[tuple[int, Path]]:
-        out = []
-        for p in self.dir.glob("wal.*.log"):
-            try:
-                out.append((int(p.name.split(".")[1]), p))
-            except ValueError:
-                continue
-        return sorted(out)
-
     def _last_seq(self) -> int:
-        segs = self._segments()
+        segs = segments(self.dir)
         return segs[-1][0] if segs else 0
 
     def _replay(self) -> None:
         """Fold the log segments a crash left behind (see the module docstring), then delete them."""
-        segs = self._segments()
+        segs = segments(self.dir)
         if not segs:
             return
         st = self.state
@@ -307,7 +293,7 @@ class PairStore:
                 self._open_segment()
             at = os.lseek(self._wal_fd, 0, os.SEEK_CUR)
             try:
-                _write_all(self._wal_fd, rec)
+                write_all(self._wal_fd, rec)
                 if self.fsync:
                     os.fsync(self._wal_fd)
             except BaseException:  # e.g. disk full: cut the torn record so the log stays replayable
@@ -422,76 +408,11 @@ class PairStore:
 def _lock(directory: Path) -> int:
     """An exclusive lock on ``directory/lock`` (released when its descriptor closes, also by kill -9):
     a second server on the same store would replay and delete the first one's live log segment."""
-    import fcntl
-
-    fd = os.open(directory / "lock", os.O_RDWR | os.O_CREAT, 0o644)
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        pid = os.read(fd, 32).decode(errors="replace").strip()
-        os.close(fd)
+        return lock_exclusive(directory / "lock")
+    except HeldLock as e:
         raise StoreInUse(f"{directory}: the pair store is open in another process"
-                         f"{f' (pid {pid})' if pid else ''}; one server per store") from None
-    os.ftruncate(fd, 0)
-    os.write(fd, str(os.getpid()).encode())
-    return fd
-
-
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        view = view[os.write(fd, view):]
-
-
-def encode_record(lo: int, rows: dict[str, np.ndarray], code0: int, new_ids: list[str]) -> bytes:
-    """One log record: header, new trajectory ids (u32 length + utf-8 each), the columns' bytes."""
-    b, d, a = len(rows["ids"]), rows["obs"].shape[1], rows["action"].shape[1]
-    parts = [struct.pack("<I", len(x)) + x for x in (i.encode() for i in new_ids)]
-    parts += [rows[k].tobytes() for k in COLUMNS]
-    payload = b"".join(parts)
-    tail = _HDR.pack(WAL_MAGIC, 0, len(payload), lo, b, d, a, code0, len(new_ids))[8:]
-    crc = zlib.crc32(payload, zlib.crc32(tail))
-    return b"".join((WAL_MAGIC, struct.pack("<I", crc), tail, payload))
-
-
-def decode_records(data: bytes, path: Path, dim: int, last: bool = True):
-    """Yield ``(lo, rows, code0, new_ids)`` per record of a log segment. A torn final record (of the
-    newest segment) is dropped -- it was never acknowledged; any other damage is CorruptArtefact."""
-    pos, n = 0, len(data)
-    while pos < n:
-        if n - pos < _HDR.size:
-            if last:
-                return
-            raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
-        magic, crc, size, lo, b, d, a, code0, nids = _HDR.unpack_from(data, pos)
-        if magic != WAL_MAGIC:
-            raise CorruptArtefact(f"{path}: bad write-ahead log record at byte {pos}")
-        end = pos + _HDR.size + size
-        if end > n:
-            if last:
-                return
-            raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
-        payload = data[pos + _HDR.size:end]
-        if zlib.crc32(payload, zlib.crc32(data[pos + 8:pos + _HDR.size])) != crc:
-            raise CorruptArtefact(f"{path}: write-ahead log record at byte {pos} fails its checksum")
-        q, ids = 0, []
-        try:
-            for _ in range(nids):
-                (ln,) = struct.unpack_from("<I", payload, q)
-                ids.append(payload[q + 4:q + 4 + ln].decode())
-                q += 4 + ln
-            rows = {}
-            for k, (w, dt) in (("ids", (2, np.int64)), ("maxes", (2, np.float64)), ("obs", (d, np.float32)),
-                               ("action", (a, np.float32)), ("vector", (dim, np.float32))):
-                nb = b * w * np.dtype(dt).itemsize
-                rows[k] = np.frombuffer(payload, dt, b * w, q).reshape(b, w).copy()
-                q += nb
-        except (struct.error, ValueError, UnicodeDecodeError) as e:
-            raise CorruptArtefact(f"{path}: malformed write-ahead log record at byte {pos} ({e})") from e
-        if q != size:
-            raise CorruptArtefact(f"{path}: malformed write-ahead log record at byte {pos}")
-        yield lo, rows, code0, ids
-        pos = end
+                         f"{f' (pid {e.pid})' if e.pid else ''}; one server per store") from None
 
 
 def _write_rows(arrays: dict, lo: int, rows: dict[str, np.ndarray]) -> None:

@@ -121,7 +121,7 @@ def test_flat_max_ip_matches_faiss_search_and_float64_brute_force(monkeypatch, n
     after removals (ids no longer contiguous) and with the set split over several BLAS blocks."""
     import faiss
 
-    import qoq.indexer.index as index_mod
+    import qoq.indexer.flat as flat_mod
 
     ix = _build(IndexConfig("flat"), n_traj=6, per=50)
     ix.remove("t2")
@@ -131,8 +131,8 @@ def test_flat_max_ip_matches_faiss_search_and_float64_brute_force(monkeypatch, n
     ref = ix._sets["positive"].index.search(q, 1)[0][:, 0]
     np.testing.assert_allclose(fast, truth, atol=1e-6)
     np.testing.assert_allclose(fast, ref, atol=1e-6)
-    monkeypatch.setattr(index_mod, "FLAT_BLOCK_FLOATS", 7 * n_queries)  # 7 rows per block
-    monkeypatch.setattr(index_mod, "FLAT_BLAS_BELOW", 10_000)  # the BLAS path for every batch size
+    monkeypatch.setattr(flat_mod, "FLAT_BLOCK_FLOATS", 7 * n_queries)  # 7 rows per block
+    monkeypatch.setattr(flat_mod, "FLAT_BLAS_BELOW", 10_000)  # the BLAS path for every batch size
     np.testing.assert_allclose(ix.max_ip(q), truth, atol=1e-6)
     ro = q.copy()
     ro.setflags(write=False)  # e.g. decoded from bytes

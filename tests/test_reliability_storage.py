@@ -148,7 +148,7 @@ def test_a_failed_log_write_loses_nothing_acknowledged_and_mixes_no_trajectories
     store = tmp_path / "store"
     a, b = artefacts.trajectories[0], artefacts.trajectories[1]
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
-    real = store_mod._write_all
+    real = store_mod.write_all
     calls = {"n": 0}
 
     def flaky(fd, data):
@@ -158,7 +158,7 @@ def test_a_failed_log_write_loses_nothing_acknowledged_and_mixes_no_trajectories
             raise OSError(28, "No space left on device")
         return real(fd, data)
 
-    monkeypatch.setattr(store_mod, "_write_all", flaky)
+    monkeypatch.setattr(store_mod, "write_all", flaky)
     try:
         with pytest.raises(Exception):
             sc.submit([(a.trajectory_id, 0, a.obs[0], a.action[0])])[0].result(30)

@@ -1,0 +1,68 @@
+"""Opening a live scorer's store: the validation index snapshot (recovered after a crash between its
+two renames, checked against the store) and the stored pairs' vectors, maxes and trajectories."""
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+
+import numpy as np
+
+from qoq.indexer import live
+from qoq.indexer.engine import Engine
+from qoq.indexer.errors import CorruptArtefact
+from qoq.indexer.index import ValidationIndex
+
+from .state import _Grow, _Traj
+from .store import PairStore
+
+
+def open_index(store: PairStore, engine: Engine) -> None:
+    """Replace ``engine.index`` with the store's validation snapshot (a store's scores depend on it)."""
+    ValidationIndex.recover(store.index_dir)  # a crash between a snapshot's two renames
+    for tmp in store.dir.glob(f".{store.index_dir.name}.*"):  # a crash inside one: its temp dir
+        shutil.rmtree(tmp, ignore_errors=True)  # (the store is this process's alone: PairStore locks it)
+    if store.index_dir.exists():
+        store.check_index()
+        engine.index = ValidationIndex.load(store.index_dir, expect_hash=engine.config_hash)
+    elif store.state.n_pairs or store.state.maxes_version:
+        # the store's validation snapshot is gone: serving the original index would be a guess
+        raise CorruptArtefact(f"{store.index_dir}: the store's validation index snapshot is missing "
+                              f"({store.state.n_pairs} stored pairs depend on it)")
+
+
+@dataclass
+class Loaded:
+    vec: _Grow     # stored projected gradients [n, dim]
+    codes: _Grow   # trajectory code per row
+    steps: _Grow   # step per row
+    pos: _Grow     # max inner product with the positive set per row
+    neg: _Grow     # ... with the negative set (-inf without one)
+    trajs: dict[str, _Traj]
+
+
+def load(store: PairStore, engine: Engine) -> Loaded:
+    """The stored rows and trajectories (their rows, counters); maxes recomputed from the vectors when
+    the store's maxes are not those of the current index snapshot."""
+    st = store.state
+    rows = store.read_all()
+    dim = engine.featurizer.dim
+    vec = _Grow(rows.get("vector", np.zeros((0, dim), np.float32)))
+    ids = rows.get("ids", np.zeros((0, 2), np.int64))
+    mx = rows.get("maxes", np.zeros((0, 2)))
+    index = engine.index
+    if index.meta.get("store_version", 0) == st.maxes_version and len(mx) == st.n_pairs:
+        pos, neg = mx[:, 0], mx[:, 1]
+    else:  # crash between an index snapshot and the max rewrite: recompute from the vectors
+        pos, neg = live.recompute(vec.data, index)
+    finished = set(st.finished)
+    trajs = {tid: _Traj(tid, engine.history, code, finished=tid in finished)
+             for code, tid in enumerate(st.trajectories)}
+    by_code = list(trajs.values())
+    for r, (c, s) in enumerate(ids.tolist()):
+        if not (0 <= c < len(by_code)) or s != by_code[c].n:  # rows are appended in step order
+            raise CorruptArtefact(f"{store.dir / 'pairs.zarr' / 'ids'}: row {r} (trajectory code {c}, "
+                                  f"step {s}) does not continue its trajectory: the store is corrupt")
+        by_code[c].rows.append(r)
+    for t in by_code:
+        t.next_step = t.staged = t.n
+    return Loaded(vec, _Grow(ids[:, 0]), _Grow(ids[:, 1]), _Grow(pos), _Grow(neg), trajs)
