@@ -32,7 +32,8 @@ METHODS = ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data")
 
 # The gradient-layer ablation per built-in policy: (name, parameter patterns; () = the policy's default layers).
 ABLATION_LAYERS = {
-    "transformer": (("blocks.0", ("blocks.0.*",)), ("blocks.1", ("blocks.1.*",)), ("head", ("ln_f.*", "head.*")),
+    "transformer": (("blocks.0", ("blocks.0.*",)), ("blocks.1", ("blocks.1.*",)),
+                    ("blocks (the paper's)", ("blocks.*",)), ("head", ("ln_f.*", "head.*")),
                     ("default (blocks+head)", ()), ("all", ("*",))),
     "mlp": (("encoder", ("encoder.*",)), ("trunk", ("trunk.*",)), ("head", ("head.*",)), ("default", ()), ("all", ("*",))),
     "flow": (("observation encoder", ("encoder.*",)), ("action head", ("action_head.*",)), ("default", ()),

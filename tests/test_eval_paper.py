@@ -48,6 +48,9 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     ab = res["ablations"]
     assert {"pairwise", "budget_sweep", "layers", "proj_dim", "rollout_validation"} <= set(ab)
     assert set(ab["proj_dim"]) == {"256", "exact"}
+    layers = ab["layers"]  # the paper's own layer choice (the blocks alone) is one of the variants
+    assert layers["blocks (the paper's)"]["n_params"] == layers["blocks.0"]["n_params"] + layers["blocks.1"]["n_params"]
+    assert layers["default (blocks+head)"]["n_params"] > layers["blocks (the paper's)"]["n_params"]
     md = (out / "results.md").read_text()
     assert "| QoQ |" in md and "99.4" in md  # the paper's number beside ours
     assert "failure modes: drop 50 %, wrong_bin 50 %" in md
