@@ -18,6 +18,7 @@ from qoq.indexer.scoring import default_budget
 from qoq.indexer.storage import read_zarr, write_json_atomic
 
 from .curation import by_trajectory
+from .paired import with_context
 from .phases import by_phase, phase_plot, phase_table
 
 VARIANTS = {
@@ -68,7 +69,7 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
     runner = Runner(cfg, d / "diagnose" / key, progress=progress)
     try:
         ckpt = runner.train(train, "all_data", seed)
-        scores = runner.engine(ckpt, read_zarr(d / "data" / "validation_grasp_move.zarr")).score(train)["max"]
+        scores = runner.engine(ckpt, _validation(d, "validation_grasp_move")).score(train)["max"]
         out = _breakdown(train, scores, budget, labels, meta, modes)
         cur = out.pop("curated")
         out.update(description=desc, policy=policy, train_steps=cfg.train_steps, seed=seed)
@@ -84,6 +85,13 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
         return out
     finally:
         runner.close()
+
+
+def _validation(d: Path, store: str) -> list:
+    """A validation store of the paper run; the cropped one with its demos' earlier observations as
+    context (the observation windows of its first pairs, as in the paper run)."""
+    trajs = read_zarr(d / "data" / f"{store}.zarr")
+    return with_context(trajs, read_zarr(d / "data" / "validation.zarr")) if store == "validation_grasp_move" else trajs
 
 
 def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = (), rollouts: int = 0,
@@ -112,7 +120,7 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
         except InvalidInput as e:  # e.g. layer patterns of another policy class
             out["variants"][name] = {"skipped": str(e)}
             continue
-        eng.add_validation(read_zarr(d / "data" / f"{val}.zarr"))
+        eng.add_validation(_validation(d, val))
         scores = eng.score(train, (agg,))[agg]
         out["variants"][name] = _breakdown(train, scores, budget, labels, meta, modes)
         out["variants"][name].pop("curated")

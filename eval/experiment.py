@@ -23,7 +23,7 @@ from qoq.indexer.trajectory import Trajectory
 from .behavior_retrieval import behavior_retrieval_scores
 from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
 from .metrics import kendalls_w, mean_std
-from .paired import BAD_MODE_MIX, format_failure_mix, write_paired
+from .paired import BAD_MODE_MIX, format_failure_mix, with_context, write_paired
 
 log = logging.getLogger(__name__)
 ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
@@ -115,7 +115,8 @@ class Runner:
         if fresh:
             stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env,
                                  failure_mix=self.cfg.failure_mix)
-        return read_zarr(d / "train.zarr"), read_zarr(d / "validation.zarr"), read_zarr(d / "validation_grasp_move.zarr"), stats
+        full = read_zarr(d / "validation.zarr")
+        return read_zarr(d / "train.zarr"), full, with_context(read_zarr(d / "validation_grasp_move.zarr"), full), stats
 
     def train(self, trajs: Sequence[Trajectory], tag: str, seed: int, masks: Sequence[np.ndarray] | None = None) -> Path:
         policy = build(self.cfg.policy, seed=seed, **self.cfg.policy_kwargs())

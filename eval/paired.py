@@ -15,6 +15,7 @@ import os
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -199,7 +200,9 @@ def grasp_and_move_only(traj: Trajectory) -> Trajectory:
     """Keep only the grasp-and-move part of a demo: from the gripper-closing step to the end.
 
     Uses ``meta['grasp_step']`` when present, else the first action whose gripper command closes
-    (``action[:, 6] > 0``), so it also works on demos read back from a store.
+    (``action[:, 6] > 0``), so it also works on demos read back from a store. The observations before
+    it stay as the trajectory's ``context``: the first kept pairs' observation windows reach back into
+    them, as in the whole demo (a store written from it does not keep them: crop in memory).
     """
     start = traj.meta.get("grasp_step")
     if start is None:
@@ -210,7 +213,24 @@ def grasp_and_move_only(traj: Trajectory) -> Trajectory:
     meta = {**traj.meta, "grasp_step": 0, "cropped_from_step": int(start)}
     if meta.get("release_step") is not None:
         meta["release_step"] = int(meta["release_step"]) - int(start)
-    return Trajectory(traj.trajectory_id, traj.obs[start:], traj.action[start:], traj.success, meta)
+    before = traj.obs[:start] if traj.context is None else np.concatenate([traj.context, traj.obs[:start]])
+    return Trajectory(traj.trajectory_id, traj.obs[start:], traj.action[start:], traj.success, meta, context=before)
+
+
+def with_context(cropped: Sequence[Trajectory], whole: Sequence[Trajectory]) -> list[Trajectory]:
+    """Cropped demos read back from a store (e.g. ``validation_grasp_move.zarr``, which does not keep
+    their ``context``) with the observations before the crop taken again from the whole demos of the
+    same ids (``validation.zarr``)."""
+    by_id = {t.trajectory_id: t for t in whole}
+    out = []
+    for c in cropped:
+        w = by_id.get(c.trajectory_id)
+        start = None if w is None else len(w) - len(c)
+        if w is None or start < 0 or not (np.array_equal(w.obs[start:], c.obs)
+                                          and np.array_equal(w.action[start:], c.action)):
+            raise ValueError(f"trajectory {c.trajectory_id}: not the tail of a whole demo of the same id")
+        out.append(Trajectory(c.trajectory_id, c.obs, c.action, c.success, c.meta, context=w.obs[:start]))
+    return out
 
 
 def _meta_table(trajs: list[Trajectory]) -> dict:

@@ -94,7 +94,7 @@ class Engine:
     def featurize(self, trajectories: Sequence[Trajectory], progress: bool = False, desc: str = "gradients") -> Featurized:
         trajectories = list(trajectories)
         validate_all(trajectories, self.obs_dim, self.action_dim)
-        obs = np.concatenate([windows(t.obs, self.history) for t in trajectories])
+        obs = np.concatenate([windows(t.obs, self.history, t.context) for t in trajectories])
         act = np.concatenate([t.action for t in trajectories])
         vecs = self.featurizer.featurize(obs, act, progress=progress, desc=desc)
         return Featurized([t.trajectory_id for t in trajectories], [len(t) for t in trajectories], vecs)

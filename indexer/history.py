@@ -6,11 +6,17 @@ from __future__ import annotations
 import numpy as np
 
 
-def windows(obs: np.ndarray, history: int) -> np.ndarray:
-    """``obs[T, D]`` -> ``[T, H, D]`` where row t holds obs[t-H+1 .. t] (clamped at 0)."""
+def windows(obs: np.ndarray, history: int, context: np.ndarray | None = None) -> np.ndarray:
+    """``obs[T, D]`` -> ``[T, H, D]`` where row t holds obs[t-H+1 .. t] (clamped at 0). ``context``:
+    observations recorded before ``obs[0]`` (a cropped trajectory's earlier part), which the first
+    windows reach back into as they would have in the whole trajectory."""
     if history < 1:
         raise ValueError("history must be >= 1")
-    t = np.arange(obs.shape[0])[:, None] + np.arange(-history + 1, 1)[None, :]
+    lead = 0
+    if context is not None and len(context) and history > 1:
+        ctx = context[-(history - 1):]
+        obs, lead = np.concatenate([ctx, obs]), len(ctx)
+    t = np.arange(lead, obs.shape[0])[:, None] + np.arange(-history + 1, 1)[None, :]
     return obs[np.clip(t, 0, None)]
 
 

@@ -46,7 +46,7 @@ def train_policy(policy: QoQPolicy, trajectories: Sequence[Trajectory], cfg: Tra
     validate_all(trajectories, policy.obs_dim, policy.action_dim)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    obs = np.concatenate([windows(t.obs, policy.history) for t in trajectories])
+    obs = np.concatenate([windows(t.obs, policy.history, t.context) for t in trajectories])
     act = np.concatenate([t.action for t in trajectories])
     if pair_masks is not None:
         keep = np.concatenate([np.asarray(m, dtype=bool) for m in pair_masks])

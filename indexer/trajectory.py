@@ -13,6 +13,9 @@ class Trajectory:
     """One demonstration: ``obs[T, D]`` and ``action[T, A]`` (float32), plus its source id.
 
     ``success`` is the label when one is known (simulator or annotator), else ``None``.
+    ``context``: observations ``[C, D]`` recorded before ``obs[0]`` when the trajectory was cut out of a
+    longer one -- no pairs of their own, only the observation history of the first steps (a policy with
+    history H sees them as it did in the whole recording). Kept in memory only: stores do not hold it.
     """
 
     trajectory_id: str
@@ -20,10 +23,13 @@ class Trajectory:
     action: np.ndarray
     success: bool | None = None
     meta: dict = field(default_factory=dict)
+    context: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.obs = np.ascontiguousarray(self.obs, dtype=np.float32)
         self.action = np.ascontiguousarray(self.action, dtype=np.float32)
+        if self.context is not None:
+            self.context = np.ascontiguousarray(self.context, dtype=np.float32)
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
@@ -50,7 +56,12 @@ class Trajectory:
             raise InvalidInput(
                 f"trajectory {tid}: action dim {self.action.shape[1]}, expected {action_dim}"
             )
-        for name, arr in (("obs", self.obs), ("action", self.action)):
+        if self.context is not None and (self.context.ndim != 2 or self.context.shape[1] != self.obs.shape[1]):
+            raise InvalidInput(f"trajectory {tid}: context must be [C, {self.obs.shape[1]}] like obs, "
+                               f"got {self.context.shape}")
+        for name, arr in (("obs", self.obs), ("action", self.action), ("context", self.context)):
+            if arr is None:
+                continue
             bad = ~np.isfinite(arr)
             if bad.any():
                 step = int(np.argwhere(bad)[0][0])

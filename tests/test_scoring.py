@@ -143,6 +143,31 @@ def test_history_windows_and_stream_agree():
     np.testing.assert_array_equal(np.stack([sw.push(o) for o in obs]), w)
 
 
+def test_windows_of_a_cropped_trajectory_reach_back_into_its_context():
+    obs = np.arange(16, dtype=np.float32).reshape(8, 2)
+    for h in (1, 2, 3, 5):
+        for start in (0, 1, 2, 6):
+            np.testing.assert_array_equal(windows(obs[start:], h, obs[:start]), windows(obs, h)[start:])
+    np.testing.assert_array_equal(windows(obs[3:], 3, obs[:0]), windows(obs[3:], 3))  # empty context: as none
+
+
+def test_a_cropped_trajectory_featurizes_as_the_tail_of_the_whole(setup):
+    """A validation demo cut out of a longer one (the grasp-and-move part) keeps the observations before
+    the cut as context: its first pairs' gradients are those of the same pairs in the whole demo."""
+    from qoq.indexer.trajectory import Trajectory
+
+    _, ckpt, _, val, _ = setup
+    eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(64))
+    t, start = val[0], 5
+    whole = eng.featurize([t]).vectors[start:]
+    cut = Trajectory(t.trajectory_id, t.obs[start:], t.action[start:], True, context=t.obs[:start])
+    np.testing.assert_allclose(eng.featurize([cut]).vectors, whole, atol=1e-5)
+    bare = Trajectory(t.trajectory_id, t.obs[start:], t.action[start:], True)  # without it: the first
+    assert not np.allclose(eng.featurize([bare]).vectors[:2], whole[:2], atol=1e-3)  # windows repeat obs[start]
+    with pytest.raises(InvalidInput, match="context"):
+        Trajectory("x", t.obs, t.action, context=np.zeros((2, 3))).validate()
+
+
 def test_validation_index_remove_and_weights():
     ix = ValidationIndex(3, "h")
     v = np.eye(3, dtype=np.float32)

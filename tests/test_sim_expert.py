@@ -99,8 +99,15 @@ def test_grasp_and_move_only(good_demo):
     assert cut.action[0, 6] > 0 and np.all(good_demo.action[:g, 6] < 0)
     np.testing.assert_array_equal(cut.obs, good_demo.obs[g:])
     # without meta (e.g. read back from a store) it finds the closing step from the actions
+    np.testing.assert_array_equal(cut.context, good_demo.obs[:g])  # the first windows' history
     bare = type(good_demo)(good_demo.trajectory_id, good_demo.obs, good_demo.action, True)
     assert len(grasp_and_move_only(bare)) == len(cut)
+    from qoq.eval.paired import with_context
+
+    stored = type(good_demo)(cut.trajectory_id, cut.obs, cut.action, True)  # read back: no context
+    np.testing.assert_array_equal(with_context([stored], [good_demo])[0].context, good_demo.obs[:g])
+    with pytest.raises(ValueError, match="tail"):
+        with_context([stored], [type(good_demo)(cut.trajectory_id, good_demo.obs[:-1], good_demo.action[:-1])])
 
 
 def test_write_paired_store(env, tmp_path):
