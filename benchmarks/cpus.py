@@ -61,3 +61,16 @@ def pin_child(cpus: frozenset[int] | None):
     if cpus is None:
         return None
     return lambda: os.sched_setaffinity(0, cpus)
+
+
+def cpu_model() -> str | None:
+    """The CPU's model name (``/proc/cpuinfo``; None elsewhere): VMs here have come on CPUs whose
+    featurizing and transport speeds differ 2.5-4x, which moves every ratio of the serving benchmark."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None

@@ -72,7 +72,7 @@ from serve_reference import (
     in_process_mix,
     interleaved,
 )
-from cpus import parse_cpus, pin_child, pinned
+from cpus import cpu_model, parse_cpus, pin_child, pinned
 from stall_probe import StallProbe, overlaps
 from stations import CLIENTS, run_streams
 
@@ -361,7 +361,8 @@ def main() -> int:
         same = in_process_mix(index, secs, flat16["batch_sizes"])
     stack.close()
 
-    out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+    out = {"machine": {"cpus": os.cpu_count(), "cpu_model": cpu_model(), "platform": platform.platform(),
+                       "python": platform.python_version(),
                        "torch_threads_in_process": threads, "torch_threads_default": default_threads,
                        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
                        "featurizer_process": a.featurizer_process, "server_args": extra, "client": a.client,
