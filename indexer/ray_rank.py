@@ -70,7 +70,12 @@ def _blocks(trajectories: Sequence[Trajectory], per_block: int) -> list[dict]:
                     "lengths": np.asarray([len(t) for t in chunk], np.int64).tobytes(),
                     "obs_dim": int(chunk[0].obs.shape[1]), "action_dim": int(chunk[0].action.shape[1]),
                     "obs": np.concatenate([t.obs for t in chunk]).astype(np.float32).tobytes(),
-                    "action": np.concatenate([t.action for t in chunk]).astype(np.float32).tobytes()})
+                    "action": np.concatenate([t.action for t in chunk]).astype(np.float32).tobytes(),
+                    # a cropped trajectory's earlier observations (Trajectory.context: its first windows)
+                    "context_lengths": np.asarray([0 if t.context is None else len(t.context) for t in chunk],
+                                                  np.int64).tobytes(),
+                    "context": np.concatenate([t.obs[:0] if t.context is None else t.context for t in chunk])
+                    .astype(np.float32).tobytes()})
     return out
 
 
@@ -80,7 +85,10 @@ def _decode(batch: dict, k: int) -> list[Trajectory]:
     obs = np.frombuffer(batch["obs"][k], np.float32).reshape(-1, int(batch["obs_dim"][k]))
     act = np.frombuffer(batch["action"][k], np.float32).reshape(-1, int(batch["action_dim"][k]))
     cuts = np.cumsum(lengths)[:-1]
-    return [Trajectory(t, o, a) for t, o, a in zip(ids, np.split(obs, cuts), np.split(act, cuts))]
+    c_len = np.frombuffer(batch["context_lengths"][k], np.int64)
+    ctx = np.split(np.frombuffer(batch["context"][k], np.float32).reshape(-1, obs.shape[1]), np.cumsum(c_len)[:-1])
+    return [Trajectory(t, o, a, context=c if len(c) else None)
+            for t, o, a, c in zip(ids, np.split(obs, cuts), np.split(act, cuts), ctx)]
 
 
 def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], aggregate: Aggregate = "max",

@@ -168,6 +168,27 @@ def test_a_cropped_trajectory_featurizes_as_the_tail_of_the_whole(setup):
         Trajectory("x", t.obs, t.action, context=np.zeros((2, 3))).validate()
 
 
+def test_ray_blocks_carry_a_cropped_trajectorys_context():
+    """The Ray re-ranker's typed blocks (no pickle) keep Trajectory.context, so its first windows there
+    are those of the single-process engine."""
+    from qoq.indexer.ray_rank import _blocks, _decode
+    from qoq.indexer.trajectory import Trajectory
+
+    t = synthetic_trajectories(3, seed=5)
+    trajs = [Trajectory("cut", t[0].obs[4:], t[0].action[4:], context=t[0].obs[:4]), t[1],
+             Trajectory("cut2", t[2].obs[2:], t[2].action[2:], context=t[2].obs[:2])]
+    got = []
+    for blk in _blocks(trajs, 2):
+        batch = {k: [v] for k, v in blk.items()}
+        got += _decode(batch, 0)
+    assert [g.trajectory_id for g in got] == ["cut", t[1].trajectory_id, "cut2"]
+    assert got[1].context is None
+    for g, w in zip(got, trajs):
+        np.testing.assert_array_equal(g.obs, w.obs)
+        if w.context is not None:
+            np.testing.assert_array_equal(g.context, w.context)
+
+
 def test_validation_index_remove_and_weights():
     ix = ValidationIndex(3, "h")
     v = np.eye(3, dtype=np.float32)

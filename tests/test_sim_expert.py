@@ -98,8 +98,8 @@ def test_grasp_and_move_only(good_demo):
     assert 0 < g and len(cut) == len(good_demo) - g
     assert cut.action[0, 6] > 0 and np.all(good_demo.action[:g, 6] < 0)
     np.testing.assert_array_equal(cut.obs, good_demo.obs[g:])
-    # without meta (e.g. read back from a store) it finds the closing step from the actions
     np.testing.assert_array_equal(cut.context, good_demo.obs[:g])  # the first windows' history
+    # without meta (e.g. read back from a store) it finds the closing step from the actions
     bare = type(good_demo)(good_demo.trajectory_id, good_demo.obs, good_demo.action, True)
     assert len(grasp_and_move_only(bare)) == len(cut)
     from qoq.eval.paired import with_context

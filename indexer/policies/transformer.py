@@ -50,9 +50,9 @@ class GaussianTransformer(QoQPolicy):
                     d_model=self.d_model, heads=self.heads, ff=self.ff, n_blocks=self.n_blocks)
 
     def default_layers(self) -> list[str]:
-        """The Transformer blocks, the final LayerNorm and the action head; not the encoder. (The paper
-        takes the blocks' gradients alone, Sec. V-A: ``--layers 'blocks.*'``; ``qoq eval paper`` runs
-        both in its layer ablation.)"""
+        """The Transformer blocks, the final LayerNorm and the action head; not the input encoder or the
+        positional embedding. (The paper takes the blocks' gradients alone, Sec. V-A: ``--layers
+        'blocks.*'``; ``qoq eval paper`` runs both in its layer ablation.)"""
         return ["blocks.*", "ln_f.*", "head.*"]
 
     def _dist(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
