@@ -202,7 +202,7 @@ def grasp_and_move_only(traj: Trajectory) -> Trajectory:
     Uses ``meta['grasp_step']`` when present, else the first action whose gripper command closes
     (``action[:, 6] > 0``), so it also works on demos read back from a store. The observations before
     it stay as the trajectory's ``context``: the first kept pairs' observation windows reach back into
-    them, as in the whole demo (a store written from it does not keep them: crop in memory).
+    them, as in the whole demo (``write_zarr`` stores keep them).
     """
     start = traj.meta.get("grasp_step")
     if start is None:
@@ -218,12 +218,15 @@ def grasp_and_move_only(traj: Trajectory) -> Trajectory:
 
 
 def with_context(cropped: Sequence[Trajectory], whole: Sequence[Trajectory]) -> list[Trajectory]:
-    """Cropped demos read back from a store (e.g. ``validation_grasp_move.zarr``, which does not keep
-    their ``context``) with the observations before the crop taken again from the whole demos of the
-    same ids (``validation.zarr``)."""
+    """Cropped demos read back from a store with the observations before the crop (``context``) taken
+    from the whole demos of the same ids (``validation.zarr``) where the store does not hold them: a
+    ``validation_grasp_move.zarr`` recorded before stores kept contexts."""
     by_id = {t.trajectory_id: t for t in whole}
     out = []
     for c in cropped:
+        if c.context is not None:
+            out.append(c)
+            continue
         w = by_id.get(c.trajectory_id)
         start = None if w is None else len(w) - len(c)
         if w is None or start < 0 or not (np.array_equal(w.obs[start:], c.obs)

@@ -56,7 +56,8 @@ def check_replaceable(path: str | os.PathLike) -> None:
 
 
 def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attrs: dict | None = None) -> Path:
-    """Write ``trajectories`` as a ReplayBuffer-layout zarr store at ``path`` (replacing it)."""
+    """Write ``trajectories`` as a ReplayBuffer-layout zarr store at ``path`` (replacing it). Contexts of
+    cut-out trajectories (``Trajectory.context``) go to ``data/context`` + ``meta/context_ends``."""
     import zarr
 
     trajectories = list(trajectories)
@@ -78,6 +79,11 @@ def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attr
         meta.create_array("episode_ends", data=ends)
         ids = meta.create_array("trajectory_id", shape=(len(trajectories),), dtype=str)
         ids[:] = np.array([t.trajectory_id for t in trajectories], dtype=object)
+        if any(t.context is not None and len(t.context) for t in trajectories):  # cut-out trajectories
+            ctx = [t.obs[:0] if t.context is None else t.context for t in trajectories]  # earlier observations
+            both = np.concatenate(ctx)
+            data.create_array("context", data=both, chunks=(max(1, min(len(both), 65536)), both.shape[1]))
+            meta.create_array("context_ends", data=np.cumsum([len(c) for c in ctx]).astype(np.int64))
         if any(t.success is not None for t in trajectories):
             succ = np.array([-1 if t.success is None else int(t.success) for t in trajectories], dtype=np.int8)
             meta.create_array("success", data=succ)
@@ -130,13 +136,28 @@ def read_zarr(path: str | os.PathLike) -> list[Trajectory]:
     if len(ids) != len(ends):
         raise InvalidInput(f"{path}: {len(ids)} trajectory ids for {len(ends)} episodes")
     succ = np.asarray(meta["success"][...]).astype(np.int64) if "success" in meta else None
+    contexts = _read_context(root, path, len(ends), obs.shape[1])
     out = []
     start = 0
     for i, end in enumerate(ends.tolist()):
         s = None if succ is None or succ[i] < 0 else bool(succ[i])
-        out.append(Trajectory(ids[i], obs[start:end], act[start:end], s))
+        out.append(Trajectory(ids[i], obs[start:end], act[start:end], s, context=contexts[i]))
         start = end
     return out
+
+
+def _read_context(root, path: Path, n: int, obs_dim: int) -> list[np.ndarray | None]:
+    """Each episode's ``Trajectory.context`` (observations from before it was cut out of a longer one):
+    ``data/context`` split at ``meta/context_ends``, written by :func:`write_zarr`; None without them."""
+    if "context" not in root["data"] or "context_ends" not in root["meta"]:
+        return [None] * n
+    ctx = np.asarray(root["data/context"][...], dtype=np.float32)
+    ends = np.asarray(root["meta/context_ends"][...], dtype=np.int64)
+    if ctx.ndim != 2 or ctx.shape[1] != obs_dim or len(ends) != n or (n and (ends[-1] != len(ctx) or ends[0] < 0
+                                                                            or np.any(np.diff(ends) < 0))):
+        raise InvalidInput(f"{path}: data/context {ctx.shape} and meta/context_ends do not fit the {n} episodes "
+                           f"(obs dim {obs_dim})")
+    return [c if len(c) else None for c in np.split(ctx, ends[:-1])]
 
 
 def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_key: str | None = None) -> list[Trajectory]:

@@ -15,7 +15,7 @@ class Trajectory:
     ``success`` is the label when one is known (simulator or annotator), else ``None``.
     ``context``: observations ``[C, D]`` recorded before ``obs[0]`` when the trajectory was cut out of a
     longer one -- no pairs of their own, only the observation history of the first steps (a policy with
-    history H sees them as it did in the whole recording). Kept in memory only: stores do not hold it.
+    history H sees them as it did in the whole recording). Zarr stores written by QoQ keep it.
     """
 
     trajectory_id: str

@@ -12,8 +12,8 @@ Layout of ``STORE/``::
     wal.<seq>.log  write-ahead log: one checksummed binary record per micro-batch not yet folded
 
 A micro-batch is made durable by *one* buffered write of a compact record to the write-ahead log
-(server/wal.py :func:`~qoq.server.wal.encode_record`: header, new trajectory ids, the five columns' raw bytes, crc32) -- the
-caller acknowledges its pairs only after :meth:`PairStore.append` returns, so an acknowledged pair
+(server/wal.py: header, new trajectory ids, the five columns' raw bytes, crc32) -- the caller
+acknowledges its pairs only after :meth:`PairStore.append` returns, so an acknowledged pair
 survives kill -9 (the kernel holds the written bytes; like the zarr path, no fsync). A background
 thread *folds* the log into the zarr arrays every ``fold_interval`` seconds (rows ``[n, n+b)``,
 then ``state.json`` replaced atomically: temp file + rename, then the folded log segments are

@@ -168,6 +168,30 @@ def test_a_cropped_trajectory_featurizes_as_the_tail_of_the_whole(setup):
         Trajectory("x", t.obs, t.action, context=np.zeros((2, 3))).validate()
 
 
+def test_a_zarr_store_keeps_cropped_trajectories_context(tmp_path):
+    """write_zarr / read_zarr round-trip Trajectory.context (cut-out trajectories, e.g. the grasp-and-move
+    validation demos), beside trajectories without one; a store without it reads as before."""
+    from qoq.indexer.errors import InvalidInput
+    from qoq.indexer.storage import read_zarr, write_zarr
+    from qoq.indexer.trajectory import Trajectory
+
+    t = synthetic_trajectories(3, seed=6)
+    trajs = [Trajectory("cut", t[0].obs[4:], t[0].action[4:], True, context=t[0].obs[:4]), t[1],
+             Trajectory("cut2", t[2].obs[1:], t[2].action[1:], context=t[2].obs[:1])]
+    got = read_zarr(write_zarr(tmp_path / "cut.zarr", trajs))
+    assert got[1].context is None
+    for g, w in zip(got, trajs):
+        np.testing.assert_array_equal(g.obs, w.obs)
+        if w.context is not None:
+            np.testing.assert_array_equal(g.context, w.context)
+    assert all(g.context is None for g in read_zarr(write_zarr(tmp_path / "plain.zarr", t)))
+    import zarr
+
+    zarr.open_group(str(tmp_path / "cut.zarr"), mode="a")["meta/context_ends"][-1] = 2  # does not fit
+    with pytest.raises(InvalidInput, match="context"):
+        read_zarr(tmp_path / "cut.zarr")
+
+
 def test_ray_blocks_carry_a_cropped_trajectorys_context():
     """The Ray re-ranker's typed blocks (no pickle) keep Trajectory.context, so its first windows there
     are those of the single-process engine."""

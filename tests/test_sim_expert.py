@@ -104,8 +104,9 @@ def test_grasp_and_move_only(good_demo):
     assert len(grasp_and_move_only(bare)) == len(cut)
     from qoq.eval.paired import with_context
 
-    stored = type(good_demo)(cut.trajectory_id, cut.obs, cut.action, True)  # read back: no context
+    stored = type(good_demo)(cut.trajectory_id, cut.obs, cut.action, True)  # recorded before stores kept it
     np.testing.assert_array_equal(with_context([stored], [good_demo])[0].context, good_demo.obs[:g])
+    assert with_context([cut], [])[0] is cut  # a context the store kept is used as it is
     with pytest.raises(ValueError, match="tail"):
         with_context([stored], [type(good_demo)(cut.trajectory_id, good_demo.obs[:-1], good_demo.action[:-1])])
 
@@ -131,6 +132,7 @@ def test_write_paired_store(env, tmp_path):
     assert meta["validation"]["val_0"]["init_seed"] not in {m["init_seed"] for m in meta["train"].values()}
     assert val[0].success and len(cut[0]) < len(val[0])
     np.testing.assert_array_equal(cut[0].obs, val[0].obs[len(val[0]) - len(cut[0]):])
+    np.testing.assert_array_equal(cut[0].context, val[0].obs[:len(val[0]) - len(cut[0])])  # kept by the store
     assert stats["n_train"] == 4 and 0.0 <= stats["scripted_success_rate"] <= 1.0
     assert stats["bad_failure_rate"] == 1.0
     assert sorted(m["mode"] for m in meta["train"].values() if m["mode"] != "good") == ["drop", "wrong_bin"]
