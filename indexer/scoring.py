@@ -71,12 +71,17 @@ def default_budget(n_trajectories: int, successes: Sequence[bool | None] = ()) -
     return n_trajectories // 2
 
 
+def rank_key(trajectory_id: str, score: float) -> tuple[bool, float, str]:
+    """The ranking's sort key: higher scores first, ties by id, NaN last (by id)."""
+    return (True, 0.0, trajectory_id) if score != score else (False, -score, trajectory_id)
+
+
 def rank_trajectories(means: Sequence[tuple[str, float, int]], budget: int) -> list[TrajectoryScore]:
     """Rank by score (rank 1 = best; ties broken by id for determinism) and mark the top ``budget``.
     NaN scores (nothing to score against) rank last, by id, and are never selected."""
     if budget < 0:
         raise InvalidInput(f"budget must be >= 0, got {budget}")
-    order = sorted(means, key=lambda m: (True, 0.0, m[0]) if m[1] != m[1] else (False, -m[1], m[0]))
+    order = sorted(means, key=lambda m: rank_key(m[0], m[1]))
     return [TrajectoryScore(t, s, n, r + 1, r < budget and s == s) for r, (t, s, n) in enumerate(order)]
 
 

@@ -18,6 +18,7 @@ from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
+from . import paging
 from .core import LiveScorer, PairResult
 from .errors import rpc
 from .handlers import Undecodable
@@ -164,19 +165,14 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         check_unknown(request)
         if request.top_n < 0 or request.page_size < 0:
             raise InvalidInput("top_n and page_size must be >= 0")
-        token = request.page_token or "0"
-        if not (token.isascii() and token.isdecimal() and len(token) <= 18):  # (int() takes '-1', ' 1 ', '1_0')
-            raise InvalidInput(f"bad page_token {request.page_token!r}")
-        start = int(token)
         ranking, budget = self.scorer.ranking(request.finished_only)
         total = len(ranking)
         if request.top_n:
             ranking = ranking[: request.top_n]
-        end = len(ranking) if not request.page_size else min(len(ranking), start + request.page_size)
-        page = ranking[start:end]
+        entries, next_token = paging.page(ranking, request.page_token, request.page_size)
         return pb.ListTrajectoriesResponse(
-            trajectories=[encode_traj(t, self.scorer.is_finished(t.trajectory_id)) for t in page],
-            next_page_token=str(end) if end < len(ranking) else "", total=total, budget=budget)
+            trajectories=[encode_traj(t, self.scorer.is_finished(t.trajectory_id)) for t in entries],
+            next_page_token=next_token, total=total, budget=budget)
 
     @rpc
     def AddValidation(self, request: pb.AddValidationRequest, context: grpc.ServicerContext) -> pb.ValidationResponse:

@@ -153,6 +153,28 @@ def test_info_and_paging(server, artefacts):
     assert len(c.list_trajectories(top_n=3).trajectories) == 3
 
 
+def test_paging_by_cursor_lists_each_unchanged_trajectory_once_while_trajectories_open(server, artefacts):
+    """Offset tokens shifted when a trajectory opened above the page boundary: the next page
+    repeated the last entry of the one before. A cursor page continues after that entry."""
+    c = server.client
+    trajs = artefacts.trajectories[:5]
+    _stream_all(c, trajs)
+    first = c.list_trajectories(page_size=2)
+    best = first.trajectories[0]
+    t = next(t for t in trajs if t.trajectory_id == best.trajectory_id)
+    _stream_all(c, [t], prefix="!")  # the same pairs under an id that sorts first: ranks above the cursor
+    seen, token = [e.trajectory_id for e in first.trajectories], first.next_page_token
+    while token:
+        r = c.list_trajectories(page_size=2, page_token=token)
+        seen += [e.trajectory_id for e in r.trajectories]
+        token = r.next_page_token
+    assert sorted(seen) == sorted(t.trajectory_id for t in trajs)  # none twice, none missed
+    assert c.list_trajectories().trajectories[0].trajectory_id == "!" + best.trajectory_id
+    assert [e.trajectory_id for e in c.ranking(page_size=2)] == [e.trajectory_id for e in c.list_trajectories().trajectories]
+    top = c.list_trajectories(top_n=3, page_size=2)
+    assert len(c.list_trajectories(top_n=3, page_size=2, page_token=top.next_page_token).trajectories) == 1
+
+
 def test_pipelined_batcher_survives_featurizer_failures(artefacts_h3, tmp_path):
     """Featurize (stage 1) and commit (stage 2) overlap; a failing micro-batch drops the later
     staged steps of its trajectories, which are resent: each pair is stored once, windows stay exact."""
