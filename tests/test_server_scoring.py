@@ -227,6 +227,17 @@ def test_pipelined_batcher_survives_featurizer_failures(artefacts_h3, tmp_path):
         sc.close()
 
 
+def _wait_taken(scorer, timeout: float = 10.0) -> None:
+    """Until the batcher has taken every queued pair (a fixed sleep flaked on a loaded machine)."""
+    import time
+
+    end = time.monotonic() + timeout
+    while scorer._queue:
+        assert time.monotonic() < end, "the batcher took nothing"
+        time.sleep(0.01)
+    time.sleep(0.05)
+
+
 def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
     """Finite obs of 1e20 overflow the gradient: that pair gets INVALID_ARGUMENT (and its trajectory's
     later steps in the batch are dropped), while another station's pairs in the same micro-batch are
@@ -245,7 +256,7 @@ def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
     try:
         sc._feat_lock.acquire()  # hold the batcher on a first micro-batch so the next one holds all of these
         first = sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])
-        time.sleep(0.3)
+        _wait_taken(sc)
         good = sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(1, 4)])
         rogue = sc.submit([("rogue", 0, big, t.action[0]), ("rogue", 1, t.obs[1], t.action[1])])
         sc._feat_lock.release()
@@ -263,7 +274,7 @@ def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
         u = artefacts.trajectories[1]
         sc._feat_lock.acquire()
         first = sc.submit([("other", 0, t.obs[0], t.action[0])])
-        time.sleep(0.3)
+        _wait_taken(sc)
         futs = sc.submit([(u.trajectory_id, 0, u.obs[0], u.action[0]), (u.trajectory_id, 1, u.obs[1], u.action[1]),
                           (u.trajectory_id, 2, big, u.action[2]), (u.trajectory_id, 3, u.obs[3], u.action[3])])
         sc._feat_lock.release()
