@@ -404,13 +404,13 @@ class LiveScorer:
 
     # ---- validation updates (server/validation.py) ------------------------------------------
     def add_validation(self, which: str, trajectory: Trajectory | None = None, stored_id: str | None = None,
-                       validation_id: str | None = None) -> tuple[str, int, int]:
+                       validation_id: str | None = None, timeout: float | None = None) -> tuple[str, int, int]:
         """See :func:`qoq.server.validation.add_validation`: ``(validation id, vectors added, stored pairs)``."""
-        return validation.add_validation(self, which, trajectory, stored_id, validation_id)
+        return validation.add_validation(self, which, trajectory, stored_id, validation_id, timeout)
 
-    def remove_validation(self, which: str, validation_id: str) -> tuple[str, int, int]:
+    def remove_validation(self, which: str, validation_id: str, timeout: float | None = None) -> tuple[str, int, int]:
         """See :func:`qoq.server.validation.remove_validation`: ``(validation id, vectors removed, stored pairs)``."""
-        return validation.remove_validation(self, which, validation_id)
+        return validation.remove_validation(self, which, validation_id, timeout)
 
     # ---- batch re-ranking, info (server/admin.py) ------------------------------------------
     def rerank(self, path: str, obs_keys: Sequence[str] | None = None, budget: int | None = None,

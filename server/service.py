@@ -183,7 +183,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         src = request.WhichOneof("source")
         traj = decode_trajectory(request.trajectory) if src == "trajectory" else None
         vid, n, rescored = self.scorer.add_validation(which, traj, request.stored_trajectory_id or None,
-                                                      request.validation_id or None)
+                                                      request.validation_id or None, timeout=_timeout(context))
         return self._validation_response(vid, n, rescored)
 
     @rpc
@@ -192,7 +192,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         which = SETS.get(request.set)
         if which is None:
             raise InvalidInput(f"unknown validation set {request.set}")
-        return self._validation_response(*self.scorer.remove_validation(which, request.validation_id))
+        return self._validation_response(*self.scorer.remove_validation(which, request.validation_id,
+                                                                        timeout=_timeout(context)))
 
     def _validation_response(self, vid: str, n: int, rescored: int) -> pb.ValidationResponse:
         index = self.scorer.engine.index

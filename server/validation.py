@@ -2,10 +2,18 @@
 projected gradient and its two maxes (positive, negative set), so adding a validation trajectory is
 one ``stored @ new.T`` and removing one searches the stored vectors against the index again -- no
 gradient is recomputed (:mod:`qoq.indexer.live`). Both run under the scorer's state lock, rescore
-the trajectory means and snapshot index + maxes together."""
+the trajectory means and snapshot index + maxes together.
+
+A call's deadline (``timeout``, seconds) is honoured up to the change: a call whose deadline passes
+while it featurizes or waits for a lock raises TimeoutError and changes nothing. Once the index is
+changed the update runs to its end (a half-applied update would leave the maxes of another set)."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import math
+import threading
+import time
+from contextlib import contextmanager
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
 
@@ -18,27 +26,53 @@ if TYPE_CHECKING:
     from .core import LiveScorer
 
 
+class _Deadline:
+    def __init__(self, timeout: float | None) -> None:
+        self.at = math.inf if timeout is None else time.monotonic() + timeout
+
+    def left(self) -> float:
+        """Seconds left (-1: no deadline, as ``Lock.acquire`` takes it); TimeoutError once passed."""
+        if self.at == math.inf:
+            return -1
+        left = self.at - time.monotonic()
+        if left <= 0:
+            raise TimeoutError("deadline exceeded before the validation set changed (nothing changed)")
+        return left
+
+    @contextmanager
+    def hold(self, lock: threading.Lock | threading.RLock) -> Iterator[None]:
+        if not lock.acquire(timeout=self.left()):
+            raise TimeoutError("deadline exceeded waiting for the scorer (nothing changed)")
+        try:
+            self.left()
+            yield
+        finally:
+            lock.release()
+
+
 def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | None = None,
-                   stored_id: str | None = None, validation_id: str | None = None) -> tuple[str, int, int]:
+                   stored_id: str | None = None, validation_id: str | None = None,
+                   timeout: float | None = None) -> tuple[str, int, int]:
     """Add a validation trajectory; stored scores are updated with one ``stored @ new.T`` (with an
     approximate IVF/HNSW index, that set's maxes are searched again, as a from-scratch rescoring would)."""
+    deadline = _Deadline(timeout)
     scorer._in_service()
     if which not in SETS:
         raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
     if trajectory is not None:
-        with scorer._feat_lock:
+        with deadline.hold(scorer._feat_lock):
             vecs = scorer.engine.featurize([trajectory]).vectors
         vid = validation_id or trajectory.trajectory_id
     elif stored_id:
         t = scorer._get(stored_id)
-        with scorer._lock:
+        with deadline.hold(scorer._lock):
             if not t.n:  # its pairs are queued, none stored yet
                 raise NotFound(f"trajectory {stored_id!r} has no stored pairs yet")
             vecs = scorer._vec.buf[np.asarray(t.rows, np.int64)].copy()
         vid = validation_id or stored_id
     else:
         raise InvalidInput("AddValidation needs a trajectory or a stored trajectory id")
-    with scorer._lock:
+    with deadline.hold(scorer._lock):
         scorer._in_service()
         index = scorer.engine.index
         index.add(vecs, vid, which=which)
@@ -52,11 +86,13 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
         return vid, len(vecs), scorer._vec.n
 
 
-def remove_validation(scorer: "LiveScorer", which: str, validation_id: str) -> tuple[str, int, int]:
+def remove_validation(scorer: "LiveScorer", which: str, validation_id: str,
+                      timeout: float | None = None) -> tuple[str, int, int]:
     """Remove a validation trajectory; that set's maxes are recomputed from the stored vectors."""
+    deadline = _Deadline(timeout)
     if which not in SETS:
         raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
-    with scorer._lock:
+    with deadline.hold(scorer._lock):
         scorer._in_service()
         index = scorer.engine.index
         if validation_id not in index.trajectories(which):

@@ -4,6 +4,8 @@ from __future__ import annotations
 import base64
 import datetime
 import math
+import threading
+import time
 
 import grpc
 import numpy as np
@@ -277,3 +279,42 @@ def test_rerank_of_an_archive_with_a_damaged_chunk_is_data_loss(server, artefact
             read_demos(bad)
     finally:
         shutil.rmtree(bad, ignore_errors=True)
+
+
+def test_validation_updates_whose_deadline_passes_change_nothing(artefacts, tmp_path):
+    """AddValidation and RemoveValidation ignored their deadlines: held up behind the scorer's lock
+    (a long micro-batch, another update), a call the client had given up on still changed the
+    validation set when the lock came free."""
+    from qoq.client.api import add_validation_request
+
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        v = artefacts.validation[2]
+        s.client.add_validation("extra", v.obs, v.action)
+        before = s.client.info()
+        held, release = threading.Event(), threading.Event()
+
+        def hold():
+            with s.scorer._lock:
+                held.set()
+                release.wait(10)
+        th = threading.Thread(target=hold)
+        th.start()
+        assert held.wait(5)
+        try:
+            n = artefacts.negative[0]
+            add = add_validation_request("neg", n.obs, n.action, "negative", False, "")
+            assert _code(s.client.stub.AddValidation, add, timeout=0.3) == grpc.StatusCode.DEADLINE_EXCEEDED
+            rm = pb.RemoveValidationRequest(set=pb.POSITIVE, validation_id="extra")
+            assert _code(s.client.stub.RemoveValidation, rm, timeout=0.3) == grpc.StatusCode.DEADLINE_EXCEEDED
+            time.sleep(0.5)  # the handlers ran past their deadlines, still waiting for the lock
+        finally:
+            release.set()
+            th.join()
+        time.sleep(0.5)
+        after = s.client.info()
+        assert (after.n_positive_trajectories, after.n_negative_trajectories) == \
+            (before.n_positive_trajectories, before.n_negative_trajectories) == (3, 0)
+        assert s.client.remove_validation("extra").n_positive_trajectories == 2  # and it still serves
+    finally:
+        s.close()

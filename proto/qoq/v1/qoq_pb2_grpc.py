@@ -132,7 +132,9 @@ class ScoringServicer:
         raise NotImplementedError('Method not implemented!')
 
     def AddValidation(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Validation updates rescore every stored pair. One whose deadline passes before the set changes
+        (while featurizing or waiting behind a micro-batch) changes nothing: DEADLINE_EXCEEDED.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
