@@ -14,6 +14,7 @@ from pathlib import Path
 from qoq.indexer.config import ProjectorConfig
 from qoq.indexer.engine import Engine
 from qoq.indexer.errors import InvalidInput
+from qoq.indexer.policies import checkpoint_extra
 from qoq.indexer.scoring import default_budget
 from qoq.indexer.storage import read_zarr, write_json_atomic
 
@@ -91,6 +92,21 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
         runner.close()
 
 
+def kept_retrained(before: dict, data: dict, training_id: str | None) -> dict:
+    """The re-trained variants of an earlier diagnosis (``before``) that still hold: those trained on
+    this recording (``data``) under this paper run's settings (``training_id``); the rest are dropped,
+    with a line saying why. (None in ``before``: written before that was noted; cannot tell, kept.)"""
+    same_data = before.get("data") in (None, data)
+    same_run = before.get("training_id") in (None, training_id)
+    if same_data and same_run:
+        return before.get("retrained", {})
+    if before.get("retrained"):
+        why = (f"another recording ({before.get('data')}, now {data})" if not same_data else
+               f"another `qoq eval paper` run's settings (training_id {before.get('training_id')}, now {training_id})")
+        print(f"dropped re-trained variants {sorted(before['retrained'])}: they were trained on {why}", file=sys.stderr)
+    return {}
+
+
 def _validation(d: Path, store: str) -> list:
     """A validation store of the paper run; the cropped one with its demos' earlier observations as
     context (the observation windows of its first pairs, as in the paper run)."""
@@ -104,7 +120,8 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
     variants run once per seed of ``retrain_seeds`` (default: ``seed``), kept as ``KEY/seedN``."""
     d = Path(results_dir)
     res = d / "results.json"
-    run = json.loads(res.read_text())["config"] if res.exists() else {}
+    results = json.loads(res.read_text()) if res.exists() else {}
+    run, training_id = results.get("config", {}), results.get("training_id")  # (None: a run before it was recorded)
     policy, run_k = run.get("policy", "transformer"), run.get("proj_dim", 8192)
     train = read_zarr(d / "data" / "train.zarr")
     stats = json.loads((d / "data" / "stats.json").read_text())
@@ -113,12 +130,17 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
     if not ckpt.is_file():  # before anything is written: a typo must not replace an earlier diagnosis
         have = sorted(p.stem.removeprefix("all_data_seed") for p in (d / "checkpoints").glob("all_data_seed*.pt"))
         raise InvalidInput(f"{ckpt}: no such checkpoint (the paper run has seeds {', '.join(have) or 'none'})")
+    if training_id is not None and checkpoint_extra(ckpt).get("training_id") != training_id:
+        raise InvalidInput(f"{ckpt} is a leftover of an earlier `qoq eval paper` run in {d} with other settings; "
+                           f"the run in results.json trained seeds {results.get('seeds')}: pick one of those, or "
+                           "rerun `qoq eval paper` with enough --seeds")
     # which recording the diagnosis is of: re-trained variants of another recording are dropped, not shown
     data = {k: stats.get(k) for k in ("n_pairs", "n_train", "n_validation", "seed", "failure_mix")}
     labels = {t.trajectory_id: bool(t.success) for t in train}
     budget = default_budget(len(train), [t.success for t in train])
     modes = Counter(meta[t.trajectory_id]["mode"] for t in train)
-    out: dict = {"checkpoint": str(ckpt), "data": data, "budget": budget, "modes": dict(modes), "variants": {}}
+    out: dict = {"checkpoint": str(ckpt), "data": data, "training_id": training_id, "budget": budget,
+                 "modes": dict(modes), "variants": {}}
     for name, (val, layers, k, agg) in variants(run_k).items():
         try:
             eng = Engine.create(policy, ckpt, layers, ProjectorConfig(k))
@@ -136,11 +158,7 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
             phase_plot(d / "plots" / "score_by_phase.png", train, scores, meta)
     before = json.loads((d / "diagnosis.json").read_text()) if (d / "diagnosis.json").exists() else {}
     # earlier retrained variants are kept (they are expensive) -- if they were trained on this recording
-    same = before.get("data") in (None, data)  # (None: written before the recording was noted; cannot tell)
-    out["retrained"] = before.get("retrained", {}) if same else {}
-    if not same and before.get("retrained"):
-        print(f"dropped re-trained variants {sorted(before['retrained'])}: they were trained on another recording "
-              f"({before.get('data')}, now {data})", file=sys.stderr)
+    out["retrained"] = kept_retrained(before, data, training_id)
     for key in retrain:
         if key not in RETRAIN:
             raise InvalidInput(f"unknown retrain variant {key!r}: choose from {sorted(RETRAIN)}")

@@ -3,6 +3,7 @@ the Can-paired replica -- curation accuracy and downstream success of QoQ vs bas
 seeds, with ablations -- written to ``results.json``, ``results.md`` and PNG plots."""
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import time
@@ -66,6 +67,16 @@ class PaperConfig:
     ablation_success: bool = True  # train + roll out the pair-wise and rollout-as-validation policies
     failure_mix: tuple = BAD_MODE_MIX  # share of each failure mode among the bad demos
 
+    # what does not change a trained checkpoint or a re-trained diagnose variant
+    NOT_IN_TRAINING_ID = ("seeds", "rollout_workers", "ablation_ks", "ablation_layers", "budget_fractions",
+                          "ablation_success", "budget")
+
+    def training_id(self) -> str:
+        """Names the settings a policy of this run is trained and evaluated under: recorded in its
+        checkpoints and results.json, so ``diagnose`` can tell a leftover of an earlier run in the folder."""
+        d = {k: v for k, v in asdict(self).items() if k not in self.NOT_IN_TRAINING_ID}
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:16]
+
     def policy_kwargs(self) -> dict:
         kw: dict = {"obs_dim": 23, "action_dim": 7, "history": self.history}
         kw["d_model" if self.policy == "transformer" else "hidden"] = self.width
@@ -123,7 +134,8 @@ class Runner:
         tc = TrainConfig(steps=self.cfg.train_steps, batch_size=self.cfg.batch_size, lr=self.cfg.lr, seed=seed)
         res = train_policy(policy, trajs, tc, progress=self.progress, pair_masks=masks)
         path = self.out / "checkpoints" / f"{tag}_seed{seed}.pt"
-        save_checkpoint(policy, path, {"tag": tag, "seed": seed, "first_loss": res.first, "last_loss": res.last})
+        save_checkpoint(policy, path, {"tag": tag, "seed": seed, "first_loss": res.first, "last_loss": res.last,
+                                       "training_id": self.cfg.training_id()})
         return path
 
     def rollout_seeds(self, seed: int, validation: bool = False) -> list[int]:
@@ -238,6 +250,7 @@ class Runner:
                 self._tick("ablations", t0)
         results = {
             "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+            "training_id": cfg.training_id(),
             "seeds": list(range(cfg.seeds)),
             "budget": budget, "pair_budget": n_pair_budget,
             "data": {k: v for k, v in data_stats.items() if k != "trajectory_meta"},

@@ -192,7 +192,7 @@ def test_rollout_pool_matches_sequential_rollouts(tmp_path):
         np.testing.assert_allclose(a.obs, b.obs, atol=1e-5)
 
 
-def test_diagnose_on_a_tiny_paper_run(tmp_path):
+def test_diagnose_on_a_tiny_paper_run(tmp_path, capsys):
     from qoq.cli.main import main
 
     out = tmp_path / "r"
@@ -202,6 +202,9 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path):
                  "--proj-dim", "512"]) == 0
     assert main(["eval", "diagnose", "--results", str(out)]) == 0
     d = json.loads((out / "diagnosis.json").read_text())
+    from qoq.indexer.policies import checkpoint_extra
+    run_id = json.loads((out / "results.json").read_text())["training_id"]
+    assert d["training_id"] == run_id == checkpoint_extra(out / "checkpoints" / "all_data_seed0.pt")["training_id"]
     assert "default (grasp-and-move validation, blocks+head, k=512, max)" in d["variants"]  # the run's k
     assert sum(d["modes"].values()) == 6 and d["modes"]["good"] == 3
     for v in d["variants"].values():
@@ -234,6 +237,30 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path):
     (out / "diagnosis.json").write_text(json.dumps({**json.loads(kept), "data": {**d["data"], "n_pairs": 99}}))
     assert main(["eval", "diagnose", "--results", str(out)]) == 0
     assert json.loads((out / "diagnosis.json").read_text())["retrained"] == {}
+    # a checkpoint left by an earlier run with more seeds and other settings is refused, not diagnosed
+    import torch
+
+    from qoq.indexer.policies import build, save_checkpoint
+    torch.manual_seed(0)
+    save_checkpoint(build("transformer", obs_dim=23, action_dim=7, history=4, d_model=32, ff=128),
+                    out / "checkpoints" / "all_data_seed2.pt", {"tag": "all_data", "seed": 2, "training_id": "old"})
+    kept = (out / "diagnosis.json").read_text()
+    assert main(["eval", "diagnose", "--results", str(out), "--seed", "2"]) == 2
+    assert "leftover of an earlier `qoq eval paper` run" in capsys.readouterr().err
+    assert (out / "diagnosis.json").read_text() == kept
+
+
+def test_diagnose_keeps_retrained_variants_only_of_this_recording_and_these_settings(capsys):
+    from qoq.eval.diagnose import kept_retrained
+
+    data, run = {"n_pairs": 3, "seed": 0}, "0c84bb183caa31e3"
+    before = {"data": data, "training_id": run, "retrained": {"mlp/seed0": {"policy": "mlp"}}}
+    assert kept_retrained(before, data, run) == before["retrained"]
+    assert kept_retrained({"retrained": before["retrained"]}, data, run) == before["retrained"]  # older: cannot tell
+    assert kept_retrained(before, {**data, "n_pairs": 99}, run) == {}
+    assert "another recording" in capsys.readouterr().err
+    assert kept_retrained(before, data, "fedcba9876543210") == {}  # e.g. eval paper rerun with other --train-steps
+    assert "another `qoq eval paper` run's settings" in capsys.readouterr().err
 
 
 def test_scores_by_phase_of_the_demo(tmp_path):
