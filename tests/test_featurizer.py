@@ -35,6 +35,8 @@ def test_fast_gradients_match_per_pair_backward(name, kw, layers, path):
         pytest.skip("parameters outside Linear/LayerNorm: no grad-sampler path")
     obs, act = _inputs(policy)
     fast = f.raw_gradients(obs, act)
+    if path == "grad_sampler":  # a sampler that disagrees with vmap is dropped for vmap: that must not hide here
+        assert f._sampler is not None, "the grad-sampler disagreed with vmap on its first batch"
     # the obviously-correct reference: loss.backward() per pair
     for i in range(obs.shape[0]):
         policy.zero_grad()
