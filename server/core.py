@@ -352,6 +352,8 @@ class LiveScorer:
 
     # ---- trajectories --------------------------------------------------------------------
     def _get(self, tid: str) -> _Traj:
+        if not tid:
+            raise InvalidInput("trajectory_id must be non-empty")
         t = self._trajs.get(tid)
         if t is None or (t.n == 0 and t.next_step == 0):
             raise NotFound(f"unknown trajectory {tid!r}")
@@ -375,18 +377,23 @@ class LiveScorer:
         ranking, budget = self._rank(means)  # (sorted outside the lock: commits do not wait on it)
         return next(r for r in ranking if r.trajectory_id == tid), len(ranking), budget
 
-    def _means(self, finished_only: bool = False) -> list[tuple[str, float, int]]:
+    def _means(self) -> list[tuple[str, float, int]]:
         with self._lock:
             # list(): a copy taken without a thread switch -- submit adds trajectories under _qlock alone
-            return [(t.id, t.total / t.n, t.n) for t in list(self._trajs.values())
-                    if t.n and (t.finished or not finished_only)]
+            return [(t.id, t.total / t.n, t.n) for t in list(self._trajs.values()) if t.n]
 
     def _rank(self, means: list[tuple[str, float, int]]) -> tuple[list[TrajectoryScore], int]:
         budget = self.budget if self.budget is not None else default_budget(len(means))
         return rank_trajectories(means, min(budget, len(means))), budget
 
     def ranking(self, finished_only: bool = False) -> tuple[list[TrajectoryScore], int]:
-        return self._rank(self._means(finished_only))
+        """The ranking of every stored trajectory and the budget; ``finished_only`` leaves out those
+        still being recorded, keeping the others' ranks and budget marks (those FinishTrajectory gave)."""
+        with self._lock:
+            means = self._means()
+            finished = {t.id for t in list(self._trajs.values()) if t.finished} if finished_only else set()
+        ranking, budget = self._rank(means)
+        return ([r for r in ranking if r.trajectory_id in finished] if finished_only else ranking), budget
 
     def trajectory(self, tid: str) -> tuple[TrajectoryScore, list[tuple[int, float, float, float]]]:
         t = self._get(tid)

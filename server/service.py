@@ -204,8 +204,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     @rpc
     def RerankArchive(self, request: pb.RerankArchiveRequest, context: grpc.ServicerContext) -> Iterator[pb.RerankUpdate]:
         check_unknown(request)
-        if request.budget < 0 or request.top_n < 0:
-            raise InvalidInput("budget and top_n must be >= 0")
+        if request.budget < 0 or request.top_n < 0 or request.chunk_trajectories < 0:
+            raise InvalidInput("budget, top_n and chunk_trajectories must be >= 0")
         for kind, value in self.scorer.rerank(request.path, list(request.obs_keys), request.budget or None,
                                               request.chunk_trajectories or 16):
             if not context.is_active():

@@ -92,6 +92,8 @@ def remove_validation(scorer: "LiveScorer", which: str, validation_id: str,
     deadline = _Deadline(timeout)
     if which not in SETS:
         raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
+    if not validation_id:
+        raise InvalidInput("validation_id must be non-empty")
     with deadline.hold(scorer._lock):
         scorer._in_service()
         index = scorer.engine.index

@@ -318,3 +318,38 @@ def test_validation_updates_whose_deadline_passes_change_nothing(artefacts, tmp_
         assert s.client.remove_validation("extra").n_positive_trajectories == 2  # and it still serves
     finally:
         s.close()
+
+
+def test_empty_ids_wrong_folders_and_negative_chunks_are_invalid_argument(server, artefacts):
+    """An empty id was NOT_FOUND ("unknown trajectory ''") for FinishTrajectory, GetTrajectory and
+    RemoveValidation while ScorePairs called it INVALID_ARGUMENT; RerankArchive of a folder that is
+    no archive (the index folder) was DATA_LOSS, the code for a corrupt one; chunk_trajectories < 0
+    was taken as 1 (found by a proto review)."""
+    stub, bad = server.client.stub, grpc.StatusCode.INVALID_ARGUMENT
+    assert _code(stub.FinishTrajectory, pb.FinishTrajectoryRequest()) == bad
+    assert _code(stub.GetTrajectory, pb.GetTrajectoryRequest()) == bad
+    assert _code(stub.RemoveValidation, pb.RemoveValidationRequest()) == bad
+    assert _code(lambda: server.client.rerank("index")) == bad
+    req = pb.RerankArchiveRequest(path=artefacts.archive.name, chunk_trajectories=-5)
+    assert _code(lambda: list(stub.RerankArchive(req, timeout=30))) == bad
+    assert server.client.rerank(artefacts.archive.name).n_trajectories == len(artefacts.trajectories)
+
+
+def test_finished_only_lists_the_finished_trajectories_with_their_ranks_among_all(server, artefacts):
+    """finished_only re-ranked the finished trajectories among themselves and took the budget over
+    them: a finished trajectory's rank and keep mark disagreed with its FinishTrajectory answer."""
+    c = server.client
+    trajs = artefacts.trajectories[:6]
+    for t in trajs:
+        s = c.open(t.trajectory_id)
+        for o, a in zip(t.obs, t.action):
+            s.send(o, a)
+        s.close()
+    answers = {t.trajectory_id: c.finish(t.trajectory_id).trajectory for t in trajs[1::2]}  # (nothing changes between)
+    everyone = {e.trajectory_id: e for e in c.list_trajectories().trajectories}
+    r = c.list_trajectories(finished_only=True)
+    assert [e.trajectory_id for e in r.trajectories] == sorted(answers, key=lambda t: everyone[t].rank)
+    assert r.total == 3 and r.budget == c.list_trajectories().budget == 3
+    for e in r.trajectories:
+        assert (e.rank, e.in_budget) == (everyone[e.trajectory_id].rank, everyone[e.trajectory_id].in_budget) == \
+            (answers[e.trajectory_id].rank, answers[e.trajectory_id].in_budget) and e.finished

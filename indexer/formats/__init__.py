@@ -40,9 +40,6 @@ def detect(path: str | os.PathLike) -> str:
         return "lerobot"
     if is_replay_buffer(path) or (path.is_dir() and path.name.endswith(".zarr")):
         return "replay_buffer"
-    if path.is_dir():
-        # an unmarked directory: let the zarr reader explain what is missing
-        return "replay_buffer"
     raise InvalidInput(f"{path}: unknown archive format (expected a robomimic .hdf5 file, a ReplayBuffer zarr "
                        "store, or a LeRobot dataset folder with meta/info.json)")
 

@@ -30,6 +30,8 @@ def _open(path: Path):
 
     if not path.exists():
         raise InvalidInput(f"{path}: no such store")
+    if path.is_dir() and not is_replay_buffer(path):  # (a wrong folder, not a damaged store)
+        raise InvalidInput(f"{path}: not a zarr store (no zarr.json or .zgroup in it)")
     try:
         if path.is_file() and path.name.endswith(".zip"):
             from zarr.storage import ZipStore

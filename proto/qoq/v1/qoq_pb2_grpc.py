@@ -27,9 +27,10 @@ if _version_not_supported:
 
 class ScoringStub:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
-    unknown fields), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (message over the size limit, queue full, a
-    station over --rate-limit or --max-pairs-per-call), UNAUTHENTICATED (missing/wrong/revoked token),
+    unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
+    takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
+    queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
     is not an error: it is ignored and answered with duplicate = true (resending is safe).
@@ -90,18 +91,21 @@ class ScoringStub:
 
 class ScoringServicer:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
-    unknown fields), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (message over the size limit, queue full, a
-    station over --rate-limit or --max-pairs-per-call), UNAUTHENTICATED (missing/wrong/revoked token),
+    unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
+    takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
+    queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
     is not an error: it is ignored and answered with duplicate = true (resending is safe).
     """
 
     def ScoreStream(self, request_iterator, context):
-        """One trajectory being recorded: a PairScore for each Pair, in order. The server sends initial
-        metadata "qoq-accepted: 1" as soon as it accepts the stream (before any pair), so a client may
-        wait for it to learn of a rejection (UNAUTHENTICATED: a trailers-only status) before writing.
+        """Pairs as they are recorded (usually one trajectory; a stream may carry several): a PairScore for
+        each Pair, in order. An error ends the stream after the answers to the pairs before it. The
+        server sends initial metadata "qoq-accepted: 1" as soon as it accepts the stream (before any
+        pair), so a client may wait for it to learn of a rejection (UNAUTHENTICATED: a trailers-only
+        status) before writing.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -114,7 +118,8 @@ class ScoringServicer:
         raise NotImplementedError('Method not implemented!')
 
     def FinishTrajectory(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Waits for the trajectory's queued pairs; after it, the trajectory takes no new steps.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
@@ -146,7 +151,10 @@ class ScoringServicer:
         raise NotImplementedError('Method not implemented!')
 
     def RerankArchive(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """Scores a whole archive against the validation sets as they were when it started, without storing
+        anything: progress updates (the first with done_pairs = 0, then one per chunk_trajectories), then
+        exactly one result, last.
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
@@ -215,9 +223,10 @@ def add_ScoringServicer_to_server(servicer, server):
  # This class is part of an EXPERIMENTAL API.
 class Scoring:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
-    unknown fields), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (message over the size limit, queue full, a
-    station over --rate-limit or --max-pairs-per-call), UNAUTHENTICATED (missing/wrong/revoked token),
+    unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
+    takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
+    queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
     is not an error: it is ignored and answered with duplicate = true (resending is safe).
