@@ -116,8 +116,11 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
     if aggregate not in ("max", "mean"):
         raise InvalidInput(f"aggregate must be 'max' or 'mean', got {aggregate!r}")
     if not ray.is_initialized():
-        ray.init(num_cpus=max(num_workers, os.cpu_count() or 1), include_dashboard=False,
-                 log_to_driver=False, configure_logging=False)
+        if os.environ.get("RAY_ADDRESS"):  # a running cluster (`ray start`): join it; its size is its own
+            ray.init(log_to_driver=False, configure_logging=False)
+        else:
+            ray.init(num_cpus=max(num_workers, os.cpu_count() or 1), include_dashboard=False,
+                     log_to_driver=False, configure_logging=False)
     if num_gpus is None:
         num_gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
     ds = ray.data.from_items(_blocks(trajectories, trajectories_per_block))

@@ -58,3 +58,31 @@ def test_ray_rank_matches_single_process(tmp_path, cluster, capsys):
     assert main(["rank", "--engine", "ray", "--index", str(tmp_path / "ix"), "--archive", str(tmp_path / "huge.zarr"),
                  "--out", str(tmp_path / "r3.csv")]) == 2
     assert f"gradients of ['{huge[1].trajectory_id}'] are not finite" in capsys.readouterr().err
+
+
+def test_ray_rank_joins_a_running_cluster_named_by_ray_address(tmp_path, monkeypatch):
+    """With RAY_ADDRESS set (`ray start --head` elsewhere), ray.init(num_cpus=...) raised "When connecting
+    to an existing cluster, num_cpus and num_gpus must not be provided" (a traceback; found by a review;
+    the fix was checked against a real `ray start --head` cluster by hand)."""
+    import types
+
+    from qoq.indexer import ray_rank
+    from server_fixtures import build_artefacts
+
+    art = build_artefacts(tmp_path)
+    calls = []
+
+    class Joined(Exception):
+        pass
+
+    def init(**kw):
+        calls.append(kw)
+        raise Joined
+    monkeypatch.setattr(ray_rank, "_ray", lambda: types.SimpleNamespace(is_initialized=lambda: False, init=init))
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:6390")
+    with pytest.raises(Joined):
+        ray_rank.score_ray(art.index, art.trajectories[:2])
+    monkeypatch.delenv("RAY_ADDRESS")
+    with pytest.raises(Joined):
+        ray_rank.score_ray(art.index, art.trajectories[:2])
+    assert "num_cpus" not in calls[0] and calls[1]["num_cpus"] >= 2
