@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 import argparse
-import csv
+import os
 import sys
 from pathlib import Path
+from typing import Sequence
 
 from .argtypes import nonneg_int, positive_float, positive_int, proj_dim
 
@@ -83,28 +84,45 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     im = sub.add_parser("import", help="convert a robomimic / ReplayBuffer / LeRobot archive into QoQ's zarr store")
     im.add_argument("src", help="robomimic .hdf5, ReplayBuffer zarr, or LeRobot folder (meta/info.json)")
-    im.add_argument("dst", help="zarr store to write (replaced if it exists)")
+    im.add_argument("dst", help="zarr store to write (an existing one is replaced only if QoQ wrote it)")
     im.add_argument("--format", default="auto", choices=["auto", "robomimic", "replay_buffer", "lerobot"])
     im.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
     im.add_argument("--filter-key", help=FILTER_HELP)
     im.set_defaults(func=cmd_import)
 
 
-def _file_out(*paths: str | None) -> None:
-    """Before any work: an output file path must not be a directory (found only at the final rename, before)."""
+def _file_out(outputs: Sequence[str | Path | None], inputs: Sequence[str | Path | None] = (),
+              may_write_into: Path | None = None) -> None:
+    """Before any work: each output file path is not a folder, can be written, and neither is one of
+    the ``inputs`` nor lies inside one (``qoq rank --out train.hdf5`` replaced the archive it had just
+    scored). ``may_write_into`` is the one path inside an input that may be written (the archive's own
+    write-back file)."""
     from qoq.indexer.errors import InvalidInput
 
-    for p in paths:
-        if p and Path(p).is_dir():
+    for p in outputs:
+        if not p:
+            continue
+        out = Path(p)
+        if out.is_dir():
             raise InvalidInput(f"{p} is a directory: give the path of a file to write")
+        res = out.resolve()
+        for i in inputs:
+            src = Path(i).resolve() if i else None
+            if src is not None and (res == src or res.is_relative_to(src)) and res != may_write_into:
+                raise InvalidInput(f"{p} {'is' if res == src else 'is inside'} {i}, an input of this command: "
+                                   "choose another output path")
+        parent = next((q for q in res.parents if q.exists()), None)
+        if parent is not None and not os.access(parent, os.W_OK):
+            raise InvalidInput(f"{p}: {parent} is not writable")
 
 
 def cmd_train(a: argparse.Namespace) -> int:
+    from qoq.indexer.formats import obs_keys_used
     from qoq.indexer.policies import build, save_checkpoint
     from qoq.indexer.storage import read_archive
     from qoq.indexer.train import TrainConfig, train_policy
 
-    _file_out(a.out)
+    _file_out([a.out], [a.archive])
     trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.only_successes:
         trajs = [t for t in trajs if t.success]
@@ -120,7 +138,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     policy = build(a.policy, seed=a.seed, **kw)
     res = train_policy(policy, trajs, TrainConfig(steps=a.steps, batch_size=a.batch_size, lr=a.lr, seed=a.seed))
     save_checkpoint(policy, a.out, {"archive": str(a.archive), "steps": a.steps, "first_loss": res.first,
-                                    "last_loss": res.last, "obs_keys": a.obs_keys})
+                                    "last_loss": res.last, "obs_keys": obs_keys_used(a.archive, a.obs_keys)})
     print(f"trained {a.policy} on {len(trajs)} trajectories ({sum(len(t) for t in trajs)} pairs): "
           f"loss {res.first:.3f} -> {res.last:.3f}; wrote {a.out}")
     return 0
@@ -140,6 +158,7 @@ def _check_output(out: str, check_replaceable, *inputs: str | None) -> None:
 def cmd_index_build(a: argparse.Namespace) -> int:
     from qoq.indexer.config import ProjectorConfig
     from qoq.indexer.engine import Engine
+    from qoq.indexer.formats import obs_keys_used
     from qoq.indexer.index import IndexConfig, check_replaceable
     from qoq.indexer.policies import checkpoint_extra
     from qoq.indexer.storage import obs_keys_for, read_archive
@@ -149,8 +168,9 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     cfg = IndexConfig(a.index_type, a.nlist, a.nprobe, a.hnsw_m, a.ef_search)
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(a.proj_dim, a.seed), a.batch_size)
     eng.index.set_index_config(cfg)
-    eng.index.meta["obs_keys"] = keys  # qoq rank reads archives with these unless told otherwise
     n_pos = eng.add_validation(read_archive(a.validation, keys, a.filter_key), "positive", progress=True)
+    keys = obs_keys_used(a.validation, keys)  # (a default read of a robomimic file: the keys it picked)
+    eng.index.meta["obs_keys"] = keys  # qoq rank reads archives with these unless told otherwise
     n_neg = (eng.add_validation(read_archive(a.negative, keys, a.negative_filter_key), "negative", progress=True)
              if a.negative else 0)
     eng.index.rebuild()
@@ -165,29 +185,22 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     return 0
 
 
-def write_ranking_csv(path: str | Path, ranking) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["trajectory_id", "score", "rank", "n_pairs", "selected"])
-        for r in ranking:
-            w.writerow([r.trajectory_id, f"{r.score:.8f}", r.rank, r.n_pairs, int(r.selected)])
-    tmp.replace(path)
-
-
 def cmd_rank(a: argparse.Namespace) -> int:
     from qoq.indexer.errors import InvalidInput
-    from qoq.indexer.formats import check_scores_path, write_back
+    from qoq.indexer.formats import check_scores_path, default_scores_path, detect, write_back, write_back_path
+    from qoq.indexer.formats.scores import write_scores_table
     from qoq.indexer.index import ValidationIndex
     from qoq.indexer.storage import obs_keys_for, read_archive
 
     if not (a.out or a.write_back or a.scores_out):
         raise InvalidInput("nothing to write: give --out, --write-back or --scores-out")
-    _file_out(a.out, a.scores_out)
     if a.scores_out:
         check_scores_path(a.scores_out)  # before the archive is scored and --out written
+    back = write_back_path(a.archive, a.scores_out).resolve() if a.write_back or a.scores_out else None
+    _file_out([a.out, back], [a.archive, a.index, a.checkpoint], may_write_into=back and default_scores_path(
+        a.archive, detect(a.archive)))
+    if a.out and back is not None and Path(a.out).resolve() == back:
+        raise InvalidInput(f"--out {a.out} is where the scores are written back: choose another path")
     keys = obs_keys_for(a.obs_keys, ValidationIndex.read_meta(a.index).get("obs_keys"), f"index {a.index}")
     trajs = read_archive(a.archive, keys, a.filter_key)
     if a.engine == "ray":
@@ -202,7 +215,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
         ranking, _ = eng.rank(trajs, a.budget, a.aggregate, progress=True)
     written = []
     if a.out:
-        write_ranking_csv(a.out, ranking)
+        write_scores_table(a.out, ranking, csv_whatever_suffix=True)
         written.append(str(a.out))
     if a.write_back or a.scores_out:
         written.append(str(write_back(a.archive, ranking, a.scores_out)))
@@ -216,13 +229,13 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
 
 def cmd_import(a: argparse.Namespace) -> int:
-    from qoq.indexer.formats import detect, read
+    from qoq.indexer.formats import detect, obs_keys_used, read
     from qoq.indexer.storage import check_replaceable, write_zarr
 
     _check_output(a.dst, check_replaceable, a.src)
     fmt = detect(a.src) if a.format == "auto" else a.format
     trajs = read(a.src, a.obs_keys, a.filter_key, fmt)
-    attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt, "obs_keys": a.obs_keys,
+    attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt, "obs_keys": obs_keys_used(a.src, a.obs_keys, fmt),
              "filter_key": a.filter_key}
     write_zarr(a.dst, trajs, attrs)
     print(f"imported {len(trajs)} trajectories ({sum(len(t) for t in trajs)} pairs, obs dim {trajs[0].obs.shape[1]}, "

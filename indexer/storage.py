@@ -133,6 +133,10 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
             if not demos:
                 raise InvalidInput(f"{path}: mask/{filter_key} names no demo of data/ (it names {sorted(keep)[:5]}; "
                                    f"data/ has {names[:5]})")
+            absent = sorted(keep - set(names), key=lambda k: (len(k), k))
+            if absent:  # half a split, without a word, is not the split that was asked for
+                raise InvalidInput(f"{path}: mask/{filter_key} names {len(absent)} demos that data/ lacks "
+                                   f"({', '.join(absent[:5])}{', ...' if len(absent) > 5 else ''})")
         out = []
         keys = list(obs_keys) if obs_keys else None
         for d in demos:
@@ -142,7 +146,7 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
             if not isinstance(g.get("obs"), h5py.Group) or not isinstance(g.get("actions"), h5py.Dataset):
                 raise InvalidInput(f"{path}: data/{d} lacks the group 'obs' or the dataset 'actions'")
             if not obs_keys:  # every low-dimensional key, the same set in every demo (else columns misalign)
-                low = sorted(k for k, v in g["obs"].items() if isinstance(v, h5py.Dataset) and v.ndim <= 2)
+                low = hdf5_low_dim_keys(g["obs"])
                 if not low:
                     raise InvalidInput(f"{path}: data/{d}/obs has no low-dimensional keys (only "
                                        f"{sorted(g['obs'].keys())}); name the keys to use with --obs-keys")
@@ -157,6 +161,9 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
             groups = [k for k in keys if not isinstance(g["obs"][k], h5py.Dataset)]
             if groups:  # (groups of other keys, e.g. camera streams, are fine when not read)
                 raise InvalidInput(f"{path}: data/{d}/obs/{groups[0]} is a group; observation keys are datasets")
+            scalars = [f"obs/{k}" for k in keys if g["obs"][k].ndim == 0] + (["actions"] if g["actions"].ndim == 0 else [])
+            if scalars:
+                raise InvalidInput(f"{path}: data/{d}/{scalars[0]} is a scalar; it needs one row per step")
             n = len(g["actions"])
             short = [f"{k} ({g['obs'][k].shape[0]})" for k in keys if g["obs"][k].shape[0] != n]
             if short:
@@ -166,6 +173,14 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
             out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(g["actions"][...]),
                                   None if succ is None else bool(succ)))
     return out
+
+
+def hdf5_low_dim_keys(obs) -> list[str]:
+    """The keys of a robomimic ``obs`` group read by default: its datasets of 1 or 2 dims (a vector or
+    one number per step), sorted."""
+    import h5py
+
+    return sorted(k for k, v in obs.items() if isinstance(v, h5py.Dataset) and v.ndim in (1, 2))
 
 
 def write_hdf5(path: str | os.PathLike, trajectories: Iterable[Trajectory], obs_key: str = "state") -> Path:

@@ -346,3 +346,51 @@ def test_only_decode_errors_of_an_archive_read_as_corrupt(artefacts, monkeypatch
         with pytest.raises(expect) as e:
             formats.read(artefacts.archive)
         assert (expect is CorruptArtefact) == isinstance(e.value, CorruptArtefact)
+
+
+def test_outputs_that_are_an_input_or_inside_one_or_unwritable_are_refused_first(artefacts, tmp_path, capsys,
+                                                                                      monkeypatch):
+    """`rank --out train.hdf5` and `train --out train.hdf5` replaced the archive they read; `--scores-out`
+    could replace a file of a LeRobot dataset; a failed write-back left --out written and a temp file
+    behind; an unwritable `train --out` was a torch traceback after the whole run (found by a review)."""
+    import os
+    from pathlib import Path
+
+    from qoq.indexer.storage import write_hdf5
+
+    h5 = write_hdf5(tmp_path / "train.hdf5", artefacts.trajectories)
+    before = h5.read_bytes()
+    rank = ["rank", "--index", str(artefacts.index), "--archive", str(h5)]
+    for argv in (rank + ["--out", str(h5)], ["train", "--archive", str(h5), "--policy", "mlp", "--out", str(h5)],
+                 rank + ["--out", str(artefacts.index / "r.csv")],
+                 ["rank", "--index", str(artefacts.index), "--archive", str(artefacts.archive),
+                  "--scores-out", str(artefacts.archive / "data" / "x.csv")]):
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        assert "an input of this command" in capsys.readouterr().err
+    assert h5.read_bytes() == before
+    (tmp_path / "train.qoq_scores.csv").mkdir()  # where --write-back goes
+    assert main(rank + ["--out", str(tmp_path / "r.csv"), "--write-back"]) == 2
+    assert not (tmp_path / "r.csv").exists() and not list(tmp_path.glob(".*.tmp"))
+    (tmp_path / "train.qoq_scores.csv").rmdir()
+    assert main(rank + ["--out", str(tmp_path / "ok.csv"), "--write-back"]) == 0  # the archive's own write-back file
+    assert (tmp_path / "train.qoq_scores.csv").read_text() == (tmp_path / "ok.csv").read_text()
+    ro = tmp_path / "ro"  # (root writes into a 0o555 folder: the check is os.access, as on a read-only mount)
+    ro.mkdir()
+    monkeypatch.setattr(os, "access", lambda path, mode: Path(path) != ro)
+    capsys.readouterr()
+    assert main(["train", "--archive", str(h5), "--policy", "mlp", "--out", str(ro / "p.pt")]) == 2
+    assert f"{ro} is not writable" in capsys.readouterr().err
+
+
+def test_a_checkpoint_that_cannot_be_written_is_an_os_error_and_leaves_no_temp_file(tmp_path, monkeypatch):
+    import torch
+
+    from qoq.indexer.policies import build, save_checkpoint
+
+    def fail(*a, **k):
+        raise RuntimeError("[enforce fail at inline_container.cc:747] . open file failed with strerror: Read-only")
+    monkeypatch.setattr(torch, "save", fail)
+    with pytest.raises(OSError, match="cannot write the checkpoint"):
+        save_checkpoint(build("mlp", obs_dim=3, action_dim=2), tmp_path / "p.pt")
+    assert list(tmp_path.iterdir()) == []

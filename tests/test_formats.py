@@ -185,6 +185,54 @@ def test_the_observation_keys_travel_from_the_checkpoint_to_the_index_and_are_en
     assert main(["rank", "--index", ix, "--archive", str(tmp_path / "other.zarr"), "--out", str(tmp_path / "e.csv")]) == 2
 
 
+def test_keys_a_default_read_of_a_robomimic_file_picks_are_recorded_and_enforced(tmp_path, capsys):
+    """Left at their default (every low-dim key, sorted: object,robot0_eef_pos), the keys were not
+    recorded, so `rank --obs-keys robot0_eef_pos,object` (the same dim) was scored without complaint,
+    and a store imported with default keys was refused by an index that named the same keys."""
+    from qoq.indexer.formats import obs_keys_used
+    from qoq.indexer.index import ValidationIndex
+    from qoq.indexer.policies import checkpoint_extra
+
+    p = write_robomimic(tmp_path / "lift.hdf5", synthetic_trajectories(6, t=7), {})
+    assert obs_keys_used(p) == ["object", "robot0_eef_pos"] and obs_keys_used(p, ["x"]) == ["x"]
+    ck, ix = str(tmp_path / "p.pt"), str(tmp_path / "ix")
+    assert main(["train", "--archive", str(p), "--policy", "mlp", "--out", ck, "--steps", "5", "--width", "16"]) == 0
+    assert checkpoint_extra(ck)["obs_keys"] == ["object", "robot0_eef_pos"]
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", ck, "--validation", str(p), "--out", ix,
+                 "--proj-dim", "64"]) == 0
+    assert ValidationIndex.read_meta(ix)["obs_keys"] == ["object", "robot0_eef_pos"]
+    rank = ["rank", "--index", ix, "--out", str(tmp_path / "r.csv"), "--archive"]
+    capsys.readouterr()
+    assert main(rank + [str(p), "--obs-keys", "robot0_eef_pos,object"]) == 2
+    assert "differs from object,robot0_eef_pos" in capsys.readouterr().err
+    imp = tmp_path / "imp.zarr"
+    assert main(["import", str(p), str(imp)]) == 0 and obs_keys_used(imp) == ["object", "robot0_eef_pos"]
+    assert main(rank + [str(imp)]) == 0
+    plain = tmp_path / "plain.zarr"  # data/obs of a store that does not say what it holds: nothing to record
+    write_zarr(plain, synthetic_trajectories(2))
+    assert obs_keys_used(plain) is None
+
+
+def test_robomimic_scalars_and_masks_that_name_missing_demos(tmp_path):
+    """A 0-d dataset counted as low-dim and then raised IndexError/TypeError (tracebacks); a mask that
+    names demos data/ lacks gave the ones it found without a word."""
+    trajs = synthetic_trajectories(2, t=5)
+    p = write_robomimic(tmp_path / "a.hdf5", trajs, {"valid": ["demo_0", "demo_1", "demo_99"]})
+    with h5py.File(p, "a") as f:
+        f["data/demo_0/obs/flag"] = 1.0  # a scalar beside the per-step keys: not read by default
+        f["data/demo_1/obs/flag"] = 1.0
+    assert [t.obs.shape for t in read_archive(p)] == [(5, 5), (5, 5)]
+    with pytest.raises(InvalidInput, match="obs/flag is a scalar"):
+        read_archive(p, ["object", "flag"])
+    with pytest.raises(InvalidInput, match=r"mask/valid names 1 demos that data/ lacks \(demo_99\)"):
+        read_archive(p, filter_key="valid")
+    with h5py.File(p, "a") as f:
+        del f["data/demo_1/actions"]
+        f["data/demo_1/actions"] = 0.0
+    with pytest.raises(InvalidInput, match="demo_1/actions is a scalar"):
+        read_archive(p)
+
+
 @needs_pyarrow
 @pytest.mark.parametrize("version", ["v2.1", "v3.0"])
 def test_lerobot_layouts(tmp_path, version):

@@ -61,6 +61,29 @@ def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_
     return trajs
 
 
+def obs_keys_used(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fmt: str = "auto") -> list[str] | None:
+    """The observation keys an archive is read with, to record beside what is made from it: ``obs_keys``
+    when given; else those a default read picks where the archive names them -- a robomimic file's
+    low-dim keys (sorted), the keys ``qoq import`` joined into a store's ``data/obs``. None where the
+    default is one fixed array (a store's ``data/obs``, LeRobot's ``observation.state``)."""
+    if obs_keys:
+        return list(obs_keys)
+    fmt = detect(path) if fmt == "auto" else fmt
+    if fmt == "robomimic":
+        import h5py
+
+        from ..storage import hdf5_low_dim_keys
+
+        with h5py.File(path, "r") as f:
+            demos = sorted(f["data"].keys(), key=lambda k: (len(k), k))
+            return hdf5_low_dim_keys(f["data"][demos[0]]["obs"]) if demos else None
+    if fmt == "replay_buffer":
+        from .replay_buffer import imported_as
+
+        return imported_as(path)
+    return None
+
+
 def _read(path: str | os.PathLike, obs_keys: Sequence[str] | None, filter_key: str | None,
           fmt: str) -> list[Trajectory]:
     if fmt == "robomimic":
@@ -79,6 +102,11 @@ def _read(path: str | os.PathLike, obs_keys: Sequence[str] | None, filter_key: s
     return trajs
 
 
+def write_back_path(source: str | os.PathLike, out: str | os.PathLike | None = None, fmt: str = "auto") -> Path:
+    """Where :func:`write_back` writes: ``out``, else :func:`default_scores_path`."""
+    return Path(out) if out is not None else default_scores_path(source, detect(source) if fmt == "auto" else fmt)
+
+
 def write_back(source: str | os.PathLike, ranking, out: str | os.PathLike | None = None,
                fmt: str = "auto") -> Path:
     """Write ``ranking`` (TrajectoryScore list) next to ``source`` or to ``out``.
@@ -86,11 +114,11 @@ def write_back(source: str | os.PathLike, ranking, out: str | os.PathLike | None
     LeRobot sources get a per-episode parquet (``meta/qoq_scores.parquet`` by default; ``out``
     ending in ``.csv`` gives the generic table instead); every other source a CSV/parquet table."""
     fmt = detect(source) if fmt == "auto" else fmt
-    path = Path(out) if out is not None else default_scores_path(source, fmt)
+    path = write_back_path(source, out, fmt)
     if fmt == "lerobot" and path.suffix == ".parquet":
         return write_lerobot_scores(path, ranking)
     return write_scores_table(path, ranking)
 
 
-__all__ = ["FORMATS", "detect", "read", "write_back", "read_lerobot", "read_replay_buffer",
+__all__ = ["FORMATS", "detect", "read", "write_back", "write_back_path", "obs_keys_used", "read_lerobot", "read_replay_buffer",
            "write_scores_table", "write_lerobot_scores", "default_scores_path", "check_scores_path"]

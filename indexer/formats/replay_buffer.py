@@ -137,6 +137,12 @@ def _contexts(root, path: Path, n: int, obs_dim: int) -> list[np.ndarray | None]
     return [c if len(c) else None for c in np.split(ctx, ends[:-1])]
 
 
+def imported_as(path: str | os.PathLike) -> list[str] | None:
+    """The keys ``qoq import`` joined into the ``data/obs`` of the store at ``path`` (None: not recorded)."""
+    root = _open(Path(path))
+    return _imported_as(root) if "data" in root and "obs" in set(root["data"].array_keys()) else None
+
+
 def _imported_as(root) -> list[str] | None:
     """The ``--obs-keys`` ``qoq import`` read its source with (recorded in the store's attributes)."""
     try:

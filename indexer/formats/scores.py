@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import csv
 import os
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Iterator, Protocol, Sequence
 
 from ..errors import InvalidInput
 from .lerobot import SCORES_FILE
@@ -26,9 +27,17 @@ class Scored(Protocol):  # qoq.indexer.scoring.TrajectoryScore
     selected: bool
 
 
-def _tmp(path: Path) -> Path:
+@contextmanager
+def _atomic(path: Path) -> Iterator[Path]:
+    """A temporary sibling to write, renamed onto ``path`` at the end; removed if anything fails."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    return path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def check_scores_path(path: str | os.PathLike) -> None:
@@ -36,10 +45,19 @@ def check_scores_path(path: str | os.PathLike) -> None:
         raise InvalidInput(f"{path}: scores file must end in .csv or .parquet")
 
 
-def write_scores_table(path: str | os.PathLike, ranking: Sequence[Scored]) -> Path:
+def write_scores_table(path: str | os.PathLike, ranking: Sequence[Scored], csv_whatever_suffix: bool = False) -> Path:
+    """The table as parquet (``.parquet``) or CSV (``.csv``; any suffix with ``csv_whatever_suffix``,
+    as ``qoq rank --out`` writes it)."""
     path = Path(path)
-    tmp = _tmp(path)
-    if path.suffix == ".parquet":
+    if not csv_whatever_suffix:
+        check_scores_path(path)
+    with _atomic(path) as tmp:
+        _write_table(tmp, ".parquet" if path.suffix == ".parquet" and not csv_whatever_suffix else ".csv", ranking)
+    return path
+
+
+def _write_table(tmp: Path, suffix: str, ranking: Sequence[Scored]) -> None:
+    if suffix == ".parquet":
         from .lerobot import _pyarrow
 
         pa, _, pq = _pyarrow()
@@ -51,16 +69,12 @@ def write_scores_table(path: str | os.PathLike, ranking: Sequence[Scored]) -> Pa
             "selected": pa.array([bool(r.selected) for r in ranking], pa.bool_()),
         })
         pq.write_table(table, tmp)
-    elif path.suffix == ".csv":
+    else:
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["trajectory_id", "score", "rank", "n_pairs", "selected"])
             for r in ranking:
                 w.writerow([r.trajectory_id, f"{r.score:.8f}", r.rank, r.n_pairs, int(r.selected)])
-    else:
-        raise InvalidInput(f"{path}: scores file must end in .csv or .parquet")
-    os.replace(tmp, path)
-    return path
 
 
 def write_lerobot_scores(path: str | os.PathLike, ranking: Sequence[Scored]) -> Path:
@@ -80,9 +94,8 @@ def write_lerobot_scores(path: str | os.PathLike, ranking: Sequence[Scored]) -> 
         "qoq_selected": pa.array([bool(ranking[i].selected) for i in order], pa.bool_()),
         "qoq_n_pairs": pa.array([int(ranking[i].n_pairs) for i in order], pa.int64()),
     })
-    tmp = _tmp(path)
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with _atomic(path) as tmp:
+        pq.write_table(table, tmp)
     return path
 
 

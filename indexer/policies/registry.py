@@ -37,9 +37,15 @@ def save_checkpoint(policy: QoQPolicy, path: str | Path, extra: dict | None = No
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save({"format": CHECKPOINT_FORMAT, "policy": policy.name, "kwargs": policy.init_kwargs(),
-                "state_dict": policy.state_dict(), "extra": extra or {}}, tmp)
-    tmp.replace(path)
+    try:
+        torch.save({"format": CHECKPOINT_FORMAT, "policy": policy.name, "kwargs": policy.init_kwargs(),
+                    "state_dict": policy.state_dict(), "extra": extra or {}}, tmp)
+        tmp.replace(path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, RuntimeError):  # torch's writer fails with RuntimeError ("open file failed ...")
+            raise OSError(f"{path}: cannot write the checkpoint ({str(e).splitlines()[0][:300]})") from e
+        raise
     return path
 
 
