@@ -267,6 +267,37 @@ def test_a_crash_between_the_index_snapshots_renames_recovers(artefacts, good_st
     assert (store / "index").is_dir() and not list(store.glob(".index.*"))
 
 
+def test_a_crash_between_the_index_snapshot_and_the_maxes_rewrite_rescores_on_reopen(artefacts, tmp_path):
+    """kill -9 inside AddValidation after the index snapshot, before the stored maxes are rewritten:
+    the reopened store must notice (the snapshot's store_version) and rescore, not trust the old maxes
+    (a mutant that dropped the version check passed every test; found by a test review)."""
+    store = str(tmp_path / "store")
+    sc = LiveScorer(Engine.load(artefacts.index), store)
+    trajs = artefacts.trajectories
+    for t in trajs:
+        [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(len(t))])]
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt("kill -9 here")
+    sc.store.rewrite_maxes = killed
+    with pytest.raises(KeyboardInterrupt):
+        sc.add_validation("positive", artefacts.validation[2])
+    sc.store._closed.set()
+    sc.store._folder.join()
+    os.close(sc.store._lock_fd)  # as the process's death would release the store's lock
+    sc.store._lock_fd = None
+    again = LiveScorer(Engine.load(artefacts.index), store)
+    try:
+        ref = Engine.load(artefacts.index)
+        ref.add_validation([artefacts.validation[2]])
+        want = {r.trajectory_id: r.score for r in ref.rank(trajs, budget=len(trajs) // 2)[0]}
+        got = {r.trajectory_id: r.score for r in again.ranking()[0]}
+        assert got.keys() == want.keys()
+        np.testing.assert_allclose([got[t] for t in want], list(want.values()), rtol=0, atol=1e-6)
+    finally:
+        again.close()
+
+
 def test_one_server_per_store(artefacts, tmp_path):
     """A second scorer or `qoq serve` on a store in use is refused before it reads anything (it would
     replay and delete the first one's live log segment); the lock goes with its holder, kill -9 included."""

@@ -82,7 +82,9 @@ def test_projected_scores_track_exact_scores(setup):
     r_exact = {r.trajectory_id: r.score for r in exact.rank(train)[0]}
     r_proj = {r.trajectory_id: r.score for r in proj.rank(train)[0]}
     ids = sorted(r_exact)
-    assert np.corrcoef([r_exact[i] for i in ids], [r_proj[i] for i in ids])[0, 1] > 0.95
+    x, y = np.array([r_exact[i] for i in ids]), np.array([r_proj[i] for i in ids])
+    # measured 0.99992 and 0.025 (k=2048); OPORP's error is ~sqrt(2/k) = 0.03 per inner product
+    assert np.corrcoef(x, y)[0, 1] > 0.999 and np.abs(x - y).max() < 0.1, (np.corrcoef(x, y)[0, 1], np.abs(x - y).max())
 
 
 def test_good_demos_rank_above_bad_ones(setup):
@@ -252,6 +254,17 @@ def test_live_update_after_add_is_chunk_independent():
     np.testing.assert_array_equal(whole[0], chunked[0])
     np.testing.assert_allclose(whole[0], np.maximum(-1.0, (stored @ new.T).max(1)), rtol=1e-6)
     assert (whole[1] == -1.0).all()
+    # from the real maxes of an earlier set (a floor of -1 let a mutant that overwrote the max pass):
+    # the result is the max over both sets, and rows whose old max is larger keep it
+    old = rng.normal(size=(5, 8)).astype(np.float32)
+    pos1, neg1 = (stored @ old.T).max(1).astype(np.float64), np.full(50, -np.inf)
+    for rows in (None, 3):
+        pos2, neg2 = update_after_add(pos1, neg1, stored, new, "positive", rows_per_product=rows)
+        np.testing.assert_allclose(pos2, (stored @ np.vstack([old, new]).T).max(1), rtol=1e-6)
+        assert (neg2 == -np.inf).all()
+        _, neg3 = update_after_add(pos1, neg1, stored, new, "negative", rows_per_product=rows)
+        np.testing.assert_allclose(neg3, (stored @ new.T).max(1), rtol=1e-6)
+    assert ((stored @ old.T).max(1) > (stored @ new.T).max(1)).any()  # (the case the floor hid)
 
 
 def test_zero_validation_gradients_are_refused_and_a_non_finite_trajectory_is_named(tmp_path):
