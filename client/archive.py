@@ -28,10 +28,10 @@ def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such file")
         demos = _hdf5(path, obs_keys)
-    elif path.is_dir():
+    elif path.is_dir() or (path.is_file() and path.name.endswith(".zarr.zip")):
         demos = _zarr(path, obs_keys)
     else:
-        raise FileNotFoundError(f"{path}: not a zarr store directory or .hdf5 file")
+        raise FileNotFoundError(f"{path}: not a zarr store (a directory or .zarr.zip) or .hdf5 file")
     return _checked(path, demos)
 
 
@@ -54,7 +54,12 @@ def _zarr(path: Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
     import zarr
 
     try:
-        root = zarr.open_group(str(path), mode="r")
+        if path.is_file():  # a .zarr.zip
+            from zarr.storage import ZipStore
+
+            root = zarr.open_group(store=ZipStore(str(path), mode="r"), mode="r")
+        else:
+            root = zarr.open_group(str(path), mode="r")
     except Exception as e:  # noqa: BLE001 -- any unreadable metadata
         raise ArchiveError(f"{path}: not a readable zarr store ({e})") from None
     if "data" not in root or "meta" not in root:

@@ -146,3 +146,28 @@ def test_stream_and_rerank_read_archives_with_the_index_observation_keys(tmp_pat
         assert len(rer.ranking) == 4 and all(abs(t.score - want[t.trajectory_id]) < 1e-6 for t in rer.ranking)
     finally:
         s.close()
+
+
+def test_the_station_reader_reads_a_zipped_store_as_the_directory(tmp_path):
+    """A .zarr.zip was read by `qoq rank` but refused by the station reader ("not a zarr store
+    directory or .hdf5 file")."""
+    import zipfile
+    from pathlib import Path
+
+    import numpy as np
+
+    from conftest import synthetic_trajectories
+    from qoq.client.archive import read_demos
+    from qoq.indexer.storage import read_archive, write_zarr
+
+    d = write_zarr(tmp_path / "a.zarr", synthetic_trajectories(3, t=6))
+    z = tmp_path / "a.zarr.zip"
+    with zipfile.ZipFile(z, "w") as f:
+        for p in sorted(Path(d).rglob("*")):
+            if p.is_file():
+                f.write(p, p.relative_to(d).as_posix())
+    want, got = read_demos(d), read_demos(z)
+    assert [t for t, _, _ in got] == [t for t, _, _ in want] == [t.trajectory_id for t in read_archive(z)]
+    for (_, o1, a1), (_, o2, a2) in zip(want, got):
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(a1, a2)
