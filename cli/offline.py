@@ -137,8 +137,9 @@ def cmd_train(a: argparse.Namespace) -> int:
         kw["d_model" if a.policy == "transformer" else "hidden"] = a.width
     policy = build(a.policy, seed=a.seed, **kw)
     res = train_policy(policy, trajs, TrainConfig(steps=a.steps, batch_size=a.batch_size, lr=a.lr, seed=a.seed))
+    keys = obs_keys_used(a.archive, a.obs_keys, filter_key=a.filter_key)
     save_checkpoint(policy, a.out, {"archive": str(a.archive), "steps": a.steps, "first_loss": res.first,
-                                    "last_loss": res.last, "obs_keys": obs_keys_used(a.archive, a.obs_keys)})
+                                    "last_loss": res.last, "obs_keys": keys})
     print(f"trained {a.policy} on {len(trajs)} trajectories ({sum(len(t) for t in trajs)} pairs): "
           f"loss {res.first:.3f} -> {res.last:.3f}; wrote {a.out}")
     return 0
@@ -169,7 +170,7 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(a.proj_dim, a.seed), a.batch_size)
     eng.index.set_index_config(cfg)
     n_pos = eng.add_validation(read_archive(a.validation, keys, a.filter_key), "positive", progress=True)
-    keys = obs_keys_used(a.validation, keys)  # (a default read of a robomimic file: the keys it picked)
+    keys = obs_keys_used(a.validation, keys, filter_key=a.filter_key)  # (a default robomimic read: the keys it took)
     eng.index.meta["obs_keys"] = keys  # qoq rank reads archives with these unless told otherwise
     n_neg = (eng.add_validation(read_archive(a.negative, keys, a.negative_filter_key), "negative", progress=True)
              if a.negative else 0)
@@ -235,8 +236,8 @@ def cmd_import(a: argparse.Namespace) -> int:
     _check_output(a.dst, check_replaceable, a.src)
     fmt = detect(a.src) if a.format == "auto" else a.format
     trajs = read(a.src, a.obs_keys, a.filter_key, fmt)
-    attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt, "obs_keys": obs_keys_used(a.src, a.obs_keys, fmt),
-             "filter_key": a.filter_key}
+    attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt,
+             "obs_keys": obs_keys_used(a.src, a.obs_keys, fmt, a.filter_key), "filter_key": a.filter_key}
     write_zarr(a.dst, trajs, attrs)
     print(f"imported {len(trajs)} trajectories ({sum(len(t) for t in trajs)} pairs, obs dim {trajs[0].obs.shape[1]}, "
           f"action dim {trajs[0].action.shape[1]}) from {fmt} {a.src} into {a.dst}")

@@ -208,6 +208,11 @@ def test_keys_a_default_read_of_a_robomimic_file_picks_are_recorded_and_enforced
     imp = tmp_path / "imp.zarr"
     assert main(["import", str(p), str(imp)]) == 0 and obs_keys_used(imp) == ["object", "robot0_eef_pos"]
     assert main(rank + [str(imp)]) == 0
+    split = write_robomimic(tmp_path / "split.hdf5", synthetic_trajectories(3, t=7), {"valid": ["demo_1", "demo_2"]})
+    with h5py.File(split, "a") as f:
+        f["data/demo_0/obs/extra"] = np.zeros(7, np.float32)  # outside the split: not what a --filter-key read picks
+    assert obs_keys_used(split, filter_key="valid") == ["object", "robot0_eef_pos"]
+    assert obs_keys_used(split) == ["extra", "object", "robot0_eef_pos"]
     plain = tmp_path / "plain.zarr"  # data/obs of a store that does not say what it holds: nothing to record
     write_zarr(plain, synthetic_trajectories(2))
     assert obs_keys_used(plain) is None

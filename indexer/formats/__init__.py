@@ -61,7 +61,8 @@ def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_
     return trajs
 
 
-def obs_keys_used(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fmt: str = "auto") -> list[str] | None:
+def obs_keys_used(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fmt: str = "auto",
+                  filter_key: str | None = None) -> list[str] | None:
     """The observation keys an archive is read with, to record beside what is made from it: ``obs_keys``
     when given; else those a default read picks where the archive names them -- a robomimic file's
     low-dim keys (sorted), the keys ``qoq import`` joined into a store's ``data/obs``. None where the
@@ -74,8 +75,11 @@ def obs_keys_used(path: str | os.PathLike, obs_keys: Sequence[str] | None = None
 
         from ..storage import hdf5_low_dim_keys
 
-        with h5py.File(path, "r") as f:
+        with h5py.File(path, "r") as f:  # (every demo read has the same keys: read_hdf5 checks it)
             demos = sorted(f["data"].keys(), key=lambda k: (len(k), k))
+            if filter_key is not None:
+                keep = {x.decode() if isinstance(x, bytes) else str(x) for x in f[f"mask/{filter_key}"][...]}
+                demos = [d for d in demos if d in keep]
             return hdf5_low_dim_keys(f["data"][demos[0]]["obs"]) if demos else None
     if fmt == "replay_buffer":
         from .replay_buffer import imported_as
@@ -120,5 +124,6 @@ def write_back(source: str | os.PathLike, ranking, out: str | os.PathLike | None
     return write_scores_table(path, ranking)
 
 
-__all__ = ["FORMATS", "detect", "read", "write_back", "write_back_path", "obs_keys_used", "read_lerobot", "read_replay_buffer",
+__all__ = ["FORMATS", "detect", "read", "write_back", "write_back_path", "obs_keys_used",
+           "read_lerobot", "read_replay_buffer",
            "write_scores_table", "write_lerobot_scores", "default_scores_path", "check_scores_path"]
