@@ -45,9 +45,14 @@ async def serve_aio() -> None:
 
 
 def main() -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    p.add_argument("--aio", action="store_true", help="serve on grpc.aio (default: grpc's thread pool)")
+    a = p.parse_args()
     sys.setswitchinterval(0.0005)  # as qoq serve
     keep_freed_memory()
-    if "--aio" in sys.argv[1:]:
+    if a.aio:
         asyncio.run(serve_aio())
         return 0
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=64))

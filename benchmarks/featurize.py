@@ -8,9 +8,8 @@ gradients, normalise, multiply by the OPORP signs and ``index_add_`` into k bins
 """
 from __future__ import annotations
 
-import argparse
-import json
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -20,6 +19,10 @@ import torch
 from qoq.indexer.config import ProjectorConfig
 from qoq.indexer.featurize import Featurizer
 from qoq.indexer.policies import build
+
+sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
+import results_file  # noqa: E402
+from cpus import cpu_model  # noqa: E402
 
 
 def _best(fn, repeats: int) -> float:
@@ -63,8 +66,9 @@ def bench_policy(name: str, kwargs: dict, pairs: int, naive_pairs: int, k: int, 
     o_t, a_t = torch.from_numpy(obs[:naive_pairs]), torch.from_numpy(act[:naive_pairs])
     t_naive = _best(lambda: naive_featurize(policy, feat.param_names, sign, bins, k, o_t, a_t), max(1, repeats - 1))
     # agreement of the two paths (same math, different kernels)
-    ref = naive_featurize(policy, feat.param_names, sign, bins, k, o_t[:8], a_t[:8])
-    max_err = float(np.abs(ref - feat.featurize(obs[:8], act[:8])).max())
+    n = min(8, naive_pairs)
+    ref = naive_featurize(policy, feat.param_names, sign, bins, k, o_t[:n], a_t[:n])
+    max_err = float(np.abs(ref - feat.featurize(obs[:n], act[:n])).max())
 
     # OPORP alone on one batch of real gradient blocks, vs numpy copy of the same bytes
     grads = feat.raw_gradients(torch.from_numpy(obs[:batch]), torch.from_numpy(act[:batch]))
@@ -86,22 +90,25 @@ def bench_policy(name: str, kwargs: dict, pairs: int, naive_pairs: int, k: int, 
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = results_file.parser(__doc__)
     ap.add_argument("--out", default="benchmarks/results/featurize.json")
-    ap.add_argument("--pairs", type=int, default=512)
-    ap.add_argument("--naive-pairs", type=int, default=128)
-    ap.add_argument("--k", type=int, default=8192)
-    ap.add_argument("--batch", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--pairs", type=int, default=512, help="transformer pairs featurized by QoQ (the MLP: 4x)")
+    ap.add_argument("--naive-pairs", type=int, default=128, help="pairs through the naive per-pair path (the MLP: 2x)")
+    ap.add_argument("--k", type=int, default=8192, help="OPORP bins")
+    ap.add_argument("--batch", type=int, default=64, help="featurizer batch (the MLP: 4x)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed repeats; the best is kept")
+    ap.add_argument("--threads", type=int, help="torch threads (default: torch's own, recorded)")
     a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    results_file.prepare(a.out)
     tr = bench_policy("transformer", {}, a.pairs, a.naive_pairs, a.k, a.batch, a.repeats)
     mlp = bench_policy("mlp", {}, a.pairs * 4, a.naive_pairs * 2, a.k, a.batch * 4, a.repeats)
-    res = {**tr, "mlp": mlp, "machine": {"cpu_threads": torch.get_num_threads(), "torch": torch.__version__,
+    res = {**tr, "mlp": mlp, "machine": {"cpu_threads": torch.get_num_threads(), "cpu_model": cpu_model(),
+                                          "torch": torch.__version__,
                                           "platform": platform.platform(), "cuda": torch.cuda.is_available()},
            "command": "python benchmarks/featurize.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items())}
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=2))
+    out = results_file.write(a.out, res)
     for r in (tr, mlp):
         print(f"{r['policy']:12s} {r['selected_params']:>9,d} params  qoq {r['qoq_pairs_per_s']:8.1f} pairs/s  "
               f"naive {r['naive_pairs_per_s']:8.1f}  speedup {r['speedup']:.2f}x  "

@@ -16,10 +16,10 @@ from memory for each; the BLAS path streams it once per batch.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
@@ -29,6 +29,10 @@ import numpy as np  # noqa: E402
 
 import qoq.indexer.flat as flat_mod  # noqa: E402
 from qoq.indexer.index import ValidationIndex  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
+import results_file  # noqa: E402
+from cpus import cpu_model  # noqa: E402
 
 
 def best_ms(f, reps: int, rounds: int = 5) -> float:
@@ -80,16 +84,17 @@ def run(n: int, dim: int, batches: list[int], reps: int) -> dict:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = results_file.parser(__doc__)
     p.add_argument("--out", default="benchmarks/results/flat_search.json")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6, 8, 16, 32, 64, 256])
     p.add_argument("--reps", type=int, default=10)
     a = p.parse_args()
+    results_file.prepare(a.out)
     shapes = [(1087, 8192), (20000, 2048)]
-    out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+    out = {"machine": {"cpus": os.cpu_count(), "cpu_model": cpu_model(), "platform": platform.platform(),
                        "omp_num_threads": os.environ.get("OMP_NUM_THREADS")},
            "results": [run(n, d, a.batches, a.reps) for n, d in shapes]}
-    Path(a.out).write_text(json.dumps(out, indent=2))
+    results_file.write(a.out, out)
     return 0
 
 

@@ -16,7 +16,6 @@ what the server's two counter-measures buy, each measured side by side with the 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -29,6 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from qoq.server.state import _Grow
+
+sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
+import results_file  # noqa: E402
 
 
 class _DoublingGrow(_Grow):
@@ -100,11 +102,12 @@ def transient(policy: str, batches: int) -> dict:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = results_file.parser(__doc__)
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true")
     p.add_argument("--rounds", type=int, help="alternating rounds per comparison (default 3, quick 1)")
     a = p.parse_args()
+    results_file.prepare(a.out)
     rounds = a.rounds or (1 if a.quick else 3)
     appends, batches = (3000, 100) if a.quick else (8000, 300)
     out: dict = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
@@ -120,7 +123,7 @@ def main() -> int:
         tr["keep_freed_memory"].append(transient("keep", batches))
         tr["default"].append(transient("default", batches))
     out["transient"] = tr
-    Path(a.out).write_text(json.dumps(out, indent=2))
+    results_file.write(a.out, out)
     print(json.dumps(out["first_touch"]))
     for rate, rows in out["grow"].items():
         for name, rs in rows.items():

@@ -8,15 +8,17 @@ fraction of queries whose approximate max equals it (|diff| < 1e-5), "max err" t
 """
 from __future__ import annotations
 
-import argparse
-import json
-from pathlib import Path
+import sys
 import time
+from pathlib import Path
 
 import faiss
 import numpy as np
 
 from qoq.indexer.index import IndexConfig, ValidationIndex
+
+sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
+import results_file  # noqa: E402
 
 
 def clustered(n: int, dim: int, clusters: int, seed: int, noise: float = 0.6) -> np.ndarray:
@@ -39,9 +41,12 @@ def run(n: int, dim: int, nq: int, clusters: int, configs: list[IndexConfig], no
         ix.rebuild()
         build = time.perf_counter() - t0
         ix.max_ip(q[:10])
-        t0 = time.perf_counter()
-        got = ix.max_ip(q)
-        qs = nq / (time.perf_counter() - t0)
+        best = float("inf")
+        for _ in range(3):  # the best of 3 timed calls: one call's time moved 30x between identical runs
+            t0 = time.perf_counter()
+            got = ix.max_ip(q)
+            best = min(best, time.perf_counter() - t0)
+        qs = nq / best
         if truth is None:
             truth = got
         err = truth - got
@@ -56,7 +61,7 @@ def run(n: int, dim: int, nq: int, clusters: int, configs: list[IndexConfig], no
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
+    p = results_file.parser(__doc__)
     p.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000])
     p.add_argument("--dim", type=int, default=256)
     p.add_argument("--queries", type=int, default=1000)
@@ -65,6 +70,7 @@ def main() -> None:
     p.add_argument("--noise", type=float, default=1.5, help="per-dim noise around unit-variance centres")
     p.add_argument("--out", default="benchmarks/results/index_types.json")
     a = p.parse_args()
+    results_file.prepare(a.out)
     faiss.omp_set_num_threads(a.threads)
     print(f"dim {a.dim}, {a.queries} queries, {a.clusters} clusters, noise {a.noise}, {a.threads} FAISS thread(s)")
     rows = []
@@ -74,9 +80,7 @@ def main() -> None:
                    IndexConfig("ivf", nlist=nlist, nprobe=32), IndexConfig("hnsw", hnsw_m=32, ef_search=64),
                    IndexConfig("hnsw", hnsw_m=32, ef_search=256)]
         rows += run(n, a.dim, a.queries, a.clusters, configs, a.noise)
-        out = Path(a.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"args": vars(a), "rows": rows}, indent=2, default=str))
+        results_file.write(a.out, {"args": vars(a), "rows": rows})
     print("When to switch: flat is exact and needs no build; it stays fast enough (>1k q/s per thread) up to\n"
           "~10^5 validation pairs at dim 256. Above that, IVF (nlist ~ 4 sqrt(n), nprobe 32) is the default\n"
           "choice: cheap to build, in-place adds/removals. HNSW gives the best speed/recall at 10^5-10^6 but\n"

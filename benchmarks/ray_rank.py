@@ -8,9 +8,8 @@ every path gives the same scores.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import shutil
+import os
 import sys
 import tempfile
 import time
@@ -21,9 +20,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from conftest import synthetic_trajectories  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
+import results_file  # noqa: E402
+
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
+    p = results_file.parser(__doc__)
     p.add_argument("--trajectories", type=int, default=64)
     p.add_argument("--steps", type=int, default=32)
     p.add_argument("--width", type=int, default=64)
@@ -31,6 +33,7 @@ def main() -> None:
     p.add_argument("--block-size", type=int, default=8)
     p.add_argument("--out", default="benchmarks/results/ray_rank.json")
     a = p.parse_args()
+    results_file.prepare(a.out)
 
     import ray
     import torch
@@ -58,7 +61,10 @@ def main() -> None:
     single = time.perf_counter() - t0
     print(f"{'single process':<18} {single:7.2f}s  {pairs / single:9.0f} pairs/s")
     rows = {"pairs": pairs, "args": vars(a), "single_process_pairs_per_s": pairs / single}
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    if os.environ.get("RAY_ADDRESS"):  # a running cluster: join it (num_cpus may not be given then)
+        ray.init(log_to_driver=False, configure_logging=False)
+    else:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     for workers in (1, 2):
         t0 = time.perf_counter()
         _, got = rank_ray(d / "ix", trajs, num_workers=workers, trajectories_per_block=a.block_size)
@@ -69,9 +75,7 @@ def main() -> None:
         rows[f"ray_{workers}_workers_max_abs_diff"] = float(np.max(np.abs(got - ref)))
     ray.shutdown()
     rows["scaling_efficiency_2_vs_1"] = rows["ray_2_workers_pairs_per_s"] / (2 * rows["ray_1_workers_pairs_per_s"])
-    out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rows, indent=2))
+    out = results_file.write(a.out, rows)
     print(f"wrote {out}")
     shutil.rmtree(d, ignore_errors=True)
 

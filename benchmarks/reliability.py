@@ -13,11 +13,12 @@ reused by ``tests/test_reliability_*.py`` at CI size.
 """
 from __future__ import annotations
 
-import argparse
+import atexit
 import json
 import math
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
@@ -28,6 +29,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
+import results_file  # noqa: E402
+from cpus import cpu_model  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -260,7 +265,7 @@ def load(addr: str, streams: int, seconds: float, hz: float, obs_dim: int, act_d
     if pid:
         peak[0] = max(peak[0], rss_peak_mb(pid))
     client.close()
-    ms = np.concatenate([np.asarray(x) for x in lat]) * 1e3 if any(lat) else np.zeros(1)
+    ms = np.concatenate([np.asarray(x) for x in lat]) * 1e3 if any(lat) else np.full(1, np.nan)  # (none: null)
     return {"streams": streams, "hz": hz or "max", "seconds": seconds, "pairs": int(sum(len(x) for x in lat)),
             "pairs_per_s": sum(len(x) for x in lat) / wall, "p50_ms": float(np.percentile(ms, 50)),
             "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()), "errors": errors[:20],
@@ -349,7 +354,7 @@ def build_index(root: Path, obs_dim: int = 23, act_dim: int = 7, hidden: int = 6
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = results_file.parser(__doc__)
     p.add_argument("--out", required=True)
     p.add_argument("--quick", action="store_true", help="a few minutes in all")
     p.add_argument("--cycles", type=int, default=20)
@@ -358,14 +363,19 @@ def main() -> int:
     p.add_argument("--fuzz-rounds", type=int, help="rounds of every input class (default 50, quick 20)")
     p.add_argument("--index", help="existing index directory (default: build a small one)")
     a = p.parse_args()
+    results_file.prepare(a.out)
     secs = a.seconds or (15.0 if a.quick else 60.0)
     tmp = Path(tempfile.mkdtemp(prefix="qoq_rel_"))
+    atexit.register(shutil.rmtree, tmp, True)  # (its stores and indexes took GBs of /tmp, left behind)
     index = Path(a.index) if a.index else build_index(tmp)
     from qoq.indexer.index import ValidationIndex
+    from qoq.server.app import ServerConfig
 
     meta = ValidationIndex.load(index).meta
     od, ad = meta["obs_dim"], meta["action_dim"]
-    out: dict = {"machine": {"cpus": os.cpu_count()}, "index": {"policy": meta["policy"],
+    out: dict = {"machine": {"cpus": os.cpu_count(), "cpu_model": cpu_model(),
+                             "server": "aio" if ServerConfig().aio else "thread pool"},  # ($QOQ_SERVE_AIO)
+                 "index": {"policy": meta["policy"],
                  "proj_dim": meta["featurizer"]["projector"]["proj_dim"]}}
     t0 = time.perf_counter()
     (tmp / "faults").mkdir()
@@ -384,7 +394,7 @@ def main() -> int:
     finally:
         srv.stop()
     out["wall_s"] = time.perf_counter() - t0
-    Path(a.out).write_text(json.dumps(out, indent=2))
+    results_file.write(a.out, out)
     fi, lo = out["fault_injection"], out["load"]
     print(f"cycles survived {fi['cycles_survived']}/{fi['cycles']}; pairs acknowledged {fi['pairs_acknowledged']} "
           f"stored {fi['pairs_stored']} exactly once: {fi['exactly_once']}; fuzz {out['fuzz']['inputs']} inputs, "

@@ -42,10 +42,12 @@ move a ratio by more than any change to the server.
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import json
 import os
 import platform
+import shutil
 import signal
 import subprocess
 import sys
@@ -73,6 +75,7 @@ from serve_reference import (
     interleaved,
 )
 from cpus import cpu_model, parse_cpus, pin_child, pinned
+import results_file
 from stall_probe import StallProbe, overlaps
 from stations import CLIENTS, run_streams
 
@@ -106,15 +109,22 @@ def stall_report(probe: StallProbe, sends: np.ndarray, ms: np.ndarray, t0: float
             "p99_ms_clear_of_stalls": float(np.percentile(clear, 99)) if len(clear) else None}
 
 
-def cpu_bound(echo16: dict, in_process_pairs_per_s: float) -> dict:
+def cpu_bound(echo16: dict, in_process_pairs_per_s: float, server_cores: int | None = None,
+              station_cores: int | None = None) -> dict:
     """A ceiling from CPU time alone, for 16 stations flat out on this machine: each pair costs the
     transport's CPU (echo server + stations, measured) plus the in-process featurize + score (one thread
     at batch 16, measured), and all of it shares ``os.cpu_count()`` cores -- so the served rate cannot
-    exceed cores / (transport + compute) whatever the server does. A model from two measurements, reported
-    beside the measured rates to say what the machine allows, not instead of them."""
+    exceed cores / (transport + compute) whatever the server does. With the server and the stations
+    pinned apart (``server_cores``, ``station_cores``), each side has its own cores: the ceiling is the
+    lower of server cores / (server transport + compute) and station cores / station transport. A model
+    from two measurements, reported beside the measured rates to say what the machine allows, not instead."""
     transport = echo16["server_cpu_us_per_pair"] + echo16["client_cpu_us_per_pair"]
     compute = 1e6 / in_process_pairs_per_s
-    ceiling = (os.cpu_count() or 1) * 1e6 / (transport + compute)
+    if server_cores and station_cores:
+        ceiling = min(server_cores * 1e6 / (echo16["server_cpu_us_per_pair"] + compute),
+                      station_cores * 1e6 / echo16["client_cpu_us_per_pair"])
+    else:
+        ceiling = (os.cpu_count() or 1) * 1e6 / (transport + compute)
     return {"echo_16_transport_cpu_us_per_pair": transport, "in_process_batch16_cpu_us_per_pair": compute,
             "cpu_bound_ceiling_16_pairs_per_s": ceiling, "cpu_bound_ceiling_16_vs_in_process_batch16":
             ceiling / in_process_pairs_per_s}
@@ -255,9 +265,9 @@ def _windows(spec: str) -> tuple[int, ...]:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = results_file.parser(__doc__)
     p.add_argument("--out", required=True)
-    p.add_argument("--quick", action="store_true", help="short runs (about a minute in all)")
+    p.add_argument("--quick", action="store_true", help="short runs (2-4 minutes in all on 2 cores)")
     p.add_argument("--index", help="existing index directory (default: build a small one)")
     p.add_argument("--policy", choices=("mlp", "transformer"), default="mlp",
                    help="synthetic index: mlp (hidden 256, k 2048: the gRPC path dominates) or the paper's "
@@ -305,6 +315,7 @@ def main() -> int:
     secs = a.seconds or (2.5 if a.quick else 4.0)
     rate_secs = a.rate_seconds or (6.0 if a.quick else 30.0)
     tmp = Path(tempfile.mkdtemp(prefix="qoq_bench_"))
+    atexit.register(shutil.rmtree, tmp, True)  # (its stores and indexes took GBs of /tmp, left behind)
     tf = a.policy == "transformer"
     a.hidden = a.hidden or (128 if tf else 256)
     a.proj_dim = a.proj_dim or (8192 if tf else 2048)
@@ -391,7 +402,8 @@ def main() -> int:
                            f"flat_out_16_window_{a.window}_mean_batch": piped16["mean_batch"]} if piped16 else {}),
                        "echo_16_pairs_per_s": echo["stations_16"]["pairs_per_s"],
                        "echo_16_vs_in_process_batch16": echo["stations_16"]["pairs_per_s"] / ref,
-                       **cpu_bound(echo["stations_16"], ref),
+                       **cpu_bound(echo["stations_16"], ref, len(server_cpus) if server_cpus else None,
+                                   len(station_cpus) if station_cpus else None),
                        "flat_out_16_vs_in_process_live_scorer_batch16": flat16["pairs_per_s"] / live["batch_16"]["pairs_per_s"],
                        "flat_out_16_vs_in_process_batch64": flat16["pairs_per_s"] / base["batch_64"]["pairs_per_s"],
                        "p50_ms_16_stations_20hz": rate16["p50_ms"],
@@ -405,7 +417,7 @@ def main() -> int:
                        **side_by_side(rows, sync_rows, "thread_pool", "aio_vs_thread_pool"),
                        **side_by_side(rows, client_rows, f"{other_client}_client",
                                       f"{a.client}_client_vs_{other_client}_client")}}
-    Path(a.out).write_text(json.dumps(out, indent=2))
+    results_file.write(a.out, out)
     print(json.dumps(out["in_process"]), json.dumps(live), json.dumps(same), json.dumps(out["summary"]), sep="\n")
     return 0
 

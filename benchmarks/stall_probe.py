@@ -10,7 +10,6 @@ reports which latencies overlap such a stall.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal
@@ -21,6 +20,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
+import results_file  # noqa: E402
 
 THRESHOLD_MS = 10.0
 
@@ -115,16 +117,18 @@ def main() -> int:
     if len(sys.argv) == 4 and sys.argv[1] == "--child":
         _child(int(sys.argv[2]), sys.argv[3])
         return 0
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = results_file.parser(__doc__)
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--out", help="write the summary here as JSON as well")
     a = p.parse_args()
+    if a.out:
+        results_file.prepare(a.out)
     with StallProbe() as probe:
         time.sleep(a.seconds)
     s = probe.summary()
     print(json.dumps(s))
     if a.out:
-        Path(a.out).write_text(json.dumps(s, indent=2))
+        results_file.write(a.out, s)
     return 0
 
 

@@ -15,6 +15,11 @@ def test_cpu_bound_ceiling():
     cores = os.cpu_count() or 1
     assert abs(r["cpu_bound_ceiling_16_pairs_per_s"] - cores * 1e6 / 650.0) < 1e-6
     assert abs(r["cpu_bound_ceiling_16_vs_in_process_batch16"] - cores * 1e6 / 650.0 / 4000.0) < 1e-9
+    # pinned apart: each side on its own cores (it counted every core of the machine for both)
+    r = serve.cpu_bound({"server_cpu_us_per_pair": 300.0, "client_cpu_us_per_pair": 100.0}, 4000.0, 2, 14)
+    assert abs(r["cpu_bound_ceiling_16_pairs_per_s"] - min(2e6 / 550.0, 14e6 / 100.0)) < 1e-6
+    r = serve.cpu_bound({"server_cpu_us_per_pair": 300.0, "client_cpu_us_per_pair": 100.0}, 4000.0, 1, 1)
+    assert abs(r["cpu_bound_ceiling_16_pairs_per_s"] - 1e6 / 550.0) < 1e-6
 
 
 def test_side_by_side_ratios():

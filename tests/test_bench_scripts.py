@@ -1,0 +1,52 @@
+"""Each benchmark script runs end to end at toy size and writes strict JSON (NaN as null) with the
+fields its docstring and the README name; a results folder that does not exist yet is made first."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from repo_scripts import ROOT
+
+RUNS = {
+    "featurize": (["--pairs", "8", "--naive-pairs", "2", "--k", "64", "--batch", "4", "--repeats", "1"],
+                  ["qoq_pairs_per_s", "naive_pairs_per_s", "speedup", "max_abs_diff_vs_naive", "mlp", "machine"]),
+    "flat_search": (["--batches", "1", "3", "--reps", "1"], ["machine", "results"]),
+    "index_types": (["--sizes", "500", "--queries", "20", "--dim", "16", "--clusters", "5"], ["args", "rows"]),
+    "stall_probe": (["--seconds", "0.3"], ["stalls", "max_stall_ms"]),
+}
+
+
+def _strict(text: str) -> object:
+    def no_nan(c: str):
+        raise AssertionError(f"{c} in the results file: not strict JSON")
+    return json.loads(text, parse_constant=no_nan)
+
+
+@pytest.mark.parametrize("name", sorted(RUNS))
+def test_benchmark_script_runs_and_writes_strict_json(name, tmp_path):
+    args, fields = RUNS[name]
+    out = tmp_path / "not_yet" / f"{name}.json"  # (the folder was not made: a FileNotFoundError at the end)
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), *args, "--out", str(out)],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = _strict(out.read_text())
+    assert all(f in res for f in fields), sorted(res)
+    if name == "featurize":
+        assert res["max_abs_diff_vs_naive"] < 1e-5 and res["qoq_pairs_per_s"] > 0  # (naive pairs < 8 crashed)
+    if name == "index_types":
+        assert {row["index"].split()[0] for row in res["rows"]} == {"flat", "ivf", "hnsw"}
+        assert all(row["qps"] > 0 and 0 <= row["recall"] <= 1 for row in res["rows"])
+
+
+def test_benchmark_scripts_answer_help_and_refuse_a_folder_as_results_path_at_once(tmp_path):
+    for name in ("featurize", "stall_probe", "echo_server"):
+        r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / f"{name}.py"), "--help"],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "usage:" in r.stdout  # (echo_server started serving on --help)
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "stall_probe.py"), "--seconds", "30",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=20)
+    assert r.returncode != 0 and "is a folder" in r.stderr
