@@ -48,7 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--negative", help="archive of failed rollouts (negative set)")
     b.add_argument("--out", required=True, help="index directory to write")
     b.add_argument("--layers", nargs="+", help="glob patterns over named_parameters() (default: the policy's own "
-                   "choice -- the transformer's blocks.*, ln_f.*, head.*; else all but the input encoder)")
+                   "choice -- the transformer's blocks.*, ln_f.*, head.*; else all but the input encoder: names "
+                   "starting with encoder., obs_encoder. or vision)")
     b.add_argument("--proj-dim", type=proj_dim, default=8192, help="OPORP bins k, or 'none' for exact gradients (default 8192)")
     b.add_argument("--seed", type=int, default=0, help="OPORP seed")
     b.add_argument("--obs-keys", type=_keys, help=_recorded_keys_help("qoq train's checkpoint"))

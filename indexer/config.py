@@ -73,8 +73,15 @@ class FeaturizerConfig:
 
 
 def file_digest(path: str | Path) -> str:
+    """sha256 of a checkpoint file, or of a checkpoint folder (e.g. config.json + weights): its files'
+    relative paths and contents, in sorted order."""
+    path = Path(path)
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for p in files:
+        if path.is_dir():
+            h.update(p.relative_to(path).as_posix().encode() + b"\0")
+        with open(p, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
     return h.hexdigest()

@@ -134,6 +134,10 @@ class Engine:
             check_validation_vectors(vecs, tid)  # all before any is added
         for tid, vecs in zip(f.ids, parts):
             self.index.add(vecs, tid, which=which)
+        if trajectories and self.obs_dim is None:  # a policy without obs_dim/action_dim: the validation set's
+            self.index.meta["obs_dim"] = int(trajectories[0].obs.shape[1])  # (later archives are checked against them)
+        if trajectories and self.action_dim is None:
+            self.index.meta["action_dim"] = int(trajectories[0].action.shape[1])
         return len(f.vectors)
 
     def score_vectors(self, vectors: np.ndarray, aggregate: Aggregate = "max") -> np.ndarray:

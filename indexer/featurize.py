@@ -41,11 +41,21 @@ def select_parameters(module: nn.Module, patterns: Sequence[str]) -> list[str]:
     return chosen
 
 
+INPUT_ENCODER_PREFIXES = ("encoder.", "obs_encoder.", "vision")
+
+
 def default_layers(policy: nn.Module) -> list[str]:
+    """The policy's ``default_layers()`` globs, else every parameter but those of an input encoder
+    (names starting with ``encoder.``, ``obs_encoder.`` or ``vision``)."""
     fn = getattr(policy, "default_layers", None)
     if callable(fn):
-        return list(fn())
-    return [n for n, _ in policy.named_parameters() if not n.startswith(("encoder.", "obs_encoder.", "vision"))]
+        got = fn()
+        if isinstance(got, str):  # one glob: list() of it would be its characters, '*' among them
+            return [got]
+        if not all(isinstance(g, str) for g in got):
+            raise InvalidInput(f"{type(policy).__name__}.default_layers() must return glob strings, got {got!r}")
+        return list(got)
+    return [n for n, _ in policy.named_parameters() if not n.startswith(INPUT_ENCODER_PREFIXES)]
 
 
 class Featurizer:
@@ -80,6 +90,7 @@ class Featurizer:
         owners = supported_modules(self.policy, self.param_names)
         self._sampler = GradSampler(self.policy, self.param_names, owners) if owners else None
         self._sampler_checked = False
+        self._loss_checked = False
         self._vmapped = vmap(grad(self._single_loss), in_dims=(None, 0, 0))
 
     @property
@@ -95,9 +106,25 @@ class Featurizer:
 
         Fast path: the one-backward grad-sampler (Linear/LayerNorm parameters), verified against
         vmap once; then vmap of grad; then a per-pair autograd loop."""
+        self._check_loss(obs, action)
         if self._sampler_ok(obs, action):
             return self._sampler(obs, action)
         return self._vmap_or_loop(obs, action)
+
+    def _check_loss(self, obs: torch.Tensor, action: torch.Tensor) -> None:
+        """Once: ``per_sample_loss`` gives one loss per pair (a batch mean, or a loss per action dim,
+        failed deep inside vmap or autograd)."""
+        if self._loss_checked or not len(obs):
+            return
+        b = min(2, len(obs))
+        with torch.no_grad():
+            loss = self.policy.per_sample_loss(obs[:b], action[:b])
+        if not isinstance(loss, torch.Tensor) or tuple(loss.shape) != (b,):
+            got = tuple(loss.shape) if isinstance(loss, torch.Tensor) else type(loss).__name__
+            raise InvalidInput(f"{type(self.policy).__name__}.per_sample_loss must return one loss per pair "
+                               f"(Tensor[{b}] for {b} pairs), got {got}: sum over action dims, do not average "
+                               "over the batch")
+        self._loss_checked = True
 
     def _sampler_ok(self, obs: torch.Tensor, action: torch.Tensor) -> bool:
         """Whether the grad-sampler applies; on first use, check it against vmap on up to four distinct pairs."""
@@ -119,7 +146,8 @@ class Featurizer:
             except Exception as e:  # noqa: BLE001 -- e.g. a selected layer applied to a batch-independent input
                 err, why = float("inf"), f"failed ({type(e).__name__}: {e})"
             if not err < 1e-3:
-                log.warning("per-pair gradients from one batched backward %s; using vmap", why)
+                log.warning("per-pair gradients from one batched backward %s; using vmap (or, where vmap "
+                            "fails, a per-pair loop)", why)
                 self._sampler = None
         return self._sampler is not None
 
@@ -128,12 +156,18 @@ class Featurizer:
             try:
                 return self._vmapped(self._selected, obs, action)
             except Exception as e:  # vmap cannot trace some modules (data-dependent control flow, ...)
+                if "random" in str(e) and "randomness" in str(e):  # torch.func: a fresh draw inside the loss
+                    raise InvalidInput(
+                        f"{type(self.policy).__name__}.per_sample_loss draws fresh random numbers, so its scores "
+                        "would change from run to run and between a pair alone and in a batch: draw the noise "
+                        "(and flow/diffusion times) from a generator seeded per call, or fix them") from None
                 log.warning("vmap of the per-sample gradient failed (%s: %s); falling back to a per-pair loop",
                             type(e).__name__, e)
                 self._use_vmap = False
         return loop_gradients(self.policy, self.param_names, obs, action)
 
     def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        self._check_loss(obs, action)
         if self.projector is not None and self._sampler_ok(obs, action):
             return _unit(self._sampler.project(obs, action, self.projector))  # fused: gradients never leave cache
         grads = self.raw_gradients(obs, action)

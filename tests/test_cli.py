@@ -70,6 +70,28 @@ def test_user_policy_factory(archives, tmp_path, monkeypatch, capsys):
     assert "dim 12" in capsys.readouterr().out
     assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(archives / "train.zarr"),
                  "--out", str(tmp_path / "r.csv")]) == 0
+    # it has no obs_dim/action_dim: the validation set's are recorded and archives are checked against them
+    # (an archive of another action dim was scored without complaint: found by a custom-policy review)
+    from qoq.indexer.index import ValidationIndex
+
+    meta = ValidationIndex.read_meta(tmp_path / "ix")
+    assert (meta["obs_dim"], meta["action_dim"]) == (5, 2)
+    write_zarr(tmp_path / "act1.zarr", synthetic_trajectories(2, act_dim=1))
+    capsys.readouterr()
+    assert main(["rank", "--index", str(tmp_path / "ix"), "--archive", str(tmp_path / "act1.zarr"),
+                 "--out", str(tmp_path / "r1.csv")]) == 2
+    assert "action dim 1, expected 2" in capsys.readouterr().err
+    # a checkpoint folder (config + weights, as LeRobot saves one) is hashed file by file
+    (tmp_path / "ckdir").mkdir()
+    (tmp_path / "ckdir" / "config.json").write_text("{}")
+    (tmp_path / "ckdir" / "weights.pt").write_bytes(b"w")
+    assert main(["index", "build", "--policy", "my_policies:make", "--checkpoint", str(tmp_path / "ckdir"),
+                 "--validation", str(archives / "val.zarr"), "--out", str(tmp_path / "ixd"), "--proj-dim", "none"]) == 0
+    assert main(["rank", "--index", str(tmp_path / "ixd"), "--archive", str(archives / "train.zarr"),
+                 "--out", str(tmp_path / "rd.csv")]) == 0
+    (tmp_path / "ckdir" / "weights.pt").write_bytes(b"other weights")
+    assert main(["rank", "--index", str(tmp_path / "ixd"), "--archive", str(archives / "train.zarr"),
+                 "--out", str(tmp_path / "rd2.csv")]) == 2  # the folder's contents changed
     assert main(["index", "build", "--policy", "my_policies:missing", "--checkpoint", str(tmp_path / "ck.bin"),
                  "--validation", str(archives / "val.zarr"), "--out", str(tmp_path / "ix2")]) == 2
     assert "cannot load policy factory" in capsys.readouterr().err

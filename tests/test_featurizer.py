@@ -322,3 +322,54 @@ def test_indexes_written_before_balanced_bins_keep_their_binning_and_hash():
     m = build("mlp", obs_dim=3, action_dim=2, hidden=16)
     f = Featurizer(m, projector=legacy.projector)
     assert f.projector.binning == "unpadded" and f.config.projector == legacy.projector
+
+
+class _Custom(nn.Module):
+    """A user's policy: no obs_dim/action_dim attributes; the loss is chosen per test."""
+
+    history = 1
+
+    def __init__(self, kind: str = "ok"):
+        super().__init__()
+        self.kind = kind
+        self.net = nn.Linear(3, 2)
+
+    def per_sample_loss(self, obs, action):
+        err = (self.net(obs[:, -1]) - action) ** 2
+        if self.kind == "mean":
+            return err.sum(-1).mean()
+        if self.kind == "per_dim":
+            return err
+        if self.kind == "random":  # a flow-matching-style loss with fresh draws
+            return ((self.net(obs[:, -1] + torch.randn_like(obs[:, -1])) - action) ** 2).sum(-1)
+        return err.sum(-1)
+
+    def default_layers(self):
+        return "net.weight" if self.kind == "one_glob" else ["net.*"]
+
+
+@pytest.mark.parametrize("kind,message", [("mean", r"one loss per pair \(Tensor\[2\] for 2 pairs\), got \(\)"),
+                                          ("per_dim", r"got \(2, 2\)"), ("random", "draws fresh random numbers")])
+def test_a_custom_loss_of_the_wrong_shape_or_with_fresh_draws_is_refused(kind, message):
+    """A batch-mean or per-dim loss failed deep in autograd (tracebacks); a loss with fresh draws fell
+    back to a per-pair loop whose scores changed run to run (found by a custom-policy review)."""
+    f = Featurizer(_Custom(kind), projector=ProjectorConfig(None))
+    with pytest.raises(InvalidInput, match=message):
+        f.featurize(np.zeros((4, 1, 3), np.float32) + np.arange(4)[:, None, None], np.ones((4, 2), np.float32))
+
+
+def test_default_layers_that_return_one_glob_are_that_glob_and_the_input_encoder_rule():
+    """A default_layers() returning one string was split into its characters: '*' among them selected
+    every parameter."""
+    assert Featurizer(_Custom("one_glob"), projector=ProjectorConfig(None)).param_names == ["net.weight"]
+
+    class Enc(nn.Module):
+        history = 1
+
+        def __init__(self):
+            super().__init__()
+            self.obs_encoder, self.head = nn.Linear(3, 4), nn.Linear(4, 2)
+
+        def per_sample_loss(self, obs, action):
+            return ((self.head(self.obs_encoder(obs[:, -1])) - action) ** 2).sum(-1)
+    assert Featurizer(Enc(), projector=ProjectorConfig(None)).param_names == ["head.weight", "head.bias"]
