@@ -5,10 +5,11 @@ side by side in one run, with the largest score difference between them.
     python benchmarks/flat_search.py --out benchmarks/results/flat_search.json
 
 ``numpy_ms`` is the same product through numpy's BLAS (the first implementation); the index
-uses torch's, which is faster for a few queries here. ``one_product_ms`` is the index's previous
-path: one ``x @ q.T`` from 3 queries up, where torch's sgemm packs the whole set (about 3x one
-pass); batches under ``FLAT_GEMV_BELOW`` now go through ``q @ x.T`` in groups of 3 query rows,
-which streams the set once per group (``blas_ms``).
+uses torch's, which is faster for a few queries here. ``blas_ms`` is what the index does: under
+``FLAT_GEMV_BELOW`` queries, groups of 3 query rows (``q @ x.T``, streaming the set once per group:
+``grouped_ms``) or one sgemm (``x @ q.T``, which packs the whole set, about 3x one pass:
+``one_product_ms``), whichever its first call of that batch size timed faster on this machine
+(``chosen``); from there on one sgemm.
 
 Shapes: the paper run's validation set (1087 grasp-and-move pairs, k = 8192) and a larger one
 (20000 x 2048). FAISS answers small query batches one query at a time, streaming the whole set
@@ -69,14 +70,24 @@ def run(n: int, dim: int, batches: list[int], reps: int) -> dict:
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         fa = best_ms(lambda: faiss_index.search(q, 1), reps)
         nu = best_ms(lambda: _numpy_max_ip(faiss_index, q), reps)
-        bl = best_ms(lambda: ix.max_ip(q), reps)
-        grouped_below, flat_mod.FLAT_GEMV_BELOW = flat_mod.FLAT_GEMV_BELOW, 3
-        try:
+        bl = best_ms(lambda: ix.max_ip(q), reps)  # (its first call times the two small-batch paths)
+        real = flat_mod._grouped_wins
+        try:  # each small-batch path forced, side by side with the index's measured choice
+            flat_mod._grouped_wins = lambda qt, xb: True
+            grouped = best_ms(lambda: ix.max_ip(q), reps)
+            flat_mod._grouped_wins = lambda qt, xb: False
             one = best_ms(lambda: ix.max_ip(q), reps)
         finally:
-            flat_mod.FLAT_GEMV_BELOW = grouped_below
+            flat_mod._grouped_wins = real
         diff = float(np.abs(ix.max_ip(q) - faiss_index.search(q, 1)[0][:, 0]).max())
-        rows.append({"batch": b, "faiss_ms": fa, "numpy_ms": nu, "blas_ms": bl, "one_product_ms": one,
+        if b >= flat_mod.FLAT_BLAS_BELOW:
+            chose = "faiss"
+        elif b >= flat_mod.FLAT_GEMV_BELOW or not flat_mod._plan.get((b, int(np.log2(n * dim))), True):
+            chose = "one product"
+        else:
+            chose = "groups of 3"
+        rows.append({"batch": b, "faiss_ms": fa, "numpy_ms": nu, "blas_ms": bl, "grouped_ms": grouped,
+                     "one_product_ms": one, "chosen": chose,
                      "speedup": fa / bl, "speedup_vs_one_product": one / bl,
                      "speedup_vs_numpy": nu / bl, "max_abs_diff": diff})
         print(json.dumps({"n": n, "dim": dim, **rows[-1]}), flush=True)

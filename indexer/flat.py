@@ -2,26 +2,64 @@
 search and its accelerators' fallback); tuned in benchmarks/flat_search.py."""
 from __future__ import annotations
 
+import math
+import time
+
 import faiss
 import numpy as np
 import torch
 
 FLAT_BLOCK_FLOATS = 1 << 24  # inner products computed per BLAS call in flat_max_ip (64 MB of float32)
 FLAT_BLAS_BELOW = 64         # query batches this large and larger go to FAISS (its BLAS path is as fast)
-FLAT_GEMV_ROWS = 3           # torch's q @ x.T with up to this many query rows costs what one query does
-FLAT_GEMV_BELOW = 7          # batches smaller than this go through q @ x.T in groups of FLAT_GEMV_ROWS:
-                             # 1.6-2.9x faster at 3-6 queries on 1087 x 8192; on 20000 x 2048 1.8x at 3 but
-                             # 0.84-1.0x at 4-6 (benchmarks/flat_search.py, one_product_ms)
+FLAT_GEMV_ROWS = 3           # q @ x.T with up to this many query rows may cost what one query does ...
+FLAT_GEMV_BELOW = 7          # ... so batches under 7 may go through it in groups of FLAT_GEMV_ROWS. Whether
+                             # that beats one sgemm depends on the CPU's BLAS: 1.6-2.9x faster at 3-6 queries
+                             # on 1087 x 8192 on the first VM, 0.55-0.6x at 4-6 on an AMD EPYC VM (one sgemm
+                             # there costs less at 4 queries than at 3). So it is measured: see _grouped_wins.
+TUNE_MIN_FLOATS = 1 << 20    # smaller sets are too quick to time reliably: the grouped path is taken
+
+_plan: dict[tuple[int, int], bool] = {}  # (batch size, log2 of the set's floats) -> grouped is faster here
+
+
+def _grouped(qt: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    g = FLAT_GEMV_ROWS
+    return torch.cat([(qt[i : i + g] @ x.T).amax(dim=1) for i in range(0, len(qt), g)])
+
+
+def _one_product(qt: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    return (x @ qt.T).amax(dim=0)
+
+
+def _grouped_wins(qt: torch.Tensor, xb: torch.Tensor) -> bool:
+    """Whether groups of 3 query rows beat one sgemm for this batch size on this machine: timed once per
+    (batch size, set size within 2x) on the first block of the real set, best of 2 alternating runs of
+    each. Both paths give the same maxima up to float rounding; only the time differs."""
+    b, floats = len(qt), xb.shape[0] * xb.shape[1]
+    if b <= 1 or floats < TUNE_MIN_FLOATS:
+        return True
+    key = (b, int(math.log2(floats)))
+    won = _plan.get(key)
+    if won is None:
+        x = xb[: max(1, FLAT_BLOCK_FLOATS // b)]
+        t = {_grouped: math.inf, _one_product: math.inf}
+        for _ in range(2):
+            for fn in t:
+                t0 = time.perf_counter()
+                fn(qt, x)
+                t[fn] = min(t[fn], time.perf_counter() - t0)
+        won = _plan[key] = t[_grouped] <= t[_one_product]
+    return won
 
 
 def flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
     """Exact ``max_v <v, q>`` over an ``IndexIDMap2(IndexFlatIP)`` by BLAS on a zero-copy view of its
     vectors (call under the read lock: the view is valid only while nothing is added or removed).
     FAISS's own flat search handles small query batches one query at a time, streaming the whole
-    set from memory per query (a batch of 8 costs 8 passes); here up to 3 queries share one pass
-    (``q @ x.T``), and from ``FLAT_GEMV_BELOW`` on one sgemm (about 3 passes, flat in the batch
-    size) answers the batch (benchmarks/flat_search.py). From ``FLAT_BLAS_BELOW`` queries on FAISS
-    is as fast: it is used.
+    set from memory per query (a batch of 8 costs 8 passes); here a batch under ``FLAT_GEMV_BELOW``
+    goes through groups of up to 3 queries sharing one pass (``q @ x.T``) or one sgemm, whichever this
+    machine runs faster (:func:`_grouped_wins`), and larger ones through one sgemm (about 3 passes, flat
+    in the batch size) (benchmarks/flat_search.py). From ``FLAT_BLAS_BELOW`` queries on FAISS is as
+    fast: it is used.
     The same numbers as ``index.search(q, 1)`` up to float rounding (tests/test_index_types.py)."""
     if len(q) == 0:
         return np.zeros(0, np.float64)
@@ -33,12 +71,7 @@ def flat_max_ip(index: faiss.IndexIDMap2, q: np.ndarray) -> np.ndarray:
     qt = torch.from_numpy(q if q.flags.writeable else q.copy())  # (torch warns on read-only arrays)
     best = torch.full((len(q),), -torch.inf)
     step = max(1, FLAT_BLOCK_FLOATS // max(1, len(q)))
-    g = FLAT_GEMV_ROWS
+    product = _grouped if len(q) < FLAT_GEMV_BELOW and _grouped_wins(qt, xb) else _one_product
     for lo in range(0, n, step):
-        x = xb[lo : lo + step]
-        if len(q) < FLAT_GEMV_BELOW:  # groups of <= 3 query rows: each q @ x.T costs what one query does
-            blk = torch.cat([(qt[i : i + g] @ x.T).amax(dim=1) for i in range(0, len(q), g)])
-        else:                         # sgemm: from 3 rows up ~3x one pass, but flat to ~10 rows
-            blk = (x @ qt.T).amax(dim=0)
-        torch.maximum(best, blk, out=best)
+        torch.maximum(best, product(qt, xb[lo : lo + step]), out=best)
     return best.numpy().astype(np.float64)

@@ -142,6 +142,36 @@ def test_flat_max_ip_matches_faiss_search_and_float64_brute_force(monkeypatch, n
     assert isinstance(faiss.downcast_index(ix._sets["positive"].index.index), faiss.IndexFlatIP)
 
 
+@pytest.mark.parametrize("n_queries", [2, 3, 4, 6])
+def test_flat_max_ip_takes_the_faster_small_batch_product_and_both_are_exact(monkeypatch, n_queries):
+    """Groups of 3 query rows beat one sgemm 1.6-2.9x on one VM and lost 0.55x on another: the path is
+    timed once per batch size and set size, and either gives the exact maxima."""
+    import qoq.indexer.flat as flat_mod
+
+    ix = _build(IndexConfig("flat"), n_traj=6, per=50)
+    q = _unit(n_queries, 11)
+    truth = (q.astype(np.float64) @ ix.vectors().astype(np.float64).T).max(1)
+    monkeypatch.setattr(flat_mod, "TUNE_MIN_FLOATS", 1)  # (the test's set is small)
+    monkeypatch.setattr(flat_mod, "_plan", {})
+    for grouped_wins in (True, False):
+        calls = []
+        for fn in ("_grouped", "_one_product"):
+            real = getattr(flat_mod, fn)
+            monkeypatch.setattr(flat_mod, fn, lambda qt, x, real=real, fn=fn: (calls.append(fn), real(qt, x))[1])
+        flat_mod._plan.clear()
+        monkeypatch.setattr(flat_mod, "_grouped_wins", lambda qt, xb, w=grouped_wins: w)
+        np.testing.assert_allclose(ix.max_ip(q), truth, atol=1e-6)
+        assert calls and set(calls) == {"_grouped" if grouped_wins else "_one_product"}
+        monkeypatch.undo()
+        monkeypatch.setattr(flat_mod, "TUNE_MIN_FLOATS", 1)
+        monkeypatch.setattr(flat_mod, "_plan", {})
+    np.testing.assert_allclose(ix.max_ip(q), truth, atol=1e-6)  # the real timing: one plan, then reused
+    assert list(flat_mod._plan) == [(n_queries, int(np.log2(ix.vectors().size)))]
+    plan = dict(flat_mod._plan)
+    ix.max_ip(q)
+    assert flat_mod._plan == plan
+
+
 def test_flat_max_ip_of_no_queries_is_empty():
     ix = _build(IndexConfig("flat"), n_traj=2, per=10)
     out = ix.max_ip(np.zeros((0, ix.dim), np.float32))
