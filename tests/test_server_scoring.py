@@ -227,6 +227,23 @@ def test_pipelined_batcher_survives_featurizer_failures(artefacts_h3, tmp_path):
         sc.close()
 
 
+def test_page_tokens_name_any_id_the_server_stores():
+    """A token held the id of the page's last entry and was capped at 4,096 characters: an id of ~3,000
+    characters (or ~1,000 CJK ones) gave a next_page_token the server then refused as forged."""
+    from qoq.indexer.scoring import rank_trajectories
+    from qoq.server import paging
+
+    ids = ["a" * 5000, "\u8def" * 3000, "b", "c"]
+    ranking = rank_trajectories([(t, 0.5 - i / 10, 1) for i, t in enumerate(ids)], 2)
+    seen, token = [], ""
+    while True:
+        page, token = paging.page(ranking, token, 1)
+        seen += [t.trajectory_id for t in page]
+        if not token:
+            break
+    assert seen == ids
+
+
 def _wait_taken(scorer, timeout: float = 10.0) -> None:
     """Until the batcher has taken every queued pair (a fixed sleep flaked on a loaded machine)."""
     import time
@@ -239,9 +256,10 @@ def _wait_taken(scorer, timeout: float = 10.0) -> None:
 
 
 def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
-    """Finite obs of 1e20 overflow the gradient: that pair gets INVALID_ARGUMENT (and its trajectory's
-    later steps in the batch are dropped), while another station's pairs in the same micro-batch are
-    scored -- they used to fail with the rogue pair's error."""
+    """A pair whose gradient is not finite gets INVALID_ARGUMENT (and its trajectory's later steps in the
+    batch are dropped), while another station's pairs in the same micro-batch are scored -- they used to
+    fail with the rogue pair's error. (Whether obs of 1e20 overflow depends on the trained weights: a
+    LayerNorm can scale them back, and this test failed for such a policy; so those rows are made NaN.)"""
     import time
 
     import pytest
@@ -250,6 +268,13 @@ def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
     from qoq.server.core import Aborted, LiveScorer
 
     eng = Engine.load(artefacts.index)
+    real = eng.featurize_windows
+
+    def overflowing(w, a):
+        v = real(w, a)
+        v[np.abs(w).reshape(len(w), -1).max(1) > 1e19] = np.nan  # as an overflowing gradient comes out
+        return v
+    eng.featurize_windows = overflowing
     sc = LiveScorer(eng, str(tmp_path / "store"))
     t = artefacts.trajectories[0]
     big = np.full_like(t.obs[0], 1e20)
@@ -266,7 +291,7 @@ def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
         with pytest.raises(Aborted):
             rogue[1].result(30)
         _, pairs = sc.trajectory(t.trajectory_id)
-        want = eng.score_vectors(eng.featurize_windows(windows(t.obs[:4], 1), t.action[:4]))
+        want = eng.score_vectors(real(windows(t.obs[:4], 1), t.action[:4]))
         np.testing.assert_allclose([p[1] for p in pairs], want, atol=1e-6)
         assert sc.submit([("rogue", 0, t.obs[0], t.action[0])])[0].result(30).n_pairs == 1  # it may start over
 
