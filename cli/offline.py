@@ -93,11 +93,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _file_out(outputs: Sequence[str | Path | None], inputs: Sequence[str | Path | None] = (),
-              may_write_into: Path | None = None) -> None:
-    """Before any work: each output file path is not a folder, can be written, and neither is one of
-    the ``inputs`` nor lies inside one (``qoq rank --out train.hdf5`` replaced the archive it had just
-    scored). ``may_write_into`` is the one path inside an input that may be written (the archive's own
-    write-back file)."""
+              archives: Sequence[str | Path | None] = (), may_write_into: Path | None = None) -> None:
+    """Before any work: each output file path is not a folder, can be written, is none of the
+    ``inputs`` and ``archives`` and lies in no ``inputs`` folder (an index, a checkpoint folder); in an
+    ``archives`` folder (a dataset) it may only be a new file (``qoq rank --out train.hdf5`` replaced the
+    archive it had just scored; ``--scores-out`` could replace a dataset's file). ``may_write_into`` is
+    the one existing path inside an archive that may be written (its own write-back file)."""
     from qoq.indexer.errors import InvalidInput
 
     for p in outputs:
@@ -107,11 +108,13 @@ def _file_out(outputs: Sequence[str | Path | None], inputs: Sequence[str | Path 
         if out.is_dir():
             raise InvalidInput(f"{p} is a directory: give the path of a file to write")
         res = out.resolve()
-        for i in inputs:
+        for i, strict in [(i, True) for i in inputs] + [(i, False) for i in archives]:
             src = Path(i).resolve() if i else None
-            if src is not None and (res == src or res.is_relative_to(src)) and res != may_write_into:
-                raise InvalidInput(f"{p} {'is' if res == src else 'is inside'} {i}, an input of this command: "
-                                   "choose another output path")
+            if src is None or res == may_write_into or not (res == src or res.is_relative_to(src)):
+                continue
+            if res == src or strict or res.exists():
+                where = "is" if res == src else "would replace a file of" if res.exists() else "is inside"
+                raise InvalidInput(f"{p} {where} {src}, an input of this command: choose another output path")
         parent = next((q for q in res.parents if q.exists()), None)
         if parent is not None and not os.access(parent, os.W_OK):
             raise InvalidInput(f"{p}: {parent} is not writable")
@@ -123,7 +126,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     from qoq.indexer.storage import read_archive
     from qoq.indexer.train import TrainConfig, train_policy
 
-    _file_out([a.out], [a.archive])
+    _file_out([a.out], archives=[a.archive])
     trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.only_successes:
         trajs = [t for t in trajs if t.success]
@@ -199,7 +202,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
     if a.scores_out:
         check_scores_path(a.scores_out)  # before the archive is scored and --out written
     back = write_back_path(a.archive, a.scores_out).resolve() if a.write_back or a.scores_out else None
-    _file_out([a.out, back], [a.archive, a.index, a.checkpoint], may_write_into=back and default_scores_path(
+    _file_out([a.out, back], [a.index, a.checkpoint], [a.archive], may_write_into=back and default_scores_path(
         a.archive, detect(a.archive)))
     if a.out and back is not None and Path(a.out).resolve() == back:
         raise InvalidInput(f"--out {a.out} is where the scores are written back: choose another path")

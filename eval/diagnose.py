@@ -95,9 +95,9 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
 def kept_retrained(before: dict, data: dict, training_id: str | None) -> dict:
     """The re-trained variants of an earlier diagnosis (``before``) that still hold: those trained on
     this recording (``data``) under this paper run's settings (``training_id``); the rest are dropped,
-    with a line saying why. (None in ``before``: written before that was noted; cannot tell, kept.)"""
+    with a line saying why. (Absent from ``before``: written before that was noted; cannot tell, kept.)"""
     same_data = before.get("data") in (None, data)
-    same_run = before.get("training_id") in (None, training_id)
+    same_run = "training_id" not in before or before["training_id"] == training_id  # (absent: cannot tell)
     if same_data and same_run:
         return before.get("retrained", {})
     if before.get("retrained"):
@@ -139,8 +139,9 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
     labels = {t.trajectory_id: bool(t.success) for t in train}
     budget = default_budget(len(train), [t.success for t in train])
     modes = Counter(meta[t.trajectory_id]["mode"] for t in train)
-    out: dict = {"checkpoint": str(ckpt), "data": data, "training_id": training_id, "budget": budget,
-                 "modes": dict(modes), "variants": {}}
+    out: dict = {"checkpoint": str(ckpt), "data": data, "budget": budget, "modes": dict(modes), "variants": {}}
+    if training_id is not None:  # (a run from before it was recorded: absent, so "cannot tell" stays that)
+        out["training_id"] = training_id
     for name, (val, layers, k, agg) in variants(run_k).items():
         try:
             eng = Engine.create(policy, ckpt, layers, ProjectorConfig(k))

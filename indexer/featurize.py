@@ -117,7 +117,7 @@ class Featurizer:
         if self._loss_checked or not len(obs):
             return
         b = min(2, len(obs))
-        with torch.no_grad():
+        with torch.enable_grad():  # (a loss may take gradients itself, e.g. of an energy w.r.t. obs)
             loss = self.policy.per_sample_loss(obs[:b], action[:b])
         if not isinstance(loss, torch.Tensor) or tuple(loss.shape) != (b,):
             got = tuple(loss.shape) if isinstance(loss, torch.Tensor) else type(loss).__name__
@@ -143,6 +143,8 @@ class Featurizer:
             try:
                 err = _rel_err(self._sampler(o, a), self._vmap_or_loop(o, a))
                 why = "disagree with vmap (the loss mixes batch rows, or a layer's input is not batch-first?)"
+            except InvalidInput:  # the policy's own fault (e.g. random draws in its loss): no path can help
+                raise
             except Exception as e:  # noqa: BLE001 -- e.g. a selected layer applied to a batch-independent input
                 err, why = float("inf"), f"failed ({type(e).__name__}: {e})"
             if not err < 1e-3:
@@ -156,11 +158,12 @@ class Featurizer:
             try:
                 return self._vmapped(self._selected, obs, action)
             except Exception as e:  # vmap cannot trace some modules (data-dependent control flow, ...)
-                if "random" in str(e) and "randomness" in str(e):  # torch.func: a fresh draw inside the loss
+                if "randomness" in str(e):  # torch.func: a random call inside the loss (seeded or not)
                     raise InvalidInput(
-                        f"{type(self.policy).__name__}.per_sample_loss draws fresh random numbers, so its scores "
-                        "would change from run to run and between a pair alone and in a batch: draw the noise "
-                        "(and flow/diffusion times) from a generator seeded per call, or fix them") from None
+                        f"{type(self.policy).__name__}.per_sample_loss draws random numbers, so its scores would "
+                        "change from run to run and between a pair alone and in a batch: draw the noise (and "
+                        "flow/diffusion times) once, e.g. in __init__ as buffers, as the built-in flow policy "
+                        "does (register_buffer('draw_noise', torch.randn(n, A, generator=g)))") from None
                 log.warning("vmap of the per-sample gradient failed (%s: %s); falling back to a per-pair loop",
                             type(e).__name__, e)
                 self._use_vmap = False

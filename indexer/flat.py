@@ -17,8 +17,10 @@ FLAT_GEMV_BELOW = 7          # ... so batches under 7 may go through it in group
                              # on 1087 x 8192 on the first VM, 0.55-0.6x at 4-6 on an AMD EPYC VM (one sgemm
                              # there costs less at 4 queries than at 3). So it is measured: see _grouped_wins.
 TUNE_MIN_FLOATS = 1 << 20    # smaller sets are too quick to time reliably: the grouped path is taken
+RETUNE_CALLS = 1000          # a plan is timed again after this many calls (one timing may have been noisy)
 
 _plan: dict[tuple[int, int], bool] = {}  # (batch size, log2 of the set's floats) -> grouped is faster here
+_calls: dict[tuple[int, int], int] = {}
 
 
 def _grouped(qt: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -31,15 +33,18 @@ def _one_product(qt: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 
 def _grouped_wins(qt: torch.Tensor, xb: torch.Tensor) -> bool:
-    """Whether groups of 3 query rows beat one sgemm for this batch size on this machine: timed once per
+    """Whether groups of 3 query rows beat one sgemm for this batch size on this machine: timed per
     (batch size, set size within 2x) on the first block of the real set, best of 2 alternating runs of
-    each. Both paths give the same maxima up to float rounding; only the time differs."""
+    each, at the first call and every ``RETUNE_CALLS`` calls after (a timing taken while other threads
+    ran may have picked the slower one). Both give the same maxima up to float rounding; only the time
+    differs."""
     b, floats = len(qt), xb.shape[0] * xb.shape[1]
     if b <= 1 or floats < TUNE_MIN_FLOATS:
         return True
     key = (b, int(math.log2(floats)))
-    won = _plan.get(key)
-    if won is None:
+    won, calls = _plan.get(key), _calls.get(key, 0) + 1
+    _calls[key] = calls
+    if won is None or calls % RETUNE_CALLS == 0:
         x = xb[: max(1, FLAT_BLOCK_FLOATS // b)]
         t = {_grouped: math.inf, _one_product: math.inf}
         for _ in range(2):

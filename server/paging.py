@@ -19,7 +19,7 @@ from qoq.indexer.errors import InvalidInput
 from qoq.indexer.scoring import TrajectoryScore, rank_key
 
 PREFIX = "c1."
-MAX_TOKEN = 4096
+MAX_TOKEN = 1 << 20  # (ids have no length limit: a token must hold the longest one the server stores)
 
 
 def encode_token(last: TrajectoryScore) -> str:
@@ -37,7 +37,7 @@ def decode_token(token: str) -> tuple[bool, float, str]:
     try:
         score, tid = json.loads(base64.urlsafe_b64decode(token[len(PREFIX):].encode("ascii")))
         ok = isinstance(tid, str) and (score is None or (type(score) in (int, float) and math.isfinite(score)))
-    except (ValueError, TypeError, UnicodeError, OverflowError, binascii.Error):
+    except (ValueError, TypeError, UnicodeError, OverflowError, RecursionError, binascii.Error):  # (deep [[[...)
         raise bad from None
     if not ok:
         raise bad

@@ -361,14 +361,18 @@ def test_outputs_that_are_an_input_or_inside_one_or_unwritable_are_refused_first
     h5 = write_hdf5(tmp_path / "train.hdf5", artefacts.trajectories)
     before = h5.read_bytes()
     rank = ["rank", "--index", str(artefacts.index), "--archive", str(h5)]
+    chunk = next(q for q in sorted((artefacts.archive / "data").rglob("*")) if q.is_file())
+    zrank = ["rank", "--index", str(artefacts.index), "--archive", str(artefacts.archive)]
     for argv in (rank + ["--out", str(h5)], ["train", "--archive", str(h5), "--policy", "mlp", "--out", str(h5)],
-                 rank + ["--out", str(artefacts.index / "r.csv")],
-                 ["rank", "--index", str(artefacts.index), "--archive", str(artefacts.archive),
-                  "--scores-out", str(artefacts.archive / "data" / "x.csv")]):
+                 rank + ["--out", str(artefacts.index / "r.csv")], zrank + ["--out", str(chunk)],
+                 zrank + ["--out", str(artefacts.archive / "zarr.json")]):
         capsys.readouterr()
         assert main(argv) == 2, argv
         assert "an input of this command" in capsys.readouterr().err
     assert h5.read_bytes() == before
+    # a new file in a dataset folder replaces nothing: `qoq rank --archive . --out ranking.csv` (was refused)
+    assert main(zrank + ["--out", str(artefacts.archive / "ranking.csv")]) == 0
+    (artefacts.archive / "ranking.csv").unlink()
     (tmp_path / "train.qoq_scores.csv").mkdir()  # where --write-back goes
     assert main(rank + ["--out", str(tmp_path / "r.csv"), "--write-back"]) == 2
     assert not (tmp_path / "r.csv").exists() and not list(tmp_path.glob(".*.tmp"))

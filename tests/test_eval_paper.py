@@ -261,6 +261,9 @@ def test_diagnose_keeps_retrained_variants_only_of_this_recording_and_these_sett
     assert "another recording" in capsys.readouterr().err
     assert kept_retrained(before, data, "fedcba9876543210") == {}  # e.g. eval paper rerun with other --train-steps
     assert "another `qoq eval paper` run's settings" in capsys.readouterr().err
+    # a diagnosis of a run from before training ids were recorded says nothing of them (a null written there
+    # would have counted as "cannot tell" for ever after)
+    assert kept_retrained({**before, "training_id": None}, data, run) == {}
 
 
 def test_scores_by_phase_of_the_demo(tmp_path):

@@ -349,7 +349,7 @@ class _Custom(nn.Module):
 
 
 @pytest.mark.parametrize("kind,message", [("mean", r"one loss per pair \(Tensor\[2\] for 2 pairs\), got \(\)"),
-                                          ("per_dim", r"got \(2, 2\)"), ("random", "draws fresh random numbers")])
+                                          ("per_dim", r"got \(2, 2\)"), ("random", "draws random numbers")])
 def test_a_custom_loss_of_the_wrong_shape_or_with_fresh_draws_is_refused(kind, message):
     """A batch-mean or per-dim loss failed deep in autograd (tracebacks); a loss with fresh draws fell
     back to a per-pair loop whose scores changed run to run (found by a custom-policy review)."""

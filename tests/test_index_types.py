@@ -170,6 +170,11 @@ def test_flat_max_ip_takes_the_faster_small_batch_product_and_both_are_exact(mon
     plan = dict(flat_mod._plan)
     ix.max_ip(q)
     assert flat_mod._plan == plan
+    timed = []
+    monkeypatch.setattr(flat_mod.time, "perf_counter", lambda real=flat_mod.time.perf_counter: (timed.append(1), real())[1])
+    for _ in range(flat_mod.RETUNE_CALLS):
+        ix.max_ip(q)
+    assert len(timed) == 8  # timed again once in RETUNE_CALLS calls (2 runs of 2 paths, start and end)
 
 
 def test_flat_max_ip_of_no_queries_is_empty():

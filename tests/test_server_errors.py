@@ -249,7 +249,8 @@ def test_requests_that_do_not_parse_and_bad_page_tokens_are_invalid_argument(ser
     t = artefacts.trajectories[0]
     server.client.score_pairs([(t.trajectory_id, 0, t.obs[0], t.action[0])])
     forged = "c1." + base64.urlsafe_b64encode(b"[1" + b"0" * 400 + b', "x"]').decode()  # a score too big for a float
-    for token in ("-1", " 1", "1_0", "9" * 5000, "c1.!!", forged):  # (int() of over 4,300 digits raised: was INTERNAL)
+    deep = "c1." + base64.urlsafe_b64encode(b"[" * 1500).decode()  # json's RecursionError was INTERNAL
+    for token in ("-1", " 1", "1_0", "9" * 5000, "c1.!!", forged, deep):  # (int() of over 4,300 digits raised: was INTERNAL)
         assert _code(server.client.stub.ListTrajectories, pb.ListTrajectoriesRequest(page_token=token)) == \
             grpc.StatusCode.INVALID_ARGUMENT
     assert server.client.info().n_stored_pairs == 1  # still serving
