@@ -124,19 +124,7 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
     with f:
         if not isinstance(f.get("data"), h5py.Group):
             raise InvalidInput(f"{path}: missing group 'data' (robomimic layout data/demo_N/...)")
-        demos = sorted(f["data"].keys(), key=lambda k: (len(k), k))
-        if filter_key is not None:
-            if not isinstance(f.get(f"mask/{filter_key}"), h5py.Dataset):
-                raise InvalidInput(f"{path}: no filter key mask/{filter_key}")
-            keep = {x.decode() if isinstance(x, bytes) else str(x) for x in f[f"mask/{filter_key}"][...]}
-            names, demos = demos, [d for d in demos if d in keep]
-            if not demos:
-                raise InvalidInput(f"{path}: mask/{filter_key} names no demo of data/ (it names {sorted(keep)[:5]}; "
-                                   f"data/ has {names[:5]})")
-            absent = sorted(keep - set(names), key=lambda k: (len(k), k))
-            if absent:  # half a split, without a word, is not the split that was asked for
-                raise InvalidInput(f"{path}: mask/{filter_key} names {len(absent)} demos that data/ lacks "
-                                   f"({', '.join(absent[:5])}{', ...' if len(absent) > 5 else ''})")
+        demos = hdf5_demos(f, path, filter_key)
         out = []
         keys = list(obs_keys) if obs_keys else None
         for d in demos:
@@ -173,6 +161,37 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
             out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(g["actions"][...]),
                                   None if succ is None else bool(succ)))
     return out
+
+
+def hdf5_demos(f, path: str | os.PathLike, filter_key: str | None = None) -> list[str]:
+    """The demos of an open robomimic file that are read, in order (``demo_2`` before ``demo_10``):
+    all of ``data/``, or those ``mask/<filter_key>`` names (every one of them must be in ``data/``)."""
+    import h5py
+
+    demos = sorted(f["data"].keys(), key=lambda k: (len(k), k))
+    if filter_key is not None:
+        if not isinstance(f.get(f"mask/{filter_key}"), h5py.Dataset):
+            raise InvalidInput(f"{path}: no filter key mask/{filter_key}")
+        keep = {x.decode() if isinstance(x, bytes) else str(x) for x in f[f"mask/{filter_key}"][...]}
+        names, demos = demos, [d for d in demos if d in keep]
+        if not demos:
+            raise InvalidInput(f"{path}: mask/{filter_key} names no demo of data/ (it names {sorted(keep)[:5]}; "
+                               f"data/ has {names[:5]})")
+        absent = sorted(keep - set(names), key=lambda k: (len(k), k))
+        if absent:  # half a split, without a word, is not the split that was asked for
+            raise InvalidInput(f"{path}: mask/{filter_key} names {len(absent)} demos that data/ lacks "
+                               f"({', '.join(absent[:5])}{', ...' if len(absent) > 5 else ''})")
+    return demos
+
+
+def hdf5_default_keys(path: str | os.PathLike, filter_key: str | None = None) -> list[str] | None:
+    """The observation keys a read without ``obs_keys`` takes (:func:`read_hdf5`: the first demo's
+    low-dim keys; every demo read must have the same)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        demos = hdf5_demos(f, path, filter_key)
+        return hdf5_low_dim_keys(f["data"][demos[0]]["obs"]) if demos else None
 
 
 def hdf5_low_dim_keys(obs) -> list[str]:

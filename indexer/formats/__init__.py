@@ -71,16 +71,9 @@ def obs_keys_used(path: str | os.PathLike, obs_keys: Sequence[str] | None = None
         return list(obs_keys)
     fmt = detect(path) if fmt == "auto" else fmt
     if fmt == "robomimic":
-        import h5py
+        from ..storage import hdf5_default_keys
 
-        from ..storage import hdf5_low_dim_keys
-
-        with h5py.File(path, "r") as f:  # (every demo read has the same keys: read_hdf5 checks it)
-            demos = sorted(f["data"].keys(), key=lambda k: (len(k), k))
-            if filter_key is not None:
-                keep = {x.decode() if isinstance(x, bytes) else str(x) for x in f[f"mask/{filter_key}"][...]}
-                demos = [d for d in demos if d in keep]
-            return hdf5_low_dim_keys(f["data"][demos[0]]["obs"]) if demos else None
+        return hdf5_default_keys(path, filter_key)
     if fmt == "replay_buffer":
         from .replay_buffer import imported_as
 
