@@ -18,8 +18,9 @@ import json
 import os
 import shutil
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -255,18 +256,31 @@ def _strict(obj: object) -> object:
     return obj
 
 
+@contextmanager
+def atomic_path(path: str | os.PathLike, make_parent: bool = False) -> Iterator[Path]:
+    """A temporary sibling of ``path`` to write, renamed onto ``path`` when the block ends (readers see
+    the old file or the new one, whole); removed if the block or the rename fails."""
+    path = Path(path)
+    if make_parent:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_json_atomic(path: Path, obj: object, fsync: bool = True, indent: int | None = 2) -> None:
     """Write strict JSON (NaN/Inf as null) via a temp file renamed into place: readers see the old
     or the new file, whole. ``fsync`` flushes it to disk first (power-loss safe; without it, kill -9 safe)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
     text = json.dumps(_strict(obj), indent=indent, sort_keys=True, allow_nan=False)
-    with open(tmp, "w") as f:
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
         f.write(text)
         if fsync:
             f.flush()
             os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def fsync_dir(path: str | os.PathLike) -> None:

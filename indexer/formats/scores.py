@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import csv
 import os
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Protocol, Sequence
+from typing import Protocol, Sequence
 
 from ..errors import InvalidInput
+from ..storage import atomic_path
 from .lerobot import SCORES_FILE
 
 
@@ -25,19 +25,6 @@ class Scored(Protocol):  # qoq.indexer.scoring.TrajectoryScore
     n_pairs: int
     rank: int
     selected: bool
-
-
-@contextmanager
-def _atomic(path: Path) -> Iterator[Path]:
-    """A temporary sibling to write, renamed onto ``path`` at the end; removed if anything fails."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def check_scores_path(path: str | os.PathLike) -> None:
@@ -51,7 +38,7 @@ def write_scores_table(path: str | os.PathLike, ranking: Sequence[Scored], csv_w
     path = Path(path)
     if not csv_whatever_suffix:
         check_scores_path(path)
-    with _atomic(path) as tmp:
+    with atomic_path(path, make_parent=True) as tmp:
         _write_table(tmp, ".parquet" if path.suffix == ".parquet" and not csv_whatever_suffix else ".csv", ranking)
     return path
 
@@ -94,7 +81,7 @@ def write_lerobot_scores(path: str | os.PathLike, ranking: Sequence[Scored]) -> 
         "qoq_selected": pa.array([bool(ranking[i].selected) for i in order], pa.bool_()),
         "qoq_n_pairs": pa.array([int(ranking[i].n_pairs) for i in order], pa.int64()),
     })
-    with _atomic(path) as tmp:
+    with atomic_path(path, make_parent=True) as tmp:
         pq.write_table(table, tmp)
     return path
 

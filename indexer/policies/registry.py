@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from ..errors import InvalidInput
+from ..storage import atomic_path
 from .base import QoQPolicy
 from .flow import FlowMatchingPolicy
 from .mlp import GaussianMLP
@@ -35,17 +36,12 @@ def build(name: str, seed: int | None = None, **kwargs) -> QoQPolicy:
 
 def save_checkpoint(policy: QoQPolicy, path: str | Path, extra: dict | None = None) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
     try:
-        torch.save({"format": CHECKPOINT_FORMAT, "policy": policy.name, "kwargs": policy.init_kwargs(),
-                    "state_dict": policy.state_dict(), "extra": extra or {}}, tmp)
-        tmp.replace(path)
-    except BaseException as e:
-        tmp.unlink(missing_ok=True)
-        if isinstance(e, RuntimeError):  # torch's writer fails with RuntimeError ("open file failed ...")
-            raise OSError(f"{path}: cannot write the checkpoint ({str(e).splitlines()[0][:300]})") from e
-        raise
+        with atomic_path(path, make_parent=True) as tmp:
+            torch.save({"format": CHECKPOINT_FORMAT, "policy": policy.name, "kwargs": policy.init_kwargs(),
+                        "state_dict": policy.state_dict(), "extra": extra or {}}, tmp)
+    except RuntimeError as e:  # torch's writer fails with RuntimeError ("open file failed ...")
+        raise OSError(f"{path}: cannot write the checkpoint ({str(e).splitlines()[0][:300]})") from e
     return path
 
 
