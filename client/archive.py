@@ -7,7 +7,7 @@ that would be misread (misaligned keys, rows that do not match, empty or repeate
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -53,15 +53,27 @@ def _checked(path: Path, demos: list[Demo]) -> list[Demo]:
 def _zarr(path: Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
     import zarr
 
+    zip_store = None
     try:
         if path.is_file():  # a .zarr.zip
             from zarr.storage import ZipStore
 
-            root = zarr.open_group(store=ZipStore(str(path), mode="r"), mode="r")
+            zip_store = ZipStore(str(path), mode="r")
+            root = zarr.open_group(store=zip_store, mode="r")
         else:
             root = zarr.open_group(str(path), mode="r")
     except Exception as e:  # noqa: BLE001 -- any unreadable metadata
+        if zip_store is not None:
+            zip_store.close()
         raise ArchiveError(f"{path}: not a readable zarr store ({e})") from None
+    try:
+        return _zarr_demos(root, path, obs_keys)
+    finally:  # (a .zarr.zip's file handle)
+        if zip_store is not None:
+            zip_store.close()
+
+
+def _zarr_demos(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
     if "data" not in root or "meta" not in root:
         raise ArchiveError(f"{path}: not a ReplayBuffer-layout store (needs data/obs, data/action, meta/episode_ends)")
     data, meta = root["data"], root["meta"]

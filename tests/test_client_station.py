@@ -171,3 +171,22 @@ def test_the_station_reader_reads_a_zipped_store_as_the_directory(tmp_path):
     for (_, o1, a1), (_, o2, a2) in zip(want, got):
         np.testing.assert_array_equal(o1, o2)
         np.testing.assert_array_equal(a1, a2)
+    # both readers close the zip, also when they refuse it (a held error's traceback kept the store open)
+    import os
+
+    import pytest
+
+    from qoq.client.archive import ArchiveError
+    from qoq.indexer.errors import InvalidInput
+
+    def zip_is_open() -> bool:
+        fds = Path("/proc/self/fd")
+        return os.path.realpath(z) in {os.path.realpath(f) for f in map(str, fds.iterdir()) if os.path.exists(f)}
+
+    if not Path("/proc/self/fd").is_dir():
+        pytest.skip("no /proc/self/fd to list open files")
+    with pytest.raises(ArchiveError) as e1:
+        read_demos(z, obs_keys=["no_such_key"])
+    with pytest.raises(InvalidInput) as e2:
+        read_archive(z, obs_keys=["no_such_key"])
+    assert e1.value and e2.value and not zip_is_open()

@@ -16,8 +16,9 @@ concatenated in order); without ``obs_keys`` it is ``data/obs``. The action is `
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -25,21 +26,33 @@ from ..errors import CorruptArtefact, InvalidInput
 from ..trajectory import Trajectory
 
 
-def _open(path: Path):
+@contextmanager
+def _opened(path: Path) -> Iterator[Any]:
+    """The store's root group; a ``.zarr.zip``'s file handle is closed on leaving."""
     import zarr
 
     if not path.exists():
         raise InvalidInput(f"{path}: no such store")
     if path.is_dir() and not is_replay_buffer(path):  # (a wrong folder, not a damaged store)
         raise InvalidInput(f"{path}: not a zarr store (no zarr.json or .zgroup in it)")
+    zip_store = None
     try:
         if path.is_file() and path.name.endswith(".zip"):
             from zarr.storage import ZipStore
 
-            return zarr.open_group(store=ZipStore(str(path), mode="r"), mode="r")
-        return zarr.open_group(str(path), mode="r")
+            zip_store = ZipStore(str(path), mode="r")
+            root = zarr.open_group(store=zip_store, mode="r")
+        else:
+            root = zarr.open_group(str(path), mode="r")
     except Exception as e:  # zarr raises several types for a non-store
+        if zip_store is not None:
+            zip_store.close()
         raise CorruptArtefact(f"{path}: not a readable zarr store ({e})") from e
+    try:
+        yield root
+    finally:
+        if zip_store is not None:
+            zip_store.close()
 
 
 def is_replay_buffer(path: Path) -> bool:
@@ -51,13 +64,17 @@ def is_replay_buffer(path: Path) -> bool:
 
 def data_keys(path: str | os.PathLike) -> list[str]:
     """The array names under ``data/`` (to tell a user which ``--obs-keys`` exist)."""
-    root = _open(Path(path))
-    return sorted(root["data"].array_keys()) if "data" in root else []
+    with _opened(Path(path)) as root:
+        return sorted(root["data"].array_keys()) if "data" in root else []
 
 
 def read_replay_buffer(path: str | os.PathLike, obs_keys: Sequence[str] | None = None) -> list[Trajectory]:
     path = Path(path)
-    root = _open(path)
+    with _opened(path) as root:
+        return _read(root, path, obs_keys)
+
+
+def _read(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[Trajectory]:
     for g in ("data", "meta"):
         if g not in root:
             raise InvalidInput(f"{path}: missing group '{g}' (expected the ReplayBuffer layout data/*, meta/episode_ends)")
@@ -139,8 +156,8 @@ def _contexts(root, path: Path, n: int, obs_dim: int) -> list[np.ndarray | None]
 
 def imported_as(path: str | os.PathLike) -> list[str] | None:
     """The keys ``qoq import`` joined into the ``data/obs`` of the store at ``path`` (None: not recorded)."""
-    root = _open(Path(path))
-    return _imported_as(root) if "data" in root and "obs" in set(root["data"].array_keys()) else None
+    with _opened(Path(path)) as root:
+        return _imported_as(root) if "data" in root and "obs" in set(root["data"].array_keys()) else None
 
 
 def _imported_as(root) -> list[str] | None:
