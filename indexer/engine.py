@@ -22,14 +22,19 @@ from .trajectory import Trajectory, validate_all
 
 @dataclass
 class Featurized:
-    """Unit gradient vectors of a list of trajectories, concatenated in order."""
+    """Unit gradient vectors of a list of trajectories, concatenated in order, and the norms of the
+    (projected) raw gradients they are the directions of."""
 
     ids: list[str]
     lengths: list[int]
     vectors: np.ndarray
+    norms: np.ndarray
 
     def split(self) -> list[np.ndarray]:
         return np.split(self.vectors, np.cumsum(self.lengths)[:-1])
+
+    def split_norms(self) -> list[np.ndarray]:
+        return np.split(self.norms, np.cumsum(self.lengths)[:-1])
 
 
 class Engine:
@@ -97,8 +102,8 @@ class Engine:
         validate_all(trajectories, self.obs_dim, self.action_dim)
         obs = np.concatenate([windows(t.obs, self.history, t.context) for t in trajectories])
         act = np.concatenate([t.action for t in trajectories])
-        vecs = self.featurizer.featurize(obs, act, progress=progress, desc=desc)
-        f = Featurized([t.trajectory_id for t in trajectories], [len(t) for t in trajectories], vecs)
+        vecs, norms = self.featurizer.featurize_with_norms(obs, act, progress=progress, desc=desc)
+        f = Featurized([t.trajectory_id for t in trajectories], [len(t) for t in trajectories], vecs, norms)
         if not np.isfinite(vecs).all():  # name them: a whole archive's ranking would fail on one
             bad = [tid for tid, v in zip(f.ids, f.split()) if not np.isfinite(v).all()]
             raise InvalidInput(f"gradients of {bad} are not finite (obs/action values too large for float32?)")
@@ -132,8 +137,8 @@ class Engine:
         parts = f.split()
         for tid, vecs in zip(f.ids, parts):
             check_validation_vectors(vecs, tid)  # all before any is added
-        for tid, vecs in zip(f.ids, parts):
-            self.index.add(vecs, tid, which=which)
+        for tid, vecs, norms in zip(f.ids, parts, f.split_norms()):
+            self.index.add(vecs, tid, which=which, norms=norms)
         if trajectories and self.obs_dim is None:  # a policy without obs_dim/action_dim: the validation set's
             self.index.meta["obs_dim"] = int(trajectories[0].obs.shape[1])  # (later archives are checked against them)
         if trajectories and self.action_dim is None:

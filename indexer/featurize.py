@@ -169,10 +169,11 @@ class Featurizer:
                 self._use_vmap = False
         return loop_gradients(self.policy, self.param_names, obs, action)
 
-    def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Unit vectors and the norms of the (projected) raw gradients they are the direction of."""
         self._check_loss(obs, action)
         if self.projector is not None and self._sampler_ok(obs, action):
-            return _unit(self._sampler.project(obs, action, self.projector))  # fused: gradients never leave cache
+            return _unit_norm(self._sampler.project(obs, action, self.projector))  # fused: gradients stay in cache
         grads = self.raw_gradients(obs, action)
         flat = {n: g.reshape(g.shape[0], -1) for n, g in grads.items()}
         if self.projector is None:
@@ -180,28 +181,40 @@ class Featurizer:
         else:
             z = self.projector.project(flat)
         # g / |g| then P, then / |P(g/|g|)|: OPORP is linear, so normalising the sketch alone is the same.
-        # _unit scales by the largest entry first: |g|^2 of a large gradient (1e20) overflows float32.
-        return _unit(z)
+        # _unit_norm scales by the largest entry first: |g|^2 of a large gradient (1e20) overflows float32.
+        return _unit_norm(z)
 
     def featurize(self, obs_windows: np.ndarray, actions: np.ndarray, progress: bool = False, desc: str = "featurize") -> np.ndarray:
         """``obs_windows[N, H, D]``, ``actions[N, A]`` -> float32 ``[N, dim]`` unit vectors."""
+        return self.featurize_with_norms(obs_windows, actions, progress, desc)[0]
+
+    def featurize_with_norms(self, obs_windows: np.ndarray, actions: np.ndarray, progress: bool = False,
+                             desc: str = "featurize") -> tuple[np.ndarray, np.ndarray]:
+        """The unit vectors of :meth:`featurize` and float64 ``[N]`` norms of the (projected) raw
+        gradients, ``|P(grad)|``: ``norm * vector`` is the projected raw gradient, which the averaged
+        influence of the paper's eq. 6 sums over the validation pairs."""
         obs_windows = np.asarray(obs_windows, dtype=np.float32)
         actions = np.asarray(actions, dtype=np.float32)
         if obs_windows.ndim != 3 or obs_windows.shape[1] != self.history:
             raise InvalidInput(f"observation windows must be [N, {self.history}, D], got {obs_windows.shape}")
         n = obs_windows.shape[0]
         out = np.empty((n, self.dim), dtype=np.float32)
+        norms = np.empty(n, dtype=np.float64)
         for lo, hi in _batches(n, self.batch_size, progress, desc):
             o = torch.from_numpy(obs_windows[lo:hi]).to(self.device)
             a = torch.from_numpy(actions[lo:hi]).to(self.device)
-            out[lo:hi] = self._vectors(o, a).cpu().numpy()
-        return out
+            v, nrm = self._vectors(o, a)
+            out[lo:hi], norms[lo:hi] = v.cpu().numpy(), nrm.cpu().numpy()
+        return out, norms
 
 
-def _unit(z: torch.Tensor) -> torch.Tensor:
-    """Rows scaled to unit norm (by their largest entry first, so tiny gradients do not underflow)."""
-    z = z / z.abs().amax(dim=1, keepdim=True).clamp_min(1e-38)
-    return z / z.norm(dim=1, keepdim=True).clamp_min(1e-30)
+def _unit_norm(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rows scaled to unit norm (by their largest entry first, so tiny gradients do not underflow and
+    large ones do not overflow), and the rows' norms in float64."""
+    peak = z.abs().amax(dim=1, keepdim=True).clamp_min(1e-38)
+    z = z / peak
+    n = z.norm(dim=1, keepdim=True).clamp_min(1e-30)
+    return z / n, (peak.double() * n.double()).reshape(-1)
 
 
 def _rel_err(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:

@@ -6,7 +6,8 @@ mutations (add/remove) are exclusive. ``save`` writes a snapshot atomically (tem
 see :mod:`qoq.indexer.snapshot`).
 
 Index types (:class:`IndexConfig`, recorded in the manifest): every set always keeps an exact
-flat store (``IndexIDMap2(IndexFlatIP)``: the vectors, ``vectors()``, ``mean_ip``, removal).
+flat store (``IndexIDMap2(IndexFlatIP)``: the vectors, ``vectors()``, ``mean_ip``, removal), and
+the raw gradient norm of each vector added from its pairs (``mean_ip`` weighs by them).
 ``kind="flat"`` searches it directly (exact). ``"ivf"`` and ``"hnsw"`` add an approximate
 accelerator for ``max_ip``, built lazily from the stored vectors at the first search:
 
@@ -83,6 +84,7 @@ class _Set:
     ann: faiss.Index | None = None  # approximate accelerator (ivf/hnsw), None = not built
     trained_on: int = 0
     info: dict = field(default_factory=dict)
+    norms: dict[int, float] = field(default_factory=dict)  # faiss id -> |P(raw gradient)| (mean influence)
     n_rows: dict[str, int] = field(init=False)  # trajectory id -> its number of rows (kept with ``rows``)
 
     def __post_init__(self) -> None:
@@ -160,13 +162,25 @@ class ValidationIndex:
         return out
 
     def mean_ip(self, queries: np.ndarray, which: str = "positive") -> np.ndarray:
-        """Mean inner product over the set (the CUPID/DataMIL-style average), = q . mean(v)."""
+        """Averaged influence (the paper's eq. 6, the baseline that max scoring replaces): each query's
+        inner product with the normalised gradient of the whole set's loss, ``sum_j P(grad_j)``, which
+        is ``sum_j |P(grad_j)| v_j`` of the stored unit vectors ``v_j`` and their raw norms."""
         q = self._check(queries)
         with self.lock.read():
-            v = self.vectors(which)
+            s = self._sets[which]
+            v, ids = self._vectors_ids(s)
+            missing = sorted({s.rows[int(i)][0] for i in ids if int(i) not in s.norms})
+            w = np.array([s.norms.get(int(i), 0.0) for i in ids], np.float64)
         if len(v) == 0:
             raise EmptyIndex(f"the {which} validation set is empty")
-        return q.astype(np.float64) @ v.astype(np.float64).mean(0)
+        if missing:
+            raise InvalidInput(f"mean influence needs the raw gradient norms of the {which} validation pairs; "
+                               f"{len(missing)} trajectories have none ({', '.join(map(repr, missing[:5]))}"
+                               f"{', ...' if len(missing) > 5 else ''}): they were added from stored vectors, or "
+                               "to an index saved before QoQ kept norms; remove them and add them again from "
+                               "their pairs")
+        total = (w[:, None] * v.astype(np.float64)).sum(0)
+        return q.astype(np.float64) @ (total / max(float(np.linalg.norm(total)), 1e-300))
 
     def vectors(self, which: str = "positive") -> np.ndarray:
         return self._vectors_ids(self._sets[which])[0]
@@ -240,14 +254,18 @@ class ValidationIndex:
             out._next_id = self._next_id
             for name, s in self._sets.items():
                 out._sets[name] = _Set(faiss.clone_index(s.index), dict(s.rows),
-                                       None if s.ann is None else faiss.clone_index(s.ann), s.trained_on, dict(s.info))
+                                       None if s.ann is None else faiss.clone_index(s.ann), s.trained_on, dict(s.info),
+                                       dict(s.norms))
         return out
 
     def n_trajectories(self, which: str = "positive") -> int:
         return len(self._sets[which].n_rows)
 
     # ---- mutation ------------------------------------------------------------------------
-    def add(self, vectors: np.ndarray, trajectory_id: str, steps: np.ndarray | None = None, which: str = "positive") -> np.ndarray:
+    def add(self, vectors: np.ndarray, trajectory_id: str, steps: np.ndarray | None = None, which: str = "positive",
+            norms: np.ndarray | None = None) -> np.ndarray:
+        """``norms``: the raw (projected) gradient norm of each vector, which mean influence weighs by;
+        without them the trajectory serves max scoring only."""
         v = self._check(vectors)
         if which not in SETS:
             raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
@@ -255,6 +273,11 @@ class ValidationIndex:
             raise InvalidInput(f"validation trajectory {trajectory_id!r} has no vectors")
         check_validation_vectors(v, trajectory_id)
         steps = np.arange(len(v)) if steps is None else np.asarray(steps)
+        if norms is not None:
+            norms = np.asarray(norms, np.float64).reshape(-1)
+            if len(norms) != len(v) or not np.isfinite(norms).all() or (norms <= 0).any():
+                raise InvalidInput(f"validation trajectory {trajectory_id!r}: {len(norms)} gradient norms for "
+                                   f"{len(v)} vectors, each must be finite and > 0")
         with self.lock.write():
             s = self._sets[which]
             if trajectory_id in s.n_rows:
@@ -264,6 +287,8 @@ class ValidationIndex:
             s.index.add_with_ids(v, ids)
             self._ann_add(s, v, ids)
             s.rows.update({int(i): (trajectory_id, int(st)) for i, st in zip(ids, steps)})
+            if norms is not None:
+                s.norms.update(zip(ids.tolist(), norms.tolist()))
             s.n_rows[trajectory_id] = len(ids)
         return ids
 
@@ -277,6 +302,7 @@ class ValidationIndex:
             self._ann_remove(s, ids)
             for i in ids:
                 del s.rows[i]
+                s.norms.pop(i, None)
             del s.n_rows[trajectory_id]
         return len(ids)
 

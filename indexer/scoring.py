@@ -8,8 +8,10 @@ With a negative set (failed rollouts, paper Section V-C):
 
 where n+ and n- are the numbers of *trajectories* in each validation set: each side is weighted
 by the size of the set it comes from (a larger set gives a better-supported max).
-``aggregate="mean"`` replaces each max by the mean over the set (the CUPID/DataMIL-style
-average influence, for ablations).
+``aggregate="mean"`` replaces each max by the averaged influence that max scoring replaces (the
+ablation baseline, paper eq. 6 and Section IV Step 1): the inner product with the normalised gradient
+of the whole set's loss, i.e. with the sum of the raw per-pair validation gradients, each pair
+weighted by its gradient's norm (``ValidationIndex.mean_ip``).
 """
 from __future__ import annotations
 

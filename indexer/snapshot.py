@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import faiss
+import numpy as np
 
 from .errors import ConfigMismatch, CorruptArtefact, InvalidInput
 from .storage import fsync_dir, read_json, refuse_to_replace
@@ -59,7 +60,8 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
             for name, s in index._sets.items():
                 faiss.write_index(s.index, str(tmp / f"{name}.faiss"))
                 manifest["sets"][name] = {"ntotal": s.index.ntotal,
-                                          "rows": [[i, t, st] for i, (t, st) in s.rows.items()]}
+                                          "rows": [[i, t, st] for i, (t, st) in s.rows.items()],
+                                          "norms": [[i, w] for i, w in s.norms.items()]}
                 if s.ann is not None:
                     faiss.write_index(s.ann, str(tmp / f"{name}.{index.index_config.kind}.faiss"))
                     manifest["sets"][name]["ann"] = {"ntotal": s.ann.ntotal, "trained_on": s.trained_on,
@@ -139,7 +141,10 @@ def _load(directory: Path, mpath: Path, manifest: dict, expect_hash: str | None)
         if ids is None or len(rows) != len(ids) or set(rows) != set(ids.tolist()) or (
                 len(ids) and int(ids.max()) >= out._next_id):
             raise CorruptArtefact(f"{fpath}: its vector ids do not match the manifest's rows of the {name} set")
-        out._sets[name] = _Set(idx, rows)
+        norms = {int(i): float(w) for i, w in info.get("norms", [])}  # (none in indexes saved before them)
+        if not set(norms) <= set(rows) or not all(np.isfinite(w) and w > 0 for w in norms.values()):
+            raise CorruptArtefact(f"{mpath}: the {name} set's gradient norms do not match its rows")
+        out._sets[name] = _Set(idx, rows, norms=norms)
         ann_info, apath = info.get("ann"), directory / f"{name}.{out.index_config.kind}.faiss"
         if ann_info and apath.exists():  # else rebuilt from the vectors at the first search
             try:

@@ -61,7 +61,8 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
         raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
     if trajectory is not None:
         with deadline.hold(scorer._feat_lock):
-            vecs = scorer.engine.featurize([trajectory]).vectors
+            f = scorer.engine.featurize([trajectory])
+        vecs, norms = f.vectors, f.norms
         vid = validation_id or trajectory.trajectory_id
     elif stored_id:
         t = scorer._get(stored_id)
@@ -69,13 +70,14 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
             if not t.n:  # its pairs are queued, none stored yet
                 raise NotFound(f"trajectory {stored_id!r} has no stored pairs yet")
             vecs = scorer._vec.buf[np.asarray(t.rows, np.int64)].copy()
+        norms = None  # (the store keeps unit vectors alone: such a trajectory cannot serve mean influence)
         vid = validation_id or stored_id
     else:
         raise InvalidInput("AddValidation needs a trajectory or a stored trajectory id")
     with deadline.hold(scorer._lock):
         scorer._in_service()
         index = scorer.engine.index
-        index.add(vecs, vid, which=which)
+        index.add(vecs, vid, which=which, norms=norms)
         if index.index_config.kind == "flat":
             pos, neg = live.update_after_add(scorer._pos.data, scorer._neg.data, scorer._vec.data, vecs, which)
         else:  # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers

@@ -219,11 +219,17 @@ def test_fused_projection_per_module_equals_oporp_of_per_pair_backward(layers, c
 def test_sketches_of_tiny_gradients_normalise_without_underflow():
     """The fused path normalises the sketch alone (OPORP is linear, so no gradient norm is needed);
     a sketch of ~1e-30 entries, whose squared norm underflows float32, must still become a unit vector."""
-    from qoq.indexer.featurize import _unit
+    from qoq.indexer.featurize import _unit_norm
 
-    z = torch.tensor([[3e-30, -4e-30, 0.0], [3.0, 0.0, 4.0], [0.0, 0.0, 0.0]])
+    z = torch.tensor([[3e-30, -4e-30, 0.0], [3.0, 0.0, 4.0], [0.0, 0.0, 0.0], [3e38, 3e38, 0.0]])
     assert float(z[:1].norm()) == 0.0  # the naive z / |z| would fail here
-    torch.testing.assert_close(_unit(z), torch.tensor([[0.6, -0.8, 0.0], [0.6, 0.0, 0.8], [0.0, 0.0, 0.0]]))
+    unit, norm = _unit_norm(z)
+    torch.testing.assert_close(unit, torch.tensor([[0.6, -0.8, 0.0], [0.6, 0.0, 0.8], [0.0, 0.0, 0.0],
+                                                   [0.5 ** 0.5, 0.5 ** 0.5, 0.0]]))
+    # the raw norms (averaged influence weighs by them) neither underflow nor overflow: float64
+    assert norm.dtype == torch.float64
+    np.testing.assert_allclose(norm[[0, 1, 3]].numpy(), [5e-30, 5.0, 3e38 * 2 ** 0.5], rtol=1e-6)
+    assert float(norm[2]) < 1e-60
 
 
 class SeqFirst(nn.Module):

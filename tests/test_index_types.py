@@ -22,7 +22,7 @@ def _unit(n, seed):
 def _build(cfg, n_traj=20, per=150):
     ix = ValidationIndex(DIM, "h", {}, cfg)
     for i in range(n_traj):
-        ix.add(_unit(per, i), f"t{i}")
+        ix.add(_unit(per, i), f"t{i}", norms=np.random.default_rng(i).uniform(0.5, 2.0, per))
     return ix
 
 

@@ -25,8 +25,8 @@ def setup(tmp_path_factory):
     return d, ckpt, train, val, neg
 
 
-def _brute_force_gradients(policy, trajs, names):
-    """Per-pair loss.backward(), flattened over the selected parameters, L2-normalised (numpy)."""
+def _brute_force_gradients(policy, trajs, names, raw=False):
+    """Per-pair loss.backward(), flattened over the selected parameters, L2-normalised unless ``raw`` (numpy)."""
     params = dict(policy.named_parameters())
     rows = []
     for t in trajs:
@@ -38,7 +38,7 @@ def _brute_force_gradients(policy, trajs, names):
                 p.requires_grad_(True)
             policy.per_sample_loss(w[i : i + 1], a[i : i + 1])[0].backward()
             g = np.concatenate([params[n].grad.numpy().ravel() for n in names]).astype(np.float64)
-            rows.append(g / np.linalg.norm(g))
+            rows.append(g if raw else g / np.linalg.norm(g))
     return np.stack(rows)
 
 
@@ -65,8 +65,12 @@ def test_exact_scores_equal_brute_force_eq7_and_trajectory_means(setup):
     assert [r.trajectory_id for r in ranking][:5] == order[:5]
     assert [r.rank for r in ranking] == list(range(1, 11)) and sum(r.selected for r in ranking) == 5
 
-    # mean variant (CUPID/DataMIL-style), and the size-weighted negative set
-    np.testing.assert_allclose(eng.score_vectors(feats.vectors, "mean"), (g_tr @ g_val.T).mean(1), atol=2e-5)
+    # averaged influence (eq. 6): the cosine with the gradient of the whole validation loss, the sum of
+    # the raw per-pair gradients (it was the mean of the cosines with each normalised one)
+    total = _brute_force_gradients(policy, val, eng.featurizer.param_names, raw=True).sum(0)
+    np.testing.assert_allclose(eng.score_vectors(feats.vectors, "mean"), g_tr @ (total / np.linalg.norm(total)),
+                               atol=2e-5)
+    assert np.abs((g_tr @ g_val.T).mean(1) - g_tr @ (total / np.linalg.norm(total))).max() > 1e-3  # (they differ)
     eng.add_validation(neg, "negative")
     g_neg = _brute_force_gradients(policy, neg, eng.featurizer.param_names)
     w_pos, w_neg = 3 / 5, 2 / 5
@@ -85,6 +89,47 @@ def test_projected_scores_track_exact_scores(setup):
     x, y = np.array([r_exact[i] for i in ids]), np.array([r_proj[i] for i in ids])
     # measured 0.99992 and 0.025 (k=2048); OPORP's error is ~sqrt(2/k) = 0.03 per inner product
     assert np.corrcoef(x, y)[0, 1] > 0.999 and np.abs(x - y).max() < 0.1, (np.corrcoef(x, y)[0, 1], np.abs(x - y).max())
+
+
+def test_projected_mean_influence_is_eq6_and_survives_save_remove_and_old_indexes(setup, tmp_path):
+    """Averaged influence with OPORP: the cosine with P(sum of the raw validation gradients), from the
+    per-pair loop's gradients and the projector; the norms it needs are saved with the index, dropped
+    with their trajectory, and an index without them (saved before them) refuses mean, not max."""
+    import json
+
+    from qoq.indexer.featurize import loop_gradients
+
+    d, ckpt, train, val, neg = setup
+    eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(512))
+    eng.add_validation(val)
+    feat, policy = eng.featurizer, eng.featurizer.policy
+    obs = torch.from_numpy(np.concatenate([windows(t.obs, policy.history) for t in val]))
+    act = torch.from_numpy(np.concatenate([t.action for t in val]))
+    raw = loop_gradients(policy, feat.param_names, obs, act)
+    total = feat.projector.project({n: g.reshape(len(g), -1) for n, g in raw.items()}).double().sum(0).numpy()
+    q = eng.featurize(train).vectors
+    want = q.astype(np.float64) @ (total / np.linalg.norm(total))
+    np.testing.assert_allclose(eng.score_vectors(q, "mean"), want, atol=1e-5)
+
+    eng.add_validation(neg, "negative")
+    both = eng.score_vectors(q, "mean")
+    eng.save(tmp_path / "ix")
+    again = Engine.load(tmp_path / "ix")
+    np.testing.assert_array_equal(again.score_vectors(q, "mean"), both)
+    for t in neg:
+        again.index.remove(t.trajectory_id, "negative")
+    np.testing.assert_allclose(again.score_vectors(q, "mean"), want, atol=1e-5)
+    assert not again.index._sets["negative"].norms
+
+    m = json.loads((tmp_path / "ix" / "index.json").read_text())
+    for s in m["sets"].values():
+        del s["norms"]
+    (tmp_path / "ix" / "index.json").write_text(json.dumps(m))
+    old = Engine.load(tmp_path / "ix")
+    np.testing.assert_array_equal(old.score_vectors(q, "max"), eng.score_vectors(q, "max"))
+    with pytest.raises(InvalidInput, match=r"mean influence needs the raw gradient norms .* 3 trajectories have "
+                                           r"none \('val_0', 'val_1', 'val_2'\)"):
+        old.score_vectors(q, "mean")
 
 
 def test_good_demos_rank_above_bad_ones(setup):
@@ -299,6 +344,8 @@ def test_zero_validation_gradients_are_refused_and_a_non_finite_trajectory_is_na
     (lambda m: m["sets"]["positive"]["rows"].pop(), "positive.faiss: its vector ids"),
     (lambda m: m.__setitem__("next_id", 0), "positive.faiss: its vector ids"),  # later adds would reuse ids
     (lambda m: m.__setitem__("dim", "four"), "corrupt manifest"),
+    (lambda m: m["sets"]["positive"].__setitem__("norms", [[99, 1.0]]), "gradient norms do not match its rows"),
+    (lambda m: m["sets"]["positive"].__setitem__("norms", [[0, -1.0]]), "gradient norms do not match its rows"),
 ])
 def test_an_index_whose_manifest_disagrees_with_its_vectors_is_corrupt(tmp_path, edit, where):
     """Such an index loaded and failed later (IndexError at vectors()), or scored a vector whose
