@@ -165,7 +165,7 @@ class LiveScorer:
                 if self.obs_dim is None:
                     self.obs_dim, self.action_dim = o.size, a.size
                 fut: Future = Future()
-                self._queue.append(_Item(t, step, None if dup else o, None if dup else a, fut, dup))
+                self._queue.append(_Item(t, step, o, a, fut, dup))  # (a duplicate's are compared with the stored)
                 futures.append(fut)
             self._qlock.notify_all()
         return futures
@@ -208,9 +208,7 @@ class LiveScorer:
                 log.exception("micro-batch of %d pairs failed", len(new))
                 self._fail(new, e)
             try:
-                for it in items:
-                    if it.duplicate and not it.future.done():
-                        self._resolve_duplicate(it)
+                self._resolve_duplicates([it for it in items if it.duplicate and not it.future.done()])
             except BaseException as e:
                 log.exception("resolving duplicates failed")
                 self._fail(items, e)
@@ -340,15 +338,33 @@ class LiveScorer:
                 if not it.future.done():
                     it.future.set_exception(e if isinstance(e, Exception) else RuntimeError(str(e)))
 
-    def _resolve_duplicate(self, it: _Item) -> None:
-        t = it.traj
+    def _resolve_duplicates(self, items: list[_Item]) -> None:
+        """Answer repeated steps with what is stored, when they repeat it. A step stored with other
+        obs/action (a second station recording under the same id, an id used again) is refused: it used
+        to be answered as a duplicate, and that station's demo was dropped without a word."""
+        if not items:
+            return
         with self._lock:
-            if it.step >= t.n:
-                it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} was not stored"))
+            known = []
+            for it in items:
+                if it.step >= it.traj.n:
+                    it.future.set_exception(Aborted(f"trajectory {it.traj.id}: step {it.step} was not stored"))
+                else:
+                    known.append(it)
+            if not known:
                 return
-            r = t.rows[it.step]
-            it.future.set_result(PairResult(t.id, it.step, float(self._score.buf[r]), t.total / t.n, t.n, True,
-                                            float(self._pos.buf[r]), float(self._neg.buf[r])))
+            rows = [it.traj.rows[it.step] for it in known]
+            obs, act = self.store.read_rows("obs", rows), self.store.read_rows("action", rows)
+            for it, r, o, a in zip(known, rows, obs, act):
+                t = it.traj
+                if not (np.array_equal(o, it.obs) and np.array_equal(a, it.action)):
+                    it.future.set_exception(InvalidInput(
+                        f"trajectory {t.id} step {it.step} is already stored with another obs/action: is another "
+                        "station recording under this trajectory id, or was the id used before? Nothing was "
+                        "added: record under a new trajectory id"))
+                    continue
+                it.future.set_result(PairResult(t.id, it.step, float(self._score.buf[r]), t.total / t.n, t.n, True,
+                                                float(self._pos.buf[r]), float(self._neg.buf[r])))
 
     # ---- trajectories --------------------------------------------------------------------
     def _get(self, tid: str) -> _Traj:

@@ -44,6 +44,17 @@ def test_bad_inputs_get_status_codes(server, artefacts):
     c.finish("t")
     assert _code(c.score_pairs, [("t", 2, *ok)]) == S.INVALID_ARGUMENT
     assert c.score_pairs([("t", 1, *ok)])[0].duplicate
+    # a stored step sent again with other values (a second station under the same id) is refused, not
+    # answered as a duplicate (that station's demo was dropped without a word), on a stream too
+    other = ([0.5] * 5, [0.0] * 2)
+    with pytest.raises(grpc.RpcError) as e:
+        c.score_pairs([("t", 0, *other)])
+    assert e.value.code() == S.INVALID_ARGUMENT and "already stored with another obs/action" in e.value.details()
+    assert _code(c.score_pairs, [("t", 1, ok[0], [0.0, 1e-7])]) == S.INVALID_ARGUMENT  # the action too
+    with pytest.raises(grpc.RpcError) as e:
+        c.open("t").send(*other)
+    assert e.value.code() == S.INVALID_ARGUMENT
+    assert c.get_trajectory("t").trajectory.n_pairs == 2 and c.score_pairs([("t", 0, *ok)])[0].duplicate
     # unknown fields (a newer client) are refused
     raw = pb.GetTrajectoryRequest(trajectory_id="t").SerializeToString() + b"\xa8\x06\x01"  # field 101 varint
     call = c.channel.unary_unary("/qoq.v1.Scoring/GetTrajectory", request_serializer=None,

@@ -33,7 +33,7 @@ class ScoringStub:
     queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
-    is not an error: it is ignored and answered with duplicate = true (resending is safe).
+    with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
 
     def __init__(self, channel):
@@ -97,7 +97,7 @@ class ScoringServicer:
     queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
-    is not an error: it is ignored and answered with duplicate = true (resending is safe).
+    with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
 
     def ScoreStream(self, request_iterator, context):
@@ -229,7 +229,7 @@ class Scoring:
     queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
-    is not an error: it is ignored and answered with duplicate = true (resending is safe).
+    with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
 
     @staticmethod
