@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--insecure", action="store_true", help="allow plaintext (no TLS); auth only if --tokens")
     s.add_argument("--fsync", action="store_true", help="fsync every micro-batch before acknowledging it "
                    "(durable against power loss; default: against process crashes)")
-    s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories)")
+    s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories, at least 1)")
     s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED")
     s.add_argument("--max-batch", type=positive_int, default=256, help="pairs per featurizer call at most")
     s.add_argument("--max-message-mb", type=positive_int, default=16)
@@ -265,9 +265,12 @@ def cmd_stream(a: argparse.Namespace) -> int:
                 else "latency measured with --window 1 only")
         print(f"{len(ms)} pairs from {counts['finished']} of {len(demos)} demos in {wall:.1f}s ({len(ms) / wall:.0f} "
               f"pairs/s); {late}")
-    if counts["duplicates"]:
-        print(f"{counts['duplicates']} of those pairs were already stored (a replay of stored demos: scores as "
-              "stored, nothing new; --prefix replays them as new trajectories)")
+    if counts["duplicates"] and counts["duplicates"] == len(lat):
+        print(f"all {len(lat)} pairs were already stored (a replay of stored demos: scores as stored, nothing new; "
+              "--prefix replays them as new trajectories)")
+    elif counts["duplicates"]:
+        print(f"{counts['duplicates']} of those pairs were already stored (sent before, e.g. by a run that stopped: "
+              f"their stored scores came back) and {len(lat) - counts['duplicates']} were new")
     for e in errors:
         print(f"qoq stream: error: {e}", file=sys.stderr)
     if stop.is_set() and not todo.empty():
@@ -295,7 +298,7 @@ def cmd_top(a: argparse.Namespace) -> int:
                 continue
             if a.watch and sys.stdout.isatty():  # (a log file gets the tables one after another)
                 print("\033[2J\033[H", end="")
-            print(f"{r.total} trajectories, budget {r.budget}")
+            print(f"{r.total} trajectories, budget {r.budget} (* = in the budget, F = finished)")
             print(f"{'rank':>5} {'score':>10} {'pairs':>6}  {'':2} trajectory")
             for t in r.trajectories:
                 mark = "*" if t.in_budget else " "

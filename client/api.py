@@ -86,7 +86,11 @@ def channel_settings(root_cert: str | Path | bytes | None, client_cert: str | Pa
 class TrajectoryStream:
     """One trajectory being recorded: ``send(obs, action)`` returns its running :class:`PairScore`.
 
-    Pairs go over one ``ScoreStream`` call. ``send_async``/``receive`` pipeline several pairs."""
+    Pairs go over one ``ScoreStream`` call. ``send_async``/``receive`` pipeline several pairs. Errors are
+    ``grpc.RpcError`` (``e.code()``, ``e.details()``; INVALID_ARGUMENT for a bad pair, UNAVAILABLE for a
+    server gone) and :class:`StreamEnded`. An error ends the call: every later ``send``/``close`` of this
+    stream raises it again, so open a new one to go on, from ``get_trajectory(id).trajectory.n_pairs``
+    (or use :meth:`QoQClient.station`, which reconnects and resends by itself)."""
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0,
                  timeout: float | None = None) -> None:
@@ -266,7 +270,12 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
     """Connect to a QoQ server. TLS when ``root_cert`` (the CA to verify the server with) or a client
     certificate is given (``client_cert`` + ``client_key``: mutual TLS; without ``root_cert`` the
     system's CAs verify the server); ``token`` is sent as ``authorization: Bearer <token>`` on every call;
-    ``keepalive``: see :data:`KEEPALIVE_S`."""
+    ``timeout``: the deadline of each unary call (s); ``keepalive``: see :data:`KEEPALIVE_S`.
+
+    ``wait_ready``: seconds to wait for the connection before raising ``ConnectionError`` (a server
+    down, or speaking plaintext vs TLS the other way). A station that may boot before its server passes
+    ``wait_ready=None`` (connect lazily) and streams through :meth:`QoQClient.station`, which waits
+    with backoff for the server to come up."""
     options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes, keepalive)
     channel = grpc.secure_channel(addr, creds, options=options) if creds else grpc.insecure_channel(addr, options=options)
     if wait_ready:

@@ -101,7 +101,17 @@ class ResilientStation:
     """Like :class:`~qoq.client.api.TrajectoryStream` (``send``/``send_async``/``receive``/``finish``/
     ``close``), plus reconnect-and-resend. ``window`` bounds the unacknowledged pairs kept. A pair the
     server refuses (INVALID_ARGUMENT: wrong dims, NaN) raises, and is dropped with the pairs sent after it:
-    ``step`` goes back to it, so the station sends a corrected pair for that step next."""
+    ``step`` goes back to it, so the station sends a corrected pair for that step next. ``start_step``
+    must be the next step the server expects (0 for a new trajectory, else its stored
+    ``get_trajectory(id).trajectory.n_pairs``): a later one is refused as out of order on every send.
+
+    While the server is down: ``send`` blocks until the pair is acknowledged, up to
+    ``backoff.give_up_after`` seconds without progress (then ``ConnectionError``); ``send_async``
+    returns at once until ``window`` pairs wait (64 at 20 Hz: 3.2 s), then waits for the oldest one as
+    ``receive`` does. A loop that must keep its rate records into its own buffer and sends from
+    another thread. Nothing is lost either way: what is unacknowledged is resent after a reconnect.
+    Errors: ``grpc.RpcError`` for a refused pair or a non-retryable status, ``ConnectionError`` when
+    giving up."""
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0, ack_timeout: float = 10.0,
                  backoff: Backoff | None = None, window: int = 64, stream_timeout: float | None = None,
@@ -172,7 +182,8 @@ class ResilientStation:
                 self._drop_call(cancel=True)
                 if isinstance(r, _AckTimeout):  # (the call waits for the server: the timeout hides why)
                     raise ConnectionError(f"trajectory {self.trajectory_id}: no acknowledgement for "
-                                          f"{self.backoff.give_up_after:g} s; {self._why()}") from r
+                                          f"{self.backoff.give_up_after:g} s (each wait {self.ack_timeout:g} s: "
+                                          f"ack_timeout); {self._why()}") from r
                 raise r if isinstance(r, grpc.RpcError) else ConnectionError("ScoreStream ended early")
             self._drop_call(cancel=True)
             time.sleep(next(delays))
@@ -185,7 +196,8 @@ class ResilientStation:
             self.client.stub.GetInfo(pb.GetInfoRequest(), metadata=self.client.metadata, timeout=5.0)
         except grpc.RpcError as e:
             return f"the server answers {e.code().name}: {e.details()}"
-        return "the server answers other calls (is it overloaded?)"
+        return ("the server answers other calls (is it overloaded, or is ack_timeout shorter than the time a "
+                "score takes on this link?)")
 
     def _drop_call(self, cancel: bool = False) -> None:
         if self._call is not None:

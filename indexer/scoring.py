@@ -66,11 +66,12 @@ def trajectory_means(ids: Sequence[str], lengths: Sequence[int], scores: np.ndar
 
 
 def default_budget(n_trajectories: int, successes: Sequence[bool | None] = ()) -> int:
-    """The paper's default N: the number of known successes when labels exist, else half."""
+    """The paper's default N: the number of known successes when labels exist, else half, and at least
+    one of one or more (a server's first trajectory was ranked 1 of 1 and out of a budget of 0)."""
     labels = [s for s in successes if s is not None]
     if labels and len(labels) == n_trajectories:
         return int(sum(labels))
-    return n_trajectories // 2
+    return max(1, n_trajectories // 2) if n_trajectories else 0
 
 
 def rank_key(trajectory_id: str, score: float) -> tuple[bool, float, str]:

@@ -247,7 +247,14 @@ def test_stream_refuses_archives_it_would_misread_and_stops_when_no_demo_can_pas
                      "--hz", "0", "--quiet", "--limit", "2"]) == 0  # a replay of stored demos says so
         out = capsys.readouterr().out
         n = sum(len(t) for t in artefacts.trajectories[:2])
-        assert f"{n} pairs from 2 of 2 demos" in out and f"{n} of those pairs were already stored" in out
+        assert f"{n} pairs from 2 of 2 demos" in out and f"all {n} pairs were already stored" in out
+        # a rerun after a stopped one: part stored before, part new (it said "a replay of stored demos")
+        for limit in ("1", "2"):
+            assert main(["stream", "--server", s.addr, "--token", "tok", "--archive", str(artefacts.archive),
+                         "--hz", "0", "--quiet", "--limit", limit, "--prefix", "again_"]) == 0
+        out = capsys.readouterr().out
+        n0, n1 = (len(t) for t in artefacts.trajectories[:2])
+        assert f"{n0} of those pairs were already stored (sent before" in out and f"and {n1} were new" in out
     finally:
         s.close()
 

@@ -144,6 +144,6 @@ def test_a_station_that_gives_up_says_why(artefacts, tmp_path):
     st = s.client.station("g", ack_timeout=0.3, backoff=Backoff(give_up_after=1.0))
     assert st.send(*OK).n_pairs == 1
     s.running.stop(grace=0)  # the server is gone (its client stays)
-    with pytest.raises(ConnectionError, match="no acknowledgement for 1 s; the server answers UNAVAILABLE"):
+    with pytest.raises(ConnectionError, match=r"no acknowledgement for 1 s \(each wait .* s: ack_timeout\); the server answers UNAVAILABLE"):
         st.send(*OK)
     s.client.close()

@@ -172,6 +172,7 @@ def test_add_validation_is_all_or_nothing(setup):
 def test_small_helpers():
     assert default_budget(4, [True, False, True, True]) == 3
     assert default_budget(5, [True, None, False, True, True]) == 2  # labels incomplete -> half
+    assert (default_budget(0), default_budget(1), default_budget(2), default_budget(3)) == (0, 1, 1, 1)
     assert default_budget(6) == 3
     r = rank_trajectories([("b", 0.5, 3), ("a", 0.5, 2), ("c", 0.9, 1)], 2)
     assert [(x.trajectory_id, x.rank, x.selected) for x in r] == [("c", 1, True), ("a", 2, True), ("b", 3, False)]
