@@ -161,6 +161,9 @@ class AsyncQoQClient(ClientBase):
     async def finish(self, trajectory_id: str) -> pb.FinishTrajectoryResponse:
         return await self.stub.FinishTrajectory(pb.FinishTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
 
+    async def discard(self, trajectory_id: str) -> pb.DiscardTrajectoryResponse:
+        return await self.stub.DiscardTrajectory(pb.DiscardTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
+
     async def get_trajectory(self, trajectory_id: str, include_pairs: bool = False) -> pb.GetTrajectoryResponse:
         req = pb.GetTrajectoryRequest(trajectory_id=trajectory_id, include_pairs=include_pairs)
         return await self.stub.GetTrajectory(req, **self._kw())

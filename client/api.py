@@ -208,6 +208,10 @@ class QoQClient(ClientBase):
     def finish(self, trajectory_id: str) -> pb.FinishTrajectoryResponse:
         return self.stub.FinishTrajectory(pb.FinishTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
 
+    def discard(self, trajectory_id: str) -> pb.DiscardTrajectoryResponse:
+        """Throw a take away: it leaves the ranking and the budget for good; its id takes no new pairs."""
+        return self.stub.DiscardTrajectory(pb.DiscardTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
+
     def get_trajectory(self, trajectory_id: str, include_pairs: bool = False) -> pb.GetTrajectoryResponse:
         return self.stub.GetTrajectory(pb.GetTrajectoryRequest(trajectory_id=trajectory_id, include_pairs=include_pairs),
                                        **self._kw())

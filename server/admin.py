@@ -47,8 +47,9 @@ def info(scorer: "LiveScorer") -> dict:
     eng, index = scorer.engine, scorer.engine.index
     with scorer._lock:
         trajs = list(scorer._trajs.values())  # (a copy: submit adds trajectories under _qlock alone)
-        n_traj = sum(1 for t in trajs if t.n)
-        n_open = sum(1 for t in trajs if t.n and not t.finished)
+        n_traj = sum(1 for t in trajs if t.n and not t.discarded)
+        n_open = sum(1 for t in trajs if t.n and not t.finished and not t.discarded)
+        n_discarded = sum(1 for t in trajs if t.discarded)
         n_pairs = scorer._vec.n
     cfg = eng.featurizer.config
     return {"config_hash": eng.config_hash, "policy": eng.policy_spec, "layers": list(cfg.layers),
@@ -59,4 +60,4 @@ def info(scorer: "LiveScorer") -> dict:
             "n_negative_trajectories": index.n_trajectories("negative"),
             "n_stored_pairs": n_pairs, "n_trajectories": n_traj, "n_open_trajectories": n_open,
             "budget": scorer.budget if scorer.budget is not None else default_budget(n_traj),
-            "obs_keys": list(index.meta.get("obs_keys") or ())}
+            "obs_keys": list(index.meta.get("obs_keys") or ()), "n_discarded_trajectories": n_discarded}

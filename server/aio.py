@@ -36,7 +36,7 @@ from .exceptions import Unauthenticated
 from .handlers import add_scoring_service
 from .service import ScoringServicer, check_unknown, decode_pair, encode_score
 
-_UNARY = ("ScorePairs", "FinishTrajectory", "GetTrajectory", "ListTrajectories", "AddValidation",
+_UNARY = ("ScorePairs", "FinishTrajectory", "DiscardTrajectory", "GetTrajectory", "ListTrajectories", "AddValidation",
           "RemoveValidation", "GetInfo")
 
 

@@ -147,6 +147,8 @@ class LiveScorer:
             nexts: dict[str, int] = {}
             for tid, step, _, _ in checked:  # validate order against queue state first (all-or-nothing)
                 t = self._trajs.get(tid)
+                if t is not None and t.discarded:
+                    raise InvalidInput(f"trajectory {tid} was discarded: record it again under a new trajectory id")
                 nxt = nexts.get(tid, t.next_step if t else 0)
                 if step > nxt:
                     raise InvalidInput(f"trajectory {tid}: step {step} out of order (expected {nxt})")
@@ -373,6 +375,8 @@ class LiveScorer:
         t = self._trajs.get(tid)
         if t is None or (t.n == 0 and t.next_step == 0):
             raise NotFound(f"unknown trajectory {tid!r}")
+        if t.discarded:
+            raise NotFound(f"trajectory {tid!r} was discarded")
         return t
 
     def finish(self, tid: str, timeout: float | None = None) -> tuple[TrajectoryScore, int, int]:
@@ -393,10 +397,27 @@ class LiveScorer:
         ranking, budget = self._rank(means)  # (sorted outside the lock: commits do not wait on it)
         return next(r for r in ranking if r.trajectory_id == tid), len(ranking), budget
 
+    def discard(self, tid: str, timeout: float | None = None) -> tuple[int, int, int]:
+        """Drop a trajectory (waits for its queued pairs): ``(its stored pairs, #trajectories, budget)``
+        after it left. Durable; its rows stay in the store, unread."""
+        with self._qlock:
+            t = self._get(tid)
+            was_finished, t.finished = t.finished, True  # no new pairs while its queue drains
+            if not self._qlock.wait_for(lambda: t.n >= t.next_step, timeout):
+                t.finished = was_finished
+                raise TimeoutError(f"trajectory {tid}: queued pairs not stored in time")
+        with self._lock:
+            self._in_service()
+            self.store.mark_discarded(tid)
+            t.discarded, t.window = True, None
+            means = self._means()
+        ranking, budget = self._rank(means)
+        return t.n, len(ranking), budget
+
     def _means(self) -> list[tuple[str, float, int]]:
         with self._lock:
             # list(): a copy taken without a thread switch -- submit adds trajectories under _qlock alone
-            return [(t.id, t.total / t.n, t.n) for t in list(self._trajs.values()) if t.n]
+            return [(t.id, t.total / t.n, t.n) for t in list(self._trajs.values()) if t.n and not t.discarded]
 
     def _rank(self, means: list[tuple[str, float, int]]) -> tuple[list[TrajectoryScore], int]:
         budget = self.budget if self.budget is not None else default_budget(len(means))

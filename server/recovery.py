@@ -54,8 +54,8 @@ def load(store: PairStore, engine: Engine) -> Loaded:
         pos, neg = mx[:, 0], mx[:, 1]
     else:  # crash between an index snapshot and the max rewrite: recompute from the vectors
         pos, neg = live.recompute(vec.data, index)
-    finished = set(st.finished)
-    trajs = {tid: _Traj(tid, engine.history, code, finished=tid in finished)
+    finished, discarded = set(st.finished), set(st.discarded)
+    trajs = {tid: _Traj(tid, engine.history, code, finished=tid in finished, discarded=tid in discarded)
              for code, tid in enumerate(st.trajectories)}
     by_code = list(trajs.values())
     for r, (c, s) in enumerate(ids.tolist()):

@@ -152,6 +152,14 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         return pb.FinishTrajectoryResponse(trajectory=encode_traj(ts, True), n_trajectories=n, budget=budget)
 
     @rpc
+    def DiscardTrajectory(self, request: pb.DiscardTrajectoryRequest,
+                          context: grpc.ServicerContext) -> pb.DiscardTrajectoryResponse:
+        check_unknown(request)
+        n_pairs, n, budget = self.scorer.discard(request.trajectory_id, timeout=_timeout(context))
+        return pb.DiscardTrajectoryResponse(trajectory_id=request.trajectory_id, n_pairs=n_pairs, n_trajectories=n,
+                                            budget=budget)
+
+    @rpc
     def GetTrajectory(self, request: pb.GetTrajectoryRequest, context: grpc.ServicerContext) -> pb.GetTrajectoryResponse:
         check_unknown(request)
         ts, pairs = self.scorer.trajectory(request.trajectory_id)

@@ -34,6 +34,7 @@ class _Traj:
     rows: list[int] = field(default_factory=list)  # committed store rows, in step order
     total: float = 0.0
     finished: bool = False
+    discarded: bool = False          # DiscardTrajectory: out of the ranking and counts, takes no pairs
     window: StreamWindow | None = None
 
     @property

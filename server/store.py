@@ -5,7 +5,7 @@ Layout of ``STORE/``::
     pairs.zarr/  ids int64 [cap, 2]      (trajectory code = position in state.json's list, step)
                  obs f32 [cap, D]   action f32 [cap, A]   vector f32 [cap, dim]
                  maxes f64 [cap, 2]    (pos max, neg max; -inf without a negative set)
-    state.json   format, config hash, dims, n_pairs (the commit mark), trajectory ids, finished ids
+    state.json   format, config hash, dims, n_pairs (the commit mark), trajectory ids, finished and discarded ids
     (format /2: every chunk ends in a crc32c checksum; a bad chunk fails the open with the array named;
     /3: every chunk under the commit mark exists, also one of zeros -- a missing one fails the open)
     index/       snapshot of the live validation index (ValidationIndex.save: temp dir + rename)
@@ -64,6 +64,7 @@ class StoreState:
     n_pairs: int = 0
     trajectories: list[str] = field(default_factory=list)
     finished: list[str] = field(default_factory=list)
+    discarded: list[str] = field(default_factory=list)  # DiscardTrajectory'd: their rows stay, unread
     maxes_version: int = 0           # equals the index snapshot's meta['store_version'] when in sync
     index_digest: dict = field(default_factory=dict)  # sha256 of each index snapshot file at that version
 
@@ -375,6 +376,11 @@ class PairStore:
             self.state.finished.append(trajectory_id)
             self.commit()
 
+    def mark_discarded(self, trajectory_id: str) -> None:
+        if trajectory_id not in self.state.discarded:
+            self.state.discarded.append(trajectory_id)
+            self.commit()
+
     def commit(self) -> None:
         """Fold the log, then commit the logical state (finished ids, index version) to state.json."""
         with self._fold_lock:
@@ -398,7 +404,7 @@ class PairStore:
 
     @staticmethod
     def _meta_of(st: StoreState) -> dict:
-        return {"finished": list(st.finished), "maxes_version": st.maxes_version,
+        return {"finished": list(st.finished), "discarded": list(st.discarded), "maxes_version": st.maxes_version,
                 "index_digest": dict(st.index_digest)}
 
     def _commit(self) -> None:

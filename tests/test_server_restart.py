@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 
+import grpc
 import numpy as np
 import pytest
 
@@ -27,7 +28,10 @@ def test_sigkill_restart_keeps_acknowledged_pairs(artefacts, tmp_path):
         acked[half.trajectory_id] = [s.send(half.obs[i], half.action[i]) for i in range(5)]
         v = artefacts.validation[2]
         c.add_validation(v.trajectory_id, v.obs, v.action)
+        gone = artefacts.trajectories[1].trajectory_id
+        assert c.discard(gone).n_trajectories == 3  # (a discard is kept over a kill too)
         before = {r.trajectory_id: r for r in c.ranking()}
+        assert gone not in before
         c.close()
     finally:
         proc.send_signal(signal.SIGKILL)
@@ -38,7 +42,10 @@ def test_sigkill_restart_keeps_acknowledged_pairs(artefacts, tmp_path):
         info = c.info()
         assert info.n_positive_trajectories == 3 and info.n_stored_pairs == sum(len(v) for v in acked.values())
         after = {r.trajectory_id: r for r in c.ranking()}
-        assert after.keys() == before.keys()
+        assert after.keys() == before.keys() and info.n_discarded_trajectories == 1 and info.n_trajectories == 3
+        with pytest.raises(grpc.RpcError) as e:
+            c.get_trajectory(gone)
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
         for tid, r in before.items():
             assert after[tid].score == pytest.approx(r.score, abs=1e-9) and after[tid].n_pairs == r.n_pairs
         assert c.get_trajectory(artefacts.trajectories[0].trajectory_id).trajectory.finished

@@ -42,6 +42,43 @@ def test_stream_matches_engine_rank(server, artefacts):
     assert (f.trajectory.rank, f.trajectory.in_budget, f.n_trajectories) == (want.rank, want.selected, len(trajs))
 
 
+def test_discard_drops_a_take_from_ranking_budget_and_counts(server, artefacts):
+    """An operator throws a take away: it leaves the ranking, the budget and the counts, its id takes
+    no pairs (new or resent), and the others' ranks close up."""
+    import grpc
+    import pytest
+
+    from qoq.indexer.scoring import default_budget
+    from server_fixtures import rpc_code
+
+    c, trajs = server.client, artefacts.trajectories[:4]
+    _stream_all(c, trajs[:3])
+    s = c.open(trajs[3].trajectory_id)  # one still being recorded
+    for i in range(3):
+        s.send(trajs[3].obs[i], trajs[3].action[i])
+    s.close()
+    bad = trajs[1].trajectory_id
+    r = c.discard(bad)
+    assert (r.trajectory_id, r.n_pairs, r.n_trajectories, r.budget) == (bad, len(trajs[1]), 3, default_budget(3))
+    listed = c.ranking()
+    assert bad not in [t.trajectory_id for t in listed] and [t.rank for t in listed] == [1, 2, 3]
+    _, want, _ = _offline(artefacts.index, [t for t in trajs[:3] if t.trajectory_id != bad])
+    done = {t.trajectory_id: t for t in listed}
+    for w in want:
+        assert abs(done[w.trajectory_id].score - w.score) < 1e-6
+    info = c.info()
+    assert (info.n_trajectories, info.n_open_trajectories, info.n_discarded_trajectories) == (3, 1, 1)
+    assert c.discard(trajs[3].trajectory_id).n_trajectories == 2  # an open one too
+    S = grpc.StatusCode
+    assert rpc_code(c.get_trajectory, bad) == S.NOT_FOUND and rpc_code(c.discard, bad) == S.NOT_FOUND
+    with pytest.raises(grpc.RpcError) as e:
+        c.score_pairs([(bad, len(trajs[1]), trajs[1].obs[0], trajs[1].action[0])])
+    assert e.value.code() == S.INVALID_ARGUMENT and "was discarded" in e.value.details()
+    assert rpc_code(c.score_pairs, [(bad, 0, trajs[1].obs[0], trajs[1].action[0])]) == S.INVALID_ARGUMENT
+    assert rpc_code(c.add_validation, bad, stored=True) == S.NOT_FOUND
+    assert rpc_code(c.discard, "nope") == S.NOT_FOUND and rpc_code(c.discard, "") == S.INVALID_ARGUMENT
+
+
 def test_concurrent_stations_and_batch(server, artefacts):
     trajs = artefacts.trajectories
     results: dict = {}

@@ -92,6 +92,24 @@ class FinishTrajectoryResponse(_message.Message):
     budget: int
     def __init__(self, trajectory: _Optional[_Union[TrajectoryScore, _Mapping]] = ..., n_trajectories: _Optional[int] = ..., budget: _Optional[int] = ...) -> None: ...
 
+class DiscardTrajectoryRequest(_message.Message):
+    __slots__ = ("trajectory_id",)
+    TRAJECTORY_ID_FIELD_NUMBER: _ClassVar[int]
+    trajectory_id: str
+    def __init__(self, trajectory_id: _Optional[str] = ...) -> None: ...
+
+class DiscardTrajectoryResponse(_message.Message):
+    __slots__ = ("trajectory_id", "n_pairs", "n_trajectories", "budget")
+    TRAJECTORY_ID_FIELD_NUMBER: _ClassVar[int]
+    N_PAIRS_FIELD_NUMBER: _ClassVar[int]
+    N_TRAJECTORIES_FIELD_NUMBER: _ClassVar[int]
+    BUDGET_FIELD_NUMBER: _ClassVar[int]
+    trajectory_id: str
+    n_pairs: int
+    n_trajectories: int
+    budget: int
+    def __init__(self, trajectory_id: _Optional[str] = ..., n_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., budget: _Optional[int] = ...) -> None: ...
+
 class GetTrajectoryRequest(_message.Message):
     __slots__ = ("trajectory_id", "include_pairs")
     TRAJECTORY_ID_FIELD_NUMBER: _ClassVar[int]
@@ -245,7 +263,7 @@ class GetInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class GetInfoResponse(_message.Message):
-    __slots__ = ("config_hash", "policy", "layers", "proj_dim", "dim", "obs_dim", "action_dim", "history", "n_positive_vectors", "n_negative_vectors", "n_positive_trajectories", "n_negative_trajectories", "n_stored_pairs", "n_trajectories", "n_open_trajectories", "budget", "checkpoint", "obs_keys")
+    __slots__ = ("config_hash", "policy", "layers", "proj_dim", "dim", "obs_dim", "action_dim", "history", "n_positive_vectors", "n_negative_vectors", "n_positive_trajectories", "n_negative_trajectories", "n_stored_pairs", "n_trajectories", "n_open_trajectories", "budget", "checkpoint", "obs_keys", "n_discarded_trajectories")
     CONFIG_HASH_FIELD_NUMBER: _ClassVar[int]
     POLICY_FIELD_NUMBER: _ClassVar[int]
     LAYERS_FIELD_NUMBER: _ClassVar[int]
@@ -264,6 +282,7 @@ class GetInfoResponse(_message.Message):
     BUDGET_FIELD_NUMBER: _ClassVar[int]
     CHECKPOINT_FIELD_NUMBER: _ClassVar[int]
     OBS_KEYS_FIELD_NUMBER: _ClassVar[int]
+    N_DISCARDED_TRAJECTORIES_FIELD_NUMBER: _ClassVar[int]
     config_hash: str
     policy: str
     layers: _containers.RepeatedScalarFieldContainer[str]
@@ -282,4 +301,5 @@ class GetInfoResponse(_message.Message):
     budget: int
     checkpoint: str
     obs_keys: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, config_hash: _Optional[str] = ..., policy: _Optional[str] = ..., layers: _Optional[_Iterable[str]] = ..., proj_dim: _Optional[int] = ..., dim: _Optional[int] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., history: _Optional[int] = ..., n_positive_vectors: _Optional[int] = ..., n_negative_vectors: _Optional[int] = ..., n_positive_trajectories: _Optional[int] = ..., n_negative_trajectories: _Optional[int] = ..., n_stored_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., n_open_trajectories: _Optional[int] = ..., budget: _Optional[int] = ..., checkpoint: _Optional[str] = ..., obs_keys: _Optional[_Iterable[str]] = ...) -> None: ...
+    n_discarded_trajectories: int
+    def __init__(self, config_hash: _Optional[str] = ..., policy: _Optional[str] = ..., layers: _Optional[_Iterable[str]] = ..., proj_dim: _Optional[int] = ..., dim: _Optional[int] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., history: _Optional[int] = ..., n_positive_vectors: _Optional[int] = ..., n_negative_vectors: _Optional[int] = ..., n_positive_trajectories: _Optional[int] = ..., n_negative_trajectories: _Optional[int] = ..., n_stored_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., n_open_trajectories: _Optional[int] = ..., budget: _Optional[int] = ..., checkpoint: _Optional[str] = ..., obs_keys: _Optional[_Iterable[str]] = ..., n_discarded_trajectories: _Optional[int] = ...) -> None: ...

@@ -57,6 +57,11 @@ class ScoringStub:
                 request_serializer=qoq_dot_v1_dot_qoq__pb2.FinishTrajectoryRequest.SerializeToString,
                 response_deserializer=qoq_dot_v1_dot_qoq__pb2.FinishTrajectoryResponse.FromString,
                 _registered_method=True)
+        self.DiscardTrajectory = channel.unary_unary(
+                '/qoq.v1.Scoring/DiscardTrajectory',
+                request_serializer=qoq_dot_v1_dot_qoq__pb2.DiscardTrajectoryRequest.SerializeToString,
+                response_deserializer=qoq_dot_v1_dot_qoq__pb2.DiscardTrajectoryResponse.FromString,
+                _registered_method=True)
         self.GetTrajectory = channel.unary_unary(
                 '/qoq.v1.Scoring/GetTrajectory',
                 request_serializer=qoq_dot_v1_dot_qoq__pb2.GetTrajectoryRequest.SerializeToString,
@@ -124,6 +129,14 @@ class ScoringServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def DiscardTrajectory(self, request, context):
+        """Waits for the trajectory's queued pairs, then drops it (finished or not). Afterwards GetTrajectory
+        and a second discard are NOT_FOUND, and new pairs of its id INVALID_ARGUMENT.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def GetTrajectory(self, request, context):
         """Missing associated documentation comment in .proto file."""
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
@@ -182,6 +195,11 @@ def add_ScoringServicer_to_server(servicer, server):
                     servicer.FinishTrajectory,
                     request_deserializer=qoq_dot_v1_dot_qoq__pb2.FinishTrajectoryRequest.FromString,
                     response_serializer=qoq_dot_v1_dot_qoq__pb2.FinishTrajectoryResponse.SerializeToString,
+            ),
+            'DiscardTrajectory': grpc.unary_unary_rpc_method_handler(
+                    servicer.DiscardTrajectory,
+                    request_deserializer=qoq_dot_v1_dot_qoq__pb2.DiscardTrajectoryRequest.FromString,
+                    response_serializer=qoq_dot_v1_dot_qoq__pb2.DiscardTrajectoryResponse.SerializeToString,
             ),
             'GetTrajectory': grpc.unary_unary_rpc_method_handler(
                     servicer.GetTrajectory,
@@ -303,6 +321,33 @@ class Scoring:
             '/qoq.v1.Scoring/FinishTrajectory',
             qoq_dot_v1_dot_qoq__pb2.FinishTrajectoryRequest.SerializeToString,
             qoq_dot_v1_dot_qoq__pb2.FinishTrajectoryResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def DiscardTrajectory(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/qoq.v1.Scoring/DiscardTrajectory',
+            qoq_dot_v1_dot_qoq__pb2.DiscardTrajectoryRequest.SerializeToString,
+            qoq_dot_v1_dot_qoq__pb2.DiscardTrajectoryResponse.FromString,
             options,
             channel_credentials,
             insecure,
