@@ -16,6 +16,7 @@ import queue
 import threading
 from collections import deque
 from concurrent.futures import Future
+from contextlib import contextmanager
 from typing import Iterator, Sequence
 
 import numpy as np
@@ -153,8 +154,9 @@ class LiveScorer:
                 if step > nxt:
                     raise InvalidInput(f"trajectory {tid}: step {step} out of order (expected {nxt})")
                 if step == nxt:
-                    if t is not None and t.finished:
-                        raise InvalidInput(f"trajectory {tid} is finished; it takes no new steps")
+                    if t is not None and (t.finished or t.closing):
+                        raise InvalidInput(f"trajectory {tid} is {'finished' if t.finished else 'being finished'}; "
+                                           "it takes no new steps")
                     nexts[tid] = nxt + 1
             futures = []
             for tid, step, o, a in checked:
@@ -379,38 +381,45 @@ class LiveScorer:
             raise NotFound(f"trajectory {tid!r} was discarded")
         return t
 
-    def finish(self, tid: str, timeout: float | None = None) -> tuple[TrajectoryScore, int, int]:
-        """Close a trajectory (waits for its queued pairs); returns its score, #trajectories, budget."""
+    @contextmanager
+    def _closing(self, tid: str, timeout: float | None) -> Iterator[_Traj]:
+        """Wait for a trajectory's queued pairs while it takes no new ones, for FinishTrajectory and
+        DiscardTrajectory. It is not reported finished until a finish is stored: a finish that timed
+        out showed ``finished`` meanwhile (GetTrajectory, finished_only) and then took it back."""
         with self._qlock:
             t = self._get(tid)
-            was_finished, t.finished = t.finished, True  # no new pairs while its queue drains
-            if not self._qlock.wait_for(lambda: t.n >= t.next_step, timeout):
-                t.finished = was_finished
-                raise TimeoutError(f"trajectory {tid}: queued pairs not stored in time")
+            t.closing += 1
+        try:
+            with self._qlock:
+                if not self._qlock.wait_for(lambda: t.n >= t.next_step, timeout):
+                    raise TimeoutError(f"trajectory {tid}: queued pairs not stored in time")
+            yield t
+        finally:
+            with self._qlock:
+                t.closing -= 1
+
+    def finish(self, tid: str, timeout: float | None = None) -> tuple[TrajectoryScore, int, int]:
+        """Close a trajectory (waits for its queued pairs); returns its score, #trajectories, budget."""
+        with self._closing(tid, timeout) as t:
             if t.n == 0:
-                t.finished = was_finished
                 raise NotFound(f"trajectory {tid!r} has no stored pairs")
-        with self._lock:  # (one section: the score and rank are of the state that was marked finished)
-            self._in_service()  # (after close, a second server may own the store: state.json is not ours)
-            self.store.mark_finished(tid)
-            means = self._means()
+            with self._lock:  # (one section: the score and rank are of the state that was marked finished)
+                self._in_service()  # (after close, a second server may own the store: state.json is not ours)
+                self.store.mark_finished(tid)
+                t.finished = True
+                means = self._means()
         ranking, budget = self._rank(means)  # (sorted outside the lock: commits do not wait on it)
         return next(r for r in ranking if r.trajectory_id == tid), len(ranking), budget
 
     def discard(self, tid: str, timeout: float | None = None) -> tuple[int, int, int]:
         """Drop a trajectory (waits for its queued pairs): ``(its stored pairs, #trajectories, budget)``
         after it left. Durable; its rows stay in the store, unread."""
-        with self._qlock:
-            t = self._get(tid)
-            was_finished, t.finished = t.finished, True  # no new pairs while its queue drains
-            if not self._qlock.wait_for(lambda: t.n >= t.next_step, timeout):
-                t.finished = was_finished
-                raise TimeoutError(f"trajectory {tid}: queued pairs not stored in time")
-        with self._lock:
-            self._in_service()
-            self.store.mark_discarded(tid)
-            t.discarded, t.window = True, None
-            means = self._means()
+        with self._closing(tid, timeout) as t:
+            with self._lock:
+                self._in_service()
+                self.store.mark_discarded(tid)
+                t.discarded, t.window = True, None
+                means = self._means()
         ranking, budget = self._rank(means)
         return t.n, len(ranking), budget
 

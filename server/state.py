@@ -33,7 +33,8 @@ class _Traj:
     staged: int = 0                  # next step the batcher featurizes (>= n: staged, not yet committed)
     rows: list[int] = field(default_factory=list)  # committed store rows, in step order
     total: float = 0.0
-    finished: bool = False
+    finished: bool = False           # a FinishTrajectory is stored
+    closing: int = 0                 # finishes/discards waiting for its queued pairs: it takes no new steps
     discarded: bool = False          # DiscardTrajectory: out of the ranking and counts, takes no pairs
     window: StreamWindow | None = None
 

@@ -365,3 +365,31 @@ def test_finished_only_lists_the_finished_trajectories_with_their_ranks_among_al
     for e in r.trajectories:
         assert (e.rank, e.in_budget) == (everyone[e.trajectory_id].rank, everyone[e.trajectory_id].in_budget) == \
             (answers[e.trajectory_id].rank, answers[e.trajectory_id].in_budget) and e.finished
+
+
+def test_a_trajectory_is_not_reported_finished_while_its_finish_waits(artefacts, tmp_path):
+    """FinishTrajectory set the flag before waiting for the queued pairs: GetTrajectory and finished_only
+    showed the trajectory finished meanwhile, and took it back when the finish timed out."""
+    s = InProcess(artefacts.index, tmp_path / "store")
+    release = threading.Event()
+    fast = s.scorer.engine.featurize_windows
+    c, t = s.client, artefacts.trajectories[0]
+    try:
+        c.score_pairs([("slow", 0, t.obs[0], t.action[0])])
+        s.scorer.engine.featurize_windows = lambda w, a: (release.wait(10), fast(w, a))[1]
+        c.stub.ScorePairs.future(pb.ScorePairsRequest(pairs=[pb.Pair(trajectory_id="slow", step=1, obs=t.obs[1],
+                                                                     action=t.action[1])]))
+        time.sleep(0.3)  # (the pair is in the blocked micro-batch)
+        fin = c.stub.FinishTrajectory.future(pb.FinishTrajectoryRequest(trajectory_id="slow"), timeout=10)
+        time.sleep(0.3)  # (the finish waits for it)
+        assert not c.get_trajectory("slow").trajectory.finished
+        assert [e.trajectory_id for e in c.list_trajectories(finished_only=True).trajectories] == []
+        with pytest.raises(grpc.RpcError) as e:  # it takes no new steps meanwhile
+            c.score_pairs([("slow", 2, t.obs[2], t.action[2])])
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "being finished" in e.value.details()
+        release.set()
+        assert fin.result().trajectory.finished and fin.result().trajectory.n_pairs == 2
+        assert c.get_trajectory("slow").trajectory.finished
+    finally:
+        release.set()
+        s.close()
