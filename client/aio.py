@@ -198,12 +198,15 @@ class AsyncQoQClient(ClientBase):
                      on_progress: Callable[[pb.RerankProgress], None] | None = None,
                      timeout: float | None = 3600.0) -> pb.RerankResult:
         req = pb.RerankArchiveRequest(path=str(path), budget=budget, top_n=top_n, obs_keys=list(obs_keys))
+        result = None
         async for u in self.stub.RerankArchive(req, metadata=self.metadata, timeout=timeout):
             if u.HasField("result"):
-                return u.result
-            if on_progress:
+                result = u.result  # (the last update: read on to the status, see QoQClient.rerank)
+            elif on_progress:
                 on_progress(u.progress)
-        raise RuntimeError("RerankArchive ended without a result")
+        if result is None:
+            raise RuntimeError("RerankArchive ended without a result")
+        return result
 
     async def info(self) -> pb.GetInfoResponse:
         return await self.stub.GetInfo(pb.GetInfoRequest(), **self._kw())

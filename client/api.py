@@ -246,12 +246,17 @@ class QoQClient(ClientBase):
                on_progress: Callable[[pb.RerankProgress], None] | None = None,
                timeout: float | None = 3600.0) -> pb.RerankResult:
         req = pb.RerankArchiveRequest(path=str(path), budget=budget, top_n=top_n, obs_keys=list(obs_keys))
+        result = None
         for u in self.stub.RerankArchive(req, metadata=self.metadata, timeout=timeout):
             if u.HasField("result"):
-                return u.result
-            if on_progress:
+                # the last update: read on to the call's status. Returning here left the call to be
+                # cancelled when collected, and the asyncio server then logged a traceback for it
+                result = u.result
+            elif on_progress:
                 on_progress(u.progress)
-        raise RuntimeError("RerankArchive ended without a result")
+        if result is None:
+            raise RuntimeError("RerankArchive ended without a result")
+        return result
 
     def info(self) -> pb.GetInfoResponse:
         return self.stub.GetInfo(pb.GetInfoRequest(), **self._kw())

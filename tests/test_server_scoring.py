@@ -175,6 +175,17 @@ def test_rerank_archive(server, artefacts):
     assert [r.trajectory_id for r in res.ranking] == [r.trajectory_id for r in ranking]
     np.testing.assert_allclose([r.score for r in res.ranking], [r.score for r in ranking], atol=1e-6)
     assert progress[-1].done_pairs == progress[-1].total_pairs == res.n_pairs
+    # the client reads the call to its status: returning at the result left it to be cancelled when
+    # collected, and the asyncio server logged a traceback for the status it could not send
+    import grpc
+
+    calls, real = [], server.client.stub.RerankArchive
+    server.client.stub.RerankArchive = lambda *a, **kw: calls.append(real(*a, **kw)) or calls[-1]
+    try:
+        server.client.rerank(str(artefacts.archive))
+    finally:
+        server.client.stub.RerankArchive = real
+    assert calls[0].done() and calls[0].code() == grpc.StatusCode.OK
 
 
 def test_info_and_paging(server, artefacts):
