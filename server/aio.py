@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import logging
 import threading
 from collections import deque
 from concurrent import futures
@@ -35,6 +36,8 @@ from .errors import _abort, status_of
 from .exceptions import Unauthenticated
 from .handlers import add_scoring_service
 from .service import ScoringServicer, check_unknown, decode_pair, encode_score
+
+log = logging.getLogger(__name__)
 
 _UNARY = ("ScorePairs", "FinishTrajectory", "DiscardTrajectory", "GetTrajectory", "ListTrajectories", "AddValidation",
           "RemoveValidation", "GetInfo")
@@ -151,6 +154,18 @@ class _Outbox:
             self._waiter = None
 
 
+def _close_after(step: futures.Future | None, gen) -> None:
+    """Close a sync RerankArchive generator once its last ``next`` has returned. When the client
+    cancels, that ``next`` is still running in the pool: closing the generator meanwhile raised
+    "generator already executing", and grpc logged two tracebacks for the status it could not send."""
+    if step is not None:
+        futures.wait([step])
+    try:
+        gen.close()
+    except Exception:  # noqa: BLE001 -- nobody is left to tell but the log
+        log.exception("closing a RerankArchive job failed")
+
+
 class AioScoringServicer(pb_grpc.ScoringServicer):
     def __init__(self, sync: ScoringServicer, pool: futures.ThreadPoolExecutor) -> None:
         """Construct on the server's event loop (AioRunning._start): results are relayed onto it."""
@@ -167,19 +182,19 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
             await context.abort(a.code, a.details)
 
     async def RerankArchive(self, request, context):
-        loop = asyncio.get_running_loop()
         gen = self.sync.RerankArchive(request, _SyncContext(context))
-        end = object()
+        end, step = object(), None
         try:
             while True:
-                item = await loop.run_in_executor(self.pool, next, gen, end)
+                step = self.pool.submit(next, gen, end)
+                item = await asyncio.wrap_future(step)
                 if item is end:
                     return
                 yield item
         except _Aborted as a:
             await context.abort(a.code, a.details)
-        finally:
-            await loop.run_in_executor(self.pool, gen.close)
+        finally:  # (not awaited: a cancelled call's handler ends now, the chunk being scored finishes in the pool)
+            self.pool.submit(_close_after, step, gen)
 
     async def ScoreStream(self, request_iterator: AsyncIterator[pb.Pair], context) -> AsyncIterator[pb.PairScore]:
         sync = self.sync

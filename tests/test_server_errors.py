@@ -393,3 +393,26 @@ def test_a_trajectory_is_not_reported_finished_while_its_finish_waits(artefacts,
     finally:
         release.set()
         s.close()
+
+
+def test_a_rerank_cancelled_by_its_client_ends_without_tracebacks(artefacts, tmp_path, caplog):
+    """The aio server closed the job's generator while its ``next`` still ran in the pool ("generator
+    already executing"), and grpc logged tracebacks for the status it could not send. The job's
+    generator is closed after that ``next``; the server serves on."""
+    import logging
+
+    s = InProcess(artefacts.index, tmp_path / "store", archive_roots=(str(artefacts.root),), aio=True)
+    try:
+        with caplog.at_level(logging.WARNING):
+            for k in range(4):
+                call = s.client.stub.RerankArchive(pb.RerankArchiveRequest(path=str(artefacts.archive),
+                                                                           chunk_trajectories=1))
+                for _ in range(1 + k % 2):
+                    next(call)
+                call.cancel()
+                time.sleep(0.5)  # (the chunk being scored ends, then the job is closed)
+        bad = [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert not bad, [r.getMessage() for r in bad]
+        assert len(s.client.rerank(str(artefacts.archive)).ranking) == len(artefacts.trajectories)
+    finally:
+        s.close()
