@@ -3,6 +3,7 @@ consistent by the config hash. The CLI, the gRPC server, the batch re-ranker and
 harness all score through this class."""
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,8 @@ from .index import SETS, ValidationIndex, check_validation_vectors
 from .policies.registry import load_policy
 from .scoring import Aggregate, TrajectoryScore, default_budget, pair_scores, rank_trajectories, trajectory_means
 from .trajectory import Trajectory, validate_all
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -174,14 +177,24 @@ class Engine:
             from tqdm import tqdm
 
             bar = tqdm(total=sum(len(t) for t in trajectories), desc="scoring", unit="pair")
+        zero: dict[str, int] = {}  # trajectory id -> its pairs with no gradient w.r.t. the chosen layers
         for chunk in chunks:
-            vecs = self.featurize(chunk).vectors
+            f = self.featurize(chunk)
+            vecs = f.vectors
+            if (np.abs(vecs).max(axis=1) == 0).any():
+                for tid, v in zip(f.ids, f.split()):
+                    if k := int((np.abs(v).max(axis=1) == 0).sum()):
+                        zero[tid] = k
             for a in aggregates:
                 out[a].append(self.score_vectors(vecs, a))
             if bar is not None:
                 bar.update(len(vecs))
         if bar is not None:
             bar.close()
+        if zero:  # (their score is 0 whatever they hold: say so rather than rank them silently)
+            some = ", ".join(f"{t} ({k})" for t, k in list(zero.items())[:5]) + (", ..." if len(zero) > 5 else "")
+            log.warning("%d pairs of %d trajectories have a zero gradient w.r.t. the chosen layers, so they score "
+                        "0 whatever they hold: %s (other layers would see them)", sum(zero.values()), len(zero), some)
         return {a: np.concatenate(v) for a, v in out.items()}
 
     def rank(self, trajectories: Sequence[Trajectory], budget: int | None = None, aggregate: Aggregate = "max",

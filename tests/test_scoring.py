@@ -313,7 +313,7 @@ def test_live_update_after_add_is_chunk_independent():
     assert ((stored @ old.T).max(1) > (stored @ new.T).max(1)).any()  # (the case the floor hid)
 
 
-def test_zero_validation_gradients_are_refused_and_a_non_finite_trajectory_is_named(tmp_path):
+def test_zero_validation_gradients_are_refused_and_a_non_finite_trajectory_is_named(tmp_path, caplog):
     """An all-zero observation has no gradient w.r.t. the first layer's weight: as a validation vector
     it put a floor of 0 under every pair's max. And one trajectory whose gradients overflow failed a
     whole ranking with 'vectors contain NaN/Inf', naming none."""
@@ -333,6 +333,17 @@ def test_zero_validation_gradients_are_refused_and_a_non_finite_trajectory_is_na
     with pytest.raises(InvalidInput, match="zero gradient"):
         eng.index.add(np.zeros((2, eng.featurizer.dim), np.float32), "z")
     eng.add_validation([good])
+    # as training pairs they score 0 whatever they hold: ranked, with a warning that names them
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="qoq.indexer.engine"):
+        _, scores = eng.rank(train + [idle])
+    assert np.all(scores[-len(idle):][:3] == 0.0)
+    assert "3 pairs of 1 trajectories have a zero gradient" in caplog.text and "idle (3)" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="qoq.indexer.engine"):
+        eng.rank(train)
+    assert "zero gradient" not in caplog.text
     huge = Trajectory("huge", np.full((6, 5), 3e38, np.float32), np.ones((6, 2), np.float32))
     with pytest.raises(InvalidInput, match=r"gradients of \['huge'\] are not finite"):
         eng.rank(train + [huge])
