@@ -39,6 +39,20 @@ class Featurized:
     def split_norms(self) -> list[np.ndarray]:
         return np.split(self.norms, np.cumsum(self.lengths)[:-1])
 
+    def zero_gradients(self) -> dict[str, int]:
+        """Trajectory id -> its pairs whose gradient w.r.t. the chosen layers is zero (they score 0)."""
+        if not (self.norms == 0).any():
+            return {}
+        return {t: k for t, n in zip(self.ids, self.split_norms()) if (k := int((n == 0).sum()))}
+
+
+def warn_zero_gradients(zero: dict[str, int]) -> None:
+    """Say which pairs scored 0 whatever they hold, rather than rank them without a word."""
+    if zero:
+        some = ", ".join(f"{t} ({k})" for t, k in list(zero.items())[:5]) + (", ..." if len(zero) > 5 else "")
+        log.warning("%d pairs of %d trajectories have a zero gradient w.r.t. the chosen layers, so they score "
+                    "0 whatever they hold: %s (other layers would see them)", sum(zero.values()), len(zero), some)
+
 
 class Engine:
     def __init__(self, featurizer: Featurizer, index: ValidationIndex, policy_spec: str, checkpoint: str) -> None:
@@ -181,20 +195,14 @@ class Engine:
         for chunk in chunks:
             f = self.featurize(chunk)
             vecs = f.vectors
-            if (np.abs(vecs).max(axis=1) == 0).any():
-                for tid, v in zip(f.ids, f.split()):
-                    if k := int((np.abs(v).max(axis=1) == 0).sum()):
-                        zero[tid] = k
+            zero.update(f.zero_gradients())
             for a in aggregates:
                 out[a].append(self.score_vectors(vecs, a))
             if bar is not None:
                 bar.update(len(vecs))
         if bar is not None:
             bar.close()
-        if zero:  # (their score is 0 whatever they hold: say so rather than rank them silently)
-            some = ", ".join(f"{t} ({k})" for t, k in list(zero.items())[:5]) + (", ..." if len(zero) > 5 else "")
-            log.warning("%d pairs of %d trajectories have a zero gradient w.r.t. the chosen layers, so they score "
-                        "0 whatever they hold: %s (other layers would see them)", sum(zero.values()), len(zero), some)
+        warn_zero_gradients(zero)
         return {a: np.concatenate(v) for a, v in out.items()}
 
     def rank(self, trajectories: Sequence[Trajectory], budget: int | None = None, aggregate: Aggregate = "max",

@@ -210,11 +210,12 @@ class Featurizer:
 
 def _unit_norm(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Rows scaled to unit norm (by their largest entry first, so tiny gradients do not underflow and
-    large ones do not overflow), and the rows' norms in float64."""
-    peak = z.abs().amax(dim=1, keepdim=True).clamp_min(1e-38)
+    large ones do not overflow), and the rows' norms in float64 (exactly 0 for a zero row)."""
+    raw_peak = z.abs().amax(dim=1, keepdim=True)
+    peak = raw_peak.clamp_min(1e-38)
     z = z / peak
     n = z.norm(dim=1, keepdim=True).clamp_min(1e-30)
-    return z / n, (peak.double() * n.double()).reshape(-1)
+    return z / n, torch.where(raw_peak > 0, peak.double() * n.double(), 0.0).reshape(-1)
 
 
 def _rel_err(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:

@@ -85,6 +85,7 @@ class _Set:
     trained_on: int = 0
     info: dict = field(default_factory=dict)
     norms: dict[int, float] = field(default_factory=dict)  # faiss id -> |P(raw gradient)| (mean influence)
+    mean_direction: np.ndarray | None = None  # mean_ip's unit total gradient, None after a change
     n_rows: dict[str, int] = field(init=False)  # trajectory id -> its number of rows (kept with ``rows``)
 
     def __post_init__(self) -> None:
@@ -164,23 +165,32 @@ class ValidationIndex:
     def mean_ip(self, queries: np.ndarray, which: str = "positive") -> np.ndarray:
         """Averaged influence (the paper's eq. 6, the baseline that max scoring replaces): each query's
         inner product with the normalised gradient of the whole set's loss, ``sum_j P(grad_j)``, which
-        is ``sum_j |P(grad_j)| v_j`` of the stored unit vectors ``v_j`` and their raw norms."""
+        is ``sum_j |P(grad_j)| v_j`` of the stored unit vectors ``v_j`` and their raw norms (computed
+        once per state of the set)."""
         q = self._check(queries)
         with self.lock.read():
             s = self._sets[which]
-            v, ids = self._vectors_ids(s)
-            missing = sorted({s.rows[int(i)][0] for i in ids if int(i) not in s.norms})
-            w = np.array([s.norms.get(int(i), 0.0) for i in ids], np.float64)
-        if len(v) == 0:
-            raise EmptyIndex(f"the {which} validation set is empty")
-        if missing:
+            if s.index.ntotal == 0:
+                raise EmptyIndex(f"the {which} validation set is empty")
+            direction = s.mean_direction
+            if direction is None:
+                direction = s.mean_direction = self._mean_direction(s, which)
+        return q.astype(np.float64) @ direction
+
+    def _mean_direction(self, s: _Set, which: str) -> np.ndarray:
+        v, ids = self._vectors_ids(s)
+        w = np.fromiter((s.norms.get(i, np.nan) for i in ids.tolist()), np.float64, len(ids))
+        if np.isnan(w).any():
+            missing = sorted({s.rows[i][0] for i in ids[np.isnan(w)].tolist()})
             raise InvalidInput(f"mean influence needs the raw gradient norms of the {which} validation pairs; "
                                f"{len(missing)} trajectories have none ({', '.join(map(repr, missing[:5]))}"
                                f"{', ...' if len(missing) > 5 else ''}): they were added from stored vectors, or "
                                "to an index saved before QoQ kept norms; remove them and add them again from "
                                "their pairs")
-        total = (w[:, None] * v.astype(np.float64)).sum(0)
-        return q.astype(np.float64) @ (total / max(float(np.linalg.norm(total)), 1e-300))
+        total = np.zeros(self.dim, np.float64)
+        for lo in range(0, len(v), 4096):  # (float64 blocks: no n x dim float64 copy)
+            total += w[lo:lo + 4096] @ v[lo:lo + 4096].astype(np.float64)
+        return total / max(float(np.linalg.norm(total)), 1e-300)
 
     def vectors(self, which: str = "positive") -> np.ndarray:
         return self._vectors_ids(self._sets[which])[0]
@@ -289,6 +299,7 @@ class ValidationIndex:
             s.rows.update({int(i): (trajectory_id, int(st)) for i, st in zip(ids, steps)})
             if norms is not None:
                 s.norms.update(zip(ids.tolist(), norms.tolist()))
+            s.mean_direction = None
             s.n_rows[trajectory_id] = len(ids)
         return ids
 
@@ -303,6 +314,7 @@ class ValidationIndex:
             for i in ids:
                 del s.rows[i]
                 s.norms.pop(i, None)
+            s.mean_direction = None
             del s.n_rows[trajectory_id]
         return len(ids)
 

@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 
 import numpy as np
 
-from qoq.indexer.engine import Engine
+from qoq.indexer.engine import Engine, warn_zero_gradients
 from qoq.indexer.scoring import default_budget, pair_scores
 from qoq.indexer.storage import obs_keys_for, read_archive
 
@@ -29,15 +29,17 @@ def rerank(scorer: "LiveScorer", path: str, obs_keys: Sequence[str] | None = Non
     total = sum(len(t) for t in trajs)
     with scorer._lock:
         index = scorer.engine.index.copy()
-    scores, done = [], 0
+    scores, done, zero = [], 0, {}
     yield "progress", (0, total, 0, len(trajs))
     for lo in range(0, len(trajs), max(1, chunk)):
         part = trajs[lo : lo + max(1, chunk)]
         with scorer._feat_lock:
             f = scorer.engine.featurize(part)
         scores.append(pair_scores(index, f.vectors))
+        zero.update(f.zero_gradients())
         done += len(f.vectors)
         yield "progress", (done, total, lo + len(part), len(trajs))
+    warn_zero_gradients(zero)
     if budget is None:
         budget = default_budget(len(trajs), [t.success for t in trajs])
     yield "result", (Engine.ranking(trajs, np.concatenate(scores), budget), budget, total)

@@ -30,7 +30,7 @@ from qoq.indexer.trajectory import Trajectory
 
 from . import admin, recovery, validation
 from .exceptions import Aborted, CallTooLarge, QueueFull, Unavailable
-from .state import PairResult, _Grow, _Item, _Traj
+from .state import PairResult, _Grow, _Item, _Traj, pair_digests
 from .store import PairStore
 
 __all__ = ["Aborted", "LiveScorer", "PairResult", "QueueFull"]
@@ -78,6 +78,7 @@ class LiveScorer:
     def _load(self) -> None:
         s = recovery.load(self.store, self.engine)
         self._vec, self._codes, self._steps, self._pos, self._neg = s.vec, s.codes, s.steps, s.pos, s.neg
+        self._digests = s.digests  # of each stored row's obs + action (duplicates are checked against them)
         self._trajs: dict[str, _Traj] = s.trajs
         n = self.store.state.n_pairs
         self._score = _Grow(np.zeros(n))
@@ -303,14 +304,14 @@ class LiveScorer:
             codes = np.array([it.traj.code if it.traj.code is not None else new_codes[it.traj.id] for it in items],
                              np.int64)
             steps = np.array([it.step for it in items], np.int64)
+            obs, act = np.stack([it.obs for it in items]), np.stack([it.action for it in items])
             grows = ((self._vec, vecs), (self._codes, codes), (self._steps, steps), (self._pos, pos),
-                     (self._neg, neg), (self._score, scores))
+                     (self._neg, neg), (self._score, scores), (self._digests, pair_digests(obs, act)))
             self._in_service()
             for g, _ in grows:  # every allocation before the append: once it is durable, memory must follow
                 g.reserve(len(items))
             self.store.append({"ids": np.stack([codes, steps], 1), "maxes": np.stack([pos, neg], 1),
-                               "obs": np.stack([it.obs for it in items]), "action": np.stack([it.action for it in items]),
-                               "vector": vecs}, new_ids)
+                               "obs": obs, "action": act, "vector": vecs}, new_ids)
             try:
                 for it in items:
                     if it.traj.code is None:
@@ -345,23 +346,22 @@ class LiveScorer:
     def _resolve_duplicates(self, items: list[_Item]) -> None:
         """Answer repeated steps with what is stored, when they repeat it. A step stored with other
         obs/action (a second station recording under the same id, an id used again) is refused: it used
-        to be answered as a duplicate, and that station's demo was dropped without a word."""
+        to be answered as a duplicate, and that station's demo was dropped without a word. Compared by
+        digest (``pair_digests``, kept in memory): no store read under the lock."""
         if not items:
             return
+        sent = pair_digests(np.stack([it.obs for it in items]), np.stack([it.action for it in items]))
         with self._lock:
-            known = []
-            for it in items:
-                if it.step >= it.traj.n:
-                    it.future.set_exception(Aborted(f"trajectory {it.traj.id}: step {it.step} was not stored"))
-                else:
-                    known.append(it)
-            if not known:
-                return
-            rows = [it.traj.rows[it.step] for it in known]
-            obs, act = self.store.read_rows("obs", rows), self.store.read_rows("action", rows)
-            for it, r, o, a in zip(known, rows, obs, act):
+            for it, d in zip(items, sent.tolist()):
                 t = it.traj
-                if not (np.array_equal(o, it.obs) and np.array_equal(a, it.action)):
+                if t.discarded:  # (queued before its discard)
+                    it.future.set_exception(InvalidInput(f"trajectory {t.id} was discarded"))
+                    continue
+                if it.step >= t.n:
+                    it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} was not stored"))
+                    continue
+                r = t.rows[it.step]
+                if int(self._digests.buf[r]) != d:
                     it.future.set_exception(InvalidInput(
                         f"trajectory {t.id} step {it.step} is already stored with another obs/action: is another "
                         "station recording under this trajectory id, or was the id used before? Nothing was "
@@ -405,6 +405,8 @@ class LiveScorer:
                 raise NotFound(f"trajectory {tid!r} has no stored pairs")
             with self._lock:  # (one section: the score and rank are of the state that was marked finished)
                 self._in_service()  # (after close, a second server may own the store: state.json is not ours)
+                if t.discarded:  # (by a discard that waited beside this finish)
+                    raise NotFound(f"trajectory {tid!r} was discarded")
                 self.store.mark_finished(tid)
                 t.finished = True
                 means = self._means()
@@ -413,10 +415,15 @@ class LiveScorer:
 
     def discard(self, tid: str, timeout: float | None = None) -> tuple[int, int, int]:
         """Drop a trajectory (waits for its queued pairs): ``(its stored pairs, #trajectories, budget)``
-        after it left. Durable; its rows stay in the store, unread."""
+        after it left. Durable; its rows stay in the store (loaded and rescored with the rest), out of
+        every ranking and count."""
         with self._closing(tid, timeout) as t:
+            if t.n == 0:  # (its queued pairs all failed: nothing to leave out, and no stored id to record)
+                raise NotFound(f"trajectory {tid!r} has no stored pairs")
             with self._lock:
                 self._in_service()
+                if t.discarded:  # (by a discard that waited beside this one)
+                    raise NotFound(f"trajectory {tid!r} was discarded")
                 self.store.mark_discarded(tid)
                 t.discarded, t.window = True, None
                 means = self._means()

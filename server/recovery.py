@@ -12,7 +12,7 @@ from qoq.indexer.engine import Engine
 from qoq.indexer.errors import CorruptArtefact
 from qoq.indexer.index import ValidationIndex
 
-from .state import _Grow, _Traj
+from .state import _Grow, _Traj, pair_digests
 from .store import PairStore
 
 
@@ -33,6 +33,7 @@ def open_index(store: PairStore, engine: Engine) -> None:
 @dataclass
 class Loaded:
     vec: _Grow     # stored projected gradients [n, dim]
+    digests: _Grow  # pair_digests of each row's obs and action
     codes: _Grow   # trajectory code per row
     steps: _Grow   # step per row
     pos: _Grow     # max inner product with the positive set per row
@@ -65,4 +66,5 @@ def load(store: PairStore, engine: Engine) -> Loaded:
         by_code[c].rows.append(r)
     for t in by_code:
         t.next_step = t.staged = t.n
-    return Loaded(vec, _Grow(ids[:, 0]), _Grow(ids[:, 1]), _Grow(pos), _Grow(neg), trajs)
+    digests = (pair_digests(rows["obs"], rows["action"]) if "obs" in rows else np.zeros(0, np.uint64))
+    return Loaded(vec, _Grow(digests), _Grow(ids[:, 0]), _Grow(ids[:, 1]), _Grow(pos), _Grow(neg), trajs)

@@ -53,6 +53,26 @@ class _Item:
     duplicate: bool = False
 
 
+_DIGEST_SEED = 0x5157_5157  # fixed: digests are recomputed from the stored rows at every start
+
+
+def pair_digests(obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """A 64-bit digest of each row's exact obs and action bits (``uint64[n]``), to tell a resend of a
+    stored step (the same bits) from another pair sent under the same (trajectory id, step) without
+    reading the store: a sum of the 32-bit words times fixed odd 64-bit multipliers, modulo 2**64."""
+    o = np.ascontiguousarray(obs, np.float32).reshape(len(obs), -1).view(np.uint32)
+    a = np.ascontiguousarray(action, np.float32).reshape(len(action), -1).view(np.uint32)
+    words = np.concatenate([o, a], axis=1).astype(np.uint64)
+    mult = _MULTIPLIERS.get(words.shape[1])
+    if mult is None:
+        mult = _MULTIPLIERS[words.shape[1]] = (np.random.default_rng(_DIGEST_SEED).integers(
+            0, 2**63, words.shape[1], dtype=np.uint64) * np.uint64(2) + np.uint64(1))
+    return (words * mult).sum(axis=1, dtype=np.uint64)  # (uint64 arithmetic wraps: modulo 2**64)
+
+
+_MULTIPLIERS: dict[int, np.ndarray] = {}  # row width -> its multipliers
+
+
 class _Grow:
     """A numpy array with amortised appends along axis 0 and no long pause when it grows.
 

@@ -64,7 +64,7 @@ class StoreState:
     n_pairs: int = 0
     trajectories: list[str] = field(default_factory=list)
     finished: list[str] = field(default_factory=list)
-    discarded: list[str] = field(default_factory=list)  # DiscardTrajectory'd: their rows stay, unread
+    discarded: list[str] = field(default_factory=list)  # DiscardTrajectory'd: their rows stay, out of rankings
     maxes_version: int = 0           # equals the index snapshot's meta['store_version'] when in sync
     index_digest: dict = field(default_factory=dict)  # sha256 of each index snapshot file at that version
 

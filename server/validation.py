@@ -67,6 +67,8 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
     elif stored_id:
         t = scorer._get(stored_id)
         with deadline.hold(scorer._lock):
+            if t.discarded:  # (by a discard since the lookup)
+                raise NotFound(f"trajectory {stored_id!r} was discarded")
             if not t.n:  # its pairs are queued, none stored yet
                 raise NotFound(f"trajectory {stored_id!r} has no stored pairs yet")
             vecs = scorer._vec.buf[np.asarray(t.rows, np.int64)].copy()

@@ -377,3 +377,26 @@ def test_an_index_whose_manifest_disagrees_with_its_vectors_is_corrupt(tmp_path,
     (tmp_path / "ix" / "index.json").write_text(json.dumps(m))
     with pytest.raises(CorruptArtefact, match=where.replace("(", r"\(")):
         ValidationIndex.load(tmp_path / "ix")
+
+
+def test_mean_influence_direction_follows_adds_and_removes():
+    """mean_ip keeps its total gradient per state of the set: an add or removal must renew it."""
+    rng = np.random.default_rng(3)
+
+    def unit(n):
+        v = rng.normal(size=(n, 6)).astype(np.float32)
+        return v / np.linalg.norm(v, axis=1, keepdims=True), rng.uniform(0.1, 5.0, n)
+
+    (a, na), (b, nb), q = unit(4), unit(3), unit(5)[0]
+    ix = ValidationIndex(6, "h")
+    ix.add(a, "a", norms=na)
+    first = ix.mean_ip(q)
+    ix.add(b, "b", norms=nb)
+    fresh = ValidationIndex(6, "h")
+    fresh.add(a, "a", norms=na)
+    fresh.add(b, "b", norms=nb)
+    total = (na[:, None] * a).sum(0) + (nb[:, None] * b).sum(0)
+    np.testing.assert_allclose(ix.mean_ip(q), q @ (total / np.linalg.norm(total)), atol=1e-6)
+    np.testing.assert_array_equal(ix.mean_ip(q), fresh.mean_ip(q))
+    ix.remove("b")
+    np.testing.assert_array_equal(ix.mean_ip(q), first)

@@ -416,3 +416,43 @@ def test_a_rerank_cancelled_by_its_client_ends_without_tracebacks(artefacts, tmp
         assert len(s.client.rerank(str(artefacts.archive)).ranking) == len(artefacts.trajectories)
     finally:
         s.close()
+
+
+def test_finish_and_discard_waiting_side_by_side_leave_one_consistent_state(artefacts, tmp_path):
+    """Each checked the trajectory once, before waiting for its queued pairs: a finish after a discard
+    marked a discarded take finished and failed with StopIteration (INTERNAL), and a second discard
+    succeeded. After the wait each checks again."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from qoq.indexer.errors import NotFound
+
+    s = InProcess(artefacts.index, tmp_path / "store")
+    sc, t = s.scorer, artefacts.trajectories[0]
+    fast = sc.engine.featurize_windows
+    try:
+        for k, calls in enumerate([("discard", "discard"), ("finish", "discard"), ("discard", "finish")] * 2):
+            tid, release = f"t{k}", threading.Event()
+            sc.submit([(tid, 0, t.obs[0], t.action[0])])[0].result(10)
+            sc.engine.featurize_windows = lambda w, a: (release.wait(10), fast(w, a))[1]
+            sc.submit([(tid, 1, t.obs[1], t.action[1])])
+            time.sleep(0.2)
+            with ThreadPoolExecutor(2) as pool:
+                futs = [pool.submit(getattr(sc, c), tid, 10) for c in calls]
+                time.sleep(0.2)  # (both wait for the queued pair)
+                release.set()
+                outcome = []
+                for c, f in zip(calls, futs):
+                    try:
+                        f.result()
+                        outcome.append(c)
+                    except NotFound:
+                        outcome.append("not found")
+            sc.engine.featurize_windows = fast
+            assert outcome.count("discard") == 1, outcome  # exactly one discard took it
+            assert sc._trajs[tid].discarded and tid not in [r.trajectory_id for r in sc.ranking()[0]]
+            if "finish" in calls and "finish" in outcome:  # (finished before the discard: both stored)
+                assert tid in sc.store.state.finished
+            else:
+                assert tid not in sc.store.state.finished
+    finally:
+        s.close()

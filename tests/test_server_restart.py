@@ -55,6 +55,9 @@ def test_sigkill_restart_keeps_acknowledged_pairs(artefacts, tmp_path):
         assert rest[-1].n_pairs == len(half)
         assert s.send(half.obs[0], half.action[0], step=0).duplicate
         s.finish()
+        with pytest.raises(grpc.RpcError) as e:  # the stored pairs' digests came back too
+            c.score_pairs([(half.trajectory_id, 1, half.obs[2], half.action[1])])
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "already stored with another" in e.value.details()
         c.close()
     finally:
         proc.send_signal(signal.SIGKILL)

@@ -92,3 +92,24 @@ def test_growable_array_of_large_rows_never_moves():
     loaded = _Grow(g.data)  # a store loaded at start: its rows go into a reserved buffer too
     assert len(loaded._buf) == len(buf)
     np.testing.assert_array_equal(loaded.data, g.data)
+
+
+def test_pair_digests_tell_the_same_bits_from_any_other_pair():
+    from qoq.server.state import pair_digests
+
+    rng = np.random.default_rng(0)
+    obs, act = rng.normal(size=(500, 9)).astype(np.float32), rng.normal(size=(500, 3)).astype(np.float32)
+    d = pair_digests(obs, act)
+    assert d.dtype == np.uint64 and len(set(d.tolist())) == 500
+    np.testing.assert_array_equal(pair_digests(obs.copy(), act.copy()), d)  # a resend: the same bits
+    np.testing.assert_array_equal(pair_digests(obs[7:9], act[7:9]), d[7:9])  # row by row
+    nudged = obs.copy()
+    nudged[:, 4] = np.nextafter(nudged[:, 4], np.float32(np.inf))  # one ulp in one value
+    assert not np.any(pair_digests(nudged, act) == d)
+    swapped = obs.copy()
+    swapped[:, [0, 1]] = swapped[:, [1, 0]]
+    assert not np.any(pair_digests(swapped, act) == d)
+    moved = obs[:, :8], np.concatenate([obs[:, 8:], act], 1)
+    assert pair_digests(*moved).tolist() == d.tolist()  # (the digest covers obs + action as one row of bits)
+    assert not np.any(pair_digests(np.zeros((1, 9), np.float32), np.zeros((1, 3), np.float32))
+                      == pair_digests(-np.zeros((1, 9), np.float32), np.zeros((1, 3), np.float32)))
