@@ -238,6 +238,8 @@ class Runner:
                 self._tick("rollouts", t0)
                 succ[m].append(res.success_rate)
                 record["success_rate"][m] = res.success_rate
+                # per episode, from the same initialisations for every method: a paired test can be run
+                record.setdefault("episodes", {"init_seeds": list(res.init_seeds)})[m] = [bool(x) for x in res.success]
             per_seed.append(record)
             log.info("seed %d: %s", seed, json.dumps(record))
             if seed == 0:
@@ -245,8 +247,8 @@ class Runner:
                 # rollouts as validation: the all-data policy's own episodes, from initialisations that no
                 # method is evaluated on
                 val_rollouts = self.success(ckpt, seed, record=True, validation=True)
-                ablations.update(self.ablations(train, val_gm, labels, budget, n_pair_budget, ckpt, scores, br,
-                                                val_rollouts, seed))
+                ablations.update(self.ablations(train, val_gm, val_full, labels, budget, n_pair_budget, ckpt, scores,
+                                                br, val_rollouts, seed))
                 self._tick("ablations", t0)
         results = {
             "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
@@ -268,12 +270,19 @@ class Runner:
         write_report(self.out, results, train, score_dump)
         return results
 
-    def ablations(self, train, val_gm, labels, budget, n_pair_budget, ckpt, scores, br, all_rollouts, seed) -> dict:
+    def ablations(self, train, val_gm, val_full, labels, budget, n_pair_budget, ckpt, scores, br, all_rollouts,
+                  seed) -> dict:
         cfg = self.cfg
         out: dict = {}
         # max vs mean influence is the qoq / mean_influence pair of methods; trajectory- vs pair-wise:
         pw = by_pair("qoq_pairwise", train, scores["max"], n_pair_budget)
         out["pairwise"] = {"curation_accuracy": [pw.accuracy(labels)], "success_rate": [], "seed": seed}
+        # ... scored against QoQ's grasp-and-move validation, whose pairs hold no reaching: pair-wise the reach
+        # pairs then rank low and few are kept (the paper gives pair-wise Behavior Retrieval the whole demos
+        # for that reason). The same selection against the whole validation demos, curation accuracy only:
+        full = self.engine(ckpt, val_full).score(train, progress=self.progress)["max"]
+        out["pairwise_full_validation"] = {
+            "curation_accuracy": by_pair("qoq_pairwise_full", train, full, n_pair_budget).accuracy(labels), "seed": seed}
         if cfg.ablation_success:
             out["pairwise"]["success_rate"].append(self.success(self.train(pw.trajectories, "qoq_pairwise", seed, pw.pair_masks), seed).success_rate)
         # curation budget sweep (curation accuracy; QoQ vs Behavior Retrieval vs random)

@@ -24,6 +24,8 @@ LABEL = {"qoq": "QoQ", "mean_influence": "Mean influence", "behavior_retrieval":
 def _pct(ms: dict) -> str:
     if ms["n"] == 0:
         return "—"
+    if ms["n"] == 1:  # (one seed: no spread to show)
+        return f"{100 * ms['mean']:.1f}"
     return f"{100 * ms['mean']:.1f} ± {100 * ms['std']:.1f}"
 
 
@@ -38,7 +40,7 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
     out = Path(out)
     plots = out / "plots"
     plots.mkdir(exist_ok=True)
-    _plots(plots, results, train, dump)
+    written = _plots(plots, results, train, dump)  # (link these alone: an --out reused may hold older ones)
     cfg = results["config"]
     lines = [
         "# QoQ on the Can-paired replica",
@@ -52,7 +54,7 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
         f"on the first try; bad demos fail {100 * results['data'].get('bad_failure_rate', float('nan')):.1f} % "
         f"(failure modes: {_mix_text(cfg.get('failure_mix'))}).",
         "",
-        "## Curation accuracy and success rate (%, mean ± std over seeds)",
+        "## Curation accuracy and success rate (%, mean ± population std over seeds, ddof 0)",
         "",
         "| Method | Curation accuracy | Paper | Success rate | Paper |",
         "|---|---|---|---|---|",
@@ -65,7 +67,8 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
               "| Method | W | Paper (its multi-object real-robot experiment, not Can) |", "|---|---|---|"]
     for m, w in results["kendall_w"].items():
         p = PAPER["kendall_w"].get(m)
-        lines.append(f"| {LABEL[m]} | {w:.3f} | {p if p is not None else '—'} |")
+        w_text = "— (one seed)" if w is None or w != w else f"{w:.3f}"  # (NaN, or null read back from results.json)
+        lines.append(f"| {LABEL[m]} | {w_text} | {p if p is not None else '—'} |")
     ab = results.get("ablations", {})
     if ab:
         lines += ["", "## Ablations (seed 0)", "", "| Variant | Curation accuracy | Success rate |", "|---|---|---|"]
@@ -79,7 +82,12 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
         pw = ab.get("pairwise", {})
         if pw.get("curation_accuracy"):
             sr = f"{100 * pw['success_rate'][0]:.1f}" if pw.get("success_rate") else "—"
-            lines.append(f"| pair-wise selection | {100 * pw['curation_accuracy'][0]:.1f} | {sr} |")
+            lines.append(f"| pair-wise selection (grasp-and-move validation, as QoQ) | "
+                         f"{100 * pw['curation_accuracy'][0]:.1f} | {sr} |")
+        pwf = ab.get("pairwise_full_validation")
+        if pwf:
+            lines.append(f"| pair-wise selection (whole validation demos, as Behavior Retrieval) | "
+                         f"{100 * pwf['curation_accuracy']:.1f} | — |")
         rv = ab.get("rollout_validation", {})
         if "curation_accuracy" in rv:
             sr = f"{100 * rv['success_rate']:.1f}" if "success_rate" in rv else "—"
@@ -97,17 +105,20 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
                       for k, v in ab["proj_dim"].items()]
         if "budget_sweep" in ab:
             meths = list(next(iter(ab["budget_sweep"].values())))
-            lines += ["", "| Budget N | " + " | ".join(LABEL.get(m, m) for m in meths) + " |",
+            lines += ["", "Curation accuracy (%) by budget N (fractions of the default N that round to the same N "
+                      "are shown once):", "",
+                      "| Budget N | " + " | ".join(LABEL.get(m, m) for m in meths) + " |",
                       "|---" * (len(meths) + 1) + "|"]
             lines += [f"| {n} | " + " | ".join(f"{100 * v[m]:.1f}" for m in meths) + " |"
                       for n, v in ab["budget_sweep"].items()]
     t = results["timings_s"]
     lines += ["", "## Wall time", "", ", ".join(f"{k} {v:.0f} s" for k, v in t.items()), "",
-              "Plots: " + ", ".join(f"[{p.name}](plots/{p.name})" for p in sorted(plots.glob("*.png")))]
+              "Plots: " + ", ".join(f"[{name}](plots/{name})" for name in written)]
     (out / "results.md").write_text("\n".join(x for x in lines if x is not None) + "\n")
 
 
-def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) -> None:
+def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) -> list[str]:
+    """Write the plots; the names of those written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -121,11 +132,12 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
         a.bar([LABEL[m] for m in ms], means, yerr=stds, capsize=4, color=["C0", "C1", "C2", "C7", "C3"][: len(ms)])
         a.set_ylim(0, 105)
         a.set_ylabel("%")
-        a.set_title(f"{title} (mean ± std, {len(results['seeds'])} seeds)")
+        a.set_title(f"{title} (mean ± population std, {len(results['seeds'])} seeds)")
         a.tick_params(axis="x", rotation=20)
     fig.tight_layout()
     fig.savefig(plots / "success_and_accuracy.png", dpi=110)
     plt.close(fig)
+    written = ["success_and_accuracy.png"]
 
     sweep = results.get("ablations", {}).get("budget_sweep")
     if sweep:
@@ -140,9 +152,12 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
         fig.tight_layout()
         fig.savefig(plots / "accuracy_vs_budget.png", dpi=110)
         plt.close(fig)
+        written.append("accuracy_vs_budget.png")
 
     if dump:
         score_plots(plots, train, dump["pair_scores"])
+        written += ["score_distribution.png", "score_curves.png"]
+    return written
 
 
 def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarray, n_curves: int = 4) -> None:

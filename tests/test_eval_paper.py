@@ -58,6 +58,20 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     assert "multi-object real-robot" in md  # the paper's Kendall's W is of another experiment
     for png in ("success_and_accuracy.png", "accuracy_vs_budget.png", "score_distribution.png", "score_curves.png"):
         assert (out / "plots" / png).stat().st_size > 1000
+    # the pair-wise ablation also against the whole validation demos (the cut ones hold no reaching)
+    assert 0.0 <= ab["pairwise_full_validation"]["curation_accuracy"] <= 1.0
+    assert "| pair-wise selection (whole validation demos, as Behavior Retrieval) |" in md
+    assert "Curation accuracy (%) by budget N" in md and "population std" in md
+    row = next(x for x in md.splitlines() if x.startswith("| QoQ |")).split("|")
+    assert "±" not in row[2] and "±" not in row[4]  # one seed: no spread shown (it read '± 0.0')
+    ep = res["per_seed"][0]["episodes"]  # per episode, the same initialisations for every method
+    assert len(ep["init_seeds"]) == 2 and all(len(ep[m]) == 2 for m in res["methods"])
+    # results.md links the plots of this run alone (an --out reused kept an older run's, and linked them)
+    (out / "plots" / "old_run.png").write_bytes(b"x")
+    from qoq.eval.report import write_report
+
+    write_report(out, res, train, {})
+    assert "old_run.png" not in (out / "results.md").read_text()
     for split in ("train", "validation", "validation_grasp_move"):
         assert (out / "data" / f"{split}.zarr").is_dir()
 
