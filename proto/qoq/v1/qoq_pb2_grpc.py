@@ -32,7 +32,8 @@ class ScoringStub:
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
     queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
-    the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
+    the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
+    or out of service after a storage error: retry, or reconnect), DEADLINE_EXCEEDED. A repeated step
     with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
 
@@ -101,7 +102,8 @@ class ScoringServicer:
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
     queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
-    the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
+    the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
+    or out of service after a storage error: retry, or reconnect), DEADLINE_EXCEEDED. A repeated step
     with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
 
@@ -246,7 +248,8 @@ class Scoring:
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
     queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
-    the trajectory failed: resend), DATA_LOSS (corrupt artefact), DEADLINE_EXCEEDED. A repeated step
+    the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
+    or out of service after a storage error: retry, or reconnect), DEADLINE_EXCEEDED. A repeated step
     with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
 
