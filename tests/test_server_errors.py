@@ -377,11 +377,17 @@ def test_a_trajectory_is_not_reported_finished_while_its_finish_waits(artefacts,
     try:
         c.score_pairs([("slow", 0, t.obs[0], t.action[0])])
         s.scorer.engine.featurize_windows = lambda w, a: (release.wait(10), fast(w, a))[1]
-        c.stub.ScorePairs.future(pb.ScorePairsRequest(pairs=[pb.Pair(trajectory_id="slow", step=1, obs=t.obs[1],
+        # (kept in f1: a future that is collected cancels its call)
+        f1 = c.stub.ScorePairs.future(pb.ScorePairsRequest(pairs=[pb.Pair(trajectory_id="slow", step=1, obs=t.obs[1],
                                                                      action=t.action[1])]))
-        time.sleep(0.3)  # (the pair is in the blocked micro-batch)
+        t0 = time.monotonic()
+        while s.scorer._trajs["slow"].next_step < 2 and time.monotonic() - t0 < 5:  # (the pair is queued)
+            time.sleep(0.02)
+        assert s.scorer._trajs["slow"].next_step == 2, (f1.done(), f1.done() and f1.exception())
         fin = c.stub.FinishTrajectory.future(pb.FinishTrajectoryRequest(trajectory_id="slow"), timeout=10)
-        time.sleep(0.3)  # (the finish waits for it)
+        t0 = time.monotonic()
+        while not s.scorer._trajs["slow"].closing and time.monotonic() - t0 < 5:  # (the finish waits for it)
+            time.sleep(0.02)
         assert not c.get_trajectory("slow").trajectory.finished
         assert [e.trajectory_id for e in c.list_trajectories(finished_only=True).trajectories] == []
         with pytest.raises(grpc.RpcError) as e:  # it takes no new steps meanwhile
