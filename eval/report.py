@@ -155,13 +155,13 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
         written.append("accuracy_vs_budget.png")
 
     if dump:
-        score_plots(plots, train, dump["pair_scores"])
-        written += ["score_distribution.png", "score_curves.png"]
+        written += score_plots(plots, train, dump["pair_scores"])
     return written
 
 
-def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarray, n_curves: int = 4) -> None:
-    """Histogram of trajectory scores (good vs bad) and per-step score curves of a few of each."""
+def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarray, n_curves: int = 4) -> list[str]:
+    """Histogram of trajectory scores (good vs bad) and per-step score curves of a few of each; the
+    names of the files written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -201,6 +201,7 @@ def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarra
     fig.tight_layout()
     fig.savefig(plots / "score_curves.png", dpi=110)
     plt.close(fig)
+    return ["score_distribution.png", "score_curves.png"]
 
 
 def _mix_text(mix) -> str:

@@ -33,17 +33,15 @@ class Featurized:
     vectors: np.ndarray
     norms: np.ndarray
 
-    def split(self) -> list[np.ndarray]:
-        return np.split(self.vectors, np.cumsum(self.lengths)[:-1])
-
-    def split_norms(self) -> list[np.ndarray]:
-        return np.split(self.norms, np.cumsum(self.lengths)[:-1])
+    def split(self, rows: np.ndarray | None = None) -> list[np.ndarray]:
+        """``rows`` (default: the vectors; e.g. the norms) cut into the trajectories' parts."""
+        return np.split(self.vectors if rows is None else rows, np.cumsum(self.lengths)[:-1])
 
     def zero_gradients(self) -> dict[str, int]:
         """Trajectory id -> its pairs whose gradient w.r.t. the chosen layers is zero (they score 0)."""
         if not (self.norms == 0).any():
             return {}
-        return {t: k for t, n in zip(self.ids, self.split_norms()) if (k := int((n == 0).sum()))}
+        return {t: k for t, n in zip(self.ids, self.split(self.norms)) if (k := int((n == 0).sum()))}
 
 
 def warn_zero_gradients(zero: dict[str, int]) -> None:
@@ -154,7 +152,7 @@ class Engine:
         parts = f.split()
         for tid, vecs in zip(f.ids, parts):
             check_validation_vectors(vecs, tid)  # all before any is added
-        for tid, vecs, norms in zip(f.ids, parts, f.split_norms()):
+        for tid, vecs, norms in zip(f.ids, parts, f.split(f.norms)):
             self.index.add(vecs, tid, which=which, norms=norms)
         if trajectories and self.obs_dim is None:  # a policy without obs_dim/action_dim: the validation set's
             self.index.meta["obs_dim"] = int(trajectories[0].obs.shape[1])  # (later archives are checked against them)

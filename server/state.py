@@ -54,6 +54,7 @@ class _Item:
 
 
 _DIGEST_SEED = 0x5157_5157  # fixed: digests are recomputed from the stored rows at every start
+_MULTIPLIERS: dict[int, np.ndarray] = {}  # row width -> its multipliers
 
 
 def pair_digests(obs: np.ndarray, action: np.ndarray) -> np.ndarray:
@@ -68,9 +69,6 @@ def pair_digests(obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         mult = _MULTIPLIERS[words.shape[1]] = (np.random.default_rng(_DIGEST_SEED).integers(
             0, 2**63, words.shape[1], dtype=np.uint64) * np.uint64(2) + np.uint64(1))
     return (words * mult).sum(axis=1, dtype=np.uint64)  # (uint64 arithmetic wraps: modulo 2**64)
-
-
-_MULTIPLIERS: dict[int, np.ndarray] = {}  # row width -> its multipliers
 
 
 class _Grow:
