@@ -35,12 +35,14 @@ from .auth import TokenAuth, handler_like
 from .errors import _abort, status_of
 from .exceptions import Unauthenticated
 from .handlers import add_scoring_service
-from .service import ScoringServicer, check_unknown, decode_pair, encode_score
+from .service import ScoringServicer, check_unknown, encode_score
 
 log = logging.getLogger(__name__)
 
-_UNARY = ("ScorePairs", "FinishTrajectory", "DiscardTrajectory", "GetTrajectory", "ListTrajectories", "AddValidation",
-          "RemoveValidation", "GetInfo")
+# every unary method of the service, from the proto: one added there is served here too (it was a list, which
+# a new RPC would have missed -- UNIMPLEMENTED on the aio server alone)
+_UNARY = tuple(m.name for m in pb.DESCRIPTOR.services_by_name["Scoring"].methods
+               if not (m.client_streaming or m.server_streaming))
 
 
 class _Aborted(Exception):
@@ -198,19 +200,16 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
 
     async def ScoreStream(self, request_iterator: AsyncIterator[pb.Pair], context) -> AsyncIterator[pb.PairScore]:
         sync = self.sync
-        limiter = sync.limiter if sync.limiter.active else None
-        submit = sync.scorer.submit
+        accept = sync.accept
         out = _Outbox(self._relay)
         await context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
 
         async def read() -> None:
             try:
-                station = limiter.station(context) if limiter else ""
+                station = sync.limiter.station(context) if sync.limiter.active else ""
                 async for p in request_iterator:
                     check_unknown(p)
-                    if limiter:
-                        limiter.charge(station, 1)
-                    out.add(submit([decode_pair(p)])[0])
+                    out.add(accept((p,), station)[0])
                 out.finish(_EOF)
             except Exception as e:  # noqa: BLE001 -- handed to the response side, after the results before it
                 out.finish(e)

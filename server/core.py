@@ -140,12 +140,21 @@ class LiveScorer:
             o, a = np.asarray(obs, np.float32).reshape(-1), np.asarray(action, np.float32).reshape(-1)
             self._check_pair(tid, int(step), o, a)
             checked.append((tid, int(step), o, a))
+        if not checked:
+            return []
         if len(checked) > self.max_queue:  # (would be refused as "queue full" on an idle server, for ever)
             raise CallTooLarge(f"{len(checked)} pairs in one call; this server queues at most {self.max_queue} "
                                "(--max-queue): split the call")
         with self._qlock:
             if len(self._queue) + len(checked) > self.max_queue:
                 raise QueueFull(f"scoring queue full ({len(self._queue)}/{self.max_queue} pairs): slow down")
+            # dims again under the lock: with none recorded yet, two first calls of other sizes both passed
+            dims = (self.obs_dim if self.obs_dim is not None else checked[0][2].size,
+                    self.action_dim if self.action_dim is not None else checked[0][3].size)
+            for tid, step, o, a in checked:
+                if (o.size, a.size) != dims:
+                    raise InvalidInput(f"trajectory {tid} step {step}: obs/action have {o.size}/{a.size} values, "
+                                       f"expected {dims[0]}/{dims[1]}")
             nexts: dict[str, int] = {}
             for tid, step, _, _ in checked:  # validate order against queue state first (all-or-nothing)
                 t = self._trajs.get(tid)
@@ -159,6 +168,7 @@ class LiveScorer:
                         raise InvalidInput(f"trajectory {tid} is {'finished' if t.finished else 'being finished'}; "
                                            "it takes no new steps")
                     nexts[tid] = nxt + 1
+            self.obs_dim, self.action_dim = dims
             futures = []
             for tid, step, o, a in checked:
                 t = self._trajs.get(tid)
@@ -167,8 +177,6 @@ class LiveScorer:
                 dup = step < t.next_step
                 if not dup:
                     t.next_step += 1
-                if self.obs_dim is None:
-                    self.obs_dim, self.action_dim = o.size, a.size
                 fut: Future = Future()
                 self._queue.append(_Item(t, step, o, a, fut, dup))  # (a duplicate's are compared with the stored)
                 futures.append(fut)
@@ -212,17 +220,22 @@ class LiveScorer:
             except BaseException as e:
                 log.exception("micro-batch of %d pairs failed", len(new))
                 self._fail(new, e)
+            dups = [it for it in items if it.duplicate and not it.future.done()]
             try:
-                self._resolve_duplicates([it for it in items if it.duplicate and not it.future.done()])
-            except BaseException as e:
+                self._resolve_duplicates(dups)
+            except BaseException as e:  # (those alone: rewinding the batch's stored pairs broke their trajectories)
                 log.exception("resolving duplicates failed")
-                self._fail(items, e)
+                self._fail(dups, e)
             with self._qlock:
                 self._qlock.notify_all()
 
     def _stage(self, items: list[_Item]) -> tuple[list[_Item], np.ndarray | None, BaseException | None]:
         """Windows + featurize the new pairs of a micro-batch: ``(new items, vectors, error)``."""
         new, wins, acts = [], [], []
+        # windows to rebuild from the store (after a restart or a failure) are read before _qlock is taken:
+        # submit needs it, and a store read (a log fold first) under it stalled every stream
+        ready = {id(t): self._read_window(t) for t in {id(it.traj): it.traj for it in items
+                                                         if not it.duplicate and it.traj.window is None}.values()}
         with self._qlock:  # staged counters and windows change under _qlock (see _fail)
             for it in items:
                 if it.duplicate:
@@ -232,7 +245,10 @@ class LiveScorer:
                     _drop(it)
                     continue
                 t.staged += 1
-                wins.append(self._window(t).push(it.obs))
+                if t.window is None:
+                    n, win = ready.pop(id(t), (-1, None))
+                    t.window = win if n == t.n == it.step else self._read_window(t)[1]  # (else: changed since)
+                wins.append(t.window.push(it.obs))
                 acts.append(it.action)
                 new.append(it)
         if not new:
@@ -252,14 +268,16 @@ class LiveScorer:
         self.batch_sizes[len(new)] = self.batch_sizes.get(len(new), 0) + 1
         return new, vecs, None
 
-    def _window(self, t: _Traj) -> StreamWindow:
-        if t.window is None:
-            t.window = StreamWindow(t.history)
-            if t.n:
-                rows = t.rows[-t.history:] if t.n >= t.history else t.rows
-                for o in self.store.read_rows("obs", rows):
-                    t.window.push(o)
-        return t.window
+    def _read_window(self, t: _Traj) -> tuple[int, StreamWindow]:
+        """A trajectory's history window rebuilt from its stored obs: ``(stored pairs it is of, window)``."""
+        n = t.n
+        # the window of step n holds the h - 1 obs before it (none for h = 1); rows are only appended
+        rows = t.rows[max(0, n - t.history + 1):n] if t.history > 1 else []
+        win = StreamWindow(t.history)
+        if rows:
+            for o in self.store.read_rows("obs", rows):
+                win.push(o)
+        return n, win
 
     def _commit(self, items: list[_Item], vecs: np.ndarray) -> None:
         bad = ~np.isfinite(vecs).all(axis=1)

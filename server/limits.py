@@ -89,3 +89,13 @@ class StationLimiter:
                 raise RateLimited(f"station {key.split(':', 1)[1]!r} is over its rate limit ({lim.rate:g} pairs/s, "
                                   f"burst {self._burst:g}): slow down")
             b.tokens -= n_pairs
+
+    def refund(self, key: str, n_pairs: int) -> None:
+        """Give back what :meth:`charge` took for a call the scorer then refused (a full queue, a bad pair):
+        a retry after RESOURCE_EXHAUSTED must not find the station over its rate for pairs never queued."""
+        if not self.limits.rate:
+            return
+        with self._lock:
+            b = self._buckets.get(key)
+            if b is not None:
+                b.tokens = min(self._burst, b.tokens + n_pairs)

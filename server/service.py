@@ -4,7 +4,8 @@ from __future__ import annotations
 import threading
 from collections import deque
 from concurrent.futures import Future
-from typing import Iterator
+from concurrent.futures import wait as futures_wait
+from typing import Iterator, Sequence
 
 import grpc
 import numpy as np
@@ -83,6 +84,18 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         self.scorer = scorer
         self.limiter = limiter or StationLimiter(Limits())
 
+    def accept(self, pairs: Sequence[pb.Pair], station: str) -> list[Future]:
+        """The one way in for pairs (both streams, ScorePairs; sync and aio): charge the station's rate,
+        decode, queue. A call the scorer refuses costs the station nothing."""
+        if not self.limiter.active:
+            return self.scorer.submit([decode_pair(p) for p in pairs])
+        self.limiter.charge(station, len(pairs))
+        try:
+            return self.scorer.submit([decode_pair(p) for p in pairs])
+        except BaseException:
+            self.limiter.refund(station, len(pairs))
+            raise
+
     @rpc
     def ScoreStream(self, request_iterator: Iterator[pb.Pair], context: grpc.ServicerContext) -> Iterator[pb.PairScore]:
         # A reader thread queues pairs as they arrive (clients may pipeline); results go back in order.
@@ -90,9 +103,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         # (None). Each future wakes this thread once, when it is resolved (not when it is queued).
         pending: deque = deque()
         cond = threading.Condition()
-        limiter = self.limiter if self.limiter.active else None
-        station = limiter.station(context) if limiter else ""
-        submit = self.scorer.submit
+        station = self.limiter.station(context) if self.limiter.active else ""
+        accept = self.accept
         context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
 
         def wake(_f: Future | None = None) -> None:
@@ -104,9 +116,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
             try:
                 for p in request_iterator:
                     check_unknown(p)
-                    if limiter:
-                        limiter.charge(station, 1)
-                    fut = submit([decode_pair(p)])[0]
+                    fut = accept((p,), station)[0]
                     with cond:
                         pending.append(fut)
                     fut.add_done_callback(wake)
@@ -139,11 +149,12 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     @rpc
     def ScorePairs(self, request: pb.ScorePairsRequest, context: grpc.ServicerContext) -> pb.ScorePairsResponse:
         check_unknown(request)
-        if self.limiter.active:
-            self.limiter.charge(self.limiter.station(context), len(request.pairs))
-        futures: list[Future] = self.scorer.submit([decode_pair(p) for p in request.pairs])
-        t = _timeout(context)
-        return pb.ScorePairsResponse(scores=[encode_score(f.result(timeout=t)) for f in futures])
+        station = self.limiter.station(context) if self.limiter.active else ""
+        futures = self.accept(request.pairs, station)
+        # one deadline for the call (each result waited the whole of it, so n pairs could take n times it)
+        if futures_wait(futures, timeout=_timeout(context)).not_done:
+            raise TimeoutError(f"{len(futures)} pairs not scored by the deadline")
+        return pb.ScorePairsResponse(scores=[encode_score(f.result()) for f in futures])
 
     @rpc
     def FinishTrajectory(self, request: pb.FinishTrajectoryRequest, context: grpc.ServicerContext) -> pb.FinishTrajectoryResponse:

@@ -60,10 +60,16 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
     if which not in SETS:
         raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
     if trajectory is not None:
+        for name, want, got in (("obs", scorer.obs_dim, trajectory.obs.shape[1]),
+                                ("action", scorer.action_dim, trajectory.action.shape[1])):
+            if want is not None and got != want:
+                raise InvalidInput(f"validation trajectory {trajectory.trajectory_id}: {name} has {got} values, "
+                                   f"the scored pairs {want}")
         with deadline.hold(scorer._feat_lock):
             f = scorer.engine.featurize([trajectory])
         vecs, norms = f.vectors, f.norms
         vid = validation_id or trajectory.trajectory_id
+        dims = (int(trajectory.obs.shape[1]), int(trajectory.action.shape[1]))
     elif stored_id:
         t = scorer._get(stored_id)
         with deadline.hold(scorer._lock):
@@ -74,12 +80,19 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
             vecs = scorer._vec.buf[np.asarray(t.rows, np.int64)].copy()
         norms = None  # (the store keeps unit vectors alone: such a trajectory cannot serve mean influence)
         vid = validation_id or stored_id
+        dims = None
     else:
         raise InvalidInput("AddValidation needs a trajectory or a stored trajectory id")
     with deadline.hold(scorer._lock):
         scorer._in_service()
         index = scorer.engine.index
         index.add(vecs, vid, which=which, norms=norms)
+        if dims is not None:  # a policy that records no dims: the first validation demo's, as Engine.add_validation
+            with scorer._qlock:
+                if scorer.obs_dim is None:
+                    scorer.obs_dim = index.meta["obs_dim"] = dims[0]
+                if scorer.action_dim is None:
+                    scorer.action_dim = index.meta["action_dim"] = dims[1]
         if index.index_config.kind == "flat":
             pos, neg = live.update_after_add(scorer._pos.data, scorer._neg.data, scorer._vec.data, vecs, which)
         else:  # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers

@@ -94,6 +94,20 @@ def test_rate_and_size_limits_per_station(artefacts, tmp_path):
         s.close()
 
 
+def test_a_refused_call_costs_the_station_no_rate(artefacts, tmp_path):
+    """The rate was charged before the scorer could refuse the call: a station refused for a full queue (or a
+    bad pair) then found itself over its rate for pairs never queued."""
+    s = InProcess(artefacts.index, tmp_path / "store", rate_limit=0.5, rate_burst=4.0)
+    try:
+        c = s.client
+        for _ in range(3):  # 3 x 3 pairs refused (out of order): 9 > the burst of 4 had they been charged
+            assert _code(c.score_pairs, [("r", i + 1, *OK) for i in range(3)]) == S.INVALID_ARGUMENT
+        assert len(c.score_pairs([("r", i, *OK) for i in range(4)])) == 4  # the whole burst is still there
+        assert _code(c.score_pairs, [("r", 4, *OK)]) == S.RESOURCE_EXHAUSTED  # (and it is used up)
+    finally:
+        s.close()
+
+
 def test_a_call_larger_than_the_burst_says_split_it(artefacts, tmp_path):
     """The bucket never holds more than the burst: such a call was refused for ever as 'slow down';
     it is INVALID_ARGUMENT (clients do not retry it), not the retryable RESOURCE_EXHAUSTED."""

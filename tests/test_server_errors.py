@@ -462,3 +462,105 @@ def test_finish_and_discard_waiting_side_by_side_leave_one_consistent_state(arte
                 assert tid not in sc.store.state.finished
     finally:
         s.close()
+
+
+def test_a_score_pairs_call_waits_one_deadline_not_one_per_pair(artefacts, tmp_path, monkeypatch):
+    """Each pair's result waited the call's whole remaining time: 4 pairs in 4 micro-batches of 0.3 s each
+    kept the handler past a 0.4 s deadline until the last was scored."""
+    from qoq.server import service
+
+    ended = threading.Event()
+    inner = service.ScoringServicer.ScorePairs
+
+    def timed(self, request, context):
+        try:
+            return inner(self, request, context)
+        finally:
+            ended.set()
+
+    monkeypatch.setattr(service.ScoringServicer, "ScorePairs", timed)
+    s = InProcess(artefacts.index, tmp_path / "store", max_batch=1)
+    fast = s.scorer.engine.featurize_windows
+    s.scorer.engine.featurize_windows = lambda w, a: (time.sleep(0.3), fast(w, a))[1]
+    try:
+        pairs = [("t", i, [0.1 * i] * 5, [0.0] * 2) for i in range(4)]
+        t0 = time.monotonic()
+        assert _code(s.client.score_pairs, pairs, timeout=0.4) == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert ended.wait(5.0) and time.monotonic() - t0 < 0.9  # (was 0.3 s short of the 4th pair's 1.2 s)
+        # the call's pairs are queued all the same: a resend after the deadline gets them as duplicates
+        assert s.client.finish("t").trajectory.n_pairs == 4
+    finally:
+        s.close()
+
+
+def test_first_pairs_of_other_sizes_at_once_cannot_both_be_accepted(artefacts, tmp_path):
+    """With no dims recorded (a policy without obs_dim), two first calls of other sizes both passed the check
+    outside the queue lock; the second's pairs then failed the whole micro-batch (np.stack) as INTERNAL."""
+    from qoq.indexer.errors import InvalidInput
+
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        sc = s.scorer
+        sc.obs_dim = sc.action_dim = None
+        real = sc._check_pair
+        sc._check_pair = lambda *a: None  # as if both calls had passed it before either took the lock
+        try:
+            sc.submit([("a", 0, [0.0] * 5, [0.0] * 2)])[0].result(5)
+            with pytest.raises(InvalidInput, match="expected 5/2"):
+                sc.submit([("b", 0, [0.0] * 4, [0.0] * 2)])
+            with pytest.raises(InvalidInput, match="expected 5/2"):  # a call of mixed sizes, whole
+                sc.submit([("c", 0, [0.0] * 5, [0.0] * 2), ("c", 1, [0.0] * 5, [0.0] * 3)])
+        finally:
+            sc._check_pair = real
+        assert s.client.get_trajectory("a").trajectory.n_pairs == 1
+    finally:
+        s.close()
+
+
+def test_a_failure_resolving_duplicates_fails_the_duplicates_alone(artefacts, tmp_path):
+    """It rewound every trajectory of the micro-batch to what was stored, its just-stored pairs' included,
+    while their later steps were queued: those were stored past the rewound counter, and the station's next
+    step was then refused as 'out of order' for good."""
+    import threading
+
+    s = InProcess(artefacts.index, tmp_path / "store", max_batch=2)  # (step 2 in a micro-batch of its own)
+    sc = s.scorer
+    try:
+        pair = lambda i: ("t", i, [0.1 * i] * 5, [0.0] * 2)  # noqa: E731
+        sc.submit([pair(0)])[0].result(5)
+        gate, real_stage = threading.Event(), sc._stage
+        sc._stage = lambda items: (gate.wait(5), real_stage(items))[1]
+        first = sc.submit([pair(0), pair(1)])  # a duplicate and a new step, one micro-batch
+        later = sc.submit([pair(2)])
+        real_resolve = sc._resolve_duplicates
+
+        def resolve(items):
+            if items:
+                raise MemoryError("test")
+            real_resolve(items)
+
+        sc._resolve_duplicates = resolve
+        gate.set()
+        with pytest.raises(MemoryError):
+            first[0].result(5)
+        assert first[1].result(5).n_pairs == 2 and later[0].result(5).n_pairs == 3
+        assert sc.submit([pair(3)])[0].result(5).n_pairs == 4  # the station goes on
+    finally:
+        s.close()
+
+
+def test_a_validation_demo_of_other_dims_than_the_scored_pairs_is_invalid_argument(artefacts, tmp_path):
+    """With dims recorded by the store alone (a policy that records none), AddValidation featurized a demo of
+    other dims (INTERNAL at best); the first validation demo of such a server now sets them, as offline."""
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        s.scorer.engine.index.meta.pop("obs_dim"), s.scorer.engine.index.meta.pop("action_dim")
+        s.scorer.obs_dim = s.scorer.action_dim = None
+        v = artefacts.validation[2]
+        s.client.add_validation("v", v.obs, v.action)
+        assert (s.scorer.obs_dim, s.scorer.action_dim) == (5, 2) == (s.scorer.engine.index.meta["obs_dim"],
+                                                                     s.scorer.engine.index.meta["action_dim"])
+        assert _code(s.client.add_validation, "w", v.obs[:, :4], v.action) == grpc.StatusCode.INVALID_ARGUMENT
+        assert _code(s.client.score_pairs, [("t", 0, [0.0] * 4, [0.0] * 2)]) == grpc.StatusCode.INVALID_ARGUMENT
+    finally:
+        s.close()
