@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--batch-size", type=positive_int, default=256)
     t.add_argument("--lr", type=positive_float, default=1e-3)
     t.add_argument("--history", type=positive_int, help="observation window (default: 8 for transformer, 1 otherwise)")
-    t.add_argument("--width", type=positive_int, help="hidden width / d_model (default 256)")
+    t.add_argument("--width", type=positive_int,
+                   help="hidden width / d_model (default 256; a transformer's feed-forward layers are 4 x as wide)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--only-successes", action="store_true", help="train on trajectories labelled successful only")
     t.set_defaults(func=cmd_train)

@@ -79,9 +79,7 @@ class PaperConfig:
 
     def policy_kwargs(self) -> dict:
         kw: dict = {"obs_dim": 23, "action_dim": 7, "history": self.history}
-        kw["d_model" if self.policy == "transformer" else "hidden"] = self.width
-        if self.policy == "transformer":
-            kw["ff"] = 4 * self.width
+        kw["d_model" if self.policy == "transformer" else "hidden"] = self.width  # (ff: 4 x width, its default)
         return kw
 
 
@@ -165,7 +163,7 @@ class Runner:
     def engine(self, ckpt: Path, validation: Sequence[Trajectory], layers: Sequence[str] | None = None,
                proj_dim: int | None | str = "default", negative: Sequence[Trajectory] = ()) -> Engine:
         k = self.cfg.proj_dim if proj_dim == "default" else proj_dim
-        eng = Engine.create(self.cfg.policy, ckpt, list(layers) or None if layers else None, ProjectorConfig(k))
+        eng = Engine.create(self.cfg.policy, ckpt, list(layers) if layers else None, ProjectorConfig(k))
         eng.add_validation(validation, progress=self.progress)
         if negative:
             eng.add_validation(negative, "negative", progress=self.progress)
@@ -194,6 +192,8 @@ class Runner:
         train, val_full, val_gm, data_stats = self.data()
         self._tick("data", t0)
         labels = {t.trajectory_id: bool(t.success) for t in train}
+        if cfg.budget is not None and not 1 <= cfg.budget <= len(train):
+            raise ValueError(f"budget {cfg.budget} is not between 1 and the {len(train)} training trajectories")
         budget = cfg.budget or default_budget(len(train), [t.success for t in train])
         n_pair_budget = pair_budget(train, budget)
         acc: dict[str, list[float]] = {m: [] for m in METHODS}
@@ -231,7 +231,7 @@ class Runner:
             record = {"seed": seed, "curation_accuracy": {m: acc[m][-1] for m in METHODS}, "success_rate": {}}
             for m in METHODS:
                 t0 = time.perf_counter()
-                c_ckpt = ckpt if m == "all_data" else self.train(c.trajectories if (c := curated[m]) else [], m, seed, c.pair_masks)
+                c_ckpt = ckpt if m == "all_data" else self.train(curated[m].trajectories, m, seed, curated[m].pair_masks)
                 self._tick("train", t0)
                 t0 = time.perf_counter()
                 res = self.success(c_ckpt, seed)

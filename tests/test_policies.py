@@ -37,3 +37,13 @@ def test_training_on_a_single_pair_gives_a_finite_policy(name):
     r = train_policy(p, [t], TrainConfig(steps=3, batch_size=4), progress=False)
     assert np.isfinite(r.losses).all()
     assert all(torch.isfinite(v).all() for v in p.state_dict().values())
+
+
+def test_transformer_feed_forward_follows_its_width():
+    """ff was 1024 whatever d_model: `qoq train --width 128` and `qoq eval paper --width 128` built different
+    transformers (ff 1024 vs 512), and the demo's width-64 policy had 16x-wide feed-forward layers."""
+    from qoq.indexer.policies import build
+
+    assert build("transformer", obs_dim=3, action_dim=2, d_model=32).ff == 128
+    assert build("transformer", obs_dim=3, action_dim=2, d_model=32, ff=48).ff == 48
+    assert build("transformer", obs_dim=3, action_dim=2).ff == 1024  # the default width, as before

@@ -36,7 +36,10 @@ class GaussianTransformer(QoQPolicy):
     name = "transformer"
 
     def __init__(self, obs_dim: int, action_dim: int, history: int = 8, d_model: int = 256,
-                 heads: int = 4, ff: int = 1024, n_blocks: int = 2) -> None:
+                 heads: int = 4, ff: int | None = None, n_blocks: int = 2) -> None:
+        """``ff``: the blocks' feed-forward width, by default 4 x ``d_model`` (it was 1024 whatever the width,
+        so ``qoq train --width 128`` and ``qoq eval paper --width 128`` built different policies)."""
+        ff = 4 * d_model if ff is None else ff
         if heads < 1 or d_model % heads:
             raise InvalidInput(f"the transformer's width (d_model, --width) {d_model} must be a multiple of its "
                                f"{heads} attention heads")
