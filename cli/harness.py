@@ -72,6 +72,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="OPORP k ablation, comma-separated ('none' = exact)")
     pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
     pp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...", help=_MIX_HELP)
+    pp.add_argument("--budget", type=positive_int, default=None,
+                    help="trajectories each curation method keeps (default: as many as the training set holds "
+                    "successful demos); at most 2 x --pairs")
     pp.set_defaults(func=cmd_paper)
     dg = ev.add_parser("diagnose", help="break a paper run's curation down by failure mode under scoring variants, and its "
                        "pair scores by phase of the demo (reach / carry / after release)")
@@ -181,6 +184,10 @@ def cmd_make_paired(a: argparse.Namespace) -> int:
 
 
 def cmd_paper(a: argparse.Namespace) -> int:
+    if a.budget is not None and a.budget > 2 * a.pairs:  # before minutes of recording
+        print(f"qoq eval paper: --budget {a.budget} is more than the {2 * a.pairs} training demos of "
+              f"--pairs {a.pairs} (a good and a bad demo per pair)", file=sys.stderr)
+        return 2
     if not _require_sim():
         return 3
     from qoq.eval.experiment import PaperConfig, Runner
@@ -189,7 +196,7 @@ def cmd_paper(a: argparse.Namespace) -> int:
     cfg = PaperConfig(task=a.task, pairs=a.pairs, n_validation=a.validation, seeds=a.seeds, rollouts=a.rollouts,
                       rollout_horizon=a.rollout_horizon, rollout_workers=a.rollout_workers, policy=a.policy, width=a.width, history=a.history,
                       train_steps=a.train_steps, proj_dim=a.proj_dim, br_steps=a.br_steps, ablation_ks=a.ks,
-                      ablation_success=not a.no_ablation_training,
+                      ablation_success=not a.no_ablation_training, budget=a.budget,
                       **({"failure_mix": a.failure_mix} if a.failure_mix else {}))
     t0 = time.perf_counter()
     res = Runner(cfg, Path(a.out)).run()

@@ -137,7 +137,8 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
     # which recording the diagnosis is of: re-trained variants of another recording are dropped, not shown
     data = {k: stats.get(k) for k in ("n_pairs", "n_train", "n_validation", "seed", "failure_mix")}
     labels = {t.trajectory_id: bool(t.success) for t in train}
-    budget = default_budget(len(train), [t.success for t in train])
+    # the run's own budget (its --budget, or the default it worked out); a run before it was recorded: the default
+    budget = results.get("budget") or default_budget(len(train), [t.success for t in train])
     modes = Counter(meta[t.trajectory_id]["mode"] for t in train)
     out: dict = {"checkpoint": str(ckpt), "data": data, "budget": budget, "modes": dict(modes), "variants": {}}
     if training_id is not None:  # (a run from before it was recorded: absent, so "cannot tell" stays that)

@@ -48,6 +48,13 @@ def test_bad_flag_values_are_usage_errors(argv, message, capsys):
     assert e.value.code == 2 and message in capsys.readouterr().err
 
 
+def test_eval_budget_above_the_training_demos_is_refused_before_recording(tmp_path, capsys):
+    """It was clipped silently to the training set (every method then kept all data)."""
+    assert main(["eval", "paper", "--out", str(tmp_path / "r"), "--pairs", "3", "--budget", "7"]) == 2
+    assert "--budget 7 is more than the 6 training demos" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, capsys):
     """Checked before any work. `index build --out` and `import DST` replaced any existing path (a project folder, the
     checkpoint file, the folder holding the source archive)."""

@@ -213,7 +213,8 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path, capsys):
     assert main(["eval", "paper", "--seeds", "1", "--out", str(out), "--pairs", "3", "--validation", "2",
                  "--rollouts", "1", "--rollout-horizon", "10", "--train-steps", "10", "--br-steps", "10",
                  "--ks", "256", "--width", "32", "--no-ablation-training", "--rollout-workers", "1",
-                 "--proj-dim", "512"]) == 0
+                 "--proj-dim", "512", "--budget", "2"]) == 0
+    assert json.loads((out / "results.json").read_text())["budget"] == 2  # --budget, not the default 3
     assert main(["eval", "diagnose", "--results", str(out)]) == 0
     d = json.loads((out / "diagnosis.json").read_text())
     from qoq.indexer.policies import checkpoint_extra
@@ -223,7 +224,7 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path, capsys):
     assert sum(d["modes"].values()) == 6 and d["modes"]["good"] == 3
     for v in d["variants"].values():
         assert "skipped" not in v
-        assert sum(v["kept_by_mode"].values()) == d["budget"] == 3
+        assert sum(v["kept_by_mode"].values()) == d["budget"] == 2  # the run's --budget (diagnose used the default, 3)
     assert (out / "diagnosis.md").read_text().startswith("# Curation by failure mode")
     assert set(d["phases"]) == set(d["modes"]) and (out / "plots" / "score_by_phase.png").stat().st_size > 0
     assert "Pair scores by phase" in (out / "diagnosis.md").read_text()
@@ -239,7 +240,7 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path, capsys):
     assert d["retrained"]["mlp/seed1"]["seed"] == 1 and d["retrained"]["mlp/seed1"]["success_rate"]["seed"] == 1
     assert "Across seeds" in (out / "diagnosis.md").read_text()
     assert mlp["policy"] == "mlp" and mlp["train_steps"] == 10 and x4["train_steps"] == 40
-    assert sum(mlp["kept_by_mode"].values()) == 3 and 0 <= mlp["curation_accuracy"] <= 1
+    assert sum(mlp["kept_by_mode"].values()) == 2 and 0 <= mlp["curation_accuracy"] <= 1
     assert set(mlp["success_rate"]) >= {"all_data", "qoq", "behavior_retrieval"} and "success_rate" not in x4
     assert (out / "diagnose" / "mlp" / "checkpoints" / "qoq_seed0.pt").exists()
     assert "Re-trained all-data policy" in (out / "diagnosis.md").read_text()
