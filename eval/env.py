@@ -124,10 +124,6 @@ class CanEnv:
         """robosuite's own check: Can in its bin2 compartment and the gripper away from it."""
         return bool(self._env._check_success())
 
-    def sim_state(self) -> np.ndarray:
-        """The flattened MuJoCo state (time, qpos, qvel), as robomimic stores it."""
-        return np.array(self._env.sim.get_state().flatten())
-
     def close(self) -> None:
         self._env.close()
 
@@ -146,10 +142,6 @@ class CanEnv:
     def eef_mat(self) -> np.ndarray:
         """Rotation matrix of the controller's eef site (the frame OSC acts on)."""
         return np.array(self._env.sim.data.site_xmat[self._eef_site]).reshape(3, 3)
-
-    def gripper_qpos(self) -> np.ndarray:
-        sim = self._env.sim
-        return np.array([sim.data.qpos[i] for i in self._robot._ref_gripper_joint_pos_indexes["right"]])
 
     def bin_center(self, bin_id: int = CAN_ID) -> np.ndarray:
         """Centre (x, y, floor z) of compartment ``bin_id`` of the goal bin (3 is the Can's)."""

@@ -62,12 +62,6 @@ def is_replay_buffer(path: Path) -> bool:
     return path.is_dir() and ((path / "zarr.json").exists() or (path / ".zgroup").exists())
 
 
-def data_keys(path: str | os.PathLike) -> list[str]:
-    """The array names under ``data/`` (to tell a user which ``--obs-keys`` exist)."""
-    with _opened(Path(path)) as root:
-        return sorted(root["data"].array_keys()) if "data" in root else []
-
-
 def read_replay_buffer(path: str | os.PathLike, obs_keys: Sequence[str] | None = None) -> list[Trajectory]:
     path = Path(path)
     with _opened(path) as root:
