@@ -171,7 +171,7 @@ def cmd_index_build(a: argparse.Namespace) -> int:
 
     _check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
     keys = obs_keys_for(a.obs_keys, checkpoint_extra(a.checkpoint).get("obs_keys"), f"checkpoint {a.checkpoint}")
-    cfg = IndexConfig(a.index_type, a.nlist, a.nprobe, a.hnsw_m, a.ef_search)
+    cfg = IndexConfig(kind=a.index_type, nlist=a.nlist, nprobe=a.nprobe, hnsw_m=a.hnsw_m, ef_search=a.ef_search)
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(a.proj_dim, a.seed), a.batch_size)
     eng.index.set_index_config(cfg)
     n_pos = eng.add_validation(read_archive(a.validation, keys, a.filter_key), "positive", progress=True)

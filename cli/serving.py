@@ -89,9 +89,12 @@ def cmd_serve(a: argparse.Namespace) -> int:
     sys.setswitchinterval(0.0005)  # many stream threads: hand the GIL over quickly (latency)
     keep_freed_memory()  # per-batch buffers reuse the process's pages (see server/pages.py)
 
-    cfg = ServerConfig(a.host, a.port, a.tls_cert, a.tls_key, a.tls_client_ca, a.tokens, a.insecure,
-                       a.max_message_mb * 1024 * 1024, a.workers, a.max_queue, a.max_batch, a.budget,
-                       tuple(a.archive_root), a.max_pairs_per_call, a.rate_limit, a.rate_burst,
+    cfg = ServerConfig(host=a.host, port=a.port, tls_cert=a.tls_cert, tls_key=a.tls_key,
+                       tls_client_ca=a.tls_client_ca, tokens=a.tokens, insecure=a.insecure,
+                       max_message_bytes=a.max_message_mb * 1024 * 1024, max_workers=a.workers,
+                       max_queue=a.max_queue, max_batch=a.max_batch, budget=a.budget,
+                       archive_roots=tuple(a.archive_root), max_pairs_per_call=a.max_pairs_per_call,
+                       rate_limit=a.rate_limit, rate_burst=a.rate_burst,
                        featurizer_process=a.featurizer_process == "on" or (a.featurizer_process == "auto"
                                                                            and (os.cpu_count() or 1) >= 2),
                        featurizer_threads=a.featurizer_threads, fsync=a.fsync)

@@ -7,7 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from qoq.indexer.engine import Engine
-from qoq.indexer.scoring import select_pairs
+from qoq.indexer.scoring import select_pairs, split_by_trajectory
 from qoq.indexer.trajectory import Trajectory
 
 from .metrics import curation_accuracy
@@ -43,7 +43,7 @@ def by_pair(method: str, train: Sequence[Trajectory], pair_scores: np.ndarray, n
     """Top-``n_pairs`` state-action pairs wherever they are (pair-wise curation)."""
     chosen = np.zeros(len(pair_scores), dtype=bool)
     chosen[select_pairs(pair_scores, n_pairs)] = True
-    masks = np.split(chosen, np.cumsum([len(t) for t in train])[:-1])
+    masks = split_by_trajectory(chosen, [len(t) for t in train])
     kept = [(t, m) for t, m in zip(train, masks) if m.any()]
     return Curated(method, [t for t, _ in kept], [m for _, m in kept])
 

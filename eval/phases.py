@@ -12,6 +12,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from qoq.indexer.scoring import split_by_trajectory
 from qoq.indexer.trajectory import Trajectory
 
 PHASES = ("reach", "carry", "after release")
@@ -25,9 +26,7 @@ def _bounds(meta: Mapping, n: int) -> tuple[int, int, int, int]:
 
 
 def _split(train: Sequence[Trajectory], scores: np.ndarray) -> list[np.ndarray]:
-    if len(scores) != sum(len(t) for t in train):
-        raise ValueError(f"{len(scores)} pair scores for {sum(len(t) for t in train)} pairs")
-    return np.split(np.asarray(scores, np.float64), np.cumsum([len(t) for t in train])[:-1])
+    return split_by_trajectory(np.asarray(scores, np.float64), [len(t) for t in train])
 
 
 def by_phase(train: Sequence[Trajectory], scores: np.ndarray, meta: Mapping[str, Mapping]) -> dict:

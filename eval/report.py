@@ -7,6 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from qoq.indexer.engine import Engine
+from qoq.indexer.scoring import split_by_trajectory
 from qoq.indexer.trajectory import Trajectory
 
 # The paper's Robomimic Can-paired numbers (Table I, Fig. 3 text); Kendall's W is from its appendix table,
@@ -185,7 +186,7 @@ def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarra
     fig.savefig(plots / "score_distribution.png", dpi=110)
     plt.close(fig)
 
-    per = dict(zip([t.trajectory_id for t in train], np.split(pair_scores, np.cumsum([len(t) for t in train])[:-1])))
+    per = dict(zip([t.trajectory_id for t in train], split_by_trajectory(pair_scores, [len(t) for t in train])))
     fig, a = plt.subplots(figsize=(7, 4))
     for ok, color in ((True, "C2"), (False, "C3")):
         ids = [t.trajectory_id for t in train if bool(t.success) == ok][:n_curves]

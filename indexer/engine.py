@@ -17,7 +17,8 @@ from .featurize import Featurizer
 from .history import windows
 from .index import SETS, ValidationIndex, check_validation_vectors
 from .policies.registry import load_policy
-from .scoring import Aggregate, TrajectoryScore, default_budget, pair_scores, rank_trajectories, trajectory_means
+from .scoring import (Aggregate, TrajectoryScore, default_budget, pair_scores, rank_trajectories, split_by_trajectory,
+                      trajectory_means)
 from .trajectory import Trajectory, validate_all
 
 log = logging.getLogger(__name__)
@@ -35,7 +36,7 @@ class Featurized:
 
     def split(self, rows: np.ndarray | None = None) -> list[np.ndarray]:
         """``rows`` (default: the vectors; e.g. the norms) cut into the trajectories' parts."""
-        return np.split(self.vectors if rows is None else rows, np.cumsum(self.lengths)[:-1])
+        return split_by_trajectory(self.vectors if rows is None else rows, self.lengths)
 
     def zero_gradients(self) -> dict[str, int]:
         """Trajectory id -> its pairs whose gradient w.r.t. the chosen layers is zero (they score 0)."""

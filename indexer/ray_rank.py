@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import InvalidInput, QoQError
-from .scoring import Aggregate, TrajectoryScore
+from .scoring import Aggregate, TrajectoryScore, split_by_trajectory
 from .trajectory import Trajectory, validate_all
 
 
@@ -58,7 +58,7 @@ class _FeaturizeActor:
                 blobs.append(b"")
                 errors.append(str(e))
                 continue
-            for i, (t, part) in enumerate(zip(trajs, np.split(scores, np.cumsum([len(t) for t in trajs])[:-1]))):
+            for i, (t, part) in enumerate(zip(trajs, split_by_trajectory(scores, [len(t) for t in trajs]))):
                 order.append(int(batch["start"][k]) + i)
                 tids.append(t.trajectory_id)
                 blobs.append(np.asarray(part, np.float64).tobytes())

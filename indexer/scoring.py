@@ -56,6 +56,15 @@ class TrajectoryScore:
     selected: bool = False
 
 
+def split_by_trajectory(values: np.ndarray, lengths: Sequence[int]) -> list[np.ndarray]:
+    """Per-pair ``values`` of trajectories of ``lengths`` (their pairs concatenated in order), cut into
+    each trajectory's part."""
+    lengths = [int(n) for n in lengths]
+    if len(values) != sum(lengths):
+        raise InvalidInput(f"{len(values)} per-pair values for {sum(lengths)} pairs")
+    return np.split(values, np.cumsum(lengths)[:-1]) if lengths else []
+
+
 def trajectory_means(ids: Sequence[str], lengths: Sequence[int], scores: np.ndarray) -> list[tuple[str, float, int]]:
     """Mean pair score of each trajectory; ``scores`` are its pairs concatenated in order."""
     ends = np.cumsum(lengths)

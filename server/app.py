@@ -153,8 +153,8 @@ def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig,
                                  cfg.featurizer_threads, batch_size)
     try:
         engine.warm_up()  # the in-process featurizer answers until the child is ready (and if it fails)
-        return LiveScorer(engine, str(store_dir), cfg.max_queue, cfg.max_batch, cfg.budget, cfg.archive_roots, feat,
-                          fsync=cfg.fsync)
+        return LiveScorer(engine, str(store_dir), max_queue=cfg.max_queue, max_batch=cfg.max_batch, budget=cfg.budget,
+                          archive_roots=cfg.archive_roots, featurizer=feat, fsync=cfg.fsync)
     except BaseException:
         if feat is not None:
             feat.close()

@@ -311,7 +311,9 @@ def test_scores_by_phase_of_the_demo(tmp_path):
     assert len(phase_table(ph)) == 4
     phase_plot(tmp_path / "p.png", train, scores, meta, window=3)
     assert (tmp_path / "p.png").stat().st_size > 0
-    with pytest.raises(ValueError):
+    from qoq.indexer.errors import InvalidInput
+
+    with pytest.raises(InvalidInput, match="per-pair values for"):
         by_phase(train, scores[:-1], meta)
 
 

@@ -400,3 +400,14 @@ def test_mean_influence_direction_follows_adds_and_removes():
     np.testing.assert_array_equal(ix.mean_ip(q), fresh.mean_ip(q))
     ix.remove("b")
     np.testing.assert_array_equal(ix.mean_ip(q), first)
+
+
+def test_split_by_trajectory_cuts_and_checks_the_count():
+    from qoq.indexer.errors import InvalidInput
+    from qoq.indexer.scoring import split_by_trajectory
+
+    parts = split_by_trajectory(np.arange(6.0), [1, 3, 2])
+    assert [p.tolist() for p in parts] == [[0.0], [1.0, 2.0, 3.0], [4.0, 5.0]]
+    assert split_by_trajectory(np.zeros(0), []) == []
+    with pytest.raises(InvalidInput, match="5 per-pair values for 6 pairs"):
+        split_by_trajectory(np.zeros(5), [3, 3])
