@@ -63,7 +63,10 @@ def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attr
 
     trajectories = list(trajectories)
     validate_all(trajectories)
+    from .formats.replay_buffer import aside, recover_store
+
     path = Path(path)
+    recover_store(path)
     check_replaceable(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
@@ -89,11 +92,17 @@ def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attr
             succ = np.array([-1 if t.success is None else int(t.success) for t in trajectories], dtype=np.int8)
             meta.create_array("success", data=succ)
         root.attrs.update({"format": "qoq.replay_buffer", "version": 1, **(attrs or {})})
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
+        if path.exists() or path.is_symlink():  # the old store aside, the new one in, the old one deleted:
+            old = aside(path)                     # a kill at any point leaves one whole (recover_store)
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        recover_store(path)  # (a rename that failed: the old store back in place at once)
         raise
     return path
 
@@ -128,6 +137,7 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
         demos = hdf5_demos(f, path, filter_key)
         out = []
         keys = list(obs_keys) if obs_keys else None
+        widths: list[int] | None = None  # values per step of each key, as in the first demo
         for d in demos:
             g = f["data"][d]
             if not isinstance(g, h5py.Group):
@@ -154,10 +164,19 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
             if scalars:
                 raise InvalidInput(f"{path}: data/{d}/{scalars[0]} is a scalar; it needs one row per step")
             n = len(g["actions"])
+            if n == 0:
+                raise InvalidInput(f"{path}: data/{d} is empty (0 steps)")
             short = [f"{k} ({g['obs'][k].shape[0]})" for k in keys if g["obs"][k].shape[0] != n]
             if short:
                 raise InvalidInput(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
             parts = [np.asarray(g["obs"][k][...], dtype=np.float32).reshape(n, -1) for k in keys]
+            if widths is None:
+                widths, first_w = [p.shape[1] for p in parts], d
+            else:  # the same total with other widths per key would misalign the columns without a word
+                for k, w, p in zip(keys, widths, parts):
+                    if p.shape[1] != w:
+                        raise InvalidInput(f"{path}: data/{d}/obs/{k} has {p.shape[1]} values per step, "
+                                           f"data/{first_w}/obs/{k} {w}")
             succ = g.attrs.get("success")
             out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(g["actions"][...]),
                                   None if succ is None else bool(succ)))

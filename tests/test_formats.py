@@ -275,6 +275,30 @@ def test_lerobot_refuses_bad_data(tmp_path):
 
 
 @needs_pyarrow
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_lerobot_episodes_without_frames_are_refused_not_dropped(tmp_path, version):
+    """An episode whose parquet file was empty or missing was dropped without a word: 'ranked 7
+    trajectories' of the 8 that meta/info.json counts."""
+    trajs = synthetic_trajectories(8, t=4)
+    write = write_lerobot_v21 if version == "v2.1" else write_lerobot_v30
+    root = write(tmp_path / "ds", trajs, splits={"train": "0:6", "val": "6:8"})
+    assert len(read(root)) == 8
+    if version == "v2.1":
+        f = root / "data/chunk-000/episode_000003.parquet"
+        pq.write_table(pq.read_table(f).slice(0, 0), f)  # empty
+        (root / "data/chunk-000/episode_000005.parquet").unlink()  # missing
+        gone = "episode 3, 5 of the 8"
+    else:
+        f = root / "data/chunk-000/file-001.parquet"  # episodes 3, 4, 5
+        t = pq.read_table(f)
+        pq.write_table(t.filter(pa.compute.not_equal(t["episode_index"], 4)), f)
+        gone = "episode 4 of the 8"
+    with pytest.raises(InvalidInput, match=gone):
+        read(root)
+    assert len(read(root, filter_key="val")) == 2  # a split without them reads
+
+
+@needs_pyarrow
 def test_rank_lerobot_directly_and_write_back(tmp_path, capsys):
     train = synthetic_trajectories(6, seed=1, t=12)
     root = write_lerobot_v30(tmp_path / "ds", train)

@@ -51,6 +51,27 @@ def test_robomimic_hdf5_with_obs_keys_and_mask(tmp_path):
     assert [len(t) for t in read_archive(out)] == [24, 24]
 
 
+def test_robomimic_keys_of_other_widths_per_demo_and_empty_demos_are_refused(tmp_path):
+    """A demo whose keys had other widths with the same total (eef_pos 2 + gripper 2 where the others have
+    3 + 1) was read with its columns misaligned, without a word; an empty demo said 'cannot reshape'."""
+    p = tmp_path / "demo.hdf5"
+    with h5py.File(p, "w") as f:
+        for i, (a, b) in enumerate([(3, 1), (3, 1), (2, 2)]):
+            f[f"data/demo_{i}/obs/robot0_eef_pos"] = np.zeros((5, a), np.float32)
+            f[f"data/demo_{i}/obs/robot0_gripper_qpos"] = np.zeros((5, b), np.float32)
+            f[f"data/demo_{i}/actions"] = np.zeros((5, 7), np.float32)
+        f["data/demo_3/obs/robot0_eef_pos"] = np.zeros((0, 3), np.float32)
+        f["data/demo_3/obs/robot0_gripper_qpos"] = np.zeros((0, 1), np.float32)
+        f["data/demo_3/actions"] = np.zeros((0, 7), np.float32)
+        f["mask/first"] = np.array([b"demo_0", b"demo_1"])
+        f["mask/empty"] = np.array([b"demo_0", b"demo_3"])
+    with pytest.raises(InvalidInput, match="demo_2/obs/robot0_eef_pos has 2 values per step, data/demo_0/obs/robot0_eef_pos 3"):
+        read_archive(p)
+    assert len(read_archive(p, filter_key="first")) == 2
+    with pytest.raises(InvalidInput, match="data/demo_3 is empty"):
+        read_archive(p, filter_key="empty")
+
+
 @pytest.mark.parametrize("bad,msg", [
     (Trajectory("x", np.zeros((0, 3)), np.zeros((0, 2))), "empty"),
     (Trajectory("x", np.full((3, 3), np.nan), np.zeros((3, 2))), "NaN/Inf at step 0"),
@@ -146,3 +167,39 @@ def test_a_group_under_obs_is_read_past_unless_named(tmp_path):
     assert len(read_archive(tmp_path / "d.hdf5", ["state"])) == 2
     with pytest.raises(InvalidInput, match="obs/cameras is a group"):
         read_archive(tmp_path / "d.hdf5", ["state", "cameras"])
+
+
+def test_a_store_replacement_killed_between_its_renames_leaves_the_old_store_readable(tmp_path, monkeypatch):
+    """write_zarr deleted the old store, then renamed the new one in: a kill during the delete left a store
+    without its zarr.json, refused as "not a zarr store" and then also refused as an output (seen 3 of ~70
+    kills of qoq import). The old store now goes aside in one rename and comes back if the new one is missing."""
+    import os
+
+    from qoq.indexer.formats.replay_buffer import aside
+    from qoq.indexer.storage import read_archive
+
+    a, b = synthetic_trajectories(3), synthetic_trajectories(5)
+    p = write_zarr(tmp_path / "s.zarr", a)
+    real = os.replace
+
+    class Killed(BaseException):
+        pass
+
+    def killed_before_the_new_store_goes_in(src, dst):  # (zarr renames its own files too: those pass)
+        if os.fspath(dst) == os.fspath(p) and aside(p).exists():
+            raise Killed
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", killed_before_the_new_store_goes_in)
+    monkeypatch.setattr("qoq.indexer.formats.replay_buffer.recover_store", lambda path: False)  # (a kill: no clean-up)
+    with pytest.raises(Killed):
+        write_zarr(p, b)
+    monkeypatch.undo()
+    assert not p.exists() and aside(p).is_dir()
+    assert [t.trajectory_id for t in read_archive(p)] == [t.trajectory_id for t in a]  # recovered, whole
+    assert not aside(p).exists()
+    write_zarr(p, b)  # and it can be replaced again
+    assert len(read_zarr(p)) == 5 and not aside(p).exists()
+    os.replace(p, aside(p))  # (the same state, found by the writer first)
+    write_zarr(p, a)
+    assert len(read_zarr(p)) == 3 and not aside(p).exists()

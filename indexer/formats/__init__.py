@@ -23,7 +23,7 @@ from ..errors import CorruptArtefact, InvalidInput, QoQError
 _NOT_DATA = {errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOSPC}  # the machine's trouble, not the archive's
 from ..trajectory import Trajectory, validate_all
 from .lerobot import is_lerobot, read_lerobot
-from .replay_buffer import is_replay_buffer, read_replay_buffer
+from .replay_buffer import is_replay_buffer, read_replay_buffer, recover_store
 from .scores import check_scores_path, default_scores_path, write_lerobot_scores, write_scores_table
 
 FORMATS = ("robomimic", "replay_buffer", "lerobot")
@@ -32,7 +32,7 @@ FORMATS = ("robomimic", "replay_buffer", "lerobot")
 def detect(path: str | os.PathLike) -> str:
     """The format of ``path`` (one of :data:`FORMATS`), or :class:`InvalidInput` saying why not."""
     path = Path(path)
-    if not path.exists():
+    if not path.exists() and not recover_store(path):  # (a store whose replacement was killed: back in place)
         raise InvalidInput(f"{path}: no such archive")
     if path.is_file() and path.suffix in (".hdf5", ".h5"):
         return "robomimic"

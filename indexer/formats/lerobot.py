@@ -161,4 +161,21 @@ def read_lerobot(root: str | os.PathLike, obs_keys: Sequence[str] | None = None,
         out.append(Trajectory(str(e), obs[s:t], act[s:t], label, {"episode_index": e}))
     if not out:
         raise InvalidInput(f"{root}: no episodes" + (f" in split {filter_key!r}" if filter_key else ""))
+    _check_all_there(info, set(uniq.tolist()), keep, root)
     return out
+
+
+def _check_all_there(info: dict, found: set[int], keep: set[int] | None, root: Path) -> None:
+    """Every episode ``meta/info.json`` counts (``total_episodes``; of the split, with one) has frames: an
+    episode whose parquet file was empty or missing was dropped without a word (hdf5 and zarr refuse an
+    empty demo)."""
+    total = info.get("total_episodes")
+    if not isinstance(total, int) or isinstance(total, bool):
+        return
+    want = set(range(total)) if keep is None else keep & set(range(total))
+    missing = sorted(want - found)
+    if missing:
+        shown = ", ".join(map(str, missing[:10])) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise InvalidInput(f"{root}: episode {shown} of the {total} that meta/info.json counts (total_episodes) "
+                           f"{'has' if len(missing) == 1 else 'have'} no frames under data/ (an empty or missing "
+                           "parquet file?)")

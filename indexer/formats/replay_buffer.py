@@ -26,11 +26,29 @@ from ..errors import CorruptArtefact, InvalidInput
 from ..trajectory import Trajectory
 
 
+def aside(path: Path) -> Path:
+    """Where ``write_zarr`` moves the store it replaces while the new one is renamed into place."""
+    return path.with_name(f".{path.name}.old")
+
+
+def recover_store(path: str | os.PathLike) -> bool:
+    """After a kill between ``write_zarr``'s two renames the store is missing and the one it was replacing is
+    whole beside it: move that back (True). A kill used to leave a half-deleted store, refused as "not a
+    zarr store" and then also refused as an output."""
+    path = Path(path)
+    old = aside(path)
+    if not path.exists() and not path.is_symlink() and old.is_dir() and is_replay_buffer(old):
+        os.replace(old, path)
+        return True
+    return False
+
+
 @contextmanager
 def _opened(path: Path) -> Iterator[Any]:
     """The store's root group; a ``.zarr.zip``'s file handle is closed on leaving."""
     import zarr
 
+    recover_store(path)
     if not path.exists():
         raise InvalidInput(f"{path}: no such store")
     if path.is_dir() and not is_replay_buffer(path):  # (a wrong folder, not a damaged store)
