@@ -75,11 +75,12 @@ def trajectory_means(ids: Sequence[str], lengths: Sequence[int], scores: np.ndar
 
 
 def default_budget(n_trajectories: int, successes: Sequence[bool | None] = ()) -> int:
-    """The paper's default N: the number of known successes when labels exist, else half, and at least
-    one of one or more (a server's first trajectory was ranked 1 of 1 and out of a budget of 0)."""
+    """The paper's default N: the number of successes when every trajectory is labelled, else half, and
+    at least one of one or more (a server's first trajectory was ranked 1 of 1 and out of a budget of 0;
+    an archive labelled all failed kept none)."""
     labels = [s for s in successes if s is not None]
     if labels and len(labels) == n_trajectories:
-        return int(sum(labels))
+        return max(1, int(sum(labels)))
     return max(1, n_trajectories // 2) if n_trajectories else 0
 
 

@@ -174,6 +174,7 @@ def test_small_helpers():
     assert default_budget(5, [True, None, False, True, True]) == 2  # labels incomplete -> half
     assert (default_budget(0), default_budget(1), default_budget(2), default_budget(3)) == (0, 1, 1, 1)
     assert default_budget(6) == 3
+    assert default_budget(3, [False, False, False]) == 1  # labelled all failed: at least one (it kept none)
     r = rank_trajectories([("b", 0.5, 3), ("a", 0.5, 2), ("c", 0.9, 1)], 2)
     assert [(x.trajectory_id, x.rank, x.selected) for x in r] == [("c", 1, True), ("a", 2, True), ("b", 3, False)]
     nan = float("nan")  # (unscored): last, by id, never selected -- sorted() put them anywhere

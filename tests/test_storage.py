@@ -141,6 +141,14 @@ def test_read_zarr_refuses_success_labels_that_do_not_fit(tmp_path):
     root.create_array("meta/success", data=np.ones(2, np.int8), overwrite=True)
     with pytest.raises(InvalidInput, match="2 success labels for 3 episodes"):
         read_zarr(tmp_path / "s.zarr")
+    for bad, shown in (([1, 2, 0], "episode 1 is 2"), ([0.5, 1.0, 0.0], "episode 0 is 0.5")):  # (2 read as success)
+        root.create_array("meta/success", data=np.array(bad), overwrite=True)
+        with pytest.raises(InvalidInput, match=shown):
+            read_zarr(tmp_path / "s.zarr")
+    root.create_array("meta/success", data=np.array([True, False, True]), overwrite=True)
+    assert [t.success for t in read_zarr(tmp_path / "s.zarr")] == [True, False, True]
+    root.create_array("meta/success", data=np.array([-1, 0, 1], np.int8), overwrite=True)
+    assert [t.success for t in read_zarr(tmp_path / "s.zarr")] == [None, False, True]
 
 
 @pytest.mark.parametrize("mangle, msg", [

@@ -139,9 +139,15 @@ def _read(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[Traject
            else [f"episode_{i}" for i in range(len(ends))])
     if len(ids) != len(ends):
         raise InvalidInput(f"{path}: {len(ids)} trajectory ids for {len(ends)} episodes")
-    succ = np.asarray(meta["success"][...]).astype(np.int64).reshape(-1) if "success" in meta else None
+    succ = np.asarray(meta["success"][...]).reshape(-1) if "success" in meta else None
     if succ is not None and len(succ) != len(ends):
         raise InvalidInput(f"{path}: {len(succ)} success labels for {len(ends)} episodes")
+    if succ is not None:  # (a 2 was read as a success, a 0.5 as a failure, and qoq import rewrote them)
+        odd = np.flatnonzero(~np.isin(succ, (-1, 0, 1)))
+        if len(odd):
+            raise InvalidInput(f"{path}: meta/success of episode {int(odd[0])} is {succ[odd[0]].item()!r}; labels are "
+                               "1 (success), 0 (failure) or -1 (unknown)")
+        succ = succ.astype(np.int64)
     # contexts are data/obs rows: they belong to the observation only when it is data/obs itself
     contexts = _contexts(root, path, len(ends), obs.shape[1]) if keys == ["obs"] else [None] * len(ends)
     out, start = [], 0
