@@ -7,7 +7,7 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -113,12 +113,13 @@ class Engine:
         return self.featurizer.config_hash
 
     # ---- featurizing and scoring -----------------------------------------------------------
-    def featurize(self, trajectories: Sequence[Trajectory], progress: bool = False, desc: str = "gradients") -> Featurized:
+    def featurize(self, trajectories: Sequence[Trajectory], progress: bool = False, desc: str = "gradients",
+                  on_batch: Callable[[int], object] | None = None) -> Featurized:
         trajectories = list(trajectories)
         validate_all(trajectories, self.obs_dim, self.action_dim)
         obs = np.concatenate([windows(t.obs, self.history, t.context) for t in trajectories])
         act = np.concatenate([t.action for t in trajectories])
-        vecs, norms = self.featurizer.featurize_with_norms(obs, act, progress=progress, desc=desc)
+        vecs, norms = self.featurizer.featurize_with_norms(obs, act, progress=progress, desc=desc, on_batch=on_batch)
         f = Featurized([t.trajectory_id for t in trajectories], [len(t) for t in trajectories], vecs, norms)
         if not np.isfinite(vecs).all():  # name them: a whole archive's ranking would fail on one
             bad = [tid for tid, v in zip(f.ids, f.split()) if not np.isfinite(v).all()]
@@ -191,14 +192,12 @@ class Engine:
 
             bar = tqdm(total=sum(len(t) for t in trajectories), desc="scoring", unit="pair")
         zero: dict[str, int] = {}  # trajectory id -> its pairs with no gradient w.r.t. the chosen layers
-        for chunk in chunks:
-            f = self.featurize(chunk)
+        for chunk in chunks:  # (the bar moves per featurizer batch: a chunk can be the whole archive)
+            f = self.featurize(chunk, on_batch=bar.update if bar is not None else None)
             vecs = f.vectors
             zero.update(f.zero_gradients())
             for a in aggregates:
                 out[a].append(self.score_vectors(vecs, a))
-            if bar is not None:
-                bar.update(len(vecs))
         if bar is not None:
             bar.close()
         warn_zero_gradients(zero)

@@ -16,7 +16,7 @@ import fnmatch
 import hashlib
 import json
 import logging
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -189,10 +189,12 @@ class Featurizer:
         return self.featurize_with_norms(obs_windows, actions, progress, desc)[0]
 
     def featurize_with_norms(self, obs_windows: np.ndarray, actions: np.ndarray, progress: bool = False,
-                             desc: str = "featurize") -> tuple[np.ndarray, np.ndarray]:
+                             desc: str = "featurize", on_batch: Callable[[int], object] | None = None,
+                             ) -> tuple[np.ndarray, np.ndarray]:
         """The unit vectors of :meth:`featurize` and float64 ``[N]`` norms of the (projected) raw
         gradients, ``|P(grad)|``: ``norm * vector`` is the projected raw gradient, which the averaged
-        influence of the paper's eq. 6 sums over the validation pairs."""
+        influence of the paper's eq. 6 sums over the validation pairs. ``on_batch(n)`` is called after
+        each batch of ``n`` pairs (a caller's progress bar)."""
         obs_windows = np.asarray(obs_windows, dtype=np.float32)
         actions = np.asarray(actions, dtype=np.float32)
         if obs_windows.ndim != 3 or obs_windows.shape[1] != self.history:
@@ -205,6 +207,8 @@ class Featurizer:
             a = torch.from_numpy(actions[lo:hi]).to(self.device)
             v, nrm = self._vectors(o, a)
             out[lo:hi], norms[lo:hi] = v.cpu().numpy(), nrm.cpu().numpy()
+            if on_batch is not None:
+                on_batch(hi - lo)
         return out, norms
 
 

@@ -412,3 +412,29 @@ def test_split_by_trajectory_cuts_and_checks_the_count():
     assert split_by_trajectory(np.zeros(0), []) == []
     with pytest.raises(InvalidInput, match="5 per-pair values for 6 pairs"):
         split_by_trajectory(np.zeros(5), [3, 3])
+
+
+def test_the_scoring_progress_bar_moves_per_featurizer_batch(setup, monkeypatch):
+    """It moved once per chunk, and a chunk is ~512 MB of vectors: with a small k the whole archive (60,000
+    pairs, 40 s) showed 0 % until it was done."""
+    import tqdm
+
+    d, ckpt, train, val, neg = setup
+    eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(64), batch_size=32)
+    eng.add_validation(val)
+    updates: list[int] = []
+
+    class Bar:
+        def __init__(self, *a, **kw):
+            pass
+
+        def update(self, n):
+            updates.append(n)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(tqdm, "tqdm", Bar)
+    n = sum(len(t) for t in train)
+    eng.score(train, progress=True)  # one chunk (k = 64)
+    assert sum(updates) == n and len(updates) == -(-n // 32)
