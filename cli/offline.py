@@ -116,9 +116,27 @@ def _file_out(outputs: Sequence[str | Path | None], inputs: Sequence[str | Path 
             if res == src or strict or res.exists():
                 where = "is" if res == src else "would replace a file of" if res.exists() else "is inside"
                 raise InvalidInput(f"{p} {where} {src}, an input of this command: choose another output path")
-        parent = next((q for q in res.parents if q.exists()), None)
-        if parent is not None and not os.access(parent, os.W_OK):
-            raise InvalidInput(f"{p}: {parent} is not writable")
+        _probe_writable(p)
+
+
+def _probe_writable(p: str | Path) -> None:
+    """``p`` can be created: its nearest existing folder is a folder and takes a file (a probe, not
+    ``os.access``, which says yes to root everywhere). Checked before the work: a rank of 60,000 pairs
+    ended in ``No such file or directory: '/proc/.r.csv.tmp'``, a training in ``File exists``."""
+    import tempfile
+
+    from qoq.indexer.errors import InvalidInput
+
+    parent = next((q for q in Path(p).resolve().parents if q.exists()), None)
+    if parent is None:
+        return
+    if not parent.is_dir():
+        raise InvalidInput(f"{p}: {parent} is a file, not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=parent, prefix=".qoq-probe-"):
+            pass
+    except OSError as e:
+        raise InvalidInput(f"{p}: cannot write in {parent} ({e.strerror or e})") from None
 
 
 def cmd_train(a: argparse.Namespace) -> int:
@@ -155,6 +173,7 @@ def _check_output(out: str, check_replaceable, *inputs: str | None) -> None:
     from qoq.indexer.errors import InvalidInput
 
     check_replaceable(out)
+    _probe_writable(out)
     dst = Path(out).resolve()
     for p in inputs:
         if p and Path(p).resolve() != dst and Path(p).resolve().is_relative_to(dst):

@@ -393,12 +393,18 @@ def test_outputs_that_are_an_input_or_inside_one_or_unwritable_are_refused_first
     (tmp_path / "train.qoq_scores.csv").rmdir()
     assert main(rank + ["--out", str(tmp_path / "ok.csv"), "--write-back"]) == 0  # the archive's own write-back file
     assert (tmp_path / "train.qoq_scores.csv").read_text() == (tmp_path / "ok.csv").read_text()
-    ro = tmp_path / "ro"  # (root writes into a 0o555 folder: the check is os.access, as on a read-only mount)
-    ro.mkdir()
-    monkeypatch.setattr(os, "access", lambda path, mode: Path(path) != ro)
+    # checked before the work by writing a probe (os.access says yes to root everywhere): /proc takes no
+    # file, and a file cannot be a folder -- a rank ended after scoring in "No such file or directory:
+    # '/proc/.r.csv.tmp'", a training in "File exists"
     capsys.readouterr()
-    assert main(["train", "--archive", str(h5), "--policy", "mlp", "--out", str(ro / "p.pt")]) == 2
-    assert f"{ro} is not writable" in capsys.readouterr().err
+    assert main(["train", "--archive", str(h5), "--policy", "mlp", "--out", "/proc/qoq/p.pt"]) == 2
+    assert "/proc/qoq/p.pt: cannot write in /proc" in capsys.readouterr().err
+    (tmp_path / "a.csv").write_text("x")
+    assert main(["train", "--archive", str(h5), "--policy", "mlp", "--out", str(tmp_path / "a.csv" / "p.pt")]) == 2
+    assert f"{tmp_path / 'a.csv'} is a file, not a folder" in capsys.readouterr().err
+    assert main(rank + ["--out", "/proc/r.csv"]) == 2 and "cannot write in /proc" in capsys.readouterr().err
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", "c", "--validation", str(h5), "--out",
+                 "/proc/ix"]) == 2 and "/proc/ix: cannot write in /proc" in capsys.readouterr().err
 
 
 def test_a_checkpoint_that_cannot_be_written_is_an_os_error_and_leaves_no_temp_file(tmp_path, monkeypatch):
