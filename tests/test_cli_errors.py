@@ -387,12 +387,12 @@ def test_outputs_that_are_an_input_or_inside_one_or_unwritable_are_refused_first
     # a new file in a dataset folder replaces nothing: `qoq rank --archive . --out ranking.csv` (was refused)
     assert main(zrank + ["--out", str(artefacts.archive / "ranking.csv")]) == 0
     (artefacts.archive / "ranking.csv").unlink()
-    (tmp_path / "train.qoq_scores.csv").mkdir()  # where --write-back goes
+    (tmp_path / "train.hdf5.qoq_scores.csv").mkdir()  # where --write-back goes
     assert main(rank + ["--out", str(tmp_path / "r.csv"), "--write-back"]) == 2
     assert not (tmp_path / "r.csv").exists() and not list(tmp_path.glob(".*.tmp"))
-    (tmp_path / "train.qoq_scores.csv").rmdir()
+    (tmp_path / "train.hdf5.qoq_scores.csv").rmdir()
     assert main(rank + ["--out", str(tmp_path / "ok.csv"), "--write-back"]) == 0  # the archive's own write-back file
-    assert (tmp_path / "train.qoq_scores.csv").read_text() == (tmp_path / "ok.csv").read_text()
+    assert (tmp_path / "train.hdf5.qoq_scores.csv").read_text() == (tmp_path / "ok.csv").read_text()
     # checked before the work by writing a probe (os.access says yes to root everywhere): /proc takes no
     # file, and a file cannot be a folder -- a rank ended after scoring in "No such file or directory:
     # '/proc/.r.csv.tmp'", a training in "File exists"

@@ -383,9 +383,11 @@ def test_bytes_ids_and_write_back_from_inside_a_store(tmp_path, monkeypatch):
     assert [t.trajectory_id for t in read(tmp_path / "s.zarr")] == ["demo_0", "demo_1"]
     assert [t.trajectory_id for t in read_zarr(tmp_path / "s.zarr")] == ["demo_0", "demo_1"]
     monkeypatch.chdir(tmp_path / "s.zarr" / "data")
-    assert default_scores_path("..", "replay_buffer") == tmp_path / "s.qoq_scores.csv"
+    assert default_scores_path("..", "replay_buffer") == tmp_path / "s.zarr.qoq_scores.csv"
     monkeypatch.chdir(tmp_path / "s.zarr")
-    assert default_scores_path(".", "replay_buffer") == tmp_path / "s.qoq_scores.csv"
+    assert default_scores_path(".", "replay_buffer") == tmp_path / "s.zarr.qoq_scores.csv"
+    # an hdf5 file and the store qoq import made of it: one scores file each (they shared one)
+    assert default_scores_path(tmp_path / "s.hdf5", "robomimic") == tmp_path / "s.hdf5.qoq_scores.csv"
 
 
 def test_rank_checks_its_scores_path_before_writing_anything(tmp_path, capsys):

@@ -87,15 +87,12 @@ def write_lerobot_scores(path: str | os.PathLike, ranking: Sequence[Scored]) -> 
 
 
 def default_scores_path(source: str | os.PathLike, fmt: str) -> Path:
-    """Where ``--write-back`` puts scores: inside a LeRobot folder's meta/, else a sibling CSV
-    (``demo.hdf5`` -> ``demo.qoq_scores.csv``; a zarr store is never written into)."""
+    """Where ``--write-back`` puts scores: inside a LeRobot folder's meta/, else a sibling CSV named after
+    the whole source name (``demo.hdf5`` -> ``demo.hdf5.qoq_scores.csv``; a zarr store is never written
+    into). Without its suffix, ``demo.hdf5`` and the ``demo.zarr`` that ``qoq import`` makes of it wrote
+    one file, each run replacing the other's scores."""
     source = Path(source).resolve()  # ('.' or '..' has no name of its own)
     if fmt == "lerobot":
         return source / SCORES_FILE
-    name = source.name
-    for suf in (".zarr.zip", ".zarr", ".hdf5", ".h5"):
-        if name.endswith(suf):
-            name = name[: -len(suf)]
-            break
-    return source.with_name(f"{name}.qoq_scores.csv")
+    return source.with_name(f"{source.name}.qoq_scores.csv")
 
