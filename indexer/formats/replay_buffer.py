@@ -109,6 +109,11 @@ def _read(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[Traject
                            f"(comma-separated, concatenated in order), from {cand}")
     missing = [k for k in keys if k not in names]
     if missing:
+        joined = _imported_as(root) if "obs" in names else None
+        if joined and sorted(joined) == sorted(keys):  # (the refusal is right; the message said only "lacks")
+            raise InvalidInput(f"{path}: qoq import joined {','.join(joined)} into data/obs in that order; "
+                               f"{','.join(keys)} is another order (the columns would misalign): pass that order, "
+                               "or import the source again with this one")
         raise InvalidInput(f"{path}: data/ lacks {missing}; has {names}")
     if act_key in keys:
         raise InvalidInput(f"{path}: '{act_key}' cannot be an observation key")
