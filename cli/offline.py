@@ -68,7 +68,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("rank", help="score and rank every trajectory of an archive")
     r.add_argument("--index", required=True)
     r.add_argument("--archive", required=True)
-    r.add_argument("--out", help="CSV: trajectory_id,score,rank,n_pairs,selected")
+    r.add_argument("--out", help="CSV: trajectory_id,score,rank,n_pairs,selected (a .parquet path: the same table "
+                   "as parquet)")
     r.add_argument("--write-back", action="store_true", help="also write scores next to the source archive "
                    "(LeRobot: meta/qoq_scores.parquet; others: <file name>.qoq_scores.csv beside it, "
                    "e.g. demo.hdf5.qoq_scores.csv)")
@@ -81,7 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--batch-size", type=positive_int, default=64)
     r.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="local: this process; ray: Ray Data actors (pip install 'qoq[ray]')")
-    r.add_argument("--num-workers", type=positive_int, default=2, help="Ray featurizer actors (--engine ray)")
+    r.add_argument("--num-workers", type=positive_int, help="Ray featurizer actors (--engine ray; default 2)")
     r.add_argument("--block-size", type=positive_int, default=16, help="trajectories per Ray block (--engine ray)")
     r.set_defaults(func=cmd_rank)
 
@@ -184,6 +185,7 @@ def _check_output(out: str, check_replaceable, *inputs: str | None) -> None:
 def cmd_index_build(a: argparse.Namespace) -> int:
     from qoq.indexer.config import ProjectorConfig
     from qoq.indexer.engine import Engine
+    from qoq.indexer.errors import InvalidInput
     from qoq.indexer.formats import obs_keys_used
     from qoq.indexer.index import IndexConfig, check_replaceable
     from qoq.indexer.policies import checkpoint_extra
@@ -193,6 +195,10 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     keys = obs_keys_for(a.obs_keys, checkpoint_extra(a.checkpoint).get("obs_keys"), f"checkpoint {a.checkpoint}")
     cfg = IndexConfig(kind=a.index_type, nlist=a.nlist, nprobe=a.nprobe, hnsw_m=a.hnsw_m, ef_search=a.ef_search)
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(a.proj_dim, a.seed), a.batch_size)
+    d = eng.featurizer.n_params
+    if a.proj_dim and a.proj_dim > d:  # before any work: --proj-dim 1e9 ended in a 447 GiB allocation
+        raise InvalidInput(f"--proj-dim {a.proj_dim} exceeds the {d} gradient parameters of the chosen layers: "
+                           f"bins past {d} stay empty; use --proj-dim none (the exact gradients, dim {d}) or a k below {d}")
     eng.index.set_index_config(cfg)
     n_pos = eng.add_validation(read_archive(a.validation, keys, a.filter_key), "positive", progress=True)
     keys = obs_keys_used(a.validation, keys, filter_key=a.filter_key)  # (a default robomimic read: the keys it took)
@@ -201,11 +207,9 @@ def cmd_index_build(a: argparse.Namespace) -> int:
              if a.negative else 0)
     eng.index.rebuild()
     eng.save(a.out)
-    k = eng.featurizer.config.projector.proj_dim
-    if k and k >= eng.featurizer.n_params:
-        print(f"note: k={k} is not below the {eng.featurizer.n_params} gradient parameters, so OPORP does not "
-              f"compress them here: --proj-dim none scores with the exact gradients at dim {eng.featurizer.n_params}",
-              file=sys.stderr)
+    if a.proj_dim and a.proj_dim == d:
+        print(f"note: k={a.proj_dim} equals the {d} gradient parameters, so OPORP does not compress them here "
+              "(--proj-dim none scores with the exact gradients at the same dim)", file=sys.stderr)
     print(f"index {a.out} ({cfg.kind}): {n_pos} positive / {n_neg} negative pairs, dim {eng.featurizer.dim}, "
           f"{eng.featurizer.n_params} gradient parameters, config {eng.config_hash}")
     return 0
@@ -220,6 +224,8 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
     if not (a.out or a.write_back or a.scores_out):
         raise InvalidInput("nothing to write: give --out, --write-back or --scores-out")
+    if a.num_workers is not None and a.engine != "ray":  # (it was ignored without a word)
+        raise InvalidInput("--num-workers sets Ray's actors: it needs --engine ray")
     if a.scores_out:
         check_scores_path(a.scores_out)  # before the archive is scored and --out written
     back = write_back_path(a.archive, a.scores_out).resolve() if a.write_back or a.scores_out else None
@@ -232,7 +238,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
     if a.engine == "ray":
         from qoq.indexer.ray_rank import rank_ray
 
-        ranking, _ = rank_ray(a.index, trajs, a.budget, a.aggregate, num_workers=a.num_workers,
+        ranking, _ = rank_ray(a.index, trajs, a.budget, a.aggregate, num_workers=a.num_workers or 2,
                               batch_size=a.batch_size, checkpoint=a.checkpoint, trajectories_per_block=a.block_size)
     else:
         from qoq.indexer.engine import Engine
@@ -241,7 +247,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
         ranking, _ = eng.rank(trajs, a.budget, a.aggregate, progress=True)
     written = []
     if a.out:
-        write_scores_table(a.out, ranking, csv_whatever_suffix=True)
+        write_scores_table(a.out, ranking, csv_whatever_suffix=Path(a.out).suffix != ".parquet")  # (.parquet was CSV text)
         written.append(str(a.out))
     if a.write_back or a.scores_out:
         written.append(str(write_back(a.archive, ranking, a.scores_out)))

@@ -170,8 +170,18 @@ def test_small_misuses_get_plain_answers(artefacts, tmp_path, capsys):
     assert main(build + ["--checkpoint", str(tmp_path / "junk.pt")]) == 2
     err = capsys.readouterr().err
     assert "not a readable QoQ checkpoint (not a file of tensors alone" in err and "weights_only" not in err
-    assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", "100000"]) == 0
-    assert "OPORP does not compress them here: --proj-dim none" in capsys.readouterr().err
+    # a k above the gradient's dim only adds empty bins (--proj-dim 1e9 ended in a 447 GiB allocation): refused
+    # before any work; k equal to it is a signed permutation (noted)
+    assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", "64"]) == 0
+    import re
+
+    d = int(re.search(r"(\d+) gradient parameters", capsys.readouterr().out).group(1))
+    assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", str(d + 1)]) == 2
+    assert f"--proj-dim {d + 1} exceeds the {d} gradient parameters" in capsys.readouterr().err
+    assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", "1000000000"]) == 2
+    capsys.readouterr()
+    assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", str(d)]) == 0
+    assert "OPORP does not compress them here" in capsys.readouterr().err
 
 
 def test_a_closed_stdout_is_a_quiet_exit():
@@ -299,6 +309,10 @@ def test_a_policy_factory_that_is_not_callable(artefacts, capsys):
     assert main(["index", "build", "--policy", "os:path", "--checkpoint", str(artefacts.checkpoint), "--validation",
                  str(artefacts.archive), "--out", "unused"]) == 2
     assert "not a callable factory" in capsys.readouterr().err
+    # a factory that raises: its error, named, not a traceback (json.loads of a checkpoint path fails)
+    assert main(["index", "build", "--policy", "json:loads", "--checkpoint", str(artefacts.checkpoint), "--validation",
+                 str(artefacts.archive), "--out", "unused"]) == 2
+    assert "policy factory 'json:loads' failed on" in capsys.readouterr().err
 
 
 def test_terminate_as_interrupt_keeps_nohup_and_ignores_repeats():
@@ -418,3 +432,15 @@ def test_a_checkpoint_that_cannot_be_written_is_an_os_error_and_leaves_no_temp_f
     with pytest.raises(OSError, match="cannot write the checkpoint"):
         save_checkpoint(build("mlp", obs_dim=3, action_dim=2), tmp_path / "p.pt")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_rank_num_workers_without_ray_and_a_parquet_out(artefacts, tmp_path, capsys):
+    """--num-workers without --engine ray was ignored without a word; --out r.parquet wrote CSV text."""
+    rank = ["rank", "--index", str(artefacts.index), "--archive", str(artefacts.archive)]
+    assert main(rank + ["--out", str(tmp_path / "r.csv"), "--num-workers", "3"]) == 2
+    assert "--num-workers sets Ray's actors: it needs --engine ray" in capsys.readouterr().err
+    pq = pytest.importorskip("pyarrow.parquet")
+    assert main(rank + ["--out", str(tmp_path / "r.parquet")]) == 0 and main(rank + ["--out", str(tmp_path / "r.csv")]) == 0
+    t = pq.read_table(tmp_path / "r.parquet").to_pydict()
+    rows = [line.split(",") for line in (tmp_path / "r.csv").read_text().splitlines()[1:]]
+    assert t["trajectory_id"] == [r[0] for r in rows] and t["rank"] == [int(r[2]) for r in rows]

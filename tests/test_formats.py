@@ -183,6 +183,8 @@ def test_the_observation_keys_travel_from_the_checkpoint_to_the_index_and_are_en
     assert [d[1].shape for d in read_demos(imp, ["agent_pos", "state"])] == [(7, 5)] * 6  # (qoq stream's reader)
     assert main(["import", str(p), str(tmp_path / "other.zarr"), "--obs-keys", "state,agent_pos"]) == 0
     assert main(["rank", "--index", ix, "--archive", str(tmp_path / "other.zarr"), "--out", str(tmp_path / "e.csv")]) == 2
+    assert "qoq import joined state,agent_pos into data/obs in that order; agent_pos,state is another order" in \
+        capsys.readouterr().err  # (it said only "data/ lacks [...]; has ['action', 'obs']")
 
 
 def test_keys_a_default_read_of_a_robomimic_file_picks_are_recorded_and_enforced(tmp_path, capsys):

@@ -99,7 +99,10 @@ def load_policy(spec: str, checkpoint: str | Path) -> nn.Module:
     if not callable(factory):
         raise InvalidInput(f"policy factory {spec!r} is a {type(factory).__name__}, not a callable "
                            "factory(checkpoint_path) -> nn.Module")
-    policy = factory(str(checkpoint))
+    try:
+        policy = factory(str(checkpoint))
+    except Exception as e:  # the user's code: say whose and what, not a traceback through ours
+        raise InvalidInput(f"policy factory {spec!r} failed on {checkpoint}: {type(e).__name__}: {e}") from e
     if not isinstance(policy, nn.Module) or not callable(getattr(policy, "per_sample_loss", None)):
         raise InvalidInput(f"{spec} returned {type(policy).__name__}, not an nn.Module with per_sample_loss(obs, action)")
     return policy.eval()
