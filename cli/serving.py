@@ -146,25 +146,11 @@ def _connect(a: argparse.Namespace):
     return connect(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name)
 
 
-FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "FAILED_PRECONDITION")  # no demo can pass
-
-
-def _describe(e: Exception) -> tuple[str, bool]:
-    """A one-line message for a demo's failure, and whether it dooms every other demo too."""
-    code = getattr(e, "code", None)
-    if callable(code) and callable(getattr(e, "details", None)):  # a grpc.RpcError
-        name = e.code().name
-        return f"server answered {name}: {e.details()}", name in FATAL
-    return f"{type(e).__name__}: {e}", False
-
-
 def cmd_stream(a: argparse.Namespace) -> int:
-    import queue
-    from collections import deque
-
     import numpy as np
 
     from qoq.client.archive import ObsKeysError, read_demos
+    from qoq.client.replay import replay
     from qoq.indexer.errors import InvalidInput
     from qoq.indexer.storage import obs_keys_for
 
@@ -192,17 +178,6 @@ def cmd_stream(a: argparse.Namespace) -> int:
         if want and got != {want}:
             client.close()
             raise InvalidInput(f"{a.archive}: {what} dim {sorted(got)} but the server's index takes {want}")
-    todo: queue.Queue = queue.Queue()
-    for d in demos:
-        todo.put(d)
-    lat: list[float] = []
-    lock = threading.Lock()
-    errors: list[str] = []
-    counts = {"finished": 0, "duplicates": 0}
-    stop = threading.Event()  # a failure no other demo can get past (auth, server gone)
-    period = 1.0 / a.hz if a.hz > 0 else 0.0
-    window = a.window
-
     hushed = threading.Event()  # stdout went away (`qoq stream ... | head`): go on streaming, quietly
 
     def say(msg: str) -> None:
@@ -212,74 +187,40 @@ def cmd_stream(a: argparse.Namespace) -> int:
             except BrokenPipeError:
                 hushed.set()
 
-    def station(k: int) -> None:
-        while not stop.is_set():
-            try:
-                tid, obs, act = todo.get_nowait()
-            except queue.Empty:
-                return
-            tid = a.prefix + tid
-            mine, dup, stream = [], 0, None
-            try:
-                stream, t0, sent = client.open(tid), time.perf_counter(), deque()
-                for i in range(len(obs)):
-                    if period:
-                        time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
-                    sent.append(time.perf_counter())
-                    stream.send_async(obs[i], act[i])
-                    while len(sent) >= window or (i == len(obs) - 1 and sent):
-                        r = stream.receive()
-                        mine.append(time.perf_counter() - sent.popleft())
-                        dup += r.duplicate
-                        if r.step % max(1, int(a.hz or 20)) == 0:
-                            say(f"station {k:2d} {tid} step {r.step:4d} score {r.score:+.4f} "
-                                f"mean {r.running_mean:+.4f}")
-                f = stream.finish()
-                with lock:
-                    counts["finished"] += 1
-                tr = f.trajectory
-                say(f"station {k:2d} {tid} finished: score {tr.score:+.4f} rank {tr.rank}/{f.n_trajectories} "
-                    f"{'IN' if tr.in_budget else 'out of'} budget {f.budget}")
-            except Exception as e:  # noqa: BLE001 -- report it; go on with the next demo unless none can pass
-                if stream is not None:
-                    stream.cancel()  # (else its request thread and the server's stream slot stay taken)
-                msg, fatal = _describe(e)
-                with lock:
-                    errors.append(f"{tid}: {msg}")
-                if fatal:
-                    stop.set()
-            finally:
-                with lock:
-                    lat.extend(mine)
-                    counts["duplicates"] += dup
+    every = max(1, int(a.hz or 20))
 
-    t0 = time.perf_counter()
-    threads = [threading.Thread(target=station, args=(k,), daemon=True) for k in range(a.stations)]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
-    wall = time.perf_counter() - t0
+    def on_score(k: int, tid: str, r) -> None:
+        if r.step % every == 0:
+            say(f"station {k:2d} {tid} step {r.step:4d} score {r.score:+.4f} mean {r.running_mean:+.4f}")
+
+    def on_finish(k: int, tid: str, f) -> None:
+        tr = f.trajectory
+        say(f"station {k:2d} {tid} finished: score {tr.score:+.4f} rank {tr.rank}/{f.n_trajectories} "
+            f"{'IN' if tr.in_budget else 'out of'} budget {f.budget}")
+
+    res = replay(client, [(a.prefix + tid, obs, act) for tid, obs, act in demos], a.stations, a.hz, a.window,
+                 on_score, on_finish)
+    lat, dup = res.latencies, res.duplicates
     if lat:
         ms = np.asarray(lat) * 1e3
         # with more than one pair in flight a score is read only when the window fills, so the time from
         # send to read is not the score's latency: it is reported with --window 1 alone
-        late = (f"latency p50 {np.percentile(ms, 50):.1f} ms p99 {np.percentile(ms, 99):.1f} ms" if window == 1
+        late = (f"latency p50 {np.percentile(ms, 50):.1f} ms p99 {np.percentile(ms, 99):.1f} ms" if a.window == 1
                 else "latency measured with --window 1 only")
-        print(f"{len(ms)} pairs from {counts['finished']} of {len(demos)} demos in {wall:.1f}s ({len(ms) / wall:.0f} "
-              f"pairs/s); {late}")
-    if counts["duplicates"] and counts["duplicates"] == len(lat):
+        print(f"{len(ms)} pairs from {res.finished} of {len(demos)} demos in {res.wall_s:.1f}s "
+              f"({len(ms) / res.wall_s:.0f} pairs/s); {late}")
+    if dup and dup == len(lat):
         print(f"all {len(lat)} pairs were already stored (a replay of stored demos: scores as stored, nothing new; "
               "--prefix replays them as new trajectories)")
-    elif counts["duplicates"]:
-        print(f"{counts['duplicates']} of those pairs were already stored (sent before, e.g. by a run that stopped: "
-              f"their stored scores came back) and {len(lat) - counts['duplicates']} were new")
-    for e in errors:
+    elif dup:
+        print(f"{dup} of those pairs were already stored (sent before, e.g. by a run that stopped: "
+              f"their stored scores came back) and {len(lat) - dup} were new")
+    for e in res.errors:
         print(f"qoq stream: error: {e}", file=sys.stderr)
-    if stop.is_set() and not todo.empty():
-        print(f"qoq stream: {todo.qsize()} demos not streamed", file=sys.stderr)
+    if res.not_streamed:
+        print(f"qoq stream: {res.not_streamed} demos not streamed", file=sys.stderr)
     client.close()
-    return 2 if errors else 0
+    return 2 if res.errors else 0
 
 
 def cmd_top(a: argparse.Namespace) -> int:

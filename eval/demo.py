@@ -145,48 +145,29 @@ class LiveTable:
 
 
 def stream_demos(addr: str, demos: Sequence[Trajectory], stations: int, hz: float, table: LiveTable) -> dict[str, list[float]]:
-    """Each station thread takes the next demo and streams it pair by pair at ``hz``."""
+    """Each station thread takes the next demo and streams it pair by pair at ``hz``
+    (:func:`qoq.client.replay.replay`, as ``qoq stream``); returns each demo's streamed pair scores."""
     from qoq.client import connect
+    from qoq.client.replay import replay
 
     client = connect(addr)
-    todo = list(demos)
-    lock = threading.Lock()
-    scores: dict[str, list[float]] = {}
-    errors: list[str] = []
+    scores: dict[str, list[float]] = {d.trajectory_id: [] for d in demos}
 
-    def station() -> None:
-        while True:
-            with lock:
-                if not todo:
-                    return
-                d = todo.pop(0)
-            try:
-                mine = []
-                with client.open(d.trajectory_id) as s:
-                    t0 = time.perf_counter()
-                    for i in range(len(d)):
-                        time.sleep(max(0.0, t0 + i / hz - time.perf_counter()) if hz > 0 else 0.0)
-                        r = s.send(d.obs[i], d.action[i])
-                        mine.append(r.score)
-                        table.update(d.trajectory_id, int(r.n_pairs), r.running_mean)
-                    f = s.finish()
-                table.update(d.trajectory_id, int(f.trajectory.n_pairs), f.trajectory.score, done=True)
-                with lock:
-                    scores[d.trajectory_id] = mine
-            except Exception as e:  # noqa: BLE001 -- collected and reported as a failed stage
-                with lock:
-                    errors.append(f"{d.trajectory_id}: {e}")
+    def on_score(_k: int, tid: str, r) -> None:
+        scores[tid].append(r.score)  # (one station per demo: no lock needed)
+        table.update(tid, int(r.n_pairs), r.running_mean)
 
-    threads = [threading.Thread(target=station, daemon=True) for _ in range(stations)]
-    for th in threads:
-        th.start()
-    while any(th.is_alive() for th in threads):
-        table.draw()
-        time.sleep(0.5)
+    def on_finish(_k: int, tid: str, f) -> None:
+        table.update(tid, int(f.trajectory.n_pairs), f.trajectory.score, done=True)
+
+    try:
+        res = replay(client, [(d.trajectory_id, d.obs, d.action) for d in demos], stations, hz, 1, on_score,
+                     on_finish, on_tick=table.draw)
+    finally:
+        client.close()
     table.draw()
-    client.close()
-    if errors:
-        raise RuntimeError(f"{len(errors)} streams failed, e.g. {errors[0]}")
+    if res.errors:
+        raise RuntimeError(f"{len(res.errors)} streams failed, e.g. {res.errors[0]}")
     return scores
 
 

@@ -9,7 +9,7 @@ from server_fixtures import artefacts, server  # noqa: F401
 
 
 def test_client_and_station_commands_import_no_torch():
-    code = ("import sys; from qoq.cli.main import build_parser; build_parser(); import qoq.client, qoq.client.archive, qoq.client.aio; "
+    code = ("import sys; from qoq.cli.main import build_parser; build_parser(); import qoq.client, qoq.client.archive, qoq.client.aio, qoq.client.replay; "
             "import qoq.cli.serving; assert 'torch' not in sys.modules, 'torch imported'; "
             "assert not any(m.startswith(('qoq.indexer', 'qoq.server')) for m in sys.modules)")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
@@ -190,3 +190,49 @@ def test_the_station_reader_reads_a_zipped_store_as_the_directory(tmp_path):
     with pytest.raises(InvalidInput) as e2:
         read_archive(z, obs_keys=["no_such_key"])
     assert e1.value and e2.value and not zip_is_open()
+
+
+def test_replay_streams_every_demo_reports_a_bad_one_and_stops_at_a_fatal_error(artefacts, tmp_path):
+    """The replay `qoq stream` and `qoq demo` share (they were two copies of the station loop)."""
+    import threading
+
+    import numpy as np
+
+    from qoq.client import connect
+    from qoq.client.replay import replay
+    from server_fixtures import InProcess
+
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        demos = [(f"r{i}", t.obs, t.action) for i, t in enumerate(artefacts.trajectories[:5])]
+        demos.insert(2, ("bad", np.zeros((3, 4)), np.zeros((3, 2))))  # obs of 4 values: INVALID_ARGUMENT
+        seen, done, lock = [], [], threading.Lock()
+
+        def on_score(k, tid, r):
+            with lock:
+                seen.append((tid, r.step))
+
+        res = replay(s.client, demos, stations=3, hz=0, window=2, on_score=on_score,
+                     on_finish=lambda k, tid, f: done.append((tid, f.trajectory.n_pairs)))
+        n = sum(len(t) for t in artefacts.trajectories[:5])
+        assert res.finished == 5 and len(res.latencies) == len(seen) == n and res.duplicates == 0
+        assert sorted(done) == sorted((f"r{i}", len(t)) for i, t in enumerate(artefacts.trajectories[:5]))
+        assert len(res.errors) == 1 and res.errors[0].startswith("bad: server answered INVALID_ARGUMENT")
+        assert res.not_streamed == 0
+        for tid, _, _ in demos[:2]:  # in order, each step once
+            assert [st for t, st in seen if t == tid] == list(range(len(dict((d[0], d) for d in demos)[tid][1])))
+        again = replay(s.client, demos[:1], stations=1, hz=0)  # a replay of stored pairs: duplicates
+        assert again.duplicates == len(demos[0][1]) and again.finished == 1
+    finally:
+        s.close()
+    tok = tmp_path / "tokens"
+    tok.write_text("st good\n")
+    s = InProcess(artefacts.index, tmp_path / "store2", tokens=str(tok), client_token="good")
+    try:
+        intruder = connect(s.addr, "wrong")
+        res = replay(intruder, demos, stations=2, hz=0)  # UNAUTHENTICATED: no demo can pass, stop taking them
+        intruder.close()
+        assert res.finished == 0 and all("UNAUTHENTICATED" in e for e in res.errors)
+        assert len(res.errors) <= 2 and res.not_streamed == len(demos) - len(res.errors)
+    finally:
+        s.close()

@@ -1,0 +1,108 @@
+"""Replay recorded demos to a server as teleoperation stations would: station threads each take the next
+demo and stream it pair by pair at a sensor rate. ``qoq stream`` and ``qoq demo`` both replay this way."""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .api import QoQClient
+from qoq.proto.qoq.v1 import qoq_pb2 as pb
+
+# a failure no other demo can get past either: the replay stops taking demos
+FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "FAILED_PRECONDITION")
+
+Demo = tuple[str, np.ndarray, np.ndarray]  # (trajectory id, obs [T, D], action [T, A])
+
+
+def describe(e: Exception) -> tuple[str, bool]:
+    """A one-line message for a demo's failure, and whether it dooms every other demo too."""
+    code = getattr(e, "code", None)
+    if callable(code) and callable(getattr(e, "details", None)):  # a grpc.RpcError
+        name = e.code().name
+        return f"server answered {name}: {e.details()}", name in FATAL
+    return f"{type(e).__name__}: {e}", False
+
+
+@dataclass
+class Replayed:
+    latencies: list[float] = field(default_factory=list)  # seconds from send to read, per pair
+    finished: int = 0
+    duplicates: int = 0  # pairs the server had stored already
+    errors: list[str] = field(default_factory=list)  # "trajectory id: message"
+    not_streamed: int = 0  # demos left when a fatal error stopped the replay
+    wall_s: float = 0.0
+
+
+def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, window: int = 1,
+           on_score: Callable[[int, str, pb.PairScore], object] | None = None,
+           on_finish: Callable[[int, str, pb.FinishTrajectoryResponse], object] | None = None,
+           on_tick: Callable[[], object] | None = None, tick_s: float = 0.5) -> Replayed:
+    """Stream ``demos`` from ``stations`` threads at ``hz`` pairs per second each (0: as fast as the server
+    answers) with up to ``window`` pairs in flight per station. ``on_score(station, id, score)`` sees every
+    score, ``on_finish(station, id, response)`` every finished demo, ``on_tick()`` runs every ``tick_s`` while
+    the stations stream (a live table). A demo that fails is reported in ``errors`` and the station goes on
+    with the next one, unless the failure is one no demo can get past (:data:`FATAL`)."""
+    todo: queue.Queue = queue.Queue()
+    for d in demos:
+        todo.put(d)
+    out, lock, stop = Replayed(), threading.Lock(), threading.Event()
+    period = 1.0 / hz if hz > 0 else 0.0
+    window = max(1, window)
+
+    def station(k: int) -> None:
+        while not stop.is_set():
+            try:
+                tid, obs, act = todo.get_nowait()
+            except queue.Empty:
+                return
+            lat, dup, stream = [], 0, None
+            try:
+                stream, t0, sent = client.open(tid), time.perf_counter(), deque()
+                for i in range(len(obs)):
+                    if period:
+                        time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
+                    sent.append(time.perf_counter())
+                    stream.send_async(obs[i], act[i])
+                    while len(sent) >= window or (i == len(obs) - 1 and sent):
+                        r = stream.receive()
+                        lat.append(time.perf_counter() - sent.popleft())
+                        dup += r.duplicate
+                        if on_score is not None:
+                            on_score(k, tid, r)
+                f = stream.finish()
+                with lock:
+                    out.finished += 1
+                if on_finish is not None:
+                    on_finish(k, tid, f)
+            except Exception as e:  # noqa: BLE001 -- reported; the next demo unless none can pass
+                if stream is not None:
+                    stream.cancel()  # (else its request thread and the server's stream slot stay taken)
+                msg, fatal = describe(e)
+                with lock:
+                    out.errors.append(f"{tid}: {msg}")
+                if fatal:
+                    stop.set()
+            finally:
+                with lock:
+                    out.latencies.extend(lat)
+                    out.duplicates += dup
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=station, args=(k,), daemon=True) for k in range(stations)]
+    for th in threads:
+        th.start()
+    if on_tick is None:
+        for th in threads:
+            th.join()
+    while any(th.is_alive() for th in threads):
+        on_tick()
+        time.sleep(tick_s)
+    out.wall_s = time.perf_counter() - t0
+    out.not_streamed = todo.qsize() if stop.is_set() else 0
+    return out
