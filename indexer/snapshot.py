@@ -16,7 +16,7 @@ import faiss
 import numpy as np
 
 from .errors import ConfigMismatch, CorruptArtefact, InvalidInput
-from .storage import fsync_dir, read_json, refuse_to_replace
+from .storage import fsync_dir, read_json, refuse_to_replace, swap_in
 
 if TYPE_CHECKING:
     from .index import ValidationIndex
@@ -68,14 +68,7 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
                                                      "info": s.info}
         (tmp / MANIFEST).write_text(json.dumps(manifest))
         _fsync_dir(tmp)
-        if directory.exists():
-            old = directory.with_name(f".{directory.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(directory, old)
-            os.replace(tmp, directory)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, directory)
+        swap_in(tmp, directory, directory.with_name(f".{directory.name}.old"))  # (a kill: see recover)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

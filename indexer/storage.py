@@ -56,6 +56,19 @@ def check_replaceable(path: str | os.PathLike) -> None:
     refuse_to_replace(path, "zarr store written by QoQ", _qoq_zarr)
 
 
+def swap_in(tmp: Path, path: Path, aside: Path) -> None:
+    """Rename the folder ``tmp`` onto ``path``: an existing ``path`` is renamed to ``aside`` first and deleted
+    once ``tmp`` is in, so a kill at any point leaves the old one or the new one whole (the old one at
+    ``aside`` when ``path`` is missing: the reader's to move back)."""
+    if path.exists() or path.is_symlink():
+        shutil.rmtree(aside, ignore_errors=True)
+        os.replace(path, aside)
+        os.replace(tmp, path)
+        shutil.rmtree(aside, ignore_errors=True)
+    else:
+        os.replace(tmp, path)
+
+
 def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attrs: dict | None = None) -> Path:
     """Write ``trajectories`` as a ReplayBuffer-layout zarr store at ``path`` (replacing it). Contexts of
     cut-out trajectories (``Trajectory.context``) go to ``data/context`` + ``meta/context_ends``."""
@@ -92,14 +105,7 @@ def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attr
             succ = np.array([-1 if t.success is None else int(t.success) for t in trajectories], dtype=np.int8)
             meta.create_array("success", data=succ)
         root.attrs.update({"format": "qoq.replay_buffer", "version": 1, **(attrs or {})})
-        if path.exists() or path.is_symlink():  # the old store aside, the new one in, the old one deleted:
-            old = aside(path)                     # a kill at any point leaves one whole (recover_store)
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        swap_in(tmp, path, aside(path))  # a kill at any point leaves one store whole (recover_store)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         recover_store(path)  # (a rename that failed: the old store back in place at once)
