@@ -51,7 +51,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--layers", nargs="+", help="glob patterns over named_parameters() (default: the policy's own "
                    "choice -- the transformer's blocks.*, ln_f.*, head.*; else all but the input encoder: names "
                    "starting with encoder., obs_encoder. or vision)")
-    b.add_argument("--proj-dim", type=proj_dim, default=8192, help="OPORP bins k, or 'none' for exact gradients (default 8192)")
+    b.add_argument("--proj-dim", type=proj_dim, default=DEFAULT_K,
+                   help="OPORP bins k, or 'none' for exact gradients (default 8192; refused above the gradient size)")
     b.add_argument("--seed", type=int, default=0, help="OPORP seed")
     b.add_argument("--obs-keys", type=_keys, help=_recorded_keys_help("qoq train's checkpoint"))
     b.add_argument("--filter-key", help="split of --validation to use (" + FILTER_HELP + ")")
@@ -93,6 +94,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     im.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
     im.add_argument("--filter-key", help=FILTER_HELP)
     im.set_defaults(func=cmd_import)
+
+
+DEFAULT_K = -8192  # --proj-dim left out: 8192 (a k the user did not choose is not refused for being too big)
 
 
 def _file_out(outputs: Sequence[str | Path | None], inputs: Sequence[str | Path | None] = (),
@@ -194,9 +198,10 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     _check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
     keys = obs_keys_for(a.obs_keys, checkpoint_extra(a.checkpoint).get("obs_keys"), f"checkpoint {a.checkpoint}")
     cfg = IndexConfig(kind=a.index_type, nlist=a.nlist, nprobe=a.nprobe, hnsw_m=a.hnsw_m, ef_search=a.ef_search)
-    eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(a.proj_dim, a.seed), a.batch_size)
+    k = -DEFAULT_K if a.proj_dim == DEFAULT_K else a.proj_dim
+    eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(k, a.seed), a.batch_size)
     d = eng.featurizer.n_params
-    if a.proj_dim and a.proj_dim > d:  # before any work: --proj-dim 1e9 ended in a 447 GiB allocation
+    if a.proj_dim != DEFAULT_K and a.proj_dim and a.proj_dim > d:  # before any work: 1e9 ended in a 447 GiB allocation
         raise InvalidInput(f"--proj-dim {a.proj_dim} exceeds the {d} gradient parameters of the chosen layers: "
                            f"bins past {d} stay empty; use --proj-dim none (the exact gradients, dim {d}) or a k below {d}")
     eng.index.set_index_config(cfg)
@@ -207,9 +212,9 @@ def cmd_index_build(a: argparse.Namespace) -> int:
              if a.negative else 0)
     eng.index.rebuild()
     eng.save(a.out)
-    if a.proj_dim and a.proj_dim == d:
-        print(f"note: k={a.proj_dim} equals the {d} gradient parameters, so OPORP does not compress them here "
-              "(--proj-dim none scores with the exact gradients at the same dim)", file=sys.stderr)
+    if k and k >= d:
+        print(f"note: k={k} is not below the {d} gradient parameters, so OPORP does not compress them here: "
+              f"--proj-dim none scores with the exact gradients at dim {d}", file=sys.stderr)
     print(f"index {a.out} ({cfg.kind}): {n_pos} positive / {n_neg} negative pairs, dim {eng.featurizer.dim}, "
           f"{eng.featurizer.n_params} gradient parameters, config {eng.config_hash}")
     return 0
@@ -224,6 +229,10 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
     if not (a.out or a.write_back or a.scores_out):
         raise InvalidInput("nothing to write: give --out, --write-back or --scores-out")
+    if a.out and Path(a.out).suffix == ".parquet":  # before the archive is scored
+        from qoq.indexer.formats.lerobot import _pyarrow
+
+        _pyarrow()
     if a.num_workers is not None and a.engine != "ray":  # (it was ignored without a word)
         raise InvalidInput("--num-workers sets Ray's actors: it needs --engine ray")
     if a.scores_out:

@@ -76,10 +76,10 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
                         if on_score is not None:
                             on_score(k, tid, r)
                 f = stream.finish()
-                with lock:
-                    out.finished += 1
                 if on_finish is not None:
                     on_finish(k, tid, f)
+                with lock:  # (after the callback: a demo is finished or an error, never both)
+                    out.finished += 1
             except Exception as e:  # noqa: BLE001 -- reported; the next demo unless none can pass
                 if stream is not None:
                     stream.cancel()  # (else its request thread and the server's stream slot stay taken)

@@ -92,17 +92,19 @@ def retrained(d: Path, key: str, seed: int, rollouts: int, train, budget, labels
         runner.close()
 
 
-def kept_retrained(before: dict, data: dict, training_id: str | None) -> dict:
+def kept_retrained(before: dict, data: dict, training_id: str | None, budget: int | None = None) -> dict:
     """The re-trained variants of an earlier diagnosis (``before``) that still hold: those trained on
     this recording (``data``) under this paper run's settings (``training_id``); the rest are dropped,
     with a line saying why. (Absent from ``before``: written before that was noted; cannot tell, kept.)"""
     same_data = before.get("data") in (None, data)
     same_run = "training_id" not in before or before["training_id"] == training_id  # (absent: cannot tell)
-    if same_data and same_run:
+    same_budget = budget is None or before.get("budget") in (None, budget)  # (their curated sets are of it)
+    if same_data and same_run and same_budget:
         return before.get("retrained", {})
     if before.get("retrained"):
         why = (f"another recording ({before.get('data')}, now {data})" if not same_data else
-               f"another `qoq eval paper` run's settings (training_id {before.get('training_id')}, now {training_id})")
+               f"another `qoq eval paper` run's settings (training_id {before.get('training_id')}, now {training_id})"
+               if not same_run else f"another budget ({before.get('budget')}, now {budget})")
         print(f"dropped re-trained variants {sorted(before['retrained'])}: they were trained on {why}", file=sys.stderr)
     return {}
 
@@ -160,7 +162,7 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
             phase_plot(d / "plots" / "score_by_phase.png", train, scores, meta)
     before = json.loads((d / "diagnosis.json").read_text()) if (d / "diagnosis.json").exists() else {}
     # earlier retrained variants are kept (they are expensive) -- if they were trained on this recording
-    out["retrained"] = kept_retrained(before, data, training_id)
+    out["retrained"] = kept_retrained(before, data, training_id, budget)
     for key in retrain:
         if key not in RETRAIN:
             raise InvalidInput(f"unknown retrain variant {key!r}: choose from {sorted(RETRAIN)}")

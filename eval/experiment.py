@@ -67,7 +67,7 @@ class PaperConfig:
     ablation_success: bool = True  # train + roll out the pair-wise and rollout-as-validation policies
     failure_mix: tuple = BAD_MODE_MIX  # share of each failure mode among the bad demos
 
-    # what does not change a trained checkpoint or a re-trained diagnose variant
+    # what does not change a trained checkpoint (diagnose checks the budget of its re-trained variants itself)
     NOT_IN_TRAINING_ID = ("seeds", "rollout_workers", "ablation_ks", "ablation_layers", "budget_fractions",
                           "ablation_success", "budget")
 

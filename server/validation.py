@@ -50,6 +50,14 @@ class _Deadline:
             lock.release()
 
 
+def _check_dims(scorer: "LiveScorer", trajectory: Trajectory) -> None:
+    for name, want, got in (("obs", scorer.obs_dim, trajectory.obs.shape[1]),
+                            ("action", scorer.action_dim, trajectory.action.shape[1])):
+        if want is not None and got != want:
+            raise InvalidInput(f"validation trajectory {trajectory.trajectory_id}: {name} has {got} values, "
+                               f"the scored pairs {want}")
+
+
 def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | None = None,
                    stored_id: str | None = None, validation_id: str | None = None,
                    timeout: float | None = None) -> tuple[str, int, int]:
@@ -60,11 +68,7 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
     if which not in SETS:
         raise InvalidInput(f"validation set must be one of {SETS}, got {which!r}")
     if trajectory is not None:
-        for name, want, got in (("obs", scorer.obs_dim, trajectory.obs.shape[1]),
-                                ("action", scorer.action_dim, trajectory.action.shape[1])):
-            if want is not None and got != want:
-                raise InvalidInput(f"validation trajectory {trajectory.trajectory_id}: {name} has {got} values, "
-                                   f"the scored pairs {want}")
+        _check_dims(scorer, trajectory)  # (before featurizing it)
         with deadline.hold(scorer._feat_lock):
             f = scorer.engine.featurize([trajectory])
         vecs, norms = f.vectors, f.norms
@@ -86,13 +90,14 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
     with deadline.hold(scorer._lock):
         scorer._in_service()
         index = scorer.engine.index
-        index.add(vecs, vid, which=which, norms=norms)
         if dims is not None:  # a policy that records no dims: the first validation demo's, as Engine.add_validation
-            with scorer._qlock:
+            with scorer._qlock:  # (again under the lock submit records them under: a first pair may have since)
+                _check_dims(scorer, trajectory)
                 if scorer.obs_dim is None:
                     scorer.obs_dim = index.meta["obs_dim"] = dims[0]
                 if scorer.action_dim is None:
                     scorer.action_dim = index.meta["action_dim"] = dims[1]
+        index.add(vecs, vid, which=which, norms=norms)
         if index.index_config.kind == "flat":
             pos, neg = live.update_after_add(scorer._pos.data, scorer._neg.data, scorer._vec.data, vecs, which)
         else:  # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers

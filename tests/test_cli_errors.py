@@ -182,6 +182,9 @@ def test_small_misuses_get_plain_answers(artefacts, tmp_path, capsys):
     capsys.readouterr()
     assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", str(d)]) == 0
     assert "OPORP does not compress them here" in capsys.readouterr().err
+    assert d < 8192  # the default k, not chosen by the user, is not refused for it (a small policy's index built)
+    assert main(build + ["--checkpoint", str(artefacts.checkpoint)]) == 0
+    assert "note: k=8192 is not below" in capsys.readouterr().err
 
 
 def test_a_closed_stdout_is_a_quiet_exit():

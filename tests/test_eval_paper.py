@@ -252,6 +252,11 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path, capsys):
     (out / "diagnosis.json").write_text(json.dumps({**json.loads(kept), "data": {**d["data"], "n_pairs": 99}}))
     assert main(["eval", "diagnose", "--results", str(out)]) == 0
     assert json.loads((out / "diagnosis.json").read_text())["retrained"] == {}
+    from qoq.eval.diagnose import kept_retrained  # nor those of another budget (a rerun with another --budget)
+
+    kept_d = json.loads(kept)
+    assert kept_retrained(kept_d, kept_d["data"], kept_d.get("training_id"), kept_d["budget"]) == kept_d["retrained"]
+    assert kept_retrained(kept_d, kept_d["data"], kept_d.get("training_id"), kept_d["budget"] + 1) == {}
     # a checkpoint left by an earlier run with more seeds and other settings is refused, not diagnosed
     import torch
 

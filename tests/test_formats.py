@@ -278,9 +278,10 @@ def test_lerobot_refuses_bad_data(tmp_path):
 
 @needs_pyarrow
 @pytest.mark.parametrize("version", ["v2.1", "v3.0"])
-def test_lerobot_episodes_without_frames_are_refused_not_dropped(tmp_path, version):
+def test_lerobot_episodes_without_frames_are_named_not_dropped_silently(tmp_path, version, caplog):
     """An episode whose parquet file was empty or missing was dropped without a word: 'ranked 7
-    trajectories' of the 8 that meta/info.json counts."""
+    trajectories' of the 8 that meta/info.json counts. A warning names them (a refusal would reject a
+    partial download, which keeps the whole dataset's info.json)."""
     trajs = synthetic_trajectories(8, t=4)
     write = write_lerobot_v21 if version == "v2.1" else write_lerobot_v30
     root = write(tmp_path / "ds", trajs, splits={"train": "0:6", "val": "6:8"})
@@ -295,9 +296,14 @@ def test_lerobot_episodes_without_frames_are_refused_not_dropped(tmp_path, versi
         t = pq.read_table(f)
         pq.write_table(t.filter(pa.compute.not_equal(t["episode_index"], 4)), f)
         gone = "episode 4 of the 8"
-    with pytest.raises(InvalidInput, match=gone):
-        read(root)
-    assert len(read(root, filter_key="val")) == 2  # a split without them reads
+    with caplog.at_level("WARNING"):
+        got = read(root)
+    assert len(got) == (6 if version == "v2.1" else 7)
+    assert gone in caplog.text and "left out" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert len(read(root, filter_key="val")) == 2  # a split without them: nothing to say
+    assert "total_episodes" not in caplog.text
 
 
 @needs_pyarrow

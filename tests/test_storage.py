@@ -149,6 +149,8 @@ def test_read_zarr_refuses_success_labels_that_do_not_fit(tmp_path):
     assert [t.success for t in read_zarr(tmp_path / "s.zarr")] == [True, False, True]
     root.create_array("meta/success", data=np.array([-1, 0, 1], np.int8), overwrite=True)
     assert [t.success for t in read_zarr(tmp_path / "s.zarr")] == [None, False, True]
+    root.create_array("meta/success", data=np.array([np.nan, -2.0, 1.0]), overwrite=True)  # (read as unknown before)
+    assert [t.success for t in read_zarr(tmp_path / "s.zarr")] == [None, None, True]
 
 
 @pytest.mark.parametrize("mangle, msg", [

@@ -13,6 +13,7 @@ column labels an episode successful when any of its frames is.
 """
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Sequence
@@ -26,6 +27,9 @@ from ..trajectory import Trajectory
 SUPPORTED = ("v2.0", "v2.1", "v3.0")
 DEFAULT_OBS = ("observation.state",)
 SCORES_FILE = "meta/qoq_scores.parquet"
+
+
+log = logging.getLogger(__name__)
 
 
 def _pyarrow():
@@ -166,9 +170,9 @@ def read_lerobot(root: str | os.PathLike, obs_keys: Sequence[str] | None = None,
 
 
 def _check_all_there(info: dict, found: set[int], keep: set[int] | None, root: Path) -> None:
-    """Every episode ``meta/info.json`` counts (``total_episodes``; of the split, with one) has frames: an
-    episode whose parquet file was empty or missing was dropped without a word (hdf5 and zarr refuse an
-    empty demo)."""
+    """Warn about every episode ``meta/info.json`` counts (``total_episodes``; of the split, with one) that has
+    no frames: one whose parquet file was empty or missing was dropped without a word. A warning, not a
+    refusal: a partial download (LeRobot's ``episodes=[...]``) keeps the whole dataset's info.json."""
     total = info.get("total_episodes")
     if not isinstance(total, int) or isinstance(total, bool):
         return
@@ -176,6 +180,6 @@ def _check_all_there(info: dict, found: set[int], keep: set[int] | None, root: P
     missing = sorted(want - found)
     if missing:
         shown = ", ".join(map(str, missing[:10])) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
-        raise InvalidInput(f"{root}: episode {shown} of the {total} that meta/info.json counts (total_episodes) "
-                           f"{'has' if len(missing) == 1 else 'have'} no frames under data/ (an empty or missing "
-                           "parquet file?)")
+        log.warning("%s: episode %s of the %d that meta/info.json counts (total_episodes) %s no frames under data/ "
+                    "(an empty or missing parquet file, or a partial download): left out", root, shown, total,
+                    "has" if len(missing) == 1 else "have")

@@ -38,7 +38,10 @@ def recover_store(path: str | os.PathLike) -> bool:
     path = Path(path)
     old = aside(path)
     if not path.exists() and not path.is_symlink() and old.is_dir() and is_replay_buffer(old):
-        os.replace(old, path)
+        try:
+            os.replace(old, path)
+        except OSError:  # another reader moved it first, a read-only mount: the read says what it finds
+            return path.exists()
         return True
     return False
 
@@ -148,11 +151,13 @@ def _read(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[Traject
     if succ is not None and len(succ) != len(ends):
         raise InvalidInput(f"{path}: {len(succ)} success labels for {len(ends)} episodes")
     if succ is not None:  # (a 2 was read as a success, a 0.5 as a failure, and qoq import rewrote them)
-        odd = np.flatnonzero(~np.isin(succ, (-1, 0, 1)))
+        f = succ.astype(np.float64)
+        unknown = np.isnan(f) | (f < 0)  # -1, by convention (NaN and other negatives were read so too)
+        odd = np.flatnonzero(~unknown & ~np.isin(f, (0.0, 1.0)))
         if len(odd):
             raise InvalidInput(f"{path}: meta/success of episode {int(odd[0])} is {succ[odd[0]].item()!r}; labels are "
                                "1 (success), 0 (failure) or -1 (unknown)")
-        succ = succ.astype(np.int64)
+        succ = np.where(unknown, -1, f).astype(np.int64)
     # contexts are data/obs rows: they belong to the observation only when it is data/obs itself
     contexts = _contexts(root, path, len(ends), obs.shape[1]) if keys == ["obs"] else [None] * len(ends)
     out, start = [], 0
