@@ -16,7 +16,7 @@ import faiss
 import numpy as np
 
 from .errors import ConfigMismatch, CorruptArtefact, InvalidInput
-from .storage import fsync_dir, read_json, refuse_to_replace, swap_in
+from .storage import fsync_dir, read_json, recover_swap, refuse_to_replace, swap_in
 
 if TYPE_CHECKING:
     from .index import ValidationIndex
@@ -68,7 +68,7 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
                                                      "info": s.info}
         (tmp / MANIFEST).write_text(json.dumps(manifest))
         _fsync_dir(tmp)
-        swap_in(tmp, directory, directory.with_name(f".{directory.name}.old"))  # (a kill: see recover)
+        swap_in(tmp, directory)  # (a kill: see recover)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -77,12 +77,7 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
 def recover(directory: str | os.PathLike) -> bool:
     """After a crash between :func:`save`'s two renames the snapshot is missing and the previous
     one is whole beside it: move it back (True). Call before deciding the snapshot is missing."""
-    directory = Path(directory)
-    old = directory.with_name(f".{directory.name}.old")
-    if not directory.exists() and (old / MANIFEST).exists():
-        os.replace(old, directory)
-        return True
-    return False
+    return recover_swap(directory, lambda old: (old / MANIFEST).exists())
 
 def read_meta(directory: str | os.PathLike) -> dict:
     """The ``meta`` an index was saved with (policy, checkpoint, obs_keys, ...), without loading its vectors."""

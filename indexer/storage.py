@@ -20,7 +20,7 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
+from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -56,10 +56,16 @@ def check_replaceable(path: str | os.PathLike) -> None:
     refuse_to_replace(path, "zarr store written by QoQ", _qoq_zarr)
 
 
-def swap_in(tmp: Path, path: Path, aside: Path) -> None:
-    """Rename the folder ``tmp`` onto ``path``: an existing ``path`` is renamed to ``aside`` first and deleted
-    once ``tmp`` is in, so a kill at any point leaves the old one or the new one whole (the old one at
-    ``aside`` when ``path`` is missing: the reader's to move back)."""
+def aside_of(path: Path) -> Path:
+    """Where :func:`swap_in` moves the folder it replaces while the new one is renamed into place."""
+    return path.with_name(f".{path.name}.old")
+
+
+def swap_in(tmp: Path, path: Path) -> None:
+    """Rename the folder ``tmp`` onto ``path``: an existing ``path`` is renamed aside (:func:`aside_of`) first
+    and deleted once ``tmp`` is in, so a kill at any point leaves the old one or the new one whole (the old one
+    aside when ``path`` is missing: :func:`recover_swap` moves it back)."""
+    aside = aside_of(path)
     if path.exists() or path.is_symlink():
         shutil.rmtree(aside, ignore_errors=True)
         os.replace(path, aside)
@@ -69,6 +75,21 @@ def swap_in(tmp: Path, path: Path, aside: Path) -> None:
         os.replace(tmp, path)
 
 
+def recover_swap(path: str | os.PathLike, is_whole: Callable[[Path], bool]) -> bool:
+    """After a kill between :func:`swap_in`'s two renames ``path`` is missing and the folder it was replacing
+    is beside it: move that back when ``is_whole`` says it is (True). Never fails a read: another reader
+    moving it first, or a read-only mount, leaves the caller to find what is there."""
+    path = Path(path)
+    old = aside_of(path)
+    if not path.exists() and not path.is_symlink() and old.is_dir() and is_whole(old):
+        try:
+            os.replace(old, path)
+        except OSError:
+            return path.exists()
+        return True
+    return False
+
+
 def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attrs: dict | None = None) -> Path:
     """Write ``trajectories`` as a ReplayBuffer-layout zarr store at ``path`` (replacing it). Contexts of
     cut-out trajectories (``Trajectory.context``) go to ``data/context`` + ``meta/context_ends``."""
@@ -76,7 +97,7 @@ def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attr
 
     trajectories = list(trajectories)
     validate_all(trajectories)
-    from .formats.replay_buffer import aside, recover_store
+    from .formats.replay_buffer import recover_store
 
     path = Path(path)
     recover_store(path)
@@ -105,7 +126,7 @@ def write_zarr(path: str | os.PathLike, trajectories: Sequence[Trajectory], attr
             succ = np.array([-1 if t.success is None else int(t.success) for t in trajectories], dtype=np.int8)
             meta.create_array("success", data=succ)
         root.attrs.update({"format": "qoq.replay_buffer", "version": 1, **(attrs or {})})
-        swap_in(tmp, path, aside(path))  # a kill at any point leaves one store whole (recover_store)
+        swap_in(tmp, path)  # a kill at any point leaves one store whole (recover_store)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         recover_store(path)  # (a rename that failed: the old store back in place at once)

@@ -185,7 +185,7 @@ def test_a_store_replacement_killed_between_its_renames_leaves_the_old_store_rea
     kills of qoq import). The old store now goes aside in one rename and comes back if the new one is missing."""
     import os
 
-    from qoq.indexer.formats.replay_buffer import aside
+    from qoq.indexer.storage import aside_of as aside
     from qoq.indexer.storage import read_archive
 
     a, b = synthetic_trajectories(3), synthetic_trajectories(5)

@@ -23,27 +23,15 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from ..errors import CorruptArtefact, InvalidInput
+from ..storage import recover_swap
 from ..trajectory import Trajectory
 
 
-def aside(path: Path) -> Path:
-    """Where ``write_zarr`` moves the store it replaces while the new one is renamed into place."""
-    return path.with_name(f".{path.name}.old")
-
-
 def recover_store(path: str | os.PathLike) -> bool:
-    """After a kill between ``write_zarr``'s two renames the store is missing and the one it was replacing is
-    whole beside it: move that back (True). A kill used to leave a half-deleted store, refused as "not a
-    zarr store" and then also refused as an output."""
-    path = Path(path)
-    old = aside(path)
-    if not path.exists() and not path.is_symlink() and old.is_dir() and is_replay_buffer(old):
-        try:
-            os.replace(old, path)
-        except OSError:  # another reader moved it first, a read-only mount: the read says what it finds
-            return path.exists()
-        return True
-    return False
+    """A store whose replacement (``write_zarr``) was killed between its two renames: the one it was replacing
+    back in place (True). A kill used to leave a half-deleted store, refused as "not a zarr store" and then
+    also refused as an output."""
+    return recover_swap(path, is_replay_buffer)
 
 
 @contextmanager
