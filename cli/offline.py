@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--layers", nargs="+", help="glob patterns over named_parameters() (default: the policy's own "
                    "choice -- the transformer's blocks.*, ln_f.*, head.*; else all but the input encoder: names "
                    "starting with encoder., obs_encoder. or vision)")
-    b.add_argument("--proj-dim", type=proj_dim, default=DEFAULT_K,
+    b.add_argument("--proj-dim", type=proj_dim, default=_K_UNSET,
                    help="OPORP bins k, or 'none' for exact gradients (default 8192; refused above the gradient size)")
     b.add_argument("--seed", type=int, default=0, help="OPORP seed")
     b.add_argument("--obs-keys", type=_keys, help=_recorded_keys_help("qoq train's checkpoint"))
@@ -96,7 +96,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     im.set_defaults(func=cmd_import)
 
 
-DEFAULT_K = -8192  # --proj-dim left out: 8192 (a k the user did not choose is not refused for being too big)
+DEFAULT_K = 8192
+_K_UNSET = object()  # --proj-dim left out: DEFAULT_K (a k the user did not choose is not refused for being too big)
 
 
 def _file_out(outputs: Sequence[str | Path | None], inputs: Sequence[str | Path | None] = (),
@@ -198,11 +199,11 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     _check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
     keys = obs_keys_for(a.obs_keys, checkpoint_extra(a.checkpoint).get("obs_keys"), f"checkpoint {a.checkpoint}")
     cfg = IndexConfig(kind=a.index_type, nlist=a.nlist, nprobe=a.nprobe, hnsw_m=a.hnsw_m, ef_search=a.ef_search)
-    k = -DEFAULT_K if a.proj_dim == DEFAULT_K else a.proj_dim
+    k = DEFAULT_K if a.proj_dim is _K_UNSET else a.proj_dim
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(k, a.seed), a.batch_size)
     d = eng.featurizer.n_params
-    if a.proj_dim != DEFAULT_K and a.proj_dim and a.proj_dim > d:  # before any work: 1e9 ended in a 447 GiB allocation
-        raise InvalidInput(f"--proj-dim {a.proj_dim} exceeds the {d} gradient parameters of the chosen layers: "
+    if a.proj_dim is not _K_UNSET and k and k > d:  # before any work: 1e9 ended in a 447 GiB allocation
+        raise InvalidInput(f"--proj-dim {k} exceeds the {d} gradient parameters of the chosen layers: "
                            f"bins past {d} stay empty; use --proj-dim none (the exact gradients, dim {d}) or a k below {d}")
     eng.index.set_index_config(cfg)
     n_pos = eng.add_validation(read_archive(a.validation, keys, a.filter_key), "positive", progress=True)
@@ -229,10 +230,8 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
     if not (a.out or a.write_back or a.scores_out):
         raise InvalidInput("nothing to write: give --out, --write-back or --scores-out")
-    if a.out and Path(a.out).suffix == ".parquet":  # before the archive is scored
-        from qoq.indexer.formats.lerobot import _pyarrow
-
-        _pyarrow()
+    if a.out and Path(a.out).suffix == ".parquet":  # before the archive is scored (pyarrow there?)
+        check_scores_path(a.out)
     if a.num_workers is not None and a.engine != "ray":  # (it was ignored without a word)
         raise InvalidInput("--num-workers sets Ray's actors: it needs --engine ray")
     if a.scores_out:

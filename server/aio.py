@@ -206,7 +206,7 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
 
         async def read() -> None:
             try:
-                station = sync.limiter.station(context) if sync.limiter.active else ""
+                station = sync.limiter.station(context)
                 async for p in request_iterator:
                     check_unknown(p)
                     out.add(accept((p,), station)[0])

@@ -103,7 +103,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         # (None). Each future wakes this thread once, when it is resolved (not when it is queued).
         pending: deque = deque()
         cond = threading.Condition()
-        station = self.limiter.station(context) if self.limiter.active else ""
+        station = self.limiter.station(context)  # ("" without a rate: nothing is charged to a station)
         accept = self.accept
         context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
 
@@ -149,8 +149,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     @rpc
     def ScorePairs(self, request: pb.ScorePairsRequest, context: grpc.ServicerContext) -> pb.ScorePairsResponse:
         check_unknown(request)
-        station = self.limiter.station(context) if self.limiter.active else ""
-        futures = self.accept(request.pairs, station)
+        futures = self.accept(request.pairs, self.limiter.station(context))
         # one deadline for the call (each result waited the whole of it, so n pairs could take n times it)
         if futures_wait(futures, timeout=_timeout(context)).not_done:
             raise TimeoutError(f"{len(futures)} pairs not scored by the deadline")

@@ -73,7 +73,6 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
             f = scorer.engine.featurize([trajectory])
         vecs, norms = f.vectors, f.norms
         vid = validation_id or trajectory.trajectory_id
-        dims = (int(trajectory.obs.shape[1]), int(trajectory.action.shape[1]))
     elif stored_id:
         t = scorer._get(stored_id)
         with deadline.hold(scorer._lock):
@@ -84,19 +83,18 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
             vecs = scorer._vec.buf[np.asarray(t.rows, np.int64)].copy()
         norms = None  # (the store keeps unit vectors alone: such a trajectory cannot serve mean influence)
         vid = validation_id or stored_id
-        dims = None
     else:
         raise InvalidInput("AddValidation needs a trajectory or a stored trajectory id")
     with deadline.hold(scorer._lock):
         scorer._in_service()
         index = scorer.engine.index
-        if dims is not None:  # a policy that records no dims: the first validation demo's, as Engine.add_validation
+        if trajectory is not None:  # a policy that records no dims: the first validation demo's, as offline
             with scorer._qlock:  # (again under the lock submit records them under: a first pair may have since)
                 _check_dims(scorer, trajectory)
                 if scorer.obs_dim is None:
-                    scorer.obs_dim = index.meta["obs_dim"] = dims[0]
+                    scorer.obs_dim = index.meta["obs_dim"] = int(trajectory.obs.shape[1])
                 if scorer.action_dim is None:
-                    scorer.action_dim = index.meta["action_dim"] = dims[1]
+                    scorer.action_dim = index.meta["action_dim"] = int(trajectory.action.shape[1])
         index.add(vecs, vid, which=which, norms=norms)
         if index.index_config.kind == "flat":
             pos, neg = live.update_after_add(scorer._pos.data, scorer._neg.data, scorer._vec.data, vecs, which)

@@ -28,8 +28,13 @@ class Scored(Protocol):  # qoq.indexer.scoring.TrajectoryScore
 
 
 def check_scores_path(path: str | os.PathLike) -> None:
+    """Before the work: a scores file is .csv or .parquet, and parquet has its writer (pyarrow, optional)."""
     if Path(path).suffix not in (".csv", ".parquet"):
         raise InvalidInput(f"{path}: scores file must end in .csv or .parquet")
+    if Path(path).suffix == ".parquet":
+        from .lerobot import _pyarrow
+
+        _pyarrow()
 
 
 def write_scores_table(path: str | os.PathLike, ranking: Sequence[Scored], csv_whatever_suffix: bool = False) -> Path:
