@@ -41,6 +41,15 @@ nonneg_float = _checked(_float, lambda x: x >= 0, "must be >= 0")
 positive_float = _checked(_float, lambda x: x > 0, "must be > 0")
 
 
+def obs_keys(text: str) -> list[str] | None:
+    """``--obs-keys a,b``: the keys in order; a key named twice is refused (its columns would be read twice)."""
+    keys = [k for k in text.split(",") if k]
+    twice = sorted({k for k in keys if keys.count(k) > 1})
+    if twice:
+        raise argparse.ArgumentTypeError(f"names {', '.join(twice)} twice; name each observation key once")
+    return keys or None
+
+
 def proj_dim(text: str) -> int | None:
     """OPORP's k: an integer >= 1, or ``none`` / ``exact`` for exact (unprojected) gradients."""
     if text.lower() in ("none", "exact"):

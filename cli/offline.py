@@ -7,11 +7,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from .argtypes import nonneg_int, positive_float, positive_int, proj_dim
-
-
-def _keys(s: str | None) -> list[str] | None:
-    return [k for k in s.split(",") if k] if s else None
+from .argtypes import nonneg_int, obs_keys, positive_float, positive_int, proj_dim
 
 
 OBS_KEYS_HELP = ("observation keys, comma-separated, concatenated in order: robomimic obs/<key>, ReplayBuffer "
@@ -29,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--archive", required=True, help="zarr store or robomimic .hdf5")
     t.add_argument("--policy", choices=["mlp", "transformer", "flow"], default="transformer")
     t.add_argument("--out", required=True, help="checkpoint file to write")
-    t.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
+    t.add_argument("--obs-keys", type=obs_keys, help=OBS_KEYS_HELP)
     t.add_argument("--filter-key", help=FILTER_HELP)
     t.add_argument("--steps", type=positive_int, default=2000)
     t.add_argument("--batch-size", type=positive_int, default=256)
@@ -55,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="OPORP bins k, or 'none' for exact gradients (default 8192, or exact when the chosen layers hold "
                         "at most 8192 gradient parameters; refused above the gradient size)")
     b.add_argument("--seed", type=int, default=0, help="OPORP seed")
-    b.add_argument("--obs-keys", type=_keys, help=_recorded_keys_help("qoq train's checkpoint"))
+    b.add_argument("--obs-keys", type=obs_keys, help=_recorded_keys_help("qoq train's checkpoint"))
     b.add_argument("--filter-key", help="split of --validation to use (" + FILTER_HELP + ")")
     b.add_argument("--negative-filter-key", help="split of --negative to use")
     b.add_argument("--batch-size", type=positive_int, default=64)
@@ -80,7 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--filter-key", help=FILTER_HELP)
     r.add_argument("--budget", type=nonneg_int, help="trajectories to keep (default: #successes when every trajectory is labelled, else half; at least 1)")
     r.add_argument("--aggregate", choices=["max", "mean"], default="max", help="max (QoQ) or mean: the averaged influence of the paper's eq. 4 / Sec. IV Step 1 (the ablation baseline)")
-    r.add_argument("--obs-keys", type=_keys, help=_recorded_keys_help("the index"))
+    r.add_argument("--obs-keys", type=obs_keys, help=_recorded_keys_help("the index"))
     r.add_argument("--checkpoint", help="policy checkpoint, if it moved since the index was built")
     r.add_argument("--batch-size", type=positive_int, default=64)
     r.add_argument("--engine", choices=["local", "ray"], default="local",
@@ -93,7 +89,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     im.add_argument("src", help="robomimic .hdf5, ReplayBuffer zarr, or LeRobot folder (meta/info.json)")
     im.add_argument("dst", help="zarr store to write (an existing one is replaced only if QoQ wrote it)")
     im.add_argument("--format", default="auto", choices=["auto", "robomimic", "replay_buffer", "lerobot"])
-    im.add_argument("--obs-keys", type=_keys, help=OBS_KEYS_HELP)
+    im.add_argument("--obs-keys", type=obs_keys, help=OBS_KEYS_HELP)
     im.add_argument("--filter-key", help=FILTER_HELP)
     im.set_defaults(func=cmd_import)
 

@@ -11,7 +11,7 @@ import sys
 import threading
 import time
 
-from .argtypes import nonneg_float, nonneg_int, port, positive_float, positive_int
+from .argtypes import nonneg_float, nonneg_int, obs_keys, port, positive_float, positive_int
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
@@ -62,7 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     st = sub.add_parser("stream", help="replay an archive's demos to a server as teleop stations would")
     _client_args(st)
     st.add_argument("--archive", required=True, help="zarr store or robomimic .hdf5")
-    st.add_argument("--obs-keys", type=lambda s: [k for k in s.split(",") if k],
+    st.add_argument("--obs-keys", type=obs_keys,
                     help="observation keys, comma-separated, concatenated in order (default: those the server's index "
                          "records, else all low-dim / data/obs; other keys, or another order, are refused)")
     st.add_argument("--hz", type=nonneg_float, default=20.0, help="sensor rate per station (0 = flat out)")

@@ -32,6 +32,9 @@ def _real(values: Any, where: str) -> np.ndarray:
 
 def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
     path = Path(path)
+    if obs_keys and len(set(obs_keys)) != len(obs_keys):
+        twice = sorted({k for k in obs_keys if list(obs_keys).count(k) > 1})
+        raise ObsKeysError(f"{path}: obs keys {','.join(obs_keys)} name {', '.join(twice)} twice")
     if path.suffix in (".hdf5", ".h5"):
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such file")

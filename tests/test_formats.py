@@ -153,6 +153,25 @@ def test_diffusion_policy_replay_buffer_obs_keys(tmp_path, zarr_format):
     _same(trajs, read_zarr(tmp_path / "q.zarr"), ["episode_0", "episode_1", "episode_2"])
 
 
+def test_an_observation_key_named_twice_is_refused_by_every_reader_and_the_cli(tmp_path, capsys):
+    """``--obs-keys pos,pos`` read the key's columns twice for hdf5 and zarr (only LeRobot refused it)."""
+    from qoq.client.archive import ObsKeysError, read_demos
+
+    trajs = synthetic_trajectories(3, t=7)
+    h5 = write_robomimic(tmp_path / "lift.hdf5", trajs, {})
+    rb = write_diffusion_policy_zarr(tmp_path / "pusht.zarr", trajs)
+    for path, keys in ((h5, ["object", "robot0_eef_pos", "object"]), (rb, ["state", "state"])):
+        with pytest.raises(InvalidInput, match="twice"):
+            read_archive(path, keys)
+        with pytest.raises(ObsKeysError, match="twice"):
+            read_demos(path, keys)
+        assert read_archive(path, sorted(set(keys)))  # (each key once is read)
+    with pytest.raises(SystemExit) as e:
+        main(["import", str(h5), str(tmp_path / "o.zarr"), "--obs-keys", "object,object"])
+    assert e.value.code == 2 and "names object twice" in capsys.readouterr().err
+    assert not (tmp_path / "o.zarr").exists()
+
+
 def test_the_observation_keys_travel_from_the_checkpoint_to_the_index_and_are_enforced(tmp_path, capsys):
     """agent_pos,state and state,agent_pos give the same obs dim, laid out differently: what qoq train read
     with is recorded and used by index build and rank, and another order is refused instead of scoring garbage."""

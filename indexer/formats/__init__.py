@@ -54,6 +54,9 @@ def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_
          fmt: str = "auto") -> list[Trajectory]:
     """Read any supported archive (``fmt="auto"`` recognises it) and validate it. An archive whose
     data cannot be decoded (a corrupt chunk, a truncated file) is :class:`CorruptArtefact`."""
+    if obs_keys and len(set(obs_keys)) != len(obs_keys):  # (its columns would be read twice)
+        twice = sorted({k for k in obs_keys if list(obs_keys).count(k) > 1})
+        raise InvalidInput(f"{path}: --obs-keys {','.join(obs_keys)} names {', '.join(twice)} twice")
     fmt = detect(path) if fmt == "auto" else fmt
     try:
         trajs = _read(path, obs_keys, filter_key, fmt)
