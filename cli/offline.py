@@ -24,7 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("train", help="train a built-in BC policy on a demo archive")
     t.add_argument("--archive", required=True, help="zarr store or robomimic .hdf5")
     t.add_argument("--policy", choices=["mlp", "transformer", "flow"], default="transformer")
-    t.add_argument("--out", required=True, help="checkpoint file to write")
+    t.add_argument("--out", required=True, help="checkpoint file to write (a new file, or a checkpoint qoq train wrote)")
     t.add_argument("--obs-keys", type=obs_keys, help=OBS_KEYS_HELP)
     t.add_argument("--filter-key", help=FILTER_HELP)
     t.add_argument("--steps", type=positive_int, default=2000)
@@ -146,17 +146,19 @@ def _probe_writable(p: str | Path) -> None:
 
 def cmd_train(a: argparse.Namespace) -> int:
     from qoq.indexer.formats import obs_keys_used
-    from qoq.indexer.policies import build, save_checkpoint
+    from qoq.indexer.errors import InvalidInput
+    from qoq.indexer.policies import build, is_checkpoint, save_checkpoint
     from qoq.indexer.storage import read_archive
     from qoq.indexer.train import TrainConfig, train_policy
 
     _file_out([a.out], archives=[a.archive])
+    if Path(a.out).exists() and not is_checkpoint(a.out):  # (any file was replaced, e.g. --out notes.txt)
+        raise InvalidInput(f"{a.out} exists and is not a checkpoint qoq train wrote: choose another --out "
+                           "(an existing QoQ checkpoint is replaced)")
     trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.only_successes:
         trajs = [t for t in trajs if t.success]
         if not trajs:
-            from qoq.indexer.errors import InvalidInput
-
             raise InvalidInput(f"{a.archive}: no trajectory is labelled successful (--only-successes)")
     kw: dict = {"obs_dim": trajs[0].obs.shape[1], "action_dim": trajs[0].action.shape[1]}
     if a.history:

@@ -204,6 +204,18 @@ def test_training_that_cannot_work_is_refused_and_writes_no_checkpoint(artefacts
     assert not (tmp_path / "p.pt").exists()
 
 
+def test_train_replaces_only_a_checkpoint_it_wrote(artefacts, tmp_path, capsys):
+    """``qoq train --out notes.txt`` replaced the user's file with a checkpoint."""
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    train = ["train", "--archive", str(artefacts.archive), "--policy", "mlp", "--width", "16", "--steps", "5", "--out"]
+    assert main(train + [str(notes)]) == 2
+    assert "exists and is not a checkpoint qoq train wrote" in capsys.readouterr().err
+    assert notes.read_text() == "my notes"
+    ck = tmp_path / "p.pt"
+    assert main(train + [str(ck)]) == 0 and main(train + [str(ck)]) == 0  # (its own checkpoint is replaced)
+
+
 def test_training_refuses_values_near_the_end_of_float32_naming_where(tmp_path, capsys):
     """3e38 is finite float32: a column of +-3e38 trained to a NaN loss blamed on the learning rate, one such
     value trained without a word (its column normalised to nothing) and qoq rank then refused the archive."""

@@ -1,8 +1,8 @@
 from .base import QoQPolicy
 from .flow import FlowMatchingPolicy
 from .mlp import GaussianMLP
-from .registry import BUILTINS, build, checkpoint_extra, history_of, load_checkpoint, load_policy, loss_kind_of, save_checkpoint
+from .registry import BUILTINS, build, checkpoint_extra, history_of, is_checkpoint, load_checkpoint, load_policy, loss_kind_of, save_checkpoint
 from .transformer import GaussianTransformer
 
 __all__ = ["QoQPolicy", "GaussianMLP", "GaussianTransformer", "FlowMatchingPolicy", "BUILTINS", "build",
-           "checkpoint_extra", "load_checkpoint", "load_policy", "save_checkpoint", "history_of", "loss_kind_of"]
+           "checkpoint_extra", "is_checkpoint", "load_checkpoint", "load_policy", "save_checkpoint", "history_of", "loss_kind_of"]

@@ -73,6 +73,15 @@ def _why_unreadable(e: Exception) -> str:
     return next((ln.strip() for ln in text.splitlines() if ln.strip()), type(e).__name__)[:200]
 
 
+def is_checkpoint(path: str | Path) -> bool:
+    """Whether ``path`` is a checkpoint ``save_checkpoint`` wrote (what ``qoq train --out`` may replace)."""
+    try:
+        ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 -- anything unreadable is not one
+        return False
+    return isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT
+
+
 def checkpoint_extra(path: str | Path) -> dict:
     """What ``save_checkpoint`` recorded beside a built-in policy's weights (e.g. its ``obs_keys``);
     empty for anything else (a custom factory's checkpoint, an unreadable file: loading reports those)."""
