@@ -58,3 +58,16 @@ def proj_dim(text: str) -> int | None:
     if k < 1:
         raise argparse.ArgumentTypeError(f"k must be >= 1 (or 'none' for exact gradients), got {k}")
     return k
+
+
+SMALL_K = 256
+
+
+def small_k_note(k: int | None, flag: str = "--proj-dim") -> str | None:
+    """A note for a k so small that OPORP's noise may swamp the scores (``--proj-dim 1`` was taken silently):
+    the estimate of a cosine near 0 has a standard deviation of about 1/sqrt(k)."""
+    if k is None or k >= SMALL_K:
+        return None
+    return (f"note: {flag} {k} is small: OPORP estimates a cosine near 0 with a standard deviation of about "
+            f"1/sqrt(k) = {k ** -0.5:.2f}, which may swamp the differences between pair scores "
+            f"(k >= {SMALL_K} keeps it under {SMALL_K ** -0.5:.2f}; 'none' scores with the exact gradients)")

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Iterator
 
-from .argtypes import nonneg_float, nonneg_int, positive_int, proj_dim
+from .argtypes import nonneg_float, nonneg_int, positive_int, proj_dim, small_k_note
 
 SIM_MISSING = ("the MuJoCo harness needs the 'sim' extra: pip install torch==2.13.0 && pip install -e '.[sim]' "
                "(mujoco 3.3.x, robosuite 1.5.1)")
@@ -118,6 +118,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
         return 3
     from qoq.eval.demo import DemoConfig, StageError, run_demo
 
+    if note := small_k_note(a.proj_dim):
+        print(note, file=sys.stderr)
     cfg = DemoConfig(pairs=a.pairs, n_validation=a.validation, seed=a.seed, policy=a.policy, width=a.width,
                      train_steps=a.train_steps, proj_dim=a.proj_dim, stations=a.stations, hz=a.hz)
 
@@ -209,6 +211,8 @@ def cmd_paper(a: argparse.Namespace) -> int:
         return 3
     from qoq.eval.experiment import PaperConfig, Runner, check_paper_out
 
+    if note := small_k_note(a.proj_dim):
+        print(note, file=sys.stderr)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = PaperConfig(task=a.task, pairs=a.pairs, n_validation=a.validation, seeds=a.seeds, rollouts=a.rollouts,
                       rollout_horizon=a.rollout_horizon, rollout_workers=a.rollout_workers, policy=a.policy, width=a.width, history=a.history,

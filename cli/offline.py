@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from .argtypes import nonneg_int, obs_keys, positive_float, positive_int, proj_dim
+from .argtypes import nonneg_int, obs_keys, positive_float, positive_int, proj_dim, small_k_note
 
 
 OBS_KEYS_HELP = ("observation keys, comma-separated, concatenated in order: robomimic obs/<key>, ReplayBuffer "
@@ -219,6 +219,8 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     if a.proj_dim is not _K_UNSET and k and k > d:  # before any work: 1e9 ended in a 447 GiB allocation
         raise InvalidInput(f"--proj-dim {k} exceeds the {d} gradient parameters of the chosen layers: "
                            f"bins past {d} stay empty; use --proj-dim none (the exact gradients, dim {d}) or a k below {d}")
+    if note := small_k_note(k):
+        print(note, file=sys.stderr)
     eng.index.set_index_config(cfg)
     n_pos = eng.add_validation(read_archive(a.validation, keys, a.filter_key), "positive", progress=True)
     keys = obs_keys_used(a.validation, keys, filter_key=a.filter_key)  # (a default robomimic read: the keys it took)

@@ -280,13 +280,16 @@ def test_small_misuses_get_plain_answers(artefacts, tmp_path, capsys):
     assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", "64"]) == 0
     import re
 
-    d = int(re.search(r"(\d+) gradient parameters", capsys.readouterr().out).group(1))
+    out, err = capsys.readouterr()
+    d = int(re.search(r"(\d+) gradient parameters", out).group(1))
+    assert "--proj-dim 64 is small" in err and "1/sqrt(k) = 0.12" in err  # (--proj-dim 1 was taken silently)
     assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", str(d + 1)]) == 2
     assert f"--proj-dim {d + 1} exceeds the {d} gradient parameters" in capsys.readouterr().err
     assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", "1000000000"]) == 2
     capsys.readouterr()
     assert main(build + ["--checkpoint", str(artefacts.checkpoint), "--proj-dim", str(d)]) == 0
-    assert "OPORP does not compress them here" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "OPORP does not compress them here" in err and "is small" not in err
     assert d < 8192  # the default k, not chosen by the user, is not refused for it (a small policy's index built)
     assert main(build + ["--checkpoint", str(artefacts.checkpoint)]) == 0  # (its 8192 bins held d values, the
     assert "scoring with the exact gradients" in capsys.readouterr().err  # rest empty: 6x slower than k=512)
