@@ -166,9 +166,12 @@ def cmd_diagnose(a: argparse.Namespace) -> int:
         return 2
     if a.rollouts and not _require_sim():
         return 3
-    with terminate_as_interrupt():  # (SIGTERM left the rollout workers running, ~1 GB each)
+    from qoq.eval.folders import hold_folder
+
+    held = hold_folder(Path(a.results), "--results") if Path(a.results).is_dir() else contextlib.nullcontext()
+    with held, terminate_as_interrupt():  # (SIGTERM left the rollout workers running, ~1 GB each)
         text = format_diagnosis(diagnose(a.results, a.seed, tuple(a.retrain), a.rollouts, tuple(a.retrain_seeds)))
-    Path(a.results, "diagnosis.md").write_text("# Curation by failure mode\n\n" + text + "\n")
+        Path(a.results, "diagnosis.md").write_text("# Curation by failure mode\n\n" + text + "\n")
     print(text)
     print(f"wrote {a.results}/diagnosis.json and diagnosis.md")
     return 0
@@ -221,7 +224,9 @@ def cmd_paper(a: argparse.Namespace) -> int:
                       **({"failure_mix": a.failure_mix} if a.failure_mix else {}))
     check_paper_out(Path(a.out))  # before minutes of recording: no user's folder is written into
     t0 = time.perf_counter()
-    with terminate_as_interrupt():  # (SIGTERM left the rollout workers running, ~1 GB each)
+    from qoq.eval.folders import hold_folder
+
+    with hold_folder(Path(a.out)), terminate_as_interrupt():  # (SIGTERM left the rollout workers running, ~1 GB each)
         res = Runner(cfg, Path(a.out)).run()
     for m, r in res["methods"].items():
         print(f"{m:20s} curation accuracy {100 * r['curation_accuracy']['mean']:5.1f} ± {100 * r['curation_accuracy']['std']:4.1f}"

@@ -26,7 +26,8 @@ from .behavior_retrieval import behavior_retrieval_scores
 from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
 from .folders import check_own_folder, mark_folder
 from .metrics import kendalls_w, mean_std
-from .paired import BAD_MODE_MIX, STORES, check_paired_dir, format_failure_mix, with_context, write_paired
+from .paired import (BAD_MODE_MIX, STORES, check_paired_dir, format_failure_mix, parse_failure_mix, with_context,
+                     write_paired)
 
 log = logging.getLogger(__name__)
 ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
@@ -90,7 +91,19 @@ def stats_differ(stats: dict, cfg: PaperConfig) -> bool:
     Stats written before n_pairs / failure_mix were recorded count as n_train / 2 and the default mix."""
     return not (stats.get("n_pairs", stats.get("n_train", -2) // 2) == cfg.pairs
                 and stats.get("n_validation") == cfg.n_validation and stats.get("seed") == cfg.data_seed
-                and stats.get("failure_mix", format_failure_mix(BAD_MODE_MIX)) == format_failure_mix(cfg.failure_mix))
+                and _same_mix(stats.get("failure_mix", format_failure_mix(BAD_MODE_MIX)), cfg.failure_mix))
+
+
+def _same_mix(recorded: object, mix: tuple) -> bool:
+    """Whether a stats file's mix records what ``mix`` does: modes of share 0 get no demos, so
+    ``toss=1,drop=0`` and ``toss`` are one recording (it was recorded again); the order of the others counts
+    (:func:`~qoq.eval.paired.bad_modes` shuffles the list they make)."""
+    try:
+        was = parse_failure_mix(recorded) if isinstance(recorded, str) else None
+    except ValueError:
+        return False
+    live = lambda m: [(k, float(f)) for k, f in m if float(f) > 0]  # noqa: E731
+    return was is not None and live(was) == live(mix)
 
 
 PAPER_MARKER = "qoq_paper.json"  # in every folder qoq eval paper writes: a rerun there may replace its outputs
@@ -161,7 +174,7 @@ class Runner:
             fresh = stats_differ(stats, self.cfg) or not all((d / name).is_dir() for name in STORES)
         if fresh:  # results of another recording go first: a rerun stopped now must not leave them beside it
             check_paired_dir(d)  # (what write_paired will replace, checked before anything goes)
-            for name in ("results.json", "results.md", "diagnosis.md"):
+            for name in ("results.json", "results.md", "diagnosis.md", "plots/score_by_phase.png"):  # (diagnose's)
                 (self.out / name).unlink(missing_ok=True)
             stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env,
                                  failure_mix=self.cfg.failure_mix)

@@ -55,7 +55,7 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
         f"(width {cfg['width']}, history {cfg['history']}, {cfg['train_steps']} steps), OPORP k = {cfg['proj_dim']}.",
         f"Scripted expert: good demos succeed {100 * results['data'].get('scripted_success_rate', float('nan')):.1f} % "
         f"on the first try; bad demos fail {100 * results['data'].get('bad_failure_rate', float('nan')):.1f} % "
-        f"(failure modes: {_mix_text(cfg.get('failure_mix'))}).",
+        f"(failure modes: {_mix_text(cfg.get('failure_mix'), results['data'].get('modes'))}).",
         "",
         "## Curation accuracy and success rate (%, mean ± population std over seeds, ddof 0)",
         "",
@@ -216,9 +216,16 @@ def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarra
     return ["score_distribution.png", "score_curves.png"]
 
 
-def _mix_text(mix) -> str:
-    """``[["toss", 0.6], ...]`` (as results.json holds it; absent in runs before it was recorded: the default)."""
+def _mix_text(mix, modes: dict | None = None) -> str:
+    """``[["toss", 0.6], ...]`` (as results.json holds it; absent in runs before it was recorded: the default)
+    asked for, and with ``modes`` (stats.json's per-mode counts) how many bad demos of each were recorded:
+    at a few pairs the rounding may leave a mode none (``--pairs 2`` of 60/20/20: two tosses)."""
     from .paired import BAD_MODE_MIX
 
     mix = mix or BAD_MODE_MIX
-    return ", ".join(f"{m} {100 * float(f):.0f} %" for m, f in mix)
+    text = ", ".join(f"{m} {100 * float(f):.0f} %" for m, f in mix)
+    if not isinstance(modes, dict):
+        return text
+    bad = {m: int(v.get("count", 0)) for m, v in modes.items() if m != "good" and isinstance(v, dict)}
+    counts = ", ".join(f"{m} {bad.get(m, 0)}" for m in [m for m, _ in mix] + sorted(set(bad) - {m for m, _ in mix}))
+    return f"{text} asked; recorded bad demos: {counts}"

@@ -57,6 +57,14 @@ def test_a_recorded_dataset_is_reused_only_when_it_matches():
     assert stats_differ(old, PaperConfig(failure_mix=(("toss", 1.0),)))
     assert not stats_differ({**old, "failure_mix": "toss=1"}, PaperConfig(failure_mix=(("toss", 1.0),)))
     assert stats_differ(old, PaperConfig(pairs=3)) and stats_differ({**old, "seed": 1}, cfg)
+    # modes of share 0 get no demos: one recording (it was recorded again); another order is another shuffle
+    toss = PaperConfig(failure_mix=(("toss", 1.0), ("drop", 0.0)))
+    assert not stats_differ({**old, "failure_mix": "toss=1"}, toss)
+    assert not stats_differ({**old, "failure_mix": "drop=0,toss=1,wrong_bin=0"}, PaperConfig(failure_mix=(("toss", 1.0),)))
+    assert not stats_differ({**old, "failure_mix": "toss=0.6,wrong_bin=0,drop=0.4"},
+                            PaperConfig(failure_mix=(("toss", 0.6), ("drop", 0.4))))
+    assert stats_differ({**old, "failure_mix": "drop=0.2,toss=0.6,wrong_bin=0.2"}, cfg)
+    assert stats_differ({**old, "failure_mix": "garbage"}, cfg) and stats_differ({**old, "failure_mix": 3}, cfg)
 
 
 def test_cli_rejects_a_bad_mix(capsys):

@@ -53,7 +53,9 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     assert layers["default (blocks+head)"]["n_params"] > layers["blocks (the paper's)"]["n_params"]
     md = (out / "results.md").read_text()
     assert "| QoQ |" in md and "99.4" in md  # the paper's number beside ours
-    assert "failure modes: drop 50 %, wrong_bin 50 %" in md
+    n = {m: stats["modes"][m]["count"] for m in ("drop", "wrong_bin")}  # what was recorded, beside what was asked
+    assert sum(n.values()) == 3 and (f"failure modes: drop 50 %, wrong_bin 50 % asked; recorded bad demos: "
+                                     f"drop {n['drop']}, wrong_bin {n['wrong_bin']})") in md
     assert "| rollouts as validation" in md  # its row, or why it was not run (it was left out without a word)
     assert "multi-object real-robot" in md  # the paper's Kendall's W is of another experiment
     assert "no co-training on the validation demos" in md  # (what "Behavior Retrieval" is here)
@@ -431,6 +433,8 @@ def test_a_paper_folder_is_checked_before_anything_in_it_goes(tmp_path):
     clone = tmp_path / "clone"
     (clone / "data").mkdir(parents=True)
     (clone / "data" / "stats.json").write_text(json.dumps(stats))
+    (clone / "plots").mkdir()
+    (clone / "plots" / "score_by_phase.png").write_bytes(b"old")  # diagnose's plot of the old recording
     import qoq.eval.experiment as experiment
 
     calls = []
@@ -441,7 +445,30 @@ def test_a_paper_folder_is_checked_before_anything_in_it_goes(tmp_path):
             Runner(PaperConfig(pairs=2, n_validation=1, seeds=1), clone, progress=False).data()
     finally:
         experiment.write_paired = real
-    assert len(calls) == 1
+    assert len(calls) == 1 and not (clone / "plots" / "score_by_phase.png").exists()
+
+
+def test_a_second_run_into_a_folder_being_written_is_refused_naming_the_first(tmp_path, capsys):
+    """Two eval paper runs into one folder interleaved their files (the last writer's results.json beside the
+    first's plots); diagnose beside a paper run read a half-written folder."""
+    import os
+
+    from qoq.cli.main import main
+    from qoq.eval.folders import hold_folder
+
+    out = tmp_path / "run"
+    paper = ["eval", "paper", "--out", str(out), "--pairs", "2", "--validation", "1", "--seeds", "1"]
+    from qoq.eval.experiment import check_paper_out
+
+    check_paper_out(out)  # (what the first run did before it took the lock)
+    with hold_folder(out):
+        assert main(paper) == 2
+        assert f"--out {out} is being written by another qoq eval run (pid {os.getpid()})" in capsys.readouterr().err
+        assert main(["eval", "diagnose", "--results", str(out)]) == 2
+        assert "--results" in capsys.readouterr().err
+    assert not (out / "data").exists()  # (refused before the run made its folders)
+    with hold_folder(out):  # released: taken again
+        pass
 
 
 def test_an_aborted_rollout_pool_stops_its_workers_at_once():
