@@ -34,6 +34,27 @@ def _ray():
     return ray
 
 
+def check_ray_address(address: str, timeout: float = 5.0) -> None:
+    """A ``RAY_ADDRESS`` of the form ``host:port`` or ``ray://host:port`` must take a TCP connection within
+    ``timeout`` s: Ray itself retries an address nobody answers on for minutes (5 min measured) before it
+    fails. Other forms (``auto``, ``local``, a URL) are Ray's to judge."""
+    import socket
+
+    addr = address.strip()
+    hostport = addr[len("ray://"):] if addr.startswith("ray://") else addr
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit() or "/" in hostport or not host:
+        return
+    host = host.strip("[]")  # (an IPv6 literal)
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as e:
+        why = f"timed out after {timeout:g} s" if isinstance(e, TimeoutError) else (e.strerror or str(e))
+        raise InvalidInput(f"RAY_ADDRESS {address}: no Ray cluster answers there ({why}); "
+                           "start one (`ray start --head`), fix the address, or unset RAY_ADDRESS to run Ray on "
+                           "this machine") from None
+
+
 class _FeaturizeActor:
     """One per Ray worker: the engine is loaded once, then scores block after block."""
 
@@ -117,6 +138,7 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
         raise InvalidInput(f"aggregate must be 'max' or 'mean', got {aggregate!r}")
     if not ray.is_initialized():
         if os.environ.get("RAY_ADDRESS"):  # a running cluster (`ray start`): join it; its size is its own
+            check_ray_address(os.environ["RAY_ADDRESS"])
             ray.init(log_to_driver=False, configure_logging=False)
         else:
             ray.init(num_cpus=max(num_workers, os.cpu_count() or 1), include_dashboard=False,

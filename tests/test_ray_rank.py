@@ -79,10 +79,23 @@ def test_ray_rank_joins_a_running_cluster_named_by_ray_address(tmp_path, monkeyp
         calls.append(kw)
         raise Joined
     monkeypatch.setattr(ray_rank, "_ray", lambda: types.SimpleNamespace(is_initialized=lambda: False, init=init))
-    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:6390")
-    with pytest.raises(Joined):
-        ray_rank.score_ray(art.index, art.trajectories[:2])
+    import socket
+    import time
+
+    with socket.create_server(("127.0.0.1", 0)) as head:  # (a port that takes connections, as a head's does)
+        monkeypatch.setenv("RAY_ADDRESS", f"127.0.0.1:{head.getsockname()[1]}")
+        with pytest.raises(Joined):
+            ray_rank.score_ray(art.index, art.trajectories[:2])
+        closed = head.getsockname()[1]
     monkeypatch.delenv("RAY_ADDRESS")
     with pytest.raises(Joined):
         ray_rank.score_ray(art.index, art.trajectories[:2])
     assert "num_cpus" not in calls[0] and calls[1]["num_cpus"] >= 2
+    # an address nobody answers on: Ray retried it for minutes (5 min measured) before it failed
+    for address in (f"127.0.0.1:{closed}", f"ray://127.0.0.1:{closed}"):
+        monkeypatch.setenv("RAY_ADDRESS", address)
+        t0 = time.monotonic()
+        with pytest.raises(ray_rank.InvalidInput, match=f"RAY_ADDRESS {address}: no Ray cluster answers there"):
+            ray_rank.score_ray(art.index, art.trajectories[:2])
+        assert time.monotonic() - t0 < 30 and len(calls) == 2  # (refused before ray.init)
+    ray_rank.check_ray_address("auto")  # (forms other than host:port are Ray's to judge)
