@@ -40,7 +40,13 @@ def main() -> None:
 
     from qoq.cli.main import main as qoq
     from qoq.indexer.engine import Engine
-    from qoq.indexer.ray_rank import rank_ray
+    from qoq.indexer.ray_rank import check_ray_address, rank_ray
+
+    if os.environ.get("RAY_ADDRESS"):  # (before the single-process run: Ray retries a dead address for minutes)
+        try:
+            check_ray_address(os.environ["RAY_ADDRESS"])
+        except Exception as e:  # noqa: BLE001 -- InvalidInput: one line, not a traceback
+            sys.exit(f"benchmarks/ray_rank.py: {e}")
     from qoq.indexer.storage import read_archive, write_zarr
 
     torch.set_num_threads(1)
