@@ -41,6 +41,14 @@ nonneg_float = _checked(_float, lambda x: x >= 0, "must be >= 0")
 positive_float = _checked(_float, lambda x: x > 0, "must be > 0")
 
 
+def host(text: str) -> str:
+    """``--host``: a name or address to bind; a bare IPv6 address (``::``) is bracketed for grpc."""
+    text = text.strip()
+    if not text:
+        raise argparse.ArgumentTypeError("want a host name or address (127.0.0.1, 0.0.0.0, ::)")
+    return f"[{text}]" if ":" in text and not text.startswith("[") else text
+
+
 def obs_keys(text: str) -> list[str] | None:
     """``--obs-keys a,b``: the keys in order; a key named twice is refused (its columns would be read twice)."""
     keys = [k for k in text.split(",") if k]

@@ -11,7 +11,11 @@ import sys
 import threading
 import time
 
-from .argtypes import nonneg_float, nonneg_int, obs_keys, port, positive_float, positive_int
+# grpc's own INFO lines (a failed TLS handshake: ten "Handshake failed" lines per connect) bury the one-line
+# error these commands print; GRPC_VERBOSITY=INFO (or DEBUG) in the environment brings them back
+os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
+
+from .argtypes import host, nonneg_float, nonneg_int, obs_keys, port, positive_float, positive_int  # noqa: E402
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
@@ -28,14 +32,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("serve", help="serve live scoring over gRPC")
     s.add_argument("--index", required=True, help="validation index directory (qoq index build)")
     s.add_argument("--store", required=True, help="pair store directory (created when missing)")
-    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--host", type=host, default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 or :: for every interface)")
     s.add_argument("--port", type=port, default=50051, help="0 picks a free port")
     s.add_argument("--checkpoint", help="policy checkpoint, if it moved since the index was built")
-    s.add_argument("--tls-cert")
-    s.add_argument("--tls-key")
+    s.add_argument("--tls-cert", help="server certificate, PEM (serve over TLS; with --tls-key)")
+    s.add_argument("--tls-key", help="the certificate's private key, PEM, unencrypted")
     s.add_argument("--tls-client-ca", help="require client certificates signed by this CA (mutual TLS)")
     s.add_argument("--tokens", help="file of 'station_name token' lines; calls need 'Bearer <token>'")
-    s.add_argument("--insecure", action="store_true", help="allow plaintext (no TLS); auth only if --tokens")
+    s.add_argument("--insecure", action="store_true",
+                   help="plaintext (no TLS; not with --tls-cert): local development; auth only if --tokens")
     s.add_argument("--fsync", action="store_true", help="fsync every micro-batch before acknowledging it "
                    "(durable against power loss; default: against process crashes)")
     s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories, at least 1)")
@@ -101,11 +107,16 @@ def cmd_serve(a: argparse.Namespace) -> int:
     if a.aio is not None:
         cfg = dataclasses.replace(cfg, aio=a.aio)
     check_security(cfg)
+    created = not os.path.exists(a.store)
     scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     try:
         running = start(scorer, cfg)
     except BaseException:
         scorer.close()  # (its featurizer child too: no stray traceback from it after the error)
+        if created:  # (a failed bind left the new, empty store behind)
+            import shutil
+
+            shutil.rmtree(a.store, ignore_errors=True)
         raise
     print(f"listening on {a.host}:{running.port}", flush=True)
     info = scorer.info()
@@ -137,13 +148,16 @@ def cmd_serve(a: argparse.Namespace) -> int:
     return 0
 
 
-def _connect(a: argparse.Namespace):
+def _connect(a: argparse.Namespace, wait_ready: float | None = 10.0):
     from qoq.client import connect
     from qoq.indexer.errors import InvalidInput
 
     if bool(a.tls_cert) != bool(a.tls_key):
         raise InvalidInput("--tls-cert and --tls-key go together (mutual TLS)")
-    return connect(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name)
+    try:
+        return connect(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name, wait_ready=wait_ready)
+    except ValueError as e:  # a bad token or TLS file (a traceback)
+        raise InvalidInput(str(e)) from None
 
 
 def cmd_stream(a: argparse.Namespace) -> int:
@@ -200,6 +214,15 @@ def cmd_stream(a: argparse.Namespace) -> int:
 
     res = replay(client, [(a.prefix + tid, obs, act) for tid, obs, act in demos], a.stations, a.hz, a.window,
                  on_score, on_finish)
+    client.close()
+
+    def tell(msg: str) -> None:  # the summary, even with --quiet; the errors below must follow a closed stdout
+        if not hushed.is_set():
+            try:
+                print(msg, flush=True)
+            except BrokenPipeError:
+                hushed.set()
+
     lat, dup = res.latencies, res.duplicates
     if lat:
         ms = np.asarray(lat) * 1e3
@@ -207,19 +230,20 @@ def cmd_stream(a: argparse.Namespace) -> int:
         # send to read is not the score's latency: it is reported with --window 1 alone
         late = (f"latency p50 {np.percentile(ms, 50):.1f} ms p99 {np.percentile(ms, 99):.1f} ms" if a.window == 1
                 else "latency measured with --window 1 only")
-        print(f"{len(ms)} pairs from {res.finished} of {len(demos)} demos in {res.wall_s:.1f}s "
-              f"({len(ms) / res.wall_s:.0f} pairs/s); {late}")
+        tell(f"{len(ms)} pairs from {res.finished} of {len(demos)} demos in {res.wall_s:.1f}s "
+             f"({len(ms) / res.wall_s:.0f} pairs/s); {late}")
     if dup and dup == len(lat):
-        print(f"all {len(lat)} pairs were already stored (a replay of stored demos: scores as stored, nothing new; "
-              "--prefix replays them as new trajectories)")
+        tell(f"all {len(lat)} pairs were already stored (a replay of stored demos: scores as stored, nothing new; "
+             "--prefix replays them as new trajectories)")
     elif dup:
-        print(f"{dup} of those pairs were already stored (sent before, e.g. by a run that stopped: "
-              f"their stored scores came back) and {len(lat) - dup} were new")
-    for e in res.errors:
+        tell(f"{dup} of those pairs were already stored (sent before, e.g. by a run that stopped: "
+             f"their stored scores came back) and {len(lat) - dup} were new")
+    for e in res.errors:  # (`| head` hid them, and exited 1: the summary's print raised BrokenPipeError first)
         print(f"qoq stream: error: {e}", file=sys.stderr)
     if res.not_streamed:
         print(f"qoq stream: {res.not_streamed} demos not streamed", file=sys.stderr)
-    client.close()
+    if hushed.is_set():  # (what the closed pipe did not take would fail the exit's flush)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 2 if res.errors else 0
 
 
@@ -228,7 +252,7 @@ def cmd_top(a: argparse.Namespace) -> int:
 
     from qoq.client.resilient import RETRYABLE
 
-    client = _connect(a)
+    client = _connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
     try:
         while True:
             try:

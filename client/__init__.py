@@ -1,5 +1,6 @@
 """``qoq.client``: talk to a QoQ scoring server from a teleop station (grpcio, protobuf, numpy; no torch)."""
-from .api import QoQClient, TrajectoryStream, connect
+from .api import QoQClient, StreamClosed, StreamEnded, TrajectoryStream, connect
 from .resilient import Backoff, ResilientStation, retry_call
 
-__all__ = ["Backoff", "QoQClient", "ResilientStation", "TrajectoryStream", "connect", "retry_call"]
+__all__ = ["Backoff", "QoQClient", "ResilientStation", "StreamClosed", "StreamEnded", "TrajectoryStream", "connect",
+           "retry_call"]

@@ -29,10 +29,11 @@ import numpy as np
 from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
-from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, SETS, STREAM_TIMEOUT, ClientBase, StreamEnded, add_validation_request,
-                  channel_settings, not_answering, pair_message, score_pairs_request)
+from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, SETS, STREAM_TIMEOUT, ClientBase, StreamClosed, StreamEnded,
+                  add_validation_request, bearer_token, channel_settings, not_answering, pair_message,
+                  score_pairs_request)
 
-__all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StreamEnded", "connect"]
+__all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StreamClosed", "StreamEnded", "connect"]
 
 
 ACCEPT_WAIT = 0.5  # default seconds a new stream waits for the server's acceptance before its first pair
@@ -45,7 +46,7 @@ class AsyncTrajectoryStream:
     def __init__(self, client: "AsyncQoQClient", trajectory_id: str, start_step: int = 0,
                  timeout: float | None = None) -> None:
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
-        self._outstanding, self._started = 0, False
+        self._outstanding, self._started, self._closed = 0, False, False
         self._call = client.stub.ScoreStream(metadata=client.metadata, timeout=timeout or client.stream_timeout)
         self.last: pb.PairScore | None = None
 
@@ -79,6 +80,8 @@ class AsyncTrajectoryStream:
         raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream before its first pair")
 
     async def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
+        if self._closed:  # (it said the server had ended the stream)
+            raise StreamClosed(self.trajectory_id)
         step = self.step if step is None else step
         if not self._started:
             await self._accepted()
@@ -117,6 +120,7 @@ class AsyncTrajectoryStream:
 
     async def close(self) -> list[pb.PairScore]:
         """End the stream; returns the scores still in flight (raises the call's error, if any)."""
+        self._closed = True
         await self._call.done_writing()
         rest = []
         while self._outstanding > 0:
@@ -131,6 +135,7 @@ class AsyncTrajectoryStream:
         return await self.client.finish(self.trajectory_id)
 
     def cancel(self) -> None:
+        self._closed = True
         self._call.cancel()
 
     async def __aenter__(self) -> "AsyncTrajectoryStream":
@@ -231,6 +236,7 @@ async def connect(addr: str, token: str | None = None, root_cert: str | Path | b
                   accept_wait: float = ACCEPT_WAIT, keepalive: float = KEEPALIVE_S) -> AsyncQoQClient:
     """Connect to a QoQ server from a running event loop; the arguments of :func:`qoq.client.connect`,
     plus ``accept_wait`` (see :meth:`AsyncTrajectoryStream._accepted`)."""
+    bearer_token(token)  # (before the wait for the server)
     options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes, keepalive)
     channel = (grpc.aio.secure_channel(addr, creds, options=options) if creds
                else grpc.aio.insecure_channel(addr, options=options))

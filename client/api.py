@@ -11,6 +11,7 @@ import numpy as np
 
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+from qoq.proto.tlsfiles import certificates_problem, key_pair_problem
 
 if TYPE_CHECKING:
     from .resilient import ResilientStation
@@ -36,6 +37,14 @@ def keepalive_options(every_s: float) -> list[tuple[str, object]]:
 
 class StreamEnded(ConnectionError):
     """The server closed a ScoreStream (status OK) while scores were still expected."""
+
+
+class StreamClosed(StreamEnded):
+    """A pair was sent on a stream this client had closed (``close``/``finish``/``cancel``)."""
+
+    def __init__(self, trajectory_id: str) -> None:
+        super().__init__(f"trajectory {trajectory_id}: this stream was closed (close/finish/cancel) and takes no "
+                         "new pairs; open a new one to go on")
 
 
 def _floats(x) -> list[float]:
@@ -83,6 +92,12 @@ def channel_settings(root_cert: str | Path | bytes | None, client_cert: str | Pa
         raise ValueError("a client certificate and its key go together (--tls-cert and --tls-key)")
     if root_cert is None and client_cert is None and not server_name:  # (a TLS name asks for TLS: never
         return options, None                                              #  plaintext, the token in the clear)
+    bad = (certificates_problem(root_cert, "root certificate (--tls-root)")
+           if root_cert is not None and not isinstance(root_cert, bytes) else None)
+    bad = bad or (key_pair_problem(client_cert, client_key, "client certificate (--tls-cert)", "client key (--tls-key)")
+                  if client_cert and not isinstance(client_cert, bytes) and not isinstance(client_key, bytes) else None)
+    if bad:  # (grpc took them, then each call waited 10 s for "no server answering")
+        raise ValueError(bad)
     read = lambda p: p if isinstance(p, bytes) else Path(p).read_bytes()  # noqa: E731
     return options, grpc.ssl_channel_credentials(read(root_cert) if root_cert is not None else None,  # None: system CAs
                                                  read(client_key) if client_key else None,
@@ -117,6 +132,8 @@ class TrajectoryStream:
             yield item
 
     def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
+        if self._closed:  # (the pair was queued behind the end marker, never sent, and the server blamed)
+            raise StreamClosed(self.trajectory_id)
         step = self.step if step is None else step
         self._q.put(pair_message(self.trajectory_id, step, obs, action))
         self.step = max(self.step, step + 1)
@@ -167,6 +184,7 @@ class TrajectoryStream:
         return self
 
     def cancel(self) -> None:
+        self._closed = True
         self._q.put(None)
         self._call.cancel()
 
@@ -177,6 +195,18 @@ class TrajectoryStream:
             self.close()        #  a call whose error the block has seen is over: not raised again on leaving it)
 
 
+def bearer_token(token: str | None) -> str | None:
+    """``token`` as sent (stripped: read from a file, a trailing newline failed every call); ValueError
+    for one no HTTP/2 header can carry."""
+    token = token.strip() if token else token
+    if token and any(c.isspace() or ord(c) < 32 for c in token):
+        raise ValueError("the token holds whitespace or control characters: it cannot be a bearer token")
+    if token and not (token.isascii() and token.isprintable()):  # (grpc failed each call: INTERNAL)
+        raise ValueError("the token holds characters other than printable ASCII: it cannot be a bearer token "
+                         "(an HTTP/2 header value)")
+    return token
+
+
 class ClientBase:
     """Channel, stub, bearer-token metadata and deadlines of this client and the asyncio one."""
 
@@ -184,9 +214,7 @@ class ClientBase:
                  stream_timeout: float | None = STREAM_TIMEOUT) -> None:
         self.channel = channel
         self.stub = pb_grpc.ScoringStub(channel)
-        token = token.strip() if token else token  # (read from a file: a trailing newline failed every call)
-        if token and any(c.isspace() or ord(c) < 32 for c in token):
-            raise ValueError("the token holds whitespace or control characters: it cannot be a bearer token")
+        token = bearer_token(token)
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self.timeout = timeout
         self.stream_timeout = stream_timeout
@@ -295,6 +323,7 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
     down, or speaking plaintext vs TLS the other way). A station that may boot before its server passes
     ``wait_ready=None`` (connect lazily) and streams through :meth:`QoQClient.station`, which waits
     with backoff for the server to come up."""
+    bearer_token(token)  # (before the wait for the server)
     options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes, keepalive)
     channel = grpc.secure_channel(addr, creds, options=options) if creds else grpc.insecure_channel(addr, options=options)
     if wait_ready:
@@ -309,8 +338,9 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
 def not_answering(addr: str, waited: float, tls: bool, client_cert: bool = False) -> ConnectionError:
     """No connection within ``waited`` s: a server that is down looks the same as one speaking the other
     protocol (plaintext vs TLS) or refusing the certificate, so the message names both."""
-    mtls = "" if client_cert else (" Does it require client certificates (qoq serve --tls-client-ca)? Then pass "
-                                   "--tls-cert and --tls-key (connect(client_cert=..., client_key=...)).")
+    mtls = (" Does it accept this client certificate (signed by the CA of its --tls-client-ca)?" if client_cert else
+            " Does it require client certificates (qoq serve --tls-client-ca)? Then pass --tls-cert and --tls-key "
+            "(connect(client_cert=..., client_key=...)).")
     hint = ("over TLS: is it up, not started with --insecure (plaintext only), and is its certificate "
             f"the one --tls-root / --server-name expect?{mtls}" if tls else
             "without TLS: is it up, and was it started with --insecure? (a TLS server needs --tls-root)")

@@ -13,6 +13,7 @@ from grpc_reflection.v1alpha import reflection
 from qoq.indexer.engine import Engine
 from qoq.indexer.errors import InvalidInput
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
+from qoq.proto.tlsfiles import certificates_problem, key_pair_problem
 
 from .auth import TokenAuth, load_tokens, server_credentials
 from .core import LiveScorer
@@ -77,6 +78,9 @@ def check_security(cfg: ServerConfig) -> None:
     tls = cfg.tls_cert or cfg.tls_key
     if tls and not (cfg.tls_cert and cfg.tls_key):
         raise InvalidInput("--tls-cert and --tls-key go together")
+    if cfg.insecure and tls:  # (it served TLS that checked no client at all, without a word)
+        raise InvalidInput("--insecure means plaintext: it does not go with --tls-cert/--tls-key; a TLS server "
+                           "takes --tokens and/or --tls-client-ca to check its clients")
     if not cfg.insecure:
         if not tls:
             raise InvalidInput("serving needs TLS (--tls-cert/--tls-key) and --tokens or --tls-client-ca; "
@@ -88,6 +92,10 @@ def check_security(cfg: ServerConfig) -> None:
     for path in (cfg.tls_cert, cfg.tls_key, cfg.tls_client_ca):
         if path and not Path(path).is_file():
             raise InvalidInput(f"{path}: no such TLS file")
+    bad = key_pair_problem(cfg.tls_cert, cfg.tls_key, "--tls-cert", "--tls-key") if cfg.tls_cert else None
+    bad = bad or (certificates_problem(cfg.tls_client_ca, "--tls-client-ca") if cfg.tls_client_ca else None)
+    if bad:  # (grpc's own refusal came after the index loaded, as "cannot bind ...: the port is in use")
+        raise InvalidInput(bad)
     if cfg.tokens:
         load_tokens(cfg.tokens)  # a bad file fails here, before the store is opened and the featurizer started
 
@@ -103,8 +111,9 @@ def server_options(cfg: "ServerConfig") -> list[tuple[str, object]]:
 
 
 def bind_error(addr: str, e: Exception) -> InvalidInput:
-    return InvalidInput(f"cannot bind {addr}: the port is in use, the host is not a local address, or the TLS "
-                        f"certificate/key is unusable ({e})")
+    """(The TLS files were checked before, by :func:`check_security`.)"""
+    busy = "" if addr.endswith(":0") else "the port is in use or "  # (--port 0 picks a free one)
+    return InvalidInput(f"cannot bind {addr}: {busy}the host is not an address of this machine ({e})")
 
 
 def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:

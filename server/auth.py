@@ -45,8 +45,12 @@ def load_tokens(path: str | Path, allow_empty: bool = False) -> dict[str, str]:
             continue
         parts = line.split()
         if len(parts) != 2:
-            raise InvalidInput(f"{path}:{no}: expected 'station_name token'")
+            why = " (a '#' comment takes a whole line)" if len(parts) > 2 and parts[2].startswith("#") else ""
+            raise InvalidInput(f"{path}:{no}: expected 'station_name token'{why}")
         station, token = parts
+        if not (token.isascii() and token.isprintable()):  # (gRPC refuses such a header value: never usable)
+            raise InvalidInput(f"{path}:{no}: the token of {station!r} must be printable ASCII (an HTTP/2 header "
+                               "value); e.g. python -c 'import secrets; print(secrets.token_urlsafe(32))'")
         if token in out:
             raise InvalidInput(f"{path}:{no}: token of {station!r} is also used by {out[token]!r}")
         out[token] = station

@@ -221,3 +221,31 @@ def test_a_send_after_the_stream_failed_raises_the_servers_status(server):
 
     err = asyncio.run(go())
     assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and "obs has 4 values" in err.details()
+
+
+def test_a_send_on_a_stream_this_client_closed_says_so_in_both_clients(server):
+    """It raised StreamEnded "the server ended the stream ..." (sync: with the pair queued behind the end
+    marker, never sent), blaming the server for the client's own close."""
+    from qoq.client import StreamClosed
+
+    ok = ([0.0] * 5, [0.0] * 2)
+    for end in ("close", "finish", "cancel"):
+        st = server.client.open(f"sync_{end}")
+        st.send(*ok)
+        getattr(st, end)()
+        with pytest.raises(StreamClosed, match=f"trajectory sync_{end}: this stream was closed"):
+            st.send(*ok)
+
+    async def go(end: str):
+        async with await aio.connect(server.addr) as c:
+            st = c.open(f"aio_{end}")
+            await st.send(*ok)
+            r = getattr(st, end)()
+            if asyncio.iscoroutine(r):
+                await r
+            with pytest.raises(StreamClosed, match=f"trajectory aio_{end}: this stream was closed"):
+                await st.send(*ok)
+
+    for end in ("close", "finish", "cancel"):
+        run(go(end))
+    assert server.client.get_trajectory("sync_close").trajectory.n_pairs == 1

@@ -236,3 +236,25 @@ def test_replay_streams_every_demo_reports_a_bad_one_and_stops_at_a_fatal_error(
         assert len(res.errors) <= 2 and res.not_streamed == len(demos) - len(res.errors)
     finally:
         s.close()
+
+
+def test_qoq_stream_into_a_closed_pipe_still_reports_failed_demos_and_exits_2(artefacts, tmp_path):
+    """``qoq stream ... | head -1``: the summary's print raised BrokenPipeError past the per-demo errors,
+    which never reached stderr, and the exit status was 1, not the README's 2 for a failed demo."""
+    from server_fixtures import InProcess
+
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        t = artefacts.trajectories[0]
+        s.client.score_pairs([("hp_demo_0", 0, t.obs[0], t.action[0])])
+        s.client.discard("hp_demo_0")  # (streaming it is INVALID_ARGUMENT: a discarded id takes no pairs)
+        p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "stream", "--server", s.addr, "--archive",
+                              str(artefacts.archive), "--stations", "1", "--hz", "40", "--prefix", "hp_"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        first = p.stdout.readline()
+        p.stdout.close()  # as `| head -1` does
+        err = p.stderr.read()
+        assert p.wait(120) == 2, err
+    finally:
+        s.close()
+    assert first.startswith("station") and "qoq stream: error: hp_demo_0" in err and "Traceback" not in err, err

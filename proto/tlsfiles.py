@@ -1,0 +1,65 @@
+"""The PEM files both ends hand to grpc, checked first with the standard library's ``ssl`` (both the
+server and a station may use it: it imports nothing of ours). grpc says nothing useful about a bad file:
+the server reported "cannot bind ... the port is in use", a station waited 10 s for "no server answering",
+and a passphrase-protected key or a key of another certificate looked the same as a server that is down."""
+from __future__ import annotations
+
+import ssl
+import time
+from pathlib import Path
+
+
+def _refuse_passphrase() -> bytes:
+    raise _Encrypted
+
+
+class _Encrypted(Exception):
+    pass
+
+
+def _context() -> ssl.SSLContext:
+    return ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+
+
+def certificates_problem(path: str | Path, label: str) -> str | None:
+    """Why ``path`` holds no PEM certificate (a CA to trust, or an end's own certificate), or None."""
+    try:
+        _context().load_verify_locations(cafile=str(path))
+    except (ssl.SSLError, ValueError):
+        return f"{label} {path}: no PEM certificate in it (-----BEGIN CERTIFICATE-----)"
+    except OSError as e:
+        return f"{label} {path}: cannot read it ({e.strerror or e})"
+    return None
+
+
+def key_pair_problem(cert: str | Path, key: str | Path, cert_label: str, key_label: str,
+                     now: float | None = None) -> str | None:
+    """Why ``cert`` and ``key`` are no usable pair (unreadable, encrypted, another certificate's key,
+    expired), or None; the labels name them (``--tls-cert``, ``client key``)."""
+    bad = certificates_problem(cert, cert_label)
+    if bad:
+        return bad
+    try:
+        _context().load_cert_chain(str(cert), str(key), password=_refuse_passphrase)
+    except _Encrypted:
+        return (f"{key_label} {key} is encrypted (a passphrase): grpc takes unencrypted keys only "
+                f"(openssl pkey -in {key} -out plain.key)")
+    except ssl.SSLError as e:
+        if "KEY_VALUES_MISMATCH" in str(e):
+            return f"{key_label} {key} is not the key of {cert_label} {cert}"
+        return f"{key_label} {key}: no PEM private key in it (-----BEGIN ... PRIVATE KEY-----)"
+    except OSError as e:
+        return f"{key_label} {key}: cannot read it ({e.strerror or e})"
+    expires = not_after(cert)
+    if expires is not None and expires < (time.time() if now is None else now):
+        return f"{cert_label} {cert} expired on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(expires))}"
+    return None
+
+
+def not_after(cert: str | Path) -> float | None:
+    """When the first certificate of ``cert`` expires (Unix time); None where the stdlib cannot tell."""
+    try:
+        decoded = ssl._ssl._test_decode_cert(str(cert))  # type: ignore[attr-defined]  # (CPython's, private)
+        return float(ssl.cert_time_to_seconds(decoded["notAfter"]))
+    except Exception:  # noqa: BLE001 -- no expiry check rather than a false refusal
+        return None
