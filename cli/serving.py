@@ -107,6 +107,12 @@ def cmd_serve(a: argparse.Namespace) -> int:
     if a.aio is not None:
         cfg = dataclasses.replace(cfg, aio=a.aio)
     check_security(cfg)
+    if a.tls_cert:
+        from qoq.proto.tlsfiles import not_after
+
+        left = (not_after(a.tls_cert) or float("inf")) - time.time()
+        if left < 14 * 86400:  # (an expired one is refused; this one soon fails every station's handshake)
+            print(f"note: --tls-cert {a.tls_cert} expires in {left / 86400:.1f} days", file=sys.stderr)
     created = not os.path.exists(a.store)
     scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     try:

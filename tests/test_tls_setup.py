@@ -81,6 +81,11 @@ def test_serve_refuses_bad_tls_files_and_insecure_with_tls_before_loading_anythi
         err = capsys.readouterr().err
         assert says in err and "port is in use" not in err, err
         assert not (tmp_path / "store").exists()  # (before the store is made and the index loaded)
+    soon = _cert(tmp_path, "soon", 2)  # (pki's certificates expire in a day: noted the same way)
+    assert main(base + ["--tls-cert", str(soon[0]), "--tls-key", str(soon[1]), "--tokens", str(tokens),
+                        "--index", str(tmp_path / "no_index")]) == 2
+    err = capsys.readouterr().err
+    assert f"note: --tls-cert {soon[0]} expires in 1.9 days" in err or "expires in 2.0 days" in err, err
     with pytest.raises(SystemExit) as e:
         main(base + ["--host", " ", "--insecure"])
     assert e.value.code == 2 and "want a host name or address" in capsys.readouterr().err
