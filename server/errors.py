@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import errno
 import functools
 import inspect
 import logging
@@ -31,7 +32,12 @@ STATUS: list[tuple[type[BaseException], grpc.StatusCode]] = [
 ]
 
 
+DISK_FULL = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
+
+
 def status_of(e: BaseException) -> grpc.StatusCode:
+    if isinstance(e, OSError) and e.errno in DISK_FULL:  # (INTERNAL, which stations do not retry: the pair was
+        return grpc.StatusCode.RESOURCE_EXHAUSTED        #  not stored and may be sent again once there is room)
     for cls, code in STATUS:
         if isinstance(e, cls):
             return code
@@ -53,6 +59,10 @@ def details_of(message: str) -> str:
 
 def _abort(context: grpc.ServicerContext, e: Exception) -> None:
     code = status_of(e)
+    if isinstance(e, OSError) and e.errno in DISK_FULL:
+        log.error("the store's disk is full: %s", e)
+        context.abort(code, details_of(f"the server's disk is full ({e}): nothing of this call was stored; "
+                                       "retry once there is room"))
     if code is grpc.StatusCode.INTERNAL:
         log.exception("internal error in an RPC")
         context.abort(code, details_of(f"internal error: {type(e).__name__}: {e}"))

@@ -26,6 +26,11 @@ class Unavailable(QoQError):
     stored pairs are safe; after a restart a resent pair is recognised as stored)."""
 
 
+class StoreGone(Unavailable):
+    """The store's folder (or its lock file) was removed or replaced while the server ran: nothing more
+    can be kept there (its log segment is an unlinked file), so the scorer stops (UNAVAILABLE)."""
+
+
 class PermissionDenied(QoQError):
     """A request names a server path outside the configured roots (PERMISSION_DENIED)."""
 

@@ -19,7 +19,7 @@ from qoq.indexer.engine import Engine
 from qoq.indexer.errors import InvalidInput
 
 from . import recovery
-from .exceptions import Aborted, Unavailable
+from .exceptions import Aborted, StoreGone, Unavailable
 from .state import PairResult, _Grow, _Item, _Traj, pair_digests
 from .store import PairStore
 
@@ -46,6 +46,13 @@ class ScoredPairs:
     def check_in_service(self) -> None:
         if self.broken is not None:
             raise Unavailable(self.broken)
+
+    def out_of_service(self, why: str) -> Unavailable:
+        """Stop scoring (every later call that scores or changes the store is UNAVAILABLE): memory no
+        longer matches the store, and a restart reads the store again. Returns the error to raise."""
+        self.broken = why
+        log.critical(why)
+        return Unavailable(why)
 
     @property
     def n(self) -> int:
@@ -125,8 +132,11 @@ class ScoredPairs:
             self.check_in_service()
             for g, _ in grows:  # every allocation before the append: once it is durable, memory must follow
                 g.reserve(len(items))
-            self.store.append({"ids": np.stack([codes, steps], 1), "maxes": np.stack([pos, neg], 1),
-                               "obs": obs, "action": act, "vector": vecs}, new_ids)
+            try:
+                self.store.append({"ids": np.stack([codes, steps], 1), "maxes": np.stack([pos, neg], 1),
+                                   "obs": obs, "action": act, "vector": vecs}, new_ids)
+            except StoreGone as e:  # (before the record: nothing of this batch was acknowledged)
+                raise self.out_of_service(str(e)) from e
             try:
                 for it in items:
                     if it.traj.code is None:
@@ -142,10 +152,9 @@ class ScoredPairs:
                     results.append(PairResult(t.id, it.step, float(scores[j]), t.total / t.n, t.n, False,
                                               float(pos[j]), float(neg[j])))
             except BaseException as e:
-                self.broken = (f"the server stopped scoring after an error past a durable write ({type(e).__name__}: "
-                               f"{e}); restart it: every acknowledged pair and these {len(items)} are in the store")
-                log.critical(self.broken)
-                raise Unavailable(self.broken) from e
+                raise self.out_of_service(
+                    f"the server stopped scoring after an error past a durable write ({type(e).__name__}: {e}); "
+                    f"restart it: every acknowledged pair and these {len(items)} are in the store") from e
         return results
 
     def resolve_duplicates(self, items: list[_Item]) -> None:

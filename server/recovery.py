@@ -2,6 +2,7 @@
 two renames, checked against the store) and the stored pairs' vectors, maxes and trajectories."""
 from __future__ import annotations
 
+import logging
 import shutil
 from dataclasses import dataclass
 
@@ -10,10 +11,12 @@ import numpy as np
 from qoq.indexer import live
 from qoq.indexer.engine import Engine
 from qoq.indexer.errors import CorruptArtefact
-from qoq.indexer.index import ValidationIndex
+from qoq.indexer.index import SETS, ValidationIndex
 
 from .state import _Grow, _Traj, pair_digests
 from .store import PairStore
+
+log = logging.getLogger(__name__)
 
 
 def open_index(store: PairStore, engine: Engine) -> None:
@@ -26,11 +29,22 @@ def open_index(store: PairStore, engine: Engine) -> None:
             tmp.unlink(missing_ok=True)
     if store.index_dir.exists():
         store.check_index()
+        given = engine.index
         engine.index = ValidationIndex.load(store.index_dir, expect_hash=engine.config_hash)
+        differ = [w for w in SETS if sorted(given.trajectories(w)) != sorted(engine.index.trajectories(w))]
+        if differ:  # (--index was taken without a word, and its set ignored)
+            log.warning("the store %s serves its own validation snapshot (%s), not the --index given (%s): a store "
+                        "keeps the set its stored scores were computed with; change it with AddValidation / "
+                        "RemoveValidation, or start a new --store", store.dir, _counts(engine.index),
+                        _counts(given))
     elif store.state.n_pairs or store.state.maxes_version:
         # the store's validation snapshot is gone: serving the original index would be a guess
         raise CorruptArtefact(f"{store.index_dir}: the store's validation index snapshot is missing "
                               f"({store.state.n_pairs} stored pairs depend on it)")
+
+
+def _counts(index: ValidationIndex) -> str:
+    return f"{index.n_trajectories('positive')}+/{index.n_trajectories('negative')}- validation trajectories"
 
 
 @dataclass

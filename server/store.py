@@ -34,6 +34,7 @@ from zarr.codecs import Crc32cCodec
 from qoq.indexer.errors import CorruptArtefact, InvalidInput
 from qoq.indexer.storage import fsync_dir, write_json_atomic
 
+from .exceptions import StoreGone
 from .fdio import write_all
 from .storedir import STATE, lock_store, refuse_foreign
 from .storestate import FORMAT, StoreState, check_index, index_digest, read_state
@@ -67,6 +68,7 @@ class PairStore:
         refuse_foreign(self.dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self._lock_fd = lock_store(self.dir)  # before anything is read: another server may be replaying the log
+        self._identity = self._identity_now()
         try:
             self._open(config_hash, dim, fold_interval)
         except BaseException:
@@ -223,6 +225,24 @@ class PairStore:
         if self.fsync:  # the segment's name must survive a power cut as its records do
             fsync_dir(self.dir)
 
+    def _identity_now(self) -> tuple[int, ...]:
+        d, lock = os.stat(self.dir), os.stat(self.dir / "lock")
+        return d.st_dev, d.st_ino, lock.st_dev, lock.st_ino
+
+    def check_present(self) -> None:
+        """The folder and the lock this store was opened on are still there (two stats). An ``rm -rf``
+        of the store while serving left the log segment an unlinked file that took every record, the
+        server acknowledged pairs no restart could find, and zarr refilled a new folder with chunks
+        alone; a lock file removed lets a second server open the store."""
+        try:
+            same = self._identity_now() == self._identity
+        except OSError:
+            same = False
+        if not same:
+            raise StoreGone(f"{self.dir}: the store's folder or its lock file was removed or replaced while the "
+                            "server ran; nothing more is stored there. Stop this server; pairs it acknowledged "
+                            "before are in the store, if the folder was moved rather than deleted")
+
     # ---- writes --------------------------------------------------------------------------
     def append(self, rows: dict[str, np.ndarray], new_trajectories: list[str] = ()) -> None:
         """Make one micro-batch durable: one write of a log record (the caller acks only after this
@@ -230,6 +250,7 @@ class PairStore:
         b = len(rows["ids"])
         if not b:
             return
+        self.check_present()
         st = self.state
         if not self.arrays:
             with self._fold_lock:
@@ -273,6 +294,7 @@ class PairStore:
         if not pending:
             return
         try:
+            self.check_present()  # (zarr would make the folder again, with chunks alone)
             lo = pending[0][0]
             cat = {k: np.concatenate([r[k] for _, r, _, _ in pending]) if len(pending) > 1 else pending[0][1][k]
                    for k in COLUMNS}
@@ -296,11 +318,14 @@ class PairStore:
     def _fold_loop(self, interval: float) -> None:
         while not self._closed.wait(interval):
             if self._pending:
+                import logging
+
                 try:
                     self.flush()
+                except StoreGone as e:  # (for good: said once, not every interval)
+                    logging.getLogger(__name__).critical("%s", e)
+                    return
                 except Exception:  # noqa: BLE001 -- the log keeps the rows; retried next time / at close
-                    import logging
-
                     logging.getLogger(__name__).exception("folding the write-ahead log failed")
 
     def read_rows(self, column: str, rows) -> np.ndarray:
@@ -320,17 +345,29 @@ class PairStore:
                 self.arrays["maxes"][:n] = np.stack([pos_max, neg_max], axis=1)
 
     def mark_finished(self, trajectory_id: str) -> None:
-        if trajectory_id not in self.state.finished:
-            self.state.finished.append(trajectory_id)
-            self.commit()
+        self._commit_added(self.state.finished, trajectory_id)
 
     def mark_discarded(self, trajectory_id: str) -> None:
-        if trajectory_id not in self.state.discarded:
-            self.state.discarded.append(trajectory_id)
-            self.commit()
+        self._commit_added(self.state.discarded, trajectory_id)
+
+    def _commit_added(self, ids: list[str], trajectory_id: str) -> None:
+        """Add an id to a committed list: it stays in memory only once committed. (A commit that failed
+        -- a full disk -- left it in the list, so the retry skipped the commit and acknowledged a finish
+        or discard that no restart found.)"""
+        with self._fold_lock:
+            if trajectory_id in ids:
+                return
+            ids.append(trajectory_id)
+            try:
+                self.commit()
+            except BaseException:
+                ids.remove(trajectory_id)
+                self._meta = self._meta_of(self.state)  # (a later background fold must not publish it either)
+                raise
 
     def commit(self) -> None:
         """Fold the log, then commit the logical state (finished ids, index version) to state.json."""
+        self.check_present()
         with self._fold_lock:
             self._fold()
             self._meta = self._meta_of(self.state)

@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Iterator
 
 from qoq.indexer import live
-from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound
+from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound, QoQError
 from qoq.indexer.index import SETS
 from qoq.indexer.trajectory import Trajectory
 
@@ -55,6 +55,27 @@ class _Deadline:
 
 _RETRIED = (" (a call for it that ended DEADLINE_EXCEEDED may have changed the set: the deadline is honoured "
             "until the set changes; rescoring the stored pairs after that runs to its end)")
+
+
+@contextmanager
+def _no_way_back(scorer: "LiveScorer", what: str) -> Iterator[threading.Event]:
+    """A failure once the set has changed in memory (a full disk under the snapshot, memory running out)
+    takes the scorer out of service: it went on scoring against a set its store did not hold, which a
+    restart then lost, with the pairs scored meanwhile keeping maxes of that set; a retry was told "already
+    in the set". A refusal before the change (set ``changed`` after it) is raised as it is."""
+    changed = threading.Event()
+    try:
+        yield changed
+    except BaseException as e:
+        if not changed.is_set() and isinstance(e, QoQError):
+            raise
+        down = scorer.pairs.out_of_service(
+            f"the server stopped scoring: {what} failed after the set changed in memory ({type(e).__name__}: {e}); "
+            "restart it: it comes back with the validation set its store holds (GetInfo says which) and every "
+            "acknowledged pair")
+        if not isinstance(e, Exception):  # (KeyboardInterrupt, SystemExit: out of service, and on their way)
+            raise
+        raise down from e
 
 
 def _check_new(scorer: "LiveScorer", vid: str, which: str) -> None:
@@ -109,12 +130,14 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
         _check_new(scorer, vid, which)  # (again: a call racing this one, e.g. two retries, may have added it)
         if trajectory is not None:  # (again: a first pair may have recorded dims since the check above)
             scorer.adopt_dims(trajectory)
-        index.add(vecs, vid, which=which, norms=norms)
-        if index.index_config.kind == "flat":
-            pos, neg = live.update_after_add(*scorer.pairs.maxes(), scorer.pairs.vectors, vecs, which)
-        else:  # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers
-            pos, neg = live.recompute(scorer.pairs.vectors, index, which, *scorer.pairs.maxes())
-        scorer.pairs.replace_maxes(pos, neg)
+        with _no_way_back(scorer, f"adding {vid!r} to the {which} validation set") as changed:
+            index.add(vecs, vid, which=which, norms=norms)
+            changed.set()
+            if index.index_config.kind == "flat":
+                pos, neg = live.update_after_add(*scorer.pairs.maxes(), scorer.pairs.vectors, vecs, which)
+            else:  # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers
+                pos, neg = live.recompute(scorer.pairs.vectors, index, which, *scorer.pairs.maxes())
+            scorer.pairs.replace_maxes(pos, neg)
         return vid, len(vecs), scorer.pairs.n
 
 
@@ -134,7 +157,9 @@ def remove_validation(scorer: "LiveScorer", which: str, validation_id: str,
             raise NotFound(f"trajectory {validation_id!r} is not in the {which} validation set{_RETRIED}")
         if which == "positive" and index.n_trajectories("positive") == 1:
             raise EmptyIndex("refusing to remove the last positive validation trajectory (scores need one)")
-        n_removed = index.remove(validation_id, which)
-        pos, neg = live.recompute(scorer.pairs.vectors, index, which, *scorer.pairs.maxes())
-        scorer.pairs.replace_maxes(pos, neg)
+        with _no_way_back(scorer, f"removing {validation_id!r} from the {which} validation set") as changed:
+            n_removed = index.remove(validation_id, which)
+            changed.set()
+            pos, neg = live.recompute(scorer.pairs.vectors, index, which, *scorer.pairs.maxes())
+            scorer.pairs.replace_maxes(pos, neg)
         return validation_id, n_removed, scorer.pairs.n

@@ -7,6 +7,7 @@ dim, trajectory code of the first new id, number of new ids), then the new traje
 """
 from __future__ import annotations
 
+import logging
 import struct
 import zlib
 from pathlib import Path
@@ -42,6 +43,11 @@ def encode_record(lo: int, rows: dict[str, np.ndarray], code0: int, new_ids: lis
     return b"".join((WAL_MAGIC, struct.pack("<I", crc), tail, payload))
 
 
+def _torn(path: Path, pos: int, n: int) -> None:
+    logging.getLogger(__name__).warning("%s: dropped a torn last record (bytes %d..%d, a write a crash cut short; "
+                                        "never acknowledged)", path, pos, n)
+
+
 def decode_records(data: bytes, path: Path, dim: int, last: bool = True):
     """Yield ``(lo, rows, code0, new_ids)`` per record of a log segment. A torn final record (of the
     newest segment) is dropped -- it was never acknowledged; any other damage is CorruptArtefact."""
@@ -49,6 +55,7 @@ def decode_records(data: bytes, path: Path, dim: int, last: bool = True):
     while pos < n:
         if n - pos < _HDR.size:
             if last:
+                _torn(path, pos, n)
                 return
             raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
         magic, crc, size, lo, b, d, a, code0, nids = _HDR.unpack_from(data, pos)
@@ -57,6 +64,7 @@ def decode_records(data: bytes, path: Path, dim: int, last: bool = True):
         end = pos + _HDR.size + size
         if end > n:
             if last:
+                _torn(path, pos, n)
                 return
             raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
         payload = data[pos + _HDR.size:end]

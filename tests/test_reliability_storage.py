@@ -117,7 +117,7 @@ def test_wal_is_replayed_after_a_crash(artefacts, tmp_path):
         sc.close()
 
 
-def test_wal_torn_tail_is_dropped_and_bad_checksum_detected(artefacts, tmp_path):
+def test_wal_torn_tail_is_dropped_and_bad_checksum_detected(artefacts, tmp_path, caplog):
     store = tmp_path / "store"
     t, acked = _crashed_store(artefacts, store)
     (seg,) = store.glob("wal.*.log")
@@ -126,6 +126,7 @@ def test_wal_torn_tail_is_dropped_and_bad_checksum_detected(artefacts, tmp_path)
     shutil.copytree(store, torn)
     (torn / seg.name).write_bytes(data[:-10])  # a kill -9 in the middle of the last (unacknowledged) write
     sc = LiveScorer(Engine.load(artefacts.index), str(torn))
+    assert f"{seg.name}: dropped a torn last record" in caplog.text  # (said, not silent)
     try:
         n = sc.info()["n_stored_pairs"]
         assert 0 < n < len(t) and n == 2 * (len(t) // 3)
