@@ -213,7 +213,7 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     d = eng.featurizer.n_params
     if a.proj_dim is _K_UNSET and d <= k:  # OPORP would not compress: the exact gradients, smaller and exact
         k = None
-        eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(None, a.seed), a.batch_size)
+        eng = eng.with_projector(ProjectorConfig(None, a.seed))
         print(f"note: the chosen layers have {d} gradient parameters, not more than the default k = {DEFAULT_K}: "
               f"scoring with the exact gradients (dim {d}; --proj-dim K to project anyway)", file=sys.stderr)
     if a.proj_dim is not _K_UNSET and k and k > d:  # before any work: 1e9 ended in a 447 GiB allocation

@@ -114,7 +114,10 @@ def cmd_serve(a: argparse.Namespace) -> int:
         if left < 14 * 86400:  # (an expired one is refused; this one soon fails every station's handshake)
             print(f"note: --tls-cert {a.tls_cert} expires in {left / 86400:.1f} days", file=sys.stderr)
     created = not os.path.exists(a.store)
-    scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
+    import contextlib
+
+    with contextlib.redirect_stdout(sys.stderr):  # (a policy factory that prints came before "listening on")
+        scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     try:
         running = start(scorer, cfg)
     except BaseException:

@@ -72,10 +72,23 @@ class Engine:
             select_parameters(policy, layers, every=True)  # (each typed pattern must match a parameter)
         feat = Featurizer(policy, layers, projector, checkpoint_digest=file_digest(checkpoint), policy_name=policy_spec,
                           batch_size=batch_size, device=device)
+        return cls._empty(feat, policy_spec, checkpoint)
+
+    @classmethod
+    def _empty(cls, feat: Featurizer, policy_spec: str, checkpoint: str) -> "Engine":
+        policy = feat.policy
         meta = {"policy": policy_spec, "checkpoint": checkpoint, "featurizer": feat.config.to_dict(),
                 "obs_dim": getattr(policy, "obs_dim", None), "action_dim": getattr(policy, "action_dim", None),
                 "history": feat.history, "n_params": feat.n_params}
         return cls(feat, ValidationIndex(feat.dim, feat.config_hash, meta), policy_spec, checkpoint)
+
+    def with_projector(self, projector: ProjectorConfig) -> "Engine":
+        """The same policy and layers with another projector, an empty index (the policy's factory is not
+        called again: ``qoq index build`` ran a slow or printing factory twice)."""
+        f = self.featurizer
+        feat = Featurizer(f.policy, f.config.layers, projector, checkpoint_digest=f.config.checkpoint_digest,
+                          policy_name=self.policy_spec, batch_size=f.batch_size, device=f.device)
+        return self._empty(feat, self.policy_spec, self.checkpoint)
 
     @classmethod
     def load(cls, index_dir: str | os.PathLike, batch_size: int = 64, device: str | None = None,
@@ -126,6 +139,13 @@ class Engine:
         f = Featurized([t.trajectory_id for t in trajectories], [len(t) for t in trajectories], vecs, norms)
         if not np.isfinite(vecs).all():  # name them: a whole archive's ranking would fail on one
             bad = [tid for tid, v in zip(f.ids, f.split()) if not np.isfinite(v).all()]
+            rows = ~np.isfinite(vecs).all(axis=1)
+            losses = self.featurizer.losses(obs[rows], act[rows])
+            peak = float(max(np.abs(obs[rows]).max(), np.abs(act[rows]).max()))
+            if not np.isfinite(losses).all() and peak < 1e6:  # (it blamed the data: values of at most 5 in size)
+                raise InvalidInput(f"{type(self.featurizer.policy).__name__}.per_sample_loss is NaN/Inf on "
+                                   f"{int((~np.isfinite(losses)).sum())} pairs of {bad} whose obs/action values are "
+                                   f"finite, at most {peak:.3g} in size: the policy's loss, not the data")
             raise InvalidInput(f"gradients of {bad} are not finite (obs/action values too large for float32?)")
         return f
 

@@ -80,6 +80,7 @@ class Featurizer:
         self.history = history_of(policy)
         self.batch_size = batch_size
         params = dict(self.policy.named_parameters())
+        self.dtype = next((p.dtype for p in params.values() if p.is_floating_point()), torch.float32)
         self._selected = {n: params[n].detach() for n in self.param_names}
         self._frozen = {n: p.detach() for n, p in params.items() if n not in self._selected}
         self._frozen.update(dict(self.policy.named_buffers()))
@@ -120,18 +121,36 @@ class Featurizer:
 
     def _check_loss(self, obs: torch.Tensor, action: torch.Tensor) -> None:
         """Once: ``per_sample_loss`` gives one loss per pair (a batch mean, or a loss per action dim,
-        failed deep inside vmap or autograd)."""
+        failed deep inside vmap or autograd), and the same losses twice (random draws vmap cannot see:
+        numpy's, or torch's on the per-pair loop's path, changed the scores from run to run)."""
         if self._loss_checked or not len(obs):
             return
         b = min(2, len(obs))
         with torch.enable_grad():  # (a loss may take gradients itself, e.g. of an energy w.r.t. obs)
-            loss = self.policy.per_sample_loss(obs[:b], action[:b])
+            loss = self._policy_loss(obs[:b], action[:b])
+            again = self._policy_loss(obs[:b], action[:b])
         if not isinstance(loss, torch.Tensor) or tuple(loss.shape) != (b,):
             got = tuple(loss.shape) if isinstance(loss, torch.Tensor) else type(loss).__name__
             raise InvalidInput(f"{type(self.policy).__name__}.per_sample_loss must return one loss per pair "
                                f"(Tensor[{b}] for {b} pairs), got {got}: sum over action dims, do not average "
                                "over the batch")
+        same = torch.isclose(loss.detach(), again.detach(), rtol=1e-5, atol=1e-7, equal_nan=True) | (
+            loss.detach() == again.detach())  # (== for infinities; a NaN loss is named later, with its pairs)
+        if not bool(same.all()):
+            raise InvalidInput(self._random_message())
         self._loss_checked = True
+
+    def _random_message(self) -> str:
+        return (f"{type(self.policy).__name__}.per_sample_loss draws random numbers, so its scores would change "
+                "from run to run and between a pair alone and in a batch: draw the noise (and flow/diffusion "
+                "times) once, e.g. in __init__ as buffers, as the built-in flow policy does "
+                "(register_buffer('draw_noise', torch.randn(n, A, generator=g)))")
+
+    def _policy_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        try:
+            return self.policy.per_sample_loss(obs, action)
+        except Exception as e:  # noqa: BLE001 -- the policy's own code: named, not a traceback
+            raise policy_failed(self.policy, e) from e
 
     def _sampler_ok(self, obs: torch.Tensor, action: torch.Tensor) -> bool:
         """Whether the grad-sampler applies; on first use, check it against vmap on up to four distinct pairs."""
@@ -166,18 +185,49 @@ class Featurizer:
                 return self._vmapped(self._selected, obs, action)
             except Exception as e:  # vmap cannot trace some modules (data-dependent control flow, ...)
                 if "randomness" in str(e):  # torch.func: a random call inside the loss (seeded or not)
-                    raise InvalidInput(
-                        f"{type(self.policy).__name__}.per_sample_loss draws random numbers, so its scores would "
-                        "change from run to run and between a pair alone and in a batch: draw the noise (and "
-                        "flow/diffusion times) once, e.g. in __init__ as buffers, as the built-in flow policy "
-                        "does (register_buffer('draw_noise', torch.randn(n, A, generator=g)))") from None
+                    raise InvalidInput(self._random_message()) from None
+                try:  # (a pair the policy's own code fails on fails the loop too: not vmap's fault)
+                    grads = self._loop(obs, action)
+                except InvalidInput:
+                    raise
                 log.warning("vmap of the per-sample gradient failed (%s: %s); falling back to a per-pair loop",
                             type(e).__name__, e)
                 self._use_vmap = False
-        return loop_gradients(self.policy, self.param_names, obs, action)
+                return grads
+        return self._loop(obs, action)
+
+    def _loop(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        try:
+            return loop_gradients(self.policy, self.param_names, obs, action)
+        except InvalidInput:
+            raise
+        except Exception as e:  # noqa: BLE001 -- the policy's per_sample_loss (or its gradient) failed
+            if isinstance(e, MemoryError) or "out of memory" in str(e):
+                raise
+            raise policy_failed(self.policy, e) from e
 
     def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Unit vectors and the norms of the (projected) raw gradients they are the direction of."""
+        try:
+            return self._vectors_of(obs, action)
+        except InvalidInput:
+            raise
+        except Exception as e:  # noqa: BLE001 -- e.g. the one-backward path on a pair the policy cannot take
+            if isinstance(e, MemoryError) or "out of memory" in str(e):
+                raise
+            raise policy_failed(self.policy, e) from e
+
+    def losses(self, obs_windows: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """``per_sample_loss`` of each pair, float64 (to tell a NaN loss from values too large)."""
+        out = []
+        with torch.no_grad():
+            for lo, hi in _batches(len(obs_windows), self.batch_size, False, ""):
+                o = torch.as_tensor(np.asarray(obs_windows[lo:hi], np.float32)).to(self.device, self.dtype)
+                a = torch.as_tensor(np.asarray(actions[lo:hi], np.float32)).to(self.device, self.dtype)
+                out.append(self._policy_loss(o, a).double().cpu().numpy())
+        return np.concatenate(out) if out else np.zeros(0)
+
+    def _vectors_of(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         self._check_loss(obs, action)
         if self.projector is not None and self._sampler_ok(obs, action):
             return _unit_norm(self._sampler.project(obs, action, self.projector))  # fused: gradients stay in cache
@@ -209,9 +259,9 @@ class Featurizer:
         n = obs_windows.shape[0]
         out = np.empty((n, self.dim), dtype=np.float32)
         norms = np.empty(n, dtype=np.float64)
-        for lo, hi in _batches(n, self.batch_size, progress, desc):
-            o = torch.from_numpy(obs_windows[lo:hi]).to(self.device)
-            a = torch.from_numpy(actions[lo:hi]).to(self.device)
+        for lo, hi in _batches(n, self.batch_size, progress, desc):  # (in the policy's dtype: float64 crashed)
+            o = torch.from_numpy(obs_windows[lo:hi]).to(self.device, self.dtype)
+            a = torch.from_numpy(actions[lo:hi]).to(self.device, self.dtype)
             v, nrm = self._vectors(o, a)
             out[lo:hi], norms[lo:hi] = v.cpu().numpy(), nrm.cpu().numpy()
             if on_batch is not None:
@@ -257,13 +307,21 @@ def loop_gradients(policy: nn.Module, names: Sequence[str], obs: torch.Tensor, a
         p.requires_grad_(True)
     try:
         rows = []
-        for i in range(obs.shape[0]):
-            loss = policy.per_sample_loss(obs[i : i + 1], action[i : i + 1])[0]
-            rows.append(torch.autograd.grad(loss, sel))
+        with torch.enable_grad():  # (a factory that turned grad off globally, as inference code does)
+            for i in range(obs.shape[0]):
+                loss = policy.per_sample_loss(obs[i : i + 1], action[i : i + 1])[0]
+                g = torch.autograd.grad(loss, sel, allow_unused=True)  # (a selected layer the loss does not use)
+                rows.append([torch.zeros_like(p) if gi is None else gi for p, gi in zip(sel, g)])
     finally:
         for p, f in zip(sel, flags):
             p.requires_grad_(f)
     return {n: torch.stack([r[j] for r in rows]) for j, n in enumerate(names)}
+
+
+def policy_failed(policy: nn.Module, e: Exception) -> InvalidInput:
+    """The policy's own ``per_sample_loss`` (or its gradient) raised: one line naming it (a traceback)."""
+    return InvalidInput(f"{type(policy).__name__}.per_sample_loss failed ({type(e).__name__}: {str(e)[:300]}); "
+                        "the policy's code, or data it cannot take (e.g. an index out of an embedding's range)")
 
 
 def _batches(n: int, size: int, progress: bool, desc: str) -> Iterator[tuple[int, int]]:

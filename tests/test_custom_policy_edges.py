@@ -1,0 +1,166 @@
+"""Users' own policies at the edges the fast paths do not cover (found by a review of the bring-your-own-
+policy path): random draws vmap cannot see, the per-pair loop's own failures, float64 weights, and a
+loss that raises or returns NaN. Every score is checked against the slow reference (loop_gradients)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from qoq.indexer.config import ProjectorConfig
+from qoq.indexer.errors import InvalidInput
+from qoq.indexer.featurize import Featurizer, loop_gradients
+from server_fixtures import artefacts  # noqa: F401
+
+
+class _Policy(nn.Module):
+    history = 1
+
+    def __init__(self, kind: str = "ok"):
+        super().__init__()
+        self.kind = kind
+        self.net = nn.Linear(3, 2)
+        self.spare = nn.Linear(3, 2)  # in the default layers, used by no loss but "uses_spare"
+        self.table = nn.Embedding(4, 2)
+
+    def default_layers(self):
+        return ["net.*", "spare.*"]
+
+    def per_sample_loss(self, obs, action):
+        x = obs[:, -1]
+        out = self.net(x)
+        if self.kind in ("branchy", "branchy_random") and float(out.detach().sum()) > 0:  # (vmap cannot trace it)
+            out = out * 2
+        if self.kind == "branchy_random":  # (torch draws on the loop's path: vmap never saw them)
+            out = out + torch.randn_like(out)
+        if self.kind == "np_random":
+            out = out + torch.as_tensor(np.random.normal(size=out.shape), dtype=out.dtype)
+        if self.kind == "lookup":  # an index out of the embedding's range on some pairs
+            out = out + self.table(x[:, 0].long())
+        if self.kind == "nan":
+            out = out * torch.sqrt(x[:, :1] - 10.0)  # NaN for ordinary values
+        return ((out - action) ** 2).sum(-1)
+
+
+def _data(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(n, 1, 3)).astype(np.float32), rng.normal(size=(n, 2)).astype(np.float32)
+
+
+def _reference(policy: nn.Module, names, obs, act) -> np.ndarray:
+    g = loop_gradients(policy, names, torch.as_tensor(obs, dtype=policy.net.weight.dtype),
+                       torch.as_tensor(act, dtype=policy.net.weight.dtype))
+    z = torch.cat([g[n].reshape(len(obs), -1) for n in names], 1).double()
+    return (z / z.norm(dim=1, keepdim=True)).numpy()
+
+
+@pytest.mark.parametrize("kind", ["np_random", "branchy_random"])
+def test_random_draws_vmap_cannot_see_are_refused(kind):
+    """numpy draws, and torch draws behind data-dependent control flow (scored by the per-pair loop, where
+    vmap's randomness check never runs), changed the scores and the kept set from run to run."""
+    torch.manual_seed(0)
+    f = Featurizer(_Policy(kind), projector=ProjectorConfig(None))
+    with pytest.raises(InvalidInput, match="draws random numbers"):
+        f.featurize(*_data())
+
+
+def test_the_per_pair_loop_takes_unused_layers_and_a_factory_that_turned_grad_off():
+    """A selected layer the loss does not use failed autograd.grad ('appears to not have been used'), and
+    torch.set_grad_enabled(False) in a factory ('does not require grad'); both are zeros / fine now."""
+    torch.manual_seed(1)
+    m = _Policy("branchy")
+    f = Featurizer(m, projector=ProjectorConfig(None))
+    obs, act = _data()
+    prev = torch.is_grad_enabled()
+    torch.set_grad_enabled(False)  # (what the factory did)
+    try:
+        got = f.featurize(obs, act)
+    finally:
+        torch.set_grad_enabled(prev)
+    assert not f._use_vmap  # (the loop's path)
+    want = _reference(m, f.param_names, obs, act)
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    spare = [i for i, n in enumerate(f.param_names) if n.startswith("spare.")]
+    assert spare and not got[:, 8:].any()  # spare.weight / bias (after net's 6 + 2): exactly zero
+
+
+def test_a_float64_policy_is_fed_float64():
+    """Inputs were always float32: 'mat1 and mat2 must have the same dtype' (a traceback)."""
+    torch.manual_seed(2)
+    m = _Policy("ok").double()
+    f = Featurizer(m, projector=ProjectorConfig(None))
+    obs, act = _data()
+    got = f.featurize(obs, act)
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, _reference(m, f.param_names, obs, act), atol=1e-6)
+
+
+def test_a_loss_that_raises_is_named_and_does_not_turn_vmap_off_for_good():
+    """An IndexError in the policy's loss on one pair was a traceback, and the server's featurizer took it
+    for a vmap limitation: every later pair went through the slow per-pair loop."""
+    torch.manual_seed(3)
+    f = Featurizer(_Policy("lookup"), projector=ProjectorConfig(None))
+    obs, act = _data()
+    obs[:, 0, 0] = np.arange(6) % 4  # (indices in range)
+    f.featurize(obs, act)
+    bad = obs.copy()
+    bad[2, 0, 0] = 9  # out of the embedding's 4 rows
+    with pytest.raises(InvalidInput, match=r"_Policy.per_sample_loss failed \((IndexError|RuntimeError)"):
+        f.featurize(bad, act)
+    assert f._use_vmap
+    f.featurize(obs, act)  # (the next pairs are scored as before)
+
+
+def test_a_nan_loss_is_blamed_on_the_loss_not_the_data(tmp_path):
+    """'gradients of [...] are not finite (obs/action values too large for float32?)' for values under 5."""
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.index import ValidationIndex
+    from qoq.indexer.trajectory import Trajectory
+
+    f = Featurizer(_Policy("nan"), projector=ProjectorConfig(None))
+    eng = Engine(f, ValidationIndex(f.dim, f.config_hash, {}), "custom", "")
+    obs, act = _data()
+    with pytest.raises(InvalidInput, match=r"per_sample_loss is NaN/Inf on 6 pairs of \['t'\] whose obs/action "
+                                           r"values are finite, at most [0-9.]+ in size: the policy's loss"):
+        eng.featurize([Trajectory("t", obs[:, 0], act, True)])
+
+
+CALLS: list[str] = []
+
+
+def make_printing_mlp(checkpoint):
+    """A user's factory that prints while it loads (as many do) and counts its calls."""
+    from qoq.indexer.policies import load_checkpoint
+
+    CALLS.append(str(checkpoint))
+    print(f"loading weights from {checkpoint} ...")
+    return load_checkpoint(checkpoint)
+
+
+def test_a_printing_factory_runs_once_per_build_and_serve_still_prints_its_address_first(artefacts, tmp_path):
+    """index build called the factory twice (the default k above the gradient size rebuilt the engine), and
+    the factory's print came before 'listening on HOST:PORT', the first stdout line scripts read."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from qoq.cli.main import main
+
+    CALLS.clear()
+    spec = "test_custom_policy_edges:make_printing_mlp"
+    assert main(["index", "build", "--policy", spec, "--checkpoint", str(artefacts.checkpoint), "--validation",
+                 str(artefacts.archive), "--out", str(tmp_path / "ix")]) == 0
+    assert len(CALLS) == 1
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent), "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "serve", "--index", str(tmp_path / "ix"), "--store",
+                          str(tmp_path / "store"), "--port", "0", "--insecure", "--featurizer-process", "off"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        first = p.stdout.readline()
+    finally:
+        p.terminate()
+        _, err = p.communicate(timeout=60)
+    assert first.startswith("listening on "), (first, err[-2000:])
+    assert "loading weights from" in err
