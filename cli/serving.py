@@ -261,7 +261,10 @@ def cmd_top(a: argparse.Namespace) -> int:
 
     from qoq.client.resilient import RETRYABLE
 
+    from qoq.client.api import not_answering
+
     client = _connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
+    said = None
     try:
         while True:
             try:
@@ -269,6 +272,14 @@ def cmd_top(a: argparse.Namespace) -> int:
             except grpc.RpcError as e:  # a watch outlives a server restart; a single look says what happened
                 if not a.watch or e.code() not in RETRYABLE:
                     raise
+                why = (e.details() or "").strip()
+                if why != said:  # (once per reason: a TLS/plaintext mismatch said only UNAVAILABLE, forever)
+                    said = why
+                    hint = ("; " + str(not_answering(a.server, 0, bool(a.tls_root or a.tls_cert or a.server_name),
+                                                     bool(a.tls_cert))).split("(", 1)[-1].rstrip(")")
+                            if e.code().name == "UNAVAILABLE" else "")
+                    print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: {why[:300]}{hint}",
+                          file=sys.stderr, flush=True)
                 print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: retrying in {a.watch:g} s",
                       file=sys.stderr, flush=True)
                 time.sleep(a.watch)

@@ -109,9 +109,11 @@ class TrajectoryStream:
 
     Pairs go over one ``ScoreStream`` call. ``send_async``/``receive`` pipeline several pairs. Errors are
     ``grpc.RpcError`` (``e.code()``, ``e.details()``; INVALID_ARGUMENT for a bad pair, UNAVAILABLE for a
-    server gone) and :class:`StreamEnded`. An error ends the call: every later ``send``/``close`` of this
-    stream raises it again, so open a new one to go on, from ``get_trajectory(id).trajectory.n_pairs``
-    (or use :meth:`QoQClient.station`, which reconnects and resends by itself)."""
+    server gone) and :class:`StreamEnded`. An error ends the call: every later ``close`` of this stream
+    raises it again, and a ``send`` after the stream was closed (``close``/``finish``/``cancel``, also one
+    that raised) raises :class:`StreamClosed`; open a new one to go on, from
+    ``get_trajectory(id).trajectory.n_pairs`` (or use :meth:`QoQClient.station`, which reconnects and
+    resends by itself)."""
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0,
                  timeout: float | None = None) -> None:

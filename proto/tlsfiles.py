@@ -18,7 +18,9 @@ class _Encrypted(Exception):
 
 
 def _context() -> ssl.SSLContext:
-    return ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
+    ctx.set_ciphers("DEFAULT:@SECLEVEL=0")  # (Python's level 2 refused RSA-1024 keys that grpc takes)
+    return ctx
 
 
 def certificates_problem(path: str | Path, label: str) -> str | None:
@@ -45,9 +47,11 @@ def key_pair_problem(cert: str | Path, key: str | Path, cert_label: str, key_lab
         return (f"{key_label} {key} is encrypted (a passphrase): grpc takes unencrypted keys only "
                 f"(openssl pkey -in {key} -out plain.key)")
     except ssl.SSLError as e:
-        if "KEY_VALUES_MISMATCH" in str(e):
+        if "KEY_VALUES_MISMATCH" in str(e) or "NO_CERTIFICATE_ASSIGNED" in str(e):  # (an EC key of an RSA cert)
             return f"{key_label} {key} is not the key of {cert_label} {cert}"
-        return f"{key_label} {key}: no PEM private key in it (-----BEGIN ... PRIVATE KEY-----)"
+        if "PEM lib" in str(e) or "NO_START_LINE" in str(e):
+            return f"{key_label} {key}: no PEM private key in it (-----BEGIN ... PRIVATE KEY-----)"
+        return None  # (another judgement of OpenSSL's: grpc's own may differ, let it decide)
     except OSError as e:
         return f"{key_label} {key}: cannot read it ({e.strerror or e})"
     expires = not_after(cert)

@@ -299,9 +299,9 @@ class AioRunning:
         try:
             port = server.add_secure_port(addr, creds) if creds is not None else server.add_insecure_port(addr)
         except RuntimeError as e:
-            raise bind_error(addr, e) from None
+            raise bind_error(addr, e, creds is not None) from None
         if port == 0:
-            raise bind_error(addr, RuntimeError("port 0"))
+            raise bind_error(addr, RuntimeError("port 0"), creds is not None)
         await server.start()
         for name in ("", service):
             await hs.set(name, health_pb2.HealthCheckResponse.SERVING)

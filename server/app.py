@@ -110,10 +110,14 @@ def server_options(cfg: "ServerConfig") -> list[tuple[str, object]]:
             ("grpc.keepalive_permit_without_calls", 1)]
 
 
-def bind_error(addr: str, e: Exception) -> InvalidInput:
-    """(The TLS files were checked before, by :func:`check_security`.)"""
-    busy = "" if addr.endswith(":0") else "the port is in use or "  # (--port 0 picks a free one)
-    return InvalidInput(f"cannot bind {addr}: {busy}the host is not an address of this machine ({e})")
+def bind_error(addr: str, e: Exception, tls: bool = False) -> InvalidInput:
+    """(The TLS files were checked before, by :func:`check_security`, as far as Python's ssl can tell:
+    grpc may still refuse a file it passed, e.g. an Ed448 key, which grpc reports as a bind failure.)"""
+    causes = [] if addr.endswith(":0") else ["the port is in use"]  # (--port 0 picks a free one)
+    causes.append("the host is not an address of this machine")
+    if tls:
+        causes.append("grpc refused the TLS certificate/key (a key type or encoding it does not take)")
+    return InvalidInput(f"cannot bind {addr}: {', or '.join(causes)} ({e})")
 
 
 def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
@@ -142,9 +146,9 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
         else:
             port = server.add_insecure_port(addr)
     except RuntimeError as e:  # grpcio raises where older versions returned port 0
-        raise bind_error(addr, e) from None
+        raise bind_error(addr, e, bool(cfg.tls_cert)) from None
     if port == 0:
-        raise bind_error(addr, RuntimeError("port 0"))
+        raise bind_error(addr, RuntimeError("port 0"), bool(cfg.tls_cert))
     server.start()
     for name in ("", SERVICE):
         hs.set(name, health_pb2.HealthCheckResponse.SERVING)

@@ -61,8 +61,8 @@ def _abort(context: grpc.ServicerContext, e: Exception) -> None:
     code = status_of(e)
     if isinstance(e, OSError) and e.errno in DISK_FULL:
         log.error("the store's disk is full: %s", e)
-        context.abort(code, details_of(f"the server's disk is full ({e}): nothing of this call was stored; "
-                                       "retry once there is room"))
+        context.abort(code, details_of(f"the server's disk is full ({e}): the pair(s) this error answers were not "
+                                       "stored (those answered before it were); send them again once there is room"))
     if code is grpc.StatusCode.INTERNAL:
         log.exception("internal error in an RPC")
         context.abort(code, details_of(f"internal error: {type(e).__name__}: {e}"))

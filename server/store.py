@@ -64,11 +64,12 @@ class PairStore:
         power loss too, at the cost of one fsync per micro-batch (default: safe against process crashes)."""
         self.fsync = fsync
 
-        self.dir = Path(directory)
-        refuse_foreign(self.dir)
+        self.dir = Path(directory).absolute()  # (a relative path broke after a chdir; absolute, not resolved:
+        refuse_foreign(self.dir)                 #  a symlink swapped under the server is still noticed)
         self.dir.mkdir(parents=True, exist_ok=True)
         self._lock_fd = lock_store(self.dir)  # before anything is read: another server may be replaying the log
         self._identity = self._identity_now()
+        self._gone: str | None = None  # once seen gone, for good (see check_present)
         try:
             self._open(config_hash, dim, fold_interval)
         except BaseException:
@@ -234,14 +235,17 @@ class PairStore:
         of the store while serving left the log segment an unlinked file that took every record, the
         server acknowledged pairs no restart could find, and zarr refilled a new folder with chunks
         alone; a lock file removed lets a second server open the store."""
-        try:
-            same = self._identity_now() == self._identity
-        except OSError:
-            same = False
-        if not same:
-            raise StoreGone(f"{self.dir}: the store's folder or its lock file was removed or replaced while the "
-                            "server ran; nothing more is stored there. Stop this server; pairs it acknowledged "
-                            "before are in the store, if the folder was moved rather than deleted")
+        if self._gone is None:
+            try:
+                same = self._identity_now() == self._identity
+            except (FileNotFoundError, NotADirectoryError):
+                same = False  # (any other OSError, e.g. EIO, is raised as it is: it may pass)
+            if not same:  # for good: a folder moved away and back may have missed a fold (the fold thread stopped)
+                self._gone = (f"{self.dir}: the store's folder or its lock file was removed or replaced while the "
+                              "server ran; nothing more is stored there. Stop this server; pairs it acknowledged "
+                              "before are in the store, if the folder was moved rather than deleted")
+        if self._gone is not None:
+            raise StoreGone(self._gone)
 
     # ---- writes --------------------------------------------------------------------------
     def append(self, rows: dict[str, np.ndarray], new_trajectories: list[str] = ()) -> None:
@@ -316,17 +320,19 @@ class PairStore:
             self._sealed = [p for p in self._sealed if p not in sealed]
 
     def _fold_loop(self, interval: float) -> None:
-        while not self._closed.wait(interval):
-            if self._pending:
-                import logging
+        import logging
 
-                try:
+        while not self._closed.wait(interval):
+            try:
+                if self._pending:
                     self.flush()
-                except StoreGone as e:  # (for good: said once, not every interval)
-                    logging.getLogger(__name__).critical("%s", e)
-                    return
-                except Exception:  # noqa: BLE001 -- the log keeps the rows; retried next time / at close
-                    logging.getLogger(__name__).exception("folding the write-ahead log failed")
+                else:
+                    self.check_present()  # (also when idle: a folder moved away and back is noticed)
+            except StoreGone as e:  # (for good: said once, not every interval)
+                logging.getLogger(__name__).critical("%s", e)
+                return
+            except Exception:  # noqa: BLE001 -- the log keeps the rows; retried next time / at close
+                logging.getLogger(__name__).exception("folding the write-ahead log failed")
 
     def read_rows(self, column: str, rows) -> np.ndarray:
         """Stored rows of one column (by row number), folding the log first when they are in it."""

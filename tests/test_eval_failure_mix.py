@@ -65,6 +65,11 @@ def test_a_recorded_dataset_is_reused_only_when_it_matches():
                             PaperConfig(failure_mix=(("toss", 0.6), ("drop", 0.4))))
     assert stats_differ({**old, "failure_mix": "drop=0.2,toss=0.6,wrong_bin=0.2"}, cfg)
     assert stats_differ({**old, "failure_mix": "garbage"}, cfg) and stats_differ({**old, "failure_mix": 3}, cfg)
+    # shares past 6 digits: the stats hold them as format_failure_mix wrote them (:g), equal for the rerun
+    for fine in ((("toss", 0.1234567), ("drop", 0.8765433)),
+                 (("toss", 0.3333333), ("drop", 0.3333333), ("wrong_bin", 0.3333334))):
+        assert not stats_differ({**old, "failure_mix": format_failure_mix(fine)}, PaperConfig(failure_mix=fine))
+    assert stats_differ({**old, "failure_mix": "toss=0.5,drop=0.5"}, PaperConfig(failure_mix=(("toss", 0.6), ("drop", 0.4))))
 
 
 def test_cli_rejects_a_bad_mix(capsys):

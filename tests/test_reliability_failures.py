@@ -114,6 +114,19 @@ def test_a_store_removed_while_serving_stops_the_scorer_instead_of_acknowledging
     finally:
         with pytest.raises(StoreGone):
             sc.close()
+    # moved away and back while a fold was due: the fold thread stopped for good, so the store stays gone
+    # (appends went on being acknowledged into a log nothing folded, its records held in memory)
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store1"))
+    try:
+        _record(sc, a)
+        (tmp_path / "store1").rename(tmp_path / "away")
+        time.sleep(1.2)  # (two fold intervals)
+        (tmp_path / "away").rename(tmp_path / "store1")
+        with pytest.raises(Unavailable, match="removed or replaced"):
+            sc.submit([(b.trajectory_id, 0, b.obs[0], b.action[0])])[0].result(30)
+    finally:
+        with pytest.raises(StoreGone):
+            sc.close()
     # the lock file alone removed: a second server could open the store; this one stops storing
     sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store2"))
     try:
@@ -147,7 +160,7 @@ def test_a_full_disk_is_resource_exhausted_which_stations_retry(server, artefact
     with pytest.raises(grpc.RpcError) as e:
         server.client.score_pairs([(t.trajectory_id, 0, t.obs[0], t.action[0])])
     assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and e.value.code() in RETRYABLE
-    assert "the server's disk is full" in e.value.details() and "nothing of this call was stored" in e.value.details()
+    assert "the server's disk is full" in e.value.details() and "this error answers were not stored" in e.value.details()
     assert server.client.score_pairs([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].n_pairs == 1  # (the retry)
 
 

@@ -165,3 +165,44 @@ def test_a_watch_waits_for_a_server_not_up_yet(artefacts, tmp_path):
         top.kill()
         _, err = top.communicate()
     assert "retrying in 0.5 s" in err
+    assert err.count("without TLS: is it up") == 1  # why, once (it said only UNAVAILABLE, forever)
+
+
+def _signed(tmp_path, name: str, key):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ed448
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.timezone.utc)
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+    cert = (x509.CertificateBuilder().subject_name(subject).issuer_name(subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - datetime.timedelta(days=1))
+            .not_valid_after(now + datetime.timedelta(days=30))
+            .sign(key, None if isinstance(key, ed448.Ed448PrivateKey) else hashes.SHA256()))
+    cp, kp = tmp_path / f"{name}.pem", tmp_path / f"{name}.key"
+    cp.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    kp.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                     serialization.NoEncryption()))
+    return cp, kp
+
+
+def test_the_checks_refuse_no_pair_grpc_takes_and_a_bind_failure_keeps_the_tls_cause(artefacts, tmp_path, capsys):
+    """Python's ssl (security level 2) refused an RSA-1024 key grpc binds with; an EC key of an RSA certificate
+    was 'no PEM private key'; a pair only grpc refuses (Ed448) was reported as 'the host is not an address'."""
+    from cryptography.hazmat.primitives.asymmetric import ec, ed448, rsa
+
+    from qoq.proto.tlsfiles import key_pair_problem
+
+    rsa1024 = _signed(tmp_path, "rsa1024", rsa.generate_private_key(65537, 1024))
+    assert key_pair_problem(*rsa1024, "--tls-cert", "--tls-key") is None
+    _, ec_key = _signed(tmp_path, "ec", ec.generate_private_key(ec.SECP256R1()))
+    assert "is not the key of --tls-cert" in key_pair_problem(rsa1024[0], ec_key, "--tls-cert", "--tls-key")
+    tokens = tmp_path / "tokens"
+    tokens.write_text("station_a tok-a\n")
+    cert, key = _signed(tmp_path, "ed448", ed448.Ed448PrivateKey.generate())
+    assert main(["serve", "--index", str(artefacts.index), "--store", str(tmp_path / "store"), "--port", "0",
+                 "--tls-cert", str(cert), "--tls-key", str(key), "--tokens", str(tokens), "--no-aio",
+                 "--featurizer-process", "off"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot bind" in err and "grpc refused the TLS certificate/key" in err, err
