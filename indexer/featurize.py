@@ -51,9 +51,10 @@ def select_parameters(module: nn.Module, patterns: Sequence[str], every: bool = 
 INPUT_ENCODER_PREFIXES = ("encoder.", "obs_encoder.", "vision")
 
 
-def default_layers(policy: nn.Module) -> list[str]:
+def default_layers(policy: nn.Module, frozen: frozenset[str] = frozenset()) -> list[str]:
     """The policy's ``default_layers()`` globs, else every parameter but those of an input encoder
-    (names starting with ``encoder.``, ``obs_encoder.`` or ``vision``)."""
+    (names starting with ``encoder.``, ``obs_encoder.`` or ``vision``) and those the policy froze
+    (``requires_grad=False`` when it was loaded: ``frozen``; a frozen backbone was taken in full)."""
     fn = getattr(policy, "default_layers", None)
     if callable(fn):
         got = fn()
@@ -62,7 +63,9 @@ def default_layers(policy: nn.Module) -> list[str]:
         if not all(isinstance(g, str) for g in got):
             raise InvalidInput(f"{type(policy).__name__}.default_layers() must return glob strings, got {got!r}")
         return list(got)
-    return [n for n, _ in policy.named_parameters() if not n.startswith(INPUT_ENCODER_PREFIXES)]
+    names = [n for n, _ in policy.named_parameters() if not n.startswith(INPUT_ENCODER_PREFIXES)]
+    trained = [n for n in names if n not in frozen]
+    return trained or names  # (all frozen, as an inference-only load may leave them: their gradients still exist)
 
 
 class Featurizer:
@@ -73,9 +76,10 @@ class Featurizer:
                  device: str | torch.device | None = None) -> None:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.policy = policy.to(self.device).eval()
+        frozen = frozenset(n for n, p in self.policy.named_parameters() if not p.requires_grad)
         for p in self.policy.parameters():
             p.requires_grad_(False)
-        patterns = tuple(layers) if layers else tuple(default_layers(policy))
+        patterns = tuple(layers) if layers else tuple(default_layers(policy, frozen))
         self.param_names = select_parameters(self.policy, patterns)
         self.history = history_of(policy)
         self.batch_size = batch_size

@@ -164,3 +164,16 @@ def test_a_printing_factory_runs_once_per_build_and_serve_still_prints_its_addre
         _, err = p.communicate(timeout=60)
     assert first.startswith("listening on "), (first, err[-2000:])
     assert "loading weights from" in err
+
+
+def test_default_layers_leave_out_what_the_policy_froze_unless_it_froze_everything():
+    """A frozen backbone (requires_grad=False, a head trained on top) was taken in full by the default."""
+    m = _Policy("ok")  # (a policy's own default_layers() are its choice, frozen or not)
+    m.net.weight.requires_grad_(False)
+    assert Featurizer(m, projector=ProjectorConfig(None)).param_names[0] == "net.weight"
+    plain = nn.Sequential(nn.Linear(3, 4), nn.Linear(4, 2))
+    plain[0].weight.requires_grad_(False)
+    assert Featurizer(plain, projector=ProjectorConfig(None)).param_names == ["0.bias", "1.weight", "1.bias"]
+    for p in plain.parameters():  # (an inference-style load freezes everything: all are taken, as before)
+        p.requires_grad_(False)
+    assert Featurizer(plain, projector=ProjectorConfig(None)).param_names == ["0.weight", "0.bias", "1.weight", "1.bias"]
