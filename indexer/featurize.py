@@ -40,12 +40,21 @@ def select_parameters(module: nn.Module, patterns: Sequence[str], every: bool = 
     names = [n for n, _ in module.named_parameters()]
     chosen = [n for n in names if any(fnmatch.fnmatchcase(n, pat) for pat in patterns)]
     if not chosen:
-        raise InvalidInput(f"layer patterns {list(patterns)} match no parameter; parameters are e.g. {names[:8]}")
+        raise InvalidInput(f"layer patterns {list(patterns)} match no parameter; parameters are e.g. {names[:8]}"
+                           f"{_module_hint(patterns, names)}")
     idle = [pat for pat in patterns if not any(fnmatch.fnmatchcase(n, pat) for n in names)] if every else []
     if idle:
         raise InvalidInput(f"layer pattern{'s' if len(idle) > 1 else ''} {idle} match{'' if len(idle) > 1 else 'es'} "
-                           f"no parameter (the others match {len(chosen)}); parameters are e.g. {names[:8]}")
+                           f"no parameter (the others match {len(chosen)}); parameters are e.g. {names[:8]}"
+                           f"{_module_hint(idle, names)}")
     return chosen
+
+
+def _module_hint(patterns: Sequence[str], names: Sequence[str]) -> str:
+    """``--layers trunk`` names a module: its parameters are ``trunk.*``."""
+    mods = [p for p in patterns if any(n.startswith(p + ".") for n in names)]
+    return f" ({', '.join(mods)} {'are modules' if len(mods) > 1 else 'is a module'}: pass " \
+           f"{' '.join(repr(m + '.*') for m in mods)})" if mods else ""
 
 
 INPUT_ENCODER_PREFIXES = ("encoder.", "obs_encoder.", "vision")

@@ -177,3 +177,19 @@ def test_default_layers_leave_out_what_the_policy_froze_unless_it_froze_everythi
     for p in plain.parameters():  # (an inference-style load freezes everything: all are taken, as before)
         p.requires_grad_(False)
     assert Featurizer(plain, projector=ProjectorConfig(None)).param_names == ["0.weight", "0.bias", "1.weight", "1.bias"]
+
+
+def test_a_module_name_as_a_layer_pattern_and_a_factory_off_the_path_say_what_to_pass():
+    from qoq.indexer.featurize import select_parameters
+    from qoq.indexer.policies import load_policy
+
+    m = nn.Sequential()
+    m.add_module("trunk", nn.Linear(2, 2))
+    m.add_module("head", nn.Linear(2, 2))
+    with pytest.raises(InvalidInput, match=r"trunk is a module: pass 'trunk\.\*'"):
+        select_parameters(m, ["trunk"])
+    with pytest.raises(InvalidInput, match=r"trunk is a module: pass 'trunk\.\*'"):
+        select_parameters(m, ["trunk", "head.*"], every=True)
+    with pytest.raises(InvalidInput, match=r"No module named 'no_such_policy_mod' \(a module of your own: put its "
+                                           r"folder on PYTHONPATH, e.g. PYTHONPATH=\. for \./no_such_policy_mod\.py\)"):
+        load_policy("no_such_policy_mod:load", "x.pt")

@@ -104,7 +104,9 @@ def load_policy(spec: str, checkpoint: str | Path) -> nn.Module:
     try:
         factory = getattr(importlib.import_module(mod_name), attr)
     except (ImportError, AttributeError) as e:
-        raise InvalidInput(f"cannot load policy factory {spec!r}: {e}") from e
+        hint = (f" (a module of your own: put its folder on PYTHONPATH, e.g. PYTHONPATH=. for ./{mod_name.split('.')[0]}.py)"
+                if isinstance(e, ModuleNotFoundError) and e.name and mod_name.startswith(e.name) else "")
+        raise InvalidInput(f"cannot load policy factory {spec!r}: {e}{hint}") from e
     if not callable(factory):
         raise InvalidInput(f"policy factory {spec!r} is a {type(factory).__name__}, not a callable "
                            "factory(checkpoint_path) -> nn.Module")
