@@ -261,8 +261,6 @@ def cmd_top(a: argparse.Namespace) -> int:
 
     from qoq.client.resilient import RETRYABLE
 
-    from qoq.client.api import not_answering
-
     client = _connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
     said = None
     try:
@@ -275,9 +273,11 @@ def cmd_top(a: argparse.Namespace) -> int:
                 why = (e.details() or "").strip()
                 if why != said:  # (once per reason: a TLS/plaintext mismatch said only UNAVAILABLE, forever)
                     said = why
-                    hint = ("; " + str(not_answering(a.server, 0, bool(a.tls_root or a.tls_cert or a.server_name),
-                                                     bool(a.tls_cert))).split("(", 1)[-1].rstrip(")")
-                            if e.code().name == "UNAVAILABLE" else "")
+                    tls = bool(a.tls_root or a.tls_cert or a.server_name)
+                    hint = ("" if e.code().name != "UNAVAILABLE" else
+                            "; over TLS: is it up, not started with --insecure, and is its certificate the one "
+                            "--tls-root / --server-name expect?" if tls else
+                            "; without TLS: is it up, and was it started with --insecure? A TLS server needs --tls-root")
                     print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: {why[:300]}{hint}",
                           file=sys.stderr, flush=True)
                 print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: retrying in {a.watch:g} s",

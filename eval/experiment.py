@@ -100,7 +100,8 @@ def _same_mix(recorded: object, mix: tuple) -> bool:
     if not isinstance(recorded, str):
         return False
     try:  # (not parse_failure_mix: the stats hold the shares to 6 digits, whose sum may miss 1 by more than 1e-6)
-        was = [(m.strip(), float(f)) for m, _, f in (part.partition("=") for part in recorded.split(",") if part)]
+        was = [(m.strip(), float(f) if f.strip() else 1.0)  # ("toss" alone: toss=1, as parse_failure_mix reads it)
+               for m, _, f in (part.partition("=") for part in recorded.split(",") if part.strip())]
     except ValueError:
         return False
     a = [(m, f) for m, f in was if f > 0]

@@ -16,6 +16,9 @@ import fnmatch
 import hashlib
 import json
 import logging
+import os
+import traceback
+from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
@@ -93,8 +96,8 @@ class Featurizer:
         self.history = history_of(policy)
         self.batch_size = batch_size
         params = dict(self.policy.named_parameters())
-        self.dtype = next((p.dtype for p in params.values() if p.is_floating_point()), torch.float32)
         self._selected = {n: params[n].detach() for n in self.param_names}
+        self.dtype = next((p.dtype for p in self._selected.values() if p.is_floating_point()), torch.float32)
         self._frozen = {n: p.detach() for n, p in params.items() if n not in self._selected}
         self._frozen.update(dict(self.policy.named_buffers()))
         self.n_params = sum(p.numel() for p in self._selected.values())
@@ -163,7 +166,10 @@ class Featurizer:
         try:
             return self.policy.per_sample_loss(obs, action)
         except Exception as e:  # noqa: BLE001 -- the policy's own code: named, not a traceback
-            raise policy_failed(self.policy, e) from e
+            err = _blame(self.policy, e)
+            if err is e:
+                raise
+            raise err from e
 
     def _sampler_ok(self, obs: torch.Tensor, action: torch.Tensor) -> bool:
         """Whether the grad-sampler applies; on first use, check it against vmap on up to four distinct pairs."""
@@ -172,7 +178,7 @@ class Featurizer:
         if not self._sampler_checked:
             # identical rows cannot show rows mixed or mis-split (a robot idle at the start of its demo
             # repeats a pair): vmap until a batch holds two distinct pairs
-            flat = torch.cat([obs.reshape(len(obs), -1), action.reshape(len(action), -1)], 1).cpu().numpy()
+            flat = torch.cat([obs.reshape(len(obs), -1), action.reshape(len(action), -1)], 1).float().cpu().numpy()
             rows = np.sort(np.unique(flat, axis=0, return_index=True)[1])[:4] if len(flat) else flat[:0, 0]
             if len(rows) < 2:
                 return False
@@ -215,9 +221,10 @@ class Featurizer:
         except InvalidInput:
             raise
         except Exception as e:  # noqa: BLE001 -- the policy's per_sample_loss (or its gradient) failed
-            if isinstance(e, MemoryError) or "out of memory" in str(e):
+            err = _blame(self.policy, e)
+            if err is e:
                 raise
-            raise policy_failed(self.policy, e) from e
+            raise err from e
 
     def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Unit vectors and the norms of the (projected) raw gradients they are the direction of."""
@@ -226,18 +233,19 @@ class Featurizer:
         except InvalidInput:
             raise
         except Exception as e:  # noqa: BLE001 -- e.g. the one-backward path on a pair the policy cannot take
-            if isinstance(e, MemoryError) or "out of memory" in str(e):
+            err = _blame(self.policy, e)
+            if err is e:
                 raise
-            raise policy_failed(self.policy, e) from e
+            raise err from e
 
     def losses(self, obs_windows: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``per_sample_loss`` of each pair, float64 (to tell a NaN loss from values too large)."""
         out = []
-        with torch.no_grad():
+        with torch.enable_grad():  # (as in _check_loss: a loss may take gradients of its inputs)
             for lo, hi in _batches(len(obs_windows), self.batch_size, False, ""):
                 o = torch.as_tensor(np.asarray(obs_windows[lo:hi], np.float32)).to(self.device, self.dtype)
                 a = torch.as_tensor(np.asarray(actions[lo:hi], np.float32)).to(self.device, self.dtype)
-                out.append(self._policy_loss(o, a).double().cpu().numpy())
+                out.append(self._policy_loss(o, a).detach().double().cpu().numpy())
         return np.concatenate(out) if out else np.zeros(0)
 
     def _vectors_of(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -276,7 +284,7 @@ class Featurizer:
             o = torch.from_numpy(obs_windows[lo:hi]).to(self.device, self.dtype)
             a = torch.from_numpy(actions[lo:hi]).to(self.device, self.dtype)
             v, nrm = self._vectors(o, a)
-            out[lo:hi], norms[lo:hi] = v.cpu().numpy(), nrm.cpu().numpy()
+            out[lo:hi], norms[lo:hi] = v.float().cpu().numpy(), nrm.double().cpu().numpy()  # (bf16: no numpy dtype)
             if on_batch is not None:
                 on_batch(hi - lo)
         return out, norms
@@ -329,6 +337,24 @@ def loop_gradients(policy: nn.Module, names: Sequence[str], obs: torch.Tensor, a
         for p, f in zip(sel, flags):
             p.requires_grad_(f)
     return {n: torch.stack([r[j] for r in rows]) for j, n in enumerate(names)}
+
+
+_OURS = str(Path(__file__).resolve().parent)  # indexer/: an error raised in QoQ's own code is QoQ's
+
+
+def _blame(policy: nn.Module, e: Exception) -> Exception:
+    """What to raise for ``e``, raised while the policy's loss or its gradient ran: :func:`policy_failed`
+    when the innermost frame outside torch and numpy is not QoQ's own (the policy's code, or torch on data it
+    cannot take); ``e`` itself for running out of memory or a fault in QoQ's code (its traceback kept)."""
+    if isinstance(e, (MemoryError, torch.OutOfMemoryError)) or any(
+            m in str(e) for m in ("out of memory", "can't allocate memory")):
+        return e
+    frames = [f.filename for f in traceback.extract_tb(e.__traceback__)]
+    lib = (str(Path(torch.__file__).parent), str(Path(np.__file__).parent))
+    own = [f for f in frames if not f.startswith(lib)]
+    if own and os.path.realpath(own[-1]).startswith(_OURS):
+        return e
+    return policy_failed(policy, e)
 
 
 def policy_failed(policy: nn.Module, e: Exception) -> InvalidInput:

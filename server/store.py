@@ -322,6 +322,7 @@ class PairStore:
     def _fold_loop(self, interval: float) -> None:
         import logging
 
+        log, said = logging.getLogger(__name__), set()
         while not self._closed.wait(interval):
             try:
                 if self._pending:
@@ -329,10 +330,16 @@ class PairStore:
                 else:
                     self.check_present()  # (also when idle: a folder moved away and back is noticed)
             except StoreGone as e:  # (for good: said once, not every interval)
-                logging.getLogger(__name__).critical("%s", e)
+                log.critical("%s", e)
                 return
+            except OSError as e:  # (e.g. EACCES, ELOOP on the store's path: said once per errno, not every 0.5 s)
+                if e.errno not in said:
+                    said.add(e.errno)
+                    log.error("the store %s: %s while %s (retried every %g s; said once)", self.dir, e,
+                              "folding the write-ahead log" if self._pending else "checking that the store is there",
+                              interval)
             except Exception:  # noqa: BLE001 -- the log keeps the rows; retried next time / at close
-                logging.getLogger(__name__).exception("folding the write-ahead log failed")
+                log.exception("folding the write-ahead log failed")
 
     def read_rows(self, column: str, rows) -> np.ndarray:
         """Stored rows of one column (by row number), folding the log first when they are in it."""

@@ -193,3 +193,62 @@ def test_a_module_name_as_a_layer_pattern_and_a_factory_off_the_path_say_what_to
     with pytest.raises(InvalidInput, match=r"No module named 'no_such_policy_mod' \(a module of your own: put its "
                                            r"folder on PYTHONPATH, e.g. PYTHONPATH=\. for \./no_such_policy_mod\.py\)"):
         load_policy("no_such_policy_mod:load", "x.pt")
+
+
+class _Energy(_Policy):
+    """A loss that takes a gradient of its input (an energy model), NaN on ordinary values."""
+
+    def per_sample_loss(self, obs, action):
+        x = obs[:, -1].detach().requires_grad_(True)
+        e = (self.net(x) ** 2).sum()
+        (gx,) = torch.autograd.grad(e, x, create_graph=True)
+        return ((self.net(x) - action) ** 2).sum(-1) * torch.sqrt(gx[:, :1] * 0 - 1.0)[:, 0]
+
+
+def test_whose_fault_an_error_is_decides_what_the_user_sees(monkeypatch):
+    """An error in QoQ's own code (bf16 reached numpy) was named as the policy's per_sample_loss, without its
+    traceback; running out of CPU memory too. Both are raised as they are now; the policy's own errors stay
+    one line. The NaN diagnosis runs losses that take gradients of their inputs (it ran them without grad)."""
+    import qoq.indexer.featurize as fz
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.index import ValidationIndex
+    from qoq.indexer.trajectory import Trajectory
+
+    obs, act = _data()
+    f = Featurizer(_Policy("ok"), projector=ProjectorConfig(None))
+
+    import operator
+
+    monkeypatch.setattr(fz, "_unit_norm", operator.itemgetter("no such key"))  # (raised from featurize.py's frame)
+    with pytest.raises((TypeError, IndexError)) as e:
+        f.featurize(obs, act)
+    assert not isinstance(e.value, InvalidInput)
+    monkeypatch.undo()
+
+    class Hungry(_Policy):
+        def per_sample_loss(self, obs, action):
+            raise RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried to allocate 80 GB")
+    with pytest.raises(RuntimeError, match="can't allocate memory"):
+        Featurizer(Hungry(), projector=ProjectorConfig(None)).featurize(obs, act)
+    f = Featurizer(_Energy(), projector=ProjectorConfig(None))
+    eng = Engine(f, ValidationIndex(f.dim, f.config_hash, {}), "custom", "")
+    with pytest.raises(InvalidInput, match="_Energy.per_sample_loss is NaN/Inf on 6 pairs"):
+        eng.featurize([Trajectory("t", obs[:, 0], act, True)])
+
+
+def test_inputs_take_the_dtype_of_the_selected_parameters():
+    """A frozen float64 parameter declared before the float32 net set the inputs' dtype (a dtype traceback)."""
+    class F64First(nn.Module):
+        history = 1
+
+        def __init__(self):
+            super().__init__()
+            self.scale = nn.Parameter(torch.ones(3, dtype=torch.float64), requires_grad=False)
+            self.net = nn.Linear(3, 2)
+
+        def per_sample_loss(self, obs, action):
+            return ((self.net(obs[:, -1] * self.scale.float()) - action) ** 2).sum(-1)
+
+    f = Featurizer(F64First(), projector=ProjectorConfig(None))
+    assert f.param_names == ["net.weight", "net.bias"] and f.dtype == torch.float32
+    assert f.featurize(*_data()).shape == (6, 8)

@@ -179,3 +179,25 @@ def test_an_existing_store_says_it_serves_its_own_validation_set_not_the_given_i
         LiveScorer(Engine.load(artefacts.index), str(store)).close()
     assert "serves its own validation snapshot (3+/0- validation trajectories), not the --index given " \
            "(2+/0- validation trajectories)" in caplog.text
+
+
+def test_a_store_path_that_cannot_be_checked_is_said_once_not_every_interval(artefacts, tmp_path, monkeypatch, caplog):
+    """EACCES / ELOOP on the store's path: the idle check logged a traceback every 0.5 s, as a fold failure."""
+    import logging
+
+    from qoq.server.store import PairStore
+
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"))
+    try:
+        def denied(self):
+            raise PermissionError(errno.EACCES, "Permission denied")
+        with caplog.at_level(logging.ERROR, logger="qoq.server.store"):
+            monkeypatch.setattr(PairStore, "_identity_now", denied)
+            time.sleep(2.0)  # (four intervals)
+            monkeypatch.undo()
+        said = [r for r in caplog.records if "Permission denied" in r.getMessage()]
+        assert len(said) == 1 and "checking that the store is there" in said[0].getMessage()
+        assert not any(r.exc_info for r in caplog.records)
+        _record(sc, artefacts.trajectories[0])  # (not gone: it goes on)
+    finally:
+        sc.close()
