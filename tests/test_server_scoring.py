@@ -334,7 +334,7 @@ def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
         rogue = sc.submit([("rogue", 0, big, t.action[0]), ("rogue", 1, t.obs[1], t.action[1])])
         sc.featurize_lock.release()
         [f.result(30) for f in first + good]
-        with pytest.raises(InvalidInput, match="rogue step 0: its gradient is not finite"):
+        with pytest.raises(InvalidInput, match=r"rogue step 0: its gradient is not finite \(obs/action values too large"):
             rogue[0].result(30)
         with pytest.raises(Aborted):
             rogue[1].result(30)
