@@ -45,8 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--negative", help="archive of failed rollouts (negative set)")
     b.add_argument("--out", required=True, help="index directory to write")
     b.add_argument("--layers", nargs="+", help="glob patterns over named_parameters() (default: the policy's own "
-                   "choice -- the transformer's blocks.*, ln_f.*, head.*; else all but the input encoder: names "
-                   "starting with encoder., obs_encoder. or vision)")
+                   "choice -- the transformer's blocks.*, ln_f.*, head.*; else all but the input encoder, names "
+                   "starting with encoder., obs_encoder. or vision, and frozen (requires_grad=False) parameters)")
     b.add_argument("--proj-dim", type=proj_dim, default=_K_UNSET,
                    help="OPORP bins k, or 'none' for exact gradients (default 8192, or exact when the chosen layers hold "
                         "at most 8192 gradient parameters; refused above the gradient size)")

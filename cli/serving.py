@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--store", required=True, help="pair store directory (created when missing)")
     s.add_argument("--host", type=host, default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 or :: for every interface)")
-    s.add_argument("--port", type=port, default=50051, help="0 picks a free port")
+    s.add_argument("--port", type=port, default=50051, help="default 50051; 0 picks a free port")
     s.add_argument("--checkpoint", help="policy checkpoint, if it moved since the index was built")
     s.add_argument("--tls-cert", help="server certificate, PEM (serve over TLS; with --tls-key)")
     s.add_argument("--tls-key", help="the certificate's private key, PEM, unencrypted")
@@ -277,7 +277,8 @@ def cmd_top(a: argparse.Namespace) -> int:
                     hint = ("" if e.code().name != "UNAVAILABLE" else
                             "; over TLS: is it up, not started with --insecure, and is its certificate the one "
                             "--tls-root / --server-name expect?" if tls else
-                            "; without TLS: is it up, and was it started with --insecure? A TLS server needs --tls-root")
+                            "; without TLS: is it up, and was it started with --insecure? A TLS server needs "
+                            "--tls-root (or --tls-cert/--tls-key, verified by the system CAs)")
                     print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: {why[:300]}{hint}",
                           file=sys.stderr, flush=True)
                 print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: retrying in {a.watch:g} s",

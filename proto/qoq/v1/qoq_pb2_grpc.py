@@ -30,7 +30,8 @@ class ScoringStub:
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
     takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    queue full, a station over --rate-limit, the server's disk full: the pairs it answers were not
+    stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
@@ -101,7 +102,8 @@ class ScoringServicer:
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
     takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    queue full, a station over --rate-limit, the server's disk full: the pairs it answers were not
+    stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
@@ -251,7 +253,8 @@ class Scoring:
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
     takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full, a station over --rate-limit), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    queue full, a station over --rate-limit, the server's disk full: the pairs it answers were not
+    stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
