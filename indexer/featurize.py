@@ -12,6 +12,7 @@ vmap cannot trace (detected once, with a warning).
 """
 from __future__ import annotations
 
+import contextlib
 import fnmatch
 import hashlib
 import json
@@ -163,13 +164,8 @@ class Featurizer:
                 "(register_buffer('draw_noise', torch.randn(n, A, generator=g)))")
 
     def _policy_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        try:
+        with _policy_errors(self.policy):
             return self.policy.per_sample_loss(obs, action)
-        except Exception as e:  # noqa: BLE001 -- the policy's own code: named, not a traceback
-            err = _blame(self.policy, e)
-            if err is e:
-                raise
-            raise err from e
 
     def _sampler_ok(self, obs: torch.Tensor, action: torch.Tensor) -> bool:
         """Whether the grad-sampler applies; on first use, check it against vmap on up to four distinct pairs."""
@@ -205,10 +201,7 @@ class Featurizer:
             except Exception as e:  # vmap cannot trace some modules (data-dependent control flow, ...)
                 if "randomness" in str(e):  # torch.func: a random call inside the loss (seeded or not)
                     raise InvalidInput(self._random_message()) from None
-                try:  # (a pair the policy's own code fails on fails the loop too: not vmap's fault)
-                    grads = self._loop(obs, action)
-                except InvalidInput:
-                    raise
+                grads = self._loop(obs, action)  # (a pair the policy's own code fails on fails here too: not vmap's fault)
                 log.warning("vmap of the per-sample gradient failed (%s: %s); falling back to a per-pair loop",
                             type(e).__name__, e)
                 self._use_vmap = False
@@ -216,27 +209,13 @@ class Featurizer:
         return self._loop(obs, action)
 
     def _loop(self, obs: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
-        try:
+        with _policy_errors(self.policy):
             return loop_gradients(self.policy, self.param_names, obs, action)
-        except InvalidInput:
-            raise
-        except Exception as e:  # noqa: BLE001 -- the policy's per_sample_loss (or its gradient) failed
-            err = _blame(self.policy, e)
-            if err is e:
-                raise
-            raise err from e
 
     def _vectors(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Unit vectors and the norms of the (projected) raw gradients they are the direction of."""
-        try:
+        with _policy_errors(self.policy):  # (e.g. the one-backward path on a pair the policy cannot take)
             return self._vectors_of(obs, action)
-        except InvalidInput:
-            raise
-        except Exception as e:  # noqa: BLE001 -- e.g. the one-backward path on a pair the policy cannot take
-            err = _blame(self.policy, e)
-            if err is e:
-                raise
-            raise err from e
 
     def losses(self, obs_windows: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """``per_sample_loss`` of each pair, float64 (to tell a NaN loss from values too large)."""
@@ -340,6 +319,20 @@ def loop_gradients(policy: nn.Module, names: Sequence[str], obs: torch.Tensor, a
 
 
 _OURS = str(Path(__file__).resolve().parent)  # indexer/: an error raised in QoQ's own code is QoQ's
+
+
+@contextlib.contextmanager
+def _policy_errors(policy: nn.Module) -> Iterator[None]:
+    """Errors raised while the policy's loss or its gradient runs: as :func:`_blame` decides."""
+    try:
+        yield
+    except InvalidInput:
+        raise
+    except Exception as e:  # noqa: BLE001 -- the policy's own code: named, not a traceback
+        err = _blame(policy, e)
+        if err is e:
+            raise
+        raise err from e
 
 
 def _blame(policy: nn.Module, e: Exception) -> Exception:

@@ -73,23 +73,24 @@ def _why_unreadable(e: Exception) -> str:
     return next((ln.strip() for ln in text.splitlines() if ln.strip()), type(e).__name__)[:200]
 
 
-def is_checkpoint(path: str | Path) -> bool:
-    """Whether ``path`` is a checkpoint ``save_checkpoint`` wrote (what ``qoq train --out`` may replace)."""
+def _saved(path: str | Path) -> dict | None:
+    """What ``save_checkpoint`` wrote at ``path``; None for anything else (unreadable, another format)."""
     try:
         ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
-    except Exception:  # noqa: BLE001 -- anything unreadable is not one
-        return False
-    return isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT
+    except Exception:  # noqa: BLE001 -- not ours to judge here: loading reports it
+        return None
+    return ckpt if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT else None
+
+
+def is_checkpoint(path: str | Path) -> bool:
+    """Whether ``path`` is a checkpoint ``save_checkpoint`` wrote (what ``qoq train --out`` may replace)."""
+    return _saved(path) is not None
 
 
 def checkpoint_extra(path: str | Path) -> dict:
     """What ``save_checkpoint`` recorded beside a built-in policy's weights (e.g. its ``obs_keys``);
     empty for anything else (a custom factory's checkpoint, an unreadable file: loading reports those)."""
-    try:
-        ckpt = torch.load(Path(path), map_location="cpu", weights_only=True)
-    except Exception:  # noqa: BLE001 -- not ours to judge here
-        return {}
-    extra = ckpt.get("extra") if isinstance(ckpt, dict) and ckpt.get("format") == CHECKPOINT_FORMAT else None
+    extra = (_saved(path) or {}).get("extra")
     return extra if isinstance(extra, dict) else {}
 
 
