@@ -26,7 +26,8 @@ from .behavior_retrieval import behavior_retrieval_scores
 from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
 from .folders import check_own_folder, mark_folder
 from .metrics import kendalls_w, mean_std
-from .paired import BAD_MODE_MIX, STORES, check_paired_dir, format_failure_mix, with_context, write_paired
+from .paired import (BAD_MODE_MIX, STORES, check_paired_dir, format_failure_mix, parse_failure_mix, with_context,
+                     write_paired)
 
 log = logging.getLogger(__name__)
 ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
@@ -97,16 +98,14 @@ def _same_mix(recorded: object, mix: tuple) -> bool:
     """Whether a stats file's mix records what ``mix`` does: modes of share 0 get no demos, so
     ``toss=1,drop=0`` and ``toss`` are one recording (it was recorded again); the order of the others counts
     (:func:`~qoq.eval.paired.bad_modes` shuffles the list they make)."""
-    if not isinstance(recorded, str):
-        return False
-    try:  # (not parse_failure_mix: the stats hold the shares to 6 digits, whose sum may miss 1 by more than 1e-6)
-        was = [(m.strip(), float(f) if f.strip() else 1.0)  # ("toss" alone: toss=1, as parse_failure_mix reads it)
-               for m, _, f in (part.partition("=") for part in recorded.split(",") if part.strip())]
+    try:
+        was = parse_failure_mix(recorded) if isinstance(recorded, str) else None
     except ValueError:
-        return False
-    a = [(m, f) for m, f in was if f > 0]
+        was = None
+    a = [(m, f) for m, f in was or () if f > 0]
     b = [(m, float(f)) for m, f in mix if float(f) > 0]
-    return [m for m, _ in a] == [m for m, _ in b] and all(abs(x - y) <= 1e-5 for (_, x), (_, y) in zip(a, b))
+    return (was is not None and [m for m, _ in a] == [m for m, _ in b]  # (shares to 1e-5: stats kept 6 digits once)
+            and all(abs(x - y) <= 1e-5 for (_, x), (_, y) in zip(a, b)))
 
 
 PAPER_MARKER = "qoq_paper.json"  # in every folder qoq eval paper writes: a rerun there may replace its outputs

@@ -63,13 +63,14 @@ def parse_failure_mix(text: str) -> tuple[tuple[str, float], ...]:
         if not 0.0 <= frac <= 1.0:
             raise ValueError(f"failure mode {mode}: share {frac} is outside [0, 1]")
         mix[mode] = frac
-    if not mix or abs(sum(mix.values()) - 1.0) > 1e-6:
+    if not mix or abs(sum(mix.values()) - 1.0) > 1e-5:  # (stats written before shares kept 12 digits held 6)
         raise ValueError(f"failure mix {text!r}: the shares must sum to 1 (they sum to {sum(mix.values()):g})")
     return tuple(mix.items())
 
 
 def format_failure_mix(mix) -> str:
-    return ",".join(f"{m}={f:g}" for m, f in mix)
+    """The mix as ``parse_failure_mix`` reads it back (12 significant digits: ``toss=0.6``, not ``0.59999...``)."""
+    return ",".join(f"{m}={float(f):.12g}" for m, f in mix)
 
 
 def bad_modes(n_pairs: int, seed: int = 0, mix=BAD_MODE_MIX) -> list[str]:

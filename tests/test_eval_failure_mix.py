@@ -71,6 +71,9 @@ def test_a_recorded_dataset_is_reused_only_when_it_matches():
         assert not stats_differ({**old, "failure_mix": format_failure_mix(fine)}, PaperConfig(failure_mix=fine))
     assert stats_differ({**old, "failure_mix": "toss=0.5,drop=0.5"}, PaperConfig(failure_mix=(("toss", 0.6), ("drop", 0.4))))
     assert not stats_differ({**old, "failure_mix": "toss"}, PaperConfig(failure_mix=(("toss", 1.0),)))  # (toss=1)
+    thirds = (("toss", 0.3333333), ("drop", 0.3333333), ("wrong_bin", 0.3333334))  # stats of before: 6 digits
+    assert not stats_differ({**old, "failure_mix": "toss=0.333333,drop=0.333333,wrong_bin=0.333333"},
+                            PaperConfig(failure_mix=thirds))
 
 
 def test_cli_rejects_a_bad_mix(capsys):
