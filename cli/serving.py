@@ -261,6 +261,8 @@ def cmd_top(a: argparse.Namespace) -> int:
 
     from qoq.client.resilient import RETRYABLE
 
+    from qoq.client.api import reach_hint
+
     client = _connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
     said = None
     try:
@@ -274,11 +276,7 @@ def cmd_top(a: argparse.Namespace) -> int:
                 if why != said:  # (once per reason: a TLS/plaintext mismatch said only UNAVAILABLE, forever)
                     said = why
                     tls = bool(a.tls_root or a.tls_cert or a.server_name)
-                    hint = ("" if e.code().name != "UNAVAILABLE" else
-                            "; over TLS: is it up, not started with --insecure, and is its certificate the one "
-                            "--tls-root / --server-name expect?" if tls else
-                            "; without TLS: is it up, and was it started with --insecure? A TLS server needs "
-                            "--tls-root (or --tls-cert/--tls-key, verified by the system CAs)")
+                    hint = f"; {reach_hint(tls, bool(a.tls_cert))}" if e.code().name == "UNAVAILABLE" else ""
                     print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: {why[:300]}{hint}",
                           file=sys.stderr, flush=True)
                 print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: retrying in {a.watch:g} s",

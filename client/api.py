@@ -337,13 +337,18 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
     return QoQClient(channel, token, timeout)
 
 
-def not_answering(addr: str, waited: float, tls: bool, client_cert: bool = False) -> ConnectionError:
-    """No connection within ``waited`` s: a server that is down looks the same as one speaking the other
-    protocol (plaintext vs TLS) or refusing the certificate, so the message names both."""
+def reach_hint(tls: bool, client_cert: bool = False) -> str:
+    """Why a server may not answer: a server that is down looks the same as one speaking the other
+    protocol (plaintext vs TLS) or refusing the certificate, so the hint names both."""
     mtls = (" Does it accept this client certificate (signed by the CA of its --tls-client-ca)?" if client_cert else
             " Does it require client certificates (qoq serve --tls-client-ca)? Then pass --tls-cert and --tls-key "
             "(connect(client_cert=..., client_key=...)).")
-    hint = ("over TLS: is it up, not started with --insecure (plaintext only), and is its certificate "
+    return ("over TLS: is it up, not started with --insecure (plaintext only), and is its certificate "
             f"the one --tls-root / --server-name expect?{mtls}" if tls else
-            "without TLS: is it up, and was it started with --insecure? (a TLS server needs --tls-root)")
-    return ConnectionError(f"no QoQ server answering at {addr} within {waited}s ({hint})")
+            "without TLS: is it up, and was it started with --insecure? (a TLS server needs --tls-root, or "
+            "--tls-cert/--tls-key verified by the system CAs)")
+
+
+def not_answering(addr: str, waited: float, tls: bool, client_cert: bool = False) -> ConnectionError:
+    """No connection within ``waited`` s (see :func:`reach_hint`)."""
+    return ConnectionError(f"no QoQ server answering at {addr} within {waited}s ({reach_hint(tls, client_cert)})")

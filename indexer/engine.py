@@ -21,6 +21,7 @@ from .policies.registry import load_policy
 from .scoring import (Aggregate, TrajectoryScore, default_budget, pair_scores, rank_trajectories, split_by_trajectory,
                       trajectory_means)
 from .trajectory import Trajectory, validate_all
+from .values import LARGE, peak
 
 log = logging.getLogger(__name__)
 
@@ -140,12 +141,12 @@ class Engine:
         if not np.isfinite(vecs).all():  # name them: a whole archive's ranking would fail on one
             bad = [tid for tid, v in zip(f.ids, f.split()) if not np.isfinite(v).all()]
             rows = ~np.isfinite(vecs).all(axis=1)
-            losses = self.featurizer.losses(obs[rows], act[rows])
-            peak = float(max(np.abs(obs[rows]).max(), np.abs(act[rows]).max()))
-            if not np.isfinite(losses).all() and peak < 1e6:  # (it blamed the data: values of at most 5 in size)
+            top = peak(obs[rows], act[rows])
+            losses = self.featurizer.losses(obs[rows], act[rows]) if top < LARGE else None
+            if losses is not None and not np.isfinite(losses).all():  # (it blamed the data: values under 5)
                 raise InvalidInput(f"{type(self.featurizer.policy).__name__}.per_sample_loss is NaN/Inf on "
                                    f"{int((~np.isfinite(losses)).sum())} pairs of {bad} whose obs/action values are "
-                                   f"finite, at most {peak:.3g} in size: the policy's loss, not the data")
+                                   f"finite, at most {top:.3g} in size: the policy's loss, not the data")
             raise InvalidInput(f"gradients of {bad} are not finite (obs/action values too large for float32?)")
         return f
 

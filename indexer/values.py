@@ -47,3 +47,12 @@ def success_label(value: object, where: str) -> bool | None:
             return f == 1.0
     raise InvalidInput(f"{where}: success label {v!r} is not 1/true (success), 0/false (failure) or "
                        "-1/unknown")
+
+
+LARGE = 1e6  # obs/action values from this size on can overflow a loss's float32 arithmetic
+
+
+def peak(*arrays: np.ndarray) -> float:
+    """The largest absolute value in ``arrays`` (0 for none): below :data:`LARGE`, a gradient that is not
+    finite is the policy's loss's doing, not the data's."""
+    return float(max((np.abs(a).max(initial=0.0) for a in arrays), default=0.0))

@@ -26,6 +26,7 @@ from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound
 from qoq.indexer.history import StreamWindow
 from qoq.indexer.scoring import TrajectoryScore, default_budget, rank_trajectories
 from qoq.indexer.trajectory import Trajectory
+from qoq.indexer.values import LARGE, peak
 
 from . import admin, validation
 from .exceptions import Aborted, CallTooLarge, QueueFull
@@ -237,9 +238,9 @@ class LiveScorer:
                 self._store_batch([it for it, b in zip(items, bad.tolist()) if not b], vecs[~bad])
             finally:  # (after: _fail rewinds the trajectory to what is stored, earlier steps of this batch included)
                 for it in failed:
-                    peak = float(max(np.abs(it.obs).max(initial=0.0), np.abs(it.action).max(initial=0.0)))
-                    why = ("obs/action values too large for float32?" if peak >= 1e6 else  # (as engine.featurize says)
-                           f"its obs/action values are at most {peak:.3g} in size: the policy's loss is NaN/Inf there")
+                    top = peak(it.obs, it.action)
+                    why = ("obs/action values too large for float32?" if top >= LARGE else  # (as engine.featurize says)
+                           f"its obs/action values are at most {top:.3g} in size: the policy's loss is NaN/Inf there")
                     self._fail([it], InvalidInput(f"trajectory {it.traj.id} step {it.step}: its gradient is not "
                                                   f"finite ({why})"))
             return
