@@ -35,9 +35,13 @@ STATUS: list[tuple[type[BaseException], grpc.StatusCode]] = [
 DISK_FULL = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
 
 
+def _disk_full(e: BaseException) -> bool:
+    return isinstance(e, OSError) and e.errno in DISK_FULL
+
+
 def status_of(e: BaseException) -> grpc.StatusCode:
-    if isinstance(e, OSError) and e.errno in DISK_FULL:  # (INTERNAL, which stations do not retry: the pair was
-        return grpc.StatusCode.RESOURCE_EXHAUSTED        #  not stored and may be sent again once there is room)
+    if _disk_full(e):  # (INTERNAL, which stations do not retry: the pair was not stored and may be sent again
+        return grpc.StatusCode.RESOURCE_EXHAUSTED  # once there is room)
     for cls, code in STATUS:
         if isinstance(e, cls):
             return code
@@ -59,7 +63,7 @@ def details_of(message: str) -> str:
 
 def _abort(context: grpc.ServicerContext, e: Exception) -> None:
     code = status_of(e)
-    if isinstance(e, OSError) and e.errno in DISK_FULL:
+    if _disk_full(e):
         log.error("the store's disk is full: %s", e)
         context.abort(code, details_of(f"the server's disk is full ({e}): the pair(s) this error answers were not "
                                        "stored (those answered before it were); send them again once there is room"))
