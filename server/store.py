@@ -5,7 +5,8 @@ Layout of ``STORE/``::
     pairs.zarr/  ids int64 [cap, 2]      (trajectory code = position in state.json's list, step)
                  obs f32 [cap, D]   action f32 [cap, A]   vector f32 [cap, dim]
                  maxes f64 [cap, 2]    (pos max, neg max; -inf without a negative set)
-    state.json   format, config hash, dims, n_pairs (the commit mark), trajectory ids, finished and discarded ids
+    state.json   format, config hash, dims, n_pairs (the commit mark), trajectory ids, finished and discarded ids,
+                 and the sha256 of all that (an edit or damage that leaves valid JSON fails the open)
     (format /2: every chunk ends in a crc32c checksum; a bad chunk fails the open with the array named;
     /3: every chunk under the commit mark exists, also one of zeros -- a missing one fails the open)
     index/       snapshot of the live validation index (ValidationIndex.save: temp dir + rename)
@@ -37,7 +38,7 @@ from qoq.indexer.storage import fsync_dir, write_json_atomic
 from .exceptions import StoreGone
 from .fdio import write_all
 from .storedir import STATE, lock_store, refuse_foreign
-from .storestate import FORMAT, StoreState, check_index, index_digest, read_state
+from .storestate import CHECKSUM, FORMAT, StoreState, check_index, index_digest, read_state, state_checksum
 from .wal import COLUMNS, decode_records, encode_record, segments
 
 # Before /3, zarr skipped chunks equal to the fill value: an obs or action chunk of zeros may be absent
@@ -410,7 +411,7 @@ class PairStore:
         fold never publishes a half-done validation snapshot)."""
         d = {"format": self.format, **self.state.__dict__, **self._meta, "n_pairs": self._folded_n,
              "trajectories": self.state.trajectories[: self._folded_traj]}
-        write_json_atomic(self.dir / STATE, d, fsync=False, indent=None)  # --fsync: os.sync() after the fold
+        write_json_atomic(self.dir / STATE, {**d, CHECKSUM: state_checksum(d)}, fsync=False, indent=None)  # --fsync: os.sync() after the fold
 
 
 def _write_rows(arrays: dict, lo: int, rows: dict[str, np.ndarray]) -> None:

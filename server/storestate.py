@@ -12,6 +12,7 @@ from qoq.indexer.storage import read_json
 
 FORMAT = "qoq.pair_store/3"      # /2: every chunk carries a crc32c checksum; /3: every chunk is written
 FORMATS = ("qoq.pair_store/1", "qoq.pair_store/2", FORMAT)
+CHECKSUM = "sha256"  # of the rest of state.json (``state_checksum``); absent in states QoQ wrote before it
 
 
 @dataclass
@@ -28,6 +29,11 @@ class StoreState:
     index_digest: dict = field(default_factory=dict)  # sha256 of each index snapshot file at that version
 
 
+def state_checksum(d: dict) -> str:
+    """sha256 of ``d`` (a state.json's fields but the checksum) as canonical JSON."""
+    return hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def read_state(spath: Path, directory: Path, config_hash: str, dim: int) -> tuple[str, StoreState]:
     """``(format, state)`` of the store at ``directory`` (a fresh state when ``spath`` is absent);
     refuses another config hash or vector dim, and a state that is not a pair store's."""
@@ -36,6 +42,10 @@ def read_state(spath: Path, directory: Path, config_hash: str, dim: int) -> tupl
     raw = read_json(spath, "store state")
     if not isinstance(raw, dict):  # (valid JSON, not an object: was a TypeError traceback)
         raise CorruptArtefact(f"{spath}: not a QoQ pair store (its state is not a JSON object)")
+    want = raw.pop(CHECKSUM, None)
+    if want is not None and want != state_checksum(raw):
+        raise CorruptArtefact(f"{spath}: the store's state fails its checksum (the file was edited or damaged; "
+                              "restore it from a backup)")
     fmt = raw.pop("format", None)
     if fmt not in FORMATS:
         raise CorruptArtefact(f"{spath}: not a QoQ pair store")

@@ -2,6 +2,7 @@
 the server refuses to start rather than serve wrong data."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -46,6 +47,12 @@ def _faiss(store):
     return sorted((store / "index").glob("*.faiss"))[0]
 
 
+def _edit_state(store, **fields):
+    """An edit of state.json that leaves valid JSON (was served without a word)."""
+    state = json.loads((store / "state.json").read_text())
+    (store / "state.json").write_text(json.dumps({**state, **{k: f(state[k]) for k, f in fields.items()}}))
+
+
 CASES = {
     "vector_bit_flip": (lambda s: _flip(_chunk(s, "vector"), 100), "pairs.zarr/vector"),
     "obs_truncated": (lambda s: _truncate(_chunk(s, "obs")), "pairs.zarr/obs"),
@@ -53,6 +60,8 @@ CASES = {
     "action_chunk_missing": (lambda s: _chunk(s, "action").unlink(), "pairs.zarr/action/c/0/0"),
     "maxes_bit_flip": (lambda s: _flip(_chunk(s, "maxes"), 20), "pairs.zarr/maxes"),
     "state_truncated": (lambda s: _truncate(s / "state.json"), "state.json"),
+    "state_pair_count_edited": (lambda s: _edit_state(s, n_pairs=lambda n: n - 1), "state.json"),
+    "state_ids_swapped": (lambda s: _edit_state(s, trajectories=lambda t: t[::-1]), "state.json"),
     "array_meta_corrupt": (lambda s: (s / "pairs.zarr" / "action" / "zarr.json").write_text("{not json"), "action"),
     "index_faiss_truncated": (lambda s: _truncate(_faiss(s)), ".faiss"),
     "index_manifest_corrupt": (lambda s: _truncate(s / "index" / "index.json"), "index.json"),
@@ -101,7 +110,6 @@ def _crashed_store(artefacts, store, batches=3):
 
 
 def test_wal_is_replayed_after_a_crash(artefacts, tmp_path):
-    import json
 
     store = tmp_path / "store"
     t, acked = _crashed_store(artefacts, store)
@@ -228,12 +236,12 @@ def test_a_station_holding_still_zero_actions_reopens(artefacts, tmp_path):
 def test_a_store_written_before_every_chunk_was_written_opens_with_its_zero_chunks(artefacts, good_store, tmp_path):
     """Stores of format /1 and /2 may lack an obs / action chunk that was all zeros (zarr skipped it):
     those open, reading zeros; a missing chunk of any other column is still corruption."""
-    import json
 
     store = tmp_path / "store"
     shutil.copytree(good_store, store)
     state = json.loads((store / "state.json").read_text())
     assert state["format"] == "qoq.pair_store/3"
+    del state["sha256"]  # (written from /3 on)
     (store / "state.json").write_text(json.dumps({**state, "format": "qoq.pair_store/2"}))
     _chunk(store, "action").unlink()
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
