@@ -47,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories, at least 1)")
     s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED")
     s.add_argument("--max-batch", type=positive_int, default=256, help="pairs per featurizer call at most")
-    s.add_argument("--max-message-mb", type=positive_int, default=16)
+    s.add_argument("--max-message-mb", type=positive_int, default=16,
+                   help="largest request or reply (default: 16); a larger reply is refused naming a page size that fits")
     s.add_argument("--workers", type=positive_int, default=64, help="concurrent RPCs (each open stream holds one)")
     s.add_argument("--archive-root", action="append", default=[], metavar="DIR",
                    help="RerankArchive may read archives under DIR only (repeatable; none: RerankArchive is refused "

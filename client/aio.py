@@ -29,7 +29,7 @@ import numpy as np
 from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
-from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, SETS, STREAM_TIMEOUT, ClientBase, StreamClosed, StreamEnded,
+from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, PAIRS_PAGE, SETS, STREAM_TIMEOUT, ClientBase, StreamClosed, StreamEnded,
                   add_validation_request, bearer_token, channel_settings, not_answering, pair_message,
                   score_pairs_request)
 
@@ -172,9 +172,21 @@ class AsyncQoQClient(ClientBase):
     async def discard(self, trajectory_id: str) -> pb.DiscardTrajectoryResponse:
         return await self.stub.DiscardTrajectory(pb.DiscardTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
 
-    async def get_trajectory(self, trajectory_id: str, include_pairs: bool = False) -> pb.GetTrajectoryResponse:
-        req = pb.GetTrajectoryRequest(trajectory_id=trajectory_id, include_pairs=include_pairs)
+    async def get_trajectory(self, trajectory_id: str, include_pairs: bool = False, page_size: int = 0,
+                             page_token: str = "") -> pb.GetTrajectoryResponse:
+        req = pb.GetTrajectoryRequest(trajectory_id=trajectory_id, include_pairs=include_pairs, page_size=page_size,
+                                      page_token=page_token)
         return await self.stub.GetTrajectory(req, **self._kw())
+
+    async def stored_pairs(self, trajectory_id: str, page_size: int = PAIRS_PAGE) -> list[pb.StoredPair]:
+        """All of a trajectory's stored pairs in step order, fetched page by page."""
+        out, token = [], ""
+        while True:
+            r = await self.get_trajectory(trajectory_id, True, page_size, token)
+            out.extend(r.pairs)
+            token = r.next_page_token
+            if not token:
+                return out
 
     async def list_trajectories(self, top_n: int = 0, page_size: int = 0, page_token: str = "",
                                 finished_only: bool = False) -> pb.ListTrajectoriesResponse:

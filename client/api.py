@@ -17,6 +17,7 @@ if TYPE_CHECKING:
     from .resilient import ResilientStation
 
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+PAIRS_PAGE = 50_000  # stored pairs per GetTrajectory page (about 2 MB)
 STREAM_TIMEOUT = 4 * 3600.0   # deadline of one ScoreStream (one trajectory's recording)
 RECONNECT_OPTIONS = [("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reconnect_backoff_ms", 100),
                      ("grpc.max_reconnect_backoff_ms", 2000)]
@@ -252,9 +253,23 @@ class QoQClient(ClientBase):
         """Throw a take away: it leaves the ranking and the budget for good; its id takes no new pairs."""
         return self.stub.DiscardTrajectory(pb.DiscardTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
 
-    def get_trajectory(self, trajectory_id: str, include_pairs: bool = False) -> pb.GetTrajectoryResponse:
-        return self.stub.GetTrajectory(pb.GetTrajectoryRequest(trajectory_id=trajectory_id, include_pairs=include_pairs),
-                                       **self._kw())
+    def get_trajectory(self, trajectory_id: str, include_pairs: bool = False, page_size: int = 0,
+                       page_token: str = "") -> pb.GetTrajectoryResponse:
+        """A trajectory's score and rank; with ``include_pairs`` its stored pairs (``page_size`` of them
+        after ``page_token``'s; 0: all, refused when they would not fit in one reply: see :meth:`stored_pairs`)."""
+        req = pb.GetTrajectoryRequest(trajectory_id=trajectory_id, include_pairs=include_pairs, page_size=page_size,
+                                      page_token=page_token)
+        return self.stub.GetTrajectory(req, **self._kw())
+
+    def stored_pairs(self, trajectory_id: str, page_size: int = PAIRS_PAGE) -> list[pb.StoredPair]:
+        """All of a trajectory's stored pairs in step order, fetched page by page."""
+        out, token = [], ""
+        while True:
+            r = self.get_trajectory(trajectory_id, True, page_size, token)
+            out.extend(r.pairs)
+            token = r.next_page_token
+            if not token:
+                return out
 
     def list_trajectories(self, top_n: int = 0, page_size: int = 0, page_token: str = "",
                           finished_only: bool = False) -> pb.ListTrajectoriesResponse:

@@ -2,7 +2,7 @@
 work on a :class:`~qoq.server.core.LiveScorer` that is not part of the live pair path."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Iterator, Sequence
+from typing import TYPE_CHECKING, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -17,15 +17,18 @@ if TYPE_CHECKING:
 
 
 def rerank(scorer: "LiveScorer", path: str, obs_keys: Sequence[str] | None = None, budget: int | None = None,
-           chunk: int = 16) -> Iterator[tuple[str, object]]:
+           chunk: int = 16, check_ids: Callable[[Sequence[str]], None] | None = None) -> Iterator[tuple[str, object]]:
     """Yield ``("progress", (done_pairs, total_pairs, done_trajs, total_trajs))`` then
     ``("result", (ranking, budget, n_pairs))`` -- the same ranking as ``Engine.rank`` under the
     validation sets as they were when the job started (validation updates during it do not reach it:
     a ranking never mixes two states of the index).
-    ``path`` must lie under the scorer's ``archive_roots`` (:func:`qoq.server.paths.confine`)."""
+    ``path`` must lie under the scorer's ``archive_roots`` (:func:`qoq.server.paths.confine`);
+    ``check_ids`` may refuse the archive's trajectory ids before any scoring."""
     real = confine(path, scorer.archive_roots)
     keys = obs_keys_for(obs_keys, scorer.engine.index.meta.get("obs_keys"), "the server's index")
     trajs = read_archive(real, keys)
+    if check_ids is not None:
+        check_ids([t.trajectory_id for t in trajs])
     total = sum(len(t) for t in trajs)
     with scorer.pairs.lock:
         index = scorer.engine.index.copy()

@@ -288,8 +288,8 @@ class AioRunning:
         interceptors = [AioTokenAuth(self.auth)] if self.auth else []
         server = grpc.aio.server(interceptors=interceptors, options=options,
                                  maximum_concurrent_rpcs=cfg.max_workers)
-        add_scoring_service(AioScoringServicer(ScoringServicer(self.scorer, limiter, self.auth), self.pool),
-                            server)
+        add_scoring_service(AioScoringServicer(ScoringServicer(self.scorer, limiter, self.auth, cfg.max_message_bytes),
+                                               self.pool), server)
         hs = aio_health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(hs, server)
         reflection.enable_server_reflection((service, health.SERVICE_NAME, reflection.SERVICE_NAME), server)

@@ -135,7 +135,7 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers, thread_name_prefix="qoq-rpc"),
                          interceptors=interceptors, options=options, maximum_concurrent_rpcs=cfg.max_workers)
     limiter = StationLimiter(Limits(cfg.max_pairs_per_call, cfg.rate_limit, cfg.rate_burst), auth)
-    add_scoring_service(ScoringServicer(scorer, limiter, auth), server)
+    add_scoring_service(ScoringServicer(scorer, limiter, auth, cfg.max_message_bytes), server)
     hs = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
     reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server)

@@ -17,7 +17,7 @@ import threading
 from collections import deque
 from concurrent.futures import Future
 from contextlib import contextmanager
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -385,9 +385,9 @@ class LiveScorer:
 
     # ---- batch re-ranking, info (server/admin.py) ------------------------------------------
     def rerank(self, path: str, obs_keys: Sequence[str] | None = None, budget: int | None = None,
-               chunk: int = 16) -> Iterator[tuple[str, object]]:
+               chunk: int = 16, check_ids: Callable[[Sequence[str]], None] | None = None) -> Iterator[tuple[str, object]]:
         """See :func:`qoq.server.admin.rerank` (the same ranking as ``Engine.rank``)."""
-        return admin.rerank(self, path, obs_keys, budget, chunk)
+        return admin.rerank(self, path, obs_keys, budget, chunk, check_ids)
 
     def info(self) -> dict:
         return admin.info(self)

@@ -1,5 +1,8 @@
-"""ListTrajectories paging by cursor: a page token names the last entry of the page before (its
-score and id), and the next page starts after it in ranking order (:func:`qoq.indexer.scoring.rank_key`).
+"""Paging of replies. ListTrajectories pages by cursor: a page token names the last entry of the page
+before (its score and id), and the next page starts after it in ranking order
+(:func:`qoq.indexer.scoring.rank_key`). GetTrajectory's pairs page by step; a reply that would pass the
+server's message limit is refused naming a page size that fits (grpc's own refusal was RESOURCE_EXHAUSTED,
+which clients retry: a retry could never succeed).
 
 Offsets into a live ranking shift whenever a trajectory opens above the page boundary, so a client
 paging through a busy server saw entries twice or never. With a cursor, an entry whose score did not
@@ -15,10 +18,15 @@ import json
 import math
 from typing import Sequence
 
+from google.protobuf.message import Message
+
 from qoq.indexer.errors import InvalidInput
 from qoq.indexer.scoring import TrajectoryScore, rank_key
 
 PREFIX = "c1."
+STEP_PREFIX = "s1."
+MARGIN = 64  # bytes of a reply's size grpc counts beyond ByteSize (and an estimate's slack)
+ENTRY_BYTES = 42  # an encoded TrajectoryScore in a repeated field, beyond its id's utf-8 bytes, at most
 MAX_TOKEN = 1 << 20  # (a token must hold the longest id the server stores: stores from before ids were limited to
 #                     256 characters may hold longer ones)
 
@@ -55,3 +63,44 @@ def page(ranking: Sequence[TrajectoryScore], token: str, page_size: int) -> tupl
     end = len(ranking) if not page_size else min(len(ranking), start + page_size)
     out = list(ranking[start:end])
     return out, encode_token(out[-1]) if end < len(ranking) and out else ""
+
+
+def _bad_step_token(token: str) -> InvalidInput:
+    return InvalidInput(f"bad page_token {token[:64]!r}: pass the next_page_token of the previous page, "
+                        "or an empty one for the first page")
+
+
+def pair_page(pairs: Sequence[tuple[int, float, float, float]], token: str, page_size: int,
+              ) -> tuple[list[tuple[int, float, float, float]], str]:
+    """The stored pairs ``(step, ...)`` (in step order) after the token's step, at most ``page_size``
+    of them (0: all), and the token of the page after ("" when this one reaches the end)."""
+    start = 0
+    if token:
+        if not token.startswith(STEP_PREFIX) or not token[len(STEP_PREFIX):].isdigit() or len(token) > 32:
+            raise _bad_step_token(token)
+        start = bisect.bisect_right([p[0] for p in pairs], int(token[len(STEP_PREFIX):]))
+    end = len(pairs) if not page_size else min(len(pairs), start + page_size)
+    out = list(pairs[start:end])
+    return out, f"{STEP_PREFIX}{out[-1][0]}" if end < len(pairs) and out else ""
+
+
+def fits_or_refuse(size: int, n: int, limit: int, what: str, knob: str) -> None:
+    """InvalidInput when a reply of ``size`` bytes holding ``n`` entries would pass ``limit``, naming
+    a value of ``knob`` whose reply fits."""
+    if size + MARGIN <= limit:
+        return
+    k = max(1, int((limit - MARGIN) * 0.9 / max(size / max(n, 1), 1.0)))
+    raise InvalidInput(f"{what}: a reply of {n} entries is {size:,} bytes, over the server's message limit of "
+                       f"{limit:,} bytes (qoq serve --max-message-mb): pass {knob} (at most about {k:,} fit)")
+
+
+def check_reply(reply: Message, n: int, limit: int, what: str, knob: str) -> None:
+    fits_or_refuse(reply.ByteSize(), n, limit, what, knob)
+
+
+def ranking_bound(ids: Sequence[str], top_n: int) -> tuple[int, int]:
+    """``(bytes at most, entries)`` of a ranking of ``ids`` cut to ``top_n`` (0: all), before it is
+    scored: which ids come first is not known yet, so the longest ones are counted."""
+    lengths = sorted((len(i.encode()) for i in ids), reverse=True)
+    n = min(top_n, len(lengths)) if top_n else len(lengths)
+    return sum(lengths[:n]) + ENTRY_BYTES * n + MARGIN, n

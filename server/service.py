@@ -88,8 +88,10 @@ def decode_trajectory(m: pb.TrajectoryData) -> Trajectory:
 
 
 class ScoringServicer(pb_grpc.ScoringServicer):
-    def __init__(self, scorer: LiveScorer, limiter: StationLimiter | None = None, auth: TokenAuth | None = None) -> None:
+    def __init__(self, scorer: LiveScorer, limiter: StationLimiter | None = None, auth: TokenAuth | None = None,
+                 max_reply_bytes: int = 16 << 20) -> None:
         self.scorer = scorer
+        self.max_reply_bytes = max_reply_bytes  # the server's grpc.max_send_message_length
         self.limiter = limiter or StationLimiter(Limits())
         self.auth = auth
 
@@ -186,10 +188,15 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     @rpc
     def GetTrajectory(self, request: pb.GetTrajectoryRequest, context: grpc.ServicerContext) -> pb.GetTrajectoryResponse:
         check_unknown(request)
+        if request.page_size < 0:
+            raise InvalidInput("page_size must be >= 0")
         ts, pairs, finished = self.scorer.trajectory(request.trajectory_id)
         out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished))
         if request.include_pairs:
-            out.pairs.extend(pb.StoredPair(step=s, score=sc, pos_max=p, neg_max=n) for s, sc, p, n in pairs)
+            page, out.next_page_token = paging.pair_page(pairs, request.page_token, request.page_size)
+            out.pairs.extend(pb.StoredPair(step=s, score=sc, pos_max=p, neg_max=n) for s, sc, p, n in page)
+            paging.check_reply(out, len(page), self.max_reply_bytes, f"trajectory {request.trajectory_id!r}'s pairs",
+                               "page_size")
         return out
 
     @rpc
@@ -202,9 +209,11 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         if request.top_n:
             ranking = ranking[: request.top_n]
         entries, next_token = paging.page(ranking, request.page_token, request.page_size)
-        return pb.ListTrajectoriesResponse(
+        out = pb.ListTrajectoriesResponse(
             trajectories=[encode_traj(t, t.trajectory_id in finished) for t in entries],
             next_page_token=next_token, total=total, budget=budget)
+        paging.check_reply(out, len(entries), self.max_reply_bytes, "the ranking", "page_size")
+        return out
 
     @rpc
     def AddValidation(self, request: pb.AddValidationRequest, context: grpc.ServicerContext) -> pb.ValidationResponse:
@@ -238,8 +247,12 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         check_unknown(request)
         if request.budget < 0 or request.top_n < 0 or request.chunk_trajectories < 0:
             raise InvalidInput("budget, top_n and chunk_trajectories must be >= 0")
+        def fits(ids: Sequence[str]) -> None:  # (before any scoring: a result too large came after the whole job)
+            size, n = paging.ranking_bound(ids, request.top_n)
+            paging.fits_or_refuse(size, n, self.max_reply_bytes, f"the ranking of {request.path}", "top_n")
+
         for kind, value in self.scorer.rerank(request.path, list(request.obs_keys), request.budget or None,
-                                              request.chunk_trajectories or 16):
+                                              request.chunk_trajectories or 16, fits):
             if not context.is_active():
                 return
             if kind == "progress":

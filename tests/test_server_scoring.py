@@ -4,6 +4,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 
 from qoq.indexer.engine import Engine
 from qoq.indexer.history import windows
@@ -390,3 +391,54 @@ def test_add_validation_from_a_trajectory_with_nothing_stored_yet_is_refused(art
         if sc.featurize_lock.locked():
             sc.featurize_lock.release()
         sc.close()
+
+
+@pytest.mark.parametrize("aio", [False, True], ids=["sync", "aio"])
+def test_replies_past_the_message_limit_are_refused_naming_a_page_that_fits(artefacts, tmp_path, aio):
+    """A trajectory's pairs, a ranking or a RerankArchive result too large for one message: grpc failed
+    the call RESOURCE_EXHAUSTED ("Sent message larger than max"), which clients retry -- in vain. Now
+    INVALID_ARGUMENT naming the page size (top_n) that fits, and the pairs page by step."""
+    import grpc
+
+    s = InProcess(artefacts.index, tmp_path / "store", max_message_bytes=4096, aio=aio,
+                  archive_roots=(str(artefacts.root),), client_kw={"max_message_bytes": 8 << 20})
+    try:
+        c, t = s.client, artefacts.trajectories[0]
+        steps = 300
+        obs, act = np.resize(t.obs, (steps, t.obs.shape[1])), np.resize(t.action, (steps, t.action.shape[1]))
+        for lo in range(0, steps, 20):
+            c.score_pairs([("long", i, obs[i], act[i]) for i in range(lo, lo + 20)])
+        for i in range(200):
+            c.score_pairs([(f"short_{i:03d}", 0, obs[i], act[i])])
+        for call, knob in ((lambda: c.get_trajectory("long", include_pairs=True), "page_size"),
+                           (lambda: c.list_trajectories(), "page_size")):
+            with pytest.raises(grpc.RpcError) as e:
+                call()
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and f"pass {knob}" in e.value.details()
+        want = s.scorer.trajectory("long")[1]
+        pairs = c.stored_pairs("long", page_size=70)
+        assert [(p.step, p.score, p.pos_max) for p in pairs] == [w[:3] for w in want] and len(pairs) == steps
+        first = c.get_trajectory("long", include_pairs=True, page_size=70)
+        assert [p.step for p in first.pairs] == list(range(70)) and first.next_page_token
+        last = c.get_trajectory("long", include_pairs=True, page_size=70, page_token=f"s1.{steps - 11}")
+        assert [p.step for p in last.pairs] == list(range(steps - 10, steps)) and not last.next_page_token
+        for bad in ("x", "s1.-1", "s1.", "c1.abc"):
+            with pytest.raises(grpc.RpcError) as e:
+                c.get_trajectory("long", include_pairs=True, page_token=bad)
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert len(c.ranking(page_size=50)) == 201
+        assert not c.get_trajectory("long").pairs  # without include_pairs: no pairs, no refusal
+    finally:
+        s.close()
+    s = InProcess(artefacts.index, tmp_path / "store2", max_message_bytes=400, aio=aio,
+                  archive_roots=(str(artefacts.root),))
+    try:
+        progress = []
+        with pytest.raises(grpc.RpcError) as e:
+            s.client.rerank(str(artefacts.archive), on_progress=progress.append)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "pass top_n" in e.value.details()
+        assert not progress  # refused before any scoring
+        res = s.client.rerank(str(artefacts.archive), top_n=3)
+        assert len(res.ranking) == 3 and res.n_trajectories == len(artefacts.trajectories)
+    finally:
+        s.close()

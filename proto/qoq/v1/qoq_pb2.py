@@ -24,15 +24,15 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x10qoq/v1/qoq.proto\x12\x06qoq.v1\"H\n\x04Pair\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x03\x12\x0b\n\x03obs\x18\x03 \x03(\x02\x12\x0e\n\x06\x61\x63tion\x18\x04 \x03(\x02\"\x9b\x01\n\tPairScore\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x03\x12\r\n\x05score\x18\x03 \x01(\x01\x12\x14\n\x0crunning_mean\x18\x04 \x01(\x01\x12\x0f\n\x07n_pairs\x18\x05 \x01(\x03\x12\x11\n\tduplicate\x18\x06 \x01(\x08\x12\x0f\n\x07pos_max\x18\x07 \x01(\x01\x12\x0f\n\x07neg_max\x18\x08 \x01(\x01\"0\n\x11ScorePairsRequest\x12\x1b\n\x05pairs\x18\x01 \x03(\x0b\x32\x0c.qoq.v1.Pair\"7\n\x12ScorePairsResponse\x12!\n\x06scores\x18\x01 \x03(\x0b\x32\x11.qoq.v1.PairScore\"0\n\x17\x46inishTrajectoryRequest\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\"{\n\x0fTrajectoryScore\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\r\n\x05score\x18\x02 \x01(\x01\x12\x0f\n\x07n_pairs\x18\x03 \x01(\x03\x12\x0c\n\x04rank\x18\x04 \x01(\x03\x12\x11\n\tin_budget\x18\x05 \x01(\x08\x12\x10\n\x08\x66inished\x18\x06 \x01(\x08\"o\n\x18\x46inishTrajectoryResponse\x12+\n\ntrajectory\x18\x01 \x01(\x0b\x32\x17.qoq.v1.TrajectoryScore\x12\x16\n\x0en_trajectories\x18\x02 \x01(\x03\x12\x0e\n\x06\x62udget\x18\x03 \x01(\x03\"1\n\x18\x44iscardTrajectoryRequest\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\"k\n\x19\x44iscardTrajectoryResponse\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x0f\n\x07n_pairs\x18\x02 \x01(\x03\x12\x16\n\x0en_trajectories\x18\x03 \x01(\x03\x12\x0e\n\x06\x62udget\x18\x04 \x01(\x03\"D\n\x14GetTrajectoryRequest\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x15\n\rinclude_pairs\x18\x02 \x01(\x08\"K\n\nStoredPair\x12\x0c\n\x04step\x18\x01 \x01(\x03\x12\r\n\x05score\x18\x02 \x01(\x01\x12\x0f\n\x07pos_max\x18\x03 \x01(\x01\x12\x0f\n\x07neg_max\x18\x04 \x01(\x01\"g\n\x15GetTrajectoryResponse\x12+\n\ntrajectory\x18\x01 \x01(\x0b\x32\x17.qoq.v1.TrajectoryScore\x12!\n\x05pairs\x18\x02 \x03(\x0b\x32\x12.qoq.v1.StoredPair\"f\n\x17ListTrajectoriesRequest\x12\r\n\x05top_n\x18\x01 \x01(\x05\x12\x11\n\tpage_size\x18\x02 \x01(\x05\x12\x12\n\npage_token\x18\x03 \x01(\t\x12\x15\n\rfinished_only\x18\x04 \x01(\x08\"\x81\x01\n\x18ListTrajectoriesResponse\x12-\n\x0ctrajectories\x18\x01 \x03(\x0b\x32\x17.qoq.v1.TrajectoryScore\x12\x17\n\x0fnext_page_token\x18\x02 \x01(\t\x12\r\n\x05total\x18\x03 \x01(\x03\x12\x0e\n\x06\x62udget\x18\x04 \x01(\x03\"z\n\x0eTrajectoryData\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x0f\n\x07n_steps\x18\x02 \x01(\x03\x12\x0f\n\x07obs_dim\x18\x03 \x01(\x05\x12\x0b\n\x03obs\x18\x04 \x03(\x02\x12\x12\n\naction_dim\x18\x05 \x01(\x05\x12\x0e\n\x06\x61\x63tion\x18\x06 \x03(\x02\"\xa9\x01\n\x14\x41\x64\x64ValidationRequest\x12\"\n\x03set\x18\x01 \x01(\x0e\x32\x15.qoq.v1.ValidationSet\x12,\n\ntrajectory\x18\x02 \x01(\x0b\x32\x16.qoq.v1.TrajectoryDataH\x00\x12\x1e\n\x14stored_trajectory_id\x18\x03 \x01(\tH\x00\x12\x15\n\rvalidation_id\x18\x04 \x01(\tB\x08\n\x06source\"T\n\x17RemoveValidationRequest\x12\"\n\x03set\x18\x01 \x01(\x0e\x32\x15.qoq.v1.ValidationSet\x12\x15\n\rvalidation_id\x18\x02 \x01(\t\"\x9a\x01\n\x12ValidationResponse\x12\x15\n\rvalidation_id\x18\x01 \x01(\t\x12\x11\n\tn_vectors\x18\x02 \x01(\x03\x12\x18\n\x10n_pairs_rescored\x18\x03 \x01(\x03\x12\x1f\n\x17n_positive_trajectories\x18\x04 \x01(\x03\x12\x1f\n\x17n_negative_trajectories\x18\x05 \x01(\x03\"q\n\x14RerankArchiveRequest\x12\x0c\n\x04path\x18\x01 \x01(\t\x12\x10\n\x08obs_keys\x18\x02 \x03(\t\x12\x0e\n\x06\x62udget\x18\x03 \x01(\x05\x12\r\n\x05top_n\x18\x04 \x01(\x05\x12\x1a\n\x12\x63hunk_trajectories\x18\x05 \x01(\x05\"p\n\x0eRerankProgress\x12\x12\n\ndone_pairs\x18\x01 \x01(\x03\x12\x13\n\x0btotal_pairs\x18\x02 \x01(\x03\x12\x19\n\x11\x64one_trajectories\x18\x03 \x01(\x03\x12\x1a\n\x12total_trajectories\x18\x04 \x01(\x03\"q\n\x0cRerankResult\x12(\n\x07ranking\x18\x01 \x03(\x0b\x32\x17.qoq.v1.TrajectoryScore\x12\x0e\n\x06\x62udget\x18\x02 \x01(\x03\x12\x16\n\x0en_trajectories\x18\x03 \x01(\x03\x12\x0f\n\x07n_pairs\x18\x04 \x01(\x03\"l\n\x0cRerankUpdate\x12*\n\x08progress\x18\x01 \x01(\x0b\x32\x16.qoq.v1.RerankProgressH\x00\x12&\n\x06result\x18\x02 \x01(\x0b\x32\x14.qoq.v1.RerankResultH\x00\x42\x08\n\x06update\"\x10\n\x0eGetInfoRequest\"\xba\x03\n\x0fGetInfoResponse\x12\x13\n\x0b\x63onfig_hash\x18\x01 \x01(\t\x12\x0e\n\x06policy\x18\x02 \x01(\t\x12\x0e\n\x06layers\x18\x03 \x03(\t\x12\x10\n\x08proj_dim\x18\x04 \x01(\x03\x12\x0b\n\x03\x64im\x18\x05 \x01(\x03\x12\x0f\n\x07obs_dim\x18\x06 \x01(\x03\x12\x12\n\naction_dim\x18\x07 \x01(\x03\x12\x0f\n\x07history\x18\x08 \x01(\x03\x12\x1a\n\x12n_positive_vectors\x18\t \x01(\x03\x12\x1a\n\x12n_negative_vectors\x18\n \x01(\x03\x12\x1f\n\x17n_positive_trajectories\x18\x0b \x01(\x03\x12\x1f\n\x17n_negative_trajectories\x18\x0c \x01(\x03\x12\x16\n\x0en_stored_pairs\x18\r \x01(\x03\x12\x16\n\x0en_trajectories\x18\x0e \x01(\x03\x12\x1b\n\x13n_open_trajectories\x18\x0f \x01(\x03\x12\x0e\n\x06\x62udget\x18\x10 \x01(\x03\x12\x12\n\ncheckpoint\x18\x11 \x01(\t\x12\x10\n\x08obs_keys\x18\x12 \x03(\t\x12 \n\x18n_discarded_trajectories\x18\x13 \x01(\x03*K\n\rValidationSet\x12\x1e\n\x1aVALIDATION_SET_UNSPECIFIED\x10\x00\x12\x0c\n\x08POSITIVE\x10\x01\x12\x0c\n\x08NEGATIVE\x10\x02\x32\xf7\x05\n\x07Scoring\x12\x32\n\x0bScoreStream\x12\x0c.qoq.v1.Pair\x1a\x11.qoq.v1.PairScore(\x01\x30\x01\x12\x43\n\nScorePairs\x12\x19.qoq.v1.ScorePairsRequest\x1a\x1a.qoq.v1.ScorePairsResponse\x12U\n\x10\x46inishTrajectory\x12\x1f.qoq.v1.FinishTrajectoryRequest\x1a .qoq.v1.FinishTrajectoryResponse\x12X\n\x11\x44iscardTrajectory\x12 .qoq.v1.DiscardTrajectoryRequest\x1a!.qoq.v1.DiscardTrajectoryResponse\x12L\n\rGetTrajectory\x12\x1c.qoq.v1.GetTrajectoryRequest\x1a\x1d.qoq.v1.GetTrajectoryResponse\x12U\n\x10ListTrajectories\x12\x1f.qoq.v1.ListTrajectoriesRequest\x1a .qoq.v1.ListTrajectoriesResponse\x12I\n\rAddValidation\x12\x1c.qoq.v1.AddValidationRequest\x1a\x1a.qoq.v1.ValidationResponse\x12O\n\x10RemoveValidation\x12\x1f.qoq.v1.RemoveValidationRequest\x1a\x1a.qoq.v1.ValidationResponse\x12\x45\n\rRerankArchive\x12\x1c.qoq.v1.RerankArchiveRequest\x1a\x14.qoq.v1.RerankUpdate0\x01\x12:\n\x07GetInfo\x12\x16.qoq.v1.GetInfoRequest\x1a\x17.qoq.v1.GetInfoResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x10qoq/v1/qoq.proto\x12\x06qoq.v1\"H\n\x04Pair\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x03\x12\x0b\n\x03obs\x18\x03 \x03(\x02\x12\x0e\n\x06\x61\x63tion\x18\x04 \x03(\x02\"\x9b\x01\n\tPairScore\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x03\x12\r\n\x05score\x18\x03 \x01(\x01\x12\x14\n\x0crunning_mean\x18\x04 \x01(\x01\x12\x0f\n\x07n_pairs\x18\x05 \x01(\x03\x12\x11\n\tduplicate\x18\x06 \x01(\x08\x12\x0f\n\x07pos_max\x18\x07 \x01(\x01\x12\x0f\n\x07neg_max\x18\x08 \x01(\x01\"0\n\x11ScorePairsRequest\x12\x1b\n\x05pairs\x18\x01 \x03(\x0b\x32\x0c.qoq.v1.Pair\"7\n\x12ScorePairsResponse\x12!\n\x06scores\x18\x01 \x03(\x0b\x32\x11.qoq.v1.PairScore\"0\n\x17\x46inishTrajectoryRequest\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\"{\n\x0fTrajectoryScore\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\r\n\x05score\x18\x02 \x01(\x01\x12\x0f\n\x07n_pairs\x18\x03 \x01(\x03\x12\x0c\n\x04rank\x18\x04 \x01(\x03\x12\x11\n\tin_budget\x18\x05 \x01(\x08\x12\x10\n\x08\x66inished\x18\x06 \x01(\x08\"o\n\x18\x46inishTrajectoryResponse\x12+\n\ntrajectory\x18\x01 \x01(\x0b\x32\x17.qoq.v1.TrajectoryScore\x12\x16\n\x0en_trajectories\x18\x02 \x01(\x03\x12\x0e\n\x06\x62udget\x18\x03 \x01(\x03\"1\n\x18\x44iscardTrajectoryRequest\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\"k\n\x19\x44iscardTrajectoryResponse\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x0f\n\x07n_pairs\x18\x02 \x01(\x03\x12\x16\n\x0en_trajectories\x18\x03 \x01(\x03\x12\x0e\n\x06\x62udget\x18\x04 \x01(\x03\"k\n\x14GetTrajectoryRequest\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x15\n\rinclude_pairs\x18\x02 \x01(\x08\x12\x11\n\tpage_size\x18\x03 \x01(\x05\x12\x12\n\npage_token\x18\x04 \x01(\t\"K\n\nStoredPair\x12\x0c\n\x04step\x18\x01 \x01(\x03\x12\r\n\x05score\x18\x02 \x01(\x01\x12\x0f\n\x07pos_max\x18\x03 \x01(\x01\x12\x0f\n\x07neg_max\x18\x04 \x01(\x01\"\x80\x01\n\x15GetTrajectoryResponse\x12+\n\ntrajectory\x18\x01 \x01(\x0b\x32\x17.qoq.v1.TrajectoryScore\x12!\n\x05pairs\x18\x02 \x03(\x0b\x32\x12.qoq.v1.StoredPair\x12\x17\n\x0fnext_page_token\x18\x03 \x01(\t\"f\n\x17ListTrajectoriesRequest\x12\r\n\x05top_n\x18\x01 \x01(\x05\x12\x11\n\tpage_size\x18\x02 \x01(\x05\x12\x12\n\npage_token\x18\x03 \x01(\t\x12\x15\n\rfinished_only\x18\x04 \x01(\x08\"\x81\x01\n\x18ListTrajectoriesResponse\x12-\n\x0ctrajectories\x18\x01 \x03(\x0b\x32\x17.qoq.v1.TrajectoryScore\x12\x17\n\x0fnext_page_token\x18\x02 \x01(\t\x12\r\n\x05total\x18\x03 \x01(\x03\x12\x0e\n\x06\x62udget\x18\x04 \x01(\x03\"z\n\x0eTrajectoryData\x12\x15\n\rtrajectory_id\x18\x01 \x01(\t\x12\x0f\n\x07n_steps\x18\x02 \x01(\x03\x12\x0f\n\x07obs_dim\x18\x03 \x01(\x05\x12\x0b\n\x03obs\x18\x04 \x03(\x02\x12\x12\n\naction_dim\x18\x05 \x01(\x05\x12\x0e\n\x06\x61\x63tion\x18\x06 \x03(\x02\"\xa9\x01\n\x14\x41\x64\x64ValidationRequest\x12\"\n\x03set\x18\x01 \x01(\x0e\x32\x15.qoq.v1.ValidationSet\x12,\n\ntrajectory\x18\x02 \x01(\x0b\x32\x16.qoq.v1.TrajectoryDataH\x00\x12\x1e\n\x14stored_trajectory_id\x18\x03 \x01(\tH\x00\x12\x15\n\rvalidation_id\x18\x04 \x01(\tB\x08\n\x06source\"T\n\x17RemoveValidationRequest\x12\"\n\x03set\x18\x01 \x01(\x0e\x32\x15.qoq.v1.ValidationSet\x12\x15\n\rvalidation_id\x18\x02 \x01(\t\"\x9a\x01\n\x12ValidationResponse\x12\x15\n\rvalidation_id\x18\x01 \x01(\t\x12\x11\n\tn_vectors\x18\x02 \x01(\x03\x12\x18\n\x10n_pairs_rescored\x18\x03 \x01(\x03\x12\x1f\n\x17n_positive_trajectories\x18\x04 \x01(\x03\x12\x1f\n\x17n_negative_trajectories\x18\x05 \x01(\x03\"q\n\x14RerankArchiveRequest\x12\x0c\n\x04path\x18\x01 \x01(\t\x12\x10\n\x08obs_keys\x18\x02 \x03(\t\x12\x0e\n\x06\x62udget\x18\x03 \x01(\x05\x12\r\n\x05top_n\x18\x04 \x01(\x05\x12\x1a\n\x12\x63hunk_trajectories\x18\x05 \x01(\x05\"p\n\x0eRerankProgress\x12\x12\n\ndone_pairs\x18\x01 \x01(\x03\x12\x13\n\x0btotal_pairs\x18\x02 \x01(\x03\x12\x19\n\x11\x64one_trajectories\x18\x03 \x01(\x03\x12\x1a\n\x12total_trajectories\x18\x04 \x01(\x03\"q\n\x0cRerankResult\x12(\n\x07ranking\x18\x01 \x03(\x0b\x32\x17.qoq.v1.TrajectoryScore\x12\x0e\n\x06\x62udget\x18\x02 \x01(\x03\x12\x16\n\x0en_trajectories\x18\x03 \x01(\x03\x12\x0f\n\x07n_pairs\x18\x04 \x01(\x03\"l\n\x0cRerankUpdate\x12*\n\x08progress\x18\x01 \x01(\x0b\x32\x16.qoq.v1.RerankProgressH\x00\x12&\n\x06result\x18\x02 \x01(\x0b\x32\x14.qoq.v1.RerankResultH\x00\x42\x08\n\x06update\"\x10\n\x0eGetInfoRequest\"\xba\x03\n\x0fGetInfoResponse\x12\x13\n\x0b\x63onfig_hash\x18\x01 \x01(\t\x12\x0e\n\x06policy\x18\x02 \x01(\t\x12\x0e\n\x06layers\x18\x03 \x03(\t\x12\x10\n\x08proj_dim\x18\x04 \x01(\x03\x12\x0b\n\x03\x64im\x18\x05 \x01(\x03\x12\x0f\n\x07obs_dim\x18\x06 \x01(\x03\x12\x12\n\naction_dim\x18\x07 \x01(\x03\x12\x0f\n\x07history\x18\x08 \x01(\x03\x12\x1a\n\x12n_positive_vectors\x18\t \x01(\x03\x12\x1a\n\x12n_negative_vectors\x18\n \x01(\x03\x12\x1f\n\x17n_positive_trajectories\x18\x0b \x01(\x03\x12\x1f\n\x17n_negative_trajectories\x18\x0c \x01(\x03\x12\x16\n\x0en_stored_pairs\x18\r \x01(\x03\x12\x16\n\x0en_trajectories\x18\x0e \x01(\x03\x12\x1b\n\x13n_open_trajectories\x18\x0f \x01(\x03\x12\x0e\n\x06\x62udget\x18\x10 \x01(\x03\x12\x12\n\ncheckpoint\x18\x11 \x01(\t\x12\x10\n\x08obs_keys\x18\x12 \x03(\t\x12 \n\x18n_discarded_trajectories\x18\x13 \x01(\x03*K\n\rValidationSet\x12\x1e\n\x1aVALIDATION_SET_UNSPECIFIED\x10\x00\x12\x0c\n\x08POSITIVE\x10\x01\x12\x0c\n\x08NEGATIVE\x10\x02\x32\xf7\x05\n\x07Scoring\x12\x32\n\x0bScoreStream\x12\x0c.qoq.v1.Pair\x1a\x11.qoq.v1.PairScore(\x01\x30\x01\x12\x43\n\nScorePairs\x12\x19.qoq.v1.ScorePairsRequest\x1a\x1a.qoq.v1.ScorePairsResponse\x12U\n\x10\x46inishTrajectory\x12\x1f.qoq.v1.FinishTrajectoryRequest\x1a .qoq.v1.FinishTrajectoryResponse\x12X\n\x11\x44iscardTrajectory\x12 .qoq.v1.DiscardTrajectoryRequest\x1a!.qoq.v1.DiscardTrajectoryResponse\x12L\n\rGetTrajectory\x12\x1c.qoq.v1.GetTrajectoryRequest\x1a\x1d.qoq.v1.GetTrajectoryResponse\x12U\n\x10ListTrajectories\x12\x1f.qoq.v1.ListTrajectoriesRequest\x1a .qoq.v1.ListTrajectoriesResponse\x12I\n\rAddValidation\x12\x1c.qoq.v1.AddValidationRequest\x1a\x1a.qoq.v1.ValidationResponse\x12O\n\x10RemoveValidation\x12\x1f.qoq.v1.RemoveValidationRequest\x1a\x1a.qoq.v1.ValidationResponse\x12\x45\n\rRerankArchive\x12\x1c.qoq.v1.RerankArchiveRequest\x1a\x14.qoq.v1.RerankUpdate0\x01\x12:\n\x07GetInfo\x12\x16.qoq.v1.GetInfoRequest\x1a\x17.qoq.v1.GetInfoResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'qoq.v1.qoq_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_VALIDATIONSET']._serialized_start=2759
-  _globals['_VALIDATIONSET']._serialized_end=2834
+  _globals['_VALIDATIONSET']._serialized_start=2824
+  _globals['_VALIDATIONSET']._serialized_end=2899
   _globals['_PAIR']._serialized_start=28
   _globals['_PAIR']._serialized_end=100
   _globals['_PAIRSCORE']._serialized_start=103
@@ -52,35 +52,35 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_DISCARDTRAJECTORYRESPONSE']._serialized_start=706
   _globals['_DISCARDTRAJECTORYRESPONSE']._serialized_end=813
   _globals['_GETTRAJECTORYREQUEST']._serialized_start=815
-  _globals['_GETTRAJECTORYREQUEST']._serialized_end=883
-  _globals['_STOREDPAIR']._serialized_start=885
-  _globals['_STOREDPAIR']._serialized_end=960
-  _globals['_GETTRAJECTORYRESPONSE']._serialized_start=962
-  _globals['_GETTRAJECTORYRESPONSE']._serialized_end=1065
-  _globals['_LISTTRAJECTORIESREQUEST']._serialized_start=1067
-  _globals['_LISTTRAJECTORIESREQUEST']._serialized_end=1169
-  _globals['_LISTTRAJECTORIESRESPONSE']._serialized_start=1172
-  _globals['_LISTTRAJECTORIESRESPONSE']._serialized_end=1301
-  _globals['_TRAJECTORYDATA']._serialized_start=1303
-  _globals['_TRAJECTORYDATA']._serialized_end=1425
-  _globals['_ADDVALIDATIONREQUEST']._serialized_start=1428
-  _globals['_ADDVALIDATIONREQUEST']._serialized_end=1597
-  _globals['_REMOVEVALIDATIONREQUEST']._serialized_start=1599
-  _globals['_REMOVEVALIDATIONREQUEST']._serialized_end=1683
-  _globals['_VALIDATIONRESPONSE']._serialized_start=1686
-  _globals['_VALIDATIONRESPONSE']._serialized_end=1840
-  _globals['_RERANKARCHIVEREQUEST']._serialized_start=1842
-  _globals['_RERANKARCHIVEREQUEST']._serialized_end=1955
-  _globals['_RERANKPROGRESS']._serialized_start=1957
-  _globals['_RERANKPROGRESS']._serialized_end=2069
-  _globals['_RERANKRESULT']._serialized_start=2071
-  _globals['_RERANKRESULT']._serialized_end=2184
-  _globals['_RERANKUPDATE']._serialized_start=2186
-  _globals['_RERANKUPDATE']._serialized_end=2294
-  _globals['_GETINFOREQUEST']._serialized_start=2296
-  _globals['_GETINFOREQUEST']._serialized_end=2312
-  _globals['_GETINFORESPONSE']._serialized_start=2315
-  _globals['_GETINFORESPONSE']._serialized_end=2757
-  _globals['_SCORING']._serialized_start=2837
-  _globals['_SCORING']._serialized_end=3596
+  _globals['_GETTRAJECTORYREQUEST']._serialized_end=922
+  _globals['_STOREDPAIR']._serialized_start=924
+  _globals['_STOREDPAIR']._serialized_end=999
+  _globals['_GETTRAJECTORYRESPONSE']._serialized_start=1002
+  _globals['_GETTRAJECTORYRESPONSE']._serialized_end=1130
+  _globals['_LISTTRAJECTORIESREQUEST']._serialized_start=1132
+  _globals['_LISTTRAJECTORIESREQUEST']._serialized_end=1234
+  _globals['_LISTTRAJECTORIESRESPONSE']._serialized_start=1237
+  _globals['_LISTTRAJECTORIESRESPONSE']._serialized_end=1366
+  _globals['_TRAJECTORYDATA']._serialized_start=1368
+  _globals['_TRAJECTORYDATA']._serialized_end=1490
+  _globals['_ADDVALIDATIONREQUEST']._serialized_start=1493
+  _globals['_ADDVALIDATIONREQUEST']._serialized_end=1662
+  _globals['_REMOVEVALIDATIONREQUEST']._serialized_start=1664
+  _globals['_REMOVEVALIDATIONREQUEST']._serialized_end=1748
+  _globals['_VALIDATIONRESPONSE']._serialized_start=1751
+  _globals['_VALIDATIONRESPONSE']._serialized_end=1905
+  _globals['_RERANKARCHIVEREQUEST']._serialized_start=1907
+  _globals['_RERANKARCHIVEREQUEST']._serialized_end=2020
+  _globals['_RERANKPROGRESS']._serialized_start=2022
+  _globals['_RERANKPROGRESS']._serialized_end=2134
+  _globals['_RERANKRESULT']._serialized_start=2136
+  _globals['_RERANKRESULT']._serialized_end=2249
+  _globals['_RERANKUPDATE']._serialized_start=2251
+  _globals['_RERANKUPDATE']._serialized_end=2359
+  _globals['_GETINFOREQUEST']._serialized_start=2361
+  _globals['_GETINFOREQUEST']._serialized_end=2377
+  _globals['_GETINFORESPONSE']._serialized_start=2380
+  _globals['_GETINFORESPONSE']._serialized_end=2822
+  _globals['_SCORING']._serialized_start=2902
+  _globals['_SCORING']._serialized_end=3661
 # @@protoc_insertion_point(module_scope)

@@ -111,12 +111,16 @@ class DiscardTrajectoryResponse(_message.Message):
     def __init__(self, trajectory_id: _Optional[str] = ..., n_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., budget: _Optional[int] = ...) -> None: ...
 
 class GetTrajectoryRequest(_message.Message):
-    __slots__ = ("trajectory_id", "include_pairs")
+    __slots__ = ("trajectory_id", "include_pairs", "page_size", "page_token")
     TRAJECTORY_ID_FIELD_NUMBER: _ClassVar[int]
     INCLUDE_PAIRS_FIELD_NUMBER: _ClassVar[int]
+    PAGE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    PAGE_TOKEN_FIELD_NUMBER: _ClassVar[int]
     trajectory_id: str
     include_pairs: bool
-    def __init__(self, trajectory_id: _Optional[str] = ..., include_pairs: _Optional[bool] = ...) -> None: ...
+    page_size: int
+    page_token: str
+    def __init__(self, trajectory_id: _Optional[str] = ..., include_pairs: _Optional[bool] = ..., page_size: _Optional[int] = ..., page_token: _Optional[str] = ...) -> None: ...
 
 class StoredPair(_message.Message):
     __slots__ = ("step", "score", "pos_max", "neg_max")
@@ -131,12 +135,14 @@ class StoredPair(_message.Message):
     def __init__(self, step: _Optional[int] = ..., score: _Optional[float] = ..., pos_max: _Optional[float] = ..., neg_max: _Optional[float] = ...) -> None: ...
 
 class GetTrajectoryResponse(_message.Message):
-    __slots__ = ("trajectory", "pairs")
+    __slots__ = ("trajectory", "pairs", "next_page_token")
     TRAJECTORY_FIELD_NUMBER: _ClassVar[int]
     PAIRS_FIELD_NUMBER: _ClassVar[int]
+    NEXT_PAGE_TOKEN_FIELD_NUMBER: _ClassVar[int]
     trajectory: TrajectoryScore
     pairs: _containers.RepeatedCompositeFieldContainer[StoredPair]
-    def __init__(self, trajectory: _Optional[_Union[TrajectoryScore, _Mapping]] = ..., pairs: _Optional[_Iterable[_Union[StoredPair, _Mapping]]] = ...) -> None: ...
+    next_page_token: str
+    def __init__(self, trajectory: _Optional[_Union[TrajectoryScore, _Mapping]] = ..., pairs: _Optional[_Iterable[_Union[StoredPair, _Mapping]]] = ..., next_page_token: _Optional[str] = ...) -> None: ...
 
 class ListTrajectoriesRequest(_message.Message):
     __slots__ = ("top_n", "page_size", "page_token", "finished_only")
