@@ -6,6 +6,7 @@ that would be misread (misaligned keys, rows that do not match, empty or repeate
 :class:`ArchiveError` naming what is wrong, before anything is streamed."""
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -75,7 +76,7 @@ def _zarr(path: Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
             root = zarr.open_group(str(path), mode="r")
     except Exception as e:  # noqa: BLE001 -- any unreadable metadata
         if zip_store is not None:
-            zip_store.close()
+            _close_quietly(zip_store)  # (a zip that failed to open has no file to close: close() raised over e)
         raise ArchiveError(f"{path}: not a readable zarr store ({e})") from None
     try:
         return _zarr_demos(root, path, obs_keys)
@@ -102,6 +103,8 @@ def _zarr_demos(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[D
                            f"{sorted(data.keys())}: name the observation arrays with --obs-keys")
     if akey in keys:
         raise ArchiveError(f"{path}: '{akey}' cannot be an observation key")
+    for k in keys + [akey]:
+        _warn_missing_chunks(data[k], f"{path}: data/{k}")
     try:
         parts = [_real(data[k][...], f"{path}: data/{k}") for k in keys]
         if len({len(p) for p in parts}) > 1:
@@ -164,3 +167,22 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
             o = np.concatenate([_real(g["obs"][k][...], f"{path}: data/{d}/obs/{k}").reshape(n, -1) for k in keys], axis=1)
             out.append((d, o, _real(g["actions"][...], f"{path}: data/{d}/actions").reshape(n, -1)))
     return out
+
+
+def _close_quietly(store: Any) -> None:
+    try:
+        store.close()
+    except Exception:  # noqa: BLE001 -- the error being raised is the one to tell
+        pass
+
+
+def _warn_missing_chunks(arr: Any, where: str) -> None:
+    """As qoq.indexer.formats.replay_buffer.warn_missing_chunks (which a station may not import)."""
+    try:
+        have, total = arr.nchunks_initialized, arr.nchunks
+    except Exception:  # noqa: BLE001 -- a store that cannot list its keys: nothing to tell
+        return
+    if have < total:
+        logging.getLogger(__name__).warning(
+            "%s: %d of its %d chunks are missing and read as %s (a partial copy? a writer may also leave out chunks "
+            "of all zeros)", where, total - have, total, arr.fill_value)

@@ -87,15 +87,16 @@ def _fill(tmp: Path, trajectories: list[Trajectory], attrs: dict | None) -> None
     data = root.create_group("data")
     meta = root.create_group("meta")
     chunk = max(1, min(len(obs), 65536))
-    data.create_array("obs", data=obs, chunks=(chunk, obs.shape[1]))
-    data.create_array("action", data=act, chunks=(chunk, act.shape[1]))
+    full = {"write_empty_chunks": True}  # (every chunk on disk: a missing one is then a damaged copy, warned on read)
+    data.create_array("obs", data=obs, chunks=(chunk, obs.shape[1]), config=full)
+    data.create_array("action", data=act, chunks=(chunk, act.shape[1]), config=full)
     meta.create_array("episode_ends", data=ends)
     ids = meta.create_array("trajectory_id", shape=(len(trajectories),), dtype=str)
     ids[:] = np.array([t.trajectory_id for t in trajectories], dtype=object)
     if any(t.context is not None and len(t.context) for t in trajectories):  # cut-out trajectories
         ctx = [t.obs[:0] if t.context is None else t.context for t in trajectories]  # earlier observations
         both = np.concatenate(ctx)
-        data.create_array("context", data=both, chunks=(max(1, min(len(both), 65536)), both.shape[1]))
+        data.create_array("context", data=both, chunks=(max(1, min(len(both), 65536)), both.shape[1]), config=full)
         meta.create_array("context_ends", data=np.cumsum([len(c) for c in ctx]).astype(np.int64))
     if any(t.success is not None for t in trajectories):
         succ = np.array([-1 if t.success is None else int(t.success) for t in trajectories], dtype=np.int8)

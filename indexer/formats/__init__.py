@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import errno
 import os
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Sequence
 
@@ -62,7 +64,8 @@ def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_
         trajs = _read(path, obs_keys, filter_key, fmt)
     except (QoQError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError, MemoryError):
         raise
-    except (RuntimeError, OSError, ValueError, KeyError, EOFError) as e:  # zarr / h5py / pyarrow decode errors
+    except (RuntimeError, OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        # (zarr / h5py / pyarrow decode errors; a .zarr.zip's bad CRC)
         if isinstance(e, (RecursionError, NotImplementedError)) or (isinstance(e, OSError) and e.errno in _NOT_DATA):
             raise
         raise CorruptArtefact(f"{path}: unreadable {fmt} archive ({type(e).__name__}: {e})") from e

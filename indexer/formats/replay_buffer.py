@@ -15,6 +15,7 @@ concatenated in order); without ``obs_keys`` it is ``data/obs``. The action is `
 """
 from __future__ import annotations
 
+import logging
 import os
 from contextlib import contextmanager
 from pathlib import Path
@@ -33,6 +34,9 @@ def recover_store(path: str | os.PathLike) -> bool:
     back in place (True). A kill used to leave a half-deleted store, refused as "not a zarr store" and then
     also refused as an output."""
     return recover_swap(path, is_replay_buffer)
+
+
+log = logging.getLogger(__name__)
 
 
 @contextmanager
@@ -56,7 +60,7 @@ def _opened(path: Path) -> Iterator[Any]:
             root = zarr.open_group(str(path), mode="r")
     except Exception as e:  # zarr raises several types for a non-store
         if zip_store is not None:
-            zip_store.close()
+            _close_quietly(zip_store)  # (a zip that failed to open has no file to close: close() raised over e)
         raise CorruptArtefact(f"{path}: not a readable zarr store ({e})") from e
     try:
         yield root
@@ -127,6 +131,7 @@ def _read(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[Traject
         arr = data[k]
         if arr.shape[0] != n:
             raise InvalidInput(f"{path}: data/{k} has {arr.shape[0]} rows but meta/episode_ends ends at {n}")
+        warn_missing_chunks(arr, f"{path}: data/{k}")
         try:
             values = np.asarray(arr[...])
             check_real(values.dtype, f"{path}: data/{k}")
@@ -165,6 +170,7 @@ def _contexts(root, path: Path, n: int, obs_dim: int) -> list[np.ndarray | None]
     ``data/context`` split at ``meta/context_ends``, as ``write_zarr`` writes them; None without them."""
     if "context" not in set(root["data"].array_keys()) or "context_ends" not in set(root["meta"].array_keys()):
         return [None] * n
+    warn_missing_chunks(root["data/context"], f"{path}: data/context")
     ctx = np.asarray(root["data/context"][...], dtype=np.float32)
     ends = np.asarray(root["meta/context_ends"][...], dtype=np.int64).reshape(-1)
     if ctx.ndim != 2 or ctx.shape[1] != obs_dim or len(ends) != n or (n and (ends[-1] != len(ctx) or ends[0] < 0
@@ -193,3 +199,23 @@ def _ids(values) -> list[str]:
     """Trajectory ids as text: a zarr v2 store may hold them as bytes (``|S``), which ``str`` would
     turn into ``"b'demo_0'"``."""
     return [x.decode(errors="replace") if isinstance(x, bytes) else str(x) for x in np.asarray(values).tolist()]
+
+
+def _close_quietly(store: Any) -> None:
+    try:
+        store.close()
+    except Exception:  # noqa: BLE001 -- the error being raised is the one to tell
+        pass
+
+
+def warn_missing_chunks(arr: Any, where: str) -> None:
+    """Warn when chunks of ``arr`` are not on disk: zarr reads them as the fill value (0), which a
+    partial copy of a store gives -- as does a writer that left out chunks of all zeros
+    (``write_empty_chunks=False``, zarr 3's default; QoQ's own stores write every chunk)."""
+    try:
+        have, total = arr.nchunks_initialized, arr.nchunks
+    except Exception:  # noqa: BLE001 -- a store that cannot list its keys: nothing to tell
+        return
+    if have < total:
+        log.warning("%s: %d of its %d chunks are missing and read as %s (a partial copy? a writer may also leave "
+                    "out chunks of all zeros)", where, total - have, total, arr.fill_value)
