@@ -222,11 +222,12 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     if note := small_k_note(k):
         print(note, file=sys.stderr)
     eng.index.set_index_config(cfg)
-    n_pos = eng.add_validation(read_archive(a.validation, keys, a.filter_key), "positive", progress=True)
+    positive = read_archive(a.validation, keys, a.filter_key)
     keys = obs_keys_used(a.validation, keys, filter_key=a.filter_key)  # (a default robomimic read: the keys it took)
+    negative = read_archive(a.negative, keys, a.negative_filter_key) if a.negative else []  # (before any featurizing)
+    n_pos = eng.add_validation(positive, "positive", progress=True)
     eng.index.meta["obs_keys"] = keys  # qoq rank reads archives with these unless told otherwise
-    n_neg = (eng.add_validation(read_archive(a.negative, keys, a.negative_filter_key), "negative", progress=True)
-             if a.negative else 0)
+    n_neg = eng.add_validation(negative, "negative", progress=True) if negative else 0
     eng.index.rebuild()
     eng.save(a.out)
     if k and k == d:

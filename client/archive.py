@@ -7,6 +7,7 @@ that would be misread (misaligned keys, rows that do not match, empty or repeate
 from __future__ import annotations
 
 import logging
+import re
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -36,10 +37,13 @@ def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[
     if obs_keys and len(set(obs_keys)) != len(obs_keys):
         twice = sorted({k for k in obs_keys if list(obs_keys).count(k) > 1})
         raise ObsKeysError(f"{path}: obs keys {','.join(obs_keys)} name {', '.join(twice)} twice")
-    if path.suffix in (".hdf5", ".h5"):
+    if path.suffix.lower() in (".hdf5", ".h5"):
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such file")
         demos = _hdf5(path, obs_keys)
+    elif path.is_dir() and (path / "meta" / "info.json").is_file():
+        raise ArchiveError(f"{path}: a LeRobot dataset: convert it first with qoq import {path} OUT.zarr, "
+                           "then stream OUT.zarr")
     elif path.is_dir() or (path.is_file() and path.name.endswith(".zarr.zip")):
         demos = _zarr(path, obs_keys)
     else:
@@ -111,7 +115,11 @@ def _zarr_demos(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[D
             raise ArchiveError(f"{path}: data/{', data/'.join(keys)} differ in rows ({[len(p) for p in parts]})")
         obs = np.concatenate([p.reshape(len(p), -1) for p in parts], axis=1)
         act = _real(data[akey][...], f"{path}: data/{akey}")
-        ends = np.asarray(meta["episode_ends"][...], np.int64).reshape(-1)
+        raw = np.asarray(meta["episode_ends"][...]).reshape(-1)
+        if raw.dtype.kind not in "iuf" or (raw.dtype.kind == "f" and not np.array_equal(raw, np.floor(raw))):
+            raise ArchiveError(f"{path}: meta/episode_ends must hold whole numbers (row counts), got {raw.dtype} "
+                               f"values {raw[:4].tolist()}")
+        ends = raw.astype(np.int64)
         ids = ([x.decode(errors="replace") if isinstance(x, bytes) else str(x)  # (a zarr v2 store's |S ids)
                 for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta else None)
     except ArchiveError:
@@ -138,18 +146,18 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
     try:
         f = h5py.File(path, "r")
     except OSError as e:
-        raise ArchiveError(f"{path}: not a readable hdf5 file ({e})") from None
+        raise ArchiveError(f"{path}: not a readable hdf5 file ({e}){_lock_hint(e)}") from None
     out = []
     keys = list(obs_keys) if obs_keys else None
     with f:
         if "data" not in f:
             raise ArchiveError(f"{path}: missing group 'data' (robomimic layout data/demo_N/...)")
-        for d in sorted(f["data"].keys(), key=lambda k: (len(k), k)):
+        for d in sorted(f["data"].keys(), key=demo_order):
             g = f["data"][d]
             if "obs" not in g or "actions" not in g:
                 raise ArchiveError(f"{path}: data/{d} lacks 'obs' or 'actions'")
-            if not obs_keys:  # every low-dimensional key, the same set in every demo
-                low = sorted(k for k in g["obs"].keys() if g["obs"][k].ndim <= 2)
+            if not obs_keys:  # every low-dimensional key, the same set in every demo (as qoq.indexer.storage's)
+                low = sorted(k for k, v in g["obs"].items() if isinstance(v, h5py.Dataset) and v.ndim in (1, 2))
                 if not low:
                     raise ObsKeysError(f"{path}: data/{d}/obs has no low-dimensional keys; name keys with --obs-keys")
                 if keys is None:
@@ -160,7 +168,13 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
             missing = [k for k in keys if k not in g["obs"]]
             if missing:
                 raise ObsKeysError(f"{path}: data/{d}/obs lacks keys {missing}; has {sorted(g['obs'].keys())}")
+            arrays = {f"obs/{k}": g["obs"][k] for k in keys} | {"actions": g["actions"]}
+            bad = [k for k, v in arrays.items() if not isinstance(v, h5py.Dataset) or v.ndim == 0]
+            if bad:
+                raise ArchiveError(f"{path}: data/{d}/{bad[0]} is not an array with a row per step")
             n = len(g["actions"])
+            if not n:
+                raise ArchiveError(f"{path}: data/{d} has no steps (0 actions)")
             short = [f"{k} ({g['obs'][k].shape[0]})" for k in keys if g["obs"][k].shape[0] != n]
             if short:
                 raise ArchiveError(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
@@ -186,3 +200,16 @@ def _warn_missing_chunks(arr: Any, where: str) -> None:
         logging.getLogger(__name__).warning(
             "%s: %d of its %d chunks are missing and read as %s (a partial copy? a writer may also leave out chunks "
             "of all zeros)", where, total - have, total, arr.fill_value)
+
+
+def demo_order(name: str) -> tuple[int, int, str]:
+    """robomimic's demo order, by the number the name ends in (``demo_2`` before ``demo_10``, ``demo_002``
+    before ``demo_10``); names without one after those, by length then name."""
+    m = re.search(r"\d+$", name)
+    return (0, int(m.group()), name) if m else (1, len(name), name)
+
+
+def _lock_hint(e: OSError) -> str:
+    """As qoq.indexer.storage.lock_hint."""
+    return ("; another program holds it open for writing: set HDF5_USE_FILE_LOCKING=FALSE to read it anyway"
+            if "lock" in str(e).lower() else "")

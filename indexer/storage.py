@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
@@ -127,7 +128,7 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
     try:
         f = h5py.File(path, "r")
     except OSError as e:
-        raise CorruptArtefact(f"{path}: not a readable hdf5 file ({e})") from e
+        raise CorruptArtefact(f"{path}: not a readable hdf5 file ({e}){lock_hint(e)}") from e
     with f:
         if not isinstance(f.get("data"), h5py.Group):
             raise InvalidInput(f"{path}: missing group 'data' (robomimic layout data/demo_N/...)")
@@ -135,41 +136,47 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
         out = []
         keys = list(obs_keys) if obs_keys else None
         widths: list[int] | None = None  # values per step of each key, as in the first demo
-        for d in demos:
-            g = f["data"][d]
+        from tqdm import tqdm
+
+        data = f["data"]
+        for d in tqdm(demos, desc=f"reading {Path(path).name}", unit="demo", leave=False, disable=len(demos) < 500):
+            g = data[d]
             if not isinstance(g, h5py.Group):
                 raise InvalidInput(f"{path}: data/{d} is a dataset; robomimic's data/ holds one group per demo")
-            if not isinstance(g.get("obs"), h5py.Group) or not isinstance(g.get("actions"), h5py.Dataset):
+            og, act = g.get("obs"), g.get("actions")
+            if not isinstance(og, h5py.Group) or not isinstance(act, h5py.Dataset):
                 raise InvalidInput(f"{path}: data/{d} lacks the group 'obs' or the dataset 'actions'")
             if not obs_keys:  # every low-dimensional key, the same set in every demo (else columns misalign)
-                low = hdf5_low_dim_keys(g["obs"])
+                low = hdf5_low_dim_keys(og)
                 if not low:
                     raise InvalidInput(f"{path}: data/{d}/obs has no low-dimensional keys (only "
-                                       f"{sorted(g['obs'].keys())}); name the keys to use with --obs-keys")
+                                       f"{sorted(og.keys())}); name the keys to use with --obs-keys")
                 if keys is None:
                     keys, first = low, d
                 elif low != keys:
                     raise InvalidInput(f"{path}: data/{d}/obs has low-dimensional keys {low} but data/{first}/obs "
                                        f"has {keys}; name the keys to use with --obs-keys")
-            missing = [k for k in keys if k not in g["obs"]]
+            missing = [k for k in keys if k not in og]
             if missing:
-                raise InvalidInput(f"{path}: data/{d}/obs lacks keys {missing}; has {sorted(g['obs'].keys())}")
-            groups = [k for k in keys if not isinstance(g["obs"][k], h5py.Dataset)]
+                raise InvalidInput(f"{path}: data/{d}/obs lacks keys {missing}; has {sorted(og.keys())}")
+            ds = {k: og[k] for k in keys}  # (each looked up once: h5py lookups made a 5000-demo file 50 s)
+            groups = [k for k, v in ds.items() if not isinstance(v, h5py.Dataset)]
             if groups:  # (groups of other keys, e.g. camera streams, are fine when not read)
                 raise InvalidInput(f"{path}: data/{d}/obs/{groups[0]} is a group; observation keys are datasets")
-            scalars = [f"obs/{k}" for k in keys if g["obs"][k].ndim == 0] + (["actions"] if g["actions"].ndim == 0 else [])
+            scalars = [f"obs/{k}" for k, v in ds.items() if v.ndim == 0] + (["actions"] if act.ndim == 0 else [])
             if scalars:
                 raise InvalidInput(f"{path}: data/{d}/{scalars[0]} is a scalar; it needs one row per step")
-            n = len(g["actions"])
+            n = len(act)
             if n == 0:
                 raise InvalidInput(f"{path}: data/{d} is empty (0 steps)")
-            short = [f"{k} ({g['obs'][k].shape[0]})" for k in keys if g["obs"][k].shape[0] != n]
+            short = [f"{k} ({v.shape[0]})" for k, v in ds.items() if v.shape[0] != n]
             if short:
                 raise InvalidInput(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
-            for k in keys:
-                check_real(g["obs"][k].dtype, f"{path}: data/{d}/obs/{k}")
-            check_real(g["actions"].dtype, f"{path}: data/{d}/actions")
-            parts = [np.asarray(g["obs"][k][...], dtype=np.float32).reshape(n, -1) for k in keys]
+            for k, v in ds.items():
+                check_real(v.dtype, f"{path}: data/{d}/obs/{k}")
+            check_real(act.dtype, f"{path}: data/{d}/actions")
+            with np.errstate(over="ignore"):  # (past float32's range: inf, which validation names)
+                parts = [np.asarray(v[...], dtype=np.float32).reshape(n, -1) for v in ds.values()]
             if widths is None:
                 widths, first_w = [p.shape[1] for p in parts], d
             else:  # the same total with other widths per key would misalign the columns without a word
@@ -177,9 +184,23 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
                     if p.shape[1] != w:
                         raise InvalidInput(f"{path}: data/{d}/obs/{k} has {p.shape[1]} values per step, "
                                            f"data/{first_w}/obs/{k} {w}")
-            out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(g["actions"][...]),
+            out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(act[...]),
                                   success_label(g.attrs.get("success"), f"{path}: data/{d} attribute 'success'")))
     return out
+
+
+def lock_hint(e: OSError) -> str:
+    """What to do about an hdf5 file another program holds open for writing (a recorder): h5py's error
+    says only "unable to lock file"."""
+    return ("; another program holds it open for writing: set HDF5_USE_FILE_LOCKING=FALSE to read it anyway"
+            if "lock" in str(e).lower() else "")
+
+
+def demo_order(name: str) -> tuple[int, int, str]:
+    """robomimic's demo order, by the number the name ends in (``demo_2`` before ``demo_10``, ``demo_002``
+    before ``demo_10``); names without one after those, by length then name."""
+    m = re.search(r"\d+$", name)
+    return (0, int(m.group()), name) if m else (1, len(name), name)
 
 
 def hdf5_demos(f, path: str | os.PathLike, filter_key: str | None = None) -> list[str]:
@@ -187,16 +208,16 @@ def hdf5_demos(f, path: str | os.PathLike, filter_key: str | None = None) -> lis
     all of ``data/``, or those ``mask/<filter_key>`` names (every one of them must be in ``data/``)."""
     import h5py
 
-    demos = sorted(f["data"].keys(), key=lambda k: (len(k), k))
+    demos = sorted(f["data"].keys(), key=demo_order)
     if filter_key is not None:
         if not isinstance(f.get(f"mask/{filter_key}"), h5py.Dataset):
             raise InvalidInput(f"{path}: no filter key mask/{filter_key}")
-        keep = {x.decode() if isinstance(x, bytes) else str(x) for x in f[f"mask/{filter_key}"][...]}
+        keep = {x.decode() if isinstance(x, bytes) else str(x) for x in np.atleast_1d(f[f"mask/{filter_key}"][...])}
         names, demos = demos, [d for d in demos if d in keep]
         if not demos:
             raise InvalidInput(f"{path}: mask/{filter_key} names no demo of data/ (it names {sorted(keep)[:5]}; "
                                f"data/ has {names[:5]})")
-        absent = sorted(keep - set(names), key=lambda k: (len(k), k))
+        absent = sorted(keep - set(names), key=demo_order)
         if absent:  # half a split, without a word, is not the split that was asked for
             raise InvalidInput(f"{path}: mask/{filter_key} names {len(absent)} demos that data/ lacks "
                                f"({', '.join(absent[:5])}{', ...' if len(absent) > 5 else ''})")

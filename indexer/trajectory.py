@@ -26,10 +26,11 @@ class Trajectory:
     context: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        self.obs = np.ascontiguousarray(self.obs, dtype=np.float32)
-        self.action = np.ascontiguousarray(self.action, dtype=np.float32)
-        if self.context is not None:
-            self.context = np.ascontiguousarray(self.context, dtype=np.float32)
+        with np.errstate(over="ignore"):  # (float64 past float32's range becomes inf: validate names it)
+            self.obs = np.ascontiguousarray(self.obs, dtype=np.float32)
+            self.action = np.ascontiguousarray(self.action, dtype=np.float32)
+            if self.context is not None:
+                self.context = np.ascontiguousarray(self.context, dtype=np.float32)
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])
@@ -46,6 +47,9 @@ class Trajectory:
             )
         if len(self) == 0:
             raise InvalidInput(f"trajectory {tid} is empty (0 steps)")
+        if not self.obs.shape[1] or not self.action.shape[1]:  # (a policy trained on nothing: loss 0 -> 0)
+            raise InvalidInput(f"trajectory {tid}: obs dim {self.obs.shape[1]}, action dim {self.action.shape[1]}: "
+                               "each step needs at least one observation and one action value")
         if self.obs.shape[0] != self.action.shape[0]:
             raise InvalidInput(
                 f"trajectory {tid}: {self.obs.shape[0]} observations but {self.action.shape[0]} actions"
@@ -65,7 +69,8 @@ class Trajectory:
             bad = ~np.isfinite(arr)
             if bad.any():
                 step = int(np.argwhere(bad)[0][0])
-                raise InvalidInput(f"trajectory {tid}: {name} has NaN/Inf at step {step}")
+                raise InvalidInput(f"trajectory {tid}: {name} has NaN/Inf at step {step} (or a value past float32's "
+                                   "range, 3.4e38)")
 
 
 def validate_all(

@@ -81,3 +81,96 @@ def test_qoq_writes_every_chunk_so_its_own_all_zero_rows_are_not_warned_of(tmp_p
         read_demos(store)
     assert not [r for r in caplog.records if "missing" in r.getMessage()]
     assert all((t.action == 0).all() for t in got)
+
+
+def _hdf5(path: Path, demos: dict) -> Path:
+    """A robomimic file: ``demos[name] = {"obs/state": array, "actions": array, ...}``."""
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        for name, arrays in demos.items():
+            for key, value in arrays.items():
+                f.create_dataset(f"data/{name}/{key}", data=value)
+    return path
+
+
+def test_the_station_reader_refuses_what_rank_refuses_in_an_hdf5_file(tmp_path):
+    """qoq stream's reader raised ValueError (a 0-step demo), AttributeError (a camera group under obs/
+    in a default read) and IndexError (a 0-d obs dataset)."""
+    from qoq.indexer.storage import read_hdf5
+
+    ok = {"obs/state": np.ones((3, 2)), "actions": np.ones((3, 1))}
+    f = _hdf5(tmp_path / "cam.hdf5", {"demo_0": {**ok, "obs/cam/rgb": np.zeros((3, 4, 4))}})
+    assert [(t, o.shape) for t, o, _ in read_demos(f)] == [("demo_0", (3, 2))]  # the group is not a low-dim key
+    assert read_hdf5(f)[0].obs.shape == (3, 2)
+    for name, demo, says in (("empty", {"obs/state": np.ones((0, 2)), "actions": np.ones((0, 1))}, "0"),
+                             ("scalar", {"obs/state": np.ones((3, 2)), "obs/t": np.float64(1.0), "actions": np.ones((3, 1))},
+                              "obs/t")):
+        f = _hdf5(tmp_path / f"{name}.hdf5", {"demo_0": demo})
+        keys = ["state", "t"] if name == "scalar" else None
+        with pytest.raises(ArchiveError, match=says):
+            read_demos(f, keys)
+        with pytest.raises(QoQError, match=says):
+            read(f, keys)
+
+
+def test_demos_are_read_in_robomimic_order_and_an_upper_case_suffix_is_hdf5(tmp_path):
+    """demo_002 came after demo_10 ((length, name) order); OK.HDF5 was "unknown archive format"."""
+    ok = {"obs/state": np.ones((3, 2)), "actions": np.ones((3, 1))}
+    f = _hdf5(tmp_path / "pad.HDF5", {n: ok for n in ("demo_10", "demo_002", "demo_1")})
+    want = ["demo_1", "demo_002", "demo_10"]
+    assert [t.trajectory_id for t in read(f)] == want and [t for t, _, _ in read_demos(f)] == want
+
+
+def test_values_a_step_cannot_have_are_refused_naming_the_archive(tmp_path, recwarn):
+    """Dims of width 0 trained a policy on nothing (loss 0 -> 0); finite float64 past float32's range was
+    called NaN/Inf after a numpy RuntimeWarning; a 0-d mask raised TypeError."""
+    import h5py
+
+    for name, demo, says in (("w0", {"obs/state": np.ones((3, 0)), "actions": np.ones((3, 1))}, "obs dim 0"),
+                             ("a0", {"obs/state": np.ones((3, 2)), "actions": np.ones((3, 0))}, "action dim 0"),
+                             ("big", {"obs/state": np.full((3, 2), 1e300), "actions": np.ones((3, 1))}, "float32's range")):
+        f = _hdf5(tmp_path / f"{name}.hdf5", {"demo_0": demo})
+        with pytest.raises(QoQError, match=f"{name}.hdf5: trajectory demo_0: .*{says}"):
+            read(f)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+    f = _hdf5(tmp_path / "mask.hdf5", {"demo_0": {"obs/state": np.ones((3, 2)), "actions": np.ones((3, 1))}})
+    with h5py.File(f, "a") as h:
+        h.create_dataset("mask/one", data=np.bytes_("demo_0"))
+    assert [t.trajectory_id for t in read(f, filter_key="one")] == ["demo_0"]
+
+
+def test_episode_ends_that_are_not_whole_numbers_are_refused_by_both_readers(tmp_path):
+    """[10.7, 25.2, 40] was read as [10, 25, 40]."""
+    import zarr
+
+    root = zarr.open_group(str(tmp_path / "f.zarr"), mode="w", zarr_format=3)
+    root.create_array("data/obs", data=np.ones((40, 3), "f4"))
+    root.create_array("data/action", data=np.ones((40, 2), "f4"))
+    root.create_array("meta/episode_ends", data=np.array([10.7, 25.2, 40.0]))
+    with pytest.raises(QoQError, match="whole numbers"):
+        read(tmp_path / "f.zarr")
+    with pytest.raises(ArchiveError, match="whole numbers"):
+        read_demos(tmp_path / "f.zarr")
+
+
+def test_index_build_reads_both_validation_archives_before_featurizing_and_names_the_bad_one(tmp_path, monkeypatch,
+                                                                                             capsys):
+    """A missing or bad --negative was found only after the whole positive set was featurized (minutes for a
+    transformer), and "trajectory demo_0: obs has NaN/Inf" did not say which of two archives held it."""
+    from qoq.cli.main import main
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.storage import write_hdf5
+
+    val, ckpt = write_hdf5(tmp_path / "val.hdf5", synthetic_trajectories(2, t=6)), tmp_path / "p.pt"
+    assert main(["train", "--archive", str(val), "--policy", "mlp", "--steps", "2", "--out", str(ckpt)]) == 0
+    calls = []
+    real = Engine.add_validation
+    monkeypatch.setattr(Engine, "add_validation", lambda self, *a, **kw: calls.append(a[1:]) or real(self, *a, **kw))
+    bad = synthetic_trajectories(2, t=6)
+    bad[0].obs[2, 0] = np.nan
+    neg = write_hdf5(tmp_path / "neg.hdf5", bad)
+    for negative, says in ((tmp_path / "nosuch.hdf5", "no such"), (neg, "neg.hdf5: trajectory demo_0: obs has NaN")):
+        assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(ckpt), "--validation", str(val),
+                     "--negative", str(negative), "--out", str(tmp_path / "idx")]) != 0
+        assert says in capsys.readouterr().err and not calls

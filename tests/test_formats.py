@@ -534,3 +534,30 @@ def test_a_missing_archive_with_a_long_name_is_no_such_archive_and_a_name_too_lo
         detect(tmp_path / ("a" * 250 + ".zarr"))
     with pytest.raises(InvalidInput, match="too long for this file system"):
         detect(tmp_path / ("a" * 300 + ".zarr"))
+
+
+@needs_pyarrow
+def test_lerobot_labels_of_files_with_next_success_survive_a_file_without_it(tmp_path):
+    """One data file without next.success dropped every episode's label, without a word."""
+    trajs = synthetic_trajectories(3, t=4)
+    root = write_lerobot_v21(tmp_path / "ds", trajs)
+    for e, label in ((0, True), (1, False)):
+        f = root / f"data/chunk-000/episode_{e:06d}.parquet"
+        t = pq.read_table(f)
+        pq.write_table(t.append_column("next.success", pa.array([label] * len(t), pa.bool_())), f)
+    assert [t.success for t in read(root)] == [True, False, None]
+
+
+@needs_pyarrow
+@pytest.mark.parametrize("column", [pa.array(["1.5"] * 4) if pa else None,
+                                    pa.array([0, 1, 2, 3], pa.timestamp("s")) if pa else None], ids=["string", "timestamp"])
+def test_lerobot_columns_that_are_not_numbers_are_refused(tmp_path, column):
+    """Strings such as "1.5" were parsed as numbers and timestamps became epoch seconds."""
+    root = write_lerobot_v21(tmp_path / "ds", synthetic_trajectories(1, t=4))
+    f = root / "data/chunk-000/episode_000000.parquet"
+    pq.write_table(pq.read_table(f).append_column("extra", column), f)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"]["extra"] = {"dtype": "string", "shape": [1]}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(InvalidInput, match="column 'extra' holds values of type"):
+        read(root, ["observation.state", "extra"])

@@ -42,7 +42,7 @@ def detect(path: str | os.PathLike) -> str:
         raise InvalidInput(f"{path}: a name in it is too long for this file system") from None
     if missing:
         raise InvalidInput(f"{path}: no such archive")
-    if path.is_file() and path.suffix in (".hdf5", ".h5"):
+    if path.is_file() and path.suffix.lower() in (".hdf5", ".h5"):
         return "robomimic"
     if is_lerobot(path):
         return "lerobot"
@@ -69,7 +69,10 @@ def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_
         if isinstance(e, (RecursionError, NotImplementedError)) or (isinstance(e, OSError) and e.errno in _NOT_DATA):
             raise
         raise CorruptArtefact(f"{path}: unreadable {fmt} archive ({type(e).__name__}: {e})") from e
-    validate_all(trajs)
+    try:
+        validate_all(trajs)
+    except InvalidInput as e:  # (a validation and a negative set may both hold a demo_0: say which archive)
+        raise InvalidInput(f"{path}: {e}") from None
     return trajs
 
 

@@ -88,6 +88,10 @@ def _to_2d(col, name: str, root: Path) -> np.ndarray:
         arr = arr.flatten()
         if arr.null_count:
             raise InvalidInput(f"{root}: column {name!r} has null values")
+    if not (pa.types.is_integer(arr.type) or pa.types.is_floating(arr.type) or pa.types.is_boolean(arr.type)):
+        # (strings such as "1.5" were parsed as numbers, timestamps became epoch seconds, decimals cast)
+        raise InvalidInput(f"{root}: column {name!r} holds values of type {arr.type}; observations and actions must "
+                           "be numbers (integer, floating point or boolean)")
     try:
         vals = arr.to_numpy(zero_copy_only=False).astype(np.float32)
     except (TypeError, ValueError, pa.ArrowException) as e:
@@ -129,7 +133,10 @@ def read_lerobot(root: str | os.PathLike, obs_keys: Sequence[str] | None = None,
             tables.append(pq.read_table(f, columns=cols))
         except pa.ArrowException as e:
             raise CorruptArtefact(f"{f}: unreadable parquet file ({e})") from e
-    has_succ = all("next.success" in t.column_names for t in tables)
+    has_succ = any("next.success" in t.column_names for t in tables)
+    if has_succ:  # a file without the column: its frames' labels unknown (every episode's were dropped)
+        tables = [t if "next.success" in t.column_names else t.append_column("next.success", pa.nulls(len(t), pa.bool_()))
+                  for t in tables]
     tables = [t.select(want + (["next.success"] if has_succ else [])) for t in tables]
     try:
         table = pa.concat_tables(tables, promote_options="permissive")

@@ -120,7 +120,11 @@ def _read(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[Traject
     wrong = [k for k in ("trajectory_id", "success") if k in meta and k not in arrays_of_meta]
     if wrong:
         raise InvalidInput(f"{path}: meta/{wrong[0]} must be an array, not a group")
-    ends = np.asarray(meta["episode_ends"][...], dtype=np.int64).reshape(-1)
+    raw = np.asarray(meta["episode_ends"][...]).reshape(-1)
+    if raw.dtype.kind not in "iuf" or (raw.dtype.kind == "f" and not np.array_equal(raw, np.floor(raw))):
+        raise InvalidInput(f"{path}: meta/episode_ends must hold whole numbers (row counts), got {raw.dtype} values "
+                           f"{raw[:4].tolist()}")  # (10.7 was read as 10)
+    ends = raw.astype(np.int64)
     if not len(ends):
         raise InvalidInput(f"{path}: meta/episode_ends is empty: the archive holds no episodes")
     n = int(ends[-1])
