@@ -102,7 +102,7 @@ class ResilientStation:
     ``close``), plus reconnect-and-resend. ``window`` bounds the unacknowledged pairs kept. A pair the
     server refuses (INVALID_ARGUMENT: wrong dims, NaN, a step out of order) raises, and is dropped with the
     pairs sent after it: ``step`` goes back to the step after the last one acknowledged, so the station sends
-    a corrected pair for that step next. ``start_step
+    a corrected pair for that step next. ``start_step``
     must be the next step the server expects (0 for a new trajectory, else its stored
     ``get_trajectory(id).trajectory.n_pairs``): a later one is refused as out of order on every send.
 
@@ -114,8 +114,11 @@ class ResilientStation:
     Errors: ``grpc.RpcError`` for a refused pair or a non-retryable status, ``ConnectionError`` when
     giving up (or once the client is closed). A ``send`` that raises withdraws its pair (and any sent after
     it), so sending the same obs/action again is safe -- the server answers a duplicate if the pair had
-    reached it -- and sending the next frame instead takes that step. A ``receive``/``flush`` that raises
-    keeps every unacknowledged pair, resent by the next one."""
+    reached it -- and sending the next frame instead takes that step, or the step after when the server had
+    stored the withdrawn pair after all (an acknowledgement later than ``give_up_after``: the station learns
+    it from the server's refusal of another frame at that step, asks for the trajectory's stored count and
+    sends the frame, and those after it, from there). A ``receive``/``flush`` that raises keeps every
+    unacknowledged pair, resent by the next one."""
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0, ack_timeout: float = 10.0,
                  backoff: Backoff | None = None, window: int = 64, stream_timeout: float | None = None,
@@ -126,6 +129,7 @@ class ResilientStation:
         self.stream_timeout = stream_timeout
         self._pending: OrderedDict[int, pb.Pair] = OrderedDict()   # sent, not acknowledged (step order)
         self._next_new = start_step  # the step after the last one acknowledged
+        self._unsure: int | None = None  # the first withdrawn step the server may have stored all the same
         self._call: _Call | None = None
         self.last: pb.PairScore | None = None
         self.n_acked = self.n_duplicates = self.reconnects = self.resent = 0
@@ -171,6 +175,8 @@ class ResilientStation:
                 if r.step in self._pending:
                     del self._pending[r.step]
                     self._next_new = max(self._next_new, r.step + 1)
+                    if self._unsure is not None and r.step >= self._unsure:
+                        self._unsure = None  # (its fate is known: resent, or passed)
                     self.n_acked += 1
                     self.n_duplicates += r.duplicate
                     self.last = r
@@ -181,6 +187,8 @@ class ResilientStation:
             # the call ended (None), failed or timed out: back off, reopen, resend
             if isinstance(r, grpc.RpcError) and r.code() not in RETRYABLE:
                 self._drop_call(cancel=True)
+                if r.code() == grpc.StatusCode.INVALID_ARGUMENT and self._stored_after_all():
+                    continue  # (the pending pairs, moved past what the server holds, go out on a new call)
                 if r.code() == grpc.StatusCode.INVALID_ARGUMENT:  # the oldest pending pair was refused
                     # drop it and those sent after it (resent, they would be out of order); sending goes on
                     # after the last step acknowledged -- kept, every later send failed with this pair's error
@@ -200,6 +208,30 @@ class ResilientStation:
             self.reconnects += 1
             self.resent += len(self._pending)
 
+    def _stored_after_all(self) -> bool:
+        """After a refusal of the oldest pending pair: when a withdrawn step of unknown fate is among the pending
+        ones and the server holds it (its count is past it), the withdrawn pair was stored after all and the
+        refusal was of another frame at its step. The pending pairs move past the server's count (True);
+        else nothing changes (False)."""
+        if self._unsure is None or not self._pending or min(self._pending) < self._unsure:
+            return False
+        self._unsure = None
+        try:
+            held = retry_call(lambda: self.client.get_trajectory(self.trajectory_id).trajectory.n_pairs, self.backoff)
+        except grpc.RpcError:
+            return False
+        first = min(self._pending)
+        if held <= first:
+            return False
+        moved = [self._pending[k] for k in sorted(self._pending)]
+        self._pending.clear()
+        for p in moved:  # (the same Pair objects: a send waiting for one follows its new step)
+            p.step += held - first
+            self._pending[p.step] = p
+        self._next_new = max(self._next_new, held)
+        self.step = max(self.step + held - first, held)
+        return True
+
     def _why(self) -> str:
         """What one call that does not wait for the server says now (a server down, refused TLS, ...)."""
         try:
@@ -215,14 +247,17 @@ class ResilientStation:
             self._call = None
 
     def send(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> pb.PairScore:
-        step = self.send_async(obs, action, step)
+        pair = self._pending[self.send_async(obs, action, step)]
         try:
             while True:
                 r = self.receive()
-                if r.step == step:
+                if r.step == pair.step:  # (its step may move: see _stored_after_all)
                     return r
-        except (grpc.RpcError, ConnectionError):
-            self._withdraw(step)
+        except (grpc.RpcError, ConnectionError) as e:
+            refused = isinstance(e, grpc.RpcError) and e.code() not in RETRYABLE  # (not stored: nothing unsure)
+            if not refused and pair.step in self._pending:
+                self._unsure = pair.step if self._unsure is None else min(self._unsure, pair.step)
+            self._withdraw(pair.step)
             raise
 
     def _withdraw(self, step: int) -> None:

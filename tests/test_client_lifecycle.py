@@ -205,3 +205,41 @@ def test_a_station_that_gives_up_says_why(artefacts, tmp_path):
         st.send(*OK)
     assert st.step == 1 and not st._pending  # withdrawn: sending it again is safe
     s.client.close()
+
+
+@pytest.mark.parametrize("resend", [False, True], ids=["next_frame", "same_frame"])
+def test_a_station_goes_on_after_a_pair_acknowledged_too_late_was_stored(artefacts, tmp_path, monkeypatch, resend):
+    """A send that gave up (its acknowledgement later than give_up_after) withdrew its step; the server had
+    stored the pair all the same, so the next frame at that step was refused "already stored with another
+    obs/action" -- and so was every frame after it, for good (the station went back to that step each time)."""
+    import qoq.server.service as service
+    from qoq.client.resilient import Backoff
+
+    real, late = service.encode_score, []
+
+    def slow(r):  # the pair is stored; its answers (to the resends too) come after the station gave up
+        if r.trajectory_id == "late" and r.step == 1:
+            late.append(late[0] if late else time.monotonic() + 2.0)
+            time.sleep(max(0.0, late[0] - time.monotonic()))
+        return real(r)
+
+    monkeypatch.setattr(service, "encode_score", slow)
+    s = InProcess(artefacts.index, tmp_path / "store", aio=False)
+    try:
+        st = s.client.station("late", ack_timeout=0.3, backoff=Backoff(give_up_after=1.0))
+        frames = [([0.1 * k] * OBS_DIM, [0.0] * ACT_DIM) for k in range(5)]
+        assert st.send(*frames[0]).step == 0
+        with pytest.raises(ConnectionError):
+            st.send(*frames[1])
+        time.sleep(max(0.0, late[0] - time.monotonic()) + 0.2)  # (the late answers are sent)
+        if resend:  # the same frame again: a duplicate of the stored pair
+            r = st.send(*frames[1])
+            assert (r.step, r.duplicate) == (1, True)
+        got = [st.send(*f) for f in frames[2:]]
+        assert [(r.step, r.duplicate) for r in got] == [(2, False), (3, False), (4, False)]
+        stored = s.client.stored_pairs("late")
+        assert [p.step for p in stored] == [0, 1, 2, 3, 4]
+        obs = s.scorer.store.read_rows("obs", range(s.scorer.store.state.n_pairs))[:, 0]
+        np.testing.assert_allclose(sorted(obs), [0.1 * k for k in range(5)], atol=1e-6)  # each frame once
+    finally:
+        s.close()
