@@ -49,7 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--max-batch", type=positive_int, default=256, help="pairs per featurizer call at most")
     s.add_argument("--max-message-mb", type=positive_int, default=16,
                    help="largest request or reply (default: 16); a larger reply is refused naming a page size that fits")
-    s.add_argument("--workers", type=positive_int, default=64, help="concurrent RPCs (each open stream holds one)")
+    s.add_argument("--workers", type=positive_int, default=64, help="open streams at most (default: 64; one more is RESOURCE_EXHAUSTED); 8 more calls "
+                   "of other kinds are served beside them")
     s.add_argument("--archive-root", action="append", default=[], metavar="DIR",
                    help="RerankArchive may read archives under DIR only (repeatable; none: RerankArchive is refused "
                         "with PERMISSION_DENIED; '..' paths are INVALID_ARGUMENT, symlinks out PERMISSION_DENIED)")

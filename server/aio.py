@@ -33,7 +33,7 @@ from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
 from .auth import TokenAuth, handler_like
 from .errors import _abort, status_of
-from .exceptions import Unauthenticated
+from .exceptions import TooManyStreams, Unauthenticated
 from .handlers import add_scoring_service
 from .service import ScoringServicer, check_unknown, encode_score
 
@@ -200,6 +200,18 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
 
     async def ScoreStream(self, request_iterator: AsyncIterator[pb.Pair], context) -> AsyncIterator[pb.PairScore]:
         sync = self.sync
+        try:
+            sync.open_stream()
+        except TooManyStreams as e:
+            await context.abort(status_of(e), str(e))
+        try:
+            async for r in self._score_stream(request_iterator, context):
+                yield r
+        finally:
+            sync.close_stream()
+
+    async def _score_stream(self, request_iterator: AsyncIterator[pb.Pair], context) -> AsyncIterator[pb.PairScore]:
+        sync = self.sync
         accept = sync.accept
         out = _Outbox(self._relay)
         await context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
@@ -282,14 +294,14 @@ class AioRunning:
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
 
     async def _start(self, cfg, creds, limiter, service):
-        from .app import server_options
+        from .app import max_rpcs, server_options
 
         options = server_options(cfg)
         interceptors = [AioTokenAuth(self.auth)] if self.auth else []
         server = grpc.aio.server(interceptors=interceptors, options=options,
-                                 maximum_concurrent_rpcs=cfg.max_workers)
-        add_scoring_service(AioScoringServicer(ScoringServicer(self.scorer, limiter, self.auth, cfg.max_message_bytes),
-                                               self.pool), server)
+                                 maximum_concurrent_rpcs=max_rpcs(cfg))
+        sync = ScoringServicer(self.scorer, limiter, self.auth, cfg.max_message_bytes, cfg.max_workers)
+        add_scoring_service(AioScoringServicer(sync, self.pool), server)
         hs = aio_health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(hs, server)
         reflection.enable_server_reflection((service, health.SERVICE_NAME, reflection.SERVICE_NAME), server)

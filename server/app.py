@@ -100,6 +100,15 @@ def check_security(cfg: ServerConfig) -> None:
         load_tokens(cfg.tokens)  # a bad file fails here, before the store is opened and the featurizer started
 
 
+RESERVED_RPCS = 8  # calls beside the --workers streams (GetInfo, Finish, ListTrajectories, health, reflection)
+
+
+def max_rpcs(cfg: "ServerConfig") -> int:
+    """grpc's concurrent-call cap: the streams (``max_workers``, counted by the servicer) and the calls
+    kept for everything else."""
+    return cfg.max_workers + RESERVED_RPCS
+
+
 def server_options(cfg: "ServerConfig") -> list[tuple[str, object]]:
     """Both servers' channel options: message limits, one server per port, and keepalive pings from
     stations accepted down to every 1 s (the default, 5 min, would answer the client's 20 s pings on an
@@ -132,10 +141,10 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
         return AioRunning(scorer, cfg, creds, limiter, auth, SERVICE)
     interceptors = [auth] if auth else []
     options = server_options(cfg)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=cfg.max_workers, thread_name_prefix="qoq-rpc"),
-                         interceptors=interceptors, options=options, maximum_concurrent_rpcs=cfg.max_workers)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=max_rpcs(cfg), thread_name_prefix="qoq-rpc"),
+                         interceptors=interceptors, options=options, maximum_concurrent_rpcs=max_rpcs(cfg))
     limiter = StationLimiter(Limits(cfg.max_pairs_per_call, cfg.rate_limit, cfg.rate_burst), auth)
-    add_scoring_service(ScoringServicer(scorer, limiter, auth, cfg.max_message_bytes), server)
+    add_scoring_service(ScoringServicer(scorer, limiter, auth, cfg.max_message_bytes, cfg.max_workers), server)
     hs = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
     reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server)

@@ -12,6 +12,11 @@ class RateLimited(QueueFull):
     """A station sent more pairs (or bigger calls) than its limit allows (RESOURCE_EXHAUSTED)."""
 
 
+class TooManyStreams(QueueFull):
+    """Every stream slot (``--workers``) is taken (RESOURCE_EXHAUSTED: retry once one ends). Other calls keep
+    slots of their own: with every slot a stream, GetInfo, FinishTrajectory and health checks were refused too."""
+
+
 class CallTooLarge(InvalidInput):
     """A call with more pairs than this server ever takes in one (its queue, --max-pairs-per-call, the
     rate limit's burst): INVALID_ARGUMENT, since a retry could never pass -- split the call."""

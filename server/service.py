@@ -24,6 +24,7 @@ from .auth import TokenAuth
 from .core import LiveScorer, PairResult
 from .errors import rpc
 from .handlers import Undecodable
+from .exceptions import TooManyStreams
 from .limits import Limits, StationLimiter
 
 SETS = {pb.VALIDATION_SET_UNSPECIFIED: "positive", pb.POSITIVE: "positive", pb.NEGATIVE: "negative"}
@@ -89,15 +90,28 @@ def decode_trajectory(m: pb.TrajectoryData) -> Trajectory:
 
 class ScoringServicer(pb_grpc.ScoringServicer):
     def __init__(self, scorer: LiveScorer, limiter: StationLimiter | None = None, auth: TokenAuth | None = None,
-                 max_reply_bytes: int = 16 << 20) -> None:
+                 max_reply_bytes: int = 16 << 20, max_streams: int = 64) -> None:
         self.scorer = scorer
         self.max_reply_bytes = max_reply_bytes  # the server's grpc.max_send_message_length
+        self.max_streams, self._streams, self._streams_lock = max_streams, 0, threading.Lock()
         self.limiter = limiter or StationLimiter(Limits())
         self.auth = auth
 
     def token_guard(self, context: grpc.ServicerContext) -> Callable[[], None]:
         """Run per pair of a stream: UNAUTHENTICATED once the stream's token is revoked (see TokenAuth.guard)."""
         return self.auth.guard(context.invocation_metadata()) if self.auth else _nothing
+
+    def open_stream(self) -> None:
+        """Take a stream slot (both servers; :meth:`close_stream` gives it back), or TooManyStreams."""
+        with self._streams_lock:
+            if self._streams >= self.max_streams:
+                raise TooManyStreams(f"{self._streams} streams are open, the most this server takes (qoq serve "
+                                     "--workers): retry once one ends")
+            self._streams += 1
+
+    def close_stream(self) -> None:
+        with self._streams_lock:
+            self._streams -= 1
 
     def accept(self, pairs: Sequence[pb.Pair], station: str) -> list[Future]:
         """The one way in for pairs (both streams, ScorePairs; sync and aio): charge the station's rate,
@@ -116,6 +130,13 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         # A reader thread queues pairs as they arrive (clients may pipeline); results go back in order.
         # ``pending`` holds, in arrival order, the pairs' futures, then the reader's error or its end
         # (None). Each future wakes this thread once, when it is resolved (not when it is queued).
+        self.open_stream()
+        try:
+            yield from self._score_stream(request_iterator, context)
+        finally:
+            self.close_stream()
+
+    def _score_stream(self, request_iterator: Iterator[pb.Pair], context: grpc.ServicerContext) -> Iterator[pb.PairScore]:
         pending: deque = deque()
         cond = threading.Condition()
         station = self.limiter.station(context)  # ("" without a rate: nothing is charged to a station)

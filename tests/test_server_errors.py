@@ -707,3 +707,30 @@ def test_validation_demos_of_no_steps_or_the_wrong_rank_are_refused_with_what_is
         server.client.add_validation("v", np.zeros(5), np.zeros((1, 2)))
     with pytest.raises(ValueError, match="of one length"):
         server.client.add_validation("v", np.zeros((3, 5)), np.zeros((2, 2)))
+
+
+@pytest.mark.parametrize("aio", [False, True], ids=["sync", "aio"])
+def test_open_streams_at_the_limit_leave_other_calls_served(artefacts, tmp_path, aio):
+    """With --workers streams open, every other call (GetInfo, FinishTrajectory, ListTrajectories, the
+    health check) was refused RESOURCE_EXHAUSTED "Concurrent RPC limit exceeded!". The streams have their
+    own limit now, refused with a message naming it; other calls are served beside them."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    s = InProcess(artefacts.index, tmp_path / "store", max_workers=3, aio=aio)
+    try:
+        c = s.client
+        c.score_pairs([("done", 0, [0.0] * 5, [0.0] * 2)])
+        streams = [c.open(f"h{i}") for i in range(3)]
+        for st in streams:
+            assert st.send([0.0] * 5, [0.0] * 2).n_pairs == 1
+        with pytest.raises(grpc.RpcError) as e:
+            c.open("one_too_many").send([0.0] * 5, [0.0] * 2)
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "--workers" in e.value.details()
+        assert c.info().n_open_trajectories == 4
+        assert c.finish("done").trajectory.n_pairs == 1 and len(c.ranking()) == 4
+        health = health_pb2_grpc.HealthStub(c.channel).Check(health_pb2.HealthCheckRequest(service=""), timeout=10)
+        assert health.status == health_pb2.HealthCheckResponse.SERVING
+        streams[0].finish()
+        assert c.open("next").send([0.0] * 5, [0.0] * 2).n_pairs == 1  # a slot freed
+    finally:
+        s.close()
