@@ -20,7 +20,10 @@ SIM_MISSING = ("the MuJoCo harness needs the 'sim' extra: pip install torch==2.1
 def _require_sim() -> bool:
     try:
         import mujoco  # noqa: F401
-        import robosuite  # noqa: F401
+
+        from qoq.eval.env import import_robosuite
+
+        import_robosuite()  # (a bare import printed robosuite's five optional-extra warnings on every command)
     except ImportError as e:
         print(f"qoq: {SIM_MISSING} ({e})", file=sys.stderr)
         return False

@@ -204,7 +204,8 @@ def _pct(x: float | None) -> str:
 
 def format_diagnosis(out: dict) -> str:
     modes = sorted(out["modes"])
-    lines = [f"budget {out['budget']}; training trajectories by mode: {out['modes']}", "",
+    lines = [f"budget {out['budget']}; training trajectories by mode: {out['modes']}; of the checkpoints of "
+             f"training_id {out.get('training_id', 'unknown (a run before it was recorded)')}", "",
              "| variant | curation accuracy | kept bad demos by mode | mean rank by mode |", "|---|---|---|---|"]
     for name, v in out["variants"].items():
         if "skipped" in v:

@@ -49,7 +49,7 @@ class _DropImportNoise(logging.Filter):
         return not any(m in msg for m in _IMPORT_NOISE)
 
 
-def _import_robosuite():
+def import_robosuite():
     """Import robosuite without its optional-extra warnings and INFO chatter; real warnings stay."""
     logger = logging.getLogger("robosuite_logs")
     if not any(isinstance(f, _DropImportNoise) for f in logger.filters):
@@ -66,7 +66,7 @@ class CanEnv:
     task = "can"
 
     def __init__(self, seed: int | None = None, horizon: int = HORIZON) -> None:
-        suite = _import_robosuite()
+        suite = import_robosuite()
         controller = suite.load_composite_controller_config(robot="Panda")  # BASIC with OSC_POSE delta arm
         self.horizon = int(horizon)
         self._env = suite.make(

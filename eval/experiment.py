@@ -25,12 +25,13 @@ from qoq.indexer.trajectory import Trajectory
 from .behavior_retrieval import behavior_retrieval_scores
 from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
 from .folders import check_own_folder, mark_folder
-from .metrics import kendalls_w, mean_std
+from .metrics import kendalls_w, mean_std, pooled_success
 from .paired import (BAD_MODE_MIX, STORES, check_paired_dir, format_failure_mix, parse_failure_mix, with_context,
                      write_paired)
 
 log = logging.getLogger(__name__)
 ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
+DIAGNOSIS = ("diagnosis.md", "diagnosis.json", "plots/score_by_phase.png")  # qoq eval diagnose's files
 METHODS = ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data")
 
 
@@ -176,8 +177,10 @@ class Runner:
             fresh = stats_differ(stats, self.cfg) or not all((d / name).is_dir() for name in STORES)
         if fresh:  # results of another recording go first: a rerun stopped now must not leave them beside it
             check_paired_dir(d)  # (what write_paired will replace, checked before anything goes)
-            for name in ("results.json", "results.md", "diagnosis.md", "plots/score_by_phase.png"):  # (diagnose's)
+            for name in ("results.json", "results.md", *DIAGNOSIS):
                 (self.out / name).unlink(missing_ok=True)
+            for png in (self.out / "plots").glob("*.png"):  # (an interrupted re-recording left the old run's)
+                png.unlink()
             stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env,
                                  failure_mix=self.cfg.failure_mix)
         full = read_zarr(d / "validation.zarr")
@@ -225,6 +228,18 @@ class Runner:
             eng.add_validation(negative, "negative", progress=self.progress)
         return eng
 
+    def _drop_other_diagnosis(self) -> None:
+        """``qoq eval diagnose``'s files describe the checkpoints of the run before: a run that trains others
+        (another training_id) removes them (they stayed beside the new results, their training_id unshown)."""
+        before = self.out / "results.json"
+        try:
+            same = json.loads(before.read_text()).get("training_id") == self.cfg.training_id()
+        except (OSError, ValueError, AttributeError):
+            same = False
+        if not same:
+            for name in DIAGNOSIS:
+                (self.out / name).unlink(missing_ok=True)
+
     def _tick(self, name: str, t0: float) -> None:
         self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
 
@@ -247,6 +262,7 @@ class Runner:
     def _run(self) -> dict:
         t_start = time.perf_counter()
         cfg = self.cfg
+        self._drop_other_diagnosis()
         t0 = time.perf_counter()
         train, val_full, val_gm, data_stats = self.data()
         self._tick("data", t0)
@@ -287,6 +303,7 @@ class Runner:
             log.info("seed %d curation accuracy: %s", seed, {m: round(acc[m][-1], 4) for m in METHODS})
             if seed == 0:
                 score_dump = {"pair_scores": scores["max"], "br": br}
+                n_gradient_params = eng.featurizer.n_params
             record = {"seed": seed, "curation_accuracy": {m: acc[m][-1] for m in METHODS}, "success_rate": {}}
             for m in METHODS:
                 t0 = time.perf_counter()
@@ -317,8 +334,10 @@ class Runner:
             "data": {k: v for k, v in data_stats.items() if k != "trajectory_meta"},
             "n_train_trajectories": len(train), "n_train_pairs": sum(len(t) for t in train),
             "n_successful_train_trajectories": int(sum(labels.values())),
+            "n_gradient_params": n_gradient_params,
             "methods": {m: {"curation_accuracy": mean_std(acc[m]), "success_rate": mean_std(succ[m])} for m in METHODS},
             "kendall_w": {m: kendalls_w(r) for m, r in rankings.items()},
+            "pooled_success": pooled_success(per_seed, METHODS),
             "ablations": ablations,
             "per_seed": per_seed,
             "timings_s": {**self.timings, "total": time.perf_counter() - t_start},

@@ -1,6 +1,8 @@
-"""Evaluation metrics: curation accuracy (paper Table I) and Kendall's W (paper appendix)."""
+"""Evaluation metrics: curation accuracy (paper Table I), Kendall's W (paper appendix), and success rates'
+Wilson intervals and Fisher's exact tests."""
 from __future__ import annotations
 
+import math
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -71,3 +73,47 @@ def mean_std(values: Sequence[float]) -> dict:
     if len(v) == 0:
         return {"mean": float("nan"), "std": float("nan"), "n": 0, "values": list(values)}
     return {"mean": float(v.mean()), "std": float(v.std(ddof=0)), "n": int(len(v)), "values": [float(x) for x in values]}
+
+
+Z95 = 1.959963984540054  # the standard normal's 97.5th percentile
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a success rate of ``k`` in ``n`` (95 % by default); (nan, nan) for n = 0."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p, z2 = k / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def fisher_exact(k1: int, n1: int, k2: int, n2: int) -> float:
+    """Two-sided p of Fisher's exact test of k1/n1 vs k2/n2 successes: the probability, given the margins,
+    of every table no likelier than the one seen (as scipy.stats.fisher_exact and R's fisher.test)."""
+    total, succ = n1 + n2, k1 + k2
+    lo, hi = max(0, succ - n2), min(succ, n1)
+
+    def logp(x: int) -> float:  # hypergeometric: x successes in the first group
+        return (_lcomb(n1, x) + _lcomb(n2, succ - x)) - _lcomb(total, succ)
+
+    seen = logp(k1)
+    tables = [logp(x) for x in range(lo, hi + 1)]
+    return min(1.0, sum(math.exp(t) for t in tables if t <= seen + 1e-7))
+
+
+def _lcomb(n: int, k: int) -> float:
+    return math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
+
+
+def pooled_success(per_seed: Sequence[Mapping], methods: Sequence[str], against: str = "qoq") -> dict:
+    """Each method's rollouts pooled over the seeds: successes, episodes, the Wilson 95 % interval and
+    Fisher's exact p against ``against`` (all from the same initialisations); {} without episode lists."""
+    if not per_seed or any("episodes" not in r for r in per_seed):
+        return {}
+    counts = {m: (sum(sum(r["episodes"][m]) for r in per_seed), sum(len(r["episodes"][m]) for r in per_seed))
+              for m in methods}
+    k0, n0 = counts[against]
+    return {m: {"successes": k, "episodes": n, "wilson95": list(wilson_interval(k, n)),
+                "fisher_p_vs_" + against: None if m == against else fisher_exact(k, n, k0, n0)}
+            for m, (k, n) in counts.items()}

@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 
 BAD_MODE_MIX = (("toss", 0.6), ("drop", 0.2), ("wrong_bin", 0.2))  # the default share of each failure mode
 FAILURE_MODES = tuple(m for m in MODES if m != "good")
+VAL_SPARE = 3  # validation initialisations tried per demo wanted (one that never succeeds is left out)
 MAX_TRIES = 4  # recordings per demo before keeping one whose simulator label disagrees with its role
 VAL_SEED_OFFSET = 1_000_000  # validation initialisations: a range disjoint from the training pairs
 SEED_STRIDE = 10_000_000  # each dataset seed gets its own range of initialisations
@@ -94,8 +95,9 @@ def bad_modes(n_pairs: int, seed: int = 0, mix=BAD_MODE_MIX) -> list[str]:
 
 
 def _record(env: CanEnv, init_seed: int, mode: str, want_success: bool, noise_rng: np.random.Generator,
-            noise_std: float, stats: Counter) -> Trajectory:
-    """Record until the simulator's label matches ``want_success`` (at most MAX_TRIES times)."""
+            noise_std: float, stats: Counter, keep: bool = True) -> Trajectory | None:
+    """Record until the simulator's label matches ``want_success`` (at most MAX_TRIES times); then the
+    last try (``keep``) or None."""
     for attempt in range(MAX_TRIES):
         traj = record_demo(env, init_seed, mode, int(noise_rng.integers(2**31)), noise_std)
         traj.meta["attempt"] = attempt
@@ -104,6 +106,8 @@ def _record(env: CanEnv, init_seed: int, mode: str, want_success: bool, noise_rn
             stats[f"{mode}_first_try_{'success' if traj.success else 'failure'}"] += 1
         if traj.success == want_success:
             return traj
+    if not keep:
+        return None
     stats[f"{mode}_kept_mislabelled"] += 1
     log.warning("init %d mode %s: simulator label %s after %d tries; kept", init_seed, mode,
                 traj.success, MAX_TRIES)
@@ -149,11 +153,23 @@ def make_paired(
         traj.trajectory_id = f"demo_{k}"
 
     validation: list[Trajectory] = []
-    for j, init in enumerate(tqdm(validation_init_seeds(n_validation, seed), desc="validation demos",
-                                  disable=not progress)):
-        traj = _record(env, init, "good", True, noise_rng, noise_std, counts)
-        traj.trajectory_id = f"val_{j}"
+    bar = tqdm(total=n_validation, desc="validation demos", disable=not progress)
+    for init in validation_init_seeds(VAL_SPARE * n_validation, seed):  # (the first n_validation when all succeed)
+        if len(validation) == n_validation:
+            break
+        traj = _record(env, init, "good", True, noise_rng, noise_std, counts, keep=False)
+        if traj is None:  # (it was kept as a positive validation demo, failed: the set holds successes only)
+            counts["validation_left_out"] += 1
+            log.warning("validation init %d: no success in %d tries; left out, the next initialisation instead",
+                        init, MAX_TRIES)
+            continue
+        traj.trajectory_id = f"val_{len(validation)}"
         validation.append(traj)
+        bar.update()
+    bar.close()
+    if len(validation) < n_validation:
+        raise RuntimeError(f"only {len(validation)} of {n_validation} validation demos succeeded in "
+                           f"{VAL_SPARE * n_validation} initialisations: the scripted expert fails this task setup")
 
     stats = _summarise(train, validation, counts, time.perf_counter() - t0, seed, noise_std)
     stats["failure_mix"] = format_failure_mix(failure_mix)

@@ -10,6 +10,8 @@ from qoq.indexer.engine import Engine
 from qoq.indexer.scoring import split_by_trajectory
 from qoq.indexer.trajectory import Trajectory
 
+from .metrics import pooled_success
+
 # The paper's Robomimic Can-paired numbers (Table I, Fig. 2); Kendall's W is from its appendix table,
 # which is of the multi-object curation experiment (real robot), not of Can.
 PAPER = {
@@ -32,6 +34,35 @@ def _pct(ms: dict) -> str:
     return f"{100 * ms['mean']:.1f} ± {100 * ms['std']:.1f}{short}"
 
 
+def _pooled_table(results: dict) -> list[str]:
+    """Every method's rollouts pooled over the seeds, with a Wilson 95 % interval and Fisher's exact test
+    against QoQ (a mean +- std over 3 seeds reads far tighter than what 150 rollouts can tell apart)."""
+    pooled = pooled_success(results.get("per_seed", []), list(results["methods"]))
+    if not pooled:
+        return []
+    rows = ["## Success over all rollouts (pooled over seeds; every method from the same initialisations)", "",
+            "| Method | successes / rollouts | % | Wilson 95 % interval | Fisher's exact p vs QoQ (two-sided) |",
+            "|---|---|---|---|---|"]
+    for m, v in pooled.items():
+        lo, hi = v["wilson95"]
+        p = v["fisher_p_vs_qoq"]
+        rate = f"{100 * v['successes'] / v['episodes']:.1f}" if v["episodes"] else "—"
+        rows.append(f"| {LABEL[m]} | {v['successes']} / {v['episodes']} | {rate} | "
+                    + (f"{100 * lo:.1f} – {100 * hi:.1f}" if lo == lo else "—") + " | "
+                    + ("—" if p is None else f"{p:.2g}") + " |")
+    return rows + [""]
+
+
+def _k_text(results: dict) -> str:
+    """OPORP's k, and whether it compressed the chosen layers' gradients at all."""
+    k, n = results["config"]["proj_dim"], results.get("n_gradient_params")
+    if k is None:
+        return "exact gradients" + (f" ({n:,} parameters)" if n else "")
+    if n is not None and n <= k:
+        return f"OPORP k = {k} (no fewer bins than the {n:,} gradient parameters: not compressed)"
+    return f"OPORP k = {k}" + (f" ({n:,} gradient parameters)" if n else "")
+
+
 def _paper(kind: str, m: str) -> str:
     v = PAPER[kind].get(m)
     if v is None:
@@ -52,7 +83,7 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
         f"successful, {results['n_train_pairs']} pairs), {cfg['n_validation']} validation demos, "
         f"{len(results['seeds'])} seeds, {cfg['rollouts']} rollouts per policy, budget N = {results['budget']} "
         f"trajectories ({results['pair_budget']} pairs for pair-wise methods). Policy: {cfg['policy']} "
-        f"(width {cfg['width']}, history {cfg['history']}, {cfg['train_steps']} steps), OPORP k = {cfg['proj_dim']}.",
+        f"(width {cfg['width']}, history {cfg['history']}, {cfg['train_steps']} steps), {_k_text(results)}.",
         f"Scripted expert: good demos succeed {100 * results['data'].get('scripted_success_rate', float('nan')):.1f} % "
         f"on the first try; bad demos fail {100 * results['data'].get('bad_failure_rate', float('nan')):.1f} % "
         f"(failure modes: {_mix_text(cfg.get('failure_mix'), results['data'].get('modes'))}).",
@@ -69,7 +100,7 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
     for m, r in results["methods"].items():
         lines.append(f"| {LABEL[m]} | {_pct(r['curation_accuracy'])} | {_paper('curation_accuracy', m)} | "
                      f"{_pct(r['success_rate'])} | {_paper('success_rate', m)} |")
-    lines += ["| Flow Retrieval | not run (needs images) | 56.9 ± 0.2 | — | 76.0 |", "",
+    lines += ["| Flow Retrieval | not run (needs images) | 56.9 ± 0.2 | — | 76.0 |", "", *_pooled_table(results),
               "Behavior Retrieval here is its retrieval step (Du et al., 2023): a VAE over the state-action pairs of "
               "the training and validation demos, each training pair scored by its latent distance to the nearest "
               "validation pair, the closest pairs kept; its policy trains on those pairs alone (no co-training on "
@@ -157,7 +188,8 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
         ns = [int(n) for n in sweep]
         for m in next(iter(sweep.values())):
             a.plot(ns, [100 * sweep[n][m] for n in sweep], marker="o", label=LABEL.get(m, m))
-        a.axvline(results["budget"], color="k", ls=":", label="# successes")
+        a.axvline(results["budget"], color="k", ls=":", label=f"the run's budget N = {results['budget']}")
+        a.set_title("Curation accuracy by budget (seed 0)")
         a.set_xlabel("curation budget N (trajectories)")
         a.set_ylabel("curation accuracy (%)")
         a.legend()
@@ -167,19 +199,20 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
         written.append("accuracy_vs_budget.png")
 
     if dump:
-        written += score_plots(plots, train, dump["pair_scores"])
+        written += score_plots(plots, train, dump["pair_scores"], budget=results["budget"])
     return written
 
 
-def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarray, n_curves: int = 4) -> list[str]:
-    """Histogram of trajectory scores (good vs bad) and per-step score curves of a few of each; the
-    names of the files written."""
+def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarray, n_curves: int = 4,
+                budget: int | None = None) -> list[str]:
+    """Histogram of trajectory scores (good vs bad, the cut at ``budget``: default, the paper's) and
+    per-step score curves of a few of each; the names of the files written."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ranking = Engine.ranking(train, pair_scores)
+    ranking = Engine.ranking(train, pair_scores, budget)  # (without it the cut was the default N's, not the run's)
     labels = {t.trajectory_id: t.success for t in train}
     good = [r.score for r in ranking if labels[r.trajectory_id]]
     bad = [r.score for r in ranking if not labels[r.trajectory_id]]
@@ -189,7 +222,7 @@ def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarra
     a.hist(bad, bins, alpha=0.6, label=f"failed ({len(bad)})", color="C3")
     cut = [r.score for r in ranking if r.selected]
     if cut:
-        a.axvline(min(cut), color="k", ls=":", label="top-N cut")
+        a.axvline(min(cut), color="k", ls=":", label=f"top-N cut (N = {len(cut)})")
     a.set_xlabel("trajectory QoQ score (mean of pair scores)")
     a.set_ylabel("trajectories")
     a.legend()

@@ -56,3 +56,94 @@ def test_a_seed_left_out_of_a_mean_is_counted_in_the_report():
     assert _pct(mean_std([float("nan"), 0.7])) == "70.0 (1 of 2 seeds)"
     assert _pct(mean_std([float("nan")])) == "— (0 of 1 seeds)"
     assert _pct(mean_std([0.25])) == "25.0"
+
+
+def test_the_score_plot_cuts_at_the_run_budget_and_the_k_line_says_what_k_did(tmp_path, monkeypatch):
+    """score_distribution.png drew its top-N cut at the default budget (the number of successes), not the
+    run's --budget; results.md said "OPORP k = 8192" also where k was no fewer bins than the parameters."""
+    import numpy as np
+
+    from qoq.eval import report
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.trajectory import Trajectory
+
+    seen, real = [], Engine.ranking
+    monkeypatch.setattr(Engine, "ranking", staticmethod(lambda t, s, budget=None: seen.append(budget) or real(t, s, budget)))
+    train = [Trajectory(f"t{i}", np.zeros((3, 2)), np.zeros((3, 1)), i % 2 == 0) for i in range(4)]
+    report.score_plots(tmp_path, train, np.arange(12, dtype=float), budget=1)
+    assert seen == [1]
+    k = {"config": {"proj_dim": 8192}}
+    assert report._k_text({**k, "n_gradient_params": 6830}).startswith("OPORP k = 8192 (no fewer bins than the 6,830")
+    assert report._k_text({**k, "n_gradient_params": 10000}) == "OPORP k = 8192 (10,000 gradient parameters)"
+    assert report._k_text({"config": {"proj_dim": None}, "n_gradient_params": 50}) == "exact gradients (50 parameters)"
+
+
+def test_a_validation_initialisation_that_never_succeeds_is_left_out_not_kept(monkeypatch):
+    """Its last (failed) try was kept as a positive validation demo, with only a log line."""
+    import numpy as np
+
+    from qoq.eval import paired
+    from qoq.indexer.trajectory import Trajectory
+
+    never = paired.validation_init_seeds(1)[0]  # the first validation initialisation fails every try
+
+    def fake(env, init_seed, mode, noise_seed, noise_std=0.0):
+        ok = (mode == "good") != (init_seed == never)
+        return Trajectory("x", np.zeros((3, 2)), np.zeros((3, 1)), ok, {"mode": mode, "can_location": "bin"})
+
+    monkeypatch.setattr(paired, "record_demo", fake)
+    train, val, stats = paired.make_paired(2, n_validation=2, progress=False, env=object(), return_stats=True,
+                                           failure_mix=(("toss", 1.0),))
+    assert [t.trajectory_id for t in val] == ["val_0", "val_1"] and all(t.success for t in val)
+    assert stats["attempts"]["validation_left_out"] == 1 and "good_kept_mislabelled" not in stats["attempts"]
+    assert len(train) == 4
+
+
+def test_eval_commands_do_not_print_robosuites_import_warnings(tmp_path):
+    """The sim check imported robosuite bare, before the filter of its optional-extra warnings: five
+    '[robosuite WARNING]' lines on every eval command, also one refused at once."""
+    import subprocess
+    import sys
+
+    import pytest
+
+    pytest.importorskip("robosuite")
+    (tmp_path / "f").write_text("x")
+    r = subprocess.run([sys.executable, "-m", "qoq.cli", "eval", "make-paired", "--out", str(tmp_path / "f"),
+                        "--pairs", "1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "refusing to replace it" in r.stderr
+    assert "robosuite WARNING" not in r.stderr + r.stdout
+
+
+def test_wilson_and_fisher_against_a_brute_force_reference_and_published_values():
+    """Success rates get intervals and tests (results.md had a mean +- population std over 3 seeds only)."""
+    import itertools
+    import math
+
+    from qoq.eval.metrics import fisher_exact, pooled_success, wilson_interval
+
+    def fisher_reference(k1, n1, k2, n2):  # every table with these margins, by enumeration of outcomes' counts
+        probs = {}
+        for x in range(0, n1 + 1):
+            y = k1 + k2 - x
+            if 0 <= y <= n2:
+                probs[x] = math.comb(n1, x) * math.comb(n2, y) / math.comb(n1 + n2, k1 + k2)
+        return sum(p for p in probs.values() if p <= probs[k1] * (1 + 1e-9))
+
+    for k1, n1, k2, n2 in itertools.product((0, 3, 9, 10), (10,), (0, 5, 12), (12,)):
+        assert abs(fisher_exact(k1, n1, k2, n2) - fisher_reference(k1, n1, k2, n2)) < 1e-12
+    # scipy.stats.fisher_exact / binomtest(...).proportion_ci(method="wilson"), run once by hand
+    assert abs(fisher_exact(141, 150, 118, 150) - 0.00015827154050862124) < 1e-12
+    assert abs(fisher_exact(141, 150, 145, 150) - 0.4126507145911408) < 1e-10
+    assert abs(fisher_exact(148, 150, 83, 150) / 9.039179492629716e-22 - 1) < 1e-8
+    np_ = [wilson_interval(141, 150), wilson_interval(0, 5), wilson_interval(5, 5)]
+    want = [(0.8899102291652979, 0.9681159557907947), (0.0, 0.43448246478317476), (0.5655175352168251, 1.0)]
+    for got, w in zip(np_, want):
+        assert abs(got[0] - w[0]) < 1e-12 and abs(got[1] - w[1]) < 1e-12
+    per_seed = [{"episodes": {"qoq": [True, True, False], "random": [False, False, True]}},
+                {"episodes": {"qoq": [True, True], "random": [True, False]}}]
+    pooled = pooled_success(per_seed, ["qoq", "random"])
+    assert (pooled["qoq"]["successes"], pooled["qoq"]["episodes"], pooled["random"]["successes"]) == (4, 5, 2)
+    assert pooled["qoq"]["fisher_p_vs_qoq"] is None
+    assert abs(pooled["random"]["fisher_p_vs_qoq"] - fisher_reference(2, 5, 4, 5)) < 1e-12
+    assert pooled_success([{"success_rate": {}}], ["qoq"]) == {}  # (committed runs from before episodes were kept)

@@ -300,6 +300,16 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path, capsys):
     assert main(["eval", "diagnose", "--results", str(out), "--rollouts", "2"]) == 2
     assert "name them with --retrain" in capsys.readouterr().err
     assert (out / "diagnosis.json").read_text() == kept
+    # (found by a review) a rerun that trains other checkpoints (the same demos) left the diagnosis of the old
+    # ones beside its results, their training_id unshown; results.md names k beside the gradient parameters
+    assert f"training_id {run_id}" in (out / "diagnosis.md").read_text()
+    assert main(["eval", "paper", "--seeds", "1", "--out", str(out), "--pairs", "3", "--validation", "2",
+                 "--rollouts", "1", "--rollout-horizon", "10", "--train-steps", "11", "--br-steps", "10",
+                 "--ks", "256", "--width", "32", "--no-ablation-training", "--rollout-workers", "1",
+                 "--proj-dim", "512", "--budget", "2"]) == 0
+    assert not [n for n in ("diagnosis.md", "diagnosis.json", "plots/score_by_phase.png") if (out / n).exists()]
+    n_params = json.loads((out / "results.json").read_text())["n_gradient_params"]
+    assert f"OPORP k = 512 ({n_params:,} gradient parameters)" in (out / "results.md").read_text()
 
 
 def test_diagnose_keeps_retrained_variants_only_of_this_recording_and_these_settings(capsys):
