@@ -335,11 +335,28 @@ class AioRunning:
             self.scorer.close()
 
     def _end_loop(self) -> None:
-        """Stop the loop thread and close the loop (its selector and self-pipe: 3 fds per server otherwise)."""
+        """Stop the loop thread and close the loop (its selector and self-pipe: 3 fds per server otherwise),
+        once the tasks left on it (streams' readers the stop cancelled) have run their cancellation: a loop
+        stopped under them logged "Task was destroyed but it is pending!" for each."""
+        if self._thread.is_alive():
+            try:
+                asyncio.run_coroutine_threadsafe(_drain(), self.loop).result(10)
+            except Exception:  # noqa: BLE001 -- (a loop that cannot drain is stopped all the same)
+                log.warning("tasks of the aio server did not end within 10 s of its stop")
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._thread.join(timeout=10)
         if not self._thread.is_alive():
             self.loop.close()
+
+
+async def _drain(timeout: float = 5.0) -> None:
+    """Cancel the loop's other tasks, wait for them, and close its async generators."""
+    tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+    for t in tasks:
+        t.cancel()
+    if tasks:
+        await asyncio.wait(tasks, timeout=timeout)
+    await asyncio.get_running_loop().shutdown_asyncgens()
 
 
 __all__ = ["AioRunning"]

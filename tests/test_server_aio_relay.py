@@ -7,6 +7,7 @@ import threading
 from concurrent.futures import Future
 
 from qoq.server.aio import _EOF, _Outbox, _Relay
+from server_fixtures import artefacts  # noqa: F401
 
 
 def _count_wakeups(loop: asyncio.AbstractEventLoop) -> list:
@@ -88,3 +89,46 @@ def test_results_for_a_stream_that_ended_are_dropped_without_waking_the_loop():
     box, closed_wakeups, wakeups, errors = asyncio.run(run())
     assert len(box.pending) == 0 and closed_wakeups == 0  # nothing kept, no loop wake-up for a closed stream
     assert wakeups == 1 and not errors
+
+
+def test_a_server_stopped_under_busy_streams_leaves_no_pending_task_behind(artefacts, tmp_path):
+    """SIGTERM while 40 aio streams pipelined pairs: the loop was stopped under the streams' reader tasks
+    the stop had cancelled, and stderr got "Task was destroyed but it is pending!" for each (12-19 lines)."""
+    import asyncio
+    import signal
+
+    import grpc
+
+    from qoq.client import aio
+    from server_fixtures import start_subprocess
+
+    p, addr = start_subprocess(artefacts.index, tmp_path / "store", "--insecure")
+    try:
+        async def main() -> None:
+            async with await aio.connect(addr) as c:
+                streams = [c.open(f"m{i}") for i in range(40)]
+
+                async def pump(st) -> None:
+                    try:
+                        for k in range(100000):
+                            await st.send_async([0.1 + k * 1e-4] * 5, [0.2] * 2)
+                            while st.outstanding > 8:
+                                await st.receive()
+                    except (grpc.RpcError, asyncio.CancelledError, ConnectionError):
+                        pass
+
+                tasks = [asyncio.ensure_future(pump(st)) for st in streams]
+                await asyncio.sleep(3.0)
+                p.send_signal(signal.SIGTERM)
+                await asyncio.get_running_loop().run_in_executor(None, p.wait, 60)
+                for st in streams:
+                    st.cancel()
+                await asyncio.gather(*tasks)
+
+        asyncio.run(asyncio.wait_for(main(), 120))
+        err = p.stderr.read()
+        assert p.returncode == 0 and "Task was destroyed" not in err, err[-2000:]
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait(timeout=30)
