@@ -4,7 +4,7 @@
 
 Builds a synthetic archive, trains a small MLP briefly, builds a validation index, then times each
 path end to end (Ray times include actor start-up and the engine load in each actor) and checks that
-every path gives the same scores.
+every path gives the same pair scores to ``SCORE_TOLERANCE`` (exits 1 otherwise).
 """
 from __future__ import annotations
 
@@ -22,6 +22,8 @@ from conftest import synthetic_trajectories  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
 import results_file  # noqa: E402
+
+SCORE_TOLERANCE = 1e-5  # float32 noise of other featurizer batches (blocks cut them elsewhere): ~1e-7 measured
 
 
 def main() -> None:
@@ -80,6 +82,9 @@ def main() -> None:
         rows[f"ray_{workers}_workers_pairs_per_s"] = pairs / dt
         rows[f"ray_{workers}_workers_max_abs_diff"] = float(np.max(np.abs(got - ref)))
     ray.shutdown()
+    worst = max(rows[f"ray_{w}_workers_max_abs_diff"] for w in (1, 2))
+    if worst > SCORE_TOLERANCE:  # (blocks cut the featurizer's batches elsewhere: float32 noise, ~1e-7, not more)
+        raise SystemExit(f"Ray's pair scores differ from single-process ones by {worst:.1e} > {SCORE_TOLERANCE:g}")
     rows["scaling_efficiency_2_vs_1"] = rows["ray_2_workers_pairs_per_s"] / (2 * rows["ray_1_workers_pairs_per_s"])
     out = results_file.write(a.out, rows)
     print(f"wrote {out}")

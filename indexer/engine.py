@@ -215,22 +215,24 @@ class Engine:
     def score_chunks(self, trajectories: Sequence[Trajectory], aggregates: Sequence[Aggregate] = ("max",),
                      chunk_pairs: int | None = None, chunk_trajectories: int | None = None,
                      index: ValidationIndex | None = None, featurize_lock: AbstractContextManager | None = None,
-                     on_batch: Callable[[int], object] | None = None) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+                     on_batch: Callable[[int], object] | None = None, zero_gradients: dict[str, int] | None = None,
+                     ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
         """Score ``trajectories`` a chunk at a time: yields ``(trajectories done, {aggregate: the chunk's
         pair scores})``. A chunk is ``chunk_trajectories`` trajectories, else about ``chunk_pairs`` pairs
         (see :meth:`score`). ``index``: score against it instead of ``self.index`` (a copy, so that a
         live server's validation updates do not reach a job under way); ``featurize_lock`` is held
         while each chunk is featurized (a shared featurizer). Zero-gradient pairs are warned about once
-        the last chunk is scored. Bad input is refused by this call, before the first chunk is asked for."""
+        the last chunk is scored -- or, given ``zero_gradients``, put in it (id -> pairs) for the caller to tell.
+        Bad input is refused by this call, before the first chunk is asked for."""
         trajectories = list(trajectories)
         validate_all(trajectories, self.obs_dim, self.action_dim)  # (all of them before any work)
         return self._score_chunks(trajectories, aggregates, chunk_pairs, chunk_trajectories, index, featurize_lock,
-                                  on_batch)
+                                  on_batch, zero_gradients)
 
     def _score_chunks(self, trajectories: list[Trajectory], aggregates: Sequence[Aggregate], chunk_pairs: int | None,
                       chunk_trajectories: int | None, index: ValidationIndex | None,
-                      featurize_lock: AbstractContextManager | None,
-                      on_batch: Callable[[int], object] | None) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+                      featurize_lock: AbstractContextManager | None, on_batch: Callable[[int], object] | None,
+                      zero_out: dict[str, int] | None = None) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
         if chunk_pairs is None:
             chunk_pairs = max(256, (512 << 20) // (4 * self.featurizer.dim))
         chunks, cur, n = [], [], 0
@@ -243,7 +245,7 @@ class Engine:
         if cur:
             chunks.append(cur)
         index = self.index if index is None else index
-        zero: dict[str, int] = {}  # trajectory id -> its pairs with no gradient w.r.t. the chosen layers
+        zero: dict[str, int] = {} if zero_out is None else zero_out  # id -> its pairs with no gradient
         done = 0
         for chunk in chunks:
             with featurize_lock if featurize_lock is not None else nullcontext():
@@ -251,7 +253,8 @@ class Engine:
             zero.update(f.zero_gradients())
             done += len(chunk)
             yield done, {a: pair_scores(index, f.vectors, a) for a in aggregates}
-        warn_zero_gradients(zero)
+        if zero_out is None:
+            warn_zero_gradients(zero)
 
     def rank(self, trajectories: Sequence[Trajectory], budget: int | None = None, aggregate: Aggregate = "max",
              progress: bool = False) -> tuple[list[TrajectoryScore], np.ndarray]:

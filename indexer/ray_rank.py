@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from typing import Sequence
 
 import numpy as np
@@ -68,24 +69,30 @@ class _FeaturizeActor:
         self.aggregate = aggregate
 
     def __call__(self, batch: dict) -> dict:
-        order, tids, blobs, errors = [], [], [], []
+        order, tids, blobs, errors, zeros = [], [], [], [], []
         for k in range(len(batch["start"])):
             trajs = _decode(batch, k)
-            try:  # Engine.score: chunked to ~512 MB of vectors, as the local engine (an exact index's are large)
-                scores = self.engine.score(trajs, (self.aggregate,))[self.aggregate]
+            try:  # chunked to ~512 MB of vectors, as the local engine (an exact index's are large)
+                parts, zero = [], {}
+                for _, part in self.engine.score_chunks(trajs, (self.aggregate,), zero_gradients=zero):
+                    parts.append(part[self.aggregate])
+                scores = np.concatenate(parts)
             except QoQError as e:  # a data error is the driver's one-line error, not an actor's traceback
                 order.append(int(batch["start"][k]))
                 tids.append("")
                 blobs.append(b"")
                 errors.append(str(e))
+                zeros.append(0)
                 continue
             for i, (t, part) in enumerate(zip(trajs, split_by_trajectory(scores, [len(t) for t in trajs]))):
                 order.append(int(batch["start"][k]) + i)
                 tids.append(t.trajectory_id)
                 blobs.append(np.asarray(part, np.float64).tobytes())
                 errors.append("")
+                zeros.append(zero.get(t.trajectory_id, 0))  # (warned on the driver: a worker's log is not seen)
         return {"order": np.asarray(order, np.int64), "trajectory_id": np.asarray(tids, dtype=object),
-                "pair_scores": np.asarray(blobs, dtype=object), "error": np.asarray(errors, dtype=object)}
+                "pair_scores": np.asarray(blobs, dtype=object), "error": np.asarray(errors, dtype=object),
+                "zero_pairs": np.asarray(zeros, np.int64)}
 
 
 def _blocks(trajectories: Sequence[Trajectory], per_block: int) -> list[dict]:
@@ -119,6 +126,18 @@ def _decode(batch: dict, k: int) -> list[Trajectory]:
             for t, o, a, c in zip(ids, np.split(obs, cuts), np.split(act, cuts), ctx)]
 
 
+WORKER_RETRIES = 2  # restarts of a worker that died, and retries of the block it held, before the job fails
+
+
+def _worker_failure(e: Exception, per_block: int) -> str:
+    """One line for a Ray job whose workers kept dying (a crash or out-of-memory kill in the policy, a
+    worker that cannot start): Ray's own message is a multi-line traceback."""
+    first = next((line.strip() for line in str(e).splitlines() if line.strip()), type(e).__name__)
+    return (f"Ray workers failed {WORKER_RETRIES + 1} times on the same block of {per_block} trajectories "
+            f"({type(e).__name__}: {first[:300]}); run it with --engine local to see the error, or give each worker "
+            "more memory (a smaller --block-size or --batch-size)")
+
+
 def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], aggregate: Aggregate = "max",
               num_workers: int = 2, batch_size: int = 64, checkpoint: str | None = None,
               trajectories_per_block: int = 16, threads_per_worker: int = 1,
@@ -127,7 +146,7 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
     ray = _ray()
     trajectories = list(trajectories)
     # on the driver first: a mismatched checkpoint or wrong dims are one clear error, not an actor's traceback
-    from .engine import Engine
+    from .engine import Engine, warn_zero_gradients
 
     eng = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint, device="cpu")  # (no GPU context here)
     validate_all(trajectories, eng.obs_dim, eng.action_dim)
@@ -145,17 +164,27 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
                      log_to_driver=False, configure_logging=False)
     if num_gpus is None:
         num_gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
-    ds = ray.data.from_items(_blocks(trajectories, trajectories_per_block))
-    ds = ds.map_batches(
-        _FeaturizeActor, batch_size=1, batch_format="numpy",
-        fn_constructor_kwargs={"index_dir": str(index_dir), "batch_size": batch_size, "checkpoint": checkpoint,
-                               "aggregate": aggregate, "threads": threads_per_worker},
-        compute=ray.data.ActorPoolStrategy(size=num_workers), num_cpus=1, num_gpus=num_gpus,
-    )
-    rows = ds.take_all()
+    blocks = ray.data.from_items(_blocks(trajectories, trajectories_per_block))
+    kw = dict(batch_size=1, batch_format="numpy",  # (absolute paths: a `ray start` cluster's workers run elsewhere)
+              fn_constructor_kwargs={"index_dir": os.path.abspath(index_dir), "batch_size": batch_size,
+                                     "checkpoint": None if checkpoint is None else os.path.abspath(checkpoint),
+                                     "aggregate": aggregate, "threads": threads_per_worker},
+              compute=ray.data.ActorPoolStrategy(size=num_workers), num_cpus=1, num_gpus=num_gpus)
+    try:  # (Ray's default, -1, restarted a worker that died on a block, and retried the block, for ever)
+        with warnings.catch_warnings():  # (remote args as keywords: deprecated in Ray 2.61, no other way yet)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            ds = blocks.map_batches(_FeaturizeActor, **kw, max_restarts=WORKER_RETRIES, max_task_retries=WORKER_RETRIES)
+    except TypeError:  # a Ray without them: its own retries
+        ds = blocks.map_batches(_FeaturizeActor, **kw)
+    try:
+        rows = ds.take_all()
+    except ray.exceptions.RayError as e:
+        raise InvalidInput(_worker_failure(e, trajectories_per_block)) from None
     failed = sorted((int(r["order"]), r["error"]) for r in rows if r["error"])
     if failed:
         raise InvalidInput(failed[0][1])
+    warn_zero_gradients({str(r["trajectory_id"]): int(r["zero_pairs"])
+                         for r in sorted(rows, key=lambda r: int(r["order"])) if int(r["zero_pairs"])})
     by_order = {int(r["order"]): r for r in rows}
     if sorted(by_order) != list(range(len(trajectories))):
         raise InvalidInput(f"Ray returned {len(by_order)} trajectories for {len(trajectories)}")  # never silent loss

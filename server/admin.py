@@ -19,7 +19,8 @@ if TYPE_CHECKING:
 def rerank(scorer: "LiveScorer", path: str, obs_keys: Sequence[str] | None = None, budget: int | None = None,
            chunk: int = 16, check_ids: Callable[[Sequence[str]], None] | None = None) -> Iterator[tuple[str, object]]:
     """Yield ``("progress", (done_pairs, total_pairs, done_trajs, total_trajs))`` then
-    ``("result", (ranking, budget, n_pairs))`` -- the same ranking as ``Engine.rank`` under the
+    ``("result", (ranking, budget, n_pairs))`` -- the ranking of ``Engine.rank`` (up to the float32 noise of
+    other featurizer batches: chunks cut them elsewhere) under the
     validation sets as they were when the job started (validation updates during it do not reach it:
     a ranking never mixes two states of the index).
     ``path`` must lie under the scorer's ``archive_roots`` (:func:`qoq.server.paths.confine`);

@@ -14,9 +14,20 @@ pytest.importorskip("ray.data")
 
 @pytest.fixture(scope="module")
 def cluster():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    yield
-    ray.shutdown()
+    import os
+    from pathlib import Path
+
+    before = os.environ.get("PYTHONPATH")  # (the workers import tests/ray_fault_policy.py)
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), *([before] if before else [])])
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        yield
+        ray.shutdown()
+    finally:
+        if before is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = before
 
 
 def test_ray_rank_matches_single_process(tmp_path, cluster, capsys):
@@ -99,3 +110,36 @@ def test_ray_rank_joins_a_running_cluster_named_by_ray_address(tmp_path, monkeyp
             ray_rank.score_ray(art.index, art.trajectories[:2])
         assert time.monotonic() - t0 < 30 and len(calls) == 2  # (refused before ray.init)
     ray_rank.check_ray_address("auto")  # (forms other than host:port are Ray's to judge)
+
+
+def test_ray_workers_that_keep_dying_fail_the_job_relative_paths_and_zero_gradients(tmp_path, cluster, monkeypatch,
+                                                                                    caplog):
+    """(From a review.) A worker that died on the same block every time was restarted for ever (Ray's default:
+    the job never ended); relative --index / --checkpoint paths were the workers' to resolve (a `ray start`
+    cluster runs them in its own folder); a worker's zero-gradient warning went to its log alone."""
+    import logging
+    import time
+
+    from qoq.indexer.errors import InvalidInput
+    from qoq.indexer.ray_rank import rank_ray
+    from qoq.indexer.storage import read_archive
+
+    trajs = synthetic_trajectories(4, seed=1, t=6)
+    trajs[2].obs[3, 0] = 99.0  # the pair the policy's fault takes
+    write_zarr(tmp_path / "train.zarr", trajs)
+    write_zarr(tmp_path / "val.zarr", synthetic_trajectories(2, good=True, seed=2, prefix="val", t=6))
+    assert main(["train", "--archive", str(tmp_path / "train.zarr"), "--policy", "mlp", "--out", str(tmp_path / "p.pt"),
+                 "--steps", "5", "--width", "16"]) == 0
+    assert main(["index", "build", "--policy", "ray_fault_policy:load", "--checkpoint", str(tmp_path / "p.pt"),
+                 "--validation", str(tmp_path / "val.zarr"), "--out", str(tmp_path / "ix"), "--proj-dim", "64"]) == 0
+    trajs = read_archive(tmp_path / "train.zarr")
+    monkeypatch.chdir(tmp_path)  # (the workers' folder is not this one: relative paths must reach them absolute)
+    (tmp_path / "FAULT").write_text("zero")
+    caplog.set_level(logging.WARNING)
+    rank, _ = rank_ray("ix", trajs, num_workers=1, trajectories_per_block=2, checkpoint="p.pt")
+    assert len(rank) == 4 and "have a zero gradient" in caplog.text and "demo_2 (1)" in caplog.text
+    (tmp_path / "FAULT").write_text("exit")
+    t0 = time.monotonic()
+    with pytest.raises(InvalidInput, match="Ray workers failed 3 times"):
+        rank_ray("ix", trajs, num_workers=1, trajectories_per_block=2)
+    assert time.monotonic() - t0 < 240
