@@ -33,10 +33,26 @@ from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, PAIRS_PAGE, SETS, STREAM_TIMEO
                   add_validation_request, bearer_token, channel_settings, not_answering, pair_message,
                   score_pairs_request)
 
-__all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StreamClosed", "StreamEnded", "connect"]
+__all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StatusLost", "StreamClosed", "StreamEnded", "connect"]
 
 
 ACCEPT_WAIT = 0.5  # default seconds a new stream waits for the server's acceptance before its first pair
+CORE_INTERNAL = "Internal error from Core"  # grpc.aio's status when a write met the server's status first
+
+
+class StatusLost(StreamEnded):
+    """The stream ended, and grpc.aio replaced the server's status with INTERNAL "Internal error from Core"
+    (a pipelined write racing it: grpc issue #36066). The server's own was most often RESOURCE_EXHAUSTED
+    (back-pressure: retry) or a refused pair. Open a new stream from ``get_trajectory(id).trajectory.n_pairs``
+    and resend from there: a refused pair is refused again, with its real status."""
+
+
+def _lost(e: grpc.aio.AioRpcError, trajectory_id: str) -> Exception:
+    if e.code() == grpc.StatusCode.INTERNAL and e.details() == CORE_INTERNAL:
+        return StatusLost(f"trajectory {trajectory_id}: the stream ended and grpc.aio lost the server's status "
+                          f"(INTERNAL {CORE_INTERNAL!r}, grpc issue #36066; often RESOURCE_EXHAUSTED): open a new "
+                          "stream from get_trajectory(id).trajectory.n_pairs and resend from there")
+    return e
 
 
 class AsyncTrajectoryStream:
@@ -91,6 +107,8 @@ class AsyncTrajectoryStream:
             await self._call.write(pair_message(self.trajectory_id, step, obs, action))
         except asyncio.InvalidStateError:  # the call ended (e.g. the server refused an earlier pipelined pair)
             await self._raise_status()
+        except grpc.aio.AioRpcError as e:
+            raise _lost(e, self.trajectory_id) from e
         self.step = max(self.step, step + 1)
         self._outstanding += 1
         return step
@@ -100,11 +118,14 @@ class AsyncTrajectoryStream:
         code = await self._call.code()
         if code == grpc.StatusCode.OK:
             raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream")
-        raise grpc.aio.AioRpcError(code, await self._call.initial_metadata(), await self._call.trailing_metadata(),
-                                   await self._call.details())
+        raise _lost(grpc.aio.AioRpcError(code, await self._call.initial_metadata(), await self._call.trailing_metadata(),
+                                         await self._call.details()), self.trajectory_id)
 
     async def receive(self) -> pb.PairScore:
-        r = await self._call.read()
+        try:
+            r = await self._call.read()
+        except grpc.aio.AioRpcError as e:
+            raise _lost(e, self.trajectory_id) from e
         if r is grpc.aio.EOF:
             raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream with "
                               f"{self._outstanding} scores outstanding")
@@ -125,8 +146,11 @@ class AsyncTrajectoryStream:
         rest = []
         while self._outstanding > 0:
             rest.append(await self.receive())
-        while await self._call.read() is not grpc.aio.EOF:  # drain to the status
-            pass
+        try:
+            while await self._call.read() is not grpc.aio.EOF:  # drain to the status
+                pass
+        except grpc.aio.AioRpcError as e:
+            raise _lost(e, self.trajectory_id) from e
         return rest
 
     async def finish(self) -> pb.FinishTrajectoryResponse:

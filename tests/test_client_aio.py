@@ -249,3 +249,49 @@ def test_a_send_on_a_stream_this_client_closed_says_so_in_both_clients(server):
     for end in ("close", "finish", "cancel"):
         run(go(end))
     assert server.client.get_trajectory("sync_close").trajectory.n_pairs == 1
+
+
+def test_back_pressure_on_pipelined_streams_is_never_a_bare_internal_error(artefacts, tmp_path):
+    """With the queue full and pairs pipelined, grpc.aio replaced the server's RESOURCE_EXHAUSTED with INTERNAL
+    "Internal error from Core" (grpc issue #36066: a write racing the status), which no station retries. The
+    client says StatusLost (a StreamEnded: resume from n_pairs), and resuming stores every pair once."""
+    s = InProcess(artefacts.index, tmp_path / "store", max_queue=8, aio=True)
+    t = artefacts.trajectories[0]
+    obs, act = np.resize(t.obs, (100, t.obs.shape[1])), np.resize(t.action, (100, t.action.shape[1]))
+
+    async def one(c, tid) -> str:
+        outcome = "ok"
+        for _ in range(200):  # (resume until every pair is in)
+            start = (await c.get_trajectory(tid)).trajectory.n_pairs if outcome != "ok" else 0
+            if start == 100:
+                return outcome
+            try:
+                async with c.open(tid, start_step=start) as st:
+                    for k in range(start, 100):
+                        await st.send_async(obs[k], act[k])
+                        while st.outstanding > 32:
+                            await st.receive()
+                    while st.outstanding:
+                        await st.receive()
+                return outcome
+            except aio.StatusLost:
+                outcome = "lost"
+            except grpc.aio.AioRpcError as e:
+                assert e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, (e.code(), e.details())
+                outcome = "exhausted"
+            await asyncio.sleep(0.05)
+        raise AssertionError(f"{tid}: not stored after 200 resumes")
+
+    async def main() -> list:
+        async with await aio.connect(s.addr) as c:
+            out = await asyncio.gather(*(one(c, f"bp{i}") for i in range(4)))
+            for i in range(4):
+                g = await c.get_trajectory(f"bp{i}", include_pairs=True)
+                assert [p.step for p in g.pairs] == list(range(100))
+            return out
+
+    try:
+        outcomes = asyncio.run(asyncio.wait_for(main(), 240))
+        assert set(outcomes) != {"ok"}, outcomes  # (the queue of 8 did push back)
+    finally:
+        s.close()
