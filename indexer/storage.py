@@ -53,7 +53,11 @@ def _qoq_zarr(path: Path) -> bool:
 
 def check_replaceable(path: str | os.PathLike) -> None:
     """``write_zarr`` replaces an existing ``path`` only when QoQ wrote it (attribute format
-    ``qoq.replay_buffer``) or it is an empty directory: not a user's folder or dataset."""
+    ``qoq.replay_buffer``) or it is an empty directory: not a user's folder or dataset; and it writes
+    folders, so a name ending in .zip (a directory named like a zip file) is refused."""
+    if Path(path).name.lower().endswith(".zip"):
+        raise InvalidInput(f"{path}: QoQ writes a zarr store folder, not a .zip: name it DIR.zarr (zip it afterwards, "
+                           "e.g. cd DIR.zarr && zip -r0 ../DIR.zarr.zip ., if it must travel as one file)")
     refuse_to_replace(path, "zarr store written by QoQ", _qoq_zarr)
 
 

@@ -174,3 +174,13 @@ def test_index_build_reads_both_validation_archives_before_featurizing_and_names
         assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(ckpt), "--validation", str(val),
                      "--negative", str(negative), "--out", str(tmp_path / "idx")]) != 0
         assert says in capsys.readouterr().err and not calls
+
+
+def test_a_store_named_like_a_zip_file_is_refused_as_an_output(tmp_path, capsys):
+    """qoq import / eval make-paired to X.zarr.zip wrote a folder of that name (beside X.zarr.zip_validation.zarr)."""
+    from qoq.cli.main import main
+    from qoq.indexer.storage import write_hdf5
+
+    src = write_hdf5(tmp_path / "a.hdf5", synthetic_trajectories(2, t=4))
+    assert main(["import", str(src), str(tmp_path / "x.zarr.zip")]) == 2
+    assert "not a .zip" in capsys.readouterr().err and not (tmp_path / "x.zarr.zip").exists()
