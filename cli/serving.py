@@ -270,7 +270,7 @@ def cmd_top(a: argparse.Namespace) -> int:
     try:
         while True:
             try:
-                r = client.list_trajectories(top_n=a.top, finished_only=a.finished_only)
+                total, budget, entries = _ranking_pages(client, a.top, a.finished_only)
             except grpc.RpcError as e:  # a watch outlives a server restart; a single look says what happened
                 if not a.watch or e.code() not in RETRYABLE:
                     raise
@@ -287,9 +287,9 @@ def cmd_top(a: argparse.Namespace) -> int:
                 continue
             if a.watch and sys.stdout.isatty():  # (a log file gets the tables one after another)
                 print("\033[2J\033[H", end="")
-            print(f"{r.total} trajectories, budget {r.budget} (* = in the budget, F = finished)")
+            print(f"{total} trajectories, budget {budget} (* = in the budget, F = finished)")
             print(f"{'rank':>5} {'score':>10} {'pairs':>6}  {'':2} trajectory")
-            for t in r.trajectories:
+            for t in entries:
                 mark = "*" if t.in_budget else " "
                 print(f"{t.rank:5d} {t.score:+10.5f} {t.n_pairs:6d}  {mark}{'F' if t.finished else ' '} {t.trajectory_id}")
             sys.stdout.flush()
@@ -298,3 +298,15 @@ def cmd_top(a: argparse.Namespace) -> int:
             time.sleep(a.watch)
     finally:
         client.close()
+
+
+def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tuple[int, int, list]:
+    """``(total, budget, entries)`` of the ranking's first ``top`` (0: all), page by page (a whole ranking
+    in one reply passed the message limit of a large server)."""
+    r = client.list_trajectories(top_n=top, page_size=page, finished_only=finished_only)
+    total, budget, entries = r.total, r.budget, list(r.trajectories)
+    while r.next_page_token:
+        r = client.list_trajectories(top_n=top, page_size=page, page_token=r.next_page_token,
+                                     finished_only=finished_only)
+        entries += r.trajectories
+    return total, budget, entries

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import asyncio
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, NoReturn, Sequence
 
 import grpc
 import grpc.aio
@@ -47,12 +47,13 @@ class StatusLost(StreamEnded):
     and resend from there: a refused pair is refused again, with its real status."""
 
 
-def _lost(e: grpc.aio.AioRpcError, trajectory_id: str) -> Exception:
+def _lost(e: grpc.aio.AioRpcError, trajectory_id: str) -> NoReturn:
+    """Raise ``e``, or StatusLost (from it) when it is grpc.aio's INTERNAL of a write racing the status."""
     if e.code() == grpc.StatusCode.INTERNAL and e.details() == CORE_INTERNAL:
-        return StatusLost(f"trajectory {trajectory_id}: the stream ended and grpc.aio lost the server's status "
-                          f"(INTERNAL {CORE_INTERNAL!r}, grpc issue #36066; often RESOURCE_EXHAUSTED): open a new "
-                          "stream from get_trajectory(id).trajectory.n_pairs and resend from there")
-    return e
+        raise StatusLost(f"trajectory {trajectory_id}: the stream ended and grpc.aio lost the server's status "
+                         f"(INTERNAL {CORE_INTERNAL!r}, grpc issue #36066; often RESOURCE_EXHAUSTED): open a new "
+                         "stream from get_trajectory(id).trajectory.n_pairs and resend from there") from e
+    raise e
 
 
 class AsyncTrajectoryStream:
@@ -108,7 +109,7 @@ class AsyncTrajectoryStream:
         except asyncio.InvalidStateError:  # the call ended (e.g. the server refused an earlier pipelined pair)
             await self._raise_status()
         except grpc.aio.AioRpcError as e:
-            raise _lost(e, self.trajectory_id) from e
+            _lost(e, self.trajectory_id)
         self.step = max(self.step, step + 1)
         self._outstanding += 1
         return step
@@ -118,14 +119,14 @@ class AsyncTrajectoryStream:
         code = await self._call.code()
         if code == grpc.StatusCode.OK:
             raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream")
-        raise _lost(grpc.aio.AioRpcError(code, await self._call.initial_metadata(), await self._call.trailing_metadata(),
-                                         await self._call.details()), self.trajectory_id)
+        _lost(grpc.aio.AioRpcError(code, await self._call.initial_metadata(), await self._call.trailing_metadata(),
+                                   await self._call.details()), self.trajectory_id)
 
     async def receive(self) -> pb.PairScore:
         try:
             r = await self._call.read()
         except grpc.aio.AioRpcError as e:
-            raise _lost(e, self.trajectory_id) from e
+            _lost(e, self.trajectory_id)
         if r is grpc.aio.EOF:
             raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream with "
                               f"{self._outstanding} scores outstanding")
@@ -150,7 +151,7 @@ class AsyncTrajectoryStream:
             while await self._call.read() is not grpc.aio.EOF:  # drain to the status
                 pass
         except grpc.aio.AioRpcError as e:
-            raise _lost(e, self.trajectory_id) from e
+            _lost(e, self.trajectory_id)
         return rest
 
     async def finish(self) -> pb.FinishTrajectoryResponse:

@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from .resilient import ResilientStation
 
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
-PAIRS_PAGE = 50_000  # stored pairs per GetTrajectory page (about 2 MB)
+PAIRS_PAGE = 20_000  # stored pairs per GetTrajectory page (about 0.75 MB: under a 1 MB --max-message-mb)
 STREAM_TIMEOUT = 4 * 3600.0   # deadline of one ScoreStream (one trajectory's recording)
 RECONNECT_OPTIONS = [("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reconnect_backoff_ms", 100),
                      ("grpc.max_reconnect_backoff_ms", 2000)]

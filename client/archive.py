@@ -29,7 +29,8 @@ def _real(values: Any, where: str) -> np.ndarray:
     a = np.asarray(values)
     if a.dtype.kind not in "biuf":
         raise ArchiveError(f"{where} holds values of dtype {a.dtype}; observations and actions must be real numbers")
-    return a.astype(np.float32, copy=False)
+    with np.errstate(over="ignore"):  # (past float32's range: inf, named by _checked)
+        return a.astype(np.float32, copy=False)
 
 
 def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
@@ -44,7 +45,7 @@ def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[
     elif path.is_dir() and (path / "meta" / "info.json").is_file():
         raise ArchiveError(f"{path}: a LeRobot dataset: convert it first with qoq import {path} OUT.zarr, "
                            "then stream OUT.zarr")
-    elif path.is_dir() or (path.is_file() and path.name.endswith(".zarr.zip")):
+    elif path.is_dir() or (path.is_file() and path.name.lower().endswith(".zarr.zip")):
         demos = _zarr(path, obs_keys)
     else:
         raise FileNotFoundError(f"{path}: not a zarr store (a directory or .zarr.zip) or .hdf5 file")
@@ -61,8 +62,12 @@ def _checked(path: Path, demos: list[Demo]) -> list[Demo]:
         seen.add(tid)
         if not len(obs):
             raise ArchiveError(f"{path}: demo {tid!r} is empty (0 steps)")
+        if not obs.shape[1] or not act.shape[1]:  # (as Trajectory.validate on the server)
+            raise ArchiveError(f"{path}: demo {tid!r}: obs dim {obs.shape[1]}, action dim {act.shape[1]}: each step "
+                               "needs at least one observation and one action value")
         if not (np.isfinite(obs).all() and np.isfinite(act).all()):
-            raise ArchiveError(f"{path}: demo {tid!r} has NaN/Inf observations or actions")
+            raise ArchiveError(f"{path}: demo {tid!r} has NaN/Inf observations or actions (or values past float32's "
+                               "range, 3.4e38)")
     return demos
 
 

@@ -114,11 +114,10 @@ class ResilientStation:
     Errors: ``grpc.RpcError`` for a refused pair or a non-retryable status, ``ConnectionError`` when
     giving up (or once the client is closed). A ``send`` that raises withdraws its pair (and any sent after
     it), so sending the same obs/action again is safe -- the server answers a duplicate if the pair had
-    reached it -- and sending the next frame instead takes that step, or the step after when the server had
-    stored the withdrawn pair after all (an acknowledgement later than ``give_up_after``: the station learns
-    it from the server's refusal of another frame at that step, asks for the trajectory's stored count and
-    sends the frame, and those after it, from there). A ``receive``/``flush`` that raises keeps every
-    unacknowledged pair, resent by the next one."""
+    reached it. Sending the next frame instead first resends the withdrawn pair at its step (the server may
+    have stored it all the same, its acknowledgement later than ``give_up_after``: resent, it is stored once
+    either way) and waits for it, then sends the frame at the step after -- so no frame is lost and none
+    stored twice. A ``receive``/``flush`` that raises keeps every unacknowledged pair, resent by the next one."""
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0, ack_timeout: float = 10.0,
                  backoff: Backoff | None = None, window: int = 64, stream_timeout: float | None = None,
@@ -129,7 +128,7 @@ class ResilientStation:
         self.stream_timeout = stream_timeout
         self._pending: OrderedDict[int, pb.Pair] = OrderedDict()   # sent, not acknowledged (step order)
         self._next_new = start_step  # the step after the last one acknowledged
-        self._unsure: int | None = None  # the first withdrawn step the server may have stored all the same
+        self._withdrawn: pb.Pair | None = None  # a pair whose send gave up: the server may have stored it
         self._call: _Call | None = None
         self.last: pb.PairScore | None = None
         self.n_acked = self.n_duplicates = self.reconnects = self.resent = 0
@@ -148,10 +147,13 @@ class ResilientStation:
     def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
         from .api import _floats
 
+        p = pb.Pair(trajectory_id=self.trajectory_id, obs=_floats(obs), action=_floats(action))
+        if self._withdrawn is not None:
+            self._settle(p)
         step = self.step if step is None else step
+        p.step = step
         while len(self._pending) >= self.window:
             self.receive()
-        p = pb.Pair(trajectory_id=self.trajectory_id, step=step, obs=_floats(obs), action=_floats(action))
         fresh = self._call is None
         self._pending[step] = p
         self.step = max(self.step, step + 1)
@@ -175,8 +177,6 @@ class ResilientStation:
                 if r.step in self._pending:
                     del self._pending[r.step]
                     self._next_new = max(self._next_new, r.step + 1)
-                    if self._unsure is not None and r.step >= self._unsure:
-                        self._unsure = None  # (its fate is known: resent, or passed)
                     self.n_acked += 1
                     self.n_duplicates += r.duplicate
                     self.last = r
@@ -187,8 +187,6 @@ class ResilientStation:
             # the call ended (None), failed or timed out: back off, reopen, resend
             if isinstance(r, grpc.RpcError) and r.code() not in RETRYABLE:
                 self._drop_call(cancel=True)
-                if r.code() == grpc.StatusCode.INVALID_ARGUMENT and self._stored_after_all():
-                    continue  # (the pending pairs, moved past what the server holds, go out on a new call)
                 if r.code() == grpc.StatusCode.INVALID_ARGUMENT:  # the oldest pending pair was refused
                     # drop it and those sent after it (resent, they would be out of order); sending goes on
                     # after the last step acknowledged -- kept, every later send failed with this pair's error
@@ -208,30 +206,6 @@ class ResilientStation:
             self.reconnects += 1
             self.resent += len(self._pending)
 
-    def _stored_after_all(self) -> bool:
-        """After a refusal of the oldest pending pair: when a withdrawn step of unknown fate is among the pending
-        ones and the server holds it (its count is past it), the withdrawn pair was stored after all and the
-        refusal was of another frame at its step. The pending pairs move past the server's count (True);
-        else nothing changes (False)."""
-        if self._unsure is None or not self._pending or min(self._pending) < self._unsure:
-            return False
-        self._unsure = None
-        try:
-            held = retry_call(lambda: self.client.get_trajectory(self.trajectory_id).trajectory.n_pairs, self.backoff)
-        except grpc.RpcError:
-            return False
-        first = min(self._pending)
-        if held <= first:
-            return False
-        moved = [self._pending[k] for k in sorted(self._pending)]
-        self._pending.clear()
-        for p in moved:  # (the same Pair objects: a send waiting for one follows its new step)
-            p.step += held - first
-            self._pending[p.step] = p
-        self._next_new = max(self._next_new, held)
-        self.step = max(self.step + held - first, held)
-        return True
-
     def _why(self) -> str:
         """What one call that does not wait for the server says now (a server down, refused TLS, ...)."""
         try:
@@ -246,23 +220,46 @@ class ResilientStation:
             self._call.end(cancel)
             self._call = None
 
+    def _settle(self, nxt: pb.Pair) -> None:
+        """Before the pair after a withdrawn one: the same frame again is the caller's retry (sent at the
+        withdrawn step: a duplicate if it had been stored); another frame waits until the withdrawn pair,
+        resent, is acknowledged (else, sent at that step, it was refused "already stored with another
+        obs/action" where the server had stored the withdrawn one late -- and every frame after it, for good)."""
+        w, self._withdrawn = self._withdrawn, None
+        if (list(nxt.obs), list(nxt.action)) == (list(w.obs), list(w.action)):
+            self.step = min(self.step, w.step)
+            return
+        try:
+            fresh = self._call is None
+            self._pending[w.step] = w
+            self.step = max(self.step, w.step + 1)
+            call = self._ensure_call()  # (a new call sends every pending pair, this one included)
+            if not fresh:
+                call.requests.put(w)
+            while w.step in self._pending:
+                self.receive()
+        except (grpc.RpcError, ConnectionError) as e:
+            self._withdraw(w.step, e)
+            raise
+
     def send(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> pb.PairScore:
         pair = self._pending[self.send_async(obs, action, step)]
         try:
             while True:
                 r = self.receive()
-                if r.step == pair.step:  # (its step may move: see _stored_after_all)
+                if r.step == pair.step:
                     return r
         except (grpc.RpcError, ConnectionError) as e:
-            refused = isinstance(e, grpc.RpcError) and e.code() not in RETRYABLE  # (not stored: nothing unsure)
-            if not refused and pair.step in self._pending:
-                self._unsure = pair.step if self._unsure is None else min(self._unsure, pair.step)
-            self._withdraw(pair.step)
+            self._withdraw(pair.step, e)
             raise
 
-    def _withdraw(self, step: int) -> None:
+    def _withdraw(self, step: int, e: BaseException | None = None) -> None:
         """A pair whose ``send`` raised is not the station's any more (kept, the caller's natural retry of
-        the same frame stored it twice, at a new step): it and those sent after it leave the window."""
+        the same frame stored it twice, at a new step): it and those sent after it leave the window. Unless
+        the server refused it (then it is not stored), it is remembered for :meth:`_settle`."""
+        refused = isinstance(e, grpc.RpcError) and e.code() not in RETRYABLE
+        if not refused and step in self._pending:
+            self._withdrawn = self._pending[step]
         for s in [s for s in self._pending if s >= step]:
             del self._pending[s]
         self.step = max([self._next_new, *(s + 1 for s in self._pending)])

@@ -305,7 +305,7 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
     report = out / "report"
     (report).mkdir(exist_ok=True)
     pair_scores = np.concatenate([np.asarray(streamed[t.trajectory_id]) for t in train])
-    score_plots(report, train, pair_scores)
+    score_plots(report, train, pair_scores, budget=len(kept))  # (the server's cut, not the default N's)
     _ranking_plot(report / "ranking.png", ranking, labels)
     summary = {"config": asdict(cfg), "server": addr, "config_hash": info.config_hash,
                "curation_accuracy": acc, "all_data_accuracy": all_acc, "kept": [r.trajectory_id for r in kept],

@@ -277,6 +277,7 @@ class Runner:
         ablations: dict = {"pairwise": {"curation_accuracy": [], "success_rate": []}}
         per_seed: list[dict] = []
         score_dump: dict = {}
+        n_gradient_params = None
         for seed in range(cfg.seeds):
             log.info("seed %d: training on all data", seed)
             t0 = time.perf_counter()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import warnings
 from typing import Sequence
 
@@ -129,13 +130,22 @@ def _decode(batch: dict, k: int) -> list[Trajectory]:
 WORKER_RETRIES = 2  # restarts of a worker that died, and retries of the block it held, before the job fails
 
 
-def _worker_failure(e: Exception, per_block: int) -> str:
-    """One line for a Ray job whose workers kept dying (a crash or out-of-memory kill in the policy, a
-    worker that cannot start): Ray's own message is a multi-line traceback."""
-    first = next((line.strip() for line in str(e).splitlines() if line.strip()), type(e).__name__)
-    return (f"Ray workers failed {WORKER_RETRIES + 1} times on the same block of {per_block} trajectories "
-            f"({type(e).__name__}: {first[:300]}); run it with --engine local to see the error, or give each worker "
-            "more memory (a smaller --block-size or --batch-size)")
+def _worker_failure(ray, e: Exception, per_block: int) -> str:
+    """One line for a failed Ray job (Ray's own message is a multi-line traceback): workers that kept dying
+    (a crash or out-of-memory kill in the policy), or an error raised in a worker (its cause)."""
+    x = ray.exceptions
+    died = tuple(getattr(x, n) for n in ("RayActorError", "WorkerCrashedError", "OutOfMemoryError") if hasattr(x, n))
+    text = str(e)
+    if isinstance(e, died) or isinstance(getattr(e, "cause", None), died):
+        first = next((line.strip() for line in text.splitlines() if line.strip()), "")[:300]
+        return (f"Ray workers died {WORKER_RETRIES + 1} times on a block of {per_block} trajectories "
+                f"({type(e).__name__}: {first}); run it with --engine local to see why, or give each worker "
+                "more memory (a smaller --block-size or --batch-size)")
+    # the worker's traceback travels as text (the chain's exceptions do not): its first "Name: message" line
+    # is the error raised first, before Ray's wrappers (RayTaskError, UserCodeException)
+    root = next((m.group(0) for m in re.finditer(r"^([A-Za-z_][\w.]*): (.+)$", text, re.M)
+                 if not m.group(1).startswith("ray.")), f"{type(e).__name__}: {text.splitlines()[0] if text else ''}")
+    return f"a Ray worker failed: {root[:300]} (run it with --engine local for the traceback)"
 
 
 def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], aggregate: Aggregate = "max",
@@ -174,12 +184,12 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
         with warnings.catch_warnings():  # (remote args as keywords: deprecated in Ray 2.61, no other way yet)
             warnings.simplefilter("ignore", DeprecationWarning)
             ds = blocks.map_batches(_FeaturizeActor, **kw, max_restarts=WORKER_RETRIES, max_task_retries=WORKER_RETRIES)
-    except TypeError:  # a Ray without them: its own retries
+    except TypeError:  # a Ray without remote args as keywords (to be removed in 2.64): its own retries
         ds = blocks.map_batches(_FeaturizeActor, **kw)
     try:
         rows = ds.take_all()
     except ray.exceptions.RayError as e:
-        raise InvalidInput(_worker_failure(e, trajectories_per_block)) from None
+        raise InvalidInput(_worker_failure(ray, e, trajectories_per_block)) from None
     failed = sorted((int(r["order"]), r["error"]) for r in rows if r["error"])
     if failed:
         raise InvalidInput(failed[0][1])

@@ -290,15 +290,15 @@ def read_archive(path: str | os.PathLike, obs_keys: Sequence[str] | None = None,
     return read(path, obs_keys, filter_key)
 
 
-def _strict(obj: object) -> object:
+def strict_json(obj: object) -> object:
     """``obj`` with every NaN/Inf float as None: strict JSON (what jq, JavaScript and Go read) has no
     NaN token, and an undefined metric (e.g. a success rate over zero episodes) is null there."""
     if isinstance(obj, float):
         return obj if np.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k: _strict(v) for k, v in obj.items()}
+        return {k: strict_json(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_strict(v) for v in obj]
+        return [strict_json(v) for v in obj]
     return obj
 
 
@@ -321,7 +321,7 @@ def atomic_path(path: str | os.PathLike, make_parent: bool = False) -> Iterator[
 def write_json_atomic(path: Path, obj: object, fsync: bool = True, indent: int | None = 2) -> None:
     """Write strict JSON (NaN/Inf as null) via a temp file renamed into place: readers see the old
     or the new file, whole. ``fsync`` flushes it to disk first (power-loss safe; without it, kill -9 safe)."""
-    text = json.dumps(_strict(obj), indent=indent, sort_keys=True, allow_nan=False)
+    text = json.dumps(strict_json(obj), indent=indent, sort_keys=True, allow_nan=False)
     with atomic_path(path) as tmp, open(tmp, "w") as f:
         f.write(text)
         if fsync:

@@ -15,6 +15,7 @@ interceptor; health and reflection are their aio servicers.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
 import threading
@@ -205,8 +206,9 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
         except TooManyStreams as e:
             await context.abort(status_of(e), str(e))
         try:
-            async for r in self._score_stream(request_iterator, context):
-                yield r
+            async with contextlib.aclosing(self._score_stream(request_iterator, context)) as scores:
+                async for r in scores:  # (closed at once when this generator is: its reader and outbox go too)
+                    yield r
         finally:
             sync.close_stream()
 
@@ -340,23 +342,26 @@ class AioRunning:
         stopped under them logged "Task was destroyed but it is pending!" for each."""
         if self._thread.is_alive():
             try:
-                asyncio.run_coroutine_threadsafe(_drain(), self.loop).result(10)
+                left = asyncio.run_coroutine_threadsafe(_drain(), self.loop).result(10)
             except Exception:  # noqa: BLE001 -- (a loop that cannot drain is stopped all the same)
-                log.warning("tasks of the aio server did not end within 10 s of its stop")
+                left = -1
+            if left:
+                log.warning("%s tasks of the aio server did not end within 5 s of its stop",
+                            "some" if left < 0 else left)
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._thread.join(timeout=10)
         if not self._thread.is_alive():
             self.loop.close()
 
 
-async def _drain(timeout: float = 5.0) -> None:
-    """Cancel the loop's other tasks, wait for them, and close its async generators."""
+async def _drain(timeout: float = 5.0) -> int:
+    """Cancel the loop's other tasks, wait for them, and close its async generators; the tasks left."""
     tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
     for t in tasks:
         t.cancel()
-    if tasks:
-        await asyncio.wait(tasks, timeout=timeout)
+    pending = (await asyncio.wait(tasks, timeout=timeout))[1] if tasks else set()
     await asyncio.get_running_loop().shutdown_asyncgens()
+    return len(pending)
 
 
 __all__ = ["AioRunning"]

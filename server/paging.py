@@ -37,10 +37,14 @@ def encode_token(last: TrajectoryScore) -> str:
     return PREFIX + base64.urlsafe_b64encode(raw).decode("ascii")
 
 
+def _bad_token(token: str) -> InvalidInput:
+    return InvalidInput(f"bad page_token {token[:64]!r}: pass the next_page_token of the previous page, "
+                        "or an empty one for the first page")
+
+
 def decode_token(token: str) -> tuple[bool, float, str]:
     """The rank key of a token's entry; InvalidInput for anything this server did not hand out."""
-    bad = InvalidInput(f"bad page_token {token[:64]!r}: pass the next_page_token of the previous page, "
-                       "or an empty one for the first page")
+    bad = _bad_token(token)
     if len(token) > MAX_TOKEN or not token.startswith(PREFIX):
         raise bad
     try:
@@ -65,19 +69,15 @@ def page(ranking: Sequence[TrajectoryScore], token: str, page_size: int) -> tupl
     return out, encode_token(out[-1]) if end < len(ranking) and out else ""
 
 
-def _bad_step_token(token: str) -> InvalidInput:
-    return InvalidInput(f"bad page_token {token[:64]!r}: pass the next_page_token of the previous page, "
-                        "or an empty one for the first page")
-
-
 def pair_page(pairs: Sequence[tuple[int, float, float, float]], token: str, page_size: int,
               ) -> tuple[list[tuple[int, float, float, float]], str]:
     """The stored pairs ``(step, ...)`` (in step order) after the token's step, at most ``page_size``
     of them (0: all), and the token of the page after ("" when this one reaches the end)."""
     start = 0
     if token:
-        if not token.startswith(STEP_PREFIX) or not token[len(STEP_PREFIX):].isdigit() or len(token) > 32:
-            raise _bad_step_token(token)
+        digits = token[len(STEP_PREFIX):]
+        if not token.startswith(STEP_PREFIX) or not (digits.isascii() and digits.isdigit()) or len(token) > 32:
+            raise _bad_token(token)  # (isdigit alone took '²', which int() refuses: INTERNAL)
         start = bisect.bisect_right([p[0] for p in pairs], int(token[len(STEP_PREFIX):]))
     end = len(pairs) if not page_size else min(len(pairs), start + page_size)
     out = list(pairs[start:end])

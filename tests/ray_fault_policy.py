@@ -1,6 +1,6 @@
 """A policy for tests/test_ray_rank.py: the built-in MLP, but a pair holding an observation above 50 ends
-the Ray worker that scores it (a file FAULT beside the checkpoint says ``exit``) or has a constant loss, so
-no gradient (``zero``). (A file, not an environment variable: Ray's workers keep the environment of its start.)"""
+the Ray worker that scores it (a file FAULT beside the checkpoint says ``exit``), raises MemoryError
+(``memory``) or has a constant loss, so no gradient (``zero``). (A file, not an environment variable: Ray's workers keep the environment of its start.)"""
 from __future__ import annotations
 
 import os
@@ -32,6 +32,8 @@ class Faulty(torch.nn.Module):
         fault = self.flag.read_text().strip() if self.flag.exists() else ""
         if fault == "exit" and bool(hit.any()) and _in_ray_worker():
             os._exit(1)
+        if fault == "memory" and bool(hit.any()) and _in_ray_worker():
+            raise MemoryError("injected")  # (QoQ lets a policy's out-of-memory error through as it is)
         if fault == "zero":
             return torch.where(hit, torch.zeros((), dtype=obs.dtype), self.inner.per_sample_loss(obs, action))
         return self.inner.per_sample_loss(obs, action)

@@ -133,6 +133,8 @@ def test_values_a_step_cannot_have_are_refused_naming_the_archive(tmp_path, recw
         f = _hdf5(tmp_path / f"{name}.hdf5", {"demo_0": demo})
         with pytest.raises(QoQError, match=f"{name}.hdf5: trajectory demo_0: .*{says}"):
             read(f)
+        with pytest.raises(ArchiveError, match=f"{name}.hdf5: demo 'demo_0'.*{says}"):  # the station's reader
+            read_demos(f)
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
     f = _hdf5(tmp_path / "mask.hdf5", {"demo_0": {"obs/state": np.ones((3, 2)), "actions": np.ones((3, 1))}})
     with h5py.File(f, "a") as h:

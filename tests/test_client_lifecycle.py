@@ -207,11 +207,12 @@ def test_a_station_that_gives_up_says_why(artefacts, tmp_path):
     s.client.close()
 
 
-@pytest.mark.parametrize("resend", [False, True], ids=["next_frame", "same_frame"])
-def test_a_station_goes_on_after_a_pair_acknowledged_too_late_was_stored(artefacts, tmp_path, monkeypatch, resend):
+@pytest.mark.parametrize("mode", ["next_frame", "same_frame", "pipelined"])
+def test_a_station_goes_on_after_a_pair_acknowledged_too_late_was_stored(artefacts, tmp_path, monkeypatch, mode):
     """A send that gave up (its acknowledgement later than give_up_after) withdrew its step; the server had
     stored the pair all the same, so the next frame at that step was refused "already stored with another
-    obs/action" -- and so was every frame after it, for good (the station went back to that step each time)."""
+    obs/action" -- and so was every frame after it, for good (the station went back to that step each time).
+    Pipelined, frames sent meanwhile must not be stored twice or out of order either."""
     import qoq.server.service as service
     from qoq.client.resilient import Backoff
 
@@ -226,20 +227,26 @@ def test_a_station_goes_on_after_a_pair_acknowledged_too_late_was_stored(artefac
     monkeypatch.setattr(service, "encode_score", slow)
     s = InProcess(artefacts.index, tmp_path / "store", aio=False)
     try:
-        st = s.client.station("late", ack_timeout=0.3, backoff=Backoff(give_up_after=1.0))
+        st = s.client.station("late", ack_timeout=30.0, backoff=Backoff(give_up_after=60.0))
         frames = [([0.1 * k] * OBS_DIM, [0.0] * ACT_DIM) for k in range(5)]
-        assert st.send(*frames[0]).step == 0
+        assert st.send(*frames[0]).step == 0  # (the first pair, featurizer warm-up included, with time to spare)
+        st.ack_timeout, st.backoff = 0.3, Backoff(give_up_after=1.0)
         with pytest.raises(ConnectionError):
             st.send(*frames[1])
-        time.sleep(max(0.0, late[0] - time.monotonic()) + 0.2)  # (the late answers are sent)
-        if resend:  # the same frame again: a duplicate of the stored pair
+        st.ack_timeout, st.backoff = 30.0, Backoff(give_up_after=60.0)
+        if mode == "same_frame":  # the same frame again: a duplicate of the stored pair
             r = st.send(*frames[1])
             assert (r.step, r.duplicate) == (1, True)
-        got = [st.send(*f) for f in frames[2:]]
+        if mode == "pipelined":
+            for f in frames[2:]:
+                st.send_async(*f)
+            got = st.flush()
+        else:
+            got = [st.send(*f) for f in frames[2:]]
         assert [(r.step, r.duplicate) for r in got] == [(2, False), (3, False), (4, False)]
         stored = s.client.stored_pairs("late")
         assert [p.step for p in stored] == [0, 1, 2, 3, 4]
         obs = s.scorer.store.read_rows("obs", range(s.scorer.store.state.n_pairs))[:, 0]
-        np.testing.assert_allclose(sorted(obs), [0.1 * k for k in range(5)], atol=1e-6)  # each frame once
+        np.testing.assert_allclose(obs, [0.1 * k for k in range(5)], atol=1e-6)  # each frame once, in order
     finally:
         s.close()

@@ -140,6 +140,9 @@ def test_ray_workers_that_keep_dying_fail_the_job_relative_paths_and_zero_gradie
     assert len(rank) == 4 and "have a zero gradient" in caplog.text and "demo_2 (1)" in caplog.text
     (tmp_path / "FAULT").write_text("exit")
     t0 = time.monotonic()
-    with pytest.raises(InvalidInput, match="Ray workers failed 3 times"):
+    with pytest.raises(InvalidInput, match="Ray workers died 3 times"):
         rank_ray("ix", trajs, num_workers=1, trajectories_per_block=2)
     assert time.monotonic() - t0 < 240
+    (tmp_path / "FAULT").write_text("memory")  # an error raised in a worker: its cause, not "died 3 times"
+    with pytest.raises(InvalidInput, match="a Ray worker failed: MemoryError: injected"):
+        rank_ray("ix", trajs, num_workers=1, trajectories_per_block=2)

@@ -102,7 +102,8 @@ def test_a_server_stopped_under_busy_streams_leaves_no_pending_task_behind(artef
     from qoq.client import aio
     from server_fixtures import start_subprocess
 
-    p, addr = start_subprocess(artefacts.index, tmp_path / "store", "--insecure")
+    p, addr = start_subprocess(artefacts.index, tmp_path / "store", "--insecure", "--aio")
+    acked = []
     try:
         async def main() -> None:
             async with await aio.connect(addr) as c:
@@ -113,7 +114,7 @@ def test_a_server_stopped_under_busy_streams_leaves_no_pending_task_behind(artef
                         for k in range(100000):
                             await st.send_async([0.1 + k * 1e-4] * 5, [0.2] * 2)
                             while st.outstanding > 8:
-                                await st.receive()
+                                acked.append(await st.receive())
                     except (grpc.RpcError, asyncio.CancelledError, ConnectionError):
                         pass
 
@@ -128,6 +129,7 @@ def test_a_server_stopped_under_busy_streams_leaves_no_pending_task_behind(artef
         asyncio.run(asyncio.wait_for(main(), 120))
         err = p.stderr.read()
         assert p.returncode == 0 and "Task was destroyed" not in err, err[-2000:]
+        assert len(acked) > 40  # (the streams were busy when the stop came)
     finally:
         if p.poll() is None:
             p.kill()

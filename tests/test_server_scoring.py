@@ -422,11 +422,18 @@ def test_replies_past_the_message_limit_are_refused_naming_a_page_that_fits(arte
         assert [p.step for p in first.pairs] == list(range(70)) and first.next_page_token
         last = c.get_trajectory("long", include_pairs=True, page_size=70, page_token=f"s1.{steps - 11}")
         assert [p.step for p in last.pairs] == list(range(steps - 10, steps)) and not last.next_page_token
-        for bad in ("x", "s1.-1", "s1.", "c1.abc"):
+        for bad in ("x", "s1.-1", "s1.", "c1.abc", "s1.\u00b2"):
             with pytest.raises(grpc.RpcError) as e:
                 c.get_trajectory("long", include_pairs=True, page_token=bad)
             assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
         assert len(c.ranking(page_size=50)) == 201
+        import subprocess
+        import sys
+
+        top = subprocess.run([sys.executable, "-m", "qoq.cli", "top", "--server", s.addr, "-n", "0"],
+                             capture_output=True, text=True, timeout=60)  # (the whole ranking: it pages)
+        assert top.returncode == 0 and "201 trajectories" in top.stdout, top.stderr
+        assert len([ln for ln in top.stdout.splitlines() if "short_" in ln]) == 200
         assert not c.get_trajectory("long").pairs  # without include_pairs: no pairs, no refusal
     finally:
         s.close()

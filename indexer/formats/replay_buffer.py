@@ -51,7 +51,7 @@ def _opened(path: Path) -> Iterator[Any]:
         raise InvalidInput(f"{path}: not a zarr store (no zarr.json or .zgroup in it)")
     zip_store = None
     try:
-        if path.is_file() and path.name.endswith(".zip"):
+        if path.is_file() and path.name.lower().endswith(".zip"):
             from zarr.storage import ZipStore
 
             zip_store = ZipStore(str(path), mode="r")
@@ -72,7 +72,7 @@ def _opened(path: Path) -> Iterator[Any]:
 def is_replay_buffer(path: Path) -> bool:
     """A zarr directory (v2 ``.zgroup`` or v3 ``zarr.json``) or a ``.zarr.zip`` file."""
     if path.is_file():
-        return path.name.endswith(".zarr.zip")
+        return path.name.lower().endswith(".zarr.zip")
     return path.is_dir() and ((path / "zarr.json").exists() or (path / ".zgroup").exists())
 
 
