@@ -141,10 +141,11 @@ def _worker_failure(ray, e: Exception, per_block: int) -> str:
         return (f"Ray workers died {WORKER_RETRIES + 1} times on a block of {per_block} trajectories "
                 f"({type(e).__name__}: {first}); run it with --engine local to see why, or give each worker "
                 "more memory (a smaller --block-size or --batch-size)")
-    # the worker's traceback travels as text (the chain's exceptions do not): its first "Name: message" line
-    # is the error raised first, before Ray's wrappers (RayTaskError, UserCodeException)
-    root = next((m.group(0) for m in re.finditer(r"^([A-Za-z_][\w.]*): (.+)$", text, re.M)
-                 if not m.group(1).startswith("ray.")), f"{type(e).__name__}: {text.splitlines()[0] if text else ''}")
+    # the worker's traceback travels as text (the chain's exceptions do not): its last "Name: message" line before
+    # Ray's wrappers (ray.exceptions.*) is the error that ended the block -- earlier ones are its context (e.g.
+    # vmap's refusal of data-dependent control flow, which the per-pair loop then ran past)
+    errors = [m.group(0) for m in re.finditer(r"^([A-Za-z_][\w.]*): (.+)$", text, re.M) if not m.group(1).startswith("ray.")]
+    root = errors[-1] if errors else f"{type(e).__name__}: {text.splitlines()[0] if text else ''}"
     return f"a Ray worker failed: {root[:300]} (run it with --engine local for the traceback)"
 
 

@@ -259,10 +259,17 @@ def test_back_pressure_on_pipelined_streams_is_never_a_bare_internal_error(artef
     t = artefacts.trajectories[0]
     obs, act = np.resize(t.obs, (100, t.obs.shape[1])), np.resize(t.action, (100, t.action.shape[1]))
 
+    async def stored(c, tid) -> int:
+        try:
+            return (await c.get_trajectory(tid)).trajectory.n_pairs
+        except grpc.aio.AioRpcError as e:  # (refused before its first pair was stored)
+            assert e.code() == grpc.StatusCode.NOT_FOUND, (e.code(), e.details())
+            return 0
+
     async def one(c, tid) -> str:
         outcome = "ok"
         for _ in range(200):  # (resume until every pair is in)
-            start = (await c.get_trajectory(tid)).trajectory.n_pairs if outcome != "ok" else 0
+            start = await stored(c, tid) if outcome != "ok" else 0
             if start == 100:
                 return outcome
             try:

@@ -146,3 +146,18 @@ def test_ray_workers_that_keep_dying_fail_the_job_relative_paths_and_zero_gradie
     (tmp_path / "FAULT").write_text("memory")  # an error raised in a worker: its cause, not "died 3 times"
     with pytest.raises(InvalidInput, match="a Ray worker failed: MemoryError: injected"):
         rank_ray("ix", trajs, num_workers=1, trajectories_per_block=2)
+
+
+def test_a_worker_error_is_named_by_the_error_that_ended_the_block():
+    """A worker's traceback arrives as text: the first error line in it was vmap's (the context the per-pair
+    loop ran past), not the MemoryError that ended the block (seen in one CI run)."""
+    from qoq.indexer.ray_rank import _worker_failure
+
+    text = ("ray::MapWorker(MapBatches(_FeaturizeActor)).submit() (pid=1)\n  File \"x\", line 1\n"
+            "RuntimeError: vmap: data-dependent control flow\n\n"
+            "During handling of the above exception, another exception occurred:\n\n"
+            "    raise MemoryError(\"injected\")\nMemoryError: injected\n\n"
+            "The above exception was the direct cause of the following exception:\n\n"
+            "ray.exceptions.UserCodeException: UDF failed to process a data block.\n")
+    msg = _worker_failure(ray, Exception(text), 2)
+    assert msg.startswith("a Ray worker failed: MemoryError: injected"), msg
