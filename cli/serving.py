@@ -302,11 +302,9 @@ def cmd_top(a: argparse.Namespace) -> int:
 
 def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tuple[int, int, list]:
     """``(total, budget, entries)`` of the ranking's first ``top`` (0: all), page by page (a whole ranking
-    in one reply passed the message limit of a large server)."""
-    r = client.list_trajectories(top_n=top, page_size=page, finished_only=finished_only)
-    total, budget, entries = r.total, r.budget, list(r.trajectories)
-    while r.next_page_token:
-        r = client.list_trajectories(top_n=top, page_size=page, page_token=r.next_page_token,
-                                     finished_only=finished_only)
-        entries += r.trajectories
-    return total, budget, entries
+    in one reply passed the message limit of a large server), all of one validation state."""
+    from qoq.client.api import paged
+
+    first, entries = paged(lambda token: client.list_trajectories(top_n=top, page_size=page, page_token=token,
+                                                                  finished_only=finished_only), "trajectories")
+    return first.total, first.budget, entries

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import asyncio
 from pathlib import Path
-from typing import Callable, NoReturn, Sequence
+from typing import Awaitable, Callable, NoReturn, Sequence
 
 import grpc
 import grpc.aio
@@ -30,7 +30,7 @@ from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
 from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, PAIRS_PAGE, SETS, STREAM_TIMEOUT, ClientBase, StreamClosed, StreamEnded,
-                  add_validation_request, bearer_token, channel_settings, not_answering, pair_message,
+                  add_validation_request, bearer_token, channel_settings, not_answering, pair_message, repage,
                   score_pairs_request)
 
 __all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StatusLost", "StreamClosed", "StreamEnded", "connect"]
@@ -54,6 +54,25 @@ def _lost(e: grpc.aio.AioRpcError, trajectory_id: str) -> NoReturn:
                          f"(INTERNAL {CORE_INTERNAL!r}, grpc issue #36066; often RESOURCE_EXHAUSTED): open a new "
                          "stream from get_trajectory(id).trajectory.n_pairs and resend from there") from e
     raise e
+
+
+async def _paged(fetch: Callable[[str], Awaitable], field: str) -> tuple[object, list]:
+    """:func:`qoq.client.api.paged` of awaited replies."""
+    attempt = 0
+    while True:
+        token = ""
+        try:
+            first = r = await fetch(token)
+            out = list(getattr(r, field))
+            while r.next_page_token:
+                token = r.next_page_token
+                r = await fetch(token)
+                out.extend(getattr(r, field))
+            return first, out
+        except grpc.RpcError as e:
+            if not repage(e, token, attempt):
+                raise
+            attempt += 1
 
 
 class AsyncTrajectoryStream:
@@ -204,14 +223,9 @@ class AsyncQoQClient(ClientBase):
         return await self.stub.GetTrajectory(req, **self._kw())
 
     async def stored_pairs(self, trajectory_id: str, page_size: int = PAIRS_PAGE) -> list[pb.StoredPair]:
-        """All of a trajectory's stored pairs in step order, fetched page by page."""
-        out, token = [], ""
-        while True:
-            r = await self.get_trajectory(trajectory_id, True, page_size, token)
-            out.extend(r.pairs)
-            token = r.next_page_token
-            if not token:
-                return out
+        """All of a trajectory's stored pairs in step order, fetched page by page, all with the maxes of one
+        validation state (see :func:`qoq.client.api.paged`)."""
+        return (await _paged(lambda token: self.get_trajectory(trajectory_id, True, page_size, token), "pairs"))[1]
 
     async def list_trajectories(self, top_n: int = 0, page_size: int = 0, page_token: str = "",
                                 finished_only: bool = False) -> pb.ListTrajectoriesResponse:
@@ -220,14 +234,10 @@ class AsyncQoQClient(ClientBase):
         return await self.stub.ListTrajectories(req, **self._kw())
 
     async def ranking(self, top_n: int = 0, page_size: int = 500, finished_only: bool = False) -> list[pb.TrajectoryScore]:
-        """The whole (or top-N) ranking, fetched page by page."""
-        out, token = [], ""
-        while True:
-            r = await self.list_trajectories(top_n, page_size, token, finished_only)
-            out.extend(r.trajectories)
-            token = r.next_page_token
-            if not token:
-                return out
+        """The whole (or top-N) ranking, fetched page by page, all of one validation state (see
+        :func:`qoq.client.api.paged`)."""
+        return (await _paged(lambda token: self.list_trajectories(top_n, page_size, token, finished_only),
+                             "trajectories"))[1]
 
     async def add_validation(self, trajectory_id: str, obs: np.ndarray | None = None, action: np.ndarray | None = None,
                              which: str = "positive", stored: bool = False,

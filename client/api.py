@@ -17,6 +17,7 @@ if TYPE_CHECKING:
     from .resilient import ResilientStation
 
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+REPAGE = 5  # times a paged read starts again from its first page after a validation change cut it (ABORTED)
 PAIRS_PAGE = 20_000  # stored pairs per GetTrajectory page (about 0.75 MB: under a 1 MB --max-message-mb)
 STREAM_TIMEOUT = 4 * 3600.0   # deadline of one ScoreStream (one trajectory's recording)
 RECONNECT_OPTIONS = [("grpc.initial_reconnect_backoff_ms", 100), ("grpc.min_reconnect_backoff_ms", 100),
@@ -210,6 +211,34 @@ def bearer_token(token: str | None) -> str | None:
     return token
 
 
+def repage(e: grpc.RpcError, token: str, attempt: int) -> bool:
+    """Whether a paged read cut by ``e`` starts again: a page after the first was ABORTED (the server's
+    stored scores changed since the page before: a validation change) and tries are left."""
+    return bool(token) and e.code() == grpc.StatusCode.ABORTED and attempt < REPAGE
+
+
+def paged(fetch: Callable[[str], object], field: str) -> tuple[object, list]:
+    """``(first reply, the items of every page)`` of a paged read (``fetch(page_token)``; ``field`` the
+    replies' repeated field). A validation change between two pages replaces every stored score, and the
+    server refuses the next page (ABORTED) rather than mix the two: the read starts again from the first
+    page, at most :data:`REPAGE` times."""
+    attempt = 0
+    while True:
+        token = ""
+        try:
+            first = r = fetch(token)
+            out = list(getattr(r, field))
+            while r.next_page_token:
+                token = r.next_page_token
+                r = fetch(token)
+                out.extend(getattr(r, field))
+            return first, out
+        except grpc.RpcError as e:
+            if not repage(e, token, attempt):
+                raise
+            attempt += 1
+
+
 class ClientBase:
     """Channel, stub, bearer-token metadata and deadlines of this client and the asyncio one."""
 
@@ -262,14 +291,9 @@ class QoQClient(ClientBase):
         return self.stub.GetTrajectory(req, **self._kw())
 
     def stored_pairs(self, trajectory_id: str, page_size: int = PAIRS_PAGE) -> list[pb.StoredPair]:
-        """All of a trajectory's stored pairs in step order, fetched page by page."""
-        out, token = [], ""
-        while True:
-            r = self.get_trajectory(trajectory_id, True, page_size, token)
-            out.extend(r.pairs)
-            token = r.next_page_token
-            if not token:
-                return out
+        """All of a trajectory's stored pairs in step order, fetched page by page, all with the maxes of one
+        validation state (see :func:`paged`)."""
+        return paged(lambda token: self.get_trajectory(trajectory_id, True, page_size, token), "pairs")[1]
 
     def list_trajectories(self, top_n: int = 0, page_size: int = 0, page_token: str = "",
                           finished_only: bool = False) -> pb.ListTrajectoriesResponse:
@@ -277,14 +301,8 @@ class QoQClient(ClientBase):
                                                                      finished_only=finished_only), **self._kw())
 
     def ranking(self, top_n: int = 0, page_size: int = 500, finished_only: bool = False) -> list[pb.TrajectoryScore]:
-        """The whole (or top-N) ranking, fetched page by page."""
-        out, token = [], ""
-        while True:
-            r = self.list_trajectories(top_n, page_size, token, finished_only)
-            out.extend(r.trajectories)
-            token = r.next_page_token
-            if not token:
-                return out
+        """The whole (or top-N) ranking, fetched page by page, all of one validation state (see :func:`paged`)."""
+        return paged(lambda token: self.list_trajectories(top_n, page_size, token, finished_only), "trajectories")[1]
 
     def add_validation(self, trajectory_id: str, obs: np.ndarray | None = None, action: np.ndarray | None = None,
                        which: str = "positive", stored: bool = False, validation_id: str = "") -> pb.ValidationResponse:

@@ -340,27 +340,30 @@ class LiveScorer:
         budget = self.budget if self.budget is not None else default_budget(len(means))
         return rank_trajectories(means, min(budget, len(means))), budget
 
-    def ranking(self, finished_only: bool = False) -> tuple[list[TrajectoryScore], int, frozenset[str]]:
-        """The ranking of every stored trajectory, the budget and which of them are finished, all of one
-        state; ``finished_only`` leaves out those still being recorded, keeping the others' ranks and
-        budget marks (those FinishTrajectory gave)."""
+    def ranking(self, finished_only: bool = False) -> tuple[list[TrajectoryScore], int, frozenset[str], int]:
+        """The ranking of every stored trajectory, the budget, which of them are finished and the version of
+        the stored maxes (bumped by every validation change), all of one state; ``finished_only`` leaves out
+        those still being recorded, keeping the others' ranks and budget marks (those FinishTrajectory gave)."""
         with self.pairs.lock:
             means = self.pairs.means()
             finished = self.pairs.finished_ids()
+            version = self.pairs.version
         ranking, budget = self._rank(means)
-        return ([r for r in ranking if r.trajectory_id in finished] if finished_only else ranking), budget, finished
+        ranking = [r for r in ranking if r.trajectory_id in finished] if finished_only else ranking
+        return ranking, budget, finished, version
 
-    def trajectory(self, tid: str) -> tuple[TrajectoryScore, list[tuple[int, float, float, float]], bool]:
-        """A trajectory's score and rank, its stored pairs ``(step, score, positive max, negative max)``
-        and whether it is finished, all of one state."""
+    def trajectory(self, tid: str) -> tuple[TrajectoryScore, list[tuple[int, float, float, float]], bool, int]:
+        """A trajectory's score and rank, its stored pairs ``(step, score, positive max, negative max)``,
+        whether it is finished and the version of the stored maxes, all of one state."""
         t = self.get(tid)
         with self.pairs.lock:
             means = self.pairs.means()
             pairs = self.pairs.stored(t)
             finished = t.finished
+            version = self.pairs.version
         ranking, _ = self._rank(means)
         ts = next((r for r in ranking if r.trajectory_id == tid), TrajectoryScore(tid, math.nan, 0))
-        return ts, pairs, finished
+        return ts, pairs, finished, version
 
     # ---- validation updates (server/validation.py) ------------------------------------------
     def adopt_dims(self, trajectory: Trajectory) -> None:

@@ -23,7 +23,8 @@ class CallTooLarge(InvalidInput):
 
 
 class Aborted(QoQError):
-    """A queued pair was dropped because an earlier step of its trajectory failed (ABORTED)."""
+    """A queued pair was dropped because an earlier step of its trajectory failed, or a page token was cut
+    from stored scores a validation change has since replaced (ABORTED)."""
 
 
 class Unavailable(QoQError):

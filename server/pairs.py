@@ -85,6 +85,13 @@ class ScoredPairs:
         self.store.commit()
 
     @property
+    def version(self) -> int:
+        """The stored maxes' version: bumped by every validation change, kept across restarts (page tokens
+        carry it: see ``qoq.server.paging``). Read under ``lock``. Out of service it is one more: a validation
+        change whose snapshot failed left new maxes in memory beside the old version."""
+        return self.store.state.maxes_version + (self.broken is not None)
+
+    @property
     def vectors(self) -> np.ndarray:
         """The stored projected gradients ``[n, dim]`` (a view: read under ``lock``)."""
         return self._vec.data

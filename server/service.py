@@ -211,10 +211,10 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         check_unknown(request)
         if request.page_size < 0:
             raise InvalidInput("page_size must be >= 0")
-        ts, pairs, finished = self.scorer.trajectory(request.trajectory_id)
+        ts, pairs, finished, version = self.scorer.trajectory(request.trajectory_id)
         out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished))
         if request.include_pairs:
-            page, out.next_page_token = paging.pair_page(pairs, request.page_token, request.page_size)
+            page, out.next_page_token = paging.pair_page(pairs, request.page_token, request.page_size, version)
             out.pairs.extend(pb.StoredPair(step=s, score=sc, pos_max=p, neg_max=n) for s, sc, p, n in page)
             paging.check_reply(out, len(page), self.max_reply_bytes, f"trajectory {request.trajectory_id!r}'s pairs",
                                "page_size")
@@ -225,11 +225,11 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         check_unknown(request)
         if request.top_n < 0 or request.page_size < 0:
             raise InvalidInput("top_n and page_size must be >= 0")
-        ranking, budget, finished = self.scorer.ranking(request.finished_only)
+        ranking, budget, finished, version = self.scorer.ranking(request.finished_only)
         total = len(ranking)
         if request.top_n:
             ranking = ranking[: request.top_n]
-        entries, next_token = paging.page(ranking, request.page_token, request.page_size)
+        entries, next_token = paging.page(ranking, request.page_token, request.page_size, version)
         out = pb.ListTrajectoriesResponse(
             trajectories=[encode_traj(t, t.trajectory_id in finished) for t in entries],
             next_page_token=next_token, total=total, budget=budget)

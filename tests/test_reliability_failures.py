@@ -90,7 +90,7 @@ def test_a_validation_change_that_fails_to_persist_takes_the_scorer_out_of_servi
         _record(sc, b)
         eng = Engine.load(store / "index")  # the store's snapshot, scored from scratch
         for t in (a, b):
-            _, pairs, _ = sc.trajectory(t.trajectory_id)
+            _, pairs, *_ = sc.trajectory(t.trajectory_id)
             np.testing.assert_allclose([p[1] for p in pairs], eng.score([t])["max"], atol=2e-3)
     finally:
         sc.close()

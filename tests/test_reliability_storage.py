@@ -117,7 +117,7 @@ def test_wal_is_replayed_after_a_crash(artefacts, tmp_path):
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
     try:
         assert not list(store.glob("wal.*.log")) and json.loads((store / "state.json").read_text())["n_pairs"] == len(t)
-        ts, pairs, _ = sc.trajectory(t.trajectory_id)
+        ts, pairs, *_ = sc.trajectory(t.trajectory_id)
         assert [p[0] for p in pairs] == list(range(len(t)))
         np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
         assert sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].result(30).duplicate
@@ -178,7 +178,7 @@ def test_a_failed_log_write_loses_nothing_acknowledged_and_mixes_no_trajectories
     sc = LiveScorer(Engine.load(artefacts.index), str(store))  # reopen: replay must find a clean log
     try:
         for t, got in ((a, got_a), (b, got_b)):
-            _, pairs, _ = sc.trajectory(t.trajectory_id)
+            _, pairs, *_ = sc.trajectory(t.trajectory_id)
             assert [p[0] for p in pairs] == list(range(len(t)))
             np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in got], atol=1e-9)
     finally:
@@ -226,7 +226,7 @@ def test_a_station_holding_still_zero_actions_reopens(artefacts, tmp_path):
     assert (store / "pairs.zarr" / "action" / "c" / "0" / "0").is_file()
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
     try:
-        _, pairs, _ = sc.trajectory(t.trajectory_id)
+        _, pairs, *_ = sc.trajectory(t.trajectory_id)
         np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
         assert (sc.store.read_rows("action", range(len(t))) == 0).all()
     finally:
@@ -341,7 +341,7 @@ def test_one_server_per_store(artefacts, tmp_path):
         holder.wait()
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
     try:
-        _, pairs, _ = sc.trajectory(t.trajectory_id)
+        _, pairs, *_ = sc.trajectory(t.trajectory_id)
         np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
     finally:
         sc.close()

@@ -89,7 +89,7 @@ def test_get_trajectory_is_one_state_while_validation_changes(artefacts, tmp_pat
         try:
             t0 = time.monotonic()
             while time.monotonic() - t0 < 4 and not torn:
-                ts, pairs, _ = sc.trajectory("demo_0")
+                ts, pairs, *_ = sc.trajectory("demo_0")
                 mean = float(np.mean([p[1] for p in pairs]))
                 if abs(mean - ts.score) > 1e-9 or ts.n_pairs != len(pairs):
                     torn.append((ts.score, mean))

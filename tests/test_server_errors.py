@@ -259,9 +259,16 @@ def test_requests_that_do_not_parse_and_bad_page_tokens_are_invalid_argument(ser
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "qoq.v1.Pair request does not parse" in e.value.details()
     t = artefacts.trajectories[0]
     server.client.score_pairs([(t.trajectory_id, 0, t.obs[0], t.action[0])])
-    forged = "c1." + base64.urlsafe_b64encode(b"[1" + b"0" * 400 + b', "x"]').decode()  # a score too big for a float
-    deep = "c1." + base64.urlsafe_b64encode(b"[" * 1500).decode()  # json's RecursionError was INTERNAL
-    for token in ("-1", " 1", "1_0", "9" * 5000, "c1.!!", forged, deep):  # (int() of over 4,300 digits raised: was INTERNAL)
+
+    def c2(raw: bytes) -> str:
+        return "c2." + base64.urlsafe_b64encode(raw).decode()
+
+    forged = c2(b"[0, 1" + b"0" * 400 + b', "x"]')  # a score too big for a float
+    deep = c2(b"[" * 1500)  # json's RecursionError was INTERNAL
+    versions = [c2(v + b', 0.5, "x"]') for v in (b"[-1", b'["0"', b"[true", b"[0.0", b"[null")]
+    old = "c1." + base64.urlsafe_b64encode(b'[0.5, "x"]').decode()  # (a token of the format before versions)
+    # (int() of over 4,300 digits raised: was INTERNAL)
+    for token in ("-1", " 1", "1_0", "9" * 5000, "c1.!!", forged, deep, old, *versions):
         assert _code(server.client.stub.ListTrajectories, pb.ListTrajectoriesRequest(page_token=token)) == \
             grpc.StatusCode.INVALID_ARGUMENT
     assert server.client.info().n_stored_pairs == 1  # still serving

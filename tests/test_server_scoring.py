@@ -268,7 +268,7 @@ def test_pipelined_batcher_survives_featurizer_failures(artefacts_h3, tmp_path):
     try:
         assert not errors, errors
         for t in trajs:
-            _, pairs, _ = sc.trajectory(t.trajectory_id)
+            _, pairs, *_ = sc.trajectory(t.trajectory_id)
             assert [p[0] for p in pairs] == list(range(len(t)))
             want = eng.score_vectors(eng.featurize_windows(windows(t.obs, 3), t.action))
             np.testing.assert_allclose([p[1] for p in pairs], want, atol=1e-6)
@@ -339,7 +339,7 @@ def test_a_pair_with_a_non_finite_gradient_fails_alone(artefacts, tmp_path):
             rogue[0].result(30)
         with pytest.raises(Aborted):
             rogue[1].result(30)
-        _, pairs, _ = sc.trajectory(t.trajectory_id)
+        _, pairs, *_ = sc.trajectory(t.trajectory_id)
         want = eng.score_vectors(real(windows(t.obs[:4], 1), t.action[:4]))
         np.testing.assert_allclose([p[1] for p in pairs], want, atol=1e-6)
         assert sc.submit([("rogue", 0, t.obs[0], t.action[0])])[0].result(30).n_pairs == 1  # it may start over
@@ -420,9 +420,11 @@ def test_replies_past_the_message_limit_are_refused_naming_a_page_that_fits(arte
         assert [(p.step, p.score, p.pos_max) for p in pairs] == [w[:3] for w in want] and len(pairs) == steps
         first = c.get_trajectory("long", include_pairs=True, page_size=70)
         assert [p.step for p in first.pairs] == list(range(70)) and first.next_page_token
-        last = c.get_trajectory("long", include_pairs=True, page_size=70, page_token=f"s1.{steps - 11}")
+        version = first.next_page_token.split(".")[1]  # (s2.<version of the stored maxes>.<step>)
+        last = c.get_trajectory("long", include_pairs=True, page_size=70, page_token=f"s2.{version}.{steps - 11}")
         assert [p.step for p in last.pairs] == list(range(steps - 10, steps)) and not last.next_page_token
-        for bad in ("x", "s1.-1", "s1.", "c1.abc", "s1.\u00b2"):
+        for bad in ("x", "s2.-1", "s2.", "c2.abc", "s2.\u00b2", f"s2.{version}.-1", f"s2.{version}", "s2.x.1",
+                    f"s2.{version}.\u00b2", f"s2.{version}.1.2", "s1.5"):
             with pytest.raises(grpc.RpcError) as e:
                 c.get_trajectory("long", include_pairs=True, page_token=bad)
             assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT

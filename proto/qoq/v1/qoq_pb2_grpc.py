@@ -34,7 +34,7 @@ class ScoringStub:
     stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
-    the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
+    the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
     or out of service after a storage error: retry, or reconnect), DEADLINE_EXCEEDED. A repeated step
     with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
@@ -106,7 +106,7 @@ class ScoringServicer:
     stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
-    the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
+    the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
     or out of service after a storage error: retry, or reconnect), DEADLINE_EXCEEDED. A repeated step
     with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
@@ -257,7 +257,7 @@ class Scoring:
     stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
-    the trajectory failed: resend), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
+    the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
     or out of service after a storage error: retry, or reconnect), DEADLINE_EXCEEDED. A repeated step
     with the values stored is not an error: it is answered with duplicate = true (resending is safe).
     """
