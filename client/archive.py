@@ -155,14 +155,18 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
     out = []
     keys = list(obs_keys) if obs_keys else None
     with f:
-        if "data" not in f:
+        data = f.get("data")
+        if not isinstance(data, h5py.Group):
             raise ArchiveError(f"{path}: missing group 'data' (robomimic layout data/demo_N/...)")
-        for d in sorted(f["data"].keys(), key=demo_order):
-            g = f["data"][d]
-            if "obs" not in g or "actions" not in g:
+        for d in sorted(data.keys(), key=demo_order):
+            g = data[d]
+            og, act = (g.get("obs"), g.get("actions")) if isinstance(g, h5py.Group) else (None, None)
+            if og is None or act is None:
                 raise ArchiveError(f"{path}: data/{d} lacks 'obs' or 'actions'")
+            if not isinstance(og, h5py.Group):
+                raise ArchiveError(f"{path}: data/{d}/obs is a dataset; robomimic's obs is a group of keys")
             if not obs_keys:  # every low-dimensional key, the same set in every demo (as qoq.indexer.storage's)
-                low = sorted(k for k, v in g["obs"].items() if isinstance(v, h5py.Dataset) and v.ndim in (1, 2))
+                low = sorted(k for k, v in og.items() if isinstance(v, h5py.Dataset) and v.ndim in (1, 2))
                 if not low:
                     raise ObsKeysError(f"{path}: data/{d}/obs has no low-dimensional keys; name keys with --obs-keys")
                 if keys is None:
@@ -170,21 +174,22 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
                 elif low != keys:
                     raise ObsKeysError(f"{path}: data/{d}/obs has low-dimensional keys {low} but data/{first}/obs "
                                        f"has {keys}; name the keys to use with --obs-keys")
-            missing = [k for k in keys if k not in g["obs"]]
+            ds = {k: og.get(k) for k in keys}  # (each looked up once: h5py lookups are slow)
+            missing = [k for k, v in ds.items() if v is None]
             if missing:
-                raise ObsKeysError(f"{path}: data/{d}/obs lacks keys {missing}; has {sorted(g['obs'].keys())}")
-            arrays = {f"obs/{k}": g["obs"][k] for k in keys} | {"actions": g["actions"]}
+                raise ObsKeysError(f"{path}: data/{d}/obs lacks keys {missing}; has {sorted(og.keys())}")
+            arrays = {f"obs/{k}": v for k, v in ds.items()} | {"actions": act}
             bad = [k for k, v in arrays.items() if not isinstance(v, h5py.Dataset) or v.ndim == 0]
             if bad:
                 raise ArchiveError(f"{path}: data/{d}/{bad[0]} is not an array with a row per step")
-            n = len(g["actions"])
+            n = act.shape[0]
             if not n:
                 raise ArchiveError(f"{path}: data/{d} has no steps (0 actions)")
-            short = [f"{k} ({g['obs'][k].shape[0]})" for k in keys if g["obs"][k].shape[0] != n]
+            short = [f"{k} ({v.shape[0]})" for k, v in ds.items() if v.shape[0] != n]
             if short:
                 raise ArchiveError(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
-            o = np.concatenate([_real(g["obs"][k][...], f"{path}: data/{d}/obs/{k}").reshape(n, -1) for k in keys], axis=1)
-            out.append((d, o, _real(g["actions"][...], f"{path}: data/{d}/actions").reshape(n, -1)))
+            o = np.concatenate([_real(v[...], f"{path}: data/{d}/obs/{k}").reshape(n, -1) for k, v in ds.items()], axis=1)
+            out.append((d, o, _real(act[...], f"{path}: data/{d}/actions").reshape(n, -1)))
     return out
 
 

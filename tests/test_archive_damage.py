@@ -114,6 +114,44 @@ def test_the_station_reader_refuses_what_rank_refuses_in_an_hdf5_file(tmp_path):
             read(f, keys)
 
 
+def test_the_station_reader_names_each_misplaced_hdf5_part(tmp_path):
+    """Each part of robomimic's layout a file may hold as the wrong kind (a dataset for a group and the
+    other way round), or lack: an ArchiveError naming it (the reader looks each part up once), never an
+    AttributeError; a right file reads the same values as the indexer's reader."""
+    import h5py
+
+    from qoq.indexer.storage import read_hdf5
+
+    rng = np.random.default_rng(0)
+    good = {f"demo_{i}": {"obs/b": rng.normal(size=(4, 2)), "obs/a": rng.normal(size=(4,)),
+                          "actions": rng.normal(size=(4, 3))} for i in range(3)}
+    f = _hdf5(tmp_path / "good.hdf5", good)
+    got, want = read_demos(f), read_hdf5(f)
+    assert [t for t, _, _ in got] == [t.trajectory_id for t in want]
+    for (_, o, a), t in zip(got, want):
+        np.testing.assert_array_equal(o, t.obs)
+        np.testing.assert_array_equal(a, t.action)
+    ok = {"obs/state": np.ones((3, 2)), "actions": np.ones((3, 1))}
+    cases = {"data_dataset": ("missing group 'data'", None), "demo_dataset": ("data/demo_0 lacks", None),
+             "no_actions": ("data/demo_0 lacks", {"obs/state": np.ones((3, 2))}),
+             "obs_dataset": ("data/demo_0/obs is a dataset", {"obs": np.ones((3, 2)), "actions": np.ones((3, 1))}),
+             "actions_group": ("data/demo_0/actions is not an array", {"obs/state": np.ones((3, 2)),
+                                                                     "actions/x": np.ones((3, 1))}),
+             "key_group": ("data/demo_0/obs/state is not an array", {"obs/state/x": np.ones((3, 2)),
+                                                                   "actions": np.ones((3, 1))})}
+    for name, (says, demo) in cases.items():
+        path = tmp_path / f"{name}.hdf5"
+        if demo is None:
+            with h5py.File(path, "w") as h:
+                h.create_dataset("data" if name == "data_dataset" else "data/demo_0", data=np.ones(3))
+        else:
+            _hdf5(path, {"demo_0": demo})
+        with pytest.raises(ArchiveError, match=says):
+            read_demos(path, ["state"])
+    with pytest.raises(ArchiveError, match=r"lacks keys \['gone'\]"):
+        read_demos(_hdf5(tmp_path / "keys.hdf5", {"demo_0": ok}), ["gone"])
+
+
 def test_demos_are_read_in_robomimic_order_and_an_upper_case_suffix_is_hdf5(tmp_path):
     """demo_002 came after demo_10 ((length, name) order); OK.HDF5 was "unknown archive format"."""
     ok = {"obs/state": np.ones((3, 2)), "actions": np.ones((3, 1))}

@@ -17,6 +17,7 @@ RUNS = {
     "flat_search": (["--batches", "1", "3", "--reps", "1"], ["machine", "results"]),
     "index_types": (["--sizes", "500", "--queries", "20", "--dim", "16", "--clusters", "5"], ["args", "rows"]),
     "stall_probe": (["--seconds", "0.3"], ["stalls", "max_stall_ms"]),
+    "read_archives": (["--demos", "20", "--rounds", "1"], ["seconds_median", "demos", "base_reads_the_same"]),
 }
 
 
@@ -40,6 +41,9 @@ def test_benchmark_script_runs_and_writes_strict_json(name, tmp_path):
     if name == "index_types":
         assert {row["index"].split()[0] for row in res["rows"]} == {"flat", "ivf", "hnsw"}
         assert all(row["qps"] > 0 and 0 <= row["recall"] <= 1 for row in res["rows"])
+    if name == "read_archives":
+        assert set(res["seconds_median"]) == {f"{r} {k}" for r in ("station", "indexer") for k in ("all keys", "two keys")}
+        assert not list(tmp_path.glob("*.hdf5"))  # (the generated archive is removed)
 
 
 def test_benchmark_scripts_answer_help_and_refuse_a_folder_as_results_path_at_once(tmp_path):
