@@ -17,7 +17,7 @@ from .errors import ConfigMismatch, InvalidInput
 from .featurize import Featurizer, select_parameters
 from .history import windows
 from .index import SETS, ValidationIndex, check_validation_vectors
-from .policies.registry import load_policy
+from .policies.registry import code_changes, code_digest, load_policy
 from .scoring import (Aggregate, TrajectoryScore, default_budget, pair_scores, rank_trajectories, split_by_trajectory,
                       trajectory_means)
 from .trajectory import Trajectory, validate_all
@@ -80,7 +80,7 @@ class Engine:
         policy = feat.policy
         meta = {"policy": policy_spec, "checkpoint": checkpoint, "featurizer": feat.config.to_dict(),
                 "obs_dim": getattr(policy, "obs_dim", None), "action_dim": getattr(policy, "action_dim", None),
-                "history": feat.history, "n_params": feat.n_params}
+                "history": feat.history, "n_params": feat.n_params, "policy_code": code_digest(policy_spec, policy)}
         return cls(feat, ValidationIndex(feat.dim, feat.config_hash, meta), policy_spec, checkpoint)
 
     def with_projector(self, projector: ProjectorConfig) -> "Engine":
@@ -106,6 +106,13 @@ class Engine:
             raise ConfigMismatch(f"checkpoint {ckpt} does not match the index {index_dir} (digest differs: "
                                  "the index was built with another checkpoint)")
         policy = load_policy(meta["policy"], ckpt)
+        changed = code_changes(meta.get("policy_code", {}), code_digest(meta["policy"], policy))
+        if changed:  # (a warning, not a refusal: most edits change no gradient, and the index's vectors stay valid
+            #          for the code they were made with)
+            log.warning("%s: the source of policy %s is not what it was when the index was built: %s. The config "
+                        "hash covers checkpoint, layers and projector, not code: if the loss or the model changed, "
+                        "new gradients do not compare with the index's (rebuild it)",
+                        index_dir, meta["policy"], ", ".join(changed))
         feat = Featurizer(policy, cfg.layers, cfg.projector, cfg.checkpoint_digest, meta["policy"], batch_size, device)
         if feat.config_hash != index.config_hash:
             raise ConfigMismatch(f"{index_dir}: the policy loaded from {meta['policy']} with {ckpt} does not give the "

@@ -1,7 +1,9 @@
 """Built-in policy names, checkpoints, and loading a user's policy from ``package.module:factory``."""
 from __future__ import annotations
 
+import hashlib
 import importlib
+import sys
 from pathlib import Path
 
 import torch
@@ -118,6 +120,28 @@ def load_policy(spec: str, checkpoint: str | Path) -> nn.Module:
     if not isinstance(policy, nn.Module) or not callable(getattr(policy, "per_sample_loss", None)):
         raise InvalidInput(f"{spec} returned {type(policy).__name__}, not an nn.Module with per_sample_loss(obs, action)")
     return policy.eval()
+
+
+def code_digest(spec: str, policy: nn.Module) -> dict[str, str]:
+    """For a policy of one's own (``package.module:factory``): the sha256 of the source file of the factory's
+    module and of the policy class's module, by module name. The config hash covers the checkpoint, the
+    layers and the projector, not code: an edited loss gives other vectors under the same hash, so the index
+    records these and a load whose files differ says so (:meth:`qoq.indexer.engine.Engine.load`). ``{}`` for
+    a built-in, whose code is QoQ's own."""
+    if spec in BUILTINS:
+        return {}
+    out = {}
+    for name in sorted({spec.partition(":")[0], type(policy).__module__}):
+        path = getattr(sys.modules.get(name), "__file__", None)
+        if path and Path(path).is_file():
+            out[name] = hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    return out
+
+
+def code_changes(recorded: dict[str, str], now: dict[str, str]) -> list[str]:
+    """The modules of ``recorded`` whose source is not what it was (or is gone), as ``name (old -> new)``."""
+    return [f"{name} ({old[:8]} -> {now.get(name, 'gone')[:8]})" for name, old in sorted(recorded.items())
+            if now.get(name) != old]
 
 
 def history_of(policy: nn.Module) -> int:
