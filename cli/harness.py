@@ -75,6 +75,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.add_argument("--ks", type=lambda s: tuple(proj_dim(x) for x in s.split(",")), default=(1024, 4096, 8192, 32768, None),
                     help="OPORP k ablation, comma-separated ('none' = exact)")
     pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
+    pp.add_argument("--no-resume", action="store_true",
+                    help="run every seed again (default: a rerun in --out takes the seeds an interrupted run of the "
+                         "same settings, data and code finished, from OUT/progress/)")
     pp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...", help=_MIX_HELP)
     pp.add_argument("--budget", type=positive_int, default=None,
                     help="trajectories each curation method keeps (default: as many as the training set holds "
@@ -230,7 +233,7 @@ def cmd_paper(a: argparse.Namespace) -> int:
     from qoq.eval.folders import hold_folder
 
     with hold_folder(Path(a.out)), terminate_as_interrupt():  # (SIGTERM left the rollout workers running, ~1 GB each)
-        res = Runner(cfg, Path(a.out)).run()
+        res = Runner(cfg, Path(a.out), resume=not a.no_resume).run()
     for m, r in res["methods"].items():
         print(f"{m:20s} curation accuracy {100 * r['curation_accuracy']['mean']:5.1f} ± {100 * r['curation_accuracy']['std']:4.1f}"
               f"   success {100 * r['success_rate']['mean']:5.1f} ± {100 * r['success_rate']['std']:4.1f}")

@@ -22,6 +22,7 @@ from qoq.indexer.storage import read_json, read_zarr, write_json_atomic
 from qoq.indexer.train import TrainConfig, train_policy
 from qoq.indexer.trajectory import Trajectory
 
+from . import progress as seed_files
 from .behavior_retrieval import behavior_retrieval_scores
 from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
 from .folders import check_own_folder, mark_folder
@@ -33,6 +34,7 @@ log = logging.getLogger(__name__)
 ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
 DIAGNOSIS = ("diagnosis.md", "diagnosis.json", "plots/score_by_phase.png")  # qoq eval diagnose's files
 METHODS = ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data")
+RANKED = ("qoq", "mean_influence", "behavior_retrieval")  # the methods whose rankings Kendall's W compares
 
 
 # The gradient-layer ablation per built-in policy: (name, parameter patterns; () = the policy's default layers).
@@ -150,6 +152,7 @@ class Runner:
     out: Path
     progress: bool = True
     timings: dict = field(default_factory=dict)
+    resume: bool = True  # take the seeds an interrupted run in this folder finished (eval/progress.py)
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -181,6 +184,7 @@ class Runner:
                 (self.out / name).unlink(missing_ok=True)
             for png in (self.out / "plots").glob("*.png"):  # (an interrupted re-recording left the old run's)
                 png.unlink()
+            seed_files.clear(self.out)  # (seeds of the old recording)
             stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env,
                                  failure_mix=self.cfg.failure_mix)
         full = read_zarr(d / "validation.zarr")
@@ -273,60 +277,27 @@ class Runner:
         n_pair_budget = pair_budget(train, budget)
         acc: dict[str, list[float]] = {m: [] for m in METHODS}
         succ: dict[str, list[float]] = {m: [] for m in METHODS}
-        rankings: dict[str, list[dict[str, float]]] = {"qoq": [], "mean_influence": [], "behavior_retrieval": []}
+        rankings: dict[str, list[dict[str, float]]] = {m: [] for m in RANKED}
         ablations: dict = {"pairwise": {"curation_accuracy": [], "success_rate": []}}
         per_seed: list[dict] = []
         score_dump: dict = {}
         n_gradient_params = None
+        key = seed_files.resume_key(cfg, self.out / "data" / "stats.json") if self.resume else ""
+        done = seed_files.load(self.out, key, cfg.seeds) if self.resume else {}
         for seed in range(cfg.seeds):
-            log.info("seed %d: training on all data", seed)
-            t0 = time.perf_counter()
-            ckpt = self.train(train, "all_data", seed)
-            self._tick("train", t0)
-            t0 = time.perf_counter()
-            eng = self.engine(ckpt, val_gm)
-            scores = eng.score(train, ("max", "mean"), progress=self.progress)
-            self._tick("score", t0)
-            t0 = time.perf_counter()
-            br = behavior_retrieval_scores(train, val_full, seed=seed, steps=cfg.br_steps, progress=self.progress)
-            self._tick("behavior_retrieval", t0)
-            curated: dict[str, Curated] = {}
-            curated["qoq"], rankings_q = by_trajectory("qoq", train, scores["max"], budget)
-            curated["mean_influence"], rankings_m = by_trajectory("mean_influence", train, scores["mean"], budget)
-            curated["behavior_retrieval"] = by_pair("behavior_retrieval", train, br, n_pair_budget)
-            curated["random"] = random_trajectories(train, budget, seed)
-            curated["all_data"] = Curated("all_data", list(train))
-            rankings["qoq"].append(rankings_q)
-            rankings["mean_influence"].append(rankings_m)
-            rankings["behavior_retrieval"].append({r.trajectory_id: r.score for r in Engine.ranking(train, br, budget)})
-            for m, c in curated.items():
-                acc[m].append(c.accuracy(labels))
-            log.info("seed %d curation accuracy: %s", seed, {m: round(acc[m][-1], 4) for m in METHODS})
-            if seed == 0:
-                score_dump = {"pair_scores": scores["max"], "br": br}
-                n_gradient_params = eng.featurizer.n_params
-            record = {"seed": seed, "curation_accuracy": {m: acc[m][-1] for m in METHODS}, "success_rate": {}}
+            r = done.get(seed)
+            if r is None:
+                r = self._seed(seed, train, val_full, val_gm, labels, budget, n_pair_budget)
+                if self.resume:
+                    seed_files.save(self.out, key, r)
             for m in METHODS:
-                t0 = time.perf_counter()
-                c_ckpt = ckpt if m == "all_data" else self.train(curated[m].trajectories, m, seed, curated[m].pair_masks)
-                self._tick("train", t0)
-                t0 = time.perf_counter()
-                res = self.success(c_ckpt, seed)
-                self._tick("rollouts", t0)
-                succ[m].append(res.success_rate)
-                record["success_rate"][m] = res.success_rate
-                # per episode, from the same initialisations for every method: a paired test can be run
-                record.setdefault("episodes", {"init_seeds": list(res.init_seeds)})[m] = [bool(x) for x in res.success]
-            per_seed.append(record)
-            log.info("seed %d: %s", seed, json.dumps(record))
+                acc[m].append(r.record["curation_accuracy"][m])
+                succ[m].append(r.record["success_rate"][m])
+            for m in RANKED:
+                rankings[m].append(r.rankings[m])
+            per_seed.append(r.record)
             if seed == 0:
-                t0 = time.perf_counter()
-                # rollouts as validation: the all-data policy's own episodes, from initialisations that no
-                # method is evaluated on
-                val_rollouts = self.success(ckpt, seed, record=True, validation=True)
-                ablations.update(self.ablations(train, val_gm, val_full, labels, budget, n_pair_budget, ckpt, scores,
-                                                br, val_rollouts, seed))
-                self._tick("ablations", t0)
+                score_dump, n_gradient_params, ablations = r.score_dump, r.n_gradient_params, r.ablations
         results = {
             "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
             "training_id": cfg.training_id(),
@@ -343,12 +314,68 @@ class Runner:
             "per_seed": per_seed,
             "timings_s": {**self.timings, "total": time.perf_counter() - t_start},
         }
+        if done:  # (seeds of an interrupted earlier run: their wall time was spent then)
+            results["resumed"] = {"seeds": sorted(done), "timings_s": {
+                k: sum(r.timings.get(k, 0.0) for r in done.values()) for k in sorted({k for r in done.values() for k in r.timings})}}
         (self.out / "results.md").unlink(missing_ok=True)  # (a stop between the two left the old one beside it)
         write_json_atomic(self.out / "results.json", results)
         from .report import write_report
 
         write_report(self.out, results, train, score_dump)
+        seed_files.clear(self.out)
         return results
+
+    def _seed(self, seed: int, train: list[Trajectory], val_full: list[Trajectory], val_gm: list[Trajectory],
+              labels: dict[str, bool], budget: int, n_pair_budget: int) -> seed_files.SeedResult:
+        """Train on all data, score, curate by every method, train on each curation and roll it out; seed 0
+        also runs the ablations."""
+        cfg, before = self.cfg, dict(self.timings)
+        log.info("seed %d: training on all data", seed)
+        t0 = time.perf_counter()
+        ckpt = self.train(train, "all_data", seed)
+        self._tick("train", t0)
+        t0 = time.perf_counter()
+        eng = self.engine(ckpt, val_gm)
+        scores = eng.score(train, ("max", "mean"), progress=self.progress)
+        self._tick("score", t0)
+        t0 = time.perf_counter()
+        br = behavior_retrieval_scores(train, val_full, seed=seed, steps=cfg.br_steps, progress=self.progress)
+        self._tick("behavior_retrieval", t0)
+        curated: dict[str, Curated] = {}
+        curated["qoq"], rankings_q = by_trajectory("qoq", train, scores["max"], budget)
+        curated["mean_influence"], rankings_m = by_trajectory("mean_influence", train, scores["mean"], budget)
+        curated["behavior_retrieval"] = by_pair("behavior_retrieval", train, br, n_pair_budget)
+        curated["random"] = random_trajectories(train, budget, seed)
+        curated["all_data"] = Curated("all_data", list(train))
+        rankings = {"qoq": rankings_q, "mean_influence": rankings_m,
+                    "behavior_retrieval": {r.trajectory_id: r.score for r in Engine.ranking(train, br, budget)}}
+        acc = {m: c.accuracy(labels) for m, c in curated.items()}
+        log.info("seed %d curation accuracy: %s", seed, {m: round(acc[m], 4) for m in METHODS})
+        record = {"seed": seed, "curation_accuracy": {m: acc[m] for m in METHODS}, "success_rate": {}}
+        for m in METHODS:
+            t0 = time.perf_counter()
+            c_ckpt = ckpt if m == "all_data" else self.train(curated[m].trajectories, m, seed, curated[m].pair_masks)
+            self._tick("train", t0)
+            t0 = time.perf_counter()
+            res = self.success(c_ckpt, seed)
+            self._tick("rollouts", t0)
+            record["success_rate"][m] = res.success_rate
+            # per episode, from the same initialisations for every method: a paired test can be run
+            record.setdefault("episodes", {"init_seeds": list(res.init_seeds)})[m] = [bool(x) for x in res.success]
+        log.info("seed %d: %s", seed, json.dumps(record))
+        out = seed_files.SeedResult(seed, record, rankings, {})
+        if seed == 0:
+            t0 = time.perf_counter()
+            # rollouts as validation: the all-data policy's own episodes, from initialisations that no
+            # method is evaluated on
+            val_rollouts = self.success(ckpt, seed, record=True, validation=True)
+            out.ablations = self.ablations(train, val_gm, val_full, labels, budget, n_pair_budget, ckpt, scores,
+                                           br, val_rollouts, seed)
+            self._tick("ablations", t0)
+            out.score_dump = {"pair_scores": scores["max"], "br": br}
+            out.n_gradient_params = eng.featurizer.n_params
+        out.timings = {k: v - before.get(k, 0.0) for k, v in self.timings.items() if v != before.get(k, 0.0)}
+        return out
 
     def ablations(self, train, val_gm, val_full, labels, budget, n_pair_budget, ckpt, scores, br, all_rollouts,
                   seed) -> dict:

@@ -155,7 +155,13 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
             lines += [f"| {n} | " + " | ".join(f"{100 * v[m]:.1f}" for m in meths) + " |"
                       for n, v in ab["budget_sweep"].items()]
     t = results["timings_s"]
-    lines += ["", "## Wall time", "", ", ".join(f"{k} {v:.0f} s" for k, v in t.items()), "",
+    lines += ["", "## Wall time", "", ", ".join(f"{k} {v:.0f} s" for k, v in t.items())]
+    if results.get("resumed"):  # (their wall time was spent by the interrupted run)
+        r = results["resumed"]
+        lines += ["", f"Seed{'s' if len(r['seeds']) > 1 else ''} {', '.join(map(str, r['seeds']))} "
+                      f"came from an interrupted earlier run of the same settings, data and code "
+                      f"({', '.join(f'{k} {v:.0f} s' for k, v in r['timings_s'].items())} then)."]
+    lines += ["",
               "Plots: " + ", ".join(f"[{name}](plots/{name})" for name in written)]
     (out / "results.md").write_text("\n".join(x for x in lines if x is not None) + "\n")
 

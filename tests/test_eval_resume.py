@@ -1,0 +1,119 @@
+"""An interrupted ``qoq eval paper`` resumes: a rerun takes the seeds the interrupted run finished (of the
+same settings, data and code) and gives the results an uninterrupted run gives."""
+from __future__ import annotations
+
+import json
+import logging
+import math
+
+import numpy as np
+import pytest
+
+from qoq.eval import progress as seed_files
+
+
+def _result(seed: int = 0) -> seed_files.SeedResult:
+    return seed_files.SeedResult(seed, {"seed": seed, "curation_accuracy": {"qoq": 0.5}, "success_rate": {"qoq": 1.0}},
+                                 {"qoq": {"a": 0.25, "b": math.nan}}, {"train": 1.5},
+                                 {"budget_sweep": {3: {"qoq": 1.0}}} if seed == 0 else None, 12 if seed == 0 else None,
+                                 {"pair_scores": np.arange(5, dtype=np.float32)} if seed == 0 else {})
+
+
+def test_seed_files_round_trip_and_other_keys_or_damage_are_run_again(tmp_path, caplog):
+    for seed in (0, 1):
+        seed_files.save(tmp_path, "key-a", _result(seed))
+    got = seed_files.load(tmp_path, "key-a", seeds=3)
+    assert sorted(got) == [0, 1]
+    r = got[0]
+    assert r.record == _result(0).record and r.timings == {"train": 1.5} and r.n_gradient_params == 12
+    assert r.rankings["qoq"]["a"] == 0.25 and math.isnan(r.rankings["qoq"]["b"])  # (strict JSON wrote null)
+    np.testing.assert_array_equal(r.score_dump["pair_scores"], np.arange(5, dtype=np.float32))
+    assert r.score_dump["pair_scores"].dtype == np.float32 and got[1].score_dump == {}
+    assert sorted(seed_files.load(tmp_path, "key-a", seeds=1)) == [0]  # (a run of fewer seeds)
+    with caplog.at_level(logging.INFO):
+        assert seed_files.load(tmp_path, "key-b", seeds=3) == {}  # other settings, data or code
+    assert "progress of other settings" in caplog.text
+    (tmp_path / "progress" / "seed_1.json").write_text("{not json")
+    (tmp_path / "progress" / "seed_0_scores.npz").unlink()
+    with caplog.at_level(logging.WARNING):
+        assert seed_files.load(tmp_path, "key-a", seeds=3) == {}
+    assert caplog.text.count("unreadable progress") == 2
+    seed_files.clear(tmp_path)
+    assert not (tmp_path / "progress").exists()
+
+
+def test_the_resume_key_covers_settings_data_and_code_but_not_the_seed_count(tmp_path, monkeypatch):
+    from qoq.eval.experiment import PaperConfig
+
+    stats = tmp_path / "stats.json"
+    stats.write_text('{"pairs": 3}')
+    key = seed_files.resume_key(PaperConfig(), stats)
+    assert seed_files.resume_key(PaperConfig(seeds=7, rollout_workers=1), stats) == key
+    assert seed_files.resume_key(PaperConfig(budget=4), stats) != key
+    stats.write_text('{"pairs": 4}')
+    assert seed_files.resume_key(PaperConfig(), stats) != key
+    stats.write_text('{"pairs": 3}')
+    src = tmp_path / "code.py"
+    src.write_text("x = 1")
+    monkeypatch.setattr(seed_files, "_sources", lambda: [src])
+    with_code = seed_files.resume_key(PaperConfig(), stats)
+    src.write_text("x = 2")
+    assert seed_files.resume_key(PaperConfig(), stats) != with_code
+
+
+def _diff(a: object, b: object, at: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b)) for d in _diff(a.get(k), b.get(k), f"{at}/{k}")]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{at}[{i}]")]
+    return [] if a == b else [f"{at}: {a!r} != {b!r}"]
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_paper_run_interrupted_after_a_seed_resumes_with_the_results_of_an_uninterrupted_run(tmp_path, monkeypatch):
+    pytest.importorskip("robosuite")
+    from qoq.eval.experiment import PaperConfig, Runner
+
+    cfg = PaperConfig(pairs=3, n_validation=2, seeds=2, rollouts=1, rollout_horizon=10, rollout_workers=1,
+                      width=32, train_steps=10, br_steps=10, ablation_ks=(256,), ablation_layers=(("head", ("head.*",)),),
+                      budget_fractions=(1.0,), ablation_success=False)
+    out = tmp_path / "run"
+    whole = Runner(cfg, out, progress=False).run()
+    assert not (out / "progress").exists()  # (gone once results.json is written)
+    real, ran = Runner._seed, []
+
+    def stop_at_seed_1(self, seed, *a):
+        if seed == 1:
+            raise KeyboardInterrupt
+        ran.append(seed)
+        return real(self, seed, *a)
+
+    monkeypatch.setattr(Runner, "_seed", stop_at_seed_1)
+    with pytest.raises(KeyboardInterrupt):
+        Runner(cfg, out, progress=False).run()
+    assert (out / "progress" / "seed_0.json").is_file() and ran == [0]
+
+    def count(self, seed, *a):
+        ran.append(seed)
+        return real(self, seed, *a)
+
+    monkeypatch.setattr(Runner, "_seed", count)
+    ran.clear()
+    resumed = Runner(cfg, out, progress=False).run()
+    assert ran == [1]  # seed 0 came from the interrupted run
+
+    def strip(res: dict) -> dict:  # (wall times aside: the k ablation's seconds too)
+        res = json.loads(json.dumps({k: v for k, v in res.items() if k not in ("timings_s", "resumed")}, default=str))
+        for v in res["ablations"]["proj_dim"].values():
+            v.pop("seconds")
+        return res
+
+    a, b = strip(resumed), strip(whole)
+    assert a == b, _diff(a, b)
+    assert resumed["resumed"]["seeds"] == [0] and resumed["resumed"]["timings_s"]["train"] > 0
+    assert "Seed 0 came from an interrupted earlier run" in (out / "results.md").read_text()
+    assert not (out / "progress").exists()
+    ran.clear()
+    Runner(cfg, out, progress=False, resume=False).run()  # (--no-resume)
+    assert ran == [0, 1]
