@@ -50,6 +50,15 @@ def _bad_token(token: str) -> InvalidInput:
                         "or an empty one for the first page")
 
 
+OLD_PREFIXES = ("c1.", "s1.")  # tokens of the server before versions (a client paging across an upgrade)
+
+
+def _old(token: str) -> None:
+    if token.startswith(OLD_PREFIXES):
+        raise Aborted("a page token of the server before an upgrade (its format carried no version of the stored "
+                      "scores): page again from the first page (an empty page_token)")
+
+
 def _stale(version: int, now: int) -> Aborted:
     return Aborted(f"the stored scores changed since the page before (a validation set changed: version {version} "
                    f"-> {now}): page again from the first page (an empty page_token)")
@@ -59,6 +68,7 @@ def decode_token(token: str, version: int = 0) -> tuple[bool, float, str]:
     """The rank key of a token's entry; InvalidInput for anything this server did not hand out, Aborted
     for a token cut from stored scores of another version than ``version``."""
     bad = _bad_token(token)
+    _old(token)
     if len(token) > MAX_TOKEN or not token.startswith(PREFIX):
         raise bad
     try:
@@ -99,6 +109,7 @@ def pair_page(pairs: Sequence[tuple[int, float, float, float]], token: str, page
     reaches the end). A token is ``s2.<version>.<step>``."""
     start = 0
     if token:
+        _old(token)
         parts = token[len(STEP_PREFIX):].split(".")
         if not token.startswith(STEP_PREFIX) or len(token) > 48 or len(parts) != 2 or not all(map(_digits, parts)):
             raise _bad_token(token)

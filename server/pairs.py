@@ -9,6 +9,7 @@ lock alone, so readers iterate over a copy (``list(trajs.values())``)."""
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 from typing import Iterator
 
@@ -40,8 +41,9 @@ class ScoredPairs:
         self._score = _Grow(np.zeros(n))
         if n:
             self.rescore()
-        if not store.index_dir.exists():
-            self.snapshot()
+        self._broken_version: int | None = None
+        if not store.index_dir.exists() or engine.index.meta.get("store_version", 0) != store.state.maxes_version:
+            self.snapshot()  # (new; or a crash hit a snapshot and the maxes were recomputed: a version past both)
 
     def check_in_service(self) -> None:
         if self.broken is not None:
@@ -51,6 +53,7 @@ class ScoredPairs:
         """Stop scoring (every later call that scores or changes the store is UNAVAILABLE): memory no
         longer matches the store, and a restart reads the store again. Returns the error to raise."""
         self.broken = why
+        self._broken_version = secrets.randbits(62) | (1 << 62)  # (see ``version``)
         log.critical(why)
         return Unavailable(why)
 
@@ -76,7 +79,7 @@ class ScoredPairs:
     def snapshot(self) -> None:
         """Persist the index, then the maxes, with a version both carry (see recovery.load)."""
         st = self.store.state
-        version = st.maxes_version + 1
+        version = max(st.maxes_version, self.engine.index.meta.get("store_version", 0)) + 1
         self.engine.index.meta["store_version"] = version
         self.engine.index.save(self.store.index_dir)
         self.store.rewrite_maxes(self._pos.data, self._neg.data)
@@ -87,9 +90,10 @@ class ScoredPairs:
     @property
     def version(self) -> int:
         """The stored maxes' version: bumped by every validation change, kept across restarts (page tokens
-        carry it: see ``qoq.server.paging``). Read under ``lock``. Out of service it is one more: a validation
-        change whose snapshot failed left new maxes in memory beside the old version."""
-        return self.store.state.maxes_version + (self.broken is not None)
+        carry it: see ``qoq.server.paging``). Read under ``lock``. Out of service it is a random number of this
+        process: a validation change whose snapshot failed may have left new maxes in memory beside the old
+        version, and after a restart the store's next change reaches version + 1 with other maxes."""
+        return self.store.state.maxes_version if self._broken_version is None else self._broken_version
 
     @property
     def vectors(self) -> np.ndarray:

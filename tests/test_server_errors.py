@@ -266,11 +266,16 @@ def test_requests_that_do_not_parse_and_bad_page_tokens_are_invalid_argument(ser
     forged = c2(b"[0, 1" + b"0" * 400 + b', "x"]')  # a score too big for a float
     deep = c2(b"[" * 1500)  # json's RecursionError was INTERNAL
     versions = [c2(v + b', 0.5, "x"]') for v in (b"[-1", b'["0"', b"[true", b"[0.0", b"[null")]
-    old = "c1." + base64.urlsafe_b64encode(b'[0.5, "x"]').decode()  # (a token of the format before versions)
     # (int() of over 4,300 digits raised: was INTERNAL)
-    for token in ("-1", " 1", "1_0", "9" * 5000, "c1.!!", forged, deep, old, *versions):
+    for token in ("-1", " 1", "1_0", "9" * 5000, "c2.!!", forged, deep, *versions):
         assert _code(server.client.stub.ListTrajectories, pb.ListTrajectoriesRequest(page_token=token)) == \
             grpc.StatusCode.INVALID_ARGUMENT
+    # tokens of the format before versions (a client paging across an upgrade): page again
+    old = "c1." + base64.urlsafe_b64encode(b'[0.5, "x"]').decode()
+    again = grpc.StatusCode.ABORTED
+    assert _code(server.client.stub.ListTrajectories, pb.ListTrajectoriesRequest(page_token=old)) == again
+    assert _code(server.client.stub.GetTrajectory, pb.GetTrajectoryRequest(
+        trajectory_id=t.trajectory_id, include_pairs=True, page_token="s1.0")) == again
     assert server.client.info().n_stored_pairs == 1  # still serving
 
 

@@ -161,3 +161,42 @@ def test_the_asyncio_client_pages_again_after_a_validation_change(server, artefa
     got, n_firsts = asyncio.run(asyncio.wait_for(go(), 120))
     assert n_firsts == 2
     assert [(p.step, p.score, p.pos_max, p.neg_max) for p in got] == _pairs(server.client.get_trajectory(tid, True))
+
+
+def test_a_crash_inside_a_snapshot_and_a_scorer_out_of_service_give_versions_no_token_had(artefacts, tmp_path):
+    """A crash after the index snapshot of a change but before the state's commit left the state at the old
+    version: the restart recomputed every max against the new set and still accepted the old tokens. Out of
+    service, the version was the store's + 1, which the store's next change after a restart reaches too."""
+    from qoq.indexer.engine import Engine
+    from qoq.server.core import LiveScorer
+
+    store, t = tmp_path / "store", artefacts.trajectories[0]
+
+    def scorer() -> LiveScorer:
+        return LiveScorer(Engine.load(artefacts.index), str(store))
+
+    sc = scorer()
+    for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(len(t))]):
+        f.result(30)
+    sc.close()
+    sc = scorer()
+    v0, before = sc.ranking()[3], (store / "state.json").read_bytes()
+    sc.add_validation("positive", stored_id=t.trajectory_id, validation_id="extra")
+    assert sc.ranking()[3] == v0 + 1
+    sc.close()
+    (store / "state.json").write_bytes(before)  # as a crash after the index snapshot, before the commit
+    sc = scorer()
+    v = sc.ranking()[3]
+    assert v > v0 + 1 and sc.engine.index.holds("extra", "positive")  # (the maxes were recomputed for it)
+    assert sc.trajectory(t.trajectory_id)[1][0][2] == pytest.approx(1.0, abs=1e-5)  # its own pair: max 1
+    sc.close()
+    sc = scorer()
+    assert sc.ranking()[3] == v  # the recovery's version was made durable
+    sc.pairs.out_of_service("a snapshot failed (test)")
+    broken = sc.ranking()[3]
+    assert broken not in (v, v + 1)
+    sc.close()
+    sc = scorer()
+    sc.remove_validation("positive", "extra")
+    assert sc.ranking()[3] == v + 1 != broken
+    sc.close()

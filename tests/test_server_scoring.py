@@ -424,7 +424,7 @@ def test_replies_past_the_message_limit_are_refused_naming_a_page_that_fits(arte
         last = c.get_trajectory("long", include_pairs=True, page_size=70, page_token=f"s2.{version}.{steps - 11}")
         assert [p.step for p in last.pairs] == list(range(steps - 10, steps)) and not last.next_page_token
         for bad in ("x", "s2.-1", "s2.", "c2.abc", "s2.\u00b2", f"s2.{version}.-1", f"s2.{version}", "s2.x.1",
-                    f"s2.{version}.\u00b2", f"s2.{version}.1.2", "s1.5"):
+                    f"s2.{version}.\u00b2", f"s2.{version}.1.2"):
             with pytest.raises(grpc.RpcError) as e:
                 c.get_trajectory("long", include_pairs=True, page_token=bad)
             assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
