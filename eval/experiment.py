@@ -322,7 +322,7 @@ class Runner:
         from .report import write_report
 
         write_report(self.out, results, train, score_dump)
-        seed_files.clear(self.out)
+        seed_files.clear(self.out, cfg.seeds)
         return results
 
     def _seed(self, seed: int, train: list[Trajectory], val_full: list[Trajectory], val_gm: list[Trajectory],

@@ -1,15 +1,15 @@
 """Resuming an interrupted ``qoq eval paper``. Each finished seed is written to ``progress/seed_<n>.json``
-(seed 0's score arrays beside it, ``seed_0_scores.npz``) under a key of everything its numbers depend on:
+(seed 0's score arrays beside it, ``seed_0_<key>.npz``) under a key of everything its numbers depend on:
 the run's settings but the seed count and the rollout workers, the recorded dataset (``data/stats.json``),
-the source of ``qoq.indexer`` and ``qoq.eval``, and the versions of torch, numpy, mujoco and robosuite. A rerun in the folder
-with the same key takes those seeds as they were and runs the others; progress of another key is set
-aside with a word. The folder goes once ``results.json`` is written."""
+the source of ``qoq.indexer`` and ``qoq.eval``, the versions of torch, numpy, mujoco and robosuite, and the
+device (CPU, or which GPU and CUDA). A rerun in the folder with the same key takes those seeds as they were
+and runs the others; progress of another key is set aside with a word. The seeds a run used go once its
+``results.json`` is written (those past its ``--seeds`` stay for a longer run)."""
 from __future__ import annotations
 
 import hashlib
 import json
 import logging
-import math
 import shutil
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from qoq.indexer.storage import read_json, write_json_atomic
+from qoq.indexer.storage import atomic_path
 
 log = logging.getLogger(__name__)
 PROGRESS = "progress"
-FORMAT = "qoq.paper-progress/1"
+FORMAT = "qoq.paper-progress/2"
 NOT_IN_KEY = ("seeds", "rollout_workers")  # (seed n's numbers are the same whatever the seed count)
 
 
@@ -41,6 +41,8 @@ def resume_key(cfg: object, stats_path: Path) -> str:
     for p in _sources():
         h.update(p.name.encode() + b"\0" + p.read_bytes())
     h.update(f"torch {torch.__version__} numpy {np.__version__}".encode())
+    h.update((f" cuda {torch.version.cuda} {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else
+              " cpu").encode())  # (training and featurizing take a GPU when there is one: other numerics)
     for dist in ("mujoco", "robosuite"):  # (the simulator the rollouts run in)
         try:
             h.update(f" {dist} {metadata.version(dist)}".encode())
@@ -62,20 +64,28 @@ class SeedResult:
     score_dump: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def _nan(d: dict[str, float | None]) -> dict[str, float]:
-    return {k: math.nan if v is None else float(v) for k, v in d.items()}  # (strict JSON wrote NaN as null)
-
-
 def save(out: Path, key: str, r: SeedResult) -> None:
+    """Seed ``r.seed``'s file (NaN and infinities kept as such: a strict JSON null came back as None, which
+    the means of a resumed run could not take)."""
     d = out / PROGRESS
     d.mkdir(exist_ok=True)
-    if r.score_dump:  # (before the json: a seed file is only there with its arrays)
-        tmp = d / f"seed_{r.seed}_scores.tmp.npz"
+    arrays = f"seed_{r.seed}_{key}.npz" if r.score_dump else None  # (by key: never another run's arrays)
+    if arrays:
+        tmp = d / f".{arrays}.tmp.npz"
         np.savez(tmp, **r.score_dump)
-        tmp.replace(d / f"seed_{r.seed}_scores.npz")
+        tmp.replace(d / arrays)
     doc = {"format": FORMAT, "key": key, **{k: v for k, v in asdict(r).items() if k != "score_dump"},
-           "score_arrays": sorted(r.score_dump)}
-    write_json_atomic(d / f"seed_{r.seed}.json", doc)
+           "score_arrays": {"file": arrays, "names": sorted(r.score_dump)}}
+    with atomic_path(d / f"seed_{r.seed}.json") as tmp:
+        tmp.write_text(json.dumps(doc, default=_plain))
+
+
+def _plain(o: object) -> object:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
 def load(out: Path, key: str, seeds: int) -> dict[int, SeedResult]:
@@ -86,19 +96,19 @@ def load(out: Path, key: str, seeds: int) -> dict[int, SeedResult]:
         return done
     for path in sorted(d.glob("seed_*.json")):
         try:
-            doc = read_json(path, "paper run progress")
+            doc = json.loads(path.read_text())
             seed = int(doc["seed"])
             if doc.get("format") != FORMAT or doc.get("key") != key:
                 log.info("%s: progress of other settings, data or code: seed %d is run again", path, seed)
                 continue
             if seed >= seeds:
                 continue
-            dump = {}
-            if doc["score_arrays"]:
-                with np.load(d / f"seed_{seed}_scores.npz") as z:
-                    dump = {k: z[k] for k in doc["score_arrays"]}
-            done[seed] = SeedResult(seed, doc["record"], {m: _nan(r) for m, r in doc["rankings"].items()},
-                                    doc["timings"], doc["ablations"], doc["n_gradient_params"], dump)
+            dump, arrays = {}, doc["score_arrays"]
+            if arrays["file"]:
+                with np.load(d / arrays["file"]) as z:
+                    dump = {k: z[k] for k in arrays["names"]}
+            done[seed] = SeedResult(seed, doc["record"], doc["rankings"], doc["timings"], doc["ablations"],
+                                    doc["n_gradient_params"], dump)
         except Exception as e:  # (a damaged file costs its seed, not the run)
             log.warning("%s: unreadable progress (%s: %s): that seed is run again", path, type(e).__name__, e)
     if done:
@@ -107,5 +117,23 @@ def load(out: Path, key: str, seeds: int) -> dict[int, SeedResult]:
     return done
 
 
-def clear(out: Path) -> None:
-    shutil.rmtree(out / PROGRESS, ignore_errors=True)
+def clear(out: Path, seeds: int | None = None) -> None:
+    """Remove the progress of every seed, or of the first ``seeds`` (a run of them wrote its results)."""
+    d = out / PROGRESS
+    if seeds is None:
+        shutil.rmtree(d, ignore_errors=True)
+        return
+    for seed in range(seeds):
+        path = d / f"seed_{seed}.json"
+        try:
+            arrays = json.loads(path.read_text())["score_arrays"]["file"]
+        except (OSError, ValueError, KeyError, TypeError):
+            arrays = None
+        path.unlink(missing_ok=True)
+        if arrays:
+            (d / Path(arrays).name).unlink(missing_ok=True)
+    for stale in d.glob("*.npz") if d.is_dir() else ():  # (arrays no seed file names: of other keys)
+        if not any(stale.name in p.read_text() for p in d.glob("seed_*.json")):
+            stale.unlink(missing_ok=True)
+    if d.is_dir() and not any(d.iterdir()):
+        d.rmdir()

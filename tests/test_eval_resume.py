@@ -12,32 +12,43 @@ import pytest
 from qoq.eval import progress as seed_files
 
 
-def _result(seed: int = 0) -> seed_files.SeedResult:
-    return seed_files.SeedResult(seed, {"seed": seed, "curation_accuracy": {"qoq": 0.5}, "success_rate": {"qoq": 1.0}},
-                                 {"qoq": {"a": 0.25, "b": math.nan}}, {"train": 1.5},
-                                 {"budget_sweep": {3: {"qoq": 1.0}}} if seed == 0 else None, 12 if seed == 0 else None,
-                                 {"pair_scores": np.arange(5, dtype=np.float32)} if seed == 0 else {})
+def _result(seed: int = 0, score: float = 0.25) -> seed_files.SeedResult:
+    return seed_files.SeedResult(seed, {"seed": seed, "curation_accuracy": {"qoq": math.nan}, "success_rate": {"qoq": 1.0}},
+                                 {"qoq": {"a": score, "b": math.nan, "c": -math.inf}}, {"train": 1.5},
+                                 {"budget_sweep": {3: {"qoq": np.float64(1.0)}}} if seed == 0 else None,
+                                 12 if seed == 0 else None,
+                                 {"pair_scores": np.arange(5, dtype=np.float32) * score} if seed == 0 else {})
 
 
 def test_seed_files_round_trip_and_other_keys_or_damage_are_run_again(tmp_path, caplog):
-    for seed in (0, 1):
+    for seed in (0, 1, 2):
         seed_files.save(tmp_path, "key-a", _result(seed))
     got = seed_files.load(tmp_path, "key-a", seeds=3)
-    assert sorted(got) == [0, 1]
+    assert sorted(got) == [0, 1, 2]
     r = got[0]
-    assert r.record == _result(0).record and r.timings == {"train": 1.5} and r.n_gradient_params == 12
-    assert r.rankings["qoq"]["a"] == 0.25 and math.isnan(r.rankings["qoq"]["b"])  # (strict JSON wrote null)
-    np.testing.assert_array_equal(r.score_dump["pair_scores"], np.arange(5, dtype=np.float32))
+    assert math.isnan(r.record["curation_accuracy"]["qoq"])  # (strict JSON's null came back as None: means failed)
+    assert r.rankings["qoq"]["a"] == 0.25 and math.isnan(r.rankings["qoq"]["b"]) and r.rankings["qoq"]["c"] == -math.inf
+    assert r.timings == {"train": 1.5} and r.n_gradient_params == 12 and r.ablations == {"budget_sweep": {"3": {"qoq": 1.0}}}
+    np.testing.assert_array_equal(r.score_dump["pair_scores"], np.arange(5, dtype=np.float32) * 0.25)
     assert r.score_dump["pair_scores"].dtype == np.float32 and got[1].score_dump == {}
     assert sorted(seed_files.load(tmp_path, "key-a", seeds=1)) == [0]  # (a run of fewer seeds)
     with caplog.at_level(logging.INFO):
         assert seed_files.load(tmp_path, "key-b", seeds=3) == {}  # other settings, data or code
     assert "progress of other settings" in caplog.text
+    # another run's seed 0 (key b) replaced the file: key a never reads its arrays beside a's record, nor b a's
+    seed_files.save(tmp_path, "key-b", _result(0, score=2.0))
+    assert 0 not in seed_files.load(tmp_path, "key-a", seeds=3)
+    np.testing.assert_array_equal(seed_files.load(tmp_path, "key-b", seeds=1)[0].score_dump["pair_scores"],
+                                  np.arange(5, dtype=np.float32) * 2.0)
     (tmp_path / "progress" / "seed_1.json").write_text("{not json")
-    (tmp_path / "progress" / "seed_0_scores.npz").unlink()
+    (tmp_path / "progress" / "seed_0_key-b.npz").unlink()
+    caplog.clear()
     with caplog.at_level(logging.WARNING):
-        assert seed_files.load(tmp_path, "key-a", seeds=3) == {}
-    assert caplog.text.count("unreadable progress") == 2
+        assert sorted(seed_files.load(tmp_path, "key-b", seeds=3)) == []
+        assert sorted(seed_files.load(tmp_path, "key-a", seeds=3)) == [2]
+    assert caplog.text.count("unreadable progress") == 3  # (seed 1 twice, seed 0's arrays once)
+    seed_files.clear(tmp_path, seeds=2)  # a run of 2 seeds wrote its results: seed 2 stays for a longer run
+    assert sorted(p.name for p in (tmp_path / "progress").iterdir()) == ["seed_2.json"]  # (a's stale arrays too)
     seed_files.clear(tmp_path)
     assert not (tmp_path / "progress").exists()
 
