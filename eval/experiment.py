@@ -178,6 +178,13 @@ class Runner:
             stats = read_json(stats_path, "dataset stats")
             # (a clone of a committed run holds its stats.json, not its stores: .gitignore)
             fresh = stats_differ(stats, self.cfg) or not all((d / name).is_dir() for name in STORES)
+            if not fresh:  # (recordings before a validation demo that failed was left out kept it as a positive)
+                failed = [t.trajectory_id for t in read_zarr(d / "validation.zarr") if t.success is False]
+                if failed:
+                    log.warning("%s: validation demo%s %s failed (recorded before failed ones were left out of the "
+                                "positive set): recording the demos again", d, "s" if len(failed) > 1 else "",
+                                ", ".join(failed))
+                    fresh = True
         if fresh:  # results of another recording go first: a rerun stopped now must not leave them beside it
             check_paired_dir(d)  # (what write_paired will replace, checked before anything goes)
             for name in ("results.json", "results.md", *DIAGNOSIS):
