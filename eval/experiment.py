@@ -179,7 +179,8 @@ class Runner:
             # (a clone of a committed run holds its stats.json, not its stores: .gitignore)
             fresh = stats_differ(stats, self.cfg) or not all((d / name).is_dir() for name in STORES)
             if not fresh:  # (recordings before a validation demo that failed was left out kept it as a positive)
-                failed = [t.trajectory_id for t in read_zarr(d / "validation.zarr") if t.success is False]
+                full = read_zarr(d / "validation.zarr")
+                failed = [t.trajectory_id for t in full if t.success is False]
                 if failed:
                     log.warning("%s: validation demo%s %s failed (recorded before failed ones were left out of the "
                                 "positive set): recording the demos again", d, "s" if len(failed) > 1 else "",
@@ -194,7 +195,7 @@ class Runner:
             seed_files.clear(self.out)  # (seeds of the old recording)
             stats = write_paired(d, self.cfg.pairs, self.cfg.n_validation, self.cfg.data_seed, self.progress, self.env,
                                  failure_mix=self.cfg.failure_mix)
-        full = read_zarr(d / "validation.zarr")
+            full = read_zarr(d / "validation.zarr")
         return read_zarr(d / "train.zarr"), full, with_context(read_zarr(d / "validation_grasp_move.zarr"), full), stats
 
     def train(self, trajs: Sequence[Trajectory], tag: str, seed: int, masks: Sequence[np.ndarray] | None = None) -> Path:
@@ -329,7 +330,7 @@ class Runner:
         from .report import write_report
 
         write_report(self.out, results, train, score_dump)
-        seed_files.clear(self.out, cfg.seeds)
+        seed_files.clear(self.out, cfg.seeds, key or None)
         return results
 
     def _seed(self, seed: int, train: list[Trajectory], val_full: list[Trajectory], val_gm: list[Trajectory],

@@ -3,8 +3,8 @@
 the run's settings but the seed count and the rollout workers, the recorded dataset (``data/stats.json``),
 the source of ``qoq.indexer`` and ``qoq.eval``, the versions of torch, numpy, mujoco and robosuite, and the
 device (CPU, or which GPU and CUDA). A rerun in the folder with the same key takes those seeds as they were
-and runs the others; progress of another key is set aside with a word. The seeds a run used go once its
-``results.json`` is written (those past its ``--seeds`` stay for a longer run)."""
+and runs the others; progress of another key is set aside with a word. Once a run's ``results.json`` is
+written its progress goes, but for its own key's seeds past its ``--seeds`` (a longer run may take them)."""
 from __future__ import annotations
 
 import hashlib
@@ -117,23 +117,39 @@ def load(out: Path, key: str, seeds: int) -> dict[int, SeedResult]:
     return done
 
 
-def clear(out: Path, seeds: int | None = None) -> None:
-    """Remove the progress of every seed, or of the first ``seeds`` (a run of them wrote its results)."""
+def clear(out: Path, seeds: int | None = None, key: str | None = None) -> None:
+    """Remove the progress of every seed; or, once a run of ``seeds`` seeds under ``key`` wrote its results,
+    all but its seeds past ``seeds`` (a longer run of the same key may take them). Never raises: it runs
+    after the results are written."""
     d = out / PROGRESS
     if seeds is None:
         shutil.rmtree(d, ignore_errors=True)
         return
-    for seed in range(seeds):
-        path = d / f"seed_{seed}.json"
-        try:
-            arrays = json.loads(path.read_text())["score_arrays"]["file"]
-        except (OSError, ValueError, KeyError, TypeError):
-            arrays = None
-        path.unlink(missing_ok=True)
-        if arrays:
-            (d / Path(arrays).name).unlink(missing_ok=True)
-    for stale in d.glob("*.npz") if d.is_dir() else ():  # (arrays no seed file names: of other keys)
-        if not any(stale.name in p.read_text() for p in d.glob("seed_*.json")):
-            stale.unlink(missing_ok=True)
-    if d.is_dir() and not any(d.iterdir()):
-        d.rmdir()
+    if not d.is_dir():
+        return
+    keep: set[str] = set()
+    for path in d.iterdir():
+        if not path.is_file():
+            continue
+        doc = None
+        if path.name.startswith("seed_") and path.suffix == ".json":
+            try:
+                doc = json.loads(path.read_text())
+                stays = doc.get("key") == key and int(doc["seed"]) >= seeds
+            except (OSError, ValueError, KeyError, TypeError, AttributeError):
+                stays = False
+            if stays:
+                keep.add(path.name)
+                arrays = (doc.get("score_arrays") or {}).get("file")
+                if isinstance(arrays, str):
+                    keep.add(arrays)
+    for path in d.iterdir():
+        if path.is_file() and path.name not in keep and (path.suffix in (".json", ".npz")):
+            try:
+                path.unlink()
+            except OSError:
+                pass
+    try:
+        d.rmdir()  # (when nothing stays)
+    except OSError:
+        pass

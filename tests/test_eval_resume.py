@@ -47,10 +47,29 @@ def test_seed_files_round_trip_and_other_keys_or_damage_are_run_again(tmp_path, 
         assert sorted(seed_files.load(tmp_path, "key-b", seeds=3)) == []
         assert sorted(seed_files.load(tmp_path, "key-a", seeds=3)) == [2]
     assert caplog.text.count("unreadable progress") == 3  # (seed 1 twice, seed 0's arrays once)
-    seed_files.clear(tmp_path, seeds=2)  # a run of 2 seeds wrote its results: seed 2 stays for a longer run
-    assert sorted(p.name for p in (tmp_path / "progress").iterdir()) == ["seed_2.json"]  # (a's stale arrays too)
+    seed_files.save(tmp_path, "key-b", _result(3))
+    seed_files.clear(tmp_path, seeds=2, key="key-a")  # a run of 2 seeds wrote its results
+    assert sorted(p.name for p in (tmp_path / "progress").iterdir()) == ["seed_2.json"]  # (past --seeds, its key)
     seed_files.clear(tmp_path)
     assert not (tmp_path / "progress").exists()
+
+
+def test_clearing_progress_never_raises_on_odd_contents(tmp_path):
+    """It runs after the results are written: a folder named like a seed file, undecodable bytes, a record
+    naming another seed's file as its arrays made the run end in a traceback (or deleted that file)."""
+    seed_files.save(tmp_path, "k", _result(0))
+    seed_files.save(tmp_path, "k", _result(5))
+    d = tmp_path / "progress"
+    (d / "seed_1.json").mkdir()
+    (d / "x.npz").mkdir()
+    (d / "seed_6.json").write_bytes(b"\xff\xfe")
+    doc = json.loads((d / "seed_5.json").read_text())
+    doc["score_arrays"] = {"file": 7, "names": []}
+    (d / "seed_5.json").write_text(json.dumps(doc))
+    (d / "notes.txt").write_text("mine")
+    seed_files.clear(tmp_path, seeds=2, key="k")
+    assert sorted(p.name for p in d.iterdir()) == ["notes.txt", "seed_1.json", "seed_5.json", "x.npz"]
+    assert not seed_files.load(tmp_path, "k", seeds=9).get(1)  # (the folder costs nothing)
 
 
 def test_the_resume_key_covers_settings_data_and_code_but_not_the_seed_count(tmp_path, monkeypatch):
