@@ -1,6 +1,8 @@
 """Shared fixtures: small synthetic archives and tiny trained policies, built fast on CPU."""
 from __future__ import annotations
 
+import textwrap
+
 import numpy as np
 import pytest
 import torch
@@ -22,6 +24,27 @@ def synthetic_trajectories(n: int, good: bool | None = None, t: int = 24, obs_di
         a = (o @ w) * (1 if g else -1) + 0.05 * rng.normal(size=(t, act_dim))
         out.append(Trajectory(f"{prefix}_{i}", o, a, g))
     return out
+
+
+LINEAR_POLICY = textwrap.dedent("""
+    import torch
+    from torch import nn
+
+    class Linear(nn.Module):
+        history = 1
+        loss_kind = "mse"
+
+        def __init__(self):
+            super().__init__()
+            self.net = nn.Linear(5, 2)
+
+        def per_sample_loss(self, obs, action):
+            return ((self.net(obs[:, -1]) - action) ** 2).sum(-1)
+
+    def make(checkpoint_path):
+        torch.manual_seed(0)
+        return Linear()
+""")  # a policy of one's own (``module:make``): obs dim 5, action dim 2, 12 gradient parameters
 
 
 @pytest.fixture

@@ -1,9 +1,8 @@
 import csv
-import textwrap
 
 import pytest
 
-from conftest import synthetic_trajectories
+from conftest import LINEAR_POLICY, synthetic_trajectories
 from qoq.cli.main import main
 from qoq.indexer.storage import write_zarr
 
@@ -46,23 +45,7 @@ def test_train_index_rank(archives, capsys):
 
 def test_user_policy_factory(archives, tmp_path, monkeypatch, capsys):
     mod = tmp_path / "my_policies.py"
-    mod.write_text(textwrap.dedent("""
-        import torch
-        from torch import nn
-
-        class Linear(nn.Module):
-            history = 1
-            loss_kind = "mse"
-            def __init__(self):
-                super().__init__()
-                self.net = nn.Linear(5, 2)
-            def per_sample_loss(self, obs, action):
-                return ((self.net(obs[:, -1]) - action) ** 2).sum(-1)
-
-        def make(checkpoint_path):
-            torch.manual_seed(0)
-            return Linear()
-    """))
+    mod.write_text(LINEAR_POLICY)
     (tmp_path / "ck.bin").write_bytes(b"weights")
     monkeypatch.syspath_prepend(str(tmp_path))
     assert main(["index", "build", "--policy", "my_policies:make", "--checkpoint", str(tmp_path / "ck.bin"),

@@ -4,32 +4,11 @@ a word. Now it warns, naming the module."""
 from __future__ import annotations
 
 import logging
-import textwrap
 
-from conftest import synthetic_trajectories
+from conftest import LINEAR_POLICY, synthetic_trajectories
 from qoq.indexer.config import ProjectorConfig
 from qoq.indexer.engine import Engine
 from qoq.indexer.policies.registry import build, save_checkpoint
-
-POLICY = textwrap.dedent("""
-    import torch
-    from torch import nn
-
-    class Linear(nn.Module):
-        history = 1
-        loss_kind = "mse"
-
-        def __init__(self):
-            super().__init__()
-            self.net = nn.Linear(5, 2)
-
-        def per_sample_loss(self, obs, action):
-            return ((self.net(obs[:, -1]) - action) ** 2).sum(-1)
-
-    def make(checkpoint_path):
-        torch.manual_seed(0)
-        return Linear()
-""")
 
 
 def _warned(caplog) -> list[str]:
@@ -37,7 +16,7 @@ def _warned(caplog) -> list[str]:
 
 
 def test_a_load_after_the_policy_code_changed_warns_naming_the_module(tmp_path, monkeypatch, caplog):
-    (tmp_path / "code_policy_mod.py").write_text(POLICY)
+    (tmp_path / "code_policy_mod.py").write_text(LINEAR_POLICY)
     (tmp_path / "ck.bin").write_bytes(b"weights")
     monkeypatch.syspath_prepend(str(tmp_path))
     eng = Engine.create("code_policy_mod:make", tmp_path / "ck.bin")
@@ -47,7 +26,7 @@ def test_a_load_after_the_policy_code_changed_warns_naming_the_module(tmp_path, 
     with caplog.at_level(logging.WARNING):
         Engine.load(tmp_path / "ix")
     assert not _warned(caplog)  # the same code: no word
-    (tmp_path / "code_policy_mod.py").write_text(POLICY.replace("** 2", "** 4"))  # the loss edited
+    (tmp_path / "code_policy_mod.py").write_text(LINEAR_POLICY.replace("** 2", "** 4"))  # the loss edited
     with caplog.at_level(logging.WARNING):
         again = Engine.load(tmp_path / "ix")
     (msg,) = _warned(caplog)
