@@ -85,7 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("top", help="show the server's current ranking")
     _client_args(t)
     t.add_argument("-n", "--top", type=nonneg_int, default=20, help="how many (0: all)")
-    t.add_argument("--watch", type=positive_float, help="refresh every SECONDS")
+    t.add_argument("--watch", type=positive_float, help="refresh every SECONDS (a server down or restarting is "
+                   "waited for; a refused TLS handshake ends it, exit 2)")
     t.add_argument("--finished-only", action="store_true")
     t.set_defaults(func=cmd_top)
 
@@ -272,12 +273,16 @@ def cmd_top(a: argparse.Namespace) -> int:
             try:
                 total, budget, entries = _ranking_pages(client, a.top, a.finished_only)
             except grpc.RpcError as e:  # a watch outlives a server restart; a single look says what happened
+                why = (e.details() or "").strip()
+                tls = bool(a.tls_root or a.tls_cert or a.server_name)
+                if e.code().name == "UNAVAILABLE" and _tls_refusal(e):  # (this command's settings or the server's:
+                    print(f"qoq top: error: server answered UNAVAILABLE: {why[:300]}; "  # no retry mends them)
+                          f"{reach_hint(tls, bool(a.tls_cert))}", file=sys.stderr)
+                    return 2
                 if not a.watch or e.code() not in RETRYABLE:
                     raise
-                why = (e.details() or "").strip()
                 if why != said:  # (once per reason: a TLS/plaintext mismatch said only UNAVAILABLE, forever)
                     said = why
-                    tls = bool(a.tls_root or a.tls_cert or a.server_name)
                     hint = f"; {reach_hint(tls, bool(a.tls_cert))}" if e.code().name == "UNAVAILABLE" else ""
                     print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: {why[:300]}{hint}",
                           file=sys.stderr, flush=True)
@@ -298,6 +303,15 @@ def cmd_top(a: argparse.Namespace) -> int:
             time.sleep(a.watch)
     finally:
         client.close()
+
+
+TLS_REFUSALS = ("handshake failed", "hostname verification", "certificate_verify_failed")
+
+
+def _tls_refusal(e) -> bool:
+    """Whether an UNAVAILABLE is the TLS handshake's refusal (a certificate not signed by --tls-root, another
+    --server-name, TLS to a plaintext server) rather than a server that is down or restarting."""
+    return any(m in (e.details() or "").lower() for m in TLS_REFUSALS)
 
 
 def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tuple[int, int, list]:

@@ -168,6 +168,37 @@ def test_a_watch_waits_for_a_server_not_up_yet(artefacts, tmp_path):
     assert err.count("without TLS: is it up") == 1  # why, once (it said only UNAVAILABLE, forever)
 
 
+def test_a_watch_stops_at_a_tls_refusal_naming_it(artefacts, tmp_path):
+    """``qoq top --watch`` retried a certificate its --tls-root does not sign, another --server-name and TLS to a
+    plaintext server for ever ("retrying in ..."): no retry mends a refusal of the handshake."""
+    pki = make_pki(tmp_path)
+    s = InProcess(artefacts.index, tmp_path / "store", insecure=False, tls_cert=str(pki["server"][0]),
+                  tls_key=str(pki["server"][1]), tokens=str(_tokens(tmp_path)), client_token="tok-a",
+                  client_kw={"root_cert": pki["ca"], "server_name": "localhost"})
+    plain = InProcess(artefacts.index, tmp_path / "plain_store")
+    try:
+        for addr, root, name, says in ((s.addr, pki["rogue"][0], "localhost", "CERTIFICATE_VERIFY_FAILED"),
+                                       (s.addr, pki["ca"], "other", "Hostname Verification"),
+                                       (plain.addr, pki["ca"], "localhost", "WRONG_VERSION_NUMBER")):
+            r = subprocess.run([sys.executable, "-m", "qoq.cli", "top", "--server", addr, "--tls-root", str(root),
+                                "--server-name", name, "--token", "tok-a", "--watch", "0.2"],
+                               capture_output=True, text=True, timeout=60)
+            assert r.returncode == 2 and says in r.stderr and "over TLS: is it up" in r.stderr, r.stderr[-1500:]
+            assert "retrying" not in r.stderr
+        ok = subprocess.run([sys.executable, "-m", "qoq.cli", "top", "--server", s.addr, "--tls-root", str(pki["ca"]),
+                             "--server-name", "localhost", "--token", "tok-a"], capture_output=True, text=True, timeout=60)
+        assert ok.returncode == 0 and "0 trajectories, budget" in ok.stdout, ok.stderr[-1500:]
+    finally:
+        s.close()
+        plain.close()
+
+
+def _tokens(tmp_path):
+    f = tmp_path / "tokens"
+    f.write_text("station_a tok-a\n")
+    return f
+
+
 def _signed(tmp_path, name: str, key):
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
