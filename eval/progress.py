@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qoq.indexer.storage import atomic_path
+from qoq.indexer.storage import atomic_path, read_json
 
 log = logging.getLogger(__name__)
 PROGRESS = "progress"
@@ -76,16 +76,8 @@ def save(out: Path, key: str, r: SeedResult) -> None:
         tmp.replace(d / arrays)
     doc = {"format": FORMAT, "key": key, **{k: v for k, v in asdict(r).items() if k != "score_dump"},
            "score_arrays": {"file": arrays, "names": sorted(r.score_dump)}}
-    with atomic_path(d / f"seed_{r.seed}.json") as tmp:
-        tmp.write_text(json.dumps(doc, default=_plain))
-
-
-def _plain(o: object) -> object:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+    with atomic_path(d / f"seed_{r.seed}.json") as tmp:  # (not write_json_atomic: strict JSON, keys sorted --
+        tmp.write_text(json.dumps(doc))                   # the ablation tables' row order is the dicts' order)
 
 
 def load(out: Path, key: str, seeds: int) -> dict[int, SeedResult]:
@@ -96,7 +88,7 @@ def load(out: Path, key: str, seeds: int) -> dict[int, SeedResult]:
         return done
     for path in sorted(d.glob("seed_*.json")):
         try:
-            doc = json.loads(path.read_text())
+            doc = read_json(path, "paper run progress")
             seed = int(doc["seed"])
             if doc.get("format") != FORMAT or doc.get("key") != key:
                 log.info("%s: progress of other settings, data or code: seed %d is run again", path, seed)
