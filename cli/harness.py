@@ -56,7 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "NAME_validation.zarr and NAME_validation_grasp_move.zarr, stats to NAME_stats.json")
     mp.set_defaults(func=cmd_make_paired)
 
-    pp = ev.add_parser("paper", help="the paper's simulation experiment: curation accuracy, success rates, ablations")
+    pp = ev.add_parser("paper", help="the paper's simulation experiment: curation accuracy, success rates, ablations "
+                        "(QoQ, mean influence, Behavior Retrieval, random, all data and an oracle that keeps the "
+                        "demos the simulator labels successful)")
     pp.add_argument("--task", choices=["can"], default="can")
     pp.add_argument("--seeds", type=positive_int, default=3)
     pp.add_argument("--out", required=True, help="results directory: new, empty, or one qoq eval paper wrote (a rerun "

@@ -55,6 +55,16 @@ def random_trajectories(train: Sequence[Trajectory], budget: int, seed: int) -> 
     return Curated("random", [train[i] for i in sorted(idx)])
 
 
+def oracle_trajectories(train: Sequence[Trajectory], labels: dict[str, bool], budget: int, seed: int) -> Curated:
+    """The demos the simulator labels successful, at most ``budget`` of them (a seeded choice when there
+    are more): what a filter that knew the labels would keep. A reference for the methods, not one of them
+    (no method sees the labels); its success rate is what perfect curation at this budget would give."""
+    good = [i for i, t in enumerate(train) if labels[t.trajectory_id]]
+    if len(good) > budget:
+        good = sorted(np.random.default_rng([seed, 11]).choice(good, budget, replace=False).tolist())
+    return Curated("oracle", [train[i] for i in good])
+
+
 def pair_budget(train: Sequence[Trajectory], budget: int) -> int:
     """The pair count matching a trajectory budget: the same share of all pairs."""
     total = sum(len(t) for t in train)

@@ -24,7 +24,7 @@ from qoq.indexer.trajectory import Trajectory
 
 from . import progress as seed_files
 from .behavior_retrieval import behavior_retrieval_scores
-from .curation import Curated, by_pair, by_trajectory, pair_budget, random_trajectories
+from .curation import Curated, by_pair, by_trajectory, oracle_trajectories, pair_budget, random_trajectories
 from .folders import check_own_folder, mark_folder
 from .metrics import kendalls_w, mean_std, pooled_success
 from .paired import (BAD_MODE_MIX, STORES, check_paired_dir, format_failure_mix, parse_failure_mix, with_context,
@@ -33,7 +33,8 @@ from .paired import (BAD_MODE_MIX, STORES, check_paired_dir, format_failure_mix,
 log = logging.getLogger(__name__)
 ROLLOUT_SEED_OFFSET = 3_000_000  # rollout initialisations: disjoint from training and validation demos
 DIAGNOSIS = ("diagnosis.md", "diagnosis.json", "plots/score_by_phase.png")  # qoq eval diagnose's files
-METHODS = ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data")
+# "oracle" is a reference, not a method: the successful demos by the simulator's labels (eval/curation.py)
+METHODS = ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data", "oracle")
 RANKED = ("qoq", "mean_influence", "behavior_retrieval")  # the methods whose rankings Kendall's W compares
 
 
@@ -355,12 +356,18 @@ class Runner:
         curated["behavior_retrieval"] = by_pair("behavior_retrieval", train, br, n_pair_budget)
         curated["random"] = random_trajectories(train, budget, seed)
         curated["all_data"] = Curated("all_data", list(train))
+        curated["oracle"] = oracle_trajectories(train, labels, budget, seed)
         rankings = {"qoq": rankings_q, "mean_influence": rankings_m,
                     "behavior_retrieval": {r.trajectory_id: r.score for r in Engine.ranking(train, br, budget)}}
         acc = {m: c.accuracy(labels) for m, c in curated.items()}
         log.info("seed %d curation accuracy: %s", seed, {m: round(acc[m], 4) for m in METHODS})
         record = {"seed": seed, "curation_accuracy": {m: acc[m] for m in METHODS}, "success_rate": {}}
         for m in METHODS:
+            if not curated[m].trajectories:  # (the oracle, with no successful training demo: nothing to train on)
+                log.warning("seed %d: %s keeps no demo; its policy is not trained", seed, m)
+                record["success_rate"][m] = float("nan")
+                record.setdefault("episodes", {"init_seeds": self.rollout_seeds(seed)})[m] = []
+                continue
             t0 = time.perf_counter()
             c_ckpt = ckpt if m == "all_data" else self.train(curated[m].trajectories, m, seed, curated[m].pair_masks)
             self._tick("train", t0)

@@ -21,7 +21,8 @@ PAPER = {
     "kendall_w": {"qoq": 0.7713, "behavior_retrieval": 0.3287, "flow_retrieval": 0.7026},
 }
 LABEL = {"qoq": "QoQ", "mean_influence": "Mean influence", "behavior_retrieval": "Behavior Retrieval",
-         "random": "Random", "all_data": "All data", "flow_retrieval": "Flow Retrieval"}
+         "random": "Random", "all_data": "All data", "flow_retrieval": "Flow Retrieval",
+         "oracle": "Oracle (simulator labels)"}
 
 
 def _pct(ms: dict) -> str:
@@ -100,7 +101,12 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
     for m, r in results["methods"].items():
         lines.append(f"| {LABEL[m]} | {_pct(r['curation_accuracy'])} | {_paper('curation_accuracy', m)} | "
                      f"{_pct(r['success_rate'])} | {_paper('success_rate', m)} |")
-    lines += ["| Flow Retrieval | not run (needs images) | 56.9 ± 0.2 | — | 76.0 |", "", *_pooled_table(results),
+    lines += ["| Flow Retrieval | not run (needs images) | 56.9 ± 0.2 | — | 76.0 |", ""]
+    if "oracle" in results["methods"]:
+        lines += ["The oracle is a reference, not a method: it keeps the training demos the simulator labels successful "
+                  f"(at most the budget, {results['budget']}), which no method sees; its success rate is what "
+                  "perfect curation at this budget gives the same policy and training.", ""]
+    lines += [*_pooled_table(results),
               "Behavior Retrieval here is its retrieval step (Du et al., 2023): a VAE over the state-action pairs of "
               "the training and validation demos, each training pair scored by its latent distance to the nearest "
               "validation pair, the closest pairs kept; its policy trains on those pairs alone (no co-training on "
@@ -178,7 +184,7 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
     for a, key, title in ((ax[0], "success_rate", "Policy success rate"), (ax[1], "curation_accuracy", "Curation accuracy")):
         means = [100 * results["methods"][m][key]["mean"] for m in ms]
         stds = [100 * results["methods"][m][key]["std"] for m in ms]
-        a.bar([LABEL[m] for m in ms], means, yerr=stds, capsize=4, color=["C0", "C1", "C2", "C7", "C3"][: len(ms)])
+        a.bar([LABEL[m] for m in ms], means, yerr=stds, capsize=4, color=["C0", "C1", "C2", "C7", "C3", "C8"][: len(ms)])
         a.set_ylim(0, 105)
         a.set_ylabel("%")
         a.set_title(f"{title} (mean ± population std, {len(results['seeds'])} seeds)")

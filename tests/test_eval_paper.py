@@ -34,7 +34,7 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     assert res["config"]["failure_mix"] == [["drop", 0.5], ["wrong_bin", 0.5]]
     stats = json.loads((out / "data" / "stats.json").read_text())
     assert {m["mode"] for m in stats["trajectory_meta"]["train"].values()} == {"good", "drop", "wrong_bin"}
-    for m in ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data"):
+    for m in ("qoq", "mean_influence", "behavior_retrieval", "random", "all_data", "oracle"):
         for key in ("curation_accuracy", "success_rate"):
             assert set(res["methods"][m][key]) >= {"mean", "std"}
             assert 0.0 <= res["methods"][m][key]["mean"] <= 1.0
@@ -45,6 +45,9 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     train = read_zarr(out / "data" / "train.zarr")
     good = sum(len(t) for t in train if t.success) / sum(len(t) for t in train)
     assert res["methods"]["all_data"]["curation_accuracy"]["mean"] == pytest.approx(good)
+    assert res["methods"]["oracle"]["curation_accuracy"]["mean"] == 1.0  # the successful demos, trained and rolled out
+    assert (out / "checkpoints" / "oracle_seed0.pt").is_file()
+    assert "| Oracle (simulator labels) |" in (out / "results.md").read_text()
     ab = res["ablations"]
     assert {"pairwise", "budget_sweep", "layers", "proj_dim", "rollout_validation"} <= set(ab)
     assert set(ab["proj_dim"]) == {"256", "exact"}
