@@ -73,6 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "e.g. demo.hdf5.qoq_scores.csv; a --filter-key K split: qoq_scores.K.parquet / "
                    ".qoq_scores.K.csv)")
     r.add_argument("--scores-out", help="write the source-keyed scores here instead (.csv or .parquet)")
+    r.add_argument("--filter-key-out", metavar="KEY", help="robomimic hdf5 archive: also write the kept demos into "
+                   "it as filter key mask/KEY, which robomimic trains on with train.hdf5_filter_key=KEY (a key "
+                   "QoQ wrote is replaced; the dataset's own splits and the --filter-key being ranked are refused)")
     r.add_argument("--filter-key", help=FILTER_HELP)
     r.add_argument("--budget", type=nonneg_int, help="trajectories to keep (default: #successes when every trajectory is labelled, else half; at least 1)")
     r.add_argument("--aggregate", choices=["max", "mean"], default="max", help="max (QoQ) or mean: the averaged influence of the paper's eq. 4 / Sec. IV Step 1 (the ablation baseline)")
@@ -245,8 +248,14 @@ def cmd_rank(a: argparse.Namespace) -> int:
     from qoq.indexer.index import ValidationIndex
     from qoq.indexer.storage import obs_keys_for, read_archive
 
-    if not (a.out or a.write_back or a.scores_out):
-        raise InvalidInput("nothing to write: give --out, --write-back or --scores-out")
+    if not (a.out or a.write_back or a.scores_out or a.filter_key_out):
+        raise InvalidInput("nothing to write: give --out, --write-back, --scores-out or --filter-key-out")
+    if a.filter_key_out is not None:  # (before the archive is scored)
+        from qoq.indexer.formats.filter_keys import check_filter_key_out
+
+        check_filter_key_out(a.archive, a.filter_key_out, detect(a.archive), a.filter_key)
+        if a.budget == 0:
+            raise InvalidInput("--filter-key-out with --budget 0 would list no demo: robomimic cannot train on it")
     if a.out and Path(a.out).suffix == ".parquet":  # before the archive is scored (pyarrow there?)
         check_scores_path(a.out)
     for flag, value in (("--num-workers", a.num_workers), ("--block-size", a.block_size)):
@@ -276,13 +285,21 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
         eng = Engine.load(a.index, a.batch_size, checkpoint=a.checkpoint)
         ranking, _ = eng.rank(trajs, a.budget, a.aggregate, progress=True)
-    written = []
+    written, kept = [], [r for r in ranking if r.selected]
+    if a.filter_key_out is not None:  # (first: the write most likely to be refused, by a file held open)
+        from qoq.indexer.formats.filter_keys import write_filter_key
+
+        write_filter_key(a.archive, a.filter_key_out, [r.trajectory_id for r in kept],
+                         {"qoq_config_hash": ValidationIndex.read_config_hash(a.index),
+                          "qoq_index": str(Path(a.index).resolve()), "qoq_aggregate": a.aggregate,
+                          "qoq_budget": len(kept), "qoq_ranked": len(ranking), "qoq_ranked_filter_key": a.filter_key or ""})
+        written.append(f"{a.archive} mask/{a.filter_key_out} ({len(kept)} demos: robomimic's "
+                       f"train.hdf5_filter_key={a.filter_key_out})")
     if a.out:
         write_scores_table(a.out, ranking, csv_whatever_suffix=Path(a.out).suffix != ".parquet")  # (.parquet was CSV text)
         written.append(str(a.out))
     if a.write_back or a.scores_out:
         written.append(str(write_back(a.archive, ranking, a.scores_out, filter_key=a.filter_key)))
-    kept = [r for r in ranking if r.selected]
     labels = {t.trajectory_id: t.success for t in trajs}
     msg = f"ranked {len(ranking)} trajectories, kept {len(kept)}; wrote {', '.join(written)}"
     if kept and all(labels[r.trajectory_id] is not None for r in kept):

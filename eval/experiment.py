@@ -365,6 +365,7 @@ class Runner:
         for m in METHODS:
             if not curated[m].trajectories:  # (the oracle, with no successful training demo: nothing to train on)
                 log.warning("seed %d: %s keeps no demo; its policy is not trained", seed, m)
+                (self.out / "checkpoints" / f"{m}_seed{seed}.pt").unlink(missing_ok=True)  # (an earlier run's)
                 record["success_rate"][m] = float("nan")
                 record.setdefault("episodes", {"init_seeds": self.rollout_seeds(seed)})[m] = []
                 continue

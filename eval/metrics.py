@@ -115,5 +115,5 @@ def pooled_success(per_seed: Sequence[Mapping], methods: Sequence[str], against:
               for m in methods}
     k0, n0 = counts[against]
     return {m: {"successes": k, "episodes": n, "wilson95": list(wilson_interval(k, n)),
-                "fisher_p_vs_" + against: None if m == against else fisher_exact(k, n, k0, n0)}
+                "fisher_p_vs_" + against: None if m == against or not (n and n0) else fisher_exact(k, n, k0, n0)}
             for m, (k, n) in counts.items()}

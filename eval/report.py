@@ -103,9 +103,10 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
                      f"{_pct(r['success_rate'])} | {_paper('success_rate', m)} |")
     lines += ["| Flow Retrieval | not run (needs images) | 56.9 ± 0.2 | — | 76.0 |", ""]
     if "oracle" in results["methods"]:
-        lines += ["The oracle is a reference, not a method: it keeps the training demos the simulator labels successful "
-                  f"(at most the budget, {results['budget']}), which no method sees; its success rate is what "
-                  "perfect curation at this budget gives the same policy and training.", ""]
+        lines += ["The oracle is a reference, not a method: it keeps the training demos the simulator labels successful, "
+                  f"which no method sees (all {results['n_successful_train_trajectories']} of them, or a random "
+                  f"{results['budget']} when there are more than the budget); its success rate is what curation "
+                  "without mistakes gives the same policy and training.", ""]
     lines += [*_pooled_table(results),
               "Behavior Retrieval here is its retrieval step (Du et al., 2023): a VAE over the state-action pairs of "
               "the training and validation demos, each training pair scored by its latent distance to the nearest "

@@ -344,6 +344,10 @@ class ValidationIndex:
         """The ``meta`` an index was saved with (policy, checkpoint, obs_keys, ...), without loading its vectors."""
         return snapshot.read_meta(directory)
 
+    @staticmethod
+    def read_config_hash(directory: str | os.PathLike) -> str:
+        return snapshot.read_config_hash(directory)
+
     @classmethod
     def load(cls, directory: str | os.PathLike, expect_hash: str | None = None) -> "ValidationIndex":
         return snapshot.load(directory, expect_hash)

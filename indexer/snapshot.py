@@ -83,6 +83,13 @@ def read_meta(directory: str | os.PathLike) -> dict:
     meta = manifest.get("meta") if isinstance(manifest, dict) else None
     return meta if isinstance(meta, dict) else {}
 
+def read_config_hash(directory: str | os.PathLike) -> str:
+    """The config hash an index was saved with (policy checkpoint + layers + projector)."""
+    read_meta(directory)  # (recovers an interrupted save; says when it is no index)
+    manifest = read_json(Path(directory) / MANIFEST, "manifest")
+    return str(manifest.get("config_hash", "")) if isinstance(manifest, dict) else ""
+
+
 def load(directory: str | os.PathLike, expect_hash: str | None = None) -> "ValidationIndex":
     directory = Path(directory)
     recover(directory)

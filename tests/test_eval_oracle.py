@@ -34,6 +34,8 @@ def test_an_oracle_that_keeps_nothing_is_reported_not_trained(tmp_path, monkeypa
     import qoq.eval.experiment as experiment
 
     monkeypatch.setattr(experiment, "oracle_trajectories", lambda *a: Curated("oracle", []))
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoints" / "oracle_seed0.pt").write_bytes(b"an earlier run's")
     cfg = experiment.PaperConfig(pairs=3, n_validation=2, seeds=1, rollouts=1, rollout_horizon=10, rollout_workers=1,
                                  width=32, train_steps=10, br_steps=10, ablation_ks=(256,),
                                  ablation_layers=(("head", ("head.*",)),), budget_fractions=(1.0,),
@@ -42,6 +44,10 @@ def test_an_oracle_that_keeps_nothing_is_reported_not_trained(tmp_path, monkeypa
     res = experiment.Runner(cfg, out, progress=False).run()
     assert math.isnan(res["methods"]["oracle"]["success_rate"]["values"][0])
     assert res["per_seed"][0]["episodes"]["oracle"] == [] and res["pooled_success"]["oracle"]["episodes"] == 0
+    assert res["pooled_success"]["oracle"]["fisher_p_vs_qoq"] is None  # (no rollouts: no test, not p = 1)
     assert not (out / "checkpoints" / "oracle_seed0.pt").exists() and (out / "checkpoints" / "qoq_seed0.pt").is_file()
     row = next(x for x in (out / "results.md").read_text().splitlines() if x.startswith("| Oracle (simulator labels) |"))
     assert row.split("|")[4].strip().startswith("—")
+    pooled = next(x for x in (out / "results.md").read_text().splitlines()
+                  if x.startswith("| Oracle (simulator labels) | 0 / 0"))
+    assert pooled.rstrip(" |").split("|")[-1].strip() == "—"

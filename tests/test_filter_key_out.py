@@ -1,0 +1,117 @@
+"""``qoq rank --filter-key-out KEY``: the kept demos as a robomimic filter key (mask/KEY) of the source hdf5."""
+from __future__ import annotations
+
+import csv
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import synthetic_trajectories
+from qoq.cli.main import main
+from qoq.indexer.index import ValidationIndex
+from qoq.indexer.storage import read_hdf5, write_zarr
+from test_formats import write_robomimic
+
+
+def robomimic_demos(path, key: str) -> list[str]:
+    """What robomimic's SequenceDataset reads for ``hdf5_filter_key=key``."""
+    with h5py.File(path, "r") as f:
+        return [elem.decode("utf-8") for elem in np.array(f[f"mask/{key}"][:])]
+
+
+@pytest.fixture(scope="module")
+def ranked(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fk")
+    trajs = synthetic_trajectories(8, t=10)
+    h5 = write_robomimic(d / "demo.hdf5", trajs, {"train": [t.trajectory_id for t in trajs[:6]],
+                                                  "valid": [t.trajectory_id for t in trajs[6:]]})
+    assert main(["train", "--archive", str(h5), "--policy", "mlp", "--out", str(d / "p.pt"), "--steps", "20",
+                 "--width", "16"]) == 0
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(d / "p.pt"), "--validation",
+                 str(h5), "--filter-key", "valid", "--out", str(d / "ix"), "--proj-dim", "64"]) == 0
+    return d, h5
+
+
+def _rank(d, h5, *extra) -> int:
+    return main(["rank", "--index", str(d / "ix"), "--archive", str(h5), *extra])
+
+
+def test_the_kept_demos_become_a_filter_key_robomimic_reads(ranked, capsys):
+    d, h5 = ranked
+    assert _rank(d, h5, "--budget", "3", "--out", str(d / "r.csv"), "--filter-key-out", "qoq_top") == 0
+    assert "mask/qoq_top (3 demos: robomimic's train.hdf5_filter_key=qoq_top)" in capsys.readouterr().out
+    kept = {r["trajectory_id"] for r in csv.DictReader(open(d / "r.csv")) if r["selected"] == "1"}
+    assert len(kept) == 3 and set(robomimic_demos(h5, "qoq_top")) == kept
+    assert {t.trajectory_id for t in read_hdf5(h5, filter_key="qoq_top")} == kept  # (and QoQ's own reader)
+    with h5py.File(h5, "r") as f:
+        a = f["mask/qoq_top"].attrs
+        assert a["qoq_written_by"] == "qoq rank" and a["qoq_config_hash"] == ValidationIndex.read_config_hash(d / "ix")
+        assert (a["qoq_budget"], a["qoq_ranked"], a["qoq_ranked_filter_key"]) == (3, 8, "")
+        assert f["mask/qoq_top"].dtype.kind == "S" and not [k for k in f["mask"] if "tmp" in k]
+        assert robomimic_demos(h5, "train") == [f"demo_{i}" for i in range(6)]  # the dataset's splits untouched
+    # a key QoQ wrote is replaced; ranking within a split keeps demos of that split only
+    assert _rank(d, h5, "--budget", "2", "--filter-key", "train", "--filter-key-out", "qoq_top") == 0
+    got = robomimic_demos(h5, "qoq_top")
+    assert len(got) == 2 and set(got) <= {f"demo_{i}" for i in range(6)}
+    with h5py.File(h5, "r") as f:
+        assert (f["mask/qoq_top"].attrs["qoq_ranked"], f["mask/qoq_top"].attrs["qoq_ranked_filter_key"]) == (6, "train")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--filter-key-out", "train"], "mask/train exists and QoQ did not write it"),
+    (["--filter-key", "valid", "--filter-key-out", "valid"], "is the split being ranked"),
+    (["--filter-key-out", "a/b"], "a filter key is a name"),
+    (["--filter-key-out", ""], "a filter key is a name"),
+    (["--filter-key-out", "k", "--budget", "0"], "would list no demo"),
+])
+def test_what_would_harm_the_dataset_is_refused_before_any_work(ranked, capsys, argv, message):
+    d, h5 = ranked
+    before = os.stat(h5).st_mtime_ns, robomimic_demos(h5, "train"), robomimic_demos(h5, "valid")
+    assert _rank(d, h5, "--out", str(d / "refused.csv"), *argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (d / "refused.csv").exists()  # (refused before the ranking: nothing written)
+    assert (os.stat(h5).st_mtime_ns, robomimic_demos(h5, "train"), robomimic_demos(h5, "valid")) == before
+
+
+def test_only_robomimic_archives_take_a_filter_key(ranked, capsys, tmp_path):
+    d, _ = ranked
+    write_zarr(tmp_path / "a.zarr", synthetic_trajectories(2, t=10))
+    assert _rank(d, tmp_path / "a.zarr", "--filter-key-out", "qoq_top") == 2
+    assert "writes a robomimic filter key" in capsys.readouterr().err
+
+
+def test_a_filter_key_out_alone_is_enough_to_rank(ranked, capsys):
+    d, h5 = ranked
+    assert _rank(d, h5, "--filter-key-out", "qoq_half") == 0  # (no --out: "nothing to write" before)
+    assert len(robomimic_demos(h5, "qoq_half")) == 4  # unlabelled demos: the default budget keeps half
+
+
+def test_a_file_another_program_holds_open_or_a_mask_dataset_is_refused_before_any_work(ranked, capsys, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    d, h5 = ranked
+    held = shutil.copy(h5, tmp_path / "held.hdf5")
+    reader = subprocess.Popen([sys.executable, "-c", "import h5py, sys; f = h5py.File(sys.argv[1], 'r'); "
+                               "print('open', flush=True); sys.stdin.read()", str(held)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert reader.stdout.readline().strip() == "open"  # (a training run reading it, say)
+        assert _rank(d, held, "--out", str(tmp_path / "held.csv"), "--filter-key-out", "qoq_top") == 2
+        err = capsys.readouterr().err
+        assert "another program has it open" in err and "HDF5_USE_FILE_LOCKING" not in err
+        assert not (tmp_path / "held.csv").exists()  # (refused before the ranking)
+    finally:
+        reader.stdin.close()
+        reader.wait(10)
+    flat = shutil.copy(h5, tmp_path / "flat.hdf5")
+    with h5py.File(flat, "a") as f:
+        del f["mask"]
+        f["mask"] = np.arange(3)
+    assert _rank(d, flat, "--out", str(tmp_path / "flat.csv"), "--filter-key-out", "qoq_top") == 2
+    err = capsys.readouterr().err
+    assert "'mask' is a dataset" in err and "Traceback" not in err and not (tmp_path / "flat.csv").exists()
