@@ -73,6 +73,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "e.g. demo.hdf5.qoq_scores.csv; a --filter-key K split: qoq_scores.K.parquet / "
                    ".qoq_scores.K.csv)")
     r.add_argument("--scores-out", help="write the source-keyed scores here instead (.csv or .parquet)")
+    r.add_argument("--plot", metavar="FILE.png", help="also draw the ranking: scores by rank with the budget's cut, "
+                   "their histogram (by label when the archive has labels) and the per-step scores of the 3 best and "
+                   "3 worst trajectories (.png, .pdf or .svg)")
     r.add_argument("--filter-key-out", metavar="KEY", help="robomimic hdf5 archive: also write the kept demos into "
                    "it as filter key mask/KEY, which robomimic trains on with train.hdf5_filter_key=KEY (a key "
                    "QoQ wrote is replaced; the dataset's own splits and the --filter-key being ranked are refused)")
@@ -248,8 +251,10 @@ def cmd_rank(a: argparse.Namespace) -> int:
     from qoq.indexer.index import ValidationIndex
     from qoq.indexer.storage import obs_keys_for, read_archive
 
-    if not (a.out or a.write_back or a.scores_out or a.filter_key_out):
-        raise InvalidInput("nothing to write: give --out, --write-back, --scores-out or --filter-key-out")
+    if not (a.out or a.write_back or a.scores_out or a.filter_key_out or a.plot):
+        raise InvalidInput("nothing to write: give --out, --write-back, --scores-out, --filter-key-out or --plot")
+    if a.plot and Path(a.plot).suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise InvalidInput(f"--plot {a.plot}: the figure's path must end in .png, .pdf or .svg")
     if a.filter_key_out is not None:  # (before the archive is scored)
         from qoq.indexer.formats.filter_keys import check_filter_key_out
 
@@ -265,10 +270,12 @@ def cmd_rank(a: argparse.Namespace) -> int:
         check_scores_path(a.scores_out)  # before the archive is scored and --out written
     back = (write_back_path(a.archive, a.scores_out, filter_key=a.filter_key).resolve()
             if a.write_back or a.scores_out else None)
-    _file_out([a.out, back], [a.index, a.checkpoint], [a.archive], may_write_into=back and default_scores_path(
+    _file_out([a.out, back, a.plot], [a.index, a.checkpoint], [a.archive], may_write_into=back and default_scores_path(
         a.archive, detect(a.archive), a.filter_key))
     if a.out and back is not None and Path(a.out).resolve() == back:
         raise InvalidInput(f"--out {a.out} is where the scores are written back: choose another path")
+    if a.plot and Path(a.plot).resolve() in {Path(x).resolve() for x in (a.out, back) if x}:
+        raise InvalidInput(f"--plot {a.plot} is where the scores go: choose another path")
     fmt = detect(a.archive)
     for target in (a.out, back):
         if target:
@@ -278,13 +285,13 @@ def cmd_rank(a: argparse.Namespace) -> int:
     if a.engine == "ray":
         from qoq.indexer.ray_rank import rank_ray
 
-        ranking, _ = rank_ray(a.index, trajs, a.budget, a.aggregate, num_workers=a.num_workers or 2,
+        ranking, pair_scores = rank_ray(a.index, trajs, a.budget, a.aggregate, num_workers=a.num_workers or 2,
                               batch_size=a.batch_size, checkpoint=a.checkpoint, trajectories_per_block=a.block_size or 16)
     else:
         from qoq.indexer.engine import Engine
 
         eng = Engine.load(a.index, a.batch_size, checkpoint=a.checkpoint)
-        ranking, _ = eng.rank(trajs, a.budget, a.aggregate, progress=True)
+        ranking, pair_scores = eng.rank(trajs, a.budget, a.aggregate, progress=True)
     written, kept = [], [r for r in ranking if r.selected]
     if a.filter_key_out is not None:  # (first: the write most likely to be refused, by a file held open)
         from qoq.indexer.formats.filter_keys import write_filter_key
@@ -301,6 +308,11 @@ def cmd_rank(a: argparse.Namespace) -> int:
     if a.write_back or a.scores_out:
         written.append(str(write_back(a.archive, ranking, a.scores_out, filter_key=a.filter_key)))
     labels = {t.trajectory_id: t.success for t in trajs}
+    if a.plot:
+        from .rank_plot import rank_plot
+
+        written.append(str(rank_plot(a.plot, ranking, pair_scores, [len(t) for t in trajs],
+                                     [t.trajectory_id for t in trajs], labels)))
     msg = f"ranked {len(ranking)} trajectories, kept {len(kept)}; wrote {', '.join(written)}"
     if kept and all(labels[r.trajectory_id] is not None for r in kept):
         msg += f"; {sum(bool(labels[r.trajectory_id]) for r in kept)}/{len(kept)} kept are labelled successes"

@@ -1,4 +1,4 @@
-"""``qoq rank --filter-key-out KEY``: the kept demos as a robomimic filter key (mask/KEY) of the source hdf5."""
+"""What `qoq rank` writes beside its scores table: `--filter-key-out KEY` (the kept demos as a robomimic filter key, mask/KEY of the source hdf5) and `--plot` (a figure of the ranking)."""
 from __future__ import annotations
 
 import csv
@@ -115,3 +115,31 @@ def test_a_file_another_program_holds_open_or_a_mask_dataset_is_refused_before_a
     assert _rank(d, flat, "--out", str(tmp_path / "flat.csv"), "--filter-key-out", "qoq_top") == 2
     err = capsys.readouterr().err
     assert "'mask' is a dataset" in err and "Traceback" not in err and not (tmp_path / "flat.csv").exists()
+
+
+def test_rank_draws_its_ranking(ranked, capsys, tmp_path):
+    d, h5 = ranked
+    assert _rank(d, h5, "--budget", "3", "--plot", str(tmp_path / "fig" / "rank.png"), "--out", str(tmp_path / "r.csv")) == 0
+    png = (tmp_path / "fig" / "rank.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000 and "rank.png" in capsys.readouterr().out
+    assert _rank(d, h5, "--plot", str(tmp_path / "rank.svg")) == 0  # (a plot alone is something to write)
+    assert (tmp_path / "rank.svg").read_text().lstrip().startswith("<?xml")
+    for argv, message in ((["--plot", str(tmp_path / "rank.txt")], "must end in .png, .pdf or .svg"),
+                          (["--plot", str(tmp_path / "r.png"), "--out", str(tmp_path / "r.png")], "is where the scores go"),
+                          (["--plot", str(d / "ix" / "p.png")], "an input of this command")):
+        assert _rank(d, h5, *argv) == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("n, labelled", [(1, False), (2, True), (7, False)])
+def test_the_rank_plot_takes_small_and_unlabelled_rankings(tmp_path, n, labelled):
+    from qoq.cli.rank_plot import rank_plot
+    from qoq.indexer.engine import Engine
+
+    trajs = synthetic_trajectories(n, t=5)
+    if not labelled:
+        trajs = [type(t)(t.trajectory_id, t.obs, t.action) for t in trajs]
+    scores = np.random.default_rng(n).uniform(0.2, 0.9, size=5 * n)
+    ranking = Engine.ranking(trajs, scores, max(1, n // 2))
+    out = rank_plot(tmp_path / f"r{n}.png", ranking, scores, [5] * n, [t.trajectory_id for t in trajs],
+                    {t.trajectory_id: t.success for t in trajs})
+    assert out.read_bytes()[:4] == b"\x89PNG"
