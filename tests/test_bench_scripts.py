@@ -18,6 +18,7 @@ RUNS = {
     "index_types": (["--sizes", "500", "--queries", "20", "--dim", "16", "--clusters", "5"], ["args", "rows"]),
     "stall_probe": (["--seconds", "0.3"], ["stalls", "max_stall_ms"]),
     "read_archives": (["--demos", "20", "--rounds", "1"], ["seconds_median", "demos", "base_reads_the_same"]),
+    "oporp_scatter": (["--quick"], ["machine", "shapes"]),
 }
 
 
@@ -41,6 +42,9 @@ def test_benchmark_script_runs_and_writes_strict_json(name, tmp_path):
     if name == "index_types":
         assert {row["index"].split()[0] for row in res["rows"]} == {"flat", "ivf", "hnsw"}
         assert all(row["qps"] > 0 and 0 <= row["recall"] <= 1 for row in res["rows"])
+    if name == "oporp_scatter":  # every layout computes OPORP's sketch
+        rows = [row for shape in res["shapes"].values() for row in shape.values()]
+        assert len(rows) == 8 and all(v < 1e-4 for row in rows for v in row["max_abs_diff_vs_index_add_dim1"].values())
     if name == "read_archives":
         assert set(res["seconds_median"]) == {f"{r} {k}" for r in ("station", "indexer") for k in ("all keys", "two keys")}
         assert not list(tmp_path.glob("*.hdf5"))  # (the generated archive is removed)
