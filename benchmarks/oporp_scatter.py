@@ -4,7 +4,8 @@ sketch, side by side in one run, each checked equal to it.
 
     python benchmarks/oporp_scatter.py --out benchmarks/results/oporp_scatter.json
 
-Layouts: ``index_add_dim1`` (what OPORP does), ``index_add_dim0_transposed`` (a ``[2k, B]`` accumulator
+Layouts: ``index_add_dim1`` (what OPORP does: ``OPORP.add_folded`` on a real layer's folded index, on row
+chunks of about 4 MiB of the block as ``GradSampler.project`` scatters them, about 15 rows here), ``index_add_dim0_transposed`` (a ``[2k, B]`` accumulator
 and the block transposed), ``csr_matmul`` (the sketch as a sparse ``[2k, n]`` CSR matrix times the block),
 ``scatter_add`` (the folded index expanded to the block's shape) and ``bincount_rows`` (one weighted
 bincount per row). Shapes: one Linear layer of the serve benchmark's MLP (256 x 256 + bias into k = 2048)
@@ -43,8 +44,14 @@ def best_us(f, reps: int, rounds: int = 5) -> float:
     return best * 1e6
 
 
+CACHE_BYTES = 4 << 20  # GradSampler.project's default: it scatters a few rows of a block at a time
+
+
 def _oporp(acc: torch.Tensor, idx: torch.Tensor, blk: torch.Tensor) -> torch.Tensor:
-    OPORP.add_folded(acc, idx, blk)  # (the product's own code path)
+    """The product's own path: ``OPORP.add_folded`` on row chunks of about CACHE_BYTES of the block."""
+    step = max(1, CACHE_BYTES // (4 * idx.numel()))
+    for lo in range(0, blk.shape[0], step):
+        OPORP.add_folded(acc[lo:lo + step], idx, blk[lo:lo + step])
     return acc
 
 
@@ -77,7 +84,7 @@ def main() -> int:
                              "threads": torch.get_num_threads()}, "shapes": {}}
     g = torch.Generator().manual_seed(0)
     for name, (n, k) in shapes.items():
-        idx = torch.randint(0, 2 * k, (n,), generator=g)
+        idx = OPORP([("layer", n)], k, seed=0).folded_index("layer")  # (a real layer's bins and signs)
         fns = layouts(idx, 2 * k)
         rows = {}
         for b in (1, 6, 16, 64):
@@ -94,6 +101,10 @@ def main() -> int:
         res["shapes"][name] = rows
     results_file.write(out, res)
     print(f"wrote {out}")
+    worst = max(v for rows in res["shapes"].values() for row in rows.values()
+                for v in row["max_abs_diff_vs_index_add_dim1"].values())
+    if worst > 1e-4:
+        raise SystemExit(f"a layout computed another sketch: max abs difference {worst:.3g}")
     return 0
 
 

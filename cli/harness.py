@@ -56,9 +56,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "NAME_validation.zarr and NAME_validation_grasp_move.zarr, stats to NAME_stats.json")
     mp.set_defaults(func=cmd_make_paired)
 
-    pp = ev.add_parser("paper", help="the paper's simulation experiment: curation accuracy, success rates, ablations "
-                        "(QoQ, mean influence, Behavior Retrieval, random, all data and an oracle that keeps the "
-                        "demos the simulator labels successful)")
+    paper_help = ("the paper's simulation experiment: curation accuracy, success rates, ablations (QoQ, mean influence, "
+                  "Behavior Retrieval, random, all data and an oracle that keeps the demos the simulator labels "
+                  "successful, a reference for what curation without mistakes gives)")
+    pp = ev.add_parser("paper", help=paper_help, description=paper_help)
     pp.add_argument("--task", choices=["can"], default="can")
     pp.add_argument("--seeds", type=positive_int, default=3)
     pp.add_argument("--out", required=True, help="results directory: new, empty, or one qoq eval paper wrote (a rerun "
@@ -83,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...", help=_MIX_HELP)
     pp.add_argument("--budget", type=positive_int, default=None,
                     help="trajectories each curation method keeps (default: as many as the training set holds "
-                    "successful demos); at most 2 x --pairs")
+                    "successful demos; the oracle keeps the successful ones, at most this many); at most 2 x --pairs")
     pp.set_defaults(func=cmd_paper)
     dg = ev.add_parser("diagnose", help="break a paper run's curation down by failure mode under scoring variants, and its "
                        "pair scores by phase of the demo (reach / carry / after release)")

@@ -253,8 +253,10 @@ def cmd_rank(a: argparse.Namespace) -> int:
 
     if not (a.out or a.write_back or a.scores_out or a.filter_key_out or a.plot):
         raise InvalidInput("nothing to write: give --out, --write-back, --scores-out, --filter-key-out or --plot")
-    if a.plot and Path(a.plot).suffix.lower() not in (".png", ".pdf", ".svg"):
-        raise InvalidInput(f"--plot {a.plot}: the figure's path must end in .png, .pdf or .svg")
+    if a.plot:
+        from .rank_plot import check_plot_path
+
+        check_plot_path(a.plot)
     if a.filter_key_out is not None:  # (before the archive is scored)
         from qoq.indexer.formats.filter_keys import check_filter_key_out
 

@@ -124,14 +124,21 @@ def test_rank_draws_its_ranking(ranked, capsys, tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000 and "rank.png" in capsys.readouterr().out
     assert _rank(d, h5, "--plot", str(tmp_path / "rank.svg")) == 0  # (a plot alone is something to write)
     assert (tmp_path / "rank.svg").read_text().lstrip().startswith("<?xml")
+    (tmp_path / "photo.png").write_bytes(b"\x89PNG\r\n\x1a\n a user's picture")
+    assert _rank(d, h5, "--plot", str(tmp_path / "fig" / "rank.png")) == 0  # (its own figure: drawn again)
+    for suffix in ("pdf", "svg"):
+        assert _rank(d, h5, "--plot", str(tmp_path / f"rank.{suffix}")) == 0
+        assert _rank(d, h5, "--plot", str(tmp_path / f"rank.{suffix}")) == 0
     for argv, message in ((["--plot", str(tmp_path / "rank.txt")], "must end in .png, .pdf or .svg"),
+                          (["--plot", str(tmp_path / "photo.png")], "is not a figure qoq rank drew"),
                           (["--plot", str(tmp_path / "r.png"), "--out", str(tmp_path / "r.png")], "is where the scores go"),
                           (["--plot", str(d / "ix" / "p.png")], "an input of this command")):
         assert _rank(d, h5, *argv) == 2 and message in capsys.readouterr().err
+    assert (tmp_path / "photo.png").read_bytes().endswith(b"a user's picture")
 
 
-@pytest.mark.parametrize("n, labelled", [(1, False), (2, True), (7, False)])
-def test_the_rank_plot_takes_small_and_unlabelled_rankings(tmp_path, n, labelled):
+@pytest.mark.parametrize("n, labelled, odd", [(1, False, False), (2, True, False), (7, False, False), (9, True, True)])
+def test_the_rank_plot_takes_small_unlabelled_and_odd_rankings(tmp_path, n, labelled, odd):
     from qoq.cli.rank_plot import rank_plot
     from qoq.indexer.engine import Engine
 
@@ -139,7 +146,22 @@ def test_the_rank_plot_takes_small_and_unlabelled_rankings(tmp_path, n, labelled
     if not labelled:
         trajs = [type(t)(t.trajectory_id, t.obs, t.action) for t in trajs]
     scores = np.random.default_rng(n).uniform(0.2, 0.9, size=5 * n)
+    if odd:  # ids matplotlib would read as TeX (savefig raised), numpy labels, a NaN and an infinite score
+        trajs = [type(t)(f"demo_$\\frac${i}" + "x" * 40 * (i == 0), t.obs, t.action, np.bool_(t.success))
+                 for i, t in enumerate(trajs)]
+        scores[:5], scores[5:10] = np.nan, np.inf
     ranking = Engine.ranking(trajs, scores, max(1, n // 2))
     out = rank_plot(tmp_path / f"r{n}.png", ranking, scores, [5] * n, [t.trajectory_id for t in trajs],
                     {t.trajectory_id: t.success for t in trajs})
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_an_empty_selection_writes_no_filter_key(ranked):
+    from qoq.indexer.errors import InvalidInput
+    from qoq.indexer.formats.filter_keys import write_filter_key
+
+    _, h5 = ranked
+    with pytest.raises(InvalidInput, match="kept no demo"):
+        write_filter_key(h5, "qoq_none", [])
+    with h5py.File(h5, "r") as f:
+        assert "mask/qoq_none" not in f

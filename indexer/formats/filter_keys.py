@@ -67,6 +67,8 @@ def write_filter_key(path: str | os.PathLike, key: str, demos: Sequence[str],
     path = Path(path)
     check_filter_key_out(path, key, "robomimic", warn=False)  # (again: the file may have changed during the ranking)
     names = sorted(demos, key=demo_order)
+    if not names:  # (robomimic cannot train on an empty filter key; every score NaN keeps nothing)
+        raise InvalidInput(f"{path}: the ranking kept no demo, so no filter key was written")
     tmp = f"mask/.{key}.qoq-tmp"
     try:
         with h5py.File(path, "a") as f:
