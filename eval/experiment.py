@@ -26,7 +26,7 @@ from . import progress as seed_files
 from .behavior_retrieval import behavior_retrieval_scores
 from .curation import Curated, by_pair, by_trajectory, oracle_trajectories, pair_budget, random_trajectories
 from .folders import check_own_folder, mark_folder
-from .metrics import kendalls_w, mean_std, pooled_success
+from .metrics import failed_kept_by_mode, kendalls_w, mean_std, pooled_success
 from .paired import (BAD_MODE_MIX, STORES, check_paired_dir, format_failure_mix, parse_failure_mix, with_context,
                      write_paired)
 
@@ -319,6 +319,7 @@ class Runner:
             "methods": {m: {"curation_accuracy": mean_std(acc[m]), "success_rate": mean_std(succ[m])} for m in METHODS},
             "kendall_w": {m: kendalls_w(r) for m, r in rankings.items()},
             "pooled_success": pooled_success(per_seed, METHODS),
+            "failed_kept_by_mode": failed_kept_by_mode(per_seed, data_stats.get("trajectory_meta", {}).get("train", {})),
             "ablations": ablations,
             "per_seed": per_seed,
             "timings_s": {**self.timings, "total": time.perf_counter() - t_start},
@@ -361,7 +362,8 @@ class Runner:
                     "behavior_retrieval": {r.trajectory_id: r.score for r in Engine.ranking(train, br, budget)}}
         acc = {m: c.accuracy(labels) for m, c in curated.items()}
         log.info("seed %d curation accuracy: %s", seed, {m: round(acc[m], 4) for m in METHODS})
-        record = {"seed": seed, "curation_accuracy": {m: acc[m] for m in METHODS}, "success_rate": {}}
+        record = {"seed": seed, "curation_accuracy": {m: acc[m] for m in METHODS}, "success_rate": {},
+                  "kept_pairs": {m: curated[m].pairs_per_trajectory() for m in METHODS if m != "all_data"}}
         for m in METHODS:
             if not curated[m].trajectories:  # (the oracle, with no successful training demo: nothing to train on)
                 log.warning("seed %d: %s keeps no demo; its policy is not trained", seed, m)

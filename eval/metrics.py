@@ -117,3 +117,21 @@ def pooled_success(per_seed: Sequence[Mapping], methods: Sequence[str], against:
     return {m: {"successes": k, "episodes": n, "wilson95": list(wilson_interval(k, n)),
                 "fisher_p_vs_" + against: None if m == against or not (n and n0) else fisher_exact(k, n, k0, n0)}
             for m, (k, n) in counts.items()}
+
+
+def failed_kept_by_mode(per_seed: Sequence[Mapping], meta: Mapping[str, Mapping]) -> dict:
+    """Per method, how many failed training demos of each failure mode it kept on each seed (a demo with
+    any pair kept counts, for the pair-wise method too), from the seeds' ``kept_pairs`` and the recording's
+    per-demo ``mode``; {} when either is missing (runs recorded before either was kept)."""
+    if not meta or not per_seed or any("kept_pairs" not in r for r in per_seed):
+        return {}
+    modes = sorted({str(v.get("mode")) for v in meta.values() if v.get("mode") not in (None, "good")})
+    out: dict = {}
+    for m in per_seed[0]["kept_pairs"]:
+        counts = {mode: [] for mode in modes}
+        for r in per_seed:
+            kept = [t for t, n in r["kept_pairs"].get(m, {}).items() if n > 0]
+            for mode in modes:
+                counts[mode].append(sum(meta.get(t, {}).get("mode") == mode for t in kept))
+        out[m] = counts
+    return out

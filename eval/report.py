@@ -54,6 +54,22 @@ def _pooled_table(results: dict) -> list[str]:
     return rows + [""]
 
 
+def _failed_kept_table(results: dict) -> list[str]:
+    """Each method's kept failed demos by failure mode, seed by seed (what slips through, not only how much)."""
+    by = results.get("failed_kept_by_mode") or {}
+    if not by:
+        return []
+    modes = list(next(iter(by.values())))
+    recorded = results.get("data", {}).get("modes", {})
+    head = [f"{mode} (of {recorded[mode]['count']})" if isinstance(recorded.get(mode), dict) else mode for mode in modes]
+    rows = ["## Failed demos kept, by failure mode (seed by seed)", "",
+            "A demo counts when any of its pairs is kept (Behavior Retrieval keeps pairs).", "",
+            "| Method | " + " | ".join(head) + " |", "|---|" + "---|" * len(modes)]
+    for m, counts in by.items():
+        rows.append(f"| {LABEL.get(m, m)} | " + " | ".join(" / ".join(str(c) for c in counts[mode]) for mode in modes) + " |")
+    return rows + [""]
+
+
 def _k_text(results: dict) -> str:
     """OPORP's k, and whether it compressed the chosen layers' gradients at all."""
     k, n = results["config"]["proj_dim"], results.get("n_gradient_params")
@@ -107,7 +123,7 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
                   f"which no method sees (all {results['n_successful_train_trajectories']} of them, or a random "
                   f"{results['budget']} when there are more than the budget); its success rate is what curation "
                   "without mistakes gives the same policy and training.", ""]
-    lines += [*_pooled_table(results),
+    lines += [*_pooled_table(results), *_failed_kept_table(results),
               "Behavior Retrieval here is its retrieval step (Du et al., 2023): a VAE over the state-action pairs of "
               "the training and validation demos, each training pair scored by its latent distance to the nearest "
               "validation pair, the closest pairs kept; its policy trains on those pairs alone (no co-training on "

@@ -147,3 +147,14 @@ def test_wilson_and_fisher_against_a_brute_force_reference_and_published_values(
     assert pooled["qoq"]["fisher_p_vs_qoq"] is None
     assert abs(pooled["random"]["fisher_p_vs_qoq"] - fisher_reference(2, 5, 4, 5)) < 1e-12
     assert pooled_success([{"success_rate": {}}], ["qoq"]) == {}  # (committed runs from before episodes were kept)
+
+
+def test_failed_demos_kept_are_counted_by_mode_and_seed():
+    from qoq.eval.metrics import failed_kept_by_mode
+
+    meta = {"a": {"mode": "good"}, "b": {"mode": "toss"}, "c": {"mode": "wrong_bin"}, "d": {"mode": "wrong_bin"}}
+    per_seed = [{"kept_pairs": {"qoq": {"a": 5, "c": 4, "d": 3}, "br": {"b": 1, "c": 0}}},
+                {"kept_pairs": {"qoq": {"a": 5, "b": 2}, "br": {"a": 2}}}]
+    assert failed_kept_by_mode(per_seed, meta) == {"qoq": {"toss": [0, 1], "wrong_bin": [2, 0]},
+                                                   "br": {"toss": [1, 0], "wrong_bin": [0, 0]}}
+    assert failed_kept_by_mode([{"seed": 0}], meta) == {} and failed_kept_by_mode(per_seed, {}) == {}

@@ -48,6 +48,15 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     assert res["methods"]["oracle"]["curation_accuracy"]["mean"] == 1.0  # the successful demos, trained and rolled out
     assert (out / "checkpoints" / "oracle_seed0.pt").is_file()
     assert "| Oracle (simulator labels) |" in (out / "results.md").read_text()
+    kept = res["failed_kept_by_mode"]  # what slipped through, per method, mode and seed
+    assert set(kept) == set(res["methods"]) - {"all_data"} and set(kept["qoq"]) == {"drop", "wrong_bin"}
+    assert all(v == [0] for v in kept["oracle"].values())
+    meta = stats["trajectory_meta"]["train"]
+    qoq_kept = res["per_seed"][0]["kept_pairs"]["qoq"]
+    assert sum(kept["qoq"][m][0] for m in kept["qoq"]) == sum(meta[t]["mode"] != "good" for t in qoq_kept)
+    assert sum(qoq_kept.values()) and sum(n for t, n in qoq_kept.items() if meta[t]["mode"] == "good") / sum(
+        qoq_kept.values()) == pytest.approx(res["methods"]["qoq"]["curation_accuracy"]["mean"])
+    assert "## Failed demos kept, by failure mode" in (out / "results.md").read_text()
     ab = res["ablations"]
     assert {"pairwise", "budget_sweep", "layers", "proj_dim", "rollout_validation"} <= set(ab)
     assert set(ab["proj_dim"]) == {"256", "exact"}
