@@ -21,7 +21,6 @@ import json
 import os
 import platform
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # like the server's default (before numpy/faiss)
@@ -34,17 +33,7 @@ from qoq.indexer.index import ValidationIndex  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))  # (sibling modules, also when a test loads this file)
 import results_file  # noqa: E402
 from cpus import cpu_model  # noqa: E402
-
-
-def best_ms(f, reps: int, rounds: int = 5) -> float:
-    f()
-    best = float("inf")
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            f()
-        best = min(best, (time.perf_counter() - t0) / reps)
-    return best * 1e3
+from timing import best_ms  # noqa: E402
 
 
 def _numpy_max_ip(index, q: np.ndarray) -> np.ndarray:

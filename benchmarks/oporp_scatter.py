@@ -17,7 +17,6 @@ from __future__ import annotations
 import os
 import platform
 import sys
-import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -27,21 +26,11 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 import results_file  # noqa: E402
 from cpus import cpu_model  # noqa: E402
+from timing import best_ms  # noqa: E402
 
 from qoq.indexer.oporp import OPORP  # noqa: E402
 
 torch.set_num_threads(1)
-
-
-def best_us(f, reps: int, rounds: int = 5) -> float:
-    f()
-    best = float("inf")
-    for _ in range(rounds):
-        t = time.perf_counter()
-        for _ in range(reps):
-            f()
-        best = min(best, (time.perf_counter() - t) / reps)
-    return best * 1e6
 
 
 CACHE_BYTES = 4 << 20  # GradSampler.project's default: it scatters a few rows of a block at a time
@@ -93,7 +82,7 @@ def main() -> int:
             us, err = {}, {}
             for lay, f in fns.items():
                 err[lay] = float((f(blk) - ref).abs().max())
-                us[lay] = best_us(lambda: f(blk), 2 if a.quick else max(3, 400 // b), 2 if a.quick else 5)
+                us[lay] = 1e3 * best_ms(lambda: f(blk), 2 if a.quick else max(3, 400 // b), 2 if a.quick else 5)
             rows[str(b)] = {"us": us, "max_abs_diff_vs_index_add_dim1": err,
                             "slowdown_vs_index_add_dim1": {lay: us[lay] / us["index_add_dim1"] for lay in us},
                             "fastest": min(us, key=us.get)}
