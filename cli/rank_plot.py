@@ -9,7 +9,7 @@ from typing import Sequence
 import numpy as np
 
 LABEL_COLORS = ((True, "successful", "C2"), (False, "failed", "C3"), (None, "unlabelled", "C0"))
-LABEL_NAMES = {True: "successful", False: "failed", None: "unlabelled"}
+LABEL_NAMES = {lab: name for lab, name, _ in LABEL_COLORS}
 MARK = "qoq rank --plot"  # in every figure's metadata: an existing file is replaced only when it holds it
 
 
@@ -46,18 +46,17 @@ def rank_plot(path: str | Path, ranking: Sequence, pair_scores: np.ndarray, leng
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    with plt.rc_context({"text.parse_math": False}):  # (an id holding "$" was read as TeX: savefig raised)
-        fig = _figure(plt, ranking, pair_scores, lengths, ids, labels, n_curves)
     tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        meta = {"Software": MARK} if path.suffix.lower() == ".png" else {"Creator": MARK}
-        with plt.rc_context({"text.parse_math": False}):
+    meta = {"Software": MARK} if path.suffix.lower() == ".png" else {"Creator": MARK}
+    with plt.rc_context({"text.parse_math": False}):  # (an id holding "$" was read as TeX: savefig raised)
+        fig = _figure(plt, ranking, pair_scores, lengths, ids, labels, n_curves)
+        try:
             fig.savefig(tmp, dpi=110, metadata=meta)
-        tmp.replace(path)
-    finally:
-        plt.close(fig)
-        tmp.unlink(missing_ok=True)
+            tmp.replace(path)
+        finally:
+            plt.close(fig)
+            tmp.unlink(missing_ok=True)
     return path
 
 

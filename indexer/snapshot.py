@@ -73,21 +73,25 @@ def recover(directory: str | os.PathLike) -> bool:
     one is whole beside it: move it back (True). Call before deciding the snapshot is missing."""
     return recover_swap(directory, lambda old: (old / MANIFEST).exists())
 
-def read_meta(directory: str | os.PathLike) -> dict:
-    """The ``meta`` an index was saved with (policy, checkpoint, obs_keys, ...), without loading its vectors."""
+def _read_manifest(directory: str | os.PathLike) -> dict:
+    """An index's manifest without its vectors (an interrupted save recovered first)."""
     directory = Path(directory)
     recover(directory)
     if not (directory / MANIFEST).exists():
         raise InvalidInput(f"{directory}: not a QoQ index (no {MANIFEST})")
     manifest = read_json(directory / MANIFEST, "manifest")
-    meta = manifest.get("meta") if isinstance(manifest, dict) else None
+    return manifest if isinstance(manifest, dict) else {}
+
+
+def read_meta(directory: str | os.PathLike) -> dict:
+    """The ``meta`` an index was saved with (policy, checkpoint, obs_keys, ...), without loading its vectors."""
+    meta = _read_manifest(directory).get("meta")
     return meta if isinstance(meta, dict) else {}
+
 
 def read_config_hash(directory: str | os.PathLike) -> str:
     """The config hash an index was saved with (policy checkpoint + layers + projector)."""
-    read_meta(directory)  # (recovers an interrupted save; says when it is no index)
-    manifest = read_json(Path(directory) / MANIFEST, "manifest")
-    return str(manifest.get("config_hash", "")) if isinstance(manifest, dict) else ""
+    return str(_read_manifest(directory).get("config_hash", ""))
 
 
 def load(directory: str | os.PathLike, expect_hash: str | None = None) -> "ValidationIndex":

@@ -21,6 +21,7 @@ from ..errors import InvalidInput
 log = logging.getLogger(__name__)
 MARK = "qoq_written_by"
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
+HELD = "another program has it open (a training run, a viewer, a recorder): close it and rerun"
 
 
 def check_filter_key_out(path: str | os.PathLike, key: str, fmt: str, read_from: str | None = None,
@@ -98,8 +99,7 @@ def _check_not_held(path: str | os.PathLike) -> None:
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        raise InvalidInput(f"{path}: another program has it open (a training run, a viewer, a recorder): "
-                           "close it and rerun") from None
+        raise InvalidInput(f"{path}: {HELD}") from None
     except OSError:  # (a file system without flock: HDF5 cannot lock there either; the write will say)
         pass
     finally:
@@ -108,5 +108,4 @@ def _check_not_held(path: str | os.PathLike) -> None:
 
 def _held_hint(e: BaseException) -> str:
     """What to do about an hdf5 file another program holds open (h5py says only "unable to lock file")."""
-    return ("; another program has it open (a training run, a viewer, a recorder): close it and rerun"
-            if "lock" in str(e).lower() else "")
+    return f"; {HELD}" if "lock" in str(e).lower() else ""
