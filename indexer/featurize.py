@@ -143,14 +143,26 @@ class Featurizer:
         if self._loss_checked or not len(obs):
             return
         b = min(2, len(obs))
-        with torch.enable_grad():  # (a loss may take gradients itself, e.g. of an energy w.r.t. obs)
-            loss = self._policy_loss(obs[:b], action[:b])
-            again = self._policy_loss(obs[:b], action[:b])
+        params = list(self.policy.parameters())
+        flags = [p.requires_grad for p in params]
+        for p in params:  # (all of them: a loss cut off from every one is the policy's doing, not the layers')
+            p.requires_grad_(True)
+        try:
+            with torch.enable_grad():  # (a loss may take gradients itself, e.g. of an energy w.r.t. obs)
+                loss = self._policy_loss(obs[:b], action[:b])
+                again = self._policy_loss(obs[:b], action[:b])
+        finally:
+            for p, f in zip(params, flags):
+                p.requires_grad_(f)
         if not isinstance(loss, torch.Tensor) or tuple(loss.shape) != (b,):
             got = tuple(loss.shape) if isinstance(loss, torch.Tensor) else type(loss).__name__
             raise InvalidInput(f"{type(self.policy).__name__}.per_sample_loss must return one loss per pair "
                                f"(Tensor[{b}] for {b} pairs), got {got}: sum over action dims, do not average "
                                "over the batch")
+        if params and not loss.requires_grad:  # (it was refused as "zero gradients: choose other layers")
+            raise InvalidInput(f"{type(self.policy).__name__}.per_sample_loss returns a loss with no autograd graph to "
+                               "the policy's parameters (computed under torch.no_grad() or torch.inference_mode(), "
+                               ".detach()ed, or through numpy): no layer has a gradient; compute it with autograd on")
         same = torch.isclose(loss.detach(), again.detach(), rtol=1e-5, atol=1e-7, equal_nan=True) | (
             loss.detach() == again.detach())  # (== for infinities; a NaN loss is named later, with its pairs)
         if not bool(same.all()):

@@ -352,6 +352,11 @@ class _Custom(nn.Module):
             return err
         if self.kind == "random":  # a flow-matching-style loss with fresh draws
             return ((self.net(obs[:, -1] + torch.randn_like(obs[:, -1])) - action) ** 2).sum(-1)
+        if self.kind == "detached":
+            return err.sum(-1).detach()
+        if self.kind == "no_grad":  # inference code's habit
+            with torch.no_grad():
+                return ((self.net(obs[:, -1]) - action) ** 2).sum(-1)
         return err.sum(-1)
 
     def default_layers(self):
@@ -359,10 +364,12 @@ class _Custom(nn.Module):
 
 
 @pytest.mark.parametrize("kind,message", [("mean", r"one loss per pair \(Tensor\[2\] for 2 pairs\), got \(\)"),
-                                          ("per_dim", r"got \(2, 2\)"), ("random", "draws random numbers")])
+                                          ("per_dim", r"got \(2, 2\)"), ("random", "draws random numbers"),
+                                          ("detached", "no autograd graph"), ("no_grad", r"torch.no_grad\(\)")])
 def test_a_custom_loss_of_the_wrong_shape_or_with_fresh_draws_is_refused(kind, message):
     """A batch-mean or per-dim loss failed deep in autograd (tracebacks); a loss with fresh draws fell
-    back to a per-pair loop whose scores changed run to run (found by a custom-policy review)."""
+    back to a per-pair loop whose scores changed run to run (found by a custom-policy review). A loss cut
+    off from the parameters was refused as zero gradients, with advice to choose other layers."""
     f = Featurizer(_Custom(kind), projector=ProjectorConfig(None))
     with pytest.raises(InvalidInput, match=message):
         f.featurize(np.zeros((4, 1, 3), np.float32) + np.arange(4)[:, None, None], np.ones((4, 2), np.float32))
