@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import os
 import threading
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from zarr.codecs import Crc32cCodec
@@ -305,7 +307,7 @@ class PairStore:
                    for k in COLUMNS}
             n = lo + len(cat["ids"])
             self._reserve(n)
-            _write_rows(self.arrays, lo, cat)
+            _write_rows(self.arrays, lo, cat, self.dir / "pairs.zarr")
             _, _, code0, ids = pending[-1]
             self._folded_n, self._folded_traj = n, max(self._folded_traj, code0 + len(ids))
             self._commit()
@@ -339,6 +341,11 @@ class PairStore:
                     log.error("the store %s: %s while %s (retried every %g s; said once)", self.dir, e,
                               "folding the write-ahead log" if self._pending else "checking that the store is there",
                               interval)
+            except CorruptArtefact as e:  # (a damaged chunk: a traceback every 0.5 s told no more than this)
+                if str(e) not in said:
+                    said.add(str(e))
+                    log.error("folding the write-ahead log failed: %s (the log keeps the rows; retried every %g s; "
+                              "said once)", e, interval)
             except Exception:  # noqa: BLE001 -- the log keeps the rows; retried next time / at close
                 log.exception("folding the write-ahead log failed")
 
@@ -347,7 +354,8 @@ class PairStore:
         rows = np.asarray(rows, np.int64)
         if len(rows) and int(rows.max()) >= self._folded_n:
             self.flush()
-        return np.asarray(self.arrays[column].get_orthogonal_selection((rows, slice(None))))
+        with _chunks_of(self.dir / "pairs.zarr" / column):
+            return np.asarray(self.arrays[column].get_orthogonal_selection((rows, slice(None))))
 
     def rewrite_maxes(self, pos_max: np.ndarray, neg_max: np.ndarray) -> None:
         n = self.state.n_pairs
@@ -356,7 +364,8 @@ class PairStore:
         with self._fold_lock:
             self._fold()
             if n:
-                self.arrays["maxes"][:n] = np.stack([pos_max, neg_max], axis=1)
+                with _chunks_of(self.dir / "pairs.zarr" / "maxes"):
+                    self.arrays["maxes"][:n] = np.stack([pos_max, neg_max], axis=1)
 
     def mark_finished(self, trajectory_id: str) -> None:
         self._commit_added(self.state.finished, trajectory_id)
@@ -414,19 +423,40 @@ class PairStore:
         write_json_atomic(self.dir / STATE, {**d, CHECKSUM: state_checksum(d)}, fsync=False, indent=None)  # --fsync: os.sync() after the fold
 
 
-def _write_rows(arrays: dict, lo: int, rows: dict[str, np.ndarray]) -> None:
-    """Write ``rows[k]`` at ``[lo, lo+b)`` of every array: concurrently on zarr's event loop when its
-    async API is reachable (each sync zarr write costs ~1 ms of overhead), else one by one."""
+DECODE_ERRORS = (ValueError, RuntimeError)  # what zarr's codecs raise for a chunk they cannot decode (a crc mismatch)
+
+
+@contextmanager
+def _chunks_of(array_dir: Path) -> Iterator[None]:
+    """A chunk of ``array_dir`` that cannot be decoded, met reading or rewriting it (the partly filled last
+    chunk is read back to be written): :class:`CorruptArtefact` naming the array (DATA_LOSS to a caller),
+    not zarr's ValueError (INTERNAL; a traceback at start-up)."""
+    try:
+        yield
+    except DECODE_ERRORS as e:
+        raise CorruptArtefact(f"{array_dir}: corrupt chunk data ({type(e).__name__}: {e})") from e
+
+
+def _write_rows(arrays: dict, lo: int, rows: dict[str, np.ndarray], where: Path) -> None:
+    """Write ``rows[k]`` at ``[lo, lo+b)`` of every array (under ``where``): concurrently on zarr's event loop
+    when its async API is reachable (each sync zarr write costs ~1 ms of overhead), else one by one."""
     b = len(next(iter(rows.values())))
     try:
         import asyncio
 
         from zarr.core.sync import sync
 
-        async def _all() -> None:
-            await asyncio.gather(*(a._async_array.setitem(slice(lo, lo + b), rows[k]) for k, a in arrays.items()))
+        async def _all() -> list:
+            return await asyncio.gather(*(a._async_array.setitem(slice(lo, lo + b), rows[k]) for k, a in arrays.items()),
+                                        return_exceptions=True)
 
-        sync(_all())
+        results = sync(_all())
     except (ImportError, AttributeError):
         for k, a in arrays.items():
-            a[lo:lo + b] = rows[k]
+            with _chunks_of(where / k):
+                a[lo:lo + b] = rows[k]
+        return
+    for k, r in zip(arrays, results):
+        if isinstance(r, BaseException):
+            with _chunks_of(where / k):
+                raise r

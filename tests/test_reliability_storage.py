@@ -92,6 +92,44 @@ def test_qoq_serve_refuses_a_corrupt_store(artefacts, good_store, tmp_path):
     assert "pairs.zarr/vector" in r.stderr and "corrupt" in r.stderr
 
 
+def test_a_damaged_chunk_met_folding_the_log_is_corruption_at_start_up_and_while_serving(artefacts, good_store,
+                                                                                        tmp_path, caplog):
+    """Folding the log reads the partly filled last chunk back to rewrite it: a damaged one raised zarr's
+    ValueError -- a traceback from qoq serve after a crash (it names the array after a clean stop), INTERNAL to
+    FinishTrajectory, and a logged traceback every 0.5 s from the background folder (found by a review)."""
+    t = artefacts.trajectories[3]
+    crashed = tmp_path / "crashed"
+    shutil.copytree(good_store, crashed)
+    sc = LiveScorer(Engine.load(artefacts.index), str(crashed))
+    sc.store._closed.set()  # no fold: the new pairs stay in the log, as a kill -9 leaves them
+    sc.store._folder.join()
+    [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(5)])]
+    os.close(sc.store._lock_fd)
+    sc.store._lock_fd = None
+    assert list(crashed.glob("wal.*.log"))
+    _flip(_chunk(crashed, "vector"), 100)
+    with pytest.raises(CorruptArtefact, match="pairs.zarr/vector: corrupt chunk data"):
+        LiveScorer(Engine.load(artefacts.index), str(crashed)).close()
+
+    live = tmp_path / "live"
+    shutil.copytree(good_store, live)
+    sc = LiveScorer(Engine.load(artefacts.index), str(live))
+    try:
+        _flip(_chunk(live, "vector"), 100)
+        assert len([f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(5)])]) == 5
+        with pytest.raises(CorruptArtefact, match="pairs.zarr/vector: corrupt chunk data"):  # (DATA_LOSS)
+            sc.finish(t.trajectory_id)
+        import time
+
+        time.sleep(1.6)  # three background folds
+        said = [r for r in caplog.records if "folding the write-ahead log failed" in r.getMessage()]
+        assert len(said) <= 1 and not any(r.exc_info for r in said), [r.getMessage() for r in said]
+    finally:
+        with pytest.raises(CorruptArtefact):
+            sc.close()  # (the rows stay in the log: nothing acknowledged goes)
+    assert list(live.glob("wal.*.log"))
+
+
 # ---- the write-ahead log (server/store.py) ---------------------------------------------------------
 def _crashed_store(artefacts, store, batches=3):
     """A scorer whose acknowledged pairs are only in the write-ahead log (no fold), then abandoned
