@@ -188,7 +188,9 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
                     if p.shape[1] != w:
                         raise InvalidInput(f"{path}: data/{d}/obs/{k} has {p.shape[1]} values per step, "
                                            f"data/{first_w}/obs/{k} {w}")
-            out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(act[...]),
+            # (actions flattened per step as the obs keys are, and as the other formats read them: a 1-DoF
+            # gripper's [T] actions were refused as not 2-D)
+            out.append(Trajectory(d, np.concatenate(parts, axis=1), np.asarray(act[...]).reshape(n, -1),
                                   success_label(g.attrs.get("success"), f"{path}: data/{d} attribute 'success'")))
     return out
 

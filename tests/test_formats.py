@@ -430,6 +430,19 @@ def test_robomimic_refuses_misaligned_demos(tmp_path):
         read_archive(p)
 
 
+@pytest.mark.parametrize("shape", [(6,), (6, 1, 7)])
+def test_robomimic_actions_are_flattened_per_step_as_every_format_reads_them(tmp_path, shape):
+    """A 1-DoF gripper's [T] actions (or [T, 1, 7]) were refused as not 2-D in a robomimic file, while a
+    ReplayBuffer store and qoq stream's reader flattened the same arrays."""
+    from qoq.client.archive import read_demos
+
+    act = np.arange(np.prod(shape), dtype=np.float32).reshape(shape)
+    p = _hdf5_demos(tmp_path / "g.hdf5", {"demo_0": ({"state": np.ones((6, 3))}, act)})
+    (t,) = read_archive(p)
+    assert t.action.shape == (6, int(np.prod(shape[1:], dtype=int))) and np.array_equal(t.action.ravel(), act.ravel())
+    assert np.array_equal(read_demos(p)[0][2], t.action)
+
+
 def test_replay_buffer_without_episodes_says_so(tmp_path):
     import zarr
 
