@@ -244,12 +244,24 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     return 0
 
 
+def _recorded_checkpoint(index: str) -> str | None:
+    """The policy checkpoint an index records (None where it cannot be read: loading it says why). An output
+    written into a checkpoint folder changes the folder's digest, and the index no longer loads."""
+    from qoq.indexer.index import ValidationIndex
+
+    try:
+        return ValidationIndex.read_meta(index).get("checkpoint")
+    except Exception:  # noqa: BLE001 -- refused with its own message when the index is loaded
+        return None
+
+
 def cmd_rank(a: argparse.Namespace) -> int:
     from qoq.indexer.errors import InvalidInput
     from qoq.indexer.formats import check_scores_path, default_scores_path, detect, write_back, write_back_path
     from qoq.indexer.formats.scores import check_scores_target, write_scores_table
     from qoq.indexer.index import ValidationIndex
     from qoq.indexer.storage import obs_keys_for, read_archive
+    from qoq.indexer.trajectory import validate_archive
 
     if not (a.out or a.write_back or a.scores_out or a.filter_key_out or a.plot):
         raise InvalidInput("nothing to write: give --out, --write-back, --scores-out, --filter-key-out or --plot")
@@ -272,7 +284,8 @@ def cmd_rank(a: argparse.Namespace) -> int:
         check_scores_path(a.scores_out)  # before the archive is scored and --out written
     back = (write_back_path(a.archive, a.scores_out, filter_key=a.filter_key).resolve()
             if a.write_back or a.scores_out else None)
-    _file_out([a.out, back, a.plot], [a.index, a.checkpoint], [a.archive], may_write_into=back and default_scores_path(
+    _file_out([a.out, back, a.plot], [a.index, a.checkpoint or _recorded_checkpoint(a.index)], [a.archive],
+              may_write_into=back and default_scores_path(
         a.archive, detect(a.archive), a.filter_key))
     if a.out and back is not None and Path(a.out).resolve() == back:
         raise InvalidInput(f"--out {a.out} is where the scores are written back: choose another path")

@@ -85,3 +85,28 @@ def file_digest(path: str | Path) -> str:
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     return h.hexdigest()
+
+
+def folder_files(path: str | Path) -> dict[str, int] | None:
+    """A checkpoint folder's files (relative path -> size), recorded beside its digest so that a mismatch
+    can say what changed in it; None for a checkpoint file."""
+    path = Path(path)
+    if not path.is_dir():
+        return None
+    return {p.relative_to(path).as_posix(): p.stat().st_size for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def digest_mismatch(path: str | Path, recorded: dict[str, int] | None) -> str:
+    """Why checkpoint ``path`` no longer hashes to an index's digest, as far as the files it ``recorded``
+    (:func:`folder_files`) tell: a file written into a checkpoint folder changes its digest."""
+    now = folder_files(path)
+    if now is None or not isinstance(recorded, dict):
+        return "the index was built with another checkpoint, or this one changed since"
+    changes = [(what, sorted(names)) for what, names in (
+        ("added", set(now) - set(recorded)), ("removed", set(recorded) - set(now)),
+        ("changed", {n for n in set(now) & set(recorded) if now[n] != recorded[n]})) if names]
+    if not changes:
+        return "a file in it changed since the index was built, or it is another checkpoint"
+    said = "; ".join(f"{what} {', '.join(names[:5])}{' ...' if len(names) > 5 else ''}" for what, names in changes)
+    return (f"since the index was built, files of the folder were {said} -- its digest covers every file in it: "
+            "move files that are not the checkpoint's out of it")

@@ -12,7 +12,7 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from .config import FeaturizerConfig, ProjectorConfig, file_digest
+from .config import FeaturizerConfig, ProjectorConfig, digest_mismatch, file_digest, folder_files
 from .errors import ConfigMismatch, InvalidInput
 from .featurize import Featurizer, select_parameters
 from .history import windows
@@ -78,7 +78,8 @@ class Engine:
     @classmethod
     def _empty(cls, feat: Featurizer, policy_spec: str, checkpoint: str) -> "Engine":
         policy = feat.policy
-        meta = {"policy": policy_spec, "checkpoint": checkpoint, "featurizer": feat.config.to_dict(),
+        meta = {"policy": policy_spec, "checkpoint": checkpoint, "checkpoint_files": folder_files(checkpoint),
+                "featurizer": feat.config.to_dict(),
                 "obs_dim": getattr(policy, "obs_dim", None), "action_dim": getattr(policy, "action_dim", None),
                 "history": feat.history, "n_params": feat.n_params, "policy_code": code_digest(policy_spec, policy)}
         return cls(feat, ValidationIndex(feat.dim, feat.config_hash, meta), policy_spec, checkpoint)
@@ -104,7 +105,7 @@ class Engine:
                                f"{index_dir}: its policy checkpoint {ckpt} is missing (pass --checkpoint)")
         if file_digest(ckpt) != cfg.checkpoint_digest:
             raise ConfigMismatch(f"checkpoint {ckpt} does not match the index {index_dir} (digest differs: "
-                                 "the index was built with another checkpoint)")
+                                 f"{digest_mismatch(ckpt, meta.get('checkpoint_files'))})")
         policy = load_policy(meta["policy"], ckpt)
         changed = code_changes(meta.get("policy_code", {}), code_digest(meta["policy"], policy))
         if changed:  # (a warning, not a refusal: most edits change no gradient, and the index's vectors stay valid

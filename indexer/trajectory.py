@@ -1,6 +1,7 @@
 """The unit of data QoQ works on: one demonstration as arrays of observations and actions."""
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -87,6 +88,16 @@ def validate_all(
     dims = {(t.obs.shape[1], t.action.shape[1]) for t in trajectories}
     if len(dims) > 1:
         raise InvalidInput(f"trajectories disagree on (obs dim, action dim): {sorted(dims)}")
+
+
+def validate_archive(trajectories: list[Trajectory], source: str | os.PathLike, obs_dim: int | None = None,
+                     action_dim: int | None = None) -> None:
+    """:func:`validate_all`, its error naming the archive ``source`` the trajectories were read from (a
+    validation set and a negative set may both hold a demo_0)."""
+    try:
+        validate_all(trajectories, obs_dim, action_dim)
+    except InvalidInput as e:
+        raise InvalidInput(f"{source}: {e}") from None
 
 
 TRAIN_LIMIT = 1e30  # |values| a training takes: float32 ends at 3.4e38

@@ -20,6 +20,7 @@ from .core import LiveScorer
 from .handlers import add_scoring_service
 from .limits import Limits, StationLimiter
 from .service import ScoringServicer
+from .storedir import refuse_inside
 
 SERVICE = pb.DESCRIPTOR.services_by_name["Scoring"].full_name
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
@@ -167,6 +168,7 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
 def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig, checkpoint: str | None = None,
                 batch_size: int = 256) -> LiveScorer:
     engine = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint)
+    refuse_inside(Path(store_dir), Path(index_dir), Path(engine.checkpoint))
     feat = None
     if cfg.featurizer_process:
         from .featproc import FeaturizerProcess

@@ -55,6 +55,15 @@ def refuse_foreign(directory: Path) -> None:
                            "another --store (a new or empty folder)")
 
 
+def refuse_inside(store: Path, index_dir: Path, checkpoint: Path) -> None:
+    """``--store`` inside ``--index`` (rebuilding the index replaces its folder, the store with it) or inside
+    a checkpoint folder (the store's files change the folder's digest: the index no longer loads)."""
+    s = store.resolve()
+    for what, p in (("the index", index_dir), ("the policy checkpoint folder", checkpoint)):
+        if p.is_dir() and s.is_relative_to(p.resolve()):
+            raise InvalidInput(f"--store {store} is inside {what} {p}: choose a --store outside it")
+
+
 def lock_store(directory: Path) -> int:
     """An exclusive lock on ``directory/lock`` (released when its descriptor closes, also by kill -9):
     a second server on the same store would replay and delete the first one's live log segment."""

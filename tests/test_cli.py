@@ -73,9 +73,31 @@ def test_user_policy_factory(archives, tmp_path, monkeypatch, capsys):
                  "--validation", str(archives / "val.zarr"), "--out", str(tmp_path / "ixd"), "--proj-dim", "none"]) == 0
     assert main(["rank", "--index", str(tmp_path / "ixd"), "--archive", str(archives / "train.zarr"),
                  "--out", str(tmp_path / "rd.csv")]) == 0
+    # outputs may not go into it (the index recorded it; no --checkpoint given): a file written there changed
+    # its digest, and the index no longer loaded; nor may a pair store, nor one inside the index
+    from qoq.indexer.errors import InvalidInput
+    from qoq.server.app import ServerConfig, open_scorer
+
+    rank_d = ["rank", "--index", str(tmp_path / "ixd"), "--archive", str(archives / "train.zarr")]
+    capsys.readouterr()
+    for argv in (rank_d + ["--out", str(tmp_path / "ckdir" / "r.csv")],
+                 rank_d + ["--out", str(tmp_path / "rd3.csv"), "--plot", str(tmp_path / "ckdir" / "p.png")]):
+        assert main(argv) == 2 and "an input of this command" in capsys.readouterr().err
+    for store, what in ((tmp_path / "ckdir" / "store", "the policy checkpoint folder"), (tmp_path / "ixd" / "s", "the index")):
+        with pytest.raises(InvalidInput, match=f"--store {store} is inside {what}"):
+            open_scorer(tmp_path / "ixd", store, ServerConfig(insecure=True, featurizer_process=False))
+    assert sorted(p.name for p in (tmp_path / "ckdir").iterdir()) == ["config.json", "weights.pt"]
+    assert main(rank_d + ["--out", str(tmp_path / "rd4.csv")]) == 0
+    # a folder that changed says what changed in it (it said "built with another checkpoint")
+    (tmp_path / "ckdir" / "notes.txt").write_text("x")
+    capsys.readouterr()
+    assert main(rank_d + ["--out", str(tmp_path / "rd2.csv")]) == 2
+    assert "files of the folder were added notes.txt -- its digest covers every file" in capsys.readouterr().err
+    (tmp_path / "ckdir" / "notes.txt").unlink()
     (tmp_path / "ckdir" / "weights.pt").write_bytes(b"other weights")
     assert main(["rank", "--index", str(tmp_path / "ixd"), "--archive", str(archives / "train.zarr"),
                  "--out", str(tmp_path / "rd2.csv")]) == 2  # the folder's contents changed
+    assert "were changed weights.pt" in capsys.readouterr().err
     assert main(["index", "build", "--policy", "my_policies:missing", "--checkpoint", str(tmp_path / "ck.bin"),
                  "--validation", str(archives / "val.zarr"), "--out", str(tmp_path / "ix2")]) == 2
     assert "cannot load policy factory" in capsys.readouterr().err

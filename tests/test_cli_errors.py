@@ -123,7 +123,8 @@ def test_a_pair_store_goes_only_where_a_store_may_be(artefacts, tmp_path):
             PairStore(other, "h", 4)
     r = subprocess.run([sys.executable, "-m", "qoq.cli", "serve", "--index", str(artefacts.index), "--store",
                         str(artefacts.index), "--insecure", "--port", "0"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "is not a QoQ pair store" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == 2 and f"--store {artefacts.index} is inside the index" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
     early = tmp_path / "early"  # a store that died before its first commit: the lock and the zarr group only
     early.mkdir()
     (early / "lock").write_text("")
