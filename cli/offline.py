@@ -151,7 +151,7 @@ def _probe_writable(p: str | Path) -> None:
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    from qoq.indexer.formats import obs_keys_used
+    from qoq.indexer.formats import default_obs_format, obs_keys_used
     from qoq.indexer.errors import InvalidInput
     from qoq.indexer.policies import build, is_checkpoint, save_checkpoint
     from qoq.indexer.storage import read_archive
@@ -175,7 +175,8 @@ def cmd_train(a: argparse.Namespace) -> int:
     res = train_policy(policy, trajs, TrainConfig(steps=a.steps, batch_size=a.batch_size, lr=a.lr, seed=a.seed))
     keys = obs_keys_used(a.archive, a.obs_keys, filter_key=a.filter_key)
     save_checkpoint(policy, a.out, {"archive": str(a.archive), "steps": a.steps, "first_loss": res.first,
-                                    "last_loss": res.last, "obs_keys": keys})
+                                    "last_loss": res.last, "obs_keys": keys,
+                                    "obs_keys_default": default_obs_format(a.archive, keys)})
     print(f"trained {a.policy} on {len(trajs)} trajectories ({sum(len(t) for t in trajs)} pairs): "
           f"loss {res.first:.3f} -> {res.last:.3f}; wrote {a.out}")
     return 0
@@ -200,10 +201,11 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     from qoq.indexer.config import ProjectorConfig
     from qoq.indexer.engine import Engine
     from qoq.indexer.errors import InvalidInput
-    from qoq.indexer.formats import obs_keys_used
+    from qoq.indexer.formats import default_obs_format, obs_keys_used
     from qoq.indexer.index import IndexConfig, check_replaceable
     from qoq.indexer.policies import checkpoint_extra
     from qoq.indexer.storage import obs_keys_for, read_archive
+    from qoq.indexer.trajectory import validate_archive
 
     _check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
     if a.negative_filter_key and not a.negative:  # (it was ignored without a word)
@@ -212,7 +214,9 @@ def cmd_index_build(a: argparse.Namespace) -> int:
         raise InvalidInput(f"--negative {a.negative} is the --validation set itself: every pair's positive and negative "
                            "maxes would cancel (all scores 0); give the failed rollouts, or another split with "
                            "--negative-filter-key")
-    keys = obs_keys_for(a.obs_keys, checkpoint_extra(a.checkpoint).get("obs_keys"), f"checkpoint {a.checkpoint}")
+    extra = checkpoint_extra(a.checkpoint)
+    keys = obs_keys_for(a.obs_keys, extra.get("obs_keys"), f"checkpoint {a.checkpoint}", extra.get("obs_keys_default"),
+                        a.validation)
     cfg = IndexConfig(kind=a.index_type, nlist=a.nlist, nprobe=a.nprobe, hnsw_m=a.hnsw_m, ef_search=a.ef_search)
     k = DEFAULT_K if a.proj_dim is _K_UNSET else a.proj_dim
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(k, a.seed), a.batch_size)
@@ -231,8 +235,12 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     positive = read_archive(a.validation, keys, a.filter_key)
     keys = obs_keys_used(a.validation, keys, filter_key=a.filter_key)  # (a default robomimic read: the keys it took)
     negative = read_archive(a.negative, keys, a.negative_filter_key) if a.negative else []  # (before any featurizing)
+    validate_archive(positive, a.validation, eng.obs_dim, eng.action_dim)  # (dims: was found after the positive set)
+    if negative:
+        validate_archive(negative, a.negative, positive[0].obs.shape[1], positive[0].action.shape[1])
     n_pos = eng.add_validation(positive, "positive", progress=True)
     eng.index.meta["obs_keys"] = keys  # qoq rank reads archives with these unless told otherwise
+    eng.index.meta["obs_keys_default"] = default_obs_format(a.validation, keys)
     n_neg = eng.add_validation(negative, "negative", progress=True) if negative else 0
     eng.index.rebuild()
     eng.save(a.out)
@@ -295,8 +303,10 @@ def cmd_rank(a: argparse.Namespace) -> int:
     for target in (a.out, back):
         if target:
             check_scores_target(target, a.archive, fmt)
-    keys = obs_keys_for(a.obs_keys, ValidationIndex.read_meta(a.index).get("obs_keys"), f"index {a.index}")
+    meta = ValidationIndex.read_meta(a.index)
+    keys = obs_keys_for(a.obs_keys, meta.get("obs_keys"), f"index {a.index}", meta.get("obs_keys_default"), a.archive)
     trajs = read_archive(a.archive, keys, a.filter_key)
+    validate_archive(trajs, a.archive, meta.get("obs_dim"), meta.get("action_dim"))  # (the error names the archive)
     if a.engine == "ray":
         from qoq.indexer.ray_rank import rank_ray
 

@@ -265,11 +265,22 @@ def write_hdf5(path: str | os.PathLike, trajectories: Iterable[Trajectory], obs_
     return path
 
 
-def obs_keys_for(given: Sequence[str] | None, recorded: Sequence[str] | None, what: str) -> list[str] | None:
+def obs_keys_for(given: Sequence[str] | None, recorded: Sequence[str] | None, what: str,
+                 default: str | None = None, archive: str | os.PathLike | None = None) -> list[str] | None:
     """The observation keys to read an archive with, given ``--obs-keys`` and those ``what`` (a
     checkpoint or an index) recorded: keys in another order lay the observation vector out differently
-    at the same dim, so scores would be silently wrong. None: each format's default."""
+    at the same dim, so scores would be silently wrong. None: each format's default. ``default``: the
+    format whose fixed default array ``what`` was made from where it recorded no keys
+    (``obs_keys_default``); other keys for an ``archive`` of that format are refused."""
     if recorded is None:
+        if given and default and archive is not None:
+            from .formats import DEFAULT_OBS_KEYS, detect
+
+            dflt = list(DEFAULT_OBS_KEYS.get(default, ()))
+            if dflt and list(given) != dflt and detect(archive) == default:  # (was scored without a word)
+                raise InvalidInput(f"--obs-keys {','.join(given)} differs from {','.join(dflt)}, the {default} "
+                                   f"archive's default observation array, which {what} was made with: leave "
+                                   "--obs-keys out")
         return list(given) if given else None
     if given and list(given) != list(recorded):
         rec, why = ",".join(recorded), " (in that order)"

@@ -26,7 +26,8 @@ def rerank(scorer: "LiveScorer", path: str, obs_keys: Sequence[str] | None = Non
     ``path`` must lie under the scorer's ``archive_roots`` (:func:`qoq.server.paths.confine`);
     ``check_ids`` may refuse the archive's trajectory ids before any scoring."""
     real = confine(path, scorer.archive_roots)
-    keys = obs_keys_for(obs_keys, scorer.engine.index.meta.get("obs_keys"), "the server's index")
+    meta = scorer.engine.index.meta
+    keys = obs_keys_for(obs_keys, meta.get("obs_keys"), "the server's index", meta.get("obs_keys_default"), real)
     trajs = read_archive(real, keys)
     if check_ids is not None:
         check_ids([t.trajectory_id for t in trajs])

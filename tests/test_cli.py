@@ -65,6 +65,7 @@ def test_user_policy_factory(archives, tmp_path, monkeypatch, capsys):
                  "--out", str(tmp_path / "r1.csv")]) == 2
     err = capsys.readouterr().err
     assert "action dim 1, expected 2" in err and "scoring" not in err  # (refused before a progress bar is drawn)
+    assert f"{tmp_path / 'act1.zarr'}: trajectory" in err  # (which archive: a negative set may hold a demo_0 too)
     # a checkpoint folder (config + weights, as LeRobot saves one) is hashed file by file
     (tmp_path / "ckdir").mkdir()
     (tmp_path / "ckdir" / "config.json").write_text("{}")

@@ -576,6 +576,15 @@ def test_index_build_refuses_a_negative_set_that_is_the_validation_set_and_a_lon
     assert "it needs --negative" in capsys.readouterr().err and not (tmp_path / "ix").exists()
     assert main(build + ["--layers", "head.*", "trnk.*"]) == 2  # a typo beside a glob that matches
     assert "['trnk.*'] matches no parameter" in capsys.readouterr().err and not (tmp_path / "ix").exists()
+    from conftest import synthetic_trajectories
+
+    # a negative set of other dims: refused naming it, before the positive set is featurized (it was found
+    # after, as "trajectory demo_0: action dim 1", with both sets holding a demo_0)
+    neg = write_zarr(tmp_path / "neg.zarr", synthetic_trajectories(2, act_dim=1))
+    assert main(build + ["--negative", str(neg)]) == 2
+    err = capsys.readouterr().err
+    assert f"{neg}: trajectory demo_0: action dim 1, expected 2" in err and "positive validation" not in err, err
+    assert not (tmp_path / "ix").exists()
 
 
 def test_an_error_during_a_progress_bar_starts_a_line_of_its_own(monkeypatch, capsys):

@@ -9,7 +9,7 @@ import pytest
 from conftest import synthetic_trajectories
 from qoq.cli.main import main
 from qoq.indexer.errors import InvalidInput
-from qoq.indexer.formats import detect, read
+from qoq.indexer.formats import DEFAULT_OBS_KEYS, detect, read
 from qoq.indexer.storage import read_archive, read_zarr, write_zarr
 
 try:
@@ -574,3 +574,45 @@ def test_lerobot_columns_that_are_not_numbers_are_refused(tmp_path, column):
     (root / "meta/info.json").write_text(json.dumps(info))
     with pytest.raises(InvalidInput, match="column 'extra' holds values of type"):
         read(root, ["observation.state", "extra"])
+
+
+@needs_pyarrow
+def test_the_default_array_a_checkpoint_and_index_were_made_from_is_enforced(tmp_path, capsys):
+    """Made from a LeRobot folder's observation.state or a store's data/obs (the formats' fixed defaults,
+    no keys recorded), an index took `--obs-keys` of another array of that format (the same dim) and scored
+    it without a word, where robomimic's recorded keys are refused. Another format's keys still pass."""
+    import zarr
+
+    from qoq.indexer.index import ValidationIndex
+    from qoq.indexer.policies import checkpoint_extra
+
+    root = write_lerobot_v30(tmp_path / "ds", synthetic_trajectories(4, t=6))
+    for f in (root / "data/chunk-000").glob("*.parquet"):  # a second 5-wide column, as a robot's env state
+        t = pq.read_table(f)
+        pq.write_table(t.append_column("observation.env", t.column("observation.state")), f)
+    store = write_zarr(tmp_path / "plain.zarr", synthetic_trajectories(4, t=6))
+    zarr.open_group(str(store), mode="a").create_array("data/env", data=read_zarr(store)[0].obs.repeat(4, 0)[:24])
+    for arch, fmt, other in ((root, "lerobot", "observation.env"), (store, "replay_buffer", "env")):
+        ck, ix = str(tmp_path / f"{fmt}.pt"), str(tmp_path / f"ix_{fmt}")
+        assert main(["train", "--archive", str(arch), "--policy", "mlp", "--out", ck, "--steps", "3", "--width", "8"]) == 0
+        assert checkpoint_extra(ck)["obs_keys_default"] == fmt
+        build = ["index", "build", "--policy", "mlp", "--checkpoint", ck, "--validation", str(arch), "--out", ix,
+                 "--proj-dim", "none"]
+        capsys.readouterr()
+        assert main(build + ["--obs-keys", other]) == 2
+        assert f"--obs-keys {other} differs from" in capsys.readouterr().err and not (tmp_path / ix).exists()
+        assert main(build) == 0 and ValidationIndex.read_meta(ix)["obs_keys_default"] == fmt
+        rank = ["rank", "--index", ix, "--archive", str(arch), "--out"]
+        capsys.readouterr()
+        assert main(rank + [str(tmp_path / "x.csv"), "--obs-keys", other]) == 2
+        err = capsys.readouterr().err
+        assert f"differs from {','.join(DEFAULT_OBS_KEYS[fmt])}, the {fmt} archive's default observation array, " \
+               f"which index {ix} was made with: leave --obs-keys out" in err, err
+        assert not (tmp_path / "x.csv").exists()
+        assert main(rank + [str(tmp_path / "a.csv")]) == 0
+        assert main(rank + [str(tmp_path / "b.csv"), "--obs-keys", ",".join(DEFAULT_OBS_KEYS[fmt])]) == 0
+        assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    # an archive of another format is read with the keys given, as before
+    h5 = write_robomimic(tmp_path / "lift.hdf5", synthetic_trajectories(3, t=6), {})
+    assert main(["rank", "--index", str(tmp_path / "ix_lerobot"), "--archive", str(h5), "--out", str(tmp_path / "h.csv"),
+                 "--obs-keys", "robot0_eef_pos,object"]) == 0

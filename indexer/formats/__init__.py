@@ -23,8 +23,8 @@ from typing import Sequence
 from ..errors import CorruptArtefact, InvalidInput, QoQError
 
 _NOT_DATA = {errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOSPC}  # the machine's trouble, not the archive's
-from ..trajectory import Trajectory, validate_all
-from .lerobot import is_lerobot, read_lerobot
+from ..trajectory import Trajectory, validate_archive
+from .lerobot import DEFAULT_OBS, is_lerobot, read_lerobot
 from .replay_buffer import is_replay_buffer, read_replay_buffer, recover_store
 from .scores import check_scores_path, default_scores_path, write_lerobot_scores, write_scores_table
 
@@ -69,10 +69,7 @@ def read(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, filter_
         if isinstance(e, (RecursionError, NotImplementedError)) or (isinstance(e, OSError) and e.errno in _NOT_DATA):
             raise
         raise CorruptArtefact(f"{path}: unreadable {fmt} archive ({type(e).__name__}: {e})") from e
-    try:
-        validate_all(trajs)
-    except InvalidInput as e:  # (a validation and a negative set may both hold a demo_0: say which archive)
-        raise InvalidInput(f"{path}: {e}") from None
+    validate_archive(trajs, path)
     return trajs
 
 
@@ -94,6 +91,19 @@ def obs_keys_used(path: str | os.PathLike, obs_keys: Sequence[str] | None = None
 
         return imported_as(path)
     return None
+
+
+DEFAULT_OBS_KEYS = {"replay_buffer": ("obs",), "lerobot": DEFAULT_OBS}  # one fixed array, no keys to record
+
+
+def default_obs_format(path: str | os.PathLike, keys_used: Sequence[str] | None, fmt: str = "auto") -> str | None:
+    """Where :func:`obs_keys_used` gave ``keys_used`` None (a read of one fixed default array): the format
+    whose default it is, recorded beside it (``obs_keys_default``) so that other keys for an archive of
+    that format are refused (:func:`qoq.indexer.storage.obs_keys_for`); else None."""
+    if keys_used is not None:
+        return None
+    fmt = detect(path) if fmt == "auto" else fmt
+    return fmt if fmt in DEFAULT_OBS_KEYS else None
 
 
 def _read(path: str | os.PathLike, obs_keys: Sequence[str] | None, filter_key: str | None,
@@ -135,6 +145,7 @@ def write_back(source: str | os.PathLike, ranking, out: str | os.PathLike | None
     return write_scores_table(path, ranking)
 
 
-__all__ = ["FORMATS", "detect", "read", "write_back", "write_back_path", "obs_keys_used",
+__all__ = ["DEFAULT_OBS_KEYS", "FORMATS", "default_obs_format", "detect", "read", "write_back", "write_back_path",
+           "obs_keys_used",
            "read_lerobot", "read_replay_buffer",
            "write_scores_table", "write_lerobot_scores", "default_scores_path", "check_scores_path"]
