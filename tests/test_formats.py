@@ -612,6 +612,17 @@ def test_the_default_array_a_checkpoint_and_index_were_made_from_is_enforced(tmp
         assert main(rank + [str(tmp_path / "a.csv")]) == 0
         assert main(rank + [str(tmp_path / "b.csv"), "--obs-keys", ",".join(DEFAULT_OBS_KEYS[fmt])]) == 0
         assert (tmp_path / "a.csv").read_text() == (tmp_path / "b.csv").read_text()
+    # the server's RerankArchive checks the same
+    from qoq.indexer.engine import Engine
+    from qoq.server.core import LiveScorer
+
+    sc = LiveScorer(Engine.load(tmp_path / "ix_replay_buffer"), str(tmp_path / "pairs"), archive_roots=[str(tmp_path)])
+    try:
+        with pytest.raises(InvalidInput, match="--obs-keys env differs from obs, the replay_buffer archive's default"):
+            list(sc.rerank(str(store), ["env"]))
+        assert list(sc.rerank(str(store)))[-1][0] == "result"
+    finally:
+        sc.close()
     # an archive of another format is read with the keys given, as before
     h5 = write_robomimic(tmp_path / "lift.hdf5", synthetic_trajectories(3, t=6), {})
     assert main(["rank", "--index", str(tmp_path / "ix_lerobot"), "--archive", str(h5), "--out", str(tmp_path / "h.csv"),
