@@ -190,15 +190,22 @@ class Featurizer:
             rows = np.sort(np.unique(flat, axis=0, return_index=True)[1])[:4] if len(flat) else flat[:0, 0]
             if len(rows) < 2:
                 return False
-            self._sampler_checked = True
             pick = torch.as_tensor(rows, device=obs.device)
             o, a = obs[pick], action[pick]
             try:
-                err = _rel_err(self._sampler(o, a), self._vmap_or_loop(o, a))
+                ref = self._vmap_or_loop(o, a)
+                # (a pair whose gradient is not finite compares with nothing: NaN != NaN turned the fast path
+                # off for good, at twice the time; the check waits for a batch of two finite ones)
+                ok = torch.stack([torch.isfinite(g.reshape(len(g), -1)).all(1) for g in ref.values()]).all(0)
+                if int(ok.sum()) < 2:
+                    return False
+                self._sampler_checked = True
+                err = _rel_err({k: g[ok] for k, g in self._sampler(o, a).items()}, {k: g[ok] for k, g in ref.items()})
                 why = "disagree with vmap (the loss mixes batch rows, or a layer's input is not batch-first?)"
             except InvalidInput:  # the policy's own fault (e.g. random draws in its loss): no path can help
                 raise
             except Exception as e:  # noqa: BLE001 -- e.g. a selected layer applied to a batch-independent input
+                self._sampler_checked = True
                 err, why = float("inf"), f"failed ({type(e).__name__}: {e})"
             if not err < 1e-3:
                 log.warning("per-pair gradients from one batched backward %s; using vmap (or, where vmap "

@@ -199,6 +199,25 @@ def test_grad_sampler_check_is_not_fooled_by_repeated_pairs(first, caplog):
         torch.testing.assert_close(head[n], f._vmap_or_loop(obs[:first], act[:first])[n])
 
 
+def test_grad_sampler_check_waits_for_finite_gradients(caplog):
+    """A pair whose gradient overflows in the first batch of distinct pairs compared NaN with NaN: the
+    batched backward was dropped for good (about twice the time) with a warning that the loss mixes batch
+    rows (found by a review). Rows with a non-finite gradient are left out of the check; with fewer than two
+    finite ones it waits for the next batch."""
+    torch.manual_seed(0)
+    f = Featurizer(build("mlp", obs_dim=3, action_dim=2, hidden=16), projector=ProjectorConfig(None))
+    obs, act = torch.randn(6, 1, 3), torch.randn(6, 2)
+    bad = obs.clone()
+    bad[0] = 3e38  # finite input, inf/NaN gradient
+    with caplog.at_level("WARNING"):
+        f.raw_gradients(bad[:2], act[:2])  # one finite row: no verdict yet
+        assert f._sampler is not None and not f._sampler_checked
+        g = f.raw_gradients(bad, act)
+    assert f._sampler is not None and f._sampler_checked and "using vmap" not in caplog.text
+    for n, r in f._vmap_or_loop(bad[1:], act[1:]).items():
+        torch.testing.assert_close(g[n][1:], r)
+
+
 @pytest.mark.parametrize("layers", [None, ["*.weight"], ["blocks.0.ln1.bias", "blocks.1.ff1.*", "head.out.weight"]])
 @pytest.mark.parametrize("cache_bytes", [4 << 20, 1])
 def test_fused_projection_per_module_equals_oporp_of_per_pair_backward(layers, cache_bytes):
