@@ -51,7 +51,7 @@ def host(text: str) -> str:
 
 def obs_keys(text: str) -> list[str] | None:
     """``--obs-keys a,b``: the keys in order; a key named twice is refused (its columns would be read twice)."""
-    keys = [k for k in text.split(",") if k]
+    keys = [k.strip() for k in text.split(",") if k.strip()]  # ("state, agent_pos": no key ' agent_pos')
     twice = sorted({k for k in keys if keys.count(k) > 1})
     if twice:
         raise argparse.ArgumentTypeError(f"names {', '.join(twice)} twice; name each observation key once")

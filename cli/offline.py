@@ -266,7 +266,7 @@ def _recorded_checkpoint(index: str) -> str | None:
 def cmd_rank(a: argparse.Namespace) -> int:
     from qoq.indexer.errors import InvalidInput
     from qoq.indexer.formats import check_scores_path, default_scores_path, detect, write_back, write_back_path
-    from qoq.indexer.formats.scores import check_scores_target, write_scores_table
+    from qoq.indexer.formats.scores import check_scores_target, table_suffix, write_scores_table
     from qoq.indexer.index import ValidationIndex
     from qoq.indexer.storage import obs_keys_for, read_archive
     from qoq.indexer.trajectory import validate_archive
@@ -283,7 +283,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
         check_filter_key_out(a.archive, a.filter_key_out, detect(a.archive), a.filter_key)
         if a.budget == 0:
             raise InvalidInput("--filter-key-out with --budget 0 would list no demo: robomimic cannot train on it")
-    if a.out and Path(a.out).suffix == ".parquet":  # before the archive is scored (pyarrow there?)
+    if a.out and table_suffix(a.out) == ".parquet":  # before the archive is scored (pyarrow there?)
         check_scores_path(a.out)
     for flag, value in (("--num-workers", a.num_workers), ("--block-size", a.block_size)):
         if value is not None and a.engine != "ray":  # (it was ignored without a word)
@@ -328,7 +328,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
         written.append(f"{a.archive} mask/{a.filter_key_out} ({len(kept)} demos: robomimic's "
                        f"train.hdf5_filter_key={a.filter_key_out})")
     if a.out:
-        write_scores_table(a.out, ranking, csv_whatever_suffix=Path(a.out).suffix != ".parquet")  # (.parquet was CSV text)
+        write_scores_table(a.out, ranking, csv_whatever_suffix=table_suffix(a.out) != ".parquet")  # (.parquet was CSV text)
         written.append(str(a.out))
     if a.write_back or a.scores_out:
         written.append(str(write_back(a.archive, ranking, a.scores_out, filter_key=a.filter_key)))

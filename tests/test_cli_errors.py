@@ -613,3 +613,14 @@ def test_an_output_inside_an_input_folder_is_refused(artefacts, tmp_path, capsys
     assert main(build + ["--out", str(src / "ix")]) == 2
     assert "an input of this command" in capsys.readouterr().err and not (src / "ix").exists()
     assert not [p.name for p in src.iterdir() if p.name.startswith(".qoq-probe")]
+
+
+def test_rank_out_in_capitals_and_obs_keys_with_spaces(artefacts, tmp_path):
+    """`--out r.PARQUET` wrote CSV text; `--obs-keys "state, agent_pos"` looked for a key ' agent_pos'."""
+    pq = pytest.importorskip("pyarrow.parquet")
+    from qoq.cli.argtypes import obs_keys
+
+    assert obs_keys(" state, agent_pos ,") == ["state", "agent_pos"] and obs_keys(" , ") is None
+    assert main(["rank", "--index", str(artefacts.index), "--archive", str(artefacts.archive), "--out",
+                 str(tmp_path / "r.PARQUET")]) == 0
+    assert pq.read_table(tmp_path / "r.PARQUET").column_names[0] == "trajectory_id"

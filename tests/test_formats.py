@@ -477,7 +477,10 @@ def test_bytes_ids_and_write_back_from_inside_a_store(tmp_path, monkeypatch):
     assert default_scores_path(tmp_path / "s.hdf5", "robomimic") == tmp_path / "s.hdf5.qoq_scores.csv"
     # a split gets its own file: ranking --filter-key train, then valid, replaced the train scores (a review)
     assert default_scores_path(tmp_path / "s.hdf5", "robomimic", "train") == tmp_path / "s.hdf5.qoq_scores.train.csv"
-    assert default_scores_path(tmp_path / "ds", "lerobot", "a/b") == tmp_path / "ds" / "meta/qoq_scores.a_b.parquet"
+    # a split whose name had to change for a file name gets a digest of it: a/b and a b wrote one file
+    ab, a_b = (default_scores_path(tmp_path / "ds", "lerobot", k) for k in ("a/b", "a b"))
+    assert ab.name.startswith("qoq_scores.a_b-") and ab.suffix == ".parquet" and ab != a_b and a_b.name.startswith("qoq_scores.a_b-")
+    assert default_scores_path(tmp_path / "ds", "lerobot", "a_b") == tmp_path / "ds" / "meta/qoq_scores.a_b.parquet"
     from qoq.indexer.formats import write_back
     from qoq.indexer.scoring import TrajectoryScore
 
@@ -494,6 +497,19 @@ def test_rank_checks_its_scores_path_before_writing_anything(tmp_path, capsys):
     assert main(["rank", "--index", str(tmp_path / "nope"), "--archive", str(tmp_path / "a.zarr"), "--out",
                  str(tmp_path / "r.csv"), "--scores-out", str(tmp_path / "s.txt")]) == 2
     assert "must end in .csv or .parquet" in capsys.readouterr().err and not (tmp_path / "r.csv").exists()
+
+
+@needs_pyarrow
+def test_a_scores_file_suffix_in_capitals_is_that_format(tmp_path):
+    """--out r.PARQUET was written as CSV text; --scores-out s.CSV was refused (found by a review)."""
+    from qoq.indexer.formats.scores import write_scores_table
+    from qoq.indexer.scoring import TrajectoryScore
+
+    ranking = [TrajectoryScore("demo_0", 0.5, 3, 1, True)]
+    write_scores_table(tmp_path / "r.PARQUET", ranking, csv_whatever_suffix=False)
+    assert pq.read_table(tmp_path / "r.PARQUET").column_names[0] == "trajectory_id"
+    write_scores_table(tmp_path / "s.CSV", ranking)
+    assert (tmp_path / "s.CSV").read_text().startswith("trajectory_id,score")
 
 
 def test_malformed_layouts_are_one_line_errors(tmp_path):

@@ -26,7 +26,7 @@ _NOT_DATA = {errno.EMFILE, errno.ENFILE, errno.ENOMEM, errno.ENOSPC}  # the mach
 from ..trajectory import Trajectory, validate_archive
 from .lerobot import DEFAULT_OBS, is_lerobot, read_lerobot
 from .replay_buffer import is_replay_buffer, read_replay_buffer, recover_store
-from .scores import check_scores_path, default_scores_path, write_lerobot_scores, write_scores_table
+from .scores import check_scores_path, default_scores_path, table_suffix, write_lerobot_scores, write_scores_table
 
 FORMATS = ("robomimic", "replay_buffer", "lerobot")
 
@@ -140,7 +140,7 @@ def write_back(source: str | os.PathLike, ranking, out: str | os.PathLike | None
     ending in ``.csv`` gives the generic table instead); every other source a CSV/parquet table."""
     fmt = detect(source) if fmt == "auto" else fmt
     path = write_back_path(source, out, fmt, filter_key)
-    if fmt == "lerobot" and path.suffix == ".parquet":
+    if fmt == "lerobot" and table_suffix(path) == ".parquet":
         return write_lerobot_scores(path, ranking)
     return write_scores_table(path, ranking)
 

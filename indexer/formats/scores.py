@@ -10,6 +10,7 @@ Every write goes to a temporary sibling that is renamed into place.
 from __future__ import annotations
 
 import csv
+import hashlib
 import os
 import re
 from pathlib import Path
@@ -28,11 +29,16 @@ class Scored(Protocol):  # qoq.indexer.scoring.TrajectoryScore
     selected: bool
 
 
+def table_suffix(path: str | os.PathLike) -> str:
+    """``.csv`` or ``.parquet`` whatever the case (``r.PARQUET`` was written as CSV text)."""
+    return Path(path).suffix.lower()
+
+
 def check_scores_path(path: str | os.PathLike) -> None:
     """Before the work: a scores file is .csv or .parquet, and parquet has its writer (pyarrow, optional)."""
-    if Path(path).suffix not in (".csv", ".parquet"):
+    if table_suffix(path) not in (".csv", ".parquet"):
         raise InvalidInput(f"{path}: scores file must end in .csv or .parquet")
-    if Path(path).suffix == ".parquet":
+    if table_suffix(path) == ".parquet":
         from .lerobot import _pyarrow
 
         _pyarrow()
@@ -62,7 +68,7 @@ def check_scores_target(path: str | os.PathLike, source: str | os.PathLike | Non
 def _is_scores_file(path: Path) -> bool:
     """A table QoQ wrote: parquet with either table's columns, or CSV with its header (also at a .parquet
     path: ``qoq rank --out r.parquet`` wrote CSV text before 2026-12-20)."""
-    if path.suffix == ".parquet":
+    if table_suffix(path) == ".parquet":
         try:
             from .lerobot import _pyarrow
 
@@ -84,7 +90,7 @@ def write_scores_table(path: str | os.PathLike, ranking: Sequence[Scored], csv_w
     if not csv_whatever_suffix:
         check_scores_path(path)
     with atomic_path(path, make_parent=True) as tmp:
-        _write_table(tmp, ".parquet" if path.suffix == ".parquet" and not csv_whatever_suffix else ".csv", ranking)
+        _write_table(tmp, ".parquet" if table_suffix(path) == ".parquet" and not csv_whatever_suffix else ".csv", ranking)
     return path
 
 
@@ -139,8 +145,14 @@ def default_scores_path(source: str | os.PathLike, fmt: str, filter_key: str | N
     (``demo.hdf5.qoq_scores.train.csv``, ``meta/qoq_scores.train.parquet``): ranking one split after
     another replaced the first one's scores."""
     source = Path(source).resolve()  # ('.' or '..' has no name of its own)
-    split = "" if not filter_key else "." + re.sub(r"[^A-Za-z0-9_.-]", "_", filter_key)
+    split = "" if not filter_key else "." + _file_name_of(filter_key)
     if fmt == "lerobot":
         return source / SCORES_FILE.replace(".parquet", f"{split}.parquet")
     return source.with_name(f"{source.name}.qoq_scores{split}.csv")
 
+
+def _file_name_of(split: str) -> str:
+    """A split's name as part of a file name; one that had to change gets a digest of the name, so that two
+    splits changed into the same text (``a/b``, ``a b``) do not share a scores file."""
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", split)
+    return safe if safe == split else f"{safe}-{hashlib.sha256(split.encode()).hexdigest()[:8]}"
