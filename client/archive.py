@@ -154,6 +154,7 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
         raise ArchiveError(f"{path}: not a readable hdf5 file ({e}){_lock_hint(e)}") from None
     out = []
     keys = list(obs_keys) if obs_keys else None
+    widths: list[int] | None = None
     with f:
         data = f.get("data")
         if not isinstance(data, h5py.Group):
@@ -188,8 +189,15 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
             short = [f"{k} ({v.shape[0]})" for k, v in ds.items() if v.shape[0] != n]
             if short:
                 raise ArchiveError(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
-            o = np.concatenate([_real(v[...], f"{path}: data/{d}/obs/{k}").reshape(n, -1) for k, v in ds.items()], axis=1)
-            out.append((d, o, _real(act[...], f"{path}: data/{d}/actions").reshape(n, -1)))
+            parts = [_real(v[...], f"{path}: data/{d}/obs/{k}").reshape(n, -1) for k, v in ds.items()]
+            if widths is None:
+                widths, first_w = [q.shape[1] for q in parts], d
+            else:  # the same total with other widths per key would misalign the columns (qoq rank refuses it)
+                for k, w, q in zip(keys, widths, parts):
+                    if q.shape[1] != w:
+                        raise ArchiveError(f"{path}: data/{d}/obs/{k} has {q.shape[1]} values per step, "
+                                           f"data/{first_w}/obs/{k} {w}")
+            out.append((d, np.concatenate(parts, axis=1), _real(act[...], f"{path}: data/{d}/actions").reshape(n, -1)))
     return out
 
 

@@ -67,6 +67,10 @@ def test_robomimic_keys_of_other_widths_per_demo_and_empty_demos_are_refused(tmp
         f["mask/empty"] = np.array([b"demo_0", b"demo_3"])
     with pytest.raises(InvalidInput, match="demo_2/obs/robot0_eef_pos has 2 values per step, data/demo_0/obs/robot0_eef_pos 3"):
         read_archive(p)
+    from qoq.client.archive import ArchiveError, read_demos
+
+    with pytest.raises(ArchiveError, match="demo_2/obs/robot0_eef_pos has 2 values per step"):  # qoq stream's reader
+        read_demos(p)  # (it streamed the demo misaligned: found by a review)
     assert len(read_archive(p, filter_key="first")) == 2
     with pytest.raises(InvalidInput, match="data/demo_3 is empty"):
         read_archive(p, filter_key="empty")
