@@ -30,8 +30,8 @@ from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
 from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, PAIRS_PAGE, SETS, STREAM_TIMEOUT, ClientBase, StreamClosed, StreamEnded,
-                  add_validation_request, bearer_token, channel_settings, not_answering, pair_message, repage,
-                  score_pairs_request)
+                  add_validation_request, bearer_token, channel_settings, not_answering, nothing_in_flight, pair_message,
+                  repage, score_pairs_request)
 
 __all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StatusLost", "StreamClosed", "StreamEnded", "connect"]
 
@@ -142,6 +142,8 @@ class AsyncTrajectoryStream:
                                    await self._call.details()), self.trajectory_id)
 
     async def receive(self) -> pb.PairScore:
+        if self._outstanding <= 0:  # (it waited for a score that would never come)
+            raise RuntimeError(nothing_in_flight(self.trajectory_id))
         try:
             r = await self._call.read()
         except grpc.aio.AioRpcError as e:
@@ -160,7 +162,10 @@ class AsyncTrajectoryStream:
         return await self.receive()
 
     async def close(self) -> list[pb.PairScore]:
-        """End the stream; returns the scores still in flight (raises the call's error, if any)."""
+        """End the stream; returns the scores still in flight (none on a second call or after :meth:`cancel`,
+        as the thread-based stream's; raises the call's error, if any)."""
+        if self._closed:  # (after cancel() it raised CancelledError into a task nobody had cancelled)
+            return []
         self._closed = True
         await self._call.done_writing()
         rest = []

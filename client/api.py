@@ -44,6 +44,11 @@ class StreamEnded(ConnectionError):
 class StreamClosed(StreamEnded):
     """A pair was sent on a stream this client had closed (``close``/``finish``/``cancel``)."""
 
+
+def nothing_in_flight(trajectory_id: str) -> str:
+    return (f"trajectory {trajectory_id}: receive() with nothing in flight (every pair sent has its score): "
+            "no score would come")
+
     def __init__(self, trajectory_id: str) -> None:
         super().__init__(f"trajectory {trajectory_id}: this stream was closed (close/finish/cancel) and takes no "
                          "new pairs; open a new one to go on")
@@ -145,6 +150,8 @@ class TrajectoryStream:
         return step
 
     def receive(self) -> pb.PairScore:
+        if self._outstanding <= 0:  # (it waited for a score that would never come, until the 4 h deadline)
+            raise RuntimeError(nothing_in_flight(self.trajectory_id))
         try:
             self.last = next(self._call)
         except StopIteration:

@@ -19,6 +19,8 @@ import grpc
 
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
+from .api import nothing_in_flight
+
 if TYPE_CHECKING:
     from .api import QoQClient
 
@@ -165,7 +167,7 @@ class ResilientStation:
     def receive(self) -> pb.PairScore:
         """The next acknowledgement (oldest unacknowledged pair), reconnecting as needed."""
         if not self._pending:
-            raise RuntimeError("nothing in flight")
+            raise RuntimeError(nothing_in_flight(self.trajectory_id))
         start, delays = time.monotonic(), self.backoff.delays()
         while True:
             call = self._ensure_call()

@@ -302,3 +302,27 @@ def test_back_pressure_on_pipelined_streams_is_never_a_bare_internal_error(artef
         assert set(outcomes) != {"ok"}, outcomes  # (the queue of 8 did push back)
     finally:
         s.close()
+
+
+def test_close_and_finish_after_cancel_and_a_receive_with_nothing_in_flight(server):
+    """After cancel(), close() and finish() raised CancelledError into a task nobody had cancelled (the thread
+    stream returns [] and finishes); receive() with nothing in flight waited for a score that never came, in
+    both clients (found by a review of the station client)."""
+    z = ([0.0] * 5, [0.0] * 2)
+
+    async def go():
+        async with await aio.connect(server.addr) as c:
+            s = c.open("aio_cancelled")
+            await s.send(*z)
+            with pytest.raises(RuntimeError, match="nothing in flight"):
+                await s.receive()
+            s.cancel()
+            assert await s.close() == []
+            return await s.finish()
+
+    assert run(go()).trajectory.n_pairs == 1
+    st = server.client.open("sync_nothing_in_flight")
+    st.send(*z)
+    with pytest.raises(RuntimeError, match="nothing in flight"):
+        st.receive()
+    assert st.finish().trajectory.n_pairs == 1
