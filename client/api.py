@@ -44,14 +44,14 @@ class StreamEnded(ConnectionError):
 class StreamClosed(StreamEnded):
     """A pair was sent on a stream this client had closed (``close``/``finish``/``cancel``)."""
 
+    def __init__(self, trajectory_id: str) -> None:
+        super().__init__(f"trajectory {trajectory_id}: this stream was closed (close/finish/cancel) and takes no "
+                         "new pairs; open a new one to go on")
+
 
 def nothing_in_flight(trajectory_id: str) -> str:
     return (f"trajectory {trajectory_id}: receive() with nothing in flight (every pair sent has its score): "
             "no score would come")
-
-    def __init__(self, trajectory_id: str) -> None:
-        super().__init__(f"trajectory {trajectory_id}: this stream was closed (close/finish/cancel) and takes no "
-                         "new pairs; open a new one to go on")
 
 
 def _floats(x) -> list[float]:
