@@ -11,11 +11,18 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+import grpc
+
 from .api import QoQClient
+from .resilient import Backoff
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
 # a failure no other demo can get past either: the replay stops taking demos
 FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "FAILED_PRECONDITION")
+
+# RESOURCE_EXHAUSTED (more stations than the server's --workers, over a --rate-limit, a full queue): a demo
+# waits and goes on from its first unacknowledged step, until this long without progress
+BACK_PRESSURE = Backoff(initial=0.2, maximum=2.0, give_up_after=60.0)
 
 Demo = tuple[str, np.ndarray, np.ndarray]  # (trajectory id, obs [T, D], action [T, A])
 
@@ -47,7 +54,8 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
     answers) with up to ``window`` pairs in flight per station. ``on_score(station, id, score)`` sees every
     score, ``on_finish(station, id, response)`` every finished demo, ``on_tick()`` runs every ``tick_s`` while
     the stations stream (a live table). A demo that fails is reported in ``errors`` and the station goes on
-    with the next one, unless the failure is one no demo can get past (:data:`FATAL`)."""
+    with the next one, unless the failure is one no demo can get past (:data:`FATAL`); back-pressure
+    (RESOURCE_EXHAUSTED) is waited out (:data:`BACK_PRESSURE`)."""
     todo: queue.Queue = queue.Queue()
     for d in demos:
         todo.put(d)
@@ -61,21 +69,35 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
                 tid, obs, act = todo.get_nowait()
             except queue.Empty:
                 return
-            lat, dup, stream = [], 0, None
+            lat, dup, stream, acked, resent = [], 0, None, 0, 0
+            delays, progress = BACK_PRESSURE.delays(), time.monotonic()
             try:
-                stream, t0, sent = client.open(tid), time.perf_counter(), deque()
-                for i in range(len(obs)):
-                    if period:
-                        time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
-                    sent.append(time.perf_counter())
-                    stream.send_async(obs[i], act[i])
-                    while len(sent) >= window or (i == len(obs) - 1 and sent):
-                        r = stream.receive()
-                        lat.append(time.perf_counter() - sent.popleft())
-                        dup += r.duplicate
-                        if on_score is not None:
-                            on_score(k, tid, r)
-                f = stream.finish()
+                while True:  # (again from the first unacknowledged step after back-pressure)
+                    try:
+                        stream, sent = client.open(tid, start_step=acked), deque()
+                        t0 = time.perf_counter() - acked * period
+                        for i in range(acked, len(obs)):
+                            if period:
+                                time.sleep(max(0.0, t0 + i * period - time.perf_counter()))
+                            sent.append(time.perf_counter())
+                            stream.send_async(obs[i], act[i])
+                            while len(sent) >= window or (i == len(obs) - 1 and sent):
+                                r = stream.receive()
+                                lat.append(time.perf_counter() - sent.popleft())
+                                dup += r.duplicate and r.step >= resent  # (not a pair this replay sent before)
+                                acked, progress = r.step + 1, time.monotonic()
+                                if on_score is not None:
+                                    on_score(k, tid, r)
+                        f = stream.finish()
+                        break
+                    except grpc.RpcError as e:  # RESOURCE_EXHAUSTED: back-pressure (stream slots, the rate, the
+                        if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or stop.is_set() or \
+                                time.monotonic() - progress > BACK_PRESSURE.give_up_after:  # queue): wait, go on
+                            raise
+                        if stream is not None:
+                            stream.cancel()
+                        resent = max(resent, acked + len(sent))
+                        time.sleep(next(delays))
                 if on_finish is not None:
                     on_finish(k, tid, f)
                 with lock:  # (after the callback: a demo is finished or an error, never both)

@@ -250,3 +250,22 @@ def test_a_station_goes_on_after_a_pair_acknowledged_too_late_was_stored(artefac
         np.testing.assert_allclose(obs, [0.1 * k for k in range(5)], atol=1e-6)  # each frame once, in order
     finally:
         s.close()
+
+
+@pytest.mark.parametrize("cfg", [{"max_workers": 1}, {"rate_limit": 200.0, "rate_burst": 8.0}],
+                         ids=["stream_slots", "rate_limit"])
+def test_a_replay_waits_out_back_pressure_instead_of_dropping_demos(artefacts, tmp_path, cfg):
+    """qoq stream with more stations than the server's --workers, or over its --rate-limit: every demo but
+    the first met RESOURCE_EXHAUSTED, was reported and skipped (one left half-stored); the README calls it
+    back-pressure, to retry later (found by a review of the station client)."""
+    from qoq.client.replay import replay
+
+    srv = InProcess(artefacts.index, tmp_path / "store", **cfg)
+    try:
+        demos = [(f"bp_{t.trajectory_id}", t.obs, t.action) for t in artefacts.trajectories[:4]]
+        out = replay(srv.client, demos, stations=3, hz=0, window=2)
+        assert out.errors == [] and out.finished == 4 and out.duplicates == 0, out.errors
+        stored = {r.trajectory_id: r.n_pairs for r in srv.client.ranking()}
+        assert stored == {tid: len(o) for tid, o, _ in demos}
+    finally:
+        srv.close()
