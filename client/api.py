@@ -99,8 +99,8 @@ def channel_settings(root_cert: str | Path | bytes | None, client_cert: str | Pa
         raise ValueError("a client certificate and its key go together (--tls-cert and --tls-key)")
     if root_cert is None and client_cert is None and not server_name:  # (a TLS name asks for TLS: never
         return options, None                                              #  plaintext, the token in the clear)
-    bad = (certificates_problem(root_cert, "root certificate (--tls-root)")
-           if root_cert is not None and not isinstance(root_cert, bytes) else None)
+    bad = (certificates_problem(root_cert, "root certificate (--tls-root)")  # (bytes too: they waited for "no
+           if root_cert is not None else None)                                 #  server answering")
     bad = bad or (key_pair_problem(client_cert, client_key, "client certificate (--tls-cert)", "client key (--tls-key)")
                   if client_cert and not isinstance(client_cert, bytes) and not isinstance(client_key, bytes) else None)
     if bad:  # (grpc took them, then each call waited 10 s for "no server answering")

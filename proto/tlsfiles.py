@@ -23,12 +23,17 @@ def _context() -> ssl.SSLContext:
     return ctx
 
 
-def certificates_problem(path: str | Path, label: str) -> str | None:
-    """Why ``path`` holds no PEM certificate (a CA to trust, or an end's own certificate), or None."""
+def certificates_problem(path: str | Path | bytes, label: str) -> str | None:
+    """Why ``path`` (or PEM ``bytes``) holds no PEM certificate (a CA to trust, or an end's own
+    certificate), or None."""
     try:
-        _context().load_verify_locations(cafile=str(path))
+        if isinstance(path, bytes):
+            _context().load_verify_locations(cadata=path.decode("ascii", errors="replace"))
+        else:
+            _context().load_verify_locations(cafile=str(path))
     except (ssl.SSLError, ValueError):
-        return f"{label} {path}: no PEM certificate in it (-----BEGIN CERTIFICATE-----)"
+        where = "(the bytes given)" if isinstance(path, bytes) else f"{path}:"
+        return f"{label} {where} no PEM certificate in it (-----BEGIN CERTIFICATE-----)"
     except OSError as e:
         return f"{label} {path}: cannot read it ({e.strerror or e})"
     return None

@@ -111,6 +111,7 @@ def test_a_station_is_told_of_bad_tls_files_and_tokens_at_once(files, capsys):
     (cli, cli_key), (_, srv_key) = files["client"], files["server"]
     t0 = time.monotonic()
     cases = [({"root_cert": files["garbage"]}, "root certificate (--tls-root)"),
+             ({"root_cert": srv_key.read_bytes()}, "(the bytes given) no PEM certificate"),  # (waited: a review)
              ({"root_cert": files["ca"], "client_cert": cli, "client_key": srv_key}, "is not the key of client"),
              ({"root_cert": files["ca"], "client_cert": files["expired"][0], "client_key": files["expired"][1]},
               "expired on"),
@@ -124,6 +125,9 @@ def test_a_station_is_told_of_bad_tls_files_and_tokens_at_once(files, capsys):
     assert main(["top", "--server", "127.0.0.1:1", "--token", "tökC"]) == 2  # (a traceback)
     assert "printable ASCII" in capsys.readouterr().err
     assert time.monotonic() - t0 < 5
+    from qoq.client.api import channel_settings
+
+    assert channel_settings(files["ca"].read_bytes(), None, None, None, 1 << 20)[1] is not None  # PEM bytes pass
 
 
 def test_a_tokens_file_refuses_tokens_no_header_can_carry(tmp_path):
