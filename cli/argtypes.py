@@ -36,6 +36,7 @@ def _checked(parse: Callable[[str], float], ok: Callable[[float], bool], want: s
 
 positive_int = _checked(_int, lambda n: n >= 1, "must be >= 1")
 nonneg_int = _checked(_int, lambda n: n >= 0, "must be >= 0")
+seed = _checked(_int, lambda n: 0 <= n < 2**63, "a seed is 0..2^63-1")  # (torch's and numpy's generators take these)
 port = _checked(_int, lambda n: 0 <= n <= 65535, "a port is 0..65535 (0 picks a free one)")
 nonneg_float = _checked(_float, lambda x: x >= 0, "must be >= 0")
 positive_float = _checked(_float, lambda x: x > 0, "must be > 0")

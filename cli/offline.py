@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from .argtypes import nonneg_int, obs_keys, positive_float, positive_int, proj_dim, small_k_note
+from .argtypes import nonneg_int, obs_keys, positive_float, positive_int, proj_dim, seed, small_k_note
 
 
 OBS_KEYS_HELP = ("observation keys, comma-separated, concatenated in order: robomimic obs/<key>, ReplayBuffer "
@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--history", type=positive_int, help="observation window (default: 8 for transformer, 1 otherwise)")
     t.add_argument("--width", type=positive_int,
                    help="hidden width / d_model (default 256; a transformer's feed-forward layers are 4 x as wide)")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=seed, default=0)
     t.add_argument("--only-successes", action="store_true", help="train on trajectories labelled successful only")
     t.set_defaults(func=cmd_train)
 
@@ -50,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--proj-dim", type=proj_dim, default=_K_UNSET,
                    help="OPORP bins k, or 'none' for exact gradients (default 8192, or exact when the chosen layers hold "
                         "at most 8192 gradient parameters; refused above the gradient size)")
-    b.add_argument("--seed", type=int, default=0, help="OPORP seed")
+    b.add_argument("--seed", type=seed, default=0, help="OPORP seed")
     b.add_argument("--obs-keys", type=obs_keys, help=_recorded_keys_help("qoq train's checkpoint"))
     b.add_argument("--filter-key", help="split of --validation to use (" + FILTER_HELP + ")")
     b.add_argument("--negative-filter-key", help="split of --negative to use")

@@ -33,6 +33,9 @@ BAD_FLAGS = [
     (["train", "--archive", "a", "--out", "p.pt", "--lr", "nan"], "want a finite number"),
     (["train", "--archive", "a", "--out", "p.pt", "--history", "abc"], "want an integer"),
     (["rank", "--index", "i", "--archive", "a", "--out", "r.csv", "--batch-size", "0"], "must be >= 1"),
+    (["train", "--archive", "a", "--out", "p.pt", "--seed", "-1"], "a seed is 0..2^63-1"),  # (tracebacks: a review)
+    (["index", "build", "--policy", "mlp", "--checkpoint", "c", "--validation", "v", "--out", "o", "--seed",
+      "99999999999999999999"], "a seed is 0..2^63-1"),
     (["demo", "--stations", "0"], "must be >= 1"),
     (["eval", "paper", "--proj-dim", "-3"], "k must be >= 1"),  # (a traceback after recording and training)
     (["index", "build", "--policy", "mlp", "--checkpoint", "c", "--validation", "v", "--out", "o", "--proj-dim", "0"],
