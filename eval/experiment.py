@@ -276,6 +276,7 @@ class Runner:
         t_start = time.perf_counter()
         cfg = self.cfg
         self._drop_other_diagnosis()
+        build(cfg.policy, seed=0, **cfg.policy_kwargs())  # a shape that cannot be built: refused before recording
         t0 = time.perf_counter()
         train, val_full, val_gm, data_stats = self.data()
         self._tick("data", t0)

@@ -58,6 +58,15 @@ def test_eval_budget_above_the_training_demos_is_refused_before_recording(tmp_pa
     assert not (tmp_path / "r").exists()
 
 
+def test_eval_paper_refuses_a_policy_it_cannot_build_before_recording(tmp_path, capsys):
+    """--width 18 (not a multiple of the transformer's 4 heads) was refused after every demo was recorded
+    (minutes at the default --pairs; found by a review), where qoq demo refuses it at once."""
+    pytest.importorskip("robosuite")
+    assert main(["eval", "paper", "--out", str(tmp_path / "r"), "--pairs", "1", "--width", "18"]) == 2
+    assert "must be a multiple of its 4 attention heads" in capsys.readouterr().err
+    assert not list((tmp_path / "r" / "data").glob("*"))  # nothing recorded (train.zarr, stats.json, ...)
+
+
 def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, capsys):
     """Checked before any work. `index build --out` and `import DST` replaced any existing path (a project folder, the
     checkpoint file, the folder holding the source archive)."""
