@@ -189,8 +189,8 @@ def cmd_diagnose(a: argparse.Namespace) -> int:
 def cmd_make_paired(a: argparse.Namespace) -> int:
     if not _require_sim():
         return 3
-    from qoq.eval.paired import BAD_MODE_MIX, check_stats_replaceable, grasp_and_move_only, make_paired
-    from qoq.indexer.storage import check_replaceable, write_json_atomic, write_zarr
+    from qoq.eval.paired import BAD_MODE_MIX, check_stats_replaceable, make_paired, write_recording
+    from qoq.indexer.storage import check_replaceable
 
     out = Path(a.out)
     stem = out.with_suffix("") if out.suffix == ".zarr" else out
@@ -201,12 +201,8 @@ def cmd_make_paired(a: argparse.Namespace) -> int:
     with terminate_as_interrupt():
         train, val, stats = make_paired(a.pairs, a.validation, a.seed, progress=True, return_stats=True,
                                         failure_mix=a.failure_mix or BAD_MODE_MIX)
-    attrs = {"task": a.task, "seed": a.seed}
-    write_zarr(out, train, {**attrs, "split": "train"})
-    write_zarr(f"{stem}_validation.zarr", val, {**attrs, "split": "validation"})
-    write_zarr(f"{stem}_validation_grasp_move.zarr", [grasp_and_move_only(t) for t in val],
-               {**attrs, "split": "validation_grasp_move"})
-    write_json_atomic(Path(f"{stem}_stats.json"), stats)
+    write_recording({"train": out, "validation": f"{stem}_validation.zarr", "validation_grasp_move":
+                     f"{stem}_validation_grasp_move.zarr", "stats": f"{stem}_stats.json"}, train, val, stats, a.seed, a.task)
     print(f"wrote {out} ({len(train)} demos: {sum(bool(t.success) for t in train)} successful), "
           f"{stem}_validation.zarr ({len(val)}), {stem}_validation_grasp_move.zarr; scripted good demos "
           f"succeed {100 * stats['scripted_success_rate']:.1f} % on the first try, bad demos fail "

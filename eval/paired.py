@@ -295,15 +295,22 @@ def write_paired(out_dir: str | os.PathLike, n_pairs: int, n_validation: int = 1
     (out / "stats.json").unlink(missing_ok=True)  # it vouches for the stores: gone until they are all rewritten
     train, validation, stats = make_paired(n_pairs, n_validation, seed, progress, env, noise_std, return_stats=True,
                                            failure_mix=failure_mix)
+    paths = {name.removesuffix(".zarr"): out / name for name in STORES}
+    return write_recording({**paths, "stats": out / "stats.json"}, train, validation, stats, seed)
+
+
+def write_recording(paths: dict[str, str | os.PathLike], train: list[Trajectory], validation: list[Trajectory],
+                    stats: dict, seed: int, task: str = "can") -> dict:
+    """One recording's stores -- ``paths["train"]``, ``["validation"]``, ``["validation_grasp_move"]`` (the
+    validation demos cut to their grasp-and-move part) -- and its stats at ``paths["stats"]``, every demo's meta
+    (pair, mode, init seed, grasp and release steps, ...) in its store's ``trajectory_meta`` and in the stats.
+    ``qoq eval paper`` and ``qoq eval make-paired`` both write this way (make-paired dropped the meta)."""
     cropped = [grasp_and_move_only(t) for t in validation]
-    attrs = {"task": "can", "source": "qoq.eval.paired", "seed": seed, "obs_dim": 23, "action_dim": 7}
-    write_zarr(out / "train.zarr", train, {**attrs, "split": "train", "trajectory_meta": _meta_table(train)})
-    write_zarr(out / "validation.zarr", validation,
-               {**attrs, "split": "validation", "trajectory_meta": _meta_table(validation)})
-    write_zarr(out / "validation_grasp_move.zarr", cropped,
-               {**attrs, "split": "validation_grasp_move", "trajectory_meta": _meta_table(cropped)})
+    attrs = {"task": task, "source": "qoq.eval.paired", "seed": seed, "obs_dim": 23, "action_dim": 7}
+    for split, trajs in (("train", train), ("validation", validation), ("validation_grasp_move", cropped)):
+        write_zarr(paths[split], trajs, {**attrs, "split": split, "trajectory_meta": _meta_table(trajs)})
     stats["trajectory_meta"] = {"train": _meta_table(train), "validation": _meta_table(validation)}
-    write_json_atomic(out / "stats.json", stats, fsync=False)
+    write_json_atomic(Path(paths["stats"]), stats, fsync=False)
     return stats
 
 

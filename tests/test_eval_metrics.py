@@ -158,3 +158,38 @@ def test_failed_demos_kept_are_counted_by_mode_and_seed():
     assert failed_kept_by_mode(per_seed, meta) == {"qoq": {"toss": [0, 1], "wrong_bin": [2, 0]},
                                                    "br": {"toss": [1, 0], "wrong_bin": [0, 0]}}
     assert failed_kept_by_mode([{"seed": 0}], meta) == {} and failed_kept_by_mode(per_seed, {}) == {}
+
+
+def test_make_paired_keeps_each_demos_meta_as_eval_paper_does(tmp_path, monkeypatch):
+    """qoq eval make-paired wrote the stores without their trajectory_meta (which good demo pairs with which
+    bad one, the failure mode, init seed, grasp and release steps): with the ids shuffled, the pairing was
+    lost (found by a review of the eval harness). Recorded by a stand-in for the scripted expert."""
+    import json
+
+    import numpy as np
+    import pytest
+    import zarr
+
+    pytest.importorskip("robosuite")
+    from qoq.cli.main import main
+    from qoq.eval import paired
+    from qoq.indexer.trajectory import Trajectory
+
+    def fake(env, init_seed, mode, noise_seed, noise_std=0.0):
+        act = np.zeros((5, 7), np.float32)
+        act[2:, 6] = 1.0
+        return Trajectory("x", np.zeros((5, 23), np.float32), act, mode == "good",
+                          {"mode": mode, "can_location": "bin", "init_seed": init_seed, "grasp_step": 2,
+                           "release_step": 4})
+
+    monkeypatch.setattr(paired, "record_demo", fake)
+    monkeypatch.setattr(paired, "make_env", lambda *a, **k: object())
+    out = tmp_path / "can.zarr"
+    assert main(["eval", "make-paired", "--pairs", "2", "--validation", "1", "--out", str(out)]) == 0
+    meta = zarr.open_group(str(out), mode="r").attrs["trajectory_meta"]
+    assert len(meta) == 4 and sorted(m["pair"] for m in meta.values()) == [0, 0, 1, 1]
+    assert {m["mode"] == "good" for m in meta.values()} == {True, False} and all("init_seed" in m for m in meta.values())
+    stats = json.loads((tmp_path / "can_stats.json").read_text())
+    assert stats["trajectory_meta"]["train"] == meta
+    cut = zarr.open_group(str(tmp_path / "can_validation_grasp_move.zarr"), mode="r").attrs["trajectory_meta"]
+    assert [m["cropped_from_step"] for m in cut.values()] == [2]
