@@ -29,7 +29,7 @@ from torch.func import functional_call, grad, vmap
 
 from .config import FeaturizerConfig, ProjectorConfig
 from .errors import InvalidInput
-from .grad_sample import GradSampler, supported_modules
+from .grad_sample import GradSampler, grads_on, supported_modules
 from .oporp import OPORP
 from .policies.registry import history_of, loss_kind_of
 
@@ -144,16 +144,9 @@ class Featurizer:
             return
         b = min(2, len(obs))
         params = list(self.policy.parameters())
-        flags = [p.requires_grad for p in params]
-        for p in params:  # (all of them: a loss cut off from every one is the policy's doing, not the layers')
-            p.requires_grad_(True)
-        try:
-            with torch.enable_grad():  # (a loss may take gradients itself, e.g. of an energy w.r.t. obs)
-                loss = self._policy_loss(obs[:b], action[:b])
-                again = self._policy_loss(obs[:b], action[:b])
-        finally:
-            for p, f in zip(params, flags):
-                p.requires_grad_(f)
+        with grads_on(params):  # (all of them: a loss cut off from every one is the policy's doing, not the
+            loss = self._policy_loss(obs[:b], action[:b])  # layers'; enable_grad: a loss may take gradients
+            again = self._policy_loss(obs[:b], action[:b])  # itself, e.g. of an energy w.r.t. obs)
         if not isinstance(loss, torch.Tensor) or tuple(loss.shape) != (b,):
             got = tuple(loss.shape) if isinstance(loss, torch.Tensor) else type(loss).__name__
             raise InvalidInput(f"{type(self.policy).__name__}.per_sample_loss must return one loss per pair "
@@ -321,19 +314,12 @@ def loop_gradients(policy: nn.Module, names: Sequence[str], obs: torch.Tensor, a
     """The obvious reference: one ``autograd.grad`` per pair. Also the fallback path."""
     params = dict(policy.named_parameters())
     sel = [params[n] for n in names]
-    flags = [p.requires_grad for p in sel]
-    for p in sel:
-        p.requires_grad_(True)
-    try:
-        rows = []
-        with torch.enable_grad():  # (a factory that turned grad off globally, as inference code does)
-            for i in range(obs.shape[0]):
-                loss = policy.per_sample_loss(obs[i : i + 1], action[i : i + 1])[0]
-                g = torch.autograd.grad(loss, sel, allow_unused=True)  # (a selected layer the loss does not use)
-                rows.append([torch.zeros_like(p) if gi is None else gi for p, gi in zip(sel, g)])
-    finally:
-        for p, f in zip(sel, flags):
-            p.requires_grad_(f)
+    rows = []
+    with grads_on(sel):  # (and autograd on: a factory that turned it off globally, as inference code does)
+        for i in range(obs.shape[0]):
+            loss = policy.per_sample_loss(obs[i : i + 1], action[i : i + 1])[0]
+            g = torch.autograd.grad(loss, sel, allow_unused=True)  # (a selected layer the loss does not use)
+            rows.append([torch.zeros_like(p) if gi is None else gi for p, gi in zip(sel, g)])
     return {n: torch.stack([r[j] for r in rows]) for j, n in enumerate(names)}
 
 

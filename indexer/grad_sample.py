@@ -12,10 +12,28 @@ it against vmap on the first batch and falls back when a policy breaks that assu
 """
 from __future__ import annotations
 
-from typing import Sequence
+from contextlib import contextmanager
+from typing import Iterator, Sequence
 
 import torch
 from torch import nn
+
+
+@contextmanager
+def grads_on(params: Sequence[torch.Tensor]) -> Iterator[None]:
+    """``requires_grad`` on for ``params`` -- the floating-point ones: torch refuses it on an integer
+    tensor (a step counter kept as a parameter) -- and autograd on (a factory may have turned it off
+    globally) while the block runs; then both as they were."""
+    params = [p for p in params if p.is_floating_point() or p.is_complex()]
+    flags = [p.requires_grad for p in params]
+    try:
+        for p in params:
+            p.requires_grad_(True)
+        with torch.enable_grad():
+            yield
+    finally:
+        for p, f in zip(params, flags):
+            p.requires_grad_(f)
 
 SUPPORTED = (nn.Linear, nn.LayerNorm)
 
@@ -57,19 +75,13 @@ class GradSampler:
                 calls.append((id(mod), inputs[0].detach(), output))
 
         handles = [m.register_forward_hook(fwd_hook) for m in self.modules]
-        params = [getattr(*self.owners[n]) for n in self.names]
-        flags = [p.requires_grad for p in params]
         try:
-            for p in params:
-                p.requires_grad_(True)
-            with torch.enable_grad():
+            with grads_on([getattr(*self.owners[n]) for n in self.names]):
                 loss = self.policy.per_sample_loss(obs, action).sum()
                 grads = torch.autograd.grad(loss, [o for _, _, o in calls], allow_unused=True) if calls else ()
         finally:
             for h in handles:
                 h.remove()
-            for p, f in zip(params, flags):
-                p.requires_grad_(f)
         for (key, x, _), g in zip(calls, grads):
             if g is not None:
                 records[key].append((x, g.detach()))

@@ -394,6 +394,18 @@ def test_a_custom_loss_of_the_wrong_shape_or_with_fresh_draws_is_refused(kind, m
         f.featurize(np.zeros((4, 1, 3), np.float32) + np.arange(4)[:, None, None], np.ones((4, 2), np.float32))
 
 
+def test_a_policy_holding_an_integer_parameter_is_featurized():
+    """The loss check turned requires_grad on for every parameter: torch refuses it on an integer one (a step
+    counter kept as a frozen parameter), a traceback where the featurizer had worked (found by a review)."""
+    m = _Custom()
+    m.steps = nn.Parameter(torch.zeros((), dtype=torch.long), requires_grad=False)
+    f = Featurizer(m, projector=ProjectorConfig(None))
+    obs, act = np.arange(12, dtype=np.float32).reshape(4, 1, 3), np.ones((4, 2), np.float32)
+    got = f.featurize(obs, act)
+    assert got.shape == (4, 8) and np.isfinite(got).all() and f.param_names == ["net.weight", "net.bias"]
+    assert not any(p.requires_grad for p in m.parameters())  # (put back as they were)
+
+
 def test_default_layers_that_return_one_glob_are_that_glob_and_the_input_encoder_rule():
     """A default_layers() returning one string was split into its characters: '*' among them selected
     every parameter."""
