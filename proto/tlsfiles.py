@@ -27,11 +27,11 @@ def certificates_problem(path: str | Path | bytes, label: str) -> str | None:
     """Why ``path`` (or PEM ``bytes``) holds no PEM certificate (a CA to trust, or an end's own
     certificate), or None."""
     try:
-        if isinstance(path, bytes):
-            _context().load_verify_locations(cadata=path.decode("ascii", errors="replace"))
+        if isinstance(path, bytes):  # (text outside the PEM blocks may be any: "subject=O = Société ...")
+            _context().load_verify_locations(cadata=path.decode("ascii", errors="ignore"))
         else:
             _context().load_verify_locations(cafile=str(path))
-    except (ssl.SSLError, ValueError):
+    except (ssl.SSLError, ValueError, TypeError):
         where = "(the bytes given)" if isinstance(path, bytes) else f"{path}:"
         return f"{label} {where} no PEM certificate in it (-----BEGIN CERTIFICATE-----)"
     except OSError as e:

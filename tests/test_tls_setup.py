@@ -128,6 +128,8 @@ def test_a_station_is_told_of_bad_tls_files_and_tokens_at_once(files, capsys):
     from qoq.client.api import channel_settings
 
     assert channel_settings(files["ca"].read_bytes(), None, None, None, 1 << 20)[1] is not None  # PEM bytes pass
+    bundle = "subject=O = Société Générale\n".encode() + files["ca"].read_bytes()  # (a TypeError: the review)
+    assert channel_settings(bundle, None, None, None, 1 << 20)[1] is not None
 
 
 def test_a_tokens_file_refuses_tokens_no_header_can_carry(tmp_path):
