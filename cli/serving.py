@@ -190,7 +190,8 @@ def cmd_stream(a: argparse.Namespace) -> int:
     client = _connect(a)
     try:
         info = client.info()
-        keys = obs_keys_for(given, list(info.obs_keys) or None, "the server's index")
+        keys = obs_keys_for(given, list(info.obs_keys) or None, "the server's index", info.obs_keys_default or None,
+                            a.archive)
         if keys != given or demos is None:
             if keys is None:
                 raise unread

@@ -57,4 +57,5 @@ def info(scorer: "LiveScorer") -> dict:
             "n_positive_trajectories": index.n_trajectories("positive"),
             "n_negative_trajectories": index.n_trajectories("negative"),
             "budget": scorer.budget if scorer.budget is not None else default_budget(counts["n_trajectories"]),
-            "obs_keys": list(index.meta.get("obs_keys") or ()), **counts}
+            "obs_keys": list(index.meta.get("obs_keys") or ()), "obs_keys_default": index.meta.get("obs_keys_default") or "",
+            **counts}

@@ -639,6 +639,18 @@ def test_the_default_array_a_checkpoint_and_index_were_made_from_is_enforced(tmp
         assert list(sc.rerank(str(store)))[-1][0] == "result"
     finally:
         sc.close()
+    # ... and so does qoq stream, told by GetInfo (it streamed the other array: the review of the diff)
+    from server_fixtures import InProcess
+
+    srv = InProcess(tmp_path / "ix_replay_buffer", tmp_path / "pairs2")
+    try:
+        assert srv.client.info().obs_keys_default == "replay_buffer"
+        capsys.readouterr()
+        assert main(["stream", "--server", srv.addr, "--archive", str(store), "--obs-keys", "env", "--hz", "0"]) == 2
+        assert "--obs-keys env differs from obs, the replay_buffer archive's default" in capsys.readouterr().err
+        assert srv.client.info().n_stored_pairs == 0
+    finally:
+        srv.close()
     # an archive of another format is read with the keys given, as before
     h5 = write_robomimic(tmp_path / "lift.hdf5", synthetic_trajectories(3, t=6), {})
     assert main(["rank", "--index", str(tmp_path / "ix_lerobot"), "--archive", str(h5), "--out", str(tmp_path / "h.csv"),
