@@ -21,7 +21,7 @@ from qoq.proto.qoq.v1 import qoq_pb2 as pb
 FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "FAILED_PRECONDITION")
 
 # RESOURCE_EXHAUSTED (more stations than the server's --workers, over a --rate-limit, a full queue): a demo
-# waits and goes on from its first unacknowledged step, until this long without progress
+# waits and goes on from its first unacknowledged step, until this long without progress of any station
 BACK_PRESSURE = Backoff(initial=0.2, maximum=2.0, give_up_after=60.0)
 
 Demo = tuple[str, np.ndarray, np.ndarray]  # (trajectory id, obs [T, D], action [T, A])
@@ -60,6 +60,7 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
     for d in demos:
         todo.put(d)
     out, lock, stop = Replayed(), threading.Lock(), threading.Event()
+    progress = [time.monotonic()]  # the last acknowledgement of any station (a demo waiting for a slot waits on it)
     period = 1.0 / hz if hz > 0 else 0.0
     window = max(1, window)
 
@@ -69,8 +70,7 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
                 tid, obs, act = todo.get_nowait()
             except queue.Empty:
                 return
-            lat, dup, stream, acked, resent = [], 0, None, 0, 0
-            delays, progress = BACK_PRESSURE.delays(), time.monotonic()
+            lat, dup, stream, acked, resent, delays = [], 0, None, 0, 0, BACK_PRESSURE.delays()
             try:
                 while True:  # (again from the first unacknowledged step after back-pressure)
                     try:
@@ -85,14 +85,17 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
                                 r = stream.receive()
                                 lat.append(time.perf_counter() - sent.popleft())
                                 dup += r.duplicate and r.step >= resent  # (not a pair this replay sent before)
-                                acked, progress = r.step + 1, time.monotonic()
+                                acked = r.step + 1
+                                progress[0] = time.monotonic()
                                 if on_score is not None:
                                     on_score(k, tid, r)
                         f = stream.finish()
                         break
-                    except grpc.RpcError as e:  # RESOURCE_EXHAUSTED: back-pressure (stream slots, the rate, the
-                        if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or stop.is_set() or \
-                                time.monotonic() - progress > BACK_PRESSURE.give_up_after:  # queue): wait, go on
+                    except grpc.RpcError as e:
+                        # RESOURCE_EXHAUSTED is back-pressure (stream slots, the rate, the queue): wait while any
+                        # station gets on (a demo kept from a slot by others' demos waited only on itself)
+                        stalled = time.monotonic() - progress[0] > BACK_PRESSURE.give_up_after
+                        if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or stop.is_set() or stalled:
                             raise
                         if stream is not None:
                             stream.cancel()

@@ -269,3 +269,21 @@ def test_a_replay_waits_out_back_pressure_instead_of_dropping_demos(artefacts, t
         assert stored == {tid: len(o) for tid, o, _ in demos}
     finally:
         srv.close()
+
+
+def test_a_replay_waits_for_a_stream_slot_longer_than_its_give_up_time_while_others_stream(artefacts, tmp_path,
+                                                                                           monkeypatch):
+    """The give-up time counted per demo: a station kept from the one slot by the others' demos gave up (one
+    demo dropped at the real 60 s when demos take longer; found by the review of the diff). Scaled down."""
+    from qoq.client import replay as rp
+    from qoq.client.resilient import Backoff
+
+    monkeypatch.setattr(rp, "BACK_PRESSURE", Backoff(initial=0.05, maximum=0.1, give_up_after=0.4))
+    srv = InProcess(artefacts.index, tmp_path / "store", max_workers=1)
+    try:
+        t = artefacts.trajectories[0]
+        demos = [(f"slot_{k}", t.obs[:6], t.action[:6]) for k in range(3)]  # 6 steps at 10 Hz: 0.6 s each
+        out = rp.replay(srv.client, demos, stations=3, hz=10)
+        assert out.errors == [] and out.finished == 3, out.errors
+    finally:
+        srv.close()
