@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Iterator
 
-from .argtypes import nonneg_float, nonneg_int, positive_int, proj_dim, small_k_note
+from .argtypes import nonneg_float, nonneg_int, positive_int, proj_dim, seed, small_k_note
 
 SIM_MISSING = ("the MuJoCo harness needs the 'sim' extra: pip install torch==2.13.0 && pip install -e '.[sim]' "
                "(mujoco 3.3.x, robosuite 1.5.1)")
@@ -49,7 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     mp.add_argument("--task", choices=["can"], default="can")
     mp.add_argument("--pairs", type=positive_int, default=100)
     mp.add_argument("--validation", type=positive_int, default=10, help="held-out good demos for the validation set")
-    mp.add_argument("--seed", type=nonneg_int, default=0)
+    mp.add_argument("--seed", type=seed, default=0)
     mp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...",
                     help=_MIX_HELP)
     mp.add_argument("--out", required=True, help="training store NAME.zarr; validation goes to "
@@ -94,7 +94,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="also re-train the all-data policy as: transformer_x4 (4x the training steps), mlp, flow "
                     "(flow-matching policy and loss); "
                     "kept in diagnosis.json across calls")
-    dg.add_argument("--retrain-seeds", type=nonneg_int, nargs="+", default=[], metavar="SEED",
+    dg.add_argument("--retrain-seeds", type=seed, nargs="+", default=[], metavar="SEED",
                     help="seeds to re-train with (default: --seed); results are kept per variant and seed")
     dg.add_argument("--rollouts", type=nonneg_int, default=0,
                     help="with --retrain: train the QoQ / Behavior Retrieval curated sets the same way and roll "
@@ -118,7 +118,7 @@ def register_demo(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--stations", type=positive_int, default=8, help="simulated teleop stations (default 8)")
     d.add_argument("--hz", type=nonneg_float, default=20.0,
                    help="sensor rate per station (default 20; 0 = as fast as the server answers)")
-    d.add_argument("--seed", type=nonneg_int, default=0, help="seed of the recording, training and projection (default 0)")
+    d.add_argument("--seed", type=seed, default=0, help="seed of the recording, training and projection (default 0)")
     d.set_defaults(func=cmd_demo)
 
 

@@ -34,6 +34,9 @@ BAD_FLAGS = [
     (["train", "--archive", "a", "--out", "p.pt", "--history", "abc"], "want an integer"),
     (["rank", "--index", "i", "--archive", "a", "--out", "r.csv", "--batch-size", "0"], "must be >= 1"),
     (["train", "--archive", "a", "--out", "p.pt", "--seed", "-1"], "a seed is 0..2^63-1"),  # (tracebacks: a review)
+    (["demo", "--seed", "100000000000000000000"], "a seed is 0..2^63-1"),
+    (["eval", "diagnose", "--results", "r", "--retrain-seeds", "0", "100000000000000000000"], "a seed is 0..2^63-1"),
+    (["eval", "make-paired", "--out", "x.zarr", "--seed", "-3"], "a seed is 0..2^63-1"),
     (["index", "build", "--policy", "mlp", "--checkpoint", "c", "--validation", "v", "--out", "o", "--seed",
       "99999999999999999999"], "a seed is 0..2^63-1"),
     (["demo", "--stations", "0"], "must be >= 1"),
