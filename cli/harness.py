@@ -227,6 +227,7 @@ def cmd_paper(a: argparse.Namespace) -> int:
                       train_steps=a.train_steps, proj_dim=a.proj_dim, br_steps=a.br_steps, ablation_ks=a.ks,
                       ablation_success=not a.no_ablation_training, budget=a.budget,
                       **({"failure_mix": a.failure_mix} if a.failure_mix else {}))
+    cfg.check_policy()  # before the folder is touched (a refused flag deleted an earlier run's diagnosis)
     check_paper_out(Path(a.out))  # before minutes of recording: no user's folder is written into
     t0 = time.perf_counter()
     from qoq.eval.folders import hold_folder

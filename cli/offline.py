@@ -71,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--write-back", action="store_true", help="also write scores next to the source archive "
                    "(LeRobot: meta/qoq_scores.parquet; others: <file name>.qoq_scores.csv beside it, "
                    "e.g. demo.hdf5.qoq_scores.csv; a --filter-key K split: qoq_scores.K.parquet / "
-                   ".qoq_scores.K.csv)")
+                   ".qoq_scores.K.csv, a K with characters a file name should not hold getting a digest of K)")
     r.add_argument("--scores-out", help="write the source-keyed scores here instead (.csv or .parquet)")
     r.add_argument("--plot", metavar="FILE.png", help="also draw the ranking: scores by rank with the budget's cut, "
                    "their histogram (by label when the archive has labels) and the per-step scores of the 3 best and "

@@ -89,6 +89,11 @@ class PaperConfig:
         kw["d_model" if self.policy == "transformer" else "hidden"] = self.width  # (ff: 4 x width, its default)
         return kw
 
+    def check_policy(self) -> None:
+        """A policy shape that cannot be built (``--width 18``: not a multiple of the transformer's 4 heads) is
+        refused before anything is recorded or the run's folder is touched, as ``qoq demo`` refuses it."""
+        build(self.policy, seed=0, **self.policy_kwargs())
+
 
 def stats_differ(stats: dict, cfg: PaperConfig) -> bool:
     """Whether a recorded dataset's stats.json differs from what ``cfg`` asks for (then it is re-recorded).
@@ -156,6 +161,7 @@ class Runner:
     resume: bool = True  # take the seeds an interrupted run in this folder finished (eval/progress.py)
 
     def __post_init__(self) -> None:
+        self.cfg.check_policy()
         self.out = Path(self.out)
         for sub in ("data", "checkpoints", "plots"):
             (self.out / sub).mkdir(parents=True, exist_ok=True)
@@ -276,7 +282,6 @@ class Runner:
         t_start = time.perf_counter()
         cfg = self.cfg
         self._drop_other_diagnosis()
-        build(cfg.policy, seed=0, **cfg.policy_kwargs())  # a shape that cannot be built: refused before recording
         t0 = time.perf_counter()
         train, val_full, val_gm, data_stats = self.data()
         self._tick("data", t0)

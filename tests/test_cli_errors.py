@@ -67,7 +67,13 @@ def test_eval_paper_refuses_a_policy_it_cannot_build_before_recording(tmp_path, 
     pytest.importorskip("robosuite")
     assert main(["eval", "paper", "--out", str(tmp_path / "r"), "--pairs", "1", "--width", "18"]) == 2
     assert "must be a multiple of its 4 attention heads" in capsys.readouterr().err
-    assert not list((tmp_path / "r" / "data").glob("*"))  # nothing recorded (train.zarr, stats.json, ...)
+    assert not (tmp_path / "r").exists()  # nothing recorded, no folder made
+    run = tmp_path / "run"  # an earlier run's folder: its diagnosis went with a refused flag (the review of the diff)
+    run.mkdir()
+    for name, text in (("results.json", '{"config": {}}'), ("diagnosis.md", "# d"), ("diagnosis.json", "{}")):
+        (run / name).write_text(text)
+    assert main(["eval", "paper", "--out", str(run), "--pairs", "1", "--width", "18"]) == 2
+    assert sorted(p.name for p in run.iterdir()) == ["diagnosis.json", "diagnosis.md", "results.json"]
 
 
 def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, capsys):
