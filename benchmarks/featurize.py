@@ -107,7 +107,8 @@ def main() -> None:
     res = {**tr, "mlp": mlp, "machine": {"cpu_threads": torch.get_num_threads(), "cpu_model": cpu_model(),
                                           "torch": torch.__version__,
                                           "platform": platform.platform(), "cuda": torch.cuda.is_available()},
-           "command": "python benchmarks/featurize.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items())}
+           "command": "python benchmarks/featurize.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items()
+                                                                  if v is not None)}  # (--threads None: refused)
     out = results_file.write(a.out, res)
     for r in (tr, mlp):
         print(f"{r['policy']:12s} {r['selected_params']:>9,d} params  qoq {r['qoq_pairs_per_s']:8.1f} pairs/s  "

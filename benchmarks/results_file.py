@@ -28,7 +28,38 @@ def prepare(out: str | os.PathLike) -> Path:
     return out
 
 
+def provenance() -> dict:
+    """What a results file needs to say which code and command measured it: the git commit (and whether
+    the tree had uncommitted changes), the command line, and the versions that set the speed."""
+    import platform
+    import subprocess
+    import sys
+    from importlib import metadata
+
+    def git(*args: str) -> str | None:
+        try:
+            r = subprocess.run(["git", *args], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
+                               timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    versions = {}
+    for dist in ("torch", "numpy", "faiss-cpu", "grpcio", "protobuf", "zarr", "ray"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return {"commit": git("rev-parse", "HEAD"), "uncommitted_changes": None if status is None else bool(status),
+            "command": [Path(sys.argv[0]).name, *sys.argv[1:]], "python": platform.python_version(),
+            "versions": versions}
+
+
 def write(out: str | os.PathLike, results: object) -> Path:
+    """``results`` as strict JSON at ``out``; a dict gets the :func:`provenance` of the run beside it."""
     out = prepare(out)
+    if isinstance(results, dict) and "provenance" not in results:
+        results = {**results, "provenance": provenance()}
     write_json_atomic(out, results, fsync=False)
     return out

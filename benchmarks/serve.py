@@ -109,6 +109,11 @@ def stall_report(probe: StallProbe, sends: np.ndarray, ms: np.ndarray, t0: float
             "p99_ms_clear_of_stalls": float(np.percentile(clear, 99)) if len(clear) else None}
 
 
+# every CPU this benchmark may use, taken before it pins itself to the stations' CPUs: the stall probe watches
+# the server's cores too (with pinning it watched the stations' alone)
+MACHINE_CPUS = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+
+
 def cpu_bound(echo16: dict, in_process_pairs_per_s: float, server_cores: int | None = None,
               station_cores: int | None = None) -> dict:
     """A ceiling from CPU time alone, for 16 stations flat out on this machine: each pair costs the
@@ -116,15 +121,17 @@ def cpu_bound(echo16: dict, in_process_pairs_per_s: float, server_cores: int | N
     at batch 16, measured), and all of it shares ``os.cpu_count()`` cores -- so the served rate cannot
     exceed cores / (transport + compute) whatever the server does. With the server and the stations
     pinned apart (``server_cores``, ``station_cores``), each side has its own cores: the ceiling is the
-    lower of server cores / (server transport + compute) and station cores / station transport. A model
-    from two measurements, reported beside the measured rates to say what the machine allows, not instead."""
+    lower of server cores / (server transport + compute) and station CPU / station transport, where the
+    stations have one core at most whatever ``station_cores`` says (all 16 run in this one process: one
+    event loop, or threads under one GIL). A model from two measurements, reported beside the measured
+    rates to say what the machine allows, not instead."""
     transport = echo16["server_cpu_us_per_pair"] + echo16["client_cpu_us_per_pair"]
     compute = 1e6 / in_process_pairs_per_s
     if server_cores and station_cores:
         ceiling = min(server_cores * 1e6 / (echo16["server_cpu_us_per_pair"] + compute),
-                      station_cores * 1e6 / echo16["client_cpu_us_per_pair"])
+                      min(station_cores, 1) * 1e6 / echo16["client_cpu_us_per_pair"])
     else:
-        ceiling = (os.cpu_count() or 1) * 1e6 / (transport + compute)
+        ceiling = len(MACHINE_CPUS) * 1e6 / (transport + compute)  # (the CPUs this process may use, not the machine's)
     return {"echo_16_transport_cpu_us_per_pair": transport, "in_process_batch16_cpu_us_per_pair": compute,
             "cpu_bound_ceiling_16_pairs_per_s": ceiling, "cpu_bound_ceiling_16_vs_in_process_batch16":
             ceiling / in_process_pairs_per_s}
@@ -149,7 +156,7 @@ def echo_ceiling(seconds: float, obs_dim: int, act_dim: int, rate_seconds: float
             r.update(server_cpu_us_per_pair=1e6 * (cpu_seconds(proc.pid) - s0) / max(1, r["pairs"]),
                      client_cpu_us_per_pair=1e6 * (time.process_time() - c0) / max(1, r["pairs"]))
         raw: dict = {}
-        with StallProbe() as probe:
+        with StallProbe(MACHINE_CPUS) as probe:
             out["stations_16_20hz"] = run_streams(f"127.0.0.1:{port}", 16, 20.0, rate_seconds, obs_dim, act_dim,
                                                   "echo16r", keep=raw, client=client)
         out["stations_16_20hz"].update(stall_report(probe, **raw))
@@ -232,7 +239,7 @@ def served(index: Path, store: Path, extra: list[str], env: dict, scenarios: lis
             tag = f"h{hz}_n{n}_w{win}_{client}"
             if hz:  # sensor rate: long enough for a p99, with the machine's own stalls on record
                 raw: dict = {}
-                with StallProbe() as probe:
+                with StallProbe(MACHINE_CPUS) as probe:
                     r = run_streams(addr, n, hz, rate_secs, obs_dim, act_dim, tag, win, raw, client, wait)
                 r.update(stall_report(probe, **raw))
             else:
@@ -361,7 +368,7 @@ def main() -> int:
         sync_rows, _ = served(index, tmp / "store_sync", [*extra, "--no-aio"], env, [(*sc, a.client) for sc in sixteen],
                            secs, rate_secs, obs_dim, act_dim, cpus=server_cpus)
     echo = echo_ceiling(secs, obs_dim, act_dim, rate_secs, a.client, aio_server, server_cpus)
-    with StallProbe() as probe:  # the machine at rest, for comparison with the stalls during the runs
+    with StallProbe(MACHINE_CPUS) as probe:  # the machine at rest, for comparison with the stalls during the runs
         time.sleep(min(10.0, rate_secs))
     idle = probe.summary()
     flat16 = next(r for r in rows if r["stations"] == 16 and r["hz"] == "max" and r["window"] == 1)

@@ -37,6 +37,13 @@ def test_benchmark_script_runs_and_writes_strict_json(name, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     res = _strict(out.read_text())
     assert all(f in res for f in fields), sorted(res)
+    # which code and command measured it (no file said; found by a review of the benchmarks)
+    prov, head = res["provenance"], subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    assert prov["command"][0] == f"{name}.py" and "--out" in prov["command"] and "torch" in prov["versions"]
+    assert prov["commit"] == (head.stdout.strip() if head.returncode == 0 else None)
+    assert isinstance(prov["uncommitted_changes"], bool) or prov["commit"] is None
+    if name == "featurize":
+        assert "None" not in res["command"]  # (--threads None, which argparse refuses, when left out)
     if name == "featurize":
         assert res["max_abs_diff_vs_naive"] < 1e-5 and res["qoq_pairs_per_s"] > 0  # (naive pairs < 8 crashed)
     if name == "index_types":

@@ -12,7 +12,8 @@ def test_cpu_bound_ceiling():
     r = serve.cpu_bound({"server_cpu_us_per_pair": 300.0, "client_cpu_us_per_pair": 100.0}, 4000.0)
     assert r["echo_16_transport_cpu_us_per_pair"] == 400.0
     assert r["in_process_batch16_cpu_us_per_pair"] == 250.0
-    cores = os.cpu_count() or 1
+    cores = len(serve.MACHINE_CPUS)  # (the CPUs this process may use: os.cpu_count() overstated a cpuset's)
+    assert cores == len(os.sched_getaffinity(0))
     assert abs(r["cpu_bound_ceiling_16_pairs_per_s"] - cores * 1e6 / 650.0) < 1e-6
     assert abs(r["cpu_bound_ceiling_16_vs_in_process_batch16"] - cores * 1e6 / 650.0 / 4000.0) < 1e-9
     # pinned apart: each side on its own cores (it counted every core of the machine for both)
@@ -20,6 +21,10 @@ def test_cpu_bound_ceiling():
     assert abs(r["cpu_bound_ceiling_16_pairs_per_s"] - min(2e6 / 550.0, 14e6 / 100.0)) < 1e-6
     r = serve.cpu_bound({"server_cpu_us_per_pair": 300.0, "client_cpu_us_per_pair": 100.0}, 4000.0, 1, 1)
     assert abs(r["cpu_bound_ceiling_16_pairs_per_s"] - 1e6 / 550.0) < 1e-6
+    # the 16 stations run in one process (an event loop, or threads under one GIL): one core of the 14 at most
+    # (it counted 14: 35,000 pairs/s here; found by a review of the benchmarks)
+    r = serve.cpu_bound({"server_cpu_us_per_pair": 300.0, "client_cpu_us_per_pair": 400.0}, 4000.0, 8, 14)
+    assert abs(r["cpu_bound_ceiling_16_pairs_per_s"] - 1e6 / 400.0) < 1e-6
 
 
 def test_side_by_side_ratios():
