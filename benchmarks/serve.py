@@ -314,6 +314,8 @@ def main() -> int:
         server_cpus, station_cpus = parse_cpus(a.server_cpus), parse_cpus(a.station_cpus)
     except ValueError as e:
         p.error(str(e))
+    if server_cpus and station_cpus and server_cpus & station_cpus:  # (taken silently: the sides shared cores)
+        p.error(f"--server-cpus and --station-cpus share CPUs {sorted(server_cpus & station_cpus)}: pin them apart")
     from qoq.server.pages import keep_freed_memory
 
     # The stations run in this process: give it the memory policy qoq serve and the echo server

@@ -65,3 +65,10 @@ def test_benchmark_scripts_answer_help_and_refuse_a_folder_as_results_path_at_on
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "stall_probe.py"), "--seconds", "30",
                         "--out", str(tmp_path)], capture_output=True, text=True, timeout=20)
     assert r.returncode != 0 and "is a folder" in r.stderr
+
+
+def test_serve_benchmark_refuses_cpu_sets_that_overlap_at_once(tmp_path):
+    """--server-cpus 0,1 --station-cpus 1 was taken: the 'pinned apart' run shared a core (a review)."""
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "serve.py"), "--out", str(tmp_path / "s.json"),
+                        "--server-cpus", "0,1", "--station-cpus", "1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "share CPUs [1]: pin them apart" in r.stderr and not (tmp_path / "s.json").exists()
