@@ -130,11 +130,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
             shutil.rmtree(a.store, ignore_errors=True)
         raise
-    print(f"listening on {a.host}:{running.port}", flush=True)
-    info = scorer.info()
-    print(f"config {info['config_hash']} policy {info['policy']} dim {info['dim']}: {info['n_stored_pairs']} stored pairs, "
-          f"{info['n_trajectories']} trajectories, {info['n_positive_trajectories']}+/{info['n_negative_trajectories']}- "
-          "validation trajectories", file=sys.stderr, flush=True)
+    # the handlers before the first line: a SIGTERM right after it ended the server without a clean stop
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
@@ -151,7 +147,13 @@ def cmd_serve(a: argparse.Namespace) -> int:
         signal.signal(signal.SIGUSR1, report)
     if hasattr(signal, "SIGHUP"):  # revoke/add tokens without a restart (the file's mtime is watched too)
         signal.signal(signal.SIGHUP, lambda *_: threading.Thread(target=running.reload_tokens, daemon=True).start())
-    done.wait()
+    print(f"listening on {a.host}:{running.port}", flush=True)
+    info = scorer.info()
+    print(f"config {info['config_hash']} policy {info['policy']} dim {info['dim']}: {info['n_stored_pairs']} stored pairs, "
+          f"{info['n_trajectories']} trajectories, {info['n_positive_trajectories']}+/{info['n_negative_trajectories']}- "
+          "validation trajectories", file=sys.stderr, flush=True)
+    while not done.wait(0.5):  # (a timed wait: a signal the kernel hands to another of the server's threads runs
+        pass                   #  its handler only when the main thread wakes; untimed, a SIGTERM was never seen)
     running.stop(grace=2.0)
     if scorer.n_batches:
         sizes = " ".join(f"{b}:{n}" for b, n in sorted(scorer.batch_sizes.items()))

@@ -645,3 +645,38 @@ def test_rank_out_in_capitals_and_obs_keys_with_spaces(artefacts, tmp_path):
     assert main(["rank", "--index", str(artefacts.index), "--archive", str(artefacts.archive), "--out",
                  str(tmp_path / "r.PARQUET")]) == 0
     assert pq.read_table(tmp_path / "r.PARQUET").column_names[0] == "trajectory_id"
+
+
+TGKILL = {"x86_64": 234, "aarch64": 131}  # syscall numbers of tgkill: a signal to one thread of a process
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or __import__("platform").machine() not in TGKILL,
+                    reason="tgkill: a signal to one thread (Linux, x86_64 or aarch64)")
+def test_qoq_serve_stops_on_a_sigterm_the_kernel_hands_to_another_of_its_threads(artefacts, tmp_path):
+    """A process's signal may go to any of its threads; Python runs the handler in the main thread, which an
+    untimed Event.wait() never left: such a SIGTERM was never seen, the server ran on (one was found idle two
+    hours after its SIGTERM). The signal is sent to a thread other than the main one."""
+    import ctypes
+    import os
+    import signal
+
+    from server_fixtures import start_subprocess
+
+    p, _ = start_subprocess(artefacts.index, tmp_path / "store", "--insecure", "--featurizer-process", "off")
+    try:
+        def takes_sigterm(tid: int) -> bool:  # (not blocked there: grpc's own threads block it)
+            status = open(f"/proc/{p.pid}/task/{tid}/status").read()
+            blocked = int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith("SigBlk:")), 16)
+            return not blocked & (1 << (signal.SIGTERM - 1))
+
+        others = [int(t) for t in os.listdir(f"/proc/{p.pid}/task") if int(t) != p.pid and takes_sigterm(int(t))]
+        assert others
+        libc = ctypes.CDLL(None, use_errno=True)
+        import platform
+
+        assert libc.syscall(TGKILL[platform.machine()], p.pid, others[0], signal.SIGTERM) == 0
+        assert p.wait(timeout=20) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
