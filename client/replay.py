@@ -122,12 +122,12 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
     threads = [threading.Thread(target=station, args=(k,), daemon=True) for k in range(stations)]
     for th in threads:
         th.start()
-    if on_tick is None:
-        for th in threads:
-            th.join()
     while any(th.is_alive() for th in threads):
-        on_tick()
-        time.sleep(tick_s)
+        if on_tick is not None:
+            on_tick()
+        # timed: Python runs a signal's handler in this thread only once it wakes, so an untimed join missed a
+        # Ctrl-C the kernel handed to a station's thread until the replay ended
+        next(th for th in threads if th.is_alive()).join(tick_s)
     out.wall_s = time.perf_counter() - t0
     out.not_streamed = todo.qsize() if stop.is_set() else 0
     return out
