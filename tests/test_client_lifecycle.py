@@ -305,7 +305,8 @@ def test_qoq_stream_stops_on_a_ctrl_c_handed_to_a_station_thread(server, artefac
     arch = write_zarr(tmp_path / "a.zarr", artefacts.trajectories[:4])
     p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "stream", "--server", server.addr, "--archive", str(arch),
                           "--hz", "1", "--stations", "2", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+                         text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # (SIG_DFL: a job started in the background by a shell, as CI may be, ignores SIGINT, and Python keeps it so)
     try:
         deadline = time.monotonic() + 60
         while server.client.info().n_stored_pairs < 2 and time.monotonic() < deadline:  # streaming (1 Hz: 32 s)
