@@ -282,7 +282,7 @@ class AsyncQoQClient(ClientBase):
 
 
 async def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes | None = None,
-                  client_cert: str | Path | None = None, client_key: str | Path | None = None,
+                  client_cert: str | Path | bytes | None = None, client_key: str | Path | bytes | None = None,
                   server_name: str | None = None, timeout: float | None = 30.0,
                   max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0,
                   accept_wait: float = ACCEPT_WAIT, keepalive: float = KEEPALIVE_S) -> AsyncQoQClient:

@@ -86,8 +86,8 @@ def add_validation_request(trajectory_id: str, obs: np.ndarray | None, action: n
     return req
 
 
-def channel_settings(root_cert: str | Path | bytes | None, client_cert: str | Path | None,
-                     client_key: str | Path | None, server_name: str | None, max_message_bytes: int,
+def channel_settings(root_cert: str | Path | bytes | None, client_cert: str | Path | bytes | None,
+                     client_key: str | Path | bytes | None, server_name: str | None, max_message_bytes: int,
                      keepalive: float = KEEPALIVE_S) -> tuple[list[tuple[str, object]], grpc.ChannelCredentials | None]:
     """Channel options and TLS credentials (None: plaintext) of :func:`connect` and the aio ``connect``."""
     options: list[tuple[str, object]] = [("grpc.max_receive_message_length", max_message_bytes),
@@ -102,7 +102,7 @@ def channel_settings(root_cert: str | Path | bytes | None, client_cert: str | Pa
     bad = (certificates_problem(root_cert, "root certificate (--tls-root)")  # (bytes too: they waited for "no
            if root_cert is not None else None)                                 #  server answering")
     bad = bad or (key_pair_problem(client_cert, client_key, "client certificate (--tls-cert)", "client key (--tls-key)")
-                  if client_cert and not isinstance(client_cert, bytes) and not isinstance(client_key, bytes) else None)
+                  if client_cert else None)
     if bad:  # (grpc took them, then each call waited 10 s for "no server answering")
         raise ValueError(bad)
     read = lambda p: p if isinstance(p, bytes) else Path(p).read_bytes()  # noqa: E731
@@ -352,7 +352,7 @@ class QoQClient(ClientBase):
 
 
 def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes | None = None,
-            client_cert: str | Path | None = None, client_key: str | Path | None = None,
+            client_cert: str | Path | bytes | None = None, client_key: str | Path | bytes | None = None,
             server_name: str | None = None, timeout: float | None = 30.0,
             max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0,
             keepalive: float = KEEPALIVE_S) -> QoQClient:

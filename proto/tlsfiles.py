@@ -4,7 +4,9 @@ the server reported "cannot bind ... the port is in use", a station waited 10 s 
 and a passphrase-protected key or a key of another certificate looked the same as a server that is down."""
 from __future__ import annotations
 
+import os
 import ssl
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,10 +41,27 @@ def certificates_problem(path: str | Path | bytes, label: str) -> str | None:
     return None
 
 
-def key_pair_problem(cert: str | Path, key: str | Path, cert_label: str, key_label: str,
+def key_pair_problem(cert: str | Path | bytes, key: str | Path | bytes, cert_label: str, key_label: str,
                      now: float | None = None) -> str | None:
-    """Why ``cert`` and ``key`` are no usable pair (unreadable, encrypted, another certificate's key,
-    expired), or None; the labels name them (``--tls-cert``, ``client key``)."""
+    """Why ``cert`` and ``key`` (paths or PEM ``bytes``) are no usable pair (unreadable, encrypted,
+    another certificate's key, expired), or None; the labels name them (``--tls-cert``, ``client key``)."""
+    if isinstance(cert, bytes) or isinstance(key, bytes):  # (ssl loads a key pair from files only: a
+        with tempfile.TemporaryDirectory(prefix="qoq-tls-") as d:  # private folder, gone at once)
+            files = []
+            for name, v in (("cert.pem", cert), ("key.pem", key)):
+                if isinstance(v, bytes):
+                    f = Path(d) / name
+                    fd = os.open(f, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+                    with os.fdopen(fd, "wb") as out:
+                        out.write(v)
+                    files.append(f)
+                else:
+                    files.append(Path(v))
+            bad = key_pair_problem(files[0], files[1], cert_label, key_label, now)
+        for v, f in ((cert, files[0]), (key, files[1])):
+            if bad and isinstance(v, bytes):
+                bad = bad.replace(f"{f}:", "(the bytes given)").replace(str(f), "(the bytes given)")
+        return bad
     bad = certificates_problem(cert, cert_label)
     if bad:
         return bad

@@ -115,6 +115,10 @@ def test_a_station_is_told_of_bad_tls_files_and_tokens_at_once(files, capsys):
              ({"root_cert": files["ca"], "client_cert": cli, "client_key": srv_key}, "is not the key of client"),
              ({"root_cert": files["ca"], "client_cert": files["expired"][0], "client_key": files["expired"][1]},
               "expired on"),
+             ({"root_cert": files["ca"], "client_cert": cli.read_bytes(), "client_key": srv_key.read_bytes()},
+              "client key (--tls-key) (the bytes given) is not the key of client"),  # (bytes: unchecked, then waited)
+             ({"root_cert": files["ca"], "client_cert": cli, "client_key": b"not a key"},
+              "client key (--tls-key) (the bytes given) no PEM private key"),
              ({"token": "tökC"}, "other than printable ASCII"),  # (grpc failed every call: INTERNAL)
              ({"token": "two words"}, "whitespace or control")]
     for kw, says in cases:
@@ -128,6 +132,7 @@ def test_a_station_is_told_of_bad_tls_files_and_tokens_at_once(files, capsys):
     from qoq.client.api import channel_settings
 
     assert channel_settings(files["ca"].read_bytes(), None, None, None, 1 << 20)[1] is not None  # PEM bytes pass
+    assert channel_settings(files["ca"].read_bytes(), cli.read_bytes(), cli_key.read_bytes(), None, 1 << 20)[1]
     bundle = "subject=O = Société Générale\n".encode() + files["ca"].read_bytes()  # (a TypeError: the review)
     assert channel_settings(bundle, None, None, None, 1 << 20)[1] is not None
 
