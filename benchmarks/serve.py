@@ -31,6 +31,9 @@ ratios. ``--server-pythonpath`` runs a server from another qoq tree (a baseline)
 Sensor-rate (20 Hz) scenarios run longer (``--rate-seconds``) beside benchmarks/stall_probe.py, a real-time
 probe per CPU that records when this machine itself ran nothing of ours for over 10 ms (a VM losing its
 vCPU): each such run reports those stalls and, next to ``p99_ms``, the p99 of the pairs no stall overlapped.
+Latency is timed from when a pair was due (its place in the 20 Hz schedule: when a station records it) to its
+score, so a late score that delays the next send counts against that pair too (``p99_ms_from_send`` and
+``behind_schedule_max_ms`` beside it; results before 2026-12-24's third session timed from the send).
 Server, echo server and this process (the stations) keep freed memory for reuse (server/pages.py).
 ``interleaved_rounds`` (``--rounds``, ``--round-windows``) then measure, on the same warm server, 16 stations flat
 out with 1, 4, 8 and 16 pairs in flight each, with the in-process featurizer (batch 16) measured before the
@@ -417,6 +420,8 @@ def main() -> int:
                        "flat_out_16_vs_in_process_batch64": flat16["pairs_per_s"] / base["batch_64"]["pairs_per_s"],
                        "p50_ms_16_stations_20hz": rate16["p50_ms"],
                        "p99_ms_16_stations_20hz": rate16["p99_ms"],
+                       "p99_ms_16_stations_20hz_from_send": rate16["p99_ms_from_send"],
+                       "behind_schedule_max_ms_16_stations_20hz": rate16["behind_schedule_max_ms"],
                        "p99_ms_16_stations_20hz_clear_of_machine_stalls": rate16["p99_ms_clear_of_stalls"],
                        "machine_stalls_16_stations_20hz": rate16["machine_stalls"],
                        "echo_p99_ms_16_stations_20hz": echo["stations_16_20hz"]["p99_ms"],

@@ -79,3 +79,40 @@ def test_cpu_lists_and_pinning():
         th.join()
     assert seen == {"here": one, "started_inside": one}
     assert sorted(os.sched_getaffinity(0)) == have  # restored
+
+
+def test_sensor_rate_latency_is_timed_from_the_schedule_not_the_late_send():
+    """A server answering in 80 ms a 20 Hz station (50 ms period, one pair in flight): each send comes
+    30 ms later than its schedule, so latency from the late send stays ~80 ms while a recorded pair
+    waits ever longer for its score (coordinated omission: the headline p99 hid it)."""
+    import time
+    from concurrent import futures
+
+    import grpc
+
+    from qoq.proto import ACCEPTED
+    from qoq.proto.qoq.v1 import qoq_pb2 as pb
+    from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+
+    class Slow(pb_grpc.ScoringServicer):
+        def ScoreStream(self, request_iterator, context):
+            context.send_initial_metadata((ACCEPTED,))
+            for n, p in enumerate(request_iterator, 1):
+                time.sleep(0.08)
+                yield pb.PairScore(trajectory_id=p.trajectory_id, step=p.step, n_pairs=n)
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    pb_grpc.add_ScoringServicer_to_server(Slow(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    try:
+        stations = load_script("benchmarks/stations.py")
+        for client in stations.CLIENTS:
+            r = stations.run_streams(f"127.0.0.1:{port}", 1, 20.0, 1.2, 4, 2, f"slow_{client}", client=client)
+            assert r["pairs"] >= 10, r
+            assert 75 <= r["p99_ms_from_send"] < 200, r
+            assert r["behind_schedule_max_ms"] > 200 and r["p99_ms"] > r["p99_ms_from_send"] + 200, r
+            flat = stations.run_streams(f"127.0.0.1:{port}", 1, 0, 0.5, 4, 2, f"flat_{client}", client=client)
+            assert flat["behind_schedule_max_ms"] == 0 and flat["p99_ms"] == flat["p99_ms_from_send"], flat
+    finally:
+        server.stop(0)
