@@ -29,7 +29,7 @@ from torch.func import functional_call, grad, vmap
 
 from .config import FeaturizerConfig, ProjectorConfig
 from .errors import InvalidInput
-from .grad_sample import GradSampler, grads_on, supported_modules
+from .grad_sample import GradSampler, InputModified, grads_on, supported_modules
 from .oporp import OPORP
 from .policies.registry import history_of, loss_kind_of
 
@@ -133,8 +133,16 @@ class Featurizer:
         vmap once; then vmap of grad; then a per-pair autograd loop."""
         self._check_loss(obs, action)
         if self._sampler_ok(obs, action):
-            return self._sampler(obs, action)
+            try:
+                return self._sampler(obs, action)
+            except InputModified as e:
+                self._sampler_off(e)
         return self._vmap_or_loop(obs, action)
+
+    def _sampler_off(self, e: InputModified) -> None:
+        log.warning("per-pair gradients from one batched backward: %s; using vmap (or, where vmap fails, a "
+                    "per-pair loop)", e)
+        self._sampler = None
 
     def _check_loss(self, obs: torch.Tensor, action: torch.Tensor) -> None:
         """Once: ``per_sample_loss`` gives one loss per pair (a batch mean, or a loss per action dim,
@@ -242,7 +250,10 @@ class Featurizer:
     def _vectors_of(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         self._check_loss(obs, action)
         if self.projector is not None and self._sampler_ok(obs, action):
-            return _unit_norm(self._sampler.project(obs, action, self.projector))  # fused: gradients stay in cache
+            try:
+                return _unit_norm(self._sampler.project(obs, action, self.projector))  # fused: stays in cache
+            except InputModified as e:
+                self._sampler_off(e)
         grads = self.raw_gradients(obs, action)
         flat = {n: g.reshape(g.shape[0], -1) for n, g in grads.items()}
         if self.projector is None:

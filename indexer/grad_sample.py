@@ -53,6 +53,11 @@ def supported_modules(policy: nn.Module, names: Sequence[str]) -> dict[str, tupl
     return owners
 
 
+class InputModified(RuntimeError):
+    """A selected layer's input was changed in place after the layer used it: the recorded input is no
+    longer the one its weight gradient is the product with (use another path)."""
+
+
 class GradSampler:
     def __init__(self, policy: nn.Module, names: Sequence[str], owners: dict[str, tuple[nn.Module, str]]) -> None:
         self.policy = policy
@@ -60,29 +65,53 @@ class GradSampler:
         self.owners = owners
         self.modules = list({id(m): m for m, _ in owners.values()}.values())
         self._indexed: tuple[int, list] | None = None  # (id of projector, [(module, names, folded index)])
+        # the policy changes a selected layer's output in place (an inplace Hardtanh, ``y[:, A:].clamp_()``):
+        # the gradient w.r.t. the recorded output is then w.r.t. the changed values (zero where a clamp bit
+        # was lost), so once seen, every layer hands the rest of the forward a copy of its output
+        self.copy_outputs = False
 
     def capture(self, obs: torch.Tensor, action: torch.Tensor) -> dict[int, list[tuple[torch.Tensor, torch.Tensor]]]:
         """One batched forward/backward; returns each module's (input, output-gradient) per call.
 
         The backward asks for the gradients of the modules' outputs only (``autograd.grad`` with the
         outputs as inputs), so the batch-summed parameter gradients, which nothing uses, are never
-        computed."""
+        computed. An output changed in place later in the forward is seen by its version counter and
+        the batch is captured again with :attr:`copy_outputs` on; an input changed in place raises
+        :class:`InputModified`."""
+        records = self._capture(obs, action)
+        if records is None:
+            self.copy_outputs = True
+            records = self._capture(obs, action)
+            if records is None:  # (cannot be: the copies are what the rest of the forward changes)
+                raise InputModified("a selected layer's output is changed in place even when copied")
+        return records
+
+    def _capture(self, obs: torch.Tensor, action: torch.Tensor) -> dict[int, list[tuple[torch.Tensor, torch.Tensor]]] | None:
         records: dict[int, list[tuple[torch.Tensor, torch.Tensor]]] = {id(m): [] for m in self.modules}
-        calls: list[tuple[int, torch.Tensor, torch.Tensor]] = []  # (module id, input, output) in call order
+        calls: list[tuple[int, torch.Tensor, torch.Tensor, int, int]] = []  # (module id, input, output, versions)
+        copy = self.copy_outputs
 
         def fwd_hook(mod, inputs, output):
             if output.requires_grad:  # an output outside the loss's graph has no gradient to record
-                calls.append((id(mod), inputs[0].detach(), output))
+                x = inputs[0].detach()  # (shares the version counter: an in-place change later shows)
+                calls.append((id(mod), x, output, x._version, output._version))
+                if copy:
+                    return output.clone()
+            return None
 
         handles = [m.register_forward_hook(fwd_hook) for m in self.modules]
         try:
             with grads_on([getattr(*self.owners[n]) for n in self.names]):
                 loss = self.policy.per_sample_loss(obs, action).sum()
-                grads = torch.autograd.grad(loss, [o for _, _, o in calls], allow_unused=True) if calls else ()
+                if any(x._version != vx for _, x, _, vx, _ in calls):
+                    raise InputModified("a selected layer's input is changed in place after the layer used it")
+                if any(o._version != vo for _, _, o, _, vo in calls):
+                    return None
+                grads = torch.autograd.grad(loss, [o for _, _, o, _, _ in calls], allow_unused=True) if calls else ()
         finally:
             for h in handles:
                 h.remove()
-        for (key, x, _), g in zip(calls, grads):
+        for (key, x, *_), g in zip(calls, grads):
             if g is not None:
                 records[key].append((x, g.detach()))
         return records

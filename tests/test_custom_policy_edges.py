@@ -252,3 +252,70 @@ def test_inputs_take_the_dtype_of_the_selected_parameters():
     f = Featurizer(F64First(), projector=ProjectorConfig(None))
     assert f.param_names == ["net.weight", "net.bias"] and f.dtype == torch.float32
     assert f.featurize(*_data()).shape == (6, 8)
+
+
+class _InPlaceHead(nn.Module):
+    """A Gaussian head that clamps its log-std in place on the selected Linear's output (and an inplace
+    Hardtanh after the first layer): the one-backward path took the gradient w.r.t. the clamped values."""
+    history = 1
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.a, self.act, self.out = nn.Linear(3, 8), nn.Hardtanh(-1.0, 1.0, inplace=True), nn.Linear(8, 4)
+        with torch.no_grad():  # log-std -0.3 near obs 0 (no clamp), past 0 (clamped) for some large obs
+            self.out.weight[2:] *= 4.0
+            self.out.bias[2:] = -0.3 - self.out.weight[2:] @ self.act(self.a.bias.clone())
+
+    def per_sample_loss(self, obs, action):
+        y = self.out(self.act(self.a(obs[:, -1])))
+        y[:, 2:].clamp_(-5.0, 0.0)
+        return (0.5 * ((action - y[:, :2]) / y[:, 2:].exp()) ** 2 + y[:, 2:]).sum(1)
+
+
+def test_outputs_changed_in_place_later_in_the_forward_get_their_true_gradients():
+    """The first batch (checked against vmap) saturates nothing; the second does: it was scored with wrong
+    gradients (cosine 0.64-0.88 with the reference: a review), the check long passed."""
+    rng = np.random.default_rng(0)
+    obs = (rng.standard_normal((8, 1, 3)) * 0.05).astype(np.float32)
+    obs[4:] *= 200.0
+    act = rng.standard_normal((8, 2)).astype(np.float32)
+    pol = _InPlaceHead().eval()
+    with torch.no_grad():
+        pre = pol.out(pol.act(pol.a(torch.as_tensor(obs[:, -1]))))
+    assert not (pre[:4, 2:] > 0).any() and (pre[4:, 2:] > 0).any()  # (only the second batch is clamped)
+    ref = loop_gradients(pol, [n for n, _ in pol.named_parameters()], torch.as_tensor(obs), torch.as_tensor(act))
+    flat = torch.cat([g.reshape(8, -1) for g in ref.values()], 1)
+    want = (flat / flat.norm(dim=1, keepdim=True)).numpy()
+    for k in (None, 16):
+        f = Featurizer(pol, ["*"], ProjectorConfig(proj_dim=k), batch_size=4, device="cpu")
+        v = f.featurize(obs, act)
+        assert f._sampler is not None and f._sampler.copy_outputs  # (the fast path kept, on copies)
+        if k is None:
+            np.testing.assert_allclose(v, want, atol=1e-5)
+        else:
+            p = f.projector.project({n: g.reshape(8, -1) for n, g in ref.items()})
+            np.testing.assert_allclose(v, (p / p.norm(dim=1, keepdim=True)).numpy(), atol=1e-5)
+
+
+def test_an_input_changed_in_place_after_a_selected_layer_used_it_turns_the_fast_path_off():
+    from qoq.indexer.grad_sample import GradSampler, InputModified, supported_modules
+
+    class P(nn.Module):
+        history = 1
+
+        def __init__(self):
+            super().__init__()
+            self.fc = nn.Linear(3, 2)
+
+        def per_sample_loss(self, obs, action):
+            x = obs[:, -1].clone()
+            y = self.fc(x)
+            x.mul_(2.0)  # (the recorded input is now twice the one the weight gradient is the product with)
+            return ((y - action) ** 2).sum(1) + 0 * x.sum(1)
+
+    pol = P()
+    names = [n for n, _ in pol.named_parameters()]
+    s = GradSampler(pol, names, supported_modules(pol, names))
+    with pytest.raises(InputModified, match="input is changed in place"):
+        s(torch.randn(4, 1, 3), torch.randn(4, 2))
