@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
+import torch
 
 from .config import FeaturizerConfig, ProjectorConfig, digest_mismatch, file_digest, folder_files
 from .errors import ConfigMismatch, InvalidInput
@@ -81,7 +82,9 @@ class Engine:
         meta = {"policy": policy_spec, "checkpoint": checkpoint, "checkpoint_files": folder_files(checkpoint),
                 "featurizer": feat.config.to_dict(),
                 "obs_dim": getattr(policy, "obs_dim", None), "action_dim": getattr(policy, "action_dim", None),
-                "history": feat.history, "n_params": feat.n_params, "policy_code": code_digest(policy_spec, policy)}
+                "history": feat.history, "n_params": feat.n_params, "policy_code": code_digest(policy_spec, policy),
+                "projection_digest": feat.projector.digest() if feat.projector is not None else "",
+                "torch": torch.__version__}
         return cls(feat, ValidationIndex(feat.dim, feat.config_hash, meta), policy_spec, checkpoint)
 
     def with_projector(self, projector: ProjectorConfig) -> "Engine":
@@ -118,6 +121,12 @@ class Engine:
         if feat.config_hash != index.config_hash:
             raise ConfigMismatch(f"{index_dir}: the policy loaded from {meta['policy']} with {ckpt} does not give the "
                                  f"index's configuration (hash {feat.config_hash} != {index.config_hash})")
+        drawn = feat.projector.digest() if feat.projector is not None else ""
+        if meta.get("projection_digest") and drawn != meta["projection_digest"]:  # (indexes before: not recorded)
+            raise ConfigMismatch(f"{index_dir}: this torch {torch.__version__} draws another OPORP projection from seed "
+                                 f"{cfg.projector.seed} than the torch {meta.get('torch', '?')} that built the index "
+                                 f"(projection {drawn} != {meta['projection_digest']}): its vectors would not compare "
+                                 f"with new ones; use torch {meta.get('torch', '?')} or rebuild the index")
         return cls(feat, index, meta["policy"], str(ckpt))
 
     # ---- shapes --------------------------------------------------------------------------

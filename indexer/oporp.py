@@ -27,6 +27,7 @@ concatenated permuted copy. The result is ``acc[:, :k] - acc[:, k:]``.
 """
 from __future__ import annotations
 
+import hashlib
 from typing import Mapping, Sequence
 
 import torch
@@ -62,6 +63,14 @@ class OPORP:
         for name, size in self.layer_sizes:
             self._index[name] = folded[off : off + size].to(device)
             off += size
+
+    def digest(self) -> str:
+        """A hash of the projection itself (every coordinate's bin and sign): the seed names it only
+        as far as ``torch.randperm`` draws the same permutation from it, which no torch release promises."""
+        h = hashlib.sha256(f"{self.k}:{self.d}".encode())
+        for n, _ in self.layer_sizes:
+            h.update(self._index[n].cpu().to(torch.int64).numpy().astype("<i8").tobytes())
+        return h.hexdigest()[:16]
 
     def signs_and_bins(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The full (sign, bin) vectors in layer order -- for tests and references only."""

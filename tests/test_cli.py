@@ -43,6 +43,31 @@ def test_train_index_rank(archives, capsys):
     assert not (d / "r2.csv").exists()
 
 
+def test_an_index_refuses_a_torch_that_draws_another_projection_from_its_seed(archives, monkeypatch, capsys):
+    """The config hash names the OPORP projection by its seed; torch.randperm is what turns the seed into a
+    permutation, and no torch release promises the same one: new vectors would then silently not compare
+    with the index's. The index records the projection's own digest (and torch's version)."""
+    import torch
+
+    from qoq.indexer.index import ValidationIndex
+
+    d = archives
+    assert main(["train", "--archive", str(d / "train.zarr"), "--policy", "mlp", "--out", str(d / "p.pt"),
+                 "--steps", "5", "--width", "16"]) == 0
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", str(d / "p.pt"), "--validation",
+                 str(d / "val.zarr"), "--out", str(d / "ix"), "--proj-dim", "64"]) == 0
+    meta = ValidationIndex.read_meta(d / "ix")
+    assert len(meta["projection_digest"]) == 16 and meta["torch"] == torch.__version__
+    assert main(["rank", "--index", str(d / "ix"), "--archive", str(d / "train.zarr"), "--out", str(d / "r.csv")]) == 0
+    capsys.readouterr()
+    real = torch.randperm
+    monkeypatch.setattr(torch, "randperm", lambda n, generator=None: real(n, generator=generator).flip(0))
+    assert main(["rank", "--index", str(d / "ix"), "--archive", str(d / "train.zarr"), "--out", str(d / "r2.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "draws another OPORP projection from seed 0" in err and "rebuild the index" in err, err
+    assert not (d / "r2.csv").exists()
+
+
 def test_user_policy_factory(archives, tmp_path, monkeypatch, capsys):
     mod = tmp_path / "my_policies.py"
     mod.write_text(LINEAR_POLICY)
