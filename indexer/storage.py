@@ -15,6 +15,7 @@ leaves a half-written store behind.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import re
 from contextlib import contextmanager
@@ -25,8 +26,10 @@ import numpy as np
 
 from .errors import CorruptArtefact, InvalidInput
 from .swap import aside_of, recover_swap, swap_in, temp_dir  # noqa: F401 -- (their home before swap.py)
-from .values import check_real, success_label
 from .trajectory import Trajectory, validate_all
+from .values import check_real, success_label
+
+log = logging.getLogger(__name__)
 
 
 def refuse_to_replace(path: str | os.PathLike, what: str, is_ours) -> None:
@@ -273,14 +276,25 @@ def obs_keys_for(given: Sequence[str] | None, recorded: Sequence[str] | None, wh
     format whose fixed default array ``what`` was made from where it recorded no keys
     (``obs_keys_default``); other keys for an ``archive`` of that format are refused."""
     if recorded is None:
-        if given and default and archive is not None:
+        if default and archive is not None:
             from .formats import DEFAULT_OBS_KEYS, detect
 
-            dflt = list(DEFAULT_OBS_KEYS.get(default, ()))
-            if dflt and list(given) != dflt and detect(archive) == default:  # (was scored without a word)
+            dflt, fmt = list(DEFAULT_OBS_KEYS.get(default, ())), detect(archive)
+            if given and dflt and list(given) != dflt and fmt == default:  # (was scored without a word)
                 raise InvalidInput(f"--obs-keys {','.join(given)} differs from {','.join(dflt)}, the {default} "
                                    f"archive's default observation array, which {what} was made with: leave "
                                    "--obs-keys out")
+            if dflt and fmt != default:  # (several keys, in any order, were scored without a word: a review)
+                from .formats import obs_keys_used
+
+                made = f"{what} was made from a {default} archive's {','.join(dflt)} array, which names no keys"
+                if not given and len(obs_keys_used(archive, None, fmt) or ()) > 1:
+                    raise InvalidInput(f"{archive} is a {fmt} archive and {made}: which of its keys, in which "
+                                       f"order, make that vector cannot be told; pass --obs-keys in that order "
+                                       f"(unchecked), or give a {default} archive")
+                if given and len(given) > 1:
+                    log.warning("%s: %s; --obs-keys %s is taken as its layout unchecked (another order scores "
+                                "silently wrong)", archive, made, ",".join(given))
         return list(given) if given else None
     if given and list(given) != list(recorded):
         rec, why = ",".join(recorded), " (in that order)"

@@ -593,7 +593,7 @@ def test_lerobot_columns_that_are_not_numbers_are_refused(tmp_path, column):
 
 
 @needs_pyarrow
-def test_the_default_array_a_checkpoint_and_index_were_made_from_is_enforced(tmp_path, capsys):
+def test_the_default_array_a_checkpoint_and_index_were_made_from_is_enforced(tmp_path, capsys, caplog):
     """Made from a LeRobot folder's observation.state or a store's data/obs (the formats' fixed defaults,
     no keys recorded), an index took `--obs-keys` of another array of that format (the same dim) and scored
     it without a word, where robomimic's recorded keys are refused. Another format's keys still pass."""
@@ -651,7 +651,14 @@ def test_the_default_array_a_checkpoint_and_index_were_made_from_is_enforced(tmp
         assert srv.client.info().n_stored_pairs == 0
     finally:
         srv.close()
-    # an archive of another format is read with the keys given, as before
+    # an archive of another format: read with the keys given (the layout unchecked: a warning says so); without
+    # them refused -- its default keys, in whatever order, were scored without a word (a review)
     h5 = write_robomimic(tmp_path / "lift.hdf5", synthetic_trajectories(3, t=6), {})
-    assert main(["rank", "--index", str(tmp_path / "ix_lerobot"), "--archive", str(h5), "--out", str(tmp_path / "h.csv"),
-                 "--obs-keys", "robot0_eef_pos,object"]) == 0
+    capsys.readouterr()
+    rank = ["rank", "--index", str(tmp_path / "ix_lerobot"), "--archive", str(h5), "--out"]
+    assert main(rank + [str(tmp_path / "h0.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "is a robomimic archive and index" in err and "pass --obs-keys in that order (unchecked)" in err, err
+    assert not (tmp_path / "h0.csv").exists()
+    assert main(rank + [str(tmp_path / "h.csv"), "--obs-keys", "robot0_eef_pos,object"]) == 0
+    assert "--obs-keys robot0_eef_pos,object is taken as its layout unchecked" in caplog.text
