@@ -17,7 +17,7 @@ SIM_MISSING = ("the MuJoCo harness needs the 'sim' extra: pip install torch==2.1
                "(mujoco 3.3.x, robosuite 1.5.1)")
 
 
-def _require_sim() -> bool:
+def _require_sim(command: str) -> bool:
     try:
         import mujoco  # noqa: F401
 
@@ -25,7 +25,7 @@ def _require_sim() -> bool:
 
         import_robosuite()  # (a bare import printed robosuite's five optional-extra warnings on every command)
     except ImportError as e:
-        print(f"qoq: {SIM_MISSING} ({e})", file=sys.stderr)
+        print(f"qoq {command}: error: {SIM_MISSING} ({e})", file=sys.stderr)
         return False
     return True
 
@@ -46,10 +46,10 @@ def _mix(s: str) -> tuple:
 def register(sub: argparse._SubParsersAction) -> None:
     ev = sub.add_parser("eval", help="MuJoCo/robosuite evaluation harness").add_subparsers(dest="eval_cmd", required=True)
     mp = ev.add_parser("make-paired", help="record a Can-paired dataset (good + bad demo per initialisation)")
-    mp.add_argument("--task", choices=["can"], default="can")
-    mp.add_argument("--pairs", type=positive_int, default=100)
+    mp.add_argument("--task", choices=["can"], default="can", help="robosuite task")
+    mp.add_argument("--pairs", type=positive_int, default=100, help="good/bad demo pairs (one initialisation each)")
     mp.add_argument("--validation", type=positive_int, default=10, help="held-out good demos for the validation set")
-    mp.add_argument("--seed", type=seed, default=0)
+    mp.add_argument("--seed", type=seed, default=0, help="seed of the initialisations and the scripted expert")
     mp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...",
                     help=_MIX_HELP)
     mp.add_argument("--out", required=True, help="training store NAME.zarr; validation goes to "
@@ -60,20 +60,21 @@ def register(sub: argparse._SubParsersAction) -> None:
                   "Behavior Retrieval, random, all data and an oracle that keeps the demos the simulator labels "
                   "successful, a reference for what curation without mistakes gives)")
     pp = ev.add_parser("paper", help=paper_help, description=paper_help)
-    pp.add_argument("--task", choices=["can"], default="can")
-    pp.add_argument("--seeds", type=positive_int, default=3)
+    pp.add_argument("--task", choices=["can"], default="can", help="robosuite task")
+    pp.add_argument("--seeds", type=positive_int, default=3, help="seeds 0..N-1, each a recording, training and rollouts")
     pp.add_argument("--out", required=True, help="results directory: new, empty, or one qoq eval paper wrote (a rerun "
                     "reuses its recorded demos when the recording's settings match); any other folder is refused")
-    pp.add_argument("--pairs", type=positive_int, default=100)
-    pp.add_argument("--validation", type=positive_int, default=10)
+    pp.add_argument("--pairs", type=positive_int, default=100, help="good/bad demo pairs per seed")
+    pp.add_argument("--validation", type=positive_int, default=10, help="held-out good demos, the validation set")
     pp.add_argument("--rollouts", type=positive_int, default=50, help="rollouts per trained policy")
-    pp.add_argument("--rollout-horizon", type=positive_int, default=250)
+    pp.add_argument("--rollout-horizon", type=positive_int, default=250, help="steps a rollout may take to succeed")
     pp.add_argument("--rollout-workers", type=positive_int, default=2, help="simulator processes for rollouts")
-    pp.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer")
-    pp.add_argument("--width", type=positive_int, default=128)
-    pp.add_argument("--history", type=positive_int, default=4)
-    pp.add_argument("--train-steps", type=positive_int, default=2000)
-    pp.add_argument("--proj-dim", type=proj_dim, default=8192)
+    pp.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer", help="built-in policy")
+    pp.add_argument("--width", type=positive_int, default=128, help="policy width (qoq train's default is 256)")
+    pp.add_argument("--history", type=positive_int, default=4,
+                    help="observation window (qoq train's transformer default is 8)")
+    pp.add_argument("--train-steps", type=positive_int, default=2000, help="BC training steps per policy")
+    pp.add_argument("--proj-dim", type=proj_dim, default=8192, help="OPORP bins k ('none' = exact)")
     pp.add_argument("--br-steps", type=positive_int, default=3000, help="Behavior Retrieval VAE training steps")
     pp.add_argument("--ks", type=lambda s: tuple(proj_dim(x) for x in s.split(",")), default=(1024, 4096, 8192, 32768, None),
                     help="OPORP k ablation, comma-separated ('none' = exact)")
@@ -90,11 +91,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "pair scores by phase of the demo (reach / carry / after release)")
     dg.add_argument("--results", required=True, help="results folder of 'qoq eval paper'")
     dg.add_argument("--seed", type=nonneg_int, default=0, help="which seed's all-data checkpoint to score with")
-    dg.add_argument("--retrain", nargs="+", default=[], metavar="VARIANT",
+    dg.add_argument("--retrain", nargs="+", action="extend", default=[], metavar="VARIANT",
                     help="also re-train the all-data policy as: transformer_x4 (4x the training steps), mlp, flow "
                     "(flow-matching policy and loss); "
                     "kept in diagnosis.json across calls")
-    dg.add_argument("--retrain-seeds", type=seed, nargs="+", default=[], metavar="SEED",
+    dg.add_argument("--retrain-seeds", type=seed, nargs="+", action="extend", default=[], metavar="SEED",
                     help="seeds to re-train with (default: --seed); results are kept per variant and seed")
     dg.add_argument("--rollouts", type=nonneg_int, default=0,
                     help="with --retrain: train the QoQ / Behavior Retrieval curated sets the same way and roll "
@@ -114,7 +115,8 @@ def register_demo(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer",
                    help="built-in policy (default transformer)")
     d.add_argument("--width", type=positive_int, default=64, help="policy width (default 64)")
-    d.add_argument("--proj-dim", type=positive_int, default=4096, help="OPORP bins k (default 4096)")
+    d.add_argument("--proj-dim", type=proj_dim, default=4096, help="OPORP bins k, or 'none' for exact gradients "
+                   "(default 4096)")
     d.add_argument("--stations", type=positive_int, default=8, help="simulated teleop stations (default 8)")
     d.add_argument("--hz", type=nonneg_float, default=20.0,
                    help="sensor rate per station (default 20; 0 = as fast as the server answers)")
@@ -123,7 +125,7 @@ def register_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
-    if not _require_sim():
+    if not _require_sim("demo"):
         return 3
     from qoq.eval.demo import DemoConfig, StageError, run_demo
 
@@ -173,7 +175,7 @@ def cmd_diagnose(a: argparse.Namespace) -> int:
         print("qoq eval diagnose: error: --rollouts and --retrain-seeds apply to --retrain variants: name them "
               "with --retrain", file=sys.stderr)
         return 2
-    if a.rollouts and not _require_sim():
+    if a.rollouts and not _require_sim("eval diagnose"):
         return 3
     from qoq.eval.folders import hold_folder
 
@@ -187,7 +189,7 @@ def cmd_diagnose(a: argparse.Namespace) -> int:
 
 
 def cmd_make_paired(a: argparse.Namespace) -> int:
-    if not _require_sim():
+    if not _require_sim("eval make-paired"):
         return 3
     from qoq.eval.paired import BAD_MODE_MIX, check_stats_replaceable, make_paired, write_recording
     from qoq.indexer.storage import check_replaceable
@@ -215,7 +217,7 @@ def cmd_paper(a: argparse.Namespace) -> int:
         print(f"qoq eval paper: error: --budget {a.budget} is more than the {2 * a.pairs} training demos of "
               f"--pairs {a.pairs} (a good and a bad demo per pair)", file=sys.stderr)
         return 2
-    if not _require_sim():
+    if not _require_sim("eval paper"):
         return 3
     from qoq.eval.experiment import PaperConfig, Runner, check_paper_out
 

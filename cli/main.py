@@ -26,9 +26,31 @@ def _optional(sub: argparse._SubParsersAction, module: str) -> None:
             raise
 
 
+class DefaultsFormatter(argparse.HelpFormatter):
+    """Help that names each option's default where its own text does not (``(default: 2000)``); none for
+    flags, unset options and those whose text already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        d = action.default
+        if (text == argparse.SUPPRESS or not action.option_strings or d is None or d is argparse.SUPPRESS
+                or isinstance(d, bool) or d == [] or "default" in text or not isinstance(d, (int, float, str, tuple))):
+            return action.help
+        shown = ",".join("none" if x is None else str(x) for x in d) if isinstance(d, tuple) else "%(default)s"
+        return f"{text} (default: {shown})".lstrip()
+
+
+class Parser(argparse.ArgumentParser):
+    """Every qoq (sub)command's parser: help with defaults (:class:`DefaultsFormatter`)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", DefaultsFormatter)
+        super().__init__(*args, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qoq", description="QoQ: rank robot demonstrations by gradient influence "
-                                "on a small validation set (Quality over Quantity).")
+    p = Parser(prog="qoq", description="QoQ: rank robot demonstrations by gradient influence "
+               "on a small validation set (Quality over Quantity).")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _offline(sub)
     for module in ("serving", "harness"):

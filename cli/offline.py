@@ -23,28 +23,29 @@ FILTER_HELP = "robomimic mask/<key> or LeRobot info.json split to read (e.g. tra
 def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("train", help="train a built-in BC policy on a demo archive")
     t.add_argument("--archive", required=True, help="zarr store or robomimic .hdf5")
-    t.add_argument("--policy", choices=["mlp", "transformer", "flow"], default="transformer")
+    t.add_argument("--policy", choices=["mlp", "transformer", "flow"], default="transformer",
+                   help="built-in policy: MLP Gaussian, the paper's transformer, or a flow-matching policy")
     t.add_argument("--out", required=True, help="checkpoint file to write (a new file, or a checkpoint qoq train wrote)")
     t.add_argument("--obs-keys", type=obs_keys, help=OBS_KEYS_HELP)
     t.add_argument("--filter-key", help=FILTER_HELP)
-    t.add_argument("--steps", type=positive_int, default=2000)
-    t.add_argument("--batch-size", type=positive_int, default=256)
-    t.add_argument("--lr", type=positive_float, default=1e-3)
+    t.add_argument("--steps", type=positive_int, default=2000, help="optimiser steps")
+    t.add_argument("--batch-size", type=positive_int, default=256, help="state-action pairs per step")
+    t.add_argument("--lr", type=positive_float, default=1e-3, help="Adam learning rate")
     t.add_argument("--history", type=positive_int, help="observation window (default: 8 for transformer, 1 otherwise)")
     t.add_argument("--width", type=positive_int,
                    help="hidden width / d_model (default 256; a transformer's feed-forward layers are 4 x as wide)")
-    t.add_argument("--seed", type=seed, default=0)
+    t.add_argument("--seed", type=seed, default=0, help="seed of the initial weights and the batches")
     t.add_argument("--only-successes", action="store_true", help="train on trajectories labelled successful only")
     t.set_defaults(func=cmd_train)
 
     ix = sub.add_parser("index", help="validation index commands").add_subparsers(dest="index_cmd", required=True)
     b = ix.add_parser("build", help="build a validation index from good (and optionally failed) demos")
     b.add_argument("--policy", required=True, help="built-in name (mlp, transformer, flow) or package.module:factory")
-    b.add_argument("--checkpoint", required=True)
+    b.add_argument("--checkpoint", required=True, help="the policy's checkpoint (qoq train's, or your factory's)")
     b.add_argument("--validation", required=True, help="archive of good demonstrations (positive set)")
     b.add_argument("--negative", help="archive of failed rollouts (negative set)")
     b.add_argument("--out", required=True, help="index directory to write")
-    b.add_argument("--layers", nargs="+", help="glob patterns over named_parameters() (default: the policy's own "
+    b.add_argument("--layers", nargs="+", action="extend", help="glob patterns over named_parameters() (default: the policy's own "
                    "choice -- the transformer's blocks.*, ln_f.*, head.*; else all but the input encoder, names "
                    "starting with encoder., obs_encoder. or vision, and frozen (requires_grad=False) parameters)")
     b.add_argument("--proj-dim", type=proj_dim, default=_K_UNSET,
@@ -54,18 +55,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--obs-keys", type=obs_keys, help=_recorded_keys_help("qoq train's checkpoint"))
     b.add_argument("--filter-key", help="split of --validation to use (" + FILTER_HELP + ")")
     b.add_argument("--negative-filter-key", help="split of --negative to use")
-    b.add_argument("--batch-size", type=positive_int, default=64)
+    b.add_argument("--batch-size", type=positive_int, default=64, help="pairs per gradient batch")
     b.add_argument("--index-type", choices=["flat", "ivf", "hnsw"], default="flat",
                    help="validation search: exact flat (default), IVF or HNSW (approximate, for large sets)")
-    b.add_argument("--nlist", type=positive_int, default=1024, help="IVF lists (capped at #vectors/39)")
-    b.add_argument("--nprobe", type=positive_int, default=32, help="IVF lists searched per query")
-    b.add_argument("--hnsw-m", type=positive_int, default=32, help="HNSW graph degree M")
-    b.add_argument("--ef-search", type=positive_int, default=128, help="HNSW search breadth")
+    b.add_argument("--nlist", type=positive_int, help="IVF lists (--index-type ivf; default 1024, capped at #vectors/39)")
+    b.add_argument("--nprobe", type=positive_int, help="IVF lists searched per query (--index-type ivf; default 32)")
+    b.add_argument("--hnsw-m", type=positive_int, help="HNSW graph degree M (--index-type hnsw; default 32)")
+    b.add_argument("--ef-search", type=positive_int, help="HNSW search breadth (--index-type hnsw; default 128)")
     b.set_defaults(func=cmd_index_build)
 
     r = sub.add_parser("rank", help="score and rank every trajectory of an archive")
-    r.add_argument("--index", required=True)
-    r.add_argument("--archive", required=True)
+    r.add_argument("--index", required=True, help="index directory (qoq index build)")
+    r.add_argument("--archive", required=True, help="archive to rank: zarr store, robomimic .hdf5, ReplayBuffer zarr "
+                   "or LeRobot folder")
     r.add_argument("--out", help="CSV: trajectory_id,score,rank,n_pairs,selected (a .parquet path: the same table "
                    "as parquet)")
     r.add_argument("--write-back", action="store_true", help="also write scores next to the source archive "
@@ -84,7 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--aggregate", choices=["max", "mean"], default="max", help="max (QoQ) or mean: the averaged influence of the paper's eq. 4 / Sec. IV Step 1 (the ablation baseline)")
     r.add_argument("--obs-keys", type=obs_keys, help=_recorded_keys_help("the index"))
     r.add_argument("--checkpoint", help="policy checkpoint, if it moved since the index was built")
-    r.add_argument("--batch-size", type=positive_int, default=64)
+    r.add_argument("--batch-size", type=positive_int, default=64, help="pairs per gradient batch")
     r.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="local: this process; ray: Ray Data actors (pip install 'qoq[ray]')")
     r.add_argument("--num-workers", type=positive_int, help="Ray featurizer actors (--engine ray; default 2)")
@@ -93,8 +95,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     im = sub.add_parser("import", help="convert a robomimic / ReplayBuffer / LeRobot archive into QoQ's zarr store")
     im.add_argument("src", help="robomimic .hdf5, ReplayBuffer zarr, or LeRobot folder (meta/info.json)")
-    im.add_argument("dst", help="zarr store to write (an existing one is replaced only if QoQ wrote it)")
-    im.add_argument("--format", default="auto", choices=["auto", "robomimic", "replay_buffer", "lerobot"])
+    im.add_argument("dst", help="zarr store to write: new, an empty folder, or a store QoQ wrote (replaced)")
+    im.add_argument("--format", default="auto", choices=["auto", "robomimic", "replay_buffer", "lerobot"],
+                    help="the source's format (auto: from the path)")
     im.add_argument("--obs-keys", type=obs_keys, help=OBS_KEYS_HELP)
     im.add_argument("--filter-key", help=FILTER_HELP)
     im.set_defaults(func=cmd_import)
@@ -217,7 +220,12 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     extra = checkpoint_extra(a.checkpoint)
     keys = obs_keys_for(a.obs_keys, extra.get("obs_keys"), f"checkpoint {a.checkpoint}", extra.get("obs_keys_default"),
                         a.validation)
-    cfg = IndexConfig(kind=a.index_type, nlist=a.nlist, nprobe=a.nprobe, hnsw_m=a.hnsw_m, ef_search=a.ef_search)
+    tuning = {"nlist": ("ivf", a.nlist), "nprobe": ("ivf", a.nprobe), "hnsw_m": ("hnsw", a.hnsw_m),
+              "ef_search": ("hnsw", a.ef_search)}
+    for name, (kind, value) in tuning.items():
+        if value is not None and a.index_type != kind:  # (it was ignored without a word)
+            raise InvalidInput(f"--{name.replace('_', '-')} tunes an {kind.upper()} index: it needs --index-type {kind}")
+    cfg = IndexConfig(kind=a.index_type, **{k: v for k, (_, v) in tuning.items() if v is not None})
     k = DEFAULT_K if a.proj_dim is _K_UNSET else a.proj_dim
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(k, a.seed), a.batch_size)
     d = eng.featurizer.n_params
@@ -307,6 +315,10 @@ def cmd_rank(a: argparse.Namespace) -> int:
     keys = obs_keys_for(a.obs_keys, meta.get("obs_keys"), f"index {a.index}", meta.get("obs_keys_default"), a.archive)
     trajs = read_archive(a.archive, keys, a.filter_key)
     validate_archive(trajs, a.archive, meta.get("obs_dim"), meta.get("action_dim"))  # (the error names the archive)
+    if a.budget is not None and a.budget > len(trajs):  # (every one was kept: a "curated" split of them all)
+        split = f" (split {a.filter_key})" if a.filter_key else ""
+        raise InvalidInput(f"--budget {a.budget} is more than the {len(trajs)} trajectories of {a.archive}{split}: "
+                           f"every one would be kept; give at most {len(trajs)}")
     if a.engine == "ray":
         from qoq.indexer.ray_rank import rank_ray
 

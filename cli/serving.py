@@ -60,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--max-pairs-per-call", type=nonneg_int, default=0, help="pairs per ScorePairs call (0 = unlimited)")
     s.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="featurize stream pairs in a child process, off the server's GIL (auto: with 2+ CPUs)")
-    s.add_argument("--featurizer-threads", type=positive_int, default=1, help="torch threads of that child")
+    s.add_argument("--featurizer-threads", type=positive_int, help="torch threads of that child (default 1)")
     s.add_argument("--aio", action=argparse.BooleanOptionalAction, default=None,
                    help="grpc.aio server, one event-loop thread for every stream (the default); --no-aio: grpc's "
                    "thread pool, a pool thread and a reader thread per stream (also the default when "
@@ -74,7 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="observation keys, comma-separated, concatenated in order (default: those the server's index "
                          "records, else all low-dim / data/obs; other keys, or another order, are refused)")
     st.add_argument("--hz", type=nonneg_float, default=20.0, help="sensor rate per station (0 = flat out)")
-    st.add_argument("--stations", type=positive_int, default=8)
+    st.add_argument("--stations", type=positive_int, default=8, help="simulated teleop stations streaming at once")
     st.add_argument("--window", type=positive_int, default=1, help="pairs in flight per station (1: each send waits for "
                     "its score, as at a teleop station; more: a replay pipelines, the server forms bigger batches)")
     st.add_argument("--prefix", default="", help="prepended to trajectory ids (to replay an archive twice)")
@@ -87,7 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("-n", "--top", type=nonneg_int, default=20, help="how many (0: all)")
     t.add_argument("--watch", type=positive_float, help="refresh every SECONDS (a server down or restarting is "
                    "waited for; a refused TLS handshake ends it, exit 2)")
-    t.add_argument("--finished-only", action="store_true")
+    t.add_argument("--finished-only", action="store_true", help="only trajectories whose recording has finished")
     t.set_defaults(func=cmd_top)
 
 
@@ -98,6 +98,12 @@ def cmd_serve(a: argparse.Namespace) -> int:
     sys.setswitchinterval(0.0005)  # many stream threads: hand the GIL over quickly (latency)
     keep_freed_memory()  # per-batch buffers reuse the process's pages (see server/pages.py)
 
+    from qoq.indexer.errors import InvalidInput
+
+    if a.featurizer_threads is not None and a.featurizer_process == "off":  # (ignored without a word)
+        raise InvalidInput("--featurizer-threads sets the featurizer child's threads: not with --featurizer-process off")
+    if a.rate_burst and not a.rate_limit:
+        raise InvalidInput("--rate-burst sizes the --rate-limit token bucket: it needs --rate-limit")
     cfg = ServerConfig(host=a.host, port=a.port, tls_cert=a.tls_cert, tls_key=a.tls_key,
                        tls_client_ca=a.tls_client_ca, tokens=a.tokens, insecure=a.insecure,
                        max_message_bytes=a.max_message_mb * 1024 * 1024, max_workers=a.workers,
@@ -106,7 +112,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
                        rate_limit=a.rate_limit, rate_burst=a.rate_burst,
                        featurizer_process=a.featurizer_process == "on" or (a.featurizer_process == "auto"
                                                                            and (os.cpu_count() or 1) >= 2),
-                       featurizer_threads=a.featurizer_threads, fsync=a.fsync)
+                       featurizer_threads=a.featurizer_threads or 1, fsync=a.fsync)
     if a.aio is not None:
         cfg = dataclasses.replace(cfg, aio=a.aio)
     check_security(cfg)

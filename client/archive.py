@@ -114,6 +114,8 @@ def _zarr_demos(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[D
         raise ArchiveError(f"{path}: '{akey}' cannot be an observation key")
     for k in keys + [akey]:
         _warn_missing_chunks(data[k], f"{path}: data/{k}")
+    if int(np.prod(meta["episode_ends"].shape)) == 0:  # (before the reads: "cannot reshape array of size 0")
+        raise ArchiveError(f"{path}: meta/episode_ends is empty: the archive holds no episodes")
     try:
         parts = [_real(data[k][...], f"{path}: data/{k}") for k in keys]
         if len({len(p) for p in parts}) > 1:

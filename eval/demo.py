@@ -42,7 +42,7 @@ class DemoConfig:
     width: int = 64
     history: int = 4
     train_steps: int = 800
-    proj_dim: int = 4096
+    proj_dim: int | None = 4096  # None: exact gradients
     stations: int = 8
     hz: float = 20.0
 

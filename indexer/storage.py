@@ -132,6 +132,8 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
     path = Path(path)
     if not path.exists():
         raise InvalidInput(f"{path}: no such file")
+    if path.is_dir():  # (h5py's multi-line "file read failed ... errno = 21" dump)
+        raise InvalidInput(f"{path} is a folder, not an hdf5 file (a zarr store or LeRobot folder: --format auto)")
     try:
         f = h5py.File(path, "r")
     except OSError as e:
