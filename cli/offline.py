@@ -211,6 +211,12 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     from qoq.indexer.trajectory import validate_archive
 
     _check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
+    from qoq.server.storedir import inside_a_store
+
+    store = inside_a_store(Path(a.out).absolute())
+    if store is not None:  # (STORE/index replaced the store's own snapshot: its set was served, rescored)
+        raise InvalidInput(f"{a.out} is inside the pair store {store}: a store keeps the validation set its scores "
+                           "were computed with (change it with AddValidation / RemoveValidation); choose another --out")
     if a.negative_filter_key and not a.negative:  # (it was ignored without a word)
         raise InvalidInput("--negative-filter-key picks a split of --negative: it needs --negative")
     if a.negative and Path(a.negative).resolve() == Path(a.validation).resolve() and a.negative_filter_key == a.filter_key:

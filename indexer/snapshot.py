@@ -2,9 +2,10 @@
 meta, the (trajectory id, step) row of every vector id) and one FAISS file per validation set (plus
 its IVF/HNSW accelerator when built). ``save`` writes a temp directory, fsyncs it and renames it into
 place; a crash between its two renames is undone by ``recover``; ``load`` checks the manifest
-against the FAISS files (counts, dims, vector ids) and calls anything that disagrees corrupt."""
+against the FAISS files (their sha256, counts, dims, vector ids) and calls anything that disagrees corrupt."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -63,10 +64,36 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
                     faiss.write_index(s.ann, str(tmp / f"{name}.{index.index_config.kind}.faiss"))
                     manifest["sets"][name]["ann"] = {"ntotal": s.ann.ntotal, "trained_on": s.trained_on,
                                                      "info": s.info}
+        manifest["files"] = {f.name: _sha256(f) for f in sorted(tmp.iterdir()) if f.suffix == ".faiss"}
         (tmp / MANIFEST).write_text(json.dumps(manifest))
         _fsync_dir(tmp)
         swap_in(tmp, directory)  # (a kill: see recover)
     return directory
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_files(directory: Path, manifest: dict) -> None:
+    """Each FAISS file hashes to what :func:`save` recorded (indexes saved before the field: unchecked): a
+    flipped bit in a vector was read without a word, and scored pairs at 1e35."""
+    files = manifest.get("files")
+    if files is None:
+        return
+    if not isinstance(files, dict):
+        raise CorruptArtefact(f"{directory / MANIFEST}: corrupt manifest (files)")
+    for name, digest in files.items():
+        f = directory / str(name)
+        if not f.is_file():
+            raise CorruptArtefact(f"{f}: index file is missing")
+        if _sha256(f) != digest:
+            raise CorruptArtefact(f"{f}: index file is damaged (its sha256 differs from the one saved in "
+                                  f"{MANIFEST}): rebuild the index or restore it from a backup")
+
 
 def recover(directory: str | os.PathLike) -> bool:
     """After a crash between :func:`save`'s two renames the snapshot is missing and the previous
@@ -117,6 +144,7 @@ def _load(directory: Path, mpath: Path, manifest: dict, expect_hash: str | None)
         icfg = IndexConfig.from_dict(manifest.get("index_config"))
     except (InvalidInput, TypeError) as e:
         raise CorruptArtefact(f"{mpath}: bad index_config ({e})") from e
+    _check_files(directory, manifest)
     out = ValidationIndex(manifest["dim"], manifest["config_hash"], manifest.get("meta"), icfg)
     out._next_id = manifest["next_id"]
     for name in SETS:

@@ -89,7 +89,9 @@ class PairStore:
         except Exception as e:  # noqa: BLE001 -- any unreadable group metadata
             raise CorruptArtefact(f"{self.dir / 'pairs.zarr'}: unreadable zarr group ({e})") from e
         self.arrays: dict = {}
-        if self.state.obs_dim is not None:
+        if self.state.obs_dim is None:
+            self._refuse_uncommitted_rows()  # (before the log replay and the first append replace them)
+        else:
             for k in COLUMNS:
                 try:
                     self.arrays[k] = self.root[k].with_config(_ARRAY_CONFIG)
@@ -130,14 +132,37 @@ class PairStore:
         return self.dir / "index"
 
     def _create(self, obs_dim: int, action_dim: int) -> None:
+        """The five arrays, all or none (a disk that filled at the third left two, and every later pair
+        failed INTERNAL until a restart)."""
         cols = {"ids": (2, np.int64), "maxes": (2, np.float64), "obs": (obs_dim, np.float32),
                 "action": (action_dim, np.float32), "vector": (self.state.dim, np.float32)}
+        made = {}
         for k, (d, dt) in cols.items():
             rows = min(CHUNK * 16, max(8, CHUNK_BYTES // (np.dtype(dt).itemsize * d)))
-            self.arrays[k] = self.root.create_array(k, shape=(0, d), chunks=(rows, d), dtype=dt,
-                                                    compressors=[Crc32cCodec()], fill_value=0, overwrite=True,
-                                                    config=_ARRAY_CONFIG)
+            made[k] = self.root.create_array(k, shape=(0, d), chunks=(rows, d), dtype=dt,
+                                             compressors=[Crc32cCodec()], fill_value=0, overwrite=True,
+                                             config=_ARRAY_CONFIG)
+        self.arrays = made
         self.state.obs_dim, self.state.action_dim = obs_dim, action_dim
+
+    def _refuse_uncommitted_rows(self) -> None:
+        """Rows in an array of a store whose ``state.json`` names no arrays, and no log to replay them from:
+        rows are only folded after the first commit, so its commit mark was lost (deleted, a partial copy);
+        opening it as a new store replaced every array at the first pair (every acknowledged pair gone,
+        no error). (With log segments, a crash inside the replay's first fold is told apart by the log:
+        records from row 0 write the rows again, later ones are refused as not continuing the store.)"""
+        if segments(self.dir):
+            return
+        for k in COLUMNS:
+            try:
+                rows = self.root[k].shape[0]
+            except Exception:  # noqa: BLE001 -- absent (or unreadable: replaced, as before)
+                continue
+            if rows:
+                raise CorruptArtefact(f"{self.dir / 'pairs.zarr' / k} holds {rows} rows but {self.dir / STATE} "
+                                      "names no stored pairs (it is missing or was replaced): the store's commit "
+                                      f"mark is lost; restore {STATE} from a backup, or move the folder aside and "
+                                      "start a new --store")
 
     def _reserve(self, n: int) -> None:
         if n <= self.capacity:

@@ -45,6 +45,14 @@ def _store_snapshot(index_dir: Path) -> bool:
     return isinstance(meta, dict) and "store_version" in meta
 
 
+def inside_a_store(path: Path) -> Path | None:
+    """The pair store ``path`` is, or lies in (a folder holding a store's ``state.json``), or None."""
+    for d in (path, *path.parents):
+        if (d / STATE).is_file() and _store_state(d / STATE):
+            return d
+    return None
+
+
 def refuse_foreign(directory: Path) -> None:
     """``--store`` must not be a user's folder, a dataset or an index: the store writes into it, and whoever
     owns that folder may later replace it whole (``qoq index build --out`` did, store included)."""

@@ -71,16 +71,24 @@ def index_digest(index_dir: Path) -> dict[str, str]:
 
 def check_index(index_dir: Path, state: StoreState) -> None:
     """The index snapshot must hash to what the last commit recorded -- unless a crash hit a
-    snapshot in progress (its ``store_version`` is newer than the commit; see LiveScorer._load)."""
+    snapshot in progress (its ``store_version`` is newer than the commit; see LiveScorer._load). One
+    older than the commit, or none (an index ``qoq index build`` wrote there, a backup restored), is
+    not the set the stored scores were computed with."""
     want = state.index_digest
-    if not want:
+    if not want and not state.maxes_version:
         return
     manifest = index_dir / "index.json"
     try:
         version = json.loads(manifest.read_text())["meta"].get("store_version", 0)
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise CorruptArtefact(f"{manifest}: unreadable index manifest ({e})") from e
-    if version != state.maxes_version:
+    if not isinstance(version, int) or version < state.maxes_version:  # (it was served as the store's own)
+        what = f"version {version}, older than" if isinstance(version, int) and version else "none of"
+        raise CorruptArtefact(f"{index_dir}: this validation snapshot is {what} the store's last commit "
+                              f"(version {state.maxes_version}): it is not the set the stored scores were computed "
+                              "with (an index written there by another tool, or one restored from a backup); put "
+                              "the store's own snapshot back, or start a new --store")
+    if version > state.maxes_version or not want:
         return
     got = index_digest(index_dir)
     for name, digest in want.items():

@@ -1,0 +1,119 @@
+"""A pair store knows its own validation snapshot and its own rows (found by a durability review): a
+foreign or older index in STORE/index, a lost state.json, a damaged standalone index and a disk that
+fills while the first pair creates the arrays each end in a clear error, never a silent rescoring, a
+wiped store or a server failing every pair until restarted."""
+from __future__ import annotations
+
+import errno
+import json
+import shutil
+
+import pytest
+
+from qoq.cli.main import main
+from qoq.indexer.engine import Engine
+from qoq.indexer.errors import CorruptArtefact
+from qoq.indexer.storage import write_zarr
+from qoq.server.core import LiveScorer
+from server_fixtures import artefacts, synth  # noqa: F401
+
+
+def _stream(sc, trajs):
+    for t in trajs:
+        [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(len(t))])]
+
+
+@pytest.fixture
+def store(artefacts, tmp_path):
+    s = tmp_path / "store"
+    sc = LiveScorer(Engine.load(artefacts.index), str(s))
+    _stream(sc, synth(3, seed=4))
+    sc.add_validation("positive", synth(1, True, seed=77, prefix="added")[0])  # acknowledged: version 2
+    sc.close()
+    return s
+
+
+def test_an_index_built_into_a_store_is_refused_and_one_put_there_is_not_served(artefacts, store, tmp_path, capsys):
+    """`qoq index build --out STORE/index` replaced the store's snapshot (the AddValidation gone, every score
+    rescored against the other set, rc 0); the restart called it the store's own."""
+    write_zarr(tmp_path / "other.zarr", synth(1, False, seed=5, prefix="foreign"))
+    build = ["index", "build", "--policy", "mlp", "--checkpoint", str(artefacts.checkpoint), "--validation",
+             str(tmp_path / "other.zarr"), "--proj-dim", "256", "--out"]
+    before = json.loads((store / "index/index.json").read_text())
+    assert main(build + [str(store / "index")]) == 2
+    assert "is inside the pair store" in capsys.readouterr().err
+    assert json.loads((store / "index/index.json").read_text()) == before
+    # the same index put there by hand (cp -r): refused at the open, not adopted
+    assert main(build + [str(tmp_path / "foreign_ix")]) == 0
+    shutil.rmtree(store / "index")
+    shutil.copytree(tmp_path / "foreign_ix", store / "index")
+    with pytest.raises(CorruptArtefact, match="none of the store's last commit .version 2.: it is not the set"):
+        LiveScorer(Engine.load(artefacts.index), str(store))
+    # ... and an older snapshot of the store itself (a backup restored)
+    old = json.loads((store / "index/index.json").read_text())
+    old["meta"]["store_version"] = 1
+    (store / "index/index.json").write_text(json.dumps(old))
+    with pytest.raises(CorruptArtefact, match="version 1, older than the store's last commit"):
+        LiveScorer(Engine.load(artefacts.index), str(store))
+
+
+def test_a_snapshot_newer_than_the_commit_is_still_taken_as_a_crash_inside_a_snapshot(artefacts, store):
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    n, ranking = sc.store.state.n_pairs, [(r.trajectory_id, round(r.score, 6)) for r in sc.ranking()[0]]
+    sc.close()
+    m = json.loads((store / "index/index.json").read_text())
+    m["meta"]["store_version"] += 1  # (what a kill between the snapshot and the commit leaves)
+    (store / "index/index.json").write_text(json.dumps(m))
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        assert sc.store.state.n_pairs == n and [(r.trajectory_id, round(r.score, 6)) for r in sc.ranking()[0]] == ranking
+    finally:
+        sc.close()
+
+
+def test_a_store_that_lost_its_state_json_refuses_to_open_rather_than_start_empty(artefacts, store):
+    """It opened with 0 pairs and the next pair replaced every array (51 acknowledged pairs gone, no error)."""
+    (store / "state.json").unlink()
+    size = sum(f.stat().st_size for f in (store / "pairs.zarr").rglob("*") if f.is_file())
+    with pytest.raises(CorruptArtefact, match="holds .* rows but .*state.json names no stored pairs"):
+        LiveScorer(Engine.load(artefacts.index), str(store))
+    assert sum(f.stat().st_size for f in (store / "pairs.zarr").rglob("*") if f.is_file()) == size
+
+
+def test_a_damaged_standalone_index_is_refused(artefacts, tmp_path):
+    """A flipped bit in a vector of `qoq index build`'s output was served: pair scores of 2.4e35, rc 0."""
+    from qoq.indexer.index import ValidationIndex
+
+    ix = tmp_path / "ix"
+    shutil.copytree(artefacts.index, ix)
+    f = ix / "positive.faiss"
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0x40
+    f.write_bytes(bytes(b))
+    with pytest.raises(CorruptArtefact, match="positive.faiss: index file is damaged"):
+        ValidationIndex.load(ix)
+
+
+def test_a_disk_full_while_the_first_pair_creates_the_arrays_passes_when_there_is_room(artefacts, tmp_path,
+                                                                                       monkeypatch):
+    """The third array failed ENOSPC: two were kept, and every later pair failed INTERNAL (KeyError 'obs')."""
+    import zarr
+
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "s"))
+    try:
+        t = synth(1, seed=1)[0]
+        real, calls = zarr.Group.create_array, {"n": 0}
+
+        def flaky(self, name, **kw):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real(self, name, **kw)
+
+        monkeypatch.setattr(zarr.Group, "create_array", flaky)
+        with pytest.raises(OSError, match="No space left"):
+            sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].result(30)
+        r = sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].result(30)
+        assert r.n_pairs == 1
+    finally:
+        sc.close()
