@@ -10,6 +10,7 @@ import os
 import re
 import shutil
 import tempfile
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
@@ -105,12 +106,23 @@ def temp_dir(path: Path) -> Iterator[Path]:
         os.close(fd)
     st = tmp.stat()
     _HELD[tmp] = (fd, lock, (st.st_dev, st.st_ino))
+    interrupted = False
     try:
         yield tmp
+    except BaseException as e:
+        interrupted = not isinstance(e, Exception)
+        raise
     finally:
         _HELD.pop(tmp, None)
-        shutil.rmtree(tmp, ignore_errors=True)  # (gone once swapped in; else a failed write's)
-        if _same_file(fd, lock):
+        for wait in (0.0, 0.05, 0.1, 0.2):  # (gone once swapped in; else a failed write's)
+            time.sleep(wait)
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not tmp.exists():
+                break
+        # Interrupted (Ctrl-C, SIGTERM), another thread may go on writing into it -- zarr's event loop, whose
+        # wait the interrupt ended, makes the folder again for its next chunk -- so its lock file stays: a
+        # later writer's remove_stale takes both once this process is gone (a lock alone, just the file)
+        if not tmp.exists() and not interrupted and _same_file(fd, lock):
             lock.unlink(missing_ok=True)
         os.close(fd)
 

@@ -411,3 +411,45 @@ def test_observations_that_are_not_real_numbers_are_refused_in_every_reader(tmp_
             read_archive(path, ["x"] if path == h5 else None)
         with pytest.raises(ArchiveError, match="must be real numbers"):
             read_demos(path, ["x"] if path == h5 else None)
+
+
+def test_a_temp_folder_another_thread_still_fills_after_an_interrupt_is_cleaned_by_the_next_writer(tmp_path):
+    """Ctrl-C during `qoq import`: zarr's event-loop thread went on writing chunks after the main thread's
+    wait ended, the rmtree raced it and the lock file was deleted, so no later run removed the folder
+    (63 MB left for good: a review). Its lock now stays while the folder does."""
+    import threading
+    import time
+
+    from qoq.indexer.swap import remove_stale, temp_dir
+
+    target = tmp_path / "store.zarr"
+    stop, writing = threading.Event(), threading.Event()
+    box = {}
+
+    def writer(d):  # a thread that keeps writing into the temp folder, as zarr's loop does
+        i = 0
+        while not stop.is_set():
+            try:
+                (d / "c").mkdir(parents=True, exist_ok=True)  # (zarr makes the folders of a chunk it writes)
+                (d / "c" / str(i)).write_bytes(b"x" * 64)
+                writing.set()
+            except OSError:
+                pass
+            i += 1
+            time.sleep(0.001)
+
+    with pytest.raises(KeyboardInterrupt):
+        with temp_dir(target) as tmp:
+            box["tmp"] = tmp
+            th = threading.Thread(target=writer, args=(tmp,), daemon=True)
+            th.start()
+            assert writing.wait(5)
+            raise KeyboardInterrupt
+    time.sleep(0.2)  # (the writer goes on: it makes the folder again)
+    tmp = box["tmp"]
+    assert tmp.with_name(tmp.name + ".lock").exists()  # (the folder may come back: its lock stays)
+    stop.set()
+    th.join()
+    remove_stale(target)  # what the next writer of the path does first
+    assert not tmp.exists() and not tmp.with_name(tmp.name + ".lock").exists()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".store.zarr.")]
