@@ -61,6 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="featurize stream pairs in a child process, off the server's GIL (auto: with 2+ CPUs)")
     s.add_argument("--featurizer-threads", type=positive_int, help="torch threads of that child (default 1)")
+    s.add_argument("--stop-on-stdin-eof", action="store_true",
+                   help="also stop (cleanly, as on SIGTERM) when stdin closes: for a supervisor that starts qoq serve "
+                   "with a pipe as its stdin, so the server ends with it however it dies (qoq demo does)")
     s.add_argument("--aio", action=argparse.BooleanOptionalAction, default=None,
                    help="grpc.aio server, one event-loop thread for every stream (the default); --no-aio: grpc's "
                    "thread pool, a pool thread and a reader thread per stream (also the default when "
@@ -125,6 +128,18 @@ def cmd_serve(a: argparse.Namespace) -> int:
     created = not os.path.exists(a.store)
     import contextlib
 
+    done = threading.Event()
+    if a.stop_on_stdin_eof:  # (from the start: a supervisor killed while the index loads)
+        def watch_stdin() -> None:
+            try:  # (os.read, not sys.stdin: a daemon thread inside a buffered read aborted the exit, SIGABRT)
+                while os.read(sys.stdin.fileno(), 4096):
+                    pass
+            except (OSError, ValueError):
+                pass
+            print("stdin closed (--stop-on-stdin-eof): stopping", file=sys.stderr, flush=True)
+            done.set()
+
+        threading.Thread(target=watch_stdin, name="qoq-stdin-eof", daemon=True).start()
     with contextlib.redirect_stdout(sys.stderr):  # (a policy factory that prints came before "listening on")
         scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     try:
@@ -137,7 +152,6 @@ def cmd_serve(a: argparse.Namespace) -> int:
             shutil.rmtree(a.store, ignore_errors=True)
         raise
     # the handlers before the first line: a SIGTERM right after it ended the server without a clean stop
-    done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     if hasattr(signal, "SIGUSR1"):  # micro-batch statistics since the last report, on stderr
@@ -166,6 +180,14 @@ def cmd_serve(a: argparse.Namespace) -> int:
         print(f"micro-batches: {scorer.n_batches}, {scorer.n_batched_pairs} pairs (mean "
               f"{scorer.n_batched_pairs / scorer.n_batches:.2f}); sizes {sizes}", file=sys.stderr, flush=True)
     return 0
+
+
+def _sleep(seconds: float) -> None:
+    """``time.sleep`` in steps of 0.5 s: Python runs a signal handler in the main thread only once it wakes, so
+    a Ctrl-C the kernel handed to another thread waited out a whole ``--watch 30``."""
+    end = time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        time.sleep(min(0.5, left))
 
 
 def _connect(a: argparse.Namespace, wait_ready: float | None = 10.0):
@@ -297,7 +319,7 @@ def cmd_top(a: argparse.Namespace) -> int:
                           file=sys.stderr, flush=True)
                 print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: retrying in {a.watch:g} s",
                       file=sys.stderr, flush=True)
-                time.sleep(a.watch)
+                _sleep(a.watch)
                 continue
             if a.watch and sys.stdout.isatty():  # (a log file gets the tables one after another)
                 print("\033[2J\033[H", end="")
@@ -309,7 +331,7 @@ def cmd_top(a: argparse.Namespace) -> int:
             sys.stdout.flush()
             if not a.watch:
                 return 0
-            time.sleep(a.watch)
+            _sleep(a.watch)
     finally:
         client.close()
 

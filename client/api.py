@@ -3,6 +3,7 @@ runs on a teleop station."""
 from __future__ import annotations
 
 import queue
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterator, Sequence
 
@@ -369,11 +370,20 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
     options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes, keepalive)
     channel = grpc.secure_channel(addr, creds, options=options) if creds else grpc.insecure_channel(addr, options=options)
     if wait_ready:
+        ready = grpc.channel_ready_future(channel)
+        end = time.monotonic() + wait_ready
         try:
-            grpc.channel_ready_future(channel).result(timeout=wait_ready)
-        except grpc.FutureTimeoutError:
+            while True:  # (in 0.5 s steps: a Ctrl-C the kernel hands to another thread waited out all 10 s)
+                try:
+                    ready.result(timeout=max(0.0, min(0.5, end - time.monotonic())))
+                    break
+                except grpc.FutureTimeoutError:
+                    if time.monotonic() >= end:
+                        raise not_answering(addr, wait_ready, creds is not None, client_cert is not None) from None
+        except BaseException:
+            ready.cancel()
             channel.close()
-            raise not_answering(addr, wait_ready, creds is not None, client_cert is not None) from None
+            raise
     return QoQClient(channel, token, timeout)
 
 

@@ -69,26 +69,50 @@ class Stages:
         return out
 
 
-def start_server(index_dir: Path, store_dir: Path, log_path: Path, timeout: float = 120.0) -> tuple[subprocess.Popen, str]:
-    """``qoq serve --port 0 --insecure`` in the background; returns the process and HOST:PORT."""
+def start_server(index_dir: Path, store_dir: Path, log_path: Path, timeout: float = 120.0,
+                 started: list[subprocess.Popen] | None = None) -> tuple[subprocess.Popen, str]:
+    """``qoq serve --port 0 --insecure`` in the background; returns the process and HOST:PORT. The process is
+    appended to ``started`` as soon as it exists, for the caller's ``finally`` to stop (an interrupt right
+    after this returned left it running: it is in its own session, where no Ctrl-C reaches it). It stops by
+    itself when this process dies, SIGKILL included: its stdin is a pipe only this process holds
+    (``--stop-on-stdin-eof``)."""
+    import queue
+
     cmd = [sys.executable, "-m", "qoq.cli", "serve", "--index", str(index_dir), "--store", str(store_dir),
-           "--port", "0", "--insecure"]
+           "--port", "0", "--insecure", "--stop-on-stdin-eof"]
     log = open(log_path, "w")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True)
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True,
+                            start_new_session=True)
+    if started is not None:
+        started.append(proc)
+    lines: queue.Queue = queue.Queue()
+
+    def read() -> None:  # (a thread: readline blocked past the timeout on a server that never printed)
+        for text in proc.stdout:
+            lines.put(text)
+        lines.put(None)
+
+    threading.Thread(target=read, name="qoq-demo-server-stdout", daemon=True).start()
     deadline = time.time() + timeout
     line = ""
     try:
         while time.time() < deadline:
-            line = proc.stdout.readline()
+            try:  # (timed: a Ctrl-C the kernel hands to another thread is seen within 0.5 s)
+                got = lines.get(timeout=max(0.01, min(0.5, deadline - time.time())))
+            except queue.Empty:
+                if proc.poll() is not None:
+                    break
+                continue
+            if got is None:
+                break
+            line = got
             if line.startswith("listening on "):
                 return proc, line.split("listening on ", 1)[1].strip()
-            if proc.poll() is not None:
-                break
     except BaseException:  # interrupted while it starts: it runs in its own session, so stop it here
         stop_server(proc)
         raise
     stop_server(proc)
-    raise StageError(f"server did not start (first line {line!r}); see {log_path}")
+    raise StageError(f"server did not start within {timeout:g} s (last line {line!r}); see {log_path}")
 
 
 def stop_server(proc: subprocess.Popen) -> None:
@@ -103,6 +127,8 @@ def stop_server(proc: subprocess.Popen) -> None:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(5)
+    if proc.stdin is not None and not proc.stdin.closed:
+        proc.stdin.close()
 
 
 class LiveTable:
@@ -276,8 +302,10 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
         import shutil
 
         shutil.rmtree(store)
-    proc, addr = st.run("start the gRPC server in the background", start_server, out / "index", store, out / "server.log")
+    server: list[subprocess.Popen] = []
     try:
+        _, addr = st.run("start the gRPC server in the background", start_server, out / "index", store,
+                         out / "server.log", started=server)
         print(f"    listening on {addr}")
         table = LiveTable([t.trajectory_id for t in train], len(train) // 2, sys.stdout.isatty())
         rate = f"at {cfg.hz:g} Hz" if cfg.hz else "as fast as the server answers"
@@ -289,8 +317,9 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
             ranking = client.ranking()
             info = client.info()
     finally:
-        stop_server(proc)
-    print(f"    server stopped (exit code {proc.returncode})")
+        for proc in server:
+            stop_server(proc)
+    print(f"    server stopped (exit code {server[0].returncode})")
 
     labels = {t.trajectory_id: bool(t.success) for t in train}
     modes = {t.trajectory_id: t.meta.get("mode", "?") for t in train}  # how the script meant it (labels: simulator)

@@ -9,6 +9,7 @@ The window holds the last H observations of the episode, the first one repeated 
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -96,8 +97,27 @@ def rollout(
 _WORKER_ENV = None
 
 
+def _exit_with_parent() -> None:
+    """A daemon thread of a worker: exits it as soon as the process that started it is gone (SIGKILL, the
+    OOM killer): spawn workers outlived a killed ``qoq eval paper``, ~1 GB each, idle for good."""
+    import multiprocessing as mp
+    import threading
+    from multiprocessing.connection import wait
+
+    parent = mp.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="qoq-exit-with-parent", daemon=True).start()
+
+
 def _worker_init(task: str) -> None:
     global _WORKER_ENV
+    _exit_with_parent()
     import torch
 
     torch.set_num_threads(1)
@@ -137,7 +157,12 @@ class RolloutPool:
         futures = [self._pool.submit(_worker_run, str(checkpoint), c, horizon, record) for c in chunks]
         parts = {}
         for f in tqdm(futures, desc="rollouts", disable=not progress, unit="chunk"):
-            r = f.result()
+            while True:  # (timed: a Ctrl-C / SIGTERM the kernel hands to another thread waited for the chunk)
+                try:
+                    r = f.result(timeout=0.5)
+                    break
+                except TimeoutError:
+                    continue
             for k, s in enumerate(r.init_seeds):
                 parts[s] = (r.success[k], r.steps[k], r.trajectories[k] if record else None)
         seeds = list(map(int, init_seeds))

@@ -17,6 +17,8 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
+import threading
 import warnings
 from typing import Sequence
 
@@ -166,13 +168,41 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
         raise InvalidInput("num_workers and trajectories_per_block must be >= 1")
     if aggregate not in ("max", "mean"):
         raise InvalidInput(f"aggregate must be 'max' or 'mean', got {aggregate!r}")
-    if not ray.is_initialized():
+    if ray.is_initialized():
+        return _score_on(ray, index_dir, trajectories, aggregate, num_workers, batch_size, checkpoint,
+                         trajectories_per_block, threads_per_worker, num_gpus)
+    # Ray started here is shut down here, and a SIGTERM ends the work as Ctrl-C does: Ray's own handler
+    # exited 15 or aborted (134) with a C++ stack dump, and left its dashboard and runtime-env agents running
+    main = threading.current_thread() is threading.main_thread()
+    before = signal.getsignal(signal.SIGTERM) if main else None
+    try:
         if os.environ.get("RAY_ADDRESS"):  # a running cluster (`ray start`): join it; its size is its own
             check_ray_address(os.environ["RAY_ADDRESS"])
             ray.init(log_to_driver=False, configure_logging=False)
         else:
             ray.init(num_cpus=max(num_workers, os.cpu_count() or 1), include_dashboard=False,
                      log_to_driver=False, configure_logging=False)
+        if main:
+            signal.signal(signal.SIGTERM, _terminate_as_interrupt)
+        return _score_on(ray, index_dir, trajectories, aggregate, num_workers, batch_size, checkpoint,
+                         trajectories_per_block, threads_per_worker, num_gpus)
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+        if main:
+            signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
+
+
+def _terminate_as_interrupt(*_) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # (repeats: ignored while Ray shuts down)
+    raise KeyboardInterrupt
+
+
+def _score_on(ray, index_dir: str | os.PathLike, trajectories: list[Trajectory], aggregate: Aggregate,
+              num_workers: int, batch_size: int, checkpoint: str | None, trajectories_per_block: int,
+              threads_per_worker: int, num_gpus: float | None) -> np.ndarray:
+    from .engine import warn_zero_gradients
+
     if num_gpus is None:
         num_gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
     blocks = ray.data.from_items(_blocks(trajectories, trajectories_per_block))

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import zarr
 
+from thread_signal import needs_tgkill
 from server_fixtures import OBS_DIM, ACT_DIM, InProcess, artefacts, server  # noqa: F401
 
 OK = ([0.0] * OBS_DIM, [0.0] * ACT_DIM)
@@ -289,37 +290,28 @@ def test_a_replay_waits_for_a_stream_slot_longer_than_its_give_up_time_while_oth
         srv.close()
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or __import__("platform").machine() not in ("x86_64", "aarch64"),
-                    reason="tgkill: a signal to one thread (Linux, x86_64 or aarch64)")
+@needs_tgkill
 def test_qoq_stream_stops_on_a_ctrl_c_handed_to_a_station_thread(server, artefacts, tmp_path):
     """The replay's main thread joined its stations untimed, and Python runs a signal's handler in the main
     thread once it wakes: a SIGINT the kernel handed to a station's thread went unseen until every demo was
     streamed. Sent with tgkill to a thread other than the main one."""
-    import ctypes
-    import os
-    import platform
     import signal
+
+    from thread_signal import other_threads, qoq_taking_sigint, signal_other_thread
 
     from qoq.indexer.storage import write_zarr
 
     arch = write_zarr(tmp_path / "a.zarr", artefacts.trajectories[:4])
-    p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "stream", "--server", server.addr, "--archive", str(arch),
-                          "--hz", "1", "--stations", "2", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    # (SIG_DFL: a job started in the background by a shell, as CI may be, ignores SIGINT, and Python keeps it so)
+    p = subprocess.Popen(qoq_taking_sigint("stream", "--server", server.addr, "--archive", str(arch), "--hz", "1",
+                                           "--stations", "2", "--quiet"),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
-        while server.client.info().n_stored_pairs < 2 and time.monotonic() < deadline:  # streaming (1 Hz: 32 s)
+        while (server.client.info().n_stored_pairs < 2 or not other_threads(p.pid, signal.SIGINT)) \
+                and time.monotonic() < deadline and p.poll() is None:  # streaming (1 Hz: 32 s), stations up
             time.sleep(0.2)
-
-        def takes_sigint(tid: int) -> bool:
-            status = open(f"/proc/{p.pid}/task/{tid}/status").read()
-            return not int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith("SigBlk:")), 16) & 2
-
-        others = [int(t) for t in os.listdir(f"/proc/{p.pid}/task") if int(t) != p.pid and takes_sigint(int(t))]
-        assert others
-        libc = ctypes.CDLL(None, use_errno=True)
-        assert libc.syscall({"x86_64": 234, "aarch64": 131}[platform.machine()], p.pid, others[0], signal.SIGINT) == 0
+        assert p.poll() is None, p.stderr.read()[-2000:]
+        signal_other_thread(p.pid, signal.SIGINT)
         t0 = time.monotonic()
         assert p.wait(timeout=60) == 130 and "interrupted" in p.stderr.read()
         assert time.monotonic() - t0 < 6  # (at once; it was seen when the replay ended, ~30 s later)

@@ -19,11 +19,15 @@ def cluster():
 
     before = os.environ.get("PYTHONPATH")  # (the workers import tests/ray_fault_policy.py)
     os.environ["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), *([before] if before else [])])
-    try:
+    import signal
+
+    term = signal.getsignal(signal.SIGTERM)  # (ray.init's handler outlives ray.shutdown: a later test's SIGTERM
+    try:                                      #  to itself ended pytest instead of the code under test)
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
         yield
         ray.shutdown()
     finally:
+        signal.signal(signal.SIGTERM, term)
         if before is None:
             os.environ.pop("PYTHONPATH", None)
         else:
@@ -161,3 +165,60 @@ def test_a_worker_error_is_named_by_the_error_that_ended_the_block():
             "ray.exceptions.UserCodeException: UDF failed to process a data block.\n")
     msg = _worker_failure(ray, Exception(text), 2)
     assert msg.startswith("a Ray worker failed: MemoryError: injected"), msg
+
+
+def test_a_sigterm_ends_a_ray_rank_as_ctrl_c_does_and_leaves_no_ray_process(tmp_path):
+    """Ray's own SIGTERM handler exited 15, or aborted (134) with a C++ stack dump, and left its dashboard and
+    runtime-env agents running (4 of 6 runs: a review); the Ray QoQ started is now shut down."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    import uuid
+    from pathlib import Path
+
+    from server_fixtures import build_artefacts
+
+    art = build_artefacts(tmp_path / "art")
+    write_zarr(tmp_path / "big.zarr", synthetic_trajectories(400, seed=1, t=40))
+    mark = uuid.uuid4().hex
+
+    def ours() -> list[int]:  # processes of this run: the marker is in their environment
+        pids = []
+        for d in Path("/proc").iterdir():
+            try:
+                if d.name.isdigit() and f"QOQ_TEST_MARK={mark}".encode() in (d / "environ").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+        return pids
+
+    env = {**os.environ, "QOQ_TEST_MARK": mark}
+    env.pop("RAY_ADDRESS", None)
+    p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "rank", "--index", str(art.index), "--archive",
+                          str(tmp_path / "big.zarr"), "--out", str(tmp_path / "r.csv"), "--engine", "ray",
+                          "--block-size", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and len(ours()) < 4 and p.poll() is None:  # (Ray's processes are up)
+            time.sleep(0.2)
+        time.sleep(3.0)
+        assert p.poll() is None, p.stderr.read()[-2000:]
+        p.send_signal(signal.SIGTERM)
+        rc, err = p.wait(90), p.stderr.read()
+        assert rc == 130 and "qoq rank: interrupted" in err and "SIGTERM received" not in err, (rc, err[-2000:])
+        end = time.monotonic() + 30
+        while ours() and time.monotonic() < end:
+            time.sleep(0.5)
+        left = [Path(f"/proc/{q}/cmdline").read_bytes().replace(b"\0", b" ")[:80] for q in ours()]
+        assert not left, left
+        assert not (tmp_path / "r.csv").exists()
+    finally:
+        if p.poll() is None:
+            p.kill()
+        for q in ours():
+            try:
+                os.kill(q, signal.SIGKILL)
+            except OSError:
+                pass
