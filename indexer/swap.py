@@ -72,6 +72,9 @@ def recover_swap(path: str | os.PathLike, is_whole: Callable[[Path], bool]) -> b
     return False
 
 
+_ABANDONED: list[int] = []  # lock fds of interrupted writers' temp folders: held until the process exits
+
+
 @contextmanager
 def temp_dir(path: Path) -> Iterator[Path]:
     """A new folder ``.<name>.<random>`` beside ``path`` for a writer to fill and :func:`swap_in`, held by an
@@ -120,11 +123,22 @@ def temp_dir(path: Path) -> Iterator[Path]:
             if not tmp.exists():
                 break
         # Interrupted (Ctrl-C, SIGTERM), another thread may go on writing into it -- zarr's event loop, whose
-        # wait the interrupt ended, makes the folder again for its next chunk -- so its lock file stays: a
-        # later writer's remove_stale takes both once this process is gone (a lock alone, just the file)
-        if not tmp.exists() and not interrupted and _same_file(fd, lock):
-            lock.unlink(missing_ok=True)
-        os.close(fd)
+        # wait the interrupt ended, makes the folder again for its next chunk -- so its lock stays, held (the fd
+        # open) until this process is gone: then a later writer's remove_stale takes folder and lock
+        if interrupted and not _is(path, st):  # (swapped in: its filling was over, no thread writes there)
+            _ABANDONED.append(fd)
+        else:
+            if not tmp.exists() and _same_file(fd, lock):
+                lock.unlink(missing_ok=True)
+            os.close(fd)
+
+
+def _is(path: Path, st: os.stat_result) -> bool:
+    try:
+        now = os.lstat(path)
+    except OSError:
+        return False
+    return (now.st_dev, now.st_ino) == (st.st_dev, st.st_ino)
 
 
 def _check_held(tmp: Path) -> None:

@@ -417,6 +417,7 @@ def test_a_temp_folder_another_thread_still_fills_after_an_interrupt_is_cleaned_
     """Ctrl-C during `qoq import`: zarr's event-loop thread went on writing chunks after the main thread's
     wait ended, the rmtree raced it and the lock file was deleted, so no later run removed the folder
     (63 MB left for good: a review). Its lock now stays while the folder does."""
+    import os
     import threading
     import time
 
@@ -448,8 +449,13 @@ def test_a_temp_folder_another_thread_still_fills_after_an_interrupt_is_cleaned_
     time.sleep(0.2)  # (the writer goes on: it makes the folder again)
     tmp = box["tmp"]
     assert tmp.with_name(tmp.name + ".lock").exists()  # (the folder may come back: its lock stays)
+    remove_stale(target)  # another writer while this process lives: the lock is held, the writing thread's
+    assert tmp.with_name(tmp.name + ".lock").exists()  # folder is left alone (it made it again, lockless)
     stop.set()
     th.join()
+    from qoq.indexer import swap
+
+    os.close(swap._ABANDONED.pop())  # (what this process's exit does)
     remove_stale(target)  # what the next writer of the path does first
     assert not tmp.exists() and not tmp.with_name(tmp.name + ".lock").exists()
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".store.zarr.")]
