@@ -70,9 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.add_argument("--rollout-horizon", type=positive_int, default=250, help="steps a rollout may take to succeed")
     pp.add_argument("--rollout-workers", type=positive_int, default=2, help="simulator processes for rollouts")
     pp.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer", help="built-in policy")
-    pp.add_argument("--width", type=positive_int, default=128, help="policy width (qoq train's default is 256)")
-    pp.add_argument("--history", type=positive_int, default=4,
-                    help="observation window (qoq train's transformer default is 8)")
+    pp.add_argument("--width", type=positive_int, default=128, help="policy width (qoq train's is 256)")
+    pp.add_argument("--history", type=positive_int, default=4, help="observation window (qoq train's transformer's is 8)")
     pp.add_argument("--train-steps", type=positive_int, default=2000, help="BC training steps per policy")
     pp.add_argument("--proj-dim", type=proj_dim, default=8192, help="OPORP bins k ('none' = exact)")
     pp.add_argument("--br-steps", type=positive_int, default=3000, help="Behavior Retrieval VAE training steps")

@@ -80,7 +80,11 @@ def test_serve_flags_that_would_be_ignored_are_refused_before_the_store_is_made(
     assert says in capsys.readouterr().err and not (tmp_path / "s").exists()
 
 
+IN_WORDS = ("--index-type", "--rate-burst")  # "exact flat (default)", "(default max(64, rate))"
+
+
 def test_every_option_has_help_and_a_default_it_does_not_state_is_shown():
+    """Each default is shown as its value (`eval paper --width`'s text named qoq train's 256, hiding its own 128)."""
     missing, unstated = [], []
 
     def walk(p: argparse.ArgumentParser, name: str) -> None:
@@ -93,8 +97,10 @@ def test_every_option_has_help_and_a_default_it_does_not_state_is_shown():
                 if not text:
                     missing.append(f"{name} {a.option_strings[0]}")
                 elif isinstance(a.default, (int, float, str)) and not isinstance(a.default, bool) \
-                        and "default" not in text:
-                    unstated.append(f"{name} {a.option_strings[0]}")
+                        and a.option_strings[0] not in IN_WORDS:
+                    shown = f"{a.default:g}" if isinstance(a.default, float) else str(a.default)
+                    if "default" not in text or shown not in text.split("default", 1)[1][:40]:
+                        unstated.append(f"{name} {a.option_strings[0]} ({a.default!r}: {text!r})")
 
     walk(build_parser(), "qoq")
     assert not missing and not unstated, (missing, unstated)
