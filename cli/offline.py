@@ -213,7 +213,7 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     _check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
     from qoq.server.storedir import inside_a_store
 
-    store = inside_a_store(Path(a.out).absolute())
+    store = inside_a_store(Path(a.out))
     if store is not None:  # (STORE/index replaced the store's own snapshot: its set was served, rescored)
         raise InvalidInput(f"{a.out} is inside the pair store {store}: a store keeps the validation set its scores "
                            "were computed with (change it with AddValidation / RemoveValidation); choose another --out")
@@ -329,7 +329,8 @@ def cmd_rank(a: argparse.Namespace) -> int:
         from qoq.indexer.ray_rank import rank_ray
 
         ranking, pair_scores = rank_ray(a.index, trajs, a.budget, a.aggregate, num_workers=a.num_workers or 2,
-                              batch_size=a.batch_size, checkpoint=a.checkpoint, trajectories_per_block=a.block_size or 16)
+                              batch_size=a.batch_size, checkpoint=a.checkpoint, trajectories_per_block=a.block_size or 16,
+                              own_ray=True)
     else:
         from qoq.indexer.engine import Engine
 

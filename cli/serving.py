@@ -130,9 +130,15 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
     done = threading.Event()
     if a.stop_on_stdin_eof:  # (from the start: a supervisor killed while the index loads)
+        try:
+            stdin = sys.stdin.fileno()
+            os.fstat(stdin)
+        except (AttributeError, ValueError, OSError):  # (fd 0 closed: the watcher died, the server ran on)
+            raise InvalidInput("--stop-on-stdin-eof: this process has no stdin to watch (fd 0 is closed)") from None
+
         def watch_stdin() -> None:
             try:  # (os.read, not sys.stdin: a daemon thread inside a buffered read aborted the exit, SIGABRT)
-                while os.read(sys.stdin.fileno(), 4096):
+                while os.read(stdin, 4096):
                     pass
             except (OSError, ValueError):
                 pass

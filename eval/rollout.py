@@ -148,6 +148,7 @@ class RolloutPool:
     def run(self, checkpoint: str, init_seeds: list[int], horizon: int | None = None, record: bool = False,
             progress: bool = True) -> RolloutResult:
         import time
+        from concurrent.futures import wait
 
         from tqdm.auto import tqdm
 
@@ -157,12 +158,9 @@ class RolloutPool:
         futures = [self._pool.submit(_worker_run, str(checkpoint), c, horizon, record) for c in chunks]
         parts = {}
         for f in tqdm(futures, desc="rollouts", disable=not progress, unit="chunk"):
-            while True:  # (timed: a Ctrl-C / SIGTERM the kernel hands to another thread waited for the chunk)
-                try:
-                    r = f.result(timeout=0.5)
-                    break
-                except TimeoutError:
-                    continue
+            while not wait([f], timeout=0.5).done:  # (timed: a Ctrl-C / SIGTERM the kernel hands to another
+                pass                                  #  thread waited for the chunk)
+            r = f.result()
             for k, s in enumerate(r.init_seeds):
                 parts[s] = (r.success[k], r.steps[k], r.trajectories[k] if record else None)
         seeds = list(map(int, init_seeds))

@@ -97,9 +97,10 @@ class Engine:
 
     @classmethod
     def load(cls, index_dir: str | os.PathLike, batch_size: int = 64, device: str | None = None,
-             checkpoint: str | None = None) -> "Engine":
-        """Reopen a saved index with its policy. The checkpoint must still hash to the recorded digest."""
-        index = ValidationIndex.load(index_dir)
+             checkpoint: str | None = None, verify: bool = True) -> "Engine":
+        """Reopen a saved index with its policy. The checkpoint must still hash to the recorded digest.
+        ``verify=False`` skips the index files' checksums (see :func:`qoq.indexer.snapshot.load`)."""
+        index = ValidationIndex.load(index_dir, verify=verify)
         meta = index.meta
         cfg = FeaturizerConfig.from_dict(meta["featurizer"])
         ckpt = checkpoint or meta["checkpoint"]
@@ -123,10 +124,14 @@ class Engine:
                                  f"index's configuration (hash {feat.config_hash} != {index.config_hash})")
         drawn = feat.projector.digest() if feat.projector is not None else ""
         if meta.get("projection_digest") and drawn != meta["projection_digest"]:  # (indexes before: not recorded)
-            raise ConfigMismatch(f"{index_dir}: this torch {torch.__version__} draws another OPORP projection from seed "
-                                 f"{cfg.projector.seed} than the torch {meta.get('torch', '?')} that built the index "
-                                 f"(projection {drawn} != {meta['projection_digest']}): its vectors would not compare "
-                                 f"with new ones; use torch {meta.get('torch', '?')} or rebuild the index")
+            built = meta.get("torch", "?")
+            why = (f"this torch {torch.__version__} draws another OPORP projection from seed {cfg.projector.seed} than "
+                   f"the torch {built} that built the index" if built != torch.__version__ else
+                   f"the OPORP projection drawn from seed {cfg.projector.seed} differs from the one the index was built "
+                   f"with, under the same torch {built} (its manifest edited, or another build of torch)")
+            fix = f"use torch {built} or rebuild the index" if built != torch.__version__ else "rebuild the index"
+            raise ConfigMismatch(f"{index_dir}: {why} (projection {drawn} != {meta['projection_digest']}): its vectors "
+                                 f"would not compare with new ones; {fix}")
         return cls(feat, index, meta["policy"], str(ckpt))
 
     # ---- shapes --------------------------------------------------------------------------

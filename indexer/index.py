@@ -349,5 +349,5 @@ class ValidationIndex:
         return snapshot.read_config_hash(directory)
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, expect_hash: str | None = None) -> "ValidationIndex":
-        return snapshot.load(directory, expect_hash)
+    def load(cls, directory: str | os.PathLike, expect_hash: str | None = None, verify: bool = True) -> "ValidationIndex":
+        return snapshot.load(directory, expect_hash, verify)

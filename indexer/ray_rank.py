@@ -68,7 +68,7 @@ class _FeaturizeActor:
         from .engine import Engine
 
         torch.set_num_threads(max(1, threads))
-        self.engine = Engine.load(index_dir, batch_size, checkpoint=checkpoint)
+        self.engine = Engine.load(index_dir, batch_size, checkpoint=checkpoint, verify=False)  # (the driver checked it)
         self.aggregate = aggregate
 
     def __call__(self, batch: dict) -> dict:
@@ -154,8 +154,12 @@ def _worker_failure(ray, e: Exception, per_block: int) -> str:
 def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], aggregate: Aggregate = "max",
               num_workers: int = 2, batch_size: int = 64, checkpoint: str | None = None,
               trajectories_per_block: int = 16, threads_per_worker: int = 1,
-              num_gpus: float | None = None) -> np.ndarray:
-    """Pair scores of every pair of ``trajectories`` (concatenated in order), computed on Ray."""
+              num_gpus: float | None = None, own_ray: bool = False) -> np.ndarray:
+    """Pair scores of every pair of ``trajectories`` (concatenated in order), computed on Ray: the caller's
+    (``ray.init`` before), else one started here and left up for later calls. ``own_ray`` (the command line):
+    a Ray started here is shut down when the call ends, and a SIGTERM meanwhile ends the work as Ctrl-C does
+    -- Ray's own handler exited 15 or aborted (134) with a C++ stack dump, and left its dashboard and
+    runtime-env agents running."""
     ray = _ray()
     trajectories = list(trajectories)
     # on the driver first: a mismatched checkpoint or wrong dims are one clear error, not an actor's traceback
@@ -171,17 +175,14 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
     if ray.is_initialized():
         return _score_on(ray, index_dir, trajectories, aggregate, num_workers, batch_size, checkpoint,
                          trajectories_per_block, threads_per_worker, num_gpus)
-    # Ray started here is shut down here, and a SIGTERM ends the work as Ctrl-C does: Ray's own handler
-    # exited 15 or aborted (134) with a C++ stack dump, and left its dashboard and runtime-env agents running
+    if not own_ray:
+        _init(ray, num_workers)
+        return _score_on(ray, index_dir, trajectories, aggregate, num_workers, batch_size, checkpoint,
+                         trajectories_per_block, threads_per_worker, num_gpus)
     main = threading.current_thread() is threading.main_thread()
     before = signal.getsignal(signal.SIGTERM) if main else None
     try:
-        if os.environ.get("RAY_ADDRESS"):  # a running cluster (`ray start`): join it; its size is its own
-            check_ray_address(os.environ["RAY_ADDRESS"])
-            ray.init(log_to_driver=False, configure_logging=False)
-        else:
-            ray.init(num_cpus=max(num_workers, os.cpu_count() or 1), include_dashboard=False,
-                     log_to_driver=False, configure_logging=False)
+        _init(ray, num_workers)
         if main:
             signal.signal(signal.SIGTERM, _terminate_as_interrupt)
         return _score_on(ray, index_dir, trajectories, aggregate, num_workers, batch_size, checkpoint,
@@ -191,6 +192,15 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
             ray.shutdown()
         if main:
             signal.signal(signal.SIGTERM, before if before is not None else signal.SIG_DFL)
+
+
+def _init(ray, num_workers: int) -> None:
+    if os.environ.get("RAY_ADDRESS"):  # a running cluster (`ray start`): join it; its size is its own
+        check_ray_address(os.environ["RAY_ADDRESS"])
+        ray.init(log_to_driver=False, configure_logging=False)
+    else:
+        ray.init(num_cpus=max(num_workers, os.cpu_count() or 1), include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
 
 
 def _terminate_as_interrupt(*_) -> None:

@@ -81,6 +81,8 @@ def _sha256(path: Path) -> str:
 def _check_files(directory: Path, manifest: dict) -> None:
     """Each FAISS file hashes to what :func:`save` recorded (indexes saved before the field: unchecked): a
     flipped bit in a vector was read without a word, and scored pairs at 1e35."""
+    from .index import SETS
+
     files = manifest.get("files")
     if files is None:
         return
@@ -89,6 +91,8 @@ def _check_files(directory: Path, manifest: dict) -> None:
     for name, digest in files.items():
         f = directory / str(name)
         if not f.is_file():
+            if name not in {f"{s}.faiss" for s in SETS}:  # an IVF/HNSW accelerator: rebuilt at the first search
+                continue
             raise CorruptArtefact(f"{f}: index file is missing")
         if _sha256(f) != digest:
             raise CorruptArtefact(f"{f}: index file is damaged (its sha256 differs from the one saved in "
@@ -121,7 +125,9 @@ def read_config_hash(directory: str | os.PathLike) -> str:
     return str(_read_manifest(directory).get("config_hash", ""))
 
 
-def load(directory: str | os.PathLike, expect_hash: str | None = None) -> "ValidationIndex":
+def load(directory: str | os.PathLike, expect_hash: str | None = None, verify: bool = True) -> "ValidationIndex":
+    """``verify=False``: skip the files' sha256 (a process whose parent or driver loaded the same index just now:
+    the featurizer child, Ray actors)."""
     directory = Path(directory)
     recover(directory)
     mpath = directory / MANIFEST
@@ -129,11 +135,11 @@ def load(directory: str | os.PathLike, expect_hash: str | None = None) -> "Valid
         raise InvalidInput(f"{directory}: not a QoQ index (no {MANIFEST})")
     manifest = read_json(mpath, "manifest")
     try:
-        return _load(directory, mpath, manifest, expect_hash)
+        return _load(directory, mpath, manifest, expect_hash, verify)
     except (KeyError, TypeError, ValueError, AttributeError) as e:  # a manifest edited or cut short
         raise CorruptArtefact(f"{mpath}: corrupt manifest ({type(e).__name__}: {e})") from e
 
-def _load(directory: Path, mpath: Path, manifest: dict, expect_hash: str | None) -> "ValidationIndex":
+def _load(directory: Path, mpath: Path, manifest: dict, expect_hash: str | None, verify: bool = True) -> "ValidationIndex":
     from .index import SETS, IndexConfig, ValidationIndex, _Set  # (index.py delegates here)
 
     if manifest.get("format") != FORMAT:
@@ -144,7 +150,8 @@ def _load(directory: Path, mpath: Path, manifest: dict, expect_hash: str | None)
         icfg = IndexConfig.from_dict(manifest.get("index_config"))
     except (InvalidInput, TypeError) as e:
         raise CorruptArtefact(f"{mpath}: bad index_config ({e})") from e
-    _check_files(directory, manifest)
+    if verify:
+        _check_files(directory, manifest)
     out = ValidationIndex(manifest["dim"], manifest["config_hash"], manifest.get("meta"), icfg)
     out._next_id = manifest["next_id"]
     for name in SETS:

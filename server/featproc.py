@@ -127,7 +127,7 @@ def main(argv: list[str]) -> int:
     index, checkpoint, batch = argv[0], argv[1] or None, int(argv[2]) if len(argv) > 2 else 256
     r, w = sys.stdin.fileno(), sys.stdout.fileno()
     sys.stdout = sys.stderr  # nothing else may write to the frame pipe
-    eng = Engine.load(index, batch_size=batch, checkpoint=checkpoint)
+    eng = Engine.load(index, batch_size=batch, checkpoint=checkpoint, verify=False)  # (the server checked it)
     eng.warm_up()  # before announcing itself: until then the server featurizes in process
     try:
         _serve(eng, r, w)

@@ -46,9 +46,16 @@ def _store_snapshot(index_dir: Path) -> bool:
 
 
 def inside_a_store(path: Path) -> Path | None:
-    """The pair store ``path`` is, or lies in (a folder holding a store's ``state.json``), or None."""
+    """The pair store ``path`` is, or lies in (a folder holding a readable store ``state.json``), or None."""
+    import json
+
+    path = Path(os.path.abspath(path))  # (``..`` resolved as the shell would: ``--out ../ix`` from inside a store)
     for d in (path, *path.parents):
-        if (d / STATE).is_file() and _store_state(d / STATE):
+        try:
+            state = json.loads((d / STATE).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(state, dict) and str(state.get("format", "")).startswith("qoq.pair_store/"):
             return d
     return None
 

@@ -64,7 +64,15 @@ def test_an_index_refuses_a_torch_that_draws_another_projection_from_its_seed(ar
     monkeypatch.setattr(torch, "randperm", lambda n, generator=None: real(n, generator=generator).flip(0))
     assert main(["rank", "--index", str(d / "ix"), "--archive", str(d / "train.zarr"), "--out", str(d / "r2.csv")]) == 2
     err = capsys.readouterr().err
-    assert "draws another OPORP projection from seed 0" in err and "rebuild the index" in err, err
+    assert "differs from the one the index was built with, under the same torch" in err and "rebuild the index" in err
+    import json
+
+    m = json.loads((d / "ix" / "index.json").read_text())
+    m["meta"]["torch"] = "1.0.0"  # (as an index another torch built records)
+    (d / "ix" / "index.json").write_text(json.dumps(m))
+    assert main(["rank", "--index", str(d / "ix"), "--archive", str(d / "train.zarr"), "--out", str(d / "r2.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "draws another OPORP projection from seed 0 than the torch 1.0.0" in err and "use torch 1.0.0" in err, err
     assert not (d / "r2.csv").exists()
 
 

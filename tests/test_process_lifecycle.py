@@ -15,6 +15,8 @@ import pytest
 from server_fixtures import artefacts  # noqa: F401
 from thread_signal import needs_tgkill, qoq_taking_sigint, signal_other_thread
 
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc, mkfifo: Linux")
+
 
 def _alive(pid: int) -> bool:
     try:
@@ -154,3 +156,13 @@ def test_connect_sees_a_ctrl_c_handed_to_another_thread_while_it_waits_for_a_ser
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     assert _interrupted_within(["top", "--server", f"127.0.0.1:{port}"], 3, settle=2.5) < 3
+
+
+def test_stop_on_stdin_eof_without_a_stdin_is_refused_before_a_store_is_made(artefacts, tmp_path):
+    """fd 0 closed: the watching thread died with an AttributeError traceback and the server ran on."""
+    code = ("import os, subprocess, sys; os.close(0); "
+            f"sys.exit(subprocess.run([sys.executable, '-m', 'qoq.cli', 'serve', '--index', {str(artefacts.index)!r}, "
+            f"'--store', {str(tmp_path / 's')!r}, '--insecure', '--stop-on-stdin-eof']).returncode)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no stdin to watch (fd 0 is closed)" in r.stderr, r.stderr[-2000:]
+    assert not (tmp_path / "s").exists()

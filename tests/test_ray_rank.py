@@ -167,6 +167,7 @@ def test_a_worker_error_is_named_by_the_error_that_ended_the_block():
     assert msg.startswith("a Ray worker failed: MemoryError: injected"), msg
 
 
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="reads /proc")
 def test_a_sigterm_ends_a_ray_rank_as_ctrl_c_does_and_leaves_no_ray_process(tmp_path):
     """Ray's own SIGTERM handler exited 15, or aborted (134) with a C++ stack dump, and left its dashboard and
     runtime-env agents running (4 of 6 runs: a review); the Ray QoQ started is now shut down."""
@@ -222,3 +223,42 @@ def test_a_sigterm_ends_a_ray_rank_as_ctrl_c_does_and_leaves_no_ray_process(tmp_
                 os.kill(q, signal.SIGKILL)
             except OSError:
                 pass
+
+
+def test_a_library_caller_keeps_the_ray_score_ray_started_and_the_command_line_does_not(tmp_path, monkeypatch):
+    """score_ray shut down a Ray it started after every call (a review): a library caller paid Ray's start at each
+    call and found it down afterwards. Only own_ray (qoq rank --engine ray) shuts it down, and takes SIGTERM."""
+    import signal
+    import types
+
+    from qoq.indexer import ray_rank
+    from server_fixtures import build_artefacts
+
+    art = build_artefacts(tmp_path)
+    up, events = [False], []
+
+    class Scored(Exception):
+        pass
+
+    def init(**kw):
+        up[0] = True
+        events.append(("init", signal.getsignal(signal.SIGTERM) is ray_rank._terminate_as_interrupt))
+
+    def score_on(*a, **kw):
+        events.append(("score", signal.getsignal(signal.SIGTERM) is ray_rank._terminate_as_interrupt))
+        raise Scored
+
+    fake = types.SimpleNamespace(is_initialized=lambda: up[0], init=init,
+                                 shutdown=lambda: (events.append(("shutdown", None)), up.__setitem__(0, False)))
+    monkeypatch.setattr(ray_rank, "_ray", lambda: fake)
+    monkeypatch.setattr(ray_rank, "_score_on", score_on)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Scored):
+        ray_rank.score_ray(art.index, art.trajectories[:2])
+    assert events == [("init", False), ("score", False)] and up[0]  # (left up, the caller's SIGTERM untouched)
+    up[0], events[:] = False, []
+    with pytest.raises(Scored):
+        ray_rank.score_ray(art.index, art.trajectories[:2], own_ray=True)
+    assert events == [("init", False), ("score", True), ("shutdown", None)] and not up[0]
+    assert signal.getsignal(signal.SIGTERM) is before

@@ -7,6 +7,7 @@ from __future__ import annotations
 import errno
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -117,3 +118,44 @@ def test_a_disk_full_while_the_first_pair_creates_the_arrays_passes_when_there_i
         assert r.n_pairs == 1
     finally:
         sc.close()
+
+
+def test_an_index_without_its_accelerator_file_loads_and_rebuilds_it(tmp_path):
+    """The checksums named the IVF/HNSW file too, so an index missing it was refused, where it had been rebuilt
+    from the vectors at the first search (a review)."""
+    import numpy as np
+
+    from qoq.indexer.index import IndexConfig, ValidationIndex
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(60, 8)).astype(np.float32)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    ix = ValidationIndex(8, "h", {}, IndexConfig("hnsw", hnsw_m=8))
+    ix.add(v, "val_0")
+    ix.rebuild()
+    ix.save(tmp_path / "ix")
+    want = ValidationIndex.load(tmp_path / "ix").max_ip(v[:3])
+    ann = tmp_path / "ix" / "positive.hnsw.faiss"
+    assert ann.exists()
+    ann.unlink()
+    np.testing.assert_allclose(ValidationIndex.load(tmp_path / "ix").max_ip(v[:3]), want, atol=1e-6)
+    (tmp_path / "ix" / "positive.faiss").unlink()  # (the vectors themselves: refused)
+    with pytest.raises(CorruptArtefact, match="positive.faiss: index file is missing"):
+        ValidationIndex.load(tmp_path / "ix")
+
+
+def test_inside_a_store_resolves_dotdot_and_takes_only_a_store_state(tmp_path, monkeypatch):
+    """`--out ../ix` from inside a store was refused as inside it; an empty state.json of a project folder was
+    taken for a store's (a review)."""
+    from qoq.server.storedir import inside_a_store
+
+    s = tmp_path / "store"
+    (s / "index").mkdir(parents=True)
+    (s / "state.json").write_text(json.dumps({"format": "qoq.pair_store/3"}))
+    assert inside_a_store(s / "index") == s and inside_a_store(s / "x" / "y") == s
+    monkeypatch.chdir(s)
+    assert inside_a_store(Path("../ix")) is None and inside_a_store(Path("index")) == s
+    proj = tmp_path / "project"
+    proj.mkdir()
+    (proj / "state.json").write_text("")
+    assert inside_a_store(proj / "ix") is None
