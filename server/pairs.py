@@ -81,6 +81,8 @@ class ScoredPairs:
         st = self.store.state
         version = max(st.maxes_version, self.engine.index.meta.get("store_version", 0)) + 1
         self.engine.index.meta["store_version"] = version
+        if st.store_id:
+            self.engine.index.meta["store_id"] = st.store_id
         self.engine.index.save(self.store.index_dir)
         self.store.rewrite_maxes(self._pos.data, self._neg.data)
         st.maxes_version = version

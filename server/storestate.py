@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +28,7 @@ class StoreState:
     discarded: list[str] = field(default_factory=list)  # DiscardTrajectory'd: their rows stay, out of rankings
     maxes_version: int = 0           # equals the index snapshot's meta['store_version'] when in sync
     index_digest: dict = field(default_factory=dict)  # sha256 of each index snapshot file at that version
+    store_id: str = ""  # random, fixed at creation; every snapshot of this store carries it ("": a store before it)
 
 
 def state_checksum(d: dict) -> str:
@@ -40,7 +42,7 @@ def read_state(spath: Path, directory: Path, config_hash: str, dim: int) -> tupl
     """``(format, state)`` of the store at ``directory`` (a fresh state when ``spath`` is absent);
     refuses another config hash or vector dim, and a state that is not a pair store's."""
     if not spath.exists():
-        return FORMAT, StoreState(config_hash, dim)
+        return FORMAT, StoreState(config_hash, dim, store_id=secrets.token_hex(8))
     raw = read_json(spath, "store state")
     if not isinstance(raw, dict):  # (valid JSON, not an object: was a TypeError traceback)
         raise CorruptArtefact(f"{spath}: not a QoQ pair store (its state is not a JSON object)")
@@ -75,13 +77,19 @@ def check_index(index_dir: Path, state: StoreState) -> None:
     older than the commit, or none (an index ``qoq index build`` wrote there, a backup restored), is
     not the set the stored scores were computed with."""
     want = state.index_digest
-    if not want and not state.maxes_version:
+    if not want and not state.maxes_version and not state.store_id:
         return
     manifest = index_dir / "index.json"
     try:
-        version = json.loads(manifest.read_text())["meta"].get("store_version", 0)
+        meta = json.loads(manifest.read_text())["meta"]
+        version, owner = meta.get("store_version", 0), meta.get("store_id")
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         raise CorruptArtefact(f"{manifest}: unreadable index manifest ({e})") from e
+    if state.store_id and owner != state.store_id:  # (a newer one passed as a crash inside a snapshot)
+        whose = f"store {owner}'s" if owner else "no store's (an index another tool wrote)"
+        raise CorruptArtefact(f"{index_dir}: this validation snapshot is {whose}, not this store's "
+                              f"({state.store_id}): it is not the set the stored scores were computed with; put the "
+                              "store's own snapshot back, or start a new --store")
     if not isinstance(version, int) or version < state.maxes_version:  # (it was served as the store's own)
         what = f"version {version}, older than" if isinstance(version, int) and version else "none of"
         raise CorruptArtefact(f"{index_dir}: this validation snapshot is {what} the store's last commit "

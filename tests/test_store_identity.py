@@ -46,11 +46,14 @@ def test_an_index_built_into_a_store_is_refused_and_one_put_there_is_not_served(
     assert json.loads((store / "index/index.json").read_text()) == before
     # the same index put there by hand (cp -r): refused at the open, not adopted
     assert main(build + [str(tmp_path / "foreign_ix")]) == 0
+    shutil.copytree(store / "index", tmp_path / "own_snapshot")
     shutil.rmtree(store / "index")
     shutil.copytree(tmp_path / "foreign_ix", store / "index")
-    with pytest.raises(CorruptArtefact, match="none of the store's last commit .version 2.: it is not the set"):
+    with pytest.raises(CorruptArtefact, match="this validation snapshot is no store's .an index another tool wrote."):
         LiveScorer(Engine.load(artefacts.index), str(store))
-    # ... and an older snapshot of the store itself (a backup restored)
+    # ... an older snapshot of the store itself (a backup restored)
+    shutil.rmtree(store / "index")
+    shutil.copytree(tmp_path / "own_snapshot", store / "index")
     old = json.loads((store / "index/index.json").read_text())
     old["meta"]["store_version"] = 1
     (store / "index/index.json").write_text(json.dumps(old))
@@ -159,3 +162,45 @@ def test_inside_a_store_resolves_dotdot_and_takes_only_a_store_state(tmp_path, m
     proj.mkdir()
     (proj / "state.json").write_text("")
     assert inside_a_store(proj / "ix") is None
+
+
+def test_a_newer_snapshot_of_another_store_is_not_taken_for_a_crash_inside_this_ones(artefacts, store, tmp_path):
+    """A snapshot whose version is past the store's commit is what a kill between a snapshot and its commit
+    leaves, so one copied from another store (same config, more validation changes) was served as this one's
+    (the diff review). Each store has a random id that its snapshots carry."""
+    other = tmp_path / "other"
+    sc = LiveScorer(Engine.load(artefacts.index), str(other))
+    for k in range(3):  # (version 4: past this store's 2)
+        sc.add_validation("positive", synth(1, True, seed=90 + k, prefix=f"o{k}")[0])
+    sc.close()
+    ids = {json.loads((s / "state.json").read_text())["store_id"] for s in (store, other)}
+    assert len(ids) == 2 and "" not in ids
+    shutil.rmtree(store / "index")
+    shutil.copytree(other / "index", store / "index")
+    with pytest.raises(CorruptArtefact, match="this validation snapshot is store [0-9a-f]{16}'s, not this store's"):
+        LiveScorer(Engine.load(artefacts.index), str(store))
+
+
+def test_a_store_written_before_store_ids_opens_and_keeps_none(artefacts, store):
+    """Stores QoQ wrote before the id: no id in state.json nor in their snapshots; they open as before."""
+    st = json.loads((store / "state.json").read_text())
+    from qoq.server.storestate import CHECKSUM, state_checksum
+
+    st.pop(CHECKSUM)
+    st.pop("store_id")
+    st[CHECKSUM] = state_checksum({k: v for k, v in st.items()})
+    (store / "state.json").write_text(json.dumps(st))
+    m = json.loads((store / "index/index.json").read_text())
+    m["meta"].pop("store_id")
+    (store / "index/index.json").write_text(json.dumps(m))
+    st_digest = __import__("qoq.server.storestate", fromlist=["index_digest"]).index_digest(store / "index")
+    st = json.loads((store / "state.json").read_text())
+    st.pop(CHECKSUM)
+    st["index_digest"] = st_digest
+    st[CHECKSUM] = state_checksum(st)
+    (store / "state.json").write_text(json.dumps(st))
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        assert sc.store.state.store_id == "" and sc.store.state.n_pairs > 0
+    finally:
+        sc.close()
