@@ -103,8 +103,11 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
     from qoq.indexer.errors import InvalidInput
 
-    if a.featurizer_threads is not None and a.featurizer_process == "off":  # (ignored without a word)
-        raise InvalidInput("--featurizer-threads sets the featurizer child's threads: not with --featurizer-process off")
+    child = a.featurizer_process == "on" or (a.featurizer_process == "auto" and (os.cpu_count() or 1) >= 2)
+    if a.featurizer_threads is not None and not child:  # (ignored without a word)
+        why = "--featurizer-process off" if a.featurizer_process == "off" else \
+            "this 1-CPU machine, where --featurizer-process auto starts none (pass --featurizer-process on)"
+        raise InvalidInput(f"--featurizer-threads sets the featurizer child's threads: there is no child with {why}")
     if a.rate_burst and not a.rate_limit:
         raise InvalidInput("--rate-burst sizes the --rate-limit token bucket: it needs --rate-limit")
     cfg = ServerConfig(host=a.host, port=a.port, tls_cert=a.tls_cert, tls_key=a.tls_key,
@@ -113,8 +116,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
                        max_queue=a.max_queue, max_batch=a.max_batch, budget=a.budget,
                        archive_roots=tuple(a.archive_root), max_pairs_per_call=a.max_pairs_per_call,
                        rate_limit=a.rate_limit, rate_burst=a.rate_burst,
-                       featurizer_process=a.featurizer_process == "on" or (a.featurizer_process == "auto"
-                                                                           and (os.cpu_count() or 1) >= 2),
+                       featurizer_process=child,
                        featurizer_threads=a.featurizer_threads or 1, fsync=a.fsync)
     if a.aio is not None:
         cfg = dataclasses.replace(cfg, aio=a.aio)

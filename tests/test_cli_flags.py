@@ -72,7 +72,7 @@ def test_a_budget_above_the_archive_is_refused(trained, capsys):
 
 
 @pytest.mark.parametrize("extra, says", [
-    (["--featurizer-process", "off", "--featurizer-threads", "4"], "not with --featurizer-process off"),
+    (["--featurizer-process", "off", "--featurizer-threads", "4"], "there is no child with --featurizer-process off"),
     (["--rate-burst", "10"], "--rate-burst sizes the --rate-limit token bucket: it needs --rate-limit")])
 def test_serve_flags_that_would_be_ignored_are_refused_before_the_store_is_made(tmp_path, capsys, extra, says):
     assert main(["serve", "--index", str(tmp_path / "ix"), "--store", str(tmp_path / "s"), "--insecure",
@@ -126,3 +126,14 @@ def test_a_folder_given_as_an_hdf5_file_and_an_empty_store_streamed_say_so_in_on
     g.create_array("meta/episode_ends", data=np.zeros((0,), np.int64))
     with pytest.raises(ArchiveError, match="meta/episode_ends is empty: the archive holds no episodes"):
         read_demos(tmp_path / "empty.zarr")
+
+
+def test_featurizer_threads_on_a_one_cpu_machine_where_auto_starts_no_child_are_refused(tmp_path, capsys,
+                                                                                        monkeypatch):
+    import os
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert main(["serve", "--index", str(tmp_path / "ix"), "--store", str(tmp_path / "s"), "--insecure",
+                 "--featurizer-threads", "2"]) == 2
+    assert "no child with this 1-CPU machine, where --featurizer-process auto starts none" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
