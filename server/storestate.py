@@ -68,7 +68,28 @@ def read_state(spath: Path, directory: Path, config_hash: str, dim: int) -> tupl
 
 
 def index_digest(index_dir: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(index_dir.iterdir()) if p.is_file()}
+    """sha256 of each file of the snapshot. A FAISS file whose digest its manifest records (indexes since
+    2026-12-24) takes that digest rather than being read again: the manifest itself is hashed here, and the
+    load checks each file against it, so a changed file is still found -- and a snapshot of several GB is
+    not read twice at every validation change and start (nor whole into memory, as ``read_bytes`` did)."""
+    try:
+        files = json.loads((index_dir / "index.json").read_text()).get("files") or {}
+    except (OSError, ValueError, AttributeError):
+        files = {}
+    out = {}
+    for p in sorted(index_dir.iterdir()):
+        if p.is_file():
+            claimed = files.get(p.name) if isinstance(files, dict) else None
+            out[p.name] = claimed if isinstance(claimed, str) and p.name != "index.json" else _sha256(p)
+    return out
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def check_index(index_dir: Path, state: StoreState) -> None:
