@@ -319,3 +319,18 @@ def test_an_input_changed_in_place_after_a_selected_layer_used_it_turns_the_fast
     s = GradSampler(pol, names, supported_modules(pol, names))
     with pytest.raises(InputModified, match="input is changed in place"):
         s(torch.randn(4, 1, 3), torch.randn(4, 2))
+
+
+def test_a_qoq_checkpoint_given_to_ones_own_factory_names_the_built_in_it_is(tmp_path, monkeypatch):
+    """The README's factory given `qoq train`'s checkpoint failed with three lines of torch's missing and
+    unexpected keys ("format", "policy", "state_dict", ...) and no word of what the file is (an adopter's review)."""
+    from qoq.indexer.policies import build, save_checkpoint
+    from qoq.indexer.policies.registry import load_policy
+
+    ck = save_checkpoint(build("mlp", obs_dim=5, action_dim=2, hidden=8), tmp_path / "p.pt")
+    (tmp_path / "mine.py").write_text(
+        "import torch\nfrom torch import nn\n"
+        "def load(path):\n    m = nn.Linear(5, 2)\n    m.load_state_dict(torch.load(path, weights_only=True))\n    return m\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(InvalidInput, match=r"is a checkpoint qoq train wrote, of a 'mlp' policy: --policy mlp"):
+        load_policy("mine:load", ck)

@@ -116,7 +116,10 @@ def load_policy(spec: str, checkpoint: str | Path) -> nn.Module:
     try:
         policy = factory(str(checkpoint))
     except Exception as e:  # the user's code: say whose and what, not a traceback through ours
-        raise InvalidInput(f"policy factory {spec!r} failed on {checkpoint}: {type(e).__name__}: {e}") from e
+        saved = _saved(checkpoint)  # (a qoq train checkpoint given to one's own factory: torch's missing keys only)
+        hint = (f" ({checkpoint} is a checkpoint qoq train wrote, of a {saved.get('policy')!r} policy: "
+                f"--policy {saved.get('policy')})" if saved else "")
+        raise InvalidInput(f"policy factory {spec!r} failed on {checkpoint}: {type(e).__name__}: {e}{hint}") from e
     if not isinstance(policy, nn.Module) or not callable(getattr(policy, "per_sample_loss", None)):
         raise InvalidInput(f"{spec} returned {type(policy).__name__}, not an nn.Module with per_sample_loss(obs, action)")
     return policy.eval()
