@@ -182,6 +182,8 @@ def score_ray(index_dir: str | os.PathLike, trajectories: Sequence[Trajectory], 
     main = threading.current_thread() is threading.main_thread()
     before = signal.getsignal(signal.SIGTERM) if main else None
     try:
+        if main:  # (before ray.init too, which puts its own in, and again after it)
+            signal.signal(signal.SIGTERM, _terminate_as_interrupt)
         _init(ray, num_workers)
         if main:
             signal.signal(signal.SIGTERM, _terminate_as_interrupt)

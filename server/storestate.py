@@ -98,8 +98,8 @@ def check_index(index_dir: Path, state: StoreState) -> None:
     older than the commit, or none (an index ``qoq index build`` wrote there, a backup restored), is
     not the set the stored scores were computed with."""
     want = state.index_digest
-    if not want and not state.maxes_version and not state.store_id:
-        return
+    if not want and not state.maxes_version:  # (no snapshot committed yet: one left by a store that died between
+        return                                #  its first snapshot and commit is taken, its id replaced at the next)
     manifest = index_dir / "index.json"
     try:
         meta = json.loads(manifest.read_text())["meta"]

@@ -185,11 +185,12 @@ def test_a_sigterm_ends_a_ray_rank_as_ctrl_c_does_and_leaves_no_ray_process(tmp_
     write_zarr(tmp_path / "big.zarr", synthetic_trajectories(400, seed=1, t=40))
     mark = uuid.uuid4().hex
 
-    def ours() -> list[int]:  # processes of this run: the marker is in their environment
+    def ours(actors: bool = False) -> list[int]:  # processes of this run: the marker is in their environment
         pids = []
         for d in Path("/proc").iterdir():
             try:
-                if d.name.isdigit() and f"QOQ_TEST_MARK={mark}".encode() in (d / "environ").read_bytes():
+                if d.name.isdigit() and f"QOQ_TEST_MARK={mark}".encode() in (d / "environ").read_bytes() and (
+                        not actors or b"MapWorker" in (d / "cmdline").read_bytes()):
                     pids.append(int(d.name))
             except OSError:
                 pass
@@ -202,9 +203,9 @@ def test_a_sigterm_ends_a_ray_rank_as_ctrl_c_does_and_leaves_no_ray_process(tmp_
                           "--block-size", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and len(ours()) < 4 and p.poll() is None:  # (Ray's processes are up)
-            time.sleep(0.2)
-        time.sleep(3.0)
+        while time.monotonic() < deadline and not ours(actors=True) and p.poll() is None:  # (scoring: the
+            time.sleep(0.2)                                                                  #  actors are up)
+        time.sleep(1.0)
         assert p.poll() is None, p.stderr.read()[-2000:]
         p.send_signal(signal.SIGTERM)
         rc, err = p.wait(90), p.stderr.read()
