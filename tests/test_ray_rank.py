@@ -261,5 +261,5 @@ def test_a_library_caller_keeps_the_ray_score_ray_started_and_the_command_line_d
     up[0], events[:] = False, []
     with pytest.raises(Scored):
         ray_rank.score_ray(art.index, art.trajectories[:2], own_ray=True)
-    assert events == [("init", False), ("score", True), ("shutdown", None)] and not up[0]
+    assert events == [("init", True), ("score", True), ("shutdown", None)] and not up[0]  # (in before the init too)
     assert signal.getsignal(signal.SIGTERM) is before
