@@ -5,7 +5,6 @@ place; a crash between its two renames is undone by ``recover``; ``load`` checks
 against the FAISS files (their sha256, counts, dims, vector ids) and calls anything that disagrees corrupt."""
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import TYPE_CHECKING
 import faiss
 import numpy as np
 
+from .config import file_digest
 from .errors import ConfigMismatch, CorruptArtefact, InvalidInput
 from .storage import fsync_dir, read_json, refuse_to_replace
 from .swap import recover_swap, swap_in, temp_dir
@@ -64,18 +64,11 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
                     faiss.write_index(s.ann, str(tmp / f"{name}.{index.index_config.kind}.faiss"))
                     manifest["sets"][name]["ann"] = {"ntotal": s.ann.ntotal, "trained_on": s.trained_on,
                                                      "info": s.info}
-        manifest["files"] = {f.name: _sha256(f) for f in sorted(tmp.iterdir()) if f.suffix == ".faiss"}
+        manifest["files"] = {f.name: file_digest(f) for f in sorted(tmp.iterdir()) if f.suffix == ".faiss"}
         (tmp / MANIFEST).write_text(json.dumps(manifest))
         _fsync_dir(tmp)
         swap_in(tmp, directory)  # (a kill: see recover)
     return directory
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _check_files(directory: Path, manifest: dict) -> None:
@@ -94,7 +87,7 @@ def _check_files(directory: Path, manifest: dict) -> None:
             if name not in {f"{s}.faiss" for s in SETS}:  # an IVF/HNSW accelerator: rebuilt at the first search
                 continue
             raise CorruptArtefact(f"{f}: index file is missing")
-        if _sha256(f) != digest:
+        if file_digest(f) != digest:
             raise CorruptArtefact(f"{f}: index file is damaged (its sha256 differs from the one saved in "
                                   f"{MANIFEST}): rebuild the index or restore it from a backup")
 

@@ -8,6 +8,7 @@ import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from qoq.indexer.config import file_digest
 from qoq.indexer.errors import ConfigMismatch, CorruptArtefact
 from qoq.indexer.storage import read_json, strict_json
 
@@ -80,16 +81,9 @@ def index_digest(index_dir: Path) -> dict[str, str]:
     for p in sorted(index_dir.iterdir()):
         if p.is_file():
             claimed = files.get(p.name) if isinstance(files, dict) else None
-            out[p.name] = claimed if isinstance(claimed, str) and p.name != "index.json" else _sha256(p)
+            out[p.name] = claimed if isinstance(claimed, str) and p.name != "index.json" else file_digest(p)
     return out
 
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def check_index(index_dir: Path, state: StoreState) -> None:
