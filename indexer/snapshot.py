@@ -47,6 +47,14 @@ def _fsync_dir(directory: Path) -> None:
     fsync_dir(directory)
 
 
+def _write_index(idx: faiss.Index, path: Path) -> None:
+    """``faiss.write_index`` through a Python file: FAISS's own writer ignores a failed flush when it closes the
+    file, so a full disk left a cut ``.faiss`` that was hashed into the manifest and swapped in (an acknowledged
+    AddValidation, then a store that would not open). Here any failed write raises ``OSError``."""
+    with open(path, "wb") as f:
+        faiss.write_index(idx, faiss.PyCallbackIOWriter(f.write))
+
+
 def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
     """Write the snapshot to ``directory`` atomically, replacing a QoQ index there (never anything else)."""
     directory = Path(directory)
@@ -57,12 +65,12 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
                         "next_id": index._next_id, "meta": index.meta, "sets": {},
                         "index_config": index.index_config.to_dict()}
             for name, s in index._sets.items():
-                faiss.write_index(s.index, str(tmp / f"{name}.faiss"))
+                _write_index(s.index, tmp / f"{name}.faiss")
                 manifest["sets"][name] = {"ntotal": s.index.ntotal,
                                           "rows": [[i, t, st] for i, (t, st) in s.rows.items()],
                                           "norms": [[i, w] for i, w in s.norms.items()]}
                 if s.ann is not None:
-                    faiss.write_index(s.ann, str(tmp / f"{name}.{index.index_config.kind}.faiss"))
+                    _write_index(s.ann, tmp / f"{name}.{index.index_config.kind}.faiss")
                     manifest["sets"][name]["ann"] = {"ntotal": s.ann.ntotal, "trained_on": s.trained_on,
                                                      "info": s.info}
         manifest["files"] = {f.name: file_digest(f) for f in sorted(tmp.iterdir()) if f.suffix == ".faiss"}

@@ -181,3 +181,40 @@ def test_flat_max_ip_of_no_queries_is_empty():
     ix = _build(IndexConfig("flat"), n_traj=2, per=10)
     out = ix.max_ip(np.zeros((0, ix.dim), np.float32))
     assert out.shape == (0,) and out.dtype == np.float64
+
+
+_CUT_SAVE = r"""
+import resource, signal, sys
+import numpy as np
+from qoq.indexer.index import IndexConfig, ValidationIndex
+d, limit = sys.argv[1], int(sys.argv[2])
+ix = ValidationIndex(32, "h", {}, IndexConfig("flat"))
+ix.add(np.eye(32, dtype=np.float32)[np.arange(300) % 32], "t0")
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails EFBIG, as a full disk fails ENOSPC
+resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.RLIM_INFINITY))
+try:
+    ix.save(d)
+except OSError as e:
+    print("raised", e.errno)
+else:
+    print("saved")
+"""
+
+
+def test_a_snapshot_whose_faiss_file_fails_to_write_is_refused_not_swapped_in(tmp_path):
+    """FAISS's writer ignored the failed flush at close: a full disk left a cut ``.faiss`` hashed into the
+    manifest and swapped in (the server acknowledged the AddValidation; the store then would not open). The
+    write fails for real here (a file-size limit: the last ~4 KB buffered by FAISS's fwrite never land)."""
+    import subprocess
+    import sys
+
+    old = _build(IndexConfig("flat"), n_traj=2, per=10)
+    d = tmp_path / "ix"
+    old.save(d)
+    size = (d / "positive.faiss").stat().st_size  # 20 vectors: far below the new file's 300
+    out = subprocess.run([sys.executable, "-c", _CUT_SAVE, str(d), str(300 * 32 * 4 - 100)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[0] == "raised", out.stdout
+    back = ValidationIndex.load(d)  # the old snapshot, whole
+    assert back.size() == 20 and (d / "positive.faiss").stat().st_size == size
