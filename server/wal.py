@@ -1,9 +1,14 @@
 """The pair store's write-ahead log: one checksummed binary record per micro-batch, in segment files
 ``wal.<seq>.log`` (see server/store.py for how records are appended, folded and replayed).
 
-A record: header (magic, crc32 of everything after it, payload bytes, first row, rows, obs dim, action
-dim, trajectory code of the first new id, number of new ids), then the new trajectory ids (u32 length
-+ utf-8 each), then the raw bytes of the columns ``COLUMNS`` in that order.
+A record: header (magic ``QWL2``, crc32 of the rest of the header, crc32 of the payload, payload bytes,
+first row, rows, obs dim, action dim, trajectory code of the first new id, number of new ids), then the
+new trajectory ids (u32 length + utf-8 each), then the raw bytes of the columns ``COLUMNS`` in that order.
+
+The header's own checksum tells a torn last record (a whole header, its payload cut short by a crash:
+never acknowledged, dropped) from a damaged one (a flipped bit in the payload size made an acknowledged
+record look torn, and it was dropped with a "torn" warning). Records of the first format (magic ``QWAL``,
+one crc32 over header and payload), left by a crash of an older QoQ, are still replayed.
 """
 from __future__ import annotations
 
@@ -17,8 +22,9 @@ import numpy as np
 from qoq.indexer.errors import CorruptArtefact
 
 COLUMNS = ("ids", "maxes", "obs", "action", "vector")
-WAL_MAGIC = b"QWAL"
-_HDR = struct.Struct("<4sIIQIIIII")
+WAL_MAGIC, WAL_MAGIC_V1 = b"QWL2", b"QWAL"
+_HDR = struct.Struct("<4sIIIQIIIII")  # magic, header crc, payload crc, size, lo, b, d, a, code0, nids
+_HDR_V1 = struct.Struct("<4sIIQIIIII")  # magic, crc, size, lo, b, d, a, code0, nids
 
 
 def segments(directory: Path) -> list[tuple[int, Path]]:
@@ -38,14 +44,45 @@ def encode_record(lo: int, rows: dict[str, np.ndarray], code0: int, new_ids: lis
     parts = [struct.pack("<I", len(x)) + x for x in (i.encode() for i in new_ids)]
     parts += [rows[k].tobytes() for k in COLUMNS]
     payload = b"".join(parts)
-    tail = _HDR.pack(WAL_MAGIC, 0, len(payload), lo, b, d, a, code0, len(new_ids))[8:]
-    crc = zlib.crc32(payload, zlib.crc32(tail))
-    return b"".join((WAL_MAGIC, struct.pack("<I", crc), tail, payload))
+    tail = _HDR.pack(WAL_MAGIC, 0, zlib.crc32(payload), len(payload), lo, b, d, a, code0, len(new_ids))[8:]
+    return b"".join((WAL_MAGIC, struct.pack("<I", zlib.crc32(tail)), tail, payload))
 
 
-def _torn(path: Path, pos: int, n: int) -> None:
-    logging.getLogger(__name__).warning("%s: dropped a torn last record (bytes %d..%d, a write a crash cut short; "
-                                        "never acknowledged)", path, pos, n)
+def _header(data: bytes, pos: int, path: Path, last: bool) -> tuple[int, int, tuple[int, ...]] | None:
+    """The record at ``pos``: ``(payload start, payload end, (lo, b, d, a, code0, nids))``; None for a torn
+    last record (dropped); CorruptArtefact for any other damage."""
+    n = len(data)
+
+    def torn() -> None:
+        if not last:
+            raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
+        logging.getLogger(__name__).warning("%s: dropped a torn last record (bytes %d..%d, a write a crash cut "
+                                            "short; never acknowledged)", path, pos, n)
+
+    magic = data[pos:pos + 4]
+    hdr = _HDR if magic == WAL_MAGIC else _HDR_V1 if magic == WAL_MAGIC_V1 else None
+    if hdr is None and n - pos < 4 and (WAL_MAGIC.startswith(magic) or WAL_MAGIC_V1.startswith(magic)):
+        return torn()
+    if hdr is None:
+        raise CorruptArtefact(f"{path}: bad write-ahead log record at byte {pos}")
+    if n - pos < hdr.size:
+        return torn()
+    if hdr is _HDR:
+        _, hcrc, pcrc, size, *fields = hdr.unpack_from(data, pos)
+        if zlib.crc32(data[pos + 8:pos + hdr.size]) != hcrc:
+            raise CorruptArtefact(f"{path}: write-ahead log record at byte {pos} fails its header checksum")
+    else:
+        _, crc, size, *fields = hdr.unpack_from(data, pos)
+    start = pos + hdr.size
+    end = start + size
+    if end > n:
+        return torn()
+    payload = data[start:end]
+    ok = (zlib.crc32(payload) == pcrc if hdr is _HDR
+          else zlib.crc32(payload, zlib.crc32(data[pos + 8:start])) == crc)
+    if not ok:
+        raise CorruptArtefact(f"{path}: write-ahead log record at byte {pos} fails its checksum")
+    return start, end, tuple(fields)
 
 
 def decode_records(data: bytes, path: Path, dim: int, last: bool = True):
@@ -53,23 +90,11 @@ def decode_records(data: bytes, path: Path, dim: int, last: bool = True):
     newest segment) is dropped -- it was never acknowledged; any other damage is CorruptArtefact."""
     pos, n = 0, len(data)
     while pos < n:
-        if n - pos < _HDR.size:
-            if last:
-                _torn(path, pos, n)
-                return
-            raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
-        magic, crc, size, lo, b, d, a, code0, nids = _HDR.unpack_from(data, pos)
-        if magic != WAL_MAGIC:
-            raise CorruptArtefact(f"{path}: bad write-ahead log record at byte {pos}")
-        end = pos + _HDR.size + size
-        if end > n:
-            if last:
-                _torn(path, pos, n)
-                return
-            raise CorruptArtefact(f"{path}: truncated write-ahead log record at byte {pos}")
-        payload = data[pos + _HDR.size:end]
-        if zlib.crc32(payload, zlib.crc32(data[pos + 8:pos + _HDR.size])) != crc:
-            raise CorruptArtefact(f"{path}: write-ahead log record at byte {pos} fails its checksum")
+        rec = _header(data, pos, path, last)
+        if rec is None:
+            return
+        start, end, (lo, b, d, a, code0, nids) = rec
+        payload, size = data[start:end], end - start
         q, ids = 0, []
         try:
             for _ in range(nids):

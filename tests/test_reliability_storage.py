@@ -6,7 +6,9 @@ import json
 import os
 import shutil
 import subprocess
+import struct
 import sys
+import zlib
 
 import numpy as np
 import pytest
@@ -185,6 +187,59 @@ def test_wal_torn_tail_is_dropped_and_bad_checksum_detected(artefacts, tmp_path,
     with pytest.raises(CorruptArtefact) as e:
         LiveScorer(Engine.load(artefacts.index), str(flipped)).close()
     assert seg.name in str(e.value) and "checksum" in str(e.value)
+
+
+def _records(data):
+    """``(offset, header fields)`` of each record of a log segment written by this QoQ."""
+    from qoq.server.wal import _HDR
+
+    pos, out = 0, []
+    while pos < len(data):
+        f = _HDR.unpack_from(data, pos)
+        out.append((pos, f))
+        pos += _HDR.size + f[3]
+    return out
+
+
+def test_a_flipped_bit_in_the_last_records_size_is_corruption_not_a_torn_write(artefacts, tmp_path, caplog):
+    """The size field said the record ran past the file's end, so an acknowledged batch was dropped as a
+    "torn last record" (the crash hunt): the header has its own checksum now."""
+    from qoq.server.wal import _HDR
+
+    store = tmp_path / "store"
+    _crashed_store(artefacts, store)
+    (seg,) = store.glob("wal.*.log")
+    data = bytearray(seg.read_bytes())
+    last, _ = _records(bytes(data))[-1]
+    data[last + 12 + 2] ^= 0x01  # the size field's third byte: 64 KiB more than the file holds
+    assert last + _HDR.size + struct.unpack_from("<I", data, last + 12)[0] > len(data)
+    seg.write_bytes(bytes(data))
+    with pytest.raises(CorruptArtefact, match="header checksum") as e:
+        LiveScorer(Engine.load(artefacts.index), str(store)).close()
+    assert seg.name in str(e.value) and "torn" not in caplog.text
+
+
+def test_a_log_of_the_first_record_format_is_replayed(artefacts, tmp_path):
+    """A crash of an older QoQ left records of the first format (magic QWAL, one crc over header and payload):
+    they are replayed, every acknowledged pair with its score."""
+    from qoq.server.wal import _HDR, _HDR_V1
+
+    store = tmp_path / "store"
+    t, acked = _crashed_store(artefacts, store)
+    (seg,) = store.glob("wal.*.log")
+    data, old = seg.read_bytes(), []
+    for pos, (_, _, _, size, *fields) in _records(data):
+        payload = data[pos + _HDR.size:pos + _HDR.size + size]
+        tail = _HDR_V1.pack(b"QWAL", 0, size, *fields)[8:]
+        old.append(b"QWAL" + struct.pack("<I", zlib.crc32(payload, zlib.crc32(tail))) + tail + payload)
+    seg.write_bytes(b"".join(old))
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        assert sc.info()["n_stored_pairs"] == len(t)
+        _, pairs, *_ = sc.trajectory(t.trajectory_id)
+        np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
+    finally:
+        sc.close()
 
 
 def test_a_failed_log_write_loses_nothing_acknowledged_and_mixes_no_trajectories(artefacts, tmp_path, monkeypatch):
