@@ -37,7 +37,7 @@ from qoq.indexer.files import fsync_dir, write_json_atomic
 from .columns import _ARRAY_CONFIG, PairColumns, _chunks_of, _write_rows
 from .exceptions import StoreGone
 from .fdio import write_all
-from .storedir import STATE, lock_store, refuse_foreign
+from .storedir import STATE, lock_store, refuse_foreign, sweep_partial_writes
 from .storestate import CHECKSUM, FORMAT, StoreState, check_index, index_digest, read_state, state_checksum
 from .wal import COLUMNS, decode_records, encode_record, segments
 
@@ -72,6 +72,7 @@ class PairStore(PairColumns):
         import zarr
 
         spath = self.dir / STATE
+        sweep_partial_writes(self.dir / "pairs.zarr")  # (a fold a kill cut short: zarr's temp files)
         self.format, self.state = read_state(spath, self.dir, config_hash, dim)
         try:
             self.root = zarr.open_group(str(self.dir / "pairs.zarr"), mode="a", zarr_format=3)

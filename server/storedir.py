@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 from qoq.indexer.errors import InvalidInput
@@ -87,3 +88,24 @@ def lock_store(directory: Path) -> int:
     except HeldLock as e:
         raise StoreInUse(f"{directory}: the pair store is open in another process"
                          f"{f' (pid {e.pid})' if e.pid else ''}; one server per store") from None
+
+
+_PARTIAL = re.compile(r"\.[0-9a-f]{32}\.partial$")
+
+
+def sweep_partial_writes(zarr_dir: Path) -> int:
+    """Remove the temporary files zarr writes a chunk or metadata file into before renaming it into place
+    (``<key>.<uuid hex>.partial``): a kill during a fold left them for good. Call only under the store's lock
+    (no writer is alive then). Returns how many went."""
+    n = 0
+    if not zarr_dir.is_dir():
+        return 0
+    for root, _dirs, files in os.walk(zarr_dir):
+        for f in files:
+            if _PARTIAL.search(f):
+                try:
+                    os.unlink(os.path.join(root, f))
+                    n += 1
+                except FileNotFoundError:
+                    pass
+    return n

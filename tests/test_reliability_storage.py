@@ -16,6 +16,7 @@ import pytest
 from qoq.indexer.engine import Engine
 from qoq.indexer.errors import CorruptArtefact
 from qoq.server.core import LiveScorer
+from qoq.server.store import PairStore
 from server_fixtures import artefacts  # noqa: F401
 
 
@@ -236,6 +237,39 @@ def test_a_log_of_the_first_record_format_is_replayed(artefacts, tmp_path):
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
     try:
         assert sc.info()["n_stored_pairs"] == len(t)
+        _, pairs, *_ = sc.trajectory(t.trajectory_id)
+        np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
+    finally:
+        sc.close()
+
+
+class _Killed(BaseException):
+    """Stands for a kill -9: no ``except Exception`` (zarr's clean-up of its temp file) runs."""
+
+
+def test_a_fold_killed_in_a_chunk_write_leaves_no_temp_files_after_a_restart(artefacts, tmp_path, monkeypatch):
+    """zarr writes each chunk to ``<key>.<uuid>.partial`` and renames it: a kill between the two left the temp
+    file in the store for good (the crash hunt). The restart sweeps them, and every acknowledged pair is there."""
+    import pathlib
+
+    store = tmp_path / "store"
+    t, acked = _crashed_store(artefacts, store)
+    real = pathlib.Path.replace
+
+    def killed_before_the_rename(self, target):
+        if self.name.endswith(".partial") and "c" in self.parts:  # a chunk (pairs.zarr/<column>/c/...)
+            raise _Killed
+        return real(self, target)
+
+    eng = Engine.load(artefacts.index)
+    monkeypatch.setattr(pathlib.Path, "replace", killed_before_the_rename)
+    with pytest.raises(_Killed):  # the restart folds the log into zarr: its first chunk write is "killed"
+        PairStore(store, eng.config_hash, eng.featurizer.dim, fold_interval=None)
+    monkeypatch.undo()
+    assert list(store.rglob("*.partial"))
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        assert not list(store.rglob("*.partial"))
         _, pairs, *_ = sc.trajectory(t.trajectory_id)
         np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
     finally:
