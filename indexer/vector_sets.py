@@ -40,6 +40,12 @@ class IndexConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def search(self) -> dict:
+        """The fields that shape ``kind``'s search (a flat index's ``nlist`` is never used): two configs
+        with equal ``search()`` give the same scores."""
+        used = {"flat": (), "ivf": ("nlist", "nprobe"), "hnsw": ("hnsw_m", "ef_search", "ef_construction")}
+        return {"kind": self.kind, **{f: getattr(self, f) for f in used[self.kind]}}
+
     @classmethod
     def from_dict(cls, d: dict | None) -> "IndexConfig":
         d = dict(d or {})

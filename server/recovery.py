@@ -41,7 +41,7 @@ def open_index(store: PairStore, engine: Engine) -> None:
                         "store keeps the set its stored scores were computed with; change it with AddValidation / "
                         "RemoveValidation, or start a new --store", store.dir, _counts(engine.index),
                         _counts(given), what)
-        if given.index_config != engine.index.index_config:  # (not in the config hash: it was served unsaid)
+        if given.index_config.search() != engine.index.index_config.search():  # (not in the config hash: it was served unsaid)
             log.warning("the store %s searches its validation set as it was built (%s), not as the --index given "
                         "(%s): a store keeps the search its stored scores came from; start a new --store for the "
                         "other", store.dir, _search(engine.index), _search(given))

@@ -201,8 +201,12 @@ def test_a_store_says_so_of_an_index_with_its_ids_but_other_vectors_or_another_s
     hnsw = Engine.load(artefacts.index)
     hnsw.index.set_index_config(IndexConfig(kind="hnsw"))
     hnsw.save(tmp_path / "hnsw")
+    flat = Engine.load(artefacts.index)
+    flat.index.set_index_config(IndexConfig(kind="flat", nlist=7))  # (nlist unused by a flat search)
+    flat.save(tmp_path / "flat")
     with caplog.at_level(logging.WARNING, logger="qoq.server.recovery"):
         LiveScorer(Engine.load(artefacts.index), str(store)).close()  # (the same set, added in the same way)
+        LiveScorer(Engine.load(tmp_path / "flat"), str(store)).close()  # (the same search: was warned of)
         assert not caplog.records
         LiveScorer(Engine.load(tmp_path / "again"), str(store)).close()
         assert "(the same trajectory ids, other vectors: demos recorded again?)" in caplog.text
