@@ -180,7 +180,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
     info = scorer.info()
     print(f"config {info['config_hash']} policy {info['policy']} dim {info['dim']}: {info['n_stored_pairs']} stored pairs, "
           f"{info['n_trajectories']} trajectories, {info['n_positive_trajectories']}+/{info['n_negative_trajectories']}- "
-          "validation trajectories", file=sys.stderr, flush=True)
+          f"validation trajectories, search {info['index_search']}", file=sys.stderr, flush=True)
     while not done.wait(0.5):  # (a timed wait: a signal the kernel hands to another of the server's threads runs
         pass                   #  its handler only when the main thread wakes; untimed, a SIGTERM was never seen)
     running.stop(grace=2.0)

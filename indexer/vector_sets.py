@@ -46,6 +46,11 @@ class IndexConfig:
         used = {"flat": (), "ivf": ("nlist", "nprobe"), "hnsw": ("hnsw_m", "ef_search", "ef_construction")}
         return {"kind": self.kind, **{f: getattr(self, f) for f in used[self.kind]}}
 
+    def describe(self) -> str:
+        """The search in words: ``flat, exact`` / ``ivf, nlist 1024, nprobe 32`` / ``hnsw, M 32, ef_search 128``."""
+        return {"flat": "flat, exact", "ivf": f"ivf, nlist {self.nlist}, nprobe {self.nprobe}",
+                "hnsw": f"hnsw, M {self.hnsw_m}, ef_search {self.ef_search}"}[self.kind]
+
     @classmethod
     def from_dict(cls, d: dict | None) -> "IndexConfig":
         d = dict(d or {})

@@ -44,17 +44,11 @@ def open_index(store: PairStore, engine: Engine) -> None:
         if given.index_config.search() != engine.index.index_config.search():  # (not in the config hash: it was served unsaid)
             log.warning("the store %s searches its validation set as it was built (%s), not as the --index given "
                         "(%s): a store keeps the search its stored scores came from; start a new --store for the "
-                        "other", store.dir, _search(engine.index), _search(given))
+                        "other", store.dir, engine.index.index_config.describe(), given.index_config.describe())
     elif store.state.n_pairs or store.state.maxes_version:
         # the store's validation snapshot is gone: serving the original index would be a guess
         raise CorruptArtefact(f"{store.index_dir}: the store's validation index snapshot is missing "
                               f"({store.state.n_pairs} stored pairs depend on it)")
-
-
-def _search(index: ValidationIndex) -> str:
-    c = index.index_config
-    return {"flat": "flat, exact", "ivf": f"ivf, nlist {c.nlist}, nprobe {c.nprobe}",
-            "hnsw": f"hnsw, M {c.hnsw_m}, ef_search {c.ef_search}"}.get(c.kind, c.kind)
 
 
 def _counts(index: ValidationIndex) -> str:

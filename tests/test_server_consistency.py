@@ -176,6 +176,7 @@ def test_add_validation_on_an_approximate_index_equals_a_rescoring(artefacts, tm
         want = pair_scores(sc.engine.index, sc.pairs.vectors)
         np.testing.assert_allclose(sc.pairs.scores, want, rtol=0, atol=1e-6)
         assert sc.engine.index.size("positive") > 200  # (enough vectors for IVF to be approximate)
+        assert sc.info()["index_search"] == "ivf, nlist 4, nprobe 1"  # (GetInfo says the search is approximate)
     finally:
         sc.close()
 
