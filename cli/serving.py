@@ -80,6 +80,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--stations", type=positive_int, default=8, help="simulated teleop stations streaming at once")
     st.add_argument("--window", type=positive_int, default=1, help="pairs in flight per station (1: each send waits for "
                     "its score, as at a teleop station; more: a replay pipelines, the server forms bigger batches)")
+    st.add_argument("--filter-key", help="robomimic hdf5: stream only the demos of split mask/KEY (LeRobot: qoq "
+                    "import --filter-key first)")
+    st.add_argument("--ignore-context", action="store_true",
+                    help="stream demos cut from longer recordings (a store's data/context) without their earlier "
+                         "observations: with a policy of history > 1 their first windows differ from qoq rank's "
+                         "(refused without this flag)")
     st.add_argument("--prefix", default="", help="prepended to trajectory ids (to replay an archive twice)")
     st.add_argument("--limit", type=positive_int, help="replay only the first N demos")
     st.add_argument("--quiet", action="store_true", help="only the final summary")
@@ -227,19 +233,24 @@ def _connect(a: argparse.Namespace, wait_ready: float | None = 10.0):
 def cmd_stream(a: argparse.Namespace) -> int:
     import numpy as np
 
-    from qoq.client.archive import ObsKeysError, read_demos
+    from qoq.client.archive import ArchiveError, check_ids, context_steps, read_demos
     from qoq.client.replay import replay
     from qoq.indexer.errors import InvalidInput
     from qoq.indexer.storage import obs_keys_for
 
     given = list(a.obs_keys) if a.obs_keys else None
     try:  # the archive is checked before any server is asked (a typo is not a 10 s wait)
-        demos, unread = read_demos(a.archive, given), None
-    except ObsKeysError as e:  # (without --obs-keys it may need the index's keys)
-        if given:
+        demos, unread = read_demos(a.archive, given, a.filter_key), None
+    except ArchiveError as e:  # (without --obs-keys it may need the index's keys: an unused key of strings or
+        if given:              #  NaN in the default ones is no fault of the archive's)
             raise
         demos, unread = None, e
-    client = _connect(a)
+    try:
+        client = _connect(a)
+    except BaseException:
+        if unread is not None:  # (the archive's fault, which the server's keys might have mended, over its own)
+            raise unread from None
+        raise
     try:
         info = client.info()
         keys = obs_keys_for(given, list(info.obs_keys) or None, "the server's index", info.obs_keys_default or None,
@@ -247,7 +258,17 @@ def cmd_stream(a: argparse.Namespace) -> int:
         if keys != given or demos is None:
             if keys is None:
                 raise unread
-            demos = read_demos(a.archive, keys)
+            demos = read_demos(a.archive, keys, a.filter_key)
+        cut = context_steps(a.archive, keys)
+        if cut and info.history > 1 and not a.ignore_context:
+            tid, n = next(iter(cut.items()))
+            raise InvalidInput(f"{a.archive}: {len(cut)} demos were cut from longer recordings (e.g. {tid!r}, with "
+                               f"{n} earlier observations in data/context); a stream starts each at its step 0 with "
+                               f"no history, so with the server's policy (history {info.history}) their first "
+                               f"{info.history - 1} scores would differ from qoq rank's. Rank the store with qoq rank "
+                               "or the server's RerankArchive, or pass --ignore-context to stream it anyway")
+        if a.prefix:
+            check_ids(a.archive, [a.prefix + d[0] for d in demos], "trajectory id (with --prefix)")
     except BaseException:
         client.close()
         raise

@@ -13,6 +13,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from qoq.proto.ids import id_problem
+
 Demo = tuple[str, np.ndarray, np.ndarray]
 
 
@@ -33,7 +35,8 @@ def _real(values: Any, where: str) -> np.ndarray:
         return a.astype(np.float32, copy=False)
 
 
-def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
+def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None, filter_key: str | None = None) -> list[Demo]:
+    """The demos of a zarr store or robomimic hdf5 (``filter_key``: its ``mask/<key>`` split), checked."""
     path = Path(path)
     if obs_keys and len(set(obs_keys)) != len(obs_keys):
         twice = sorted({k for k in obs_keys if list(obs_keys).count(k) > 1})
@@ -41,21 +44,95 @@ def read_demos(path: str | Path, obs_keys: Sequence[str] | None = None) -> list[
     if path.suffix.lower() in (".hdf5", ".h5"):
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such file")
-        demos = _hdf5(path, obs_keys)
+        demos = _hdf5(path, obs_keys, filter_key)
     elif path.is_dir() and (path / "meta" / "info.json").is_file():
-        raise ArchiveError(f"{path}: a LeRobot dataset: convert it first with qoq import {path} OUT.zarr, "
-                           "then stream OUT.zarr")
+        raise ArchiveError(f"{path}: a LeRobot dataset: convert it first with qoq import {path} OUT.zarr "
+                           "(with --filter-key for a split), then stream OUT.zarr")
     elif path.is_dir() or (path.is_file() and path.name.lower().endswith(".zarr.zip")):
+        if filter_key is not None:
+            raise ArchiveError(f"{path}: --filter-key applies to robomimic hdf5 (mask/<key>) archives, not zarr "
+                               "stores")
         demos = _zarr(path, obs_keys)
     else:
         raise FileNotFoundError(f"{path}: not a zarr store (a directory or .zarr.zip) or .hdf5 file")
     return _checked(path, demos)
 
 
+def check_ids(path: str | Path, ids: Sequence[str], what: str = "trajectory id") -> None:
+    """Every id as the server takes it (qoq.proto.ids), before any demo is streamed."""
+    for tid in ids:
+        problem = id_problem(tid, f"{what} {tid[:40]!r}" if tid else what)
+        if problem:
+            raise ArchiveError(f"{path}: {problem}; the server refuses it")
+
+
+def context_steps(path: str | Path, obs_keys: Sequence[str] | None = None) -> dict[str, int]:
+    """The demos of a zarr store that were cut from longer recordings: id -> how many observations before its
+    step 0 the store keeps (``data/context`` split at ``meta/context_ends``, as ``qoq eval make-paired`` and
+    ``qoq import`` write them; ``qoq rank`` builds the first windows of a policy with history from them). Empty
+    for an hdf5 file, a store without them, or other ``obs_keys`` than ``data/obs``. Malformed ones are an
+    :class:`ArchiveError`, as ``qoq rank`` refuses them."""
+    import zarr
+
+    path = Path(path)
+    if not (path.is_dir() or (path.is_file() and path.name.lower().endswith(".zarr.zip"))):
+        return {}  # (an hdf5 file)
+    zip_store = None
+    try:
+        if path.is_file():
+            from zarr.storage import ZipStore
+
+            zip_store = ZipStore(str(path), mode="r")
+            root = zarr.open_group(store=zip_store, mode="r")
+        else:
+            root = zarr.open_group(str(path), mode="r")
+        return _context_steps(root, path, obs_keys)
+    except ArchiveError:
+        raise
+    except Exception as e:  # noqa: BLE001 -- read_demos read the store: what fails here is the context
+        raise ArchiveError(f"{path}: cannot read data/context and meta/context_ends ({type(e).__name__}: {e})") from None
+    finally:
+        if zip_store is not None:
+            _close_quietly(zip_store)
+
+
+def _obs_keys(root: Any, data: Any, obs_keys: Sequence[str] | None) -> list[str]:
+    """The arrays of ``data/`` read as the observation: ``obs_keys``, ``data/obs`` when qoq import joined
+    exactly those into it (in that order), or ``data/obs`` without them."""
+    keys = list(obs_keys) if obs_keys else ["obs"]
+    imported = root.attrs.get("obs_keys") if hasattr(root, "attrs") else None
+    if "obs" in data and any(k not in data for k in keys) and isinstance(imported, (list, tuple)) \
+            and [str(k) for k in imported] == keys:
+        keys = ["obs"]  # qoq import joined exactly these arrays, in this order, into data/obs
+    return keys
+
+
+def _context_steps(root: Any, path: Path, obs_keys: Sequence[str] | None) -> dict[str, int]:
+    data, meta = root["data"], root["meta"]
+    if _obs_keys(root, data, obs_keys) != ["obs"]:  # (contexts are data/obs rows, as in qoq rank's reader)
+        return {}
+    if "context" not in set(data.array_keys()) or "context_ends" not in set(meta.array_keys()):
+        return {}
+    ctx, obs = data["context"], data["obs"]
+    ends = np.asarray(meta["context_ends"][...]).reshape(-1).astype(np.int64)
+    n = int(np.prod(meta["episode_ends"].shape))
+    width = int(np.prod(obs.shape[1:]))
+    if len(ctx.shape) != 2 or ctx.shape[1] != width or len(ends) != n or (n and (ends[-1] != ctx.shape[0] or ends[0] < 0
+                                                                               or np.any(np.diff(ends) < 0))):
+        raise ArchiveError(f"{path}: data/context {tuple(ctx.shape)} and meta/context_ends do not fit the {n} "
+                           f"episodes (obs dim {width})")
+    ids = ([x.decode(errors="replace") if isinstance(x, bytes) else str(x)
+            for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta
+           else [f"episode_{i}" for i in range(n)])
+    lengths = np.diff(np.r_[0, ends])
+    return {i: int(c) for i, c in zip(ids, lengths.tolist()) if c}
+
+
 def _checked(path: Path, demos: list[Demo]) -> list[Demo]:
     if not demos:
         raise ArchiveError(f"{path}: the archive holds no demos")
     seen: set[str] = set()
+    check_ids(path, [d[0] for d in demos])
     for tid, obs, act in demos:
         if tid in seen:
             raise ArchiveError(f"{path}: trajectory id {tid!r} appears twice (its pairs would be taken as repeats)")
@@ -98,13 +175,9 @@ def _zarr_demos(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[D
     if "data" not in root or "meta" not in root:
         raise ArchiveError(f"{path}: not a ReplayBuffer-layout store (needs data/obs, data/action, meta/episode_ends)")
     data, meta = root["data"], root["meta"]
-    akey = "action" if "action" in data else "actions"
-    keys = list(obs_keys) if obs_keys else ["obs"]
-    imported = root.attrs.get("obs_keys") if hasattr(root, "attrs") else None
-    if "obs" in data and any(k not in data for k in keys) and isinstance(imported, (list, tuple)) \
-            and [str(k) for k in imported] == keys:
-        keys = ["obs"]  # qoq import joined exactly these arrays, in this order, into data/obs
-    if akey not in data or "episode_ends" not in meta:
+    akey = "action" if "action" in set(data.array_keys()) else "actions"  # (as qoq rank's: a group named
+    keys = _obs_keys(root, data, obs_keys)                                #  action is not the actions)
+    if akey not in set(data.array_keys()) or "episode_ends" not in meta:
         raise ArchiveError(f"{path}: needs data/action and meta/episode_ends; has data/{sorted(data.keys())} "
                            f"meta/{sorted(meta.keys())}")
     if any(k not in data for k in keys):
@@ -147,7 +220,7 @@ def _zarr_demos(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[D
     return [(i, obs[s:e], act[s:e]) for i, s, e in zip(ids, starts.tolist(), ends.tolist())]
 
 
-def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
+def _hdf5(path: Path, obs_keys: Sequence[str] | None, filter_key: str | None = None) -> list[Demo]:
     import h5py
 
     try:
@@ -161,7 +234,7 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
         data = f.get("data")
         if not isinstance(data, h5py.Group):
             raise ArchiveError(f"{path}: missing group 'data' (robomimic layout data/demo_N/...)")
-        for d in sorted(data.keys(), key=demo_order):
+        for d in _hdf5_demos(f, path, filter_key):
             g = data[d]
             og, act = (g.get("obs"), g.get("actions")) if isinstance(g, h5py.Group) else (None, None)
             if og is None or act is None:
@@ -185,6 +258,8 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
             bad = [k for k, v in arrays.items() if not isinstance(v, h5py.Dataset) or v.ndim == 0]
             if bad:
                 raise ArchiveError(f"{path}: data/{d}/{bad[0]} is not an array with a row per step")
+            for k, v in arrays.items():
+                _check_in_file(v, f, f"{path}: data/{d}/{k}")
             n = act.shape[0]
             if not n:
                 raise ArchiveError(f"{path}: data/{d} has no steps (0 actions)")
@@ -201,6 +276,39 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None) -> list[Demo]:
                                            f"data/{first_w}/obs/{k} {w}")
             out.append((d, np.concatenate(parts, axis=1), _real(act[...], f"{path}: data/{d}/actions").reshape(n, -1)))
     return out
+
+
+def _hdf5_demos(f: Any, path: Path, filter_key: str | None) -> list[str]:
+    """As qoq.indexer.formats.robomimic.hdf5_demos: all of ``data/`` in robomimic's order, or the demos
+    ``mask/<filter_key>`` names (each of them in ``data/``)."""
+    import h5py
+
+    demos = sorted(f["data"].keys(), key=demo_order)
+    if filter_key is None:
+        return demos
+    if not isinstance(f.get(f"mask/{filter_key}"), h5py.Dataset):
+        raise ArchiveError(f"{path}: no filter key mask/{filter_key}")
+    keep = {x.decode() if isinstance(x, bytes) else str(x) for x in np.atleast_1d(f[f"mask/{filter_key}"][...])}
+    names, demos = demos, [d for d in demos if d in keep]
+    if not demos:
+        raise ArchiveError(f"{path}: mask/{filter_key} names no demo of data/ (it names {sorted(keep)[:5]}; "
+                           f"data/ has {names[:5]})")
+    absent = sorted(keep - set(names), key=demo_order)
+    if absent:
+        raise ArchiveError(f"{path}: mask/{filter_key} names {len(absent)} demos that data/ lacks "
+                           f"({', '.join(absent[:5])}{', ...' if len(absent) > 5 else ''})")
+    return demos
+
+
+def _check_in_file(ds: Any, f: Any, where: str) -> None:
+    """As qoq.indexer.formats.robomimic's: a dataset's data must be in the archive file itself (h5py follows
+    an external link, a virtual dataset or external storage to any file it can open)."""
+    if ds.file.filename != f.filename:
+        raise ArchiveError(f"{where} is in another file (through an HDF5 external link): QoQ reads each demo from "
+                           "the archive file itself")
+    if ds.is_virtual or ds.external:
+        raise ArchiveError(f"{where} is a {'virtual' if ds.is_virtual else 'external'} dataset (its data is in "
+                           "other files): QoQ reads each demo from the archive file itself")
 
 
 def _close_quietly(store: Any) -> None:
