@@ -25,6 +25,7 @@ checksum anywhere else is :class:`CorruptArtefact`. Rows past the commit mark ar
 """
 from __future__ import annotations
 
+import logging
 import os
 import threading
 from pathlib import Path
@@ -62,6 +63,7 @@ class PairStore(PairColumns):
         self._lock_fd = lock_store(self.dir)  # before anything is read: another server may be replaying the log
         self._identity = self._identity_now()
         self._gone: str | None = None  # once seen gone, for good (see check_present)
+        self._log_broken: str | None = None  # a torn record that could not be cut off the log (see append)
         try:
             self._open(config_hash, dim, fold_interval)
         except BaseException:
@@ -199,6 +201,8 @@ class PairStore(PairColumns):
         if not b:
             return
         self.check_present()
+        if self._log_broken is not None:  # (the pending rows still fold: only the log takes no more)
+            raise StoreGone(self._log_broken)
         st = self.state
         if not self.arrays:
             with self._fold_lock:
@@ -217,8 +221,13 @@ class PairStore(PairColumns):
                 if self.fsync:
                     os.fsync(self._wal_fd)
             except BaseException:  # e.g. disk full: cut the torn record so the log stays replayable
-                os.ftruncate(self._wal_fd, at)
-                os.lseek(self._wal_fd, at, os.SEEK_SET)
+                try:
+                    os.ftruncate(self._wal_fd, at)
+                    os.lseek(self._wal_fd, at, os.SEEK_SET)
+                except OSError as e:  # a record after the torn one would make the log unreadable: none is written
+                    self._log_broken = (f"{self.dir}: a failed write-ahead log write could not be cut back ({e}); "
+                                        "nothing more is stored. Restart the server: every pair it acknowledged is "
+                                        "in the store")
                 raise
             self._pending.append((lo, rows, code0, ids))
             st.n_pairs = lo + b
@@ -235,9 +244,16 @@ class PairStore(PairColumns):
         with self._wal_lock:
             pending, self._pending = self._pending, []
             if self._wal_fd is not None:  # seal the segment: new appends go to a fresh one
-                os.close(self._wal_fd)
-                self._sealed.append(self._wal_path)
-                self._wal_fd, self._wal_path = None, None
+                fd, self._wal_fd = self._wal_fd, None  # (first: a close that fails has freed the number anyway, and
+                self._sealed.append(self._wal_path)    #  the next record went into whatever file took it next)
+                self._wal_path = None
+                try:
+                    os.close(fd)
+                except OSError as e:  # (NFS, FUSE: a failed write-back is told here) the rows are in memory:
+                    logging.getLogger(__name__).error(  # this fold puts them in zarr, which makes them durable
+                        "%s: closing a write-ahead log segment failed (%s): its records may not all be on disk; "
+                        "they are folded into the store from memory now (a crash before that fold would lose "
+                        "them: --fsync reports such failures before a pair is acknowledged)", self.dir, e)
             sealed = list(self._sealed)
         if not pending:
             return

@@ -276,6 +276,49 @@ def test_a_fold_killed_in_a_chunk_write_leaves_no_temp_files_after_a_restart(art
         sc.close()
 
 
+def test_a_log_segment_whose_close_fails_takes_no_more_records_and_its_rows_are_folded(artefacts, tmp_path,
+                                                                                     monkeypatch, caplog):
+    """On NFS / FUSE close() can fail (a failed write-back) after freeing the descriptor: the store kept the
+    number, and the next acknowledged record went into whichever file was opened next (the write-failure
+    hunt: 12 pairs acknowledged, 8 found after a restart)."""
+    import errno
+    import logging
+
+    store = tmp_path / "store"
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    sc.store._closed.set()  # (no background fold: this test folds)
+    sc.store._folder.join()
+    a, b = artefacts.trajectories[:2]
+    _record_all = lambda t, lo, hi: [f.result(30) for f in sc.submit(  # noqa: E731
+        [(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(lo, hi)])]
+    _record_all(a, 0, len(a))
+    wal_fd, real = sc.store._wal_fd, os.close
+
+    def close_then_fail(fd):
+        real(fd)
+        if fd == wal_fd:
+            raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr(os, "close", close_then_fail)
+    with caplog.at_level(logging.ERROR, logger="qoq.server.store"):
+        sc.store.flush()
+    monkeypatch.undo()
+    assert "closing a write-ahead log segment failed" in caplog.text
+    other = tmp_path / "other.bin"
+    fd = os.open(other, os.O_RDWR | os.O_CREAT)  # (takes the freed number)
+    try:
+        _record_all(b, 0, len(b))
+        assert os.fstat(fd).st_size == 0  # nothing of the store's went into it
+    finally:
+        real(fd)
+    sc.close()
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        assert sc.info()["n_stored_pairs"] == len(a) + len(b)
+    finally:
+        sc.close()
+
+
 def test_a_failed_log_write_loses_nothing_acknowledged_and_mixes_no_trajectories(artefacts, tmp_path, monkeypatch):
     """Disk full during a micro-batch: its pairs fail (never acknowledged), the log is cut back, codes are not
     handed out, and the next trajectories store and restart cleanly."""
@@ -308,6 +351,46 @@ def test_a_failed_log_write_loses_nothing_acknowledged_and_mixes_no_trajectories
             _, pairs, *_ = sc.trajectory(t.trajectory_id)
             assert [p[0] for p in pairs] == list(range(len(t)))
             np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in got], atol=1e-9)
+    finally:
+        sc.close()
+
+
+def test_a_failed_log_write_that_cannot_be_cut_back_stops_the_scorer(artefacts, tmp_path, monkeypatch):
+    """The cut back (ftruncate) of a torn record failed too: the next record went after the torn one, and the
+    log no longer replayed (a damaged record before the last). Now nothing more is written to it."""
+    import errno
+
+    import qoq.server.store as store_mod
+    from qoq.server.exceptions import Unavailable
+
+    store = tmp_path / "store"
+    a, b = artefacts.trajectories[0], artefacts.trajectories[1]
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    try:
+        acked = [f.result(30) for f in sc.submit([(a.trajectory_id, i, a.obs[i], a.action[i]) for i in range(3)])]
+        real = store_mod.write_all
+
+        def torn(fd, data):
+            real(fd, data[: len(data) // 2])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def no_truncate(*_a):
+            raise OSError(errno.EIO, "Input/output error")
+
+        monkeypatch.setattr(store_mod, "write_all", torn)
+        monkeypatch.setattr(os, "ftruncate", no_truncate)
+        with pytest.raises(Exception):  # (the disk full, or already the stop below: not acknowledged)
+            sc.submit([(b.trajectory_id, 0, b.obs[0], b.action[0])])[0].result(30)
+        monkeypatch.undo()
+        with pytest.raises(Unavailable, match="could not be cut back"):
+            sc.submit([(b.trajectory_id, 0, b.obs[0], b.action[0])])[0].result(30)
+    finally:
+        sc.close()
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))  # the torn record is the log's last: dropped
+    try:
+        _, pairs, *_ = sc.trajectory(a.trajectory_id)
+        np.testing.assert_allclose([p[1] for p in pairs], [r.score for r in acked], atol=1e-9)
+        assert sc.info()["n_trajectories"] == 1
     finally:
         sc.close()
 
