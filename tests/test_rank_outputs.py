@@ -165,3 +165,49 @@ def test_an_empty_selection_writes_no_filter_key(ranked):
         write_filter_key(h5, "qoq_none", [])
     with h5py.File(h5, "r") as f:
         assert "mask/qoq_none" not in f
+
+
+_LIMITED = ("import resource, runpy, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+            "resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[1]), resource.RLIM_INFINITY)); "
+            "sys.argv = ['qoq'] + sys.argv[2:]; runpy.run_module('qoq.cli', run_name='__main__')")
+
+
+def test_a_filter_key_write_with_no_room_is_refused_and_one_that_fails_keeps_the_old_key(ranked, tmp_path):
+    """A full disk while HDF5 wrote the new list: h5py's RuntimeError escaped as a traceback (exit 1), or the
+    library aborted (134) / crashed (139), after the old mask/KEY had been unlinked -- it was left unreadable
+    (the write-failure hunt). Writes fail for real here: a file-size limit just above the file's size, which
+    qoq rank now sees before it writes; past that check (the write itself called), a failure leaves the old key."""
+    import hashlib
+    import shutil
+    import subprocess
+    import sys
+
+    d, src = ranked
+    h5 = tmp_path / "w.hdf5"
+    shutil.copy(src, h5)
+    assert _rank(d, h5, "--budget", "3", "--filter-key-out", "qoq_keep") == 0
+    old = robomimic_demos(h5, "qoq_keep")
+    with h5py.File(h5, "r") as f:
+        base_demos, base_masks = list(f["data"]), sorted(f["mask"])
+    size, digest = os.path.getsize(h5), hashlib.sha256(h5.read_bytes()).hexdigest()
+    r = subprocess.run([sys.executable, "-c", _LIMITED, str(size + 4096), "rank", "--index", str(d / "ix"),
+                        "--archive", str(h5), "--budget", "6", "--filter-key-out", "qoq_keep"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no room to write a filter key" in r.stderr, r.stderr[-2000:]
+    assert hashlib.sha256(h5.read_bytes()).hexdigest() == digest  # (refused before the ranking: untouched)
+    names, base = sorted(f"demo_{i}" for i in range(6)), tmp_path / "base.hdf5"
+    shutil.copy(h5, base)
+    for extra in (0, 512):  # (each a write HDF5 cannot finish: it needs ~4 KB more)
+        shutil.copy(base, h5)
+        write = (f"import resource, signal; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+                 f"resource.setrlimit(resource.RLIMIT_FSIZE, ({size + extra}, resource.RLIM_INFINITY)); "
+                 f"from qoq.indexer.formats.filter_keys import _write_in_child; "
+                 f"_write_in_child(__import__('pathlib').Path({str(h5)!r}), 'qoq_keep', {names!r}, {{'qoq_written_by': 'qoq rank'}})")
+        r = subprocess.run([sys.executable, "-c", write], capture_output=True, text=True, timeout=120)
+        assert r.returncode != 0 and "the filter key could not be written" in r.stderr, r.stderr[-2000:]
+        assert f"mask/qoq_keep is as it was ({len(old)} demos)" in r.stderr  # (HDF5 crashed or failed: said)
+        assert robomimic_demos(h5, "qoq_keep") == old
+        assert _rank(d, h5, "--budget", "6", "--filter-key-out", "qoq_keep") == 0  # room again: replaced
+        assert len(robomimic_demos(h5, "qoq_keep")) == 6
+        with h5py.File(h5, "r") as f:  # (a broken temporary link may stay at the root, out of robomimic's way)
+            assert sorted(f["mask"]) == base_masks and sorted(f["data"]) == sorted(base_demos)
