@@ -333,7 +333,10 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
     finally:
         for proc in server:
             stop_server(proc)
-    print(f"    server stopped (exit code {server[0].returncode})")
+    code = server[0].returncode
+    print(f"    server stopped (exit code {code})")
+    if code != 0:  # (its last fold or commit failed: what it acknowledged may not all be in the store)
+        print(f"qoq demo: the server exited with code {code}; see {out / 'server.log'}", file=sys.stderr)
 
     labels = {t.trajectory_id: bool(t.success) for t in train}
     modes = {t.trajectory_id: t.meta.get("mode", "?") for t in train}  # how the script meant it (labels: simulator)
@@ -367,7 +370,7 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
           f"(all data: {100 * all_acc:.1f} %). Kept: {', '.join(summary['kept'])}")
     print(f"Offline re-ranking agrees with the streamed scores to {max_diff:.2e}.")
     print(f"Report: {report / 'report.md'} (plots: score_distribution.png, score_curves.png, ranking.png)")
-    return 0
+    return 0 if code == 0 else 1
 
 
 def _ranking_plot(path: Path, ranking, labels: dict[str, bool]) -> None:

@@ -71,9 +71,8 @@ def save(out: Path, key: str, r: SeedResult) -> None:
     d.mkdir(exist_ok=True)
     arrays = f"seed_{r.seed}_{key}.npz" if r.score_dump else None  # (by key: never another run's arrays)
     if arrays:
-        tmp = d / f".{arrays}.tmp.npz"
-        np.savez(tmp, **r.score_dump)
-        tmp.replace(d / arrays)
+        with atomic_path(d / arrays) as tmp, open(tmp, "wb") as f:  # (removed when the write fails: a full disk)
+            np.savez(f, **r.score_dump)
     doc = {"format": FORMAT, "key": key, **{k: v for k, v in asdict(r).items() if k != "score_dump"},
            "score_arrays": {"file": arrays, "names": sorted(r.score_dump)}}
     with atomic_path(d / f"seed_{r.seed}.json") as tmp:  # (not write_json_atomic: strict JSON, keys sorted --

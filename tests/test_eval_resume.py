@@ -147,3 +147,25 @@ def test_a_paper_run_interrupted_after_a_seed_resumes_with_the_results_of_an_uni
     ran.clear()
     Runner(cfg, out, progress=False, resume=False).run()  # (--no-resume)
     assert ran == [0, 1]
+
+
+def test_a_seed_file_whose_arrays_fail_to_write_leaves_nothing_behind(tmp_path, monkeypatch):
+    """np.savez failing (a full disk) left its .tmp.npz in the progress folder for good (the write-failure hunt)."""
+    import errno
+
+    real = np.savez
+
+    def full(f, **arrays):
+        if hasattr(f, "write"):
+            f.write(b"PK\x03\x04 cut")
+        else:  # (a path)
+            open(f, "wb").write(b"PK\x03\x04 cut")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", full)
+    with pytest.raises(OSError, match="No space left"):
+        seed_files.save(tmp_path, "key-a", _result(0))
+    assert [p.name for p in (tmp_path / seed_files.PROGRESS).iterdir()] == []
+    monkeypatch.setattr(np, "savez", real)
+    seed_files.save(tmp_path, "key-a", _result(0))
+    assert sorted(seed_files.load(tmp_path, "key-a", seeds=1)) == [0]
