@@ -32,7 +32,7 @@ STATUS: list[tuple[type[BaseException], grpc.StatusCode]] = [
 ]
 
 
-DISK_FULL = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC))
+DISK_FULL = (errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EFBIG)  # (EFBIG: a file-size limit)
 
 
 def _disk_full(e: BaseException) -> bool:
@@ -65,7 +65,8 @@ def _abort(context: grpc.ServicerContext, e: Exception) -> None:
     code = status_of(e)
     if _disk_full(e):
         log.error("the store's disk is full: %s", e)
-        context.abort(code, details_of(f"the server's disk is full ({e}): the pair(s) this error answers were not "
+        full = "a file of its store reached its size limit" if e.errno == errno.EFBIG else "the server's disk is full"
+        context.abort(code, details_of(f"{full} ({e}): the pair(s) this error answers were not "
                                        "stored (those answered before it were); send them again once there is room"))
     if code is grpc.StatusCode.INTERNAL:
         log.exception("internal error in an RPC")

@@ -5,6 +5,7 @@ store's writes fail."""
 from __future__ import annotations
 
 import errno
+import os
 import shutil
 import time
 
@@ -141,7 +142,8 @@ def test_a_store_removed_while_serving_stops_the_scorer_instead_of_acknowledging
             sc.close()
 
 
-def test_a_full_disk_is_resource_exhausted_which_stations_retry(server, artefacts, monkeypatch):
+@pytest.mark.parametrize("err", [errno.ENOSPC, errno.EFBIG])
+def test_a_full_disk_is_resource_exhausted_which_stations_retry(err, server, artefacts, monkeypatch):
     """It reached stations as INTERNAL ("OSError: [Errno 28]"), which ResilientStation does not retry, so a
     station's demo failed although the pair was not stored and could be sent again once there was room."""
     import grpc
@@ -155,15 +157,16 @@ def test_a_full_disk_is_resource_exhausted_which_stations_retry(server, artefact
     def full_once(fd, data):
         calls.append(1)
         if len(calls) == 1:
-            raise OSError(errno.ENOSPC, "No space left on device")
+            raise OSError(err, os.strerror(err))
         return real(fd, data)
 
     monkeypatch.setattr(store_mod, "write_all", full_once)
     with pytest.raises(grpc.RpcError) as e:
-        server.client.score_pairs([(t.trajectory_id, 0, t.obs[0], t.action[0])])
+        server.client.score_pairs([(f"full-{err}", 0, t.obs[0], t.action[0])])
     assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and e.value.code() in RETRYABLE
-    assert "the server's disk is full" in e.value.details() and "this error answers were not stored" in e.value.details()
-    assert server.client.score_pairs([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].n_pairs == 1  # (the retry)
+    full = "a file of its store reached its size limit" if err == errno.EFBIG else "the server's disk is full"
+    assert full in e.value.details() and "this error answers were not stored" in e.value.details()
+    assert server.client.score_pairs([(f"full-{err}", 0, t.obs[0], t.action[0])])[0].n_pairs == 1  # (the retry)
 
 
 def test_an_existing_store_says_it_serves_its_own_validation_set_not_the_given_index(artefacts, tmp_path, caplog):
