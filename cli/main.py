@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except (QoQError, OSError) as e:  # OSError: missing/unwritable paths, a file where a folder goes, ...
         _close_bars()
-        print(f"qoq {name}: error: {e}", file=sys.stderr)
+        print(f"qoq {name}: error: {e}", *getattr(e, "__notes__", ()), file=sys.stderr)
         return 2
     except Exception as e:
         _close_bars()

@@ -279,7 +279,7 @@ def _recorded_checkpoint(index: str) -> str | None:
 
 
 def cmd_rank(a: argparse.Namespace) -> int:
-    from qoq.indexer.errors import InvalidInput
+    from qoq.indexer.errors import InvalidInput, QoQError
     from qoq.indexer.formats import check_scores_path, default_scores_path, detect, write_back, write_back_path
     from qoq.indexer.formats.scores import check_scores_target, table_suffix, write_scores_table
     from qoq.indexer.index import ValidationIndex
@@ -338,26 +338,38 @@ def cmd_rank(a: argparse.Namespace) -> int:
         eng = Engine.load(a.index, a.batch_size, checkpoint=a.checkpoint)
         ranking, pair_scores = eng.rank(trajs, a.budget, a.aggregate, progress=True)
     written, kept = [], [r for r in ranking if r.selected]
-    if a.filter_key_out is not None:  # (first: the write most likely to be refused, by a file held open)
-        from qoq.indexer.formats.filter_keys import write_filter_key
-
-        write_filter_key(a.archive, a.filter_key_out, [r.trajectory_id for r in kept],
-                         {"qoq_config_hash": ValidationIndex.read_config_hash(a.index),
-                          "qoq_index": str(Path(a.index).resolve()), "qoq_aggregate": a.aggregate,
-                          "qoq_budget": len(kept), "qoq_ranked": len(ranking), "qoq_ranked_filter_key": a.filter_key or ""})
-        written.append(f"{a.archive} mask/{a.filter_key_out} ({len(kept)} demos: robomimic's "
-                       f"train.hdf5_filter_key={a.filter_key_out})")
-    if a.out:
-        write_scores_table(a.out, ranking, csv_whatever_suffix=table_suffix(a.out) != ".parquet")  # (.parquet was CSV text)
-        written.append(str(a.out))
-    if a.write_back or a.scores_out:
-        written.append(str(write_back(a.archive, ranking, a.scores_out, filter_key=a.filter_key)))
     labels = {t.trajectory_id: t.success for t in trajs}
-    if a.plot:
-        from .rank_plot import rank_plot
+    doing = ""
+    try:
+        if a.filter_key_out is not None:  # (first: the write most likely to be refused, by a file held open)
+            doing = f"{a.archive} mask/{a.filter_key_out}"
+            from qoq.indexer.formats.filter_keys import write_filter_key
 
-        written.append(str(rank_plot(a.plot, ranking, pair_scores, [len(t) for t in trajs],
-                                     [t.trajectory_id for t in trajs], labels)))
+            write_filter_key(a.archive, a.filter_key_out, [r.trajectory_id for r in kept],
+                             {"qoq_config_hash": ValidationIndex.read_config_hash(a.index),
+                              "qoq_index": str(Path(a.index).resolve()), "qoq_aggregate": a.aggregate,
+                              "qoq_budget": len(kept), "qoq_ranked": len(ranking), "qoq_ranked_filter_key": a.filter_key or ""})
+            written.append(f"{a.archive} mask/{a.filter_key_out} ({len(kept)} demos: robomimic's "
+                           f"train.hdf5_filter_key={a.filter_key_out})")
+        if a.out:
+            doing = str(a.out)
+            write_scores_table(a.out, ranking, csv_whatever_suffix=table_suffix(a.out) != ".parquet")  # (.parquet was CSV text)
+            written.append(str(a.out))
+        if a.write_back or a.scores_out:
+            doing = "the scores beside the archive"
+            written.append(str(write_back(a.archive, ranking, a.scores_out, filter_key=a.filter_key)))
+        if a.plot:
+            doing = str(a.plot)
+            from .rank_plot import rank_plot
+
+            written.append(str(rank_plot(a.plot, ranking, pair_scores, [len(t) for t in trajs],
+                                         [t.trajectory_id for t in trajs], labels)))
+    except (OSError, QoQError) as e:  # ("[Errno 27] File too large" named no file; nor what was already written)
+        if isinstance(e, OSError) and e.filename is None and doing:
+            e.add_note(f"(while writing {doing})")
+        if written:
+            e.add_note(f"(written before this failed: {', '.join(written)})")
+        raise
     msg = f"ranked {len(ranking)} trajectories, kept {len(kept)}; wrote {', '.join(written)}"
     if kept and all(labels[r.trajectory_id] is not None for r in kept):
         msg += f"; {sum(bool(labels[r.trajectory_id]) for r in kept)}/{len(kept)} kept are labelled successes"

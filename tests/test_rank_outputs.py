@@ -211,3 +211,21 @@ def test_a_filter_key_write_with_no_room_is_refused_and_one_that_fails_keeps_the
         assert len(robomimic_demos(h5, "qoq_keep")) == 6
         with h5py.File(h5, "r") as f:  # (a broken temporary link may stay at the root, out of robomimic's way)
             assert sorted(f["mask"]) == base_masks and sorted(f["data"]) == sorted(base_demos)
+
+
+def test_an_output_that_fails_to_write_is_named_with_those_written_before_it(ranked, tmp_path, monkeypatch, capsys):
+    """`--out r.csv --plot p.png` with the plot's write failing (a full disk) said only "[Errno 28] No space
+    left on device": not which file, nor that the table had been replaced (the write-failure hunt)."""
+    import errno
+
+    import qoq.cli.rank_plot as rank_plot_mod
+
+    def full(*_a, **_k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    d, h5 = ranked
+    monkeypatch.setattr(rank_plot_mod, "rank_plot", full)
+    assert _rank(d, h5, "--out", str(tmp_path / "r.csv"), "--plot", str(tmp_path / "p.png")) == 2
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and f"(while writing {tmp_path / 'p.png'})" in err
+    assert f"(written before this failed: {tmp_path / 'r.csv'})" in err
