@@ -214,6 +214,8 @@ class LiveScorer(MicroBatcher):
         the stored maxes (bumped by every validation change), all of one state; ``finished_only`` leaves out
         those still being recorded, keeping the others' ranks and budget marks (those FinishTrajectory gave)."""
         with self.pairs.lock:
+            self.pairs.check_in_service()  # (out of service, memory may hold what the store does not: a validation
+            #                                 change whose snapshot failed ranked by scores a restart would not find)
             st = self.store.state  # (what changes a ranking: new pairs, a validation change, a finish, a discard)
             state = (self.pairs.n, self.pairs.version, len(st.finished), len(st.discarded))
             cached = self._ranked
@@ -236,6 +238,7 @@ class LiveScorer(MicroBatcher):
         whether it is finished and the version of the stored maxes, all of one state."""
         t = self.get(tid)
         with self.pairs.lock:
+            self.pairs.check_in_service()  # (as ranking)
             means = self.pairs.means()
             pairs = self.pairs.stored(t)
             finished = t.finished

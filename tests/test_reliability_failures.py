@@ -82,6 +82,10 @@ def test_a_validation_change_that_fails_to_persist_takes_the_scorer_out_of_servi
                 sc.remove_validation("positive", extra.trajectory_id)
         with pytest.raises(Unavailable, match="stopped scoring"):  # (it scored b against the unsaved set)
             sc.submit([(b.trajectory_id, 0, b.obs[0], b.action[0])])[0].result(30)
+        with pytest.raises(Unavailable, match="stopped scoring"):  # (it ranked by scores a restart would not find)
+            sc.ranking()
+        with pytest.raises(Unavailable, match="stopped scoring"):
+            sc.trajectory(a.trajectory_id)
     finally:
         monkeypatch.undo()
         sc.close()
