@@ -43,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--insecure", action="store_true",
                    help="plaintext (no TLS; not with --tls-cert): local development; auth only if --tokens")
     s.add_argument("--fsync", action="store_true", help="fsync every micro-batch before acknowledging it "
-                   "(durable against power loss; default: against process crashes)")
+                   "(durable against power loss, and on a network file system, which may report a failed write only at "
+                   "fsync or close; default: against process crashes)")
     s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories, at least 1)")
     s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED")
     s.add_argument("--max-batch", type=positive_int, default=256, help="pairs per featurizer call at most")
