@@ -234,7 +234,7 @@ def _connect(a: argparse.Namespace, wait_ready: float | None = 10.0):
 def cmd_stream(a: argparse.Namespace) -> int:
     import numpy as np
 
-    from qoq.client.archive import ArchiveError, check_ids, context_steps, read_demos
+    from qoq.client.archive import ObsKeysError, check_ids, context_steps, read_demos
     from qoq.client.replay import replay
     from qoq.indexer.errors import InvalidInput
     from qoq.indexer.storage import obs_keys_for
@@ -242,16 +242,11 @@ def cmd_stream(a: argparse.Namespace) -> int:
     given = list(a.obs_keys) if a.obs_keys else None
     try:  # the archive is checked before any server is asked (a typo is not a 10 s wait)
         demos, unread = read_demos(a.archive, given, a.filter_key), None
-    except ArchiveError as e:  # (without --obs-keys it may need the index's keys: an unused key of strings or
-        if given:              #  NaN in the default ones is no fault of the archive's)
+    except ObsKeysError as e:  # (without --obs-keys it may need the index's keys: also an unused default key of
+        if given:              #  strings or NaN is no fault of the archive's; any other error is said at once)
             raise
         demos, unread = None, e
-    try:
-        client = _connect(a)
-    except BaseException:
-        if unread is not None:  # (the archive's fault, which the server's keys might have mended, over its own)
-            raise unread from None
-        raise
+    client = _connect(a)
     try:
         info = client.info()
         keys = obs_keys_for(given, list(info.obs_keys) or None, "the server's index", info.obs_keys_default or None,

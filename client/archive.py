@@ -26,11 +26,16 @@ class ObsKeysError(ArchiveError):
     """The observation arrays to read are missing or ambiguous: name them (``--obs-keys``)."""
 
 
-def _real(values: Any, where: str) -> np.ndarray:
+class ObsValuesError(ObsKeysError):
+    """The observation arrays read hold what QoQ cannot take (strings, NaN, rows or widths that do not match):
+    other keys -- those the server's index records -- may not."""
+
+
+def _real(values: Any, where: str, error: type[ArchiveError] = ArchiveError) -> np.ndarray:
     """float32 of real numbers; complex (numpy would keep the real part), records and strings refused."""
     a = np.asarray(values)
     if a.dtype.kind not in "biuf":
-        raise ArchiveError(f"{where} holds values of dtype {a.dtype}; observations and actions must be real numbers")
+        raise error(f"{where} holds values of dtype {a.dtype}; observations and actions must be real numbers")
     with np.errstate(over="ignore"):  # (past float32's range: inf, named by _checked)
         return a.astype(np.float32, copy=False)
 
@@ -142,9 +147,9 @@ def _checked(path: Path, demos: list[Demo]) -> list[Demo]:
         if not obs.shape[1] or not act.shape[1]:  # (as Trajectory.validate on the server)
             raise ArchiveError(f"{path}: demo {tid!r}: obs dim {obs.shape[1]}, action dim {act.shape[1]}: each step "
                                "needs at least one observation and one action value")
-        if not (np.isfinite(obs).all() and np.isfinite(act).all()):
-            raise ArchiveError(f"{path}: demo {tid!r} has NaN/Inf observations or actions (or values past float32's "
-                               "range, 3.4e38)")
+        for what, values, error in (("observations", obs, ObsValuesError), ("actions", act, ArchiveError)):
+            if not np.isfinite(values).all():
+                raise error(f"{path}: demo {tid!r} has NaN/Inf {what} (or values past float32's range, 3.4e38)")
     return demos
 
 
@@ -190,9 +195,9 @@ def _zarr_demos(root: Any, path: Path, obs_keys: Sequence[str] | None) -> list[D
     if int(np.prod(meta["episode_ends"].shape)) == 0:  # (before the reads: "cannot reshape array of size 0")
         raise ArchiveError(f"{path}: meta/episode_ends is empty: the archive holds no episodes")
     try:
-        parts = [_real(data[k][...], f"{path}: data/{k}") for k in keys]
+        parts = [_real(data[k][...], f"{path}: data/{k}", ObsValuesError) for k in keys]
         if len({len(p) for p in parts}) > 1:
-            raise ArchiveError(f"{path}: data/{', data/'.join(keys)} differ in rows ({[len(p) for p in parts]})")
+            raise ObsValuesError(f"{path}: data/{', data/'.join(keys)} differ in rows ({[len(p) for p in parts]})")
         obs = np.concatenate([p.reshape(len(p), -1) for p in parts], axis=1)
         act = _real(data[akey][...], f"{path}: data/{akey}")
         raw = np.asarray(meta["episode_ends"][...]).reshape(-1)
@@ -257,22 +262,23 @@ def _hdf5(path: Path, obs_keys: Sequence[str] | None, filter_key: str | None = N
             arrays = {f"obs/{k}": v for k, v in ds.items()} | {"actions": act}
             bad = [k for k, v in arrays.items() if not isinstance(v, h5py.Dataset) or v.ndim == 0]
             if bad:
-                raise ArchiveError(f"{path}: data/{d}/{bad[0]} is not an array with a row per step")
+                raise (ObsValuesError if bad[0].startswith("obs/") else ArchiveError)(
+                    f"{path}: data/{d}/{bad[0]} is not an array with a row per step")
             for k, v in arrays.items():
-                _check_in_file(v, f, f"{path}: data/{d}/{k}")
+                _check_in_file(v, f, f"{path}: data/{d}/{k}", ObsValuesError if k.startswith("obs/") else ArchiveError)
             n = act.shape[0]
             if not n:
                 raise ArchiveError(f"{path}: data/{d} has no steps (0 actions)")
             short = [f"{k} ({v.shape[0]})" for k, v in ds.items() if v.shape[0] != n]
             if short:
-                raise ArchiveError(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
-            parts = [_real(v[...], f"{path}: data/{d}/obs/{k}").reshape(n, -1) for k, v in ds.items()]
+                raise ObsValuesError(f"{path}: data/{d}/obs rows differ from its {n} actions: {', '.join(short)}")
+            parts = [_real(v[...], f"{path}: data/{d}/obs/{k}", ObsValuesError).reshape(n, -1) for k, v in ds.items()]
             if widths is None:
                 widths, first_w = [q.shape[1] for q in parts], d
             else:  # the same total with other widths per key would misalign the columns (qoq rank refuses it)
                 for k, w, q in zip(keys, widths, parts):
                     if q.shape[1] != w:
-                        raise ArchiveError(f"{path}: data/{d}/obs/{k} has {q.shape[1]} values per step, "
+                        raise ObsValuesError(f"{path}: data/{d}/obs/{k} has {q.shape[1]} values per step, "
                                            f"data/{first_w}/obs/{k} {w}")
             out.append((d, np.concatenate(parts, axis=1), _real(act[...], f"{path}: data/{d}/actions").reshape(n, -1)))
     return out
@@ -300,15 +306,15 @@ def _hdf5_demos(f: Any, path: Path, filter_key: str | None) -> list[str]:
     return demos
 
 
-def _check_in_file(ds: Any, f: Any, where: str) -> None:
+def _check_in_file(ds: Any, f: Any, where: str, error: type[ArchiveError] = ArchiveError) -> None:
     """As qoq.indexer.formats.robomimic's: a dataset's data must be in the archive file itself (h5py follows
     an external link, a virtual dataset or external storage to any file it can open)."""
     if ds.file.filename != f.filename:
-        raise ArchiveError(f"{where} is in another file (through an HDF5 external link): QoQ reads each demo from "
-                           "the archive file itself")
+        raise error(f"{where} is in another file (through an HDF5 external link): QoQ reads each demo from "
+                    "the archive file itself")
     if ds.is_virtual or ds.external:
-        raise ArchiveError(f"{where} is a {'virtual' if ds.is_virtual else 'external'} dataset (its data is in "
-                           "other files): QoQ reads each demo from the archive file itself")
+        raise error(f"{where} is a {'virtual' if ds.is_virtual else 'external'} dataset (its data is in "
+                    "other files): QoQ reads each demo from the archive file itself")
 
 
 def _close_quietly(store: Any) -> None:

@@ -47,9 +47,10 @@ class IndexConfig:
         return {"kind": self.kind, **{f: getattr(self, f) for f in used[self.kind]}}
 
     def describe(self) -> str:
-        """The search in words: ``flat, exact`` / ``ivf, nlist 1024, nprobe 32`` / ``hnsw, M 32, ef_search 128``."""
+        """The search in words: ``flat, exact`` / ``ivf, nlist 1024, nprobe 32`` / ``hnsw, M 32, ef_search 128,
+        ef_construction 80`` (every field :meth:`search` compares)."""
         return {"flat": "flat, exact", "ivf": f"ivf, nlist {self.nlist}, nprobe {self.nprobe}",
-                "hnsw": f"hnsw, M {self.hnsw_m}, ef_search {self.ef_search}"}[self.kind]
+                "hnsw": f"hnsw, M {self.hnsw_m}, ef_search {self.ef_search}, ef_construction {self.ef_construction}"}[self.kind]
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "IndexConfig":

@@ -61,8 +61,8 @@ def _header(data: bytes, pos: int, path: Path, last: bool) -> tuple[int, int, tu
 
     magic = data[pos:pos + 4]
     hdr = _HDR if magic == WAL_MAGIC else _HDR_V1 if magic == WAL_MAGIC_V1 else None
-    if hdr is None and n - pos < 4 and (WAL_MAGIC.startswith(magic) or WAL_MAGIC_V1.startswith(magic)):
-        return torn()
+    if hdr is None and n - pos < _HDR.size:  # (shorter than a header, whatever its bytes: a kill's prefix,
+        return torn()                            #  or the zeros a power cut can leave past a file's last write)
     if hdr is None:
         raise CorruptArtefact(f"{path}: bad write-ahead log record at byte {pos}")
     if n - pos < hdr.size:

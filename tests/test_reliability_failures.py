@@ -220,7 +220,7 @@ def test_a_store_says_so_of_an_index_with_its_ids_but_other_vectors_or_another_s
         caplog.clear()
         LiveScorer(Engine.load(tmp_path / "hnsw"), str(store)).close()
     assert "searches its validation set as it was built (flat, exact), not as the --index given (hnsw, M 32, " \
-           "ef_search 128)" in caplog.text and "other vectors" not in caplog.text
+           "ef_search 128, ef_construction 80)" in caplog.text and "other vectors" not in caplog.text
 
 
 def test_a_store_path_that_cannot_be_checked_is_said_once_not_every_interval(artefacts, tmp_path, monkeypatch, caplog):

@@ -174,8 +174,13 @@ def test_wal_torn_tail_is_dropped_and_bad_checksum_detected(artefacts, tmp_path,
     torn, flipped = tmp_path / "torn", tmp_path / "flipped"
     shutil.copytree(store, torn)
     (torn / seg.name).write_bytes(data[:-10])  # a kill -9 in the middle of the last (unacknowledged) write
+    zeros = tmp_path / "zeros"  # (and the zeros a power cut can leave past a file's last write, shorter than a header)
+    shutil.copytree(store, zeros)
+    (zeros / seg.name).write_bytes(data + bytes(20))
+    LiveScorer(Engine.load(artefacts.index), str(zeros)).close()
+    assert caplog.text.count("dropped a torn last record") == 1
     sc = LiveScorer(Engine.load(artefacts.index), str(torn))
-    assert f"{seg.name}: dropped a torn last record" in caplog.text  # (said, not silent)
+    assert f"{seg.name}: dropped a torn last record" in caplog.text and caplog.text.count("dropped a torn") == 2
     try:
         n = sc.info()["n_stored_pairs"]
         assert 0 < n < len(t) and n == 2 * (len(t) // 3)
@@ -305,8 +310,9 @@ def test_a_log_segment_whose_close_fails_takes_no_more_records_and_its_rows_are_
     monkeypatch.undo()
     assert "closing a write-ahead log segment failed" in caplog.text
     other = tmp_path / "other.bin"
-    fd = os.open(other, os.O_RDWR | os.O_CREAT)  # (takes the freed number)
+    fd = os.open(other, os.O_RDWR | os.O_CREAT)
     try:
+        assert fd == wal_fd  # (the lowest free number: the one the failed close freed)
         _record_all(b, 0, len(b))
         assert os.fstat(fd).st_size == 0  # nothing of the store's went into it
     finally:

@@ -87,11 +87,24 @@ def _write_in_child(path: Path, key: str, names: list[str], attrs: dict) -> None
     code = "import json, sys; from qoq.indexer.formats.filter_keys import _write; _write(**json.loads(sys.stdin.read()))"
     attrs = {k: v.item() if hasattr(v, "item") else v for k, v in attrs.items()}  # (numpy scalars: JSON's)
     job = json.dumps({"path": str(path), "key": key, "names": names, "attrs": attrs})
-    r = subprocess.run([sys.executable, "-c", code], input=job, capture_output=True, text=True)
-    if r.returncode == 0 and _reads_back(path, key, names):
+    # (-P: the working directory is not on the child's path; its own session: a Ctrl-C at the terminal reaches
+    #  qoq rank alone, which lets the write finish -- it takes well under a second -- before it stops)
+    proc = subprocess.Popen([sys.executable, "-P", "-c", code], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        _, err = proc.communicate(job)
+    except BaseException:  # (an interrupt: the write goes on to its end, then the interrupt is raised)
+        try:
+            proc.wait(60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        raise
+    if proc.returncode == 0 and _reads_back(path, key, names):
         return
-    why = (r.stderr.strip().splitlines() or [""])[-1] if r.returncode > 0 else f"the writer died of signal {-r.returncode}"
-    if r.returncode == 0:
+    why = ((err.strip().splitlines() or [""])[-1] if proc.returncode > 0
+           else f"the writer died of signal {-proc.returncode}")
+    if proc.returncode == 0:
         why = f"mask/{key} does not read back as written"
     raise InvalidInput(f"{path}: the filter key could not be written ({why}){_held_hint(why)}; {_left(path, key)}")
 
