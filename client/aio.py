@@ -83,6 +83,7 @@ class AsyncTrajectoryStream:
                  timeout: float | None = None) -> None:
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
         self._outstanding, self._started, self._closed = 0, False, False
+        self._failed = False  # a read raised the call's error (or StreamEnded): the block has seen how it ended
         self._call = client.stub.ScoreStream(metadata=client.metadata, timeout=timeout or client.stream_timeout)
         self.last: pb.PairScore | None = None
 
@@ -112,6 +113,7 @@ class AsyncTrajectoryStream:
             await asyncio.wait_for(self._call.code(), wait)
         except asyncio.TimeoutError:
             return
+        self._failed = True
         await self._call.read()  # raises the rejection's status
         raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream before its first pair")
 
@@ -136,6 +138,7 @@ class AsyncTrajectoryStream:
     async def _raise_status(self) -> None:
         """The ended call's status as the AioRpcError a read would raise (a write only says 'finished')."""
         code = await self._call.code()
+        self._failed = True
         if code == grpc.StatusCode.OK:
             raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream")
         _lost(grpc.aio.AioRpcError(code, await self._call.initial_metadata(), await self._call.trailing_metadata(),
@@ -147,8 +150,10 @@ class AsyncTrajectoryStream:
         try:
             r = await self._call.read()
         except grpc.aio.AioRpcError as e:
+            self._failed = True
             _lost(e, self.trajectory_id)
         if r is grpc.aio.EOF:
+            self._failed = True
             raise StreamEnded(f"trajectory {self.trajectory_id}: the server ended the stream with "
                               f"{self._outstanding} scores outstanding")
         self.last = r
@@ -193,8 +198,8 @@ class AsyncTrajectoryStream:
     async def __aexit__(self, *exc) -> None:
         if exc[0] is not None:
             self.cancel()
-        elif not self._call.done():
-            await self.close()
+        elif not self._failed:  # (a call the server had already ended -- it refused a pipelined pair -- was
+            await self.close()  #  left without a word: the station took that pair as sent; close raises it)
 
 
 class AsyncQoQClient(ClientBase):

@@ -326,3 +326,31 @@ def test_close_and_finish_after_cancel_and_a_receive_with_nothing_in_flight(serv
     with pytest.raises(RuntimeError, match="nothing in flight"):
         st.receive()
     assert st.finish().trajectory.n_pairs == 1
+
+
+def test_leaving_a_with_block_raises_a_refusal_the_block_did_not_read_as_the_sync_stream_does(server, artefacts):
+    """The server refused the last pipelined pair and ended the call; `async with` saw the call done and
+    returned without a word, so the station took the pair as sent (only step 0 stored; a sync/aio congruence
+    hunt). Now both clients raise the server's status when the block ends."""
+    import time
+
+    t = artefacts.trajectories[0]
+    bad = ([0.0] * 3, [0.0] * 2)  # (wrong obs dim)
+
+    async def aio_block(tid):
+        async with await aio.connect(server.addr) as c:
+            async with c.open(tid) as s:
+                await s.send(t.obs[0], t.action[0], 0)
+                await s.send_async(*bad, 1)
+                await asyncio.sleep(0.5)  # (the refusal arrives: the call is over before the block ends)
+
+    with pytest.raises(grpc.aio.AioRpcError) as e:
+        run(aio_block("aio_block"))
+    assert e.value.code() == S.INVALID_ARGUMENT and "expected" in e.value.details()
+    with pytest.raises(grpc.RpcError) as e2:
+        with server.client.open("sync_block") as s:
+            s.send(t.obs[0], t.action[0], 0)
+            s.send_async(*bad, 1)
+            time.sleep(0.5)
+    assert e2.value.code() == S.INVALID_ARGUMENT
+    assert [server.client.get_trajectory(i).trajectory.n_pairs for i in ("aio_block", "sync_block")] == [1, 1]

@@ -193,7 +193,12 @@ def test_a_crash_inside_a_snapshot_and_a_scorer_out_of_service_give_versions_no_
     sc = scorer()
     assert sc.ranking()[3] == v  # the recovery's version was made durable
     sc.pairs.out_of_service("a snapshot failed (test)")
-    broken = sc.ranking()[3]
+    from qoq.server.exceptions import Unavailable
+
+    with pytest.raises(Unavailable, match="a snapshot failed"):  # (no ranking, so no token, out of service)
+        sc.ranking()
+    with sc.pairs.lock:
+        broken = sc.pairs.version
     assert broken not in (v, v + 1)
     sc.close()
     sc = scorer()
