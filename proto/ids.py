@@ -1,5 +1,5 @@
 """What a trajectory or validation id may be, as the proto says (``Pair.trajectory_id``): 1 to 256
-characters, none of them a control character. The server refuses other ids; ``qoq stream`` checks an
+characters, none of them a control character (C0, DEL, C1) or a line / paragraph separator, not all white space. The server refuses other ids; ``qoq stream`` checks an
 archive's ids with the same rule before it streams any demo (it had streamed the others, then exit 2,
 leaving the server's ranking without those demos).
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 
 MAX_ID_CHARS = 256
-_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")  # Unicode's Cc (C0, DEL, C1) and the line/paragraph separators
 
 
 def id_problem(value: str, what: str = "trajectory_id") -> str | None:
@@ -24,4 +24,6 @@ def id_problem(value: str, what: str = "trajectory_id") -> str | None:
     bad = _CONTROL.search(value)
     if bad:
         return f"{what} {value!r} holds a control character ({bad.group()!r} at {bad.start()})"
+    if not value.strip():
+        return f"{what} {value!r} is blank (white space only)"
     return None

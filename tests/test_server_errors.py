@@ -496,7 +496,7 @@ def test_ids_too_long_or_with_control_characters_are_invalid_argument(server, ar
     for call in (c.get_trajectory, c.finish, c.discard, c.remove_validation):
         assert _code(call, long) == bad, call
     assert _code(c.add_validation, long, np.zeros((3, 5)), np.zeros((3, 2))) == bad
-    for tid in ("a\x00b", "a\nb", "tab\there"):
+    for tid in ("a\x00b", "a\nb", "tab\there", "a\x85b", "a\u2028b", " ", "  \u3000"):  # (C1, line separator, blank)
         assert _code(c.score_pairs, [(tid, 0, *ok)]) == bad
     edge = "\u00e9" * 256  # the limit counts characters
     assert c.score_pairs([(edge, 0, *ok)])[0].n_pairs == 1 and c.get_trajectory(edge).trajectory.n_pairs == 1
