@@ -19,6 +19,7 @@ CANCELLED).
 from __future__ import annotations
 
 import asyncio
+import weakref
 from pathlib import Path
 from typing import Awaitable, Callable, NoReturn, Sequence
 
@@ -56,6 +57,13 @@ def _lost(e: grpc.aio.AioRpcError, trajectory_id: str) -> NoReturn:
     raise e
 
 
+def _cancel_quietly(call: grpc.aio.Call) -> None:
+    try:
+        call.cancel()
+    except Exception:  # noqa: BLE001 -- (its event loop closed: the call went with it)
+        pass
+
+
 async def _paged(fetch: Callable[[str], Awaitable], field: str) -> tuple[object, list]:
     """:func:`qoq.client.api.paged` of awaited replies."""
     attempt = 0
@@ -85,6 +93,8 @@ class AsyncTrajectoryStream:
         self._outstanding, self._started, self._closed = 0, False, False
         self._failed = False  # a read raised the call's error (or StreamEnded): the block has seen how it ended
         self._call = client.stub.ScoreStream(metadata=client.metadata, timeout=timeout or client.stream_timeout)
+        # (dropped without close / cancel, its call held a server stream slot until the 4 h deadline)
+        weakref.finalize(self, _cancel_quietly, self._call)
         self.last: pb.PairScore | None = None
 
     @property

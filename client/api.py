@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import queue
 import time
+import weakref
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterator, Sequence
 
@@ -94,16 +95,14 @@ class TrajectoryStream:
         self._outstanding = 0
         self._closed = False
         self._failed = False  # a read raised the call's error (or StreamEnded): the stream is over
-        self._call = client.stub.ScoreStream(self._requests(), metadata=client.metadata,
+        self._call = client.stub.ScoreStream(_requests(self._q), metadata=client.metadata,
                                              timeout=timeout or client.stream_timeout)
+        # a stream dropped without close / cancel (an exception path outside ``with``), or open when its client
+        # closes: its call held a server stream slot until the 4 h deadline, and grpc's request thread waited
+        # on the queue for good (a hunt: 4 dropped streams locked a --workers 4 server)
+        self._abandon = weakref.finalize(self, _abandon, self._q, self._call)
+        client._streams.add(self)
         self.last: pb.PairScore | None = None
-
-    def _requests(self) -> Iterator[pb.Pair]:
-        while True:
-            item = self._q.get()
-            if item is None:
-                return
-            yield item
 
     def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None) -> int:
         if self._closed:  # (the pair was queued behind the end marker, never sent, and the server blamed)
@@ -149,6 +148,7 @@ class TrajectoryStream:
             rest.append(self.receive())
         for _ in self._call:  # drain to the status
             pass
+        self._abandon.detach()
         return rest
 
     def finish(self) -> pb.FinishTrajectoryResponse:
@@ -161,14 +161,27 @@ class TrajectoryStream:
 
     def cancel(self) -> None:
         self._closed = True
-        self._q.put(None)
-        self._call.cancel()
+        self._abandon()  # (the end marker, then the call's cancel)
 
     def __exit__(self, *exc) -> None:
         if exc[0] is not None:
             self.cancel()
         elif not self._failed:  # (left open, grpc's request thread and the server's stream slot stayed taken for good;
             self.close()        #  a call whose error the block has seen is over: not raised again on leaving it)
+
+
+def _requests(q: queue.Queue) -> Iterator[pb.Pair]:
+    """The call's requests, from the stream's queue (not a method: grpc's thread would hold the stream)."""
+    while True:
+        item = q.get()
+        if item is None:
+            return
+        yield item
+
+
+def _abandon(q: queue.Queue, call: grpc.Call) -> None:
+    q.put(None)
+    call.cancel()
 
 
 def bearer_token(token: str | None) -> str | None:
@@ -222,6 +235,7 @@ class ClientBase:
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self.timeout = timeout
         self.stream_timeout = stream_timeout
+        self._streams: weakref.WeakSet = weakref.WeakSet()  # open streams, ended when the client closes
 
     def _kw(self, timeout: float | None = None) -> dict:
         return {"metadata": self.metadata, "timeout": timeout or self.timeout}
@@ -310,6 +324,8 @@ class QoQClient(ClientBase):
         return self.stub.GetInfo(pb.GetInfoRequest(), **self._kw())
 
     def close(self) -> None:
+        for stream in list(self._streams):  # (the channel's close ends their calls, not grpc's request threads)
+            stream._abandon()
         self.channel.close()
 
     def __enter__(self) -> "QoQClient":

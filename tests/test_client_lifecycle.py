@@ -424,3 +424,62 @@ def test_finish_sends_the_withdrawn_frames_and_giving_up_on_it_is_a_connection_e
         c.close()
         if srv is not None:
             srv.close()
+
+
+def _request_threads() -> list[str]:
+    """Threads of grpc waiting in a sync stream's request queue (qoq.client.api._requests)."""
+    import sys
+
+    return [str(tid) for tid, frame in sys._current_frames().items()
+            if any(f.f_code.co_name == "_requests" and f.f_code.co_filename.endswith("api.py")
+                   for f in _stack(frame))]
+
+
+def _stack(frame):
+    while frame is not None:
+        yield frame
+        frame = frame.f_back
+
+
+@pytest.mark.parametrize("aio_server", [False, True], ids=["sync", "aio"])
+def test_streams_dropped_unclosed_or_open_when_their_client_closes_free_their_server_slots(artefacts, tmp_path,
+                                                                                         aio_server):
+    """A stream object dropped without close / cancel (an exception path outside `with`) held its call -- a
+    server stream slot -- until the 4 h deadline, and 3 client threads: 4 of them locked a --workers 4 server
+    (RESOURCE_EXHAUSTED); a client closed under an open stream left grpc's request thread waiting for good
+    (a sync/aio hunt). Both clients' dropped streams are cancelled now."""
+    import asyncio
+    import gc
+
+    from qoq.client import aio, connect
+
+    s = InProcess(artefacts.index, tmp_path / "store", aio=aio_server, max_workers=4)
+    try:
+        for i in range(4):
+            st = s.client.open(f"dropped{i}")
+            st.send(*OK)
+            del st
+        gc.collect()
+        assert s.client.open("next").send(*OK).n_pairs == 1  # (was RESOURCE_EXHAUSTED: 4 streams are open)
+
+        async def go():
+            async with await aio.connect(s.addr) as c:
+                for i in range(4):
+                    st = c.open(f"adropped{i}")
+                    await st.send(*OK)
+                    del st
+                gc.collect()
+                await asyncio.sleep(0.2)
+                return (await c.open("anext").send(*OK)).n_pairs
+
+        assert asyncio.run(asyncio.wait_for(go(), 60)) == 1
+        for i in range(4):
+            c = connect(s.addr)
+            c.open(f"closed{i}").send(*OK)
+            c.close()  # (its stream still open)
+        deadline = time.monotonic() + 10
+        while _request_threads() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _request_threads()
+    finally:
+        s.close()
