@@ -356,7 +356,8 @@ def cmd_top(a: argparse.Namespace) -> int:
                     raise
                 if why != said:  # (once per reason: a TLS/plaintext mismatch said only UNAVAILABLE, forever)
                     said = why
-                    hint = f"; {reach_hint(tls, bool(a.tls_cert))}" if e.code().name == "UNAVAILABLE" else ""
+                    hint = (f"; {reach_hint(tls, bool(a.tls_cert))}" if e.code().name == "UNAVAILABLE"
+                            and _unreached(e) else "")  # (not for a server that answered: out of service)
                     print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: {why[:300]}{hint}",
                           file=sys.stderr, flush=True)
                 print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: retrying in {a.watch:g} s",
@@ -379,6 +380,17 @@ def cmd_top(a: argparse.Namespace) -> int:
 
 
 TLS_REFUSALS = ("handshake failed", "hostname verification", "certificate_verify_failed")
+
+
+UNREACHED = ("failed to connect", "connection refused", "socket closed", "connection reset", "dns resolution",
+             "deadline exceeded while waiting", "not answering")
+
+
+def _unreached(e) -> bool:
+    """Whether an UNAVAILABLE says the server was not reached (down, restarting, another address) rather than
+    what a server answered (out of service after a storage error: only its restart helps)."""
+    why = (e.details() or "").lower()
+    return not why or any(m in why for m in UNREACHED)
 
 
 def _tls_refusal(e) -> bool:

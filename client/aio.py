@@ -93,7 +93,8 @@ class AsyncTrajectoryStream:
         self._outstanding, self._started, self._closed = 0, False, False
         self._failed = False  # a read raised the call's error (or StreamEnded): the block has seen how it ended
         self._call = client.stub.ScoreStream(metadata=client.metadata, timeout=timeout or client.stream_timeout)
-        # (dropped without close / cancel, its call held a server stream slot until the 4 h deadline)
+        # (dropped without close / cancel, its call held a server stream slot until the 4 h deadline; cancelled
+        #  now, what it did not read may not be stored: close a stream, or leave it by ``async with``)
         weakref.finalize(self, _cancel_quietly, self._call)
         self.last: pb.PairScore | None = None
 
@@ -140,6 +141,7 @@ class AsyncTrajectoryStream:
         except asyncio.InvalidStateError:  # the call ended (e.g. the server refused an earlier pipelined pair)
             await self._raise_status()
         except grpc.aio.AioRpcError as e:
+            self._failed = True  # (the block sees it: not raised again when it ends)
             _lost(e, self.trajectory_id)
         self.step = max(self.step, step + 1)
         self._outstanding += 1
@@ -208,8 +210,9 @@ class AsyncTrajectoryStream:
     async def __aexit__(self, *exc) -> None:
         if exc[0] is not None:
             self.cancel()
-        elif not self._failed:  # (a call the server had already ended -- it refused a pipelined pair -- was
-            await self.close()  #  left without a word: the station took that pair as sent; close raises it)
+        elif not self._failed and not self._call.cancelled():  # (a call the server had ended -- it refused a
+            await self.close()  # pipelined pair -- was left without a word: the station took the pair as sent;
+            #                     close raises it. One cancelled -- a wait_for's timeout, the client closed -- is over)
 
 
 class AsyncQoQClient(ClientBase):

@@ -99,8 +99,9 @@ class TrajectoryStream:
                                              timeout=timeout or client.stream_timeout)
         # a stream dropped without close / cancel (an exception path outside ``with``), or open when its client
         # closes: its call held a server stream slot until the 4 h deadline, and grpc's request thread waited
-        # on the queue for good (a hunt: 4 dropped streams locked a --workers 4 server)
-        self._abandon = weakref.finalize(self, _abandon, self._q, self._call)
+        # on the queue for good (a hunt: 4 dropped streams locked a --workers 4 server). Collected, it half-closes:
+        # what it sent is answered and stored, then the call ends; its client's close cancels it
+        self._dropped = weakref.finalize(self, _half_close, self._q, self._call)
         client._streams.add(self)
         self.last: pb.PairScore | None = None
 
@@ -148,7 +149,7 @@ class TrajectoryStream:
             rest.append(self.receive())
         for _ in self._call:  # drain to the status
             pass
-        self._abandon.detach()
+        self._dropped.detach()
         return rest
 
     def finish(self) -> pb.FinishTrajectoryResponse:
@@ -161,7 +162,7 @@ class TrajectoryStream:
 
     def cancel(self) -> None:
         self._closed = True
-        self._abandon()  # (the end marker, then the call's cancel)
+        _abandon(self._q, self._call)  # (the end marker, then the call's cancel)
 
     def __exit__(self, *exc) -> None:
         if exc[0] is not None:
@@ -177,6 +178,16 @@ def _requests(q: queue.Queue) -> Iterator[pb.Pair]:
         if item is None:
             return
         yield item
+
+
+_DRAINING: set = set()  # calls of collected streams, kept until they end (grpc cancels a call it collects)
+
+
+def _half_close(q: queue.Queue, call: grpc.Future) -> None:
+    """A collected stream's end: what it sent is answered (and stored), then its call ends."""
+    _DRAINING.add(call)
+    call.add_done_callback(_DRAINING.discard)
+    q.put(None)
 
 
 def _abandon(q: queue.Queue, call: grpc.Call) -> None:
@@ -325,7 +336,7 @@ class QoQClient(ClientBase):
 
     def close(self) -> None:
         for stream in list(self._streams):  # (the channel's close ends their calls, not grpc's request threads)
-            stream._abandon()
+            stream.cancel()
         self.channel.close()
 
     def __enter__(self) -> "QoQClient":

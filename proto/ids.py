@@ -1,5 +1,6 @@
 """What a trajectory or validation id may be, as the proto says (``Pair.trajectory_id``): 1 to 256
-characters, none of them a control character (C0, DEL, C1) or a line / paragraph separator, not all white space. The server refuses other ids; ``qoq stream`` checks an
+characters, none of them a control character (C0, DEL, C1) or a line / paragraph separator, not all white
+space. The server refuses other ids; ``qoq stream`` checks an
 archive's ids with the same rule before it streams any demo (it had streamed the others, then exit 2,
 leaving the server's ranking without those demos).
 
@@ -23,7 +24,8 @@ def id_problem(value: str, what: str = "trajectory_id") -> str | None:
         return f"{what} has {len(value)} characters, at most {MAX_ID_CHARS} are allowed (it begins {value[:40]!r})"
     bad = _CONTROL.search(value)
     if bad:
-        return f"{what} {value!r} holds a control character ({bad.group()!r} at {bad.start()})"
+        kind = "a line or paragraph separator" if bad.group() in "\u2028\u2029" else "a control character"
+        return f"{what} {value!r} holds {kind} ({bad.group()!r} at {bad.start()})"
     if not value.strip():
         return f"{what} {value!r} is blank (white space only)"
     return None

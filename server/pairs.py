@@ -49,8 +49,9 @@ class ScoredPairs:
             raise Unavailable(self.broken)
 
     def out_of_service(self, why: str) -> Unavailable:
-        """Stop scoring (every later call that scores or changes the store is UNAVAILABLE): memory no
-        longer matches the store, and a restart reads the store again. Returns the error to raise."""
+        """Stop scoring (every later call that scores, changes the store or reads scores -- a ranking, a
+        trajectory -- is UNAVAILABLE): memory no longer matches the store, and a restart reads the store
+        again. Returns the error to raise."""
         self.broken = why
         self._broken_version = secrets.randbits(62) | (1 << 62)  # (see ``version``)
         log.critical(why)

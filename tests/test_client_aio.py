@@ -354,3 +354,38 @@ def test_leaving_a_with_block_raises_a_refusal_the_block_did_not_read_as_the_syn
             time.sleep(0.5)
     assert e2.value.code() == S.INVALID_ARGUMENT
     assert [server.client.get_trajectory(i).trajectory.n_pairs for i in ("aio_block", "sync_block")] == [1, 1]
+
+
+def test_leaving_a_with_block_after_its_call_was_cancelled_or_an_error_it_caught_is_quiet(server, artefacts):
+    """The exit's close() raised CancelledError into a task nobody had cancelled (a wait_for's timeout on a send,
+    the client closed inside the block), and an error the block had caught from a send was raised again (a
+    review): as the sync stream, only what the block has not seen is raised when it ends."""
+    t = artefacts.trajectories[0]
+
+    async def wait_for_timeout():
+        async with await aio.connect(server.addr) as c:
+            async with c.open("wf") as s:
+                await s.send(t.obs[0], t.action[0], 0)
+                try:
+                    await asyncio.wait_for(s.send(t.obs[1], t.action[1], 1), 1e-6)
+                except asyncio.TimeoutError:
+                    pass
+        return "quiet"
+
+    async def client_closed():
+        c = await aio.connect(server.addr)
+        async with c.open("cc") as s:
+            await s.send(t.obs[0], t.action[0], 0)
+            await c.close()
+        return "quiet"
+
+    async def error_caught():
+        async with await aio.connect(server.addr) as c:
+            async with c.open("ec") as s:
+                try:
+                    await s.send([0.0] * 3, [0.0] * 2)
+                except grpc.aio.AioRpcError as e:
+                    assert e.code() == S.INVALID_ARGUMENT
+        return "quiet"
+
+    assert [run(f()) for f in (wait_for_timeout, client_closed, error_caught)] == ["quiet"] * 3

@@ -93,6 +93,27 @@ def test_qoq_top_watch_outlives_a_server_that_goes_away(artefacts, tmp_path):
         p.kill()
         err = p.communicate(timeout=30)[1]
     assert "server answered UNAVAILABLE: retrying in 0.2 s" in err
+    assert "is it up, and was it started with --insecure?" in err  # (a server not reached: the hint)
+
+
+def test_qoq_top_watch_of_a_server_out_of_service_says_why_without_the_reach_hint(artefacts, tmp_path):
+    """It appended "is it up, was it started with --insecure?" to the reason of a server that had answered (out
+    of service after a storage error: only its restart helps; a review)."""
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        s.scorer.pairs.out_of_service("the server stopped scoring (test): restart it")
+        p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "top", "--server", s.addr, "--watch", "0.2"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            time.sleep(3.0)
+            assert p.poll() is None  # (a watch outlives it: a restart mends it)
+        finally:
+            p.kill()
+            err = p.communicate(timeout=30)[1]
+    finally:
+        s.close()
+    assert "server answered UNAVAILABLE: the server stopped scoring (test): restart it" in err
+    assert "--insecure" not in err
 
 
 def test_a_station_goes_on_after_a_refused_pair(server):
@@ -461,6 +482,16 @@ def test_streams_dropped_unclosed_or_open_when_their_client_closes_free_their_se
             del st
         gc.collect()
         assert s.client.open("next").send(*OK).n_pairs == 1  # (was RESOURCE_EXHAUSTED: 4 streams are open)
+        s.client.open("sent_then_dropped").send_async(*OK)  # (collected at once: a half-close, not a cancel)
+        gc.collect()
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                if s.client.get_trajectory("sent_then_dropped").trajectory.n_pairs == 1:
+                    break
+            except Exception:  # noqa: BLE001 -- NOT_FOUND until it is stored
+                time.sleep(0.1)
+        assert s.client.get_trajectory("sent_then_dropped").trajectory.n_pairs == 1  # what it sent is stored
 
         async def go():
             async with await aio.connect(s.addr) as c:

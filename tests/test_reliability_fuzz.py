@@ -22,8 +22,12 @@ finite32 = st.floats(width=32, min_value=-1e3, max_value=1e3)
 
 
 def bad_id(tid: str) -> bool:
-    """The proto's id rule: 1 to 256 characters, no control characters."""
-    return not tid or len(tid) > 256 or any(ord(ch) < 32 or ord(ch) == 127 for ch in tid)
+    """The proto's id rule: 1 to 256 characters, not all white space, no control characters (Unicode's Cc) nor
+    line / paragraph separators (Zl, Zp)."""
+    import unicodedata
+
+    return (not tid or len(tid) > 256 or not tid.strip()
+            or any(unicodedata.category(ch) in ("Cc", "Zl", "Zp") for ch in tid))
 
 
 class Model:
