@@ -8,7 +8,8 @@ new trajectory ids (u32 length + utf-8 each), then the raw bytes of the columns 
 The header's own checksum tells a torn last record (a whole header, its payload cut short by a crash:
 never acknowledged, dropped) from a damaged one (a flipped bit in the payload size made an acknowledged
 record look torn, and it was dropped with a "torn" warning). Records of the first format (magic ``QWAL``,
-one crc32 over header and payload), left by a crash of an older QoQ, are still replayed.
+one crc32 over header and payload), left by a crash of an older QoQ, are still replayed; a last one that runs
+past the file's end is torn only when its size fits its rows and dims.
 """
 from __future__ import annotations
 
@@ -48,7 +49,7 @@ def encode_record(lo: int, rows: dict[str, np.ndarray], code0: int, new_ids: lis
     return b"".join((WAL_MAGIC, struct.pack("<I", zlib.crc32(tail)), tail, payload))
 
 
-def _header(data: bytes, pos: int, path: Path, last: bool) -> tuple[int, int, tuple[int, ...]] | None:
+def _header(data: bytes, pos: int, path: Path, last: bool, dim: int) -> tuple[int, int, tuple[int, ...]] | None:
     """The record at ``pos``: ``(payload start, payload end, (lo, b, d, a, code0, nids))``; None for a torn
     last record (dropped); CorruptArtefact for any other damage."""
     n = len(data)
@@ -76,6 +77,9 @@ def _header(data: bytes, pos: int, path: Path, last: bool) -> tuple[int, int, tu
     start = pos + hdr.size
     end = start + size
     if end > n:
+        if hdr is _HDR_V1 and not _v1_size_fits(data, start, size, fields, dim):  # (no header checksum there)
+            raise CorruptArtefact(f"{path}: write-ahead log record at byte {pos} has a damaged header (its size "
+                                  f"{size} does not fit its {fields[1]} rows)")
         return torn()
     payload = data[start:end]
     ok = (zlib.crc32(payload) == pcrc if hdr is _HDR
@@ -85,12 +89,26 @@ def _header(data: bytes, pos: int, path: Path, last: bool) -> tuple[int, int, tu
     return start, end, tuple(fields)
 
 
+def _v1_size_fits(data: bytes, start: int, size: int, fields: list[int], dim: int) -> bool:
+    """Whether a first-format record's payload size agrees with its rows and dims (the new trajectory ids' bytes
+    read where the data holds them): a flipped size bit, not a torn write, when it does not."""
+    _, b, d, a, _, nids = fields
+    fixed = b * (2 * 8 + 2 * 8 + 4 * d + 4 * a + 4 * dim)
+    q, n = start, len(data)
+    for _ in range(nids):
+        if q + 4 > n:  # (the ids are cut off too: all that can be said is a lower bound)
+            return size >= fixed + 4 * nids
+        (ln,) = struct.unpack_from("<I", data, q)
+        q += 4 + ln
+    return size == fixed + (q - start)
+
+
 def decode_records(data: bytes, path: Path, dim: int, last: bool = True):
     """Yield ``(lo, rows, code0, new_ids)`` per record of a log segment. A torn final record (of the
     newest segment) is dropped -- it was never acknowledged; any other damage is CorruptArtefact."""
     pos, n = 0, len(data)
     while pos < n:
-        rec = _header(data, pos, path, last)
+        rec = _header(data, pos, path, last, dim)
         if rec is None:
             return
         start, end, (lo, b, d, a, code0, nids) = rec

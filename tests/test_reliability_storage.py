@@ -239,6 +239,18 @@ def test_a_log_of_the_first_record_format_is_replayed(artefacts, tmp_path):
         tail = _HDR_V1.pack(b"QWAL", 0, size, *fields)[8:]
         old.append(b"QWAL" + struct.pack("<I", zlib.crc32(payload, zlib.crc32(tail))) + tail + payload)
     seg.write_bytes(b"".join(old))
+    flipped = tmp_path / "flipped"  # (that format has no header checksum: a size that does not fit its rows is
+    shutil.copytree(store, flipped)  #  damage, not a torn write -- it dropped an acknowledged batch)
+    data = bytearray((flipped / seg.name).read_bytes())
+    last = len(b"".join(old[:-1]))
+    data[last + 8 + 2] ^= 0x01  # (the size field's third byte: 64 KiB more than the file holds)
+    (flipped / seg.name).write_bytes(bytes(data))
+    with pytest.raises(CorruptArtefact, match="damaged header"):
+        LiveScorer(Engine.load(artefacts.index), str(flipped)).close()
+    torn = tmp_path / "torn"  # (and a cut one is still a torn write)
+    shutil.copytree(store, torn)
+    (torn / seg.name).write_bytes(b"".join(old)[:-10])
+    LiveScorer(Engine.load(artefacts.index), str(torn)).close()
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
     try:
         assert sc.info()["n_stored_pairs"] == len(t)
