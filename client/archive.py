@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import logging
 import re
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -77,28 +78,17 @@ def context_steps(path: str | Path, obs_keys: Sequence[str] | None = None) -> di
     ``qoq import`` write them; ``qoq rank`` builds the first windows of a policy with history from them). Empty
     for an hdf5 file, a store without them, or other ``obs_keys`` than ``data/obs``. Malformed ones are an
     :class:`ArchiveError`, as ``qoq rank`` refuses them."""
-    import zarr
-
     path = Path(path)
     if not (path.is_dir() or (path.is_file() and path.name.lower().endswith(".zarr.zip"))):
         return {}  # (an hdf5 file)
-    zip_store = None
-    try:
-        if path.is_file():
-            from zarr.storage import ZipStore
-
-            zip_store = ZipStore(str(path), mode="r")
-            root = zarr.open_group(store=zip_store, mode="r")
-        else:
-            root = zarr.open_group(str(path), mode="r")
-        return _context_steps(root, path, obs_keys)
-    except ArchiveError:
-        raise
-    except Exception as e:  # noqa: BLE001 -- read_demos read the store: what fails here is the context
-        raise ArchiveError(f"{path}: cannot read data/context and meta/context_ends ({type(e).__name__}: {e})") from None
-    finally:
-        if zip_store is not None:
-            _close_quietly(zip_store)
+    with _opened(path) as root:
+        try:
+            return _context_steps(root, path, obs_keys)
+        except ArchiveError:
+            raise
+        except Exception as e:  # noqa: BLE001 -- read_demos read the store: what fails here is the context
+            raise ArchiveError(f"{path}: cannot read data/context and meta/context_ends "
+                               f"({type(e).__name__}: {e})") from None
 
 
 def _obs_keys(root: Any, data: Any, obs_keys: Sequence[str] | None) -> list[str]:
@@ -154,6 +144,13 @@ def _checked(path: Path, demos: list[Demo]) -> list[Demo]:
 
 
 def _zarr(path: Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
+    with _opened(path) as root:
+        return _zarr_demos(root, path, obs_keys)
+
+
+@contextmanager
+def _opened(path: Path) -> Iterator[Any]:
+    """The root group of a zarr store directory or ``.zarr.zip``, read-only (a zip's file closed after)."""
     import zarr
 
     zip_store = None
@@ -170,7 +167,7 @@ def _zarr(path: Path, obs_keys: Sequence[str] | None = None) -> list[Demo]:
             _close_quietly(zip_store)  # (a zip that failed to open has no file to close: close() raised over e)
         raise ArchiveError(f"{path}: not a readable zarr store ({e})") from None
     try:
-        return _zarr_demos(root, path, obs_keys)
+        yield root
     finally:  # (a .zarr.zip's file handle)
         if zip_store is not None:
             zip_store.close()

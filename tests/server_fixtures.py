@@ -186,3 +186,21 @@ def start_subprocess(index: Path, store: Path, *extra: str) -> tuple[subprocess.
     except NotListening as e:
         p.kill()
         raise RuntimeError(f"{e} {p.stderr.read()}") from None
+
+
+def train_index_rank(tmp_path: Path, archive: Path, obs_keys: str, steps: int = 20,
+                     proj_dim: int = 64) -> tuple[Path, dict[str, float]]:
+    """A tiny mlp trained on ``archive`` with ``--obs-keys``, an index of it, and ``qoq rank``'s scores of it
+    (the offline reference a server's must equal): ``(index dir, trajectory id -> score)``."""
+    import csv
+
+    from qoq.cli.main import main
+
+    ck, ix = str(tmp_path / "p.pt"), tmp_path / "ix"
+    assert main(["train", "--archive", str(archive), "--policy", "mlp", "--out", ck, "--steps", str(steps),
+                 "--width", "16", "--obs-keys", obs_keys]) == 0
+    assert main(["index", "build", "--policy", "mlp", "--checkpoint", ck, "--validation", str(archive), "--out",
+                 str(ix), "--proj-dim", str(proj_dim)]) == 0
+    assert main(["rank", "--index", str(ix), "--archive", str(archive), "--out", str(tmp_path / "r.csv")]) == 0
+    with open(tmp_path / "r.csv") as f:
+        return ix, {r["trajectory_id"]: float(r["score"]) for r in csv.DictReader(f)}

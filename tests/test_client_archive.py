@@ -127,21 +127,13 @@ def test_qoq_stream_refuses_cut_out_demos_with_a_history_policy_unless_told(arte
 def test_qoq_stream_reads_the_index_keys_when_an_unused_default_key_is_unreadable(tmp_path):
     """The default keys (every low-dim one) were read first, and an unused key of strings ended qoq stream
     (exit 2) before it asked the server which keys its index takes; qoq rank read the index's keys."""
-    import csv
-
-    from qoq.cli.main import main
+    from server_fixtures import train_index_rank
 
     trajs = synthetic_trajectories(4, t=7)
     p = _h5(tmp_path / "a.hdf5", trajs, extra={"note": lambda n: np.array([b"x"] * n)})
     with pytest.raises(ArchiveError):
         read_demos(p)  # (the default keys)
-    ck, ix = str(tmp_path / "p.pt"), tmp_path / "ix"
-    assert main(["train", "--archive", str(p), "--policy", "mlp", "--out", ck, "--steps", "10", "--width", "16",
-                 "--obs-keys", "a,b"]) == 0
-    assert main(["index", "build", "--policy", "mlp", "--checkpoint", ck, "--validation", str(p), "--out", str(ix),
-                 "--proj-dim", "32"]) == 0
-    assert main(["rank", "--index", str(ix), "--archive", str(p), "--out", str(tmp_path / "r.csv")]) == 0
-    want = {r["trajectory_id"]: float(r["score"]) for r in csv.DictReader(open(tmp_path / "r.csv"))}
+    ix, want = train_index_rank(tmp_path, p, "a,b", steps=10, proj_dim=32)
     s = InProcess(ix, tmp_path / "store")
     try:
         r = _stream(s.addr, p)

@@ -115,21 +115,12 @@ def test_stream_and_rerank_read_archives_with_the_index_observation_keys(tmp_pat
     """agent_pos,state and state,agent_pos have the same dim: qoq stream and RerankArchive read the
     default order and scored wrongly without a word; they now take the index's keys (GetInfo.obs_keys)
     and refuse others."""
-    import csv
-
     from conftest import synthetic_trajectories
-    from qoq.cli.main import main
-    from server_fixtures import InProcess
+    from server_fixtures import InProcess, train_index_rank
     from test_formats import write_diffusion_policy_zarr
 
     p = write_diffusion_policy_zarr(tmp_path / "pusht.zarr", synthetic_trajectories(4, t=9), 3)
-    ck, ix = str(tmp_path / "p.pt"), tmp_path / "ix"
-    assert main(["train", "--archive", str(p), "--policy", "mlp", "--out", ck, "--steps", "20", "--width", "16",
-                 "--obs-keys", "agent_pos,state"]) == 0
-    assert main(["index", "build", "--policy", "mlp", "--checkpoint", ck, "--validation", str(p), "--out", str(ix),
-                 "--proj-dim", "64"]) == 0
-    assert main(["rank", "--index", str(ix), "--archive", str(p), "--out", str(tmp_path / "r.csv")]) == 0
-    want = {r["trajectory_id"]: float(r["score"]) for r in csv.DictReader(open(tmp_path / "r.csv"))}
+    ix, want = train_index_rank(tmp_path, p, "agent_pos,state")
     s = InProcess(ix, tmp_path / "store", archive_roots=(str(tmp_path),))
     try:
         assert list(s.client.info().obs_keys) == ["agent_pos", "state"]
