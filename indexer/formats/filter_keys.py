@@ -18,7 +18,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..errors import InvalidInput
-from .robomimic import demo_order
+from .robomimic import demo_order, mask_names
 
 log = logging.getLogger(__name__)
 MARK = "qoq_written_by"
@@ -102,20 +102,18 @@ def _write_in_child(path: Path, key: str, names: list[str], attrs: dict) -> None
         raise
     if proc.returncode == 0 and _reads_back(path, key, names):
         return
-    why = ((err.strip().splitlines() or [""])[-1] if proc.returncode > 0
+    why = (f"mask/{key} does not read back as written" if proc.returncode == 0
+           else (err.strip().splitlines() or [""])[-1] if proc.returncode > 0
            else f"the writer died of signal {-proc.returncode}")
-    if proc.returncode == 0:
-        why = f"mask/{key} does not read back as written"
     raise InvalidInput(f"{path}: the filter key could not be written ({why}){_held_hint(why)}; {_left(path, key)}")
 
 
 def _write(path: str, key: str, names: list[str], attrs: dict) -> None:
     """The child's write (see :func:`_write_in_child`); a handled failure is one line on stderr and exit 2."""
     import sys
+    import uuid
 
     import h5py
-
-    import uuid
 
     # the new list is written at the file's root, out of mask/ (which robomimic's tools list and read, key by
     # key): a write cut short there leaves a link to nothing that HDF5 cannot even delete
@@ -149,7 +147,7 @@ def _reads_back(path: Path, key: str, names: list[str]) -> bool:
 
     try:
         with h5py.File(path, "r") as f:
-            got = [x.decode() if isinstance(x, bytes) else str(x) for x in np.atleast_1d(f[f"mask/{key}"][...])]
+            got = mask_names(f, key)
     except Exception:  # noqa: BLE001 -- unreadable, missing: not written
         return False
     return got == names
@@ -163,7 +161,7 @@ def _left(path: Path, key: str) -> str:
         with h5py.File(path, "r") as f:
             if f"mask/{key}" not in f:
                 return f"there is no mask/{key}"
-            n = len(np.atleast_1d(f[f"mask/{key}"][...]))
+            n = len(mask_names(f, key))
         return f"mask/{key} is as it was ({n} demos)"
     except Exception as e:  # noqa: BLE001
         return (f"mask/{key} may be damaged ({type(e).__name__}: {' '.join(str(e).split())[:120]}): rerun when the "

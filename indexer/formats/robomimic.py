@@ -123,6 +123,11 @@ def demo_order(name: str) -> tuple[int, int, str]:
     return (0, int(m.group()), name) if m else (1, len(name), name)
 
 
+def mask_names(f, key: str) -> list[str]:
+    """The demo names filter key ``mask/<key>`` of an open robomimic file lists (byte strings, robomimic's layout)."""
+    return [x.decode() if isinstance(x, bytes) else str(x) for x in np.atleast_1d(f[f"mask/{key}"][...])]
+
+
 def hdf5_demos(f, path: str | os.PathLike, filter_key: str | None = None) -> list[str]:
     """The demos of an open robomimic file that are read, in order (``demo_2`` before ``demo_10``):
     all of ``data/``, or those ``mask/<filter_key>`` names (every one of them must be in ``data/``)."""
@@ -132,7 +137,7 @@ def hdf5_demos(f, path: str | os.PathLike, filter_key: str | None = None) -> lis
     if filter_key is not None:
         if not isinstance(f.get(f"mask/{filter_key}"), h5py.Dataset):
             raise InvalidInput(f"{path}: no filter key mask/{filter_key}")
-        keep = {x.decode() if isinstance(x, bytes) else str(x) for x in np.atleast_1d(f[f"mask/{filter_key}"][...])}
+        keep = set(mask_names(f, filter_key))
         names, demos = demos, [d for d in demos if d in keep]
         if not demos:
             raise InvalidInput(f"{path}: mask/{filter_key} names no demo of data/ (it names {sorted(keep)[:5]}; "
