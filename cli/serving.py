@@ -46,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(durable against power loss, and on a network file system, which may report a failed write only at "
                    "fsync or close; default: against process crashes)")
     s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories, at least 1)")
-    s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED")
+    s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED (one trajectory may hold at most the room left beside it)")
     s.add_argument("--max-batch", type=positive_int, default=256, help="pairs per featurizer call at most")
     s.add_argument("--max-message-mb", type=positive_int, default=16,
                    help="largest request or reply (default: 16); a larger reply is refused naming a page size that fits")

@@ -1,5 +1,5 @@
 """The micro-batcher of the live scorer (a mixin of :class:`~qoq.server.core.LiveScorer`): one thread takes
-micro-batches of the queued pairs of every open stream, builds their observation windows and featurizes them
+micro-batches of the queued pairs of every open stream (round-robin across trajectories), builds their observation windows and featurizes them
 outside any lock (in a child process when a :class:`~qoq.server.featproc.FeaturizerProcess` is given, else in
 process); a second scores, stores (one write-ahead-log record) and acknowledges them in order while the first
 featurizes the next. A failed pair rewinds its trajectory to what is stored; the steps queued after it are dropped
@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-from collections import deque
+import time
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,10 +24,13 @@ from .state import _Item, _Traj
 if TYPE_CHECKING:
     from qoq.indexer.engine import Engine
 
+    from .fairqueue import FairQueue
     from .pairs import ScoredPairs
     from .store import PairStore
 
 log = logging.getLogger("qoq.server.core")
+
+SHARED_SECONDS = 1.0  # how long after a micro-batch of several trajectories one trajectory's share stays capped
 
 
 class MicroBatcher:
@@ -43,8 +46,9 @@ class MicroBatcher:
     n_batched_pairs: int
     batch_sizes: dict[int, int]
     _qlock: threading.Condition
-    _queue: deque[_Item]
+    _queue: "FairQueue[_Item]"
     _stop: bool
+    _shared_until: float  # (time.monotonic(); see _share)
     _handoff: queue.Queue
 
     def _run(self) -> None:
@@ -57,7 +61,9 @@ class MicroBatcher:
                 if self._stop and not self._queue:
                     self._handoff.put(None)
                     return
-                items = [self._queue.popleft() for _ in range(min(self.max_batch, len(self._queue)))]
+                items = self._queue.take(self.max_batch, self._share())  # (round-robin over trajectories)
+                if len({id(it.traj) for it in items}) > 1:
+                    self._shared_until = time.monotonic() + SHARED_SECONDS
             try:
                 job = (items, *self._stage(items))
             except BaseException as e:  # never let the worker die; fail the batch (in order, by the committer)
@@ -88,6 +94,14 @@ class MicroBatcher:
                 self._fail(dups, e)
             with self._qlock:
                 self._qlock.notify_all()
+
+    def _share(self) -> int | None:
+        """The most pairs of one trajectory in a micro-batch: a quarter of ``max_batch`` (at least 16) while
+        other streams are about -- queued now, or batched beside another within :data:`SHARED_SECONDS` (a
+        20 Hz station's next pair arrives while a batch is featurized, and waits for it) -- else no cap."""
+        if self._queue.n_keys > 1 or time.monotonic() < self._shared_until:
+            return max(16, self.max_batch // 4)
+        return None
 
     def _stage(self, items: list[_Item]) -> tuple[list[_Item], np.ndarray | None, BaseException | None]:
         """Windows + featurize the new pairs of a micro-batch: ``(new items, vectors, error)``."""

@@ -2,7 +2,7 @@
 micro-batcher (server/batcher.py) that featurizes pairs of all open streams in one call.
 
 Threads: callers ``submit`` pairs (cheap checks, under ``_qlock``); one worker thread drains the
-bounded queue in micro-batches, featurizes outside any lock (in a child process when a
+bounded queue (server/fairqueue.py: per trajectory, taken round-robin) in micro-batches, featurizes outside any lock (in a child process when a
 :class:`~qoq.server.featproc.FeaturizerProcess` is given, else in process), then scores + stores
 (one write-ahead-log record: see server/store.py) + updates the stored pairs (server/pairs.py) under
 their lock, and only then resolves the pairs' futures. Validation updates take that lock too, so a
@@ -14,7 +14,6 @@ import logging
 import math
 import queue
 import threading
-from collections import deque
 from concurrent.futures import Future
 from contextlib import contextmanager
 from typing import Callable, Iterator, Sequence
@@ -29,6 +28,7 @@ from qoq.indexer.trajectory import Trajectory
 from . import admin, validation
 from .batcher import MicroBatcher
 from .exceptions import Aborted, CallTooLarge, QueueFull
+from .fairqueue import FairQueue
 from .ids import check_id
 from .pairs import ScoredPairs
 from .resends import check_resends
@@ -63,8 +63,9 @@ class LiveScorer(MicroBatcher):
         self._ranked: tuple | None = None       # the last ranking and the state it is of (see ranking)
         self._qlock = threading.Condition()     # queue and acceptance state (next_step, staged, windows)
         self.featurize_lock = threading.Lock()  # one in-process featurizer call at a time
-        self._queue: deque[_Item] = deque()
+        self._queue: FairQueue[_Item] = FairQueue()  # per trajectory, batched round-robin (server/fairqueue.py)
         self._stop = False
+        self._shared_until = 0.0
         self._handoff: queue.Queue = queue.Queue(maxsize=2)  # featurized micro-batches -> committer
         self._worker = threading.Thread(target=self._run, name="qoq-batcher", daemon=True)
         self._committer = threading.Thread(target=self._run_commit, name="qoq-committer", daemon=True)
@@ -97,12 +98,17 @@ class LiveScorer(MicroBatcher):
             checked.append((tid, int(step), o, a))
         if not checked:
             return []
-        if len(checked) > self.max_queue:  # (would be refused as "queue full" on an idle server, for ever)
-            raise CallTooLarge(f"{len(checked)} pairs in one call; this server queues at most {self.max_queue} "
-                               "(--max-queue): split the call")
+        adds: dict[str, int] = {}
+        for tid, _, _, _ in checked:
+            adds[tid] = adds.get(tid, 0) + 1
+        if FairQueue.never_fits(adds, self.max_queue):  # (would be refused as "queue full" on an idle server, for ever)
+            raise CallTooLarge(f"{len(checked)} pairs in one call ({max(adds.values())} of one trajectory); this server "
+                               f"queues at most {self.max_queue} (--max-queue), at most half of them of one "
+                               "trajectory: split the call")
         with self._qlock:
-            if len(self._queue) + len(checked) > self.max_queue:
-                raise QueueFull(f"scoring queue full ({len(self._queue)}/{self.max_queue} pairs): slow down")
+            why = self._queue.refusal(adds, self.max_queue)
+            if why is not None:
+                raise QueueFull(f"{why}: slow down")
             # dims again under the lock: with none recorded yet, two first calls of other sizes both passed
             dims = (self.obs_dim if self.obs_dim is not None else checked[0][2].size,
                     self.action_dim if self.action_dim is not None else checked[0][3].size)
@@ -137,7 +143,7 @@ class LiveScorer(MicroBatcher):
                 if not dup:
                     t.next_step += 1
                     t.pending[step] = item
-                self._queue.append(item)
+                self._queue.append(tid, item)
                 futures.append(fut)
             self._qlock.notify_all()
         return futures

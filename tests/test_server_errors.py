@@ -146,17 +146,22 @@ def test_empty_positive_set_is_failed_precondition(artefacts, tmp_path):
 
 
 def test_back_pressure(artefacts, tmp_path):
-    """A full queue is RESOURCE_EXHAUSTED (retry later); a call larger than the whole queue is
-    INVALID_ARGUMENT (it was refused as 'queue full' on an idle server, for ever)."""
+    """A full queue is RESOURCE_EXHAUSTED (retry later); a call larger than the whole queue, or with more
+    pairs of one trajectory than half of it, is INVALID_ARGUMENT (it was refused as 'queue full' on an idle
+    server, for ever). A trajectory holding more than the room left is refused before one with nothing queued."""
     import threading
 
-    s = InProcess(artefacts.index, tmp_path / "store", max_queue=4)
+    s = InProcess(artefacts.index, tmp_path / "store", max_queue=8)
+    z = [0.0] * 5, [0.0] * 2
+
+    def pairs(tid, steps):
+        return [(tid, i, *z) for i in steps]
     try:
-        pairs = [("t", i, [0.0] * 5, [0.0] * 2) for i in range(5)]
-        with pytest.raises(grpc.RpcError) as e:
-            s.client.score_pairs(pairs)
-        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "split the call" in e.value.details()
-        assert len(s.client.score_pairs(pairs[:4])) == 4
+        for call in (pairs("t", range(5)), pairs("t", range(3)) + pairs("x", range(6))):
+            with pytest.raises(grpc.RpcError) as e:
+                s.client.score_pairs(call)
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "split the call" in e.value.details()
+        assert len(s.client.score_pairs(pairs("t", range(4)))) == 4
         release, busy, feat = threading.Event(), threading.Event(), s.scorer.engine.featurize_windows
 
         def held(w, a):  # the featurizer is busy: what is sent meanwhile waits in the queue
@@ -164,15 +169,21 @@ def test_back_pressure(artefacts, tmp_path):
             release.wait(30)
             return feat(w, a)
         s.scorer.engine.featurize_windows = held
-        first = s.scorer.submit([("u", 0, [0.0] * 5, [0.0] * 2)])  # taken by the batcher, held
+        first = s.scorer.submit(pairs("u", [0]))  # taken by the batcher, held
         assert busy.wait(30)
-        queued = s.scorer.submit([("u", i, [0.0] * 5, [0.0] * 2) for i in range(1, 4)])  # 3 of 4 queued
+        queued = s.scorer.submit(pairs("u", range(1, 5)))  # 4 of 8 queued: as many as the room left
+        for tid, steps in (("u", [5]), ("v", range(3))):  # more than the room left: 3 + 4 of 8, 2 + 5 of 8
+            with pytest.raises(grpc.RpcError) as e:
+                s.client.score_pairs(pairs(tid, steps))
+            assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "slow down" in e.value.details()
+            assert f"trajectory {tid} would hold" in e.value.details()
+        queued += s.scorer.submit(pairs("v", range(2))) + s.scorer.submit(pairs("w", [0]))  # 7 of 8
         with pytest.raises(grpc.RpcError) as e:
-            s.client.score_pairs([("v", 0, [0.0] * 5, [0.0] * 2), ("v", 1, [0.0] * 5, [0.0] * 2)])
-        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "slow down" in e.value.details()
+            s.client.score_pairs(pairs("x", range(2)))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "queue full (7/8" in e.value.details()
         release.set()
-        assert [f.result(30).n_pairs for f in first + queued] == [1, 2, 3, 4]
-        assert len(s.client.score_pairs([("v", 0, [0.0] * 5, [0.0] * 2), ("v", 1, [0.0] * 5, [0.0] * 2)])) == 2
+        assert [f.result(30).n_pairs for f in first + queued] == [1, 2, 3, 4, 5, 1, 2, 1]
+        assert len(s.client.score_pairs(pairs("x", range(2)))) == 2
     finally:
         s.close()
 

@@ -28,9 +28,9 @@ if _version_not_supported:
 class ScoringStub:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
-    takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full, a station over --rate-limit, the server's disk full: the pairs it answers were not
+    queue full or a trajectory holding more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs it answers were not
     stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
@@ -100,9 +100,9 @@ class ScoringStub:
 class ScoringServicer:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
-    takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full, a station over --rate-limit, the server's disk full: the pairs it answers were not
+    queue full or a trajectory holding more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs it answers were not
     stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
@@ -251,9 +251,9 @@ def add_ScoringServicer_to_server(servicer, server):
 class Scoring:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
-    takes: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
+    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full, a station over --rate-limit, the server's disk full: the pairs it answers were not
+    queue full or a trajectory holding more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs it answers were not
     stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
