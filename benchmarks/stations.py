@@ -42,7 +42,7 @@ def run_streams(addr: str, stations: int, hz: float, seconds: float, obs_dim: in
     behind = np.concatenate([np.asarray(x) for x in late]) * 1e3
     r = {"stations": stations, "hz": hz or "max", "window": window, "client": client, "pairs": int(len(ms)),
          "pairs_per_s": len(ms) / wall, "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-         "max_ms": float(ms.max()), "p99_ms_from_send": float(np.percentile(ms - behind, 99)),
+         "max_ms": float(ms.max()), "p50_ms_from_send": float(np.percentile(ms - behind, 50)), "p99_ms_from_send": float(np.percentile(ms - behind, 99)),
          "behind_schedule_max_ms": float(behind.max())}
     if keep is not None:
         keep.update(sends=np.concatenate([np.asarray(x) for x in sends]), ms=ms, t0=t0, t1=t0 + wall)
