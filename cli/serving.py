@@ -47,7 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "fsync or close; default: against process crashes)")
     s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories, at least 1)")
     s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED (one trajectory may hold at most the room left beside it)")
-    s.add_argument("--max-batch", type=positive_int, default=256, help="pairs per featurizer call at most (a quarter of it from one trajectory while other streams are about)")
+    s.add_argument("--max-batch", type=positive_int, default=256,
+                   help="pairs per featurizer call at most (a quarter of it from one trajectory while other streams are about)")
     s.add_argument("--max-message-mb", type=positive_int, default=16,
                    help="largest request or reply (default: 16); a larger reply is refused naming a page size that fits")
     s.add_argument("--workers", type=positive_int, default=64, help="open streams at most (default: 64; one more is RESOURCE_EXHAUSTED); 8 more calls "
