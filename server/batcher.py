@@ -1,6 +1,6 @@
 """The micro-batcher of the live scorer (a mixin of :class:`~qoq.server.core.LiveScorer`): one thread takes
-micro-batches of the queued pairs of every open stream (round-robin across trajectories), builds their observation windows and featurizes them
-outside any lock (in a child process when a :class:`~qoq.server.featproc.FeaturizerProcess` is given, else in
+micro-batches of the queued pairs of every open stream (round-robin across trajectories: server/fairqueue.py),
+builds their observation windows and featurizes them outside any lock (in a child process when a :class:`~qoq.server.featproc.FeaturizerProcess` is given, else in
 process); a second scores, stores (one write-ahead-log record) and acknowledges them in order while the first
 featurizes the next. A failed pair rewinds its trajectory to what is stored; the steps queued after it are dropped
 (the client resends from there)."""

@@ -2,8 +2,9 @@
 micro-batcher (server/batcher.py) that featurizes pairs of all open streams in one call.
 
 Threads: callers ``submit`` pairs (cheap checks, under ``_qlock``); one worker thread drains the
-bounded queue (server/fairqueue.py: per trajectory, taken round-robin) in micro-batches, featurizes outside any lock (in a child process when a
-:class:`~qoq.server.featproc.FeaturizerProcess` is given, else in process), then scores + stores
+bounded queue (server/fairqueue.py: per trajectory, taken round-robin) in micro-batches, featurizes outside
+any lock (in a child process when a :class:`~qoq.server.featproc.FeaturizerProcess` is given, else in
+process), then scores + stores
 (one write-ahead-log record: see server/store.py) + updates the stored pairs (server/pairs.py) under
 their lock, and only then resolves the pairs' futures. Validation updates take that lock too, so a
 batch is scored against one index.

@@ -32,7 +32,8 @@ def test_a_trajectory_may_hold_no_more_than_the_room_left():
     q: FairQueue[int] = FairQueue()
     assert q.refusal({"f": 50}, 100) is None and q.refusal({"f": 51}, 100) is not None
     assert FairQueue.never_fits({"f": 51}, 100) and FairQueue.never_fits({"f": 1, "g": 100}, 100)
-    assert not FairQueue.never_fits({"f": 40, "g": 20}, 100) and not FairQueue.never_fits({f"s{i}": 1 for i in range(100)}, 100)
+    assert not FairQueue.never_fits({"f": 40, "g": 20}, 100)
+    assert not FairQueue.never_fits({f"s{i}": 1 for i in range(100)}, 100)
     for i in range(50):
         q.append("f", i)
     assert "trajectory f would hold 51" in q.refusal({"f": 1}, 100)
