@@ -81,13 +81,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--hz", type=nonneg_float, default=20.0, help="sensor rate per station (0 = flat out)")
     st.add_argument("--stations", type=positive_int, default=8, help="simulated teleop stations streaming at once")
     st.add_argument("--window", type=positive_int, default=1, help="pairs in flight per station (1: each send waits for "
-                    "its score, as at a teleop station; more: a replay pipelines, the server forms bigger batches)")
+                    "its score, as at a teleop station; more: a replay pipelines, the server forms bigger batches; "
+                    "over half the server's --max-queue is refused as back-pressure, waited out)")
     st.add_argument("--filter-key", help="robomimic hdf5: stream only the demos of split mask/KEY (LeRobot: qoq "
                     "import --filter-key first)")
     st.add_argument("--ignore-context", action="store_true",
                     help="stream demos cut from longer recordings (a store's data/context) without their earlier "
-                         "observations: with a policy of history > 1 their first windows differ from qoq rank's "
-                         "(refused without this flag)")
+                         "observations (by default step 0 carries them): with a policy of history > 1 their first "
+                         "windows then differ from qoq rank's")
     st.add_argument("--prefix", default="", help="prepended to trajectory ids (to replay an archive twice)")
     st.add_argument("--limit", type=positive_int, help="replay only the first N demos")
     st.add_argument("--quiet", action="store_true", help="only the final summary")
@@ -235,7 +236,7 @@ def _connect(a: argparse.Namespace, wait_ready: float | None = 10.0):
 def cmd_stream(a: argparse.Namespace) -> int:
     import numpy as np
 
-    from qoq.client.archive import ObsKeysError, check_ids, context_steps, read_demos
+    from qoq.client.archive import ObsKeysError, check_ids, contexts, read_demos
     from qoq.client.replay import replay
     from qoq.indexer.errors import InvalidInput
     from qoq.indexer.storage import obs_keys_for
@@ -256,14 +257,9 @@ def cmd_stream(a: argparse.Namespace) -> int:
             if keys is None:
                 raise unread
             demos = read_demos(a.archive, keys, a.filter_key)
-        cut = context_steps(a.archive, keys)
-        if cut and info.history > 1 and not a.ignore_context:
-            tid, n = next(iter(cut.items()))
-            raise InvalidInput(f"{a.archive}: {len(cut)} demos were cut from longer recordings (e.g. {tid!r}, with "
-                               f"{n} earlier observations in data/context); a stream starts each at its step 0 with "
-                               f"no history, so with the server's policy (history {info.history}) their first "
-                               f"{info.history - 1} scores would differ from qoq rank's. Rank the store with qoq rank "
-                               "or the server's RerankArchive, or pass --ignore-context to stream it anyway")
+        # demos cut from longer recordings send their earlier observations with step 0 (a policy with history
+        # sees them in its first windows, as qoq rank does); a history-1 policy needs none
+        cut = contexts(a.archive, keys, info.history - 1) if info.history > 1 and not a.ignore_context else {}
         if a.prefix:
             check_ids(a.archive, [a.prefix + d[0] for d in demos], "trajectory id (with --prefix)")
     except BaseException:
@@ -295,8 +291,8 @@ def cmd_stream(a: argparse.Namespace) -> int:
         say(f"station {k:2d} {tid} finished: score {tr.score:+.4f} rank {tr.rank}/{f.n_trajectories} "
             f"{'IN' if tr.in_budget else 'out of'} budget {f.budget}")
 
-    res = replay(client, [(a.prefix + tid, obs, act) for tid, obs, act in demos], a.stations, a.hz, a.window,
-                 on_score, on_finish)
+    res = replay(client, [(a.prefix + tid, obs, act, *([cut[tid]] if tid in cut else [])) for tid, obs, act in demos],
+                 a.stations, a.hz, a.window, on_score, on_finish)
     client.close()
 
     def tell(msg: str) -> None:  # the summary, even with --quiet; the errors below must follow a closed stdout

@@ -88,8 +88,9 @@ class AsyncTrajectoryStream:
     its running :class:`PairScore`; ``send_async``/``receive`` pipeline several pairs."""
 
     def __init__(self, client: "AsyncQoQClient", trajectory_id: str, start_step: int = 0,
-                 timeout: float | None = None) -> None:
+                 timeout: float | None = None, context: np.ndarray | None = None) -> None:
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
+        self.context = context  # (sent with step 0)
         self._outstanding, self._started, self._closed = 0, False, False
         self._failed = False  # a read raised the call's error (or StreamEnded): the block has seen how it ended
         self._call = client.stub.ScoreStream(metadata=client.metadata, timeout=timeout or client.stream_timeout)
@@ -137,7 +138,7 @@ class AsyncTrajectoryStream:
         if self._call.done():
             await self._raise_status()
         try:
-            await self._call.write(pair_message(self.trajectory_id, step, obs, action))
+            await self._call.write(pair_message(self.trajectory_id, step, obs, action, self.context))
         except asyncio.InvalidStateError:  # the call ended (e.g. the server refused an earlier pipelined pair)
             await self._raise_status()
         except grpc.aio.AioRpcError as e:
@@ -226,8 +227,10 @@ class AsyncQoQClient(ClientBase):
         super().__init__(channel, token, timeout, stream_timeout)
         self.accept_wait = accept_wait
 
-    def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None) -> AsyncTrajectoryStream:
-        return AsyncTrajectoryStream(self, trajectory_id, start_step, timeout)
+    def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None,
+             context: np.ndarray | None = None) -> AsyncTrajectoryStream:
+        """As :meth:`qoq.client.QoQClient.open` (``context``: observations before step 0)."""
+        return AsyncTrajectoryStream(self, trajectory_id, start_step, timeout, context)
 
     async def score_pairs(self, pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]],
                           timeout: float | None = None) -> list[pb.PairScore]:

@@ -89,8 +89,9 @@ class TrajectoryStream:
     resends by itself)."""
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0,
-                 timeout: float | None = None) -> None:
+                 timeout: float | None = None, context: np.ndarray | None = None) -> None:
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
+        self.context = context  # (sent with step 0)
         self._q: queue.Queue = queue.Queue()
         self._outstanding = 0
         self._closed = False
@@ -109,7 +110,7 @@ class TrajectoryStream:
         if self._closed:  # (the pair was queued behind the end marker, never sent, and the server blamed)
             raise StreamClosed(self.trajectory_id)
         step = self.step if step is None else step
-        self._q.put(pair_message(self.trajectory_id, step, obs, action))
+        self._q.put(pair_message(self.trajectory_id, step, obs, action, self.context))
         self.step = max(self.step, step + 1)
         self._outstanding += 1
         return step
@@ -257,8 +258,11 @@ class QoQClient(ClientBase):
     ``ScoreStream`` (a trajectory's recording), 3600 s for ``rerank`` unless given."""
 
     # ---- streaming -----------------------------------------------------------------------
-    def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None) -> TrajectoryStream:
-        return TrajectoryStream(self, trajectory_id, start_step, timeout)
+    def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None,
+             context: np.ndarray | None = None) -> TrajectoryStream:
+        """A stream of one trajectory's pairs from ``start_step``. ``context``: observations ``[C, D]`` recorded
+        before its step 0 (a demo cut from a longer recording), sent with step 0 for a policy with history."""
+        return TrajectoryStream(self, trajectory_id, start_step, timeout, context)
 
     def station(self, trajectory_id: str, start_step: int = 0, **kw) -> "ResilientStation":
         """A :class:`~qoq.client.resilient.ResilientStation`: reconnects with backoff and resends

@@ -78,12 +78,29 @@ def context_steps(path: str | Path, obs_keys: Sequence[str] | None = None) -> di
     ``qoq import`` write them; ``qoq rank`` builds the first windows of a policy with history from them). Empty
     for an hdf5 file, a store without them, or other ``obs_keys`` than ``data/obs``. Malformed ones are an
     :class:`ArchiveError`, as ``qoq rank`` refuses them."""
+    return _context_spans(path, obs_keys, lambda root, spans: {tid: hi - lo for tid, (lo, hi) in spans.items()})
+
+
+def contexts(path: str | Path, obs_keys: Sequence[str] | None = None, last: int = 0) -> dict[str, np.ndarray]:
+    """What :func:`context_steps` counts: id -> the last ``last`` (0: all) observations before its step 0
+    (``[C, D]`` float32), which a stream sends with the demo's step 0 (``Pair.context``)."""
+    def read(root: Any, spans: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
+        rows = root["data"]["context"]
+        return {tid: _real(rows[max(lo, hi - last) if last else lo:hi], f"{path}: data/context of {tid!r}")
+                for tid, (lo, hi) in spans.items()}
+    return _context_spans(path, obs_keys, read)
+
+
+def _context_spans(path: str | Path, obs_keys: Sequence[str] | None, read: Any) -> Any:
+    """``read(root, {id: (first, end) row of data/context})`` over the cut demos ({} for none: an hdf5 file, a
+    store without contexts), inside the open store."""
     path = Path(path)
     if not (path.is_dir() or (path.is_file() and path.name.lower().endswith(".zarr.zip"))):
         return {}  # (an hdf5 file)
     with _opened(path) as root:
         try:
-            return _context_steps(root, path, obs_keys)
+            spans = _context_ends(root, path, obs_keys)
+            return read(root, spans) if spans else {}
         except ArchiveError:
             raise
         except Exception as e:  # noqa: BLE001 -- read_demos read the store: what fails here is the context
@@ -102,7 +119,7 @@ def _obs_keys(root: Any, data: Any, obs_keys: Sequence[str] | None) -> list[str]
     return keys
 
 
-def _context_steps(root: Any, path: Path, obs_keys: Sequence[str] | None) -> dict[str, int]:
+def _context_ends(root: Any, path: Path, obs_keys: Sequence[str] | None) -> dict[str, tuple[int, int]]:
     data, meta = root["data"], root["meta"]
     if _obs_keys(root, data, obs_keys) != ["obs"]:  # (contexts are data/obs rows, as in qoq rank's reader)
         return {}
@@ -119,8 +136,8 @@ def _context_steps(root: Any, path: Path, obs_keys: Sequence[str] | None) -> dic
     ids = ([x.decode(errors="replace") if isinstance(x, bytes) else str(x)
             for x in np.asarray(meta["trajectory_id"][...]).tolist()] if "trajectory_id" in meta
            else [f"episode_{i}" for i in range(n)])
-    lengths = np.diff(np.r_[0, ends])
-    return {i: int(c) for i, c in zip(ids, lengths.tolist()) if c}
+    starts = np.r_[0, ends[:-1]]
+    return {i: (int(lo), int(hi)) for i, lo, hi in zip(ids, starts.tolist(), ends.tolist()) if hi > lo}
 
 
 def _checked(path: Path, demos: list[Demo]) -> list[Demo]:

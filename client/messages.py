@@ -23,8 +23,21 @@ def floats(x: object) -> list[float]:
     return a.astype(np.float32, copy=False).reshape(-1).tolist()
 
 
-def pair_message(trajectory_id: str, step: int, obs: Sequence[float], action: Sequence[float]) -> pb.Pair:
-    return pb.Pair(trajectory_id=trajectory_id, step=step, obs=floats(obs), action=floats(action))
+def pair_message(trajectory_id: str, step: int, obs: Sequence[float], action: Sequence[float],
+                 context: np.ndarray | None = None) -> pb.Pair:
+    """``context``: observations ``[C, D]`` before step 0 (sent with step 0 alone: ``Pair.context``)."""
+    p = pb.Pair(trajectory_id=trajectory_id, step=step, obs=floats(obs), action=floats(action))
+    if context is not None and step == 0:
+        p.context.extend(context_floats(context, p.obs))
+    return p
+
+
+def context_floats(context: object, obs: Sequence[float]) -> list[float]:
+    """A context's values, flattened, after a check that they are whole observations of ``obs``'s length."""
+    c = floats(context)
+    if len(obs) and len(c) % len(obs):
+        raise ValueError(f"a context of {len(c)} values is not a whole number of observations of {len(obs)}")
+    return c
 
 
 def score_pairs_request(pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]]) -> pb.ScorePairsRequest:

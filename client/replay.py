@@ -26,6 +26,7 @@ FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "FAILED_PRECONDI
 BACK_PRESSURE = Backoff(initial=0.2, maximum=2.0, give_up_after=60.0)
 
 Demo = tuple[str, np.ndarray, np.ndarray]  # (trajectory id, obs [T, D], action [T, A])
+# (a demo may carry a fourth item: the observations [C, D] before its step 0, sent with it: Pair.context)
 
 
 def describe(e: Exception) -> tuple[str, bool]:
@@ -68,14 +69,15 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
     def station(k: int) -> None:
         while not stop.is_set():
             try:
-                tid, obs, act = todo.get_nowait()
+                tid, obs, act, *ctx = todo.get_nowait()
             except queue.Empty:
                 return
             lat, dup, stream, acked, resent, delays = [], 0, None, 0, 0, BACK_PRESSURE.delays()
+            waited_at = 0  # acked at the last wait
             try:
                 while True:  # (again from the first unacknowledged step after back-pressure)
                     try:
-                        stream, sent = client.open(tid, start_step=acked), deque()
+                        stream, sent = client.open(tid, start_step=acked, context=ctx[0] if ctx else None), deque()
                         t0 = time.perf_counter() - acked * period
                         for i in range(acked, len(obs)):
                             if period:
@@ -101,6 +103,9 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
                         if stream is not None:
                             stream.cancel()
                         resent = max(resent, acked + len(sent))
+                        if acked > waited_at:  # progress since the last wait: the backoff starts over (it grew to
+                            delays = BACK_PRESSURE.delays()  # 2 s a wait for a --window over half the server's queue)
+                        waited_at = acked
                         time.sleep(next(delays))
                 if on_finish is not None:
                     on_finish(k, tid, f)

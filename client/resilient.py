@@ -19,7 +19,7 @@ import grpc
 
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
-from .messages import floats, nothing_in_flight
+from .messages import context_floats, floats, nothing_in_flight
 
 if TYPE_CHECKING:
     from .api import QoQClient
@@ -127,8 +127,9 @@ class ResilientStation:
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0, ack_timeout: float = 10.0,
                  backoff: Backoff | None = None, window: int = 64, stream_timeout: float | None = None,
-                 on_ack: Callable[[pb.PairScore], None] | None = None) -> None:
+                 on_ack: Callable[[pb.PairScore], None] | None = None, context: object | None = None) -> None:
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
+        self.context = context  # observations before step 0, sent (and resent) with it
         self.on_ack = on_ack
         self.ack_timeout, self.backoff, self.window = ack_timeout, backoff or Backoff(), window
         self.stream_timeout = stream_timeout
@@ -160,6 +161,8 @@ class ResilientStation:
             self._settle(p, step, retry)
         step = self.step if step is None else step
         p.step = step
+        if step == 0 and self.context is not None:
+            p.context.extend(context_floats(self.context, p.obs))
         while len(self._pending) >= self.window:
             self.receive()
         fresh = self._call is None

@@ -21,11 +21,16 @@ def windows(obs: np.ndarray, history: int, context: np.ndarray | None = None) ->
 
 
 class StreamWindow:
-    """The rolling window of one trajectory that is being recorded pair by pair."""
+    """The rolling window of one trajectory that is being recorded pair by pair. ``context``: observations
+    recorded before its step 0 (as :func:`windows` takes them), which its first windows reach back into."""
 
-    def __init__(self, history: int) -> None:
+    def __init__(self, history: int, context: np.ndarray | None = None) -> None:
         self.history = history
         self._buf: np.ndarray | None = None
+        if context is not None and len(context) and history > 1:
+            ctx = np.asarray(context, dtype=np.float32)[-(history - 1):]
+            # H rows: the first is dropped by the first push; short contexts repeat their first row (as windows())
+            self._buf = np.concatenate([np.repeat(ctx[:1], history - len(ctx), axis=0), ctx])
 
     def push(self, obs: np.ndarray) -> np.ndarray:
         """Append one observation and return the current ``[H, D]`` window (a copy)."""

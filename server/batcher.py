@@ -1,7 +1,7 @@
 """The micro-batcher of the live scorer (a mixin of :class:`~qoq.server.core.LiveScorer`): one thread takes
 micro-batches of the queued pairs of every open stream (round-robin across trajectories: server/fairqueue.py),
-builds their observation windows and featurizes them outside any lock (in a child process when a :class:`~qoq.server.featproc.FeaturizerProcess` is given, else in
-process); a second scores, stores (one write-ahead-log record) and acknowledges them in order while the first
+builds their observation windows and featurizes them outside any lock (in a child process when a
+:class:`~qoq.server.featproc.FeaturizerProcess` is given, else in process); a second scores, stores (one write-ahead-log record) and acknowledges them in order while the first
 featurizes the next. A failed pair rewinds its trajectory to what is stored; the steps queued after it are dropped
 (the client resends from there)."""
 from __future__ import annotations
@@ -10,7 +10,7 @@ import logging
 import queue
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -49,6 +49,7 @@ class MicroBatcher:
     _queue: "FairQueue[_Item]"
     _stop: bool
     _shared_until: float  # (time.monotonic(); see _share)
+    _context_of: "Callable[[_Traj], np.ndarray | None]"
     _handoff: queue.Queue
 
     def _run(self) -> None:
@@ -99,7 +100,7 @@ class MicroBatcher:
         """The most pairs of one trajectory in a micro-batch: a quarter of ``max_batch`` (at least 16) while
         other streams are about -- queued now, or batched beside another within :data:`SHARED_SECONDS` (a
         20 Hz station's next pair arrives while a batch is featurized, and waits for it) -- else no cap."""
-        if self._queue.n_keys > 1 or time.monotonic() < self._shared_until:
+        if not self._stop and (self._queue.n_keys > 1 or time.monotonic() < self._shared_until):  # (closing: drain fast)
             return max(16, self.max_batch // 4)
         return None
 
@@ -147,7 +148,7 @@ class MicroBatcher:
         n = t.n
         # the window of step n holds the h - 1 obs before it (none for h = 1); rows are only appended
         rows = t.rows[max(0, n - t.history + 1):n] if t.history > 1 else []
-        win = StreamWindow(t.history)
+        win = StreamWindow(t.history, self._context_of(t) if n < t.history - 1 else None)
         if rows:
             for o in self.store.read_rows("obs", rows):
                 win.push(o)

@@ -28,6 +28,7 @@ from qoq.indexer.trajectory import Trajectory
 
 from . import admin, validation
 from .batcher import MicroBatcher
+from .contexts import drop_context, read_context, write_context
 from .exceptions import Aborted, CallTooLarge, QueueFull
 from .fairqueue import FairQueue
 from .ids import check_id
@@ -86,16 +87,39 @@ class LiveScorer(MicroBatcher):
         if not (np.isfinite(obs).all() and np.isfinite(action).all()):
             raise InvalidInput(f"trajectory {tid} step {step}: obs/action contain NaN/Inf")
 
-    def submit(self, pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]]) -> list[Future]:
-        """Queue pairs ``(trajectory_id, step, obs, action)``; each future gives a :class:`PairResult`.
-        All-or-nothing: a bad pair or a full queue rejects the whole call before anything is queued."""
+    def _check_context(self, tid: str, step: int, obs: np.ndarray, context: Sequence[float] | None) -> np.ndarray | None:
+        """A step 0's context as ``[C, obs_dim]`` rows (the last history - 1 of them), or None."""
+        if context is None or not len(context):
+            return None
+        if step != 0:
+            raise InvalidInput(f"trajectory {tid} step {step}: only step 0 may carry a context")
+        c = np.asarray(context, np.float32).reshape(-1)
+        if c.size % obs.size:
+            raise InvalidInput(f"trajectory {tid} step 0: its context has {c.size} values, not a whole number of "
+                               f"observations of {obs.size}")
+        if not np.isfinite(c).all():
+            raise InvalidInput(f"trajectory {tid} step 0: its context contains NaN/Inf")
+        return c.reshape(-1, obs.size)[-(self.engine.history - 1):] if self.engine.history > 1 else None
+
+    def _context_of(self, t: _Traj) -> np.ndarray | None:
+        if not t.context_read:
+            t.context, t.context_read = read_context(self.store.dir, t.id, self.obs_dim), True
+        return t.context
+
+    def submit(self, pairs: Sequence[tuple]) -> list[Future]:
+        """Queue pairs ``(trajectory_id, step, obs, action[, context])``; each future gives a :class:`PairResult`.
+        All-or-nothing: a bad pair or a full queue rejects the whole call before anything is queued.
+        ``context``: step 0's observations before it (``Pair.context``)."""
         self.pairs.check_in_service()
         if self.engine.index.size("positive") == 0:
             raise EmptyIndex("the positive validation set is empty: AddValidation first")
-        checked = []
-        for tid, step, obs, action in pairs:
+        checked, contexts = [], {}
+        for tid, step, obs, action, *rest in pairs:
             o, a = np.asarray(obs, np.float32).reshape(-1), np.asarray(action, np.float32).reshape(-1)
             self._check_pair(tid, int(step), o, a)
+            ctx = self._check_context(tid, int(step), o, rest[0] if rest else None)
+            if ctx is not None:
+                contexts[len(checked)] = ctx
             checked.append((tid, int(step), o, a))
         if not checked:
             return []
@@ -103,9 +127,11 @@ class LiveScorer(MicroBatcher):
         for tid, _, _, _ in checked:
             adds[tid] = adds.get(tid, 0) + 1
         if FairQueue.never_fits(adds, self.max_queue):  # (would be refused as "queue full" on an idle server, for ever)
+            room = self.max_queue - len(checked)
             raise CallTooLarge(f"{len(checked)} pairs in one call ({max(adds.values())} of one trajectory); this server "
-                               f"queues at most {self.max_queue} (--max-queue), at most half of them of one "
-                               "trajectory: split the call")
+                               f"queues at most {self.max_queue} (--max-queue), and a trajectory may hold no more of "
+                               f"them than the room left beside it ({max(0, room)} after a call this size, at most "
+                               f"{self.max_queue // 2} in a call of one trajectory): split the call")
         with self._qlock:
             why = self._queue.refusal(adds, self.max_queue)
             if why is not None:
@@ -133,11 +159,14 @@ class LiveScorer(MicroBatcher):
                     nexts[tid] = nxt + 1
             check_resends(self.pairs.trajs, checked)  # (a resend with other obs/action refuses the call)
             self.obs_dim, self.action_dim = dims
+            firsts = self._store_contexts(checked, contexts)
             futures = []
-            for tid, step, o, a in checked:
+            for i, (tid, step, o, a) in enumerate(checked):
                 t = self.pairs.trajs.get(tid)
                 if t is None:
                     t = self.pairs.trajs[tid] = _Traj(tid, self.engine.history)
+                if i in firsts:
+                    t.context, t.context_read = contexts.get(i), True
                 dup = step < t.next_step
                 fut: Future = Future()
                 item = _Item(t, step, o, a, fut, dup)  # (a duplicate's are compared with the stored)
@@ -148,6 +177,33 @@ class LiveScorer(MicroBatcher):
                 futures.append(fut)
             self._qlock.notify_all()
         return futures
+
+    def _store_contexts(self, checked: list[tuple[str, int, np.ndarray, np.ndarray]],
+                        contexts: dict[int, np.ndarray]) -> set[int]:
+        """Check step 0s against a stored context (a resend with another one refuses the call), then store the
+        contexts of new step 0s -- before they are queued (under ``_qlock``). Returns the new step 0s."""
+        if self.engine.history == 1:
+            return set()
+        firsts, seen = set(), set()
+        for i, (tid, step, _, _) in enumerate(checked):
+            if step != 0 or tid in seen:
+                continue
+            seen.add(tid)
+            t = self.pairs.trajs.get(tid)
+            if t is None or t.next_step == 0:
+                firsts.add(i)
+            elif i in contexts:  # a resend of step 0 with a context: the stored one
+                was = self._context_of(t)
+                if was is None or not np.array_equal(was, contexts[i]):
+                    raise InvalidInput(f"trajectory {tid} step 0 is already stored "
+                                       f"{'without a context' if was is None else 'with another context'}")
+        for i in firsts:
+            tid = checked[i][0]
+            if i in contexts:
+                write_context(self.store.dir, tid, contexts[i], self.store.fsync)
+            else:  # (one a refused or never-stored step 0 left)
+                drop_context(self.store.dir, tid, self.store.fsync)
+        return firsts
 
     # ---- trajectories --------------------------------------------------------------------
     def get(self, tid: str) -> _Traj:

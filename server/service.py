@@ -61,9 +61,10 @@ def _nothing() -> None:
     return None
 
 
-def decode_pair(p: pb.Pair) -> tuple[str, int, np.ndarray, np.ndarray]:
-    obs, action = p.obs, p.action
-    return p.trajectory_id, p.step, np.fromiter(obs, np.float32, len(obs)), np.fromiter(action, np.float32, len(action))
+def decode_pair(p: pb.Pair) -> tuple[str, int, np.ndarray, np.ndarray] | tuple[str, int, np.ndarray, np.ndarray, np.ndarray]:
+    obs, action, ctx = p.obs, p.action, p.context
+    pair = p.trajectory_id, p.step, np.fromiter(obs, np.float32, len(obs)), np.fromiter(action, np.float32, len(action))
+    return (*pair, np.fromiter(ctx, np.float32, len(ctx))) if len(ctx) else pair
 
 
 def encode_score(r: PairResult) -> pb.PairScore:

@@ -39,6 +39,8 @@ class _Traj:
     discarding: int = 0              # of them, discards (what a refused new step is told)
     discarded: bool = False          # DiscardTrajectory: out of the ranking and counts, takes no pairs
     window: StreamWindow | None = None
+    context: np.ndarray | None = None  # observations before step 0 (Pair.context; server/contexts.py)
+    context_read: bool = False       # ``context`` is known (else read it from the store when needed)
     pending: dict[int, "_Item"] = field(default_factory=dict)  # queued new steps, until stored (resends check them)
     digests: array = field(default_factory=lambda: array("Q"))  # pair_digests of the stored steps, in step order
     #   (appended under the stored pairs' lock, read under the queue's alone: a resend is checked without waiting)

@@ -15,10 +15,10 @@ STATE = "state.json"
 
 def is_pair_store(directory: Path) -> bool:
     """A folder a pair store may live in: one (``state.json``), or one that died before its first commit
-    (only the lock, the zarr group, index snapshots, log segments), or an empty one."""
+    (only the lock, the zarr group, index snapshots, log segments, contexts), or an empty one."""
     if (directory / STATE).exists():
         return _store_state(directory / STATE)
-    return all(n in ("lock", "pairs.zarr") or n.startswith((".", "wal.")) or (n == "index" and _store_snapshot(directory / n))
+    return all(n in ("lock", "pairs.zarr", "contexts") or n.startswith((".", "wal.")) or (n == "index" and _store_snapshot(directory / n))
                for n in os.listdir(directory))
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import synthetic_trajectories
-from qoq.client.archive import ArchiveError, context_steps, read_demos
+from qoq.client.archive import ArchiveError, context_steps, contexts, read_demos
 from qoq.indexer.errors import InvalidInput
 from qoq.indexer.storage import read_archive, write_zarr
 from qoq.indexer.trajectory import Trajectory
@@ -42,6 +42,10 @@ def test_a_cut_out_demos_context_is_counted_and_a_malformed_one_refused_by_both_
            for t, k in zip(trajs, (4, 0, 2))]
     p = write_zarr(tmp_path / "cut.zarr", cut)
     assert context_steps(p) == {trajs[0].trajectory_id: 4, trajs[2].trajectory_id: 2}
+    got = contexts(p, last=3)
+    assert sorted(got) == [trajs[0].trajectory_id, trajs[2].trajectory_id]
+    assert got[trajs[0].trajectory_id].shape == (3, trajs[0].obs.shape[1]) and got[trajs[2].trajectory_id].shape[0] == 2
+    assert contexts(p)[trajs[0].trajectory_id].shape[0] == 4 and contexts(_h5(tmp_path / "b.hdf5", trajs)) == {}
     assert context_steps(write_zarr(tmp_path / "whole.zarr", trajs)) == {}
     assert context_steps(_h5(tmp_path / "a.hdf5", trajs)) == {}
     import zarr
@@ -106,20 +110,30 @@ def _stream(addr, archive, *extra):
                            "--hz", "0", "--quiet", *map(str, extra)], capture_output=True, text=True, timeout=120)
 
 
-def test_qoq_stream_refuses_cut_out_demos_with_a_history_policy_unless_told(artefacts_h3, tmp_path):
-    """Their data/context gave qoq rank's first windows; a stream starts at step 0 with none: streamed scores
-    differed from qoq rank's by up to 0.074 (history 3), without a word."""
+def test_qoq_stream_sends_cut_out_demos_contexts_and_scores_them_as_offline(artefacts_h3, tmp_path):
+    """Their data/context gave qoq rank's first windows; a stream started at step 0 with none: streamed scores
+    differed from qoq rank's by up to 0.074 (history 3), without a word (then it was refused). Step 0 carries
+    the context now; --ignore-context streams without it."""
+    from qoq.indexer.engine import Engine
+
     trajs = artefacts_h3.trajectories[:3]
-    cut = [Trajectory(t.trajectory_id, t.obs[3:], t.action[3:], context=t.obs[:3]) for t in trajs]
+    cut = [Trajectory(t.trajectory_id, t.obs[k:], t.action[k:], context=t.obs[:k] if k else None)
+           for t, k in zip(trajs, (3, 1, 0))]
     p = write_zarr(tmp_path / "cut.zarr", cut)
+    _, scores = Engine.load(artefacts_h3.index).rank(cut, budget=1)
+    want = np.split(scores, np.cumsum([len(t) for t in cut])[:-1])
     s = InProcess(artefacts_h3.index, tmp_path / "store")
     try:
-        r = _stream(s.addr, p)
-        assert r.returncode == 2 and "cut from longer recordings" in r.stderr and "--ignore-context" in r.stderr
-        assert s.client.info().n_stored_pairs == 0
-        r = _stream(s.addr, p, "--ignore-context")
-        assert r.returncode == 0, r.stderr
-        assert s.client.info().n_stored_pairs == sum(len(t) for t in cut)
+        for extra, prefix in (((), ""), (("--ignore-context",), "plain_")):
+            r = _stream(s.addr, p, "--prefix", prefix, *extra) if prefix else _stream(s.addr, p)
+            assert r.returncode == 0, r.stderr
+            for t, w in zip(cut, want):
+                got = [q.score for q in s.client.get_trajectory(prefix + t.trajectory_id, include_pairs=True).pairs]
+                if not prefix or t.context is None:
+                    np.testing.assert_allclose(got, w, rtol=0, atol=1e-6, err_msg=prefix + t.trajectory_id)
+                else:  # without its context the first history - 1 windows differ
+                    assert np.abs(np.asarray(got[:2]) - w[:2]).max() > 1e-4
+        assert s.client.info().n_stored_pairs == 2 * sum(len(t) for t in cut)
     finally:
         s.close()
 

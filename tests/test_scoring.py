@@ -481,3 +481,13 @@ def test_rank_of_one_trajectory_agrees_with_the_whole_ranking():
             assert (one.rank, one.selected, one.n_pairs) == (ref.rank, ref.selected, ref.n_pairs), tid
             assert one.score == ref.score or (one.score != one.score and ref.score != ref.score)
     assert rank_of(means, "nope", 1) is None
+
+
+def test_a_stream_window_seeded_with_a_context_agrees_with_windows():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(6, 3)).astype(np.float32)
+    for h in (1, 2, 3, 4):
+        for n_ctx in (0, 1, 2, 3, 5):  # (shorter than h - 1: its first row repeats, as windows() clamps)
+            ctx = rng.normal(size=(n_ctx, 3)).astype(np.float32)
+            sw = StreamWindow(h, ctx)
+            np.testing.assert_array_equal(np.stack([sw.push(o) for o in obs]), windows(obs, h, ctx), err_msg=f"{h} {n_ctx}")

@@ -148,3 +148,37 @@ def test_batches_stay_short_while_other_streams_are_about(held_scorer, monkeypat
     # the held pair alone, then 16 of the flood beside the station, then the flood 16 at a time (the station
     # was batched beside it under a second ago)
     assert sizes == {1: 1, 17: 1, 16: 6, 8: 1}, sizes
+
+
+def test_a_replay_over_half_the_queue_waits_out_its_refusals_without_growing_waits(artefacts, tmp_path, monkeypatch):
+    """A trajectory is refused past half the queue: a --window larger than that streamed in bursts, and each
+    refusal doubled the next wait (to 2 s each) although every burst was stored: 12x slower (the review)."""
+    import time
+
+    from qoq.client import replay as replay_mod
+    from server_fixtures import InProcess
+
+    waits: list[float] = []
+
+    class Recorded:
+        give_up_after = 60.0
+
+        def delays(self):
+            d = 0.002
+            while True:
+                waits.append(d)
+                yield d
+                d *= 2
+    monkeypatch.setattr(replay_mod, "BACK_PRESSURE", Recorded())
+    s = InProcess(artefacts.index, tmp_path / "store", max_queue=8)
+    feat = s.scorer.engine.featurize_windows
+    s.scorer.engine.featurize_windows = lambda w, a: (time.sleep(0.01), feat(w, a))[1]  # (pairs queue up)
+    t = artefacts.trajectories[0]
+    obs, act = np.resize(t.obs, (80, t.obs.shape[1])), np.resize(t.action, (80, t.action.shape[1]))
+    try:
+        res = replay_mod.replay(s.client, [("w", obs, act)], stations=1, hz=0, window=7)
+        assert res.finished == 1 and not res.errors, res.errors
+        assert s.client.get_trajectory("w").trajectory.n_pairs == 80
+        assert len(waits) >= 3 and max(waits) <= 0.004, waits  # (each wait after progress starts over)
+    finally:
+        s.close()

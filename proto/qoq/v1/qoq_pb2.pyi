@@ -17,16 +17,18 @@ POSITIVE: ValidationSet
 NEGATIVE: ValidationSet
 
 class Pair(_message.Message):
-    __slots__ = ("trajectory_id", "step", "obs", "action")
+    __slots__ = ("trajectory_id", "step", "obs", "action", "context")
     TRAJECTORY_ID_FIELD_NUMBER: _ClassVar[int]
     STEP_FIELD_NUMBER: _ClassVar[int]
     OBS_FIELD_NUMBER: _ClassVar[int]
     ACTION_FIELD_NUMBER: _ClassVar[int]
+    CONTEXT_FIELD_NUMBER: _ClassVar[int]
     trajectory_id: str
     step: int
     obs: _containers.RepeatedScalarFieldContainer[float]
     action: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, trajectory_id: _Optional[str] = ..., step: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ...) -> None: ...
+    context: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, trajectory_id: _Optional[str] = ..., step: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., context: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class PairScore(_message.Message):
     __slots__ = ("trajectory_id", "step", "score", "running_mean", "n_pairs", "duplicate", "pos_max", "neg_max")
