@@ -205,8 +205,9 @@ def stream_demos(addr: str, demos: Sequence[Trajectory], stations: int, hz: floa
         table.update(tid, int(f.trajectory.n_pairs), f.trajectory.score, done=True)
 
     try:
-        res = replay(client, [(d.trajectory_id, d.obs, d.action) for d in demos], stations, hz, 1, on_score,
-                     on_finish, on_tick=table.draw)
+        sent = [(d.trajectory_id, d.obs, d.action, *([d.context] if d.context is not None and len(d.context) else []))
+                for d in demos]  # (a demo cut from a longer recording streams with its context, as it is ranked)
+        res = replay(client, sent, stations, hz, 1, on_score, on_finish, on_tick=table.draw)
     finally:
         client.close()
     table.draw()
