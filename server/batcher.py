@@ -109,13 +109,22 @@ class MicroBatcher:
         new, wins, acts = [], [], []
         # windows to rebuild from the store (after a restart or a failure) are read before _qlock is taken:
         # submit needs it, and a store read (a log fold first) under it stalled every stream
-        ready = {id(t): self._read_window(t) for t in {id(it.traj): it.traj for it in items
-                                                         if not it.duplicate and it.traj.window is None}.values()}
+        ready: dict[int, tuple[int, StreamWindow]] = {}
+        broken: dict[int, Exception] = {}  # a trajectory whose window could not be read fails alone (not the batch)
+        for t in {id(it.traj): it.traj for it in items if not it.duplicate and it.traj.window is None}.values():
+            try:
+                ready[id(t)] = self._read_window(t)
+            except Exception as e:  # noqa: BLE001 -- its pairs get the error (e.g. a damaged context: DATA_LOSS)
+                broken[id(t)] = e
+        failed: dict[int, list[_Item]] = {}
         with self._qlock:  # staged counters and windows change under _qlock (see _fail)
             for it in items:
                 if it.duplicate:
                     continue
                 t = it.traj
+                if id(t) in broken:
+                    failed.setdefault(id(t), []).append(it)
+                    continue
                 if it.step != t.staged:
                     _drop(it)
                     continue
@@ -126,6 +135,9 @@ class MicroBatcher:
                 wins.append(t.window.push(it.obs))
                 acts.append(it.action)
                 new.append(it)
+        for k, its in failed.items():
+            log.error("trajectory %s: its window could not be rebuilt: %s", its[0].traj.id, broken[k])
+            self._fail(its, broken[k])
         if not new:
             return new, None, None
         try:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import zlib
 from pathlib import Path
 
@@ -19,29 +20,58 @@ from qoq.indexer.errors import CorruptArtefact
 from qoq.indexer.files import fsync_dir, write_json_atomic
 
 DIR = "contexts"
+NAME = re.compile(r"\.?[0-9a-f]{64}\.json(\.tmp)?")  # a context file, or its temp file (a kill mid-write)
 
 
-def _path(store_dir: Path, tid: str) -> Path:
-    return store_dir / DIR / f"{hashlib.sha256(tid.encode()).hexdigest()}.json"
+def _name(tid: str) -> str:
+    return f"{hashlib.sha256(tid.encode()).hexdigest()}.json"
 
 
 def _crc(tid: str, rows: np.ndarray) -> int:
     return zlib.crc32(np.ascontiguousarray(rows, np.float32).tobytes(), zlib.crc32(tid.encode()))
 
 
-def write_context(store_dir: Path, tid: str, rows: np.ndarray, fsync: bool = False) -> None:
-    path = _path(store_dir, tid)
-    path.parent.mkdir(exist_ok=True)
-    rows = np.ascontiguousarray(rows, np.float32)
-    write_json_atomic(path, {"trajectory_id": tid, "context": rows.tolist(), "crc32": _crc(tid, rows)},
-                      fsync=fsync, indent=None)
-    if fsync:
-        fsync_dir(path.parent)
+class ContextFiles:
+    """The store's context files; which exist is kept in memory (listed at open), so a trajectory without a
+    context costs no file system call. Called under the scorer's ``_qlock`` (writes) or for one trajectory
+    whose window is rebuilt (reads)."""
+
+    def __init__(self, store_dir: Path, fsync: bool = False) -> None:
+        self.dir, self.fsync = Path(store_dir) / DIR, fsync
+        self._names = {n for n in os.listdir(self.dir) if not n.startswith(".")} if self.dir.is_dir() else set()
+
+    def write(self, tid: str, rows: np.ndarray) -> None:
+        name = _name(tid)
+        self.dir.mkdir(exist_ok=True)
+        rows = np.ascontiguousarray(rows, np.float32)
+        write_json_atomic(self.dir / name, {"trajectory_id": tid, "context": rows.tolist(), "crc32": _crc(tid, rows)},
+                          fsync=self.fsync, indent=None)
+        if self.fsync:
+            fsync_dir(self.dir)
+        self._names.add(name)
+
+    def drop(self, tid: str) -> None:
+        name = _name(tid)
+        if name not in self._names:
+            return
+        try:
+            os.unlink(self.dir / name)
+        except FileNotFoundError:
+            pass
+        self._names.discard(name)
+        if self.fsync:
+            fsync_dir(self.dir)
+
+    def read(self, tid: str, obs_dim: int | None) -> np.ndarray | None:
+        """The stored context of ``tid`` (``[C, obs_dim]``), or None; CorruptArtefact for a damaged file."""
+        name = _name(tid)
+        if name not in self._names:
+            return None
+        return read_context(self.dir / name, tid, obs_dim)
 
 
-def read_context(store_dir: Path, tid: str, obs_dim: int | None) -> np.ndarray | None:
-    """The stored context of ``tid`` (``[C, obs_dim]``), or None; CorruptArtefact for a damaged file."""
-    path = _path(store_dir, tid)
+def read_context(path: Path, tid: str, obs_dim: int | None) -> np.ndarray | None:
+    """The context in the file at ``path`` (None when it is gone); CorruptArtefact for a damaged file."""
     try:
         raw = json.loads(path.read_text())
     except FileNotFoundError:
@@ -58,13 +88,3 @@ def read_context(store_dir: Path, tid: str, obs_dim: int | None) -> np.ndarray |
         raise CorruptArtefact(f"{path}: the context of trajectory {tid!r} is damaged (its checksum, id or shape "
                               "does not match)")
     return rows
-
-
-def drop_context(store_dir: Path, tid: str, fsync: bool = False) -> None:
-    path = _path(store_dir, tid)
-    try:
-        os.unlink(path)
-    except FileNotFoundError:
-        return
-    if fsync:
-        fsync_dir(path.parent)

@@ -28,7 +28,7 @@ from qoq.indexer.trajectory import Trajectory
 
 from . import admin, validation
 from .batcher import MicroBatcher
-from .contexts import drop_context, read_context, write_context
+from .contexts import ContextFiles
 from .exceptions import Aborted, CallTooLarge, QueueFull
 from .fairqueue import FairQueue
 from .ids import check_id
@@ -59,6 +59,10 @@ class LiveScorer(MicroBatcher):
             self.obs_dim = engine.obs_dim or self.store.state.obs_dim
             self.action_dim = engine.action_dim or self.store.state.action_dim
             self.pairs = ScoredPairs(self.store, engine)  # (the store's index snapshot replaces engine.index)
+            self.contexts = ContextFiles(self.store.dir, fsync)
+            for t in self.pairs.trajs.values():  # (a damaged one is said now, not at its trajectory's next pair)
+                if 0 < t.n < engine.history - 1 and not (t.finished or t.discarded):
+                    self._context_of(t)
         except BaseException:
             self.store.close()  # stop its background folder (nothing was appended)
             raise
@@ -103,7 +107,7 @@ class LiveScorer(MicroBatcher):
 
     def _context_of(self, t: _Traj) -> np.ndarray | None:
         if not t.context_read:
-            t.context, t.context_read = read_context(self.store.dir, t.id, self.obs_dim), True
+            t.context, t.context_read = self.contexts.read(t.id, self.obs_dim), True
         return t.context
 
     def submit(self, pairs: Sequence[tuple]) -> list[Future]:
@@ -184,25 +188,29 @@ class LiveScorer(MicroBatcher):
         contexts of new step 0s -- before they are queued (under ``_qlock``). Returns the new step 0s."""
         if self.engine.history == 1:
             return set()
-        firsts, seen = set(), set()
+        firsts: set[int] = set()
+        known: dict[str, np.ndarray | None] = {}  # the context each trajectory's step 0 is of (stored, or set now)
         for i, (tid, step, _, _) in enumerate(checked):
-            if step != 0 or tid in seen:
+            if step != 0:
                 continue
-            seen.add(tid)
-            t = self.pairs.trajs.get(tid)
-            if t is None or t.next_step == 0:
-                firsts.add(i)
-            elif i in contexts:  # a resend of step 0 with a context: the stored one
-                was = self._context_of(t)
+            if tid not in known:
+                t = self.pairs.trajs.get(tid)
+                if t is None or t.next_step == 0:  # a new step 0: it sets the context
+                    firsts.add(i)
+                    known[tid] = contexts.get(i)
+                    continue
+                known[tid] = self._context_of(t)  # (step 0 queued or stored)
+            if i in contexts:  # a resend of step 0 with a context (one without is answered from what is stored)
+                was = known[tid]
                 if was is None or not np.array_equal(was, contexts[i]):
                     raise InvalidInput(f"trajectory {tid} step 0 is already stored "
                                        f"{'without a context' if was is None else 'with another context'}")
-        for i in firsts:
+        for i in firsts:  # (a context write with --fsync is two fsyncs under _qlock, once per new cut demo)
             tid = checked[i][0]
             if i in contexts:
-                write_context(self.store.dir, tid, contexts[i], self.store.fsync)
+                self.contexts.write(tid, contexts[i])
             else:  # (one a refused or never-stored step 0 left)
-                drop_context(self.store.dir, tid, self.store.fsync)
+                self.contexts.drop(tid)
         return firsts
 
     # ---- trajectories --------------------------------------------------------------------

@@ -18,8 +18,14 @@ def is_pair_store(directory: Path) -> bool:
     (only the lock, the zarr group, index snapshots, log segments, contexts), or an empty one."""
     if (directory / STATE).exists():
         return _store_state(directory / STATE)
-    return all(n in ("lock", "pairs.zarr", "contexts") or n.startswith((".", "wal.")) or (n == "index" and _store_snapshot(directory / n))
-               for n in os.listdir(directory))
+    return all(n in ("lock", "pairs.zarr") or n.startswith((".", "wal.")) or (n == "index" and _store_snapshot(directory / n))
+               or (n == "contexts" and _store_contexts(directory / n)) for n in os.listdir(directory))
+
+
+def _store_contexts(path: Path) -> bool:
+    from .contexts import NAME
+
+    return path.is_dir() and all(NAME.fullmatch(n) for n in os.listdir(path))
 
 
 def _store_state(path: Path) -> bool:

@@ -3,6 +3,8 @@ history 3 its first windows reach back into the observations before it, as offli
 a ``data/context`` does -- through a restart too."""
 from __future__ import annotations
 
+import threading
+
 import grpc
 import numpy as np
 import pytest
@@ -66,7 +68,7 @@ def test_streamed_with_its_context_a_cut_demo_scores_as_offline_through_a_restar
 def test_a_step_0_stored_without_a_context_drops_one_a_failed_step_0_left(artefacts_h3, tmp_path):
     """The context is written before its step 0 is queued; a step 0 that failed (not stored) must not lend it
     to the step 0 stored later under that id without one (after a restart the windows read it back)."""
-    from qoq.server.contexts import read_context
+    from qoq.server.contexts import ContextFiles
 
     t = _cut(artefacts_h3.trajectories[:1])[0]
     plain, store, dim = Trajectory(t.trajectory_id, t.obs, t.action), tmp_path / "store", t.obs.shape[1]
@@ -83,9 +85,9 @@ def test_a_step_0_stored_without_a_context_drops_one_a_failed_step_0_left(artefa
     try:
         with pytest.raises(InvalidInput, match="not finite"):
             sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0], t.context)])[0].result(60)
-        assert read_context(store, t.trajectory_id, dim) is not None  # (written before it was queued)
+        assert ContextFiles(store).read(t.trajectory_id, dim) is not None  # (written before it was queued)
         got = [r.score for r in _submit(sc, plain, [0])]
-        assert read_context(store, t.trajectory_id, dim) is None
+        assert ContextFiles(store).read(t.trajectory_id, dim) is None
     finally:
         sc.close()
     sc = LiveScorer(Engine.load(artefacts_h3.index), str(store))
@@ -122,3 +124,79 @@ def _request(tid, step, obs, action, context):
     from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
     return pb.ScorePairsRequest(pairs=[pb.Pair(trajectory_id=tid, step=step, obs=obs, action=action, context=context)])
+
+
+def test_every_step_0_of_a_call_is_checked_against_the_context_it_sets(artefacts_h3, tmp_path):
+    """A second step 0 of a trajectory in one call was answered as a duplicate whatever its context (the review:
+    'none, then some' lost the context without a word)."""
+    t = artefacts_h3.trajectories[0]
+    a, b = t.obs[:2], t.obs[2:4]
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(tmp_path / "store"))
+    p0 = (t.obs[0], t.action[0])
+    try:
+        for tid, first, second, why in (("ab", a, b, "with another context"), ("na", None, a, "without a context")):
+            with pytest.raises(InvalidInput, match=why):
+                sc.submit([(tid, 0, *p0, *([first] if first is not None else [])), (tid, 0, *p0, second)])
+        r = [f.result(60) for f in sc.submit([("aa", 0, *p0, a), ("aa", 0, *p0, a), ("aa", 0, *p0)])]
+        assert [x.duplicate for x in r] == [False, True, True]
+        with pytest.raises(InvalidInput, match="without a context"):  # (stored without one)
+            sc.submit([("plain", 0, *p0)])[0].result(60)
+            sc.submit([("plain", 0, *p0), ("plain", 0, *p0, b)])
+    finally:
+        sc.close()
+
+
+def test_a_trajectory_whose_window_cannot_be_read_fails_alone(artefacts_h3, tmp_path):
+    """A damaged context file (or store rows) failed every pair of the micro-batch it was read for, other
+    stations' too (the review); a damaged one of a stored trajectory is named when the store opens."""
+    from qoq.indexer.errors import CorruptArtefact
+    from qoq.server.contexts import DIR
+
+    cut = _cut(artefacts_h3.trajectories[:2], (3, 0))
+    store = tmp_path / "store"
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(store))
+    try:
+        _submit(sc, cut[0], [0])
+        _submit(sc, cut[1], [0])
+    finally:
+        sc.close()
+    (f,) = (store / DIR).iterdir()
+    f.write_text(f.read_text()[:-5])
+    with pytest.raises(CorruptArtefact, match="the context of trajectory .* is unreadable"):
+        LiveScorer(Engine.load(artefacts_h3.index), str(store))
+    f.unlink()
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(store))
+    real = sc._read_window
+
+    def read(t):
+        if t.id == cut[0].trajectory_id:
+            raise CorruptArtefact("its obs rows are unreadable")
+        return real(t)
+    sc._read_window = read
+    try:
+        sc.featurize_lock.acquire()  # (both in one micro-batch)
+        held = sc.submit([("held", 0, cut[1].obs[0], cut[1].action[0])])
+        while len(sc._queue):
+            threading.Event().wait(0.01)
+        futs = sc.submit([(t.trajectory_id, 1, t.obs[1], t.action[1]) for t in cut])
+        sc.featurize_lock.release()
+        with pytest.raises(CorruptArtefact, match="unreadable"):
+            futs[0].result(60)
+        assert futs[1].result(60).n_pairs == 2 and held[0].result(60).n_pairs == 1
+    finally:
+        if sc.featurize_lock.locked():
+            sc.featurize_lock.release()
+        sc.close()
+
+
+def test_a_store_folder_with_contexts_is_a_pair_store_and_one_with_other_files_there_is_not(tmp_path):
+    from qoq.server.contexts import ContextFiles
+    from qoq.server.storedir import is_pair_store
+
+    d = tmp_path / "store"
+    d.mkdir()
+    (d / "lock").touch()
+    ContextFiles(d).write("t", np.zeros((2, 3), np.float32))  # (a store that died before its first commit)
+    assert is_pair_store(d) and ContextFiles(d).read("t", 3).shape == (2, 3)
+    (d / "contexts" / "notes.txt").write_text("mine")
+    assert not is_pair_store(d)
