@@ -1,8 +1,8 @@
 """Side-by-side load on this tree's server and another tree's: 64 stations at 20 Hz, 64 and 16 stations flat
-out (one pair in flight each), alternating servers over rounds on one machine (this VM's speed drifts between
+out (one pair in flight each), alternating servers over rounds (ABBA) on one machine (this VM's speed drifts between
 minutes, so only numbers of one run compare).
 
-    python benchmarks/ab_load.py --baseline-pythonpath OLD --out benchmarks/results/ab_load.json [--rounds 2]
+    python benchmarks/ab_load.py --baseline-pythonpath OLD --out benchmarks/results/ab_load.json [--rounds 4]
 
 OLD: a folder holding ``qoq/`` whose subpackages link to an older checkout's folders. The server runs as
 ``qoq serve --aio`` (benchmarks/serve.py ``served``), the stations in this process (benchmarks/stations.py)."""
@@ -30,7 +30,7 @@ def main() -> int:
     p = results_file.parser(__doc__)
     p.add_argument("--out", required=True)
     p.add_argument("--baseline-pythonpath", required=True, help="the other tree's PYTHONPATH (see above)")
-    p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--seconds", type=float, default=8.0, help="per flat-out scenario (20 Hz ones: twice it)")
     a = p.parse_args()
     results_file.prepare(a.out)
@@ -42,7 +42,8 @@ def main() -> int:
         meta = ValidationIndex.load(index).meta
         rows = []
         for rnd in range(a.rounds):
-            for name, path in (("this_tree", None), ("baseline", a.baseline_pythonpath)):
+            trees = [("this_tree", None), ("baseline", a.baseline_pythonpath)]
+            for name, path in trees if rnd % 2 == 0 else trees[::-1]:  # (ABBA: neither always runs first)
                 env = {**os.environ, "PYTHONUNBUFFERED": "1", **({"PYTHONPATH": path} if path else {})}
                 got, _ = served(index, tmp / f"store_{rnd}_{name}", ["--aio"], env, SCENARIOS, a.seconds,
                                 2 * a.seconds, meta["obs_dim"], meta["action_dim"], True)
