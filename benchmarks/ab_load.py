@@ -49,7 +49,8 @@ def main() -> int:
                                 2 * a.seconds, meta["obs_dim"], meta["action_dim"], True)
                 for r in got:
                     rows.append({"server": name, "round": rnd, **{k: r[k] for k in (
-                        "stations", "hz", "pairs_per_s", "p50_ms", "p99_ms", "mean_batch")}})
+                        "stations", "hz", "pairs_per_s", "p50_ms", "p99_ms", "mean_batch", "server_cpu_us_per_pair",
+                        "client_cpu_us_per_pair")}})
                     print(json.dumps(rows[-1]), flush=True)
                 shutil.rmtree(tmp / f"store_{rnd}_{name}", ignore_errors=True)
         results_file.write(a.out, {"baseline_pythonpath": a.baseline_pythonpath, "rounds": a.rounds,
