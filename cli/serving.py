@@ -82,7 +82,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--stations", type=positive_int, default=8, help="simulated teleop stations streaming at once")
     st.add_argument("--window", type=positive_int, default=1, help="pairs in flight per station (1: each send waits for "
                     "its score, as at a teleop station; more: a replay pipelines, the server forms bigger batches; "
-                    "over half the server's --max-queue is refused as back-pressure, waited out)")
+                    "at most half the server's --max-queue: a larger one is lowered to it)")
     st.add_argument("--filter-key", help="robomimic hdf5: stream only the demos of split mask/KEY (LeRobot: qoq "
                     "import --filter-key first)")
     st.add_argument("--ignore-context", action="store_true",
@@ -266,6 +266,10 @@ def cmd_stream(a: argparse.Namespace) -> int:
         client.close()
         raise
     demos = demos[: a.limit]
+    if info.max_queue and a.window > max(1, info.max_queue // 2):  # (more is refused as back-pressure, waited out)
+        print(f"--window {a.window} is over half the server's queue (--max-queue {info.max_queue}), the most one "
+              f"trajectory may hold: streaming with --window {max(1, info.max_queue // 2)}", file=sys.stderr)
+        a.window = max(1, info.max_queue // 2)
     dims = {d[1].shape[1] for d in demos}, {d[2].shape[1] for d in demos}
     for what, want, got in (("obs", info.obs_dim, dims[0]), ("action", info.action_dim, dims[1])):
         if want and got != {want}:

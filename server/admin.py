@@ -71,5 +71,5 @@ def info(scorer: "LiveScorer") -> dict:
             "n_negative_trajectories": index.n_trajectories("negative"),
             "budget": scorer.budget if scorer.budget is not None else default_budget(counts["n_trajectories"]),
             "obs_keys": list(index.meta.get("obs_keys") or ()), "obs_keys_default": index.meta.get("obs_keys_default") or "",
-            "index_search": index.index_config.describe(),
-            **counts}
+            "index_search": index.index_config.describe(), "max_queue": scorer.max_queue,
+            "max_batch": scorer.max_batch, **counts}

@@ -14,7 +14,7 @@ from qoq.client.archive import ArchiveError, context_steps, contexts, read_demos
 from qoq.indexer.errors import InvalidInput
 from qoq.indexer.storage import read_archive, write_zarr
 from qoq.indexer.trajectory import Trajectory
-from server_fixtures import InProcess, artefacts_h3  # noqa: F401
+from server_fixtures import InProcess, artefacts, artefacts_h3  # noqa: F401
 
 
 def _same(demos, trajs):
@@ -178,3 +178,18 @@ def test_qoq_stream_says_an_archive_error_at_once_without_waiting_for_a_server(t
         r = _stream(f"127.0.0.1:{port}", p)
         took = time.monotonic() - t0
     assert r.returncode == 2 and "appears twice" in r.stderr and took < 8, (took, r.stderr)
+
+
+def test_qoq_stream_keeps_its_window_within_what_one_trajectory_may_queue(artefacts, tmp_path):
+    """A --window over half the server's queue was refused again and again as back-pressure (each burst stored,
+    then RESOURCE_EXHAUSTED): GetInfo says the queue's size, and qoq stream keeps to half of it."""
+    s = InProcess(artefacts.index, tmp_path / "store", max_queue=8)
+    try:
+        info = s.client.info()
+        assert (info.max_queue, info.max_batch) == (8, 256)
+        r = _stream(s.addr, artefacts.archive, "--window", "50", "--limit", "2")
+        assert r.returncode == 0, r.stderr
+        assert "--window 50 is over half the server's queue (--max-queue 8)" in r.stderr and "--window 4" in r.stderr
+        assert s.client.info().n_stored_pairs == sum(len(t) for t in artefacts.trajectories[:2])
+    finally:
+        s.close()

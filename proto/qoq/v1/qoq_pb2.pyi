@@ -275,7 +275,7 @@ class GetInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class GetInfoResponse(_message.Message):
-    __slots__ = ("config_hash", "policy", "layers", "proj_dim", "dim", "obs_dim", "action_dim", "history", "n_positive_vectors", "n_negative_vectors", "n_positive_trajectories", "n_negative_trajectories", "n_stored_pairs", "n_trajectories", "n_open_trajectories", "budget", "checkpoint", "obs_keys", "n_discarded_trajectories", "obs_keys_default", "index_search")
+    __slots__ = ("config_hash", "policy", "layers", "proj_dim", "dim", "obs_dim", "action_dim", "history", "n_positive_vectors", "n_negative_vectors", "n_positive_trajectories", "n_negative_trajectories", "n_stored_pairs", "n_trajectories", "n_open_trajectories", "budget", "checkpoint", "obs_keys", "n_discarded_trajectories", "obs_keys_default", "index_search", "max_queue", "max_batch")
     CONFIG_HASH_FIELD_NUMBER: _ClassVar[int]
     POLICY_FIELD_NUMBER: _ClassVar[int]
     LAYERS_FIELD_NUMBER: _ClassVar[int]
@@ -297,6 +297,8 @@ class GetInfoResponse(_message.Message):
     N_DISCARDED_TRAJECTORIES_FIELD_NUMBER: _ClassVar[int]
     OBS_KEYS_DEFAULT_FIELD_NUMBER: _ClassVar[int]
     INDEX_SEARCH_FIELD_NUMBER: _ClassVar[int]
+    MAX_QUEUE_FIELD_NUMBER: _ClassVar[int]
+    MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
     config_hash: str
     policy: str
     layers: _containers.RepeatedScalarFieldContainer[str]
@@ -318,4 +320,6 @@ class GetInfoResponse(_message.Message):
     n_discarded_trajectories: int
     obs_keys_default: str
     index_search: str
-    def __init__(self, config_hash: _Optional[str] = ..., policy: _Optional[str] = ..., layers: _Optional[_Iterable[str]] = ..., proj_dim: _Optional[int] = ..., dim: _Optional[int] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., history: _Optional[int] = ..., n_positive_vectors: _Optional[int] = ..., n_negative_vectors: _Optional[int] = ..., n_positive_trajectories: _Optional[int] = ..., n_negative_trajectories: _Optional[int] = ..., n_stored_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., n_open_trajectories: _Optional[int] = ..., budget: _Optional[int] = ..., checkpoint: _Optional[str] = ..., obs_keys: _Optional[_Iterable[str]] = ..., n_discarded_trajectories: _Optional[int] = ..., obs_keys_default: _Optional[str] = ..., index_search: _Optional[str] = ...) -> None: ...
+    max_queue: int
+    max_batch: int
+    def __init__(self, config_hash: _Optional[str] = ..., policy: _Optional[str] = ..., layers: _Optional[_Iterable[str]] = ..., proj_dim: _Optional[int] = ..., dim: _Optional[int] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., history: _Optional[int] = ..., n_positive_vectors: _Optional[int] = ..., n_negative_vectors: _Optional[int] = ..., n_positive_trajectories: _Optional[int] = ..., n_negative_trajectories: _Optional[int] = ..., n_stored_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., n_open_trajectories: _Optional[int] = ..., budget: _Optional[int] = ..., checkpoint: _Optional[str] = ..., obs_keys: _Optional[_Iterable[str]] = ..., n_discarded_trajectories: _Optional[int] = ..., obs_keys_default: _Optional[str] = ..., index_search: _Optional[str] = ..., max_queue: _Optional[int] = ..., max_batch: _Optional[int] = ...) -> None: ...
