@@ -18,6 +18,7 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # (as benchmarks/serve.py: before numpy)
 
+import argparse
 import json
 import shutil
 import subprocess
@@ -79,7 +80,7 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=2, help="rounds per server (default 2)")
     p.add_argument("--compare-thread-pool", action="store_true", help="also the thread-pool server (--no-aio)")
     p.add_argument("--server-arg", action="append", default=[], help="extra qoq serve argument (repeatable)")
-    p.add_argument("--_flood", nargs=5, help=argparse_hidden())
+    p.add_argument("--_flood", nargs=5, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a._flood:
         addr, secs, win, od, ad = a._flood
@@ -128,12 +129,6 @@ def main() -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
-
-
-def argparse_hidden() -> str:
-    import argparse
-
-    return argparse.SUPPRESS
 
 
 if __name__ == "__main__":

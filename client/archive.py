@@ -72,35 +72,22 @@ def check_ids(path: str | Path, ids: Sequence[str], what: str = "trajectory id")
             raise ArchiveError(f"{path}: {problem}; the server refuses it")
 
 
-def context_steps(path: str | Path, obs_keys: Sequence[str] | None = None) -> dict[str, int]:
-    """The demos of a zarr store that were cut from longer recordings: id -> how many observations before its
-    step 0 the store keeps (``data/context`` split at ``meta/context_ends``, as ``qoq eval make-paired`` and
-    ``qoq import`` write them; ``qoq rank`` builds the first windows of a policy with history from them). Empty
-    for an hdf5 file, a store without them, or other ``obs_keys`` than ``data/obs``. Malformed ones are an
-    :class:`ArchiveError`, as ``qoq rank`` refuses them."""
-    return _context_spans(path, obs_keys, lambda root, spans: {tid: hi - lo for tid, (lo, hi) in spans.items()})
-
-
 def contexts(path: str | Path, obs_keys: Sequence[str] | None = None, last: int = 0) -> dict[str, np.ndarray]:
-    """What :func:`context_steps` counts: id -> the last ``last`` (0: all) observations before its step 0
-    (``[C, D]`` float32), which a stream sends with the demo's step 0 (``Pair.context``)."""
-    def read(root: Any, spans: dict[str, tuple[int, int]]) -> dict[str, np.ndarray]:
-        rows = root["data"]["context"]
-        return {tid: _real(rows[max(lo, hi - last) if last else lo:hi], f"{path}: data/context of {tid!r}")
-                for tid, (lo, hi) in spans.items()}
-    return _context_spans(path, obs_keys, read)
-
-
-def _context_spans(path: str | Path, obs_keys: Sequence[str] | None, read: Any) -> Any:
-    """``read(root, {id: (first, end) row of data/context})`` over the cut demos ({} for none: an hdf5 file, a
-    store without contexts), inside the open store."""
+    """The demos of a zarr store that were cut from longer recordings: id -> the last ``last`` (0: all)
+    observations before its step 0 (``[C, D]`` float32; ``data/context`` split at ``meta/context_ends``, as
+    ``qoq eval make-paired`` and ``qoq import`` write them), which a stream sends with the demo's step 0
+    (``Pair.context``) as ``qoq rank`` builds the first windows of a policy with history from them. Empty for an
+    hdf5 file, a store without them, or other ``obs_keys`` than ``data/obs``. Malformed ones are an
+    :class:`ArchiveError`, as ``qoq rank`` refuses them."""
     path = Path(path)
     if not (path.is_dir() or (path.is_file() and path.name.lower().endswith(".zarr.zip"))):
         return {}  # (an hdf5 file)
     with _opened(path) as root:
         try:
             spans = _context_ends(root, path, obs_keys)
-            return read(root, spans) if spans else {}
+            rows = root["data"]["context"] if spans else None
+            return {tid: _real(rows[max(lo, hi - last) if last else lo:hi], f"{path}: data/context of {tid!r}")
+                    for tid, (lo, hi) in spans.items()}
         except ArchiveError:
             raise
         except Exception as e:  # noqa: BLE001 -- read_demos read the store: what fails here is the context

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import synthetic_trajectories
-from qoq.client.archive import ArchiveError, context_steps, contexts, read_demos
+from qoq.client.archive import ArchiveError, contexts, read_demos
 from qoq.indexer.errors import InvalidInput
 from qoq.indexer.storage import read_archive, write_zarr
 from qoq.indexer.trajectory import Trajectory
@@ -41,18 +41,17 @@ def test_a_cut_out_demos_context_is_counted_and_a_malformed_one_refused_by_both_
     cut = [Trajectory(t.trajectory_id, t.obs, t.action, context=np.ones((k, t.obs.shape[1]), np.float32) if k else None)
            for t, k in zip(trajs, (4, 0, 2))]
     p = write_zarr(tmp_path / "cut.zarr", cut)
-    assert context_steps(p) == {trajs[0].trajectory_id: 4, trajs[2].trajectory_id: 2}
+    assert {k: len(v) for k, v in contexts(p).items()} == {trajs[0].trajectory_id: 4, trajs[2].trajectory_id: 2}
     got = contexts(p, last=3)
     assert sorted(got) == [trajs[0].trajectory_id, trajs[2].trajectory_id]
     assert got[trajs[0].trajectory_id].shape == (3, trajs[0].obs.shape[1]) and got[trajs[2].trajectory_id].shape[0] == 2
-    assert contexts(p)[trajs[0].trajectory_id].shape[0] == 4 and contexts(_h5(tmp_path / "b.hdf5", trajs)) == {}
-    assert context_steps(write_zarr(tmp_path / "whole.zarr", trajs)) == {}
-    assert context_steps(_h5(tmp_path / "a.hdf5", trajs)) == {}
+    assert contexts(write_zarr(tmp_path / "whole.zarr", trajs)) == {}
+    assert contexts(_h5(tmp_path / "a.hdf5", trajs)) == {}
     import zarr
 
     zarr.open_group(str(p), mode="a")["meta/context_ends"][0] = 5  # (no longer fits data/context)
     with pytest.raises(ArchiveError, match="data/context .* do not fit"):
-        context_steps(p)
+        contexts(p)
     with pytest.raises(InvalidInput, match="data/context .* do not fit"):
         read_archive(p)
 
