@@ -150,10 +150,12 @@ def test_batches_stay_short_while_other_streams_are_about(held_scorer, monkeypat
     assert sizes == {1: 1, 17: 1, 16: 6, 8: 1}, sizes
 
 
-def test_a_replay_over_half_the_queue_waits_out_its_refusals_without_growing_waits(artefacts, tmp_path, monkeypatch):
-    """A trajectory is refused past half the queue: a --window larger than that streamed in bursts, and each
-    refusal doubled the next wait (to 2 s each) although every burst was stored: 12x slower (the review)."""
-    import time
+def test_a_replay_refused_after_progress_starts_its_backoff_over(artefacts, tmp_path, monkeypatch):
+    """A --window over half the server's queue is refused again and again, each time after some of it was stored;
+    each refusal doubled the next wait (to 2 s each): 12x slower (the review). The refusals are injected, every
+    10th answer, so that the test does not hang on how fast this machine featurizes (it did: a CI run on a
+    faster clone saw one refusal, not the 3 the earlier timing-made version counted on)."""
+    import grpc
 
     from qoq.client import replay as replay_mod
     from server_fixtures import InProcess
@@ -169,16 +171,44 @@ def test_a_replay_over_half_the_queue_waits_out_its_refusals_without_growing_wai
                 waits.append(d)
                 yield d
                 d *= 2
+
+    class Refused(grpc.RpcError):
+        def code(self) -> grpc.StatusCode:
+            return grpc.StatusCode.RESOURCE_EXHAUSTED
+
+        def details(self) -> str:
+            return "the scoring queue is full"
+
+    answers = [0]
+
+    class Refusing:  # a stream that is refused at every 10th answer, after the pair was sent (and is stored)
+        def __init__(self, stream) -> None:
+            self.stream = stream
+
+        def __getattr__(self, name: str):
+            return getattr(self.stream, name)
+
+        def receive(self):
+            answers[0] += 1
+            if answers[0] % 10 == 0:
+                raise Refused()
+            return self.stream.receive()
+
+    class Client:
+        def __init__(self, client) -> None:
+            self.client = client
+
+        def open(self, *a, **kw):
+            return Refusing(self.client.open(*a, **kw))
+
     monkeypatch.setattr(replay_mod, "BACK_PRESSURE", Recorded())
-    s = InProcess(artefacts.index, tmp_path / "store", max_queue=8)
-    feat = s.scorer.engine.featurize_windows
-    s.scorer.engine.featurize_windows = lambda w, a: (time.sleep(0.01), feat(w, a))[1]  # (pairs queue up)
+    s = InProcess(artefacts.index, tmp_path / "store")
     t = artefacts.trajectories[0]
     obs, act = np.resize(t.obs, (80, t.obs.shape[1])), np.resize(t.action, (80, t.action.shape[1]))
     try:
-        res = replay_mod.replay(s.client, [("w", obs, act)], stations=1, hz=0, window=7)
+        res = replay_mod.replay(Client(s.client), [("w", obs, act)], stations=1, hz=0, window=7)
         assert res.finished == 1 and not res.errors, res.errors
         assert s.client.get_trajectory("w").trajectory.n_pairs == 80
-        assert len(waits) >= 3 and max(waits) <= 0.004, waits  # (each wait after progress starts over)
+        assert len(waits) >= 7 and max(waits) == 0.002, waits  # (each wait after progress starts over)
     finally:
         s.close()
