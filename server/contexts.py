@@ -4,7 +4,8 @@ longer recording (``Pair.context``), which a policy with history H > 1 sees in i
 One small JSON file per trajectory, ``STORE/contexts/<sha256 of the id>.json`` (the id, the rows, a crc32 of
 them), written by temp file + rename before the trajectory's step 0 is queued -- so before that pair can be
 acknowledged -- and read back when a window has to be rebuilt (after a restart or a failed batch). A step 0
-queued without a context removes a file left by one that was refused or never stored."""
+queued without a context removes a file left by one that was refused or never stored; a temp file a kill
+left is swept when the store opens."""
 from __future__ import annotations
 
 import hashlib
@@ -38,7 +39,12 @@ class ContextFiles:
 
     def __init__(self, store_dir: Path, fsync: bool = False) -> None:
         self.dir, self.fsync = Path(store_dir) / DIR, fsync
-        self._names = {n for n in os.listdir(self.dir) if not n.startswith(".")} if self.dir.is_dir() else set()
+        self._names: set[str] = set()
+        for n in os.listdir(self.dir) if self.dir.is_dir() else ():
+            if not n.startswith("."):
+                self._names.add(n)
+            elif NAME.fullmatch(n):  # a write a kill cut short left its temp file (the store is ours: locked)
+                (self.dir / n).unlink(missing_ok=True)
 
     def write(self, tid: str, rows: np.ndarray) -> None:
         name = _name(tid)

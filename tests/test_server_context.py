@@ -200,3 +200,26 @@ def test_a_store_folder_with_contexts_is_a_pair_store_and_one_with_other_files_t
     assert is_pair_store(d) and ContextFiles(d).read("t", 3).shape == (2, 3)
     (d / "contexts" / "notes.txt").write_text("mine")
     assert not is_pair_store(d)
+
+
+def test_the_temp_file_of_a_context_write_a_kill_cut_short_is_swept_at_open(artefacts_h3, tmp_path):
+    from qoq.server.contexts import DIR
+
+    store = tmp_path / "store"
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(store))
+    try:
+        (t,) = _cut(artefacts_h3.trajectories[:1], lead=(2,))
+        _submit(sc, t, [0])
+    finally:
+        sc.close()
+    (f,) = (store / DIR).iterdir()
+    stale = f.with_name(f".{f.name}.tmp")
+    stale.write_text('{"trajectory_id": "t", "cont')  # (killed mid-write)
+    mine = store / DIR / ".notes"
+    mine.write_text("not a temp file of ours")
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(store))
+    try:
+        assert not stale.exists() and mine.exists() and f.exists()
+        assert _submit(sc, t, [0])[0].duplicate  # (the context still reads)
+    finally:
+        sc.close()
