@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,40 @@ def rpc_code(fn, *a, **kw) -> grpc.StatusCode:
         if hasattr(r, "__iter__") and not isinstance(r, (list, tuple)):
             list(r)
     return e.value.code()
+
+
+class PipeLines:
+    """The lines a subprocess writes to a pipe, read by a thread: ``wait_for`` waits for a condition on them
+    (a fixed sleep before looking failed on a starved machine: the process had printed nothing yet)."""
+
+    def __init__(self, pipe) -> None:
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+        self._thread = threading.Thread(target=self._read, args=(pipe,), daemon=True)
+        self._thread.start()
+
+    def _read(self, pipe) -> None:
+        for line in pipe:
+            with self._cond:
+                self.lines.append(line)
+                self._cond.notify_all()
+        with self._cond:
+            self.lines.append("")  # (end of the pipe)
+            self._cond.notify_all()
+
+    def wait_for(self, text: str, count: int = 1, timeout: float = 60.0) -> bool:
+        """Whether ``count`` lines containing ``text`` came within ``timeout`` s (False at the pipe's end)."""
+        def seen() -> bool:
+            return sum(text in ln for ln in self.lines) >= count or (bool(self.lines) and self.lines[-1] == "")
+        with self._cond:
+            self._cond.wait_for(seen, timeout)
+            return sum(text in ln for ln in self.lines) >= count
+
+    def text(self, timeout: float = 30.0) -> str:
+        """Everything, once the pipe has ended (the process is gone)."""
+        self._thread.join(timeout)
+        with self._cond:
+            return "".join(self.lines)
 
 
 def synth(n: int, good: bool | None = None, t: int = 16, seed: int = 0, prefix: str = "demo") -> list[Trajectory]:

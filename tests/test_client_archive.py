@@ -160,23 +160,27 @@ def test_qoq_stream_reads_the_index_keys_when_an_unused_default_key_is_unreadabl
         s.close()
 
 
-def test_qoq_stream_says_an_archive_error_at_once_without_waiting_for_a_server(tmp_path):
+def test_qoq_stream_says_an_archive_error_at_once_without_waiting_for_a_server(tmp_path, monkeypatch, capsys):
     """Only an error of the observation arrays waits for the server's keys: a demo repeated (or empty, or a
-    missing --filter-key) was held back behind a 10 s wait for a server that was not there (a review)."""
-    import time
-
-    from server_fixtures import ReservedPort
+    missing --filter-key) was held back behind a 10 s wait for a server that was not there (a review). Run in
+    process, with the connect recorded (a bound on the subprocess's time failed on a starved machine)."""
+    from qoq.cli import serving
+    from qoq.cli.main import main
 
     trajs = synthetic_trajectories(2, t=5)
     p = write_zarr(tmp_path / "twice.zarr", trajs)
     import zarr
 
     zarr.open_group(str(p), mode="a")["meta/trajectory_id"][1] = trajs[0].trajectory_id
-    with ReservedPort() as port:  # (nothing listens there)
-        t0 = time.monotonic()
-        r = _stream(f"127.0.0.1:{port}", p)
-        took = time.monotonic() - t0
-    assert r.returncode == 2 and "appears twice" in r.stderr and took < 8, (took, r.stderr)
+    connects: list[str] = []
+
+    def connect(a, *rest, **kw):
+        connects.append(a.server)
+        raise AssertionError("connected before the archive was checked")
+    monkeypatch.setattr(serving, "_connect", connect)
+    rc = main(["stream", "--server", "127.0.0.1:1", "--archive", str(p), "--hz", "0", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "appears twice" in err and connects == [], (rc, err, connects)
 
 
 def test_qoq_stream_keeps_its_window_within_what_one_trajectory_may_queue(artefacts, tmp_path):

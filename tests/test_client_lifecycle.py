@@ -8,12 +8,13 @@ import sys
 import threading
 import time
 
+import grpc
 import numpy as np
 import pytest
 import zarr
 
 from thread_signal import needs_tgkill
-from server_fixtures import OBS_DIM, ACT_DIM, InProcess, artefacts, server  # noqa: F401
+from server_fixtures import OBS_DIM, ACT_DIM, InProcess, PipeLines, artefacts, server  # noqa: F401
 
 OK = ([0.0] * OBS_DIM, [0.0] * ACT_DIM)
 
@@ -42,7 +43,6 @@ def test_a_tls_name_asks_for_tls_and_tokens_are_checked():
     _, creds = channel_settings(None, None, None, "qoq.example", 1 << 20)
     assert creds is not None  # was None: plaintext, with the bearer token in the clear
     assert channel_settings(None, None, None, None, 1 << 20)[1] is None
-    import grpc
 
     ch = grpc.insecure_channel("127.0.0.1:1")
     try:
@@ -84,14 +84,17 @@ def test_qoq_top_watch_outlives_a_server_that_goes_away(artefacts, tmp_path):
     s = InProcess(artefacts.index, tmp_path / "store")
     p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "top", "--server", s.addr, "--watch", "0.2"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = PipeLines(p.stderr)
     try:
         assert "trajectories, budget" in p.stdout.readline()
         s.close()
-        time.sleep(2.0)
+        assert err.wait_for("retrying in 0.2 s", count=2), err.lines
         assert p.poll() is None  # (it exited 2 at the first failed refresh)
     finally:
         p.kill()
-        err = p.communicate(timeout=30)[1]
+        p.wait(30)
+        p.stdout.close()
+        err = err.text()
     assert "server answered UNAVAILABLE: retrying in 0.2 s" in err
     assert "is it up, and was it started with --insecure?" in err  # (a server not reached: the hint)
 
@@ -104,12 +107,15 @@ def test_qoq_top_watch_of_a_server_out_of_service_says_why_without_the_reach_hin
         s.scorer.pairs.out_of_service("the server stopped scoring (test): restart it")
         p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "top", "--server", s.addr, "--watch", "0.2"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        err = PipeLines(p.stderr)
         try:
-            time.sleep(3.0)
-            assert p.poll() is None  # (a watch outlives it: a restart mends it)
+            assert err.wait_for("retrying in 0.2 s", count=2), err.lines  # (a watch outlives it: a restart mends it)
+            assert p.poll() is None
         finally:
             p.kill()
-            err = p.communicate(timeout=30)[1]
+            p.wait(30)
+            p.stdout.close()
+            err = err.text()
     finally:
         s.close()
     assert "server answered UNAVAILABLE: the server stopped scoring (test): restart it" in err
@@ -119,7 +125,6 @@ def test_qoq_top_watch_of_a_server_out_of_service_says_why_without_the_reach_hin
 def test_a_station_goes_on_after_a_refused_pair(server):
     """The refused pair stayed pending and was resent first by every later call: each later send failed
     with its error while the pending list grew."""
-    import grpc
 
     st = server.client.station("p", window=4)
     st.send(*OK)
@@ -142,7 +147,6 @@ def test_a_station_send_that_raised_can_be_sent_again_without_storing_it_twice(a
     it twice, at two steps (found by a review: one frame at steps 0-5 after a server outage)."""
     import os
 
-    import grpc
 
     tokens = tmp_path / "tokens"
     tokens.write_text("a tok-a\n")
@@ -193,7 +197,6 @@ def test_a_stream_to_a_server_that_stops_answering_ends_instead_of_hanging(artef
     import os
     import signal
 
-    import grpc
 
     from qoq.client import connect
     from server_fixtures import start_subprocess
@@ -374,6 +377,7 @@ def test_a_station_down_for_several_sends_loses_no_frame_and_stores_none_twice(a
                 break  # (a retrying loop stays on its frame until the server is back)
         held.release()
         srv = InProcess(artefacts.index, tmp_path / "store", port=port)
+        grpc.channel_ready_future(c.channel).result(30)  # (its reconnect backoff, up to 2 s, outlasts give_up_after)
         sent = [0] if loop == "retries" else [0, 1, 2]
         if loop == "retries":
             st.send(*frames[0])
@@ -436,6 +440,7 @@ def test_finish_sends_the_withdrawn_frames_and_giving_up_on_it_is_a_connection_e
                 st.send(*frames[k])  # (the server is down: both withdrawn)
         held.release()
         srv = InProcess(artefacts.index, tmp_path / "store", port=port)
+        grpc.channel_ready_future(c.channel).result(30)  # (its reconnect backoff, up to 2 s, outlasts give_up_after)
         r = st.finish()
         assert r.trajectory.n_pairs == 2
         got = np.array(srv.scorer.store.read_rows("obs", srv.scorer.pairs.trajs["f"].rows))[:, 0]
@@ -481,7 +486,17 @@ def test_streams_dropped_unclosed_or_open_when_their_client_closes_free_their_se
             st.send(*OK)
             del st
         gc.collect()
-        assert s.client.open("next").send(*OK).n_pairs == 1  # (was RESOURCE_EXHAUSTED: 4 streams are open)
+
+        def when_a_slot_is_free(fn):  # (the server frees a dropped stream's slot when its cancel arrives: soon,
+            deadline = time.monotonic() + 10  # not at once on a starved machine; before, after the 4 h deadline)
+            while True:
+                try:
+                    return fn()
+                except grpc.RpcError as e:
+                    if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.1)
+        assert when_a_slot_is_free(lambda: s.client.open("next").send(*OK).n_pairs) == 1  # (4 streams were open)
         s.client.open("sent_then_dropped").send_async(*OK)  # (collected at once: a half-close, not a cancel)
         gc.collect()
         deadline = time.monotonic() + 10
@@ -500,8 +515,14 @@ def test_streams_dropped_unclosed_or_open_when_their_client_closes_free_their_se
                     await st.send(*OK)
                     del st
                 gc.collect()
-                await asyncio.sleep(0.2)
-                return (await c.open("anext").send(*OK)).n_pairs
+                deadline = time.monotonic() + 10
+                while True:  # (as above)
+                    try:
+                        return (await c.open("anext").send(*OK)).n_pairs
+                    except grpc.aio.AioRpcError as e:
+                        if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or time.monotonic() > deadline:
+                            raise
+                        await asyncio.sleep(0.1)
 
         assert asyncio.run(asyncio.wait_for(go(), 60)) == 1
         for i in range(4):

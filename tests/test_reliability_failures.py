@@ -231,12 +231,18 @@ def test_a_store_path_that_cannot_be_checked_is_said_once_not_every_interval(art
 
     sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"))
     try:
+        checks = [0]
+
         def denied(self):
+            checks[0] += 1
             raise PermissionError(errno.EACCES, "Permission denied")
         with caplog.at_level(logging.ERROR, logger="qoq.server.store"):
             monkeypatch.setattr(PairStore, "_identity_now", denied)
-            time.sleep(2.0)  # (four intervals)
+            deadline = time.monotonic() + 30  # (four checks: 2 s when idle, longer on a starved machine)
+            while checks[0] < 4 and time.monotonic() < deadline:
+                time.sleep(0.1)
             monkeypatch.undo()
+        assert checks[0] >= 4
         said = [r for r in caplog.records if "Permission denied" in r.getMessage()]
         assert len(said) == 1 and "checking that the store is there" in said[0].getMessage()
         assert not any(r.exc_info for r in caplog.records)

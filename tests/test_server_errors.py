@@ -271,7 +271,7 @@ def test_the_server_itself_gives_up_at_the_deadline(artefacts, tmp_path, monkeyp
 
     def handler_end(name: str) -> float:
         # the client's own deadline can fire a moment before the handler's: wait for the handler
-        assert ended[name].wait(5.0), f"{name} handler still running 5 s after the client's deadline"
+        assert ended[name].wait(6.0), f"{name} handler still running 6 s after the client's deadline"
         return ends[name]
 
     def timed(name):
@@ -297,11 +297,12 @@ def test_the_server_itself_gives_up_at_the_deadline(artefacts, tmp_path, monkeyp
     try:
         t0 = time.monotonic()
         assert _code(s.client.score_pairs, [("slow", 0, [0.0] * 5, [0.0] * 2)], timeout=0.4) == grpc.StatusCode.DEADLINE_EXCEEDED
-        assert 0.3 < handler_end("ScorePairs") - t0 < 2.0  # the handler returned at the deadline, the batch still blocked
+        # the handler returned at the deadline, the batch still blocked (10 s); 5 s: slack for a starved machine
+        assert 0.3 < handler_end("ScorePairs") - t0 < 5.0
         t0 = time.monotonic()
         assert _code(s.client.stub.FinishTrajectory, pb.FinishTrajectoryRequest(trajectory_id="slow"),
                      timeout=0.4) == grpc.StatusCode.DEADLINE_EXCEEDED  # waits for its queued pair
-        assert 0.3 < handler_end("FinishTrajectory") - t0 < 2.0
+        assert 0.3 < handler_end("FinishTrajectory") - t0 < 5.0
         release.set()
         r = s.client.score_pairs([("slow", 0, [0.0] * 5, [0.0] * 2)])[0]  # the timed-out pair was stored
         assert r.n_pairs == 1 and r.duplicate
@@ -690,12 +691,12 @@ def test_a_score_pairs_call_waits_one_deadline_not_one_per_pair(artefacts, tmp_p
     monkeypatch.setattr(service.ScoringServicer, "ScorePairs", timed)
     s = InProcess(artefacts.index, tmp_path / "store", max_batch=1)
     fast = s.scorer.engine.featurize_windows
-    s.scorer.engine.featurize_windows = lambda w, a: (time.sleep(0.3), fast(w, a))[1]
+    s.scorer.engine.featurize_windows = lambda w, a: (time.sleep(1.0), fast(w, a))[1]
     try:
         pairs = [("t", i, [0.1 * i] * 5, [0.0] * 2) for i in range(4)]
         t0 = time.monotonic()
         assert _code(s.client.score_pairs, pairs, timeout=0.4) == grpc.StatusCode.DEADLINE_EXCEEDED
-        assert ended.wait(5.0) and time.monotonic() - t0 < 0.9  # (was 0.3 s short of the 4th pair's 1.2 s)
+        assert ended.wait(10.0) and time.monotonic() - t0 < 2.5  # (was 1 s short of the 4th pair's 4 s)
         # the call's pairs are queued all the same: a resend after the deadline gets them as duplicates
         assert s.client.finish("t").trajectory.n_pairs == 4
     finally:

@@ -12,7 +12,7 @@ import time
 import pytest
 
 from qoq.cli.main import main
-from server_fixtures import InProcess, artefacts, pki as make_pki  # noqa: F401
+from server_fixtures import InProcess, PipeLines, artefacts, pki as make_pki  # noqa: F401
 
 
 def _cert(tmp_path, name: str, days: float, passphrase: bytes | None = None):
@@ -160,8 +160,9 @@ def test_a_watch_waits_for_a_server_not_up_yet(artefacts, tmp_path):
     port = held.port
     top = subprocess.Popen([sys.executable, "-m", "qoq.cli", "top", "--server", f"127.0.0.1:{port}", "--watch", "0.5"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    err = PipeLines(top.stderr)
     try:
-        time.sleep(3)
+        assert err.wait_for("retrying in 0.5 s", count=2), err.lines  # (before the server is up; not just started)
         assert top.poll() is None  # (it exited 2 after 10 s: "no QoQ server answering")
         held.release()
         s = InProcess(artefacts.index, tmp_path / "store", port=port)
@@ -176,8 +177,9 @@ def test_a_watch_waits_for_a_server_not_up_yet(artefacts, tmp_path):
     finally:
         held.release()
         top.kill()
-        _, err = top.communicate()
-    assert "retrying in 0.5 s" in err
+        top.wait(30)
+        top.stdout.close()
+        err = err.text()
     assert err.count("without TLS: is it up") == 1  # why, once (it said only UNAVAILABLE, forever)
 
 
