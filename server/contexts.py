@@ -4,8 +4,8 @@ longer recording (``Pair.context``), which a policy with history H > 1 sees in i
 One small JSON file per trajectory, ``STORE/contexts/<sha256 of the id>.json`` (the id, the rows, a crc32 of
 them), written by temp file + rename before the trajectory's step 0 is queued -- so before that pair can be
 acknowledged -- and read back when a window has to be rebuilt (after a restart or a failed batch). A step 0
-queued without a context removes a file left by one that was refused or never stored; a temp file a kill
-left is swept when the store opens."""
+queued without a context removes a file left by one that was refused or never stored, a discard its
+trajectory's (a discarded id takes no pair again); a temp file a kill left is swept when the store opens."""
 from __future__ import annotations
 
 import hashlib

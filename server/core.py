@@ -61,7 +61,9 @@ class LiveScorer(MicroBatcher):
             self.pairs = ScoredPairs(self.store, engine)  # (the store's index snapshot replaces engine.index)
             self.contexts = ContextFiles(self.store.dir, fsync)
             for t in self.pairs.trajs.values():  # (a damaged one is said now, not at its trajectory's next pair)
-                if 0 < t.n < engine.history - 1 and not (t.finished or t.discarded):
+                if t.discarded:
+                    self.contexts.drop(t.id)  # (a discard that a kill cut short of its drop)
+                elif 0 < t.n < engine.history - 1 and not t.finished:
                     self._context_of(t)
         except BaseException:
             self.store.close()  # stop its background folder (nothing was appended)
@@ -270,6 +272,8 @@ class LiveScorer(MicroBatcher):
                     raise NotFound(f"trajectory {tid!r} was discarded")
                 self.pairs.mark_discarded(t)
                 n_left = self.pairs.counts()["n_trajectories"]
+        with self._qlock:  # (never read again: a discarded id takes no pair, and GetTrajectory is NOT_FOUND)
+            self.contexts.drop(tid)
         return t.n, n_left, self._budget(n_left)
 
     def _budget(self, n_trajectories: int) -> int:

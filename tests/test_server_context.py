@@ -223,3 +223,32 @@ def test_the_temp_file_of_a_context_write_a_kill_cut_short_is_swept_at_open(arte
         assert _submit(sc, t, [0])[0].duplicate  # (the context still reads)
     finally:
         sc.close()
+
+
+def test_a_discarded_trajectorys_context_goes_with_it_and_at_open_if_a_kill_kept_it(artefacts_h3, tmp_path):
+    """A discarded id takes no pair again and GetTrajectory does not find it: its context file stayed for good."""
+    import hashlib
+
+    from qoq.server.contexts import DIR
+
+    store = tmp_path / "store"
+    kept, gone = _cut(artefacts_h3.trajectories[:2], lead=(2, 2))
+    f = store / DIR / f"{hashlib.sha256(gone.trajectory_id.encode()).hexdigest()}.json"
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(store))
+    try:
+        _submit(sc, kept, [0])
+        _submit(sc, gone, range(3))
+        assert f.exists() and len(list((store / DIR).iterdir())) == 2
+        saved = f.read_bytes()
+        sc.discard(gone.trajectory_id, timeout=60)
+        assert not f.exists() and len(list((store / DIR).iterdir())) == 1
+    finally:
+        sc.close()
+    f.write_bytes(saved)  # (as if a kill came between the discard's record and the file's removal)
+    sc = LiveScorer(Engine.load(artefacts_h3.index), str(store))
+    try:
+        assert not f.exists() and len(list((store / DIR).iterdir())) == 1
+        got = [r.score for r in _submit(sc, kept, range(1, len(kept)))]  # (its first windows read its context)
+        np.testing.assert_allclose(got, _offline(artefacts_h3.index, [kept])[0][1:], rtol=0, atol=1e-6)
+    finally:
+        sc.close()
