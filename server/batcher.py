@@ -63,7 +63,7 @@ class MicroBatcher:
                     self._handoff.put(None)
                     return
                 items = self._queue.take(self.max_batch, self._share())  # (round-robin over trajectories)
-                if len({id(it.traj) for it in items}) > 1:
+                if self._queue.last_keys > 1:
                     self._shared_until = time.monotonic() + SHARED_SECONDS
             try:
                 job = (items, *self._stage(items))

@@ -23,6 +23,7 @@ class FairQueue(Generic[T]):
     def __init__(self) -> None:
         self._fifos: OrderedDict[str, deque[T]] = OrderedDict()  # in turn order: the next to serve first
         self._n = 0
+        self.last_keys = 0  # how many keys the last take took items of
 
     def __len__(self) -> int:
         return self._n
@@ -64,6 +65,7 @@ class FairQueue(Generic[T]):
         for key, q in capped:
             fifos[key] = q
         self._n -= len(out)
+        self.last_keys = len(got)
         return out
 
     def refusal(self, adds: dict[str, int], capacity: int) -> str | None:

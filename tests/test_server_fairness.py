@@ -51,8 +51,9 @@ def test_a_batch_takes_at_most_per_key_of_one_trajectory_keeping_turns():
         q.append("f", f"f{i}")
         q.append("b", f"b{i}")
     q.append("a", "a0")
-    assert q.take(10, per_key=2) == ["f0", "b0", "a0", "f1", "b1"] and q.n_keys == 2
-    assert q.take(3) == ["f2", "b2", "f3"] and len(q) == 13
+    assert q.take(10, per_key=2) == ["f0", "b0", "a0", "f1", "b1"] and q.n_keys == 2 and q.last_keys == 3
+    assert q.take(3) == ["f2", "b2", "f3"] and len(q) == 13 and q.last_keys == 2
+    assert q.take(1) == ["b3"] and q.last_keys == 1
 
 
 @pytest.fixture(params=[16])
