@@ -73,6 +73,12 @@ def test_benchmark_scripts_answer_help_and_refuse_a_folder_as_results_path_at_on
 
 def test_serve_benchmark_refuses_cpu_sets_that_overlap_at_once(tmp_path):
     """--server-cpus 0,1 --station-cpus 1 was taken: the 'pinned apart' run shared a core (a review)."""
+    import os
+
+    cpus = sorted(os.sched_getaffinity(0))[-2:]  # (ones this process may use: a CI job may offer only one)
+    c = cpus[-1]
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "serve.py"), "--out", str(tmp_path / "s.json"),
-                        "--server-cpus", "0,1", "--station-cpus", "1"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "share CPUs [1]: pin them apart" in r.stderr and not (tmp_path / "s.json").exists()
+                        "--server-cpus", ",".join(map(str, cpus)), "--station-cpus", f"{c}"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and f"share CPUs [{c}]: pin them apart" in r.stderr, r.stderr
+    assert not (tmp_path / "s.json").exists()
