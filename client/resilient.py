@@ -111,7 +111,8 @@ class ResilientStation:
     While the server is down: ``send`` blocks until the pair is acknowledged, up to
     ``backoff.give_up_after`` seconds without progress (then ``ConnectionError``); ``send_async``
     returns at once until ``window`` pairs wait (64 at 20 Hz: 3.2 s), then waits for the oldest one as
-    ``receive`` does. A loop that must keep its rate records into its own buffer and sends from
+    ``receive`` does; at the first back-pressure refusal the window is lowered to what one trajectory may
+    queue on that server (half its ``--max-queue``). A loop that must keep its rate records into its own buffer and sends from
     another thread. Nothing is lost either way: what is unacknowledged is resent after a reconnect.
     Errors: ``grpc.RpcError`` for a refused pair or a non-retryable status, ``ConnectionError`` when
     giving up (or once the client is closed). A ``send`` that raises withdraws its pair (and any sent after
@@ -140,6 +141,7 @@ class ResilientStation:
         self._call: _Call | None = None
         self.last: pb.PairScore | None = None
         self.n_acked = self.n_duplicates = self.reconnects = self.resent = 0
+        self._fitted = False  # whether the window was fitted to the server's queue (see _fit_window)
 
     # ---- sending -------------------------------------------------------------------------
     def _ensure_call(self) -> _Call:
@@ -217,9 +219,25 @@ class ResilientStation:
                                           f"{r.code().name}: {r.details()}") from r
                 raise ConnectionError(f"trajectory {self.trajectory_id}: ScoreStream ended early")
             self._drop_call(cancel=True)
+            if isinstance(r, grpc.RpcError) and r.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
+                self._fit_window()
             time.sleep(next(delays))
             self.reconnects += 1
             self.resent += len(self._pending)
+
+    def _fit_window(self) -> None:
+        """At the first back-pressure refusal: no more pairs in flight than one trajectory may queue (half the
+        server's ``--max-queue``), else a window over that was refused, and reconnected, again and again (asked
+        then, not at construction: the server may be down then)."""
+        if self._fitted:
+            return
+        try:
+            info = self.client.stub.GetInfo(pb.GetInfoRequest(), metadata=self.client.metadata, timeout=5.0)
+        except grpc.RpcError:
+            return  # (asked again at the next refusal)
+        self._fitted = True
+        if info.max_queue and self.window > max(1, info.max_queue // 2):
+            self.window = max(1, info.max_queue // 2)
 
     def _why(self) -> str:
         """What one call that does not wait for the server says now (a server down, refused TLS, ...)."""

@@ -418,6 +418,52 @@ def test_a_station_that_gives_up_under_back_pressure_raises_connection_error(art
         srv.close()
 
 
+def test_a_station_fits_its_window_to_the_servers_queue_at_its_first_refusal(artefacts, tmp_path):
+    """Its window (64) over half a --max-queue 16 server's queue was refused and reconnected again and again
+    (progress all the same: 202 vs 359 pairs/s at --max-queue 100, a review); it asks GetInfo at the first
+    refusal and keeps to 8 from then on."""
+    from qoq.client import Backoff
+
+    srv = InProcess(artefacts.index, tmp_path / "store", max_queue=16)
+    sc = srv.scorer
+    frames = [([0.01 * k] * OBS_DIM, [0.0] * ACT_DIM) for k in range(42)]
+    try:
+        st = srv.client.station("w", backoff=Backoff(initial=0.05, give_up_after=30))
+        assert st.window == 64
+        refusals: list[str] = []
+        refusal = sc._queue.refusal
+
+        def recorded(*a):
+            why = refusal(*a)
+            if why is not None:
+                refusals.append(why)
+            return why
+        sc._queue.refusal = recorded
+        sc.featurize_lock.acquire()  # (the batcher holds its first pair; the rest queue up)
+        for k in range(12):
+            st.send_async(*frames[k])
+        deadline = time.monotonic() + 30
+        while not refusals and time.monotonic() < deadline:  # (the 10th pair: its answer comes after the 9 before)
+            time.sleep(0.01)
+        assert refusals and "trajectory w would hold 9" in refusals[0], refusals
+        sc.featurize_lock.release()
+        st.flush()
+        assert st.window == 8 and st.reconnects >= 1
+        before = st.reconnects
+        feat = sc.engine.featurize_windows
+        sc.engine.featurize_windows = lambda w, a: (time.sleep(0.02), feat(w, a))[1]  # (pairs queue up again)
+        for k in range(12, 42):
+            st.send_async(*frames[k])
+        st.flush()
+        assert st.reconnects == before  # (8 in flight: never over half the queue)
+        st.finish()
+        assert srv.client.get_trajectory("w").trajectory.n_pairs == 42
+    finally:
+        if sc.featurize_lock.locked():
+            sc.featurize_lock.release()
+        srv.close()
+
+
 def test_finish_sends_the_withdrawn_frames_and_giving_up_on_it_is_a_connection_error(artefacts, tmp_path):
     """flush / close / finish waited for the pairs in flight only: a trajectory was finished without the frames
     whose sends had raised (3 of 5 stored), and a finish that gave up raised the last RpcError, not the
