@@ -112,8 +112,8 @@ class ResilientStation:
     ``backoff.give_up_after`` seconds without progress (then ``ConnectionError``); ``send_async``
     returns at once until ``window`` pairs wait (64 at 20 Hz: 3.2 s), then waits for the oldest one as
     ``receive`` does; at the first back-pressure refusal the window is lowered to what one trajectory may
-    queue on that server (half its ``--max-queue``). A loop that must keep its rate records into its own buffer and sends from
-    another thread. Nothing is lost either way: what is unacknowledged is resent after a reconnect.
+    queue on that server (half its ``--max-queue``). A loop that must keep its rate records into its own
+    buffer and sends from another thread. Nothing is lost either way: what is unacknowledged is resent after a reconnect.
     Errors: ``grpc.RpcError`` for a refused pair or a non-retryable status, ``ConnectionError`` when
     giving up (or once the client is closed). A ``send`` that raises withdraws its pair (and any sent after
     it), so sending the same obs/action again is safe -- the server answers a duplicate if the pair had

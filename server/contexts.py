@@ -43,7 +43,7 @@ class ContextFiles:
         for n in os.listdir(self.dir) if self.dir.is_dir() else ():
             if not n.startswith("."):
                 self._names.add(n)
-            elif NAME.fullmatch(n):  # a write a kill cut short left its temp file (the store is ours: locked)
+            elif n.endswith(".tmp") and NAME.fullmatch(n):  # left by a write a kill cut short (ours: locked)
                 (self.dir / n).unlink(missing_ok=True)
 
     def write(self, tid: str, rows: np.ndarray) -> None:
