@@ -439,14 +439,18 @@ def test_a_station_fits_its_window_to_the_servers_queue_at_its_first_refusal(art
                 refusals.append(why)
             return why
         sc._queue.refusal = recorded
-        sc.featurize_lock.acquire()  # (the batcher holds its first pair; the rest queue up)
-        for k in range(12):
-            st.send_async(*frames[k])
+        sc.featurize_lock.acquire()
+        first = sc.submit([("first", 0, np.zeros(OBS_DIM, np.float32), np.zeros(ACT_DIM, np.float32))])
         deadline = time.monotonic() + 30
-        while not refusals and time.monotonic() < deadline:  # (the 10th pair: its answer comes after the 9 before)
+        while len(sc._queue) and time.monotonic() < deadline:  # (taken: the batcher waits for the featurizer)
+            time.sleep(0.01)
+        for k in range(12):  # (queued; the 9th is refused, its answer to come after the 8 before it)
+            st.send_async(*frames[k])
+        while not refusals and time.monotonic() < deadline:
             time.sleep(0.01)
         assert refusals and "trajectory w would hold 9" in refusals[0], refusals
         sc.featurize_lock.release()
+        first[0].result(30)
         st.flush()
         assert st.window == 8 and st.reconnects >= 1
         before = st.reconnects
