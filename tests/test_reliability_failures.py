@@ -109,7 +109,8 @@ def test_a_store_removed_while_serving_stops_the_scorer_instead_of_acknowledging
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
     try:
         _record(sc, a)
-        shutil.rmtree(store)
+        with sc.store._fold_lock:  # (not during a fold's writes: rmtree raised, or zarr made the folder again)
+            shutil.rmtree(store)
         with pytest.raises(Unavailable, match="folder or its lock file was removed or replaced"):
             sc.submit([(b.trajectory_id, 0, b.obs[0], b.action[0])])[0].result(30)
         with pytest.raises(Unavailable):
@@ -124,7 +125,8 @@ def test_a_store_removed_while_serving_stops_the_scorer_instead_of_acknowledging
     sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store1"))
     try:
         _record(sc, a)
-        (tmp_path / "store1").rename(tmp_path / "away")
+        with sc.store._fold_lock:  # (as above: a fold writing meanwhile made store1/ again)
+            (tmp_path / "store1").rename(tmp_path / "away")
         end = time.monotonic() + 30  # (until a fold has seen it gone: a starved fold thread took longer than 1.2 s)
         while sc.store._gone is None and time.monotonic() < end:
             time.sleep(0.05)
