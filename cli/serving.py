@@ -237,6 +237,7 @@ def cmd_stream(a: argparse.Namespace) -> int:
     import numpy as np
 
     from qoq.client.archive import ObsKeysError, check_ids, contexts, read_demos
+    from qoq.client.messages import most_in_flight
     from qoq.client.replay import replay
     from qoq.indexer.errors import InvalidInput
     from qoq.indexer.storage import obs_keys_for
@@ -266,10 +267,11 @@ def cmd_stream(a: argparse.Namespace) -> int:
         client.close()
         raise
     demos = demos[: a.limit]
-    if info.max_queue and a.window > max(1, info.max_queue // 2):  # (more is refused as back-pressure, waited out)
+    most = most_in_flight(info)
+    if most is not None and a.window > most:  # (more is refused as back-pressure, waited out)
         print(f"--window {a.window} is over half the server's queue (--max-queue {info.max_queue}), the most one "
-              f"trajectory may hold: streaming with --window {max(1, info.max_queue // 2)}", file=sys.stderr)
-        a.window = max(1, info.max_queue // 2)
+              f"trajectory may hold: streaming with --window {most}", file=sys.stderr)
+        a.window = most
     dims = {d[1].shape[1] for d in demos}, {d[2].shape[1] for d in demos}
     for what, want, got in (("obs", info.obs_dim, dims[0]), ("action", info.action_dim, dims[1])):
         if want and got != {want}:

@@ -16,6 +16,12 @@ def nothing_in_flight(trajectory_id: str) -> str:
             "no score would come")
 
 
+def most_in_flight(info: pb.GetInfoResponse) -> int | None:
+    """The most pairs one trajectory may keep in flight on a server: half its queue (one trajectory may hold no
+    more of it than the room left beside it; more is refused as back-pressure). None: the server does not say."""
+    return max(1, info.max_queue // 2) if info.max_queue else None
+
+
 def floats(x: object) -> list[float]:
     a = np.asarray(x)
     if a.dtype.kind not in "biuf":  # (complex kept its real part, strings were parsed as numbers)

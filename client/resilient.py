@@ -19,7 +19,7 @@ import grpc
 
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
-from .messages import context_floats, floats, nothing_in_flight
+from .messages import context_floats, floats, most_in_flight, nothing_in_flight
 
 if TYPE_CHECKING:
     from .api import QoQClient
@@ -113,7 +113,8 @@ class ResilientStation:
     returns at once until ``window`` pairs wait (64 at 20 Hz: 3.2 s), then waits for the oldest one as
     ``receive`` does; at the first back-pressure refusal the window is lowered to what one trajectory may
     queue on that server (half its ``--max-queue``). A loop that must keep its rate records into its own
-    buffer and sends from another thread. Nothing is lost either way: what is unacknowledged is resent after a reconnect.
+    buffer and sends from another thread. Nothing is lost either way: what is unacknowledged is resent after a
+    reconnect.
     Errors: ``grpc.RpcError`` for a refused pair or a non-retryable status, ``ConnectionError`` when
     giving up (or once the client is closed). A ``send`` that raises withdraws its pair (and any sent after
     it), so sending the same obs/action again is safe -- the server answers a duplicate if the pair had
@@ -236,8 +237,9 @@ class ResilientStation:
         except grpc.RpcError:
             return  # (asked again at the next refusal)
         self._fitted = True
-        if info.max_queue and self.window > max(1, info.max_queue // 2):
-            self.window = max(1, info.max_queue // 2)
+        most = most_in_flight(info)
+        if most is not None:
+            self.window = min(self.window, most)
 
     def _why(self) -> str:
         """What one call that does not wait for the server says now (a server down, refused TLS, ...)."""
