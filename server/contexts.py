@@ -60,10 +60,7 @@ class ContextFiles:
         name = _name(tid)
         if name not in self._names:
             return
-        try:
-            os.unlink(self.dir / name)
-        except FileNotFoundError:
-            pass
+        (self.dir / name).unlink(missing_ok=True)
         self._names.discard(name)
         if self.fsync:
             fsync_dir(self.dir)
@@ -73,24 +70,20 @@ class ContextFiles:
         name = _name(tid)
         if name not in self._names:
             return None
-        return read_context(self.dir / name, tid, obs_dim)
-
-
-def read_context(path: Path, tid: str, obs_dim: int | None) -> np.ndarray | None:
-    """The context in the file at ``path`` (None when it is gone); CorruptArtefact for a damaged file."""
-    try:
-        raw = json.loads(path.read_text())
-    except FileNotFoundError:
-        return None
-    except (OSError, ValueError) as e:
-        raise CorruptArtefact(f"{path}: the context of trajectory {tid!r} is unreadable ({e})") from None
-    try:
-        rows = np.asarray(raw["context"], np.float32)
-        ok = raw["trajectory_id"] == tid and raw["crc32"] == _crc(tid, rows) and rows.ndim == 2 \
-            and (obs_dim is None or rows.shape[1] == obs_dim)
-    except (KeyError, TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise CorruptArtefact(f"{path}: the context of trajectory {tid!r} is damaged (its checksum, id or shape "
-                              "does not match)")
-    return rows
+        path = self.dir / name
+        try:
+            raw = json.loads(path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as e:
+            raise CorruptArtefact(f"{path}: the context of trajectory {tid!r} is unreadable ({e})") from None
+        try:
+            rows = np.asarray(raw["context"], np.float32)
+            ok = raw["trajectory_id"] == tid and raw["crc32"] == _crc(tid, rows) and rows.ndim == 2 \
+                and (obs_dim is None or rows.shape[1] == obs_dim)
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise CorruptArtefact(f"{path}: the context of trajectory {tid!r} is damaged (its checksum, id or shape "
+                                  "does not match)")
+        return rows
