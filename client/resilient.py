@@ -11,7 +11,7 @@ import queue
 import random
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Iterator, Sequence, TypeVar
 
@@ -67,10 +67,14 @@ def retry_call(fn: Callable[[], T], backoff: Backoff = Backoff(), retryable: fro
 
 
 class _Call:
-    """One ScoreStream call: a request queue and a reader thread that queues the responses."""
+    """One ScoreStream call: a request queue and a reader thread that queues the responses. ``unsent``: pairs
+    held back until acknowledgements make room in the station's window (after a reconnect, more may be pending
+    than a lowered window lets through at once)."""
 
     def __init__(self, client: "QoQClient", timeout: float | None) -> None:
         self.requests: queue.Queue = queue.Queue()
+        self.unsent: deque[pb.Pair] = deque()
+        self.in_flight = 0  # pairs sent on this call and not acknowledged
         self.responses: queue.Queue = queue.Queue()
         self.call = client.stub.ScoreStream(self._gen(), metadata=client.metadata, wait_for_ready=True,
                                             timeout=timeout or client.stream_timeout)
@@ -114,7 +118,7 @@ class ResilientStation:
     ``receive`` does; at the first back-pressure refusal the window is lowered to what one trajectory may
     queue on that server (half its ``--max-queue``). A loop that must keep its rate records into its own
     buffer and sends from another thread. Nothing is lost either way: what is unacknowledged is resent after a
-    reconnect.
+    reconnect (at most ``window`` at once, the rest as acknowledgements come).
     Errors: ``grpc.RpcError`` for a refused pair or a non-retryable status, ``ConnectionError`` when
     giving up (or once the client is closed). A ``send`` that raises withdraws its pair (and any sent after
     it), so sending the same obs/action again is safe -- the server answers a duplicate if the pair had
@@ -151,9 +155,25 @@ class ResilientStation:
                 self._call = _Call(self.client, self.stream_timeout)
             except ValueError as e:  # grpc: "Cannot invoke RPC: Channel closed!"
                 raise ConnectionError(f"trajectory {self.trajectory_id}: the client is closed ({e})") from None
-            for p in self._pending.values():  # resend everything not acknowledged, in step order
-                self._call.requests.put(p)
+            for p in self._pending.values():  # resend everything not acknowledged, in step order, at most
+                self._send_on(self._call, p)  # window at once (after _fit_window, more may be pending)
         return self._call
+
+    def _send_on(self, call: _Call, p: pb.Pair) -> None:
+        """Send a pending pair now, or once acknowledgements leave fewer than ``window`` in flight (behind every
+        pair held back before it: the server takes a trajectory's steps in order only)."""
+        if call.unsent or call.in_flight >= self.window:
+            call.unsent.append(p)
+        else:
+            call.requests.put(p)
+            call.in_flight += 1
+
+    def _send_held_back(self, call: _Call) -> None:
+        while call.unsent and call.in_flight < self.window:
+            p = call.unsent.popleft()
+            if self._pending.get(p.step) is p:
+                call.requests.put(p)
+                call.in_flight += 1
 
     def send_async(self, obs: Sequence[float], action: Sequence[float], step: int | None = None,
                    retry: bool | None = None) -> int:
@@ -173,7 +193,7 @@ class ResilientStation:
         self.step = max(self.step, step + 1)
         call = self._ensure_call()  # a new call sends every pending pair, this one included
         if not fresh:
-            call.requests.put(p)
+            self._send_on(call, p)
         return step
 
     def receive(self) -> pb.PairScore:
@@ -194,6 +214,8 @@ class ResilientStation:
                     self.n_acked += 1
                     self.n_duplicates += r.duplicate
                     self.last = r
+                    call.in_flight -= 1
+                    self._send_held_back(call)
                     if self.on_ack:
                         self.on_ack(r)
                     return r
@@ -293,7 +315,7 @@ class ResilientStation:
             call = self._ensure_call()  # (a new call sends every pending pair, these included)
             if not fresh:
                 for w in frames:
-                    call.requests.put(w)
+                    self._send_on(call, w)
             while any(w.step in self._pending for w in frames):
                 acks.append(self.receive())
         except (grpc.RpcError, ConnectionError):

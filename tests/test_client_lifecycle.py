@@ -468,6 +468,51 @@ def test_a_station_fits_its_window_to_the_servers_queue_at_its_first_refusal(art
         srv.close()
 
 
+def test_a_station_resends_no_more_than_its_fitted_window_after_a_refusal(artefacts, tmp_path):
+    """At the refusal that fitted its window (64 -> 8), 32 pairs were pending; the reconnect resent all 32 at
+    once, over what the server lets one trajectory queue, and was refused (and reconnected) again and again."""
+    from qoq.client import Backoff
+
+    srv = InProcess(artefacts.index, tmp_path / "store", max_queue=16)
+    sc = srv.scorer
+    frames = [([0.01 * k] * OBS_DIM, [0.0] * ACT_DIM) for k in range(40)]
+    try:
+        st = srv.client.station("w", backoff=Backoff(initial=0.05, give_up_after=30))
+        refusals: list[str] = []
+        refusal = sc._queue.refusal
+
+        def recorded(*a):
+            why = refusal(*a)
+            if why is not None:
+                refusals.append(why)
+            return why
+        sc._queue.refusal = recorded
+        sc.featurize_lock.acquire()
+        first = sc.submit([("first", 0, np.zeros(OBS_DIM, np.float32), np.zeros(ACT_DIM, np.float32))])
+        deadline = time.monotonic() + 30
+        while len(sc._queue) and time.monotonic() < deadline:  # (taken: the batcher waits for the featurizer)
+            time.sleep(0.01)
+        for k in range(40):  # (8 queued, the 9th refused and the call ended: 32 left pending)
+            st.send_async(*frames[k])
+        while not refusals and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(refusals) == 1, refusals
+        feat = sc.engine.featurize_windows
+        sc.engine.featurize_windows = lambda w, a: (time.sleep(0.02), feat(w, a))[1]  # (resent pairs queue up)
+        sc.featurize_lock.release()
+        first[0].result(30)
+        st.flush()
+        assert st.window == 8
+        assert len(refusals) == 1 and st.reconnects == 1, (refusals, st.reconnects)
+        st.finish()
+        r = srv.client.get_trajectory("w", include_pairs=True)
+        assert [p.step for p in r.pairs] == list(range(40))
+    finally:
+        if sc.featurize_lock.locked():
+            sc.featurize_lock.release()
+        srv.close()
+
+
 def test_finish_sends_the_withdrawn_frames_and_giving_up_on_it_is_a_connection_error(artefacts, tmp_path):
     """flush / close / finish waited for the pairs in flight only: a trajectory was finished without the frames
     whose sends had raised (3 of 5 stored), and a finish that gave up raised the last RpcError, not the
