@@ -418,6 +418,26 @@ def test_a_station_that_gives_up_under_back_pressure_raises_connection_error(art
         srv.close()
 
 
+def _refusals_recorded_batcher_held(sc) -> tuple[list[str], list]:
+    """The queue's back-pressure refusals, recorded; the batcher held (featurize lock taken) on another
+    trajectory's pair, so the queue fills; returns the refusals and that pair's futures."""
+    refusals: list[str] = []
+    refusal = sc._queue.refusal
+
+    def recorded(*a):
+        why = refusal(*a)
+        if why is not None:
+            refusals.append(why)
+        return why
+    sc._queue.refusal = recorded
+    sc.featurize_lock.acquire()
+    first = sc.submit([("first", 0, np.zeros(OBS_DIM, np.float32), np.zeros(ACT_DIM, np.float32))])
+    deadline = time.monotonic() + 30
+    while len(sc._queue) and time.monotonic() < deadline:  # (taken: the batcher waits for the featurizer)
+        time.sleep(0.01)
+    return refusals, first
+
+
 def test_a_station_fits_its_window_to_the_servers_queue_at_its_first_refusal(artefacts, tmp_path):
     """Its window (64) over half a --max-queue 16 server's queue was refused and reconnected again and again
     (progress all the same: 202 vs 359 pairs/s at --max-queue 100, a review); it asks GetInfo at the first
@@ -430,20 +450,8 @@ def test_a_station_fits_its_window_to_the_servers_queue_at_its_first_refusal(art
     try:
         st = srv.client.station("w", backoff=Backoff(initial=0.05, give_up_after=30))
         assert st.window == 64
-        refusals: list[str] = []
-        refusal = sc._queue.refusal
-
-        def recorded(*a):
-            why = refusal(*a)
-            if why is not None:
-                refusals.append(why)
-            return why
-        sc._queue.refusal = recorded
-        sc.featurize_lock.acquire()
-        first = sc.submit([("first", 0, np.zeros(OBS_DIM, np.float32), np.zeros(ACT_DIM, np.float32))])
+        refusals, first = _refusals_recorded_batcher_held(sc)
         deadline = time.monotonic() + 30
-        while len(sc._queue) and time.monotonic() < deadline:  # (taken: the batcher waits for the featurizer)
-            time.sleep(0.01)
         for k in range(12):  # (queued; the 9th is refused, its answer to come after the 8 before it)
             st.send_async(*frames[k])
         while not refusals and time.monotonic() < deadline:
@@ -478,20 +486,8 @@ def test_a_station_resends_no_more_than_its_fitted_window_after_a_refusal(artefa
     frames = [([0.01 * k] * OBS_DIM, [0.0] * ACT_DIM) for k in range(40)]
     try:
         st = srv.client.station("w", backoff=Backoff(initial=0.05, give_up_after=30))
-        refusals: list[str] = []
-        refusal = sc._queue.refusal
-
-        def recorded(*a):
-            why = refusal(*a)
-            if why is not None:
-                refusals.append(why)
-            return why
-        sc._queue.refusal = recorded
-        sc.featurize_lock.acquire()
-        first = sc.submit([("first", 0, np.zeros(OBS_DIM, np.float32), np.zeros(ACT_DIM, np.float32))])
+        refusals, first = _refusals_recorded_batcher_held(sc)
         deadline = time.monotonic() + 30
-        while len(sc._queue) and time.monotonic() < deadline:  # (taken: the batcher waits for the featurizer)
-            time.sleep(0.01)
         for k in range(40):  # (8 queued, the 9th refused and the call ended: 32 left pending)
             st.send_async(*frames[k])
         while not refusals and time.monotonic() < deadline:
