@@ -80,3 +80,24 @@ def small_k_note(k: int | None, flag: str = "--proj-dim") -> str | None:
     return (f"note: {flag} {k} is small: OPORP estimates a cosine near 0 with a standard deviation of about "
             f"1/sqrt(k) = {k ** -0.5:.2f}, which may swamp the differences between pair scores "
             f"(k >= {SMALL_K} keeps it under {SMALL_K ** -0.5:.2f}; 'none' scores with the exact gradients)")
+
+
+K_UNSET = object()  # --proj-dim left out: a k the user did not choose is not refused for being over the gradient size
+
+
+def resolve_k(given: object, default: int, d: int) -> int | None:
+    """The k of a ``--proj-dim`` (``K_UNSET`` when left out) for a gradient of ``d`` coordinates: left out,
+    ``default``, or the exact gradients (None, with a note) when ``d <= default`` (OPORP would not compress);
+    given, refused over ``d`` before any work (bins past d stay empty; 1e9 ended in a 447 GiB allocation)."""
+    import sys
+
+    from qoq.indexer.featurize import check_proj_dim
+
+    if given is K_UNSET:
+        if d <= default:
+            print(f"note: the chosen layers have {d} gradient parameters, not more than the default k = {default}: "
+                  f"scoring with the exact gradients (dim {d}; --proj-dim K to project anyway)", file=sys.stderr)
+            return None
+        return default
+    check_proj_dim(given, d)  # type: ignore[arg-type]
+    return given  # type: ignore[return-value]

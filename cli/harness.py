@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import logging
 import sys
 import time
 from pathlib import Path
 
-from .argtypes import nonneg_float, nonneg_int, positive_int, proj_dim, seed, small_k_note
+from .argtypes import K_UNSET, nonneg_float, nonneg_int, positive_int, proj_dim, resolve_k, seed, small_k_note
 
 SIM_MISSING = ("the MuJoCo harness needs the 'sim' extra: pip install torch==2.13.0 && pip install -e '.[sim]' "
                "(mujoco 3.3.x, robosuite 1.5.1)")
@@ -72,10 +73,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.add_argument("--width", type=positive_int, default=128, help="policy width (qoq train's is 256)")
     pp.add_argument("--history", type=positive_int, default=4, help="observation window (qoq train's transformer's is 8)")
     pp.add_argument("--train-steps", type=positive_int, default=2000, help="BC training steps per policy")
-    pp.add_argument("--proj-dim", type=proj_dim, default=8192, help="OPORP bins k ('none' = exact)")
+    pp.add_argument("--proj-dim", type=proj_dim, default=K_UNSET,
+                    help="OPORP bins k ('none' = exact; default 8192, or exact when the policy's default layers hold "
+                         "at most 8192 gradient parameters; refused above the gradient size)")
     pp.add_argument("--br-steps", type=positive_int, default=3000, help="Behavior Retrieval VAE training steps")
-    pp.add_argument("--ks", type=lambda s: tuple(proj_dim(x) for x in s.split(",")), default=(1024, 4096, 8192, 32768, None),
-                    help="OPORP k ablation, comma-separated ('none' = exact)")
+    pp.add_argument("--ks", type=lambda s: tuple(proj_dim(x) for x in s.split(",")),
+                    help="OPORP k ablation, comma-separated ('none' = exact; default 1024,4096,8192,32768,none, "
+                         "those over the policy's gradient size left out)")
     pp.add_argument("--no-ablation-training", action="store_true", help="ablations report curation accuracy only")
     pp.add_argument("--no-resume", action="store_true",
                     help="run every seed again (default: a rerun in --out takes the seeds an interrupted run of the "
@@ -113,8 +117,9 @@ def register_demo(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--policy", choices=["transformer", "mlp", "flow"], default="transformer",
                    help="built-in policy (default transformer)")
     d.add_argument("--width", type=positive_int, default=64, help="policy width (default 64)")
-    d.add_argument("--proj-dim", type=proj_dim, default=4096, help="OPORP bins k, or 'none' for exact gradients "
-                   "(default 4096)")
+    d.add_argument("--proj-dim", type=proj_dim, default=K_UNSET, help="OPORP bins k, or 'none' for exact gradients "
+                   "(default 4096, or exact when the policy holds at most 4096 gradient parameters; refused above the "
+                   "gradient size)")
     d.add_argument("--stations", type=positive_int, default=8, help="simulated teleop stations (default 8)")
     d.add_argument("--hz", type=nonneg_float, default=20.0,
                    help="sensor rate per station (default 20; 0 = as fast as the server answers)")
@@ -127,10 +132,11 @@ def cmd_demo(a: argparse.Namespace) -> int:
         return 3
     from qoq.eval.demo import DemoConfig, StageError, run_demo
 
-    if note := small_k_note(a.proj_dim):
-        print(note, file=sys.stderr)
     cfg = DemoConfig(pairs=a.pairs, n_validation=a.validation, seed=a.seed, policy=a.policy, width=a.width,
-                     train_steps=a.train_steps, proj_dim=a.proj_dim, stations=a.stations, hz=a.hz)
+                     train_steps=a.train_steps, stations=a.stations, hz=a.hz)
+    cfg = dataclasses.replace(cfg, proj_dim=resolve_k(a.proj_dim, DemoConfig.proj_dim, cfg.gradient_params()))
+    if note := small_k_note(cfg.proj_dim):
+        print(note, file=sys.stderr)
 
     try:
         return run_demo(cfg, Path(a.out))
@@ -196,15 +202,23 @@ def cmd_paper(a: argparse.Namespace) -> int:
         return 3
     from qoq.eval.experiment import PaperConfig, Runner, check_paper_out
 
-    if note := small_k_note(a.proj_dim):
-        print(note, file=sys.stderr)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = PaperConfig(task=a.task, pairs=a.pairs, n_validation=a.validation, seeds=a.seeds, rollouts=a.rollouts,
                       rollout_horizon=a.rollout_horizon, rollout_workers=a.rollout_workers, policy=a.policy, width=a.width, history=a.history,
-                      train_steps=a.train_steps, proj_dim=a.proj_dim, br_steps=a.br_steps, ablation_ks=a.ks,
+                      train_steps=a.train_steps, br_steps=a.br_steps,
                       ablation_success=not a.no_ablation_training, budget=a.budget,
                       **({"failure_mix": a.failure_mix} if a.failure_mix else {}))
     cfg.check_policy()  # before the folder is touched (a refused flag deleted an earlier run's diagnosis)
+    d = cfg.gradient_params()
+    cfg = dataclasses.replace(cfg, proj_dim=resolve_k(a.proj_dim, PaperConfig.proj_dim, d))
+    if note := small_k_note(cfg.proj_dim):
+        print(note, file=sys.stderr)
+    ks = a.ks or tuple(k for k in cfg.ablation_ks if k is None or k <= d)
+    if len(ks) < len(a.ks or cfg.ablation_ks):
+        print(f"note: the k ablation leaves out the default ks over the policy's {d} gradient parameters "
+              f"(--ks {','.join('none' if k is None else str(k) for k in ks)})", file=sys.stderr)
+    cfg = dataclasses.replace(cfg, ablation_ks=ks)
+    cfg.check_ks()  # before minutes of recording and training (a k of 1e9 failed in the ablation)
     check_paper_out(Path(a.out))  # before minutes of recording: no user's folder is written into
     t0 = time.perf_counter()
     from qoq.eval.folders import hold_folder

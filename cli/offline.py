@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from .argtypes import nonneg_int, obs_keys, positive_float, positive_int, proj_dim, seed, small_k_note
+from .argtypes import (K_UNSET, nonneg_int, obs_keys, positive_float, positive_int, proj_dim, resolve_k, seed,
+                       small_k_note)
 
 
 OBS_KEYS_HELP = ("observation keys, comma-separated, concatenated in order: robomimic obs/<key>, ReplayBuffer "
@@ -49,7 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--layers", nargs="+", action="extend", help="glob patterns over named_parameters() (default: the policy's own "
                    "choice -- the transformer's blocks.*, ln_f.*, head.*; else all but the input encoder, names "
                    "starting with encoder., obs_encoder. or vision, and frozen (requires_grad=False) parameters)")
-    b.add_argument("--proj-dim", type=proj_dim, default=_K_UNSET,
+    b.add_argument("--proj-dim", type=proj_dim, default=K_UNSET,
                    help="OPORP bins k, or 'none' for exact gradients (default 8192, or exact when the chosen layers hold "
                         "at most 8192 gradient parameters; refused above the gradient size)")
     b.add_argument("--seed", type=seed, default=0, help="OPORP seed")
@@ -105,7 +106,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 DEFAULT_K = 8192
-_K_UNSET = object()  # --proj-dim left out: DEFAULT_K (a k the user did not choose is not refused for being too big)
 
 
 def _file_out(outputs: Sequence[str | Path | None], inputs: Sequence[str | Path | None] = (),
@@ -165,6 +165,8 @@ def cmd_train(a: argparse.Namespace) -> int:
     if Path(a.out).exists() and not is_checkpoint(a.out):  # (any file was replaced, e.g. --out notes.txt)
         raise InvalidInput(f"{a.out} exists and is not a checkpoint qoq train wrote: choose another --out "
                            "(an existing QoQ checkpoint is replaced)")
+    if Path(a.out).exists():  # (replaced without a word: an index built from it then refused the new one)
+        _note(f"replacing the checkpoint {a.out} (an index built from it will refuse the new one: build it again)")
     trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.only_successes:
         trajs = [t for t in trajs if t.success]
@@ -184,6 +186,44 @@ def cmd_train(a: argparse.Namespace) -> int:
     print(f"trained {a.policy} on {len(trajs)} trajectories ({sum(len(t) for t in trajs)} pairs): "
           f"loss {res.first:.3f} -> {res.last:.3f}; wrote {a.out}")
     return 0
+
+
+def _check_negative_is_not_positive(positive: list, negative: list, name: str) -> None:
+    """A negative set whose demos are validation demos (a copy of the store: the path check passed it) cancels
+    their pairs' maxes: refused when all are, noted when some are."""
+    import hashlib
+
+    from qoq.indexer.errors import InvalidInput
+
+    def key(t) -> bytes:
+        return hashlib.sha256(t.obs.tobytes() + b"|" + t.action.tobytes()).digest()
+    pos = {key(t) for t in positive}
+    same = sum(key(t) in pos for t in negative)
+    if same == len(negative):
+        raise InvalidInput(f"--negative {name}: every demo of it is a demo of the --validation set (the same "
+                           "observations and actions): every pair's positive and negative maxes would cancel (all "
+                           "scores 0); give the failed rollouts")
+    if same:
+        _note(f"{same} of the {len(negative)} demos of --negative {name} are also --validation demos: pairs near "
+              "them score about 0 from both sides")
+
+
+def _note(text: str) -> None:
+    print(f"note: {text}", file=sys.stderr)
+
+
+def _store_summary(path: str) -> str:
+    """What a QoQ zarr store holds, in words (what replacing it loses)."""
+    import zarr
+
+    try:
+        root = zarr.open_group(path, mode="r")
+        n = root["meta/episode_ends"].shape[0]
+        extras = [what for key, what in (("meta/success", "success labels"), ("data/context", "contexts"))
+                  if key in root]
+    except Exception:  # noqa: BLE001 -- a damaged store is replaced all the same (check_replaceable passed)
+        return "unreadable"
+    return f"{n} trajectories" + (f", with {' and '.join(extras)}" if extras else "")
 
 
 def _check_output(out: str, check_replaceable, *inputs: str | None) -> None:
@@ -224,6 +264,8 @@ def cmd_index_build(a: argparse.Namespace) -> int:
         raise InvalidInput(f"--negative {a.negative} is the --validation set itself: every pair's positive and negative "
                            "maxes would cancel (all scores 0); give the failed rollouts, or another split with "
                            "--negative-filter-key")
+    if Path(a.out).is_dir() and any(Path(a.out).iterdir()):  # (replaced without a word)
+        _note(f"replacing the index {a.out}")
     extra = checkpoint_extra(a.checkpoint)
     keys = obs_keys_for(a.obs_keys, extra.get("obs_keys"), f"checkpoint {a.checkpoint}", extra.get("obs_keys_default"),
                         a.validation)
@@ -233,17 +275,11 @@ def cmd_index_build(a: argparse.Namespace) -> int:
         if value is not None and a.index_type != kind:  # (it was ignored without a word)
             raise InvalidInput(f"--{name.replace('_', '-')} tunes an {kind.upper()} index: it needs --index-type {kind}")
     cfg = IndexConfig(kind=a.index_type, **{k: v for k, (_, v) in tuning.items() if v is not None})
-    k = DEFAULT_K if a.proj_dim is _K_UNSET else a.proj_dim
+    k = DEFAULT_K if a.proj_dim is K_UNSET else a.proj_dim
     eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(k, a.seed), a.batch_size)
     d = eng.featurizer.n_params
-    if a.proj_dim is _K_UNSET and d <= k:  # OPORP would not compress: the exact gradients, smaller and exact
-        k = None
+    if (k := resolve_k(a.proj_dim, DEFAULT_K, d)) is None:  # (OPORP would not compress)
         eng = eng.with_projector(ProjectorConfig(None, a.seed))
-        print(f"note: the chosen layers have {d} gradient parameters, not more than the default k = {DEFAULT_K}: "
-              f"scoring with the exact gradients (dim {d}; --proj-dim K to project anyway)", file=sys.stderr)
-    if a.proj_dim is not _K_UNSET and k and k > d:  # before any work: 1e9 ended in a 447 GiB allocation
-        raise InvalidInput(f"--proj-dim {k} exceeds the {d} gradient parameters of the chosen layers: "
-                           f"bins past {d} stay empty; use --proj-dim none (the exact gradients, dim {d}) or a k below {d}")
     if note := small_k_note(k):
         print(note, file=sys.stderr)
     eng.index.set_index_config(cfg)
@@ -253,6 +289,7 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     validate_archive(positive, a.validation, eng.obs_dim, eng.action_dim)  # (dims: was found after the positive set)
     if negative:
         validate_archive(negative, a.negative, positive[0].obs.shape[1], positive[0].action.shape[1])
+        _check_negative_is_not_positive(positive, negative, a.negative)
     n_pos = eng.add_validation(positive, "positive", progress=True)
     eng.index.meta["obs_keys"] = keys  # qoq rank reads archives with these unless told otherwise
     eng.index.meta["obs_keys_default"] = default_obs_format(a.validation, keys)
@@ -339,6 +376,10 @@ def cmd_rank(a: argparse.Namespace) -> int:
         ranking, pair_scores = eng.rank(trajs, a.budget, a.aggregate, progress=True)
     written, kept = [], [r for r in ranking if r.selected]
     labels = {t.trajectory_id: t.success for t in trajs}
+    scores = [r.score for r in ranking if r.score == r.score]
+    if len(scores) > 1 and max(scores) - min(scores) <= 1e-6:  # (a tied ranking was written as any other)
+        _note(f"every trajectory scored {scores[0]:.6g} (within 1e-6): the ranking tells them apart by id alone "
+              "(is the negative set the validation set, or the policy untrained?)")
     doing = ""
     try:
         if a.filter_key_out is not None:  # (first: the write most likely to be refused, by a file held open)
@@ -382,6 +423,8 @@ def cmd_import(a: argparse.Namespace) -> int:
     from qoq.indexer.storage import check_replaceable, write_zarr
 
     _check_output(a.dst, check_replaceable, a.src)
+    if Path(a.dst).is_dir() and any(Path(a.dst).iterdir()):  # (a recording's labels went without a word)
+        _note(f"replacing the QoQ store {a.dst} ({_store_summary(a.dst)}) with {a.src}'s demos")
     fmt = detect(a.src) if a.format == "auto" else a.format
     trajs = read(a.src, a.obs_keys, a.filter_key, fmt)
     attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt,

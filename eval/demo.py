@@ -24,6 +24,7 @@ from qoq.client.launch import NotListening, wait_listening
 from qoq.indexer.config import ProjectorConfig
 from qoq.indexer.errors import InvalidInput
 from qoq.indexer.engine import Engine
+from qoq.indexer.featurize import check_proj_dim, gradient_params
 from qoq.indexer.policies import build, save_checkpoint
 from qoq.indexer.scoring import rank_key
 from qoq.indexer.index import check_replaceable as check_index_replaceable
@@ -48,6 +49,14 @@ class DemoConfig:
     proj_dim: int | None = 4096  # None: exact gradients
     stations: int = 8
     hz: float = 20.0
+
+    def policy_kwargs(self) -> dict:
+        return {"obs_dim": 23, "action_dim": 7, "history": self.history,  # (eval.env: its obs, without robosuite)
+                ("d_model" if self.policy == "transformer" else "hidden"): self.width}
+
+    def gradient_params(self) -> int:
+        """The gradient size of the policy's default layers (what ``proj_dim`` projects)."""
+        return gradient_params(build(self.policy, seed=self.seed, **self.policy_kwargs()))
 
 
 class StageError(RuntimeError):
@@ -287,8 +296,8 @@ def run_demo(cfg: DemoConfig, out: Path) -> int:
     out = Path(out)
     data = out / "data"
     check_out(out)
-    kw = {"obs_dim": 23, "action_dim": 7, "history": cfg.history, ("d_model" if cfg.policy == "transformer" else "hidden"): cfg.width}
-    build(cfg.policy, seed=cfg.seed, **kw)  # a policy shape that cannot be built is refused before recording
+    kw = cfg.policy_kwargs()
+    check_proj_dim(cfg.proj_dim, cfg.gradient_params())  # (a shape that cannot be built too: before recording)
     mark_folder(out, MARKER, "qoq.demo_folder", config=asdict(cfg))
     st = Stages()
     train, val, stats = st.run(f"record {cfg.pairs} good/bad demo pairs + {cfg.n_validation} validation demos in MuJoCo",

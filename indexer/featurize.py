@@ -81,6 +81,21 @@ def default_layers(policy: nn.Module, frozen: frozenset[str] = frozenset()) -> l
     return trained or names  # (all frozen, as an inference-only load may leave them: their gradients still exist)
 
 
+def gradient_params(policy: nn.Module, layers: Sequence[str] | None = None) -> int:
+    """How many parameters ``layers`` (default: the policy's :func:`default_layers`) select: the gradient's
+    dimension, which OPORP's k should not pass."""
+    params = dict(policy.named_parameters())
+    return sum(params[n].numel() for n in select_parameters(policy, layers or default_layers(policy)))
+
+
+def check_proj_dim(k: int | None, d: int, flag: str = "--proj-dim") -> None:
+    """InvalidInput for a k over the gradient's ``d`` coordinates, before any work (bins past d stay empty; a
+    k of 1e9 ended in an 808 GiB allocation)."""
+    if k is not None and k > d:
+        raise InvalidInput(f"{flag} {k} exceeds the {d} gradient parameters of the chosen layers: bins past {d} "
+                           f"stay empty; use 'none' (the exact gradients, dim {d}) or a k below {d}")
+
+
 class Featurizer:
     """Turns (observation window, action) pairs into unit-norm gradient vectors."""
 

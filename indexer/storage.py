@@ -43,10 +43,13 @@ def _qoq_zarr(path: Path) -> bool:
 def check_replaceable(path: str | os.PathLike) -> None:
     """``write_zarr`` replaces an existing ``path`` only when QoQ wrote it (attribute format
     ``qoq.replay_buffer``) or it is an empty directory: not a user's folder or dataset; and it writes
-    folders, so a name ending in .zip (a directory named like a zip file) is refused."""
+    folders, so a name ending in .zip or .hdf5 (a directory named like a zip or hdf5 file) is refused."""
     if Path(path).name.lower().endswith(".zip"):
         raise InvalidInput(f"{path}: QoQ writes a zarr store folder, not a .zip: name it DIR.zarr (zip it afterwards, "
                            "e.g. cd DIR.zarr && zip -r0 ../DIR.zarr.zip ., if it must travel as one file)")
+    if Path(path).suffix.lower() in (".hdf5", ".h5"):  # (qoq import x.hdf5 wrote a zarr folder of that name)
+        raise InvalidInput(f"{path}: QoQ writes a zarr store folder, not an hdf5 file: name it DIR.zarr (qoq train, "
+                           "index build and rank read it as they read robomimic hdf5)")
     refuse_to_replace(path, "zarr store written by QoQ", _qoq_zarr)
 
 

@@ -76,6 +76,31 @@ def test_eval_paper_refuses_a_policy_it_cannot_build_before_recording(tmp_path, 
     assert sorted(p.name for p in run.iterdir()) == ["diagnosis.json", "diagnosis.md", "results.json"]
 
 
+def test_paper_and_demo_refuse_a_k_over_the_gradient_size_before_recording(tmp_path, capsys, monkeypatch):
+    """--proj-dim 1e9 ended in an 808 GiB allocation (a traceback, exit 1) after the recording and training, and
+    --ks 64,1e8 in seed 0's ablation, after its rollouts (a user walkthrough); qoq index build refused it at once."""
+    pytest.importorskip("robosuite")
+    from qoq.eval import experiment
+
+    for cmd in (["eval", "paper", "--pairs", "1", "--proj-dim", "999999999"],
+                ["eval", "paper", "--pairs", "1", "--ks", "64,99999999"], ["demo", "--proj-dim", "999999999"]):
+        assert main(cmd + ["--out", str(tmp_path / "r")]) == 2
+        flag = "--ks:" if "--ks" in cmd else "--proj-dim"
+        assert f"{flag} 99999999" in capsys.readouterr().err and not (tmp_path / "r").exists()
+    ran = []
+    monkeypatch.setattr(experiment, "Runner", lambda cfg, *a, **kw: ran.append(cfg) or sys.exit(0))
+    with pytest.raises(SystemExit):  # a small policy: the default ks over its gradient size are left out, noted
+        main(["eval", "paper", "--pairs", "1", "--policy", "mlp", "--width", "16", "--proj-dim", "256",
+              "--out", str(tmp_path / "r")])
+    assert ran[0].ablation_ks == (None,) and ran[0].proj_dim == 256
+    assert "leaves out the default ks over the policy's 782 gradient parameters" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # the default k over it: the exact gradients, as index build takes them
+        main(["eval", "paper", "--pairs", "1", "--policy", "mlp", "--width", "16", "--ks", "none",
+              "--out", str(tmp_path / "r")])
+    assert ran[1].proj_dim is None and "782 gradient parameters, not more than the default k = 8192" \
+        in capsys.readouterr().err
+
+
 def test_outputs_never_replace_a_folder_that_is_not_theirs(artefacts, tmp_path, capsys):
     """Checked before any work. `index build --out` and `import DST` replaced any existing path (a project folder, the
     checkpoint file, the folder holding the source archive)."""
@@ -606,6 +631,68 @@ def test_index_build_refuses_a_negative_set_that_is_the_validation_set_and_a_lon
     err = capsys.readouterr().err
     assert f"{neg}: trajectory demo_0: action dim 1, expected 2" in err and "positive validation" not in err, err
     assert not (tmp_path / "ix").exists()
+
+
+def test_a_copy_of_the_validation_set_as_negative_is_refused_and_a_tied_ranking_is_noted(artefacts, tmp_path,
+                                                                                          capsys):
+    """A copy of the validation store passed the path check: every score 0, the ranking by id, printed as any
+    other (a user walkthrough). A partial overlap is noted; a ranking whose scores all tie is noted."""
+    from server_fixtures import synth
+
+    from qoq.indexer.storage import read_archive, write_zarr
+
+    val = read_archive(artefacts.archive)
+    build = ["index", "build", "--policy", "mlp", "--checkpoint", str(artefacts.checkpoint), "--validation",
+             str(artefacts.archive)]
+    copy = write_zarr(tmp_path / "copy.zarr", val)
+    assert main(build + ["--negative", str(copy), "--out", str(tmp_path / "ix")]) == 2
+    assert "every demo of it is a demo of the --validation set" in capsys.readouterr().err
+    assert not (tmp_path / "ix").exists()
+    some = write_zarr(tmp_path / "some.zarr", val[:1] + synth(2, False, seed=5, prefix="fail"))
+    assert main(build + ["--negative", str(some), "--out", str(tmp_path / "ix")]) == 0
+    assert "1 of the 3 demos of --negative" in capsys.readouterr().err
+    rank = ["rank", "--index", str(tmp_path / "ix"), "--out", str(tmp_path / "r.csv"), "--archive"]
+    assert main(rank + [str(artefacts.archive)]) == 0
+    assert "every trajectory scored" not in capsys.readouterr().err
+    import qoq.indexer.engine as engine
+    from qoq.indexer.scoring import TrajectoryScore
+
+    rank_of = engine.Engine.rank
+
+    def tied(self, *a, **kw):
+        ranking, pairs = rank_of(self, *a, **kw)
+        return [TrajectoryScore(r.trajectory_id, 0.0, r.n_pairs, r.rank, r.selected) for r in ranking], pairs
+    engine.Engine.rank = tied
+    try:
+        assert main(rank + [str(artefacts.archive)]) == 0
+    finally:
+        engine.Engine.rank = rank_of
+    assert "every trajectory scored 0 (within 1e-6): the ranking tells them apart by id alone" \
+        in capsys.readouterr().err
+
+
+def test_replacing_a_store_checkpoint_or_index_says_so_and_an_hdf5_name_is_refused(artefacts, tmp_path, capsys):
+    """qoq import over a recording's store dropped its success labels without a word; train --out and index build
+    --out over earlier ones too (an index then refused the new checkpoint); import to x.hdf5 wrote a zarr folder
+    named like an hdf5 file (a user walkthrough)."""
+    from qoq.indexer.storage import write_hdf5, read_archive
+
+    src = write_hdf5(tmp_path / "a.hdf5", read_archive(artefacts.archive))
+    assert main(["import", str(src), str(tmp_path / "out.hdf5")]) == 2
+    assert "not an hdf5 file: name it DIR.zarr" in capsys.readouterr().err and not (tmp_path / "out.hdf5").exists()
+    dst = str(tmp_path / "s.zarr")
+    assert main(["import", str(artefacts.archive), dst]) == 0 and "replacing" not in capsys.readouterr().err
+    n = len(read_archive(artefacts.archive))
+    assert main(["import", str(src), dst]) == 0
+    assert f"note: replacing the QoQ store {dst} ({n} trajectories, with success labels)" in capsys.readouterr().err
+    train = ["train", "--archive", str(artefacts.archive), "--policy", "mlp", "--width", "16", "--steps", "5", "--out",
+             str(tmp_path / "p.pt")]
+    assert main(train) == 0 and "replacing" not in capsys.readouterr().err
+    assert main(train) == 0 and "replacing the checkpoint" in capsys.readouterr().err
+    build = ["index", "build", "--policy", "mlp", "--checkpoint", str(tmp_path / "p.pt"), "--validation",
+             str(artefacts.archive), "--out", str(tmp_path / "ix")]
+    assert main(build) == 0 and "replacing" not in capsys.readouterr().err
+    assert main(build) == 0 and f"replacing the index {tmp_path / 'ix'}" in capsys.readouterr().err
 
 
 def test_an_error_during_a_progress_bar_starts_a_line_of_its_own(monkeypatch, capsys):
