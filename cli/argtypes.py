@@ -50,6 +50,27 @@ def host(text: str) -> str:
     return f"[{text}]" if ":" in text and not text.startswith("[") else text
 
 
+GRPC_SCHEMES = ("dns:", "unix:", "unix-abstract:", "ipv4:", "ipv6:", "vsock:")
+
+
+def server_address(text: str) -> str:
+    """``--server``: HOST:PORT (or a grpc target with its scheme, e.g. ``unix:/run/qoq.sock``). A URL, a missing
+    port (grpc took 443) or a port out of range was waited on for 10 s, then "no QoQ server answering"."""
+    text = text.strip()
+    if text.lower().startswith(("http://", "https://", "grpc://", "grpcs://")):
+        raise argparse.ArgumentTypeError(f"want HOST:PORT, got the URL {text!r}: give it without its scheme "
+                                         f"({text.split('://', 1)[1].rstrip('/')}; TLS is --tls-root)")
+    if text.lower().startswith(GRPC_SCHEMES):
+        return text
+    name, sep, num = text.rpartition(":")
+    if not sep or not name or "]" in num or (":" in name and not name.startswith("[")):
+        raise argparse.ArgumentTypeError(f"want HOST:PORT (e.g. localhost:50051, [::1]:50051: the port of qoq serve's "
+                                         f"'listening on' line), got {text!r}")
+    if not (num.isascii() and num.isdigit() and 1 <= int(num) <= 65535):
+        raise argparse.ArgumentTypeError(f"want HOST:PORT with a port in 1..65535, got {text!r}")
+    return text
+
+
 def obs_keys(text: str) -> list[str] | None:
     """``--obs-keys a,b``: the keys in order; a key named twice is refused (its columns would be read twice)."""
     keys = [k.strip() for k in text.split(",") if k.strip()]  # ("state, agent_pos": no key ' agent_pos')

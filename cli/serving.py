@@ -15,11 +15,13 @@ import time
 # error these commands print; GRPC_VERBOSITY=INFO (or DEBUG) in the environment brings them back
 os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
 
-from .argtypes import host, nonneg_float, nonneg_int, obs_keys, port, positive_float, positive_int  # noqa: E402
+from .argtypes import (host, nonneg_float, nonneg_int, obs_keys, port, positive_float, positive_int,  # noqa: E402
+                       server_address)
 
 
 def _client_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--server", required=True, help="HOST:PORT")
+    p.add_argument("--server", required=True, type=server_address,
+                   help="HOST:PORT, as qoq serve's 'listening on' line names it (or a grpc target: unix:PATH)")
     p.add_argument("--token", default=os.environ.get("QOQ_TOKEN"), help="bearer token (default $QOQ_TOKEN)")
     p.add_argument("--tls-root", help="CA/server certificate to verify the server (enables TLS; with only "
                    "--tls-cert/--tls-key the system CAs verify it)")
@@ -57,7 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="RerankArchive may read archives under DIR only (repeatable; none: RerankArchive is refused "
                         "with PERMISSION_DENIED; '..' paths are INVALID_ARGUMENT, symlinks out PERMISSION_DENIED)")
     s.add_argument("--rate-limit", type=nonneg_float, default=0.0, help="pairs/s per station (0 = unlimited); "
-                   "over it: RESOURCE_EXHAUSTED")
+                   "over it: RESOURCE_EXHAUSTED. A station is its token's name (--tokens), else its client certificate's "
+                   "subject, else its host: stations on one host without tokens or certificates share one limit")
     s.add_argument("--rate-burst", type=nonneg_float, default=0.0, help="token-bucket size (default max(64, rate))")
     s.add_argument("--max-pairs-per-call", type=nonneg_int, default=0, help="pairs per ScorePairs call (0 = unlimited)")
     s.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
@@ -329,7 +332,11 @@ def cmd_stream(a: argparse.Namespace) -> int:
         print("qoq stream: those demos' ids are stored with other pairs (another archive streamed before?): "
               "--prefix P streams them under new ids", file=sys.stderr)
     if res.not_streamed:
-        print(f"qoq stream: {res.not_streamed} demos not streamed", file=sys.stderr)
+        print(f"qoq stream: {res.not_streamed} demos not started ({len(res.errors)} stopped by the error above)",
+              file=sys.stderr)
+    if any(": server answered UNAVAILABLE" in e for e in res.errors):  # (a restart: said what to do next)
+        print("qoq stream: the server went away; once it is back, the same command goes on where each demo stopped "
+              "(pairs it had stored are answered from the store, not stored twice)", file=sys.stderr)
     if hushed.is_set():  # (what the closed pipe did not take would fail the exit's flush)
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 2 if res.errors else 0
@@ -343,7 +350,7 @@ def cmd_top(a: argparse.Namespace) -> int:
     from qoq.client.api import reach_hint
 
     client = _connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
-    said = None
+    said, closed = None, []  # closed: when each answer of a streak of "Socket closed" came
     try:
         while True:
             try:
@@ -351,10 +358,11 @@ def cmd_top(a: argparse.Namespace) -> int:
             except grpc.RpcError as e:  # a watch outlives a server restart; a single look says what happened
                 why = (e.details() or "").strip()
                 tls = bool(a.tls_root or a.tls_cert or a.server_name)
-                if e.code().name == "UNAVAILABLE" and _tls_refusal(e):  # (this command's settings or the server's:
-                    print(f"qoq top: error: server answered UNAVAILABLE: {why[:300]}; "  # no retry mends them)
-                          f"{reach_hint(tls, bool(a.tls_cert))}", file=sys.stderr)
-                    return 2
+                closed = closed + [time.monotonic()] if "socket closed" in why.lower() else []
+                if e.code().name == "UNAVAILABLE" and (_tls_refusal(e) or _closed_for_good(closed)):
+                    print(f"qoq top: error: server answered UNAVAILABLE: {why[:300]}; "  # (this command's settings
+                          f"{reach_hint(tls, bool(a.tls_cert))}", file=sys.stderr)     # or the server's: no retry
+                    return 2                                                           # mends them)
                 if not a.watch or e.code() not in RETRYABLE:
                     raise
                 if why != said:  # (once per reason: a TLS/plaintext mismatch said only UNAVAILABLE, forever)
@@ -382,9 +390,6 @@ def cmd_top(a: argparse.Namespace) -> int:
         client.close()
 
 
-TLS_REFUSALS = ("handshake failed", "hostname verification", "certificate_verify_failed")
-
-
 UNREACHED = ("failed to connect", "connection refused", "socket closed", "connection reset", "dns resolution",
              "deadline exceeded while waiting", "not answering")
 
@@ -396,10 +401,20 @@ def _unreached(e) -> bool:
     return not why or any(m in why for m in UNREACHED)
 
 
+CLOSED_FOR_GOOD_S = 5.0
+
+
+def _closed_for_good(closed: list[float]) -> bool:
+    """Whether a server closed every connection before an answer for ``CLOSED_FOR_GOOD_S`` (3 answers at least):
+    plaintext to a TLS server, or one that wants a client certificate, reads "Socket closed" for ever (a watch
+    retried them for ever); a server that goes down says it once, then "Connection refused"."""
+    return len(closed) >= 3 and closed[-1] - closed[0] >= CLOSED_FOR_GOOD_S
+
+
 def _tls_refusal(e) -> bool:
-    """Whether an UNAVAILABLE is the TLS handshake's refusal (a certificate not signed by --tls-root, another
-    --server-name, TLS to a plaintext server) rather than a server that is down or restarting."""
-    return any(m in (e.details() or "").lower() for m in TLS_REFUSALS)
+    from qoq.client.api import handshake_refused
+
+    return handshake_refused(e.details() or "")
 
 
 def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tuple[int, int, list]:

@@ -32,7 +32,7 @@ from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
 from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, PAIRS_PAGE, STREAM_TIMEOUT, ClientBase, StreamClosed, StreamEnded,
                   bearer_token, channel_settings, not_answering, repage)
-from .messages import SETS, add_validation_request, nothing_in_flight, pair_message, score_pairs_request
+from .messages import add_validation_request, nothing_in_flight, pair_message, score_pairs_request, validation_set
 
 __all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StatusLost", "StreamClosed", "StreamEnded", "connect"]
 
@@ -273,7 +273,7 @@ class AsyncQoQClient(ClientBase):
         return await self.stub.AddValidation(req, **self._kw())
 
     async def remove_validation(self, validation_id: str, which: str = "positive") -> pb.ValidationResponse:
-        req = pb.RemoveValidationRequest(set=SETS[which], validation_id=validation_id)
+        req = pb.RemoveValidationRequest(set=validation_set(which), validation_id=validation_id)
         return await self.stub.RemoveValidation(req, **self._kw())
 
     async def rerank(self, path: str, budget: int = 0, top_n: int = 0, obs_keys: Sequence[str] = (),

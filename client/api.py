@@ -15,7 +15,7 @@ from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 from qoq.proto.tlsfiles import certificates_problem, key_pair_problem
 
-from .messages import SETS, add_validation_request, nothing_in_flight, pair_message, score_pairs_request
+from .messages import add_validation_request, nothing_in_flight, pair_message, score_pairs_request, validation_set
 
 if TYPE_CHECKING:
     from .resilient import ResilientStation
@@ -316,7 +316,7 @@ class QoQClient(ClientBase):
         return self.stub.AddValidation(req, **self._kw())
 
     def remove_validation(self, validation_id: str, which: str = "positive") -> pb.ValidationResponse:
-        return self.stub.RemoveValidation(pb.RemoveValidationRequest(set=SETS[which], validation_id=validation_id),
+        return self.stub.RemoveValidation(pb.RemoveValidationRequest(set=validation_set(which), validation_id=validation_id),
                                           **self._kw())
 
     def rerank(self, path: str, budget: int = 0, top_n: int = 0, obs_keys: Sequence[str] = (),
@@ -369,15 +369,22 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
     channel = grpc.secure_channel(addr, creds, options=options) if creds else grpc.insecure_channel(addr, options=options)
     if wait_ready:
         ready = grpc.channel_ready_future(channel)
-        end = time.monotonic() + wait_ready
+        start = time.monotonic()
+        end, closed = start + wait_ready, []
         try:
             while True:  # (in 0.5 s steps: a Ctrl-C the kernel hands to another thread waited out all 10 s)
                 try:
                     ready.result(timeout=max(0.0, min(0.5, end - time.monotonic())))
                     break
                 except grpc.FutureTimeoutError:
-                    if time.monotonic() >= end:
-                        raise not_answering(addr, wait_ready, creds is not None, client_cert is not None) from None
+                    now = time.monotonic()
+                    if now >= end or now - start >= 1.0:  # (why: the wait said only "not answering", 10 s for
+                        why = _why_not_ready(channel)         #  a refused handshake no wait mends)
+                        closed = closed + [now] if "socket closed" in why.lower() else []
+                        refused = handshake_refused(why) or (len(closed) >= 3 and now - closed[0] >= 3.0)
+                        if now >= end or refused:
+                            raise not_answering(addr, round(now - start, 1), creds is not None,
+                                                client_cert is not None, why) from None
         except BaseException:
             ready.cancel()
             channel.close()
@@ -397,6 +404,25 @@ def reach_hint(tls: bool, client_cert: bool = False) -> str:
             "--tls-cert/--tls-key verified by the system CAs)")
 
 
-def not_answering(addr: str, waited: float, tls: bool, client_cert: bool = False) -> ConnectionError:
-    """No connection within ``waited`` s (see :func:`reach_hint`)."""
-    return ConnectionError(f"no QoQ server answering at {addr} within {waited}s ({reach_hint(tls, client_cert)})")
+def not_answering(addr: str, waited: float, tls: bool, client_cert: bool = False, why: str = "") -> ConnectionError:
+    """No connection within ``waited`` s (see :func:`reach_hint`); ``why``: grpc's last error, if known."""
+    last = f": {why[:300]}" if why else ""
+    return ConnectionError(f"no QoQ server answering at {addr} within {waited}s{last} ({reach_hint(tls, client_cert)})")
+
+
+TLS_REFUSALS = ("handshake failed", "hostname verification", "certificate_verify_failed")
+
+
+def handshake_refused(why: str) -> bool:
+    """Whether grpc's error is the TLS handshake's refusal (a certificate not signed by --tls-root, another
+    --server-name, TLS to a plaintext server) rather than a server that is down or restarting."""
+    return any(m in why.lower() for m in TLS_REFUSALS)
+
+
+def _why_not_ready(channel: grpc.Channel) -> str:
+    """grpc's last connection error on ``channel`` (a call that does not wait for it), or "" when none."""
+    try:
+        pb_grpc.ScoringStub(channel).GetInfo(pb.GetInfoRequest(), timeout=1.0)
+    except grpc.RpcError as e:
+        return (e.details() or "").strip() if e.code() == grpc.StatusCode.UNAVAILABLE else ""
+    return ""

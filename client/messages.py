@@ -11,6 +11,15 @@ from qoq.proto.qoq.v1 import qoq_pb2 as pb
 SETS = {"positive": pb.POSITIVE, "negative": pb.NEGATIVE}
 
 
+def validation_set(which: str) -> int:
+    """The proto enum of a validation set's name; ValueError naming both for another (``'pos'`` was a bare
+    KeyError)."""
+    try:
+        return SETS[which]
+    except (KeyError, TypeError):
+        raise ValueError(f"which={which!r}: the validation set is 'positive' or 'negative'") from None
+
+
 def nothing_in_flight(trajectory_id: str) -> str:
     return (f"trajectory {trajectory_id}: receive() with nothing in flight (every pair sent has its score): "
             "no score would come")
@@ -53,7 +62,7 @@ def score_pairs_request(pairs: Sequence[tuple[str, int, Sequence[float], Sequenc
 def add_validation_request(trajectory_id: str, obs: np.ndarray | None, action: np.ndarray | None, which: str,
                            stored: bool, validation_id: str,
                            context: np.ndarray | None = None) -> pb.AddValidationRequest:
-    req = pb.AddValidationRequest(set=SETS[which], validation_id=validation_id)
+    req = pb.AddValidationRequest(set=validation_set(which), validation_id=validation_id)
     if stored:
         if context is not None:
             raise ValueError(f"validation trajectory {trajectory_id!r}: a stored trajectory brings its own "

@@ -69,13 +69,14 @@ def _failed_kept_table(results: dict) -> list[str]:
         return []
     modes = list(next(iter(by.values())))
     recorded = results.get("data", {}).get("modes", {})
-    head = [f"{mode} (of {recorded[mode]['count']})" if isinstance(recorded.get(mode), dict) else mode for mode in modes]
+    head = [f"{mode} (of {recorded[mode]['count']}), per seed" if isinstance(recorded.get(mode), dict) else
+            f"{mode}, per seed" for mode in modes]  # (cells "2 / 1" under "toss (of 2)" read as "2 of 1")
     rows = ["## Failed demos kept, by failure mode (seed by seed)", "",
             "A demo counts when the simulator labels it failed and any of its pairs is kept (Behavior Retrieval "
             "keeps pairs); columns are the modes the demos were scripted in (\"good\": a good demo that failed).", "",
             "| Method | " + " | ".join(head) + " |", "|---|" + "---|" * len(modes)]
     for m, counts in by.items():
-        rows.append(f"| {LABEL.get(m, m)} | " + " | ".join(" / ".join(str(c) for c in counts[mode]) for mode in modes) + " |")
+        rows.append(f"| {LABEL.get(m, m)} | " + " | ".join(", ".join(str(c) for c in counts[mode]) for mode in modes) + " |")
     return rows + [""]
 
 

@@ -21,7 +21,7 @@ from .handlers import add_scoring_service
 from .limits import Limits, StationLimiter
 from .options import bind_error, max_rpcs, server_options
 from .service import ScoringServicer
-from .storedir import refuse_inside
+from .storedir import lock_store, refuse_foreign, refuse_inside
 
 SERVICE = pb.DESCRIPTOR.services_by_name["Scoring"].full_name
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
@@ -139,6 +139,11 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
 
 def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig, checkpoint: str | None = None,
                 batch_size: int = 256) -> LiveScorer:
+    store = Path(store_dir)
+    refuse_inside(store, Path(index_dir), Path(index_dir))  # (before the index loads: these refusals came after
+    refuse_foreign(store)                                   #  seconds of it; the checkpoint folder's check follows)
+    if (store / "lock").exists():
+        os.close(lock_store(store))  # (a probe: PairStore takes the lock for good)
     engine = Engine.load(index_dir, batch_size=batch_size, checkpoint=checkpoint)
     refuse_inside(Path(store_dir), Path(index_dir), Path(engine.checkpoint))
     feat = None

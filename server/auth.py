@@ -127,7 +127,10 @@ class TokenAuth(grpc.ServerInterceptor):
                 return False
             self.tokens = tokens
             self.version += 1
-            log.warning("reloaded %d tokens from %s", len(tokens), self.path)
+            if self._seen is None:  # (it said "reloaded 0 tokens": a removal looked like an empty file)
+                log.warning("tokens file %s is gone: every station's token is revoked until it is back", self.path)
+            else:
+                log.warning("reloaded %d tokens from %s", len(tokens), self.path)
             return True
 
     def _maybe_reload(self) -> None:

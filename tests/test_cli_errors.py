@@ -453,7 +453,7 @@ def test_stream_stops_when_no_demo_can_pass(artefacts, tmp_path, capsys):
         s.close()
     err = capsys.readouterr().err
     assert err.count("server answered FAILED_PRECONDITION") == 1, err
-    assert f"{len(artefacts.trajectories) - 1} demos not streamed" in err
+    assert f"{len(artefacts.trajectories) - 1} demos not started (1 stopped by the error above)" in err
 
 
 def test_client_tls_flags_that_do_not_go_together(artefacts, tmp_path, capsys):

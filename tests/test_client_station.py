@@ -249,3 +249,30 @@ def test_qoq_stream_into_a_closed_pipe_still_reports_failed_demos_and_exits_2(ar
     finally:
         s.close()
     assert first.startswith("station") and "qoq stream: error: hp_demo_0" in err and "Traceback" not in err, err
+
+
+def test_qoq_stream_cut_off_by_the_server_says_how_to_go_on(artefacts, tmp_path):
+    """A server stopped mid-replay: each open demo failed with grpc's words and the summary counted only the
+    demos never started as "not streamed"; nothing said that the same command goes on (a user walkthrough)."""
+    from server_fixtures import InProcess
+
+    s = InProcess(artefacts.index, tmp_path / "store")
+    stopped = False
+    try:
+        p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "stream", "--server", s.addr, "--archive",
+                              str(artefacts.archive), "--stations", "2", "--hz", "20"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert p.stdout.readline().startswith("station")  # (streaming)
+        s.running.stop(grace=0)
+        stopped = True
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 2, err
+    finally:
+        if not stopped:
+            s.close()
+        else:
+            s.client.close()
+    assert "server answered UNAVAILABLE" in err and "Traceback" not in err, err
+    assert "qoq stream: the server went away; once it is back, the same command goes on where each demo stopped" in err
+    n_failed = err.count("qoq stream: error: ")
+    assert f"demos not started ({n_failed} stopped by the error above)" in err, err

@@ -232,3 +232,13 @@ def test_make_paired_keeps_each_demos_meta_as_eval_paper_does(tmp_path, monkeypa
     assert stats["trajectory_meta"]["train"] == meta
     cut = zarr.open_group(str(tmp_path / "can_validation_grasp_move.zarr"), mode="r").attrs["trajectory_meta"]
     assert [m["cropped_from_step"] for m in cut.values()] == [2]
+
+
+def test_the_failed_kept_table_reads_per_seed():
+    """Cells "2 / 1" under "toss (of 2)" read as "2 of 1" (a user walkthrough): the header says per seed, the
+    seeds' counts are a list."""
+    from qoq.eval.report import _failed_kept_table
+
+    rows = _failed_kept_table({"failed_kept_by_mode": {"qoq": {"toss": [2, 1]}},
+                               "data": {"modes": {"toss": {"count": 2}}}})
+    assert "| Method | toss (of 2), per seed |" in rows and "| QoQ | 2, 1 |" in rows

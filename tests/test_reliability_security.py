@@ -99,6 +99,30 @@ def test_the_interceptor_and_the_stream_guard_read_the_same_authorization_entry(
                 auth.guard(md)()
 
 
+def test_a_removed_tokens_file_is_logged_as_gone_and_a_bad_set_name_is_a_value_error(tmp_path, caplog):
+    """A removed tokens file was logged "reloaded 0 tokens from ..."; ``remove_validation(which='pos')`` raised a
+    bare KeyError (a user walkthrough)."""
+    import logging
+
+    from qoq.client import connect
+    from qoq.server.auth import TokenAuth
+
+    f = tmp_path / "tokens"
+    f.write_text("a tok-a\n")
+    auth = TokenAuth.from_file(f)
+    f.unlink()
+    with caplog.at_level(logging.WARNING, logger="qoq.server.auth"):
+        assert auth.reload() and auth.tokens == {}
+    assert f"tokens file {f} is gone: every station's token is revoked" in caplog.text
+    c = connect("127.0.0.1:1", wait_ready=None)
+    try:
+        for call in (c.remove_validation, lambda v, which: c.add_validation(v, stored=True, which=which)):
+            with pytest.raises(ValueError, match="which='pos': the validation set is 'positive' or 'negative'"):
+                call("v", which="pos")
+    finally:
+        c.close()
+
+
 def test_mutual_tls(artefacts, tmp_path):
     from qoq.client import connect
 

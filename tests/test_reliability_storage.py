@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from qoq.indexer.engine import Engine
-from qoq.indexer.errors import CorruptArtefact
+from qoq.indexer.errors import CorruptArtefact, InvalidInput
 from qoq.server.core import LiveScorer
 from qoq.server.store import PairStore
 from server_fixtures import artefacts  # noqa: F401
@@ -556,6 +556,23 @@ def test_one_server_per_store(artefacts, tmp_path):
         assert list(store.glob("wal.*.log"))  # still there for the first scorer
         acked += [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(4, 6)])]
     finally:
+        sc.close()
+    import qoq.server.app as app
+
+    loads = []
+    load = app.Engine.load
+    sc = LiveScorer(Engine.load(artefacts.index), str(store))
+    app.Engine.load = lambda *a, **kw: loads.append(a) or load(*a, **kw)
+    try:  # refused before the index loads (seconds of it came first: a user walkthrough), a foreign folder too
+        with pytest.raises(StoreInUse):
+            app.open_scorer(artefacts.index, store, app.ServerConfig(insecure=True))
+        (tmp_path / "mine").mkdir()
+        (tmp_path / "mine" / "notes.txt").write_text("x")
+        with pytest.raises(InvalidInput, match="exists and is not a QoQ pair store"):
+            app.open_scorer(artefacts.index, tmp_path / "mine", app.ServerConfig(insecure=True))
+        assert loads == []
+    finally:
+        app.Engine.load = load
         sc.close()
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from qoq.server.store import PairStore; "
                                f"PairStore({str(store)!r}, {sc.engine.config_hash!r}, {sc.engine.featurizer.dim}); "

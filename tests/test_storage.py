@@ -160,7 +160,8 @@ def test_read_zarr_refuses_success_labels_that_do_not_fit(tmp_path):
 @pytest.mark.parametrize("mangle, msg", [
     (lambda f: f.create_dataset("data/stray", data=np.zeros(3)), "data/stray is a dataset"),
     (lambda f: (f.__delitem__("data/demo_0/obs"), f.create_dataset("data/demo_0/obs", data=np.zeros((4, 3)))),
-     "lacks the group 'obs'"),
+     "lacks the group 'obs' \\(a robomimic"),
+    (lambda f: f.__delitem__("data/demo_0/actions"), "lacks the dataset 'actions' \\(a robomimic"),  # (it named both)
 ])
 def test_a_malformed_robomimic_file_is_invalid_input(tmp_path, mangle, msg):
     write_hdf5(tmp_path / "d.hdf5", synthetic_trajectories(2))

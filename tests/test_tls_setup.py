@@ -5,6 +5,7 @@ answering", and --insecure with TLS flags served TLS that checked no client)."""
 from __future__ import annotations
 
 import datetime
+import re
 import subprocess
 import sys
 import time
@@ -12,7 +13,7 @@ import time
 import pytest
 
 from qoq.cli.main import main
-from server_fixtures import InProcess, PipeLines, artefacts, pki as make_pki  # noqa: F401
+from server_fixtures import InProcess, PipeLines, ReservedPort, artefacts, pki as make_pki  # noqa: F401
 
 
 def _cert(tmp_path, name: str, days: float, passphrase: bytes | None = None):
@@ -206,6 +207,53 @@ def test_a_watch_stops_at_a_tls_refusal_naming_it(artefacts, tmp_path):
     finally:
         s.close()
         plain.close()
+
+
+def test_a_server_that_closes_every_connection_is_named_and_not_waited_on(artefacts, tmp_path):
+    """A mutual-TLS server reached without a client certificate, or reached in plaintext, closes each connection
+    ("Socket closed"): ``qoq top --watch`` retried it for ever (its README says it stops at a refused handshake)
+    and connect() waited all its 10 s to say only "no QoQ server answering" (a user walkthrough)."""
+    from qoq.client import connect
+
+    pki = make_pki(tmp_path)
+    s = InProcess(artefacts.index, tmp_path / "store", insecure=False, tls_cert=str(pki["server"][0]),
+                  tls_key=str(pki["server"][1]), tls_client_ca=str(pki["ca"]), tokens=str(_tokens(tmp_path)),
+                  client_token="tok-a", client_kw={"root_cert": pki["ca"], "server_name": "localhost",
+                                                   "wait_ready": None})
+    try:
+        for tls in (["--tls-root", str(pki["ca"]), "--server-name", "localhost"], []):
+            r = subprocess.run([sys.executable, "-m", "qoq.cli", "top", "--server", s.addr, "--token", "tok-a",
+                                "--watch", "0.2", *tls], capture_output=True, text=True, timeout=60)
+            assert r.returncode == 2 and "qoq top: error: server answered UNAVAILABLE" in r.stderr, r.stderr[-1500:]
+            assert "Socket closed" in r.stderr and ("client certificates" if tls else "without TLS") in r.stderr
+        t0 = time.monotonic()
+        with pytest.raises(ConnectionError, match="Socket closed.*Does it require client certificates"):
+            connect(s.addr, "tok-a", root_cert=pki["ca"], server_name="localhost", wait_ready=30)
+        assert time.monotonic() - t0 < 20  # (about 4 s: three answers of "Socket closed" over 3 s)
+    finally:
+        s.close()
+    with ReservedPort() as port:  # nothing listens: the wait says so
+        with pytest.raises(ConnectionError, match="within 1.*Connection refused"):
+            connect(f"127.0.0.1:{port}", wait_ready=1.5)
+
+
+def test_a_server_address_is_host_and_port(capsys):
+    """A URL, a missing port (grpc took 443) and a port out of range were waited on for 10 s."""
+    import argparse
+
+    from qoq.cli.argtypes import server_address
+
+    for ok in ("localhost:50051", "127.0.0.1:1", "[::1]:50051", "unix:/run/qoq.sock", "dns:///qoq.example:443"):
+        assert server_address(ok) == ok
+    for bad, says in (("http://127.0.0.1:50051", "without its scheme (127.0.0.1:50051"), ("localhost", "want HOST:PORT"),
+                      ("127.0.0.1:99999", "in 1..65535"), ("::1:50051", "want HOST:PORT"), ("h:0", "in 1..65535")):
+        with pytest.raises(argparse.ArgumentTypeError, match=re.escape(says)):
+            server_address(bad)
+    from qoq.cli.main import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["top", "--server", "localhost"])
+    assert e.value.code == 2 and "argument --server: want HOST:PORT" in capsys.readouterr().err
 
 
 def _tokens(tmp_path):

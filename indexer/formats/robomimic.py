@@ -48,7 +48,9 @@ def read_hdf5(path: str | os.PathLike, obs_keys: Sequence[str] | None = None, fi
                 raise InvalidInput(f"{path}: data/{d} is a dataset; robomimic's data/ holds one group per demo")
             og, act = g.get("obs"), g.get("actions")
             if not isinstance(og, h5py.Group) or not isinstance(act, h5py.Dataset):
-                raise InvalidInput(f"{path}: data/{d} lacks the group 'obs' or the dataset 'actions'")
+                lacks = [what for what, ok in (("the group 'obs'", isinstance(og, h5py.Group)),
+                                               ("the dataset 'actions'", isinstance(act, h5py.Dataset))) if not ok]
+                raise InvalidInput(f"{path}: data/{d} lacks {' and '.join(lacks)} (a robomimic demo holds both)")
             if not obs_keys:  # every low-dimensional key, the same set in every demo (else columns misalign)
                 low = hdf5_low_dim_keys(og)
                 if not low:
