@@ -58,8 +58,10 @@ def server_address(text: str) -> str:
     port (grpc took 443) or a port out of range was waited on for 10 s, then "no QoQ server answering"."""
     text = text.strip()
     if text.lower().startswith(("http://", "https://", "grpc://", "grpcs://")):
+        rest = text.split("://", 1)[1].rstrip("/")
+        rest = rest if ":" in rest.rsplit("]", 1)[-1] else f"{rest}:PORT"
         raise argparse.ArgumentTypeError(f"want HOST:PORT, got the URL {text!r}: give it without its scheme "
-                                         f"({text.split('://', 1)[1].rstrip('/')}; TLS is --tls-root)")
+                                         f"({rest}; TLS is --tls-root)")
     if text.lower().startswith(GRPC_SCHEMES):
         return text
     name, sep, num = text.rpartition(":")

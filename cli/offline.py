@@ -166,7 +166,8 @@ def cmd_train(a: argparse.Namespace) -> int:
         raise InvalidInput(f"{a.out} exists and is not a checkpoint qoq train wrote: choose another --out "
                            "(an existing QoQ checkpoint is replaced)")
     if Path(a.out).exists():  # (replaced without a word: an index built from it then refused the new one)
-        _note(f"replacing the checkpoint {a.out} (an index built from it will refuse the new one: build it again)")
+        _note(f"--out {a.out} is an earlier checkpoint: this training will replace it (an index built from it will "
+              "then refuse the new one: build it again)")
     trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.only_successes:
         trajs = [t for t in trajs if t.success]
@@ -189,23 +190,23 @@ def cmd_train(a: argparse.Namespace) -> int:
 
 
 def _check_negative_is_not_positive(positive: list, negative: list, name: str) -> None:
-    """A negative set whose demos are validation demos (a copy of the store: the path check passed it) cancels
-    their pairs' maxes: refused when all are, noted when some are."""
+    """A negative set that holds the validation demos (a copy of the store: the path check passed it) cancels
+    every pair's maxes: refused when the two sets hold the same demos, noted when some are in both."""
     import hashlib
 
     from qoq.indexer.errors import InvalidInput
 
     def key(t) -> bytes:
         return hashlib.sha256(t.obs.tobytes() + b"|" + t.action.tobytes()).digest()
-    pos = {key(t) for t in positive}
-    same = sum(key(t) in pos for t in negative)
-    if same == len(negative):
-        raise InvalidInput(f"--negative {name}: every demo of it is a demo of the --validation set (the same "
-                           "observations and actions): every pair's positive and negative maxes would cancel (all "
-                           "scores 0); give the failed rollouts")
+    pos, neg = {key(t) for t in positive}, [key(t) for t in negative]
+    same = sum(k in pos for k in neg)
+    if set(neg) == pos:  # (a subset does not cancel: each side is weighted by its set's size)
+        raise InvalidInput(f"--negative {name} holds the demos of the --validation set (the same observations and "
+                           "actions): every pair's positive and negative maxes would cancel (all scores 0); give the "
+                           "failed rollouts")
     if same:
         _note(f"{same} of the {len(negative)} demos of --negative {name} are also --validation demos: pairs near "
-              "them score about 0 from both sides")
+              "them get a positive and a negative max of about 1, which largely cancel")
 
 
 def _note(text: str) -> None:
@@ -265,7 +266,7 @@ def cmd_index_build(a: argparse.Namespace) -> int:
                            "maxes would cancel (all scores 0); give the failed rollouts, or another split with "
                            "--negative-filter-key")
     if Path(a.out).is_dir() and any(Path(a.out).iterdir()):  # (replaced without a word)
-        _note(f"replacing the index {a.out}")
+        _note(f"--out {a.out} is an earlier index: this build will replace it")
     extra = checkpoint_extra(a.checkpoint)
     keys = obs_keys_for(a.obs_keys, extra.get("obs_keys"), f"checkpoint {a.checkpoint}", extra.get("obs_keys_default"),
                         a.validation)
@@ -424,7 +425,7 @@ def cmd_import(a: argparse.Namespace) -> int:
 
     _check_output(a.dst, check_replaceable, a.src)
     if Path(a.dst).is_dir() and any(Path(a.dst).iterdir()):  # (a recording's labels went without a word)
-        _note(f"replacing the QoQ store {a.dst} ({_store_summary(a.dst)}) with {a.src}'s demos")
+        _note(f"{a.dst} is a QoQ store ({_store_summary(a.dst)}): this import will replace it with {a.src}'s demos")
     fmt = detect(a.src) if a.format == "auto" else a.format
     trajs = read(a.src, a.obs_keys, a.filter_key, fmt)
     attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt,

@@ -332,8 +332,7 @@ def cmd_stream(a: argparse.Namespace) -> int:
         print("qoq stream: those demos' ids are stored with other pairs (another archive streamed before?): "
               "--prefix P streams them under new ids", file=sys.stderr)
     if res.not_streamed:
-        print(f"qoq stream: {res.not_streamed} demos not started ({len(res.errors)} stopped by the error above)",
-              file=sys.stderr)
+        print(f"qoq stream: {res.not_streamed} demos not started", file=sys.stderr)
     if any(": server answered UNAVAILABLE" in e for e in res.errors):  # (a restart: said what to do next)
         print("qoq stream: the server went away; once it is back, the same command goes on where each demo stopped "
               "(pairs it had stored are answered from the store, not stored twice)", file=sys.stderr)
@@ -350,7 +349,7 @@ def cmd_top(a: argparse.Namespace) -> int:
     from qoq.client.api import reach_hint
 
     client = _connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
-    said, closed = None, []  # closed: when each answer of a streak of "Socket closed" came
+    said, closed, told_closed = None, [], False  # closed: when each answer of a streak of "Socket closed" came
     try:
         while True:
             try:
@@ -358,13 +357,19 @@ def cmd_top(a: argparse.Namespace) -> int:
             except grpc.RpcError as e:  # a watch outlives a server restart; a single look says what happened
                 why = (e.details() or "").strip()
                 tls = bool(a.tls_root or a.tls_cert or a.server_name)
-                closed = closed + [time.monotonic()] if "socket closed" in why.lower() else []
-                if e.code().name == "UNAVAILABLE" and (_tls_refusal(e) or _closed_for_good(closed)):
-                    print(f"qoq top: error: server answered UNAVAILABLE: {why[:300]}; "  # (this command's settings
-                          f"{reach_hint(tls, bool(a.tls_cert))}", file=sys.stderr)     # or the server's: no retry
-                    return 2                                                           # mends them)
+                closed = closed + [_now()] if "socket closed" in why.lower() else []
+                if e.code().name == "UNAVAILABLE" and _tls_refusal(e):  # (this command's settings or the server's:
+                    print(f"qoq top: error: server answered UNAVAILABLE: {why[:300]}; "  # no retry mends them)
+                          f"{reach_hint(tls, bool(a.tls_cert))}", file=sys.stderr)
+                    return 2
                 if not a.watch or e.code() not in RETRYABLE:
                     raise
+                if _closed_for_good(closed) and not told_closed:  # (retried for ever without a word on why; not
+                    told_closed = True                             #  an exit: a tunnel to a server down reads so)
+                    print(f"{time.strftime('%H:%M:%S')} every connection for {CLOSED_FOR_GOOD_S:g} s was closed "
+                          "before an answer: plaintext to a TLS server, no client certificate for one that wants it "
+                          "(qoq serve --tls-client-ca), or a tunnel or proxy whose server is down; "
+                          f"{reach_hint(tls, bool(a.tls_cert))}", file=sys.stderr, flush=True)
                 if why != said:  # (once per reason: a TLS/plaintext mismatch said only UNAVAILABLE, forever)
                     said = why
                     hint = (f"; {reach_hint(tls, bool(a.tls_cert))}" if e.code().name == "UNAVAILABLE"
@@ -375,6 +380,7 @@ def cmd_top(a: argparse.Namespace) -> int:
                       file=sys.stderr, flush=True)
                 _sleep(a.watch)
                 continue
+            closed, told_closed = [], False  # (a streak ends at an answer: restarts apart are no streak)
             if a.watch and sys.stdout.isatty():  # (a log file gets the tables one after another)
                 print("\033[2J\033[H", end="")
             print(f"{total} trajectories, budget {budget} (* = in the budget, F = finished)")
@@ -402,12 +408,14 @@ def _unreached(e) -> bool:
 
 
 CLOSED_FOR_GOOD_S = 5.0
+_now = time.monotonic  # (a test's clock)
 
 
 def _closed_for_good(closed: list[float]) -> bool:
     """Whether a server closed every connection before an answer for ``CLOSED_FOR_GOOD_S`` (3 answers at least):
     plaintext to a TLS server, or one that wants a client certificate, reads "Socket closed" for ever (a watch
-    retried them for ever); a server that goes down says it once, then "Connection refused"."""
+    retried them without a word on why); a server that goes down says it once, then "Connection refused" -- but
+    through a tunnel (ssh -L, kubectl port-forward) a server down reads "Socket closed" too."""
     return len(closed) >= 3 and closed[-1] - closed[0] >= CLOSED_FOR_GOOD_S
 
 

@@ -370,7 +370,7 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
     if wait_ready:
         ready = grpc.channel_ready_future(channel)
         start = time.monotonic()
-        end, closed = start + wait_ready, []
+        end = start + wait_ready
         try:
             while True:  # (in 0.5 s steps: a Ctrl-C the kernel hands to another thread waited out all 10 s)
                 try:
@@ -380,9 +380,7 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
                     now = time.monotonic()
                     if now >= end or now - start >= 1.0:  # (why: the wait said only "not answering", 10 s for
                         why = _why_not_ready(channel)         #  a refused handshake no wait mends)
-                        closed = closed + [now] if "socket closed" in why.lower() else []
-                        refused = handshake_refused(why) or (len(closed) >= 3 and now - closed[0] >= 3.0)
-                        if now >= end or refused:
+                        if now >= end or handshake_refused(why):
                             raise not_answering(addr, round(now - start, 1), creds is not None,
                                                 client_cert is not None, why) from None
         except BaseException:

@@ -93,7 +93,7 @@ def check_proj_dim(k: int | None, d: int, flag: str = "--proj-dim") -> None:
     k of 1e9 ended in an 808 GiB allocation)."""
     if k is not None and k > d:
         raise InvalidInput(f"{flag} {k} exceeds the {d} gradient parameters of the chosen layers: bins past {d} "
-                           f"stay empty; use 'none' (the exact gradients, dim {d}) or a k below {d}")
+                           f"stay empty; use 'none' (the exact gradients, dim {d}) or a k of at most {d}")
 
 
 class Featurizer:

@@ -453,7 +453,7 @@ def test_stream_stops_when_no_demo_can_pass(artefacts, tmp_path, capsys):
         s.close()
     err = capsys.readouterr().err
     assert err.count("server answered FAILED_PRECONDITION") == 1, err
-    assert f"{len(artefacts.trajectories) - 1} demos not started (1 stopped by the error above)" in err
+    assert f"qoq stream: {len(artefacts.trajectories) - 1} demos not started" in err
 
 
 def test_client_tls_flags_that_do_not_go_together(artefacts, tmp_path, capsys):
@@ -646,11 +646,14 @@ def test_a_copy_of_the_validation_set_as_negative_is_refused_and_a_tied_ranking_
              str(artefacts.archive)]
     copy = write_zarr(tmp_path / "copy.zarr", val)
     assert main(build + ["--negative", str(copy), "--out", str(tmp_path / "ix")]) == 2
-    assert "every demo of it is a demo of the --validation set" in capsys.readouterr().err
+    assert "holds the demos of the --validation set" in capsys.readouterr().err
     assert not (tmp_path / "ix").exists()
     some = write_zarr(tmp_path / "some.zarr", val[:1] + synth(2, False, seed=5, prefix="fail"))
     assert main(build + ["--negative", str(some), "--out", str(tmp_path / "ix")]) == 0
     assert "1 of the 3 demos of --negative" in capsys.readouterr().err
+    sub = write_zarr(tmp_path / "sub.zarr", val[:2])  # (a subset does not cancel: each side is weighted by its size)
+    assert main(build + ["--negative", str(sub), "--out", str(tmp_path / "ix_sub")]) == 0
+    assert "2 of the 2 demos of --negative" in capsys.readouterr().err
     rank = ["rank", "--index", str(tmp_path / "ix"), "--out", str(tmp_path / "r.csv"), "--archive"]
     assert main(rank + [str(artefacts.archive)]) == 0
     assert "every trajectory scored" not in capsys.readouterr().err
@@ -681,18 +684,19 @@ def test_replacing_a_store_checkpoint_or_index_says_so_and_an_hdf5_name_is_refus
     assert main(["import", str(src), str(tmp_path / "out.hdf5")]) == 2
     assert "not an hdf5 file: name it DIR.zarr" in capsys.readouterr().err and not (tmp_path / "out.hdf5").exists()
     dst = str(tmp_path / "s.zarr")
-    assert main(["import", str(artefacts.archive), dst]) == 0 and "replacing" not in capsys.readouterr().err
+    assert main(["import", str(artefacts.archive), dst]) == 0 and "will replace" not in capsys.readouterr().err
     n = len(read_archive(artefacts.archive))
     assert main(["import", str(src), dst]) == 0
-    assert f"note: replacing the QoQ store {dst} ({n} trajectories, with success labels)" in capsys.readouterr().err
+    assert f"note: {dst} is a QoQ store ({n} trajectories, with success labels): this import will replace it" \
+        in capsys.readouterr().err
     train = ["train", "--archive", str(artefacts.archive), "--policy", "mlp", "--width", "16", "--steps", "5", "--out",
              str(tmp_path / "p.pt")]
-    assert main(train) == 0 and "replacing" not in capsys.readouterr().err
-    assert main(train) == 0 and "replacing the checkpoint" in capsys.readouterr().err
+    assert main(train) == 0 and "will replace" not in capsys.readouterr().err
+    assert main(train) == 0 and "is an earlier checkpoint: this training will replace it" in capsys.readouterr().err
     build = ["index", "build", "--policy", "mlp", "--checkpoint", str(tmp_path / "p.pt"), "--validation",
              str(artefacts.archive), "--out", str(tmp_path / "ix")]
-    assert main(build) == 0 and "replacing" not in capsys.readouterr().err
-    assert main(build) == 0 and f"replacing the index {tmp_path / 'ix'}" in capsys.readouterr().err
+    assert main(build) == 0 and "will replace" not in capsys.readouterr().err
+    assert main(build) == 0 and f"--out {tmp_path / 'ix'} is an earlier index" in capsys.readouterr().err
 
 
 def test_an_error_during_a_progress_bar_starts_a_line_of_its_own(monkeypatch, capsys):
@@ -863,3 +867,46 @@ def test_a_signal_while_the_hook_runs_and_another_threads_drop(monkeypatch):
         t.start()
         t.join()
         time.sleep(0.1)
+
+
+def test_a_watch_counts_a_streak_of_closed_connections_only_until_an_answer(monkeypatch, capsys):
+    """Three "Socket closed" answers apart, each followed by answers (restarts behind a tunnel), added up to a
+    streak: the watch stopped with a TLS hint (the review of the diff). Three in a row over 5 s are one."""
+    import types
+
+    import grpc
+
+    import qoq.cli.serving as sv
+
+    class Closed(grpc.RpcError):
+        def code(self):
+            return grpc.StatusCode.UNAVAILABLE
+
+        def details(self):
+            return "failed to connect to all addresses; last error: UNAVAILABLE: ipv4:127.0.0.1:1: Socket closed"
+
+    class Done(Exception):
+        pass
+
+    for script, told in ((["closed", "ok", "ok"] * 3, False), (["ok", "closed", "closed", "closed", "ok"], True)):
+        clock, looks = [0.0], iter(script)
+
+        def pages(client, top, finished_only):
+            clock[0] += 3.0  # (3 s between looks)
+            what = next(looks, None)
+            if what is None:
+                raise Done
+            if what == "closed":
+                raise Closed
+            return 0, 1, []
+        monkeypatch.setattr(sv, "_connect", lambda a, wait=None: types.SimpleNamespace(close=lambda: None))
+        monkeypatch.setattr(sv, "_ranking_pages", pages)
+        monkeypatch.setattr(sv, "_sleep", lambda s: None)
+        monkeypatch.setattr(sv, "_now", lambda: clock[0])
+        a = types.SimpleNamespace(server="127.0.0.1:1", token=None, tls_root=None, tls_cert=None, tls_key=None,
+                                  server_name=None, watch=1.0, top=20, finished_only=False)
+        with pytest.raises(Done):
+            sv.cmd_top(a)
+        err = capsys.readouterr().err
+        assert ("every connection for 5 s was closed" in err) == told, err
+

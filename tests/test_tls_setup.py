@@ -209,10 +209,11 @@ def test_a_watch_stops_at_a_tls_refusal_naming_it(artefacts, tmp_path):
         plain.close()
 
 
-def test_a_server_that_closes_every_connection_is_named_and_not_waited_on(artefacts, tmp_path):
+def test_a_server_that_closes_every_connection_is_named(artefacts, tmp_path):
     """A mutual-TLS server reached without a client certificate, or reached in plaintext, closes each connection
-    ("Socket closed"): ``qoq top --watch`` retried it for ever (its README says it stops at a refused handshake)
-    and connect() waited all its 10 s to say only "no QoQ server answering" (a user walkthrough)."""
+    ("Socket closed"): ``qoq top --watch`` retried it for ever without a word on why, and connect()'s wait said
+    only "no QoQ server answering" (a user walkthrough). A watch goes on retrying (through a tunnel, a server
+    that is down reads the same) but says what the streak may mean; a plain connect quotes grpc's last error."""
     from qoq.client import connect
 
     pki = make_pki(tmp_path)
@@ -222,14 +223,19 @@ def test_a_server_that_closes_every_connection_is_named_and_not_waited_on(artefa
                                                    "wait_ready": None})
     try:
         for tls in (["--tls-root", str(pki["ca"]), "--server-name", "localhost"], []):
-            r = subprocess.run([sys.executable, "-m", "qoq.cli", "top", "--server", s.addr, "--token", "tok-a",
-                                "--watch", "0.2", *tls], capture_output=True, text=True, timeout=60)
-            assert r.returncode == 2 and "qoq top: error: server answered UNAVAILABLE" in r.stderr, r.stderr[-1500:]
-            assert "Socket closed" in r.stderr and ("client certificates" if tls else "without TLS") in r.stderr
-        t0 = time.monotonic()
-        with pytest.raises(ConnectionError, match="Socket closed.*Does it require client certificates"):
-            connect(s.addr, "tok-a", root_cert=pki["ca"], server_name="localhost", wait_ready=30)
-        assert time.monotonic() - t0 < 20  # (about 4 s: three answers of "Socket closed" over 3 s)
+            top = subprocess.Popen([sys.executable, "-m", "qoq.cli", "top", "--server", s.addr, "--token", "tok-a",
+                                    "--watch", "0.2", *tls], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                   text=True)
+            err = PipeLines(top.stderr)
+            try:
+                assert err.wait_for("every connection for 5 s was closed before an answer", timeout=60), err.lines
+            finally:
+                top.kill()
+                top.wait(30)
+            said = "".join(err.lines)
+            assert "Socket closed" in said and ("client certificates" if tls else "without TLS") in said, said
+        with pytest.raises(ConnectionError, match="within 2.*Socket closed.*Does it require client certificates"):
+            connect(s.addr, "tok-a", root_cert=pki["ca"], server_name="localhost", wait_ready=2)
     finally:
         s.close()
     with ReservedPort() as port:  # nothing listens: the wait says so
@@ -245,7 +251,8 @@ def test_a_server_address_is_host_and_port(capsys):
 
     for ok in ("localhost:50051", "127.0.0.1:1", "[::1]:50051", "unix:/run/qoq.sock", "dns:///qoq.example:443"):
         assert server_address(ok) == ok
-    for bad, says in (("http://127.0.0.1:50051", "without its scheme (127.0.0.1:50051"), ("localhost", "want HOST:PORT"),
+    for bad, says in (("http://127.0.0.1:50051", "without its scheme (127.0.0.1:50051;"),
+                      ("https://qoq.example/", "without its scheme (qoq.example:PORT;"), ("localhost", "want HOST:PORT"),
                       ("127.0.0.1:99999", "in 1..65535"), ("::1:50051", "want HOST:PORT"), ("h:0", "in 1..65535")):
         with pytest.raises(argparse.ArgumentTypeError, match=re.escape(says)):
             server_address(bad)
