@@ -267,7 +267,8 @@ class Runner:
             record["success_rate"][m] = res.success_rate
             # per episode, from the same initialisations for every method: a paired test can be run
             record.setdefault("episodes", {"init_seeds": list(res.init_seeds)})[m] = [bool(x) for x in res.success]
-        log.info("seed %d: %s", seed, json.dumps(record))
+        log.info("seed %d success rate: %s", seed,  # (the whole record, kilobytes a line, is in progress/)
+                 {m: round(v, 3) for m, v in record["success_rate"].items()})
         out = seed_files.SeedResult(seed, record, rankings, {})
         if seed == 0:
             t0 = time.perf_counter()

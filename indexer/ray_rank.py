@@ -218,12 +218,15 @@ def _score_on(ray, index_dir: str | os.PathLike, trajectories: list[Trajectory],
 
     if num_gpus is None:
         num_gpus = 1.0 if ray.cluster_resources().get("GPU", 0) >= 1 else 0.0
-    blocks = ray.data.from_items(_blocks(trajectories, trajectories_per_block))
+    items = _blocks(trajectories, trajectories_per_block)
+    blocks = ray.data.from_items(items)
     kw = dict(batch_size=1, batch_format="numpy",  # (absolute paths: a `ray start` cluster's workers run elsewhere)
               fn_constructor_kwargs={"index_dir": os.path.abspath(index_dir), "batch_size": batch_size,
                                      "checkpoint": None if checkpoint is None else os.path.abspath(checkpoint),
                                      "aggregate": aggregate, "threads": threads_per_worker},
-              compute=ray.data.ActorPoolStrategy(size=num_workers), num_cpus=1, num_gpus=num_gpus)
+              # (no more actors than blocks: each loads the engine, and Ray warned of the idle ones)
+              compute=ray.data.ActorPoolStrategy(size=max(1, min(num_workers, len(items)))), num_cpus=1,
+              num_gpus=num_gpus)
     try:  # (Ray's default, -1, restarted a worker that died on a block, and retried the block, for ever)
         with warnings.catch_warnings():  # (remote args as keywords: deprecated in Ray 2.61, no other way yet)
             warnings.simplefilter("ignore", DeprecationWarning)
