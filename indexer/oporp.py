@@ -17,6 +17,11 @@ smallest p of any k bins (zero-padding to ``k * ceil(d / k)``, the paper's remed
 empty at random and costs up to twice the variance when d is just above k). With k >= d every bin
 holds at most one coordinate: a signed permutation, inner products exact.
 
+The features are normalised again after the projection (``Featurizer``), so a score is the cosine of
+``z(x)`` and ``z(y)``: the OPORP paper's normalised estimator, not the unbiased raw one above -- nearly
+unbiased (a bias of about -2e-3 at k = 100, under 5e-4 from k = 512, in a numeric check) at about a third
+of the raw estimator's variance.
+
 ``binning="unpadded"`` (artefacts written before): bins of fixed length ``L = ceil(d / k)``,
 ``bin(i) = pos[i] // L``, so when k does not divide d only ``ceil(d / L)`` bins can fill.
 
