@@ -276,11 +276,10 @@ def cmd_index_build(a: argparse.Namespace) -> int:
         if value is not None and a.index_type != kind:  # (it was ignored without a word)
             raise InvalidInput(f"--{name.replace('_', '-')} tunes an {kind.upper()} index: it needs --index-type {kind}")
     cfg = IndexConfig(kind=a.index_type, **{k: v for k, (_, v) in tuning.items() if v is not None})
-    k = DEFAULT_K if a.proj_dim is K_UNSET else a.proj_dim
-    eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(k, a.seed), a.batch_size)
+    eng = Engine.create(a.policy, a.checkpoint, a.layers, ProjectorConfig(None, a.seed), a.batch_size)  # (d first)
     d = eng.featurizer.n_params
-    if (k := resolve_k(a.proj_dim, DEFAULT_K, d)) is None:  # (OPORP would not compress)
-        eng = eng.with_projector(ProjectorConfig(None, a.seed))
+    if (k := resolve_k(a.proj_dim, DEFAULT_K, d)) is not None:  # (None: OPORP would not compress)
+        eng = eng.with_projector(ProjectorConfig(k, a.seed))
     if note := small_k_note(k):
         print(note, file=sys.stderr)
     eng.index.set_index_config(cfg)

@@ -56,7 +56,12 @@ def context_floats(context: object, obs: Sequence[float]) -> list[float]:
 
 
 def score_pairs_request(pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]]) -> pb.ScorePairsRequest:
-    return pb.ScorePairsRequest(pairs=[pair_message(t, s, o, a) for t, s, o, a in pairs])
+    out = []
+    for i, (t, s, o, a) in enumerate(pairs):
+        if not isinstance(t, str) or isinstance(s, (str, bytes)):  # (protobuf's "bad argument type", a traceback)
+            raise ValueError(f"pair {i}: want (trajectory_id: str, step: int, obs, action), got ({t!r}, {s!r}, ...)")
+        out.append(pair_message(t, s, o, a))
+    return pb.ScorePairsRequest(pairs=out)
 
 
 def add_validation_request(trajectory_id: str, obs: np.ndarray | None, action: np.ndarray | None, which: str,

@@ -19,8 +19,8 @@ from .featurize import Featurizer, select_parameters
 from .history import windows
 from .index import SETS, ValidationIndex, check_validation_vectors
 from .policies.registry import code_changes, code_digest, load_policy
-from .scoring import (Aggregate, TrajectoryScore, default_budget, pair_scores, rank_trajectories, split_by_trajectory,
-                      trajectory_means)
+from .scoring import (Aggregate, TrajectoryScore, check_aggregate, default_budget, pair_scores, rank_trajectories,
+                      split_by_trajectory, trajectory_means)
 from .trajectory import Trajectory, validate_all
 from .values import LARGE, peak
 
@@ -73,7 +73,16 @@ class Engine:
         if layers:
             select_parameters(policy, layers, every=True)  # (each typed pattern must match a parameter)
         feat = Featurizer(policy, layers, projector, checkpoint_digest=file_digest(checkpoint), policy_name=policy_spec,
-                          batch_size=batch_size, device=device)
+                          batch_size=batch_size, device=device, copy_policy=False)
+        if policy_spec.startswith("__main__:"):  # (its index loaded here, and nowhere else: a library walkthrough)
+            log.warning("policy factory %r lives in this script or notebook (__main__): qoq rank, qoq serve and Ray "
+                        "workers cannot load an index built with it; put the factory in a module (pkg.mod:factory)",
+                        policy_spec)
+        k = projector.proj_dim
+        if k is not None and k > feat.n_params:  # (qoq index build refuses it, or takes the exact gradients)
+            log.warning("proj_dim %d exceeds the %d gradient parameters of the chosen layers: bins past %d stay empty "
+                        "(the same scores as exact, a larger index); ProjectorConfig(None) keeps the exact gradients, "
+                        "as qoq index build does by default", k, feat.n_params, feat.n_params)
         return cls._empty(feat, policy_spec, checkpoint)
 
     @classmethod
@@ -92,7 +101,7 @@ class Engine:
         called again: ``qoq index build`` ran a slow or printing factory twice)."""
         f = self.featurizer
         feat = Featurizer(f.policy, f.config.layers, projector, checkpoint_digest=f.config.checkpoint_digest,
-                          policy_name=self.policy_spec, batch_size=f.batch_size, device=f.device)
+                          policy_name=self.policy_spec, batch_size=f.batch_size, device=f.device, copy_policy=False)
         return self._empty(feat, self.policy_spec, self.checkpoint)
 
     @classmethod
@@ -118,7 +127,8 @@ class Engine:
                         "hash covers checkpoint, layers and projector, not code: if the loss or the model changed, "
                         "new gradients do not compare with the index's (rebuild it)",
                         index_dir, meta["policy"], ", ".join(changed))
-        feat = Featurizer(policy, cfg.layers, cfg.projector, cfg.checkpoint_digest, meta["policy"], batch_size, device)
+        feat = Featurizer(policy, cfg.layers, cfg.projector, cfg.checkpoint_digest, meta["policy"], batch_size, device,
+                          copy_policy=False)
         if feat.config_hash != index.config_hash:
             raise ConfigMismatch(f"{index_dir}: the policy loaded from {meta['policy']} with {ckpt} does not give the "
                                  f"index's configuration (hash {feat.config_hash} != {index.config_hash})")
@@ -247,6 +257,8 @@ class Engine:
         the last chunk is scored -- or, given ``zero_gradients``, put in it (id -> pairs) for the caller to tell.
         Bad input is refused by this call, before the first chunk is asked for."""
         trajectories = list(trajectories)
+        for a in aggregates:  # (a typo was refused after the first chunk's featurizing)
+            check_aggregate(a)
         validate_all(trajectories, self.obs_dim, self.action_dim)  # (all of them before any work)
         return self._score_chunks(trajectories, aggregates, chunk_pairs, chunk_trajectories, index, featurize_lock,
                                   on_batch, zero_gradients)

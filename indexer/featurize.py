@@ -13,6 +13,7 @@ vmap cannot trace (detected once, with a warning).
 from __future__ import annotations
 
 import contextlib
+import copy
 import fnmatch
 import hashlib
 import json
@@ -97,16 +98,27 @@ def check_proj_dim(k: int | None, d: int, flag: str = "--proj-dim") -> None:
 
 
 class Featurizer:
-    """Turns (observation window, action) pairs into unit-norm gradient vectors."""
+    """Turns (observation window, action) pairs into unit-norm gradient vectors. It works on a copy of
+    ``policy`` (put in eval mode, on ``device``, its parameters' ``requires_grad`` off), so the caller's module
+    is left as it was -- it could not be trained on after, and a second Featurizer took its frozen backbone;
+    ``copy_policy=False``: the policy is the Featurizer's own (:class:`~qoq.indexer.engine.Engine` loads it)."""
 
     def __init__(self, policy: nn.Module, layers: Sequence[str] | None = None, projector: ProjectorConfig = ProjectorConfig(),
                  checkpoint_digest: str = "", policy_name: str = "custom", batch_size: int = 64,
-                 device: str | torch.device | None = None) -> None:
+                 device: str | torch.device | None = None, copy_policy: bool = True) -> None:
+        if device is not None and torch.device(device).type == "cuda" and not torch.cuda.is_available():
+            raise InvalidInput(f"device {device!r}: this torch has no CUDA device (torch.cuda.is_available() is "
+                               "False); leave device out to use CUDA when there is one")
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        self.policy = policy.to(self.device).eval()
-        frozen = frozenset(n for n, p in self.policy.named_parameters() if not p.requires_grad)
+        # which parameters the caller froze: kept on a module that was featurized in place before (a factory
+        # that returns a cached module), whose flags are all off by then
+        frozen = getattr(policy, "_qoq_frozen", None)
+        if frozen is None:
+            frozen = frozenset(n for n, p in policy.named_parameters() if not p.requires_grad)
+        self.policy = (copy.deepcopy(policy) if copy_policy else policy).to(self.device).eval()
         for p in self.policy.parameters():
             p.requires_grad_(False)
+        self.policy._qoq_frozen = frozen
         patterns = tuple(layers) if layers else tuple(default_layers(policy, frozen))
         self.param_names = select_parameters(self.policy, patterns)
         self.history = history_of(policy)

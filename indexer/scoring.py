@@ -35,10 +35,14 @@ def set_weights(index: ValidationIndex) -> tuple[float, float]:
     return n_pos / (n_pos + n_neg), n_neg / (n_pos + n_neg)
 
 
-def pair_scores(index: ValidationIndex, vectors: np.ndarray, aggregate: Aggregate = "max") -> np.ndarray:
-    """Scores of ``vectors[N, dim]`` (unit gradient features) against the validation index."""
+def check_aggregate(aggregate: object) -> None:
     if aggregate not in ("max", "mean"):
         raise InvalidInput(f"aggregate must be 'max' or 'mean', got {aggregate!r}")
+
+
+def pair_scores(index: ValidationIndex, vectors: np.ndarray, aggregate: Aggregate = "max") -> np.ndarray:
+    """Scores of ``vectors[N, dim]`` (unit gradient features) against the validation index."""
+    check_aggregate(aggregate)
     agg = index.max_ip if aggregate == "max" else index.mean_ip
     w_pos, w_neg = set_weights(index)
     score = agg(vectors, "positive")

@@ -28,10 +28,15 @@ class Trajectory:
 
     def __post_init__(self) -> None:
         with np.errstate(over="ignore"):  # (float64 past float32's range becomes inf: validate names it)
-            self.obs = np.ascontiguousarray(self.obs, dtype=np.float32)
-            self.action = np.ascontiguousarray(self.action, dtype=np.float32)
-            if self.context is not None:
-                self.context = np.ascontiguousarray(self.context, dtype=np.float32)
+            for name in ("obs", "action", "context"):
+                value = getattr(self, name)
+                if value is None:
+                    continue
+                try:
+                    setattr(self, name, np.ascontiguousarray(value, dtype=np.float32))
+                except (ValueError, TypeError) as e:  # (ragged lists, strings: numpy's words, a traceback)
+                    raise InvalidInput(f"trajectory {self.trajectory_id!r}: {name} is not an array of numbers "
+                                       f"[T, dim] ({e})") from None
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])

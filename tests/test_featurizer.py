@@ -1,3 +1,5 @@
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -403,7 +405,29 @@ def test_a_policy_holding_an_integer_parameter_is_featurized():
     obs, act = np.arange(12, dtype=np.float32).reshape(4, 1, 3), np.ones((4, 2), np.float32)
     got = f.featurize(obs, act)
     assert got.shape == (4, 8) and np.isfinite(got).all() and f.param_names == ["net.weight", "net.bias"]
-    assert not any(p.requires_grad for p in m.parameters())  # (put back as they were)
+    assert not any(p.requires_grad for p in f.policy.parameters())  # (put back as they were)
+
+
+def test_a_featurizer_leaves_the_callers_policy_as_it_was():
+    """It put the caller's module in eval mode with every requires_grad off (a notebook's next training step
+    failed: "element 0 of tensors does not require grad"), and a second Featurizer on it then took the frozen
+    backbone too (every flag off looked like "all frozen"): a library walkthrough."""
+    class NoDefault(_Custom):
+        default_layers = None  # (the default: every parameter the policy did not freeze)
+
+    m = NoDefault()
+    m.net.weight.requires_grad_(False)  # (a frozen backbone: the default layers leave it out)
+    m.train()
+    obs, act = np.arange(12, dtype=np.float32).reshape(4, 1, 3), np.ones((4, 2), np.float32)
+    first = Featurizer(m, projector=ProjectorConfig(None))
+    assert m.training and [p.requires_grad for p in m.parameters()] == [False, True]
+    second = Featurizer(m, projector=ProjectorConfig(None))
+    assert first.param_names == second.param_names == ["net.bias"]
+    np.testing.assert_array_equal(first.featurize(obs, act), second.featurize(obs, act))
+    own = Featurizer(m, projector=ProjectorConfig(None), copy_policy=False)  # (an engine's own, loaded policy)
+    assert own.policy is m and not m.training and Featurizer(m, projector=ProjectorConfig(None)).param_names == ["net.bias"]
+    with pytest.raises(InvalidInput, match="no CUDA device") if not torch.cuda.is_available() else contextlib.nullcontext():
+        Featurizer(_Custom(), projector=ProjectorConfig(None), device="cuda")
 
 
 def test_default_layers_that_return_one_glob_are_that_glob_and_the_input_encoder_rule():

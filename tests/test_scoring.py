@@ -491,3 +491,48 @@ def test_a_stream_window_seeded_with_a_context_agrees_with_windows():
             ctx = rng.normal(size=(n_ctx, 3)).astype(np.float32)
             sw = StreamWindow(h, ctx)
             np.testing.assert_array_equal(np.stack([sw.push(o) for o in obs]), windows(obs, h, ctx), err_msg=f"{h} {n_ctx}")
+
+
+def test_library_misuses_are_named(setup, caplog):
+    """A library walkthrough: a k over the gradient size was taken without a word (a 25x larger index than
+    qoq index build's), a __main__ factory gave an index only that script could load, a typo'd aggregate was
+    refused after the first chunk was featurized, ragged lists and a pair tuple in the wrong order were
+    numpy's and protobuf's tracebacks."""
+    import logging
+
+    from qoq.client.messages import score_pairs_request
+    from qoq.indexer.trajectory import Trajectory
+
+    _, ckpt, train, val, _ = setup
+    with caplog.at_level(logging.WARNING, logger="qoq.indexer.engine"):
+        eng = Engine.create("transformer", ckpt, projector=ProjectorConfig(None))
+        d = eng.featurizer.n_params
+        Engine.create("transformer", ckpt, projector=ProjectorConfig(d + 1))
+    assert f"proj_dim {d + 1} exceeds the {d} gradient parameters" in caplog.text
+    assert caplog.text.count("exceeds") == 1  # (not for the exact one)
+    import sys
+
+    main = sys.modules["__main__"]
+    main_load = getattr(main, "load", None)
+    main.load = lambda path: build("mlp", obs_dim=5, action_dim=2)  # (a notebook's factory)
+    try:
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="qoq.indexer.engine"):
+            Engine.create("__main__:load", ckpt, projector=ProjectorConfig(None))
+        assert "lives in this script or notebook (__main__)" in caplog.text
+    finally:
+        if main_load is None:
+            del main.load
+        else:
+            main.load = main_load
+    eng.add_validation(val)
+    calls = []
+    feat = eng.featurize
+    eng.featurize = lambda *a, **kw: calls.append(1) or feat(*a, **kw)
+    with pytest.raises(InvalidInput, match="aggregate must be 'max' or 'mean', got 'maxx'"):
+        eng.rank(train, aggregate="maxx")
+    assert calls == []
+    with pytest.raises(InvalidInput, match="trajectory 'r': obs is not an array of numbers"):
+        Trajectory("r", [[1, 2, 3, 4, 5], [1, 2]], [[0, 0], [0, 0]])
+    with pytest.raises(ValueError, match=r"pair 0: want \(trajectory_id: str, step: int, obs, action\)"):
+        score_pairs_request([(0, "id", [0.0] * 5, [0.0] * 2)])
