@@ -82,9 +82,9 @@ class TrajectoryStream:
 
     Pairs go over one ``ScoreStream`` call. ``send_async``/``receive`` pipeline several pairs. Errors are
     ``grpc.RpcError`` (``e.code()``, ``e.details()``; INVALID_ARGUMENT for a bad pair, UNAVAILABLE for a
-    server gone) and :class:`StreamEnded`. An error ends the call: every later ``close`` of this stream
-    raises it again, and a ``send`` after the stream was closed (``close``/``finish``/``cancel``, also one
-    that raised) raises :class:`StreamClosed`; open a new one to go on, from
+    server gone) and :class:`StreamEnded`. An error ends the call: every later ``send``, ``receive`` or
+    ``close`` of this stream raises it again, and a ``send`` after the stream was closed (``close``/``finish``/
+    ``cancel``, also a ``close`` that raised) raises :class:`StreamClosed`; open a new one to go on, from
     ``get_trajectory(id).trajectory.n_pairs`` (or use :meth:`QoQClient.station`, which reconnects and
     resends by itself)."""
 

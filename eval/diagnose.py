@@ -167,7 +167,8 @@ def diagnose(results_dir: str | Path, seed: int = 0, retrain: tuple[str, ...] = 
         out["training_id"] = training_id
     for name, (val, layers, k, agg) in variants(run_k).items():
         try:
-            eng = Engine.create(policy, ckpt, layers, ProjectorConfig(k, seed))  # (the run's projection of seed)
+            eng = Engine.create(policy, ckpt, layers, ProjectorConfig(k, seed),  # (the run's projection of seed)
+                                k_over_d_ok=True)
         except InvalidInput as e:  # e.g. layer patterns of another policy class
             out["variants"][name] = {"skipped": str(e)}
             continue

@@ -121,7 +121,8 @@ class Runner:
         """An index of ``validation`` for the policy at ``ckpt``; its OPORP projection seeded by the run's
         ``seed`` (every seed had projection 0, so the seeds' spread left out the projection's)."""
         k = self.cfg.proj_dim if proj_dim == "default" else proj_dim
-        eng = Engine.create(self.cfg.policy, ckpt, list(layers) if layers else None, ProjectorConfig(k, seed))
+        eng = Engine.create(self.cfg.policy, ckpt, list(layers) if layers else None, ProjectorConfig(k, seed),
+                            k_over_d_ok=True)  # (the layer ablation's small layer sets at the run's k)
         eng.add_validation(validation, progress=self.progress)
         if negative:
             eng.add_validation(negative, "negative", progress=self.progress)

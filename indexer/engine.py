@@ -67,7 +67,10 @@ class Engine:
 
     @classmethod
     def create(cls, policy_spec: str, checkpoint: str | os.PathLike, layers: Sequence[str] | None = None,
-               projector: ProjectorConfig = ProjectorConfig(), batch_size: int = 64, device: str | None = None) -> "Engine":
+               projector: ProjectorConfig = ProjectorConfig(), batch_size: int = 64, device: str | None = None,
+               k_over_d_ok: bool = False) -> "Engine":
+        """``k_over_d_ok``: a k over the chosen layers' gradient size is meant (an ablation over layers at one k),
+        not warned about."""
         checkpoint = str(Path(checkpoint).resolve())
         policy = load_policy(policy_spec, checkpoint)
         if layers:
@@ -79,7 +82,7 @@ class Engine:
                         "workers cannot load an index built with it; put the factory in a module (pkg.mod:factory)",
                         policy_spec)
         k = projector.proj_dim
-        if k is not None and k > feat.n_params:  # (qoq index build refuses it, or takes the exact gradients)
+        if k is not None and k > feat.n_params and not k_over_d_ok:  # (qoq index build refuses it, or goes exact)
             log.warning("proj_dim %d exceeds the %d gradient parameters of the chosen layers: bins past %d stay empty "
                         "(the same scores as exact, a larger index); ProjectorConfig(None) keeps the exact gradients, "
                         "as qoq index build does by default", k, feat.n_params, feat.n_params)

@@ -229,7 +229,8 @@ class Featurizer:
                     return False
                 self._sampler_checked = True
                 err = _rel_err({k: g[ok] for k, g in self._sampler(o, a).items()}, {k: g[ok] for k, g in ref.items()})
-                why = "disagree with vmap (the loss mixes batch rows, or a layer's input is not batch-first?)"
+                why = ("disagree with vmap (the loss mixes batch rows, a layer's input is not batch-first, or a "
+                       "parameter is shared between layers: tied weights?)")
             except InvalidInput:  # the policy's own fault (e.g. random draws in its loss): no path can help
                 raise
             except Exception as e:  # noqa: BLE001 -- e.g. a selected layer applied to a batch-independent input
