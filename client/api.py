@@ -381,8 +381,8 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
                     if now >= end or now - start >= 1.0:  # (why: the wait said only "not answering", 10 s for
                         why = _why_not_ready(channel)         #  a refused handshake no wait mends)
                         if now >= end or handshake_refused(why):
-                            raise not_answering(addr, round(now - start, 1), creds is not None,
-                                                client_cert is not None, why) from None
+                            waited = wait_ready if now >= end else round(now - start, 1)
+                            raise not_answering(addr, waited, creds is not None, client_cert is not None, why) from None
         except BaseException:
             ready.cancel()
             channel.close()
