@@ -58,7 +58,7 @@ def context_floats(context: object, obs: Sequence[float]) -> list[float]:
 def score_pairs_request(pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]]) -> pb.ScorePairsRequest:
     out = []
     for i, (t, s, o, a) in enumerate(pairs):
-        if not isinstance(t, str) or isinstance(s, (str, bytes)):  # (protobuf's "bad argument type", a traceback)
+        if not isinstance(t, (str, bytes)) or isinstance(s, (str, bytes)):  # (protobuf's "bad argument type")
             raise ValueError(f"pair {i}: want (trajectory_id: str, step: int, obs, action), got ({t!r}, {s!r}, ...)")
         out.append(pair_message(t, s, o, a))
     return pb.ScorePairsRequest(pairs=out)

@@ -100,8 +100,11 @@ def check_proj_dim(k: int | None, d: int, flag: str = "--proj-dim") -> None:
 class Featurizer:
     """Turns (observation window, action) pairs into unit-norm gradient vectors. It works on a copy of
     ``policy`` (put in eval mode, on ``device``, its parameters' ``requires_grad`` off), so the caller's module
-    is left as it was -- it could not be trained on after, and a second Featurizer took its frozen backbone;
-    ``copy_policy=False``: the policy is the Featurizer's own (:class:`~qoq.indexer.engine.Engine` loads it)."""
+    is left as it was -- it could not be trained on after, and a second Featurizer took its frozen backbone.
+    The copy costs the module's memory once more (on its device); ``copy_policy=False`` featurizes it in place
+    (what :class:`~qoq.indexer.engine.Engine` does with the policy it loads; a module that cannot be copied is
+    featurized in place too, with a warning). A module featurized in place remembers which parameters were
+    frozen before (``_qoq_frozen``), so a second Featurizer on it picks the same default layers."""
 
     def __init__(self, policy: nn.Module, layers: Sequence[str] | None = None, projector: ProjectorConfig = ProjectorConfig(),
                  checkpoint_digest: str = "", policy_name: str = "custom", batch_size: int = 64,
@@ -115,7 +118,13 @@ class Featurizer:
         frozen = getattr(policy, "_qoq_frozen", None)
         if frozen is None:
             frozen = frozenset(n for n, p in policy.named_parameters() if not p.requires_grad)
-        self.policy = (copy.deepcopy(policy) if copy_policy else policy).to(self.device).eval()
+        if copy_policy:
+            try:
+                policy = copy.deepcopy(policy)
+            except (TypeError, RuntimeError) as e:  # (weight_norm, a computed tensor, an open file, a lock)
+                log.warning("policy %s cannot be copied (%s): featurizing it in place -- it is left in eval mode "
+                            "with requires_grad off (copy_policy=False says this is meant)", type(policy).__name__, e)
+        self.policy = policy.to(self.device).eval()
         for p in self.policy.parameters():
             p.requires_grad_(False)
         self.policy._qoq_frozen = frozen

@@ -405,10 +405,10 @@ def test_a_policy_holding_an_integer_parameter_is_featurized():
     obs, act = np.arange(12, dtype=np.float32).reshape(4, 1, 3), np.ones((4, 2), np.float32)
     got = f.featurize(obs, act)
     assert got.shape == (4, 8) and np.isfinite(got).all() and f.param_names == ["net.weight", "net.bias"]
-    assert not any(p.requires_grad for p in f.policy.parameters())  # (put back as they were)
+    assert not any(p.requires_grad for p in f.policy.parameters())  # (the featurizer's copy: put back as they were)
 
 
-def test_a_featurizer_leaves_the_callers_policy_as_it_was():
+def test_a_featurizer_leaves_the_callers_policy_as_it_was(caplog):
     """It put the caller's module in eval mode with every requires_grad off (a notebook's next training step
     failed: "element 0 of tensors does not require grad"), and a second Featurizer on it then took the frozen
     backbone too (every flag off looked like "all frozen"): a library walkthrough."""
@@ -426,6 +426,13 @@ def test_a_featurizer_leaves_the_callers_policy_as_it_was():
     np.testing.assert_array_equal(first.featurize(obs, act), second.featurize(obs, act))
     own = Featurizer(m, projector=ProjectorConfig(None), copy_policy=False)  # (an engine's own, loaded policy)
     assert own.policy is m and not m.training and Featurizer(m, projector=ProjectorConfig(None)).param_names == ["net.bias"]
+    held = NoDefault()
+    held.cache = held.net.weight * 2  # (a computed tensor: deepcopy refuses it, as weight_norm's)
+    with caplog.at_level("WARNING", logger="qoq.indexer.featurize"):
+        inplace = Featurizer(held, projector=ProjectorConfig(None))
+    assert inplace.policy is held and "cannot be copied" in caplog.text and "featurizing it in place" in caplog.text
+    got = inplace.featurize(obs, act)
+    assert got.shape == (4, 8) and np.isfinite(got).all()  # (weight and bias: nothing frozen in this one)
     with pytest.raises(InvalidInput, match="no CUDA device") if not torch.cuda.is_available() else contextlib.nullcontext():
         Featurizer(_Custom(), projector=ProjectorConfig(None), device="cuda")
 
