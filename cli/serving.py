@@ -334,8 +334,9 @@ def cmd_stream(a: argparse.Namespace) -> int:
     if res.not_streamed:
         print(f"qoq stream: {res.not_streamed} demos not started", file=sys.stderr)
     if any(": server answered UNAVAILABLE" in e for e in res.errors):  # (a restart: said what to do next)
-        print("qoq stream: the server went away; once it is back, the same command goes on where each demo stopped "
-              "(pairs it had stored are answered from the store, not stored twice)", file=sys.stderr)
+        print("qoq stream: the server went away (a restart is waited on up to 60 s without progress); once it is "
+              "back, the same command goes on where each demo stopped (pairs it had stored are answered from the "
+              "store, not stored twice)", file=sys.stderr)
     if hushed.is_set():  # (what the closed pipe did not take would fail the exit's flush)
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 2 if res.errors else 0

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 
 from server_fixtures import artefacts, server  # noqa: F401
@@ -251,27 +252,37 @@ def test_qoq_stream_into_a_closed_pipe_still_reports_failed_demos_and_exits_2(ar
     assert first.startswith("station") and "qoq stream: error: hp_demo_0" in err and "Traceback" not in err, err
 
 
-def test_qoq_stream_cut_off_by_the_server_says_how_to_go_on(artefacts, tmp_path):
-    """A server stopped mid-replay: each open demo failed with grpc's words and the summary counted only the
-    demos never started as "not streamed"; nothing said that the same command goes on (a user walkthrough)."""
-    from server_fixtures import InProcess
+def test_qoq_stream_rides_through_a_server_restart(artefacts, tmp_path):
+    """A server stopped mid-replay failed every open demo at once (grpc's words; "N demos not streamed" counted
+    only those never started) though a restart was seconds away (a user walkthrough): the replay now waits for
+    it as for back-pressure, each demo going on from its first unacknowledged step, every pair stored once."""
+    from server_fixtures import InProcess, ReservedPort
 
-    s = InProcess(artefacts.index, tmp_path / "store")
-    stopped = False
+    held = ReservedPort()
+    port = held.port
+    held.release()
+    s = InProcess(artefacts.index, tmp_path / "store", port=port)
+    p = None
     try:
         p = subprocess.Popen([sys.executable, "-m", "qoq.cli", "stream", "--server", s.addr, "--archive",
                               str(artefacts.archive), "--stations", "2", "--hz", "20"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         assert p.stdout.readline().startswith("station")  # (streaming)
-        s.running.stop(grace=0)
-        stopped = True
+        s.close()
+        time.sleep(1.0)  # (down for a while: the stations' demos fail and wait)
+        s = InProcess(artefacts.index, tmp_path / "store", port=port)
         out, err = p.communicate(timeout=120)
-        assert p.returncode == 2, err
+        assert p.returncode == 0, err
     finally:
-        if not stopped:
-            s.close()
-        else:
-            s.client.close()
-    assert "server answered UNAVAILABLE" in err and "Traceback" not in err, err
-    assert "qoq stream: the server went away; once it is back, the same command goes on where each demo stopped" in err
-    assert "demos not started" in err, err  # (8 demos on 2 stations: stopped at the first pair)
+        if p is not None and p.poll() is None:
+            p.kill()
+        s.close()
+    n = len(artefacts.trajectories)
+    assert f"from {n} of {n} demos" in out and "Traceback" not in err, (out, err)
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        for t in artefacts.trajectories:
+            r = s.client.get_trajectory(t.trajectory_id, include_pairs=True)
+            assert [q.step for q in r.pairs] == list(range(len(t)))  # (each pair once)
+    finally:
+        s.close()
