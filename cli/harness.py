@@ -201,6 +201,7 @@ def cmd_paper(a: argparse.Namespace) -> int:
     if not _require_sim("eval paper"):
         return 3
     from qoq.eval.experiment import PaperConfig, Runner, check_paper_out
+    from qoq.indexer.featurize import check_proj_dim
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg = PaperConfig(task=a.task, pairs=a.pairs, n_validation=a.validation, seeds=a.seeds, rollouts=a.rollouts,
@@ -208,17 +209,17 @@ def cmd_paper(a: argparse.Namespace) -> int:
                       train_steps=a.train_steps, br_steps=a.br_steps,
                       ablation_success=not a.no_ablation_training, budget=a.budget,
                       **({"failure_mix": a.failure_mix} if a.failure_mix else {}))
-    cfg.check_policy()  # before the folder is touched (a refused flag deleted an earlier run's diagnosis)
-    d = cfg.gradient_params()
-    cfg = dataclasses.replace(cfg, proj_dim=resolve_k(a.proj_dim, PaperConfig.proj_dim, d))
+    d = cfg.check_policy()  # before the folder is touched (a refused flag deleted an earlier run's diagnosis)
+    cfg = dataclasses.replace(cfg, proj_dim=resolve_k(a.proj_dim, PaperConfig.proj_dim, d))  # (k over d: refused)
     if note := small_k_note(cfg.proj_dim):
         print(note, file=sys.stderr)
     ks = a.ks or tuple(k for k in cfg.ablation_ks if k is None or k <= d)
     if len(ks) < len(a.ks or cfg.ablation_ks):
         print(f"note: the k ablation leaves out the default ks over the policy's {d} gradient parameters "
               f"(--ks {','.join('none' if k is None else str(k) for k in ks)})", file=sys.stderr)
+    for k in ks:  # before minutes of recording and training (a k of 1e9 failed in the ablation)
+        check_proj_dim(k, d, "--ks:")
     cfg = dataclasses.replace(cfg, ablation_ks=ks)
-    cfg.check_ks()  # before minutes of recording and training (a k of 1e9 failed in the ablation)
     check_paper_out(Path(a.out))  # before minutes of recording: no user's folder is written into
     t0 = time.perf_counter()
     from qoq.eval.folders import hold_folder

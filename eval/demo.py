@@ -33,6 +33,7 @@ from qoq.indexer.storage import check_replaceable, write_zarr
 from qoq.indexer.train import TrainConfig, train_policy
 from qoq.indexer.trajectory import Trajectory
 
+from .env import policy_kwargs
 from .folders import check_own_folder, mark_folder
 from .metrics import curation_accuracy
 
@@ -51,8 +52,7 @@ class DemoConfig:
     hz: float = 20.0
 
     def policy_kwargs(self) -> dict:
-        return {"obs_dim": 23, "action_dim": 7, "history": self.history,  # (eval.env: its obs, without robosuite)
-                ("d_model" if self.policy == "transformer" else "hidden"): self.width}
+        return policy_kwargs(self.policy, self.width, self.history)
 
     def gradient_params(self) -> int:
         """The gradient size of the policy's default layers (what ``proj_dim`` projects)."""

@@ -20,6 +20,13 @@ import numpy as np
 
 OBS_DIM = 23
 ACTION_DIM = 7
+
+
+def policy_kwargs(policy: str, width: int, history: int) -> dict:
+    """A built-in policy's shape for this env's low-dim obs and actions (``width``: the transformer's d_model,
+    else the hidden width; its ff is 4 x width, the default)."""
+    return {"obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "history": history,
+            ("d_model" if policy == "transformer" else "hidden"): width}
 HORIZON = 400
 CONTROL_FREQ = 20
 OBS_KEYS = (

@@ -8,9 +8,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from qoq.indexer.errors import InvalidInput
-from qoq.indexer.featurize import check_proj_dim, gradient_params
+from qoq.indexer.featurize import gradient_params
 from qoq.indexer.policies import build
 
+from .env import policy_kwargs
 from .folders import check_own_folder, mark_folder
 from .paired import BAD_MODE_MIX, format_failure_mix, parse_failure_mix
 
@@ -68,27 +69,13 @@ class PaperConfig:
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:16]
 
     def policy_kwargs(self) -> dict:
-        kw: dict = {"obs_dim": 23, "action_dim": 7, "history": self.history}
-        kw["d_model" if self.policy == "transformer" else "hidden"] = self.width  # (ff: 4 x width, its default)
-        return kw
+        return policy_kwargs(self.policy, self.width, self.history)
 
-    def check_policy(self) -> None:
+    def check_policy(self) -> int:
         """A policy shape that cannot be built (``--width 18``: not a multiple of the transformer's 4 heads) is
-        refused before anything is recorded or the run's folder is touched, as ``qoq demo`` refuses it."""
-        build(self.policy, seed=0, **self.policy_kwargs())
-
-    def gradient_params(self) -> int:
-        """The gradient size of the policy's default layers (what ``proj_dim`` projects)."""
+        refused before anything is recorded or the run's folder is touched, as ``qoq demo`` refuses it. Returns
+        the gradient size of its default layers (what ``proj_dim`` and the k ablation project)."""
         return gradient_params(build(self.policy, seed=0, **self.policy_kwargs()))
-
-    def check_ks(self) -> None:
-        """``proj_dim`` and every k of the ablation at most the gradient size of the policy's default layers
-        (refused like ``qoq index build --proj-dim``: a k of 1e9 ended in an 808 GiB allocation after the
-        training and rollouts, in the ablation)."""
-        d = self.gradient_params()
-        check_proj_dim(self.proj_dim, d)
-        for k in self.ablation_ks:
-            check_proj_dim(k, d, "--ks:")
 
 
 def stats_differ(stats: dict, cfg: PaperConfig) -> bool:
