@@ -397,15 +397,12 @@ def cmd_top(a: argparse.Namespace) -> int:
         client.close()
 
 
-UNREACHED = ("failed to connect", "connection refused", "socket closed", "connection reset", "dns resolution",
-             "deadline exceeded while waiting", "not answering")
-
-
 def _unreached(e) -> bool:
     """Whether an UNAVAILABLE says the server was not reached (down, restarting, another address) rather than
     what a server answered (out of service after a storage error: only its restart helps)."""
-    why = (e.details() or "").lower()
-    return not why or any(m in why for m in UNREACHED)
+    from qoq.client.api import not_reached
+
+    return not (e.details() or "").strip() or not_reached(e.details() or "")
 
 
 CLOSED_FOR_GOOD_S = 5.0

@@ -410,6 +410,17 @@ def not_answering(addr: str, waited: float, tls: bool, client_cert: bool = False
 
 TLS_REFUSALS = ("handshake failed", "hostname verification", "certificate_verify_failed")
 
+# grpc's words for a server not reached (down, restarting, another address, a call cut by its stop), told from
+# an UNAVAILABLE a server answered (out of service after a storage error: only its restart helps)
+NOT_REACHED = ("failed to connect", "connection refused", "socket closed", "connection reset", "connection aborted",
+               "stream removed", "cancelling all calls", "dns resolution", "deadline exceeded while waiting",
+               "not answering")
+
+
+def not_reached(why: str) -> bool:
+    """Whether an UNAVAILABLE's details say the server was not reached (see :data:`NOT_REACHED`)."""
+    return any(m in why.lower() for m in NOT_REACHED)
+
 
 def handshake_refused(why: str) -> bool:
     """Whether grpc's error is the TLS handshake's refusal (a certificate not signed by --tls-root, another

@@ -13,30 +13,27 @@ import numpy as np
 
 import grpc
 
-from .api import QoQClient
+from .api import QoQClient, not_reached
 from .resilient import Backoff
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
-# a failure no other demo can get past either: the replay stops taking demos. (UNAVAILABLE among them, where
-# ResilientStation retries it: a replay streams plain streams, and a server gone for one demo is gone for all)
+# a failure no other demo can get past either: the replay stops taking demos. (UNAVAILABLE among them: a server out
+# of service, or one not reached that did not come back while BACK_PRESSURE waited, is gone for every demo)
 FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "FAILED_PRECONDITION")
 
 # RESOURCE_EXHAUSTED (more stations than the server's --workers, over a --rate-limit, a full queue) and a server
-# not reached (a restart: GONE): a demo waits and goes on from its first unacknowledged step, until this long
-# without progress of any station
+# not reached (a restart: see waited_out): a demo waits and goes on from its first unacknowledged step, until this
+# long without progress of any station
 BACK_PRESSURE = Backoff(initial=0.2, maximum=2.0, give_up_after=60.0)
-
-# UNAVAILABLE from a server that went away or is not back yet, told from one that answered it (out of service
-# after a storage error: no wait mends that, the replay stops at once)
-GONE = ("failed to connect", "connection refused", "socket closed", "connection reset", "stream removed",
-        "cancelling all calls", "connection aborted")
 
 
 def waited_out(e: grpc.RpcError) -> bool:
-    """Whether a demo's failure is waited out (back-pressure, a restart) rather than reported."""
+    """Whether a demo's failure is waited out: back-pressure, or a server not reached (a restart; one that
+    answered UNAVAILABLE is out of service, and no wait mends that)."""
     if e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
         return True
-    return e.code() == grpc.StatusCode.UNAVAILABLE and any(m in (e.details() or "").lower() for m in GONE)
+    return e.code() == grpc.StatusCode.UNAVAILABLE and not_reached(e.details() or "")
+
 
 Demo = tuple[str, np.ndarray, np.ndarray]  # (trajectory id, obs [T, D], action [T, A])
 # (a demo may carry a fourth item: the observations [C, D] before its step 0, sent with it: Pair.context)
@@ -70,7 +67,7 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
     score, ``on_finish(station, id, response)`` every finished demo, ``on_tick()`` runs every ``tick_s`` while
     the stations stream (a live table). A demo that fails is reported in ``errors`` and the station goes on
     with the next one, unless the failure is one no demo can get past (:data:`FATAL`); back-pressure
-    (RESOURCE_EXHAUSTED) and a server restart (:data:`GONE`) are waited out (:data:`BACK_PRESSURE`)."""
+    (RESOURCE_EXHAUSTED) and a server restart (:func:`waited_out`) are waited out (:data:`BACK_PRESSURE`)."""
     todo: queue.Queue = queue.Queue()
     for d in demos:
         todo.put(d)
@@ -108,9 +105,9 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
                         f = stream.finish()
                         break
                     except grpc.RpcError as e:
-                        # RESOURCE_EXHAUSTED is back-pressure (stream slots, the rate, the queue), GONE a restart:
-                        # wait while any station gets on (a demo kept from a slot by others' demos waited only on
-                        # itself), or for the server to come back (a stop mid-replay failed every open demo)
+                        # back-pressure (stream slots, the rate, the queue) or a restart (waited_out): wait while any
+                        # station gets on (a demo kept from a slot by others' demos waited only on itself), or for
+                        # the server to come back (a stop mid-replay failed every open demo)
                         stalled = time.monotonic() - progress[0] > BACK_PRESSURE.give_up_after
                         if not waited_out(e) or stop.is_set() or stalled:
                             raise
