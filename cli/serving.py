@@ -427,7 +427,8 @@ def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tu
     """``(total, budget, entries)`` of the ranking's first ``top`` (0: all), page by page (a whole ranking
     in one reply passed the message limit of a large server), all of one validation state."""
     from qoq.client.api import paged
+    from qoq.client.messages import one_per_trajectory
 
     first, entries = paged(lambda token: client.list_trajectories(top_n=top, page_size=page, page_token=token,
                                                                   finished_only=finished_only), "trajectories")
-    return first.total, first.budget, entries
+    return first.total, first.budget, one_per_trajectory(entries)

@@ -32,7 +32,8 @@ from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
 from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, PAIRS_PAGE, STREAM_TIMEOUT, ClientBase, StreamClosed, StreamEnded,
                   bearer_token, channel_settings, not_answering, repage)
-from .messages import add_validation_request, nothing_in_flight, pair_message, score_pairs_request, validation_set
+from .messages import (add_validation_request, nothing_in_flight, one_per_trajectory, pair_message, score_pairs_request,
+                       validation_set)
 
 __all__ = ["AsyncQoQClient", "AsyncTrajectoryStream", "StatusLost", "StreamClosed", "StreamEnded", "connect"]
 
@@ -261,9 +262,9 @@ class AsyncQoQClient(ClientBase):
 
     async def ranking(self, top_n: int = 0, page_size: int = 500, finished_only: bool = False) -> list[pb.TrajectoryScore]:
         """The whole (or top-N) ranking, fetched page by page, all of one validation state (see
-        :func:`qoq.client.api.paged`)."""
-        return (await _paged(lambda token: self.list_trajectories(top_n, page_size, token, finished_only),
-                             "trajectories"))[1]
+        :func:`qoq.client.api.paged`), each trajectory once."""
+        return one_per_trajectory((await _paged(lambda token: self.list_trajectories(top_n, page_size, token,
+                                                                                     finished_only), "trajectories"))[1])
 
     async def add_validation(self, trajectory_id: str, obs: np.ndarray | None = None, action: np.ndarray | None = None,
                              which: str = "positive", stored: bool = False, validation_id: str = "",

@@ -15,7 +15,8 @@ from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 from qoq.proto.tlsfiles import certificates_problem, key_pair_problem
 
-from .messages import add_validation_request, nothing_in_flight, pair_message, score_pairs_request, validation_set
+from .messages import (add_validation_request, nothing_in_flight, one_per_trajectory, pair_message, score_pairs_request,
+                       validation_set)
 
 if TYPE_CHECKING:
     from .resilient import ResilientStation
@@ -302,8 +303,10 @@ class QoQClient(ClientBase):
                                                                      finished_only=finished_only), **self._kw())
 
     def ranking(self, top_n: int = 0, page_size: int = 500, finished_only: bool = False) -> list[pb.TrajectoryScore]:
-        """The whole (or top-N) ranking, fetched page by page, all of one validation state (see :func:`paged`)."""
-        return paged(lambda token: self.list_trajectories(top_n, page_size, token, finished_only), "trajectories")[1]
+        """The whole (or top-N) ranking, fetched page by page, all of one validation state (see :func:`paged`), each
+        trajectory once."""
+        return one_per_trajectory(paged(lambda token: self.list_trajectories(top_n, page_size, token, finished_only),
+                                        "trajectories")[1])
 
     def add_validation(self, trajectory_id: str, obs: np.ndarray | None = None, action: np.ndarray | None = None,
                        which: str = "positive", stored: bool = False, validation_id: str = "",

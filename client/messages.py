@@ -20,6 +20,13 @@ def validation_set(which: str) -> int:
         raise ValueError(f"which={which!r}: the validation set is 'positive' or 'negative'") from None
 
 
+def one_per_trajectory(entries: Sequence[pb.TrajectoryScore]) -> list[pb.TrajectoryScore]:
+    """A paged ranking with each trajectory once: one whose score changed between two pages (an open one changes
+    with every pair) could be listed on both, with two ranks; the first listing is kept."""
+    seen: set[str] = set()
+    return [e for e in entries if not (e.trajectory_id in seen or seen.add(e.trajectory_id))]
+
+
 def nothing_in_flight(trajectory_id: str) -> str:
     return (f"trajectory {trajectory_id}: receive() with nothing in flight (every pair sent has its score): "
             "no score would come")

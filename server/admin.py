@@ -72,4 +72,5 @@ def info(scorer: "LiveScorer") -> dict:
             "budget": scorer.budget if scorer.budget is not None else default_budget(counts["n_trajectories"]),
             "obs_keys": list(index.meta.get("obs_keys") or ()), "obs_keys_default": index.meta.get("obs_keys_default") or "",
             "index_search": index.index_config.describe(), "max_queue": scorer.max_queue,
-            "max_batch": scorer.max_batch, **counts}
+            "max_batch": scorer.max_batch, "positive_ids": index.trajectories("positive"),
+            "negative_ids": index.trajectories("negative"), **counts}

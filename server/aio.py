@@ -62,6 +62,9 @@ class _SyncContext:
     def abort(self, code: grpc.StatusCode, details: str):
         raise _Aborted(code, details)
 
+    def set_trailing_metadata(self, metadata) -> None:
+        self._c.set_trailing_metadata(metadata)
+
     def code(self):
         return None
 

@@ -173,6 +173,10 @@ class TokenAuth(grpc.ServerInterceptor):
         self._maybe_reload()
         token = bearer(handler_call_details.invocation_metadata)  # (the entry the stream guard watches too)
         if token is None:
+            given = [v for k, v in handler_call_details.invocation_metadata or () if k == "authorization"]
+            if given:  # (a bare token, "Token x", a bytes value: said so, not "missing")
+                return ("malformed authorization metadata: expected 'authorization: Bearer <token>' (the word "
+                        "Bearer, a space, then the token)")
             return "missing bearer token (metadata 'authorization: Bearer <token>')"
         if self.station(token) is None:
             log.warning("rejected a call to %s with an unknown or revoked token", handler_call_details.method)

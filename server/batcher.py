@@ -18,7 +18,7 @@ from qoq.indexer.errors import InvalidInput
 from qoq.indexer.history import StreamWindow
 from qoq.indexer.values import LARGE, peak
 
-from .exceptions import Aborted
+from .exceptions import Aborted, of_pair
 from .state import _Item, _Traj
 
 if TYPE_CHECKING:
@@ -177,8 +177,8 @@ class MicroBatcher:
                     top = peak(it.obs, it.action)
                     why = ("obs/action values too large for float32?" if top >= LARGE else  # (as engine.featurize says)
                            f"its obs/action values are at most {top:.3g} in size: the policy's loss is NaN/Inf there")
-                    self._fail([it], InvalidInput(f"trajectory {it.traj.id} step {it.step}: its gradient is not "
-                                                  f"finite ({why})"))
+                    self._fail([it], of_pair(InvalidInput(f"trajectory {it.traj.id} step {it.step}: its gradient "
+                                                          f"is not finite ({why})"), it.traj.id, it.step))
             return
         self._store_batch(items, vecs)
 
@@ -222,4 +222,5 @@ class MicroBatcher:
 
 def _drop(it: _Item) -> None:
     """Fail a pair staged after an earlier step of its trajectory failed (the client resends from there)."""
-    it.future.set_exception(Aborted(f"trajectory {it.traj.id}: step {it.step} dropped (an earlier step failed)"))
+    it.future.set_exception(of_pair(Aborted(f"trajectory {it.traj.id}: step {it.step} dropped (an earlier step "
+                                            "failed)"), it.traj.id, it.step))

@@ -29,7 +29,7 @@ from qoq.indexer.trajectory import Trajectory
 from . import admin, validation
 from .batcher import MicroBatcher
 from .contexts import ContextFiles
-from .exceptions import Aborted, CallTooLarge, QueueFull
+from .exceptions import Aborted, CallTooLarge, QueueFull, of_pair
 from .fairqueue import FairQueue
 from .ids import check_id
 from .pairs import ScoredPairs
@@ -69,6 +69,7 @@ class LiveScorer(MicroBatcher):
             self.store.close()  # stop its background folder (nothing was appended)
             raise
         self._ranked: tuple | None = None       # the last ranking and the state it is of (see ranking)
+        self.validation_changes = validation.Changes()  # (a retry refused after its first call made the change)
         self._qlock = threading.Condition()     # queue and acceptance state (next_step, staged, windows)
         self.featurize_lock = threading.Lock()  # one in-process featurizer call at a time
         self._queue: FairQueue[_Item] = FairQueue()  # per trajectory, batched round-robin (server/fairqueue.py)
@@ -85,26 +86,28 @@ class LiveScorer(MicroBatcher):
         if tid not in self.pairs.trajs:  # (one a store held before ids were checked goes on)
             check_id(tid)
         if step < 0:
-            raise InvalidInput(f"trajectory {tid}: step must be >= 0, got {step}")
+            raise of_pair(InvalidInput(f"trajectory {tid}: step must be >= 0, got {step}"), tid, step)
         if self.obs_dim is not None and obs.shape != (self.obs_dim,):
-            raise InvalidInput(f"trajectory {tid} step {step}: obs has {obs.size} values, expected {self.obs_dim}")
+            raise of_pair(InvalidInput(f"trajectory {tid} step {step}: obs has {obs.size} values, expected {self.obs_dim}"),
+                           tid, step)
         if self.action_dim is not None and action.shape != (self.action_dim,):
-            raise InvalidInput(f"trajectory {tid} step {step}: action has {action.size} values, expected {self.action_dim}")
+            raise of_pair(InvalidInput(f"trajectory {tid} step {step}: action has {action.size} values, "
+                                       f"expected {self.action_dim}"), tid, step)
         if not (np.isfinite(obs).all() and np.isfinite(action).all()):
-            raise InvalidInput(f"trajectory {tid} step {step}: obs/action contain NaN/Inf")
+            raise of_pair(InvalidInput(f"trajectory {tid} step {step}: obs/action contain NaN/Inf"), tid, step)
 
     def _check_context(self, tid: str, step: int, obs: np.ndarray, context: Sequence[float] | None) -> np.ndarray | None:
         """A step 0's context as ``[C, obs_dim]`` rows (the last history - 1 of them), or None."""
         if context is None or not len(context):
             return None
         if step != 0:
-            raise InvalidInput(f"trajectory {tid} step {step}: only step 0 may carry a context")
+            raise of_pair(InvalidInput(f"trajectory {tid} step {step}: only step 0 may carry a context"), tid, step)
         c = np.asarray(context, np.float32).reshape(-1)
         if c.size % obs.size:
-            raise InvalidInput(f"trajectory {tid} step 0: its context has {c.size} values, not a whole number of "
-                               f"observations of {obs.size}")
+            raise of_pair(InvalidInput(f"trajectory {tid} step 0: its context has {c.size} values, not a whole number "
+                                       f"of observations of {obs.size}"), tid, 0)
         if not np.isfinite(c).all():
-            raise InvalidInput(f"trajectory {tid} step 0: its context contains NaN/Inf")
+            raise of_pair(InvalidInput(f"trajectory {tid} step 0: its context contains NaN/Inf"), tid, 0)
         return c.reshape(-1, obs.size)[-(self.engine.history - 1):] if self.engine.history > 1 else None
 
     def _context_of(self, t: _Traj) -> np.ndarray | None:
@@ -147,21 +150,22 @@ class LiveScorer(MicroBatcher):
                     self.action_dim if self.action_dim is not None else checked[0][3].size)
             for tid, step, o, a in checked:
                 if (o.size, a.size) != dims:
-                    raise InvalidInput(f"trajectory {tid} step {step}: obs/action have {o.size}/{a.size} values, "
-                                       f"expected {dims[0]}/{dims[1]}")
+                    raise of_pair(InvalidInput(f"trajectory {tid} step {step}: obs/action have {o.size}/{a.size} "
+                                               f"values, expected {dims[0]}/{dims[1]}"), tid, step)
             nexts: dict[str, int] = {}
             for tid, step, _, _ in checked:  # validate order against queue state first (all-or-nothing)
                 t = self.pairs.trajs.get(tid)
                 if t is not None and t.discarded:
-                    raise InvalidInput(f"trajectory {tid} was discarded: record it again under a new trajectory id")
+                    raise of_pair(InvalidInput(f"trajectory {tid} was discarded: record it again under a new "
+                                               "trajectory id"), tid, step)
                 nxt = nexts.get(tid, t.next_step if t else 0)
                 if step > nxt:
-                    raise InvalidInput(f"trajectory {tid}: step {step} out of order (expected {nxt})")
+                    raise of_pair(InvalidInput(f"trajectory {tid}: step {step} out of order (expected {nxt})"), tid, step)
                 if step == nxt:
                     if t is not None and (t.finished or t.closing):
                         state = ("being discarded" if t.discarding else "finished" if t.finished
                                  else "being finished")
-                        raise InvalidInput(f"trajectory {tid} is {state}; it takes no new steps")
+                        raise of_pair(InvalidInput(f"trajectory {tid} is {state}; it takes no new steps"), tid, step)
                     nexts[tid] = nxt + 1
             check_resends(self.pairs.trajs, checked)  # (a resend with other obs/action refuses the call)
             self.obs_dim, self.action_dim = dims
@@ -205,8 +209,9 @@ class LiveScorer(MicroBatcher):
             if i in contexts:  # a resend of step 0 with a context (one without is answered from what is stored)
                 was = known[tid]
                 if was is None or not np.array_equal(was, contexts[i]):
-                    raise InvalidInput(f"trajectory {tid} step 0 is already stored "
-                                       f"{'without a context' if was is None else 'with another context'}")
+                    raise of_pair(InvalidInput(f"trajectory {tid} step 0 is already stored "
+                                               f"{'without a context' if was is None else 'with another context'}"),
+                                  tid, 0)
         for i in firsts:  # (a context write with --fsync is two fsyncs under _qlock, once per new cut demo)
             tid = checked[i][0]
             if i in contexts:

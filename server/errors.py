@@ -11,6 +11,7 @@ from typing import Callable
 import grpc
 
 from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, EmptyIndex, InvalidInput, NotFound
+from qoq.proto import FAILED_STEP, FAILED_TRAJECTORY
 
 from .exceptions import Aborted, PermissionDenied, QueueFull, Unauthenticated, Unavailable
 
@@ -61,8 +62,23 @@ def details_of(message: str) -> str:
     return f"{head} ... ({len(raw) - n_head - n_tail} bytes cut) ... {tail}"
 
 
+MAX_ID_BYTES = 1024  # a failed pair's id in trailing metadata at most (one too long to name is named in the message)
+
+
+def pair_metadata(e: BaseException) -> tuple[tuple[str, str | bytes], ...]:
+    """The trailing metadata naming the one pair ``e`` is about (:func:`~qoq.server.exceptions.of_pair`), or none."""
+    pair = getattr(e, "pair", None)
+    if pair is None:
+        return ()
+    tid = pair[0].encode()
+    return ((FAILED_TRAJECTORY, tid), (FAILED_STEP, str(pair[1]))) if len(tid) <= MAX_ID_BYTES else ()
+
+
 def _abort(context: grpc.ServicerContext, e: Exception) -> None:
     code = status_of(e)
+    named = pair_metadata(e)
+    if named:
+        context.set_trailing_metadata(named)
     if _disk_full(e):
         log.error("the store's disk is full: %s", e)
         full = "a file of its store reached its size limit" if e.errno == errno.EFBIG else "the server's disk is full"

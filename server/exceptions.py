@@ -1,7 +1,17 @@
 """Server-side domain errors (mapped to status codes in :mod:`qoq.server.errors`, the one place)."""
 from __future__ import annotations
 
+from typing import TypeVar
+
 from qoq.indexer.errors import InvalidInput, QoQError
+
+E = TypeVar("E", bound=BaseException)
+
+
+def of_pair(e: E, trajectory_id: str, step: int) -> E:
+    """``e``, marked as about one pair: the status names it in trailing metadata (:func:`qoq.server.errors.pair_metadata`)."""
+    e.pair = (trajectory_id, int(step))  # type: ignore[attr-defined]
+    return e
 
 
 class QueueFull(Exception):

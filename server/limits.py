@@ -59,6 +59,11 @@ class StationLimiter:
         self._lock = threading.Lock()
 
     @property
+    def burst(self) -> float:
+        """Pairs a station may send at once under the rate limit."""
+        return self._burst
+
+    @property
     def active(self) -> bool:
         return bool(self.limits.max_pairs_per_call or self.limits.rate)
 

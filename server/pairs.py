@@ -20,7 +20,7 @@ from qoq.indexer.engine import Engine
 from qoq.indexer.errors import InvalidInput
 
 from . import recovery
-from .exceptions import Aborted, StoreGone, Unavailable
+from .exceptions import Aborted, StoreGone, Unavailable, of_pair
 from .state import PairResult, _Grow, _Item, _Traj, pair_digests
 from .store import PairStore
 
@@ -184,17 +184,18 @@ class ScoredPairs:
             for it, d in zip(items, sent.tolist()):
                 t = it.traj
                 if t.discarded:  # (queued before its discard)
-                    it.future.set_exception(InvalidInput(f"trajectory {t.id} was discarded"))
+                    it.future.set_exception(of_pair(InvalidInput(f"trajectory {t.id} was discarded"), t.id, it.step))
                     continue
                 if it.step >= t.n:
-                    it.future.set_exception(Aborted(f"trajectory {t.id}: step {it.step} was not stored"))
+                    it.future.set_exception(of_pair(Aborted(f"trajectory {t.id}: step {it.step} was not stored"),
+                                                    t.id, it.step))
                     continue
                 r = t.rows[it.step]
                 if t.digests[it.step] != d:
-                    it.future.set_exception(InvalidInput(
+                    it.future.set_exception(of_pair(InvalidInput(
                         f"trajectory {t.id} step {it.step} is already stored with another obs/action: is another "
                         "station recording under this trajectory id, or was the id used before? This pair was "
-                        "not added: record under a new trajectory id"))
+                        "not added: record under a new trajectory id"), t.id, it.step))
                     continue
                 it.future.set_result(PairResult(t.id, it.step, float(self._score.buf[r]), t.total / t.n, t.n, True,
                                                 float(self._pos.buf[r]), float(self._neg.buf[r])))

@@ -4,7 +4,7 @@ Rules (documented in the proto and ``qoq serve --help``):
 
 * no roots configured: every server path is refused (PERMISSION_DENIED);
 * a path with a ``..`` component, a NUL byte or an empty path: INVALID_ARGUMENT;
-* a relative path is taken relative to the first root;
+* a relative path is taken relative to the first root; nothing there: NOT_FOUND;
 * the path's real location (symlinks resolved) must lie inside a root's real location, and a directory
   archive (zarr) may hold no symlink pointing outside the roots: else PERMISSION_DENIED;
 * (an HDF5 file's demos are read from the file itself: qoq.indexer.formats.robomimic.read_hdf5 refuses an external link,
@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-from qoq.indexer.errors import InvalidInput
+from qoq.indexer.errors import InvalidInput, NotFound
 
 from .exceptions import PermissionDenied
 
@@ -38,6 +38,8 @@ def confine(path: str, roots: Sequence[str | os.PathLike]) -> Path:
     real = os.path.realpath(full)
     if not _inside(real, real_roots):
         raise PermissionDenied(f"archive path {path!r} is outside the server's archive roots")
+    if not os.path.exists(real):
+        raise NotFound(f"archive path {path!r}: nothing there (no such file or folder under the archive roots)")
     if os.path.isdir(real):
         for dirpath, dirnames, filenames in os.walk(real, followlinks=False):
             for name in dirnames + filenames:

@@ -12,6 +12,7 @@ import numpy as np
 
 from qoq.indexer.errors import InvalidInput
 
+from .exceptions import of_pair
 from .state import _Traj, pair_digests
 
 Checked = Sequence[tuple[str, int, np.ndarray, np.ndarray]]
@@ -34,15 +35,16 @@ def check_resends(trajs: dict[str, _Traj], checked: Checked) -> None:
             first = sent[(tid, step)]
         elif t is not None and step < len(t.digests):
             if int(pair_digests(o[None], a[None])[0]) != t.digests[step]:
-                raise InvalidInput(f"trajectory {tid} step {step} is already stored with another obs/action: is "
-                                   "another station recording under this trajectory id, or was the id used before? "
-                                   "Nothing of this call was added: record under a new trajectory id")
+                raise of_pair(InvalidInput(
+                    f"trajectory {tid} step {step} is already stored with another obs/action: is another station "
+                    "recording under this trajectory id, or was the id used before? Nothing of this call was "
+                    "added: record under a new trajectory id"), tid, step)
             continue
         elif t is not None and step in t.pending:
             first = (t.pending[step].obs, t.pending[step].action)
         else:  # (cannot be: left to the commit's check, as every resend was before)
             continue
         if first[0].tobytes() != o.tobytes() or first[1].tobytes() != a.tobytes():
-            raise InvalidInput(f"trajectory {tid} step {step} was already sent with another obs/action: is another "
-                               "station recording under this trajectory id? Nothing of this call was added: record "
-                               "under a new trajectory id")
+            raise of_pair(InvalidInput(f"trajectory {tid} step {step} was already sent with another obs/action: is "
+                                       "another station recording under this trajectory id? Nothing of this call "
+                                       "was added: record under a new trajectory id"), tid, step)

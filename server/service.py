@@ -296,5 +296,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     @rpc
     def GetInfo(self, request: pb.GetInfoRequest, context: grpc.ServicerContext) -> pb.GetInfoResponse:
         check_unknown(request)
-        return pb.GetInfoResponse(**self.scorer.info())
+        limits = self.limiter.limits
+        return pb.GetInfoResponse(**self.scorer.info(), max_message_bytes=self.max_reply_bytes,
+                                  max_pairs_per_call=limits.max_pairs_per_call, rate_limit=limits.rate,
+                                  rate_burst=self.limiter.burst if limits.rate else 0.0)
 

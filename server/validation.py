@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections import OrderedDict
 import time
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Iterator
@@ -53,8 +54,27 @@ class _Deadline:
             lock.release()
 
 
-_RETRIED = (" (a call for it that ended DEADLINE_EXCEEDED may have changed the set: the deadline is honoured "
-            "until the set changes; rescoring the stored pairs after that runs to its end)")
+_RETRIED = (" (an earlier call {did} it since the server started -- one that ended DEADLINE_EXCEEDED may have "
+            "changed the set: the deadline is honoured until the set changes; rescoring the stored pairs after that "
+            "runs to its end)")
+
+
+class Changes:
+    """Which validation ids this server's calls added or removed (the last of each, at most ``keep`` of them): a
+    retry refused as "already in the set" / "not in the set" is told an earlier call did it -- and only then (every
+    NOT_FOUND carried the hint, a typo'd id too)."""
+
+    def __init__(self, keep: int = 1024) -> None:
+        self.keep, self._last = keep, OrderedDict()
+
+    def note(self, which: str, vid: str, what: str) -> None:
+        self._last.pop((which, vid), None)
+        self._last[(which, vid)] = what
+        while len(self._last) > self.keep:
+            self._last.popitem(last=False)
+
+    def hint(self, which: str, vid: str, what: str) -> str:
+        return _RETRIED.format(did=what) if self._last.get((which, vid)) == what else ""
 
 
 @contextmanager
@@ -81,7 +101,8 @@ def _no_way_back(scorer: "LiveScorer", what: str) -> Iterator[threading.Event]:
 def _check_new(scorer: "LiveScorer", vid: str, which: str) -> None:
     """Before featurizing: an id already in the set (index.add checks again under the lock)."""
     if which in SETS and scorer.engine.index.holds(vid, which):
-        raise InvalidInput(f"trajectory {vid!r} is already in the {which} validation set{_RETRIED}")
+        raise InvalidInput(f"trajectory {vid!r} is already in the {which} validation set"
+                           f"{scorer.validation_changes.hint(which, vid, 'added')}")
 
 
 def check_dims(scorer: "LiveScorer", trajectory: Trajectory) -> None:
@@ -133,6 +154,7 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
         with _no_way_back(scorer, f"adding {vid!r} to the {which} validation set") as changed:
             index.add(vecs, vid, which=which, norms=norms)
             changed.set()
+            scorer.validation_changes.note(which, vid, "added")
             if index.index_config.kind == "flat":
                 pos, neg = live.update_after_add(*scorer.pairs.maxes(), scorer.pairs.vectors, vecs, which)
             else:  # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers
@@ -154,12 +176,16 @@ def remove_validation(scorer: "LiveScorer", which: str, validation_id: str,
         index = scorer.engine.index
         if not index.holds(validation_id, which):
             check_id(validation_id, "validation_id")  # (one stored before ids were checked can still be removed)
-            raise NotFound(f"trajectory {validation_id!r} is not in the {which} validation set{_RETRIED}")
+            other = next(s for s in SETS if s != which)
+            where = (f" (it is in the {other} set)" if index.holds(validation_id, other)
+                     else scorer.validation_changes.hint(which, validation_id, "removed"))
+            raise NotFound(f"trajectory {validation_id!r} is not in the {which} validation set{where}")
         if which == "positive" and index.n_trajectories("positive") == 1:
             raise EmptyIndex("refusing to remove the last positive validation trajectory (scores need one)")
         with _no_way_back(scorer, f"removing {validation_id!r} from the {which} validation set") as changed:
             n_removed = index.remove(validation_id, which)
             changed.set()
+            scorer.validation_changes.note(which, validation_id, "removed")
             pos, neg = live.recompute(scorer.pairs.vectors, index, which, *scorer.pairs.maxes())
             scorer.pairs.replace_maxes(pos, neg)
         return validation_id, n_removed, scorer.pairs.n

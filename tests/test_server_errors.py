@@ -37,7 +37,7 @@ def test_bad_inputs_get_status_codes(server, artefacts):
     assert _code(c.finish, "nope") == S.NOT_FOUND
     assert _code(c.remove_validation, "nope") == S.NOT_FOUND
     assert _code(c.list_trajectories, page_token="x") == S.INVALID_ARGUMENT
-    assert _code(c.rerank, "no_such_archive.zarr") == S.INVALID_ARGUMENT  # under --archive-root, missing
+    assert _code(c.rerank, "no_such_archive.zarr") == S.NOT_FOUND  # under --archive-root, missing
     assert _code(c.rerank, "/no/such/archive.zarr") == S.PERMISSION_DENIED  # outside the roots
     assert _code(c.add_validation, "v", np.zeros((3, 4)), np.zeros((3, 2))) == S.INVALID_ARGUMENT
     # finished trajectories take no new steps
@@ -516,7 +516,7 @@ def test_ids_too_long_or_with_control_characters_are_invalid_argument(server, ar
     # any other long message (here a path) is cut to fit the trailers, so the status is the error's own
     with pytest.raises(grpc.RpcError) as e:
         c.rerank("y" * 20_000 + ".zarr")
-    assert e.value.code() == bad and "bytes cut" in e.value.details()
+    assert e.value.code() == grpc.StatusCode.NOT_FOUND and "bytes cut" in e.value.details()
     # an id a store held before ids were checked can still be streamed to, fetched, finished and discarded
     import qoq.server.core as core
 

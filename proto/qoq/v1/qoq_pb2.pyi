@@ -275,7 +275,7 @@ class GetInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class GetInfoResponse(_message.Message):
-    __slots__ = ("config_hash", "policy", "layers", "proj_dim", "dim", "obs_dim", "action_dim", "history", "n_positive_vectors", "n_negative_vectors", "n_positive_trajectories", "n_negative_trajectories", "n_stored_pairs", "n_trajectories", "n_open_trajectories", "budget", "checkpoint", "obs_keys", "n_discarded_trajectories", "obs_keys_default", "index_search", "max_queue", "max_batch")
+    __slots__ = ("config_hash", "policy", "layers", "proj_dim", "dim", "obs_dim", "action_dim", "history", "n_positive_vectors", "n_negative_vectors", "n_positive_trajectories", "n_negative_trajectories", "n_stored_pairs", "n_trajectories", "n_open_trajectories", "budget", "checkpoint", "obs_keys", "n_discarded_trajectories", "obs_keys_default", "index_search", "max_queue", "max_batch", "max_message_bytes", "max_pairs_per_call", "rate_limit", "rate_burst", "positive_ids", "negative_ids")
     CONFIG_HASH_FIELD_NUMBER: _ClassVar[int]
     POLICY_FIELD_NUMBER: _ClassVar[int]
     LAYERS_FIELD_NUMBER: _ClassVar[int]
@@ -299,6 +299,12 @@ class GetInfoResponse(_message.Message):
     INDEX_SEARCH_FIELD_NUMBER: _ClassVar[int]
     MAX_QUEUE_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
+    MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MAX_PAIRS_PER_CALL_FIELD_NUMBER: _ClassVar[int]
+    RATE_LIMIT_FIELD_NUMBER: _ClassVar[int]
+    RATE_BURST_FIELD_NUMBER: _ClassVar[int]
+    POSITIVE_IDS_FIELD_NUMBER: _ClassVar[int]
+    NEGATIVE_IDS_FIELD_NUMBER: _ClassVar[int]
     config_hash: str
     policy: str
     layers: _containers.RepeatedScalarFieldContainer[str]
@@ -322,4 +328,10 @@ class GetInfoResponse(_message.Message):
     index_search: str
     max_queue: int
     max_batch: int
-    def __init__(self, config_hash: _Optional[str] = ..., policy: _Optional[str] = ..., layers: _Optional[_Iterable[str]] = ..., proj_dim: _Optional[int] = ..., dim: _Optional[int] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., history: _Optional[int] = ..., n_positive_vectors: _Optional[int] = ..., n_negative_vectors: _Optional[int] = ..., n_positive_trajectories: _Optional[int] = ..., n_negative_trajectories: _Optional[int] = ..., n_stored_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., n_open_trajectories: _Optional[int] = ..., budget: _Optional[int] = ..., checkpoint: _Optional[str] = ..., obs_keys: _Optional[_Iterable[str]] = ..., n_discarded_trajectories: _Optional[int] = ..., obs_keys_default: _Optional[str] = ..., index_search: _Optional[str] = ..., max_queue: _Optional[int] = ..., max_batch: _Optional[int] = ...) -> None: ...
+    max_message_bytes: int
+    max_pairs_per_call: int
+    rate_limit: float
+    rate_burst: float
+    positive_ids: _containers.RepeatedScalarFieldContainer[str]
+    negative_ids: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, config_hash: _Optional[str] = ..., policy: _Optional[str] = ..., layers: _Optional[_Iterable[str]] = ..., proj_dim: _Optional[int] = ..., dim: _Optional[int] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., history: _Optional[int] = ..., n_positive_vectors: _Optional[int] = ..., n_negative_vectors: _Optional[int] = ..., n_positive_trajectories: _Optional[int] = ..., n_negative_trajectories: _Optional[int] = ..., n_stored_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., n_open_trajectories: _Optional[int] = ..., budget: _Optional[int] = ..., checkpoint: _Optional[str] = ..., obs_keys: _Optional[_Iterable[str]] = ..., n_discarded_trajectories: _Optional[int] = ..., obs_keys_default: _Optional[str] = ..., index_search: _Optional[str] = ..., max_queue: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_pairs_per_call: _Optional[int] = ..., rate_limit: _Optional[float] = ..., rate_burst: _Optional[float] = ..., positive_ids: _Optional[_Iterable[str]] = ..., negative_ids: _Optional[_Iterable[str]] = ...) -> None: ...

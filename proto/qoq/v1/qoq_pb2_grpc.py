@@ -28,10 +28,11 @@ if _version_not_supported:
 class ScoringStub:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
-    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full or a trajectory holding more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs it answers were not
-    stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id, an
+    archive path with nothing there), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
+    more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
+    it answers were not stored; never retried: a message over GetInfo.max_message_bytes), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
@@ -100,10 +101,11 @@ class ScoringStub:
 class ScoringServicer:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
-    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full or a trajectory holding more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs it answers were not
-    stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id, an
+    archive path with nothing there), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
+    more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
+    it answers were not stored; never retried: a message over GetInfo.max_message_bytes), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
@@ -113,7 +115,12 @@ class ScoringServicer:
 
     def ScoreStream(self, request_iterator, context):
         """Pairs as they are recorded (usually one trajectory; a stream may carry several): a PairScore for
-        each Pair, in order. An error ends the stream after the answers to the pairs before it. The
+        each Pair, in order. An error ends the stream after the answers to the pairs before it, for every
+        trajectory on it; pairs sent after the failing one (of its other trajectories) may have been stored
+        without an answer. To go on, resend each trajectory from its first unanswered step on a new stream:
+        stored steps come back as duplicates (or ask GetTrajectory for its n_pairs). Back-pressure
+        (RESOURCE_EXHAUSTED) ends a stream the same way: keep fewer pairs in flight than GetInfo.max_queue / 2
+        per trajectory (a teleop station waits for each answer; a replay keeps a window of 8-64). The
         server sends initial metadata "qoq-accepted: 1" as soon as it accepts the stream (before any
         pair), so a client may wait for it to learn of a rejection (UNAUTHENTICATED: a trailers-only
         status) before writing.
@@ -129,7 +136,8 @@ class ScoringServicer:
         raise NotImplementedError('Method not implemented!')
 
     def FinishTrajectory(self, request, context):
-        """Waits for the trajectory's queued pairs; after it, the trajectory takes no new steps.
+        """Waits for the trajectory's queued pairs; after it, the trajectory takes no new steps. A take that is
+        not to be kept is DiscardTrajectory'd instead (one left open stays in the ranking).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -251,10 +259,11 @@ def add_ScoringServicer_to_server(servicer, server):
 class Scoring:
     """Status codes: INVALID_ARGUMENT (bad shapes, NaN/Inf, empty ids, negative or out-of-order steps,
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
-    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: message over the size limit,
-    queue full or a trajectory holding more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs it answers were not
-    stored), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id, an
+    archive path with nothing there), FAILED_PRECONDITION (empty
+    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
+    more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
+    it answers were not stored; never retried: a message over GetInfo.max_message_bytes), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
