@@ -86,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except Exception as e:
         _close_bars()
+        interrupt = _interrupt_under(e)
+        if interrupt is not None:  # (Ctrl-C inside numba's compiled code, robosuite's: a SystemError around it)
+            return _interrupted(name, interrupt)
         archive = sys.modules.get("qoq.client.archive")
         if archive is not None and isinstance(e, archive.ArchiveError):
             print(f"qoq {name}: error: {e}", file=sys.stderr)
@@ -97,14 +100,31 @@ def main(argv: list[str] | None = None) -> int:
         raise
     except KeyboardInterrupt as e:
         _close_bars()
-        import signal
+        return _interrupted(name, e)
 
-        signum = getattr(e, "signum", None)  # (qoq.indexer.errors.Terminated: a SIGTERM / SIGHUP)
-        try:
-            print(f"qoq {name}: interrupted" + (f" ({signal.Signals(signum).name})" if signum else ""), file=sys.stderr)
-        except OSError:  # (a SIGHUP: the terminal is gone)
-            pass
-        return 128 + signum if signum else 130
+
+def _interrupt_under(e: BaseException) -> KeyboardInterrupt | None:
+    """The interrupt an error was raised from, if any: a C extension that a Ctrl-C reached mid-call (numba's
+    dispatcher under robosuite's controllers) turns it into ``SystemError: ... returned a result with an
+    exception set``, the interrupt its cause -- a traceback and exit 1 where a Ctrl-C ends with exit 130."""
+    seen: set[int] = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def _interrupted(name: str, e: KeyboardInterrupt) -> int:
+    import signal
+
+    signum = getattr(e, "signum", None)  # (qoq.indexer.errors.Terminated: a SIGTERM / SIGHUP)
+    try:
+        print(f"qoq {name}: interrupted" + (f" ({signal.Signals(signum).name})" if signum else ""), file=sys.stderr)
+    except OSError:  # (a SIGHUP: the terminal is gone)
+        pass
+    return 128 + signum if signum else 130
 
 
 if __name__ == "__main__":

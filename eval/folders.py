@@ -38,7 +38,7 @@ def hold_folder(out: Path, flag: str = "--out") -> Iterator[None]:
     except ImportError:  # (no flock here: nothing to hold)
         yield
         return
-    fd = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    fd, held = os.open(out / LOCK, os.O_RDWR | os.O_CREAT, 0o644), False
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -48,6 +48,12 @@ def hold_folder(out: Path, flag: str = "--out") -> Iterator[None]:
                                "wait for it to end, or use another folder") from None
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
+        held = True
         yield
     finally:
+        if held:  # (the pid of a run that ended stayed in the file, read as a run still writing)
+            try:
+                os.ftruncate(fd, 0)
+            except OSError:
+                pass
         os.close(fd)
