@@ -84,6 +84,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     pp.add_argument("--no-resume", action="store_true",
                     help="run every seed again (default: a rerun in --out takes the seeds an interrupted run of the "
                          "same settings, data and code finished, from OUT/progress/)")
+    pp.add_argument("--replace", action="store_true",
+                    help="let a run of other settings replace the finished results in --out (refused without it; "
+                         "more --seeds of the same settings extend a run and need no --replace)")
     pp.add_argument("--failure-mix", type=_mix, default=None, metavar="MODE=SHARE,...", help=_MIX_HELP)
     pp.add_argument("--budget", type=positive_int, default=None,
                     help="trajectories each curation method keeps (default: as many as the training set holds "
@@ -178,16 +181,24 @@ def cmd_make_paired(a: argparse.Namespace) -> int:
 
     out = Path(a.out)
     stem = out.with_suffix("") if out.suffix == ".zarr" else out
+    from .offline import _note, _store_summary
+
     for path in (out, f"{stem}_validation.zarr", f"{stem}_validation_grasp_move.zarr"):
         check_replaceable(path)  # before minutes of recording
+    if out.is_dir() and any(out.iterdir()):  # (a rerun replaced the recording without the note import gives)
+        _note(f"{out} holds a recording ({_store_summary(str(out))}): this run will replace it and its validation "
+              "stores")
     check_stats_replaceable(f"{stem}_stats.json")  # (a user's file of that name was deleted)
     Path(f"{stem}_stats.json").unlink(missing_ok=True)  # it describes the stores: gone until they are rewritten
     train, val, stats = make_paired(a.pairs, a.validation, a.seed, progress=True, return_stats=True,
                                     failure_mix=a.failure_mix or BAD_MODE_MIX)
     write_recording({"train": out, "validation": f"{stem}_validation.zarr", "validation_grasp_move":
                      f"{stem}_validation_grasp_move.zarr", "stats": f"{stem}_stats.json"}, train, val, stats, a.seed, a.task)
-    print(f"wrote {out} ({len(train)} demos: {sum(bool(t.success) for t in train)} successful), "
-          f"{stem}_validation.zarr ({len(val)}), {stem}_validation_grasp_move.zarr; scripted good demos "
+    modes = ", ".join(f"{m} {v['count']}" for m, v in stats.get("modes", {}).items() if m != "good" and v.get("count"))
+    print(f"wrote {out} ({len(train)} demos: {sum(bool(t.success) for t in train)} successful; bad demos by "
+          f"failure mode: {modes or 'none'}), {stem}_validation.zarr ({len(val)}), "
+          f"{stem}_validation_grasp_move.zarr (the same demos cut to their grasp-and-move part, with the "
+          f"observations before the cut as their context) and {stem}_stats.json; scripted good demos "
           f"succeed {100 * stats['scripted_success_rate']:.1f} % on the first try, bad demos fail "
           f"{100 * stats['bad_failure_rate']:.1f} %")
     return 0
@@ -201,6 +212,7 @@ def cmd_paper(a: argparse.Namespace) -> int:
     if not _require_sim("eval paper"):
         return 3
     from qoq.eval.experiment import PaperConfig, Runner, check_paper_out
+    from qoq.eval.paper_config import settings_replaced
     from qoq.indexer.featurize import check_proj_dim
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -221,6 +233,14 @@ def cmd_paper(a: argparse.Namespace) -> int:
         check_proj_dim(k, d, "--ks:")
     cfg = dataclasses.replace(cfg, ablation_ks=ks)
     check_paper_out(Path(a.out))  # before minutes of recording: no user's folder is written into
+    replaced = settings_replaced(Path(a.out), cfg)
+    if replaced and not a.replace:  # (a typo'd flag deleted an hour's results, and the recording, without a word)
+        print(f"qoq eval paper: error: {a.out} holds the finished results of a run with other settings "
+              f"({'; '.join(replaced)}): this run would replace them. Pass --replace to do so, or another --out",
+              file=sys.stderr)
+        return 2
+    if replaced:
+        print(f"note: replacing the results in {a.out} ({'; '.join(replaced)})", file=sys.stderr)
     t0 = time.perf_counter()
     from qoq.eval.folders import hold_folder
 

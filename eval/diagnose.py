@@ -206,8 +206,10 @@ def _pct(x: float | None) -> str:
 
 def format_diagnosis(out: dict) -> str:
     modes = sorted(out["modes"])
-    lines = [f"budget {out['budget']}; training trajectories by mode: {out['modes']}; of the checkpoints of "
-             f"training_id {out.get('training_id', 'unknown (a run before it was recorded)')}", "",
+    lines = [f"budget {out['budget']}; training trajectories by mode: {_counts(out['modes'])}; scored with "
+             f"{out.get('checkpoint', 'the all-data checkpoint')} (training_id "
+             f"{out.get('training_id', 'unknown (a run before it was recorded)')}). Mean rank: 1 = the best "
+             "score, so a failure mode ranked well is one the variant mistakes for success.", "",
              "| variant | curation accuracy | kept bad demos by mode | mean rank by mode |", "|---|---|---|---|"]
     for name, v in out["variants"].items():
         if "skipped" in v:
@@ -215,7 +217,7 @@ def format_diagnosis(out: dict) -> str:
             continue
         bad = {m: c for m, c in v["kept_by_mode"].items() if m != "good"}
         ranks = ", ".join(f"{m} {_num(v['mean_rank_by_mode'].get(m), '.0f')}" for m in modes)
-        lines.append(f"| {name} | {_pct(v['curation_accuracy'])} | {bad or 'none'} | {ranks} |")
+        lines.append(f"| {name} | {_pct(v['curation_accuracy'])} | {_counts(bad) or 'none'} | {ranks} |")
     if out.get("phases"):
         lines += ["", "Pair scores by phase of the demo (default variant; reach: before the grasp, carry: grasp to "
                   "release; plot: plots/score_by_phase.png):", "", *phase_table(out["phases"])]
@@ -230,9 +232,14 @@ def format_diagnosis(out: dict) -> str:
             succ = (f"{100 * sr['all_data']:.0f} / {100 * sr['qoq']:.0f} / {100 * sr['behavior_retrieval']:.0f} % "
                     f"({sr['rollouts']} rollouts, seed {sr['seed']})") if sr else "not rolled out"
             lines.append(f"| {v['description']} (seed {v.get('seed', 0)}) | {v['train_steps']} | "
-                         f"{_pct(v['curation_accuracy'])} | {bad or 'none'} | {ranks} | {succ} |")
+                         f"{_pct(v['curation_accuracy'])} | {_counts(bad) or 'none'} | {ranks} | {succ} |")
         lines += _across_seeds(out["retrained"])
     return "\n".join(lines)
+
+
+def _counts(by_mode: dict) -> str:
+    """``toss 3, drop 1`` (the table showed Python's ``{'toss': 3, 'drop': 1}``)."""
+    return ", ".join(f"{m} {n}" for m, n in by_mode.items())
 
 
 def _across_seeds(retrained: dict) -> list[str]:

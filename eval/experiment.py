@@ -71,6 +71,11 @@ class Runner:
                                 "positive set): recording the demos again", d, "s" if len(failed) > 1 else "",
                                 ", ".join(failed))
                     fresh = True
+        if not fresh:
+            log.info("reusing the demos recorded in %s (its stats.json matches --pairs, --validation, the seed and the "
+                     "failure mix)", d)
+        elif stats_path.exists():
+            log.info("recording the demos again: those in %s were recorded for other settings", d)
         if fresh:  # results of another recording go first: a rerun stopped now must not leave them beside it
             check_paired_dir(d)  # (what write_paired will replace, checked before anything goes)
             for name in ("results.json", "results.md", *DIAGNOSIS):
@@ -86,7 +91,7 @@ class Runner:
     def train(self, trajs: Sequence[Trajectory], tag: str, seed: int, masks: Sequence[np.ndarray] | None = None) -> Path:
         policy = build(self.cfg.policy, seed=seed, **self.cfg.policy_kwargs())
         tc = TrainConfig(steps=self.cfg.train_steps, batch_size=self.cfg.batch_size, lr=self.cfg.lr, seed=seed)
-        res = train_policy(policy, trajs, tc, progress=self.progress, pair_masks=masks)
+        res = train_policy(policy, trajs, tc, progress=self.progress, pair_masks=masks, desc=f"train {tag} (seed {seed})")
         path = self.out / "checkpoints" / f"{tag}_seed{seed}.pt"
         save_checkpoint(policy, path, {"tag": tag, "seed": seed, "first_loss": res.first, "last_loss": res.last,
                                        "training_id": self.cfg.training_id()})
@@ -108,13 +113,14 @@ class Runner:
                 from .rollout import RolloutPool
 
                 self._pool = RolloutPool(self.cfg.rollout_workers, self.cfg.task)
-            return self._pool.run(str(ckpt), seeds, self.cfg.rollout_horizon, record, self.progress)
+            return self._pool.run(str(ckpt), seeds, self.cfg.rollout_horizon, record, self.progress,
+                                  desc=f"rollouts {ckpt.stem}")
         from qoq.indexer.policies import load_checkpoint
 
         from .rollout import rollout
 
         return rollout(load_checkpoint(ckpt), self.env, seeds, progress=self.progress, record=record,
-                       horizon=self.cfg.rollout_horizon)
+                       horizon=self.cfg.rollout_horizon, desc=f"rollouts {ckpt.stem}")
 
     def engine(self, ckpt: Path, validation: Sequence[Trajectory], layers: Sequence[str] | None = None,
                proj_dim: int | None | str = "default", negative: Sequence[Trajectory] = (), seed: int = 0) -> Engine:
@@ -211,8 +217,9 @@ class Runner:
             "ablations": ablations,
             "per_seed": per_seed,
             "timings_s": {**self.timings, "total": time.perf_counter() - t_start},
+            "provenance": seed_files.provenance(),
         }
-        if done:  # (seeds of an interrupted earlier run: their wall time was spent then)
+        if done:  # (seeds of an earlier run, interrupted or not: their wall time was spent then)
             results["resumed"] = {"seeds": sorted(done), "timings_s": {
                 k: sum(r.timings.get(k, 0.0) for r in done.values()) for k in sorted({k for r in done.values() for k in r.timings})}}
         (self.out / "results.md").unlink(missing_ok=True)  # (a stop between the two left the old one beside it)
@@ -220,7 +227,7 @@ class Runner:
         from .report import write_report
 
         write_report(self.out, results, train, score_dump)
-        seed_files.clear(self.out, cfg.seeds, key or None)
+        seed_files.clear(self.out, key or None)
         return results
 
     def _seed(self, seed: int, train: list[Trajectory], val_full: list[Trajectory], val_gm: list[Trajectory],
@@ -273,6 +280,8 @@ class Runner:
         out = seed_files.SeedResult(seed, record, rankings, {})
         if seed == 0:
             t0 = time.perf_counter()
+            log.info("seed 0: ablations (rollouts as validation, pair-wise selection, layers, k, budget sweep%s)",
+                     ", each trained and rolled out" if self.cfg.ablation_success else "")
             # rollouts as validation: the all-data policy's own episodes, from initialisations that no
             # method is evaluated on
             val_rollouts = self.success(ckpt, seed, record=True, validation=True)

@@ -133,3 +133,31 @@ def _paper_folder(out: Path) -> bool:
     except InvalidInput:
         return False
     return True
+
+
+NOT_REPLACING = ("seeds", "rollout_workers")  # (more seeds extend a run; workers change no number)
+
+
+def settings_replaced(out: Path, cfg: PaperConfig) -> list[str]:
+    """The settings in which ``cfg`` differs from the finished run in ``out`` (its results.json), as ``name: was ->
+    now``: a run of other settings replaces its results (and, for another recording, its demos). Empty for a new
+    folder, an unfinished run, or a run of these settings (with other seeds: it is extended)."""
+    try:
+        was = json.loads((out / "results.json").read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    if not isinstance(was, dict):
+        return []
+    now = json.loads(json.dumps(asdict(cfg), default=list))  # (tuples as results.json holds them: lists)
+    show = {"n_validation": "validation", "data_seed": "seed", "ablation_ks": "ks",
+            "ablation_success": "ablation training (--no-ablation-training)"}
+    return [f"{show.get(k, k.replace('_', '-'))} {_shown(was.get(k))} -> {_shown(v)}" for k, v in now.items()
+            if k not in NOT_REPLACING and k in was and was[k] != v]
+
+
+def _shown(v: object) -> str:
+    if isinstance(v, list) and v and all(isinstance(x, list) and len(x) == 2 for x in v):  # (a failure mix)
+        return ",".join(f"{m}={f:g}" for m, f in v)
+    if isinstance(v, list):
+        return ",".join("none" if x is None else str(x) for x in v)
+    return "none" if v is None else str(v)

@@ -4,7 +4,8 @@ the run's settings but the seed count and the rollout workers, the recorded data
 the source of ``qoq.indexer`` and ``qoq.eval``, the versions of torch, numpy, mujoco and robosuite, and the
 device (CPU, or which GPU and CUDA). A rerun in the folder with the same key takes those seeds as they were
 and runs the others; progress of another key is set aside with a word. Once a run's ``results.json`` is
-written its progress goes, but for its own key's seeds past its ``--seeds`` (a longer run may take them)."""
+written the progress of other keys goes; its own stays, so a rerun with more ``--seeds`` runs only the new ones
+and an identical rerun none (every seed was run again: the adopter's walkthrough)."""
 from __future__ import annotations
 
 import hashlib
@@ -49,6 +50,37 @@ def resume_key(cfg: object, stats_path: Path) -> str:
         except metadata.PackageNotFoundError:
             pass
     return h.hexdigest()[:16]
+
+
+def provenance() -> dict:
+    """What a results.json was made by: the command line, QoQ's git commit (and whether its checkout had changes;
+    absent outside a git checkout) and the versions the resume key covers (its hash alone named none of them)."""
+    import subprocess
+    import sys
+
+    import torch
+
+    out: dict = {"command": sys.argv[:], "python": sys.version.split()[0],
+                 "versions": {"torch": torch.__version__, "numpy": np.__version__}}
+    for dist in ("mujoco", "robosuite", "faiss-cpu"):
+        try:
+            out["versions"][dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    out["device"] = (f"cuda {torch.version.cuda} {torch.cuda.get_device_name(0)}" if torch.cuda.is_available()
+                     else "cpu")
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10)
+        if commit.returncode == 0:
+            out["git_commit"] = commit.stdout.strip()
+            status = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                                    capture_output=True, text=True, timeout=10)
+            out["git_changes"] = bool(status.stdout.strip()) if status.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out
 
 
 @dataclass
@@ -108,12 +140,12 @@ def load(out: Path, key: str, seeds: int) -> dict[int, SeedResult]:
     return done
 
 
-def clear(out: Path, seeds: int | None = None, key: str | None = None) -> None:
-    """Remove the progress of every seed; or, once a run of ``seeds`` seeds under ``key`` wrote its results,
-    all but its seeds past ``seeds`` (a longer run of the same key may take them). Never raises: it runs
-    after the results are written."""
+def clear(out: Path, key: str | None = None) -> None:
+    """Remove the progress of every seed; or, once a run under ``key`` wrote its results, all but that key's
+    seeds (a rerun, or a longer one, of the same key takes them). Never raises: it runs after the results are
+    written."""
     d = out / PROGRESS
-    if seeds is None:
+    if key is None:
         shutil.rmtree(d, ignore_errors=True)
         return
     if not d.is_dir():
@@ -126,7 +158,7 @@ def clear(out: Path, seeds: int | None = None, key: str | None = None) -> None:
         if path.name.startswith("seed_") and path.suffix == ".json":
             try:
                 doc = json.loads(path.read_text())
-                stays = doc.get("key") == key and int(doc["seed"]) >= seeds
+                stays = doc.get("key") == key and isinstance(doc["seed"], int)
             except (OSError, ValueError, KeyError, TypeError, AttributeError):
                 stays = False
             if stays:

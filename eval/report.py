@@ -23,6 +23,8 @@ PAPER = {
 LABEL = {"qoq": "QoQ", "mean_influence": "Mean influence", "behavior_retrieval": "Behavior Retrieval",
          "random": "Random", "all_data": "All data", "flow_retrieval": "Flow Retrieval",
          "oracle": "Oracle (simulator labels)"}
+COLOR = {"all_data": "C0", "behavior_retrieval": "C1", "mean_influence": "C2", "qoq": "C3", "oracle": "C7",
+         "random": "C8"}  # (one per method in every plot: QoQ was red in one, green in the next)
 
 
 def _pct(ms: dict) -> str:
@@ -90,6 +92,9 @@ def _k_text(results: dict) -> str:
     return f"OPORP k = {k}" + (f" ({n:,} gradient parameters)" if n else "")
 
 
+UNDERTRAINED = 0.8  # an oracle success rate under it: the success columns compare little
+
+
 def _paper(kind: str, m: str) -> str:
     v = PAPER[kind].get(m)
     if v is None:
@@ -127,7 +132,20 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
     for m, r in results["methods"].items():
         lines.append(f"| {LABEL[m]} | {_pct(r['curation_accuracy'])} | {_paper('curation_accuracy', m)} | "
                      f"{_pct(r['success_rate'])} | {_paper('success_rate', m)} |")
-    lines += ["| Flow Retrieval | not run (needs images) | 56.9 ± 0.2 | — | 76.0 |", ""]
+    lines += ["| Flow Retrieval | not run (needs images) | 56.9 ± 0.2 | — | 76.0 |", "",
+              "Curation accuracy is the share of the kept state-action pairs that come from successful demos (the "
+              "pair-wise methods keep pairs, the others whole demos). Observations are the simulator's low-dimensional "
+              "state, not the paper's images; each policy trains for --train-steps gradient steps (the paper: 1,000 "
+              "epochs). QoQ's row scores the policy's default layers"
+              + (" (the transformer's blocks, final LayerNorm and head; the paper's choice, the blocks alone, is a row "
+                 "of the layer ablation)" if cfg.get("policy") == "transformer" else "") + ".", ""]
+    oracle = results["methods"].get("oracle", {}).get("success_rate", {}).get("mean")
+    if oracle is not None and oracle == oracle and oracle < UNDERTRAINED:
+        lines += [f"**Too small to compare success rates:** the oracle's policy, trained on the successful demos "
+                  f"alone, succeeds in {100 * oracle:.0f} % of its rollouts (under {100 * UNDERTRAINED:.0f} %): the "
+                  "policies are undertrained at this size, so their success rates say more about training than "
+                  "about curation, and curation accuracy is the column to read. More --train-steps, --pairs and "
+                  "--rollouts make the success rates count.", ""]
     if "oracle" in results["methods"]:
         lines += ["The oracle is a reference, not a method: it keeps the training demos the simulator labels successful, "
                   f"which no method sees (all {results['n_successful_train_trajectories']} of them, or a random "
@@ -190,10 +208,10 @@ def write_report(out: Path, results: dict, train: Sequence[Trajectory], dump: di
                       for n, v in ab["budget_sweep"].items()]
     t = results["timings_s"]
     lines += ["", "## Wall time", "", ", ".join(f"{k} {v:.0f} s" for k, v in t.items())]
-    if results.get("resumed"):  # (their wall time was spent by the interrupted run)
+    if results.get("resumed"):  # (their wall time was spent by the earlier run)
         r = results["resumed"]
         lines += ["", f"Seed{'s' if len(r['seeds']) > 1 else ''} {', '.join(map(str, r['seeds']))} "
-                      f"came from an interrupted earlier run of the same settings, data and code "
+                      f"came from an earlier run of the same settings, data and code in this folder (progress/) "
                       f"({', '.join(f'{k} {v:.0f} s' for k, v in r['timings_s'].items())} then)."]
     lines += ["",
               "Plots: " + ", ".join(f"[{name}](plots/{name})" for name in written)]
@@ -208,15 +226,19 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
     import matplotlib.pyplot as plt
 
     ms = list(results["methods"])
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.6))
     for a, key, title in ((ax[0], "success_rate", "Policy success rate"), (ax[1], "curation_accuracy", "Curation accuracy")):
         means = [100 * results["methods"][m][key]["mean"] for m in ms]
         stds = [100 * results["methods"][m][key]["std"] for m in ms]
-        a.bar([LABEL[m] for m in ms], means, yerr=stds, capsize=4, color=["C0", "C1", "C2", "C7", "C3", "C8"][: len(ms)])
+        a.bar([LABEL[m] for m in ms], means, yerr=stds, capsize=4, color=[COLOR.get(m, "C9") for m in ms])
+        paper = [(i, PAPER[key][m][0]) for i, m in enumerate(ms) if PAPER[key].get(m) is not None]
+        if paper:  # (the paper's numbers beside ours, as results.md's table has them)
+            a.scatter(*zip(*paper), marker="_", s=500, linewidths=2.5, color="k", zorder=3, label="paper")
+            a.legend(fontsize="small", loc="upper left")
         a.set_ylim(0, 105)
         a.set_ylabel("%")
-        a.set_title(f"{title} (mean ± population std, {len(results['seeds'])} seeds)")
-        a.tick_params(axis="x", rotation=20)
+        a.set_title(f"{title} (mean ± population std, {len(results['seeds'])} seeds)", fontsize="medium")
+        a.set_xticks(range(len(ms)), [LABEL[m] for m in ms], rotation=30, ha="right")  # (20°: labels overlapped)
     fig.tight_layout()
     fig.savefig(plots / "success_and_accuracy.png", dpi=110)
     plt.close(fig)
@@ -224,15 +246,15 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
 
     sweep = results.get("ablations", {}).get("budget_sweep")
     if sweep:
-        fig, a = plt.subplots(figsize=(6, 4))
+        fig, a = plt.subplots(figsize=(8, 4))
         ns = [int(n) for n in sweep]
         for m in next(iter(sweep.values())):
-            a.plot(ns, [100 * sweep[n][m] for n in sweep], marker="o", label=LABEL.get(m, m))
+            a.plot(ns, [100 * sweep[n][m] for n in sweep], marker="o", label=LABEL.get(m, m), color=COLOR.get(m))
         a.axvline(results["budget"], color="k", ls=":", label=f"the run's budget N = {results['budget']}")
         a.set_title("Curation accuracy by budget (seed 0)")
         a.set_xlabel("curation budget N (trajectories)")
         a.set_ylabel("curation accuracy (%)")
-        a.legend()
+        a.legend(fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))  # (beside: it covered QoQ's line)
         fig.tight_layout()
         fig.savefig(plots / "accuracy_vs_budget.png", dpi=110)
         plt.close(fig)

@@ -47,6 +47,7 @@ def rollout(
     record: bool = False,
     horizon: int | None = None,
     stop_on_success: bool = True,
+    desc: str = "rollouts",
 ) -> RolloutResult:
     """Run ``policy`` once from each task initialisation in ``init_seeds``.
 
@@ -64,7 +65,7 @@ def rollout(
     horizon = int(horizon or env.horizon)
     hist = max(1, int(getattr(policy, "history", 1)))
     result = RolloutResult(list(map(int, init_seeds)), [], [])
-    for seed in tqdm(result.init_seeds, desc="rollouts", disable=not progress):
+    for seed in tqdm(result.init_seeds, desc=desc, disable=not progress):
         obs = env.reset(seed)
         window = np.repeat(obs[None], hist, axis=0)
         obs_log, act_log = [], []
@@ -146,7 +147,7 @@ class RolloutPool:
                                          initargs=(task,))
 
     def run(self, checkpoint: str, init_seeds: list[int], horizon: int | None = None, record: bool = False,
-            progress: bool = True) -> RolloutResult:
+            progress: bool = True, desc: str = "rollouts") -> RolloutResult:
         import time
         from concurrent.futures import wait
 
@@ -157,7 +158,7 @@ class RolloutPool:
         chunks = [c for c in chunks if c]
         futures = [self._pool.submit(_worker_run, str(checkpoint), c, horizon, record) for c in chunks]
         parts = {}
-        for f in tqdm(futures, desc="rollouts", disable=not progress, unit="chunk"):
+        for f in tqdm(futures, desc=desc, disable=not progress, unit="chunk"):
             while not wait([f], timeout=0.5).done:  # (timed: a Ctrl-C / SIGTERM the kernel hands to another
                 pass                                  #  thread waited for the chunk)
             r = f.result()

@@ -38,7 +38,7 @@ class TrainResult:
 
 def train_policy(policy: QoQPolicy, trajectories: Sequence[Trajectory], cfg: TrainConfig = TrainConfig(),
                  progress: bool = True, device: str | None = None,
-                 pair_masks: Sequence[np.ndarray] | None = None) -> TrainResult:
+                 pair_masks: Sequence[np.ndarray] | None = None, desc: str | None = None) -> TrainResult:
     """Fit the normalisers on the data, then minimise the mean BC loss with AdamW + cosine decay.
 
     ``pair_masks`` (one boolean array per trajectory) trains on a subset of pairs -- pair-wise
@@ -71,7 +71,7 @@ def train_policy(policy: QoQPolicy, trajectories: Sequence[Trajectory], cfg: Tra
     if progress:
         from tqdm import tqdm
 
-        steps = tqdm(steps, desc=f"train {policy.name}", unit="step")
+        steps = tqdm(steps, desc=desc or f"train {policy.name}", unit="step")
     for _ in steps:
         idx = torch.from_numpy(rng.integers(0, len(obs), size=min(cfg.batch_size, len(obs)))).to(dev)
         loss = loss_fn(obs_t[idx], act_t[idx]).mean()

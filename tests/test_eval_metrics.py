@@ -199,7 +199,7 @@ def test_failed_demos_kept_are_counted_by_mode_and_seed():
                                                            "br": {"good": [0, 1], "toss": [1, 0], "wrong_bin": [0, 0]}}
 
 
-def test_make_paired_keeps_each_demos_meta_as_eval_paper_does(tmp_path, monkeypatch):
+def test_make_paired_keeps_each_demos_meta_as_eval_paper_does(tmp_path, monkeypatch, capsys):
     """qoq eval make-paired wrote the stores without their trajectory_meta (which good demo pairs with which
     bad one, the failure mode, init seed, grasp and release steps): with the ids shuffled, the pairing was
     lost (found by a review of the eval harness). Recorded by a stand-in for the scripted expert."""
@@ -232,6 +232,10 @@ def test_make_paired_keeps_each_demos_meta_as_eval_paper_does(tmp_path, monkeypa
     assert stats["trajectory_meta"]["train"] == meta
     cut = zarr.open_group(str(tmp_path / "can_validation_grasp_move.zarr"), mode="r").attrs["trajectory_meta"]
     assert [m["cropped_from_step"] for m in cut.values()] == [2]
+    said = capsys.readouterr()
+    assert "bad demos by failure mode:" in said.out and "can_stats.json" in said.out and "note:" not in said.err
+    assert main(["eval", "make-paired", "--pairs", "2", "--validation", "1", "--out", str(out)]) == 0
+    assert "holds a recording (4 trajectories, with success labels): this run will replace it" in capsys.readouterr().err
 
 
 def test_the_failed_kept_table_reads_per_seed():

@@ -73,6 +73,9 @@ def test_tiny_eval_paper_writes_every_output(tmp_path):
     assert "| rollouts as validation" in md  # its row, or why it was not run (it was left out without a word)
     assert "multi-object real-robot" in md  # the paper's Kendall's W is of another experiment
     assert "no co-training on the validation demos" in md  # (what "Behavior Retrieval" is here)
+    assert "share of the kept state-action pairs" in md and "not the paper's images" in md
+    assert "Too small to compare success rates" in md  # (20 training steps: the oracle's policy fails)
+    assert res["provenance"]["command"] and res["provenance"]["versions"]["torch"]
     for png in ("success_and_accuracy.png", "accuracy_vs_budget.png", "score_distribution.png", "score_curves.png"):
         assert (out / "plots" / png).stat().st_size > 1000
     # the pair-wise ablation also against the whole validation demos (the cut ones hold no reaching)
@@ -362,7 +365,7 @@ def test_diagnose_on_a_tiny_paper_run(tmp_path, capsys):
     assert main(["eval", "paper", "--seeds", "1", "--out", str(out), "--pairs", "3", "--validation", "2",
                  "--rollouts", "1", "--rollout-horizon", "10", "--train-steps", "11", "--br-steps", "10",
                  "--ks", "256", "--width", "32", "--no-ablation-training", "--rollout-workers", "1",
-                 "--proj-dim", "512", "--budget", "2"]) == 0
+                 "--proj-dim", "512", "--budget", "2", "--replace"]) == 0  # (other settings: refused without it)
     assert not [n for n in ("diagnosis.md", "diagnosis.json", "plots/score_by_phase.png") if (out / n).exists()]
     n_params = json.loads((out / "results.json").read_text())["n_gradient_params"]
     assert f"OPORP k = 512 ({n_params:,} gradient parameters)" in (out / "results.md").read_text()

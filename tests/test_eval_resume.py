@@ -2,6 +2,7 @@
 same settings, data and code) and gives the results an uninterrupted run gives."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -48,8 +49,8 @@ def test_seed_files_round_trip_and_other_keys_or_damage_are_run_again(tmp_path, 
         assert sorted(seed_files.load(tmp_path, "key-a", seeds=3)) == [2]
     assert caplog.text.count("unreadable progress") == 3  # (seed 1 twice, seed 0's arrays once)
     seed_files.save(tmp_path, "key-b", _result(3))
-    seed_files.clear(tmp_path, seeds=2, key="key-a")  # a run of 2 seeds wrote its results
-    assert sorted(p.name for p in (tmp_path / "progress").iterdir()) == ["seed_2.json"]  # (past --seeds, its key)
+    seed_files.clear(tmp_path, key="key-a")  # a run of key a wrote its results: its seeds stay, key b's go
+    assert sorted(p.name for p in (tmp_path / "progress").iterdir()) == ["seed_2.json"]
     seed_files.clear(tmp_path)
     assert not (tmp_path / "progress").exists()
 
@@ -67,8 +68,9 @@ def test_clearing_progress_never_raises_on_odd_contents(tmp_path):
     doc["score_arrays"] = {"file": 7, "names": []}
     (d / "seed_5.json").write_text(json.dumps(doc))
     (d / "notes.txt").write_text("mine")
-    seed_files.clear(tmp_path, seeds=2, key="k")
-    assert sorted(p.name for p in d.iterdir()) == ["notes.txt", "seed_1.json", "seed_5.json", "x.npz"]
+    seed_files.clear(tmp_path, key="k")
+    assert sorted(p.name for p in d.iterdir()) == ["notes.txt", "seed_0.json", "seed_0_k.npz", "seed_1.json",
+                                                   "seed_5.json", "x.npz"]
     assert not seed_files.load(tmp_path, "k", seeds=9).get(1)  # (the folder costs nothing)
 
 
@@ -110,8 +112,20 @@ def test_a_paper_run_interrupted_after_a_seed_resumes_with_the_results_of_an_uni
                       budget_fractions=(1.0,), ablation_success=False)
     out = tmp_path / "run"
     whole = Runner(cfg, out, progress=False).run()
-    assert not (out / "progress").exists()  # (gone once results.json is written)
+    assert sorted(p.name for p in (out / "progress").glob("seed_*.json")) == ["seed_0.json", "seed_1.json"]
     real, ran = Runner._seed, []
+
+    def count(self, seed, *a):
+        ran.append(seed)
+        return real(self, seed, *a)
+
+    # a rerun of these settings takes every seed, one with a seed more runs that one alone (each seed ran again)
+    monkeypatch.setattr(Runner, "_seed", count)
+    assert Runner(cfg, out, progress=False).run()["resumed"]["seeds"] == [0, 1] and ran == []
+    more = Runner(dataclasses.replace(cfg, seeds=3), out, progress=False).run()
+    assert ran == [2] and more["resumed"]["seeds"] == [0, 1] and more["seeds"] == [0, 1, 2]
+    seed_files.clear(out)  # (from here: a run interrupted from scratch)
+    ran.clear()
 
     def stop_at_seed_1(self, seed, *a):
         if seed == 1:
@@ -123,11 +137,6 @@ def test_a_paper_run_interrupted_after_a_seed_resumes_with_the_results_of_an_uni
     with pytest.raises(KeyboardInterrupt):
         Runner(cfg, out, progress=False).run()
     assert (out / "progress" / "seed_0.json").is_file() and ran == [0]
-
-    def count(self, seed, *a):
-        ran.append(seed)
-        return real(self, seed, *a)
-
     monkeypatch.setattr(Runner, "_seed", count)
     ran.clear()
     resumed = Runner(cfg, out, progress=False).run()
@@ -142,8 +151,8 @@ def test_a_paper_run_interrupted_after_a_seed_resumes_with_the_results_of_an_uni
     a, b = strip(resumed), strip(whole)
     assert a == b, _diff(a, b)
     assert resumed["resumed"]["seeds"] == [0] and resumed["resumed"]["timings_s"]["train"] > 0
-    assert "Seed 0 came from an interrupted earlier run" in (out / "results.md").read_text()
-    assert not (out / "progress").exists()
+    assert "Seed 0 came from an earlier run" in (out / "results.md").read_text()
+    assert sorted(p.name for p in (out / "progress").glob("seed_*.json")) == ["seed_0.json", "seed_1.json"]
     ran.clear()
     Runner(cfg, out, progress=False, resume=False).run()  # (--no-resume)
     assert ran == [0, 1]
