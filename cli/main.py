@@ -4,6 +4,7 @@ indexer, server, client and eval together (each subcommand imports its part lazi
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 def _offline(sub: argparse._SubParsersAction) -> None:
@@ -65,8 +66,24 @@ def _close_bars() -> None:
             pass
 
 
+LOG_BAR_S = "30"  # seconds between a progress bar's lines when stderr is a log, not a terminal
+
+
+def _quiet_bars_in_logs() -> None:
+    """A progress bar redraws in place on a terminal; into a log file each redraw is a line: a 9-minute
+    ``qoq eval paper`` wrote 170 KB of them (the eval walkthrough). Off a terminal, a bar writes at most every
+    30 s (tqdm's TQDM_MININTERVAL, unless it is set)."""
+    try:
+        tty = sys.stderr.isatty()
+    except (AttributeError, ValueError):
+        tty = False
+    if not tty:
+        os.environ.setdefault("TQDM_MININTERVAL", LOG_BAR_S)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _quiet_bars_in_logs()
     from qoq.indexer.errors import QoQError
 
     from .interrupts import terminate_as_interrupt

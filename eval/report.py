@@ -1,6 +1,7 @@
 """``results.md`` (the tables, beside the paper's numbers) and PNG plots for ``qoq eval paper``."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Sequence
 
@@ -261,12 +262,22 @@ def _plots(plots: Path, results: dict, train: Sequence[Trajectory], dump: dict) 
         written.append("accuracy_vs_budget.png")
 
     if dump:
-        written += score_plots(plots, train, dump["pair_scores"], budget=results["budget"])
+        written += score_plots(plots, train, dump["pair_scores"], budget=results["budget"],
+                               modes=_recorded_modes(plots.parent))
     return written
 
 
+def _recorded_modes(out: Path) -> dict[str, str]:
+    """Each training demo's recorded mode (``good``, ``toss``, ...), from the run's ``data/stats.json``."""
+    try:
+        meta = json.loads((out / "data" / "stats.json").read_text())["trajectory_meta"]["train"]
+        return {t: str(m["mode"]) for t, m in meta.items() if isinstance(m, dict) and "mode" in m}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
 def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarray, n_curves: int = 4,
-                budget: int | None = None) -> list[str]:
+                budget: int | None = None, modes: dict[str, str] | None = None) -> list[str]:
     """Histogram of trajectory scores (good vs bad, the cut at ``budget``: default, the paper's) and
     per-step score curves of a few of each; the names of the files written."""
     import matplotlib
@@ -294,13 +305,18 @@ def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarra
 
     per = dict(zip([t.trajectory_id for t in train], split_by_trajectory(pair_scores, [len(t) for t in train])))
     fig, a = plt.subplots(figsize=(7, 4))
+    styles = ["-", "--", ":", "-."]
     for ok, color in ((True, "C2"), (False, "C3")):
-        ids = [t.trajectory_id for t in train if bool(t.success) == ok][:n_curves]
-        for i, tid in enumerate(ids):
+        picked = _curves(train, ok, n_curves, modes or {})
+        shown = list(dict.fromkeys(m for _, m in picked))
+        for tid, mode in picked:
             s = per[tid]
-            a.plot(np.cumsum(s) / np.arange(1, len(s) + 1), color=color, alpha=0.8,
-                   label=("successful" if ok else "failed") if i == 0 else None)
-            a.plot(s, color=color, alpha=0.15)
+            first = next(t for t, m in picked if m == mode) == tid
+            name = "successful" if ok else f"failed: {mode}" if mode else "failed"
+            ls = "-" if ok else styles[shown.index(mode) % len(styles)]
+            a.plot(np.cumsum(s) / np.arange(1, len(s) + 1), color=color, alpha=0.8, ls=ls,
+                   label=name if first else None)
+            a.plot(s, color=color, alpha=0.15, ls=ls)
     a.set_xlabel("step")
     a.set_ylabel("pair score (faint) / running mean")
     a.set_title("Per-step QoQ scores of a few trajectories")
@@ -309,6 +325,22 @@ def score_plots(plots: Path, train: Sequence[Trajectory], pair_scores: np.ndarra
     fig.savefig(plots / "score_curves.png", dpi=110)
     plt.close(fig)
     return ["score_distribution.png", "score_curves.png"]
+
+
+def _curves(train: Sequence[Trajectory], ok: bool, n: int, modes: dict[str, str]) -> list[tuple[str, str | None]]:
+    """Up to ``n`` (trajectory id, failure mode) of the demos labelled ``ok``, the recorded modes taken in turn
+    (the first ``n`` in store order could all be of one mode, unnamed: the eval walkthrough)."""
+    by_mode: dict[str | None, list[str]] = {}
+    for t in train:
+        if bool(t.success) == ok:
+            mode = modes.get(t.trajectory_id)
+            by_mode.setdefault(None if ok or mode == "good" else mode, []).append(t.trajectory_id)
+    out: list[tuple[str, str | None]] = []
+    while len(out) < n and any(by_mode.values()):
+        for mode, ids in by_mode.items():
+            if ids and len(out) < n:
+                out.append((ids.pop(0), mode))
+    return out
 
 
 def _mix_text(mix, modes: dict | None = None) -> str:

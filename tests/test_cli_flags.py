@@ -137,3 +137,17 @@ def test_featurizer_threads_on_a_one_cpu_machine_where_auto_starts_no_child_are_
                  "--featurizer-threads", "2"]) == 2
     assert "no child with this 1-CPU machine, where --featurizer-process auto starts none" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+
+
+def test_progress_bars_write_a_line_at_most_every_30_s_into_a_log(tmp_path, monkeypatch):
+    """Off a terminal each redraw of a bar is a line: a 9-minute `qoq eval paper` wrote 170 KB of them into its
+    log (the eval walkthrough). A user's own TQDM_MININTERVAL is kept."""
+    import os
+
+    monkeypatch.setenv("TQDM_MININTERVAL", "1")
+    monkeypatch.delenv("TQDM_MININTERVAL")  # (recorded, so the test leaves the variable as it found it)
+    assert main(["rank", "--index", str(tmp_path / "no"), "--archive", str(tmp_path / "no")]) == 2  # (stderr: captured)
+    assert os.environ["TQDM_MININTERVAL"] == "30"
+    monkeypatch.setenv("TQDM_MININTERVAL", "2")
+    assert main(["rank", "--index", str(tmp_path / "no"), "--archive", str(tmp_path / "no")]) == 2
+    assert os.environ["TQDM_MININTERVAL"] == "2"

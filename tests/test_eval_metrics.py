@@ -246,3 +246,30 @@ def test_the_failed_kept_table_reads_per_seed():
     rows = _failed_kept_table({"failed_kept_by_mode": {"qoq": {"toss": [2, 1]}},
                                "data": {"modes": {"toss": {"count": 2}}}})
     assert "| Method | toss (of 2), per seed |" in rows and "| QoQ | 2, 1 |" in rows
+
+
+def test_the_score_curves_take_the_failure_modes_in_turn(tmp_path):
+    """The curves were the first 4 failed demos in store order, often of one mode, unnamed (the eval
+    walkthrough): the modes recorded in data/stats.json are taken in turn and named in the legend."""
+    import json
+
+    import numpy as np
+
+    from qoq.eval.report import _curves, _recorded_modes, score_plots
+    from qoq.indexer.trajectory import Trajectory
+
+    modes = {"g0": "good", "d0": "drop", "d1": "drop", "d2": "drop", "t0": "toss", "w0": "wrong_bin", "g1": "good"}
+    train = [Trajectory(t, np.zeros((4, 3), np.float32), np.zeros((4, 2), np.float32), m == "good") for t, m in modes.items()]
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "stats.json").write_text(json.dumps({"trajectory_meta": {"train": {
+        t: {"mode": m, "pair": 0} for t, m in modes.items()}}}))
+    got = _recorded_modes(tmp_path)
+    assert got == modes and _recorded_modes(tmp_path / "nowhere") == {}
+    assert _curves(train, False, 4, got) == [("d0", "drop"), ("t0", "toss"), ("w0", "wrong_bin"), ("d1", "drop")]
+    assert _curves(train, True, 4, got) == [("g0", None), ("g1", None)]
+    assert _curves(train, False, 2, {}) == [("d0", None), ("d1", None)]  # (no stats: store order, unnamed)
+    (tmp_path / "plots").mkdir()
+    scores = np.linspace(0, 1, sum(len(t) for t in train), dtype=np.float32)
+    assert score_plots(tmp_path / "plots", train, scores, budget=2, modes=got) == ["score_distribution.png",
+                                                                                   "score_curves.png"]
+    assert (tmp_path / "plots" / "score_curves.png").stat().st_size > 1000
