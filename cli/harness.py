@@ -212,7 +212,7 @@ def cmd_paper(a: argparse.Namespace) -> int:
     if not _require_sim("eval paper"):
         return 3
     from qoq.eval.experiment import PaperConfig, Runner, check_paper_out
-    from qoq.eval.paper_config import settings_replaced
+    from qoq.eval.paper_config import seeds_before, settings_replaced
     from qoq.indexer.featurize import check_proj_dim
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -241,6 +241,9 @@ def cmd_paper(a: argparse.Namespace) -> int:
         return 2
     if replaced:
         print(f"note: replacing the results in {a.out} ({'; '.join(replaced)})", file=sys.stderr)
+    elif (before := seeds_before(Path(a.out)) or 0) > a.seeds:
+        print(f"note: {a.out} holds the results of {before} seeds; this run rewrites them with seeds 0..{a.seeds - 1} "
+              f"(the other seeds stay in {a.out}/progress/: --seeds {before} takes them back)", file=sys.stderr)
     t0 = time.perf_counter()
     from qoq.eval.folders import hold_folder
 

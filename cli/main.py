@@ -77,7 +77,7 @@ def _quiet_bars_in_logs() -> None:
         tty = sys.stderr.isatty()
     except (AttributeError, ValueError):
         tty = False
-    if not tty:
+    if not tty and "tqdm" not in sys.modules:  # (tqdm reads it when first imported: later it would only leak)
         os.environ.setdefault("TQDM_MININTERVAL", LOG_BAR_S)
 
 
@@ -99,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except (QoQError, OSError) as e:  # OSError: missing/unwritable paths, a file where a folder goes, ...
         _close_bars()
+        interrupt = _interrupt_under(e)
+        if interrupt is not None:  # (an OSError a C extension raised around a Ctrl-C)
+            return _interrupted(name, interrupt)
         print(f"qoq {name}: error: {e}", *getattr(e, "__notes__", ()), file=sys.stderr)
         return 2
     except Exception as e:

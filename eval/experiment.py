@@ -75,7 +75,7 @@ class Runner:
             log.info("reusing the demos recorded in %s (its stats.json matches --pairs, --validation, the seed and the "
                      "failure mix)", d)
         elif stats_path.exists():
-            log.info("recording the demos again: those in %s were recorded for other settings", d)
+            log.info("recording the demos again: those in %s are of other settings, incomplete or out of date", d)
         if fresh:  # results of another recording go first: a rerun stopped now must not leave them beside it
             check_paired_dir(d)  # (what write_paired will replace, checked before anything goes)
             for name in ("results.json", "results.md", *DIAGNOSIS):
@@ -235,7 +235,8 @@ class Runner:
         """Train on all data, score, curate by every method, train on each curation and roll it out; seed 0
         also runs the ablations."""
         cfg, before = self.cfg, dict(self.timings)
-        log.info("seed %d: training on all data", seed)
+        log.info("seed %d (seeds 0..%d): training on all data, then %d curated sets, each trained and rolled out", seed,
+                 self.cfg.seeds - 1, len([m for m in METHODS if m != "all_data"]))
         t0 = time.perf_counter()
         ckpt = self.train(train, "all_data", seed)
         self._tick("train", t0)

@@ -152,7 +152,25 @@ def settings_replaced(out: Path, cfg: PaperConfig) -> list[str]:
     show = {"n_validation": "validation", "data_seed": "seed", "ablation_ks": "ks",
             "ablation_success": "ablation training (--no-ablation-training)"}
     return [f"{show.get(k, k.replace('_', '-'))} {_shown(was.get(k))} -> {_shown(v)}" for k, v in now.items()
-            if k not in NOT_REPLACING and k in was and was[k] != v]
+            if k not in NOT_REPLACING and k in was and not _same(k, was[k], v)]
+
+
+def seeds_before(out: Path) -> int | None:
+    """How many seeds the finished run in ``out`` holds (None: none there)."""
+    try:
+        seeds = json.loads((out / "results.json").read_text())["seeds"]
+        return len(seeds) if isinstance(seeds, list) else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _same(key: str, was: object, now: object) -> bool:
+    if key == "failure_mix" and isinstance(was, list) and isinstance(now, list):  # (modes of share 0 aside, as the
+        try:                                                                     #  recording's check takes them)
+            return _same_mix(format_failure_mix(tuple(map(tuple, was))), tuple(map(tuple, now)))
+        except (TypeError, ValueError):
+            return False
+    return was == now
 
 
 def _shown(v: object) -> str:

@@ -90,7 +90,8 @@ class ValidationIndex:
         return self._sets[which].index.ntotal
 
     def trajectories(self, which: str = "positive") -> list[str]:
-        return sorted(self._sets[which].n_rows)
+        with self.lock.read():
+            return sorted(self._sets[which].n_rows)
 
     def holds(self, trajectory_id: str, which: str = "positive") -> bool:
         with self.lock.read():

@@ -85,6 +85,6 @@ def train_policy(policy: QoQPolicy, trajectories: Sequence[Trajectory], cfg: Tra
             raise InvalidInput(f"training diverged: the loss became {result.losses[-1]} at step "
                                f"{len(result.losses)} of {cfg.steps} (lower the learning rate, --lr {cfg.lr:g})")
         if progress and len(result.losses) % 50 == 0:
-            steps.set_postfix(loss=f"{np.mean(result.losses[-50:]):.3f}")
+            steps.set_postfix(loss=f"{np.mean(result.losses[-50:]):.3f}", refresh=False)  # (drawn at the next redraw)
     policy.eval()
     return result

@@ -63,14 +63,15 @@ def info(scorer: "LiveScorer") -> dict:
     eng, index = scorer.engine, scorer.engine.index
     counts = scorer.pairs.counts()
     cfg = eng.featurizer.config
+    # (each set's ids and count from one read of it; not under the scorer's lock, which a validation change holds
+    #  while it rescores the store: GetInfo answers meanwhile)
+    pos_ids, neg_ids = index.trajectories("positive"), index.trajectories("negative")
     return {"config_hash": eng.config_hash, "policy": eng.policy_spec, "layers": list(cfg.layers),
             "proj_dim": cfg.projector.proj_dim or 0, "dim": eng.featurizer.dim, "obs_dim": scorer.obs_dim or 0,
             "action_dim": scorer.action_dim or 0, "history": eng.history, "checkpoint": eng.checkpoint,
             "n_positive_vectors": index.size("positive"), "n_negative_vectors": index.size("negative"),
-            "n_positive_trajectories": index.n_trajectories("positive"),
-            "n_negative_trajectories": index.n_trajectories("negative"),
+            "n_positive_trajectories": len(pos_ids), "n_negative_trajectories": len(neg_ids),
             "budget": scorer.budget if scorer.budget is not None else default_budget(counts["n_trajectories"]),
             "obs_keys": list(index.meta.get("obs_keys") or ()), "obs_keys_default": index.meta.get("obs_keys_default") or "",
             "index_search": index.index_config.describe(), "max_queue": scorer.max_queue,
-            "max_batch": scorer.max_batch, "positive_ids": index.trajectories("positive"),
-            "negative_ids": index.trajectories("negative"), **counts}
+            "max_batch": scorer.max_batch, "positive_ids": pos_ids, "negative_ids": neg_ids, **counts}

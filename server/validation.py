@@ -177,8 +177,9 @@ def remove_validation(scorer: "LiveScorer", which: str, validation_id: str,
         if not index.holds(validation_id, which):
             check_id(validation_id, "validation_id")  # (one stored before ids were checked can still be removed)
             other = next(s for s in SETS if s != which)
-            where = (f" (it is in the {other} set)" if index.holds(validation_id, other)
-                     else scorer.validation_changes.hint(which, validation_id, "removed"))
+            where = scorer.validation_changes.hint(which, validation_id, "removed")  # (first: a retry's answer)
+            if index.holds(validation_id, other):
+                where += f" (an entry of this id is in the {other} set)"
             raise NotFound(f"trajectory {validation_id!r} is not in the {which} validation set{where}")
         if which == "positive" and index.n_trajectories("positive") == 1:
             raise EmptyIndex("refusing to remove the last positive validation trajectory (scores need one)")

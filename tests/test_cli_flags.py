@@ -139,15 +139,21 @@ def test_featurizer_threads_on_a_one_cpu_machine_where_auto_starts_no_child_are_
     assert not (tmp_path / "s").exists()
 
 
-def test_progress_bars_write_a_line_at_most_every_30_s_into_a_log(tmp_path, monkeypatch):
+def test_progress_bars_write_a_line_at_most_every_30_s_into_a_log(trained, tmp_path):
     """Off a terminal each redraw of a bar is a line: a 9-minute `qoq eval paper` wrote 170 KB of them into its
-    log (the eval walkthrough). A user's own TQDM_MININTERVAL is kept."""
+    log (the eval walkthrough). A user's own TQDM_MININTERVAL is kept. (In a process of its own, stderr a pipe:
+    tqdm reads the setting when first imported.)"""
     import os
+    import subprocess
+    import sys
 
-    monkeypatch.setenv("TQDM_MININTERVAL", "1")
-    monkeypatch.delenv("TQDM_MININTERVAL")  # (recorded, so the test leaves the variable as it found it)
-    assert main(["rank", "--index", str(tmp_path / "no"), "--archive", str(tmp_path / "no")]) == 2  # (stderr: captured)
-    assert os.environ["TQDM_MININTERVAL"] == "30"
-    monkeypatch.setenv("TQDM_MININTERVAL", "2")
-    assert main(["rank", "--index", str(tmp_path / "no"), "--archive", str(tmp_path / "no")]) == 2
-    assert os.environ["TQDM_MININTERVAL"] == "2"
+    def draws(**env: str) -> int:
+        base = {k: v for k, v in os.environ.items() if k != "TQDM_MININTERVAL"}
+        r = subprocess.run([sys.executable, "-m", "qoq.cli", "train", "--archive", str(trained / "train.zarr"),
+                            "--policy", "mlp", "--out", str(tmp_path / "q.pt"), "--steps", "1500", "--width", "8"],
+                           capture_output=True, text=True, timeout=300, env={**base, **env})
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r.stderr.count("train mlp")
+
+    assert 1 <= draws() <= 3  # (a bar of 1,500 training steps, drawn at its start and end)
+    assert draws(TQDM_MININTERVAL="0") > 10  # (the user's setting: every redraw)

@@ -19,7 +19,7 @@ def _finished(out, **cfg):
     out.mkdir()
     check_paper_out(out)
     results = {"config": json.loads(json.dumps(dataclasses.asdict(c), default=list)), "training_id": c.training_id(),
-               "methods": {}}
+               "methods": {}, "seeds": list(range(c.seeds))}
     (out / "results.json").write_text(json.dumps(results))
     return (out / "results.json").read_text()
 
@@ -54,3 +54,16 @@ def test_the_same_settings_with_more_seeds_need_no_replace(tmp_path, monkeypatch
     argv = ["eval", "paper", "--out", str(out), "--pairs", "20", "--validation", "4", "--train-steps", "300"]
     assert main([*argv, "--seeds", "3", "--rollout-workers", "1"]) == 0 and len(ran) == 1
     assert "replacing" not in capsys.readouterr().err
+
+
+def test_a_failure_mix_written_otherwise_is_the_same_and_fewer_seeds_get_a_note(tmp_path, monkeypatch, capsys):
+    """`toss=1,drop=0` is the recording `toss` made (modes of share 0 aside): it was refused as other settings. Fewer
+    --seeds rewrote a 2-seed run's results with one, without a word."""
+    out, ran = tmp_path / "run", []
+    _finished(out, pairs=20, n_validation=4, train_steps=300, seeds=2, failure_mix=(("toss", 1.0),))
+    _fake_run(monkeypatch, ran)
+    argv = ["eval", "paper", "--out", str(out), "--pairs", "20", "--validation", "4", "--train-steps", "300"]
+    assert main([*argv, "--seeds", "2", "--failure-mix", "toss=1,drop=0"]) == 0 and len(ran) == 1
+    assert "replacing" not in capsys.readouterr().err
+    assert main([*argv, "--seeds", "1", "--failure-mix", "toss"]) == 0
+    assert "holds the results of 2 seeds; this run rewrites them with seeds 0..0" in capsys.readouterr().err

@@ -147,7 +147,14 @@ def test_a_validation_id_not_in_the_set_is_told_why_only_when_there_is_a_why(ser
     assert e.code() == grpc.StatusCode.NOT_FOUND and "DEADLINE_EXCEEDED" not in e.details()
     pos = list(c.info().positive_ids)
     e = _error(c.remove_validation, pos[0], which="negative")
-    assert e.code() == grpc.StatusCode.NOT_FOUND and "(it is in the positive set)" in e.details()
+    assert e.code() == grpc.StatusCode.NOT_FOUND and "(an entry of this id is in the positive set)" in e.details()
     c.remove_validation(pos[0])
     e = _error(c.remove_validation, pos[0])
     assert e.code() == grpc.StatusCode.NOT_FOUND and "an earlier call removed it" in e.details()
+    # an id in both sets, removed from one: a retry is told first that an earlier call removed it
+    c.score_pairs([("both", i, [0.1 * i] * 5, OK[1]) for i in range(3)])
+    for which in (pb.POSITIVE, pb.NEGATIVE):
+        c.stub.AddValidation(pb.AddValidationRequest(set=which, stored_trajectory_id="both"))
+    c.remove_validation("both")
+    d = _error(c.remove_validation, "both").details()
+    assert d.index("an earlier call removed it") < d.index("(an entry of this id is in the negative set)")

@@ -32,7 +32,8 @@ class ScoringStub:
     archive path with nothing there), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
     more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
-    it answers were not stored; never retried: a message over GetInfo.max_message_bytes), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    it answers were not stored; not back-pressure: a request over GetInfo.max_message_bytes, which no retry
+    passes), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
@@ -105,7 +106,8 @@ class ScoringServicer:
     archive path with nothing there), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
     more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
-    it answers were not stored; never retried: a message over GetInfo.max_message_bytes), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    it answers were not stored; not back-pressure: a request over GetInfo.max_message_bytes, which no retry
+    passes), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
@@ -263,7 +265,8 @@ class Scoring:
     archive path with nothing there), FAILED_PRECONDITION (empty
     positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
     more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
-    it answers were not stored; never retried: a message over GetInfo.max_message_bytes), UNAUTHENTICATED (missing/wrong/revoked token; an open
+    it answers were not stored; not back-pressure: a request over GetInfo.max_message_bytes, which no retry
+    passes), UNAUTHENTICATED (missing/wrong/revoked token; an open
     stream whose token is revoked ends with it at its next pair),
     PERMISSION_DENIED (archive path outside --archive-root), ABORTED (dropped after an earlier step of
     the trajectory failed: resend; a page token from before a validation change: page again), DATA_LOSS (corrupt artefact), UNAVAILABLE (server down or restarting,
