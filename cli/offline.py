@@ -266,7 +266,8 @@ def cmd_index_build(a: argparse.Namespace) -> int:
                            "maxes would cancel (all scores 0); give the failed rollouts, or another split with "
                            "--negative-filter-key")
     if Path(a.out).is_dir() and any(Path(a.out).iterdir()):  # (replaced without a word)
-        _note(f"--out {a.out} is an earlier index: this build will replace it")
+        _note(f"--out {a.out} is an earlier index: this build will replace it (a pair store a server wrote with it "
+              "takes only an index of the same settings: build into a new folder to keep serving that store)")
     extra = checkpoint_extra(a.checkpoint)
     keys = obs_keys_for(a.obs_keys, extra.get("obs_keys"), f"checkpoint {a.checkpoint}", extra.get("obs_keys_default"),
                         a.validation)

@@ -106,8 +106,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.set_defaults(func=cmd_top)
 
 
+SERVE_LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
 def cmd_serve(a: argparse.Namespace) -> int:
+    import logging
+
     from qoq.server.app import ServerConfig, check_security, open_scorer, start
+
+    # warnings and worse on stderr, timestamped (they went through Python's last-resort handler: no time, no level)
+    logging.basicConfig(level=logging.WARNING, format=SERVE_LOG_FORMAT, stream=sys.stderr)
     from qoq.server.pages import keep_freed_memory
 
     sys.setswitchinterval(0.0005)  # many stream threads: hand the GIL over quickly (latency)

@@ -72,6 +72,27 @@ class FeaturizerConfig:
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
+def config_differences(was: dict, now: dict) -> list[str]:
+    """What differs between two :meth:`FeaturizerConfig.to_dict` records, in words (``k 4096 -> 2048``): a config
+    hash alone told an operator nothing of what to rebuild."""
+    def get(d: dict, *keys: str) -> object:
+        for k in keys:
+            d = d.get(k) if isinstance(d, dict) else None
+        return d
+
+    def short(v: object, name: str) -> str:
+        if v is None:
+            return "exact" if name == "k" else "unpadded" if name == "binning" else "(none)"
+        return f"{v[:12]}..." if isinstance(v, str) and len(v) > 16 else str(v)
+
+    rows = (("policy", ("policy",)), ("layers", ("layers",)), ("k", ("projector", "proj_dim")),
+            ("projection seed", ("projector", "seed")), ("binning", ("projector", "binning")),
+            ("checkpoint (digest)", ("checkpoint_digest",)), ("loss", ("loss_kind",)), ("history", ("history",)),
+            ("selected parameters (digest)", ("params_digest",)))
+    return [f"{name} {short(get(was, *keys), name)} -> {short(get(now, *keys), name)}" for name, keys in rows
+            if short(get(was, *keys), name) != short(get(now, *keys), name)]
+
+
 def file_digest(path: str | Path) -> str:
     """sha256 of a checkpoint file, or of a checkpoint folder (e.g. config.json + weights): its files'
     relative paths and contents, in sorted order."""

@@ -319,6 +319,12 @@ class AioRunning:
         await server.start()
         for name in ("", service):
             await hs.set(name, health_pb2.HealthCheckResponse.SERVING)
+
+        async def not_serving() -> None:
+            for name in ("", service):
+                await hs.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+        self.scorer.pairs.on_out_of_service.append(
+            lambda _why: asyncio.run_coroutine_threadsafe(not_serving(), self.loop))
         return server, port, hs
 
     def reload_tokens(self) -> bool:

@@ -134,6 +134,8 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     server.start()
     for name in ("", SERVICE):
         hs.set(name, health_pb2.HealthCheckResponse.SERVING)
+    scorer.pairs.on_out_of_service.append(lambda _why: [hs.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+                                                        for name in ("", SERVICE)])
     return Running(server, scorer, port, hs, auth)
 
 

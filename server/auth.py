@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hmac
 import logging
+import math
 import os
 import threading
 import time
@@ -97,6 +98,18 @@ def _mtime(path: Path) -> tuple[int, int, int] | None:
         return None
 
 
+REJECTED_EVERY_S = 10.0  # seconds between the lines about calls refused for their token
+
+
+def _changes(old: dict[str, str], new: dict[str, str]) -> str:
+    """``: added a; revoked b; new token for c`` (by station name) between two token tables (token -> name)."""
+    was, now = set(old.values()), set(new.values())
+    rotated = sorted(n for n in was & now if {t for t, m in old.items() if m == n} != {t for t, m in new.items() if m == n})
+    parts = [f"{what} {', '.join(names)}" for what, names in (("added", sorted(now - was)), ("revoked", sorted(was - now)),
+                                                              ("new token for", rotated)) if names]
+    return f" ({'; '.join(parts)})" if parts else " (no station changed)"
+
+
 class TokenAuth(grpc.ServerInterceptor):
     """Every call but health checks needs ``authorization: Bearer <token>`` of a known station."""
 
@@ -108,6 +121,7 @@ class TokenAuth(grpc.ServerInterceptor):
         self._checked = time.monotonic()
         self._lock = threading.Lock()
         self.version = 0  # bumped by every reload that replaced the table (see guard)
+        self._rejected = (0, -math.inf, "")  # calls refused for their token since the last line, its time, the last method
 
     @classmethod
     def from_file(cls, path: str | Path, check_every: float = 1.0) -> "TokenAuth":
@@ -125,12 +139,12 @@ class TokenAuth(grpc.ServerInterceptor):
             except InvalidInput as e:
                 log.error("tokens file not reloaded, keeping the previous %d tokens: %s", len(self.tokens), e)
                 return False
-            self.tokens = tokens
+            old, self.tokens = self.tokens, tokens
             self.version += 1
             if self._seen is None:  # (it said "reloaded 0 tokens": a removal looked like an empty file)
                 log.warning("tokens file %s is gone: every station's token is revoked until it is back", self.path)
             else:
-                log.warning("reloaded %d tokens from %s", len(tokens), self.path)
+                log.warning("reloaded %d tokens from %s%s", len(tokens), self.path, _changes(old, tokens))
             return True
 
     def _maybe_reload(self) -> None:
@@ -179,9 +193,26 @@ class TokenAuth(grpc.ServerInterceptor):
                         "Bearer, a space, then the token)")
             return "missing bearer token (metadata 'authorization: Bearer <token>')"
         if self.station(token) is None:
-            log.warning("rejected a call to %s with an unknown or revoked token", handler_call_details.method)
+            self._say_rejected(handler_call_details.method)
             return "invalid token"
         return None
+
+    def _say_rejected(self, method: str) -> None:
+        """A line for a call refused for its token, at most one each REJECTED_EVERY_S seconds, which counts those
+        refused since the line before (a station with a stale token retrying at 50 Hz wrote a line a call: 38 KB
+        per 500 calls)."""
+        with self._lock:
+            quiet, at, _ = self._rejected
+            now = time.monotonic()
+            if now - at < REJECTED_EVERY_S:
+                self._rejected = (quiet + 1, at, method)
+                return
+            self._rejected = (0, now, method)
+        if quiet:
+            log.warning("rejected %d more calls with an unknown or revoked token in the %.0f s since the line before "
+                        "(this one to %s)", quiet + 1, now - at, method)
+        else:
+            log.warning("rejected a call to %s with an unknown or revoked token", method)
 
     def intercept_service(self, continuation, handler_call_details):
         why = self.denial(handler_call_details)

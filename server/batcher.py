@@ -18,6 +18,7 @@ from qoq.indexer.errors import InvalidInput
 from qoq.indexer.history import StreamWindow
 from qoq.indexer.values import LARGE, peak
 
+from .errors import _disk_full
 from .exceptions import Aborted, of_pair
 from .state import _Item, _Traj
 
@@ -85,7 +86,10 @@ class MicroBatcher:
                 elif new:
                     self._commit(new, vecs)
             except BaseException as e:
-                log.exception("micro-batch of %d pairs failed", len(new))
+                if _disk_full(e):  # (not a fault of ours: no traceback; said where the call is refused)
+                    log.debug("micro-batch of %d pairs not stored: %s", len(new), e)
+                else:
+                    log.exception("micro-batch of %d pairs failed", len(new))
                 self._fail(new, e)
             dups = [it for it in items if it.duplicate and not it.future.done()]
             try:
@@ -136,7 +140,8 @@ class MicroBatcher:
                 acts.append(it.action)
                 new.append(it)
         for k, its in failed.items():
-            log.error("trajectory %s: its window could not be rebuilt: %s", its[0].traj.id, broken[k])
+            if not _disk_full(broken[k]):  # (a full disk is said where the call is refused, once per 10 s)
+                log.error("trajectory %s: its window could not be rebuilt: %s", its[0].traj.id, broken[k])
             self._fail(its, broken[k])
         if not new:
             return new, None, None

@@ -17,12 +17,14 @@ import queue
 import threading
 from concurrent.futures import Future
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
 from qoq.indexer.engine import Engine
-from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound
+from qoq.indexer.config import config_differences
+from qoq.indexer.errors import ConfigMismatch, EmptyIndex, InvalidInput, NotFound
 from qoq.indexer.scoring import TrajectoryScore, default_budget, rank_of, rank_trajectories
 from qoq.indexer.trajectory import Trajectory
 
@@ -42,6 +44,19 @@ __all__ = ["Aborted", "LiveScorer", "PairResult", "QueueFull"]
 log = logging.getLogger(__name__)
 
 
+def _what_differs(store_dir: str, engine: Engine) -> str:
+    """How the index a store was written with (its snapshot's record) differs from ``engine``'s, in words."""
+    from qoq.indexer.index import ValidationIndex
+
+    try:
+        was = ValidationIndex.read_meta(Path(store_dir) / "index")["featurizer"]
+    except Exception:  # noqa: BLE001 -- no snapshot, or an unreadable one: the hash alone is said
+        return ""
+    diff = config_differences(was, engine.featurizer.config.to_dict())
+    return (f". The store's index was built with other settings ({'; '.join(diff)}): serve it with an index built "
+            "so (qoq index build with those settings), or give this index a new --store") if diff else ""
+
+
 class LiveScorer(MicroBatcher):
     CLOSE_TIMEOUT = 10.0  # seconds close() waits for the micro-batcher to drain
     def __init__(self, engine: Engine, store_dir: str, max_queue: int = 4096, max_batch: int = 256,
@@ -54,7 +69,10 @@ class LiveScorer(MicroBatcher):
         self.batch_sizes: dict[int, int] = {}
         self.max_queue, self.max_batch, self.budget = max_queue, max_batch, budget
         self.archive_roots = list(archive_roots)   # RerankArchive may read only under these
-        self.store = PairStore(store_dir, engine.config_hash, engine.featurizer.dim, fsync=fsync)
+        try:
+            self.store = PairStore(store_dir, engine.config_hash, engine.featurizer.dim, fsync=fsync)
+        except ConfigMismatch as e:  # (a hash alone: what to rebuild was the operator's guess)
+            raise ConfigMismatch(f"{e}{_what_differs(store_dir, engine)}") from None
         try:
             self.obs_dim = engine.obs_dim or self.store.state.obs_dim
             self.action_dim = engine.action_dim or self.store.state.action_dim

@@ -40,6 +40,25 @@ def _disk_full(e: BaseException) -> bool:
     return isinstance(e, OSError) and e.errno in DISK_FULL
 
 
+DISK_FULL_EVERY_S = 10.0  # seconds between the lines about calls refused for a full disk
+_disk_full_said = [0, -float("inf")]  # calls refused since the last line, its time
+
+
+def say_disk_full(e: OSError) -> None:
+    """A line for a call refused for a full disk, at most one each DISK_FULL_EVERY_S seconds, counting the calls since
+    the line before (every station's retry wrote one, beside a line for each window it could not rebuild)."""
+    import time
+
+    now = time.monotonic()
+    quiet, at = _disk_full_said
+    if now - at < DISK_FULL_EVERY_S:
+        _disk_full_said[0] = quiet + 1
+        return
+    _disk_full_said[:] = [0, now]
+    more = f" ({quiet + 1} calls refused for it in the {now - at:.0f} s since the line before)" if quiet else ""
+    log.error("the store's disk is full: %s%s", e, more)
+
+
 def status_of(e: BaseException) -> grpc.StatusCode:
     if _disk_full(e):  # (INTERNAL, which stations do not retry: the pair was not stored and may be sent again
         return grpc.StatusCode.RESOURCE_EXHAUSTED  # once there is room)
@@ -80,7 +99,7 @@ def _abort(context: grpc.ServicerContext, e: Exception) -> None:
     if named:
         context.set_trailing_metadata(named)
     if _disk_full(e):
-        log.error("the store's disk is full: %s", e)
+        say_disk_full(e)
         full = "a file of its store reached its size limit" if e.errno == errno.EFBIG else "the server's disk is full"
         context.abort(code, details_of(f"{full} ({e}): the pair(s) this error answers were not "
                                        "stored (those answered before it were); send them again once there is room"))

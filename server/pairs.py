@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import secrets
 import threading
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -32,6 +32,8 @@ class ScoredPairs:
         self.store, self.engine = store, engine
         self.lock = threading.RLock()
         self.broken: str | None = None  # why the scorer is out of service (see ``append``)
+        self.on_out_of_service: list[Callable[[str], object]] = []  # (the servers' health checks: NOT_SERVING)
+        store.on_gone = self._store_gone  # (noticed by the store's fold thread: out of service before any call)
         recovery.open_index(store, engine)
         s = recovery.load(store, engine)
         self._vec, self._codes, self._steps, self._pos, self._neg = s.vec, s.codes, s.steps, s.pos, s.neg
@@ -52,10 +54,21 @@ class ScoredPairs:
         """Stop scoring (every later call that scores, changes the store or reads scores -- a ranking, a
         trajectory -- is UNAVAILABLE): memory no longer matches the store, and a restart reads the store
         again. Returns the error to raise."""
+        first = self.broken is None
         self.broken = why
         self._broken_version = secrets.randbits(62) | (1 << 62)  # (see ``version``)
         log.critical(why)
+        if first:
+            for tell in list(self.on_out_of_service):
+                try:
+                    tell(why)
+                except Exception:  # noqa: BLE001 -- a hook must not hide the error it is told of
+                    log.exception("telling of the server out of service failed")
         return Unavailable(why)
+
+    def _store_gone(self, why: str) -> None:
+        if self.broken is None:
+            self.out_of_service(why)
 
     @property
     def n(self) -> int:

@@ -29,6 +29,7 @@ import logging
 import os
 import threading
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -56,6 +57,7 @@ class PairStore(PairColumns):
         """``fsync=True`` flushes every log record to disk before it is acknowledged: durable against
         power loss too, at the cost of one fsync per micro-batch (default: safe against process crashes)."""
         self.fsync = fsync
+        self.on_gone: Callable[[str], object] | None = None  # told once when the fold thread finds the store gone
 
         self.dir = Path(directory).absolute()  # (a relative path broke after a chdir; absolute, not resolved:
         refuse_foreign(self.dir)                 #  a symlink swapped under the server is still noticed)
@@ -290,7 +292,10 @@ class PairStore(PairColumns):
                 else:
                     self.check_present()  # (also when idle: a folder moved away and back is noticed)
             except StoreGone as e:  # (for good: said once, not every interval)
-                log.critical("%s", e)
+                if self.on_gone is not None:  # (the scorer goes out of service, and says so)
+                    self.on_gone(str(e))
+                else:
+                    log.critical("%s", e)
                 return
             except OSError as e:  # (e.g. EACCES, ELOOP on the store's path: said once per errno, not every 0.5 s)
                 if e.errno not in said:

@@ -72,8 +72,15 @@ def test_store_refuses_another_config(artefacts, tmp_path):
     other = build_artefacts(tmp_path / "other", history=2)
     store = tmp_path / "store"
     LiveScorer(Engine.load(artefacts.index), str(store)).close()
-    with pytest.raises(ConfigMismatch):
+    with pytest.raises(ConfigMismatch, match=r"built with other settings \(.*history 1 -> 2") as e:
         LiveScorer(Engine.load(other.index), str(store))
+    assert "checkpoint (digest)" in str(e.value)  # (what to rebuild, not a hash alone: the operations walkthrough)
+    from qoq.indexer.config import config_differences
+
+    a = Engine.load(artefacts.index).featurizer.config.to_dict()
+    assert config_differences(a, {**a, "projector": {**a["projector"], "proj_dim": None}}) == [
+        f"k {a['projector']['proj_dim']} -> exact"]
+    assert config_differences(a, a) == []
     r = subprocess.run([sys.executable, "-m", "qoq.cli", "serve", "--index", str(other.index), "--store", str(store),
                         "--port", "0", "--insecure"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "config hash" in r.stderr and "listening" not in r.stdout

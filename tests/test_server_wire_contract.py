@@ -158,3 +158,35 @@ def test_a_validation_id_not_in_the_set_is_told_why_only_when_there_is_a_why(ser
     c.remove_validation("both")
     d = _error(c.remove_validation, "both").details()
     assert d.index("an earlier call removed it") < d.index("(an entry of this id is in the negative set)")
+
+
+@BOTH
+def test_a_server_out_of_service_says_not_serving_to_health_checks(artefacts, tmp_path, aio):
+    """Out of service (its store's lock file removed, here noticed by the fold thread before any call) the server
+    answered every scoring call UNAVAILABLE while gRPC health said SERVING: no supervisor or load balancer could
+    tell (the operations walkthrough)."""
+    import time
+
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    s = InProcess(artefacts.index, tmp_path / "store", aio=aio)
+    try:
+        health = health_pb2_grpc.HealthStub(s.client.channel)
+
+        def status(service: str) -> int:
+            return health.Check(health_pb2.HealthCheckRequest(service=service), timeout=10).status
+
+        assert status("") == status("qoq.v1.Scoring") == health_pb2.HealthCheckResponse.SERVING
+        s.client.score_pairs([("t", 0, *OK)])
+        (tmp_path / "store" / "lock").unlink()
+        deadline = time.monotonic() + 20
+        while status("qoq.v1.Scoring") != health_pb2.HealthCheckResponse.NOT_SERVING and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert status("qoq.v1.Scoring") == status("") == health_pb2.HealthCheckResponse.NOT_SERVING
+        e = _error(s.client.score_pairs, [("t", 1, *OK)])
+        assert e.code() == grpc.StatusCode.UNAVAILABLE and "removed or replaced" in e.details()
+    finally:
+        from qoq.server.exceptions import StoreGone
+
+        with pytest.raises(StoreGone):  # (its last fold has nowhere to go: said at the stop, as before)
+            s.close()
