@@ -374,6 +374,11 @@ class LiveScorer(MicroBatcher):
     def info(self) -> dict:
         return admin.info(self)
 
+    @property
+    def queued(self) -> int:
+        """Pairs in the scoring queue, waiting for a micro-batch (what back-pressure weighs against max_queue)."""
+        return len(self._queue)
+
     def close(self) -> None:
         with self._qlock:
             self._stop = True

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from concurrent.futures import Future
 from concurrent.futures import wait as futures_wait
@@ -101,6 +102,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         self.scorer = scorer
         self.max_reply_bytes = max_reply_bytes  # the server's grpc.max_send_message_length
         self.max_streams, self._streams, self._streams_lock = max_streams, 0, threading.Lock()
+        self._started = time.monotonic()
         self.limiter = limiter or StationLimiter(Limits())
         self.auth = auth
 
@@ -299,5 +301,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         limits = self.limiter.limits
         return pb.GetInfoResponse(**self.scorer.info(), max_message_bytes=self.max_reply_bytes,
                                   max_pairs_per_call=limits.max_pairs_per_call, rate_limit=limits.rate,
-                                  rate_burst=self.limiter.burst if limits.rate else 0.0)
+                                  rate_burst=self.limiter.burst if limits.rate else 0.0,
+                                  queued_pairs=self.scorer.queued, open_streams=self._streams,
+                                  uptime_s=time.monotonic() - self._started,
+                                  out_of_service=self.scorer.pairs.broken or "")
 

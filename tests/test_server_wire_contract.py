@@ -190,3 +190,38 @@ def test_a_server_out_of_service_says_not_serving_to_health_checks(artefacts, tm
 
         with pytest.raises(StoreGone):  # (its last fold has nowhere to go: said at the stop, as before)
             s.close()
+
+
+@BOTH
+def test_get_info_says_what_a_dashboard_watches(artefacts, tmp_path, aio):
+    """Nothing said the queue's depth, the streams open, the uptime, or that the server was out of service (it
+    answered GetInfo as ever): the operations walkthrough."""
+    import time
+
+    s = InProcess(artefacts.index, tmp_path / "store", aio=aio)
+    try:
+        first = s.client.info()
+        assert first.queued_pairs == 0 and first.open_streams == 0 and first.out_of_service == ""
+        with s.client.open("t") as stream:
+            stream.send(*OK)
+            assert s.client.info().open_streams == 1
+        time.sleep(0.2)
+        later = s.client.info()
+        assert later.open_streams == 0 and later.uptime_s > first.uptime_s > 0
+        import threading
+
+        with s.scorer.featurize_lock:  # (the batcher waits to featurize: the pairs sent meanwhile stay queued)
+            calls = [threading.Thread(target=s.client.score_pairs, args=([(f"q{i}", 0, *OK)],)) for i in range(3)]
+            for c in calls:
+                c.start()
+            deadline = time.monotonic() + 10
+            while s.client.info().queued_pairs == 0 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert s.client.info().queued_pairs >= 1
+        for c in calls:
+            c.join(10)
+        assert s.client.info().queued_pairs == 0
+        s.scorer.pairs.out_of_service("a test took it out of service")
+        assert s.client.info().out_of_service == "a test took it out of service"
+    finally:
+        s.close()
