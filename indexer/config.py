@@ -83,14 +83,18 @@ def config_differences(was: dict, now: dict) -> list[str]:
     def short(v: object, name: str) -> str:
         if v is None:
             return "exact" if name == "k" else "unpadded" if name == "binning" else "(none)"
-        return f"{v[:12]}..." if isinstance(v, str) and len(v) > 16 else str(v)
+        return f"{v[:12]}..." if "digest" in name and isinstance(v, str) and len(v) > 16 else str(v)
 
     rows = (("policy", ("policy",)), ("layers", ("layers",)), ("k", ("projector", "proj_dim")),
             ("projection seed", ("projector", "seed")), ("binning", ("projector", "binning")),
             ("checkpoint (digest)", ("checkpoint_digest",)), ("loss", ("loss_kind",)), ("history", ("history",)),
             ("selected parameters (digest)", ("params_digest",)))
+    def value(d: dict, name: str, keys: tuple[str, ...]) -> object:  # (a record from before binning: unpadded)
+        v = get(d, *keys)
+        return "unpadded" if name == "binning" and v is None else v
+
     return [f"{name} {short(get(was, *keys), name)} -> {short(get(now, *keys), name)}" for name, keys in rows
-            if short(get(was, *keys), name) != short(get(now, *keys), name)]
+            if value(was, name, keys) != value(now, name, keys)]
 
 
 def file_digest(path: str | Path) -> str:

@@ -317,14 +317,23 @@ class AioRunning:
         if port == 0:
             raise bind_error(addr, RuntimeError("port 0"), creds is not None)
         await server.start()
-        for name in ("", service):
-            await hs.set(name, health_pb2.HealthCheckResponse.SERVING)
 
         async def not_serving() -> None:
             for name in ("", service):
                 await hs.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
-        self.scorer.pairs.on_out_of_service.append(
-            lambda _why: asyncio.run_coroutine_threadsafe(not_serving(), self.loop))
+
+        def tell(_why: str) -> None:  # (from any thread; none once the loop is closed: the server is gone)
+            coro = not_serving()
+            try:
+                asyncio.run_coroutine_threadsafe(coro, self.loop)
+            except RuntimeError:  # (the loop closed: stopped meanwhile)
+                coro.close()
+        self._tell = tell
+        self.scorer.pairs.on_out_of_service.append(tell)  # (first: out of service from now on is told)
+        for name in ("", service):
+            await hs.set(name, health_pb2.HealthCheckResponse.SERVING)
+        if self.scorer.pairs.broken is not None:  # (it went out before the hook: while the store opened, say)
+            await not_serving()
         return server, port, hs
 
     def reload_tokens(self) -> bool:
@@ -338,6 +347,9 @@ class AioRunning:
         try:
             self._call(self._stop(grace), timeout=(grace or 0) + 30)
         finally:
+            hooks = self.scorer.pairs.on_out_of_service
+            if getattr(self, "_tell", None) in hooks:  # (the loop goes next: nothing to tell it after)
+                hooks.remove(self._tell)
             self._end_loop()
             self.pool.shutdown(wait=False, cancel_futures=True)
             self.scorer.close()

@@ -132,10 +132,15 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     if port == 0:
         raise bind_error(addr, RuntimeError("port 0"), bool(cfg.tls_cert))
     server.start()
+
+    def not_serving(_why: str = "") -> None:
+        for name in ("", SERVICE):
+            hs.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+    scorer.pairs.on_out_of_service.append(not_serving)  # (first: out of service from now on is told)
     for name in ("", SERVICE):
         hs.set(name, health_pb2.HealthCheckResponse.SERVING)
-    scorer.pairs.on_out_of_service.append(lambda _why: [hs.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
-                                                        for name in ("", SERVICE)])
+    if scorer.pairs.broken is not None:  # (it went out before the hook: while the store opened, say)
+        not_serving()
     return Running(server, scorer, port, hs, auth)
 
 

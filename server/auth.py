@@ -103,8 +103,14 @@ REJECTED_EVERY_S = 10.0  # seconds between the lines about calls refused for the
 
 def _changes(old: dict[str, str], new: dict[str, str]) -> str:
     """``: added a; revoked b; new token for c`` (by station name) between two token tables (token -> name)."""
-    was, now = set(old.values()), set(new.values())
-    rotated = sorted(n for n in was & now if {t for t, m in old.items() if m == n} != {t for t, m in new.items() if m == n})
+    def by_name(table: dict[str, str]) -> dict[str, set[str]]:
+        out: dict[str, set[str]] = {}
+        for token, name in table.items():
+            out.setdefault(name, set()).add(token)
+        return out
+    a, b = by_name(old), by_name(new)  # (once each: a rescan per name took 2.4 s for 6,000 stations)
+    was, now = set(a), set(b)
+    rotated = sorted(n for n in was & now if a[n] != b[n])
     parts = [f"{what} {', '.join(names)}" for what, names in (("added", sorted(now - was)), ("revoked", sorted(was - now)),
                                                               ("new token for", rotated)) if names]
     return f" ({'; '.join(parts)})" if parts else " (no station changed)"
@@ -121,6 +127,7 @@ class TokenAuth(grpc.ServerInterceptor):
         self._checked = time.monotonic()
         self._lock = threading.Lock()
         self.version = 0  # bumped by every reload that replaced the table (see guard)
+        self._said = threading.Lock()  # (the throttle's own: a reload holding _lock must not stall refused calls)
         self._rejected = (0, -math.inf, "")  # calls refused for their token since the last line, its time, the last method
 
     @classmethod
@@ -131,6 +138,7 @@ class TokenAuth(grpc.ServerInterceptor):
         """Re-read the tokens file; returns whether the table changed hands."""
         if self.path is None:
             return False
+        changed = None
         with self._lock:
             self._seen = _mtime(self.path)
             self._checked = time.monotonic()
@@ -144,8 +152,10 @@ class TokenAuth(grpc.ServerInterceptor):
             if self._seen is None:  # (it said "reloaded 0 tokens": a removal looked like an empty file)
                 log.warning("tokens file %s is gone: every station's token is revoked until it is back", self.path)
             else:
-                log.warning("reloaded %d tokens from %s%s", len(tokens), self.path, _changes(old, tokens))
-            return True
+                changed = (old, tokens)
+        if changed is not None:  # (the diff outside the lock: calls are checked meanwhile)
+            log.warning("reloaded %d tokens from %s%s", len(changed[1]), self.path, _changes(*changed))
+        return True
 
     def _maybe_reload(self) -> None:
         if self.path is None or time.monotonic() - self._checked < self.check_every:
@@ -201,7 +211,7 @@ class TokenAuth(grpc.ServerInterceptor):
         """A line for a call refused for its token, at most one each REJECTED_EVERY_S seconds, which counts those
         refused since the line before (a station with a stale token retrying at 50 Hz wrote a line a call: 38 KB
         per 500 calls)."""
-        with self._lock:
+        with self._said:
             quiet, at, _ = self._rejected
             now = time.monotonic()
             if now - at < REJECTED_EVERY_S:

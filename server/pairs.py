@@ -32,6 +32,8 @@ class ScoredPairs:
         self.store, self.engine = store, engine
         self.lock = threading.RLock()
         self.broken: str | None = None  # why the scorer is out of service (see ``append``)
+        self._broken_version: int | None = None
+        self._broken_lock = threading.Lock()  # (the fold thread and a failing batch may take it out at once)
         self.on_out_of_service: list[Callable[[str], object]] = []  # (the servers' health checks: NOT_SERVING)
         store.on_gone = self._store_gone  # (noticed by the store's fold thread: out of service before any call)
         recovery.open_index(store, engine)
@@ -42,7 +44,6 @@ class ScoredPairs:
         self._score = _Grow(np.zeros(n))
         if n:
             self.rescore()
-        self._broken_version: int | None = None
         if not store.index_dir.exists() or engine.index.meta.get("store_version", 0) != store.state.maxes_version:
             self.snapshot()  # (new; or a crash hit a snapshot and the maxes were recomputed: a version past both)
 
@@ -54,9 +55,11 @@ class ScoredPairs:
         """Stop scoring (every later call that scores, changes the store or reads scores -- a ranking, a
         trajectory -- is UNAVAILABLE): memory no longer matches the store, and a restart reads the store
         again. Returns the error to raise."""
-        first = self.broken is None
-        self.broken = why
-        self._broken_version = secrets.randbits(62) | (1 << 62)  # (see ``version``)
+        with self._broken_lock:
+            first = self.broken is None
+            if first:  # (the first reason stays: a later one is its consequence)
+                self.broken = why
+                self._broken_version = secrets.randbits(62) | (1 << 62)  # (see ``version``)
         log.critical(why)
         if first:
             for tell in list(self.on_out_of_service):

@@ -205,19 +205,27 @@ def test_get_info_says_what_a_dashboard_watches(artefacts, tmp_path, aio):
         with s.client.open("t") as stream:
             stream.send(*OK)
             assert s.client.info().open_streams == 1
-        time.sleep(0.2)
+        deadline = time.monotonic() + 10
+        while s.client.info().open_streams and time.monotonic() < deadline:  # (the server ends its side after)
+            time.sleep(0.05)
         later = s.client.info()
         assert later.open_streams == 0 and later.uptime_s > first.uptime_s > 0
         import threading
 
+        def until(cond) -> None:
+            end = time.monotonic() + 10
+            while not cond() and time.monotonic() < end:
+                time.sleep(0.02)
+            assert cond()
+
         with s.scorer.featurize_lock:  # (the batcher waits to featurize: the pairs sent meanwhile stay queued)
-            calls = [threading.Thread(target=s.client.score_pairs, args=([(f"q{i}", 0, *OK)],)) for i in range(3)]
-            for c in calls:
+            calls = [threading.Thread(target=s.client.score_pairs, args=([("q0", 0, *OK)],))]
+            calls[0].start()  # its pair is taken into a micro-batch, which waits for the lock
+            until(lambda: "q0" in s.scorer.pairs.trajs and s.scorer.queued == 0)
+            calls += [threading.Thread(target=s.client.score_pairs, args=([(f"q{i}", 0, *OK)],)) for i in (1, 2)]
+            for c in calls[1:]:
                 c.start()
-            deadline = time.monotonic() + 10
-            while s.client.info().queued_pairs == 0 and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert s.client.info().queued_pairs >= 1
+            until(lambda: s.client.info().queued_pairs == 2)
         for c in calls:
             c.join(10)
         assert s.client.info().queued_pairs == 0
@@ -225,3 +233,26 @@ def test_get_info_says_what_a_dashboard_watches(artefacts, tmp_path, aio):
         assert s.client.info().out_of_service == "a test took it out of service"
     finally:
         s.close()
+
+
+
+@BOTH
+def test_a_server_out_of_service_before_it_started_serving_says_so(artefacts, tmp_path, aio):
+    """Out of service before start() hooked health in (its store lost while it opened), health said SERVING for
+    ever (the review): the starting status is the scorer's."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from qoq.indexer.engine import Engine
+    from qoq.server import app
+    from qoq.server.core import LiveScorer
+
+    scorer = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"))
+    scorer.pairs.out_of_service("lost while it opened")
+    running = app.start(scorer, app.ServerConfig(insecure=True, aio=aio))
+    try:
+        ch = grpc.insecure_channel(f"127.0.0.1:{running.port}")
+        got = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service="qoq.v1.Scoring"), timeout=10)
+        assert got.status == health_pb2.HealthCheckResponse.NOT_SERVING
+        ch.close()
+    finally:
+        running.stop(grace=0.5)
