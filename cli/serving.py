@@ -66,6 +66,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--featurizer-process", choices=("auto", "on", "off"), default="auto",
                    help="featurize stream pairs in a child process, off the server's GIL (auto: with 2+ CPUs)")
     s.add_argument("--featurizer-threads", type=positive_int, help="torch threads of that child (default 1)")
+    s.add_argument("--stats-every", type=nonneg_float, default=600.0, metavar="SECONDS",
+                   help="a line on stderr every SECONDS with the pairs stored since the last (pairs/s, batches), the "
+                   "queue, streams open and the store's free disk; none while nothing was stored (0: never)")
     s.add_argument("--stop-on-stdin-eof", action="store_true",
                    help="also stop (cleanly, as on SIGTERM) when stdin closes: for a supervisor that starts qoq serve "
                    "with a pipe as its stdin, so the server ends with it however it dies (qoq demo does)")
@@ -107,6 +110,36 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 SERVE_LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+class _Stats:
+    """``qoq serve --stats-every``: a periodic line of what was stored (the log said nothing of normal work: 0
+    bytes per 1,000 pairs in the operations walkthrough)."""
+
+    def __init__(self, scorer, running, every: float) -> None:
+        self.scorer, self.running, self.every = scorer, running, every
+        self.at, self.pairs, self.batches = time.monotonic(), scorer.n_batched_pairs, scorer.n_batches
+
+    def maybe_say(self) -> None:
+        now = time.monotonic()
+        if not self.every or now - self.at < self.every:
+            return
+        s = self.scorer
+        pairs, batches = s.n_batched_pairs - self.pairs, s.n_batches - self.batches
+        took = now - self.at
+        self.at, self.pairs, self.batches = now, s.n_batched_pairs, s.n_batches
+        if not pairs:
+            return
+        import shutil
+
+        try:
+            free = f"{shutil.disk_usage(s.store.dir).free / 2**30:.1f} GiB free"
+        except OSError as e:
+            free = f"free disk unknown ({e})"
+        print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} stats: {pairs} pairs scored in {took:.0f} s ({pairs / took:.1f}/s, "
+              f"{batches} micro-batches), {s.pairs.n} stored in all, queue {s.queued}/{s.max_queue}, "
+              f"{self.running.open_streams()} streams open, store {free}"
+              + (f", OUT OF SERVICE: {s.pairs.broken}" if s.pairs.broken else ""), file=sys.stderr, flush=True)
 
 
 def cmd_serve(a: argparse.Namespace) -> int:
@@ -201,8 +234,9 @@ def cmd_serve(a: argparse.Namespace) -> int:
     print(f"config {info['config_hash']} policy {info['policy']} dim {info['dim']}: {info['n_stored_pairs']} stored pairs, "
           f"{info['n_trajectories']} trajectories, {info['n_positive_trajectories']}+/{info['n_negative_trajectories']}- "
           f"validation trajectories, search {info['index_search']}", file=sys.stderr, flush=True)
+    stats = _Stats(scorer, running, a.stats_every)
     while not done.wait(0.5):  # (a timed wait: a signal the kernel hands to another of the server's threads runs
-        pass                   #  its handler only when the main thread wakes; untimed, a SIGTERM was never seen)
+        stats.maybe_say()      #  its handler only when the main thread wakes; untimed, a SIGTERM was never seen)
     running.stop(grace=2.0)
     if scorer.n_batches:
         sizes = " ".join(f"{b}:{n}" for b, n in sorted(scorer.batch_sizes.items()))

@@ -304,7 +304,8 @@ class AioRunning:
         interceptors = [AioTokenAuth(self.auth)] if self.auth else []
         server = grpc.aio.server(interceptors=interceptors, options=options,
                                  maximum_concurrent_rpcs=max_rpcs(cfg))
-        sync = ScoringServicer(self.scorer, limiter, self.auth, cfg.max_message_bytes, cfg.max_workers)
+        sync = self.servicer = ScoringServicer(self.scorer, limiter, self.auth, cfg.max_message_bytes,
+                                               cfg.max_workers)
         add_scoring_service(AioScoringServicer(sync, self.pool), server)
         hs = aio_health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(hs, server)
@@ -338,6 +339,9 @@ class AioRunning:
 
     def reload_tokens(self) -> bool:
         return self.auth.reload() if self.auth else False
+
+    def open_streams(self) -> int:
+        return self.servicer.open_streams
 
     async def _stop(self, grace: float | None) -> None:
         await self.health.enter_graceful_shutdown()

@@ -65,6 +65,10 @@ class Running:
     port: int
     health: health.HealthServicer
     auth: TokenAuth | None = None
+    servicer: ScoringServicer | None = None
+
+    def open_streams(self) -> int:
+        return self.servicer.open_streams if self.servicer else 0
 
     def reload_tokens(self) -> bool:
         """Re-read the tokens file (``qoq serve`` does it on SIGHUP)."""
@@ -117,7 +121,8 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=max_rpcs(cfg), thread_name_prefix="qoq-rpc"),
                          interceptors=interceptors, options=options, maximum_concurrent_rpcs=max_rpcs(cfg))
     limiter = StationLimiter(Limits(cfg.max_pairs_per_call, cfg.rate_limit, cfg.rate_burst), auth)
-    add_scoring_service(ScoringServicer(scorer, limiter, auth, cfg.max_message_bytes, cfg.max_workers), server)
+    servicer = ScoringServicer(scorer, limiter, auth, cfg.max_message_bytes, cfg.max_workers)
+    add_scoring_service(servicer, server)
     hs = health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(hs, server)
     reflection.enable_server_reflection((SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
@@ -141,7 +146,7 @@ def start(scorer: LiveScorer, cfg: ServerConfig) -> Running:
         hs.set(name, health_pb2.HealthCheckResponse.SERVING)
     if scorer.pairs.broken is not None:  # (it went out before the hook: while the store opened, say)
         not_serving()
-    return Running(server, scorer, port, hs, auth)
+    return Running(server, scorer, port, hs, auth, servicer)
 
 
 def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig, checkpoint: str | None = None,

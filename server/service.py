@@ -58,6 +58,15 @@ def _timeout(context: grpc.ServicerContext) -> float | None:
     return None if t is None or t > 1e6 else max(0.0, t)  # no deadline: grpc reports a huge value
 
 
+def _disk_free(path) -> int:
+    import shutil
+
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:  # (the store's folder gone: out of service, and said so elsewhere)
+        return 0
+
+
 def _nothing() -> None:
     return None
 
@@ -117,6 +126,11 @@ class ScoringServicer(pb_grpc.ScoringServicer):
                 raise TooManyStreams(f"{self._streams} streams are open, the most this server takes (qoq serve "
                                      "--workers): retry once one ends")
             self._streams += 1
+
+    @property
+    def open_streams(self) -> int:
+        """ScoreStream calls open now (both servers count them here)."""
+        return self._streams
 
     def close_stream(self) -> None:
         with self._streams_lock:
@@ -302,7 +316,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         return pb.GetInfoResponse(**self.scorer.info(), max_message_bytes=self.max_reply_bytes,
                                   max_pairs_per_call=limits.max_pairs_per_call, rate_limit=limits.rate,
                                   rate_burst=self.limiter.burst if limits.rate else 0.0,
-                                  queued_pairs=self.scorer.queued, open_streams=self._streams,
+                                  queued_pairs=self.scorer.queued, open_streams=self.open_streams,
                                   uptime_s=time.monotonic() - self._started,
-                                  out_of_service=self.scorer.pairs.broken or "")
+                                  out_of_service=self.scorer.pairs.broken or "",
+                                  store_disk_free_bytes=_disk_free(self.scorer.store.dir))
 

@@ -44,9 +44,11 @@ def test_calls_with_a_stale_token_get_one_line_per_ten_seconds_which_counts_them
     assert lines[1].startswith("rejected 500 more calls with an unknown or revoked token in the 11 s since the line")
 
 
-def test_qoq_serve_timestamps_its_warnings(artefacts, tmp_path):
+def test_qoq_serve_timestamps_its_warnings_and_says_what_it_stored(artefacts, tmp_path):
     """`qoq serve` never set up logging: its warnings went through Python's last-resort handler, with no time
-    and no level."""
+    and no level; and it said nothing of normal work (0 bytes of log per 1,000 pairs): --stats-every."""
+    import time
+
     import re
     import signal
 
@@ -56,8 +58,13 @@ def test_qoq_serve_timestamps_its_warnings(artefacts, tmp_path):
     from server_fixtures import start_subprocess
 
     (tmp_path / "tokens").write_text("a tok-a\n")
-    p, addr = start_subprocess(artefacts.index, tmp_path / "store", "--insecure", "--tokens", str(tmp_path / "tokens"))
+    p, addr = start_subprocess(artefacts.index, tmp_path / "store", "--insecure", "--tokens", str(tmp_path / "tokens"),
+                               "--stats-every", "1")
     try:
+        ok = connect(addr, "tok-a")
+        ok.score_pairs([("t", i, [0.1 * i] * 5, [0.0, 0.0]) for i in range(7)])
+        ok.close()
+        time.sleep(2.5)
         c = connect(addr, "stale")
         try:
             c.info()
@@ -70,6 +77,9 @@ def test_qoq_serve_timestamps_its_warnings(artefacts, tmp_path):
     assert p.returncode == 0, err[-2000:]
     assert re.search(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} WARNING qoq\.server\.auth: rejected a call to "
                      r"/qoq\.v1\.Scoring/GetInfo", err, re.M), err[-2000:]
+    said = re.findall(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d stats: (\d+) pairs scored in \d+ s .*GiB free$", err, re.M)
+    assert said and int(said[0]) == 7, err[-2000:]  # (one line: none while nothing more was stored)
+    assert len(said) == 1
 
 
 def test_a_full_disk_is_said_once_per_ten_seconds_with_the_calls_refused(caplog, monkeypatch):

@@ -202,6 +202,7 @@ def test_get_info_says_what_a_dashboard_watches(artefacts, tmp_path, aio):
     try:
         first = s.client.info()
         assert first.queued_pairs == 0 and first.open_streams == 0 and first.out_of_service == ""
+        assert first.store_disk_free_bytes > 0
         with s.client.open("t") as stream:
             stream.send(*OK)
             assert s.client.info().open_streams == 1
