@@ -130,12 +130,10 @@ class _Stats:
         self.at, self.pairs, self.batches = now, s.n_batched_pairs, s.n_batches
         if not pairs:
             return
-        import shutil
+        from qoq.server.storedir import free_bytes
 
-        try:
-            free = f"{shutil.disk_usage(s.store.dir).free / 2**30:.1f} GiB free"
-        except OSError as e:
-            free = f"free disk unknown ({e})"
+        room = free_bytes(s.store.dir)
+        free = f"{room / 2**30:.1f} GiB free" if room else "free disk unknown"
         print(f"{time.strftime('%Y-%m-%d %H:%M:%S')} stats: {pairs} pairs scored in {took:.0f} s ({pairs / took:.1f}/s, "
               f"{batches} micro-batches), {s.pairs.n} stored in all, queue {s.queued}/{s.max_queue}, "
               f"{self.running.open_streams()} streams open, store {free}"

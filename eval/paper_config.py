@@ -175,7 +175,7 @@ def _same(key: str, was: object, now: object) -> bool:
 
 def _shown(v: object) -> str:
     if isinstance(v, list) and v and all(isinstance(x, list) and len(x) == 2 for x in v):  # (a failure mix)
-        return ",".join(f"{m}={f:g}" for m, f in v)
+        return format_failure_mix(tuple(map(tuple, v)))
     if isinstance(v, list):
         return ",".join("none" if x is None else str(x) for x in v)
     return "none" if v is None else str(v)

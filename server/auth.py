@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hmac
 import logging
-import math
 import os
 import threading
 import time
@@ -25,6 +24,7 @@ from qoq.indexer.errors import InvalidInput
 
 from .errors import status_of
 from .exceptions import Unauthenticated
+from .throttle import Throttle
 
 log = logging.getLogger(__name__)
 EXEMPT = ("/grpc.health.v1.Health/",)
@@ -127,8 +127,7 @@ class TokenAuth(grpc.ServerInterceptor):
         self._checked = time.monotonic()
         self._lock = threading.Lock()
         self.version = 0  # bumped by every reload that replaced the table (see guard)
-        self._said = threading.Lock()  # (the throttle's own: a reload holding _lock must not stall refused calls)
-        self._rejected = (0, -math.inf, "")  # calls refused for their token since the last line, its time, the last method
+        self._rejected = Throttle(REJECTED_EVERY_S)  # (its own lock: a reload holding _lock must not stall refused calls)
 
     @classmethod
     def from_file(cls, path: str | Path, check_every: float = 1.0) -> "TokenAuth":
@@ -211,16 +210,12 @@ class TokenAuth(grpc.ServerInterceptor):
         """A line for a call refused for its token, at most one each REJECTED_EVERY_S seconds, which counts those
         refused since the line before (a station with a stale token retrying at 50 Hz wrote a line a call: 38 KB
         per 500 calls)."""
-        with self._said:
-            quiet, at, _ = self._rejected
-            now = time.monotonic()
-            if now - at < REJECTED_EVERY_S:
-                self._rejected = (quiet + 1, at, method)
-                return
-            self._rejected = (0, now, method)
-        if quiet:
+        say, held, since = self._rejected.tick()
+        if not say:
+            return
+        if held:
             log.warning("rejected %d more calls with an unknown or revoked token in the %.0f s since the line before "
-                        "(this one to %s)", quiet + 1, now - at, method)
+                        "(this one to %s)", held + 1, since, method)
         else:
             log.warning("rejected a call to %s with an unknown or revoked token", method)
 

@@ -14,6 +14,7 @@ from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, EmptyIndex, Inva
 from qoq.proto import FAILED_STEP, FAILED_TRAJECTORY
 
 from .exceptions import Aborted, PermissionDenied, QueueFull, Unauthenticated, Unavailable
+from .throttle import Throttle
 
 log = logging.getLogger(__name__)
 
@@ -41,22 +42,16 @@ def _disk_full(e: BaseException) -> bool:
 
 
 DISK_FULL_EVERY_S = 10.0  # seconds between the lines about calls refused for a full disk
-_disk_full_said = [0, -float("inf")]  # calls refused since the last line, its time
+_disk_full_said = Throttle(DISK_FULL_EVERY_S)
 
 
 def say_disk_full(e: OSError) -> None:
     """A line for a call refused for a full disk, at most one each DISK_FULL_EVERY_S seconds, counting the calls since
     the line before (every station's retry wrote one, beside a line for each window it could not rebuild)."""
-    import time
-
-    now = time.monotonic()
-    quiet, at = _disk_full_said
-    if now - at < DISK_FULL_EVERY_S:
-        _disk_full_said[0] = quiet + 1
-        return
-    _disk_full_said[:] = [0, now]
-    more = f" ({quiet + 1} calls refused for it in the {now - at:.0f} s since the line before)" if quiet else ""
-    log.error("the store's disk is full: %s%s", e, more)
+    say, held, since = _disk_full_said.tick()
+    if say:
+        more = f" ({held + 1} calls refused for it in the {since:.0f} s since the line before)" if held else ""
+        log.error("the store's disk is full: %s%s", e, more)
 
 
 def status_of(e: BaseException) -> grpc.StatusCode:

@@ -27,6 +27,7 @@ from .errors import rpc
 from .handlers import Undecodable
 from .exceptions import TooManyStreams
 from .limits import Limits, StationLimiter
+from .storedir import free_bytes
 
 SETS = {pb.VALIDATION_SET_UNSPECIFIED: "positive", pb.POSITIVE: "positive", pb.NEGATIVE: "negative"}
 
@@ -56,15 +57,6 @@ def check_unknown(msg: Message) -> None:
 def _timeout(context: grpc.ServicerContext) -> float | None:
     t = context.time_remaining()
     return None if t is None or t > 1e6 else max(0.0, t)  # no deadline: grpc reports a huge value
-
-
-def _disk_free(path) -> int:
-    import shutil
-
-    try:
-        return shutil.disk_usage(path).free
-    except OSError:  # (the store's folder gone: out of service, and said so elsewhere)
-        return 0
 
 
 def _nothing() -> None:
@@ -319,5 +311,5 @@ class ScoringServicer(pb_grpc.ScoringServicer):
                                   queued_pairs=self.scorer.queued, open_streams=self.open_streams,
                                   uptime_s=time.monotonic() - self._started,
                                   out_of_service=self.scorer.pairs.broken or "",
-                                  store_disk_free_bytes=_disk_free(self.scorer.store.dir))
+                                  store_disk_free_bytes=free_bytes(self.scorer.store.dir))
 

@@ -13,6 +13,16 @@ from .fdio import HeldLock, lock_exclusive
 STATE = "state.json"
 
 
+def free_bytes(path: str | os.PathLike) -> int:
+    """Free bytes on the file system of ``path`` (0: not known, e.g. the store's folder gone: said elsewhere)."""
+    import shutil
+
+    try:
+        return shutil.disk_usage(path).free
+    except OSError:
+        return 0
+
+
 def is_pair_store(directory: Path) -> bool:
     """A folder a pair store may live in: one (``state.json``), or one that died before its first commit
     (only the lock, the zarr group, index snapshots, log segments, contexts), or an empty one."""

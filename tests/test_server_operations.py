@@ -93,7 +93,7 @@ def test_a_full_disk_is_said_once_per_ten_seconds_with_the_calls_refused(caplog,
 
     clock = [500.0]
     monkeypatch.setattr(time, "monotonic", lambda: clock[0])
-    monkeypatch.setattr(errors, "_disk_full_said", [0, -float("inf")])
+    monkeypatch.setattr(errors, "_disk_full_said", errors.Throttle(errors.DISK_FULL_EVERY_S))
     e = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
     with caplog.at_level(logging.ERROR, logger="qoq.server.errors"):
         for _ in range(40):
