@@ -4,9 +4,11 @@ wakes -- the tests of untimed waits send it to a thread other than the main one,
 from __future__ import annotations
 
 import ctypes
+import errno
 import os
 import platform
 import sys
+import time
 
 import pytest
 
@@ -16,21 +18,36 @@ needs_tgkill = pytest.mark.skipif(not sys.platform.startswith("linux") or TGKILL
 
 
 def _takes(pid: int, tid: int, sig: int) -> bool:
-    status = open(f"/proc/{pid}/task/{tid}/status").read()
+    """Whether thread ``tid`` does not block ``sig``; a thread that ended since it was listed does not."""
+    try:
+        status = open(f"/proc/{pid}/task/{tid}/status").read()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
     blocked = int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith("SigBlk:")), 16)
     return not blocked & (1 << (sig - 1))
 
 
 def other_threads(pid: int, sig: int) -> list[int]:
-    """Threads of ``pid`` but its main one that do not block ``sig``."""
-    return [int(t) for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid and _takes(pid, int(t), sig)]
+    """Threads of ``pid`` but its main one that do not block ``sig`` (threads come and go while this reads)."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except (FileNotFoundError, ProcessLookupError):
+        return []
+    return [t for t in tids if t != pid and _takes(pid, t, sig)]
 
 
 def signal_other_thread(pid: int, sig: int) -> None:
-    threads = other_threads(pid, sig)
-    assert threads, f"process {pid} has no thread but its main one that takes signal {sig}"
+    """Send ``sig`` to one thread of ``pid`` other than its main one; a thread that ends before the signal
+    reaches it (ESRCH) is passed over for the next."""
     libc = ctypes.CDLL(None, use_errno=True)
-    assert libc.syscall(TGKILL, pid, threads[0], sig) == 0, ctypes.get_errno()
+    for _ in range(200):
+        for tid in other_threads(pid, sig):
+            if libc.syscall(TGKILL, pid, tid, sig) == 0:
+                return
+            err = ctypes.get_errno()
+            assert err == errno.ESRCH, os.strerror(err)
+        time.sleep(0.005)
+    raise AssertionError(f"process {pid} had no thread but its main one that took signal {sig} for 1 s")
 
 
 def qoq_taking_sigint(*args: str) -> list[str]:
