@@ -138,8 +138,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
     cfg = DemoConfig(pairs=a.pairs, n_validation=a.validation, seed=a.seed, policy=a.policy, width=a.width,
                      train_steps=a.train_steps, stations=a.stations, hz=a.hz)
     cfg = dataclasses.replace(cfg, proj_dim=resolve_k(a.proj_dim, DemoConfig.proj_dim, cfg.gradient_params()))
-    if note := small_k_note(cfg.proj_dim):
-        print(note, file=sys.stderr)
+    if k_note := small_k_note(cfg.proj_dim):
+        print(k_note, file=sys.stderr)
 
     try:
         return run_demo(cfg, Path(a.out))
@@ -181,12 +181,12 @@ def cmd_make_paired(a: argparse.Namespace) -> int:
 
     out = Path(a.out)
     stem = out.with_suffix("") if out.suffix == ".zarr" else out
-    from .offline import _note, _store_summary
+    from .outputs import holds_files, note, store_summary
 
     for path in (out, f"{stem}_validation.zarr", f"{stem}_validation_grasp_move.zarr"):
         check_replaceable(path)  # before minutes of recording
-    if out.is_dir() and any(out.iterdir()):  # (a rerun replaced the recording without the note import gives)
-        _note(f"{out} holds a recording ({_store_summary(str(out))}): this run will replace it and its validation "
+    if holds_files(out):  # (a rerun replaced the recording without the note import gives)
+        note(f"{out} holds a recording ({store_summary(str(out))}): this run will replace it and its validation "
               "stores")
     check_stats_replaceable(f"{stem}_stats.json")  # (a user's file of that name was deleted)
     Path(f"{stem}_stats.json").unlink(missing_ok=True)  # it describes the stores: gone until they are rewritten
@@ -223,8 +223,8 @@ def cmd_paper(a: argparse.Namespace) -> int:
                       **({"failure_mix": a.failure_mix} if a.failure_mix else {}))
     d = cfg.check_policy()  # before the folder is touched (a refused flag deleted an earlier run's diagnosis)
     cfg = dataclasses.replace(cfg, proj_dim=resolve_k(a.proj_dim, PaperConfig.proj_dim, d))  # (k over d: refused)
-    if note := small_k_note(cfg.proj_dim):
-        print(note, file=sys.stderr)
+    if k_note := small_k_note(cfg.proj_dim):
+        print(k_note, file=sys.stderr)
     ks = a.ks or tuple(k for k in cfg.ablation_ks if k is None or k <= d)
     if len(ks) < len(a.ks or cfg.ablation_ks):
         print(f"note: the k ablation leaves out the default ks over the policy's {d} gradient parameters "

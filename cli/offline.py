@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
-from typing import Sequence
 
 from .argtypes import (K_UNSET, nonneg_int, obs_keys, positive_float, positive_int, proj_dim, resolve_k, seed,
                        small_k_note)
+from .outputs import check_output, file_out, holds_files, note, store_summary
 
 
 OBS_KEYS_HELP = ("observation keys, comma-separated, concatenated in order: robomimic obs/<key>, ReplayBuffer "
@@ -108,52 +107,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 DEFAULT_K = 8192
 
 
-def _file_out(outputs: Sequence[str | Path | None], inputs: Sequence[str | Path | None] = (),
-              archives: Sequence[str | Path | None] = (), may_write_into: Path | None = None) -> None:
-    """Before any work: each output file path is not a folder, can be written, is none of the
-    ``inputs`` and ``archives`` and lies in no ``inputs`` folder (an index, a checkpoint folder); in an
-    ``archives`` folder (a dataset) it may only be a new file (``qoq rank --out train.hdf5`` replaced the
-    archive it had just scored; ``--scores-out`` could replace a dataset's file). ``may_write_into`` is
-    the one existing path inside an archive that may be written (its own write-back file)."""
-    from qoq.indexer.errors import InvalidInput
-
-    for p in outputs:
-        if not p:
-            continue
-        out = Path(p)
-        if out.is_dir():
-            raise InvalidInput(f"{p} is a directory: give the path of a file to write")
-        res = out.resolve()
-        for i, strict in [(i, True) for i in inputs] + [(i, False) for i in archives]:
-            src = Path(i).resolve() if i else None
-            if src is None or res == may_write_into or not (res == src or res.is_relative_to(src)):
-                continue
-            if res == src or strict or res.exists():
-                where = "is" if res == src else "would replace a file of" if res.exists() else "is inside"
-                raise InvalidInput(f"{p} {where} {src}, an input of this command: choose another output path")
-        _probe_writable(p)
-
-
-def _probe_writable(p: str | Path) -> None:
-    """``p`` can be created: its nearest existing folder is a folder and takes a file (a probe, not
-    ``os.access``, which says yes to root everywhere). Checked before the work: a rank of 60,000 pairs
-    ended in ``No such file or directory: '/proc/.r.csv.tmp'``, a training in ``File exists``."""
-    import tempfile
-
-    from qoq.indexer.errors import InvalidInput
-
-    parent = next((q for q in Path(p).resolve().parents if q.exists()), None)
-    if parent is None:
-        return
-    if not parent.is_dir():
-        raise InvalidInput(f"{p}: {parent} is a file, not a folder")
-    try:
-        with tempfile.TemporaryFile(dir=parent, prefix=".qoq-probe-"):
-            pass
-    except OSError as e:
-        raise InvalidInput(f"{p}: cannot write in {parent} ({e.strerror or e})") from None
-
-
 def cmd_train(a: argparse.Namespace) -> int:
     from qoq.indexer.formats import default_obs_format, obs_keys_used
     from qoq.indexer.errors import InvalidInput
@@ -161,12 +114,12 @@ def cmd_train(a: argparse.Namespace) -> int:
     from qoq.indexer.storage import read_archive
     from qoq.indexer.train import TrainConfig, train_policy
 
-    _file_out([a.out], archives=[a.archive])
+    file_out([a.out], archives=[a.archive])
     if Path(a.out).exists() and not is_checkpoint(a.out):  # (any file was replaced, e.g. --out notes.txt)
         raise InvalidInput(f"{a.out} exists and is not a checkpoint qoq train wrote: choose another --out "
                            "(an existing QoQ checkpoint is replaced)")
     if Path(a.out).exists():  # (replaced without a word: an index built from it then refused the new one)
-        _note(f"--out {a.out} is an earlier checkpoint: this training will replace it (an index built from it will "
+        note(f"--out {a.out} is an earlier checkpoint: this training will replace it (an index built from it will "
               "then refuse the new one: build it again)")
     trajs = read_archive(a.archive, a.obs_keys, a.filter_key)
     if a.only_successes:
@@ -205,41 +158,8 @@ def _check_negative_is_not_positive(positive: list, negative: list, name: str) -
                            "actions): every pair's positive and negative maxes would cancel (all scores 0); give the "
                            "failed rollouts")
     if same:
-        _note(f"{same} of the {len(negative)} demos of --negative {name} are also --validation demos: pairs near "
+        note(f"{same} of the {len(negative)} demos of --negative {name} are also --validation demos: pairs near "
               "them get a positive and a negative max of about 1, which largely cancel")
-
-
-def _note(text: str) -> None:
-    print(f"note: {text}", file=sys.stderr)
-
-
-def _store_summary(path: str) -> str:
-    """What a QoQ zarr store holds, in words (what replacing it loses)."""
-    import zarr
-
-    try:
-        root = zarr.open_group(path, mode="r")
-        n = root["meta/episode_ends"].shape[0]
-        extras = [what for key, what in (("meta/success", "success labels"), ("data/context", "contexts"))
-                  if key in root]
-    except Exception:  # noqa: BLE001 -- a damaged store is replaced all the same (check_replaceable passed)
-        return "unreadable"
-    return f"{n} trajectories" + (f", with {' and '.join(extras)}" if extras else "")
-
-
-def _check_output(out: str, check_replaceable, *inputs: str | None) -> None:
-    """Before any work: ``out`` may be replaced (``check_replaceable``), holds none of the inputs and lies in
-    no input folder (``qoq import t.zarr t.zarr/inner.zarr`` wrote a store into the dataset it read)."""
-    from qoq.indexer.errors import InvalidInput
-
-    check_replaceable(out)
-    dst = Path(out).resolve()
-    for p in inputs:
-        if p and Path(p).resolve() != dst and Path(p).resolve().is_relative_to(dst):
-            raise InvalidInput(f"{p} is inside {out}, which would be replaced: choose another output path")
-        if p and Path(p).is_dir() and Path(p).resolve() != dst and dst.is_relative_to(Path(p).resolve()):
-            raise InvalidInput(f"{out} is inside {p}, an input of this command: choose another output path")
-    _probe_writable(out)
 
 
 def cmd_index_build(a: argparse.Namespace) -> int:
@@ -252,7 +172,7 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     from qoq.indexer.storage import obs_keys_for, read_archive
     from qoq.indexer.trajectory import validate_archive
 
-    _check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
+    check_output(a.out, check_replaceable, a.checkpoint, a.validation, a.negative)
     from qoq.server.storedir import inside_a_store
 
     store = inside_a_store(Path(a.out))
@@ -265,8 +185,8 @@ def cmd_index_build(a: argparse.Namespace) -> int:
         raise InvalidInput(f"--negative {a.negative} is the --validation set itself: every pair's positive and negative "
                            "maxes would cancel (all scores 0); give the failed rollouts, or another split with "
                            "--negative-filter-key")
-    if Path(a.out).is_dir() and any(Path(a.out).iterdir()):  # (replaced without a word)
-        _note(f"--out {a.out} is an earlier index: this build will replace it (a pair store a server wrote with it "
+    if holds_files(a.out):  # (replaced without a word)
+        note(f"--out {a.out} is an earlier index: this build will replace it (a pair store a server wrote with it "
               "takes only an index of the same settings: build into a new folder to keep serving that store)")
     extra = checkpoint_extra(a.checkpoint)
     keys = obs_keys_for(a.obs_keys, extra.get("obs_keys"), f"checkpoint {a.checkpoint}", extra.get("obs_keys_default"),
@@ -281,8 +201,8 @@ def cmd_index_build(a: argparse.Namespace) -> int:
     d = eng.featurizer.n_params
     if (k := resolve_k(a.proj_dim, DEFAULT_K, d)) is not None:  # (None: OPORP would not compress)
         eng = eng.with_projector(ProjectorConfig(k, a.seed))
-    if note := small_k_note(k):
-        print(note, file=sys.stderr)
+    if k_note := small_k_note(k):
+        print(k_note, file=sys.stderr)
     eng.index.set_index_config(cfg)
     positive = read_archive(a.validation, keys, a.filter_key)
     keys = obs_keys_used(a.validation, keys, filter_key=a.filter_key)  # (a default robomimic read: the keys it took)
@@ -345,7 +265,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
         check_scores_path(a.scores_out)  # before the archive is scored and --out written
     back = (write_back_path(a.archive, a.scores_out, filter_key=a.filter_key).resolve()
             if a.write_back or a.scores_out else None)
-    _file_out([a.out, back, a.plot], [a.index, a.checkpoint or _recorded_checkpoint(a.index)], [a.archive],
+    file_out([a.out, back, a.plot], [a.index, a.checkpoint or _recorded_checkpoint(a.index)], [a.archive],
               may_write_into=back and default_scores_path(
         a.archive, detect(a.archive), a.filter_key).resolve())  # (resolved as back is: a LeRobot folder via a symlink)
     if a.out and back is not None and Path(a.out).resolve() == back:
@@ -379,7 +299,7 @@ def cmd_rank(a: argparse.Namespace) -> int:
     labels = {t.trajectory_id: t.success for t in trajs}
     scores = [r.score for r in ranking if r.score == r.score]
     if len(scores) > 1 and max(scores) - min(scores) <= 1e-6:  # (a tied ranking was written as any other)
-        _note(f"every trajectory scored {scores[0]:.6g} (within 1e-6): the ranking tells them apart by id alone "
+        note(f"every trajectory scored {scores[0]:.6g} (within 1e-6): the ranking tells them apart by id alone "
               "(is the negative set the validation set, or the policy untrained?)")
     doing = ""
     try:
@@ -423,9 +343,9 @@ def cmd_import(a: argparse.Namespace) -> int:
     from qoq.indexer.formats import detect, obs_keys_used, read
     from qoq.indexer.storage import check_replaceable, write_zarr
 
-    _check_output(a.dst, check_replaceable, a.src)
-    if Path(a.dst).is_dir() and any(Path(a.dst).iterdir()):  # (a recording's labels went without a word)
-        _note(f"{a.dst} is a QoQ store ({_store_summary(a.dst)}): this import will replace it with {a.src}'s demos")
+    check_output(a.dst, check_replaceable, a.src)
+    if holds_files(a.dst):  # (a recording's labels went without a word)
+        note(f"{a.dst} is a QoQ store ({store_summary(a.dst)}): this import will replace it with {a.src}'s demos")
     fmt = detect(a.src) if a.format == "auto" else a.format
     trajs = read(a.src, a.obs_keys, a.filter_key, fmt)
     attrs = {"source": str(Path(a.src).resolve()), "source_format": fmt,

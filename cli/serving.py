@@ -1,5 +1,5 @@
-"""Serving subcommands: ``qoq serve`` (the gRPC server), ``qoq stream`` (replay demos as teleop
-stations would) and ``qoq top`` (the live ranking). ``stream`` and ``top`` import no torch."""
+"""Serving subcommands: ``qoq serve`` (the gRPC server) and ``qoq stream`` (replay demos as teleop stations
+would; imports no torch), and the client options and connection ``qoq top`` (cli/top.py) shares."""
 from __future__ import annotations
 
 import argparse
@@ -15,7 +15,7 @@ import time
 # error these commands print; GRPC_VERBOSITY=INFO (or DEBUG) in the environment brings them back
 os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
 
-from .argtypes import (host, nonneg_float, nonneg_int, obs_keys, port, positive_float, positive_int,  # noqa: E402
+from .argtypes import (host, nonneg_float, nonneg_int, obs_keys, port, positive_int,  # noqa: E402
                        server_address)
 
 
@@ -99,14 +99,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     st.add_argument("--limit", type=positive_int, help="replay only the first N demos")
     st.add_argument("--quiet", action="store_true", help="only the final summary")
     st.set_defaults(func=cmd_stream)
-
-    t = sub.add_parser("top", help="show the server's current ranking")
-    _client_args(t)
-    t.add_argument("-n", "--top", type=nonneg_int, default=20, help="how many (0: all)")
-    t.add_argument("--watch", type=positive_float, help="refresh every SECONDS (a server down or restarting is "
-                   "waited for; a refused TLS handshake ends it, exit 2)")
-    t.add_argument("--finished-only", action="store_true", help="only trajectories whose recording has finished")
-    t.set_defaults(func=cmd_top)
 
 
 SERVE_LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -256,14 +248,6 @@ def _say_what_opens(store: str) -> None:
               "into memory)", file=sys.stderr, flush=True)
 
 
-def _sleep(seconds: float) -> None:
-    """``time.sleep`` in steps of 0.5 s: Python runs a signal handler in the main thread only once it wakes, so
-    a Ctrl-C the kernel handed to another thread waited out a whole ``--watch 30``."""
-    end = time.monotonic() + seconds
-    while (left := end - time.monotonic()) > 0:
-        time.sleep(min(0.5, left))
-
-
 def _connect(a: argparse.Namespace, wait_ready: float | None = 10.0):
     from qoq.client import connect
     from qoq.indexer.errors import InvalidInput
@@ -380,95 +364,3 @@ def cmd_stream(a: argparse.Namespace) -> int:
     if hushed.is_set():  # (what the closed pipe did not take would fail the exit's flush)
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 2 if res.errors else 0
-
-
-def cmd_top(a: argparse.Namespace) -> int:
-    import grpc
-
-    from qoq.client.resilient import RETRYABLE
-
-    from qoq.client.api import reach_hint
-
-    client = _connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
-    said, closed, told_closed = None, [], False  # closed: when each answer of a streak of "Socket closed" came
-    try:
-        while True:
-            try:
-                total, budget, entries = _ranking_pages(client, a.top, a.finished_only)
-            except grpc.RpcError as e:  # a watch outlives a server restart; a single look says what happened
-                why = (e.details() or "").strip()
-                tls = bool(a.tls_root or a.tls_cert or a.server_name)
-                closed = closed + [_now()] if "socket closed" in why.lower() else []
-                if e.code().name == "UNAVAILABLE" and _tls_refusal(e):  # (this command's settings or the server's:
-                    print(f"qoq top: error: server answered UNAVAILABLE: {why[:300]}; "  # no retry mends them)
-                          f"{reach_hint(tls, bool(a.tls_cert))}", file=sys.stderr)
-                    return 2
-                if not a.watch or e.code() not in RETRYABLE:
-                    raise
-                if _closed_for_good(closed) and not told_closed:  # (retried for ever without a word on why; not
-                    told_closed = True                             #  an exit: a tunnel to a server down reads so)
-                    print(f"{time.strftime('%H:%M:%S')} every connection for {CLOSED_FOR_GOOD_S:g} s was closed "
-                          "before an answer: plaintext to a TLS server, no client certificate for one that wants it "
-                          "(qoq serve --tls-client-ca), or a tunnel or proxy whose server is down; "
-                          f"{reach_hint(tls, bool(a.tls_cert))}", file=sys.stderr, flush=True)
-                if why != said:  # (once per reason: a TLS/plaintext mismatch said only UNAVAILABLE, forever)
-                    said = why
-                    hint = (f"; {reach_hint(tls, bool(a.tls_cert))}" if e.code().name == "UNAVAILABLE"
-                            and _unreached(e) else "")  # (not for a server that answered: out of service)
-                    print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: {why[:300]}{hint}",
-                          file=sys.stderr, flush=True)
-                print(f"{time.strftime('%H:%M:%S')} server answered {e.code().name}: retrying in {a.watch:g} s",
-                      file=sys.stderr, flush=True)
-                _sleep(a.watch)
-                continue
-            closed, told_closed = [], False  # (a streak ends at an answer: restarts apart are no streak)
-            if a.watch and sys.stdout.isatty():  # (a log file gets the tables one after another)
-                print("\033[2J\033[H", end="")
-            print(f"{total} trajectories, budget {budget} (* = in the budget, F = finished)")
-            print(f"{'rank':>5} {'score':>10} {'pairs':>6}  {'':2} trajectory")
-            for t in entries:
-                mark = "*" if t.in_budget else " "
-                print(f"{t.rank:5d} {t.score:+10.5f} {t.n_pairs:6d}  {mark}{'F' if t.finished else ' '} {t.trajectory_id}")
-            sys.stdout.flush()
-            if not a.watch:
-                return 0
-            _sleep(a.watch)
-    finally:
-        client.close()
-
-
-def _unreached(e) -> bool:
-    """Whether an UNAVAILABLE says the server was not reached (down, restarting, another address) rather than
-    what a server answered (out of service after a storage error: only its restart helps)."""
-    from qoq.client.api import not_reached
-
-    return not (e.details() or "").strip() or not_reached(e.details() or "")
-
-
-CLOSED_FOR_GOOD_S = 5.0
-_now = time.monotonic  # (a test's clock)
-
-
-def _closed_for_good(closed: list[float]) -> bool:
-    """Whether a server closed every connection before an answer for ``CLOSED_FOR_GOOD_S`` (3 answers at least):
-    plaintext to a TLS server, or one that wants a client certificate, reads "Socket closed" for ever (a watch
-    retried them without a word on why); a server that goes down says it once, then "Connection refused" -- but
-    through a tunnel (ssh -L, kubectl port-forward) a server down reads "Socket closed" too."""
-    return len(closed) >= 3 and closed[-1] - closed[0] >= CLOSED_FOR_GOOD_S
-
-
-def _tls_refusal(e) -> bool:
-    from qoq.client.api import handshake_refused
-
-    return handshake_refused(e.details() or "")
-
-
-def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tuple[int, int, list]:
-    """``(total, budget, entries)`` of the ranking's first ``top`` (0: all), page by page (a whole ranking
-    in one reply passed the message limit of a large server), all of one validation state."""
-    from qoq.client.api import paged
-    from qoq.client.messages import one_per_trajectory
-
-    first, entries = paged(lambda token: client.list_trajectories(top_n=top, page_size=page, page_token=token,
-                                                                  finished_only=finished_only), "trajectories")
-    return first.total, first.budget, one_per_trajectory(entries)
