@@ -47,6 +47,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--fsync", action="store_true", help="fsync every micro-batch before acknowledging it "
                    "(durable against power loss, and on a network file system, which may report a failed write only at "
                    "fsync or close; default: against process crashes)")
+    s.add_argument("--vectors", choices=("memory", "disk"), default="memory",
+                   help="where each stored pair's projected gradient (k x 4 bytes) is kept for validation changes: "
+                   "memory (fastest rescoring; the server's memory grows with the store), or disk (read back from "
+                   "the store at each AddValidation/RemoveValidation, a few times slower; memory stays near 50 "
+                   "bytes a pair)")
     s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories, at least 1)")
     s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED (one trajectory may hold at most the room left beside it)")
     s.add_argument("--max-batch", type=positive_int, default=256,
@@ -160,7 +165,8 @@ def cmd_serve(a: argparse.Namespace) -> int:
                        archive_roots=tuple(a.archive_root), max_pairs_per_call=a.max_pairs_per_call,
                        rate_limit=a.rate_limit, rate_burst=a.rate_burst,
                        featurizer_process=child,
-                       featurizer_threads=a.featurizer_threads or 1, fsync=a.fsync)
+                       featurizer_threads=a.featurizer_threads or 1, fsync=a.fsync,
+                       vectors=a.vectors)
     if a.aio is not None:
         cfg = dataclasses.replace(cfg, aio=a.aio)
     check_security(cfg)
@@ -191,7 +197,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
             done.set()
 
         threading.Thread(target=watch_stdin, name="qoq-stdin-eof", daemon=True).start()
-    _say_what_opens(a.store)
+    _say_what_opens(a.store, a.vectors == "memory")
     with contextlib.redirect_stdout(sys.stderr):  # (a policy factory that prints came before "listening on")
         scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
     try:
@@ -235,7 +241,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
     return 0
 
 
-def _say_what_opens(store: str) -> None:
+def _say_what_opens(store: str, into_memory: bool = True) -> None:
     """One stderr line before a big store loads (its vectors read into memory: a minute or more, and nothing was
     said until "listening on"). A hint read from its state.json; the store itself is checked as it opens."""
     try:
@@ -245,7 +251,8 @@ def _say_what_opens(store: str) -> None:
         return
     if n * dim * 4 >= 256 << 20:
         print(f"opening the store {store}: {n:,} stored pairs ({n * dim * 4 / 2**30:.1f} GB of vectors to read "
-              "into memory)", file=sys.stderr, flush=True)
+              + ("into memory)" if into_memory else "and check; --vectors disk leaves them there)"), file=sys.stderr,
+              flush=True)
 
 
 def _connect(a: argparse.Namespace, wait_ready: float | None = 10.0):

@@ -49,6 +49,7 @@ class ServerConfig:
     featurizer_process: bool = False      # featurize stream pairs in a child process (server/featproc.py)
     featurizer_threads: int = 1           # torch intra-op threads of that child
     fsync: bool = False                   # fsync each log record before acknowledging (power-loss durable)
+    vectors: str = "memory"               # stored vectors in memory, or read from the store (disk)
     # grpc.aio (one event-loop thread for every stream) or grpc's thread pool (a pool thread plus a
     # reader thread per stream). 16 asyncio stations flat out here: aio served 1.32-1.40x the pairs/s of
     # the thread pool with one pair in flight each, 1.28-1.72x with four; at 20 Hz p99 0.83-0.89x
@@ -167,7 +168,8 @@ def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig,
     try:
         engine.warm_up()  # the in-process featurizer answers until the child is ready (and if it fails)
         return LiveScorer(engine, str(store_dir), max_queue=cfg.max_queue, max_batch=cfg.max_batch, budget=cfg.budget,
-                          archive_roots=cfg.archive_roots, featurizer=feat, fsync=cfg.fsync)
+                          archive_roots=cfg.archive_roots, featurizer=feat, fsync=cfg.fsync,
+                          vectors=cfg.vectors)
     except BaseException:
         if feat is not None:
             feat.close()

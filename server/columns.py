@@ -121,6 +121,29 @@ class PairColumns:
                                           f"{e})") from e
             yield out
 
+    def read_vector_blocks(self, n: int, block_bytes: int = 64 << 20) -> Iterator[tuple[int, np.ndarray]]:
+        """``(first row, vectors)`` of rows ``[0, n)`` of the vector column alone, in blocks of whole chunks of
+        about ``block_bytes`` (``qoq serve --vectors disk`` rescores from them: nothing of them in memory)."""
+        a = self.arrays.get("vector") if self.arrays else None
+        if a is None or not n:
+            return
+        chunk = int(a.chunks[0])
+        step = max(1, block_bytes // (a.dtype.itemsize * math.prod(a.shape[1:]))) // chunk * chunk or chunk
+        for lo in range(0, n, step):
+            yield lo, self._read_vector(lambda: a[lo:min(n, lo + step)])
+
+    def read_vector_rows(self, rows: np.ndarray) -> np.ndarray:
+        """The vectors of the given rows (ascending, all folded), as ``[len(rows), dim]``."""
+        a = self.arrays["vector"]
+        return self._read_vector(lambda: a.get_orthogonal_selection((np.asarray(rows, np.int64), slice(None))))
+
+    def _read_vector(self, read) -> np.ndarray:
+        try:
+            return np.asarray(read(), np.float32)
+        except Exception as e:  # noqa: BLE001 -- crc mismatch, truncated chunk, ...
+            raise CorruptArtefact(f"{self.dir / 'pairs.zarr' / 'vector'}: corrupt chunk data ({type(e).__name__}: "
+                                  f"{e})") from e
+
 
 DECODE_ERRORS = (ValueError, RuntimeError)  # what zarr's codecs raise for a chunk they cannot decode (a crc mismatch)
 

@@ -61,7 +61,7 @@ class LiveScorer(MicroBatcher):
     CLOSE_TIMEOUT = 10.0  # seconds close() waits for the micro-batcher to drain
     def __init__(self, engine: Engine, store_dir: str, max_queue: int = 4096, max_batch: int = 256,
                  budget: int | None = None, archive_roots: Sequence[str] = (), featurizer=None,
-                 fsync: bool = False) -> None:
+                 fsync: bool = False, vectors: str = "memory") -> None:
         self.engine = engine
         # optional out-of-process featurizer (server/featproc.py): featurize_windows -> vectors or None
         self.featurizer = featurizer
@@ -76,7 +76,7 @@ class LiveScorer(MicroBatcher):
         try:
             self.obs_dim = engine.obs_dim or self.store.state.obs_dim
             self.action_dim = engine.action_dim or self.store.state.action_dim
-            self.pairs = ScoredPairs(self.store, engine)  # (the store's index snapshot replaces engine.index)
+            self.pairs = ScoredPairs(self.store, engine, vectors)  # (the store's index snapshot replaces engine.index)
             self.contexts = ContextFiles(self.store.dir, fsync)
             for t in self.pairs.trajs.values():  # (a damaged one is said now, not at its trajectory's next pair)
                 if t.discarded:

@@ -27,9 +27,17 @@ from .store import PairStore
 log = logging.getLogger(__name__)
 
 
+VECTORS = ("memory", "disk")  # where the stored pairs' vectors are read from for a validation change
+
+
 class ScoredPairs:
-    def __init__(self, store: PairStore, engine: Engine) -> None:
-        self.store, self.engine = store, engine
+    def __init__(self, store: PairStore, engine: Engine, vectors: str = "memory") -> None:
+        """``vectors``: ``memory`` keeps every stored pair's projected gradient in memory (k x 4 bytes a pair);
+        ``disk`` keeps none, and a validation change reads them back from the store's zarr block by block
+        (slower, by the store's size; memory stays that of the scores)."""
+        if vectors not in VECTORS:
+            raise InvalidInput(f"vectors must be one of {VECTORS}, got {vectors!r}")
+        self.store, self.engine, self.vectors_in = store, engine, vectors
         self.lock = threading.RLock()
         self.broken: str | None = None  # why the scorer is out of service (see ``append``)
         self._broken_version: int | None = None
@@ -37,7 +45,7 @@ class ScoredPairs:
         self.on_out_of_service: list[Callable[[str], object]] = []  # (the servers' health checks: NOT_SERVING)
         store.on_gone = self._store_gone  # (noticed by the store's fold thread: out of service before any call)
         recovery.open_index(store, engine)
-        s = recovery.load(store, engine)
+        s = recovery.load(store, engine, keep_vectors=vectors == "memory")
         self._vec, self._codes, self._steps, self._pos, self._neg = s.vec, s.codes, s.steps, s.pos, s.neg
         self.trajs: dict[str, _Traj] = s.trajs
         n = store.state.n_pairs
@@ -75,12 +83,12 @@ class ScoredPairs:
 
     @property
     def n(self) -> int:
-        return self._vec.n
+        return self._codes.n
 
     # ---- scores and the index snapshot -----------------------------------------------------
     def rescore(self) -> None:
         """Scores, trajectory sums from the maxes (after a load or a validation change)."""
-        n = self._vec.n
+        n = self.n
         if n == 0:
             return
         if self.engine.index.size("positive") == 0:
@@ -115,8 +123,41 @@ class ScoredPairs:
 
     @property
     def vectors(self) -> np.ndarray:
-        """The stored projected gradients ``[n, dim]`` (a view: read under ``lock``)."""
-        return self._vec.data
+        """The stored projected gradients ``[n, dim]`` (read under ``lock``): a view of memory, or with
+        ``vectors='disk'`` all of them read from the store (tests and small stores; rescoring reads blocks)."""
+        if self._vec is not None:
+            return self._vec.data
+        blocks = [b for _, b in self.store.vector_blocks()]
+        return np.concatenate(blocks) if blocks else np.zeros((0, self.store.state.dim), np.float32)
+
+    def ready_for_rescoring(self) -> None:
+        """Before a validation change (under ``lock``): with the vectors on disk, every stored row is folded into
+        zarr now, so that a fold that fails (a full disk) refuses the change before anything of it is made."""
+        if self._vec is None:
+            self.store.folded_for_reading()
+
+    def maxes_after_add(self, new: np.ndarray, which: str) -> tuple[np.ndarray, np.ndarray]:
+        """Both sets' maxes once ``new`` joined set ``which`` (``live.update_after_add`` over the stored vectors)."""
+        pos, neg = self.maxes()
+        if self._vec is not None:
+            return live.update_after_add(pos, neg, self._vec.data, new, which)
+        pos, neg = np.array(pos, np.float64), np.array(neg, np.float64)
+        for lo, block in self.store.vector_blocks():
+            hi = lo + len(block)
+            pos[lo:hi], neg[lo:hi] = live.update_after_add(pos[lo:hi], neg[lo:hi], block, new, which)
+        return pos, neg
+
+    def maxes_recomputed(self, which: str) -> tuple[np.ndarray, np.ndarray]:
+        """Set ``which``'s maxes searched again against the index (``live.recompute``), the other set's kept."""
+        pos, neg = self.maxes()
+        index = self.engine.index
+        if self._vec is not None:
+            return live.recompute(self._vec.data, index, which, pos, neg)
+        pos, neg = np.array(pos, np.float64), np.array(neg, np.float64)
+        for lo, block in self.store.vector_blocks():
+            hi = lo + len(block)
+            pos[lo:hi], neg[lo:hi] = live.recompute(block, index, which, pos[lo:hi], neg[lo:hi])
+        return pos, neg
 
     @property
     def scores(self) -> np.ndarray:
@@ -134,6 +175,8 @@ class ScoredPairs:
         self.snapshot()
 
     def vectors_of(self, t: _Traj) -> np.ndarray:
+        if self._vec is None:
+            return self.store.vector_rows(t.rows)
         return self._vec.buf[np.asarray(t.rows, np.int64)].copy()
 
     # ---- the live path ---------------------------------------------------------------------
@@ -156,8 +199,8 @@ class ScoredPairs:
                              np.int64)
             steps = np.array([it.step for it in items], np.int64)
             obs, act = np.stack([it.obs for it in items]), np.stack([it.action for it in items])
-            grows = ((self._vec, vecs), (self._codes, codes), (self._steps, steps), (self._pos, pos),
-                     (self._neg, neg), (self._score, scores))
+            grows = (((self._vec, vecs),) if self._vec is not None else ()) + (
+                (self._codes, codes), (self._steps, steps), (self._pos, pos), (self._neg, neg), (self._score, scores))
             digests = pair_digests(obs, act).tolist()
             self.check_in_service()
             for g, _ in grows:  # every allocation before the append: once it is durable, memory must follow
@@ -171,7 +214,7 @@ class ScoredPairs:
                 for it in items:
                     if it.traj.code is None:
                         it.traj.code = new_codes[it.traj.id]
-                base = self._vec.n
+                base = self.n
                 for g, arr in grows:
                     g.extend(arr)
                 results = []
@@ -251,4 +294,4 @@ class ScoredPairs:
             return {"n_trajectories": sum(1 for t in trajs if t.n and not t.discarded),
                     "n_open_trajectories": sum(1 for t in trajs if t.n and not t.finished and not t.discarded),
                     "n_discarded_trajectories": sum(1 for t in trajs if t.discarded),
-                    "n_stored_pairs": self._vec.n}
+                    "n_stored_pairs": self.n}

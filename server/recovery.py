@@ -57,7 +57,7 @@ def _counts(index: ValidationIndex) -> str:
 
 @dataclass
 class Loaded:
-    vec: _Grow     # stored projected gradients [n, dim]
+    vec: _Grow | None  # stored projected gradients [n, dim] (None: left on disk)
     codes: _Grow   # trajectory code per row
     steps: _Grow   # step per row
     pos: _Grow     # max inner product with the positive set per row
@@ -65,25 +65,30 @@ class Loaded:
     trajs: dict[str, _Traj]
 
 
-def load(store: PairStore, engine: Engine) -> Loaded:
+def load(store: PairStore, engine: Engine, keep_vectors: bool = True) -> Loaded:
     """The stored rows and trajectories (their rows, counters); maxes recomputed from the vectors when
-    the store's maxes are not those of the current index snapshot."""
+    the store's maxes are not those of the current index snapshot. ``keep_vectors=False`` leaves the
+    vectors on disk (each block's maxes are recomputed as it is read, where they must be)."""
     st = store.state
     dim = engine.featurizer.dim
-    vec = _Grow(np.zeros((0, dim), np.float32))  # (filled block by block: the vectors are never held twice)
+    index = engine.index
+    stale = index.meta.get("store_version", 0) != st.maxes_version  # (crash between an index snapshot and the
+    vec = _Grow(np.zeros((0, dim), np.float32)) if keep_vectors else None  # max rewrite: recompute them)
     parts: dict[str, list[np.ndarray]] = {"ids": [np.zeros((0, 2), np.int64)], "maxes": [np.zeros((0, 2))],
                                           "digests": [np.zeros(0, np.uint64)]}
-    for block in store.read_blocks():
-        vec.extend(block["vector"])
+    for block in store.read_blocks():  # (filled block by block: the vectors are never held twice)
+        if vec is not None:
+            vec.extend(block["vector"])
+        elif stale:
+            block["maxes"] = np.stack(live.recompute(block["vector"], index), 1)
         parts["ids"].append(block["ids"])
         parts["maxes"].append(block["maxes"])
         parts["digests"].append(pair_digests(block["obs"], block["action"]))
     ids, mx, digests = (np.concatenate(parts[k]) for k in ("ids", "maxes", "digests"))
-    index = engine.index
-    if index.meta.get("store_version", 0) == st.maxes_version and len(mx) == st.n_pairs:
-        pos, neg = mx[:, 0], mx[:, 1]
-    else:  # crash between an index snapshot and the max rewrite: recompute from the vectors
+    if vec is not None and (stale or len(mx) != st.n_pairs):
         pos, neg = live.recompute(vec.data, index)
+    else:
+        pos, neg = mx[:, 0], mx[:, 1]
     finished, discarded = set(st.finished), set(st.discarded)
     trajs = {tid: _Traj(tid, engine.history, code, finished=tid in finished, discarded=tid in discarded)
              for code, tid in enumerate(st.trajectories)}

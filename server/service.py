@@ -311,5 +311,6 @@ class ScoringServicer(pb_grpc.ScoringServicer):
                                   queued_pairs=self.scorer.queued, open_streams=self.open_streams,
                                   uptime_s=time.monotonic() - self._started,
                                   out_of_service=self.scorer.pairs.broken or "",
-                                  store_disk_free_bytes=free_bytes(self.scorer.store.dir))
+                                  store_disk_free_bytes=free_bytes(self.scorer.store.dir),
+                                  stored_vectors=self.scorer.pairs.vectors_in)
 

@@ -29,7 +29,7 @@ import logging
 import os
 import threading
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -44,6 +44,7 @@ from .storestate import CHECKSUM, FORMAT, StoreState, check_index, index_digest,
 from .wal import COLUMNS, decode_records, encode_record, segments
 
 FOLD_INTERVAL = 0.5   # seconds between background folds of the log into zarr
+VECTOR_BLOCK_BYTES = 64 << 20  # vectors read back per block for a rescoring (qoq serve --vectors disk)
 
 
 class PairStore(PairColumns):
@@ -359,6 +360,23 @@ class PairStore(PairColumns):
             self._commit()
             if self.fsync:  # (a fold with records syncs; a commit of metadata alone -- finished, validation -- too)
                 os.sync()
+
+    def vector_blocks(self, block_bytes: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+        """Every stored row's vector, read back from zarr block by block: the log is folded first, so a caller
+        that holds off appends (the scorer's lock) reads every row. A fold that fails raises before any block."""
+        n = self.folded_for_reading()
+        return self.read_vector_blocks(n, block_bytes or VECTOR_BLOCK_BYTES)
+
+    def vector_rows(self, rows) -> np.ndarray:
+        self.folded_for_reading()
+        return self.read_vector_rows(np.asarray(rows, np.int64))
+
+    def folded_for_reading(self) -> int:
+        """Fold the log into zarr now (what a read of the vectors needs) and return the rows folded."""
+        self.check_present()
+        with self._fold_lock:
+            self._fold()
+            return self._folded_n
 
     def close(self) -> None:
         """Stop the background folder, fold what is left, release the store's lock."""

@@ -19,7 +19,6 @@ import time
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Iterator
 
-from qoq.indexer import live
 from qoq.indexer.errors import EmptyIndex, InvalidInput, NotFound, QoQError
 from qoq.indexer.index import SETS
 from qoq.indexer.trajectory import Trajectory
@@ -151,14 +150,15 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
         _check_new(scorer, vid, which)  # (again: a call racing this one, e.g. two retries, may have added it)
         if trajectory is not None:  # (again: a first pair may have recorded dims since the check above)
             scorer.adopt_dims(trajectory)
+        scorer.pairs.ready_for_rescoring()
         with _no_way_back(scorer, f"adding {vid!r} to the {which} validation set") as changed:
             index.add(vecs, vid, which=which, norms=norms)
             changed.set()
             scorer.validation_changes.note(which, vid, "added")
             if index.index_config.kind == "flat":
-                pos, neg = live.update_after_add(*scorer.pairs.maxes(), scorer.pairs.vectors, vecs, which)
+                pos, neg = scorer.pairs.maxes_after_add(vecs, which)
             else:  # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers
-                pos, neg = live.recompute(scorer.pairs.vectors, index, which, *scorer.pairs.maxes())
+                pos, neg = scorer.pairs.maxes_recomputed(which)
             scorer.pairs.replace_maxes(pos, neg)
         return vid, len(vecs), scorer.pairs.n
 
@@ -183,10 +183,11 @@ def remove_validation(scorer: "LiveScorer", which: str, validation_id: str,
             raise NotFound(f"trajectory {validation_id!r} is not in the {which} validation set{where}")
         if which == "positive" and index.n_trajectories("positive") == 1:
             raise EmptyIndex("refusing to remove the last positive validation trajectory (scores need one)")
+        scorer.pairs.ready_for_rescoring()
         with _no_way_back(scorer, f"removing {validation_id!r} from the {which} validation set") as changed:
             n_removed = index.remove(validation_id, which)
             changed.set()
             scorer.validation_changes.note(which, validation_id, "removed")
-            pos, neg = live.recompute(scorer.pairs.vectors, index, which, *scorer.pairs.maxes())
+            pos, neg = scorer.pairs.maxes_recomputed(which)
             scorer.pairs.replace_maxes(pos, neg)
         return validation_id, n_removed, scorer.pairs.n

@@ -162,7 +162,7 @@ class InProcess:
         client_kw = cfg.pop("client_kw", {})
         self.cfg = ServerConfig(insecure=cfg.pop("insecure", True), **cfg)
         self.scorer = LiveScorer(Engine.load(index), str(store), self.cfg.max_queue, self.cfg.max_batch, self.cfg.budget,
-                                 self.cfg.archive_roots)
+                                 self.cfg.archive_roots, vectors=self.cfg.vectors)
         try:
             self.running = start(self.scorer, self.cfg)
         except BaseException:

@@ -159,7 +159,9 @@ def test_serve_says_so_before_it_reads_a_big_store(tmp_path, capsys):
 
     (tmp_path / "state.json").write_text(json.dumps({"n_pairs": 200_000, "dim": 2048}))
     _say_what_opens(str(tmp_path))
-    assert "200,000 stored pairs (1.5 GB of vectors" in capsys.readouterr().err
+    assert "200,000 stored pairs (1.5 GB of vectors to read into memory)" in capsys.readouterr().err
+    _say_what_opens(str(tmp_path), into_memory=False)  # (--vectors disk: read and checked, left there)
+    assert "(1.5 GB of vectors to read and check; --vectors disk leaves them there)" in capsys.readouterr().err
     (tmp_path / "state.json").write_text(json.dumps({"n_pairs": 100, "dim": 2048}))  # small: nothing to say
     _say_what_opens(str(tmp_path))
     (tmp_path / "state.json").write_text("[1, 2")  # (damaged: the store's own open says so)

@@ -505,12 +505,14 @@ def test_a_crash_between_the_index_snapshots_renames_recovers(artefacts, good_st
     assert (store / "index").is_dir() and not list(store.glob(".index.*"))
 
 
-def test_a_crash_between_the_index_snapshot_and_the_maxes_rewrite_rescores_on_reopen(artefacts, tmp_path):
+@pytest.mark.parametrize("vectors", ["memory", "disk"])
+def test_a_crash_between_the_index_snapshot_and_the_maxes_rewrite_rescores_on_reopen(artefacts, tmp_path, vectors):
     """kill -9 inside AddValidation after the index snapshot, before the stored maxes are rewritten:
     the reopened store must notice (the snapshot's store_version) and rescore, not trust the old maxes
-    (a mutant that dropped the version check passed every test; found by a test review)."""
+    (a mutant that dropped the version check passed every test; found by a test review). With the vectors
+    left on disk each block is rescored as it is read."""
     store = str(tmp_path / "store")
-    sc = LiveScorer(Engine.load(artefacts.index), store)
+    sc = LiveScorer(Engine.load(artefacts.index), store, vectors=vectors)
     trajs = artefacts.trajectories
     for t in trajs:
         [f.result(30) for f in sc.submit([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(len(t))])]
@@ -524,7 +526,7 @@ def test_a_crash_between_the_index_snapshot_and_the_maxes_rewrite_rescores_on_re
     sc.store._folder.join()
     os.close(sc.store._lock_fd)  # as the process's death would release the store's lock
     sc.store._lock_fd = None
-    again = LiveScorer(Engine.load(artefacts.index), store)
+    again = LiveScorer(Engine.load(artefacts.index), store, vectors=vectors)
     try:
         ref = Engine.load(artefacts.index)
         ref.add_validation([artefacts.validation[2]])

@@ -275,7 +275,7 @@ class GetInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class GetInfoResponse(_message.Message):
-    __slots__ = ("config_hash", "policy", "layers", "proj_dim", "dim", "obs_dim", "action_dim", "history", "n_positive_vectors", "n_negative_vectors", "n_positive_trajectories", "n_negative_trajectories", "n_stored_pairs", "n_trajectories", "n_open_trajectories", "budget", "checkpoint", "obs_keys", "n_discarded_trajectories", "obs_keys_default", "index_search", "max_queue", "max_batch", "max_message_bytes", "max_pairs_per_call", "rate_limit", "rate_burst", "positive_ids", "negative_ids", "queued_pairs", "open_streams", "uptime_s", "out_of_service", "store_disk_free_bytes")
+    __slots__ = ("config_hash", "policy", "layers", "proj_dim", "dim", "obs_dim", "action_dim", "history", "n_positive_vectors", "n_negative_vectors", "n_positive_trajectories", "n_negative_trajectories", "n_stored_pairs", "n_trajectories", "n_open_trajectories", "budget", "checkpoint", "obs_keys", "n_discarded_trajectories", "obs_keys_default", "index_search", "max_queue", "max_batch", "max_message_bytes", "max_pairs_per_call", "rate_limit", "rate_burst", "positive_ids", "negative_ids", "queued_pairs", "open_streams", "uptime_s", "out_of_service", "store_disk_free_bytes", "stored_vectors")
     CONFIG_HASH_FIELD_NUMBER: _ClassVar[int]
     POLICY_FIELD_NUMBER: _ClassVar[int]
     LAYERS_FIELD_NUMBER: _ClassVar[int]
@@ -310,6 +310,7 @@ class GetInfoResponse(_message.Message):
     UPTIME_S_FIELD_NUMBER: _ClassVar[int]
     OUT_OF_SERVICE_FIELD_NUMBER: _ClassVar[int]
     STORE_DISK_FREE_BYTES_FIELD_NUMBER: _ClassVar[int]
+    STORED_VECTORS_FIELD_NUMBER: _ClassVar[int]
     config_hash: str
     policy: str
     layers: _containers.RepeatedScalarFieldContainer[str]
@@ -344,4 +345,5 @@ class GetInfoResponse(_message.Message):
     uptime_s: float
     out_of_service: str
     store_disk_free_bytes: int
-    def __init__(self, config_hash: _Optional[str] = ..., policy: _Optional[str] = ..., layers: _Optional[_Iterable[str]] = ..., proj_dim: _Optional[int] = ..., dim: _Optional[int] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., history: _Optional[int] = ..., n_positive_vectors: _Optional[int] = ..., n_negative_vectors: _Optional[int] = ..., n_positive_trajectories: _Optional[int] = ..., n_negative_trajectories: _Optional[int] = ..., n_stored_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., n_open_trajectories: _Optional[int] = ..., budget: _Optional[int] = ..., checkpoint: _Optional[str] = ..., obs_keys: _Optional[_Iterable[str]] = ..., n_discarded_trajectories: _Optional[int] = ..., obs_keys_default: _Optional[str] = ..., index_search: _Optional[str] = ..., max_queue: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_pairs_per_call: _Optional[int] = ..., rate_limit: _Optional[float] = ..., rate_burst: _Optional[float] = ..., positive_ids: _Optional[_Iterable[str]] = ..., negative_ids: _Optional[_Iterable[str]] = ..., queued_pairs: _Optional[int] = ..., open_streams: _Optional[int] = ..., uptime_s: _Optional[float] = ..., out_of_service: _Optional[str] = ..., store_disk_free_bytes: _Optional[int] = ...) -> None: ...
+    stored_vectors: str
+    def __init__(self, config_hash: _Optional[str] = ..., policy: _Optional[str] = ..., layers: _Optional[_Iterable[str]] = ..., proj_dim: _Optional[int] = ..., dim: _Optional[int] = ..., obs_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., history: _Optional[int] = ..., n_positive_vectors: _Optional[int] = ..., n_negative_vectors: _Optional[int] = ..., n_positive_trajectories: _Optional[int] = ..., n_negative_trajectories: _Optional[int] = ..., n_stored_pairs: _Optional[int] = ..., n_trajectories: _Optional[int] = ..., n_open_trajectories: _Optional[int] = ..., budget: _Optional[int] = ..., checkpoint: _Optional[str] = ..., obs_keys: _Optional[_Iterable[str]] = ..., n_discarded_trajectories: _Optional[int] = ..., obs_keys_default: _Optional[str] = ..., index_search: _Optional[str] = ..., max_queue: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_pairs_per_call: _Optional[int] = ..., rate_limit: _Optional[float] = ..., rate_burst: _Optional[float] = ..., positive_ids: _Optional[_Iterable[str]] = ..., negative_ids: _Optional[_Iterable[str]] = ..., queued_pairs: _Optional[int] = ..., open_streams: _Optional[int] = ..., uptime_s: _Optional[float] = ..., out_of_service: _Optional[str] = ..., store_disk_free_bytes: _Optional[int] = ..., stored_vectors: _Optional[str] = ...) -> None: ...
