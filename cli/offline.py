@@ -228,10 +228,10 @@ def cmd_index_build(a: argparse.Namespace) -> int:
 def _recorded_checkpoint(index: str) -> str | None:
     """The policy checkpoint an index records (None where it cannot be read: loading it says why). An output
     written into a checkpoint folder changes the folder's digest, and the index no longer loads."""
-    from qoq.indexer.index import ValidationIndex
+    from qoq.indexer.snapshot import recorded_checkpoint
 
     try:
-        return ValidationIndex.read_meta(index).get("checkpoint")
+        return recorded_checkpoint(index)  # (where the index will load it from: moved with it, perhaps)
     except Exception:  # noqa: BLE001 -- refused with its own message when the index is loaded
         return None
 

@@ -21,6 +21,7 @@ from .index import SETS, ValidationIndex, check_validation_vectors
 from .policies.registry import code_changes, code_digest, load_policy
 from .scoring import (Aggregate, TrajectoryScore, check_aggregate, default_budget, pair_scores, rank_trajectories,
                       split_by_trajectory, trajectory_means)
+from .snapshot import beside_index, recorded_checkpoint
 from .trajectory import Trajectory, validate_all
 from .values import LARGE, peak
 
@@ -115,10 +116,11 @@ class Engine:
         index = ValidationIndex.load(index_dir, verify=verify)
         meta = index.meta
         cfg = FeaturizerConfig.from_dict(meta["featurizer"])
-        ckpt = checkpoint or meta["checkpoint"]
+        ckpt = checkpoint or recorded_checkpoint(index_dir, meta, say=True)
         if not Path(ckpt).exists():
             raise InvalidInput(f"checkpoint {ckpt}: no such file" if checkpoint else
-                               f"{index_dir}: its policy checkpoint {ckpt} is missing (pass --checkpoint)")
+                               f"{index_dir}: its policy checkpoint {ckpt} is missing{beside_index(index_dir, meta)} "
+                               "(pass --checkpoint)")
         if file_digest(ckpt) != cfg.checkpoint_digest:
             raise ConfigMismatch(f"checkpoint {ckpt} does not match the index {index_dir} (digest differs: "
                                  f"{digest_mismatch(ckpt, meta.get('checkpoint_files'))})")
@@ -145,6 +147,7 @@ class Engine:
             fix = f"use torch {built} or rebuild the index" if built != torch.__version__ else "rebuild the index"
             raise ConfigMismatch(f"{index_dir}: {why} (projection {drawn} != {meta['projection_digest']}): its vectors "
                                  f"would not compare with new ones; {fix}")
+        meta["checkpoint"] = str(Path(ckpt).resolve())  # (where it is now, digest checked: a later save records it)
         return cls(feat, index, meta["policy"], str(ckpt))
 
     # ---- shapes --------------------------------------------------------------------------

@@ -6,6 +6,7 @@ against the FAISS files (their sha256, counts, dims, vector ids) and calls anyth
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,6 +24,7 @@ if TYPE_CHECKING:
     from .index import ValidationIndex
 
 MANIFEST = "index.json"
+log = logging.getLogger(__name__)
 FORMAT = "qoq.index/1"
 
 
@@ -62,7 +64,7 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
     with temp_dir(directory) as tmp:  # (a dead writer's is removed first)
         with index.lock.read():
             manifest = {"format": FORMAT, "dim": index.dim, "config_hash": index.config_hash,
-                        "next_id": index._next_id, "meta": index.meta, "sets": {},
+                        "next_id": index._next_id, "meta": _with_relative_checkpoint(index.meta, directory), "sets": {},
                         "index_config": index.index_config.to_dict()}
             for name, s in index._sets.items():
                 _write_index(s.index, tmp / f"{name}.faiss")
@@ -78,6 +80,22 @@ def save(index: "ValidationIndex", directory: str | os.PathLike) -> Path:
         _fsync_dir(tmp)
         swap_in(tmp, directory)  # (a kill: see recover)
     return directory
+
+
+CHECKPOINT_FROM_INDEX = "checkpoint_from_index"  # meta: the checkpoint's path relative to the index folder
+
+
+def _with_relative_checkpoint(meta: dict, directory: Path) -> dict:
+    """``meta`` plus where its checkpoint lies relative to ``directory`` (a project folder copied or moved whole,
+    index and checkpoint together, then finds it: see :func:`qoq.indexer.engine.recorded_checkpoint`)."""
+    ckpt = meta.get("checkpoint")
+    if not ckpt:
+        return meta
+    try:
+        rel = os.path.relpath(Path(ckpt).resolve(), directory.resolve())
+    except ValueError:  # (another drive, on Windows)
+        return {k: v for k, v in meta.items() if k != CHECKPOINT_FROM_INDEX}
+    return {**meta, CHECKPOINT_FROM_INDEX: rel}
 
 
 def _check_files(directory: Path, manifest: dict) -> None:
@@ -185,3 +203,31 @@ def _load(cls: type["ValidationIndex"], directory: Path, mpath: Path, manifest: 
             s = out._sets[name]
             s.ann, s.trained_on, s.info = ann, int(ann_info.get("trained_on", ann.ntotal)), ann_info.get("info", {})
     return out
+
+
+def recorded_checkpoint(index_dir: str | os.PathLike, meta: dict | None = None, say: bool = False) -> str:
+    """The policy checkpoint an index records: at the absolute path it was built with, else where it lay relative
+    to the index (a project folder copied or moved whole: ``rsync -a proj/ host:proj2/``), else the recorded path
+    (missing: loading it says so). ``say`` logs a checkpoint found by the relative path. The digest check of
+    :meth:`qoq.indexer.engine.Engine.load` still decides whether it is the same checkpoint."""
+    meta = read_meta(index_dir) if meta is None else meta
+    recorded = meta["checkpoint"]
+    if Path(recorded).exists():
+        return recorded
+    moved = _moved_checkpoint(index_dir, meta)
+    if moved is None or not moved.exists():
+        return recorded
+    if say:
+        log.warning("%s: its policy checkpoint %s is not there; using %s, where it lies relative to the index "
+                    "(moved together)", index_dir, recorded, moved)
+    return str(moved)
+
+
+def _moved_checkpoint(index_dir: str | os.PathLike, meta: dict) -> Path | None:
+    rel = meta.get(CHECKPOINT_FROM_INDEX)
+    return Path(os.path.normpath(Path(index_dir).resolve() / rel)) if isinstance(rel, str) and rel else None
+
+
+def beside_index(index_dir: str | os.PathLike, meta: dict) -> str:
+    moved = _moved_checkpoint(index_dir, meta)
+    return f", nor at {moved}, where it lay relative to the index" if moved is not None else ""

@@ -32,6 +32,8 @@ def open_index(store: PairStore, engine: Engine) -> None:
         store.check_index()
         given = engine.index
         engine.index = ValidationIndex.load(store.index_dir, expect_hash=engine.config_hash)
+        engine.index.meta["checkpoint"] = given.meta.get("checkpoint", engine.checkpoint)  # (where it is now: the
+        #  store's next snapshot records it, a moved checkpoint too)
         ids = [w for w in SETS if sorted(given.trajectories(w)) != sorted(engine.index.trajectories(w))]
         content = [w for w in SETS if w not in ids and given.content_digest(w) != engine.index.content_digest(w)]
         if ids or content:  # (--index was taken without a word, and its set ignored -- also one with the same
