@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
                "on a small validation set (Quality over Quantity).")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _offline(sub)
-    for module in ("serving", "top", "harness"):
+    for module in ("serving", "top", "discard", "harness"):
         _optional(sub, module)
     return p
 

@@ -1,0 +1,64 @@
+"""``qoq discard``: an operator throws takes away on a running server (``DiscardTrajectory``): out of its ranking,
+budget and counts for good, durably. Imports no torch."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .serving import _client_args, _connect
+
+# a refusal no other id gets past: the rest are not tried
+_FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "DEADLINE_EXCEEDED")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = sub.add_parser("discard", help="throw takes away on a server: out of its ranking and budget for good")
+    _client_args(d)
+    d.add_argument("ids", nargs="*", metavar="ID", help="trajectory ids to discard")
+    d.add_argument("--from", dest="from_file", metavar="FILE",
+                   help="also the ids in FILE, one a line (blank lines and # comments skipped; - reads stdin)")
+    d.set_defaults(func=cmd_discard)
+
+
+def _ids(a: argparse.Namespace) -> list[str]:
+    from qoq.indexer.errors import InvalidInput
+
+    ids = list(a.ids)
+    if a.from_file:
+        try:
+            text = sys.stdin.read() if a.from_file == "-" else open(a.from_file, encoding="utf-8").read()
+        except (OSError, UnicodeDecodeError) as e:
+            raise InvalidInput(f"--from {a.from_file}: {getattr(e, 'strerror', None) or e}") from None
+        ids += [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    if not ids:
+        raise InvalidInput("name the trajectory ids to discard (or --from FILE)")
+    return list(dict.fromkeys(ids))  # (each once, in the order given)
+
+
+def cmd_discard(a: argparse.Namespace) -> int:
+    import grpc
+
+    ids = _ids(a)  # (before a 10 s wait for a server)
+    client = _connect(a)
+    failed = 0
+    try:
+        for i, tid in enumerate(ids):
+            try:
+                t = client.get_trajectory(tid).trajectory
+                r = client.discard(tid)
+            except grpc.RpcError as e:
+                code, why = e.code().name, (e.details() or "").strip()
+                print(f"qoq discard: error: {tid}: server answered {code}: {why[:300]}", file=sys.stderr)
+                failed += 1
+                if code in _FATAL:
+                    left = len(ids) - i - 1
+                    if left:
+                        print(f"qoq discard: {left} more not tried", file=sys.stderr)
+                    return 2
+                continue
+            state = "finished" if t.finished else "still open: its station's next pair is refused"
+            print(f"discarded {tid}: {r.n_pairs} pairs, {state}, score {t.score:+.5f}, was rank {t.rank}; "
+                  f"now {r.n_trajectories} trajectories ranked, budget {r.budget}", flush=True)
+    finally:
+        client.close()
+    return 2 if failed else 0
