@@ -1,7 +1,8 @@
 """What ``qoq serve --vectors disk`` saves and costs against the default ``--vectors memory``, in one run on one
 store size: the server's resident memory once the store holds N pairs, and the time of an AddValidation (one
 product against every stored vector) and a RemoveValidation (every stored vector searched again) with the
-vectors in memory or read back from the store; at two sizes or more, the memory each added pair costs.
+vectors in memory or read back from the store (the first of each apart, the median of the ones after); at two
+sizes or more, the memory each added pair costs.
 
     python benchmarks/vectors_mode.py --out benchmarks/results/vectors_mode.json [--pairs 40000 80000] [--k 4096]
 
@@ -86,7 +87,7 @@ def one_mode(vectors: str, pairs: int, k: int, repeats: int, maxes_out: str) -> 
         sc.store.commit()
         out: dict = {"vectors": vectors, "pairs": pairs, "k": k, "rss_mb_before": rss0, "rss_mb": _rss_mb()}
         add, remove = [], []
-        for _ in range(repeats):
+        for _ in range(repeats + 1):  # (the first pair apart: a first read of the store's files costs more)
             t = time.perf_counter()
             sc.add_validation("positive", demos[1])
             add.append(time.perf_counter() - t)
@@ -94,8 +95,9 @@ def one_mode(vectors: str, pairs: int, k: int, repeats: int, maxes_out: str) -> 
             sc.remove_validation("positive", demos[1].trajectory_id)
             remove.append(time.perf_counter() - t)
         sc.add_validation("negative", demos[2])
-        out["add_validation_s"] = float(np.median(add))
-        out["remove_validation_s"] = float(np.median(remove))
+        out["first_add_validation_s"], out["first_remove_validation_s"] = add[0], remove[0]
+        out["add_validation_s"] = float(np.median(add[1:]))
+        out["remove_validation_s"] = float(np.median(remove[1:]))
         np.save(maxes_out, np.stack(sc.pairs.maxes(), 1))
         out["rss_mb_after_changes"] = _rss_mb()
         sc.close()
@@ -109,7 +111,7 @@ def main() -> None:
     p.add_argument("--pairs", type=int, nargs="+", default=[40_000, 80_000],
                    help="stored pairs (two sizes or more: the memory each added pair costs is their slope)")
     p.add_argument("--k", type=int, default=4096, help="OPORP bins (the stored vectors' width)")
-    p.add_argument("--repeats", type=int, default=3, help="add + remove pairs timed (median)")
+    p.add_argument("--repeats", type=int, default=3, help="add + remove pairs timed after the first (median)")
     p.add_argument("--out", required=True, help="results file (JSON)")
     p.add_argument("--one", choices=("memory", "disk"), help=argparse_hidden())
     p.add_argument("--maxes", help=argparse_hidden())
@@ -133,7 +135,8 @@ def main() -> None:
                 maxes[mode] = np.load(m)
                 w = rows[mode]
                 print(f"{mode:>6}: {n:,} pairs at k = {a.k}: RSS {w['rss_mb']:.0f} MB (from {w['rss_mb_before']:.0f}), "
-                      f"AddValidation {w['add_validation_s']:.2f} s, RemoveValidation {w['remove_validation_s']:.2f} s",
+                      f"AddValidation {w['add_validation_s']:.2f} s (first {w['first_add_validation_s']:.2f}), "
+                      f"RemoveValidation {w['remove_validation_s']:.2f} s (first {w['first_remove_validation_s']:.2f})",
                       flush=True)
         mem, disk = rows["memory"], rows["disk"]
         sizes.append({"pairs": n, "rows": rows,

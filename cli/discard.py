@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .serving import _client_args, _connect
+from . import connection
 
 # a refusal no other id gets past: the rest are not tried
 _FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "DEADLINE_EXCEEDED")
@@ -13,7 +13,7 @@ _FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "DEADLINE_EXCEE
 
 def register(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("discard", help="throw takes away on a server: out of its ranking and budget for good")
-    _client_args(d)
+    connection.client_args(d)
     d.add_argument("ids", nargs="*", metavar="ID", help="trajectory ids to discard")
     d.add_argument("--from", dest="from_file", metavar="FILE",
                    help="also the ids in FILE, one a line (blank lines and # comments skipped; - reads stdin)")
@@ -39,7 +39,7 @@ def cmd_discard(a: argparse.Namespace) -> int:
     import grpc
 
     ids = _ids(a)  # (before a 10 s wait for a server)
-    client = _connect(a)
+    client = connection.connect(a)
     failed = 0
     try:
         for i, tid in enumerate(ids):

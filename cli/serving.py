@@ -11,23 +11,8 @@ import sys
 import threading
 import time
 
-# grpc's own INFO lines (a failed TLS handshake: ten "Handshake failed" lines per connect) bury the one-line
-# error these commands print; GRPC_VERBOSITY=INFO (or DEBUG) in the environment brings them back
-os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
-
-from .argtypes import (host, nonneg_float, nonneg_int, obs_keys, port, positive_int,  # noqa: E402
-                       server_address)
-
-
-def _client_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--server", required=True, type=server_address,
-                   help="HOST:PORT, as qoq serve's 'listening on' line names it (or a grpc target: unix:PATH)")
-    p.add_argument("--token", default=os.environ.get("QOQ_TOKEN"), help="bearer token (default $QOQ_TOKEN)")
-    p.add_argument("--tls-root", help="CA/server certificate to verify the server (enables TLS; with only "
-                   "--tls-cert/--tls-key the system CAs verify it)")
-    p.add_argument("--tls-cert", help="client certificate (mutual TLS)")
-    p.add_argument("--tls-key", help="client key (mutual TLS)")
-    p.add_argument("--server-name", help="TLS name to expect (overrides the host in --server)")
+from . import connection
+from .argtypes import host, nonneg_float, nonneg_int, obs_keys, port, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--vectors", choices=("memory", "disk"), default="memory",
                    help="where each stored pair's projected gradient (k x 4 bytes) is kept for validation changes: "
                    "memory (fastest rescoring; the server's memory grows with the store), or disk (read back from "
-                   "the store at each AddValidation/RemoveValidation, a few times slower; memory stays near 50 "
+                   "the store at each AddValidation/RemoveValidation, a few times slower; memory grows a few hundred "
                    "bytes a pair)")
     s.add_argument("--budget", type=nonneg_int, help="top-N budget for in_budget (default: half the stored trajectories, at least 1)")
     s.add_argument("--max-queue", type=positive_int, default=4096, help="queued pairs before RESOURCE_EXHAUSTED (one trajectory may hold at most the room left beside it)")
@@ -84,7 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=cmd_serve)
 
     st = sub.add_parser("stream", help="replay an archive's demos to a server as teleop stations would")
-    _client_args(st)
+    connection.client_args(st)
     st.add_argument("--archive", required=True, help="zarr store or robomimic .hdf5")
     st.add_argument("--obs-keys", type=obs_keys,
                     help="observation keys, comma-separated, concatenated in order (default: those the server's index "
@@ -255,18 +240,6 @@ def _say_what_opens(store: str, into_memory: bool = True) -> None:
               flush=True)
 
 
-def _connect(a: argparse.Namespace, wait_ready: float | None = 10.0):
-    from qoq.client import connect
-    from qoq.indexer.errors import InvalidInput
-
-    if bool(a.tls_cert) != bool(a.tls_key):
-        raise InvalidInput("--tls-cert and --tls-key go together (mutual TLS)")
-    try:
-        return connect(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name, wait_ready=wait_ready)
-    except ValueError as e:  # a bad token or TLS file (a traceback)
-        raise InvalidInput(str(e)) from None
-
-
 def cmd_stream(a: argparse.Namespace) -> int:
     import numpy as np
 
@@ -283,7 +256,7 @@ def cmd_stream(a: argparse.Namespace) -> int:
         if given:              #  strings or NaN is no fault of the archive's; any other error is said at once)
             raise
         demos, unread = None, e
-    client = _connect(a)
+    client = connection.connect(a)
     try:
         info = client.info()
         keys = obs_keys_for(given, list(info.obs_keys) or None, "the server's index", info.obs_keys_default or None,

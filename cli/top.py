@@ -7,15 +7,15 @@ import argparse
 import sys
 import time
 
+from . import connection
 from .argtypes import nonneg_int, positive_float
-from .serving import _client_args, _connect
 
 SHOWN = 20  # rows shown when -n is not given (--out writes them all)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("top", help="show the server's current ranking, or write it to a file")
-    _client_args(t)
+    connection.client_args(t)
     t.add_argument("-n", "--top", type=nonneg_int, help=f"how many (0: all; default {SHOWN}, all with --out)")
     t.add_argument("--watch", type=positive_float, help="refresh every SECONDS (a server down or restarting is "
                    "waited for; a refused TLS handshake ends it, exit 2)")
@@ -67,12 +67,13 @@ def cmd_top(a: argparse.Namespace) -> int:
     import grpc
 
     from qoq.client.api import reach_hint
+    from qoq.indexer.errors import InvalidInput
     from qoq.client.resilient import RETRYABLE
 
     top = a.top if a.top is not None else 0 if a.out else SHOWN
     if a.out:
         _check_out(a.out)  # (before a 10 s wait for a server)
-    client = _connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
+    client = connection.connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
     said, closed, told_closed = None, [], False  # closed: when each answer of a streak of "Socket closed" came
     try:
         while True:
@@ -107,11 +108,14 @@ def cmd_top(a: argparse.Namespace) -> int:
             closed, told_closed = [], False  # (a streak ends at an answer: restarts apart are no streak)
             if a.out:
                 try:
+                    if a.watch:  # (a file put at the path since the last refresh is a user's, not ours to replace)
+                        _check_out(a.out)
                     said_out = _write(a.out, total, budget, entries, a.finished_only)
-                except OSError as e:  # (a watch goes on: the next refresh writes it again)
+                except (OSError, InvalidInput) as e:  # (a watch goes on: the next refresh writes it again)
                     if not a.watch:
                         raise
-                    said_out = f"qoq top: error: could not write {a.out}: {e.strerror or e} (again in {a.watch:g} s)"
+                    why = e.strerror or e if isinstance(e, OSError) else e
+                    said_out = f"qoq top: error: could not write {a.out}: {why} (again in {a.watch:g} s)"
                     print(f"{time.strftime('%H:%M:%S')} {said_out}", file=sys.stderr, flush=True)
                 else:
                     print(f"{time.strftime('%H:%M:%S')} {said_out}" if a.watch else said_out, flush=True)

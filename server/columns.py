@@ -25,6 +25,7 @@ if TYPE_CHECKING:
 _MAY_BE_SKIPPED = ("obs", "action")
 CHUNK = 256          # growth quantum is CHUNK * 16 rows
 CHUNK_BYTES = 1 << 20  # new stores: folds write whole chunks (existing stores keep theirs)
+BLOCK_BYTES = 64 << 20  # rows read back per block (a start; --vectors disk's rescorings)
 # Every chunk is written, also one that equals the fill value (zarr skips those by default): the open
 # check requires each chunk under the commit mark to exist (e.g. 4,096 zero actions of a station
 # holding still), and skipping costs a compare against a fill-value chunk on every write.
@@ -100,7 +101,7 @@ class PairColumns:
                 a[i * rows:(i + 1) * rows] = 0  # what zarr skipped, written: from here on every chunk is checked
 
     # ---- reads ---------------------------------------------------------------------------
-    def read_blocks(self, block_bytes: int = 64 << 20) -> Iterator[dict[str, np.ndarray]]:
+    def read_blocks(self, block_bytes: int = BLOCK_BYTES) -> Iterator[dict[str, np.ndarray]]:
         """The committed rows of every array, in blocks of rows of about ``block_bytes`` (the widest array's
         share), so that a caller keeping one column needs no second copy of it (a server's start read every
         column whole, then copied the vectors: twice their size at the peak; none before the first pair). A chunk
@@ -121,7 +122,7 @@ class PairColumns:
                                           f"{e})") from e
             yield out
 
-    def read_vector_blocks(self, n: int, block_bytes: int = 64 << 20) -> Iterator[tuple[int, np.ndarray]]:
+    def read_vector_blocks(self, n: int, block_bytes: int = BLOCK_BYTES) -> Iterator[tuple[int, np.ndarray]]:
         """``(first row, vectors)`` of rows ``[0, n)`` of the vector column alone, in blocks of whole chunks of
         about ``block_bytes`` (``qoq serve --vectors disk`` rescores from them: nothing of them in memory)."""
         a = self.arrays.get("vector") if self.arrays else None
@@ -140,7 +141,7 @@ class PairColumns:
     def _read_vector(self, read) -> np.ndarray:
         try:
             return np.asarray(read(), np.float32)
-        except Exception as e:  # noqa: BLE001 -- crc mismatch, truncated chunk, ...
+        except DECODE_ERRORS as e:  # a crc mismatch, a truncated chunk (an OSError, e.g. EIO, stays what it is)
             raise CorruptArtefact(f"{self.dir / 'pairs.zarr' / 'vector'}: corrupt chunk data ({type(e).__name__}: "
                                   f"{e})") from e
 

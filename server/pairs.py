@@ -1,6 +1,6 @@
-"""The live scorer's stored pairs: their columns in memory (projected gradient, trajectory code, step,
-the two maxes, score and digest of each row), the trajectories they make up, and the store and index
-snapshot they are durable in.
+"""The live scorer's stored pairs: their columns in memory (trajectory code, step, the two maxes, score and
+digest of each row, and the projected gradient unless ``vectors='disk'``: then read back from the store for a
+validation change), the trajectories they make up, and the store and index snapshot they are durable in.
 
 Everything here is read and changed under ``lock``. The micro-batcher (server/core.py) appends pairs
 and answers resends from it; validation updates (server/validation.py) replace the maxes; GetInfo and
@@ -137,26 +137,27 @@ class ScoredPairs:
             self.store.folded_for_reading()
 
     def maxes_after_add(self, new: np.ndarray, which: str) -> tuple[np.ndarray, np.ndarray]:
-        """Both sets' maxes once ``new`` joined set ``which`` (``live.update_after_add`` over the stored vectors)."""
-        pos, neg = self.maxes()
+        """Both sets' maxes once ``new`` joins set ``which`` (``live.update_after_add`` over the stored vectors)."""
         if self._vec is not None:
-            return live.update_after_add(pos, neg, self._vec.data, new, which)
-        pos, neg = np.array(pos, np.float64), np.array(neg, np.float64)
-        for lo, block in self.store.vector_blocks():
-            hi = lo + len(block)
-            pos[lo:hi], neg[lo:hi] = live.update_after_add(pos[lo:hi], neg[lo:hi], block, new, which)
-        return pos, neg
+            return live.update_after_add(*self.maxes(), self._vec.data, new, which)
+        return self._blockwise(lambda block, p, q: live.update_after_add(p, q, block, new, which))
 
     def maxes_recomputed(self, which: str) -> tuple[np.ndarray, np.ndarray]:
         """Set ``which``'s maxes searched again against the index (``live.recompute``), the other set's kept."""
-        pos, neg = self.maxes()
         index = self.engine.index
         if self._vec is not None:
-            return live.recompute(self._vec.data, index, which, pos, neg)
-        pos, neg = np.array(pos, np.float64), np.array(neg, np.float64)
+            return live.recompute(self._vec.data, index, which, *self.maxes())
+        return self._blockwise(lambda block, p, q: live.recompute(block, index, which, p, q))
+
+    def _blockwise(self, new_maxes: Callable) -> tuple[np.ndarray, np.ndarray]:
+        """``new_maxes(vectors, pos, neg)`` over the store's vectors read back block by block (``--vectors disk``)."""
+        pos, neg = (np.array(m, np.float64) for m in self.maxes())
+        hi = 0
         for lo, block in self.store.vector_blocks():
             hi = lo + len(block)
-            pos[lo:hi], neg[lo:hi] = live.recompute(block, index, which, pos[lo:hi], neg[lo:hi])
+            pos[lo:hi], neg[lo:hi] = new_maxes(block, pos[lo:hi], neg[lo:hi])
+        if hi != self.n:  # (every stored row, or the maxes of those past it would stay as they were)
+            raise RuntimeError(f"the store's vectors cover {hi} of the {self.n} stored pairs")
         return pos, neg
 
     @property

@@ -74,8 +74,9 @@ def load(store: PairStore, engine: Engine, keep_vectors: bool = True) -> Loaded:
     st = store.state
     dim = engine.featurizer.dim
     index = engine.index
-    stale = index.meta.get("store_version", 0) != st.maxes_version  # (crash between an index snapshot and the
-    vec = _Grow(np.zeros((0, dim), np.float32)) if keep_vectors else None  # max rewrite: recompute them)
+    # a crash between an index snapshot and the maxes' rewrite: the stored maxes are not the snapshot's
+    stale = index.meta.get("store_version", 0) != st.maxes_version
+    vec = _Grow(np.zeros((0, dim), np.float32)) if keep_vectors else None
     parts: dict[str, list[np.ndarray]] = {"ids": [np.zeros((0, 2), np.int64)], "maxes": [np.zeros((0, 2))],
                                           "digests": [np.zeros(0, np.uint64)]}
     for block in store.read_blocks():  # (filled block by block: the vectors are never held twice)

@@ -36,6 +36,7 @@ import numpy as np
 from qoq.indexer.errors import CorruptArtefact, InvalidInput
 from qoq.indexer.files import fsync_dir, write_json_atomic
 
+from . import columns
 from .columns import _ARRAY_CONFIG, PairColumns, _chunks_of, _write_rows
 from .exceptions import StoreGone
 from .fdio import write_all
@@ -44,7 +45,6 @@ from .storestate import CHECKSUM, FORMAT, StoreState, check_index, index_digest,
 from .wal import COLUMNS, decode_records, encode_record, segments
 
 FOLD_INTERVAL = 0.5   # seconds between background folds of the log into zarr
-VECTOR_BLOCK_BYTES = 64 << 20  # vectors read back per block for a rescoring (qoq serve --vectors disk)
 
 
 class PairStore(PairColumns):
@@ -365,7 +365,7 @@ class PairStore(PairColumns):
         """Every stored row's vector, read back from zarr block by block: the log is folded first, so a caller
         that holds off appends (the scorer's lock) reads every row. A fold that fails raises before any block."""
         n = self.folded_for_reading()
-        return self.read_vector_blocks(n, block_bytes or VECTOR_BLOCK_BYTES)
+        return self.read_vector_blocks(n, block_bytes or columns.BLOCK_BYTES)
 
     def vector_rows(self, rows) -> np.ndarray:
         self.folded_for_reading()

@@ -151,14 +151,16 @@ def add_validation(scorer: "LiveScorer", which: str, trajectory: Trajectory | No
         if trajectory is not None:  # (again: a first pair may have recorded dims since the check above)
             scorer.adopt_dims(trajectory)
         scorer.pairs.ready_for_rescoring()
+        flat = index.index_config.kind == "flat"
+        # a flat set's new maxes need only the new vectors: computed before the set changes, so a read of the
+        # stored vectors that fails (--vectors disk) refuses the call with nothing changed
+        after = scorer.pairs.maxes_after_add(vecs, which) if flat else None
         with _no_way_back(scorer, f"adding {vid!r} to the {which} validation set") as changed:
             index.add(vecs, vid, which=which, norms=norms)
             changed.set()
             scorer.validation_changes.note(which, vid, "added")
-            if index.index_config.kind == "flat":
-                pos, neg = scorer.pairs.maxes_after_add(vecs, which)
-            else:  # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers
-                pos, neg = scorer.pairs.maxes_recomputed(which)
+            # an approximate search answers new pairs and a rescoring: the stored maxes must be its answers
+            pos, neg = after if after is not None else scorer.pairs.maxes_recomputed(which)
             scorer.pairs.replace_maxes(pos, neg)
         return vid, len(vecs), scorer.pairs.n
 

@@ -876,6 +876,7 @@ def test_a_watch_counts_a_streak_of_closed_connections_only_until_an_answer(monk
 
     import grpc
 
+    import qoq.cli.connection as connection
     import qoq.cli.top as sv
 
     class Closed(grpc.RpcError):
@@ -899,7 +900,7 @@ def test_a_watch_counts_a_streak_of_closed_connections_only_until_an_answer(monk
             if what == "closed":
                 raise Closed
             return 0, 1, []
-        monkeypatch.setattr(sv, "_connect", lambda a, wait=None: types.SimpleNamespace(close=lambda: None))
+        monkeypatch.setattr(connection, "connect", lambda a, wait=None: types.SimpleNamespace(close=lambda: None))
         monkeypatch.setattr(sv, "_ranking_pages", pages)
         monkeypatch.setattr(sv, "_sleep", lambda s: None)
         monkeypatch.setattr(sv, "_now", lambda: clock[0])

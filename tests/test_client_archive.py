@@ -164,7 +164,7 @@ def test_qoq_stream_says_an_archive_error_at_once_without_waiting_for_a_server(t
     """Only an error of the observation arrays waits for the server's keys: a demo repeated (or empty, or a
     missing --filter-key) was held back behind a 10 s wait for a server that was not there (a review). Run in
     process, with the connect recorded (a bound on the subprocess's time failed on a starved machine)."""
-    from qoq.cli import serving
+    from qoq.cli import connection
     from qoq.cli.main import main
 
     trajs = synthetic_trajectories(2, t=5)
@@ -177,7 +177,7 @@ def test_qoq_stream_says_an_archive_error_at_once_without_waiting_for_a_server(t
     def connect(a, *rest, **kw):
         connects.append(a.server)
         raise AssertionError("connected before the archive was checked")
-    monkeypatch.setattr(serving, "_connect", connect)
+    monkeypatch.setattr(connection, "connect", connect)
     rc = main(["stream", "--server", "127.0.0.1:1", "--archive", str(p), "--hz", "0", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "appears twice" in err and connects == [], (rc, err, connects)

@@ -18,10 +18,9 @@ import test_server_scoring as scoring
 def small_blocks(monkeypatch):
     """8 vectors a chunk and 3 chunks a read block: the 135 stored rows span many blocks, the last one short."""
     import qoq.server.columns as columns_mod
-    import qoq.server.store as store_mod
 
     monkeypatch.setattr(columns_mod, "CHUNK_BYTES", 8 << 10)
-    monkeypatch.setattr(store_mod, "VECTOR_BLOCK_BYTES", 3 * (8 << 10))
+    monkeypatch.setattr(columns_mod, "BLOCK_BYTES", 3 * (8 << 10))
 
 
 def _stream(sc: LiveScorer, trajs) -> None:
@@ -146,3 +145,47 @@ def test_qoq_serve_vectors_disk(artefacts, tmp_path):  # noqa: F811
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(30)
+
+
+def _corrupt_first_vector_chunk(sc: LiveScorer):
+    """Flip a byte of the vector column's first chunk; returns what puts it back."""
+    sc.store.flush()
+    chunk = next(p for p in (sc.store.dir / "pairs.zarr" / "vector").rglob("*") if p.is_file() and p.name == "0")
+    good = chunk.read_bytes()
+    data = bytearray(good)
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    return lambda: chunk.write_bytes(good)
+
+
+def test_a_failed_read_during_an_add_refuses_it_with_nothing_changed(artefacts, tmp_path, monkeypatch):  # noqa: F811
+    """The flat add's product is made before the set changes: a damaged vector chunk is DATA_LOSS for that call
+    (the server goes on scoring, the set as it was), an I/O error stays an I/O error, and blocks that do not cover
+    every stored pair are refused rather than leaving some maxes behind."""
+    from qoq.indexer.errors import CorruptArtefact
+
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "s"), vectors="disk")
+    try:
+        _stream(sc, artefacts.trajectories[:3])
+        before = sorted(sc.pairs.means())
+        mend = _corrupt_first_vector_chunk(sc)
+        with pytest.raises(CorruptArtefact, match="vector: corrupt chunk data"):
+            sc.add_validation("positive", artefacts.validation[2])
+        mend()
+        real = sc.store.read_vector_blocks
+
+        def eio(*a, **k):
+            raise OSError(errno.EIO, "Input/output error")
+            yield
+        monkeypatch.setattr(sc.store, "read_vector_blocks", eio)
+        with pytest.raises(OSError, match="Input/output error"):
+            sc.add_validation("positive", artefacts.validation[2])
+        monkeypatch.setattr(sc.store, "read_vector_blocks", lambda n, b: real(n - 1, b))  # (one row short)
+        with pytest.raises(RuntimeError, match="cover"):
+            sc.add_validation("positive", artefacts.validation[2])
+        assert sc.pairs.broken is None and sc.engine.index.n_trajectories("positive") == 2
+        assert sorted(sc.pairs.means()) == before
+        t = artefacts.trajectories[3]  # (and it scores on)
+        assert sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].result(30).n_pairs == 1
+    finally:
+        sc.close()

@@ -129,3 +129,21 @@ def test_a_watch_rewrites_the_file_as_the_ranking_changes(live, artefacts, tmp_p
         p.terminate()
         stdout, _ = p.communicate(timeout=30)
     assert stdout.count(f"to {out}") >= 2
+
+
+def test_a_watch_leaves_a_users_file_put_at_the_path_meanwhile(live, tmp_path):
+    """The path was checked once, at the start: a file a user put there during the watch was replaced."""
+    out = tmp_path / "r.csv"
+    p = subprocess.Popen([*QOQ, "top", "--server", live.addr, "--out", str(out), "--watch", "0.3"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not out.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        out.write_text("my notes\n")
+        time.sleep(1.5)  # (several refreshes)
+        assert out.read_text() == "my notes\n"
+    finally:
+        p.terminate()
+        _, stderr = p.communicate(timeout=30)
+    assert "not a scores table QoQ wrote" in stderr and "(again in 0.3 s)" in stderr
