@@ -6,6 +6,8 @@ import argparse
 import sys
 
 from . import connection
+from .argtypes import positive_float
+from .top import idle_text
 
 # a refusal no other id gets past: the rest are not tried
 _FATAL = ("UNAUTHENTICATED", "PERMISSION_DENIED", "UNAVAILABLE", "DEADLINE_EXCEEDED")
@@ -17,6 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("ids", nargs="*", metavar="ID", help="trajectory ids to discard")
     d.add_argument("--from", dest="from_file", metavar="FILE",
                    help="also the ids in FILE, one a line (blank lines and # comments skipped; - reads stdin)")
+    d.add_argument("--idle-over", type=positive_float, metavar="SECONDS",
+                   help="also every open take whose last pair the server stored more than SECONDS ago (a station that "
+                   "stopped sending; qoq top shows each open take's idle time)")
+    d.add_argument("--dry-run", action="store_true", help="say what would be discarded, discard nothing")
     d.set_defaults(func=cmd_discard)
 
 
@@ -30,8 +36,8 @@ def _ids(a: argparse.Namespace) -> list[str]:
         except (OSError, UnicodeDecodeError) as e:
             raise InvalidInput(f"--from {a.from_file}: {getattr(e, 'strerror', None) or e}") from None
         ids += [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not ids:
-        raise InvalidInput("name the trajectory ids to discard (or --from FILE)")
+    if not ids and a.idle_over is None:
+        raise InvalidInput("name the trajectory ids to discard (or --from FILE, or --idle-over SECONDS)")
     return list(dict.fromkeys(ids))  # (each once, in the order given)
 
 
@@ -42,9 +48,26 @@ def cmd_discard(a: argparse.Namespace) -> int:
     client = connection.connect(a)
     failed = 0
     try:
+        idle: set[str] = set()
+        if a.idle_over is not None:
+            try:
+                idle = {t.trajectory_id for t in client.ranking() if not t.finished and t.idle_s > a.idle_over}
+            except grpc.RpcError as e:
+                print(f"qoq discard: error: the ranking: server answered {e.code().name}: "
+                      f"{(e.details() or '').strip()[:300]}", file=sys.stderr)
+                return 2
+            ids += sorted(idle - set(ids))
+            if not ids:
+                print(f"no open take has been idle over {a.idle_over:g} s", flush=True)
         for i, tid in enumerate(ids):
             try:
                 t = client.get_trajectory(tid).trajectory
+                if tid in idle and (t.finished or t.idle_s <= a.idle_over):  # (a pair came, or it finished, since)
+                    print(f"kept {tid}: no longer idle over {a.idle_over:g} s", flush=True)
+                    continue
+                if a.dry_run:
+                    print(f"would discard {tid}: {_what(t)}", flush=True)
+                    continue
                 r = client.discard(tid)
             except grpc.RpcError as e:
                 code, why = e.code().name, (e.details() or "").strip()
@@ -56,9 +79,14 @@ def cmd_discard(a: argparse.Namespace) -> int:
                         print(f"qoq discard: {left} more not tried", file=sys.stderr)
                     return 2
                 continue
-            state = "finished" if t.finished else "still open: its station's next pair is refused"
-            print(f"discarded {tid}: {r.n_pairs} pairs, {state}, score {t.score:+.5f}, was rank {t.rank}; "
-                  f"now {r.n_trajectories} trajectories ranked, budget {r.budget}", flush=True)
+            print(f"discarded {tid}: {_what(t, r.n_pairs)}; now {r.n_trajectories} trajectories ranked, budget {r.budget}",
+                  flush=True)
     finally:
         client.close()
     return 2 if failed else 0
+
+
+def _what(t, n_pairs: int | None = None) -> str:
+    state = ("finished" if t.finished else
+             f"still open (idle {idle_text(t.idle_s)}): its station's next pair is refused")
+    return f"{t.n_pairs if n_pairs is None else n_pairs} pairs, {state}, score {t.score:+.5f}, was rank {t.rank}"

@@ -125,11 +125,14 @@ def cmd_top(a: argparse.Namespace) -> int:
                 continue
             if a.watch and sys.stdout.isatty():  # (a log file gets the tables one after another)
                 print("\033[2J\033[H", end="")
-            print(f"{total} trajectories, budget {budget} (* = in the budget, F = finished)")
-            print(f"{'rank':>5} {'score':>10} {'pairs':>6}  {'':2} trajectory")
+            print(f"{total} trajectories, budget {budget} (* = in the budget, F = finished; idle: an open one's time "
+                  "since its last pair)")
+            print(f"{'rank':>5} {'score':>10} {'pairs':>6} {'idle':>7}  {'':2} trajectory")
             for t in entries:
                 mark = "*" if t.in_budget else " "
-                print(f"{t.rank:5d} {t.score:+10.5f} {t.n_pairs:6d}  {mark}{'F' if t.finished else ' '} {t.trajectory_id}")
+                idle = "" if t.finished else idle_text(t.idle_s)
+                print(f"{t.rank:5d} {t.score:+10.5f} {t.n_pairs:6d} {idle:>7}  {mark}{'F' if t.finished else ' '} "
+                      f"{t.trajectory_id}")
             sys.stdout.flush()
             if not a.watch:
                 return 0
@@ -162,6 +165,18 @@ def _tls_refusal(e) -> bool:
     from qoq.client.api import handshake_refused
 
     return handshake_refused(e.details() or "")
+
+
+def idle_text(seconds: float) -> str:
+    """``42s``, ``3m05s``, ``2h10m``, ``3d04h``: an open trajectory's time since its last pair."""
+    s = int(seconds)
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    if s < 86400:
+        return f"{s // 3600}h{s % 3600 // 60:02d}m"
+    return f"{s // 86400}d{s % 86400 // 3600:02d}h"
 
 
 def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tuple[int, int, list]:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import secrets
 import threading
+import time
 from typing import Callable, Iterator
 
 import numpy as np
@@ -219,8 +220,10 @@ class ScoredPairs:
                 for g, arr in grows:
                     g.extend(arr)
                 results = []
+                now = time.monotonic()
                 for j, it in enumerate(items):
                     t = it.traj
+                    t.last_pair_at = now
                     t.digests.append(digests[j])  # (before its row: a resend of it finds one or the other)
                     t.rows.append(base + j)
                     t.total += float(scores[j])
@@ -288,6 +291,12 @@ class ScoredPairs:
             rows = np.asarray(t.rows, np.int64)
             return list(zip(self._steps.buf[rows].tolist(), self._score.buf[rows].tolist(),
                             self._pos.buf[rows].tolist(), self._neg.buf[rows].tolist()))
+
+    def idle_s(self, ids) -> dict[str, float]:
+        """Each open trajectory's seconds since its last stored pair (0 for a finished or unknown one)."""
+        now, trajs = time.monotonic(), self.trajs
+        return {tid: 0.0 if (t := trajs.get(tid)) is None or t.finished else max(0.0, now - t.last_pair_at)
+                for tid in ids}
 
     def counts(self) -> dict[str, int]:
         with self.lock:

@@ -74,9 +74,9 @@ def encode_score(r: PairResult) -> pb.PairScore:
                         n_pairs=r.n_pairs, duplicate=r.duplicate, pos_max=r.pos_max, neg_max=r.neg_max)
 
 
-def encode_traj(t: TrajectoryScore, finished: bool = False) -> pb.TrajectoryScore:
+def encode_traj(t: TrajectoryScore, finished: bool = False, idle_s: float = 0.0) -> pb.TrajectoryScore:
     return pb.TrajectoryScore(trajectory_id=t.trajectory_id, score=t.score, n_pairs=t.n_pairs, rank=t.rank,
-                              in_budget=t.selected, finished=finished)
+                              in_budget=t.selected, finished=finished, idle_s=idle_s)
 
 
 def decode_trajectory(m: pb.TrajectoryData, default_id: str = "") -> Trajectory:
@@ -227,7 +227,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         if request.page_size < 0:
             raise InvalidInput("page_size must be >= 0")
         ts, pairs, finished, version = self.scorer.trajectory(request.trajectory_id)
-        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished))
+        idle = self.scorer.pairs.idle_s([request.trajectory_id])[request.trajectory_id]
+        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished, idle))
         if request.include_pairs:
             page, out.next_page_token = paging.pair_page(pairs, request.page_token, request.page_size, version)
             out.pairs.extend(pb.StoredPair(step=s, score=sc, pos_max=p, neg_max=n) for s, sc, p, n in page)
@@ -245,8 +246,9 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         if request.top_n:
             ranking = ranking[: request.top_n]
         entries, next_token = paging.page(ranking, request.page_token, request.page_size, version)
+        idle = self.scorer.pairs.idle_s(t.trajectory_id for t in entries)
         out = pb.ListTrajectoriesResponse(
-            trajectories=[encode_traj(t, t.trajectory_id in finished) for t in entries],
+            trajectories=[encode_traj(t, t.trajectory_id in finished, idle[t.trajectory_id]) for t in entries],
             next_page_token=next_token, total=total, budget=budget)
         paging.check_reply(out, len(entries), self.max_reply_bytes, "the ranking", "page_size")
         return out

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import time
 from array import array
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -44,6 +45,8 @@ class _Traj:
     pending: dict[int, "_Item"] = field(default_factory=dict)  # queued new steps, until stored (resends check them)
     digests: array = field(default_factory=lambda: array("Q"))  # pair_digests of the stored steps, in step order
     #   (appended under the stored pairs' lock, read under the queue's alone: a resend is checked without waiting)
+    last_pair_at: float = field(default_factory=time.monotonic)  # when its last pair was stored (or it was opened,
+    #   or loaded by this server): an open trajectory's idle time (TrajectoryScore.idle_s)
 
     @property
     def n(self) -> int:

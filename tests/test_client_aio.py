@@ -55,8 +55,11 @@ def test_streams_on_one_loop_match_engine_and_sync_client(server, artefacts):
     want = next(r for r in ranking if r.trajectory_id == trajs[0].trajectory_id)
     assert (fin.trajectory.rank, fin.trajectory.in_budget, fin.n_trajectories) == (want.rank, want.selected, len(trajs))
     assert info.n_stored_pairs == sum(len(t) for t in trajs) and info.config_hash == eng.config_hash
-    # the thread-based client reads back exactly what the asyncio one was told
-    assert one == server.client.get_trajectory(trajs[1].trajectory_id, include_pairs=True)
+    # the thread-based client reads back exactly what the asyncio one was told (but the idle time, which moves on)
+    again = server.client.get_trajectory(trajs[1].trajectory_id, include_pairs=True)
+    assert again.trajectory.idle_s >= one.trajectory.idle_s > 0
+    one.trajectory.idle_s = again.trajectory.idle_s = 0
+    assert one == again
     assert [(r.trajectory_id, r.score) for r in server.client.ranking()] == [(r.trajectory_id, r.score) for r in listed]
 
 

@@ -69,20 +69,22 @@ class FinishTrajectoryRequest(_message.Message):
     def __init__(self, trajectory_id: _Optional[str] = ...) -> None: ...
 
 class TrajectoryScore(_message.Message):
-    __slots__ = ("trajectory_id", "score", "n_pairs", "rank", "in_budget", "finished")
+    __slots__ = ("trajectory_id", "score", "n_pairs", "rank", "in_budget", "finished", "idle_s")
     TRAJECTORY_ID_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     N_PAIRS_FIELD_NUMBER: _ClassVar[int]
     RANK_FIELD_NUMBER: _ClassVar[int]
     IN_BUDGET_FIELD_NUMBER: _ClassVar[int]
     FINISHED_FIELD_NUMBER: _ClassVar[int]
+    IDLE_S_FIELD_NUMBER: _ClassVar[int]
     trajectory_id: str
     score: float
     n_pairs: int
     rank: int
     in_budget: bool
     finished: bool
-    def __init__(self, trajectory_id: _Optional[str] = ..., score: _Optional[float] = ..., n_pairs: _Optional[int] = ..., rank: _Optional[int] = ..., in_budget: _Optional[bool] = ..., finished: _Optional[bool] = ...) -> None: ...
+    idle_s: float
+    def __init__(self, trajectory_id: _Optional[str] = ..., score: _Optional[float] = ..., n_pairs: _Optional[int] = ..., rank: _Optional[int] = ..., in_budget: _Optional[bool] = ..., finished: _Optional[bool] = ..., idle_s: _Optional[float] = ...) -> None: ...
 
 class FinishTrajectoryResponse(_message.Message):
     __slots__ = ("trajectory", "n_trajectories", "budget")
