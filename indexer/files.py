@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -50,11 +51,14 @@ def strict_dumps(obj: object, **kw: object) -> str:
 @contextmanager
 def atomic_path(path: str | os.PathLike, make_parent: bool = False) -> Iterator[Path]:
     """A temporary sibling of ``path`` to write, renamed onto ``path`` when the block ends (readers see
-    the old file or the new one, whole); removed if the block or the rename fails."""
+    the old file or the new one, whole); removed if the block or the rename fails. The name is this
+    writer's own (``.NAME.PID-RANDOM.tmp``): two writers of one path (two ``qoq top --watch --out`` of one
+    file) each rename a whole file; with one shared name, one renamed the other's half-written file or
+    failed on its vanished one."""
     path = Path(path)
     if make_parent:
         path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
     try:
         yield tmp
         os.replace(tmp, path)

@@ -21,7 +21,8 @@ from qoq.indexer.errors import CorruptArtefact
 from qoq.indexer.files import fsync_dir, write_json_atomic
 
 DIR = "contexts"
-NAME = re.compile(r"\.?[0-9a-f]{64}\.json(\.tmp)?")  # a context file, or its temp file (a kill mid-write)
+NAME = re.compile(r"\.?[0-9a-f]{64}\.json(\.([0-9]+-[0-9a-f]{8}\.)?tmp)?")  # a context file, or its temp
+#   file (a kill mid-write; without the writer's pid-random part before 2026-12-25)
 
 
 def _name(tid: str) -> str:

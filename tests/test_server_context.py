@@ -213,13 +213,15 @@ def test_the_temp_file_of_a_context_write_a_kill_cut_short_is_swept_at_open(arte
     finally:
         sc.close()
     (f,) = (store / DIR).iterdir()
-    stale = f.with_name(f".{f.name}.tmp")
+    stale = f.with_name(f".{f.name}.4242-0badc0de.tmp")
     stale.write_text('{"trajectory_id": "t", "cont')  # (killed mid-write)
+    older = f.with_name(f".{f.name}.tmp")  # (the temp name before it held the writer's pid)
+    older.write_text('{"trajectory_id": "t", "cont')
     mine = store / DIR / ".notes"
     mine.write_text("not a temp file of ours")
     sc = LiveScorer(Engine.load(artefacts_h3.index), str(store))
     try:
-        assert not stale.exists() and mine.exists() and f.exists()
+        assert not stale.exists() and not older.exists() and mine.exists() and f.exists()
         assert _submit(sc, t, [0])[0].duplicate  # (the context still reads)
     finally:
         sc.close()

@@ -122,6 +122,29 @@ def test_json_artefacts_are_strict_json_with_undefined_metrics_as_null(tmp_path)
     assert json.loads(p.read_text(), parse_constant=refuse) == {"rate": None, "rows": [1.5, None, [None, 2]], "n": 3}
 
 
+def test_two_writers_of_one_path_each_rename_a_whole_file(tmp_path):
+    """Two atomic writes of one path at once (two ``qoq top --watch --out`` of one file): with one shared
+    temp name the second truncated the first's half-written file and renamed it; the first's rename then
+    failed on its vanished file."""
+    from qoq.indexer.files import atomic_path
+
+    p = tmp_path / "ranking.csv"
+    with atomic_path(p) as first:
+        first.write_text("first, half")
+        with atomic_path(p) as second:
+            assert second != first
+            second.write_text("second, whole\n")
+        assert p.read_text() == "second, whole\n"
+        with open(first, "a") as f:
+            f.write(", now whole\n")
+    assert p.read_text() == "first, half, now whole\n"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["ranking.csv"]
+    with pytest.raises(OSError), atomic_path(p) as failed:
+        failed.write_text("x")
+        raise OSError("disk full")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["ranking.csv"]
+
+
 @pytest.mark.parametrize("group", ["meta/episode_ends", "meta/success", "meta/trajectory_id"])
 def test_a_replay_buffer_with_a_group_where_an_array_belongs_is_invalid_input(tmp_path, group):
     import zarr
