@@ -3,6 +3,8 @@ demo its score fell: the trajectory scores by rank with the cut, their histogram
 has labels), and the per-step pair scores of the best and the worst few trajectories."""
 from __future__ import annotations
 
+import os
+import secrets
 from pathlib import Path
 from typing import Sequence
 
@@ -46,7 +48,8 @@ def rank_plot(path: str | Path, ranking: Sequence, pair_scores: np.ndarray, leng
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}")  # (this writer's own,
+    #   as indexer.files.atomic_path's; the suffix tells matplotlib the format)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"Software": MARK} if path.suffix.lower() == ".png" else {"Creator": MARK}
     with plt.rc_context({"text.parse_math": False}):  # (an id holding "$" was read as TeX: savefig raised)
