@@ -44,37 +44,46 @@ def _ids(a: argparse.Namespace) -> list[str]:
 def cmd_discard(a: argparse.Namespace) -> int:
     import grpc
 
-    ids = _ids(a)  # (before a 10 s wait for a server)
+    named = _ids(a)  # (before a 10 s wait for a server)
     client = connection.connect(a)
     failed = 0
     try:
-        idle: set[str] = set()
+        idle: list[str] = []
         if a.idle_over is not None:
             try:
-                idle = {t.trajectory_id for t in client.ranking() if not t.finished and t.idle_s > a.idle_over}
+                idle = _idle_takes(client, a.idle_over, set(named))
             except grpc.RpcError as e:
-                print(f"qoq discard: error: the ranking: server answered {e.code().name}: "
+                code = e.code().name
+                print(f"qoq discard: error: the ranking (for --idle-over): server answered {code}: "
                       f"{(e.details() or '').strip()[:300]}", file=sys.stderr)
-                return 2
-            ids += sorted(idle - set(ids))
-            if not ids:
+                if code in _FATAL or not named:
+                    if named:
+                        print(f"qoq discard: {len(named)} more not tried", file=sys.stderr)
+                    return 2
+                failed += 1  # (the named ids go on)
+            if not named and not idle:
                 print(f"no open take has been idle over {a.idle_over:g} s", flush=True)
-        for i, tid in enumerate(ids):
+        # a named id goes whatever it is; one chosen for its idle time only if it still is, as the server takes it
+        todo = [(tid, 0.0) for tid in named] + [(tid, a.idle_over) for tid in idle]
+        for i, (tid, over) in enumerate(todo):
             try:
                 t = client.get_trajectory(tid).trajectory
-                if tid in idle and (t.finished or t.idle_s <= a.idle_over):  # (a pair came, or it finished, since)
-                    print(f"kept {tid}: no longer idle over {a.idle_over:g} s", flush=True)
-                    continue
                 if a.dry_run:
-                    print(f"would discard {tid}: {_what(t)}", flush=True)
+                    if over and (t.finished or not t.HasField("idle_s") or t.idle_s <= over):
+                        print(f"kept {tid}: no longer idle over {over:g} s", flush=True)
+                    else:
+                        print(f"would discard {tid}: {_what(t)}", flush=True)
                     continue
-                r = client.discard(tid)
+                r = client.discard(tid, if_idle_over_s=over)
             except grpc.RpcError as e:
                 code, why = e.code().name, (e.details() or "").strip()
+                if over and code == "FAILED_PRECONDITION":  # (a pair came, or it finished, since the ranking)
+                    print(f"kept {tid}: {why[:300]}", flush=True)
+                    continue
                 print(f"qoq discard: error: {tid}: server answered {code}: {why[:300]}", file=sys.stderr)
                 failed += 1
                 if code in _FATAL:
-                    left = len(ids) - i - 1
+                    left = len(todo) - i - 1
                     if left:
                         print(f"qoq discard: {left} more not tried", file=sys.stderr)
                     return 2
@@ -86,7 +95,18 @@ def cmd_discard(a: argparse.Namespace) -> int:
     return 2 if failed else 0
 
 
+def _idle_takes(client, over: float, named: set[str]) -> list[str]:
+    """The open takes idle over ``over`` seconds in the server's ranking (by id), but those named."""
+    from qoq.indexer.errors import InvalidInput
+
+    open_ = [t for t in client.ranking() if not t.finished]
+    if any(not t.HasField("idle_s") for t in open_):
+        raise InvalidInput("--idle-over: the server does not report idle times (it predates TrajectoryScore.idle_s); "
+                           "name the ids to discard")
+    return sorted(t.trajectory_id for t in open_ if t.idle_s > over and t.trajectory_id not in named)
+
+
 def _what(t, n_pairs: int | None = None) -> str:
-    state = ("finished" if t.finished else
-             f"still open (idle {idle_text(t.idle_s)}): its station's next pair is refused")
+    idle = f" (idle {idle_text(t.idle_s)})" if t.HasField("idle_s") else ""
+    state = "finished" if t.finished else f"still open{idle}: its station's next pair is refused"
     return f"{t.n_pairs if n_pairs is None else n_pairs} pairs, {state}, score {t.score:+.5f}, was rank {t.rank}"

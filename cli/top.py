@@ -130,7 +130,7 @@ def cmd_top(a: argparse.Namespace) -> int:
             print(f"{'rank':>5} {'score':>10} {'pairs':>6} {'idle':>7}  {'':2} trajectory")
             for t in entries:
                 mark = "*" if t.in_budget else " "
-                idle = "" if t.finished else idle_text(t.idle_s)
+                idle = "" if t.finished else idle_text(t.idle_s) if t.HasField("idle_s") else "?"  # (an older server)
                 print(f"{t.rank:5d} {t.score:+10.5f} {t.n_pairs:6d} {idle:>7}  {mark}{'F' if t.finished else ' '} "
                       f"{t.trajectory_id}")
             sys.stdout.flush()

@@ -240,8 +240,9 @@ class AsyncQoQClient(ClientBase):
     async def finish(self, trajectory_id: str) -> pb.FinishTrajectoryResponse:
         return await self.stub.FinishTrajectory(pb.FinishTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
 
-    async def discard(self, trajectory_id: str) -> pb.DiscardTrajectoryResponse:
-        return await self.stub.DiscardTrajectory(pb.DiscardTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
+    async def discard(self, trajectory_id: str, if_idle_over_s: float = 0.0) -> pb.DiscardTrajectoryResponse:
+        req = pb.DiscardTrajectoryRequest(trajectory_id=trajectory_id, if_idle_over_s=if_idle_over_s)
+        return await self.stub.DiscardTrajectory(req, **self._kw())
 
     async def get_trajectory(self, trajectory_id: str, include_pairs: bool = False, page_size: int = 0,
                              page_token: str = "") -> pb.GetTrajectoryResponse:

@@ -280,9 +280,12 @@ class QoQClient(ClientBase):
     def finish(self, trajectory_id: str) -> pb.FinishTrajectoryResponse:
         return self.stub.FinishTrajectory(pb.FinishTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
 
-    def discard(self, trajectory_id: str) -> pb.DiscardTrajectoryResponse:
-        """Throw a take away: it leaves the ranking and the budget for good; its id takes no new pairs."""
-        return self.stub.DiscardTrajectory(pb.DiscardTrajectoryRequest(trajectory_id=trajectory_id), **self._kw())
+    def discard(self, trajectory_id: str, if_idle_over_s: float = 0.0) -> pb.DiscardTrajectoryResponse:
+        """Throw a take away: it leaves the ranking and the budget for good; its id takes no new pairs.
+        ``if_idle_over_s`` > 0: only if it is open, with no pair queued, idle over that many seconds as the
+        server takes it (else FAILED_PRECONDITION, nothing changed)."""
+        req = pb.DiscardTrajectoryRequest(trajectory_id=trajectory_id, if_idle_over_s=if_idle_over_s)
+        return self.stub.DiscardTrajectory(req, **self._kw())
 
     def get_trajectory(self, trajectory_id: str, include_pairs: bool = False, page_size: int = 0,
                        page_token: str = "") -> pb.GetTrajectoryResponse:

@@ -15,6 +15,7 @@ import logging
 import math
 import queue
 import threading
+import time
 from concurrent.futures import Future
 from contextlib import contextmanager
 from pathlib import Path
@@ -31,7 +32,7 @@ from qoq.indexer.trajectory import Trajectory
 from . import admin, validation
 from .batcher import MicroBatcher
 from .contexts import ContextFiles
-from .exceptions import Aborted, CallTooLarge, QueueFull, of_pair
+from .exceptions import Aborted, CallTooLarge, NotIdle, QueueFull, of_pair
 from .fairqueue import FairQueue
 from .ids import check_id
 from .pairs import ScoredPairs
@@ -250,12 +251,16 @@ class LiveScorer(MicroBatcher):
         return t
 
     @contextmanager
-    def _closing(self, tid: str, timeout: float | None, discard: bool = False) -> Iterator[_Traj]:
+    def _closing(self, tid: str, timeout: float | None, discard: bool = False,
+                 check: Callable[[_Traj], None] | None = None) -> Iterator[_Traj]:
         """Wait for a trajectory's queued pairs while it takes no new ones, for FinishTrajectory and
         DiscardTrajectory. It is not reported finished until a finish is stored: a finish that timed
-        out showed ``finished`` meanwhile (GetTrajectory, finished_only) and then took it back."""
+        out showed ``finished`` meanwhile (GetTrajectory, finished_only) and then took it back. ``check``
+        may refuse it first, in the section that stops its new steps (a step queued before is seen)."""
         with self._qlock:
             t = self.get(tid)
+            if check is not None:
+                check(t)
             t.closing += 1
             t.discarding += discard
         try:
@@ -282,11 +287,21 @@ class LiveScorer(MicroBatcher):
         budget = self._budget(len(means))  # (ranked outside the lock: commits do not wait on it)
         return rank_of(means, tid, budget), len(means), budget
 
-    def discard(self, tid: str, timeout: float | None = None) -> tuple[int, int, int]:
+    def discard(self, tid: str, timeout: float | None = None, if_idle_over: float = 0.0) -> tuple[int, int, int]:
         """Drop a trajectory (waits for its queued pairs): ``(its stored pairs, #trajectories, budget)``
         after it left. Durable; its rows stay in the store (loaded and rescored with the rest), out of
-        every ranking and count."""
-        with self._closing(tid, timeout, discard=True) as t:
+        every ranking and count. ``if_idle_over`` > 0: only an open take with no pair queued whose last pair
+        was stored more than that many seconds ago (else :class:`NotIdle`, nothing changed)."""
+        def idle_over(t: _Traj) -> None:
+            if t.finished:
+                raise NotIdle(f"trajectory {tid!r} is finished, not idle")
+            if t.next_step > t.n:
+                raise NotIdle(f"trajectory {tid!r} has pairs queued, not idle")
+            idle = time.monotonic() - t.last_pair_at
+            if idle <= if_idle_over:
+                raise NotIdle(f"trajectory {tid!r} has been idle {idle:.1f} s, not over {if_idle_over:g} s")
+
+        with self._closing(tid, timeout, discard=True, check=idle_over if if_idle_over > 0 else None) as t:
             if t.n == 0:  # (its queued pairs all failed: nothing to leave out, and no stored id to record)
                 raise NotFound(f"trajectory {tid!r} has no stored pairs")
             with self.pairs.lock:

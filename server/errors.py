@@ -13,7 +13,7 @@ import grpc
 from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, EmptyIndex, InvalidInput, NotFound
 from qoq.proto import FAILED_STEP, FAILED_TRAJECTORY
 
-from .exceptions import Aborted, PermissionDenied, QueueFull, Unauthenticated, Unavailable
+from .exceptions import Aborted, NotIdle, PermissionDenied, QueueFull, Unauthenticated, Unavailable
 from .throttle import Throttle
 
 log = logging.getLogger(__name__)
@@ -24,6 +24,7 @@ STATUS: list[tuple[type[BaseException], grpc.StatusCode]] = [
     (PermissionDenied, grpc.StatusCode.PERMISSION_DENIED),
     (EmptyIndex, grpc.StatusCode.FAILED_PRECONDITION),
     (ConfigMismatch, grpc.StatusCode.FAILED_PRECONDITION),
+    (NotIdle, grpc.StatusCode.FAILED_PRECONDITION),
     (NotFound, grpc.StatusCode.NOT_FOUND),
     (CorruptArtefact, grpc.StatusCode.DATA_LOSS),
     (QueueFull, grpc.StatusCode.RESOURCE_EXHAUSTED),       # RateLimited too

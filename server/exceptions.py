@@ -37,6 +37,11 @@ class Aborted(QoQError):
     from stored scores a validation change has since replaced (ABORTED)."""
 
 
+class NotIdle(QoQError):
+    """A conditional DiscardTrajectory (``if_idle_over_s``) of a take that is finished, has pairs queued or got
+    one too recently (FAILED_PRECONDITION: nothing changed)."""
+
+
 class Unavailable(QoQError):
     """The scorer took itself out of service after a failure past a durable append (UNAVAILABLE: the
     stored pairs are safe; after a restart a resent pair is recognised as stored)."""

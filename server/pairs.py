@@ -292,11 +292,15 @@ class ScoredPairs:
             return list(zip(self._steps.buf[rows].tolist(), self._score.buf[rows].tolist(),
                             self._pos.buf[rows].tolist(), self._neg.buf[rows].tolist()))
 
-    def idle_s(self, ids) -> dict[str, float]:
-        """Each open trajectory's seconds since its last stored pair (0 for a finished or unknown one)."""
-        now, trajs = time.monotonic(), self.trajs
-        return {tid: 0.0 if (t := trajs.get(tid)) is None or t.finished else max(0.0, now - t.last_pair_at)
-                for tid in ids}
+    def idle_s(self, ids) -> dict[str, float | None]:
+        """Each open trajectory's seconds since its last stored pair (0 while pairs of it are queued; None for a
+        finished or unknown one). Read without the lock: one float of each (a reply's moment, not a state)."""
+        now, trajs, out = time.monotonic(), self.trajs, {}
+        for tid in ids:
+            t = trajs.get(tid)
+            out[tid] = (None if t is None or t.finished or t.discarded else
+                        0.0 if t.next_step > t.n else max(0.0, now - t.last_pair_at))
+        return out
 
     def counts(self) -> dict[str, int]:
         with self.lock:

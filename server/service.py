@@ -1,6 +1,7 @@
 """The gRPC servicer: decode, one call into :class:`~qoq.server.core.LiveScorer`, encode."""
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -74,7 +75,8 @@ def encode_score(r: PairResult) -> pb.PairScore:
                         n_pairs=r.n_pairs, duplicate=r.duplicate, pos_max=r.pos_max, neg_max=r.neg_max)
 
 
-def encode_traj(t: TrajectoryScore, finished: bool = False, idle_s: float = 0.0) -> pb.TrajectoryScore:
+def encode_traj(t: TrajectoryScore, finished: bool = False, idle_s: float | None = None) -> pb.TrajectoryScore:
+    """``idle_s`` None: absent (a finished trajectory, a reply that does not say it)."""
     return pb.TrajectoryScore(trajectory_id=t.trajectory_id, score=t.score, n_pairs=t.n_pairs, rank=t.rank,
                               in_budget=t.selected, finished=finished, idle_s=idle_s)
 
@@ -217,7 +219,10 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     def DiscardTrajectory(self, request: pb.DiscardTrajectoryRequest,
                           context: grpc.ServicerContext) -> pb.DiscardTrajectoryResponse:
         check_unknown(request)
-        n_pairs, n, budget = self.scorer.discard(request.trajectory_id, timeout=_timeout(context))
+        if not request.if_idle_over_s >= 0 or math.isinf(request.if_idle_over_s):
+            raise InvalidInput(f"if_idle_over_s must be a finite number of seconds >= 0, not {request.if_idle_over_s}")
+        n_pairs, n, budget = self.scorer.discard(request.trajectory_id, timeout=_timeout(context),
+                                                 if_idle_over=request.if_idle_over_s)
         return pb.DiscardTrajectoryResponse(trajectory_id=request.trajectory_id, n_pairs=n_pairs, n_trajectories=n,
                                             budget=budget)
 
@@ -228,7 +233,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
             raise InvalidInput("page_size must be >= 0")
         ts, pairs, finished, version = self.scorer.trajectory(request.trajectory_id)
         idle = self.scorer.pairs.idle_s([request.trajectory_id])[request.trajectory_id]
-        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished, idle))
+        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished, None if finished else idle))
         if request.include_pairs:
             page, out.next_page_token = paging.pair_page(pairs, request.page_token, request.page_size, version)
             out.pairs.extend(pb.StoredPair(step=s, score=sc, pos_max=p, neg_max=n) for s, sc, p, n in page)

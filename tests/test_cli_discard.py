@@ -100,7 +100,7 @@ def test_open_takes_idle_over_a_time_are_found_and_a_dry_run_discards_nothing(li
         stale = artefacts.trajectories[4].trajectory_id
         entries = {e.trajectory_id: e for e in live.client.ranking()}
         assert entries[stale].idle_s > 2.5 and entries[t.trajectory_id].idle_s < 1.0
-        assert all(e.idle_s == 0.0 for e in entries.values() if e.finished)
+        assert not any(e.HasField("idle_s") for e in entries.values() if e.finished)
         assert live.client.get_trajectory(stale).trajectory.idle_s > 2.5
 
         r = _discard(live.addr, "--idle-over", "2", "--dry-run")
@@ -121,3 +121,88 @@ def test_open_takes_idle_over_a_time_are_found_and_a_dry_run_discards_nothing(li
         stop.set()
         th.join(10)
         fresh.close()
+
+
+class _Refusal(grpc.RpcError):
+    def __init__(self, code: grpc.StatusCode, details: str = "refused") -> None:
+        self._code, self._details = code, details
+
+    def code(self) -> grpc.StatusCode:
+        return self._code
+
+    def details(self) -> str:
+        return self._details
+
+
+class _FakeServer:
+    """The client calls qoq discard makes, answered from a table (what a real server cannot be made to do on
+    cue: change between the ranking and the discard, fail the ranking alone, predate idle_s)."""
+
+    def __init__(self, listed, now=None, ranking_fails=None, refuse=None) -> None:
+        from qoq.proto.qoq.v1 import qoq_pb2 as pb
+
+        self.pb, self.listed, self.now = pb, listed, now or {t.trajectory_id: t for t in listed}
+        self.ranking_fails, self.refuse, self.calls = ranking_fails, refuse or {}, []
+
+    def ranking(self):
+        if self.ranking_fails:
+            raise _Refusal(self.ranking_fails)
+        return self.listed
+
+    def get_trajectory(self, tid):
+        return self.pb.GetTrajectoryResponse(trajectory=self.now.get(tid) or self.pb.TrajectoryScore(trajectory_id=tid))
+
+    def discard(self, tid, if_idle_over_s=0.0):
+        self.calls.append((tid, if_idle_over_s))
+        if tid in self.refuse:
+            raise _Refusal(*self.refuse[tid])
+        return self.pb.DiscardTrajectoryResponse(trajectory_id=tid, n_pairs=3, n_trajectories=1, budget=1)
+
+    def close(self) -> None:
+        pass
+
+
+def _take(tid: str, idle: float | None, finished: bool = False):
+    from qoq.proto.qoq.v1 import qoq_pb2 as pb
+
+    return pb.TrajectoryScore(trajectory_id=tid, n_pairs=3, rank=1, finished=finished, idle_s=idle)
+
+
+def _run_fake(monkeypatch, capsys, fake, *args) -> tuple[int, str, str]:
+    from qoq.cli import connection
+    from qoq.cli.main import main
+
+    monkeypatch.setattr(connection, "connect", lambda a: fake)
+    rc = main(["discard", "--server", "127.0.0.1:1", *args])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_named_ids_go_whatever_their_idle_time_and_idle_ones_only_if_still_idle(monkeypatch, capsys):
+    fake = _FakeServer([_take("named", 100.0), _take("stale", 100.0), _take("busy", 50.0), _take("done", None, True)],
+                       refuse={"busy": (grpc.StatusCode.FAILED_PRECONDITION,
+                                        "trajectory 'busy' has been idle 0.2 s, not over 10 s")})
+    rc, out, err = _run_fake(monkeypatch, capsys, fake, "named", "--idle-over", "10")
+    assert rc == 0, err
+    assert fake.calls == [("named", 0.0), ("busy", 10.0), ("stale", 10.0)]  # (named first, then idle ones by id)
+    assert out.splitlines()[1] == "kept busy: trajectory 'busy' has been idle 0.2 s, not over 10 s"
+    assert [ln.split(":")[0] for ln in out.splitlines()] == ["discarded named", "kept busy", "discarded stale"]
+
+
+def test_a_failed_ranking_leaves_the_named_ids_to_go_on_or_says_they_were_not_tried(monkeypatch, capsys):
+    fake = _FakeServer([], {"x": _take("x", 1.0)}, ranking_fails=grpc.StatusCode.INTERNAL)
+    rc, out, err = _run_fake(monkeypatch, capsys, fake, "x", "--idle-over", "10")
+    assert rc == 2 and "the ranking (for --idle-over): server answered INTERNAL" in err
+    assert fake.calls == [("x", 0.0)] and out.startswith("discarded x:")
+    fake = _FakeServer([], ranking_fails=grpc.StatusCode.UNAVAILABLE)
+    rc, out, err = _run_fake(monkeypatch, capsys, fake, "x", "y", "--idle-over", "10")
+    assert rc == 2 and "2 more not tried" in err and fake.calls == []
+
+
+def test_idle_over_refuses_a_server_that_does_not_report_idle_times(monkeypatch, capsys):
+    """A server from before idle_s: every open take reads 0 s idle, which said 'nothing idle' with exit 0."""
+    fake = _FakeServer([_take("x", None), _take("y", None, True)])
+    rc, out, err = _run_fake(monkeypatch, capsys, fake, "--idle-over", "10")
+    assert rc == 2 and "does not report idle times" in err and fake.calls == [] and out == ""
+    rc, out, err = _run_fake(monkeypatch, capsys, fake, "--idle-over", "10", "--dry-run", "x")
+    assert rc == 2 and fake.calls == []

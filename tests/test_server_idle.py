@@ -2,7 +2,12 @@
 sending), 0 for a finished one; counted from the start for pairs an earlier run stored. Both servers."""
 from __future__ import annotations
 
+import math
+import threading
 import time
+
+import grpc
+import pytest
 
 from server_fixtures import InProcess, artefacts, server  # noqa: F401
 
@@ -18,7 +23,7 @@ def test_idle_time_of_open_trajectories(server, artefacts, tmp_path):  # noqa: F
     open_.send(b.obs[0], b.action[0])
     time.sleep(0.6)
     listed = {e.trajectory_id: e for e in c.ranking()}
-    assert listed[a.trajectory_id].idle_s == 0.0 and listed[a.trajectory_id].finished
+    assert not listed[a.trajectory_id].HasField("idle_s") and listed[a.trajectory_id].finished
     assert 0.6 <= listed[b.trajectory_id].idle_s < 30
     got = c.get_trajectory(b.trajectory_id).trajectory.idle_s
     assert got >= listed[b.trajectory_id].idle_s
@@ -39,5 +44,68 @@ def test_after_a_restart_idle_counts_from_the_start(artefacts, tmp_path):  # noq
     try:
         idle = s.client.get_trajectory(b.trajectory_id).trajectory.idle_s
         assert 0.0 < idle < 0.8  # (the earlier run's time is not known: since this server started)
+    finally:
+        s.close()
+
+
+def _refused(call) -> tuple[grpc.StatusCode, str]:
+    with pytest.raises(grpc.RpcError) as e:
+        call()
+    return e.value.code(), e.value.details()
+
+
+def test_a_conditional_discard_takes_only_a_take_still_idle_as_the_server_takes_it(server, artefacts):  # noqa: F811
+    """DiscardTrajectory(if_idle_over_s): a take that got a pair since the caller looked, or was finished, is kept
+    (FAILED_PRECONDITION, nothing changed); a bad threshold is INVALID_ARGUMENT; an idle one goes."""
+    a, b = artefacts.trajectories[:2]
+    c = server.client
+    with c.open(a.trajectory_id) as s:
+        s.send(a.obs[0], a.action[0])
+        s.finish()
+    take = c.open(b.trajectory_id)
+    take.send(b.obs[0], b.action[0])
+    code, why = _refused(lambda: c.discard(b.trajectory_id, if_idle_over_s=30))
+    assert code == grpc.StatusCode.FAILED_PRECONDITION and "not over 30 s" in why, why
+    code, why = _refused(lambda: c.discard(a.trajectory_id, if_idle_over_s=0.1))
+    assert code == grpc.StatusCode.FAILED_PRECONDITION and "is finished" in why, why
+    for bad in (-1.0, math.inf, math.nan):
+        assert _refused(lambda: c.discard(b.trajectory_id, if_idle_over_s=bad))[0] == grpc.StatusCode.INVALID_ARGUMENT
+    assert len(c.ranking()) == 2
+    take.send(b.obs[1], b.action[1])  # (its station goes on: still taken)
+    time.sleep(0.5)
+    r = c.discard(b.trajectory_id, if_idle_over_s=0.3)
+    assert r.n_pairs == 2 and [t.trajectory_id for t in c.ranking()] == [a.trajectory_id]
+    take.close()
+
+
+def test_a_take_whose_pair_is_queued_is_not_idle(artefacts, tmp_path):  # noqa: F811
+    """A pair received but not yet stored (a slow featurizer, a long queue) is its station sending: the take
+    reads 0 s idle, and a conditional discard keeps it (one earlier read idle and was thrown away with the pair
+    its station had just been acknowledged)."""
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        b = artefacts.trajectories[1]
+        c = s.client
+        c.score_pairs([(b.trajectory_id, 0, b.obs[0], b.action[0])])
+        eng = s.scorer.engine
+        slow, release = eng.featurize_windows, threading.Event()
+        eng.featurize_windows = lambda *x, **k: (release.wait(30), slow(*x, **k))[1]
+        time.sleep(0.5)
+        got: dict = {}
+        th = threading.Thread(target=lambda: got.setdefault(
+            "r", c.score_pairs([(b.trajectory_id, 1, b.obs[1], b.action[1])])[0]), daemon=True)
+        th.start()
+        t = s.scorer.pairs.trajs[b.trajectory_id]
+        deadline = time.monotonic() + 10
+        while t.next_step <= t.n and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert t.next_step > t.n  # (queued, not stored)
+        assert c.get_trajectory(b.trajectory_id).trajectory.idle_s == 0.0
+        assert {e.trajectory_id: e.idle_s for e in c.ranking()}[b.trajectory_id] == 0.0
+        code, why = _refused(lambda: c.discard(b.trajectory_id, if_idle_over_s=0.2))
+        assert code == grpc.StatusCode.FAILED_PRECONDITION and "queued" in why, why
+        release.set()
+        th.join(30)
+        assert got["r"].n_pairs == 2 and c.get_trajectory(b.trajectory_id).trajectory.n_pairs == 2
     finally:
         s.close()

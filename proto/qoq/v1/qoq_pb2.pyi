@@ -97,10 +97,12 @@ class FinishTrajectoryResponse(_message.Message):
     def __init__(self, trajectory: _Optional[_Union[TrajectoryScore, _Mapping]] = ..., n_trajectories: _Optional[int] = ..., budget: _Optional[int] = ...) -> None: ...
 
 class DiscardTrajectoryRequest(_message.Message):
-    __slots__ = ("trajectory_id",)
+    __slots__ = ("trajectory_id", "if_idle_over_s")
     TRAJECTORY_ID_FIELD_NUMBER: _ClassVar[int]
+    IF_IDLE_OVER_S_FIELD_NUMBER: _ClassVar[int]
     trajectory_id: str
-    def __init__(self, trajectory_id: _Optional[str] = ...) -> None: ...
+    if_idle_over_s: float
+    def __init__(self, trajectory_id: _Optional[str] = ..., if_idle_over_s: _Optional[float] = ...) -> None: ...
 
 class DiscardTrajectoryResponse(_message.Message):
     __slots__ = ("trajectory_id", "n_pairs", "n_trajectories", "budget")

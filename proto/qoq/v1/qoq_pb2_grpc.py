@@ -30,7 +30,7 @@ class ScoringStub:
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
     takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id, an
     archive path with nothing there), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
+    positive set, config mismatch, a DiscardTrajectory if_idle_over_s of a take not that idle), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
     more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
     it answers were not stored; not back-pressure: a request over GetInfo.max_message_bytes, which no retry
     passes), UNAUTHENTICATED (missing/wrong/revoked token; an open
@@ -104,7 +104,7 @@ class ScoringServicer:
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
     takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id, an
     archive path with nothing there), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
+    positive set, config mismatch, a DiscardTrajectory if_idle_over_s of a take not that idle), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
     more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
     it answers were not stored; not back-pressure: a request over GetInfo.max_message_bytes, which no retry
     passes), UNAUTHENTICATED (missing/wrong/revoked token; an open
@@ -263,7 +263,7 @@ class Scoring:
     unknown fields, a call with more pairs than --max-pairs-per-call, the rate burst or the queue
     takes -- half of it for one trajectory: split it), NOT_FOUND (unknown trajectory / validation id, an
     archive path with nothing there), FAILED_PRECONDITION (empty
-    positive set, config mismatch), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
+    positive set, config mismatch, a DiscardTrajectory if_idle_over_s of a take not that idle), RESOURCE_EXHAUSTED (retry later: queue full or a trajectory holding
     more of it than the room left beside it, a station over --rate-limit, the server's disk full: the pairs
     it answers were not stored; not back-pressure: a request over GetInfo.max_message_bytes, which no retry
     passes), UNAUTHENTICATED (missing/wrong/revoked token; an open
