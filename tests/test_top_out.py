@@ -107,14 +107,20 @@ def test_a_station_without_torch_writes_the_ranking(live, tmp_path):
     assert len(_rows(out)) == len(live.client.ranking())
 
 
-def test_a_watch_rewrites_the_file_as_the_ranking_changes(live, artefacts, tmp_path):  # noqa: F811
-    out = tmp_path / "r.csv"
+def _watching(live, out) -> tuple[subprocess.Popen, float]:
+    """``qoq top --out OUT --watch 0.3`` once it has written OUT, and the tests' deadline."""
     p = subprocess.Popen([*QOQ, "top", "--server", live.addr, "--out", str(out), "--watch", "0.3"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not out.exists() and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.1)
+    return p, deadline
+
+
+def test_a_watch_rewrites_the_file_as_the_ranking_changes(live, artefacts, tmp_path):  # noqa: F811
+    out = tmp_path / "r.csv"
+    p, deadline = _watching(live, out)
     try:
-        deadline = time.monotonic() + 30
-        while not out.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
         n = len(_rows(out))
         t = artefacts.trajectories[1]
         with live.client.open("recorded_meanwhile") as traj:
@@ -134,12 +140,8 @@ def test_a_watch_rewrites_the_file_as_the_ranking_changes(live, artefacts, tmp_p
 def test_a_watch_leaves_a_users_file_put_at_the_path_meanwhile(live, tmp_path):
     """The path was checked once, at the start: a file a user put there during the watch was replaced."""
     out = tmp_path / "r.csv"
-    p = subprocess.Popen([*QOQ, "top", "--server", live.addr, "--out", str(out), "--watch", "0.3"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p, _ = _watching(live, out)
     try:
-        deadline = time.monotonic() + 30
-        while not out.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
         out.write_text("my notes\n")
         time.sleep(1.5)  # (several refreshes)
         assert out.read_text() == "my notes\n"
