@@ -119,11 +119,12 @@ class Engine:
         ckpt = checkpoint or recorded_checkpoint(index_dir, meta, say=True)
         if not Path(ckpt).exists():
             raise InvalidInput(f"checkpoint {ckpt}: no such file" if checkpoint else
-                               f"{index_dir}: its policy checkpoint {ckpt} is missing{beside_index(index_dir, meta)} "
+                               f"{index_dir}: its policy checkpoint {ckpt} is missing{beside_index(index_dir, meta, ckpt)} "
                                "(pass --checkpoint)")
         if file_digest(ckpt) != cfg.checkpoint_digest:
             raise ConfigMismatch(f"checkpoint {ckpt} does not match the index {index_dir} (digest differs: "
-                                 f"{digest_mismatch(ckpt, meta.get('checkpoint_files'))})")
+                                 f"{digest_mismatch(ckpt, meta.get('checkpoint_files'))})"
+                                 f"{'' if checkpoint else beside_index(index_dir, meta, ckpt, missing=False)}")
         policy = load_policy(meta["policy"], ckpt)
         changed = code_changes(meta.get("policy_code", {}), code_digest(meta["policy"], policy))
         if changed:  # (a warning, not a refusal: most edits change no gradient, and the index's vectors stay valid

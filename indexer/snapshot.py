@@ -87,15 +87,15 @@ CHECKPOINT_FROM_INDEX = "checkpoint_from_index"  # meta: the checkpoint's path r
 
 def _with_relative_checkpoint(meta: dict, directory: Path) -> dict:
     """``meta`` plus where its checkpoint lies relative to ``directory`` (a project folder copied or moved whole,
-    index and checkpoint together, then finds it: see :func:`qoq.indexer.engine.recorded_checkpoint`)."""
+    index and checkpoint together, then finds it: see :func:`recorded_checkpoint`)."""
     ckpt = meta.get("checkpoint")
     if not ckpt:
         return meta
-    try:
-        rel = os.path.relpath(Path(ckpt).resolve(), directory.resolve())
+    try:  # (from where the index will be: a --out that is a symlink is replaced by a folder there)
+        rel = os.path.relpath(Path(ckpt).resolve(), directory.absolute().parent.resolve() / directory.name)
     except ValueError:  # (another drive, on Windows)
         return {k: v for k, v in meta.items() if k != CHECKPOINT_FROM_INDEX}
-    return {**meta, CHECKPOINT_FROM_INDEX: rel}
+    return {**meta, CHECKPOINT_FROM_INDEX: Path(rel).as_posix()}  # (read on another OS too)
 
 
 def _check_files(directory: Path, manifest: dict) -> None:
@@ -206,28 +206,46 @@ def _load(cls: type["ValidationIndex"], directory: Path, mpath: Path, manifest: 
 
 
 def recorded_checkpoint(index_dir: str | os.PathLike, meta: dict | None = None, say: bool = False) -> str:
-    """The policy checkpoint an index records: at the absolute path it was built with, else where it lay relative
-    to the index (a project folder copied or moved whole: ``rsync -a proj/ host:proj2/``), else the recorded path
-    (missing: loading it says so). ``say`` logs a checkpoint found by the relative path. The digest check of
-    :meth:`qoq.indexer.engine.Engine.load` still decides whether it is the same checkpoint."""
+    """The policy checkpoint an index records: where it lies relative to the index when that one is the index's
+    checkpoint (its digest; a project folder copied or moved whole: ``rsync -a proj/ host:proj2/``, the copy's
+    own, not the original's, which may since have been retrained), else the absolute path it was built with.
+    ``say`` logs a checkpoint found by the relative path. :meth:`qoq.indexer.engine.Engine.load`'s digest check
+    decides as before (a recorded path that is missing or differs: its error names both places)."""
     meta = read_meta(index_dir) if meta is None else meta
     recorded = meta["checkpoint"]
-    if Path(recorded).exists():
-        return recorded
     moved = _moved_checkpoint(index_dir, meta)
-    if moved is None or not moved.exists():
+    if moved is None or not moved.exists() or _same_file(moved, recorded):
         return recorded
+    want = (meta.get("featurizer") or {}).get("checkpoint_digest")
+    if want is None or file_digest(moved) != want:  # (not the index's: the recorded one, or the digest's error)
+        return recorded if Path(recorded).exists() else str(moved)
     if say:
-        log.warning("%s: its policy checkpoint %s is not there; using %s, where it lies relative to the index "
-                    "(moved together)", index_dir, recorded, moved)
+        why = "is not there" if not Path(recorded).exists() else "is not the one this index was built with" \
+            if file_digest(recorded) != want else "is the same checkpoint, outside the index's folder"
+        log.warning("%s: its policy checkpoint %s %s; using %s, where it lies relative to the index (moved or "
+                    "copied together)", index_dir, recorded, why, moved)
     return str(moved)
+
+
+def _same_file(a: Path, b: str) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # (b missing)
+        return False
 
 
 def _moved_checkpoint(index_dir: str | os.PathLike, meta: dict) -> Path | None:
     rel = meta.get(CHECKPOINT_FROM_INDEX)
-    return Path(os.path.normpath(Path(index_dir).resolve() / rel)) if isinstance(rel, str) and rel else None
+    return Path(os.path.normpath(Path(index_dir).resolve() / Path(rel.replace("\\", "/")))) \
+        if isinstance(rel, str) and rel else None
 
 
-def beside_index(index_dir: str | os.PathLike, meta: dict) -> str:
+def beside_index(index_dir: str | os.PathLike, meta: dict, tried: str, missing: bool = True) -> str:
+    """An error's word on the checkpoint where it lay relative to the index, beside the one ``tried`` (``missing``:
+    that one is missing; else it is another checkpoint)."""
     moved = _moved_checkpoint(index_dir, meta)
-    return f", nor at {moved}, where it lay relative to the index" if moved is not None else ""
+    if moved is None or str(moved) == str(tried) or _same_file(moved, tried):
+        return ""
+    if missing:
+        return f", nor at {moved}, where it lay relative to the index"
+    return f"; nor is {moved}, where it lay relative to the index" if moved.exists() else ""

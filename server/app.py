@@ -163,7 +163,7 @@ def open_scorer(index_dir: str | Path, store_dir: str | Path, cfg: ServerConfig,
     if cfg.featurizer_process:
         from .featproc import FeaturizerProcess
 
-        feat = FeaturizerProcess(index_dir, engine.config_hash, engine.featurizer.dim, checkpoint,
+        feat = FeaturizerProcess(index_dir, engine.config_hash, engine.featurizer.dim, engine.checkpoint,
                                  cfg.featurizer_threads, batch_size)
     try:
         engine.warm_up()  # the in-process featurizer answers until the child is ready (and if it fails)

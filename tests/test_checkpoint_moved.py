@@ -85,3 +85,58 @@ def test_a_served_project_moved_whole_with_its_store_serves_again(tmp_path):
     finally:
         sc.close()
     assert ValidationIndex.read_meta(new / "store" / "index")["checkpoint"] == str(new / "policy.pt")
+
+
+def _retrain(path) -> None:
+    """Another checkpoint at ``path``: the same shape, one weight changed (another digest)."""
+    import torch
+
+    from qoq.indexer.policies import load_policy, save_checkpoint
+
+    other = load_policy("mlp", path)
+    with torch.no_grad():
+        next(other.parameters()).add_(1.0)
+    save_checkpoint(other, path)
+
+
+def test_a_copied_project_uses_its_own_checkpoint_after_the_original_is_retrained(tmp_path, caplog):
+    """Both places hold a checkpoint: the copy's own (its digest the index's) wins, not the recorded original
+    (which, retrained since, made the copy fail to load)."""
+    import shutil
+
+    build_artefacts(tmp_path / "proj")
+    shutil.copytree(tmp_path / "proj", tmp_path / "copy")
+    assert Engine.load(tmp_path / "copy" / "index").checkpoint == str(tmp_path / "copy" / "policy.pt")
+    _retrain(tmp_path / "proj" / "policy.pt")
+    with caplog.at_level(logging.WARNING, logger="qoq.indexer.snapshot"):
+        eng = Engine.load(tmp_path / "copy" / "index")
+    assert eng.checkpoint == str(tmp_path / "copy" / "policy.pt")
+    assert "is not the one this index was built with; using" in caplog.text
+    with pytest.raises(ConfigMismatch, match="does not match the index"):  # (the original's own index: refused)
+        Engine.load(tmp_path / "proj" / "index")
+    _retrain(tmp_path / "copy" / "policy.pt")  # (neither is the index's: the error names both)
+    with pytest.raises(ConfigMismatch, match=r"digest differs.*; nor is .*copy/policy\.pt, where it lay relative"):
+        Engine.load(tmp_path / "copy" / "index")
+
+
+def test_an_index_saved_through_a_symlink_records_the_checkpoint_from_where_it_ends_up(tmp_path):
+    import json
+
+    art = build_artefacts(tmp_path / "proj")
+    (tmp_path / "disk" / "deep").mkdir(parents=True)
+    link = tmp_path / "proj" / "index2"
+    link.symlink_to(tmp_path / "disk" / "deep", target_is_directory=True)
+    Engine.load(art.index).save(link)
+    meta = json.loads((link / "index.json").read_text())["meta"]
+    assert meta["checkpoint_from_index"] == "../policy.pt"
+    (tmp_path / "proj").rename(tmp_path / "moved")
+    assert Engine.load(tmp_path / "moved" / "index2").checkpoint == str(tmp_path / "moved" / "policy.pt")
+
+
+def test_a_relative_path_written_on_windows_reads_on_posix(moved):
+    from qoq.indexer.snapshot import recorded_checkpoint
+
+    art, new = moved
+    meta = dict(Engine.load(new / "index").index.meta)
+    meta["checkpoint"], meta["checkpoint_from_index"] = "C:\\gone\\policy.pt", "..\\policy.pt"
+    assert recorded_checkpoint(new / "index", meta) == str(new / "policy.pt")
