@@ -3,8 +3,6 @@ demo its score fell: the trajectory scores by rank with the cut, their histogram
 has labels), and the per-step pair scores of the best and the worst few trajectories."""
 from __future__ import annotations
 
-import os
-import secrets
 from pathlib import Path
 from typing import Sequence
 
@@ -47,19 +45,17 @@ def rank_plot(path: str | Path, ranking: Sequence, pair_scores: np.ndarray, leng
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from qoq.indexer.files import atomic_path
+
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}")  # (this writer's own,
-    #   as indexer.files.atomic_path's; the suffix tells matplotlib the format)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = {"Software": MARK} if path.suffix.lower() == ".png" else {"Creator": MARK}
     with plt.rc_context({"text.parse_math": False}):  # (an id holding "$" was read as TeX: savefig raised)
         fig = _figure(plt, ranking, pair_scores, lengths, ids, labels, n_curves)
         try:
-            fig.savefig(tmp, dpi=110, metadata=meta)
-            tmp.replace(path)
+            with atomic_path(path, make_parent=True, keep_suffix=True) as tmp:  # (the suffix: matplotlib's format)
+                fig.savefig(tmp, dpi=110, metadata=meta)
         finally:
             plt.close(fig)
-            tmp.unlink(missing_ok=True)
     return path
 
 

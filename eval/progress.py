@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qoq.indexer.files import atomic_path, read_json
+from qoq.indexer.files import atomic_path, read_json, stale_temp
 
 log = logging.getLogger(__name__)
 PROGRESS = "progress"
@@ -167,7 +167,7 @@ def clear(out: Path, key: str | None = None) -> None:
                 if isinstance(arrays, str):
                     keep.add(arrays)
     for path in d.iterdir():
-        if path.is_file() and path.name not in keep and (path.suffix in (".json", ".npz")):
+        if path.is_file() and path.name not in keep and (path.suffix in (".json", ".npz") or stale_temp(path)):
             try:
                 path.unlink()
             except OSError:

@@ -2,9 +2,12 @@
 into place), read back with a clear error, and the check before replacing a path that may not be ours."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import secrets
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -48,17 +51,68 @@ def strict_dumps(obj: object, **kw: object) -> str:
         return json.dumps(strict_json(obj), allow_nan=False, **kw)
 
 
+_TEMP = re.compile(r"\.(?P<name>.+?)\.(?:(?P<pid>[0-9]+)-[0-9a-f]{8}\.)?tmp(?:\.\w+)?")
+_MAX_NAME = 200  # of a target's name in its temp file's (255 bytes a name on most file systems)
+STALE_AFTER_S = 60.0  # a dead writer's temp file is removed once this old (a writer on another host: its pid
+#                       is not ours to check, and its write has had a minute)
+
+
+def _temp_stem(name: str) -> str:
+    if len(name.encode()) <= _MAX_NAME:
+        return f".{name}"
+    return f".{name.encode()[:_MAX_NAME - 9].decode(errors='ignore')}~{hashlib.sha1(name.encode()).hexdigest()[:8]}"
+
+
+def stale_temp(path: Path) -> bool:
+    """``path`` is a temp file :func:`atomic_path` made whose writer is gone (killed mid-write: not running here,
+    and the file over a minute old; or the fixed name of QoQ before 2026-12-25, as old)."""
+    m = _TEMP.fullmatch(path.name)
+    if m is None:
+        return False
+    pid = int(m["pid"]) if m["pid"] else None
+    if pid == os.getpid():
+        return False
+    if pid is not None:
+        try:
+            os.kill(pid, 0)
+            return False  # (running: its write may be under way)
+        except ProcessLookupError:
+            pass
+        except OSError:  # (running, another user's)
+            return False
+    try:
+        return time.time() - path.stat().st_mtime > STALE_AFTER_S
+    except OSError:
+        return False
+
+
+def _sweep_temps(path: Path, stem: str) -> None:
+    """Remove the temp files of ``path`` that killed writers left (each kill left one for good: with a name
+    of its own, no later write took it over)."""
+    try:
+        names = [e.name for e in os.scandir(path.parent) if e.name.startswith(stem + ".")]
+    except OSError:
+        return
+    for n in names:
+        p = path.parent / n
+        if stale_temp(p):
+            p.unlink(missing_ok=True)
+
+
 @contextmanager
-def atomic_path(path: str | os.PathLike, make_parent: bool = False) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, make_parent: bool = False, keep_suffix: bool = False) -> Iterator[Path]:
     """A temporary sibling of ``path`` to write, renamed onto ``path`` when the block ends (readers see
     the old file or the new one, whole); removed if the block or the rename fails. The name is this
-    writer's own (``.NAME.PID-RANDOM.tmp``): two writers of one path (two ``qoq top --watch --out`` of one
-    file) each rename a whole file; with one shared name, one renamed the other's half-written file or
-    failed on its vanished one."""
+    writer's own (``.NAME.PID-RANDOM.tmp``, ``keep_suffix``: ``.tmp.png`` for a writer that reads the
+    format from it): two writers of one path (two ``qoq top --watch --out`` of one file) each rename a whole
+    file; with one shared name, one renamed the other's half-written file or failed on its vanished one.
+    Temp files of ``path`` that killed writers left are removed first."""
     path = Path(path)
     if make_parent:
         path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
+    stem = _temp_stem(path.name)
+    _sweep_temps(path, stem)
+    tmp = path.with_name(f"{stem}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix if keep_suffix else ''}")
     try:
         yield tmp
         os.replace(tmp, path)

@@ -55,6 +55,25 @@ def test_seed_files_round_trip_and_other_keys_or_damage_are_run_again(tmp_path, 
     assert not (tmp_path / "progress").exists()
 
 
+def test_clearing_progress_takes_the_temp_files_of_killed_writes_with_it(tmp_path):
+    """A kill mid-save left a temp file of its own in progress/, which the folder then never lost."""
+    import os
+    import subprocess
+    import time
+
+    from qoq.indexer.files import STALE_AFTER_S
+
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    seed_files.save(tmp_path, "k", _result(1))
+    d = tmp_path / "progress"
+    left = d / f".seed_0_k.npz.{gone.pid}-0badc0de.tmp"
+    left.write_bytes(b"half")
+    os.utime(left, (time.time() - STALE_AFTER_S - 5,) * 2)
+    seed_files.clear(tmp_path, key="other")
+    assert not d.exists()
+
+
 def test_clearing_progress_never_raises_on_odd_contents(tmp_path):
     """It runs after the results are written: a folder named like a seed file, undecodable bytes, a record
     naming another seed's file as its arrays made the run end in a traceback (or deleted that file)."""

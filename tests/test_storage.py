@@ -145,6 +145,44 @@ def test_two_writers_of_one_path_each_rename_a_whole_file(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["ranking.csv"]
 
 
+def test_a_write_sweeps_the_temp_files_killed_writers_of_its_path_left(tmp_path):
+    """Each kill mid-write left a temp file of its own for good (a state.json rewritten at every commit, a
+    watched --out): the next write of the path removes those whose writer is gone and that are over a minute
+    old, and nothing else."""
+    import os
+    import subprocess
+    import time
+
+    from qoq.indexer.files import STALE_AFTER_S, atomic_path
+
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    old = time.time() - STALE_AFTER_S - 5
+    p = tmp_path / "state.json"
+    names = {"dead_old": f".state.json.{gone.pid}-0badc0de.tmp", "dead_fresh": f".state.json.{gone.pid}-0000beef.tmp",
+             "alive_old": f".state.json.{os.getppid()}-0badc0de.tmp", "fixed_old": ".state.json.tmp",
+             "other_path": f".other.json.{gone.pid}-0badc0de.tmp", "users": ".state.json.notes"}
+    for key, n in names.items():
+        (tmp_path / n).write_text("x")
+        if key != "dead_fresh":
+            os.utime(tmp_path / n, (old, old))
+    with atomic_path(p) as t:
+        t.write_text("{}")
+    left = {x.name for x in tmp_path.iterdir()}
+    assert left == {"state.json"} | {names[k] for k in ("dead_fresh", "alive_old", "other_path", "users")}
+
+
+def test_a_long_file_name_still_gets_a_temp_file(tmp_path):
+    """The temp name adds the writer's pid and a token: a name near the file system's limit was refused."""
+    from qoq.indexer.files import atomic_path
+
+    p = tmp_path / ("r" * 240 + ".csv")
+    with atomic_path(p) as t:
+        assert len(t.name.encode()) <= 255
+        t.write_text("ok\n")
+    assert p.read_text() == "ok\n" and len(list(tmp_path.iterdir())) == 1
+
+
 @pytest.mark.parametrize("group", ["meta/episode_ends", "meta/success", "meta/trajectory_id"])
 def test_a_replay_buffer_with_a_group_where_an_array_belongs_is_invalid_input(tmp_path, group):
     import zarr
