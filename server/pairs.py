@@ -21,6 +21,7 @@ from qoq.indexer.engine import Engine
 from qoq.indexer.errors import InvalidInput
 
 from . import recovery
+from .activity import ActivityWriter
 from .exceptions import Aborted, StoreGone, Unavailable, of_pair
 from .state import PairResult, _Grow, _Item, _Traj, pair_digests
 from .store import PairStore
@@ -49,6 +50,7 @@ class ScoredPairs:
         s = recovery.load(store, engine, keep_vectors=vectors == "memory")
         self._vec, self._codes, self._steps, self._pos, self._neg = s.vec, s.codes, s.steps, s.pos, s.neg
         self.trajs: dict[str, _Traj] = s.trajs
+        store.activity = ActivityWriter(store.dir, self.open_idle)
         n = store.state.n_pairs
         self._score = _Grow(np.zeros(n))
         if n:
@@ -301,6 +303,11 @@ class ScoredPairs:
             out[tid] = (None if t is None or t.finished or t.discarded else
                         0.0 if t.next_step > t.n else max(0.0, now - t.last_pair_at))
         return out
+
+    def open_idle(self) -> dict[str, float]:
+        """Every open trajectory's idle seconds (of those with a stored pair): what ``activity.json`` keeps."""
+        trajs = list(self.trajs.items())  # (one C-level copy: other threads add trajectories meanwhile)
+        return {tid: v for tid, v in self.idle_s(tid for tid, t in trajs if t.n).items() if v is not None}
 
     def counts(self) -> dict[str, int]:
         with self.lock:

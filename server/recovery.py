@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import time
 from array import array
 from dataclasses import dataclass
 
@@ -101,7 +102,10 @@ def load(store: PairStore, engine: Engine, keep_vectors: bool = True) -> Loaded:
             raise CorruptArtefact(f"{store.dir / 'pairs.zarr' / 'ids'}: row {r} (trajectory code {c}, "
                                   f"step {s}) does not continue its trajectory: the store is corrupt")
         by_code[c].rows.append(r)
+    now, idle = time.monotonic(), store.idle_at_open
     for t in by_code:
         t.next_step = t.staged = t.n
         t.digests = array("Q", digests[np.asarray(t.rows, np.int64)].tobytes())
+        if t.id in idle and not (t.finished or t.discarded):  # (idle while earlier runs were up: server/activity.py)
+            t.last_pair_at = now - idle[t.id]
     return Loaded(vec, _Grow(ids[:, 0]), _Grow(ids[:, 1]), _Grow(pos), _Grow(neg), trajs)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -36,7 +37,8 @@ import numpy as np
 from qoq.indexer.errors import CorruptArtefact, InvalidInput
 from qoq.indexer.files import fsync_dir, write_json_atomic
 
-from . import columns
+from . import activity, columns
+from .activity import ActivityWriter
 from .columns import _ARRAY_CONFIG, PairColumns, _chunks_of, _write_rows
 from .exceptions import StoreGone
 from .fdio import write_all
@@ -59,6 +61,7 @@ class PairStore(PairColumns):
         power loss too, at the cost of one fsync per micro-batch (default: safe against process crashes)."""
         self.fsync = fsync
         self.on_gone: Callable[[str], object] | None = None  # told once when the fold thread finds the store gone
+        self.activity: ActivityWriter | None = None  # open trajectories' idle times, written beside (server/activity.py)
 
         self.dir = Path(directory).absolute()  # (a relative path broke after a chdir; absolute, not resolved:
         refuse_foreign(self.dir)                 #  a symlink swapped under the server is still noticed)
@@ -79,6 +82,7 @@ class PairStore(PairColumns):
         spath = self.dir / STATE
         sweep_partial_writes(self.dir / "pairs.zarr")  # (a fold a kill cut short: zarr's temp files)
         self.format, self.state = read_state(spath, self.dir, config_hash, dim)
+        self.idle_at_open = activity.read(self.dir)  # (each open trajectory's idle seconds when the last run stopped)
         try:
             self.root = zarr.open_group(str(self.dir / "pairs.zarr"), mode="a", zarr_format=3)
         except Exception as e:  # noqa: BLE001 -- any unreadable group metadata
@@ -292,6 +296,8 @@ class PairStore(PairColumns):
                     self.flush()
                 else:
                     self.check_present()  # (also when idle: a folder moved away and back is noticed)
+                if self.activity is not None:
+                    self.activity.maybe_write(time.monotonic())
             except StoreGone as e:  # (for good: said once, not every interval)
                 if self.on_gone is not None:  # (the scorer goes out of service, and says so)
                     self.on_gone(str(e))
@@ -385,6 +391,12 @@ class PairStore(PairColumns):
             self._folder.join(timeout=30)
         try:
             self.flush()
+            if self.activity is not None and self._gone is None:
+                try:
+                    self.check_present()  # (never written into a folder that replaced the store's)
+                    self.activity.maybe_write(time.monotonic(), force=True)
+                except (StoreGone, OSError):  # (gone: said by whoever found it; idle times count from the next start)
+                    pass
         finally:
             if self._lock_fd is not None:
                 os.close(self._lock_fd)  # (the lock goes with the descriptor)

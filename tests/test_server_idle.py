@@ -32,7 +32,44 @@ def test_idle_time_of_open_trajectories(server, artefacts, tmp_path):  # noqa: F
     open_.close()
 
 
-def test_after_a_restart_idle_counts_from_the_start(artefacts, tmp_path):  # noqa: F811
+def test_idle_time_outlives_a_restart_but_not_the_time_the_server_was_down(artefacts, tmp_path):  # noqa: F811
+    """activity.json keeps each open take's idle time at close: after a restart it goes on from there (a
+    discard --idle-over right after a nightly restart found nothing), the downtime left out (no station could
+    send); a finished take is not in it."""
+    import json
+
+    from qoq.server.activity import FILE
+
+    a, b = artefacts.trajectories[:2]
+    s = InProcess(artefacts.index, tmp_path / "store")
+    with s.client.open(a.trajectory_id) as done:
+        done.send(a.obs[0], a.action[0])
+        done.finish()
+    st = s.client.open(b.trajectory_id)
+    st.send(b.obs[0], b.action[0])
+    st.close()
+    time.sleep(1.0)
+    s.close()
+    kept = json.loads((tmp_path / "store" / FILE).read_text())["idle_s"]
+    assert list(kept) == [b.trajectory_id] and 1.0 <= kept[b.trajectory_id] < 5
+    time.sleep(1.5)  # (down)
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        idle = s.client.get_trajectory(b.trajectory_id).trajectory.idle_s
+        assert kept[b.trajectory_id] <= idle < kept[b.trajectory_id] + 1.5, idle
+        code, _ = _refused(lambda: s.client.discard(b.trajectory_id, if_idle_over_s=idle + 30))
+        assert code == grpc.StatusCode.FAILED_PRECONDITION
+        assert s.client.discard(b.trajectory_id, if_idle_over_s=0.5).n_pairs == 1  # (idle over it: by the earlier run)
+    finally:
+        s.close()
+    assert json.loads((tmp_path / "store" / FILE).read_text())["idle_s"] == {}
+
+
+def test_an_unreadable_activity_file_is_said_and_idle_counts_from_the_start(artefacts, tmp_path, caplog):  # noqa: F811
+    import logging
+
+    from qoq.server.activity import FILE
+
     b = artefacts.trajectories[1]
     s = InProcess(artefacts.index, tmp_path / "store")
     st = s.client.open(b.trajectory_id)
@@ -40,10 +77,39 @@ def test_after_a_restart_idle_counts_from_the_start(artefacts, tmp_path):  # noq
     st.close()
     time.sleep(0.8)
     s.close()
+    (tmp_path / "store" / FILE).write_text('{"format": "qoq.activity/1", "idle_s": {')
+    with caplog.at_level(logging.WARNING, logger="qoq.server.activity"):
+        s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        assert "idle times count from this start" in caplog.text
+        assert 0.0 < s.client.get_trajectory(b.trajectory_id).trajectory.idle_s < 0.8
+    finally:
+        s.close()
+
+
+def test_a_running_server_records_idle_times_every_so_often(artefacts, tmp_path, monkeypatch):  # noqa: F811
+    """A crash loses at most the last EVERY_S of them: the fold thread writes the file while the server runs."""
+    import json
+
+    from qoq.server import activity
+
+    monkeypatch.setattr(activity, "EVERY_S", 0.2)
+    b = artefacts.trajectories[1]
     s = InProcess(artefacts.index, tmp_path / "store")
     try:
-        idle = s.client.get_trajectory(b.trajectory_id).trajectory.idle_s
-        assert 0.0 < idle < 0.8  # (the earlier run's time is not known: since this server started)
+        st = s.client.open(b.trajectory_id)
+        st.send(b.obs[0], b.action[0])
+        path = tmp_path / "store" / activity.FILE
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            try:
+                if json.loads(path.read_text())["idle_s"].get(b.trajectory_id, 0) > 0.5:
+                    break
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.1)
+        assert json.loads(path.read_text())["idle_s"][b.trajectory_id] > 0.5
+        st.close()
     finally:
         s.close()
 

@@ -9,6 +9,7 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from qoq.cli.main import main
@@ -63,14 +64,16 @@ def test_an_index_built_into_a_store_is_refused_and_one_put_there_is_not_served(
 
 def test_a_snapshot_newer_than_the_commit_is_still_taken_as_a_crash_inside_a_snapshot(artefacts, store):
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
-    n, ranking = sc.store.state.n_pairs, [(r.trajectory_id, round(r.score, 6)) for r in sc.ranking()[0]]
+    n, ranking = sc.store.state.n_pairs, sc.ranking()[0]
     sc.close()
     m = json.loads((store / "index/index.json").read_text())
     m["meta"]["store_version"] += 1  # (what a kill between the snapshot and the commit leaves)
     (store / "index/index.json").write_text(json.dumps(m))
     sc = LiveScorer(Engine.load(artefacts.index), str(store))
     try:
-        assert sc.store.state.n_pairs == n and [(r.trajectory_id, round(r.score, 6)) for r in sc.ranking()[0]] == ranking
+        again = sc.ranking()[0]  # (the maxes recomputed: float noise, not a 6th decimal rounded alike)
+        assert sc.store.state.n_pairs == n and [r.trajectory_id for r in again] == [r.trajectory_id for r in ranking]
+        np.testing.assert_allclose([r.score for r in again], [r.score for r in ranking], rtol=0, atol=1e-6)
     finally:
         sc.close()
 
