@@ -20,8 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--from", dest="from_file", metavar="FILE",
                    help="also the ids in FILE, one a line (blank lines and # comments skipped; - reads stdin)")
     d.add_argument("--idle-over", type=positive_float, metavar="SECONDS",
-                   help="also every open take whose last pair the server stored more than SECONDS ago (a station that "
-                   "stopped sending; qoq top shows each open take's idle time)")
+                   help="also every open take idle over SECONDS: the server up that long since it stored the "
+                   "take's last pair (a station that stopped sending; qoq top shows each open take's idle time)")
     d.add_argument("--dry-run", action="store_true", help="say what would be discarded, discard nothing")
     d.set_defaults(func=cmd_discard)
 

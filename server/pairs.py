@@ -50,7 +50,7 @@ class ScoredPairs:
         s = recovery.load(store, engine, keep_vectors=vectors == "memory")
         self._vec, self._codes, self._steps, self._pos, self._neg = s.vec, s.codes, s.steps, s.pos, s.neg
         self.trajs: dict[str, _Traj] = s.trajs
-        store.activity = ActivityWriter(store.dir, self.open_idle)
+        store.activity = ActivityWriter(store.dir, self.open_idle, store.check_present)
         n = store.state.n_pairs
         self._score = _Grow(np.zeros(n))
         if n:
@@ -304,10 +304,11 @@ class ScoredPairs:
                         0.0 if t.next_step > t.n else max(0.0, now - t.last_pair_at))
         return out
 
-    def open_idle(self) -> dict[str, float]:
-        """Every open trajectory's idle seconds (of those with a stored pair): what ``activity.json`` keeps."""
-        trajs = list(self.trajs.items())  # (one C-level copy: other threads add trajectories meanwhile)
-        return {tid: v for tid, v in self.idle_s(tid for tid, t in trajs if t.n).items() if v is not None}
+    def open_idle(self) -> dict[str, tuple[float, int]]:
+        """Every open trajectory's idle seconds and stored pairs (of those with one): what ``activity.json`` keeps."""
+        trajs = dict(self.trajs)  # (one C-level copy: other threads add trajectories meanwhile)
+        idle = self.idle_s(tid for tid, t in trajs.items() if t.n)
+        return {tid: (v, trajs[tid].n) for tid, v in idle.items() if v is not None}
 
     def counts(self) -> dict[str, int]:
         with self.lock:

@@ -106,6 +106,7 @@ def load(store: PairStore, engine: Engine, keep_vectors: bool = True) -> Loaded:
     for t in by_code:
         t.next_step = t.staged = t.n
         t.digests = array("Q", digests[np.asarray(t.rows, np.int64)].tobytes())
-        if t.id in idle and not (t.finished or t.discarded):  # (idle while earlier runs were up: server/activity.py)
-            t.last_pair_at = now - idle[t.id]
+        was = idle.get(t.id)  # (idle while earlier runs were up, server/activity.py: not when pairs came since)
+        if was is not None and was[1] == t.n and not (t.finished or t.discarded):
+            t.last_pair_at = now - was[0]
     return Loaded(vec, _Grow(ids[:, 0]), _Grow(ids[:, 1]), _Grow(pos), _Grow(neg), trajs)

@@ -297,7 +297,7 @@ class PairStore(PairColumns):
                 else:
                     self.check_present()  # (also when idle: a folder moved away and back is noticed)
                 if self.activity is not None:
-                    self.activity.maybe_write(time.monotonic())
+                    self.activity.maybe_write(time.monotonic())  # (checks the folder just before it writes)
             except StoreGone as e:  # (for good: said once, not every interval)
                 if self.on_gone is not None:  # (the scorer goes out of service, and says so)
                     self.on_gone(str(e))
@@ -393,8 +393,7 @@ class PairStore(PairColumns):
             self.flush()
             if self.activity is not None and self._gone is None:
                 try:
-                    self.check_present()  # (never written into a folder that replaced the store's)
-                    self.activity.maybe_write(time.monotonic(), force=True)
+                    self.activity.maybe_write(time.monotonic(), force=True)  # (checks the folder just before)
                 except (StoreGone, OSError):  # (gone: said by whoever found it; idle times count from the next start)
                     pass
         finally:

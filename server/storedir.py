@@ -28,7 +28,7 @@ def is_pair_store(directory: Path) -> bool:
     (only the lock, the zarr group, index snapshots, log segments, contexts), or an empty one."""
     if (directory / STATE).exists():
         return _store_state(directory / STATE)
-    return all(n in ("lock", "pairs.zarr", "activity.json") or n.startswith((".", "wal.")) or (n == "index" and _store_snapshot(directory / n))
+    return all(n in ("lock", "pairs.zarr") or n.startswith((".", "wal.")) or (n == "index" and _store_snapshot(directory / n))
                or (n == "contexts" and _store_contexts(directory / n)) for n in os.listdir(directory))
 
 

@@ -50,7 +50,7 @@ def test_idle_time_outlives_a_restart_but_not_the_time_the_server_was_down(artef
     st.close()
     time.sleep(1.0)
     s.close()
-    kept = json.loads((tmp_path / "store" / FILE).read_text())["idle_s"]
+    kept = {k: v[0] for k, v in json.loads((tmp_path / "store" / FILE).read_text())["open"].items()}
     assert list(kept) == [b.trajectory_id] and 1.0 <= kept[b.trajectory_id] < 5
     time.sleep(1.5)  # (down)
     s = InProcess(artefacts.index, tmp_path / "store")
@@ -62,7 +62,29 @@ def test_idle_time_outlives_a_restart_but_not_the_time_the_server_was_down(artef
         assert s.client.discard(b.trajectory_id, if_idle_over_s=0.5).n_pairs == 1  # (idle over it: by the earlier run)
     finally:
         s.close()
-    assert json.loads((tmp_path / "store" / FILE).read_text())["idle_s"] == {}
+    assert json.loads((tmp_path / "store" / FILE).read_text())["open"] == {}
+
+
+def test_a_take_that_got_pairs_after_the_last_write_counts_from_the_start(artefacts, tmp_path):  # noqa: F811
+    """A crash within 30 s of a pair: the file's idle time is from before that pair (the log brings the pair
+    back), so the take read idle for long and a conditional discard threw away a take being recorded."""
+    b = artefacts.trajectories[1]
+    s = InProcess(artefacts.index, tmp_path / "store")
+    st = s.client.open(b.trajectory_id)
+    st.send(b.obs[0], b.action[0])
+    time.sleep(1.2)
+    s.scorer.store.activity.maybe_write(time.monotonic(), force=True)  # (a periodic write: idle 1.2 s, 1 pair)
+    st.send(b.obs[1], b.action[1])  # (then a pair, and a crash before the next write)
+    st.close()
+    s.scorer.store.activity = None
+    s.close()
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        assert s.client.get_trajectory(b.trajectory_id).trajectory.idle_s < 1.0
+        code, _ = _refused(lambda: s.client.discard(b.trajectory_id, if_idle_over_s=1.0))
+        assert code == grpc.StatusCode.FAILED_PRECONDITION
+    finally:
+        s.close()
 
 
 def test_an_unreadable_activity_file_is_said_and_idle_counts_from_the_start(artefacts, tmp_path, caplog):  # noqa: F811
@@ -77,7 +99,7 @@ def test_an_unreadable_activity_file_is_said_and_idle_counts_from_the_start(arte
     st.close()
     time.sleep(0.8)
     s.close()
-    (tmp_path / "store" / FILE).write_text('{"format": "qoq.activity/1", "idle_s": {')
+    (tmp_path / "store" / FILE).write_text('{"format": "qoq.activity/1", "open": {')
     with caplog.at_level(logging.WARNING, logger="qoq.server.activity"):
         s = InProcess(artefacts.index, tmp_path / "store")
     try:
@@ -103,12 +125,12 @@ def test_a_running_server_records_idle_times_every_so_often(artefacts, tmp_path,
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
             try:
-                if json.loads(path.read_text())["idle_s"].get(b.trajectory_id, 0) > 0.5:
+                if json.loads(path.read_text())["open"].get(b.trajectory_id, [0])[0] > 0.5:
                     break
             except (OSError, ValueError):
                 pass
             time.sleep(0.1)
-        assert json.loads(path.read_text())["idle_s"][b.trajectory_id] > 0.5
+        assert json.loads(path.read_text())["open"][b.trajectory_id][0] > 0.5
         st.close()
     finally:
         s.close()
@@ -175,3 +197,15 @@ def test_a_take_whose_pair_is_queued_is_not_idle(artefacts, tmp_path):  # noqa: 
         assert got["r"].n_pairs == 2 and c.get_trajectory(b.trajectory_id).trajectory.n_pairs == 2
     finally:
         s.close()
+
+
+def test_a_users_folder_holding_an_activity_json_is_not_a_store(tmp_path):
+    """(A common file name: a folder holding one of the user's was taken for a store, and the file replaced.)"""
+    from qoq.indexer.errors import InvalidInput
+    from qoq.server.storedir import refuse_foreign
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "activity.json").write_text('{"steps": 12000}')
+    with pytest.raises(InvalidInput, match="not a QoQ pair store"):
+        refuse_foreign(mine)
