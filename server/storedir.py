@@ -25,11 +25,26 @@ def free_bytes(path: str | os.PathLike) -> int:
 
 def is_pair_store(directory: Path) -> bool:
     """A folder a pair store may live in: one (``state.json``), or one that died before its first commit
-    (only the lock, the zarr group, index snapshots, log segments, contexts), or an empty one."""
+    (only the lock, the zarr group, index snapshots, log segments, contexts, idle times), or an empty one."""
     if (directory / STATE).exists():
         return _store_state(directory / STATE)
     return all(n in ("lock", "pairs.zarr") or n.startswith((".", "wal.")) or (n == "index" and _store_snapshot(directory / n))
-               or (n == "contexts" and _store_contexts(directory / n)) for n in os.listdir(directory))
+               or (n == "contexts" and _store_contexts(directory / n))
+               or (n == "activity.json" and _store_activity(directory / n)) for n in os.listdir(directory))
+
+
+def _store_activity(path: Path) -> bool:
+    """A store's activity.json (server/activity.py; left beside a store whose state.json was lost), not a user's
+    file of that common name."""
+    import json
+
+    from .activity import FORMAT
+
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == FORMAT
 
 
 def _store_contexts(path: Path) -> bool:
