@@ -293,11 +293,11 @@ class LiveScorer(MicroBatcher):
         every ranking and count. ``if_idle_over`` > 0: only an open take with no pair queued whose last pair
         was stored more than that many seconds ago (else :class:`NotIdle`, nothing changed)."""
         def idle_over(t: _Traj) -> None:
-            if t.finished:
+            idle = t.idle_s(time.monotonic())
+            if idle is None:
                 raise NotIdle(f"trajectory {tid!r} is finished, not idle")
             if t.next_step > t.n:
                 raise NotIdle(f"trajectory {tid!r} has pairs queued, not idle")
-            idle = time.monotonic() - t.last_pair_at
             if idle <= if_idle_over:
                 raise NotIdle(f"trajectory {tid!r} has been idle {idle:.1f} s, not over {if_idle_over:g} s")
 

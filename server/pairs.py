@@ -297,12 +297,8 @@ class ScoredPairs:
     def idle_s(self, ids) -> dict[str, float | None]:
         """Each open trajectory's seconds since its last stored pair (0 while pairs of it are queued; None for a
         finished or unknown one). Read without the lock: one float of each (a reply's moment, not a state)."""
-        now, trajs, out = time.monotonic(), self.trajs, {}
-        for tid in ids:
-            t = trajs.get(tid)
-            out[tid] = (None if t is None or t.finished or t.discarded else
-                        0.0 if t.next_step > t.n else max(0.0, now - t.last_pair_at))
-        return out
+        now, trajs = time.monotonic(), self.trajs
+        return {tid: None if (t := trajs.get(tid)) is None else t.idle_s(now) for tid in ids}
 
     def open_idle(self) -> dict[str, tuple[float, int]]:
         """Every open trajectory's idle seconds and stored pairs (of those with one): what ``activity.json`` keeps."""

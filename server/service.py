@@ -233,7 +233,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
             raise InvalidInput("page_size must be >= 0")
         ts, pairs, finished, version = self.scorer.trajectory(request.trajectory_id)
         idle = self.scorer.pairs.idle_s([request.trajectory_id])[request.trajectory_id]
-        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished, None if finished else idle))
+        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished, idle))
         if request.include_pairs:
             page, out.next_page_token = paging.pair_page(pairs, request.page_token, request.page_size, version)
             out.pairs.extend(pb.StoredPair(step=s, score=sc, pos_max=p, neg_max=n) for s, sc, p, n in page)

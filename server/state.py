@@ -52,6 +52,13 @@ class _Traj:
     def n(self) -> int:
         return len(self.rows)
 
+    def idle_s(self, now: float) -> float | None:
+        """Seconds since its last stored pair at ``now`` (monotonic): 0 while pairs of it are queued, None once
+        finished or discarded (TrajectoryScore.idle_s; DiscardTrajectory's if_idle_over_s)."""
+        if self.finished or self.discarded:
+            return None
+        return 0.0 if self.next_step > self.n else max(0.0, now - self.last_pair_at)
+
 
 @dataclass
 class _Item:
