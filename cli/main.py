@@ -50,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
                "on a small validation set (Quality over Quantity).")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _offline(sub)
-    for module in ("serving", "top", "discard", "harness"):
+    for module in ("serving", "top", "discard", "store", "harness"):
         _optional(sub, module)
     return p
 
@@ -88,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from .interrupts import terminate_as_interrupt
 
-    name = " ".join(x for x in (args.command, getattr(args, "index_cmd", None), getattr(args, "eval_cmd", None)) if x)
+    name = " ".join(x for x in (args.command, getattr(args, "index_cmd", None), getattr(args, "eval_cmd", None),
+                                          getattr(args, "store_cmd", None)) if x)
     try:
         with terminate_as_interrupt():  # (qoq serve puts in its own once it listens: a clean stop, exit 0)
             return int(args.func(args) or 0)

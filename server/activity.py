@@ -41,6 +41,15 @@ def read(store_dir: Path) -> dict[str, tuple[float, int]]:
     return out
 
 
+def write(store_dir: Path, idle: dict[str, tuple[float, int]], check: Callable[[], None] = lambda: None) -> None:
+    """Replace ``store_dir``'s file with ``idle`` (``{trajectory_id: (idle seconds, stored pairs)}``); ``check``
+    runs just before the write, after the text is built."""
+    text = strict_dumps({"format": FORMAT, "open": {k: [round(s, 3), n] for k, (s, n) in idle.items()}})
+    check()
+    with atomic_path(store_dir / FILE) as tmp:
+        tmp.write_text(text)
+
+
 def _number(v: object) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -65,11 +74,8 @@ class ActivityWriter:
         idle = self.idle()
         if not idle and not self.path.exists():
             return
-        text = strict_dumps({"format": FORMAT, "open": {k: [round(s, 3), n] for k, (s, n) in idle.items()}})
         try:
-            self.check()
-            with atomic_path(self.path) as tmp:
-                tmp.write_text(text)
+            write(self.path.parent, idle, self.check)
         except OSError as e:
             if str(e) not in self._said:
                 self._said.add(str(e))

@@ -244,10 +244,10 @@ class LiveScorer(MicroBatcher):
         t = self.pairs.trajs.get(tid)
         if t is None:
             check_id(tid)  # (looked up first: one a store held before ids were checked can be finished, discarded)
+        if t is not None and t.discarded:  # (first: a compacted store keeps a discarded take's id, not its pairs)
+            raise NotFound(f"trajectory {tid!r} was discarded")
         if t is None or (t.n == 0 and t.next_step == 0):
             raise NotFound(f"unknown trajectory {tid!r}")
-        if t.discarded:
-            raise NotFound(f"trajectory {tid!r} was discarded")
         return t
 
     @contextmanager

@@ -31,6 +31,27 @@ class HeldLock(OSError):
         self.pid = pid
 
 
+def held_by(path: str | os.PathLike) -> str | None:
+    """Who holds ``path``'s lock: the pid it wrote ('' when it wrote none), or None when nobody does (or there is
+    no lock file). Writes nothing; takes a shared lock for an instant (a server starting in that instant is
+    refused as if the store were in use, and may be started again)."""
+    import fcntl
+
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            return os.read(fd, 32).decode(errors="replace").strip()
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
 def lock_exclusive(path: str | os.PathLike) -> int:
     """An exclusive flock on ``path`` (created if missing) holding this process's pid; the returned
     descriptor holds the lock until it is closed (or the process dies, kill -9 included)."""

@@ -240,6 +240,17 @@ class PairStore(PairColumns):
             st.n_pairs = lo + b
             st.trajectories.extend(ids)
 
+    def add_trajectories(self, ids: list[str]) -> None:
+        """Known trajectory ids without rows, committed at once (``qoq store compact``: a discarded take keeps its
+        id, which takes no pair again, and its code; its rows go). Rows appended later may name their codes."""
+        with self._fold_lock:
+            self._fold()
+            if len(set(ids)) != len(ids) or set(ids) & set(self.state.trajectories):
+                raise InvalidInput("trajectory ids repeat, or are known already")
+            self.state.trajectories.extend(ids)
+            self._folded_traj = len(self.state.trajectories)
+            self._commit()
+
     def flush(self) -> None:
         """Fold the log into the zarr arrays and commit (durable either way; this bounds the log)."""
         with self._fold_lock:

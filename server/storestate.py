@@ -9,8 +9,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from qoq.indexer.config import file_digest
-from qoq.indexer.errors import ConfigMismatch, CorruptArtefact
+from qoq.indexer.errors import ConfigMismatch, CorruptArtefact, InvalidInput
 from qoq.indexer.files import read_json, strict_dumps
+
+from .storedir import STATE
 
 FORMAT = "qoq.pair_store/3"      # /2: every chunk carries a crc32c checksum; /3: every chunk is written
 FORMATS = ("qoq.pair_store/1", "qoq.pair_store/2", FORMAT)
@@ -117,3 +119,17 @@ def check_index(index_dir: Path, state: StoreState) -> None:
         if got.get(name) != digest:
             raise CorruptArtefact(f"{index_dir / name}: index snapshot file is missing or corrupt "
                                   "(checksum differs from the store's last commit)")
+
+
+def recorded_identity(directory: Path) -> tuple[str, int]:
+    """The config hash and vector dim a store's state.json records, for a tool that opens a store with no engine
+    (``qoq store``); the open then checks the rest (its checksum, format, rows)."""
+    spath = directory / STATE
+    if not directory.is_dir():
+        raise InvalidInput(f"{directory}: no such pair store (not a folder)")
+    if not spath.exists():
+        raise InvalidInput(f"{directory}: not a QoQ pair store (it holds no {STATE})")
+    raw = read_json(spath, "store state")
+    if not isinstance(raw, dict) or not isinstance(raw.get("config_hash"), str) or type(raw.get("dim")) is not int:
+        raise CorruptArtefact(f"{spath}: not a QoQ pair store (no config hash and vector dim in its state)")
+    return raw["config_hash"], raw["dim"]

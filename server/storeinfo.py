@@ -1,0 +1,100 @@
+"""What a pair store holds, read without opening it (``qoq store info``): also while a server serves it, which
+this takes no lock from and writes nothing for. Counts are those of its last commit (``state.json``): pairs
+still in the write-ahead log (a server running, or one that stopped uncleanly) are not in them."""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from qoq.indexer.errors import CorruptArtefact
+from qoq.indexer.index import SETS, ValidationIndex
+
+from .compact import folder_bytes
+from .fdio import held_by
+from .storedir import STATE
+from .storestate import read_state, recorded_identity
+from .wal import COLUMNS, segments
+
+
+@dataclass(frozen=True)
+class StoreInfo:
+    path: str
+    format: str
+    config_hash: str
+    dim: int
+    obs_dim: int | None
+    action_dim: int | None
+    pairs: int
+    trajectories: int           # with stored pairs, discarded ones aside
+    finished: int
+    open: int                   # with stored pairs, neither finished nor discarded
+    discarded: int              # discarded takes (with rows or, after a compaction, without)
+    discarded_pairs: int        # their rows still stored: what ``qoq store compact`` drops
+    freed_bytes: int            # about what it frees: the columns' whole chunks those rows' going empties
+    validation: dict[str, int]  # trajectories per set of the store's validation snapshot
+    bytes: dict[str, int] = field(default_factory=dict)  # per part of the folder
+    log_bytes: int = 0          # write-ahead log segments: pairs not yet folded into the counts
+    served_by: str | None = None  # the pid holding the store's lock ('' unknown), None: no server
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def store_info(store_dir: str | os.PathLike) -> StoreInfo:
+    d = Path(store_dir).absolute()
+    config_hash, dim = recorded_identity(d)
+    fmt, st = read_state(d / STATE, d, config_hash, dim)  # (its checksum, format, pair count)
+    rows_of = np.zeros(len(st.trajectories), np.int64)
+    if st.n_pairs:
+        rows_of = np.bincount(_codes(d, st.n_pairs), minlength=len(st.trajectories))
+    if len(rows_of) > len(st.trajectories):
+        raise CorruptArtefact(f"{d / 'pairs.zarr' / 'ids'}: rows name trajectory codes past the store's "
+                              f"{len(st.trajectories)} trajectories: the store is corrupt")
+    discarded, finished = set(st.discarded), set(st.finished)
+    gone = np.array([t in discarded for t in st.trajectories], bool)
+    done = np.array([t in finished for t in st.trajectories], bool)
+    stored = rows_of > 0
+    validation = {w: 0 for w in SETS}
+    if (d / "index" / "index.json").exists():
+        index = ValidationIndex.load(d / "index", expect_hash=config_hash, verify=False)
+        validation = {w: index.n_trajectories(w) for w in SETS}
+    parts = {k: folder_bytes(d / "pairs.zarr" / k) for k in COLUMNS}
+    parts["index"] = folder_bytes(d / "index")
+    parts["contexts"] = folder_bytes(d / "contexts")
+    log = sum(folder_bytes(p) for _, p in segments(d))
+    parts["other"] = folder_bytes(d) - sum(parts.values()) - log
+    dropped = int(rows_of[gone].sum())
+    freed = sum(_freed(d / "pairs.zarr" / k, parts[k], st.n_pairs, st.n_pairs - dropped) for k in COLUMNS) \
+        if dropped else 0
+    return StoreInfo(str(d), fmt, config_hash, dim, st.obs_dim, st.action_dim, st.n_pairs,
+                     int((stored & ~gone).sum()), int((stored & done & ~gone).sum()), int((stored & ~done & ~gone).sum()),
+                     len(discarded), dropped, freed, validation, parts, log, held_by(d / "lock"))
+
+
+def _freed(array_dir: Path, size: int, before: int, after: int) -> int:
+    """About the bytes of ``array_dir`` a copy of ``after`` of its ``before`` rows saves: its chunks of whole
+    rows (each written whole, also one partly filled) of the ones it holds."""
+    import zarr
+
+    try:
+        rows = int(zarr.open_array(str(array_dir), mode="r").chunks[0])
+    except Exception:  # noqa: BLE001 -- an estimate: a damaged array is said by the server's start
+        return 0
+    held = -(-before // rows)
+    return int(size * (1 - -(-after // rows) / held)) if held else 0
+
+
+def _codes(d: Path, n: int) -> np.ndarray:
+    import zarr
+
+    path = d / "pairs.zarr" / "ids"
+    try:
+        codes = np.asarray(zarr.open_array(str(path), mode="r")[:n, 0], np.int64)
+    except Exception as e:  # noqa: BLE001 -- missing or damaged array, a chunk failing its checksum
+        raise CorruptArtefact(f"{path}: unreadable ({type(e).__name__}: {e})") from e
+    if len(codes) != n or (n and codes.min() < 0):
+        raise CorruptArtefact(f"{path}: holds fewer rows than committed, or bad trajectory codes")
+    return codes
