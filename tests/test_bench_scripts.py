@@ -20,6 +20,7 @@ RUNS = {
     "read_archives": (["--demos", "20", "--rounds", "1"], ["seconds_median", "demos", "base_reads_the_same"]),
     "oporp_scatter": (["--quick"], ["machine", "shapes"]),
     "store_ops": (["--trajectories", "300", "--repeats", "1", "--finishes", "1"], ["args", "rows"]),
+    "compact": (["--trajectories", "60", "--steps", "5", "--k", "64"], ["args", "rows"]),
     "vectors_mode": (["--pairs", "300", "600", "--k", "256", "--repeats", "1"], ["args", "sizes", "summary"]),
 }
 
@@ -57,6 +58,9 @@ def test_benchmark_script_runs_and_writes_strict_json(name, tmp_path):
     if name == "store_ops":  # (the store, built in a temp folder, is gone)
         row = res["rows"][0]
         assert row["trajectories"] == 300 and row["pairs"] == 1200 and row["finish_trajectory"]["wall_ms"] > 0
+    if name == "compact":  # 30 % of 60 trajectories' rows dropped
+        row = res["rows"][0]
+        assert (row["pairs"], row["discarded_trajectories"], row["pairs_after"]) == (300, 18, 210) and row["compact_s"] > 0
     if name == "vectors_mode":  # both modes ran, on the same pairs, to the same maxes
         assert [z["pairs"] for z in res["sizes"]] == [300, 600] and res["summary"]["max_abs_diff_of_maxes"] < 1e-6
         assert all(z["rows"][m]["add_validation_s"] > 0 for z in res["sizes"] for m in ("memory", "disk"))
