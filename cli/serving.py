@@ -185,6 +185,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
     _say_what_opens(a.store, a.vectors == "memory")
     with contextlib.redirect_stdout(sys.stderr):  # (a policy factory that prints came before "listening on")
         scorer = open_scorer(a.index, a.store, cfg, a.checkpoint)
+    say_discarded(scorer, a.store)
     try:
         running = start(scorer, cfg)
     except BaseException:
@@ -238,6 +239,17 @@ def _say_what_opens(store: str, into_memory: bool = True) -> None:
         print(f"opening the store {store}: {n:,} stored pairs ({n * dim * 4 / 2**30:.1f} GB of vectors to read "
               + ("into memory)" if into_memory else "and check; --vectors disk leaves them there)"), file=sys.stderr,
               flush=True)
+
+
+def say_discarded(scorer, store: str, min_share: float = 0.1, min_bytes: int = 64 << 20) -> None:
+    """A stderr note at the start when discarded takes hold much of the store (their rows stay until a compaction)."""
+    c = scorer.pairs.counts()
+    n, gone = c["n_stored_pairs"], c["n_discarded_pairs"]
+    size = gone * scorer.engine.featurizer.dim * 4
+    if n and gone / n >= min_share and size >= min_bytes:
+        print(f"note: {gone:,} of the store's {n:,} stored pairs ({gone / n:.0%}; {size / 2**20:,.0f} MB of vectors) "
+              f"are discarded takes': `qoq store compact --store {store} --out NEW`, with the server stopped, copies "
+              "the store without them", file=sys.stderr, flush=True)
 
 
 def cmd_stream(a: argparse.Namespace) -> int:

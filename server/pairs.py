@@ -312,4 +312,5 @@ class ScoredPairs:
             return {"n_trajectories": sum(1 for t in trajs if t.n and not t.discarded),
                     "n_open_trajectories": sum(1 for t in trajs if t.n and not t.finished and not t.discarded),
                     "n_discarded_trajectories": sum(1 for t in trajs if t.discarded),
+                    "n_discarded_pairs": sum(t.n for t in trajs if t.discarded),
                     "n_stored_pairs": self.n}

@@ -69,6 +69,7 @@ def test_discard_drops_a_take_from_ranking_budget_and_counts(server, artefacts):
         assert abs(done[w.trajectory_id].score - w.score) < 1e-6
     info = c.info()
     assert (info.n_trajectories, info.n_open_trajectories, info.n_discarded_trajectories) == (3, 1, 1)
+    assert info.n_discarded_pairs == len(trajs[1]) and info.n_stored_pairs > len(trajs[1])  # (its rows stay)
     assert info.index_search == "flat, exact"
     assert c.discard(trajs[3].trajectory_id).n_trajectories == 2  # an open one too
     S = grpc.StatusCode

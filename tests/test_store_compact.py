@@ -247,8 +247,28 @@ def test_served_over_grpc_the_copy_answers_as_the_original(artefacts, tmp_path):
             with pytest.raises(grpc.RpcError) as e:
                 s.client.get_trajectory(trajs[4].trajectory_id)
             seen.append((rows, info.n_trajectories, info.n_discarded_trajectories, e.value.code(), e.value.details()))
-            pairs.append(info.n_stored_pairs)
+            pairs.append((info.n_stored_pairs, info.n_discarded_pairs))
         finally:
             s.close()
     assert seen[0] == seen[1] and seen[0][3] == grpc.StatusCode.NOT_FOUND and "was discarded" in seen[0][4]
-    assert pairs[0] - pairs[1] == len(trajs[4]) + len(trajs[5]) and seen[0][2] == 2
+    gone = len(trajs[4]) + len(trajs[5])
+    assert pairs[0][0] - pairs[1][0] == gone and (pairs[0][1], pairs[1][1]) == (gone, 0) and seen[0][2] == 2
+
+
+def test_serve_says_at_its_start_when_discarded_takes_hold_much_of_the_store(artefacts, tmp_path, capsys):  # noqa: F811
+    from qoq.cli.serving import say_discarded
+
+    _record(artefacts.index, tmp_path / "store", artefacts.trajectories)
+    for store, says in (("store", True), ("small", False)):
+        if store == "small":
+            compact(tmp_path / "store", tmp_path / "small")
+        sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / store))
+        try:
+            say_discarded(sc, store, min_bytes=0)
+            say_discarded(sc, store)  # (35 KB of vectors: not worth a word)
+        finally:
+            sc.close()
+        err = capsys.readouterr().err
+        assert err.count("qoq store compact") == says, err
+        if says:
+            assert "35 of the store's 94 stored pairs (37%" in err
