@@ -64,6 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--hnsw-m", type=positive_int, help="HNSW graph degree M (--index-type hnsw; default 32)")
     b.add_argument("--ef-search", type=positive_int, help="HNSW search breadth (--index-type hnsw; default 128)")
     b.set_defaults(func=cmd_index_build)
+    from . import index_info
+
+    index_info.register(ix)
 
     r = sub.add_parser("rank", help="score and rank every trajectory of an archive")
     r.add_argument("--index", required=True, help="index directory (qoq index build)")

@@ -1,0 +1,54 @@
+"""``qoq index info``: what a validation index holds (config hash, policy, layers, k, the validation sets) and
+whether its policy checkpoint is where it says, and the one it was built with."""
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(ix: argparse._SubParsersAction) -> None:
+    i = ix.add_parser("info", help="what an index holds, and whether its policy checkpoint is found and matches")
+    i.add_argument("--index", required=True, help="index directory (qoq index build's, or a pair store's STORE/index)")
+    i.add_argument("--json", action="store_true", help="print it as one JSON object")
+    i.add_argument("--no-checkpoint-check", dest="check_checkpoint", action="store_false",
+                   help="do not hash the checkpoint (a large one takes a while) to tell whether it matches")
+    i.add_argument("--ids", action="store_true", help="also list the validation sets' trajectory ids")
+    i.set_defaults(func=cmd_index_info)
+
+
+def cmd_index_info(a: argparse.Namespace) -> int:
+    from qoq.indexer.index_info import index_info
+
+    info = index_info(a.index, check_checkpoint=a.check_checkpoint)
+    if a.json:
+        if not a.ids:
+            for s in info["validation"].values():
+                s.pop("ids")
+        print(json.dumps(info, indent=2))
+        return 0
+    k = info["proj_dim"]
+    print(f"index {info['path']} (config hash {info['config_hash']})")
+    print(f"  policy {info['policy']}, loss {info['loss']}, history {info['history']}; obs {info['obs_dim']}, action "
+          f"{info['action_dim']}" + (f"; obs keys {','.join(info['obs_keys'])}" if info["obs_keys"] else ""))
+    layers = info["layers"]
+    shown = ", ".join(layers[:6]) + (f", ... ({len(layers)} tensors)" if len(layers) > 6 else "")
+    n = info["n_params"]
+    print(f"  layers: {shown}" + (f" -- {n:,} gradient parameters" if isinstance(n, int) else ""))
+    print("  features: " + (f"OPORP k = {k} (seed {info['projector_seed']}, {info['binning']} bins)" if k
+                             else f"exact gradients (dim {info['dim']})") + f"; search {info['search']}")
+    for w, s in info["validation"].items():
+        print(f"  {w} validation set: {s['trajectories']} trajectories, {s['vectors']:,} pair vectors"
+              + (f": {', '.join(s['ids'])}" if a.ids and s["ids"] else ""))
+    ck = info.get("checkpoint")
+    if ck:
+        moved = "" if ck["path"] == ck["recorded"] else f" (recorded at {ck['recorded']}; found beside the index)"
+        state = ("MISSING: qoq rank / serve need --checkpoint where it is now" if not ck["exists"]
+                 else "the one it was built with" if ck["matches"]
+                 else "NOT the one it was built with (its digest differs: retrained or replaced; the index refuses "
+                      "it -- rebuild the index, or point --checkpoint at the original)" if ck["matches"] is False
+                 else "not checked")
+        print(f"  checkpoint {ck['path']}{moved}: {state}")
+    snap = info["store_snapshot"]
+    if snap:
+        print(f"  a pair store's validation snapshot (store {snap['store_id'] or '?'}, version {snap['version']})")
+    return 0
