@@ -38,14 +38,16 @@ def cmd_info(a: argparse.Namespace) -> int:
         print(json.dumps(info.to_dict(), indent=2))
         return 0
     served = ("no server holds it" if info.served_by is None
-              else f"held by a server (pid {info.served_by})" if info.served_by else "held by a server")
+              else f"held by pid {info.served_by} (a server, or a compaction)" if info.served_by
+              else "held by a server, or a compaction")
     print(f"pair store {info.path} ({info.format}; {served})")
     print(f"  config hash {info.config_hash}; vectors of dim {info.dim}; obs {info.obs_dim or '-'}, "
           f"action {info.action_dim or '-'}")
     print(f"  {info.pairs:,} stored pairs; {info.trajectories:,} trajectories ({info.finished:,} finished, "
           f"{info.open:,} open); {info.discarded:,} discarded")
-    print(f"  validation snapshot: {info.validation.get('positive', 0)} positive, "
-          f"{info.validation.get('negative', 0)} negative trajectories")
+    v = info.validation
+    print("  validation snapshot: " + (f"{v['positive']} positive, {v['negative']} negative trajectories" if v else
+                                       "none readable now (none yet, or a server is writing one)"))
     total = sum(info.bytes.values()) + info.log_bytes
     parts = ", ".join(f"{k} {_size(v)}" for k, v in info.bytes.items() if v)
     print(f"  on disk {_size(total)}: {parts}" + (f", write-ahead log {_size(info.log_bytes)}" if info.log_bytes else ""))
@@ -56,7 +58,7 @@ def cmd_info(a: argparse.Namespace) -> int:
         share = info.discarded_pairs / info.pairs
         print(f"  {info.discarded_pairs:,} stored pairs ({share:.0%}) belong to discarded trajectories: "
               + (f"qoq store compact frees about {_size(info.freed_bytes)}" if info.freed_bytes else
-                 "qoq store compact frees little (they share the columns' chunks of rows with kept ones)"))
+                 "qoq store compact frees little (they fill less than one of each column's chunks of rows)"))
     return 0
 
 
@@ -73,7 +75,7 @@ def cmd_compact(a: argparse.Namespace) -> int:
         r = compact(a.store, a.out, progress=step)
     dropped = r.pairs_before - r.pairs_after
     print(f"compacted {a.store} into {a.out}: {r.pairs_after:,} of {r.pairs_before:,} stored pairs kept, the "
-          f"{dropped:,} of {r.dropped_trajectories:,} discarded trajectories dropped; on disk "
+          f"{dropped:,} stored pairs of {r.dropped_trajectories:,} discarded trajectories dropped; on disk "
           f"{_size(r.bytes_before)} -> {_size(r.bytes_after)}")
     if r.maxes_recomputed:
         print("(the store's scores were not its validation snapshot's -- a validation change a crash cut short -- "

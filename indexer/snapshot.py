@@ -138,6 +138,19 @@ def read_meta(directory: str | os.PathLike) -> dict:
     return meta if isinstance(meta, dict) else {}
 
 
+def read_set_counts(directory: str | os.PathLike) -> dict[str, dict[str, int]] | None:
+    """Each set's trajectories and vectors as the manifest records them, read as it lies (nothing recovered: for a
+    reader that must write nothing beside a running server); None without a readable manifest (a server between
+    a snapshot's two renames, or no index)."""
+    try:
+        manifest = json.loads((Path(directory) / MANIFEST).read_text())
+        sets = manifest["sets"]
+        return {w: {"trajectories": len({str(r[1]) for r in sets[w]["rows"]}), "vectors": len(sets[w]["rows"])}
+                for w in SETS}
+    except (OSError, ValueError, KeyError, TypeError, IndexError):
+        return None
+
+
 def read_config_hash(directory: str | os.PathLike) -> str:
     """The config hash an index was saved with (policy checkpoint + layers + projector)."""
     return str(_read_manifest(directory).get("config_hash", ""))

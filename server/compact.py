@@ -24,11 +24,14 @@ from qoq.indexer.errors import CorruptArtefact, InvalidInput
 from qoq.indexer.index import ValidationIndex
 from qoq.indexer.snapshot import recorded_checkpoint
 
+from qoq.indexer.files import fsync_dir
+
 from . import activity
-from .contexts import ContextFiles
+from .contexts import copy_files
 from .exceptions import StoreInUse
 from .fdio import HeldLock, lock_exclusive
 from .store import PairStore
+from .storedir import inside_a_store, is_pair_store
 from .storestate import recorded_identity
 
 TEMP_SUFFIX = ".compacting"
@@ -61,60 +64,81 @@ def folder_bytes(path: Path) -> int:
 def compact(store_dir: str | os.PathLike, out_dir: str | os.PathLike,
             progress: Callable[[int, int], object] | None = None) -> Compacted:
     """Copy the store at ``store_dir`` to ``out_dir`` (new, or an empty folder) without its discarded trajectories'
-    rows. ``progress`` is told ``(rows read, the store's rows)`` after each block. StoreInUse while a
-    server (or another compaction) holds the store."""
+    rows. ``progress`` is told ``(rows read, the store's rows)`` after each block. StoreInUse while a server (or
+    another compaction) holds the store."""
     src_dir, out = Path(store_dir).absolute(), Path(out_dir).absolute()
     config_hash, dim = recorded_identity(src_dir)
     _check_out(src_dir, out)
     tmp = out.parent / f".{out.name}{TEMP_SUFFIX}"
     _remove_dead_temp(tmp)
     src = PairStore(src_dir, config_hash, dim, fold_interval=None)
-    try:
+    try:  # (the original stays locked until the copy is in place: no server takes pairs the copy would lack)
         index, stale = _snapshot_of(src, config_hash)
         dst = PairStore(tmp, config_hash, dim, fold_interval=None)
         try:
             dropped = _copy(src, dst, index if stale else None, progress)
             if index is not None:
-                _adopt_snapshot(src, dst, index)
+                _adopt_snapshot(src, dst, index, stale)
         except BaseException:
             dst.close()
-            shutil.rmtree(tmp, ignore_errors=True)
+            _remove_lock_last(tmp)
             raise
         dst.close()
+        try:
+            os.sync()  # (the copy on disk before it is named: the original may be removed once it is checked)
+            os.rename(tmp, out)  # (onto a missing or empty folder)
+            fsync_dir(out.parent)
+        except BaseException:
+            _remove_lock_last(tmp)
+            raise
         before, after = src.state.n_pairs, dst.state.n_pairs
     finally:
         src.close()
-    try:
-        os.rename(tmp, out)  # (onto a missing or empty folder)
-    except OSError:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return Compacted(before, after, dropped, folder_bytes(src_dir), folder_bytes(out), stale)
 
 
 def _check_out(src: Path, out: Path) -> None:
-    if out == src or out.is_relative_to(src) or src.is_relative_to(out):
+    real_src, real_out = src.resolve(), out.parent.resolve() / out.name  # (symlinks and .. followed: the folders
+    if real_out == real_src or real_out.is_relative_to(real_src) or real_src.is_relative_to(real_out):  # themselves)
         raise InvalidInput(f"--out {out} is the store {src}, lies inside it or holds it: choose a new folder beside it")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InvalidInput(f"--out {out} exists and is not an empty folder: choose a new one (nothing is replaced)")
     if not out.parent.is_dir():
         raise InvalidInput(f"--out {out}: its folder {out.parent} does not exist")
+    holder = inside_a_store(out.parent)
+    if holder is not None:
+        raise InvalidInput(f"--out {out} lies inside the pair store {holder}: choose a folder outside any store")
+    if out.is_symlink():
+        raise InvalidInput(f"--out {out} is a symbolic link: name the folder itself (or a new one inside it)")
+    if out.exists():
+        if not out.is_dir() or any(out.iterdir()):
+            raise InvalidInput(f"--out {out} exists and is not an empty folder: choose a new one (nothing is replaced)")
+        if os.stat(out).st_dev != os.stat(out.parent).st_dev:  # (the copy is made beside it, then renamed onto it)
+            raise InvalidInput(f"--out {out} is a mount point: name a new folder inside it ({out / 'store'})")
 
 
 def _remove_dead_temp(tmp: Path) -> None:
-    """The temp folder a killed compaction left (its lock is free), removed; one being written is refused."""
-    if not tmp.exists():
+    """The temp folder a killed compaction left (its lock free, or gone with the rest of it being removed),
+    removed; one being written is refused, as is a folder of that name that is not a store's."""
+    if not tmp.exists() and not tmp.is_symlink():
         return
-    if not tmp.is_dir() or tmp.is_symlink() or not (tmp / "lock").exists():
+    if not tmp.is_dir() or tmp.is_symlink() or not is_pair_store(tmp):
         raise InvalidInput(f"{tmp} is in the way of the compacted store and is not one a compaction left; move it")
-    try:
-        fd = lock_exclusive(tmp / "lock")
-    except HeldLock as e:
-        raise StoreInUse(f"{tmp}: another compaction is writing it{f' (pid {e.pid})' if e.pid else ''}") from None
-    try:
-        shutil.rmtree(tmp)
-    finally:
-        os.close(fd)
+    if (tmp / "lock").exists():
+        try:
+            os.close(lock_exclusive(tmp / "lock"))
+        except HeldLock as e:
+            raise StoreInUse(f"{tmp}: another compaction is writing it{f' (pid {e.pid})' if e.pid else ''}") from None
+    _remove_lock_last(tmp)
+
+
+def _remove_lock_last(tmp: Path) -> None:
+    """Remove a temp store, its lock file last: a kill midway leaves a temp that still reads as a store's."""
+    if not tmp.is_dir():
+        return
+    for p in tmp.iterdir():
+        if p.name != "lock":
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
+    (tmp / "lock").unlink(missing_ok=True)
+    tmp.rmdir()
 
 
 def _snapshot_of(src: PairStore, config_hash: str) -> tuple[ValidationIndex | None, bool]:
@@ -156,7 +180,7 @@ def _copy(src: PairStore, dst: PairStore, recompute_with: ValidationIndex | None
             progress(len(codes), st.n_pairs)
     dst.state.finished, dst.state.discarded = list(st.finished), list(st.discarded)
     dst.commit()
-    _copy_contexts(src, dst, [t for t in st.trajectories if t not in discarded])
+    copy_files(src.dir, dst.dir, [t for t in st.trajectories if t not in discarded])
     finished = set(st.finished)
     idle = {t: v for t, v in activity.read(src.dir).items() if t not in discarded and t not in finished}
     if idle:
@@ -164,22 +188,11 @@ def _copy(src: PairStore, dst: PairStore, recompute_with: ValidationIndex | None
     return int((had_rows & out).sum())
 
 
-def _copy_contexts(src: PairStore, dst: PairStore, kept: list[str]) -> None:
-    """Each kept take's context (its observations before step 0), checked as it is read."""
-    have = ContextFiles(src.dir)
-    if not have.dir.is_dir():
-        return
-    into = ContextFiles(dst.dir)
-    for tid in kept:
-        rows = have.read(tid, src.state.obs_dim)
-        if rows is not None:
-            into.write(tid, rows)
-
-
-def _adopt_snapshot(src: PairStore, dst: PairStore, index: ValidationIndex) -> None:
-    """The validation snapshot, as the copy's own (its store id, a version past the original's), then committed
-    with the copy's maxes: a server on the copy trusts them as it trusts the original's."""
-    version = max(src.state.maxes_version, index.meta.get("store_version", 0)) + 1
+def _adopt_snapshot(src: PairStore, dst: PairStore, index: ValidationIndex, stale: bool) -> None:
+    """The validation snapshot, as the copy's own (its store id), committed with the copy's maxes: a server on the
+    copy trusts them as it trusts the original's. The version stays the original's (its page tokens hold on the
+    copy: the same scores), past it when the maxes were computed again."""
+    version = max(src.state.maxes_version, index.meta.get("store_version", 0)) + 1 if stale else src.state.maxes_version
     index.meta["store_version"], index.meta["store_id"] = version, dst.state.store_id
     if index.meta.get("checkpoint"):  # (where it is now, when the original's was copied with its project)
         index.meta["checkpoint"] = recorded_checkpoint(src.index_dir, index.meta)

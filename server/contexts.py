@@ -88,3 +88,21 @@ class ContextFiles:
             raise CorruptArtefact(f"{path}: the context of trajectory {tid!r} is damaged (its checksum, id or shape "
                                   "does not match)")
         return rows
+
+
+def copy_files(src_store: Path, dst_store: Path, tids: list[str]) -> int:
+    """Copy the context files of ``tids`` (those that have one) from one store's folder to another's, byte for byte
+    (``qoq store compact``: a damaged one is said where a window needs it, as in the original). Returns how many."""
+    src, dst, n = Path(src_store) / DIR, Path(dst_store) / DIR, 0
+    if not src.is_dir():
+        return 0
+    for tid in tids:
+        name = _name(tid)
+        try:
+            data = (src / name).read_bytes()
+        except FileNotFoundError:
+            continue
+        dst.mkdir(exist_ok=True)
+        (dst / name).write_bytes(data)
+        n += 1
+    return n

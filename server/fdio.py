@@ -32,9 +32,36 @@ class HeldLock(OSError):
 
 
 def held_by(path: str | os.PathLike) -> str | None:
-    """Who holds ``path``'s lock: the pid it wrote ('' when it wrote none), or None when nobody does (or there is
-    no lock file). Writes nothing; takes a shared lock for an instant (a server starting in that instant is
-    refused as if the store were in use, and may be started again)."""
+    """Who holds ``path``'s flock: the holder's pid, or None when nobody does (or there is no such file). Read from
+    ``/proc/locks`` (Linux): nothing is locked or written, so a server starting meanwhile is not refused (a probe
+    with a lock of our own refused it, naming whatever pid the lock file held). Elsewhere: a probe ('' pid)."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return None
+    try:
+        with open("/proc/locks") as f:
+            table = f.read()
+    except OSError:
+        return _held_by_probe(path)
+    inode_only = None
+    for line in table.splitlines():
+        parts = line.split()  # "1: FLOCK  ADVISORY  WRITE 15739 fe:00:2146336 0 EOF" ("1: -> FLOCK ...": a waiter)
+        if len(parts) < 6 or parts[1] != "FLOCK":
+            continue
+        try:
+            major, minor, inode = parts[5].split(":")
+            if int(inode) != st.st_ino:
+                continue
+            if (int(major, 16), int(minor, 16)) == (os.major(st.st_dev), os.minor(st.st_dev)):
+                return parts[4]
+        except ValueError:
+            continue
+        inode_only = parts[4]  # (an overlay file system may report another device than stat does)
+    return inode_only
+
+
+def _held_by_probe(path: str | os.PathLike) -> str | None:
     import fcntl
 
     try:
@@ -45,7 +72,7 @@ def held_by(path: str | os.PathLike) -> str | None:
         try:
             fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
         except OSError:
-            return os.read(fd, 32).decode(errors="replace").strip()
+            return ""
         fcntl.flock(fd, fcntl.LOCK_UN)
         return None
     finally:

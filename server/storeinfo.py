@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from qoq.indexer.errors import CorruptArtefact
-from qoq.indexer.index import SETS, ValidationIndex
+from qoq.indexer.snapshot import read_set_counts
 
 from .compact import folder_bytes
 from .fdio import held_by
@@ -34,7 +34,7 @@ class StoreInfo:
     discarded: int              # discarded takes (with rows or, after a compaction, without)
     discarded_pairs: int        # their rows still stored: what ``qoq store compact`` drops
     freed_bytes: int            # about what it frees: the columns' whole chunks those rows' going empties
-    validation: dict[str, int]  # trajectories per set of the store's validation snapshot
+    validation: dict[str, int] | None  # trajectories per set of its validation snapshot (None: none readable now)
     bytes: dict[str, int] = field(default_factory=dict)  # per part of the folder
     log_bytes: int = 0          # write-ahead log segments: pairs not yet folded into the counts
     served_by: str | None = None  # the pid holding the store's lock ('' unknown), None: no server
@@ -57,10 +57,8 @@ def store_info(store_dir: str | os.PathLike) -> StoreInfo:
     gone = np.array([t in discarded for t in st.trajectories], bool)
     done = np.array([t in finished for t in st.trajectories], bool)
     stored = rows_of > 0
-    validation = {w: 0 for w in SETS}
-    if (d / "index" / "index.json").exists():
-        index = ValidationIndex.load(d / "index", expect_hash=config_hash, verify=False)
-        validation = {w: index.n_trajectories(w) for w in SETS}
+    counts = read_set_counts(d / "index")  # (the manifest alone: no FAISS file read, nothing recovered or written)
+    validation = None if counts is None else {w: c["trajectories"] for w, c in counts.items()}
     parts = {k: folder_bytes(d / "pairs.zarr" / k) for k in COLUMNS}
     parts["index"] = folder_bytes(d / "index")
     parts["contexts"] = folder_bytes(d / "contexts")

@@ -77,6 +77,7 @@ def test_a_compacted_store_serves_what_the_original_did_without_the_discarded_ro
     b = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "small"))
     try:
         assert _seen(a, kept) == _seen(b, kept)
+        assert a.ranking()[3] == b.ranking()[3]  # (the maxes' version: the original's page tokens hold on the copy)
         for tid in (trajs[4].trajectory_id, trajs[5].trajectory_id):  # still known as discarded: no pair taken
             with pytest.raises(NotFound, match="was discarded"):
                 b.get(tid)
@@ -151,6 +152,18 @@ def test_a_history_policys_open_take_keeps_its_context_and_idle_time(artefacts_h
     assert len(os.listdir(tmp_path / "store" / "contexts")) == 1
 
 
+def test_a_damaged_context_is_copied_as_it_is_not_refused(artefacts_h3, tmp_path):  # noqa: F811
+    """A server opens a store with a damaged context file (it is read only where a window needs it): so must a
+    compaction, which carries the file over byte for byte."""
+    t0 = artefacts_h3.trajectories
+    cut = [Trajectory(t.trajectory_id, t.obs[2:], t.action[2:]) for t in t0]
+    _record(artefacts_h3.index, tmp_path / "store", cut, history_context=t0[3].obs[:2], open_steps=1)
+    (f,) = (tmp_path / "store" / "contexts").iterdir()
+    f.write_bytes(f.read_bytes()[:20])
+    compact(tmp_path / "store", tmp_path / "small")
+    assert (tmp_path / "small" / "contexts" / f.name).read_bytes() == f.read_bytes()
+
+
 def test_maxes_a_crash_left_behind_the_snapshot_are_computed_again(artefacts, tmp_path, monkeypatch):  # noqa: F811
     """A crash between a validation change's snapshot and the maxes' rewrite: the store's maxes are the old set's.
     A server's start recomputes them; the copy must not take them as the new snapshot's."""
@@ -205,12 +218,51 @@ def test_refusals_leave_everything_as_it_was(artefacts, tmp_path):  # noqa: F811
     assert (tmp_path / "store" / "state.json").read_bytes() == state
     # a temp a killed compaction left is removed; a folder of that name that is not one is refused
     (tmp_path / f".y{TEMP_SUFFIX}").mkdir()
+    (tmp_path / f".y{TEMP_SUFFIX}" / "notes.txt").write_text("mine")
     with pytest.raises(InvalidInput, match="in the way"):
         compact(tmp_path / "store", tmp_path / "y")
-    (tmp_path / f".y{TEMP_SUFFIX}" / "lock").write_text("")
-    (tmp_path / f".y{TEMP_SUFFIX}" / "state.json").write_text("{}")
-    compact(tmp_path / "store", tmp_path / "y")
+    (tmp_path / f".y{TEMP_SUFFIX}" / "notes.txt").unlink()
+    (tmp_path / f".y{TEMP_SUFFIX}" / "pairs.zarr").mkdir()  # (one whose removal a kill cut short: its lock went first?
+    compact(tmp_path / "store", tmp_path / "y")               #  no: last -- but one without is a store's all the same)
     assert store_info(tmp_path / "y").discarded_pairs == 0 and not (tmp_path / f".y{TEMP_SUFFIX}").exists()
+
+
+def test_out_paths_are_compared_as_the_folders_they_name(artefacts, tmp_path, monkeypatch):  # noqa: F811
+    """A symlink to the store or a .. in a path: the copy went inside the store, and removing the old store, as
+    told, removed the copy too; a legitimate ../NEW from inside the store was refused."""
+    _record(artefacts.index, tmp_path / "store", artefacts.trajectories)
+    (tmp_path / "alias").symlink_to(tmp_path / "store")
+    (tmp_path / "other").mkdir()
+    for out in (tmp_path / "alias" / "new", tmp_path / "other" / ".." / "store" / "new"):
+        with pytest.raises(InvalidInput, match="inside"):
+            compact(tmp_path / "store", out)
+    with pytest.raises(InvalidInput, match="inside"):
+        compact(tmp_path / "other" / ".." / "store", tmp_path / "store" / "new2")
+    (tmp_path / "linked").symlink_to(tmp_path / "other")
+    with pytest.raises(InvalidInput, match="symbolic link"):
+        compact(tmp_path / "store", tmp_path / "linked")
+    assert not any((tmp_path / "store").glob("*new*")) and not any((tmp_path / "store").glob(f".*{TEMP_SUFFIX}"))
+    monkeypatch.chdir(tmp_path / "store")
+    compact(".", "../new3")
+    assert store_info(tmp_path / "new3").discarded_pairs == 0
+    with pytest.raises(InvalidInput, match="inside the pair store"):  # (inside another store)
+        compact(tmp_path / "store", tmp_path / "new3" / "pairs.zarr" / "x")
+
+
+def test_a_compaction_killed_midway_leaves_nothing_at_out_and_the_next_one_goes_through(artefacts, tmp_path):  # noqa: F811
+    import signal
+    import subprocess
+    import sys
+
+    _record(artefacts.index, tmp_path / "store", artefacts.trajectories)
+    code = ("import os, signal, sys; from qoq.server.compact import compact\n"
+            "compact(sys.argv[1], sys.argv[2], progress=lambda done, n: os.kill(os.getpid(), signal.SIGKILL))")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "store"), str(tmp_path / "small")], timeout=120)
+    assert r.returncode == -signal.SIGKILL
+    assert not (tmp_path / "small").exists() and (tmp_path / f".small{TEMP_SUFFIX}" / "lock").exists()
+    r = compact(tmp_path / "store", tmp_path / "small")
+    assert r.pairs_after == r.pairs_before - len(artefacts.trajectories[4]) - len(artefacts.trajectories[5])
+    assert not (tmp_path / f".small{TEMP_SUFFIX}").exists()
 
 
 def test_cli_info_and_compact(artefacts, tmp_path, capsys):  # noqa: F811
@@ -220,7 +272,7 @@ def test_cli_info_and_compact(artefacts, tmp_path, capsys):  # noqa: F811
     assert "no server holds it" in text and "2 discarded" in text and "qoq store compact frees little" in text
     assert main(["store", "compact", "--store", str(tmp_path / "store"), "--out", str(tmp_path / "small")]) == 0
     text = capsys.readouterr().out
-    assert "59 of 94 stored pairs kept, the 35 of 2 discarded trajectories dropped" in text
+    assert "59 of 94 stored pairs kept, the 35 stored pairs of 2 discarded trajectories dropped" in text
     assert main(["store", "info", "--store", str(tmp_path / "small"), "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
     assert got["discarded"] == 2 and got["discarded_pairs"] == 0 and got["bytes"]["vector"] > 0
