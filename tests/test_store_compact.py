@@ -324,3 +324,43 @@ def test_serve_says_at_its_start_when_discarded_takes_hold_much_of_the_store(art
         assert err.count("qoq store compact") == says, err
         if says:
             assert "35 of the store's 94 stored pairs (37%" in err
+
+
+def test_the_operators_round_trip_with_real_processes(artefacts, tmp_path):  # noqa: F811
+    """qoq serve, stream, discard, stop; qoq store info and compact (refused while the server runs); qoq serve on
+    the copy: qoq top lists what it listed on the original."""
+    import signal
+    import subprocess
+    import sys
+
+    from server_fixtures import start_subprocess
+
+    def cli(*args: str, ok: bool = True) -> subprocess.CompletedProcess:
+        r = subprocess.run([sys.executable, "-m", "qoq.cli", *args], capture_output=True, text=True, timeout=120)
+        assert (r.returncode == 0) == ok, r.stderr[-2000:]
+        return r
+
+    def top(addr: str) -> list[str]:
+        rows = cli("top", "--server", addr, "-n", "0").stdout.splitlines()
+        return [" ".join(x for x in r.split() if "s" not in x or not x[0].isdigit()) for r in rows]  # (idle aside)
+
+    p, addr = start_subprocess(artefacts.index, tmp_path / "store", "--insecure", "--featurizer-process", "off")
+    try:
+        cli("stream", "--server", addr, "--archive", str(artefacts.archive), "--hz", "0")
+        cli("discard", "--server", addr, "demo_1", "demo_2")
+        before = top(addr)
+        r = cli("store", "compact", "--store", str(tmp_path / "store"), "--out", str(tmp_path / "small"), ok=False)
+        assert "open in another process" in r.stderr and not (tmp_path / "small").exists()
+        assert "held by pid" in cli("store", "info", "--store", str(tmp_path / "store")).stdout
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.wait(60)
+    cli("store", "compact", "--store", str(tmp_path / "store"), "--out", str(tmp_path / "small"))
+    info = json.loads(cli("store", "info", "--store", str(tmp_path / "small"), "--json").stdout)
+    assert info["discarded"] == 2 and info["discarded_pairs"] == 0 and info["served_by"] is None
+    p, addr = start_subprocess(artefacts.index, tmp_path / "small", "--insecure", "--featurizer-process", "off")
+    try:
+        assert top(addr) == before and "demo_1" not in " ".join(before) and len(before) > 5, before
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.wait(60)
