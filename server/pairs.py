@@ -19,6 +19,7 @@ import numpy as np
 from qoq.indexer import live
 from qoq.indexer.engine import Engine
 from qoq.indexer.errors import InvalidInput
+from qoq.indexer.index import ValidationIndex
 
 from . import recovery
 from .activity import ActivityWriter
@@ -145,9 +146,10 @@ class ScoredPairs:
             return live.update_after_add(*self.maxes(), self._vec.data, new, which)
         return self._blockwise(lambda block, p, q: live.update_after_add(p, q, block, new, which))
 
-    def maxes_recomputed(self, which: str) -> tuple[np.ndarray, np.ndarray]:
-        """Set ``which``'s maxes searched again against the index (``live.recompute``), the other set's kept."""
-        index = self.engine.index
+    def maxes_recomputed(self, which: str, index: ValidationIndex | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Set ``which``'s maxes searched again against the index (``live.recompute``; ``index``: another state of
+        it, e.g. a copy with a change made), the other set's kept."""
+        index = self.engine.index if index is None else index
         if self._vec is not None:
             return live.recompute(self._vec.data, index, which, *self.maxes())
         return self._blockwise(lambda block, p, q: live.recompute(block, index, which, p, q))

@@ -186,10 +186,15 @@ def remove_validation(scorer: "LiveScorer", which: str, validation_id: str,
         if which == "positive" and index.n_trajectories("positive") == 1:
             raise EmptyIndex("refusing to remove the last positive validation trajectory (scores need one)")
         scorer.pairs.ready_for_rescoring()
+        after = None
+        if index.index_config.kind == "flat":  # (a flat set is searched in a copy with the removal made, before
+            trial = index.copy()               #  the set changes: a read of the stored vectors that fails
+            trial.remove(validation_id, which)  #  (--vectors disk) refuses the call with nothing changed; an
+            after = scorer.pairs.maxes_recomputed(which, trial)  # IVF/HNSW set, large, is not copied)
         with _no_way_back(scorer, f"removing {validation_id!r} from the {which} validation set") as changed:
             n_removed = index.remove(validation_id, which)
             changed.set()
             scorer.validation_changes.note(which, validation_id, "removed")
-            pos, neg = scorer.pairs.maxes_recomputed(which)
+            pos, neg = after if after is not None else scorer.pairs.maxes_recomputed(which)
             scorer.pairs.replace_maxes(pos, neg)
         return validation_id, n_removed, scorer.pairs.n

@@ -189,3 +189,39 @@ def test_a_failed_read_during_an_add_refuses_it_with_nothing_changed(artefacts, 
         assert sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].result(30).n_pairs == 1
     finally:
         sc.close()
+
+
+def test_a_failed_read_during_a_removal_refuses_it_with_nothing_changed(artefacts, tmp_path, monkeypatch):  # noqa: F811
+    """A flat set's removal is searched in a copy with the removal made, before the set changes: a damaged vector
+    chunk or an I/O error refuses that call, the server scoring on with the set as it was (it stopped scoring)."""
+    from qoq.indexer.errors import CorruptArtefact
+
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "s"), vectors="disk")
+    try:
+        _stream(sc, artefacts.trajectories[:3])
+        before = sorted(sc.pairs.means())
+        gone = artefacts.validation[0].trajectory_id
+        mend = _corrupt_first_vector_chunk(sc)
+        with pytest.raises(CorruptArtefact, match="vector: corrupt chunk data"):
+            sc.remove_validation("positive", gone)
+        mend()
+
+        def eio(*a, **k):
+            raise OSError(errno.EIO, "Input/output error")
+            yield
+        real = sc.store.read_vector_blocks
+        monkeypatch.setattr(sc.store, "read_vector_blocks", eio)
+        with pytest.raises(OSError, match="Input/output error"):
+            sc.remove_validation("positive", gone)
+        assert sc.pairs.broken is None and sc.engine.index.n_trajectories("positive") == 2
+        assert sorted(sc.pairs.means()) == before
+        monkeypatch.setattr(sc.store, "read_vector_blocks", real)
+        sc.remove_validation("positive", gone)  # (mended: it goes, to what a rescoring from scratch gives)
+        from qoq.indexer import live
+
+        vec = np.concatenate([b for _, b in sc.store.vector_blocks()])
+        pos, _ = live.recompute(vec, sc.engine.index, "positive")
+        np.testing.assert_allclose(sc.pairs.maxes()[0], pos, rtol=0, atol=1e-6)
+        assert sc.engine.index.n_trajectories("positive") == 1 and sc.pairs.broken is None
+    finally:
+        sc.close()
