@@ -31,7 +31,7 @@ from .contexts import copy_files
 from .exceptions import StoreInUse
 from .fdio import HeldLock, lock_exclusive
 from .store import PairStore
-from .storedir import inside_a_store, is_pair_store
+from .storedir import STATE, inside_a_store, is_pair_store
 from .storestate import recorded_identity
 
 TEMP_SUFFIX = ".compacting"
@@ -131,12 +131,14 @@ def _remove_dead_temp(tmp: Path) -> None:
 
 
 def _remove_lock_last(tmp: Path) -> None:
-    """Remove a temp store, its lock file last: a kill midway leaves a temp that still reads as a store's."""
+    """Remove a temp store, its state.json and then its lock file last: a kill midway leaves a temp that still
+    reads as a store's (whatever of its index or arrays is left), which the next compaction removes."""
     if not tmp.is_dir():
         return
     for p in tmp.iterdir():
-        if p.name != "lock":
+        if p.name not in (STATE, "lock"):
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
+    (tmp / STATE).unlink(missing_ok=True)
     (tmp / "lock").unlink(missing_ok=True)
     tmp.rmdir()
 

@@ -222,8 +222,9 @@ def test_refusals_leave_everything_as_it_was(artefacts, tmp_path):  # noqa: F811
     with pytest.raises(InvalidInput, match="in the way"):
         compact(tmp_path / "store", tmp_path / "y")
     (tmp_path / f".y{TEMP_SUFFIX}" / "notes.txt").unlink()
-    (tmp_path / f".y{TEMP_SUFFIX}" / "pairs.zarr").mkdir()  # (one whose removal a kill cut short: its lock went first?
-    compact(tmp_path / "store", tmp_path / "y")               #  no: last -- but one without is a store's all the same)
+    (tmp_path / f".y{TEMP_SUFFIX}" / "index").mkdir()  # (a removal a kill cut short inside the index: state.json and
+    (tmp_path / f".y{TEMP_SUFFIX}" / "state.json").write_text('{"format": "qoq.pair_store/3"}')  # the lock go last)
+    compact(tmp_path / "store", tmp_path / "y")
     assert store_info(tmp_path / "y").discarded_pairs == 0 and not (tmp_path / f".y{TEMP_SUFFIX}").exists()
 
 
