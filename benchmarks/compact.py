@@ -24,7 +24,8 @@ from store_ops import ACT, OBS, _engine, _fake, _stored  # noqa: E402
 
 
 def measure(n_traj: int, steps: int, k: int, discard: float) -> dict:
-    from qoq.server.compact import compact, folder_bytes
+    from qoq.server.compact import compact
+    from qoq.server.storedir import folder_bytes
     from qoq.server.core import LiveScorer
     from qoq.server.storeinfo import store_info
 

@@ -26,16 +26,24 @@ def cmd_index_info(a: argparse.Namespace) -> int:
                 s.pop("ids")
         print(json.dumps(info, indent=2))
         return 0
+    def said(v: object) -> str:
+        return "unknown" if v is None or v == "" else str(v)
+
     k = info["proj_dim"]
-    print(f"index {info['path']} (config hash {info['config_hash']})")
-    print(f"  policy {info['policy']}, loss {info['loss']}, history {info['history']}; obs {info['obs_dim']}, action "
-          f"{info['action_dim']}" + (f"; obs keys {','.join(info['obs_keys'])}" if info["obs_keys"] else ""))
+    print(f"index {info['path']} (config hash {said(info['config_hash'])})")
+    print(f"  policy {said(info['policy'])}, loss {said(info['loss'])}, history {said(info['history'])}; obs "
+          f"{said(info['obs_dim'])}, action {said(info['action_dim'])}"
+          + (f"; obs keys {','.join(info['obs_keys'])}" if info["obs_keys"] else ""))
     layers = info["layers"]
-    shown = ", ".join(layers[:6]) + (f", ... ({len(layers)} tensors)" if len(layers) > 6 else "")
+    shown = ", ".join(layers[:6]) + (f", ... ({len(layers)} patterns)" if len(layers) > 6 else "")
     n = info["n_params"]
-    print(f"  layers: {shown}" + (f" -- {n:,} gradient parameters" if isinstance(n, int) else ""))
-    print("  features: " + (f"OPORP k = {k} (seed {info['projector_seed']}, {info['binning']} bins)" if k
-                             else f"exact gradients (dim {info['dim']})") + f"; search {info['search']}")
+    print(f"  layers: {shown or 'unknown'}" + (f" -- {n:,} gradient parameters" if isinstance(n, int) else ""))
+    print("  features: " + (f"OPORP k = {k} (seed {said(info['projector_seed'])}, {said(info['binning'])} bins)" if k
+                            else f"exact gradients (dim {said(info['dim'])})") + f"; search {info['search']}")
+    built = info["torch"]
+    if built and built != _torch_version():
+        print(f"  built with torch {built}, this is torch {_torch_version() or '(not installed)'}: if it draws "
+              "another OPORP projection from the seed, loading the index refuses it (use that torch, or rebuild)")
     for w, s in info["validation"].items():
         print(f"  {w} validation set: {s['trajectories']} trajectories, {s['vectors']:,} pair vectors"
               + (f": {', '.join(s['ids'])}" if a.ids and s["ids"] else ""))
@@ -52,3 +60,15 @@ def cmd_index_info(a: argparse.Namespace) -> int:
     if snap:
         print(f"  a pair store's validation snapshot (store {snap['store_id'] or '?'}, version {snap['version']})")
     return 0
+
+
+def _torch_version() -> str | None:
+    from importlib import metadata
+
+    try:
+        import sys
+
+        mod = sys.modules.get("torch")
+        return mod.__version__ if mod is not None else metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        return None

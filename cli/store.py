@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.set_defaults(func=cmd_info)
     c = cmds.add_parser("compact", help="copy a store without the rows of its discarded trajectories (the disk "
                         "they hold), for a store no server holds")
-    c.add_argument("--store", required=True, help="the store's folder; it is not changed (stop its server first)")
+    c.add_argument("--store", required=True, help="the store's folder (stop its server first); it is not changed, but "
+                   "for what a server's start does too (a log a crash left is folded in)")
     c.add_argument("--out", required=True, help="the compacted store's folder: new, or an empty folder. Serve it with "
                    "qoq serve --store OUT; remove the old store once it is checked")
     c.set_defaults(func=cmd_compact)
@@ -37,7 +38,7 @@ def cmd_info(a: argparse.Namespace) -> int:
     if a.json:
         print(json.dumps(info.to_dict(), indent=2))
         return 0
-    served = ("no server holds it" if info.served_by is None
+    served = ("no process here holds it" if info.served_by is None
               else f"held by pid {info.served_by} (a server, or a compaction)" if info.served_by
               else "held by a server, or a compaction")
     print(f"pair store {info.path} ({info.format}; {served})")

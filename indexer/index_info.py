@@ -1,41 +1,69 @@
 """What a validation index holds, and whether its policy checkpoint is where it says (``qoq index info``): the
-answer to "which index is this, and why does it not load?" without loading a policy. Reads the manifest and the
-FAISS files' counts; the checkpoint is hashed (as a load would) to tell whether it is the one the index was
-built with."""
+answer to "which index is this, and why does it not load?" without loading a policy or a FAISS file. Read from
+the manifest alone, as it lies (nothing is recovered or written: a served store's ``STORE/index`` too); the
+checkpoint is hashed, as a load would hash it, to tell whether it is the one the index was built with."""
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
 from .config import file_digest
-from .index import ValidationIndex
-from .snapshot import recorded_checkpoint
-from .vector_sets import SETS
+from .errors import CorruptArtefact
+from .snapshot import CHECKPOINT_FROM_INDEX, read_manifest_as_it_lies, recorded_checkpoint
+from .vector_sets import SETS, IndexConfig
+
+
+def _dict(v: object, what: str, path: Path) -> dict:
+    if v is None:
+        return {}
+    if not isinstance(v, dict):
+        raise CorruptArtefact(f"{path}: corrupt index manifest ({what} is not an object)")
+    return v
 
 
 def index_info(index_dir: str | os.PathLike, check_checkpoint: bool = True) -> dict:
     d = Path(index_dir).absolute()
-    index = ValidationIndex.load(d, verify=False)
-    meta, feat = index.meta, index.meta.get("featurizer") or {}
-    proj = feat.get("projector") or {}
+    m = read_manifest_as_it_lies(d)
+    where = d / "index.json"
+    meta = _dict(m.get("meta"), "meta", where)
+    feat = _dict(meta.get("featurizer"), "meta.featurizer", where)
+    proj = _dict(feat.get("projector"), "meta.featurizer.projector", where)
+    sets = _dict(m.get("sets"), "sets", where)
+    layers = feat.get("layers") or []
+    if not isinstance(layers, list) or not all(isinstance(x, str) for x in layers):
+        raise CorruptArtefact(f"{where}: corrupt index manifest (the layers are not a list of names)")
+    try:
+        search = IndexConfig.from_dict(m.get("index_config")).describe()
+        validation = {}
+        for w in SETS:
+            rows = _dict(sets.get(w), f"sets.{w}", where).get("rows") or []
+            ids = sorted({str(r[1]) for r in rows})
+            validation[w] = {"trajectories": len(ids), "vectors": len(rows), "ids": ids}
+    except (TypeError, ValueError, IndexError, KeyError) as e:
+        raise CorruptArtefact(f"{where}: corrupt index manifest ({e})") from e
     out: dict = {
-        "path": str(d), "config_hash": index.config_hash, "dim": index.dim, "policy": meta.get("policy"),
-        "layers": list(feat.get("layers") or ()), "n_params": meta.get("n_params"),
-        "proj_dim": proj.get("proj_dim"), "projector_seed": proj.get("seed"), "binning": proj.get("binning"),
+        "path": str(d), "format": m.get("format"), "config_hash": m.get("config_hash"), "dim": m.get("dim"),
+        "policy": meta.get("policy"), "layers": layers, "n_params": meta.get("n_params"),
+        "proj_dim": proj.get("proj_dim"), "projector_seed": proj.get("seed"),
+        "binning": proj.get("binning", "unpadded") if proj else None,  # (not written for the first binning)
         "loss": feat.get("loss_kind"), "history": meta.get("history"), "obs_dim": meta.get("obs_dim"),
         "action_dim": meta.get("action_dim"), "obs_keys": list(meta.get("obs_keys") or ()),
-        "search": index.index_config.describe(), "torch": meta.get("torch"),
-        "validation": {w: {"trajectories": index.n_trajectories(w), "vectors": index.size(w),
-                           "ids": sorted(index.trajectories(w))} for w in SETS},
+        "search": search, "torch": meta.get("torch"), "validation": validation,
         "store_snapshot": ({"store_id": meta.get("store_id", ""), "version": meta["store_version"]}
                            if "store_version" in meta else None),
     }
     recorded = meta.get("checkpoint")
-    if recorded:
-        where = recorded_checkpoint(d, meta)
-        ck: dict = {"recorded": recorded, "path": where, "exists": Path(where).exists(), "matches": None}
+    if isinstance(recorded, str) and recorded:
         want = feat.get("checkpoint_digest")
+        beside = meta.get(CHECKPOINT_FROM_INDEX)
+        if check_checkpoint:  # (as a load decides: the recorded one, or one beside the index of the index's digest)
+            path = recorded_checkpoint(d, meta)
+        else:  # (no hashing: the recorded one if it is there, else where it would lie beside the index)
+            path = recorded
+            if not Path(recorded).exists() and isinstance(beside, str) and beside:
+                path = os.path.normpath(d / beside)
+        ck: dict = {"recorded": recorded, "path": str(path), "exists": Path(path).exists(), "matches": None}
         if check_checkpoint and ck["exists"] and want:
-            ck["matches"] = file_digest(where) == want
+            ck["matches"] = file_digest(path) == want
         out["checkpoint"] = ck
     return out

@@ -122,10 +122,12 @@ def recover(directory: str | os.PathLike) -> bool:
     one is whole beside it: move it back (True). Call before deciding the snapshot is missing."""
     return recover_swap(directory, lambda old: (old / MANIFEST).exists())
 
-def _read_manifest(directory: str | os.PathLike) -> dict:
-    """An index's manifest without its vectors (an interrupted save recovered first)."""
+def _read_manifest(directory: str | os.PathLike, recovering: bool = True) -> dict:
+    """An index's manifest without its vectors (an interrupted save recovered first, unless ``recovering`` is
+    False: a reader that must change nothing, e.g. beside a running server)."""
     directory = Path(directory)
-    recover(directory)
+    if recovering:
+        recover(directory)
     if not (directory / MANIFEST).exists():
         raise InvalidInput(f"{directory}: not a QoQ index (no {MANIFEST})")
     manifest = read_json(directory / MANIFEST, "manifest")
@@ -136,6 +138,12 @@ def read_meta(directory: str | os.PathLike) -> dict:
     """The ``meta`` an index was saved with (policy, checkpoint, obs_keys, ...), without loading its vectors."""
     meta = _read_manifest(directory).get("meta")
     return meta if isinstance(meta, dict) else {}
+
+
+def read_manifest_as_it_lies(directory: str | os.PathLike) -> dict:
+    """An index's manifest, read without recovering anything (``qoq index info``: also a served store's snapshot);
+    InvalidInput without one, CorruptArtefact for one that does not parse."""
+    return _read_manifest(directory, recovering=False)
 
 
 def read_set_counts(directory: str | os.PathLike) -> dict[str, dict[str, int]] | None:

@@ -31,7 +31,7 @@ from .contexts import copy_files
 from .exceptions import StoreInUse
 from .fdio import HeldLock, lock_exclusive
 from .store import PairStore
-from .storedir import STATE, inside_a_store, is_pair_store
+from .storedir import STATE, folder_bytes, inside_a_store, is_pair_store
 from .storestate import recorded_identity
 
 TEMP_SUFFIX = ".compacting"
@@ -45,20 +45,6 @@ class Compacted:
     bytes_before: int
     bytes_after: int
     maxes_recomputed: bool     # the store's maxes were not its snapshot's (a crash inside a validation change)
-
-
-def folder_bytes(path: Path) -> int:
-    """Bytes of the files under ``path`` (0 when it is not there)."""
-    if path.is_file():
-        return path.stat().st_size
-    total = 0
-    for root, _dirs, files in os.walk(path):
-        for f in files:
-            try:
-                total += os.lstat(os.path.join(root, f)).st_size
-            except FileNotFoundError:
-                pass
-    return total
 
 
 def compact(store_dir: str | os.PathLike, out_dir: str | os.PathLike,

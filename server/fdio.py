@@ -32,9 +32,11 @@ class HeldLock(OSError):
 
 
 def held_by(path: str | os.PathLike) -> str | None:
-    """Who holds ``path``'s flock: the holder's pid, or None when nobody does (or there is no such file). Read from
-    ``/proc/locks`` (Linux): nothing is locked or written, so a server starting meanwhile is not refused (a probe
-    with a lock of our own refused it, naming whatever pid the lock file held). Elsewhere: a probe ('' pid)."""
+    """Who holds ``path``'s flock: the holder's pid, or None when no process this one can see does (or there is no
+    such file). Read from ``/proc/locks`` (Linux), each candidate confirmed by its open descriptors naming the file:
+    nothing is locked or written, so a server starting meanwhile is not refused (a probe with a lock of our own
+    refused it, naming whatever pid the lock file held). A holder in another pid namespace (a server in another
+    container on a shared volume) is not seen. Without ``/proc/locks``: a probe ('' pid)."""
     try:
         st = os.stat(path)
     except FileNotFoundError:
@@ -44,21 +46,34 @@ def held_by(path: str | os.PathLike) -> str | None:
             table = f.read()
     except OSError:
         return _held_by_probe(path)
-    inode_only = None
     for line in table.splitlines():
         parts = line.split()  # "1: FLOCK  ADVISORY  WRITE 15739 fe:00:2146336 0 EOF" ("1: -> FLOCK ...": a waiter)
         if len(parts) < 6 or parts[1] != "FLOCK":
             continue
         try:
-            major, minor, inode = parts[5].split(":")
-            if int(inode) != st.st_ino:
-                continue
-            if (int(major, 16), int(minor, 16)) == (os.major(st.st_dev), os.minor(st.st_dev)):
-                return parts[4]
-        except ValueError:
+            inode = int(parts[5].rsplit(":", 1)[1])
+        except (ValueError, IndexError):
             continue
-        inode_only = parts[4]  # (an overlay file system may report another device than stat does)
-    return inode_only
+        if inode == st.st_ino and _opens(parts[4], st):  # (an overlay file system may name another device)
+            return parts[4]
+    return None
+
+
+def _opens(pid: str, st: os.stat_result) -> bool:
+    """Whether process ``pid`` holds a descriptor of the file ``st`` is of."""
+    fd_dir = f"/proc/{pid}/fd"
+    try:
+        names = os.listdir(fd_dir)
+    except OSError:
+        return False
+    for n in names:
+        try:
+            o = os.stat(os.path.join(fd_dir, n))
+        except OSError:
+            continue
+        if (o.st_dev, o.st_ino) == (st.st_dev, st.st_ino):
+            return True
+    return False
 
 
 def _held_by_probe(path: str | os.PathLike) -> str | None:

@@ -23,6 +23,20 @@ def free_bytes(path: str | os.PathLike) -> int:
         return 0
 
 
+def folder_bytes(path: Path) -> int:
+    """Bytes of the files under ``path`` (0 when it is not there)."""
+    if path.is_file():
+        return path.stat().st_size
+    total = 0
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.lstat(os.path.join(root, f)).st_size
+            except FileNotFoundError:  # (removed meanwhile: a served store's log segment)
+                pass
+    return total
+
+
 def is_pair_store(directory: Path) -> bool:
     """A folder a pair store may live in: one (``state.json``), or one that died before its first commit
     (only the lock, the zarr group, index snapshots, log segments, contexts, idle times), or an empty one."""

@@ -12,11 +12,10 @@ import numpy as np
 from qoq.indexer.errors import CorruptArtefact
 from qoq.indexer.snapshot import read_set_counts
 
-from .compact import folder_bytes
 from .fdio import held_by
 from .storedir import STATE
 from .storestate import read_state, recorded_identity
-from .wal import COLUMNS, segments
+from .wal import COLUMNS
 
 
 @dataclass(frozen=True)
@@ -59,17 +58,34 @@ def store_info(store_dir: str | os.PathLike) -> StoreInfo:
     stored = rows_of > 0
     counts = read_set_counts(d / "index")  # (the manifest alone: no FAISS file read, nothing recovered or written)
     validation = None if counts is None else {w: c["trajectories"] for w, c in counts.items()}
-    parts = {k: folder_bytes(d / "pairs.zarr" / k) for k in COLUMNS}
-    parts["index"] = folder_bytes(d / "index")
-    parts["contexts"] = folder_bytes(d / "contexts")
-    log = sum(folder_bytes(p) for _, p in segments(d))
-    parts["other"] = folder_bytes(d) - sum(parts.values()) - log
+    parts, log = _sizes(d)
     dropped = int(rows_of[gone].sum())
     freed = sum(_freed(d / "pairs.zarr" / k, parts[k], st.n_pairs, st.n_pairs - dropped) for k in COLUMNS) \
         if dropped else 0
     return StoreInfo(str(d), fmt, config_hash, dim, st.obs_dim, st.action_dim, st.n_pairs,
                      int((stored & ~gone).sum()), int((stored & done & ~gone).sum()), int((stored & ~done & ~gone).sum()),
                      len(discarded), dropped, freed, validation, parts, log, held_by(d / "lock"))
+
+
+def _sizes(d: Path) -> tuple[dict[str, int], int]:
+    """Bytes per part of the store's folder (each column, index, contexts, other) and of its log segments, in one
+    walk (a segment a serving server removed between two walks made "other" negative)."""
+    parts = {**{k: 0 for k in COLUMNS}, "index": 0, "contexts": 0, "other": 0}
+    log = 0
+    for root, _dirs, files in os.walk(d):
+        rel = Path(root).relative_to(d).parts
+        part = (rel[1] if len(rel) > 1 and rel[0] == "pairs.zarr" and rel[1] in COLUMNS
+                else rel[0] if rel and rel[0] in ("index", "contexts") else "other")
+        for f in files:
+            try:
+                size = os.lstat(os.path.join(root, f)).st_size
+            except FileNotFoundError:
+                continue
+            if not rel and f.startswith("wal.") and f.endswith(".log"):
+                log += size
+            else:
+                parts[part] += size
+    return parts, log
 
 
 def _freed(array_dir: Path, size: int, before: int, after: int) -> int:

@@ -66,3 +66,47 @@ def test_a_stores_snapshot_says_whose_it_is(artefacts, tmp_path):  # noqa: F811
     snap = index_info(tmp_path / "store" / "index")["store_snapshot"]
     state = json.loads((tmp_path / "store" / "state.json").read_text())
     assert snap == {"store_id": state["store_id"], "version": state["maxes_version"]}
+
+
+def _edited(src, dst, edit):
+    shutil.copytree(src, dst)
+    m = json.loads((dst / "index.json").read_text())
+    edit(m)
+    (dst / "index.json").write_text(json.dumps(m))
+    return dst
+
+
+def test_it_changes_nothing_and_reads_no_faiss_file(artefacts, tmp_path, monkeypatch, capsys):  # noqa: F811
+    """A served store's snapshot between its two renames (only .index.old there) is left as it lies: a load would
+    have moved it back; and the FAISS files are not read (a transformer's exact index: GBs)."""
+    import faiss
+
+    (tmp_path / "st").mkdir()
+    shutil.copytree(artefacts.index, tmp_path / "st" / ".index.old")
+    assert main(["index", "info", "--index", str(tmp_path / "st" / "index")]) == 2
+    assert "not a QoQ index" in capsys.readouterr().err
+    assert (tmp_path / "st" / ".index.old").is_dir() and not (tmp_path / "st" / "index").exists()
+    monkeypatch.setattr(faiss, "read_index", lambda *a: (_ for _ in ()).throw(AssertionError("read a FAISS file")))
+    import qoq.indexer.index_info as mod
+
+    monkeypatch.setattr(mod, "file_digest", lambda p: (_ for _ in ()).throw(AssertionError("hashed")))
+    info = index_info(artefacts.index, check_checkpoint=False)
+    assert info["validation"]["positive"]["trajectories"] == 2 and info["checkpoint"]["matches"] is None
+
+
+def test_old_or_damaged_manifests(artefacts, tmp_path, capsys):  # noqa: F811
+    import qoq.cli.index_info as cli_mod
+
+    old = _edited(artefacts.index, tmp_path / "old", lambda m: (m["meta"]["featurizer"]["projector"].pop("binning"),
+                                                                m["meta"].__setitem__("torch", "2.0.0")))
+    assert index_info(old)["binning"] == "unpadded"
+    assert main(["index", "info", "--index", str(old)]) == 0
+    out = capsys.readouterr().out
+    assert "unpadded bins" in out and "built with torch 2.0.0, this is torch" in out
+    assert cli_mod._torch_version() and "2.0.0" not in cli_mod._torch_version()
+    bad = _edited(artefacts.index, tmp_path / "bad", lambda m: m["meta"].__setitem__("featurizer", "x"))
+    assert main(["index", "info", "--index", str(bad)]) == 2
+    assert "corrupt index manifest (meta.featurizer is not an object)" in capsys.readouterr().err
+    bare = _edited(artefacts.index, tmp_path / "bare", lambda m: m.pop("meta"))
+    assert main(["index", "info", "--index", str(bare)]) == 0
+    assert "policy unknown" in capsys.readouterr().out

@@ -270,7 +270,7 @@ def test_cli_info_and_compact(artefacts, tmp_path, capsys):  # noqa: F811
     _record(artefacts.index, tmp_path / "store", artefacts.trajectories)
     assert main(["store", "info", "--store", str(tmp_path / "store")]) == 0
     text = capsys.readouterr().out
-    assert "no server holds it" in text and "2 discarded" in text and "qoq store compact frees little" in text
+    assert "no process here holds it" in text and "2 discarded" in text and "qoq store compact frees little" in text
     assert main(["store", "compact", "--store", str(tmp_path / "store"), "--out", str(tmp_path / "small")]) == 0
     text = capsys.readouterr().out
     assert "59 of 94 stored pairs kept, the 35 stored pairs of 2 discarded trajectories dropped" in text
