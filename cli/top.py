@@ -20,6 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--watch", type=positive_float, help="refresh every SECONDS (a server down or restarting is "
                    "waited for; a refused TLS handshake ends it, exit 2)")
     t.add_argument("--finished-only", action="store_true", help="only trajectories whose recording has finished")
+    t.add_argument("--by-station", action="store_true", help="rank the stations instead: each station's takes "
+                   "(as the server recorded which station sent a take's first pair), how many are finished and in the "
+                   "budget, their mean score and best rank; best mean first")
     t.add_argument("--out", metavar="FILE", help="write the ranking to FILE instead of showing it: .csv or .parquet, "
                    "trajectory_id,score,rank,n_pairs,selected as qoq rank --out writes it (selected: in the "
                    "server's budget; rank: in the whole ranking); replaced atomically at each --watch refresh")
@@ -70,7 +73,9 @@ def cmd_top(a: argparse.Namespace) -> int:
     from qoq.indexer.errors import InvalidInput
     from qoq.client.resilient import RETRYABLE
 
-    top = a.top if a.top is not None else 0 if a.out else SHOWN
+    if a.by_station and (a.out or a.top is not None):
+        raise InvalidInput("--by-station ranks the stations by every take: it takes neither -n nor --out")
+    top = 0 if a.by_station else a.top if a.top is not None else 0 if a.out else SHOWN
     if a.out:
         _check_out(a.out)  # (before a 10 s wait for a server)
     client = connection.connect(a, None if a.watch else 10.0)  # (a watch waits for a server that is not up yet, as for a restart)
@@ -125,20 +130,68 @@ def cmd_top(a: argparse.Namespace) -> int:
                 continue
             if a.watch and sys.stdout.isatty():  # (a log file gets the tables one after another)
                 print("\033[2J\033[H", end="")
-            print(f"{total} trajectories, budget {budget} (* = in the budget, F = finished; idle: an open one's time "
-                  "since its last pair)")
-            print(f"{'rank':>5} {'score':>10} {'pairs':>6} {'idle':>7}  {'':2} trajectory")
-            for t in entries:
-                mark = "*" if t.in_budget else " "
-                idle = "" if t.finished else idle_text(t.idle_s) if t.HasField("idle_s") else "?"  # (an older server)
-                print(f"{t.rank:5d} {t.score:+10.5f} {t.n_pairs:6d} {idle:>7}  {mark}{'F' if t.finished else ' '} "
-                      f"{t.trajectory_id}")
+            if a.by_station:
+                _print_stations(total, budget, entries)
+            else:
+                _print_ranking(total, budget, entries)
             sys.stdout.flush()
             if not a.watch:
                 return 0
             _sleep(a.watch)
     finally:
         client.close()
+
+
+UNKNOWN_STATION = "(unknown)"  # a take whose station the server did not record (an older server or store)
+
+
+def _print_ranking(total: int, budget: int, entries: list) -> None:
+    print(f"{total} trajectories, budget {budget} (* = in the budget, F = finished; idle: an open one's time "
+          "since its last pair)")
+    width = max((len(t.station) for t in entries), default=0)
+    station = f"{'station':<{max(width, 7)}}  " if width else ""
+    print(f"{'rank':>5} {'score':>10} {'pairs':>6} {'idle':>7}  {'':2} {station}trajectory")
+    for t in entries:
+        mark = "*" if t.in_budget else " "
+        idle = "" if t.finished else idle_text(t.idle_s) if t.HasField("idle_s") else "?"  # (an older server)
+        at = f"{(t.station or '-'):<{max(width, 7)}}  " if width else ""
+        print(f"{t.rank:5d} {t.score:+10.5f} {t.n_pairs:6d} {idle:>7}  {mark}{'F' if t.finished else ' '} "
+              f"{at}{t.trajectory_id}")
+
+
+def station_rows(entries: list) -> list[dict]:
+    """Per station (``UNKNOWN_STATION`` for takes without one): takes, finished, in the budget, mean of the takes'
+    scores (NaN scores, takes with no pair scored, left out of it), best rank; best mean first."""
+    import math
+
+    by: dict[str, dict] = {}
+    for t in entries:
+        r = by.setdefault(t.station or UNKNOWN_STATION, {"station": t.station or UNKNOWN_STATION, "takes": 0,
+                                                         "finished": 0, "in_budget": 0, "scores": [], "best": 0})
+        r["takes"] += 1
+        r["finished"] += bool(t.finished)
+        r["in_budget"] += bool(t.in_budget)
+        if not math.isnan(t.score):
+            r["scores"].append(t.score)
+        if t.rank and (not r["best"] or t.rank < r["best"]):
+            r["best"] = t.rank
+    rows = []
+    for r in by.values():
+        scores = r.pop("scores")
+        r["mean_score"] = sum(scores) / len(scores) if scores else math.nan
+        rows.append(r)
+    return sorted(rows, key=lambda r: (math.isnan(r["mean_score"]), -r["mean_score"] if not math.isnan(r["mean_score"])
+                                       else 0.0, r["station"]))
+
+
+def _print_stations(total: int, budget: int, entries: list) -> None:
+    rows = station_rows(entries)
+    print(f"{total} trajectories from {len(rows)} stations, budget {budget} (mean: of its takes' scores)")
+    width = max([len("station")] + [len(r["station"]) for r in rows])
+    print(f"{'station':<{width}} {'takes':>6} {'finished':>8} {'in budget':>9} {'mean':>10} {'best rank':>9}")
+    for r in rows:
+        print(f"{r['station']:<{width}} {r['takes']:6d} {r['finished']:8d} {r['in_budget']:9d} "
+              f"{r['mean_score']:+10.5f} {r['best'] or '-':>9}")
 
 
 def _unreached(e) -> bool:

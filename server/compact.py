@@ -167,6 +167,7 @@ def _copy(src: PairStore, dst: PairStore, recompute_with: ValidationIndex | None
         if progress is not None:
             progress(len(codes), st.n_pairs)
     dst.state.finished, dst.state.discarded = list(st.finished), list(st.discarded)
+    dst.state.stations = {t: s for t, s in st.stations.items() if t not in discarded}
     dst.commit()
     copy_files(src.dir, dst.dir, [t for t in st.trajectories if t not in discarded])
     finished = set(st.finished)

@@ -134,10 +134,11 @@ class LiveScorer(MicroBatcher):
             t.context, t.context_read = self.contexts.read(t.id, self.obs_dim), True
         return t.context
 
-    def submit(self, pairs: Sequence[tuple]) -> list[Future]:
+    def submit(self, pairs: Sequence[tuple], station: str = "") -> list[Future]:
         """Queue pairs ``(trajectory_id, step, obs, action[, context])``; each future gives a :class:`PairResult`.
         All-or-nothing: a bad pair or a full queue rejects the whole call before anything is queued.
-        ``context``: step 0's observations before it (``Pair.context``)."""
+        ``context``: step 0's observations before it (``Pair.context``). ``station``: the caller, recorded by a
+        trajectory this call opens."""
         self.pairs.check_in_service()
         if self.engine.index.size("positive") == 0:
             raise EmptyIndex("the positive validation set is empty: AddValidation first")
@@ -193,7 +194,7 @@ class LiveScorer(MicroBatcher):
             for i, (tid, step, o, a) in enumerate(checked):
                 t = self.pairs.trajs.get(tid)
                 if t is None:
-                    t = self.pairs.trajs[tid] = _Traj(tid, self.engine.history)
+                    t = self.pairs.trajs[tid] = _Traj(tid, self.engine.history, station=station)
                 if i in firsts:
                     t.context, t.context_read = contexts.get(i), True
                 dup = step < t.next_step

@@ -68,7 +68,8 @@ class StationLimiter:
         return bool(self.limits.max_pairs_per_call or self.limits.rate)
 
     def station(self, context: grpc.ServicerContext) -> str:
-        return station_of(context, self.tokens) if self.limits.rate else ""
+        """The caller's station: the key its rate is charged to, and what a trajectory it opens records."""
+        return station_of(context, self.tokens)
 
     def charge(self, key: str, n_pairs: int) -> None:
         """Account ``n_pairs`` to station ``key`` (:meth:`station`); raises :class:`RateLimited` over the

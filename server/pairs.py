@@ -197,10 +197,13 @@ class ScoredPairs:
             st = self.store.state
             new_ids: list[str] = []
             new_codes: dict[str, int] = {}  # given to the trajectories only once the batch is durable
+            stations: dict[str, str] = {}
             for it in items:
                 if it.traj.code is None and it.traj.id not in new_codes:
                     new_codes[it.traj.id] = len(st.trajectories) + len(new_ids)
                     new_ids.append(it.traj.id)
+                    if it.traj.station:
+                        stations[it.traj.id] = it.traj.station
             codes = np.array([it.traj.code if it.traj.code is not None else new_codes[it.traj.id] for it in items],
                              np.int64)
             steps = np.array([it.step for it in items], np.int64)
@@ -213,7 +216,7 @@ class ScoredPairs:
                 g.reserve(len(items))
             try:
                 self.store.append({"ids": np.stack([codes, steps], 1), "maxes": np.stack([pos, neg], 1),
-                                   "obs": obs, "action": act, "vector": vecs}, new_ids)
+                                   "obs": obs, "action": act, "vector": vecs}, new_ids, stations)
             except StoreGone as e:  # (before the record: nothing of this batch was acknowledged)
                 raise self.out_of_service(str(e)) from e
             try:
@@ -301,6 +304,11 @@ class ScoredPairs:
         finished or unknown one). Read without the lock: one float of each (a reply's moment, not a state)."""
         now, trajs = time.monotonic(), self.trajs
         return {tid: None if (t := trajs.get(tid)) is None else t.idle_s(now) for tid in ids}
+
+    def stations(self, ids) -> dict[str, str]:
+        """The station that opened each trajectory ('' unknown). Read without the lock (set once, at creation)."""
+        trajs = self.trajs
+        return {tid: "" if (t := trajs.get(tid)) is None else t.station for tid in ids}
 
     def open_idle(self) -> dict[str, tuple[float, int]]:
         """Every open trajectory's idle seconds and stored pairs (of those with one): what ``activity.json`` keeps."""

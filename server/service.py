@@ -75,10 +75,11 @@ def encode_score(r: PairResult) -> pb.PairScore:
                         n_pairs=r.n_pairs, duplicate=r.duplicate, pos_max=r.pos_max, neg_max=r.neg_max)
 
 
-def encode_traj(t: TrajectoryScore, finished: bool = False, idle_s: float | None = None) -> pb.TrajectoryScore:
+def encode_traj(t: TrajectoryScore, finished: bool = False, idle_s: float | None = None,
+                station: str = "") -> pb.TrajectoryScore:
     """``idle_s`` None: absent (a finished trajectory, a reply that does not say it)."""
     return pb.TrajectoryScore(trajectory_id=t.trajectory_id, score=t.score, n_pairs=t.n_pairs, rank=t.rank,
-                              in_budget=t.selected, finished=finished, idle_s=idle_s)
+                              in_budget=t.selected, finished=finished, idle_s=idle_s, station=station)
 
 
 def decode_trajectory(m: pb.TrajectoryData, default_id: str = "") -> Trajectory:
@@ -134,10 +135,10 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         """The one way in for pairs (both streams, ScorePairs; sync and aio): charge the station's rate,
         decode, queue. A call the scorer refuses costs the station nothing."""
         if not self.limiter.active:
-            return self.scorer.submit([decode_pair(p) for p in pairs])
+            return self.scorer.submit([decode_pair(p) for p in pairs], station)
         self.limiter.charge(station, len(pairs))
         try:
-            return self.scorer.submit([decode_pair(p) for p in pairs])
+            return self.scorer.submit([decode_pair(p) for p in pairs], station)
         except BaseException:
             self.limiter.refund(station, len(pairs))
             raise
@@ -156,7 +157,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     def _score_stream(self, request_iterator: Iterator[pb.Pair], context: grpc.ServicerContext) -> Iterator[pb.PairScore]:
         pending: deque = deque()
         cond = threading.Condition()
-        station = self.limiter.station(context)  # ("" without a rate: nothing is charged to a station)
+        station = self.limiter.station(context)  # (once a stream: what it opens records it; its rate is charged to it)
         accept, guard = self.accept, self.token_guard(context)
         context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
 
@@ -233,7 +234,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
             raise InvalidInput("page_size must be >= 0")
         ts, pairs, finished, version = self.scorer.trajectory(request.trajectory_id)
         idle = self.scorer.pairs.idle_s([request.trajectory_id])[request.trajectory_id]
-        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished, idle))
+        station = self.scorer.pairs.stations([request.trajectory_id])[request.trajectory_id]
+        out = pb.GetTrajectoryResponse(trajectory=encode_traj(ts, finished, idle, station))
         if request.include_pairs:
             page, out.next_page_token = paging.pair_page(pairs, request.page_token, request.page_size, version)
             out.pairs.extend(pb.StoredPair(step=s, score=sc, pos_max=p, neg_max=n) for s, sc, p, n in page)
@@ -252,8 +254,10 @@ class ScoringServicer(pb_grpc.ScoringServicer):
             ranking = ranking[: request.top_n]
         entries, next_token = paging.page(ranking, request.page_token, request.page_size, version)
         idle = self.scorer.pairs.idle_s(t.trajectory_id for t in entries)
+        stations = self.scorer.pairs.stations(t.trajectory_id for t in entries)
         out = pb.ListTrajectoriesResponse(
-            trajectories=[encode_traj(t, t.trajectory_id in finished, idle[t.trajectory_id]) for t in entries],
+            trajectories=[encode_traj(t, t.trajectory_id in finished, idle[t.trajectory_id], stations[t.trajectory_id])
+                          for t in entries],
             next_page_token=next_token, total=total, budget=budget)
         paging.check_reply(out, len(entries), self.max_reply_bytes, "the ranking", "page_size")
         return out

@@ -45,6 +45,7 @@ class _Traj:
     pending: dict[int, "_Item"] = field(default_factory=dict)  # queued new steps, until stored (resends check them)
     digests: array = field(default_factory=lambda: array("Q"))  # pair_digests of the stored steps, in step order
     #   (appended under the stored pairs' lock, read under the queue's alone: a resend is checked without waiting)
+    station: str = ""                # the station that sent its first pair (TrajectoryScore.station; '' unknown)
     last_pair_at: float = field(default_factory=time.monotonic)  # when its last pair was stored (or it was opened,
     #   or loaded by this server): an open trajectory's idle time (TrajectoryScore.idle_s)
 

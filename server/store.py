@@ -201,9 +201,11 @@ class PairStore(PairColumns):
             raise StoreGone(self._gone)
 
     # ---- writes --------------------------------------------------------------------------
-    def append(self, rows: dict[str, np.ndarray], new_trajectories: list[str] = ()) -> None:
+    def append(self, rows: dict[str, np.ndarray], new_trajectories: list[str] = (),
+               stations: dict[str, str] | None = None) -> None:
         """Make one micro-batch durable: one write of a log record (the caller acks only after this
-        returns). The rows join the zarr arrays at the next fold."""
+        returns). The rows join the zarr arrays at the next fold. ``stations``: the new trajectories' (not in the
+        log record: committed with the next fold's state, best effort)."""
         b = len(rows["ids"])
         if not b:
             return
@@ -239,6 +241,8 @@ class PairStore(PairColumns):
             self._pending.append((lo, rows, code0, ids))
             st.n_pairs = lo + b
             st.trajectories.extend(ids)
+            if stations:
+                st.stations.update(stations)
 
     def add_trajectories(self, ids: list[str]) -> None:
         """Known trajectory ids without rows, committed at once (``qoq store compact``: a discarded take keeps its
@@ -420,6 +424,8 @@ class PairStore(PairColumns):
     def _commit(self) -> None:
         """state.json := the folded rows + the last explicitly committed metadata (so a background
         fold never publishes a half-done validation snapshot)."""
+        with self._wal_lock:  # (appends add stations meanwhile: a dict changed while it was dumped raised)
+            stations = dict(self.state.stations)
         d = {"format": self.format, **self.state.__dict__, **self._meta, "n_pairs": self._folded_n,
-             "trajectories": self.state.trajectories[: self._folded_traj]}
+             "trajectories": self.state.trajectories[: self._folded_traj], "stations": stations}
         write_json_atomic(self.dir / STATE, {**d, CHECKSUM: state_checksum(d)}, fsync=False, indent=None)  # --fsync: os.sync() after the fold

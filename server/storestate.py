@@ -32,6 +32,8 @@ class StoreState:
     maxes_version: int = 0           # equals the index snapshot's meta['store_version'] when in sync
     index_digest: dict = field(default_factory=dict)  # sha256 of each index snapshot file at that version
     store_id: str = ""  # random, fixed at creation; every snapshot of this store carries it ("": a store before it)
+    stations: dict = field(default_factory=dict)  # trajectory id -> the station that sent its first pair (best effort:
+    #   committed with the fold after it; a crash before that fold leaves it unknown)
 
 
 def state_checksum(d: dict) -> str:

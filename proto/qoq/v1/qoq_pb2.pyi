@@ -69,7 +69,7 @@ class FinishTrajectoryRequest(_message.Message):
     def __init__(self, trajectory_id: _Optional[str] = ...) -> None: ...
 
 class TrajectoryScore(_message.Message):
-    __slots__ = ("trajectory_id", "score", "n_pairs", "rank", "in_budget", "finished", "idle_s")
+    __slots__ = ("trajectory_id", "score", "n_pairs", "rank", "in_budget", "finished", "idle_s", "station")
     TRAJECTORY_ID_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     N_PAIRS_FIELD_NUMBER: _ClassVar[int]
@@ -77,6 +77,7 @@ class TrajectoryScore(_message.Message):
     IN_BUDGET_FIELD_NUMBER: _ClassVar[int]
     FINISHED_FIELD_NUMBER: _ClassVar[int]
     IDLE_S_FIELD_NUMBER: _ClassVar[int]
+    STATION_FIELD_NUMBER: _ClassVar[int]
     trajectory_id: str
     score: float
     n_pairs: int
@@ -84,7 +85,8 @@ class TrajectoryScore(_message.Message):
     in_budget: bool
     finished: bool
     idle_s: float
-    def __init__(self, trajectory_id: _Optional[str] = ..., score: _Optional[float] = ..., n_pairs: _Optional[int] = ..., rank: _Optional[int] = ..., in_budget: _Optional[bool] = ..., finished: _Optional[bool] = ..., idle_s: _Optional[float] = ...) -> None: ...
+    station: str
+    def __init__(self, trajectory_id: _Optional[str] = ..., score: _Optional[float] = ..., n_pairs: _Optional[int] = ..., rank: _Optional[int] = ..., in_budget: _Optional[bool] = ..., finished: _Optional[bool] = ..., idle_s: _Optional[float] = ..., station: _Optional[str] = ...) -> None: ...
 
 class FinishTrajectoryResponse(_message.Message):
     __slots__ = ("trajectory", "n_trajectories", "budget")

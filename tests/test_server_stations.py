@@ -1,0 +1,122 @@
+"""TrajectoryScore.station: the station that sent a take's first pair (its token's name, a certificate's, or the
+peer), kept across a restart and a compaction; ``qoq top --by-station`` ranks stations by their takes. Both
+servers."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from qoq.cli.main import main
+from qoq.cli.top import UNKNOWN_STATION, station_rows
+from qoq.client import connect
+from qoq.server.storestate import CHECKSUM, state_checksum
+from server_fixtures import InProcess, artefacts  # noqa: F401
+
+
+def _stream(client, trajs, unary: bool = False) -> None:
+    for t in trajs:
+        if unary:
+            client.score_pairs([(t.trajectory_id, i, t.obs[i], t.action[i]) for i in range(len(t))])
+            client.finish(t.trajectory_id)
+            continue
+        with client.open(t.trajectory_id) as s:
+            for o, a in zip(t.obs, t.action):
+                s.send(o, a)
+            s.finish()
+
+
+@pytest.mark.parametrize("aio", [False, True], ids=["sync", "aio"])
+def test_each_take_names_its_station_through_a_restart(artefacts, tmp_path, capsys, aio):  # noqa: F811
+    tokens = tmp_path / "tokens"
+    tokens.write_text("alpha tok-a\nbeta tok-b\n")
+    trajs = artefacts.trajectories
+    s = InProcess(artefacts.index, tmp_path / "store", tokens=str(tokens), client_token="tok-a", aio=aio)
+    beta = connect(s.addr, "tok-b")
+    try:
+        _stream(s.client, trajs[:3])
+        _stream(beta, trajs[3:5], unary=True)  # (ScorePairs records it too)
+        beta.score_pairs([(trajs[0].trajectory_id, 0, trajs[0].obs[0], trajs[0].action[0])])  # (a resend: no change)
+        want = {t.trajectory_id: "token:alpha" for t in trajs[:3]} | {t.trajectory_id: "token:beta" for t in trajs[3:5]}
+        got = {e.trajectory_id: e.station for e in s.client.ranking()}
+        assert got == want
+        assert s.client.get_trajectory(trajs[4].trajectory_id).trajectory.station == "token:beta"
+        assert main(["top", "--server", s.addr, "--token", "tok-a", "--by-station"]) == 0
+        out = capsys.readouterr().out.splitlines()
+        rows = station_rows(s.client.ranking())
+        assert out[0].startswith("5 trajectories from 2 stations")
+        assert [ln.split()[0] for ln in out[2:]] == [r["station"] for r in rows]
+        assert main(["top", "--server", s.addr, "--token", "tok-a"]) == 0
+        assert "token:alpha" in capsys.readouterr().out
+    finally:
+        beta.close()
+        s.close()
+    s = InProcess(artefacts.index, tmp_path / "store", tokens=str(tokens), client_token="tok-a", aio=aio)
+    try:
+        assert {e.trajectory_id: e.station for e in s.client.ranking()} == want
+    finally:
+        s.close()
+
+
+def test_station_rows_add_up_and_rank_by_mean():
+    class E:
+        def __init__(self, tid, station, score, rank, finished=True, in_budget=False):
+            self.trajectory_id, self.station, self.score, self.rank = tid, station, score, rank
+            self.finished, self.in_budget = finished, in_budget
+
+    rows = station_rows([E("a", "s1", 0.2, 3), E("b", "s2", 0.9, 1, in_budget=True), E("c", "s1", 0.4, 2, False, True),
+                         E("d", "", math.nan, 0, False), E("e", "s2", 0.1, 4)])
+    assert [r["station"] for r in rows] == ["s2", "s1", UNKNOWN_STATION]
+    assert rows[0] == {"station": "s2", "takes": 2, "finished": 2, "in_budget": 1, "best": 1, "mean_score": 0.5}
+    assert rows[1]["takes"] == 2 and rows[1]["finished"] == 1 and rows[1]["best"] == 2
+    assert math.isclose(rows[1]["mean_score"], 0.3) and math.isnan(rows[2]["mean_score"]) and rows[2]["best"] == 0
+
+
+def test_a_store_from_before_stations_opens_with_them_unknown(artefacts, tmp_path, capsys):  # noqa: F811
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        _stream(s.client, artefacts.trajectories[:2])
+        assert {e.station for e in s.client.ranking()} == {"peer:ipv4:127.0.0.1"}  # (insecure: the peer's address)
+    finally:
+        s.close()
+    path = tmp_path / "store" / "state.json"
+    d = json.loads(path.read_text())
+    d.pop(CHECKSUM)
+    assert d.pop("stations")
+    path.write_text(json.dumps({**d, CHECKSUM: state_checksum(d)}))
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        assert {e.station for e in s.client.ranking()} == {""}
+        assert main(["top", "--server", s.addr, "--by-station"]) == 0
+        assert UNKNOWN_STATION in capsys.readouterr().out
+        assert main(["top", "--server", s.addr, "--by-station", "-n", "3"]) == 2
+        assert "takes neither -n nor --out" in capsys.readouterr().err
+    finally:
+        s.close()
+
+
+def test_stations_outlive_a_kill_once_folded(artefacts, tmp_path):  # noqa: F811
+    import signal
+    import time
+
+    from server_fixtures import start_subprocess
+
+    p, addr = start_subprocess(artefacts.index, tmp_path / "store", "--insecure", "--featurizer-process", "off")
+    try:
+        c = connect(addr)
+        t = artefacts.trajectories[1]
+        s = c.open(t.trajectory_id)  # (open, never finished: nothing commits it but the folds)
+        for i in range(3):
+            s.send(t.obs[i], t.action[i])
+        s.close()
+        c.close()
+        time.sleep(1.5)  # (a fold or two: the stations are committed with it)
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait(30)
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        assert [(e.station, e.n_pairs) for e in s.client.ranking()] == [("peer:ipv4:127.0.0.1", 3)]
+    finally:
+        s.close()
