@@ -10,6 +10,7 @@ parses keeps the previous table (logged); a file that is missing or holds no tok
 call (fail closed) and ends no open stream."""
 from __future__ import annotations
 
+import hashlib
 import hmac
 import logging
 import os
@@ -116,11 +117,16 @@ def _changes(old: dict[str, str], new: dict[str, str]) -> str:
     return f" ({'; '.join(parts)})" if parts else " (no station changed)"
 
 
+def _by_digest(tokens: dict[str, str]) -> dict[bytes, tuple[str, str]]:
+    return {hashlib.sha256(t.encode()).digest(): (t, station) for t, station in tokens.items()}
+
+
 class TokenAuth(grpc.ServerInterceptor):
     """Every call but health checks needs ``authorization: Bearer <token>`` of a known station."""
 
     def __init__(self, tokens: dict[str, str], path: str | Path | None = None, check_every: float = 1.0) -> None:
         self.tokens = dict(tokens)
+        self._by_digest = _by_digest(self.tokens)
         self.path = Path(path) if path else None
         self.check_every = check_every
         self._seen = _mtime(self.path) if self.path else None
@@ -146,7 +152,7 @@ class TokenAuth(grpc.ServerInterceptor):
             except InvalidInput as e:
                 log.error("tokens file not reloaded, keeping the previous %d tokens: %s", len(self.tokens), e)
                 return False
-            old, self.tokens = self.tokens, tokens
+            old, self.tokens, self._by_digest = self.tokens, tokens, _by_digest(tokens)
             self.version += 1
             if self._seen is None:  # (it said "reloaded 0 tokens": a removal looked like an empty file)
                 log.warning("tokens file %s is gone: every station's token is revoked until it is back", self.path)
@@ -164,11 +170,13 @@ class TokenAuth(grpc.ServerInterceptor):
             self.reload()
 
     def station(self, token: str) -> str | None:
-        found = None
-        for t, station in self.tokens.items():  # compare against all: constant time in the token
-            if hmac.compare_digest(t.encode(), token.encode()):
-                found = station
-        return found
+        """The station of ``token`` (None: not in the table). Looked up by the token's sha256 (its bits are what an
+        attacker cannot steer, so the lookup's time tells nothing of a real token), then compared in constant time:
+        O(1) in the table's size (a scan of 6,000 tokens cost 0.9 ms a call, twice a call with the stations)."""
+        found = self._by_digest.get(hashlib.sha256(token.encode()).digest())
+        if found is None or not hmac.compare_digest(found[0].encode(), token.encode()):
+            return None
+        return found[1]
 
     def guard(self, metadata: Iterable[tuple[str, object]] | None) -> Callable[[], None]:
         """A check for a long call (run per message of a stream): raises :class:`Unauthenticated` once the

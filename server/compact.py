@@ -150,7 +150,7 @@ def _copy(src: PairStore, dst: PairStore, recompute_with: ValidationIndex | None
     st = src.state
     discarded = set(st.discarded)
     out = np.array([tid in discarded for tid in st.trajectories], bool)
-    dst.add_trajectories(list(st.trajectories))
+    dst.add_trajectories(list(st.trajectories), list(st.stations))
     had_rows = np.zeros(len(out), bool)
     for block in src.read_blocks():
         codes = block["ids"][:, 0]
@@ -167,7 +167,6 @@ def _copy(src: PairStore, dst: PairStore, recompute_with: ValidationIndex | None
         if progress is not None:
             progress(len(codes), st.n_pairs)
     dst.state.finished, dst.state.discarded = list(st.finished), list(st.discarded)
-    dst.state.stations = {t: s for t, s in st.stations.items() if t not in discarded}
     dst.commit()
     copy_files(src.dir, dst.dir, [t for t in st.trajectories if t not in discarded])
     finished = set(st.finished)

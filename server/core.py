@@ -195,6 +195,8 @@ class LiveScorer(MicroBatcher):
                 t = self.pairs.trajs.get(tid)
                 if t is None:
                     t = self.pairs.trajs[tid] = _Traj(tid, self.engine.history, station=station)
+                elif t.n == 0 and t.next_step == 0:  # (one whose first pair failed: the station that stores it)
+                    t.station = station
                 if i in firsts:
                     t.context, t.context_read = contexts.get(i), True
                 dup = step < t.next_step

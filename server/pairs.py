@@ -197,13 +197,10 @@ class ScoredPairs:
             st = self.store.state
             new_ids: list[str] = []
             new_codes: dict[str, int] = {}  # given to the trajectories only once the batch is durable
-            stations: dict[str, str] = {}
             for it in items:
                 if it.traj.code is None and it.traj.id not in new_codes:
                     new_codes[it.traj.id] = len(st.trajectories) + len(new_ids)
                     new_ids.append(it.traj.id)
-                    if it.traj.station:
-                        stations[it.traj.id] = it.traj.station
             codes = np.array([it.traj.code if it.traj.code is not None else new_codes[it.traj.id] for it in items],
                              np.int64)
             steps = np.array([it.step for it in items], np.int64)
@@ -216,7 +213,8 @@ class ScoredPairs:
                 g.reserve(len(items))
             try:
                 self.store.append({"ids": np.stack([codes, steps], 1), "maxes": np.stack([pos, neg], 1),
-                                   "obs": obs, "action": act, "vector": vecs}, new_ids, stations)
+                                   "obs": obs, "action": act, "vector": vecs}, new_ids,
+                                  [self.trajs[tid].station for tid in new_ids])
             except StoreGone as e:  # (before the record: nothing of this batch was acknowledged)
                 raise self.out_of_service(str(e)) from e
             try:

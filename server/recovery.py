@@ -94,10 +94,9 @@ def load(store: PairStore, engine: Engine, keep_vectors: bool = True) -> Loaded:
     else:
         pos, neg = mx[:, 0], mx[:, 1]
     finished, discarded = set(st.finished), set(st.discarded)
-    stations = st.stations if isinstance(st.stations, dict) else {}
     trajs = {tid: _Traj(tid, engine.history, code, finished=tid in finished, discarded=tid in discarded,
-                        station=str(stations.get(tid, "")))
-             for code, tid in enumerate(st.trajectories)}
+                        station=station)
+             for code, (tid, station) in enumerate(zip(st.trajectories, st.stations))}
     by_code = list(trajs.values())
     for r, (c, s) in enumerate(ids.tolist()):
         if not (0 <= c < len(by_code)) or s != by_code[c].n:  # rows are appended in step order

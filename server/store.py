@@ -166,6 +166,7 @@ class PairStore(PairColumns):
                 self._pending.append((lo, rows, code0, ids))
                 st.n_pairs = lo + b
                 st.trajectories.extend(ids)
+                st.stations.extend([""] * len(ids))  # (not in the log: a take the crash caught before its fold)
         self._fold()
         if self.fsync:
             os.sync()
@@ -202,10 +203,10 @@ class PairStore(PairColumns):
 
     # ---- writes --------------------------------------------------------------------------
     def append(self, rows: dict[str, np.ndarray], new_trajectories: list[str] = (),
-               stations: dict[str, str] | None = None) -> None:
+               stations: list[str] | None = None) -> None:
         """Make one micro-batch durable: one write of a log record (the caller acks only after this
         returns). The rows join the zarr arrays at the next fold. ``stations``: the new trajectories' (not in the
-        log record: committed with the next fold's state, best effort)."""
+        log record: committed with the fold's state, best effort)."""
         b = len(rows["ids"])
         if not b:
             return
@@ -241,10 +242,9 @@ class PairStore(PairColumns):
             self._pending.append((lo, rows, code0, ids))
             st.n_pairs = lo + b
             st.trajectories.extend(ids)
-            if stations:
-                st.stations.update(stations)
+            st.stations.extend(stations if stations is not None else [""] * len(ids))
 
-    def add_trajectories(self, ids: list[str]) -> None:
+    def add_trajectories(self, ids: list[str], stations: list[str] | None = None) -> None:
         """Known trajectory ids without rows, committed at once (``qoq store compact``: a discarded take keeps its
         id, which takes no pair again, and its code; its rows go). Rows appended later may name their codes."""
         with self._fold_lock:
@@ -252,6 +252,7 @@ class PairStore(PairColumns):
             if len(set(ids)) != len(ids) or set(ids) & set(self.state.trajectories):
                 raise InvalidInput("trajectory ids repeat, or are known already")
             self.state.trajectories.extend(ids)
+            self.state.stations.extend(stations if stations is not None else [""] * len(ids))
             self._folded_traj = len(self.state.trajectories)
             self._commit()
 
@@ -424,8 +425,10 @@ class PairStore(PairColumns):
     def _commit(self) -> None:
         """state.json := the folded rows + the last explicitly committed metadata (so a background
         fold never publishes a half-done validation snapshot)."""
-        with self._wal_lock:  # (appends add stations meanwhile: a dict changed while it was dumped raised)
-            stations = dict(self.state.stations)
         d = {"format": self.format, **self.state.__dict__, **self._meta, "n_pairs": self._folded_n,
-             "trajectories": self.state.trajectories[: self._folded_traj], "stations": stations}
+             "trajectories": self.state.trajectories[: self._folded_traj]}
+        stations = self.state.stations[: self._folded_traj]
+        d.pop("stations")
+        if any(stations):  # (absent while none is known: such a store still opens in a QoQ from before them)
+            d["stations"] = stations
         write_json_atomic(self.dir / STATE, {**d, CHECKSUM: state_checksum(d)}, fsync=False, indent=None)  # --fsync: os.sync() after the fold

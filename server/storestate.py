@@ -32,8 +32,8 @@ class StoreState:
     maxes_version: int = 0           # equals the index snapshot's meta['store_version'] when in sync
     index_digest: dict = field(default_factory=dict)  # sha256 of each index snapshot file at that version
     store_id: str = ""  # random, fixed at creation; every snapshot of this store carries it ("": a store before it)
-    stations: dict = field(default_factory=dict)  # trajectory id -> the station that sent its first pair (best effort:
-    #   committed with the fold after it; a crash before that fold leaves it unknown)
+    stations: list[str] = field(default_factory=list)  # the station that sent each trajectory's first pair, by code
+    #   ('' unknown; shorter than ``trajectories`` when the rest are unknown; absent from state.json while all are)
 
 
 def state_checksum(d: dict) -> str:
@@ -57,12 +57,20 @@ def read_state(spath: Path, directory: Path, config_hash: str, dim: int) -> tupl
     fmt = raw.pop("format", None)
     if fmt not in FORMATS:
         raise CorruptArtefact(f"{spath}: not a QoQ pair store")
+    unknown = sorted(set(raw) - set(StoreState.__dataclass_fields__))
+    if unknown:  # (a field a later QoQ writes: not damage, and rewriting the state without it would lose it)
+        raise CorruptArtefact(f"{spath}: the store was written by a newer QoQ (its state has {', '.join(unknown)}): "
+                              "open it with that version")
     try:
         state = StoreState(**raw)
     except TypeError as e:
         raise CorruptArtefact(f"{spath}: corrupt store state ({e})") from e
     if state.n_pairs < 0 or len(set(state.trajectories)) != len(state.trajectories):
         raise CorruptArtefact(f"{spath}: corrupt store state (bad pair count or repeated trajectory ids)")
+    if not isinstance(state.stations, list) or len(state.stations) > len(state.trajectories) or not all(
+            isinstance(x, str) for x in state.stations):
+        raise CorruptArtefact(f"{spath}: corrupt store state (its stations are not a list of names by trajectory)")
+    state.stations += [""] * (len(state.trajectories) - len(state.stations))
     if state.config_hash != config_hash:
         raise ConfigMismatch(f"store {directory} was written with config hash {state.config_hash}, "
                              f"the engine has {config_hash}: use another --store or the matching index")

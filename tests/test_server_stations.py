@@ -120,3 +120,59 @@ def test_stations_outlive_a_kill_once_folded(artefacts, tmp_path):  # noqa: F811
         assert [(e.station, e.n_pairs) for e in s.client.ranking()] == [("peer:ipv4:127.0.0.1", 3)]
     finally:
         s.close()
+
+
+def test_the_station_that_stores_a_first_pair_is_the_ones_recorded(artefacts, tmp_path, monkeypatch):  # noqa: F811
+    """A first pair refused after it was queued (a full disk) left its caller's station on the take, and the station
+    that stored step 0 afterwards was not the one recorded."""
+    import errno
+
+    from qoq.indexer.engine import Engine
+    from qoq.server.core import LiveScorer
+    from qoq.server.store import PairStore
+
+    t = artefacts.trajectories[0]
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"))
+    try:
+        real, calls = PairStore.append, []
+
+        def full_once(self, *a, **k):
+            calls.append(1)
+            if len(calls) == 1:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return real(self, *a, **k)
+
+        monkeypatch.setattr(PairStore, "append", full_once)
+        with pytest.raises(Exception):
+            sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])], "token:alpha")[0].result(30)
+        sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])], "token:beta")[0].result(30)
+        assert sc.pairs.stations([t.trajectory_id]) == {t.trajectory_id: "token:beta"}
+        sc.submit([(t.trajectory_id, 1, t.obs[1], t.action[1])], "token:gamma")[0].result(30)  # (a later pair: no change)
+        assert sc.pairs.stations([t.trajectory_id]) == {t.trajectory_id: "token:beta"}
+        sc.store.commit()
+        assert json.loads((tmp_path / "store" / "state.json").read_text())["stations"] == ["token:beta"]
+    finally:
+        sc.close()
+
+
+def test_a_store_without_stations_writes_none_and_a_newer_ones_state_is_refused_as_such(artefacts, tmp_path):  # noqa: F811
+    """No station known (in-process calls): state.json has no stations key, so a QoQ from before them opens it; a
+    field this QoQ does not know is a newer QoQ's, said so (not 'corrupt: restore a backup')."""
+    from qoq.indexer.engine import Engine
+    from qoq.indexer.errors import CorruptArtefact
+    from qoq.server.core import LiveScorer
+
+    t = artefacts.trajectories[0]
+    sc = LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"))
+    try:
+        sc.submit([(t.trajectory_id, 0, t.obs[0], t.action[0])])[0].result(30)
+    finally:
+        sc.close()
+    path = tmp_path / "store" / "state.json"
+    d = json.loads(path.read_text())
+    assert "stations" not in d and d["trajectories"] == [t.trajectory_id]
+    d.pop(CHECKSUM)
+    d["shards"] = [1]
+    path.write_text(json.dumps({**d, CHECKSUM: state_checksum(d)}))
+    with pytest.raises(CorruptArtefact, match="written by a newer QoQ .*shards"):
+        LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"))
