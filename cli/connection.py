@@ -23,14 +23,16 @@ def client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--server-name", help="TLS name to expect (overrides the host in --server)")
 
 
-def connect(a: argparse.Namespace, wait_ready: float | None = 10.0):
-    """A :class:`qoq.client.Client` from the flags of :func:`client_args`; a bad token or TLS file is bad input."""
+def connect(a: argparse.Namespace, wait_ready: float | None = 10.0, station: str | None = None):
+    """A :class:`qoq.client.Client` from the flags of :func:`client_args`; a bad token or TLS file is bad input.
+    ``station``: the name the caller gives itself (``qoq-station`` metadata)."""
     from qoq.client import connect as open_client
     from qoq.indexer.errors import InvalidInput
 
     if bool(a.tls_cert) != bool(a.tls_key):
         raise InvalidInput("--tls-cert and --tls-key go together (mutual TLS)")
     try:
-        return open_client(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name, wait_ready=wait_ready)
+        return open_client(a.server, a.token, a.tls_root, a.tls_cert, a.tls_key, a.server_name, wait_ready=wait_ready,
+                           station=station)
     except ValueError as e:  # (a traceback)
         raise InvalidInput(str(e)) from None

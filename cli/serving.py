@@ -86,6 +86,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                          "observations (by default step 0 carries them): with a policy of history > 1 their first "
                          "windows then differ from qoq rank's")
     st.add_argument("--prefix", default="", help="prepended to trajectory ids (to replay an archive twice)")
+    st.add_argument("--station-name", default="replay", help="what the simulated stations call themselves: station K "
+                    "sends NAME-K (qoq-station metadata, recorded beside what the server knows the caller as: qoq top "
+                    "--by-station)")
     st.add_argument("--limit", type=positive_int, help="replay only the first N demos")
     st.add_argument("--quiet", action="store_true", help="only the final summary")
     st.set_defaults(func=cmd_stream)
@@ -268,7 +271,7 @@ def cmd_stream(a: argparse.Namespace) -> int:
         if given:              #  strings or NaN is no fault of the archive's; any other error is said at once)
             raise
         demos, unread = None, e
-    client = connection.connect(a)
+    client = connection.connect(a, station=a.station_name)
     try:
         info = client.info()
         keys = obs_keys_for(given, list(info.obs_keys) or None, "the server's index", info.obs_keys_default or None,

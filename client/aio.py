@@ -31,7 +31,7 @@ from qoq.proto import ACCEPTED
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 
 from .api import (KEEPALIVE_S, MAX_MESSAGE_BYTES, PAIRS_PAGE, STREAM_TIMEOUT, ClientBase, StreamClosed, StreamEnded,
-                  bearer_token, channel_settings, not_answering, repage)
+                  bearer_token, channel_settings, not_answering, repage, station_name)
 from .messages import (add_validation_request, nothing_in_flight, one_per_trajectory, pair_message, score_pairs_request,
                        validation_set)
 
@@ -89,12 +89,13 @@ class AsyncTrajectoryStream:
     its running :class:`PairScore`; ``send_async``/``receive`` pipeline several pairs."""
 
     def __init__(self, client: "AsyncQoQClient", trajectory_id: str, start_step: int = 0,
-                 timeout: float | None = None, context: np.ndarray | None = None) -> None:
+                 timeout: float | None = None, context: np.ndarray | None = None, station: str | None = None) -> None:
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
         self.context = context  # (sent with step 0)
         self._outstanding, self._started, self._closed = 0, False, False
         self._failed = False  # a read raised the call's error (or StreamEnded): the block has seen how it ended
-        self._call = client.stub.ScoreStream(metadata=client.metadata, timeout=timeout or client.stream_timeout)
+        self._call = client.stub.ScoreStream(metadata=client.metadata_as(station),
+                                             timeout=timeout or client.stream_timeout)
         # (dropped without close / cancel, its call held a server stream slot until the 4 h deadline; cancelled
         #  now, what it did not read may not be stored: close a stream, or leave it by ``async with``)
         weakref.finalize(self, _cancel_quietly, self._call)
@@ -224,14 +225,16 @@ class AsyncQoQClient(ClientBase):
     station (``QoQClient.station``) yet."""
 
     def __init__(self, channel: grpc.aio.Channel, token: str | None = None, timeout: float | None = 30.0,
-                 accept_wait: float = ACCEPT_WAIT, stream_timeout: float | None = STREAM_TIMEOUT) -> None:
-        super().__init__(channel, token, timeout, stream_timeout)
+                 accept_wait: float = ACCEPT_WAIT, stream_timeout: float | None = STREAM_TIMEOUT,
+                 station: str | None = None) -> None:
+        super().__init__(channel, token, timeout, stream_timeout, station)
         self.accept_wait = accept_wait
 
     def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None,
-             context: np.ndarray | None = None) -> AsyncTrajectoryStream:
-        """As :meth:`qoq.client.QoQClient.open` (``context``: observations before step 0)."""
-        return AsyncTrajectoryStream(self, trajectory_id, start_step, timeout, context)
+             context: np.ndarray | None = None, station: str | None = None) -> AsyncTrajectoryStream:
+        """As :meth:`qoq.client.QoQClient.open` (``context``: observations before step 0; ``station``: this
+        stream's caller's name for itself)."""
+        return AsyncTrajectoryStream(self, trajectory_id, start_step, timeout, context, station)
 
     async def score_pairs(self, pairs: Sequence[tuple[str, int, Sequence[float], Sequence[float]]],
                           timeout: float | None = None) -> list[pb.PairScore]:
@@ -309,10 +312,12 @@ async def connect(addr: str, token: str | None = None, root_cert: str | Path | b
                   client_cert: str | Path | bytes | None = None, client_key: str | Path | bytes | None = None,
                   server_name: str | None = None, timeout: float | None = 30.0,
                   max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0,
-                  accept_wait: float = ACCEPT_WAIT, keepalive: float = KEEPALIVE_S) -> AsyncQoQClient:
+                  accept_wait: float = ACCEPT_WAIT, keepalive: float = KEEPALIVE_S,
+                  station: str | None = None) -> AsyncQoQClient:
     """Connect to a QoQ server from a running event loop; the arguments of :func:`qoq.client.connect`,
     plus ``accept_wait`` (see :meth:`AsyncTrajectoryStream._accepted`)."""
     bearer_token(token)  # (before the wait for the server)
+    station_name(station)
     options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes, keepalive)
     channel = (grpc.aio.secure_channel(addr, creds, options=options) if creds
                else grpc.aio.insecure_channel(addr, options=options))
@@ -322,4 +327,4 @@ async def connect(addr: str, token: str | None = None, root_cert: str | Path | b
         except asyncio.TimeoutError:
             await channel.close()
             raise not_answering(addr, wait_ready, creds is not None, client_cert is not None) from None
-    return AsyncQoQClient(channel, token, timeout, accept_wait)
+    return AsyncQoQClient(channel, token, timeout, accept_wait, station=station)

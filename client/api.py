@@ -13,6 +13,7 @@ import numpy as np
 
 from qoq.proto.qoq.v1 import qoq_pb2 as pb
 from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
+from qoq.proto.ids import STATION_METADATA, station_name_problem
 from qoq.proto.tlsfiles import certificates_problem, key_pair_problem
 
 from .messages import (add_validation_request, nothing_in_flight, one_per_trajectory, pair_message, score_pairs_request,
@@ -90,14 +91,14 @@ class TrajectoryStream:
     resends by itself)."""
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0,
-                 timeout: float | None = None, context: np.ndarray | None = None) -> None:
+                 timeout: float | None = None, context: np.ndarray | None = None, station: str | None = None) -> None:
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
         self.context = context  # (sent with step 0)
         self._q: queue.Queue = queue.Queue()
         self._outstanding = 0
         self._closed = False
         self._failed = False  # a read raised the call's error (or StreamEnded): the stream is over
-        self._call = client.stub.ScoreStream(_requests(self._q), metadata=client.metadata,
+        self._call = client.stub.ScoreStream(_requests(self._q), metadata=client.metadata_as(station),
                                              timeout=timeout or client.stream_timeout)
         # a stream dropped without close / cancel (an exception path outside ``with``), or open when its client
         # closes: its call held a server stream slot until the 4 h deadline, and grpc's request thread waited
@@ -197,6 +198,14 @@ def _abandon(q: queue.Queue, call: grpc.Call) -> None:
     call.cancel()
 
 
+def station_name(name: str | None) -> str | None:
+    """``name`` as a station's name for itself (``qoq-station`` metadata); ValueError for one the server refuses."""
+    why = station_name_problem(name) if name is not None else None
+    if why is not None:
+        raise ValueError(why)
+    return name
+
+
 def bearer_token(token: str | None) -> str | None:
     """``token`` as sent (stripped: read from a file, a trailing newline failed every call); ValueError
     for one no HTTP/2 header can carry."""
@@ -241,17 +250,27 @@ class ClientBase:
     """Channel, stub, bearer-token metadata and deadlines of this client and the asyncio one."""
 
     def __init__(self, channel: grpc.Channel, token: str | None = None, timeout: float | None = 30.0,
-                 stream_timeout: float | None = STREAM_TIMEOUT) -> None:
+                 stream_timeout: float | None = STREAM_TIMEOUT, station: str | None = None) -> None:
         self.channel = channel
         self.stub = pb_grpc.ScoringStub(channel)
         token = bearer_token(token)
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self.station_name = station_name(station)
+        if station:
+            self.metadata += ((STATION_METADATA, station),)
         self.timeout = timeout
         self.stream_timeout = stream_timeout
         self._streams: weakref.WeakSet = weakref.WeakSet()  # open streams, ended when the client closes
 
     def _kw(self, timeout: float | None = None) -> dict:
         return {"metadata": self.metadata, "timeout": timeout or self.timeout}
+
+    def metadata_as(self, station: str | None) -> tuple:
+        """This client's metadata, naming the caller ``station`` (None: as the client does)."""
+        if station is None:
+            return self.metadata
+        station_name(station)
+        return tuple(m for m in self.metadata if m[0] != STATION_METADATA) + ((STATION_METADATA, station),)
 
 
 class QoQClient(ClientBase):
@@ -260,10 +279,12 @@ class QoQClient(ClientBase):
 
     # ---- streaming -----------------------------------------------------------------------
     def open(self, trajectory_id: str, start_step: int = 0, timeout: float | None = None,
-             context: np.ndarray | None = None) -> TrajectoryStream:
+             context: np.ndarray | None = None, station: str | None = None) -> TrajectoryStream:
         """A stream of one trajectory's pairs from ``start_step``. ``context``: observations ``[C, D]`` recorded
-        before its step 0 (a demo cut from a longer recording), sent with step 0 for a policy with history."""
-        return TrajectoryStream(self, trajectory_id, start_step, timeout, context)
+        before its step 0 (a demo cut from a longer recording), sent with step 0 for a policy with history.
+        ``station``: the name this stream's caller gives itself (as ``connect(station=...)`` does for every call:
+        the server records it beside what it knows the caller as, ``TrajectoryScore.station``)."""
+        return TrajectoryStream(self, trajectory_id, start_step, timeout, context, station)
 
     def station(self, trajectory_id: str, start_step: int = 0, **kw) -> "ResilientStation":
         """A :class:`~qoq.client.resilient.ResilientStation`: reconnects with backoff and resends
@@ -360,17 +381,21 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
             client_cert: str | Path | bytes | None = None, client_key: str | Path | bytes | None = None,
             server_name: str | None = None, timeout: float | None = 30.0,
             max_message_bytes: int = MAX_MESSAGE_BYTES, wait_ready: float | None = 10.0,
-            keepalive: float = KEEPALIVE_S) -> QoQClient:
+            keepalive: float = KEEPALIVE_S, station: str | None = None) -> QoQClient:
     """Connect to a QoQ server. TLS when ``root_cert`` (the CA to verify the server with) or a client
     certificate is given (``client_cert`` + ``client_key``: mutual TLS; without ``root_cert`` the
     system's CAs verify the server); ``token`` is sent as ``authorization: Bearer <token>`` on every call;
-    ``timeout``: the deadline of each unary call (s); ``keepalive``: see :data:`KEEPALIVE_S`.
+    ``timeout``: the deadline of each unary call (s); ``keepalive``: see :data:`KEEPALIVE_S`; ``station``: the
+    name this station gives itself on every call (``qoq-station`` metadata: 1-64 printable ASCII characters, no
+    '/'), which the server records with the takes it opens beside what it knows the caller as (its token's name,
+    certificate or address: ``TrajectoryScore.station`` = ``token:alpha/cell-3``).
 
     ``wait_ready``: seconds to wait for the connection before raising ``ConnectionError`` (a server
     down, or speaking plaintext vs TLS the other way). A station that may boot before its server passes
     ``wait_ready=None`` (connect lazily) and streams through :meth:`QoQClient.station`, which waits
     with backoff for the server to come up."""
     bearer_token(token)  # (before the wait for the server)
+    station_name(station)
     options, creds = channel_settings(root_cert, client_cert, client_key, server_name, max_message_bytes, keepalive)
     channel = grpc.secure_channel(addr, creds, options=options) if creds else grpc.insecure_channel(addr, options=options)
     if wait_ready:
@@ -393,7 +418,7 @@ def connect(addr: str, token: str | None = None, root_cert: str | Path | bytes |
             ready.cancel()
             channel.close()
             raise
-    return QoQClient(channel, token, timeout)
+    return QoQClient(channel, token, timeout, station=station)
 
 
 def reach_hint(tls: bool, client_cert: bool = False) -> str:

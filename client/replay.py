@@ -87,7 +87,8 @@ def replay(client: QoQClient, demos: Sequence[Demo], stations: int, hz: float, w
             try:
                 while True:  # (again from the first unacknowledged step after back-pressure)
                     try:
-                        stream, sent = client.open(tid, start_step=acked, context=ctx[0] if ctx else None), deque()
+                        stream, sent = client.open(tid, start_step=acked, context=ctx[0] if ctx else None,
+                                                   station=f"{(getattr(client, 'station_name', None) or 'replay')[:58]}-{k}"), deque()
                         t0 = time.perf_counter() - acked * period
                         for i in range(acked, len(obs)):
                             if period:

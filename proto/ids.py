@@ -29,3 +29,17 @@ def id_problem(value: str, what: str = "trajectory_id") -> str | None:
     if not value.strip():
         return f"{what} {value!r} is blank (white space only)"
     return None
+
+
+STATION_METADATA = "qoq-station"  # a call's metadata: the name a station gives itself (TrajectoryScore.station)
+MAX_STATION_CHARS = 64
+
+
+def station_name_problem(value: str) -> str | None:
+    """Why ``value`` may not be a station's name for itself (``qoq-station`` metadata: 1 to 64 printable ASCII
+    characters, no '/', which joins it to the name the server knows the caller by), or None when it may."""
+    if not value or len(value) > MAX_STATION_CHARS:
+        return f"a station name has 1 to {MAX_STATION_CHARS} characters, not {len(value)}"
+    if not (value.isascii() and value.isprintable()) or "/" in value or value != value.strip():
+        return f"station name {value!r}: printable ASCII without '/' or surrounding spaces"
+    return None

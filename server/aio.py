@@ -34,6 +34,7 @@ from qoq.proto.qoq.v1 import qoq_pb2_grpc as pb_grpc
 
 from .auth import TokenAuth, handler_like
 from .errors import _abort, status_of
+from .limits import label_of
 from .exceptions import TooManyStreams, Unauthenticated
 from .handlers import add_scoring_service
 from .options import bind_error, max_rpcs, server_options
@@ -225,10 +226,11 @@ class AioScoringServicer(pb_grpc.ScoringServicer):
         async def read() -> None:
             try:
                 station, guard = sync.limiter.station(context), sync.token_guard(context)
+                label = label_of(context, station)
                 async for p in request_iterator:
                     guard()
                     check_unknown(p)
-                    out.add(accept((p,), station)[0])
+                    out.add(accept((p,), station, label)[0])
                 out.finish(_EOF)
             except Exception as e:  # noqa: BLE001 -- handed to the response side, after the results before it
                 out.finish(e)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import grpc
 
 from qoq.indexer.errors import InvalidInput
+from qoq.proto.ids import STATION_METADATA, station_name_problem
 
 from .auth import bearer
 from .exceptions import CallTooLarge, RateLimited
@@ -44,6 +45,20 @@ def station_of(context: grpc.ServicerContext, tokens: "object | None" = None) ->
         if auth.get(key):
             return f"cert:{auth[key][0].decode(errors='replace')}"
     return f"peer:{context.peer().rsplit(':', 1)[0]}"
+
+
+def label_of(context: grpc.ServicerContext, key: str) -> str:
+    """What a trajectory the call opens records as its station: ``key`` (:func:`station_of`, authenticated as far as
+    the server's settings go), with the name the station gives itself (``qoq-station`` metadata) after a '/'. The
+    name is a label, never a rate key: a station cannot slip its rate by naming itself anew."""
+    claimed = [v for k, v in context.invocation_metadata() or () if k == STATION_METADATA]
+    if not claimed:
+        return key
+    name = claimed[-1] if isinstance(claimed[-1], str) else ""
+    why = station_name_problem(name)
+    if why is not None:
+        raise InvalidInput(f"metadata {STATION_METADATA}: {why}")
+    return f"{key}/{name}"
 
 
 class StationLimiter:

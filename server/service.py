@@ -27,7 +27,7 @@ from .core import LiveScorer, PairResult
 from .errors import rpc
 from .handlers import Undecodable
 from .exceptions import TooManyStreams
-from .limits import Limits, StationLimiter
+from .limits import Limits, StationLimiter, label_of
 from .storedir import free_bytes
 
 SETS = {pb.VALIDATION_SET_UNSPECIFIED: "positive", pb.POSITIVE: "positive", pb.NEGATIVE: "negative"}
@@ -131,14 +131,16 @@ class ScoringServicer(pb_grpc.ScoringServicer):
         with self._streams_lock:
             self._streams -= 1
 
-    def accept(self, pairs: Sequence[pb.Pair], station: str) -> list[Future]:
+    def accept(self, pairs: Sequence[pb.Pair], station: str, label: str | None = None) -> list[Future]:
         """The one way in for pairs (both streams, ScorePairs; sync and aio): charge the station's rate,
-        decode, queue. A call the scorer refuses costs the station nothing."""
+        decode, queue. A call the scorer refuses costs the station nothing. ``label``: what a trajectory the call
+        opens records (:func:`~qoq.server.limits.label_of`; the station key without one)."""
+        label = station if label is None else label
         if not self.limiter.active:
-            return self.scorer.submit([decode_pair(p) for p in pairs], station)
+            return self.scorer.submit([decode_pair(p) for p in pairs], label)
         self.limiter.charge(station, len(pairs))
         try:
-            return self.scorer.submit([decode_pair(p) for p in pairs], station)
+            return self.scorer.submit([decode_pair(p) for p in pairs], label)
         except BaseException:
             self.limiter.refund(station, len(pairs))
             raise
@@ -157,7 +159,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     def _score_stream(self, request_iterator: Iterator[pb.Pair], context: grpc.ServicerContext) -> Iterator[pb.PairScore]:
         pending: deque = deque()
         cond = threading.Condition()
-        station = self.limiter.station(context)  # (once a stream: what it opens records it; its rate is charged to it)
+        station = self.limiter.station(context)  # (once a stream: its rate is charged to it)
+        label = label_of(context, station)  # (what a trajectory it opens records)
         accept, guard = self.accept, self.token_guard(context)
         context.send_initial_metadata((ACCEPTED,))  # the stream is accepted (qoq.client.aio waits for this)
 
@@ -171,7 +174,7 @@ class ScoringServicer(pb_grpc.ScoringServicer):
                 for p in request_iterator:
                     guard()
                     check_unknown(p)
-                    fut = accept((p,), station)[0]
+                    fut = accept((p,), station, label)[0]
                     with cond:
                         pending.append(fut)
                     fut.add_done_callback(wake)
@@ -204,7 +207,8 @@ class ScoringServicer(pb_grpc.ScoringServicer):
     @rpc
     def ScorePairs(self, request: pb.ScorePairsRequest, context: grpc.ServicerContext) -> pb.ScorePairsResponse:
         check_unknown(request)
-        futures = self.accept(request.pairs, self.limiter.station(context))
+        station = self.limiter.station(context)
+        futures = self.accept(request.pairs, station, label_of(context, station))
         # one deadline for the call (each result waited the whole of it, so n pairs could take n times it)
         if futures_wait(futures, timeout=_timeout(context)).not_done:
             raise TimeoutError(f"{len(futures)} pairs not scored by the deadline")

@@ -97,9 +97,9 @@ def test_a_reconnecting_station_sends_each_pair_once(server):
     got = []
     submit = server.scorer.submit
 
-    def counting(pairs):
+    def counting(pairs, *station):
         got.extend(p[1] for p in pairs)
-        return submit(pairs)
+        return submit(pairs, *station)
 
     server.scorer.submit = counting
     try:

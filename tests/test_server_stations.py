@@ -176,3 +176,40 @@ def test_a_store_without_stations_writes_none_and_a_newer_ones_state_is_refused_
     path.write_text(json.dumps({**d, CHECKSUM: state_checksum(d)}))
     with pytest.raises(CorruptArtefact, match="written by a newer QoQ .*shards"):
         LiveScorer(Engine.load(artefacts.index), str(tmp_path / "store"))
+
+
+@pytest.mark.parametrize("aio", [False, True], ids=["sync", "aio"])
+def test_a_station_names_itself_beside_what_the_server_knows_it_as(artefacts, tmp_path, capsys, aio):  # noqa: F811
+    """connect(station=) names every call, open(station=) one stream, qoq stream --station-name its threads; the
+    name follows what the server authenticated ('token:alpha/cell-3'); a bad one is refused at both ends."""
+    import grpc
+
+    tokens = tmp_path / "tokens"
+    tokens.write_text("alpha tok-a\n")
+    trajs = artefacts.trajectories
+    s = InProcess(artefacts.index, tmp_path / "store", tokens=str(tokens), client_token="tok-a", aio=aio)
+    cell = connect(s.addr, "tok-a", station="cell-3")
+    try:
+        _stream(cell, trajs[:1])
+        _stream(cell, trajs[1:2], unary=True)
+        with cell.open(trajs[2].trajectory_id, station="cell-4") as st:
+            st.send(trajs[2].obs[0], trajs[2].action[0])
+        got = {e.trajectory_id: e.station for e in s.client.ranking()}
+        assert got == {trajs[0].trajectory_id: "token:alpha/cell-3", trajs[1].trajectory_id: "token:alpha/cell-3",
+                       trajs[2].trajectory_id: "token:alpha/cell-4"}
+        assert main(["stream", "--server", s.addr, "--token", "tok-a", "--archive", str(artefacts.archive), "--hz", "0",
+                     "--stations", "2", "--prefix", "r/", "--station-name", "bench", "--quiet"]) == 0
+        names = {e.station for e in s.client.ranking() if e.trajectory_id.startswith("r/")}
+        assert names == {"token:alpha/bench-0", "token:alpha/bench-1"}
+        with pytest.raises(ValueError, match="printable ASCII without '/'"):
+            connect(s.addr, "tok-a", station="a/b")
+        raw = s.client.stub  # (a caller that skips the client's check: INVALID_ARGUMENT, nothing stored)
+        with pytest.raises(grpc.RpcError) as e:
+            raw.ScorePairs(__import__("qoq.client.messages", fromlist=["x"]).score_pairs_request(
+                [("zz", 0, trajs[3].obs[0], trajs[3].action[0])]),
+                metadata=(("authorization", "Bearer tok-a"), ("qoq-station", "x" * 65)), timeout=10)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "qoq-station" in e.value.details()
+        assert "zz" not in {e.trajectory_id for e in s.client.ranking()}
+    finally:
+        cell.close()
+        s.close()
