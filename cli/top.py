@@ -238,6 +238,14 @@ def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tu
     from qoq.client.api import paged
     from qoq.client.messages import one_per_trajectory
 
-    first, entries = paged(lambda token: client.list_trajectories(top_n=top, page_size=page, page_token=token,
-                                                                  finished_only=finished_only), "trajectories")
-    return first.total, first.budget, one_per_trajectory(entries)
+    import grpc
+
+    while True:
+        try:
+            first, entries = paged(lambda token: client.list_trajectories(
+                top_n=top, page_size=page, page_token=token, finished_only=finished_only), "trajectories")
+            return first.total, first.budget, one_per_trajectory(entries)
+        except grpc.RpcError as e:  # (a server with a small --max-message-mb: pages of fewer entries, its hint says)
+            if page == 1 or e.code() != grpc.StatusCode.INVALID_ARGUMENT or "pass page_size" not in (e.details() or ""):
+                raise
+            page = max(1, page // 2)

@@ -109,7 +109,7 @@ def test_open_takes_idle_over_a_time_are_found_and_a_dry_run_discards_nothing(li
         assert len(live.client.ranking()) == 6  # (nothing discarded)
         top = subprocess.run([sys.executable, "-c", NO_TORCH, "top", "--server", live.addr], capture_output=True,
                              text=True, timeout=60)
-        assert re.search(rf" [2-9]s  [ *]  {stale}$", top.stdout, re.M), top.stdout
+        assert re.search(rf" [2-9]s  [ *]  peer:\S+  {stale}$", top.stdout, re.M), top.stdout  # (its station, then it)
 
         r = _discard(live.addr, "--idle-over", "2")
         assert r.returncode == 0 and r.stdout.startswith(f"discarded {stale}:"), r.stderr

@@ -905,7 +905,8 @@ def test_a_watch_counts_a_streak_of_closed_connections_only_until_an_answer(monk
         monkeypatch.setattr(sv, "_sleep", lambda s: None)
         monkeypatch.setattr(sv, "_now", lambda: clock[0])
         a = types.SimpleNamespace(server="127.0.0.1:1", token=None, tls_root=None, tls_cert=None, tls_key=None,
-                                  server_name=None, watch=1.0, top=20, finished_only=False, out=None)
+                                  server_name=None, watch=1.0, top=20, finished_only=False, out=None,
+                                  by_station=False)
         with pytest.raises(Done):
             sv.cmd_top(a)
         err = capsys.readouterr().err
