@@ -232,7 +232,11 @@ def idle_text(seconds: float) -> str:
     return f"{s // 86400}d{s % 86400 // 3600:02d}h"
 
 
-def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tuple[int, int, list]:
+_page = [100]  # entries a ListTrajectories page asks for: halved while a server refuses pages as too large (kept
+#                across --watch refreshes, which asked for pages it had refused again at every refresh)
+
+
+def _ranking_pages(client, top: int, finished_only: bool, page: int | None = None) -> tuple[int, int, list]:
     """``(total, budget, entries)`` of the ranking's first ``top`` (0: all), page by page (a whole ranking
     in one reply passed the message limit of a large server), all of one validation state."""
     from qoq.client.api import paged
@@ -240,10 +244,12 @@ def _ranking_pages(client, top: int, finished_only: bool, page: int = 100) -> tu
 
     import grpc
 
+    page = page or _page[0]
     while True:
         try:
             first, entries = paged(lambda token: client.list_trajectories(
                 top_n=top, page_size=page, page_token=token, finished_only=finished_only), "trajectories")
+            _page[0] = page
             return first.total, first.budget, one_per_trajectory(entries)
         except grpc.RpcError as e:  # (a server with a small --max-message-mb: pages of fewer entries, its hint says)
             if page == 1 or e.code() != grpc.StatusCode.INVALID_ARGUMENT or "pass page_size" not in (e.details() or ""):

@@ -71,12 +71,12 @@ class _Call:
     held back until acknowledgements make room in the station's window (after a reconnect, more may be pending
     than a lowered window lets through at once)."""
 
-    def __init__(self, client: "QoQClient", timeout: float | None) -> None:
+    def __init__(self, client: "QoQClient", timeout: float | None, station: str | None = None) -> None:
         self.requests: queue.Queue = queue.Queue()
         self.unsent: deque[pb.Pair] = deque()
         self.in_flight = 0  # pairs sent on this call and not acknowledged
         self.responses: queue.Queue = queue.Queue()
-        self.call = client.stub.ScoreStream(self._gen(), metadata=client.metadata, wait_for_ready=True,
+        self.call = client.stub.ScoreStream(self._gen(), metadata=client.metadata_as(station), wait_for_ready=True,
                                             timeout=timeout or client.stream_timeout)
         threading.Thread(target=self._read, name="qoq-station-reader", daemon=True).start()
 
@@ -133,7 +133,11 @@ class ResilientStation:
 
     def __init__(self, client: "QoQClient", trajectory_id: str, start_step: int = 0, ack_timeout: float = 10.0,
                  backoff: Backoff | None = None, window: int = 64, stream_timeout: float | None = None,
-                 on_ack: Callable[[pb.PairScore], None] | None = None, context: object | None = None) -> None:
+                 on_ack: Callable[[pb.PairScore], None] | None = None, context: object | None = None,
+                 station: str | None = None) -> None:
+        """``station``: the name its calls give the caller (``open(station=...)``; None: the client's)."""
+        client.metadata_as(station)  # (a bad name: ValueError now, not at the first reconnect)
+        self.station = station
         self.client, self.trajectory_id, self.step = client, trajectory_id, start_step
         self.context = context  # observations before step 0, sent (and resent) with it
         self.on_ack = on_ack
@@ -152,7 +156,7 @@ class ResilientStation:
     def _ensure_call(self) -> _Call:
         if self._call is None:
             try:
-                self._call = _Call(self.client, self.stream_timeout)
+                self._call = _Call(self.client, self.stream_timeout, self.station)
             except ValueError as e:  # grpc: "Cannot invoke RPC: Channel closed!"
                 raise ConnectionError(f"trajectory {self.trajectory_id}: the client is closed ({e})") from None
             for p in self._pending.values():  # resend everything not acknowledged, in step order, at most

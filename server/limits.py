@@ -54,7 +54,9 @@ def label_of(context: grpc.ServicerContext, key: str) -> str:
     claimed = [v for k, v in context.invocation_metadata() or () if k == STATION_METADATA]
     if not claimed:
         return key
-    name = claimed[-1] if isinstance(claimed[-1], str) else ""
+    if len(claimed) > 1:  # (which one would count is anyone's guess: refused, as a bad one is)
+        raise InvalidInput(f"metadata {STATION_METADATA} given {len(claimed)} times: name the station once")
+    name = claimed[0] if isinstance(claimed[0], str) else ""
     why = station_name_problem(name)
     if why is not None:
         raise InvalidInput(f"metadata {STATION_METADATA}: {why}")

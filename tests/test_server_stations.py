@@ -213,3 +213,26 @@ def test_a_station_names_itself_beside_what_the_server_knows_it_as(artefacts, tm
     finally:
         cell.close()
         s.close()
+
+
+def test_a_reconnecting_station_keeps_its_name_and_a_name_given_twice_is_refused(artefacts, tmp_path):  # noqa: F811
+    import grpc
+
+    from qoq.client.messages import score_pairs_request
+
+    t = artefacts.trajectories[0]
+    s = InProcess(artefacts.index, tmp_path / "store")
+    try:
+        st = s.client.station(t.trajectory_id, station="cell-9")
+        for i in range(3):
+            st.send(t.obs[i], t.action[i])
+        st.finish()
+        assert s.client.get_trajectory(t.trajectory_id).trajectory.station == "peer:ipv4:127.0.0.1/cell-9"
+        with pytest.raises(ValueError):
+            s.client.station("x", station="a/b")
+        req = score_pairs_request([("twice", 0, t.obs[0], t.action[0])])
+        with pytest.raises(grpc.RpcError) as e:
+            s.client.stub.ScorePairs(req, metadata=(("qoq-station", "a/b"), ("qoq-station", "ok")), timeout=10)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "given 2 times" in e.value.details()
+    finally:
+        s.close()
