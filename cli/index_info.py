@@ -10,8 +10,9 @@ def register(ix: argparse._SubParsersAction) -> None:
     i = ix.add_parser("info", help="what an index holds, and whether its policy checkpoint is found and matches")
     i.add_argument("--index", required=True, help="index directory (qoq index build's, or a pair store's STORE/index)")
     i.add_argument("--json", action="store_true", help="print it as one JSON object")
-    i.add_argument("--no-checkpoint-check", dest="check_checkpoint", action="store_false",
-                   help="do not hash the checkpoint (a large one takes a while) to tell whether it matches")
+    i.add_argument("--no-hash", dest="hashing", action="store_false",
+                   help="hash neither the checkpoint nor the FAISS files (large ones take a while) to tell whether "
+                   "each is the one the index was built with")
     i.add_argument("--ids", action="store_true", help="also list the validation sets' trajectory ids")
     i.set_defaults(func=cmd_index_info)
 
@@ -19,7 +20,7 @@ def register(ix: argparse._SubParsersAction) -> None:
 def cmd_index_info(a: argparse.Namespace) -> int:
     from qoq.indexer.index_info import index_info
 
-    info = index_info(a.index, check_checkpoint=a.check_checkpoint)
+    info = index_info(a.index, hashing=a.hashing)
     if a.json:
         if not a.ids:
             for s in info["validation"].values():
@@ -56,6 +57,12 @@ def cmd_index_info(a: argparse.Namespace) -> int:
                       "it -- rebuild the index, or point --checkpoint at the original)" if ck["matches"] is False
                  else "not checked")
         print(f"  checkpoint {ck['path']}{moved}: {state}")
+    files = info.get("files")
+    if files:
+        bad = {n: st for n, st in files.items() if st != "ok"}
+        print("  FAISS files: " + (f"all {len(files)} match the manifest" if not bad else
+                                   "; ".join(f"{n} {st}" for n, st in bad.items()) + " -- the index refuses to load: "
+                                   "rebuild it, or restore the files"))
     snap = info["store_snapshot"]
     if snap:
         print(f"  a pair store's validation snapshot (store {snap['store_id'] or '?'}, version {snap['version']})")

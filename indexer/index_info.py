@@ -21,7 +21,9 @@ def _dict(v: object, what: str, path: Path) -> dict:
     return v
 
 
-def index_info(index_dir: str | os.PathLike, check_checkpoint: bool = True) -> dict:
+def index_info(index_dir: str | os.PathLike, hashing: bool = True) -> dict:
+    """``hashing``: hash the checkpoint and the FAISS files, as a load would, to tell whether each is the one the
+    manifest records (False: nothing is read past the manifest)."""
     d = Path(index_dir).absolute()
     m = read_manifest_as_it_lies(d)
     where = d / "index.json"
@@ -56,14 +58,25 @@ def index_info(index_dir: str | os.PathLike, check_checkpoint: bool = True) -> d
     if isinstance(recorded, str) and recorded:
         want = feat.get("checkpoint_digest")
         beside = meta.get(CHECKPOINT_FROM_INDEX)
-        if check_checkpoint:  # (as a load decides: the recorded one, or one beside the index of the index's digest)
+        if hashing:  # (as a load decides: the recorded one, or one beside the index of the index's digest)
             path = recorded_checkpoint(d, meta)
         else:  # (no hashing: the recorded one if it is there, else where it would lie beside the index)
             path = recorded
             if not Path(recorded).exists() and isinstance(beside, str) and beside:
                 path = os.path.normpath(d / beside)
         ck: dict = {"recorded": recorded, "path": str(path), "exists": Path(path).exists(), "matches": None}
-        if check_checkpoint and ck["exists"] and want:
+        if hashing and ck["exists"] and want:
             ck["matches"] = file_digest(path) == want
         out["checkpoint"] = ck
+    files = m.get("files")
+    out["files"] = None  # (not hashed, or a manifest from before it recorded them)
+    if hashing and isinstance(files, dict):
+        out["files"] = {n: _file_state(d / n, want) for n, want in sorted(files.items())}
     return out
+
+
+def _file_state(path: Path, want: object) -> str:
+    """``ok``, ``missing`` or ``damaged`` (its sha256 is not the manifest's: the index refuses to load)."""
+    if not path.is_file():
+        return "missing"
+    return "ok" if file_digest(path) == want else "damaged"

@@ -46,7 +46,7 @@ def test_a_checkpoint_moved_with_it_replaced_or_missing_is_told(artefacts, tmp_p
         (proj / "policy.pt").unlink()
         assert main(["index", "info", "--index", str(proj / "index")]) == 0
         assert "MISSING" in capsys.readouterr().out
-        assert main(["index", "info", "--index", str(proj / "index"), "--no-checkpoint-check", "--json"]) == 0
+        assert main(["index", "info", "--index", str(proj / "index"), "--no-hash", "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["checkpoint"]["exists"] is False
     finally:
         (tmp_path / "away.pt").rename(artefacts.checkpoint)
@@ -90,7 +90,7 @@ def test_it_changes_nothing_and_reads_no_faiss_file(artefacts, tmp_path, monkeyp
     import qoq.indexer.index_info as mod
 
     monkeypatch.setattr(mod, "file_digest", lambda p: (_ for _ in ()).throw(AssertionError("hashed")))
-    info = index_info(artefacts.index, check_checkpoint=False)
+    info = index_info(artefacts.index, hashing=False)
     assert info["validation"]["positive"]["trajectories"] == 2 and info["checkpoint"]["matches"] is None
 
 
@@ -110,3 +110,18 @@ def test_old_or_damaged_manifests(artefacts, tmp_path, capsys):  # noqa: F811
     bare = _edited(artefacts.index, tmp_path / "bare", lambda m: m.pop("meta"))
     assert main(["index", "info", "--index", str(bare)]) == 0
     assert "policy unknown" in capsys.readouterr().out
+
+
+def test_faiss_files_that_fail_their_digest_are_named(artefacts, tmp_path, capsys):  # noqa: F811
+    shutil.copytree(artefacts.index, tmp_path / "ix")
+    assert set(index_info(tmp_path / "ix")["files"].values()) == {"ok"}
+    assert main(["index", "info", "--index", str(tmp_path / "ix")]) == 0
+    assert "FAISS files: all 2 match the manifest" in capsys.readouterr().out
+    f = tmp_path / "ix" / "positive.faiss"
+    f.write_bytes(f.read_bytes()[:-8] + b"\0" * 8)
+    (tmp_path / "ix" / "negative.faiss").unlink()
+    assert index_info(tmp_path / "ix")["files"] == {"negative.faiss": "missing", "positive.faiss": "damaged"}
+    assert main(["index", "info", "--index", str(tmp_path / "ix")]) == 0
+    out = capsys.readouterr().out
+    assert "negative.faiss missing; positive.faiss damaged -- the index refuses to load" in out
+    assert index_info(tmp_path / "ix", hashing=False)["files"] is None
