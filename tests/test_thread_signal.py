@@ -2,6 +2,7 @@
 thread listed in ``/proc/PID/task`` may be gone by the time its status is read (CI failed so once)."""
 from __future__ import annotations
 
+import select
 import signal
 import subprocess
 import sys
@@ -27,8 +28,13 @@ def test_threads_that_end_while_listed_are_passed_over():
             assert all(t != p.pid for t in other_threads(p.pid, signal.SIGINT))
             reads += 1
         assert reads > 100
-        signal_other_thread(p.pid, signal.SIGUSR1)
-        assert p.stdout.readline().strip() == "got"
+        got = ""
+        for _ in range(50):  # (a thread that ends with the signal still pending takes it along: sent again; a
+            signal_other_thread(p.pid, signal.SIGUSR1)  # readline that waited for a lost one hung CI for good)
+            if select.select([p.stdout], [], [], 0.2)[0]:
+                got = p.stdout.readline().strip()
+                break
+        assert got == "got"
     finally:
         p.kill()
         p.wait()
