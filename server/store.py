@@ -165,8 +165,7 @@ class PairStore(PairColumns):
                     raise CorruptArtefact(f"{path}: log record dims differ from the store's")
                 self._pending.append((lo, rows, code0, ids))
                 st.n_pairs = lo + b
-                st.trajectories.extend(ids)
-                st.stations.extend([""] * len(ids))  # (not in the log: a take the crash caught before its fold)
+                st.add_trajectories(ids)  # (stations are not in the log: a take the crash caught before its fold)
         self._fold()
         if self.fsync:
             os.sync()
@@ -241,8 +240,7 @@ class PairStore(PairColumns):
                 raise
             self._pending.append((lo, rows, code0, ids))
             st.n_pairs = lo + b
-            st.trajectories.extend(ids)
-            st.stations.extend(stations if stations is not None else [""] * len(ids))
+            st.add_trajectories(ids, stations)
 
     def add_trajectories(self, ids: list[str], stations: list[str] | None = None) -> None:
         """Known trajectory ids without rows, committed at once (``qoq store compact``: a discarded take keeps its
@@ -251,8 +249,7 @@ class PairStore(PairColumns):
             self._fold()
             if len(set(ids)) != len(ids) or set(ids) & set(self.state.trajectories):
                 raise InvalidInput("trajectory ids repeat, or are known already")
-            self.state.trajectories.extend(ids)
-            self.state.stations.extend(stations if stations is not None else [""] * len(ids))
+            self.state.add_trajectories(ids, stations)
             self._folded_traj = len(self.state.trajectories)
             self._commit()
 

@@ -35,6 +35,11 @@ class StoreState:
     stations: list[str] = field(default_factory=list)  # the station that sent each trajectory's first pair, by code
     #   ('' unknown; shorter than ``trajectories`` when the rest are unknown; absent from state.json while all are)
 
+    def add_trajectories(self, ids: list[str], stations: list[str] | None = None) -> None:
+        """Extend the trajectory list and its stations alike (each '' where not given): the one place both grow."""
+        self.trajectories.extend(ids)
+        self.stations.extend(stations if stations is not None else [""] * len(ids))
+
 
 def state_checksum(d: dict) -> str:
     """sha256 of ``d`` (a state.json's fields but the checksum) as canonical strict JSON (what is written:
